@@ -1,0 +1,201 @@
+"""A simulated shoulder: an operator moves the end plate by hand, four LVDTs report.
+
+The motion goes from waypoint to waypoint, each drawn uniformly from the reachable
+workspace (tilt <= tilt_max, swivel within +-swivel_max, every leg inside its
+stroke), with a minimum-jerk speed profile at a hand's pace and short pauses. The
+true lengths come from inverse kinematics (eq. 2) of a *true* model; the LVDT
+voltages from eq. 3 inverted, plus Gaussian A/D noise, then 12-bit quantisation.
+Deterministic for a seed: motion and noise draw from separate streams.
+
+Tilt is the Z-Y-Z angle beta; swivel is alpha + gamma, the rotation about the
+plate's own axis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from . import kinematics
+from .model import ShoulderModel, parse_param_list
+from .sensors import volts_from_lengths, volts_to_counts
+
+__all__ = ["TABLE1_TRUTH", "parse_truth", "reachable", "random_poses",
+           "HandMotion", "SimulatedShoulder", "SimulatedSession", "simulate"]
+
+#: The closed-loop column of the paper's Table 1, mm.
+TABLE1_TRUTH: dict[str, float] = {
+    "d01": 96.8, "d02": 98.8, "d03": 94.6, "d04": 99.6,
+    "A1x": 69.0, "A2x": -28.9, "A2y": 62.2,
+}
+
+
+def parse_truth(text: str) -> dict[str, float]:
+    """Parse ``d03=98.3,S3=3.731`` into a dict; names are spec parameter names.
+
+    Raises
+    ------
+    ValueError
+        Naming the bad item.
+    """
+    out: dict[str, float] = {}
+    for item in filter(None, (s.strip() for s in text.split(","))):
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"truth item {item!r}: expected NAME=VALUE")
+        (name,) = parse_param_list(name.strip())
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise ValueError(f"truth item {item!r}: {value.strip()!r} is not a number") from None
+    return out
+
+
+def _tilt_swivel(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    zyz = kinematics.to_zyz_deg(R)
+    swivel = (zyz[:, 0] + zyz[:, 2] + 180.0) % 360.0 - 180.0
+    return zyz[:, 1], swivel
+
+
+def reachable(model: ShoulderModel, R: np.ndarray, margin_mm: float = 0.5) -> np.ndarray:
+    """Mask (N,) of orientations inside the workspace, the strokes and the A/D range.
+
+    A leg must be ``margin_mm`` inside its stroke, and its LVDT (with this model's
+    gain and offset) inside the converter's range by as much: a saturated channel is
+    a fault, not something the operator's normal motion produces.
+    """
+    tilt, swivel = _tilt_swivel(R)
+    d = kinematics.inverse_kinematics(model.geometry(), R)
+    lo, hi = model.leg_length_mm
+    v = volts_from_lengths(d, model)
+    vlo, vhi = model.adc_range_V
+    vm = margin_mm / model.gains
+    return ((tilt <= model.tilt_max_deg) & (np.abs(swivel) <= model.swivel_max_deg)
+            & np.all((d >= lo + margin_mm) & (d <= hi - margin_mm), axis=1)
+            & np.all((v >= vlo + vm) & (v <= vhi - vm), axis=1))
+
+
+def random_poses(model: ShoulderModel, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` orientations (n, 3, 3) drawn uniformly (by area of tilt) from the reachable set."""
+    out: list[np.ndarray] = []
+    got = 0
+    cmin = np.cos(np.radians(model.tilt_max_deg))
+    while got < n:
+        m = max(64, 3 * (n - got))
+        alpha = rng.uniform(-180.0, 180.0, m)
+        beta = np.degrees(np.arccos(rng.uniform(cmin, 1.0, m)))
+        swivel = rng.uniform(-model.swivel_max_deg, model.swivel_max_deg, m)
+        R = kinematics.from_zyz_deg(np.column_stack([alpha, beta, swivel - alpha]))
+        R = R[reachable(model, R)]
+        out.append(R)
+        got += len(R)
+    return np.concatenate(out)[:n]
+
+
+class HandMotion:
+    """An endless, deterministic hand-guided trajectory sampled at ``rate_hz``.
+
+    ``speed_deg_s`` is the mean angular speed of a move; moves follow a
+    minimum-jerk profile and end in a pause of up to ``pause_s`` seconds.
+    """
+
+    def __init__(self, model: ShoulderModel, rng: np.random.Generator, rate_hz: float,
+                 speed_deg_s: float = 30.0, pause_s: float = 0.8):
+        self._model = model
+        self._rng = rng
+        self._dt = 1.0 / rate_hz
+        self._speed = speed_deg_s
+        self._pause = pause_s
+        self._current = Rotation.identity()
+        self._buffer = np.empty((0, 3, 3))
+
+    def _segment(self) -> np.ndarray:
+        for _ in range(50):
+            goal = Rotation.from_matrix(random_poses(self._model, 1, self._rng)[0])
+            poses = self._path(goal)
+            if reachable(self._model, poses).all():
+                return poses
+        return self._path(Rotation.identity())  # home is always a safe way out
+
+    def _path(self, goal: Rotation) -> np.ndarray:
+        angle = np.degrees((goal * self._current.inv()).magnitude())
+        duration = max(angle / self._speed, 0.5)
+        n = max(int(round(duration / self._dt)), 1)
+        s = np.arange(1, n + 1) / n
+        s = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5          # minimum jerk
+        slerp = Slerp([0.0, 1.0], Rotation.concatenate([self._current, goal]))
+        move = slerp(s).as_matrix()
+        hold = int(self._rng.uniform(0.0, self._pause) / self._dt)
+        return np.concatenate([move, np.repeat(move[-1:], hold, axis=0)])
+
+    def take(self, n: int) -> np.ndarray:
+        """The next ``n`` orientations, shape (n, 3, 3)."""
+        parts = [self._buffer]
+        have = len(self._buffer)
+        while have < n:
+            seg = self._segment()
+            self._current = Rotation.from_matrix(seg[-1])
+            parts.append(seg)
+            have += len(seg)
+        allp = np.concatenate(parts)
+        self._buffer = allp[n:]
+        return allp[:n]
+
+
+@dataclass(frozen=True)
+class SimulatedSession:
+    """Simulated samples: ``t_s`` (N,), ``counts`` (N, 4) int, and the truth behind them.
+
+    ``R_true`` (N, 3, 3) are the true orientations and ``lengths_mm`` (N, 4) the true
+    leg lengths; ``truth`` is the true model.
+    """
+
+    t_s: np.ndarray
+    counts: np.ndarray
+    R_true: np.ndarray
+    lengths_mm: np.ndarray
+    truth: ShoulderModel
+
+
+class SimulatedShoulder:
+    """A stream of simulated samples from a true model, deterministic for ``seed``.
+
+    ``noise_V_rms`` defaults to the model's A/D noise (40 mV for the blueprint).
+    """
+
+    def __init__(self, truth: ShoulderModel, seed: int = 0, rate_hz: float | None = None,
+                 noise_V_rms: float | None = None, speed_deg_s: float = 30.0):
+        motion_seed, noise_seed = np.random.SeedSequence(seed).spawn(2)
+        self.truth = truth
+        self.rate_hz = float(rate_hz or truth.rate_hz)
+        self.noise_V_rms = truth.noise_V_rms if noise_V_rms is None else float(noise_V_rms)
+        self._motion = HandMotion(truth, np.random.default_rng(motion_seed), self.rate_hz,
+                                  speed_deg_s=speed_deg_s)
+        self._noise = np.random.default_rng(noise_seed)
+        self._geom = truth.geometry()
+        self._n = 0
+
+    def take(self, n: int) -> SimulatedSession:
+        """The next ``n`` samples."""
+        R = self._motion.take(n)
+        d = kinematics.inverse_kinematics(self._geom, R)
+        V = volts_from_lengths(d, self.truth) + self._noise.normal(0.0, self.noise_V_rms, d.shape)
+        counts = volts_to_counts(V, self.truth)
+        t = (self._n + np.arange(n)) / self.rate_hz
+        self._n += n
+        return SimulatedSession(t_s=t, counts=counts, R_true=R, lengths_mm=d, truth=self.truth)
+
+
+def simulate(model: ShoulderModel, seconds: float, *, truth: Mapping[str, float] | None = None,
+             seed: int = 0, rate_hz: float | None = None,
+             noise_V_rms: float | None = None) -> SimulatedSession:
+    """A session of ``seconds`` of hand motion at ``rate_hz`` (default the model's).
+
+    ``truth`` overrides true parameters of ``model`` by name (ties re-derived).
+    """
+    true_model = model.with_values(dict(truth or {}))
+    sim = SimulatedShoulder(true_model, seed=seed, rate_hz=rate_hz, noise_V_rms=noise_V_rms)
+    return sim.take(int(round(seconds * sim.rate_hz)))

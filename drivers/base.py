@@ -1,0 +1,285 @@
+"""The driver contract: one abstract base, plugins found by entry point.
+
+Modelled on python-can's ``BusABC``: a backend implements ``_read_internal`` and
+returns a :class:`Frame` (what the board sent) or None on timeout; the public
+:meth:`Driver.read` in the base stamps arrival times and works out gaps from the
+board's sequence counter, so every driver reports them the same way. Backends
+register in the entry-point group ``daq.drivers`` (ours do too, in pyproject.toml),
+are imported only when named, and validate their own ``[driver]`` keys.
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+import threading
+import time
+import warnings
+from collections import deque
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from typing import Any, ClassVar, Mapping
+
+__all__ = [
+    "Frame", "Sample", "DriverStats", "DriverEvent", "Driver",
+    "DriverError", "DriverNotAvailable", "DriverConfigError", "DriverIOError",
+    "available_drivers", "load_driver", "open_driver", "check_keys",
+]
+
+log = logging.getLogger(__name__)
+
+ENTRY_POINT_GROUP = "daq.drivers"
+
+
+# -- errors ---------------------------------------------------------------------------
+
+class DriverError(Exception):
+    """Base of every driver failure at run time."""
+
+
+class DriverNotAvailable(DriverError):
+    """No plugin of that name, or its module failed to import."""
+
+
+class DriverConfigError(DriverError, ValueError):
+    """A bad ``[driver]`` key or value; the message names the key."""
+
+
+class DriverIOError(DriverError, OSError):
+    """The device went away or failed (unplugged adapter, bus-off, closed pty)."""
+
+
+# -- records --------------------------------------------------------------------------
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One intact frame as the board sent it: four counts, ``seq`` and ``status``."""
+
+    counts: tuple[int, int, int, int]
+    seq: int
+    status: int
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """A frame with host arrival stamps and what is known of the gap before it.
+
+    ``t_mono_ns``: ``time.monotonic_ns()`` on arrival (for intervals);
+    ``t_wall_ns``: ``time.time_ns()`` on arrival (the log time);
+    ``gap``: samples missing between the previous sample and this one (0 when
+    contiguous); never filled in.
+    """
+
+    counts: tuple[int, int, int, int]
+    seq: int
+    status: int
+    t_mono_ns: int
+    t_wall_ns: int
+    gap: int = 0
+
+
+@dataclass
+class DriverStats:
+    """Counters a driver keeps; ``daqctl status`` shows them."""
+
+    frames: int = 0
+    gaps: int = 0              # gap events
+    missing: int = 0           # samples missing in all gaps
+    crc_errors: int = 0        # frames failing their CRC or checksum
+    invalid: int = 0           # well-framed but invalid (count > 4095, reserved bits)
+    bytes_skipped: int = 0     # bytes discarded while resynchronising
+    reconnects: int = 0
+    bus_errors: int = 0
+    faults: int = 0            # samples with a non-zero status
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class DriverEvent:
+    """Something worth a line in the session log (``/daq/log``): reconnect, bus error..."""
+
+    level: str                 # "info" | "warning" | "error"
+    message: str
+    t_wall_ns: int = field(default_factory=time.time_ns)
+
+
+# -- the base class ---------------------------------------------------------------------
+
+class Driver(abc.ABC):
+    """Abstract driver. Subclasses open their device, then call ``super().__init__``.
+
+    ``seq_modulus``: where the board's counter wraps (65536 serial, 256 CAN).
+    ``rate_hz``: the nominal rate, used to tell a wrap from a long outage.
+    """
+
+    name: ClassVar[str] = "abstract"
+    seq_modulus: ClassVar[int] = 65536
+    _is_shutdown: bool = True
+
+    def __init__(self, rate_hz: float = 20.0) -> None:
+        self.rate_hz = float(rate_hz)
+        self.stats = DriverStats()
+        self._events: deque[DriverEvent] = deque(maxlen=1000)
+        self._events_lock = threading.Lock()
+        self._last: tuple[int, int] | None = None          # (seq, t_mono_ns)
+        self._is_shutdown = False
+
+    # -- to implement -------------------------------------------------------------------
+    @classmethod
+    @abc.abstractmethod
+    def from_config(cls, config: Mapping[str, Any]) -> "Driver":
+        """Build from the ``[driver]`` table without ``name``; check every key first.
+
+        Raises
+        ------
+        DriverConfigError
+            Naming the unknown key or the bad value.
+        """
+
+    @abc.abstractmethod
+    def _read_internal(self, timeout: float | None) -> Frame | None:
+        """Block up to ``timeout`` s for the next intact frame; None on timeout.
+
+        Raises
+        ------
+        DriverIOError
+            When the device is gone and the driver does not recover by itself.
+        """
+
+    def describe(self) -> str:
+        """One line for ``daqctl status``: driver and port."""
+        return self.name
+
+    def _close_internal(self) -> None:
+        """Release the device. Called once."""
+
+    # -- shared behaviour -----------------------------------------------------------------
+    def read(self, timeout: float | None = None) -> Sample | None:
+        """The next sample, stamped on arrival, or None if none came within ``timeout``."""
+        frame = self._read_internal(timeout)
+        if frame is None:
+            return None
+        t_mono = time.monotonic_ns()
+        t_wall = time.time_ns()
+        gap = self._gap(frame.seq, t_mono)
+        self._last = (frame.seq, t_mono)
+        st = self.stats
+        st.frames += 1
+        if frame.status:
+            st.faults += 1
+        if gap:
+            st.gaps += 1
+            st.missing += gap
+        return Sample(frame.counts, frame.seq, frame.status, t_mono, t_wall, gap)
+
+    def _gap(self, seq: int, t_mono: int) -> int:
+        """Samples missing before ``seq``: the count congruent to the seq step that
+        best matches the elapsed time (a counter wraps quickly on CAN)."""
+        if self._last is None:
+            return 0
+        last_seq, last_t = self._last
+        m = self.seq_modulus
+        step = (seq - last_seq) % m or m          # a repeated seq means a full wrap
+        expected = (t_mono - last_t) * 1e-9 * self.rate_hz
+        if expected > m:                            # longer than a wrap: use the clock
+            step += m * int(round((expected - step) / m))
+        return max(step - 1, 0)
+
+    def emit(self, level: str, message: str) -> None:
+        """Record an event for the session log (thread-safe)."""
+        getattr(log, level if level != "warning" else "warning")(message)
+        with self._events_lock:
+            self._events.append(DriverEvent(level, message))
+
+    def pop_events(self) -> list[DriverEvent]:
+        """Events since the last call, oldest first."""
+        with self._events_lock:
+            out = list(self._events)
+            self._events.clear()
+        return out
+
+    def close(self) -> None:
+        """Release the device; safe to call twice."""
+        if not self._is_shutdown:
+            self._is_shutdown = True
+            self._close_internal()
+
+    def __enter__(self) -> "Driver":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if not self._is_shutdown:
+            warnings.warn(f"driver {self.name} was not closed", ResourceWarning, stacklevel=2)
+            try:
+                self.close()
+            except Exception:  # noqa: BLE001 - best effort in a finaliser
+                pass
+
+
+# -- configuration helpers ----------------------------------------------------------------
+
+def check_keys(driver: str, config: Mapping[str, Any], allowed: Mapping[str, type | tuple]
+               ) -> None:
+    """Reject keys not in ``allowed`` and values of the wrong type, naming the key."""
+    for key, value in config.items():
+        if key not in allowed:
+            raise DriverConfigError(
+                f"driver.{key}: unknown key for driver {driver!r} "
+                f"(expected one of: {', '.join(sorted(allowed))})")
+        types = allowed[key]
+        if isinstance(value, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+            raise DriverConfigError(f"driver.{key}: expected {_tname(types)}, got {value!r}")
+        if not isinstance(value, types):
+            raise DriverConfigError(f"driver.{key}: expected {_tname(types)}, got {value!r}")
+
+
+def _tname(types: type | tuple) -> str:
+    ts = types if isinstance(types, tuple) else (types,)
+    return " or ".join({int: "an integer", float: "a number", str: "a string",
+                        bool: "true or false", dict: "a table", list: "a list"}.get(t, t.__name__)
+                       for t in ts)
+
+
+# -- plugins ----------------------------------------------------------------------------
+
+def available_drivers() -> dict[str, str]:
+    """Installed drivers: name -> "module:attr", from the entry-point group."""
+    return {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def load_driver(name: str) -> type[Driver]:
+    """The driver class registered as ``name``, imported now.
+
+    Raises
+    ------
+    DriverNotAvailable
+        No such plugin (the message lists what is installed), or its import failed.
+    """
+    eps = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    if name not in eps:
+        raise DriverNotAvailable(
+            f"no driver named {name!r} (installed: {', '.join(sorted(eps)) or 'none'})")
+    try:
+        cls = eps[name].load()
+    except Exception as exc:  # noqa: BLE001 - any import failure is "not available"
+        raise DriverNotAvailable(
+            f"driver {name!r} could not be loaded from {eps[name].value}: {exc}") from exc
+    if not (isinstance(cls, type) and issubclass(cls, Driver)):
+        raise DriverNotAvailable(f"driver {name!r} ({eps[name].value}) is not a Driver subclass")
+    return cls
+
+
+def open_driver(table: Mapping[str, Any]) -> Driver:
+    """Open the driver a ``[driver]`` table names, passing it the other keys."""
+    if "name" not in table:
+        raise DriverConfigError("driver.name: missing (which driver to use)")
+    name = table["name"]
+    if not isinstance(name, str):
+        raise DriverConfigError(f"driver.name: expected a string, got {name!r}")
+    cls = load_driver(name)
+    return cls.from_config({k: v for k, v in table.items() if k != "name"})
