@@ -1,0 +1,127 @@
+"""Sensors (eq. 3), inverse (eq. 2) and forward kinematics, sub-chains (section 3.1)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calib import kinematics as K
+from calib.sensors import (counts_from_lengths, counts_to_volts, lengths_from_counts,
+                           volts_to_counts)
+from calib.simulate import random_poses
+
+
+@pytest.fixture(scope="module")
+def poses(model):
+    return random_poses(model, 2000, np.random.default_rng(7))
+
+
+def test_counts_volts_lengths_follow_eq3(model):
+    counts = np.array([[0, 2048, 4095, 1024]])
+    v = counts_to_volts(counts, model)
+    assert np.allclose(v, [[-10.0, 0.0, 10.0 - 20 / 4096, -5.0]])
+    d = lengths_from_counts(counts, model)
+    assert np.allclose(d, 3.75 * v + 97.0)
+    assert (volts_to_counts(v, model) == counts).all()
+    assert (volts_to_counts(np.array([-20.0, 20.0]), model) == [0, 4095]).all()
+
+
+def test_home_pose_puts_every_leg_mid_stroke(model):
+    d = K.inverse_kinematics(model.geometry(), np.eye(3)[None])
+    assert np.allclose(d, 97.0, atol=0.05)
+    # 97 mm is 0 V, the middle of the converter's range (count 2048 +- 2)
+    assert np.abs(counts_from_lengths(d, model) - 2048).max() <= 2
+
+
+def test_inverse_kinematics_matches_a_direct_loop(model, poses):
+    g = model.geometry()
+    d = K.inverse_kinematics(g, poses[:20])
+    for R, row in zip(poses[:20], d):
+        B1, B2 = R @ g.b1, R @ g.b2
+        expect = [np.linalg.norm(B1 - g.A[0]), np.linalg.norm(B1 - g.A[1]),
+                  np.linalg.norm(B2 - g.A[2]), np.linalg.norm(B2 - g.A[3])]
+        assert np.allclose(row, expect)
+
+
+def test_forward_kinematics_recovers_orientations(model, poses):
+    g = model.geometry()
+    fk = K.forward_kinematics(g, K.inverse_kinematics(g, poses))
+    assert fk.converged.all()
+    assert np.abs(fk.R - poses).max() < 1e-9
+    assert fk.consistency_mm.max() < 1e-9
+    # quaternion (xyzw, w >= 0) and Z-Y-Z angles describe the same rotation
+    assert np.allclose(K.from_quaternion(fk.quaternion), poses, atol=1e-9)
+    assert (fk.quaternion[:, 3] >= 0).all()
+    assert np.allclose(K.from_zyz_deg(fk.zyz_deg), poses, atol=1e-9)
+
+
+def test_forward_kinematics_with_noise_is_least_squares(model, poses):
+    """A noisy set of lengths: the solution's gradient vanishes and it beats the truth."""
+    g = model.geometry()
+    d_true = K.inverse_kinematics(g, poses[:200])
+    d = d_true + np.random.default_rng(1).normal(0, 0.15, d_true.shape)
+    fk = K.forward_kinematics(g, d, tol=1e-24)
+    B, L, dp = K.leg_vectors(g, fk.R)
+    J = K.orientation_jacobian(B, L, dp)
+    grad = np.einsum("nki,nk->ni", J, dp - d)
+    assert np.abs(grad).max() < 1e-8 * np.abs(J).max() ** 2
+    cost_fit = np.sum((dp - d) ** 2, axis=1)
+    cost_true = np.sum((d_true - d) ** 2, axis=1)
+    assert (cost_fit <= cost_true + 1e-12).all()
+    # the redundant sensor's disagreement is about one leg's noise
+    assert 0.05 < np.median(fk.consistency_mm) < 0.25
+
+
+def test_orientation_jacobian_against_finite_differences(model, poses):
+    g = model.geometry()
+    R = poses[:5]
+    B, L, d = K.leg_vectors(g, R)
+    J = K.orientation_jacobian(B, L, d)
+    h = 1e-6
+    for j in range(3):
+        w = np.zeros((5, 3))
+        w[:, j] = h
+        dp = K.inverse_kinematics(g, np.einsum("nij,njk->nik", K.exp_rotvec(w), R))
+        dm = K.inverse_kinematics(g, np.einsum("nij,njk->nik", K.exp_rotvec(-w), R))
+        assert np.allclose((dp - dm) / (2 * h), J[:, :, j], atol=1e-6)
+
+
+def test_each_leg_predicted_from_the_other_three(model, poses):
+    g = model.geometry()
+    d = K.inverse_kinematics(g, poses)
+    for leg in range(1, 5):
+        pred, ok, first, second = K.predict_leg(g, d, leg)
+        assert ok.mean() > 0.99
+        assert np.abs(pred[ok] - d[ok, leg - 1]).max() < 1e-8
+
+
+def test_home_branch_alone_would_be_wrong_somewhere(model, poses):
+    """Why the branch is chosen from the forward kinematics (module docstring)."""
+    g = model.geometry()
+    d = K.inverse_kinematics(g, poses)
+    first = K.solve_B1_from_legs(g, d[:, 0], d[:, 1])
+    home = np.broadcast_to(g.b2, first.X.shape)
+    second = K.solve_B2_from_B1(g, first.X, d[:, 3], 4, home)
+    wrong = np.abs(np.linalg.norm(second.X - g.A[2], axis=1) - d[:, 2]) > 1e-6
+    assert 0.005 < wrong.mean() < 0.2
+
+
+def test_inconsistent_lengths_have_no_real_solution(model):
+    g = model.geometry()
+    sol = K.solve_B1_from_legs(g, np.array([10.0, 97.0]), np.array([10.0, 97.0]))
+    assert list(sol.valid) == [False, True]
+    assert sol.singular[0] and not sol.singular[1]
+
+
+def test_sphere_intersection_derivative(model, poses):
+    """inv(G) from the implicit-function theorem against finite differences in the radii."""
+    g = model.geometry()
+    d = K.inverse_kinematics(g, poses[:10])
+    sol = K.solve_B1_from_legs(g, d[:, 0], d[:, 1])
+    Ginv = K.sphere_intersection_inverse(sol.X, g.A[0], g.A[1])
+    h = 1e-6
+    up = K.solve_B1_from_legs(g, d[:, 0] + h, d[:, 1]).X
+    dn = K.solve_B1_from_legs(g, d[:, 0] - h, d[:, 1]).X
+    # dX/d(rP) = inv(G) @ [0, rP, 0]
+    expect = Ginv[:, :, 1] * d[:, 0:1]
+    assert np.allclose((up - dn) / (2 * h), expect, atol=1e-5)
