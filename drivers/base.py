@@ -223,19 +223,22 @@ class Driver(abc.ABC):
 
 # -- configuration helpers ----------------------------------------------------------------
 
-def check_keys(driver: str, config: Mapping[str, Any], allowed: Mapping[str, type | tuple]
-               ) -> None:
-    """Reject keys not in ``allowed`` and values of the wrong type, naming the key."""
+def check_keys(driver: str, config: Mapping[str, Any], allowed: Mapping[str, type | tuple],
+               prefix: str = "driver") -> None:
+    """Reject keys not in ``allowed`` and values of the wrong type, naming the key.
+
+    ``prefix`` is the table's dotted name in the file (``driver.faults`` for a sub-table).
+    """
     for key, value in config.items():
         if key not in allowed:
             raise DriverConfigError(
-                f"driver.{key}: unknown key for driver {driver!r} "
+                f"{prefix}.{key}: unknown key for driver {driver!r} "
                 f"(expected one of: {', '.join(sorted(allowed))})")
         types = allowed[key]
         if isinstance(value, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
-            raise DriverConfigError(f"driver.{key}: expected {_tname(types)}, got {value!r}")
+            raise DriverConfigError(f"{prefix}.{key}: expected {_tname(types)}, got {value!r}")
         if not isinstance(value, types):
-            raise DriverConfigError(f"driver.{key}: expected {_tname(types)}, got {value!r}")
+            raise DriverConfigError(f"{prefix}.{key}: expected {_tname(types)}, got {value!r}")
 
 
 def _tname(types: type | tuple) -> str:

@@ -1,0 +1,415 @@
+"""The ADC board, emulated on a pseudo-terminal (``daqctl emulate-board``).
+
+It speaks the board's side of spec 5: binary (5.1) or ASCII (5.2) frames on a serial
+line, or it plays a LAWICEL/SLCAN serial-CAN adapter carrying the 5.3 frames, so that
+python-can's ``slcan`` interface (and with it the ``can`` driver) reads it from
+another process. A symlink at ``link`` points at the pty's slave, as
+``/dev/serial/by-id/...`` points at a USB adapter; "unplugging" removes the link and
+the pty, "replugging" makes a new pty and re-points the link.
+
+Samples come from :class:`calib.simulate.SimulatedShoulder` or from a file of counts
+(CSV of spec 2, or an MCAP session of spec 3). Sample ``k`` is due at
+``t0 + k / rate`` (monotonic deadlines). Every sample's fate can be written to a
+*sent log* (JSON lines), so a test can check that everything a driver delivered was
+sent intact, and that nothing else is missing.
+
+Sent-log lines: ``{"seq": s, "counts": [c1..c4], "status": st, "fate": F}`` with ``F``
+one of ``sent`` (all its bytes are in the pty or queued for it), ``dropped`` (a
+``--drop-rate`` fault: never sent), ``corrupted`` (sent with one byte flipped: must
+not be delivered), ``unsent`` (the reader was not keeping up and the pty was full, or
+the SLCAN channel was closed); and ``{"event": "unplug" | "replug", "link": path,
+"tty": slave}``.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import select
+import signal
+import sys
+import time
+import tty
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Iterator
+
+import numpy as np
+
+from .base import Frame
+from .framing import encode_ascii, encode_binary, encode_can
+
+__all__ = ["EmulatorFaults", "PtyLink", "BoardEmulator", "frames_from_file",
+           "frames_from_simulation", "EMULATOR_FRAMINGS"]
+
+EMULATOR_FRAMINGS = ("binary", "ascii", "slcan")
+#: Bytes queued for a pty nobody reads before new samples count as ``unsent``.
+_MAX_BACKLOG = 1 << 16
+_SLCAN_VERSION = b"V1013\r"
+_SLCAN_SERIAL = b"NEMU1\r"
+
+
+@dataclass(frozen=True)
+class EmulatorFaults:
+    """Fault injection. Rates are probabilities per sample.
+
+    ``garbage_rate``: random noise bytes (1..40) before a frame; for serial framings
+    they never contain a sync byte (``A5``) or ``$`` (noise that does is a frame
+    boundary and may legitimately merge with what follows); for SLCAN the noise is a
+    frame of another identifier (``7FF``), other traffic on the bus.
+    ``corrupt_rate``: a frame sent with one byte altered (serial) or with a wrong
+    length of 7 bytes (SLCAN).
+    ``drop_rate``: a sample never sent (its seq is skipped).
+    ``unplug_after_s``: seconds of streaming before the link is removed, then
+    ``replug_after_s`` later a new pty and link appear; ``unplug_count`` times
+    (0: forever).
+    """
+
+    garbage_rate: float = 0.0
+    corrupt_rate: float = 0.0
+    drop_rate: float = 0.0
+    unplug_after_s: float | None = None
+    replug_after_s: float = 1.0
+    unplug_count: int = 1
+
+
+def frames_from_simulation(seed: int = 0, rate_hz: float | None = None,
+                           truth: dict[str, float] | None = None,
+                           model: str | None = None) -> Iterator[Frame]:
+    """Endless frames of a simulated shoulder; seq wraps at 65536."""
+    from calib.model import default_model, load_file
+    from calib.simulate import SimulatedShoulder
+
+    base = load_file(model) if model else default_model()
+    sim = SimulatedShoulder(base.with_values(truth or {}), seed=seed, rate_hz=rate_hz)
+    block = max(1, min(1000, int(sim.rate_hz)))
+    k = 0
+    while True:
+        for c in sim.take(block).counts.tolist():
+            yield Frame((c[0], c[1], c[2], c[3]), k % 65536, 0)
+            k += 1
+
+
+def frames_from_file(path: str | Path) -> Iterator[Frame]:
+    """The samples of a CSV (spec 2) or MCAP (spec 3) file of counts, in order.
+
+    CSV rows have no seq: it is the row index. MCAP messages keep theirs.
+
+    Raises
+    ------
+    ValueError
+        A bad row or message, naming the file and line (or message index).
+    """
+    p = Path(path)
+    if p.suffix.lower() == ".mcap":
+        yield from _frames_from_mcap(p)
+        return
+    try:
+        fh = p.open(encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    with fh:
+        header_seen = False
+        k = 0
+        for lineno, line in enumerate(fh, 1):
+            text = line.strip()
+            if not text or text.startswith("#"):
+                continue
+            cols = [c.strip() for c in text.split(",")]
+            if not header_seen:
+                if cols != ["t_s", "c1", "c2", "c3", "c4"]:
+                    raise ValueError(f"{p}:{lineno}: expected the header t_s,c1,c2,c3,c4")
+                header_seen = True
+                continue
+            if len(cols) != 5:
+                raise ValueError(f"{p}:{lineno}: expected 5 columns, got {len(cols)}")
+            try:
+                counts = tuple(int(c) for c in cols[1:])
+            except ValueError:
+                raise ValueError(f"{p}:{lineno}: counts must be integers") from None
+            if not all(0 <= c <= 4095 for c in counts):
+                raise ValueError(f"{p}:{lineno}: count outside 0..4095")
+            yield Frame(counts, k % 65536, 0)  # type: ignore[arg-type]
+            k += 1
+
+
+def _frames_from_mcap(p: Path) -> Iterator[Frame]:
+    from mcap.reader import make_reader
+
+    with p.open("rb") as fh:
+        for i, (_, _, msg) in enumerate(make_reader(fh).iter_messages(topics=["/lvdt/raw"])):
+            try:
+                doc = json.loads(msg.data)
+                counts = tuple(int(c) for c in doc["counts"])
+                seq = int(doc["seq"]) % 65536
+            except (ValueError, KeyError, TypeError) as exc:
+                raise ValueError(f"{p}: /lvdt/raw message {i}: {exc}") from None
+            if len(counts) != 4 or not all(0 <= c <= 4095 for c in counts):
+                raise ValueError(f"{p}: /lvdt/raw message {i}: counts {list(counts)} invalid")
+            yield Frame(counts, seq, int(doc.get("status", 0)) & 0x0F)  # type: ignore[arg-type]
+
+
+class PtyLink:
+    """A pseudo-terminal whose slave is reachable through a symlink at ``link``.
+
+    The emulator keeps its own slave descriptor open (raw mode), so the pty lives and
+    keeps its settings while readers come and go; the master is non-blocking.
+    """
+
+    def __init__(self, link: str | Path) -> None:
+        self.link = Path(link)
+        self.master: int | None = None
+        self._slave: int | None = None
+        self.tty: str | None = None
+
+    def plug(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        self.master, self._slave, self.tty = master, slave, os.ttyname(slave)
+        tmp = self.link.with_name(f".{self.link.name}.{os.getpid()}.tmp")
+        tmp.unlink(missing_ok=True)
+        os.symlink(self.tty, tmp)
+        os.replace(tmp, self.link)           # atomic re-point, like udev
+
+    def unplug(self) -> None:
+        if self.master is None:
+            return
+        try:
+            if self.link.is_symlink() and os.readlink(self.link) == self.tty:
+                self.link.unlink()
+        except OSError:
+            pass
+        for fd in (self.master, self._slave):
+            try:
+                os.close(fd)                 # type: ignore[arg-type]
+            except OSError:
+                pass
+        self.master = self._slave = None
+
+    @property
+    def plugged(self) -> bool:
+        return self.master is not None
+
+
+class BoardEmulator:
+    """Streams frames on a :class:`PtyLink` at ``rate_hz`` with faults.
+
+    Parameters
+    ----------
+    frames
+        The samples to send, in order (an iterator; finite for a file).
+    framing
+        ``binary``, ``ascii`` or ``slcan``.
+    link
+        Where the symlink to the pty goes.
+    rate_hz
+        Samples per second.
+    faults
+        What to break.
+    seed
+        Seeds the fault draws.
+    sent_log
+        A text stream for the sent log (see the module docstring), or None.
+    count
+        Stop sending after this many samples (None: until the frames run out); the
+        pty stays until :meth:`stop`.
+    """
+
+    def __init__(self, frames: Iterator[Frame], framing: str, link: str | Path, rate_hz: float,
+                 faults: EmulatorFaults = EmulatorFaults(), seed: int = 0,
+                 sent_log: IO[str] | None = None, count: int | None = None,
+                 frame_id: int = 0x181) -> None:
+        if framing not in EMULATOR_FRAMINGS:
+            raise ValueError(f"framing {framing!r}: expected one of {', '.join(EMULATOR_FRAMINGS)}")
+        if not rate_hz > 0:
+            raise ValueError(f"rate {rate_hz!r}: must be > 0")
+        self.framing = framing
+        self.rate_hz = float(rate_hz)
+        self.faults = faults
+        self.pty = PtyLink(link)
+        self._frames = frames
+        self._rng = np.random.default_rng(np.random.SeedSequence([seed, 0xB0A2D]))
+        self._log = sent_log
+        self._count = count
+        self._frame_id = frame_id
+        self._out = bytearray()
+        self._cmd = bytearray()
+        self._slcan_open = False
+        self._running = True
+        self.sent = 0
+
+    # -- encoding ------------------------------------------------------------------------
+    def _encode(self, frame: Frame) -> bytes:
+        if self.framing == "binary":
+            return encode_binary(frame)
+        if self.framing == "ascii":
+            return encode_ascii(frame)
+        return b"t%03X8%s\r" % (self._frame_id, encode_can(frame).hex().upper().encode())
+
+    def _garbage(self) -> bytes:
+        if self.framing == "slcan":
+            return b"t7FF8%s\r" % self._rng.bytes(8).hex().upper().encode()
+        noise = self._rng.integers(0, 256, int(self._rng.integers(1, 41)), dtype=np.uint8)
+        noise = noise[(noise != 0xA5) & (noise != ord("$"))]
+        return noise.tobytes()
+
+    def _corrupt(self, data: bytes) -> bytes:
+        if self.framing == "slcan":           # a 7-byte frame: the board's layout is 8
+            return data[:4] + b"7" + data[5:5 + 14] + b"\r"
+        b = bytearray(data)
+        i = int(self._rng.integers(0, len(b) - (2 if self.framing == "ascii" else 0)))
+        b[i] ^= 1 << int(self._rng.integers(0, 8))
+        if self.framing == "ascii" and b[i] in b"$\r\n":  # keep the framing, break the sum
+            b[i] ^= 0x40
+        return bytes(b)
+
+    # -- the sent log ----------------------------------------------------------------------
+    def _record(self, **entry: object) -> None:
+        if self._log is not None:
+            self._log.write(json.dumps(entry, separators=(",", ":")) + "\n")
+            self._log.flush()
+
+    # -- I/O ---------------------------------------------------------------------------------
+    def _flush_out(self) -> None:
+        if not self._out or self.pty.master is None:
+            return
+        try:
+            n = os.write(self.pty.master, self._out)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            if exc.errno == errno.EIO:       # nobody has the slave open: keep it queued
+                return
+            raise
+        del self._out[:n]
+
+    def _serve_slcan(self) -> None:
+        """Answer LAWICEL commands from the host (python-can's slcan sends S6, O, C ...)."""
+        if self.pty.master is None:
+            return
+        try:
+            data = os.read(self.pty.master, 4096)
+        except (BlockingIOError, OSError):
+            return
+        self._cmd += data
+        while True:
+            i = self._cmd.find(b"\r")
+            if i < 0:
+                break
+            cmd = bytes(self._cmd[:i])
+            del self._cmd[:i + 1]
+            self._out += self._slcan_reply(cmd)
+
+    def _slcan_reply(self, cmd: bytes) -> bytes:
+        if not cmd:
+            return b"\r"
+        op = cmd[:1]
+        if op in (b"O", b"L"):
+            self._slcan_open = True
+        elif op == b"C":
+            self._slcan_open = False
+        elif op == b"V":
+            return _SLCAN_VERSION
+        elif op == b"N":
+            return _SLCAN_SERIAL
+        elif op == b"F":
+            return b"F00\r"
+        elif op in (b"t", b"T", b"r", b"R"):
+            return b"z\r" if op in (b"t", b"r") else b"Z\r"
+        elif op not in (b"S", b"s", b"Z", b"M", b"m", b"X", b"Y"):
+            return b"\a"
+        return b"\r"
+
+    def _send(self, frame: Frame) -> None:
+        f = self.faults
+        u_drop, u_garbage, u_corrupt = self._rng.random(3)
+        entry = {"seq": frame.seq, "counts": list(frame.counts), "status": frame.status}
+        if u_drop < f.drop_rate:
+            self._record(**entry, fate="dropped")
+            return
+        if (not self.pty.plugged or len(self._out) > _MAX_BACKLOG
+                or (self.framing == "slcan" and not self._slcan_open)):
+            self._record(**entry, fate="unsent")
+            return
+        data = self._encode(frame)
+        fate = "sent"
+        if u_garbage < f.garbage_rate:
+            self._out += self._garbage()
+        if u_corrupt < f.corrupt_rate:
+            data = self._corrupt(data)
+            fate = "corrupted"
+        self._out += data
+        self._record(**entry, fate=fate)
+
+    def stop(self, *_: object) -> None:
+        """Stop :meth:`run` (also a signal handler)."""
+        self._running = False
+
+    def run(self) -> None:
+        """Stream until :meth:`stop`, a signal, or (with ``count``) forever idle after it."""
+        f = self.faults
+        self.pty.plug()
+        self._record(event="plug", link=str(self.pty.link), tty=self.pty.tty)
+        t0 = time.monotonic()
+        k = 0
+        unplugs = 0
+        next_unplug = None if f.unplug_after_s is None else t0 + f.unplug_after_s
+        replug_at: float | None = None
+        exhausted = False
+        try:
+            while self._running:
+                now = time.monotonic()
+                if next_unplug is not None and now >= next_unplug and self.pty.plugged:
+                    self.pty.unplug()
+                    self._out.clear()
+                    self._cmd.clear()
+                    self._slcan_open = False
+                    unplugs += 1
+                    self._record(event="unplug", link=str(self.pty.link))
+                    replug_at = now + f.replug_after_s
+                    next_unplug = (None if f.unplug_count and unplugs >= f.unplug_count
+                                   else replug_at + f.unplug_after_s)
+                if replug_at is not None and now >= replug_at:
+                    self.pty.plug()
+                    replug_at = None
+                    self._record(event="replug", link=str(self.pty.link), tty=self.pty.tty)
+                if self.framing == "slcan":
+                    self._serve_slcan()
+                while not exhausted and t0 + k / self.rate_hz <= now:
+                    if self._count is not None and k >= self._count:
+                        exhausted = True
+                        break
+                    frame = next(self._frames, None)
+                    if frame is None:
+                        exhausted = True
+                        break
+                    self._send(frame)
+                    k += 1
+                self.sent = k
+                self._flush_out()
+                wake = min(t for t in (t0 + k / self.rate_hz if not exhausted else now + 0.1,
+                                       next_unplug or float("inf"), replug_at or float("inf"),
+                                       now + 0.1))
+                fds = [self.pty.master] if self.pty.master is not None else []
+                timeout = max(wake - time.monotonic(), 0.0)
+                if fds:
+                    rd = fds if self.framing == "slcan" else []
+                    wr = fds if self._out else []
+                    select.select(rd, wr, [], timeout)
+                else:
+                    time.sleep(timeout)
+        finally:
+            self.pty.unplug()
+
+
+def install_signal_handlers(emulator: BoardEmulator) -> None:
+    """SIGTERM and SIGINT end :meth:`BoardEmulator.run` cleanly (the link is removed)."""
+    signal.signal(signal.SIGTERM, emulator.stop)
+    signal.signal(signal.SIGINT, emulator.stop)
+
+
+def report(message: str) -> None:
+    """One status line on stderr (tests wait for the link, users read it)."""
+    print(f"emulate-board: {message}", file=sys.stderr, flush=True)

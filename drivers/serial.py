@@ -1,0 +1,179 @@
+"""The ``serial`` driver: the board on a serial port, spec 5.1 (binary) or 5.2 (ASCII).
+
+The port is opened exclusively (pyserial's ``flock``). Bytes go through an
+incremental parser of :mod:`drivers.framing`, which resynchronises and counts what it
+rejects. When the port fails (a USB adapter unplugged: the device node and its
+``/dev/serial/by-id`` link vanish, and may come back as another node behind the same
+link), the driver reopens the configured path with exponential backoff inside
+:meth:`read`, emitting an event on loss and on recovery; the samples lost meanwhile
+show as a gap on the next sample.
+
+``[driver]`` keys: ``port`` (required), ``baudrate`` (115200), ``framing``
+(``binary`` | ``ascii`` | ``auto``; default ``binary``), ``rate_hz`` (20, the board's
+nominal rate, to tell a seq wrap from an outage), ``exclusive`` (true),
+``reconnect_min_s`` (0.1) and ``reconnect_max_s`` (5) for the backoff, ``wait_for_port``
+(false: a port that cannot be opened at start is an error; true: keep trying).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from typing import Any, Mapping
+
+import serial as pyserial
+
+from .base import Driver, DriverConfigError, DriverIOError, Frame, check_keys
+from .framing import FRAMINGS, make_parser
+
+__all__ = ["SerialDriver"]
+
+#: The longest a read of the port blocks before the deadline is checked again, s.
+_POLL_S = 0.05
+
+
+class SerialDriver(Driver):
+    """The board behind a serial port (a USB adapter, a UART, a pseudo-terminal)."""
+
+    name = "serial"
+    seq_modulus = 65536
+    KEYS = {"port": str, "baudrate": int, "framing": str, "rate_hz": (int, float),
+            "exclusive": bool, "reconnect_min_s": (int, float), "reconnect_max_s": (int, float),
+            "wait_for_port": bool}
+
+    def __init__(self, port: str, *, baudrate: int = 115200, framing: str = "binary",
+                 rate_hz: float = 20.0, exclusive: bool = True, reconnect_min_s: float = 0.1,
+                 reconnect_max_s: float = 5.0, wait_for_port: bool = False) -> None:
+        self.port = port
+        self.baudrate = baudrate
+        self.framing = framing
+        self.exclusive = exclusive
+        self._parser = make_parser(framing)
+        self._pending: deque[Frame] = deque()
+        self._backoff_min = float(reconnect_min_s)
+        self._backoff_max = float(reconnect_max_s)
+        self._backoff = self._backoff_min
+        self._next_attempt = 0.0
+        self._lost_at: float | None = None
+        self._ser: pyserial.Serial | None = None
+        try:
+            self._ser = self._open()
+        except DriverIOError as exc:
+            if not wait_for_port:
+                raise
+            self._lost_at = time.monotonic()
+            self._first_failure = str(exc)
+        super().__init__(rate_hz=rate_hz)
+        if self._ser is None:
+            self.emit("warning", f"serial: {self._first_failure}; waiting for it")
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> "SerialDriver":
+        check_keys(cls.name, config, cls.KEYS)
+        if "port" not in config:
+            raise DriverConfigError("driver.port: missing (the serial device, e.g. "
+                                    "/dev/serial/by-id/usb-...)")
+        if not config["port"]:
+            raise DriverConfigError("driver.port: empty")
+        baud = config.get("baudrate", 115200)
+        if baud not in pyserial.Serial.BAUDRATES and not 50 <= baud <= 12_000_000:
+            raise DriverConfigError(f"driver.baudrate: {baud!r} is not a baud rate")
+        framing = config.get("framing", "binary")
+        if framing not in FRAMINGS:
+            raise DriverConfigError(
+                f"driver.framing: {framing!r} is not one of {', '.join(FRAMINGS)}")
+        for key in ("rate_hz", "reconnect_min_s", "reconnect_max_s"):
+            v = config.get(key)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise DriverConfigError(f"driver.{key}: {v!r} must be a positive number")
+        lo, hi = config.get("reconnect_min_s", 0.1), config.get("reconnect_max_s", 5.0)
+        if lo > hi:
+            raise DriverConfigError(f"driver.reconnect_min_s: {lo!r} exceeds "
+                                    f"driver.reconnect_max_s = {hi!r}")
+        return cls(config["port"], **{k: v for k, v in config.items() if k != "port"})
+
+    def describe(self) -> str:
+        framing = self.framing
+        detected = getattr(self._parser, "detected", None)
+        if detected:
+            framing += f"->{detected}"
+        state = "" if self._ser is not None else " (disconnected)"
+        return f"serial {self.port} {self.baudrate} baud {framing}{state}"
+
+    # -- I/O ------------------------------------------------------------------------------
+    def _open(self) -> pyserial.Serial:
+        try:
+            return pyserial.Serial(self.port, self.baudrate, timeout=_POLL_S,
+                                   exclusive=self.exclusive)
+        except (pyserial.SerialException, OSError, ValueError) as exc:
+            raise DriverIOError(f"cannot open {self.port}: {exc}") from exc
+
+    def _lose(self, exc: BaseException) -> None:
+        """The port failed: close it, drop the partial frame, schedule a reopen."""
+        self.emit("warning", f"serial: {self.port} lost ({exc}); reconnecting")
+        try:
+            if self._ser is not None:
+                self._ser.close()
+        except (pyserial.SerialException, OSError):
+            pass
+        self._ser = None
+        self._parser.reset()
+        self._sync_counts()
+        self._lost_at = time.monotonic()
+        self._backoff = self._backoff_min
+        self._next_attempt = self._lost_at + self._backoff
+
+    def _try_reopen(self, now: float) -> None:
+        try:
+            self._ser = self._open()
+        except DriverIOError:
+            self._backoff = min(self._backoff * 2.0, self._backoff_max)
+            self._next_attempt = now + self._backoff
+            return
+        self.stats.reconnects += 1
+        away = now - (self._lost_at or now)
+        self.emit("info", f"serial: {self.port} reopened after {away:.1f} s")
+        self._lost_at = None
+
+    def _sync_counts(self) -> None:
+        c = self._parser.counts
+        st = self.stats
+        st.crc_errors, st.invalid, st.bytes_skipped = c.crc_errors, c.invalid, c.bytes_skipped
+
+    def _read_internal(self, timeout: float | None) -> Frame | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._pending:
+            now = time.monotonic()
+            if deadline is not None and now >= deadline and timeout != 0:
+                return None
+            if self._ser is None:
+                if now < self._next_attempt:
+                    wake = self._next_attempt if deadline is None else min(self._next_attempt,
+                                                                           deadline)
+                    time.sleep(max(wake - now, 0.0))
+                else:
+                    self._try_reopen(now)
+                if timeout == 0 and self._ser is None:
+                    return None
+                continue
+            try:
+                waiting = self._ser.in_waiting
+                data = self._ser.read(waiting or 1)
+            except (pyserial.SerialException, OSError) as exc:
+                self._lose(exc)
+                continue
+            if data:
+                self._pending.extend(self._parser.feed(data))
+                self._sync_counts()
+            elif timeout == 0:
+                return None
+        return self._pending.popleft()
+
+    def _close_internal(self) -> None:
+        if self._ser is not None:
+            try:
+                self._ser.close()
+            except (pyserial.SerialException, OSError):
+                pass
+            self._ser = None

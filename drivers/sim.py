@@ -1,0 +1,212 @@
+"""The ``sim`` driver: the simulated shoulder (calib.simulate) streamed in real time.
+
+Sample ``k`` is due at ``t0 + k / rate_hz`` on the monotonic clock (deadlines, not
+sleeps, so the rate does not drift); ``seq`` counts every sample the board would have
+made, dropped ones included, and wraps at 65536. Everything a sample holds (counts,
+drops, spikes) is a function of ``seed`` alone; only the arrival times are real.
+
+``[driver]`` keys: ``seed`` (0), ``rate_hz`` (the model's), ``truth`` (a table of
+spec parameter names -> true values, a replaced sensor), ``model`` (a model TOML path;
+default the blueprint), ``noise_V_rms`` (the model's), ``realtime`` (true; false
+streams as fast as read() is called), ``start_seq`` (0) and ``faults``:
+
+========================  ==================================================================
+``drop_rate``             probability a sample is lost (seq still advances)
+``dead_channel``          1..4: that channel reads 0 (open coil)
+``saturated_channel``     1..4: that channel reads 4095 (over-range)
+``flag_status``           true: dead/saturated channels set their status bit, as the board does
+``spike_rate``            probability a sample has one channel off by ``spike_counts``
+``spike_counts``          size of a spike (400), clipped to 0..4095
+``hang_after_s``          read() blocks (until close) once this much stream time has passed
+========================  ==================================================================
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Mapping
+
+import numpy as np
+
+from .base import DriverConfigError, Driver, Frame, check_keys
+
+if TYPE_CHECKING:
+    from calib.model import ShoulderModel
+
+__all__ = ["SimFaults", "SimDriver"]
+
+_SEQ_MODULUS = 65536
+
+
+@dataclass(frozen=True)
+class SimFaults:
+    """Fault injection for the ``sim`` driver; see the module docstring."""
+
+    drop_rate: float = 0.0
+    dead_channel: int | None = None
+    saturated_channel: int | None = None
+    flag_status: bool = True
+    spike_rate: float = 0.0
+    spike_counts: int = 400
+    hang_after_s: float | None = None
+
+    KEYS = {"drop_rate": (int, float), "dead_channel": int, "saturated_channel": int,
+            "flag_status": bool, "spike_rate": (int, float), "spike_counts": int,
+            "hang_after_s": (int, float)}
+
+    @classmethod
+    def from_config(cls, table: Mapping[str, Any]) -> "SimFaults":
+        """Check the ``[driver.faults]`` table; errors name ``driver.faults.<key>``."""
+        if not isinstance(table, Mapping):
+            raise DriverConfigError(f"driver.faults: expected a table, got {table!r}")
+        check_keys("sim", table, cls.KEYS, prefix="driver.faults")
+        for key in ("drop_rate", "spike_rate"):
+            v = table.get(key, 0.0)
+            if not 0.0 <= v < 1.0:
+                raise DriverConfigError(f"driver.faults.{key}: {v!r} is not a probability in [0, 1)")
+        for key in ("dead_channel", "saturated_channel"):
+            if key in table and table[key] not in (1, 2, 3, 4):
+                raise DriverConfigError(f"driver.faults.{key}: {table[key]!r} is not a channel 1..4")
+        if "spike_counts" in table and not 0 < table["spike_counts"] <= 4095:
+            raise DriverConfigError(
+                f"driver.faults.spike_counts: {table['spike_counts']!r} outside 1..4095")
+        hang = table.get("hang_after_s")
+        if hang is not None and not (math.isfinite(hang) and hang >= 0):
+            raise DriverConfigError(f"driver.faults.hang_after_s: {hang!r} is not a time >= 0")
+        return cls(**{k: (float(v) if cls.KEYS[k] == (int, float) else v) for k, v in table.items()})
+
+    def apply(self, counts: np.ndarray, rng: np.random.Generator
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Faulty copies of ``counts`` (n, 4): (counts, status (n,), kept mask (n,)).
+
+        Draws the same random numbers whatever the settings, so enabling one fault
+        does not change where another strikes.
+        """
+        n = len(counts)
+        counts = counts.copy()
+        status = np.zeros(n, dtype=np.int64)
+        drop_u, spike_u = rng.random(n), rng.random(n)
+        spike_ch = rng.integers(0, 4, n)
+        spike_sign = rng.choice(np.array([-1, 1]), n)
+        hit = spike_u < self.spike_rate
+        counts[hit, spike_ch[hit]] += spike_sign[hit] * self.spike_counts
+        np.clip(counts, 0, 4095, out=counts)
+        for ch, value in ((self.dead_channel, 0), (self.saturated_channel, 4095)):
+            if ch is not None:
+                counts[:, ch - 1] = value
+                if self.flag_status:
+                    status |= 1 << (ch - 1)
+        return counts, status, drop_u >= self.drop_rate
+
+
+class SimDriver(Driver):
+    """Streams :class:`calib.simulate.SimulatedShoulder` as the board would."""
+
+    name = "sim"
+    seq_modulus = _SEQ_MODULUS
+    KEYS = {"seed": int, "rate_hz": (int, float), "truth": dict, "model": str,
+            "noise_V_rms": (int, float), "realtime": bool, "start_seq": int, "faults": dict}
+
+    def __init__(self, *, seed: int = 0, rate_hz: float | None = None,
+                 truth: Mapping[str, float] | None = None,
+                 model: "ShoulderModel | str | None" = None,
+                 noise_V_rms: float | None = None, realtime: bool = True, start_seq: int = 0,
+                 faults: SimFaults | None = None) -> None:
+        from calib.model import default_model, load_file
+        from calib.simulate import SimulatedShoulder
+
+        if model is None:
+            base = default_model()
+        else:
+            base = load_file(model) if isinstance(model, str) else model
+        self.truth = dict(truth or {})
+        self._shoulder = SimulatedShoulder(base.with_values(self.truth), seed=seed,
+                                           rate_hz=rate_hz, noise_V_rms=noise_V_rms)
+        self.seed = seed
+        self.faults = faults or SimFaults()
+        self.realtime = realtime
+        self._rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EED]))
+        self._seq0 = start_seq
+        self._block = max(1, min(1000, int(self._shoulder.rate_hz)))
+        self._queue: list[tuple[Frame, bool]] = []
+        self._k = 0                      # samples generated so far (dropped ones too)
+        self._t0: float | None = None
+        self._closed = threading.Event()
+        super().__init__(rate_hz=self._shoulder.rate_hz)
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> "SimDriver":
+        from calib.model import ModelError, default_model, load_file
+
+        check_keys(cls.name, config, cls.KEYS)
+        rate = config.get("rate_hz")
+        if rate is not None and not (math.isfinite(rate) and 0 < rate <= 100_000):
+            raise DriverConfigError(f"driver.rate_hz: {rate!r} is not a rate in (0, 100000] Hz")
+        noise = config.get("noise_V_rms")
+        if noise is not None and not (math.isfinite(noise) and noise >= 0):
+            raise DriverConfigError(f"driver.noise_V_rms: {noise!r} is not a voltage >= 0")
+        if not 0 <= config.get("start_seq", 0) < _SEQ_MODULUS:
+            raise DriverConfigError(f"driver.start_seq: {config['start_seq']!r} outside 0..65535")
+        truth = config.get("truth", {})
+        for name, value in truth.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise DriverConfigError(f"driver.truth.{name}: expected a number, got {value!r}")
+        faults = SimFaults.from_config(config.get("faults", {}))
+        try:
+            model = load_file(config["model"]) if "model" in config else default_model()
+        except ModelError as exc:
+            raise DriverConfigError(f"driver.model: {exc}") from None
+        try:
+            model.with_values(truth)
+        except ModelError as exc:
+            raise DriverConfigError(f"driver.truth: {exc}") from None
+        return cls(seed=config.get("seed", 0), rate_hz=rate, truth=truth, model=model,
+                   noise_V_rms=noise, realtime=config.get("realtime", True),
+                   start_seq=config.get("start_seq", 0), faults=faults)
+
+    def describe(self) -> str:
+        truth = ",".join(f"{k}={v:g}" for k, v in self.truth.items())
+        return (f"sim seed={self.seed} rate={self.rate_hz:g} Hz"
+                + (f" truth {truth}" if truth else ""))
+
+    def _refill(self) -> None:
+        sim = self._shoulder.take(self._block)
+        counts, status, kept = self.faults.apply(sim.counts, self._rng)
+        self._queue = [
+            (Frame((c[0], c[1], c[2], c[3]), (self._seq0 + self._k + j) % _SEQ_MODULUS, s), keep)
+            for j, (c, s, keep) in enumerate(zip(counts.tolist(), status.tolist(), kept.tolist()))]
+        self._queue.reverse()            # pop() from the end is O(1)
+
+    def _read_internal(self, timeout: float | None) -> Frame | None:
+        now = time.monotonic()
+        if self._t0 is None:
+            self._t0 = now
+        deadline = None if timeout is None else now + timeout
+        hang = self.faults.hang_after_s
+        while not self._closed.is_set():
+            rel = self._k / self.rate_hz
+            if hang is not None and rel >= hang:
+                self.emit("warning", f"sim: hang_after_s={hang:g} fault: read() now blocks")
+                self._closed.wait()
+                return None
+            if self.realtime:
+                due = self._t0 + rel
+                now = time.monotonic()
+                if deadline is not None and due > deadline:
+                    self._closed.wait(max(deadline - now, 0.0))
+                    return None
+                if due > now:
+                    self._closed.wait(due - now)
+            if not self._queue:
+                self._refill()
+            frame, kept = self._queue.pop()
+            self._k += 1
+            if kept:
+                return frame
+        return None
+
+    def _close_internal(self) -> None:
+        self._closed.set()
