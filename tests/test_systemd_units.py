@@ -1,0 +1,127 @@
+"""The systemd files, checked by systemd's own tools (systemd-analyze, systemd-sysusers).
+
+CI's ``.ci/run`` installs Debian's systemd package when ``systemd-analyze`` is missing;
+these tests need no running systemd.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+UNIT = ROOT / "systemd" / "daqd.service"
+SYSUSERS = ROOT / "systemd" / "daqd.sysusers.conf"
+DOC = ROOT / "docs" / "systemd.md"
+INSTALLED_DAQD = "/opt/daqd/venv/bin/daqd"
+MAX_EXPOSURE = 2.5
+
+#: The one complaint `verify` may make on a machine without the install.
+ALLOWED = re.compile(rf"^daqd\.service: Command {re.escape(INSTALLED_DAQD)} is not executable: "
+                     r"No such file or directory$")
+
+analyze = shutil.which("systemd-analyze")
+needs_analyze = pytest.mark.skipif(analyze is None, reason="systemd-analyze not installed "
+                                   "(.ci/run installs Debian's systemd package)")
+
+
+def run_analyze(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([analyze, *args], capture_output=True, text=True, timeout=120)
+
+
+def complaints(result: subprocess.CompletedProcess) -> list[str]:
+    return [line for line in (result.stdout + result.stderr).splitlines() if line.strip()]
+
+
+def unit_with_execstart(tmp_path: Path, executable: str) -> Path:
+    """A copy of the unit whose ExecStart runs ``executable`` (same arguments)."""
+    text = UNIT.read_text()
+    assert text.count(f"ExecStart={INSTALLED_DAQD} ") == 1
+    copy = tmp_path / "daqd.service"
+    copy.write_text(text.replace(f"ExecStart={INSTALLED_DAQD} ", f"ExecStart={executable} "))
+    return copy
+
+
+@needs_analyze
+def test_verify_complains_only_about_the_missing_install():
+    result = run_analyze("verify", str(UNIT))
+    lines = complaints(result)
+    unexpected = [line for line in lines if not ALLOWED.match(line)]
+    assert unexpected == [], "systemd-analyze verify:\n" + "\n".join(lines)
+    if Path(INSTALLED_DAQD).exists():          # a controller with the install: silent
+        assert lines == [] and result.returncode == 0
+
+
+@needs_analyze
+def test_verify_is_silent_when_daqd_exists(tmp_path):
+    # the same unit pointing at this checkout's daqd: no complaint at all
+    daqd = Path(sys.executable).with_name("daqd")
+    assert daqd.exists(), f"{daqd}: the project is not installed in this environment"
+    result = run_analyze("verify", str(unit_with_execstart(tmp_path, str(daqd))))
+    assert complaints(result) == [] and result.returncode == 0
+
+
+@needs_analyze
+def test_verify_catches_a_broken_unit(tmp_path):
+    # the parser above must see real problems: a misspelt directive is one
+    daqd = Path(sys.executable).with_name("daqd")
+    broken = unit_with_execstart(tmp_path, str(daqd))
+    broken.write_text(broken.read_text().replace("ProtectHome=yes", "ProtectHome=yes\nProtectHom=yes"))
+    assert any("ProtectHom" in line for line in complaints(run_analyze("verify", str(broken))))
+
+
+def exposure(unit: Path) -> float:
+    result = run_analyze("security", "--offline=true", str(unit))
+    m = re.search(r"Overall exposure level for \S+: (\d+\.\d)", result.stdout)
+    assert m, f"no exposure level in:\n{result.stdout}{result.stderr}"
+    return float(m.group(1))
+
+
+@needs_analyze
+def test_security_exposure_is_low_and_recorded_in_docs():
+    score = exposure(UNIT)
+    assert score <= MAX_EXPOSURE
+    recorded = re.findall(r"exposure level for daqd\.service: (\d+\.\d)", DOC.read_text())
+    assert recorded, f"{DOC}: the systemd-analyze security score is not recorded"
+    assert {float(r) for r in recorded} == {score}, (
+        f"{DOC} records {recorded}, systemd-analyze says {score}: update the docs")
+
+
+@needs_analyze
+def test_security_checks_the_hardening_items(tmp_path):
+    # the score reacts to the unit: dropping the sandbox raises it far above the limit
+    daqd = Path(sys.executable).with_name("daqd")
+    bare = unit_with_execstart(tmp_path, str(daqd))
+    kept = [line for line in bare.read_text().splitlines()
+            if not line.startswith(("Protect", "Private", "Restrict", "SystemCall", "Capability",
+                                    "NoNewPrivileges", "MemoryDeny", "LockPersonality",
+                                    "DevicePolicy", "DeviceAllow", "IPAddress", "User=",
+                                    "Group=", "UMask"))]
+    bare.write_text("\n".join(kept) + "\n")
+    assert exposure(bare) > 5.0 > MAX_EXPOSURE
+
+
+sysusers = shutil.which("systemd-sysusers")
+
+
+@pytest.mark.skipif(sysusers is None, reason="systemd-sysusers not installed")
+def test_sysusers_creates_a_system_user_and_group(tmp_path):
+    (tmp_path / "etc").mkdir()
+    for name in ("passwd", "group", "shadow", "gshadow"):
+        (tmp_path / "etc" / name).write_text("")
+    result = subprocess.run([sysusers, f"--root={tmp_path}", str(SYSUSERS)],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    passwd = (tmp_path / "etc" / "passwd").read_text().splitlines()
+    group = (tmp_path / "etc" / "group").read_text().splitlines()
+    assert len(passwd) == 1 and len(group) == 1
+    name, _, uid, gid, _, home, shell = passwd[0].split(":")
+    gname, _, ggid, _ = group[0].split(":")
+    assert (name, gname, home) == ("daqd", "daqd", "/var/lib/daqd")
+    assert gid == ggid and int(uid) < 1000, "not a system account"
+    assert shell.endswith("nologin")
