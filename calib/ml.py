@@ -1,0 +1,725 @@
+"""Maximum-likelihood (implicit-loop) calibration, its Cramer-Rao bound and its tests.
+
+The paper (Nahvi, Hollerbach, Hayward 1994, eq. 4) predicts each LVDT from the other
+three as if those were exact. Every LVDT is noisy, so here, as in the implicit-loop
+formulation of Wampler, Hollerbach and Arai (1995), the orientation ``R_k`` of every
+pose is an unknown next to the parameters ``p``, and all four legs are residuals:
+
+    r_ki = (V_pred_ki - V_ki) / sigma_V,   V_pred_ki = (d_i(R_k, p) - d0_i) / S_i
+
+with ``d_i`` from inverse kinematics (eq. 2) and eq. 3 inverted. The A/D noise is in
+volts, so this is the exact Gaussian likelihood even when the gains ``S_i`` are fitted
+(in mm it reads ``(d_i - d_meas_ki) / (S_i sigma_V)``, ``d_meas`` from eq. 3).
+
+Variable projection: for given ``p`` every pose's three orientation coordinates are
+solved by batched Gauss-Newton (``kinematics.forward_kinematics`` with weights
+``1/(S_i sigma_V)``, warm-started). At that inner optimum the 4-vector ``r_k`` lies in
+the left null space of the pose's 4x3 orientation Jacobian, spanned by the unit vector
+``n_k``, so ``r_k = e_k n_k`` with ``e_k = n_k . r_k``, and exactly
+``de_k/dp = n_k^T dr_k/dp`` (the orientation terms vanish). The fit is a least-squares
+problem in ``m`` scalar residuals and ``n`` parameters, and ``(J^T J)^-1`` of that
+reduced Jacobian is the parameters' covariance with the poses eliminated (the Schur
+complement of the joint problem). :mod:`calib.ml_joint` solves the joint problem
+(parameters plus three coordinates per pose) as an independent cross-check.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+from scipy import optimize, stats
+
+from . import kinematics
+from .model import GAINS, OFFSETS, PARAMETER_NAMES, Parameterization, ShoulderModel
+from .result import CalibResult
+from .sensors import counts_to_volts
+
+__all__ = [
+    "LOSSES", "sigma_volts", "leg_residuals", "reduced_terms", "ReducedTerms",
+    "fit_ml", "pose_jacobian", "cramer_rao", "check_counts", "scaled_conditioning",
+]
+
+#: Robust losses accepted by :func:`fit_ml` (those of ``scipy.optimize.least_squares``
+#: that have a bounded influence, plus the plain maximum likelihood).
+LOSSES = ("linear", "soft_l1", "huber")
+
+_I_D0 = np.array([PARAMETER_NAMES.index(n) for n in OFFSETS])
+_I_S = np.array([PARAMETER_NAMES.index(n) for n in GAINS])
+_I_A = PARAMETER_NAMES.index("A1x")
+_I_K = PARAMETER_NAMES.index("k1")
+
+
+def sigma_volts(model: ShoulderModel) -> float:
+    """One-sigma A/D noise in volts, quantisation included (``noise_mm / S``)."""
+    return math.sqrt(model.noise_V_rms ** 2 + model.lsb_V ** 2 / 12.0)
+
+
+def check_counts(counts: np.ndarray, model: ShoulderModel) -> np.ndarray:
+    """Validate raw counts: shape (N, 4), integers within the converter's range.
+
+    Raises
+    ------
+    ValueError
+        Naming the argument and what is wrong with it.
+    """
+    c = np.asarray(counts)
+    if c.ndim != 2 or c.shape[1] != 4:
+        raise ValueError(f"counts: expected shape (N, 4), got {c.shape}")
+    if not np.issubdtype(c.dtype, np.number) or not np.all(np.isfinite(c)):
+        raise ValueError("counts: expected finite numbers")
+    if np.any(c != np.rint(c)):
+        raise ValueError("counts: expected integer A/D counts")
+    bad = (c < 0) | (c > model.counts_max)
+    if bad.any():
+        k, i = np.argwhere(bad)[0]
+        raise ValueError(f"counts: sample {k}, LVDT {i + 1}: {c[k, i]} outside "
+                         f"0..{model.counts_max}")
+    return c.astype(float)
+
+
+# -- the residual model -------------------------------------------------------------------
+
+def _plate_point_derivatives(k: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """d b_j / d(k1, k2, k3) in the end-plate frame, shape (2, 3, 3) [joint, xyz, k].
+
+    ``b1 = F [k1, 0, 0]``, ``b2 = F [x, y, 0]`` with
+    ``x = (k1^2 + k2^2 - k3^2) / (2 k1)``, ``y = sqrt(k2^2 - x^2)`` (model._plate_points).
+    """
+    k1, k2, k3 = (float(v) for v in k)
+    x = (k1 * k1 + k2 * k2 - k3 * k3) / (2.0 * k1)
+    y = math.sqrt(k2 * k2 - x * x)
+    dx = np.array([1.0 - x / k1, k2 / k1, -k3 / k1])
+    dy = (np.array([0.0, k2, 0.0]) - x * dx) / y
+    dc = np.zeros((2, 3, 3))
+    dc[0, 0, 0] = 1.0
+    dc[1, 0] = dx
+    dc[1, 1] = dy
+    return np.einsum("ij,bjk->bik", frame, dc)
+
+
+def leg_residuals(model: ShoulderModel, full: np.ndarray, volts: np.ndarray,
+                  R: np.ndarray, *, derivatives: bool = True
+                  ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Leg residuals in sigma units and their derivatives, for orientations ``R``.
+
+    Parameters
+    ----------
+    model : ShoulderModel
+        Supplies the plate frame and the A/D noise.
+    full : ndarray, shape (23,)
+        Parameters in :data:`~calib.model.PARAMETER_NAMES` order.
+    volts : ndarray, shape (N, 4)
+        Measured LVDT voltages.
+    R : ndarray, shape (N, 3, 3)
+        End-plate orientations.
+
+    Returns
+    -------
+    r : ndarray, shape (N, 4)
+        ``((d_i(R) - d0_i) / S_i - V_i) / sigma_V``.
+    jac_w : ndarray, shape (N, 4, 3)
+        Derivative with respect to a left rotation-vector perturbation of ``R``.
+    jac_p : ndarray, shape (N, 4, 23)
+        Derivative with respect to the full parameter vector.
+    """
+    full = np.asarray(full, dtype=float)
+    geom = model.geometry(full)
+    sig = sigma_volts(model)
+    S, d0 = full[_I_S], full[_I_D0]
+    B, L, d = kinematics.leg_vectors(geom, R)
+    scale = 1.0 / (S * sig)                                   # (4,)
+    r = (d - d0) * scale - volts / sig
+    if not derivatives:
+        return r, None, None
+    u = L / d[..., None]                                      # (N, 4, 3)
+    jac_w = kinematics.orientation_jacobian(B, L, d) * scale[None, :, None]
+    n = len(r)
+    jac_p = np.zeros((n, 4, len(PARAMETER_NAMES)))
+    legs = np.arange(4)
+    jac_p[:, legs, _I_D0] = -scale
+    jac_p[:, legs, _I_S] = -(d - d0) * scale / S
+    for i in range(4):
+        jac_p[:, i, _I_A + 3 * i:_I_A + 3 * i + 3] = -u[:, i] * scale[i]
+    # d d_i / d b_j = R^T u_i (b_j in the plate frame), then through the triangle k.
+    db = _plate_point_derivatives(geom.k, model.plate_frame)          # (2, 3, 3)
+    q = np.einsum("nji,nkj->nki", R, u)                               # R^T u_i
+    jac_p[:, :, _I_K:_I_K + 3] = np.einsum(
+        "nki,kim->nkm", q, db[kinematics.LEG_JOINT]) * scale[None, :, None]
+    return r, jac_w, jac_p
+
+
+def _left_null(jac_w: np.ndarray) -> np.ndarray:
+    """Unit vectors ``n`` (N, 4) with ``n @ jac_w[k] = 0``: signed 3x3 minors."""
+    J = jac_w
+    minors = []
+    for i in range(4):
+        rows = [j for j in range(4) if j != i]
+        a, b, c = J[:, rows[0]], J[:, rows[1]], J[:, rows[2]]
+        minors.append((-1.0) ** i * np.einsum("ni,ni->n", a, np.cross(b, c)))
+    nvec = np.stack(minors, axis=1)
+    norm = np.linalg.norm(nvec, axis=1, keepdims=True)
+    return nvec / np.where(norm > 0.0, norm, 1.0)
+
+
+@dataclass(frozen=True)
+class ReducedTerms:
+    """The reduced (poses eliminated) problem at one parameter vector.
+
+    ``e`` (N,) scalar residual per pose, sigma units; ``jac`` (N, n) its derivative
+    with respect to the fitted parameters; ``r`` (N, 4) the leg residuals at the inner
+    optimum (``r = e n``); ``nvec`` (N, 4) the unit null vectors; ``R`` (N, 3, 3) the
+    inner orientations; ``inner_converged`` (N,).
+    """
+
+    e: np.ndarray
+    jac: np.ndarray
+    r: np.ndarray
+    nvec: np.ndarray
+    R: np.ndarray
+    inner_converged: np.ndarray
+
+
+def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
+                  volts: np.ndarray, R_init: np.ndarray | None = None,
+                  *, cold_check: bool = False) -> ReducedTerms:
+    """Solve every pose's orientation at ``x`` and return the reduced residuals.
+
+    The inner solve starts from ``R_init`` when given, else from the sub-chain
+    solutions. With ``cold_check`` it also starts from the sub-chains and keeps, per
+    pose, the better of the two: far from the optimum (offsets 20 mm off) a warm
+    start can stay in a pose's secondary minimum and lead the outer fit astray.
+    """
+    full = param.full(x)
+    geom = model.geometry(full)
+    sig = sigma_volts(model)
+    S, d0 = full[_I_S], full[_I_D0]
+    lengths, w = volts * S + d0, 1.0 / (S * sig)
+    fk = kinematics.forward_kinematics(geom, lengths, weights=w, R_init=R_init,
+                                       max_iter=50, tol=1e-20)
+    if R_init is not None and cold_check:
+        cold = kinematics.forward_kinematics(geom, lengths, weights=w, max_iter=50, tol=1e-20)
+        better = cold.consistency_mm < fk.consistency_mm - 1e-9
+        if better.any():
+            fk = kinematics.ForwardResult(
+                R=np.where(better[:, None, None], cold.R, fk.R),
+                residual_mm=fk.residual_mm, consistency_mm=fk.consistency_mm,
+                converged=np.where(better, cold.converged, fk.converged),
+                iterations=fk.iterations)
+    r, jac_w, jac_p = leg_residuals(model, full, volts, fk.R)
+    nvec = _left_null(jac_w)
+    e = np.einsum("nk,nk->n", nvec, r)
+    g = np.einsum("nk,nkp->np", nvec, jac_p) @ param.T
+    return ReducedTerms(e=e, jac=g, r=r, nvec=nvec, R=fk.R, inner_converged=fk.converged)
+
+
+def scaled_conditioning(jac: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """Column-scaled (eqs. 7-8) singular values of ``jac`` (rows, n).
+
+    Returns ``sigma_min`` (eq. 12), the condition number (eq. 14), the singular values
+    and the right singular vectors (rows of ``Vt``), in the scaled coordinates.
+    """
+    norms = np.linalg.norm(jac, axis=0)
+    h = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
+    _, s, vt = np.linalg.svd(jac * h, full_matrices=False)
+    smin = float(s[-1])
+    cond = float(s[0] / smin) if smin > 0 else math.inf
+    return smin, cond, s, vt
+
+
+# -- robust losses --------------------------------------------------------------------------
+
+def _psi(e: np.ndarray, loss: str, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """Influence ``psi = d rho/d e`` and curvature ``d psi/d e`` of a per-pose loss.
+
+    ``rho(e) = c^2 rho_scipy(e^2 / c^2) / 2`` as in ``least_squares(loss, f_scale=c)``.
+    """
+    if loss == "linear":
+        return e, np.ones_like(e)
+    z = (e / c) ** 2
+    if loss == "soft_l1":
+        return e / np.sqrt(1.0 + z), (1.0 + z) ** -1.5
+    if loss == "huber":
+        inside = z <= 1.0
+        return np.where(inside, e, c * np.sign(e)), inside.astype(float)
+    raise ValueError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
+
+
+def _covariance(jac: np.ndarray, e: np.ndarray, loss: str, c: float) -> np.ndarray:
+    """Parameter covariance: ``(J^T J)^-1`` for ``linear``, the Huber sandwich otherwise."""
+    if loss == "linear":
+        return np.linalg.pinv(jac.T @ jac, rcond=1e-14, hermitian=True)
+    psi, dpsi = _psi(e, loss, c)
+    A = np.linalg.pinv((jac * dpsi[:, None]).T @ jac, rcond=1e-14, hermitian=True)
+    Bm = (jac * (psi ** 2)[:, None]).T @ jac
+    return A @ Bm @ A
+
+
+# -- the fit ----------------------------------------------------------------------------------
+
+_LSQ_STATUS = {0: 0, 1: 2, 2: 2, 3: 1, 4: 1}
+_LSQ_MESSAGE = {1: "converged: the gradient fell below the tolerance"}
+
+
+@dataclass
+class _Run:
+    """One start's outcome."""
+
+    x0: np.ndarray
+    x: np.ndarray
+    cost: float
+    lsq_status: int
+    nfev: int
+    njev: int
+    terms: ReducedTerms
+
+
+class _Problem:
+    """Residual and Jacobian callbacks for least_squares, sharing one inner solve.
+
+    Warm starts every inner solve from the orientations of the best point so far, so
+    that a rejected trial step cannot drag the poses onto another branch.
+    """
+
+    def __init__(self, model: ShoulderModel, param: Parameterization, volts: np.ndarray,
+                 R0: np.ndarray | None, cold_check: bool):
+        self.model, self.param, self.volts = model, param, volts
+        self.cold_check = cold_check
+        self.R_best = R0
+        self.cost_best = math.inf
+        self._last: tuple[np.ndarray, ReducedTerms] | None = None
+
+    def terms(self, x: np.ndarray) -> ReducedTerms:
+        if self._last is not None and np.array_equal(self._last[0], x):
+            return self._last[1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = reduced_terms(self.model, self.param, x, self.volts, self.R_best,
+                              cold_check=self.cold_check)
+        self._last = (x.copy(), t)
+        cost = float(np.dot(t.e, t.e))
+        if np.isfinite(cost) and cost < self.cost_best:
+            self.cost_best, self.R_best = cost, t.R
+        return t
+
+    def fun(self, x: np.ndarray) -> np.ndarray:
+        e = self.terms(x).e
+        return np.where(np.isfinite(e), e, 1e6)
+
+    def jac(self, x: np.ndarray) -> np.ndarray:
+        g = self.terms(x).jac
+        return np.where(np.isfinite(g), g, 0.0)
+
+
+def _solve(model: ShoulderModel, param: Parameterization, volts: np.ndarray, x0: np.ndarray,
+           loss: str, f_scale: float, max_nfev: int, *, cold_check: bool) -> _Run:
+    prob = _Problem(model, param, volts, None, cold_check)
+    try:
+        sol = optimize.least_squares(prob.fun, x0, jac=prob.jac, method="trf", loss=loss,
+                                     f_scale=f_scale, x_scale="jac", xtol=1e-10,
+                                     ftol=1e-12, gtol=1e-10, max_nfev=max_nfev)
+        x, status, nfev, njev = sol.x, int(sol.status), int(sol.nfev), int(sol.njev or 0)
+    except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+        # A start so far off that the model itself breaks (k not a triangle).
+        x, status, nfev, njev = x0.copy(), -1, 0, 0
+    try:
+        terms = prob.terms(x)
+    except ValueError:
+        terms = None
+    if terms is None or not np.all(np.isfinite(terms.e)):
+        status = -1
+        if terms is None:
+            n = len(volts)
+            nan = np.full(n, np.nan)
+            terms = ReducedTerms(e=nan, jac=np.full((n, len(x)), np.nan),
+                                 r=np.full((n, 4), np.nan), nvec=np.full((n, 4), np.nan),
+                                 R=np.broadcast_to(np.eye(3), (n, 3, 3)).copy(),
+                                 inner_converged=np.zeros(n, bool))
+    psi_cost = _robust_cost(terms.e, loss, f_scale)
+    return _Run(x0=x0, x=x, cost=psi_cost, lsq_status=status, nfev=nfev, njev=njev,
+                terms=terms)
+
+
+def _robust_cost(e: np.ndarray, loss: str, c: float) -> float:
+    if not np.all(np.isfinite(e)):
+        return math.inf
+    z = (e / c) ** 2
+    if loss == "linear":
+        rho = z
+    elif loss == "soft_l1":
+        rho = 2.0 * (np.sqrt(1.0 + z) - 1.0)
+    else:
+        rho = np.where(z <= 1.0, z, 2.0 * np.sqrt(z) - 1.0)
+    return float(0.5 * c * c * np.sum(rho))
+
+
+def _start_points(param: Parameterization, model: ShoulderModel, starts: int,
+                  offset_spread_mm: float, gain_spread: float, seed: int) -> list[np.ndarray]:
+    """The model's own values first, then ``starts - 1`` deterministic perturbations.
+
+    Perturbations move offsets by up to ``offset_spread_mm`` and gains by up to
+    ``gain_spread`` (relative), as a technician's uncertainty after a repair would.
+    """
+    x0 = param.x0
+    out = [x0.copy()]
+    rng = np.random.default_rng(seed)
+    for _ in range(max(starts, 1) - 1):
+        x = x0.copy()
+        for j, n in enumerate(param.names):
+            if n in OFFSETS:
+                x[j] += rng.uniform(-offset_spread_mm, offset_spread_mm)
+            elif n in GAINS:
+                x[j] *= 1.0 + rng.uniform(-gain_spread, gain_spread)
+        out.append(x)
+    return out
+
+
+def _subsample(n: int, size: int) -> np.ndarray:
+    """Evenly spaced indices (over the session's time) for a cheap first pass."""
+    if n <= size:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, size).round().astype(int))
+
+
+def fit_ml(counts: np.ndarray, model: ShoulderModel, names: Iterable[str], *,
+           loss: str = "linear", f_scale: float = 3.0, flag_sigma: float = 5.0,
+           starts: int = 4, start_offset_mm: float = 20.0, start_gain: float = 0.02,
+           screen_poses: int = 1500, max_nfev: int = 100, chi2_alpha: float = 1e-3,
+           seed: int = 0) -> CalibResult:
+    """Maximum-likelihood calibration from raw counts (implicit loops, poses eliminated).
+
+    Parameters
+    ----------
+    counts : ndarray, shape (N, 4)
+        Raw A/D counts, one row per pose (sample).
+    model : ShoulderModel
+        The start point and the fixed parameters (and the A/D noise, which weights
+        every leg: ``sigma_i = S_i sigma_V``, ``model.noise_mm``).
+    names : iterable of str
+        Spec names of the parameters to fit (blueprint ties via
+        ``model.parameterization``).
+    loss : {"linear", "soft_l1", "huber"}
+        Per-pose loss on ``e_k`` (sigma units); ``linear`` is the plain ML estimate.
+    f_scale : float
+        Where a robust loss bends, in sigma units.
+    flag_sigma : float
+        Poses with ``|e_k|`` above this (sigma units) are reported as flagged and left
+        out of the chi-square test.
+    starts : int
+        Number of starts: the model's values, then perturbations of offsets by up to
+        ``start_offset_mm`` and gains by ``start_gain`` (relative). They are screened
+        on at most ``screen_poses`` evenly spaced poses; the best is refined on all
+        poses. Starts that end at different optima are reported.
+    max_nfev : int
+        Outer evaluations allowed per start.
+    chi2_alpha : float
+        Significance of the chi-square and per-sensor tests.
+    seed : int
+        Seed of the start perturbations (the fit is deterministic).
+
+    Returns
+    -------
+    CalibResult
+        ``method="ml"``; ``jac`` (N, n) the reduced identification Jacobian (sigma
+        units per parameter unit), ``cov`` with the poses eliminated;
+        ``residual_rms_mm`` the RMS over poses of ``|e_k|`` times the RMS leg sigma
+        (the redundant-sensor disagreement, about ``noise_mm`` for a good model).
+        ``diagnostics`` holds the chi-square test, per-sensor tests, flagged samples,
+        the starts, correlations and identifiability (see :func:`diagnose`).
+
+    Raises
+    ------
+    ValueError
+        For bad ``counts``, ``names``, ``loss`` or option values.
+    """
+    names = tuple(names)
+    if loss not in LOSSES:
+        raise ValueError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
+    for key, val in (("f_scale", f_scale), ("flag_sigma", flag_sigma)):
+        if not (math.isfinite(val) and val > 0):
+            raise ValueError(f"{key}: expected a positive number, got {val!r}")
+    if not 0 < chi2_alpha < 1:
+        raise ValueError(f"chi2_alpha: expected a number in (0, 1), got {chi2_alpha!r}")
+    if starts < 1:
+        raise ValueError(f"starts: expected at least 1, got {starts!r}")
+    volts = counts_to_volts(check_counts(counts, model), model)
+    param = model.parameterization(names)
+    m, n = len(volts), len(names)
+    if m <= n:
+        return _too_few(model, param, m, loss)
+
+    # Screening: every start on an evenly spaced subset, then the best on all poses.
+    sub = _subsample(m, screen_poses)
+    runs = [_solve(model, param, volts[sub], x0, loss, f_scale, max_nfev, cold_check=True)
+            for x0 in _start_points(param, model, starts, start_offset_mm, start_gain, seed)]
+    best = _pick(runs, param.x0)
+    if len(sub) == m:
+        final = best
+    else:
+        final = _solve(model, param, volts, best.x, loss, f_scale, max_nfev, cold_check=False)
+    start_report = _compare_starts(runs, best, param)
+    return _result(model, param, volts, final, loss, f_scale, flag_sigma, chi2_alpha,
+                   start_report, screened_on=len(sub))
+
+
+def _too_few(model: ShoulderModel, param: Parameterization, m: int, loss: str) -> CalibResult:
+    n = len(param.names)
+    return CalibResult(
+        method="ml", names=param.names, x=param.x0.copy(), std=np.full(n, np.nan),
+        cov=np.full((n, n), np.nan), model=model, status=-3, iterations=0, nfev=0,
+        residual_rms_mm=math.nan, sigma_min=0.0, condition=math.inf, samples=m,
+        poses_used=m, jac=None,
+        message=f"too few usable poses for the number of parameters: {m} poses, "
+                f"{n} parameters (one redundant equation per pose: need more poses "
+                "than parameters)",
+        diagnostics={"loss": loss})
+
+
+def _pick(runs: Sequence[_Run], x_model: np.ndarray) -> _Run:
+    """The lowest cost; among optima the data cannot tell apart, the nearest the model.
+
+    Equally good optima are real when gains are fitted: a base joint ``A_i`` and its
+    inverse in the end-plate sphere (``|A'| |A| = k^2``) give leg lengths in a fixed
+    ratio, absorbed by ``S_i`` and ``d0_i`` (docs/ml.md). The blueprint tells them apart.
+    """
+    lowest = min(runs, key=lambda r: r.cost)
+    limit = float(stats.chi2.ppf(0.999, len(x_model)))
+    rivals = [r for r in runs if r.lsq_status > 0 and 2.0 * (r.cost - lowest.cost) < limit]
+    if not rivals:
+        return lowest
+    scale = np.maximum(np.abs(x_model), 1.0)
+    return min(rivals, key=lambda r: float(np.sum(((r.x - x_model) / scale) ** 2)))
+
+
+def _compare_starts(runs: Sequence[_Run], best: _Run, param: Parameterization) -> dict[str, Any]:
+    """Where the starts ended, and whether two of them disagree.
+
+    A start that ends more than 3 sigma (of the best start's covariance) from the best
+    is *at another optimum*. It is a local minimum if a likelihood-ratio test rejects it
+    (``2 (cost - cost_best)`` above the 99.9% point of chi2(n)); otherwise the data
+    cannot choose between the two and ``starts_disagree`` is set.
+    """
+    t = best.terms
+    cov = np.linalg.pinv(t.jac.T @ t.jac, hermitian=True) if np.all(np.isfinite(t.jac)) \
+        else np.full((len(best.x),) * 2, np.nan)
+    std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    limit = float(stats.chi2.ppf(0.999, len(best.x)))
+    rows = []
+    disagree = False
+    for r in runs:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dz = np.abs(r.x - best.x) / std
+        far = r is not best and not bool(np.all(dz < 3.0))
+        lr = 2.0 * (r.cost - best.cost)
+        ambiguous = far and r.lsq_status > 0 and abs(lr) < limit
+        disagree |= ambiguous
+        rows.append({"x0": dict(zip(param.names, r.x0)), "x": dict(zip(param.names, r.x)),
+                     "cost": r.cost, "converged": r.lsq_status > 0, "at_best": not far,
+                     "likelihood_ratio": lr, "ambiguous": ambiguous})
+    return {"starts": rows, "starts_disagree": disagree,
+            "starts_at_best": int(sum(row["at_best"] for row in rows)),
+            "local_minima": int(sum(not row["at_best"] and not row["ambiguous"]
+                                    for row in rows))}
+
+
+def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, run: _Run,
+            loss: str, f_scale: float, flag_sigma: float, alpha: float,
+            start_report: dict[str, Any], screened_on: int) -> CalibResult:
+    t = run.terms
+    m, n = len(volts), len(param.names)
+    status = _LSQ_STATUS.get(run.lsq_status, -1)
+    message = _LSQ_MESSAGE.get(run.lsq_status, "")
+    finite = np.all(np.isfinite(t.e)) and np.all(np.isfinite(t.jac))
+    if not finite:
+        status, message = -1, ""
+    try:
+        fitted = param.apply(model, run.x)
+        fitted.geometry()
+    except ValueError:
+        fitted, status, message = model, -1, ""
+    if finite:
+        smin, cond, svals, vt = scaled_conditioning(t.jac)
+        cov = _covariance(t.jac, t.e, loss, f_scale)
+    else:
+        smin, cond, svals, vt = 0.0, math.inf, np.zeros(n), np.eye(n)
+        cov = np.full((n, n), np.nan)
+    if status > 0 and not cond < 1e8:
+        status, message = -2, ""
+    std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    sig_mm = sigma_volts(model) * fitted.gains
+    rms_mm = float(np.sqrt(np.mean(t.e ** 2)) * np.sqrt(np.mean(sig_mm ** 2)))
+    diagnostics: dict[str, Any] = {"loss": loss, "f_scale": f_scale}
+    if finite:
+        diagnostics.update(diagnose(fitted, param, volts, t, flag_sigma, alpha))
+    diagnostics["correlation"] = _corr(cov).tolist()
+    diagnostics["identifiability"] = _identifiability(param.names, svals, vt, cond, smin)
+    diagnostics.update(start_report)
+    diagnostics["screened_on_poses"] = screened_on
+    diagnostics["inner_unconverged_poses"] = int(np.sum(~t.inner_converged))
+    if start_report.get("starts_disagree") and status > 0:
+        message = (message or "converged") + "; warning: starts reached different optima"
+    return CalibResult(
+        method="ml", names=param.names, x=run.x.copy(), std=std, cov=cov, model=fitted,
+        status=status, iterations=run.njev, nfev=run.nfev, residual_rms_mm=rms_mm,
+        sigma_min=smin, condition=cond, samples=m, poses_used=m, jac=t.jac,
+        message=message, diagnostics=diagnostics)
+
+
+def _corr(cov: np.ndarray) -> np.ndarray:
+    s = np.sqrt(np.clip(np.diag(cov), 0, None))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return cov / np.outer(s, s)
+
+
+def _identifiability(names: tuple[str, ...], svals: np.ndarray, vt: np.ndarray,
+                     cond: float, smin: float) -> dict[str, Any]:
+    weakest = vt[-1]
+    order = np.argsort(-np.abs(weakest))
+    return {"sigma_min": smin, "condition": cond, "singular_values": svals.tolist(),
+            "weakest_direction": {names[j]: float(weakest[j]) for j in order
+                                  if abs(weakest[j]) > 0.1}}
+
+
+# -- diagnostics ------------------------------------------------------------------------------
+
+def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
+             terms: ReducedTerms, flag_sigma: float = 5.0,
+             alpha: float = 1e-3) -> dict[str, Any]:
+    """Flagged poses, the chi-square test and per-sensor tests at a fitted solution.
+
+    - Flagged samples: ``|e_k| > flag_sigma``. One pose has one redundant equation, so
+      it cannot say which of its four sensors is wrong: each flagged pose's residual
+      energy is shared out as ``n_ki^2`` (``by_sensor``).
+    - Chi-square: ``sum e_k^2`` over the unflagged poses against chi2(m' - n): with the
+      right model and noise it is consistent; a wrong gain, a wrong geometry or a
+      slipping sensor inflates it. Per-sensor contributions ``sum (e_k n_ki)^2`` (they
+      add up to the statistic) next to their expectation ``sum n_ki^2 (m'-n)/m'``.
+    - Per-sensor score tests (Rao): for each LVDT, the chi-square drop if its gain
+      (when not fitted) or a drift of its offset along the session (a slipping
+      sensor: ``d0_i + beta_i * (k/N - 1/2)``) were added, ``z`` and p-value, and the
+      estimated size. They point at the sensor behind an unmodelled effect.
+    """
+    e, nvec = terms.e, terms.nvec
+    m, n = len(e), len(param.names)
+    flagged = np.abs(e) > flag_sigma
+    keep = ~flagged
+    mk = int(keep.sum())
+    stat = float(np.sum(e[keep] ** 2))
+    dof = mk - n
+    p_value = float(stats.chi2.sf(stat, dof)) if dof > 0 else math.nan
+    contrib = np.sum((e[keep, None] * nvec[keep]) ** 2, axis=0)
+    expected = np.sum(nvec[keep] ** 2, axis=0) * (dof / mk if mk else 0.0)
+    chi2 = {"statistic": stat, "dof": dof, "p_value": p_value,
+            "reduced": stat / dof if dof > 0 else math.nan, "alpha": alpha,
+            "consistent": bool(p_value >= alpha) if dof > 0 else False,
+            "per_sensor": contrib.tolist(), "expected_per_sensor": expected.tolist()}
+
+    sensor_tests = _score_tests(fitted, param, volts, terms, keep, alpha)
+    share = (nvec[flagged] ** 2).sum(axis=0) if flagged.any() else np.zeros(4)
+    idx = np.flatnonzero(flagged)
+    flag_report = {
+        "threshold_sigma": flag_sigma, "count": int(flagged.sum()),
+        "fraction": float(flagged.mean()) if m else 0.0,
+        "samples": idx.tolist(), "e_sigma": e[idx].tolist(),
+        "by_sensor": share.tolist(),
+    }
+    suspects = sorted({t["lvdt"] for t in sensor_tests if t["significant"]})
+    return {"chi2": chi2, "sensor_tests": sensor_tests, "flagged": flag_report,
+            "flagged_sensors": suspects,
+            "unmodelled_effect": (not chi2["consistent"]) or bool(suspects)}
+
+
+def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
+                 terms: ReducedTerms, keep: np.ndarray, alpha: float) -> list[dict[str, Any]]:
+    """Rao score tests for one extra parameter at a time (see :func:`diagnose`)."""
+    e, nvec = terms.e[keep], terms.nvec[keep]
+    J = terms.jac[keep]
+    full = fitted.full_vector()
+    _, _, jac_p = leg_residuals(fitted, full, volts[keep], terms.R[keep])
+    per_leg = np.einsum("nk,nkp->np", nvec, jac_p)            # (m', 23)
+    m = len(e)
+    tpos = (np.flatnonzero(keep) / max(len(keep) - 1, 1)) - 0.5
+    cols, labels = [], []
+    for i in range(4):
+        if GAINS[i] not in param.names:
+            cols.append(per_leg[:, _I_S[i]] * full[_I_S[i]])    # relative gain change
+            labels.append((i + 1, "gain"))
+        cols.append(per_leg[:, _I_D0[i]] * tpos)                # offset drift, mm/session
+        labels.append((i + 1, "drift"))
+    C = np.column_stack(cols)
+    Q, _ = np.linalg.qr(J)
+    Cp = C - Q @ (Q.T @ C)
+    norm2 = np.einsum("ij,ij->j", Cp, Cp)
+    score = Cp.T @ e
+    out = []
+    bonferroni = alpha / len(labels)
+    for j, (lvdt, kind) in enumerate(labels):
+        if norm2[j] <= 1e-12 * max(m, 1):
+            continue
+        z = float(score[j] / math.sqrt(norm2[j]))
+        p = float(2.0 * stats.norm.sf(abs(z)))
+        size = float(-score[j] / norm2[j])
+        out.append({"lvdt": lvdt, "effect": kind, "z": z, "p_value": p,
+                    "estimate": size, "std": float(1.0 / math.sqrt(norm2[j])),
+                    "unit": "relative" if kind == "gain" else "mm over the session",
+                    "significant": bool(p < bonferroni)})
+    return out
+
+
+# -- for pose selection and the simulator ----------------------------------------------------
+
+def pose_jacobian(counts: np.ndarray, model: ShoulderModel, names: Iterable[str]) -> np.ndarray:
+    """Per-pose rows of the reduced identification Jacobian at the model's values.
+
+    Returns
+    -------
+    ndarray, shape (N, 1, n)
+        ``de_k/dx`` in sigma units per parameter unit; stacking the rows of chosen poses
+        gives the Jacobian whose ``(J^T J)^-1`` is the ML covariance on those poses.
+
+    Raises
+    ------
+    ValueError
+        For bad ``counts`` or ``names``.
+    """
+    volts = counts_to_volts(check_counts(counts, model), model)
+    param = model.parameterization(tuple(names))
+    t = reduced_terms(model, param, param.x0, volts)
+    return t.jac[:, None, :]
+
+
+def cramer_rao(model_true: ShoulderModel, R_true: np.ndarray, names: Iterable[str]) -> np.ndarray:
+    """Cramer-Rao bound on the covariance of ``names`` for given true orientations.
+
+    The Fisher information of all four legs (Gaussian A/D noise ``sigma_V``, the model's)
+    with the three orientation coordinates of every pose as nuisance parameters,
+    eliminated by the Schur complement: ``(sum_k g_k g_k^T)^-1``, ``g_k`` the reduced
+    row at the truth (noise-free).
+
+    Parameters
+    ----------
+    model_true : ShoulderModel
+        The true parameters.
+    R_true : ndarray, shape (N, 3, 3)
+        The true orientations (``SimulatedSession.R_true``).
+
+    Returns
+    -------
+    ndarray, shape (n, n)
+        mm^2 (and mm/V squared for gains).
+    """
+    R = np.asarray(R_true, dtype=float)
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise ValueError(f"R_true: expected shape (N, 3, 3), got {R.shape}")
+    param = model_true.parameterization(tuple(names))
+    full = model_true.full_vector()
+    geom = model_true.geometry()
+    d = kinematics.inverse_kinematics(geom, R)
+    volts = (d - full[_I_D0]) / full[_I_S]
+    _, jac_w, jac_p = leg_residuals(model_true, full, volts, R)
+    g = np.einsum("nk,nkp->np", _left_null(jac_w), jac_p) @ param.T
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.linalg.pinv(g.T @ g, rcond=1e-14, hermitian=True)
