@@ -1,9 +1,532 @@
-"""daqctl commands: calibration (to be filled in)."""
+"""daqctl commands: ``recalibrate``, ``calib show|list|activate|identifiability``, ``simulate``.
+
+These run offline, without the daemon: they read a raw-sample file (CSV or MCAP,
+:mod:`daq.rawfile`), check it (:mod:`calib.quality`), fit (:func:`calib.estimate.fit`)
+and write a calibration version (:mod:`calib.store`). Every refusal is one line on
+stderr with the numbers that decided it, exit code 1, and no version written.
+
+The starting point of a fit is the active calibration applied to the model
+(``--model`` or the blueprint), then the bench gains of ``--gains``; parameters not
+fitted keep those values.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
+from ..errors import CliError
+
+if TYPE_CHECKING:  # heavy modules load only when a command runs
+    from calib.model import ShoulderModel
+    from calib.result import CalibResult
+    from calib.store import CalibrationRecord, CalibrationStore
+
+__all__ = ["register", "MAX_CONDITION", "METHODS", "LOSSES"]
+
+#: Refuse a fit whose column-scaled condition number (eq. 14) exceeds this. A
+#: well-posed offsets+geometry fit over a few minutes of motion is near 10-30; above
+#: 1000 the data do not separate the parameters and the result is noise along the
+#: weakest direction (``daqctl calib identifiability`` shows which).
+MAX_CONDITION = 1000.0
+METHODS = ("ml", "paper")
+LOSSES = ("linear", "soft_l1", "huber")
+
+
+# -- argument types ------------------------------------------------------------------
+
+def _poses_arg(text: str) -> str | int:
+    if text == "all":
+        return "all"
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'all' or a number of poses, got {text!r}")
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive number of poses, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}")
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def parse_gains(text: str) -> dict[str, float]:
+    """``--gains``: four gains ``S1,S2,S3,S4`` or named ones ``S3=3.731``, mm/V.
+
+    Raises
+    ------
+    CliError
+        Naming the bad item.
+    """
+    items = [s.strip() for s in text.split(",") if s.strip()]
+    out: dict[str, float] = {}
+    named = any("=" in s for s in items)
+    if not named and len(items) != 4:
+        raise CliError(f"--gains: expected four gains S1,S2,S3,S4 (mm/V) or NAME=VALUE "
+                       f"items, got {len(items)} value(s) in {text!r}")
+    for i, item in enumerate(items):
+        if named:
+            name, sep, value = (s.strip() for s in item.partition("="))
+            if not sep or name not in ("S1", "S2", "S3", "S4"):
+                raise CliError(f"--gains: item {item!r}: expected S1..S4=VALUE")
+        else:
+            name, value = f"S{i + 1}", item
+        try:
+            gain = float(value)
+        except ValueError:
+            raise CliError(f"--gains: {name} = {value!r} is not a number") from None
+        if not (math.isfinite(gain) and gain > 0):
+            raise CliError(f"--gains: {name} = {value} must be a positive number of mm/V")
+        out[name] = gain
+    return out
+
+
+# -- registration --------------------------------------------------------------------
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this module's commands to ``daqctl``."""
+    """Add ``recalibrate``, ``calib`` and ``simulate`` to ``daqctl``."""
+    p = sub.add_parser(
+        "recalibrate", help="fit a new calibration from a recorded session",
+        description="Fit LVDT offsets (and other parameters) from a CSV or MCAP session and "
+                    "write calibration version N+1. Parameters not fitted come from the "
+                    "active calibration (or the model).")
+    _add_source_args(p, params_default="offsets")
+    p.add_argument("--poses", type=_poses_arg, metavar="all|M",
+                   help="fit on every sample ('all') or on M selected poses "
+                        "(default: the method's choice, shown in the summary)")
+    p.add_argument("--loss", choices=LOSSES, default="linear",
+                   help="per-pose loss: linear (maximum likelihood) or a robust one")
+    p.add_argument("--max-condition", type=_positive_float, default=MAX_CONDITION,
+                   metavar="C", help=f"refuse a fit above this condition number "
+                                     f"(default {MAX_CONDITION:g})")
+    p.add_argument("--json", action="store_true",
+                   help="print the version written as JSON (spec section 4)")
+    p.set_defaults(func=cmd_recalibrate)
+
+    c = sub.add_parser("calib", help="show, list or activate calibration versions",
+                       description="Inspect the calibration store and the identifiability "
+                                   "of a parameter set.")
+    csub = c.add_subparsers(dest="calib_command", metavar="SUBCOMMAND", required=True)
+    show = csub.add_parser("show", help="print a version (default: the active one)")
+    show.add_argument("version", nargs="?", type=int, metavar="VERSION")
+    _add_state_dir(show)
+    show.add_argument("--json", action="store_true", help="print JSON (spec section 4)")
+    show.set_defaults(func=cmd_show)
+
+    ls = csub.add_parser("list", help="list every version, marking the active one")
+    _add_state_dir(ls)
+    ls.add_argument("--json", action="store_true", help="print JSON")
+    ls.set_defaults(func=cmd_list)
+
+    act = csub.add_parser("activate", help="make VERSION the active calibration (rollback)")
+    act.add_argument("version", type=int, metavar="VERSION")
+    _add_state_dir(act)
+    act.set_defaults(func=cmd_activate)
+
+    ident = csub.add_parser(
+        "identifiability", help="how well a session determines a parameter set",
+        description="Observability indices (paper eqs. 12-14), predicted 1-sigma, weakest "
+                    "directions and nearly dependent parameters, at the starting point a "
+                    "recalibration would use.")
+    _add_source_args(ident, params_default=None)
+    ident.add_argument("--json", action="store_true", help="print JSON")
+    ident.set_defaults(func=cmd_identifiability)
+
+    s = sub.add_parser("simulate", help="write a simulated session (CSV or MCAP)",
+                       description="Simulate the shoulder moved by hand through its "
+                                   "workspace and write the raw samples.")
+    s.add_argument("--seconds", type=_positive_float, required=True, metavar="S")
+    s.add_argument("--out", required=True, metavar="FILE.{csv,mcap}")
+    s.add_argument("--truth", metavar="NAME=VALUE,...", default="",
+                   help="true parameters that differ from the model, e.g. d03=98.3,S3=3.731")
+    s.add_argument("--seed", type=int, default=0, metavar="N")
+    s.add_argument("--model", metavar="TOML", help="model file (default: the blueprint)")
+    s.set_defaults(func=cmd_simulate)
+
+
+def _add_state_dir(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--state-dir", metavar="DIR",
+                   help="daemon state directory holding calibrations/ (default: [paths] "
+                        "state_dir of --config, else /var/lib/daqd)")
+
+
+def _add_source_args(p: argparse.ArgumentParser, params_default: str | None) -> None:
+    p.add_argument("--from", dest="source", required=True, metavar="FILE",
+                   help="raw samples: a CSV (t_s,c1,c2,c3,c4) or an MCAP session")
+    p.add_argument("--model", metavar="TOML", help="model file (default: the blueprint)")
+    p.add_argument("--params", metavar="LIST", default=params_default,
+                   required=params_default is None,
+                   help="parameters to fit: names and groups offsets (d01..d04), geometry "
+                        "(A1x,A2x,A2y), gains, k" + (" (default offsets)" if params_default
+                                                     else ""))
+    p.add_argument("--method", choices=METHODS, default="ml",
+                   help="ml: maximum likelihood, every sensor noisy (default); paper: the "
+                        "1994 estimator (eq. 4)")
+    p.add_argument("--gains", metavar="S1,S2,S3,S4",
+                   help="bench-measured gains in mm/V (four values, or S3=3.731 items)")
+    _add_state_dir(p)
+
+
+# -- shared steps --------------------------------------------------------------------
+
+def _state_dir(args: argparse.Namespace) -> Path:
+    if getattr(args, "state_dir", None):
+        return Path(args.state_dir)
+    from ..config import ConfigError, load_config
+    try:
+        return load_config(args.config).paths.state_dir
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _store(args: argparse.Namespace) -> "CalibrationStore":
+    from calib.store import CalibrationStore
+    return CalibrationStore(_state_dir(args))
+
+
+def _load_model(path: str | None) -> "ShoulderModel":
+    from calib.model import ModelError, default_model, load_file
+    try:
+        return load_file(path) if path else default_model()
+    except ModelError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _store_call(fn, *args):  # noqa: ANN001 - a store method and its arguments
+    from calib.store import StoreError
+    try:
+        return fn(*args)
+    except StoreError as exc:
+        raise CliError(str(exc)) from None
+
+
+class _Start:
+    """The starting point of a fit: model, active version, gains and notes."""
+
+    def __init__(self, args: argparse.Namespace):
+        from calib.model import ModelError
+        self.base = _load_model(args.model)
+        self.store = _store(args)
+        self.active = _store_call(self.store.active)
+        try:
+            self.model = self.active.to_model(self.base) if self.active else self.base
+        except ModelError as exc:
+            raise CliError(f"{self.store.path(self.active.version)}: {exc}") from None
+        self.notes: list[str] = []
+        if args.gains:
+            gains = parse_gains(args.gains)
+            self.model = self.model.with_values(gains)
+            self.notes.append("bench gains given with --gains: " + ", ".join(
+                f"{n} = {v:g} mm/V" for n, v in gains.items()))
+
+
+def _param_names(text: str) -> tuple[str, ...]:
+    from calib.model import parse_param_list
+    try:
+        return parse_param_list(text)
+    except ValueError as exc:
+        raise CliError(f"--params: {exc}") from None
+
+
+def _read_checked(path: str, names: tuple[str, ...], model: "ShoulderModel"):
+    """Read the raw file and run the data gates; refuse on any problem."""
+    from calib.quality import check_samples
+    from ..rawfile import RawFileError, read_raw
+    try:
+        raw = read_raw(path)
+    except RawFileError as exc:
+        raise CliError(str(exc)) from None
+    for w in raw.warnings:
+        print(f"daqctl: warning: {w}", file=sys.stderr)
+    report = check_samples(raw.counts, n_params=len(names), counts_max=model.counts_max,
+                           status=raw.status)
+    if not report.ok:
+        raise CliError(f"{raw.source}: refused: {report.summary()}")
+    for w in report.warnings:
+        print(f"daqctl: warning: {raw.source}: {w}", file=sys.stderr)
+    return raw, report
+
+
+def refusal(result: "CalibResult", max_condition: float) -> str | None:
+    """Why a fit must not become a calibration (one line), or None when it may.
+
+    Refused: not converged (diverged, ill-conditioned, too few poses, out of
+    iterations); condition number above ``max_condition``; a non-finite standard
+    deviation; the ML chi-square test failing (residuals larger than the model's A/D
+    noise explains: a slipping sensor, a wrong gain or geometry).
+    """
+    numbers = (f"residual RMS {result.residual_rms_mm:.4g} mm, sigma_min "
+               f"{result.sigma_min:.3g}, condition {result.condition:.4g}, "
+               f"{result.iterations} iterations")
+    if not result.success:
+        return f"fit failed ({result.fit_dict()['status']}): {result.message}; {numbers}"
+    if not result.condition <= max_condition:
+        return (f"fit refused: ill-conditioned: condition number {result.condition:.4g} "
+                f"above the limit {max_condition:g} (sigma_min {result.sigma_min:.3g}); "
+                "these data cannot separate the parameters (see daqctl calib "
+                "identifiability)")
+    bad = [n for n, s in zip(result.names, result.std) if not math.isfinite(float(s))]
+    if bad:
+        return f"fit refused: no finite standard deviation for {', '.join(bad)}; {numbers}"
+    chi2 = result.diagnostics.get("chi2")
+    if isinstance(chi2, dict) and chi2.get("consistent") is False:
+        suspects = result.diagnostics.get("flagged_sensors") or []
+        hint = (f"; suspect LVDT {', '.join(map(str, suspects))}" if suspects else "")
+        return (f"fit refused: chi-square test failed: {chi2['statistic']:.1f} for "
+                f"{chi2['dof']} degrees of freedom (reduced {chi2['reduced']:.3f}, p = "
+                f"{chi2['p_value']:.2g} < {chi2['alpha']:g}): the residuals exceed the "
+                f"model's A/D noise{hint}; {numbers}")
+    return None
+
+
+def _poses_choice(requested: str | int | None, result: "CalibResult") -> str:
+    chosen = result.diagnostics.get("poses_selection") or result.diagnostics.get("poses")
+    if requested == "all":
+        return "all samples (--poses all)"
+    if isinstance(requested, int):
+        return f"{result.poses_used} selected poses (--poses {requested})"
+    if isinstance(chosen, str):
+        return f"{chosen} (method default)"
+    return f"{result.poses_used} of {result.samples} samples (method default)"
+
+
+def _notify_daemon(args: argparse.Namespace, state_dir: Path) -> bool:
+    """Ask a running daemon to reload its calibration; best effort, never fails.
+
+    Only when the version went into the daemon's own state directory.
+    """
+    import socket
+    from ..config import ConfigError, load_config
+    try:
+        paths = load_config(args.config).paths
+    except ConfigError:
+        return False
+    if Path(paths.state_dir).resolve() != state_dir.resolve() or not paths.socket_path.exists():
+        return False
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(2.0)
+            s.connect(str(paths.socket_path))
+            s.sendall(b'{"cmd": "reload"}\n')
+            s.recv(4096)
+    except OSError:
+        return False
+    return True
+
+
+# -- recalibrate ---------------------------------------------------------------------
+
+def cmd_recalibrate(args: argparse.Namespace) -> int:
+    from calib import estimate
+    start = _Start(args)
+    names = _param_names(args.params)
+    raw, report = _read_checked(args.source, names, start.model)
+    counts = raw.counts[report.usable]
+    if isinstance(args.poses, int) and args.poses > len(counts):
+        raise CliError(f"--poses {args.poses}: only {len(counts)} usable samples in "
+                       f"{raw.source}")
+    if isinstance(args.poses, int) and args.poses < report.poses_required:
+        raise CliError(f"--poses {args.poses}: too few poses for {len(names)} parameters "
+                       f"(need at least {report.poses_required})")
+    try:
+        result = estimate.fit(counts, start.model, names, method=args.method,
+                              poses=args.poses, loss=args.loss)
+    except ValueError as exc:
+        raise CliError(f"{raw.source}: cannot fit: {exc}") from None
+    why = refusal(result, args.max_condition)
+    if why:
+        raise CliError(f"{raw.source}: {why}; no version written")
+
+    fit = result.fit_dict()
+    fit["poses_selection"] = _poses_choice(args.poses, result)
+    fit["data"] = {"format": raw.format, "samples_in_file": len(raw),
+                   "samples_usable": report.samples, "distinct_poses": report.poses}
+    if start.active is not None:
+        fit["started_from_version"] = start.active.version
+    record = _store_call(lambda: start.store.write(
+        parameters=result.parameters, std=result.std_by_name, identified=result.names,
+        fit=fit, model_source=start.base.source, data_source=str(Path(raw.source).resolve()),
+        notes=start.notes))
+    reloaded = _notify_daemon(args, start.store.state_dir)
+    if args.json:
+        print(json.dumps(record.to_dict(), indent=2))
+    else:
+        print(render_summary(record, start.model, result, start.store, reloaded))
+    return 0
+
+
+def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
+                   result: "CalibResult", store: "CalibrationStore", reloaded: bool) -> str:
+    """The readable recalibration summary: old -> new with 1-sigma, and the fit's numbers."""
+    fit = record.fit or {}
+    data = fit.get("data", {})
+    prev = f"previous v{record.previous}" if record.previous else "first calibration"
+    out = [f"calibration v{record.version} written to {store.path(record.version)} "
+           f"(active; {prev})",
+           f"  data: {record.data_source} ({data.get('samples_in_file')} samples, "
+           f"{data.get('samples_usable')} usable, {data.get('distinct_poses')} distinct poses)",
+           f"  method: {fit.get('method')}, loss {fit.get('loss', 'linear')}; poses used: "
+           f"{fit.get('poses_used')} ({fit.get('poses_selection')})",
+           "  parameter        old  ->      new     1-sigma    change"]
+    old = before.as_dict()
+    for n in record.identified:
+        new, s = record.parameters[n], record.std.get(n, float("nan"))
+        out.append(f"  {n:<9} {old[n]:10.4f} -> {new:10.4f}  +- {s:<8.4f} {new - old[n]:+9.4f}")
+    gains = ", ".join(f"{record.parameters[g]:g}" for g in ("S1", "S2", "S3", "S4"))
+    out.append(f"  gains S1..S4: {gains} mm/V" + ("" if any(
+        g in record.identified for g in ("S1", "S2", "S3", "S4")) else " (fixed)"))
+    out.append(f"  residual RMS {result.residual_rms_mm:.4f} mm, sigma_min "
+               f"{result.sigma_min:.4g}, condition {result.condition:.4g}, "
+               f"{result.iterations} iterations, {fit.get('status')}")
+    chi2 = fit.get("chi2")
+    if isinstance(chi2, dict) and chi2.get("dof"):
+        out.append(f"  chi-square {chi2['statistic']:.1f} for {chi2['dof']} degrees of "
+                   f"freedom (p = {chi2['p_value']:.3g}): consistent with the A/D noise")
+    out += [f"  note: {n}" for n in record.notes]
+    if reloaded:
+        out.append("  the running daemon was told to reload")
+    return "\n".join(out)
+
+
+# -- calib show / list / activate ----------------------------------------------------
+
+def cmd_show(args: argparse.Namespace) -> int:
+    store = _store(args)
+    if args.version is None:
+        rec = _store_call(store.active)
+        if rec is None:
+            raise CliError(f"{store.dir}: no active calibration (run daqctl recalibrate)")
+    else:
+        rec = _store_call(store.get, args.version)
+    if args.json:
+        print(json.dumps(rec.to_dict(), indent=2))
+        return 0
+    active = _store_call(store.active_version)
+    fit = rec.fit or {}
+    out = [f"calibration v{rec.version}" + (" (active)" if active == rec.version else "")
+           + f", created {rec.created}" + (f", previous v{rec.previous}" if rec.previous
+                                           else ""),
+           f"  model: {rec.model_source}", f"  data: {rec.data_source}"]
+    if fit:
+        out.append(f"  fit: {fit.get('method')}, {fit.get('poses_used')} poses, residual RMS "
+                   f"{_num(fit.get('residual_rms_mm'))} mm, sigma_min "
+                   f"{_num(fit.get('sigma_min'))}, condition {_num(fit.get('condition'))}")
+    for n, v in rec.parameters.items():
+        s = rec.std.get(n)
+        mark = f" +- {s:.4f}" if s is not None else ""
+        out.append(f"  {n:<5} {v:10.4f}{mark}")
+    out += [f"  note: {n}" for n in rec.notes]
+    print("\n".join(out))
+    return 0
+
+
+def _num(v: Any) -> str:
+    return f"{v:.4g}" if isinstance(v, (int, float)) else "?"
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    store = _store(args)
+    versions = _store_call(store.versions)
+    active = _store_call(store.active_version)
+    rows = []
+    for v in versions:
+        rec = _store_call(store.get, v)
+        fit = rec.fit or {}
+        rows.append({"version": v, "active": v == active, "created": rec.created,
+                     "identified": list(rec.identified), "method": fit.get("method"),
+                     "residual_rms_mm": fit.get("residual_rms_mm"),
+                     "data_source": rec.data_source})
+    if args.json:
+        print(json.dumps({"active": active, "versions": rows}, indent=2))
+        return 0
+    if not rows:
+        print(f"no calibrations in {store.dir}")
+        return 0
+    for r in rows:
+        print(f"{'*' if r['active'] else ' '} v{r['version']:<4} {r['created']}  "
+              f"{r['method'] or '-':<5} rms {_num(r['residual_rms_mm'])} mm  "
+              f"{','.join(r['identified'])}  {r['data_source'] or ''}")
+    return 0
+
+
+def cmd_activate(args: argparse.Namespace) -> int:
+    store = _store(args)
+    before = _store_call(store.active_version)
+    rec = _store_call(store.activate, args.version)
+    reloaded = _notify_daemon(args, store.state_dir)
+    was = f"v{before}" if before else "none"
+    print(f"active calibration: v{rec.version} (was {was})"
+          + ("; the running daemon was told to reload" if reloaded else ""))
+    return 0
+
+
+# -- identifiability -----------------------------------------------------------------
+
+def cmd_identifiability(args: argparse.Namespace) -> int:
+    from calib import estimate
+    start = _Start(args)
+    names = _param_names(args.params)
+    raw, report = _read_checked(args.source, names, start.model)
+    try:
+        ident = estimate.identifiability(raw.counts[report.usable], start.model, names,
+                                         method=args.method)
+    except ValueError as exc:
+        raise CliError(f"{raw.source}: {exc}") from None
+    if args.json:
+        doc = ident.to_dict()
+        doc["method"] = args.method
+        doc["data_source"] = raw.source
+        print(json.dumps(doc, indent=2))
+    else:
+        print(f"{raw.source}: {report.samples} usable samples, {report.poses} distinct "
+              f"poses, method {args.method}")
+        print(ident.render())
+    return 0
+
+
+# -- simulate ------------------------------------------------------------------------
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    import time
+
+    from calib.model import ModelError
+    from calib.simulate import parse_truth, simulate
+    from ..rawfile import write_csv, write_mcap
+
+    out = Path(args.out)
+    kind = out.suffix.lower().lstrip(".")
+    if kind not in ("csv", "mcap"):
+        raise CliError(f"--out {out}: expected a file name ending in .csv or .mcap")
+    model = _load_model(args.model)
+    try:
+        truth = parse_truth(args.truth)
+        session = simulate(model, args.seconds, truth=truth, seed=args.seed)
+    except (ValueError, ModelError) as exc:
+        raise CliError(f"--truth: {exc}") from None
+    if len(session.t_s) == 0:
+        raise CliError(f"--seconds {args.seconds:g}: shorter than one sample at "
+                       f"{model.rate_hz:g} Hz")
+    described = ",".join(f"{n}={v:g}" for n, v in truth.items()) or "the model"
+    try:
+        if kind == "csv":
+            write_csv(out, session.t_s, session.counts,
+                      comment=f"simulated by daqctl simulate: truth {described}, seed "
+                              f"{args.seed}, model {model.source}")
+        else:
+            write_mcap(out, session.t_s, session.counts, start_ns=time.time_ns())
+    except OSError as exc:
+        raise CliError(f"--out {out}: cannot write: {exc.strerror or exc}") from None
+    print(f"wrote {len(session.t_s)} samples ({args.seconds:g} s at {model.rate_hz:g} Hz) "
+          f"to {out} (truth: {described}; seed {args.seed})")
+    return 0

@@ -1,0 +1,290 @@
+"""Data gates before a fit: is there enough good, varied data to calibrate from?
+
+A calibration fitted on a dead or clipped channel, or on a shoulder that hardly
+moved, is wrong and looks right. These gates look at the raw counts alone, before
+any fit, and say what is wrong in numbers a technician can act on, naming the
+channel as ``LVDT n``:
+
+- dead: a channel whose counts do not vary (peak to peak within ``dead_ptp_counts``);
+- stuck: one exact count value held by more than ``stuck_fraction`` of the samples
+  (with 40 mV of A/D noise, about 8 counts rms, a live channel rarely repeats a
+  value more than a few per cent of the time, even at rest);
+- saturated: more than ``saturated_fraction`` of samples at 0 or the top count;
+- faults: more than ``fault_fraction`` of samples with the channel's status bit set
+  (spec 5.1: bit i-1 = channel i);
+- too few samples, or too few distinct poses for the number of parameters: each
+  pose adds one redundant equation (four sensors, three degrees of freedom; paper
+  section 3.2), so ``m`` poses bound the rank of the identification Jacobian by ``m``;
+- too little motion: a channel whose 5th-95th percentile span covers less than
+  ``min_span_fraction`` of the A/D range (information grows with pose diversity,
+  not with samples taken at rest; paper section 4.1.3).
+
+Samples with a clipped count or a fault bit, below those limits, are left out of
+the fit (``usable``) with a warning. The functions are pure: they report, and the
+caller (``daq``) decides to refuse.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["QualityLimits", "ChannelStats", "Problem", "QualityReport", "check_samples",
+           "distinct_poses", "required_poses"]
+
+
+@dataclass(frozen=True)
+class QualityLimits:
+    """Thresholds of the gates (see the module docstring for their reasons)."""
+
+    dead_ptp_counts: int = 2
+    stuck_fraction: float = 0.25
+    saturated_fraction: float = 0.02
+    fault_fraction: float = 0.02
+    min_span_fraction: float = 0.10
+    #: Samples within this many counts of a pose's first sample on every channel
+    #: belong to that pose: 64 counts is about 1.2 mm of leg, 8 times the A/D noise.
+    pose_radius_counts: int = 64
+    min_extra_poses: int = 10
+
+
+@dataclass(frozen=True)
+class ChannelStats:
+    """What the gates saw on one channel (``lvdt`` is 1..4), counts."""
+
+    lvdt: int
+    min: int
+    max: int
+    p5: float
+    p95: float
+    mode: int
+    mode_fraction: float
+    saturated_fraction: float
+    fault_fraction: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One reason to refuse: ``kind`` (dead, stuck, saturated, fault, samples, poses,
+    motion), the channel (1..4) when it concerns one, a one-line message and the
+    numbers that decided it."""
+
+    kind: str
+    message: str
+    lvdt: int | None = None
+    values: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "lvdt": self.lvdt, "message": self.message,
+                "values": dict(self.values)}
+
+
+@dataclass(frozen=True)
+class QualityReport:
+    """The gates' verdict on a set of samples.
+
+    Attributes
+    ----------
+    problems : tuple of Problem
+        Reasons to refuse; empty when the data may be fitted.
+    warnings : tuple of str
+        Tolerated defects (a few clipped or faulted samples left out).
+    usable : ndarray, shape (N,), bool
+        Samples to fit: no count at a rail, no fault bit.
+    channels : tuple of ChannelStats
+        Per-channel statistics over all samples.
+    samples, poses, poses_required : int
+        Usable samples, distinct poses among them, and the poses the parameter
+        count calls for.
+    """
+
+    problems: tuple[Problem, ...]
+    warnings: tuple[str, ...]
+    usable: np.ndarray
+    channels: tuple[ChannelStats, ...]
+    samples: int
+    poses: int
+    poses_required: int
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def summary(self) -> str:
+        """All problems on one line (empty when ok)."""
+        return "; ".join(p.message for p in self.problems)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"ok": self.ok, "problems": [p.to_dict() for p in self.problems],
+                "warnings": list(self.warnings), "samples": self.samples,
+                "poses": self.poses, "poses_required": self.poses_required,
+                "channels": [c.to_dict() for c in self.channels]}
+
+
+def required_poses(n_params: int, limits: QualityLimits = QualityLimits()) -> int:
+    """Distinct poses needed to fit ``n_params`` parameters: ``max(2n, n + extra)``."""
+    return max(2 * n_params, n_params + limits.min_extra_poses)
+
+
+def distinct_poses(counts: np.ndarray, radius_counts: int = QualityLimits.pose_radius_counts) -> int:
+    """Number of distinct poses in time-ordered samples.
+
+    A pose starts at a sample and holds every following sample within
+    ``radius_counts`` of it on all four channels (Chebyshev distance); the first
+    sample beyond starts the next. Samples at rest stay in one pose (the A/D noise
+    is far below the radius), motion makes a new pose every ``radius_counts`` of
+    travel on some leg.
+
+    Parameters
+    ----------
+    counts : array, shape (N, 4)
+        In acquisition order.
+    """
+    rows = np.asarray(counts, dtype=np.int64).tolist()
+    if not rows:
+        return 0
+    r = int(radius_counts)
+    a0, a1, a2, a3 = rows[0]
+    poses = 1
+    for c0, c1, c2, c3 in rows:
+        if abs(c0 - a0) > r or abs(c1 - a1) > r or abs(c2 - a2) > r or abs(c3 - a3) > r:
+            a0, a1, a2, a3 = c0, c1, c2, c3
+            poses += 1
+    return poses
+
+
+def _pct(x: float) -> str:
+    return f"{100.0 * x:.1f} %"
+
+
+def check_samples(counts: np.ndarray, *, n_params: int, counts_max: int = 4095,
+                  status: np.ndarray | None = None,
+                  limits: QualityLimits = QualityLimits()) -> QualityReport:
+    """Run every gate on raw samples.
+
+    Parameters
+    ----------
+    counts : array, shape (N, 4), integer
+        Raw A/D counts of LVDT 1..4.
+    n_params : int
+        Number of parameters to identify.
+    counts_max : int
+        Top count of the converter (4095 for 12 bits).
+    status : array, shape (N,), optional
+        Status bits per sample (bit i-1 = channel i fault).
+    limits : QualityLimits
+
+    Returns
+    -------
+    QualityReport
+
+    Raises
+    ------
+    ValueError
+        For arrays of the wrong shape.
+    """
+    c = np.asarray(counts)
+    if c.ndim != 2 or c.shape[1] != 4:
+        raise ValueError(f"counts: expected shape (N, 4), got {c.shape}")
+    if n_params < 1:
+        raise ValueError(f"n_params: expected a positive integer, got {n_params}")
+    n = c.shape[0]
+    if status is None:
+        faults = np.zeros((n, 4), dtype=bool)
+    else:
+        st = np.asarray(status, dtype=np.int64)
+        if st.shape != (n,):
+            raise ValueError(f"status: expected shape ({n},), got {st.shape}")
+        faults = ((st[:, None] >> np.arange(4)) & 1).astype(bool)
+    rail = (c <= 0) | (c >= counts_max)
+    usable = ~(rail | faults).any(axis=1)
+
+    problems: list[Problem] = []
+    warnings: list[str] = []
+    stats: list[ChannelStats] = []
+    need = required_poses(n_params, limits)
+    if n == 0:
+        return QualityReport(
+            problems=(Problem("samples", f"no samples (need at least {need})", None,
+                              {"samples": 0, "required": need}),),
+            warnings=(), usable=usable, channels=(), samples=0, poses=0, poses_required=need)
+
+    span_min = limits.min_span_fraction * (counts_max + 1)
+    cu = c[usable]
+    channel_bad = [False] * 4
+    for j in range(4):
+        col = c[:, j]
+        values, freq = np.unique(col, return_counts=True)
+        k = int(np.argmax(freq))
+        s = ChannelStats(
+            lvdt=j + 1, min=int(col.min()), max=int(col.max()),
+            p5=float(np.percentile(cu[:, j], 5)) if len(cu) else float("nan"),
+            p95=float(np.percentile(cu[:, j], 95)) if len(cu) else float("nan"),
+            mode=int(values[k]), mode_fraction=float(freq[k] / n),
+            saturated_fraction=float(rail[:, j].mean()),
+            fault_fraction=float(faults[:, j].mean()))
+        stats.append(s)
+        name = f"LVDT {j + 1}"
+        ptp = s.max - s.min
+        if ptp <= limits.dead_ptp_counts:
+            problems.append(Problem(
+                "dead", f"{name} is dead: all {n} samples within {ptp} counts "
+                f"({s.min}..{s.max}; a live channel varies by more than "
+                f"{limits.dead_ptp_counts})", j + 1,
+                {"ptp_counts": ptp, "min": s.min, "max": s.max, "samples": n}))
+        elif s.saturated_fraction > limits.saturated_fraction:
+            problems.append(Problem(
+                "saturated", f"{name} is saturated: {_pct(s.saturated_fraction)} of "
+                f"samples at 0 or {counts_max} (limit {_pct(limits.saturated_fraction)})",
+                j + 1, {"saturated_fraction": s.saturated_fraction,
+                        "limit": limits.saturated_fraction}))
+        elif s.mode_fraction > limits.stuck_fraction:
+            problems.append(Problem(
+                "stuck", f"{name} is stuck: {_pct(s.mode_fraction)} of samples read "
+                f"exactly {s.mode} counts (limit {_pct(limits.stuck_fraction)})", j + 1,
+                {"mode": s.mode, "mode_fraction": s.mode_fraction,
+                 "limit": limits.stuck_fraction}))
+        elif s.fault_fraction > limits.fault_fraction:
+            problems.append(Problem(
+                "fault", f"{name} reports a fault (status bit {j}) in "
+                f"{_pct(s.fault_fraction)} of samples (limit {_pct(limits.fault_fraction)})",
+                j + 1, {"fault_fraction": s.fault_fraction, "limit": limits.fault_fraction}))
+        else:
+            continue
+        channel_bad[j] = True
+
+    dropped = int(n - usable.sum())
+    if dropped and not problems:
+        warnings.append(f"left out {dropped} of {n} samples with a count at 0 or "
+                        f"{counts_max} or a channel fault bit")
+    m = int(usable.sum())
+    poses = distinct_poses(cu, limits.pose_radius_counts)
+    if m < need:
+        problems.append(Problem(
+            "samples", f"too few samples: {m} usable, need at least {need} for "
+            f"{n_params} parameters", None,
+            {"samples": m, "required": need, "n_params": n_params}))
+    elif poses < need:
+        problems.append(Problem(
+            "poses", f"too few distinct poses: {poses} among {m} samples, need at least "
+            f"{need} for {n_params} parameters (move the shoulder through its workspace)",
+            None, {"poses": poses, "required": need, "n_params": n_params}))
+    low = [(s.lvdt, s.p95 - s.p5) for j, s in enumerate(stats)
+           if m and not channel_bad[j] and s.p95 - s.p5 < span_min]
+    if low:
+        names = ", ".join(str(i) for i, _ in low)
+        spans = ", ".join(f"{v:.0f}" for _, v in low)
+        verb = "spans" if len(low) == 1 else "span"
+        problems.append(Problem(
+            "motion", f"too little motion: LVDT {names} {verb} {spans} counts between the "
+            f"5th and 95th percentiles, need {span_min:.0f} "
+            f"({_pct(limits.min_span_fraction)} of the A/D range)",
+            low[0][0] if len(low) == 1 else None,
+            {**{f"span_counts_lvdt{i}": v for i, v in low}, "required": span_min}))
+    return QualityReport(problems=tuple(problems), warnings=tuple(warnings), usable=usable,
+                         channels=tuple(stats), samples=m, poses=poses, poses_required=need)

@@ -1,0 +1,279 @@
+"""Raw-sample files: CSV (spec 2) and MCAP (spec 3) in, bad input named by file and line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from calib.simulate import simulate
+from daq.rawfile import (RAW_SCHEMA, RAW_TOPIC, RawFileError, detect_format, read_csv,
+                         read_mcap, read_raw, write_csv, write_mcap)
+
+START_NS = 1_765_000_000_123_000_000
+
+
+@pytest.fixture(scope="module")
+def session(model):
+    return simulate(model, 30.0, seed=5)
+
+
+def _one_line(exc: pytest.ExceptionInfo) -> str:
+    msg = str(exc.value)
+    assert "\n" not in msg
+    return msg
+
+
+# -- CSV -------------------------------------------------------------------------------
+
+def test_csv_round_trip(tmp_path, session):
+    p = tmp_path / "s.csv"
+    write_csv(p, session.t_s, session.counts, comment="two\nlines")
+    raw = read_raw(p)
+    assert raw.format == "csv" and raw.source == str(p)
+    assert raw.counts.dtype == np.int64 and raw.counts.shape == session.counts.shape
+    np.testing.assert_array_equal(raw.counts, session.counts)
+    np.testing.assert_allclose(raw.t_s, session.t_s, atol=1e-6)
+    assert raw.seq is None and raw.status is None and raw.warnings == ()
+    assert p.read_text().startswith("# two\n# lines\nt_s,c1,c2,c3,c4\n")
+
+
+def test_csv_comments_blank_lines_and_optional_columns(tmp_path):
+    p = tmp_path / "bench.csv"
+    p.write_text("# bench logger\n\nt_s,c1,c2,c3,c4,seq,status\n"
+                 "0.000,2051,1987,2210,1899,7,0\n# a note\n0.050,2052,1988,2209,1901,8,4\n\n")
+    raw = read_csv(p)
+    np.testing.assert_array_equal(raw.counts, [[2051, 1987, 2210, 1899],
+                                               [2052, 1988, 2209, 1901]])
+    np.testing.assert_array_equal(raw.seq, [7, 8])
+    np.testing.assert_array_equal(raw.status, [0, 4])
+    np.testing.assert_array_equal(raw.t_s, [0.0, 0.05])
+
+
+def test_csv_columns_in_another_order(tmp_path):
+    p = tmp_path / "o.csv"
+    p.write_text("c4,c3,c2,c1,t_s\n1,2,3,4,0.5\n")
+    raw = read_csv(p)
+    np.testing.assert_array_equal(raw.counts, [[4, 3, 2, 1]])
+    assert raw.t_s[0] == 0.5
+
+
+HEADER = "t_s,c1,c2,c3,c4\n"
+GOOD = "0.000,2051,1987,2210,1899\n"
+
+
+@pytest.mark.parametrize("body, line, words", [
+    (HEADER + GOOD + "0.050,2052,1988,2209\n", 3, "expected 5 columns"),
+    (HEADER + GOOD + "0.050,2052,1988,2209,1901,5\n", 3, "expected 5 columns"),
+    (HEADER + GOOD + "0.050,2052,19x8,2209,1901\n", 3, "c2 = '19x8' is not an integer"),
+    (HEADER + GOOD + "0.050,2052,1988.5,2209,1901\n", 3, "is not an integer"),
+    (HEADER + GOOD + "0.050,2052,1988,4096,1901\n", 3, "c3 = 4096 is outside"),
+    (HEADER + GOOD + "0.050,-1,1988,2209,1901\n", 3, "c1 = -1 is outside"),
+    (HEADER + GOOD + "0.100,1,1,1,1\n0.050,2052,1988,2209,1901\n", 4, "time goes backwards"),
+    (HEADER + GOOD + "0.000,2052,1988,2209,1901\n", 3, "repeats"),
+    (HEADER + "abc,1,2,3,4\n", 2, "t_s = 'abc' is not a number"),
+    (HEADER + "nan,1,2,3,4\n", 2, "not a finite number"),
+    ("# no header here\n" + GOOD, 2, "missing header"),
+    ("t_s,c1,c2,c3\n" + GOOD, 1, "lacks column(s) c4"),
+    ("t_s,c1,c2,c3,c4,temp\n0,1,2,3,4,5\n", 1, "unknown column 'temp'"),
+    ("# only a comment\n", 2, "missing header"),
+    (HEADER + "0,1,2,3,4,x\n".replace(",x", ""), None, None),   # a good file, for contrast
+])
+def test_csv_bad_rows_are_named_by_line(tmp_path, body, line, words):
+    p = tmp_path / "bad.csv"
+    p.write_text(body)
+    if line is None:
+        assert len(read_raw(p)) == 1
+        return
+    with pytest.raises(RawFileError) as exc:
+        read_raw(p)
+    msg = _one_line(exc)
+    assert msg.startswith(f"{p}: line {line}: "), msg
+    assert words in msg
+
+
+def test_csv_without_samples_and_binary_garbage(tmp_path):
+    p = tmp_path / "empty.csv"
+    p.write_text(HEADER)
+    with pytest.raises(RawFileError, match="no samples after the header"):
+        read_raw(p)
+    g = tmp_path / "garbage.csv"
+    g.write_bytes(b"t_s,c1,c2,c3,c4\n\xff\xfe\x00\x01")
+    with pytest.raises(RawFileError) as exc:
+        read_raw(g)
+    assert f"{g}: line 2: not UTF-8" in _one_line(exc)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(RawFileError, match="cannot read"):
+        read_raw(tmp_path / "nope.csv")
+
+
+# -- MCAP ------------------------------------------------------------------------------
+
+@pytest.fixture
+def mcap_file(tmp_path, session):
+    p = tmp_path / "s.mcap"
+    write_mcap(p, session.t_s, session.counts, start_ns=START_NS, chunk_size=4096)
+    return p
+
+
+def test_mcap_round_trip_equals_csv(tmp_path, session, mcap_file):
+    c = tmp_path / "s.csv"
+    write_csv(c, session.t_s, session.counts)
+    a, b = read_raw(c), read_raw(mcap_file)
+    assert b.format == "mcap" and b.start_ns == START_NS and b.warnings == ()
+    np.testing.assert_array_equal(a.counts, b.counts)
+    np.testing.assert_array_equal(a.t_s, b.t_s)
+    np.testing.assert_array_equal(b.seq, np.arange(len(session.t_s)))
+    assert b.status is None
+
+
+def test_mcap_read_back_by_the_seeking_reader(mcap_file, session):
+    """An independent path (summary, index, chunk decoding by the library) agrees."""
+    import jsonschema
+
+    with open(mcap_file, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == len(session.t_s)
+        (channel,) = summary.channels.values()
+        schema = summary.schemas[channel.schema_id]
+        assert (channel.topic, channel.message_encoding) == (RAW_TOPIC, "json")
+        assert schema.encoding == "jsonschema"
+        assert json.loads(schema.data) == RAW_SCHEMA
+        assert all(ci.compression == "zstd" for ci in summary.chunk_indexes)
+        times, counts = [], []
+        for _, _, msg in reader.iter_messages(topics=[RAW_TOPIC]):
+            doc = json.loads(msg.data)
+            jsonschema.validate(doc, RAW_SCHEMA)
+            times.append(msg.log_time)
+            counts.append(doc["counts"])
+    np.testing.assert_array_equal(counts, session.counts)
+    np.testing.assert_array_equal(np.array(times) - START_NS,
+                                  np.rint(session.t_s * 1e9).astype(np.int64))
+
+
+def test_mcap_named_csv_is_still_mcap(tmp_path, mcap_file):
+    p = tmp_path / "looks-like.csv"
+    p.write_bytes(mcap_file.read_bytes())
+    assert detect_format(p) == "mcap"
+    assert read_raw(p).format == "mcap"
+
+
+def test_truncated_mcap_is_read_up_to_the_cut(tmp_path, mcap_file, session):
+    data = mcap_file.read_bytes()
+    seen = set()
+    for cut in (len(data) - 1, len(data) * 2 // 3, len(data) // 3):
+        p = tmp_path / f"cut{cut}.mcap"
+        p.write_bytes(data[:cut])
+        raw = read_mcap(p)
+        assert 0 < len(raw) <= len(session.t_s)
+        np.testing.assert_array_equal(raw.counts, session.counts[:len(raw)])
+        assert len(raw.warnings) == 1 and "truncated" in raw.warnings[0]
+        assert str(p) in raw.warnings[0]
+        seen.add(len(raw))
+    assert len(seen) == 3             # cuts at different places keep different prefixes
+
+
+def test_truncated_before_any_sample(tmp_path, mcap_file):
+    p = tmp_path / "short.mcap"
+    p.write_bytes(mcap_file.read_bytes()[:60])
+    with pytest.raises(RawFileError) as exc:
+        read_raw(p)
+    assert str(p) in _one_line(exc) and "no complete /lvdt/raw message" in str(exc.value)
+
+
+def test_garbage_and_corrupt_mcap(tmp_path, mcap_file):
+    g = tmp_path / "garbage.mcap"
+    g.write_bytes(np.random.default_rng(0).bytes(5000))
+    with pytest.raises(RawFileError) as exc:
+        read_raw(g)
+    assert _one_line(exc) == f"{g}: not an MCAP file (bad magic bytes)"
+
+    with open(mcap_file, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    middle = chunks[len(chunks) // 2]
+    data = bytearray(mcap_file.read_bytes())
+    data[middle.chunk_start_offset + middle.chunk_length // 2] ^= 0xFF   # inside the data
+    bad = tmp_path / "flipped.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(RawFileError) as exc:
+        read_raw(bad)
+    assert _one_line(exc).startswith(f"{bad}: corrupt MCAP at byte ")
+
+
+def _write_custom(path, topic="/lvdt/raw", encoding="json", payloads=()):
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        cid = w.register_channel(topic, encoding, sid)
+        for i, payload in enumerate(payloads):
+            w.add_message(cid, log_time=START_NS + i * 50_000_000, publish_time=0,
+                          data=payload)
+        w.finish()
+
+
+def test_mcap_without_raw_channel(tmp_path):
+    p = tmp_path / "other.mcap"
+    _write_custom(p, topic="/camera", payloads=[b"{}"])
+    with pytest.raises(RawFileError) as exc:
+        read_raw(p)
+    assert _one_line(exc) == f"{p}: no /lvdt/raw channel (topics found: /camera)"
+
+
+def test_mcap_wrong_message_encoding(tmp_path):
+    p = tmp_path / "cdr.mcap"
+    _write_custom(p, encoding="cdr", payloads=[b"\x00"])
+    with pytest.raises(RawFileError, match="message encoding 'cdr', expected 'json'"):
+        read_raw(p)
+
+
+@pytest.mark.parametrize("payload, words", [
+    (b"{not json", "not valid JSON"),
+    (b"[1, 2]", "expected a JSON object"),
+    (b'{"seq": 3, "counts": [1, 2, 3]}', "key counts: expected 4 integers"),
+    (b'{"seq": 3, "counts": [1, 2, 3, 5000]}', "key counts"),
+    (b'{"seq": 3, "counts": [1, 2, 3, 4.5]}', "key counts"),
+    (b'{"counts": [1, 2, 3, 4]}', "key seq"),
+    (b'{"seq": 3, "counts": [1, 2, 3, 4], "status": 300}', "key status"),
+])
+def test_mcap_bad_message_named_by_index_and_log_time(tmp_path, payload, words):
+    good = json.dumps({"seq": 0, "counts": [1, 2, 3, 4]}).encode()
+    p = tmp_path / "msg.mcap"
+    _write_custom(p, payloads=[good, good, payload, good])
+    with pytest.raises(RawFileError) as exc:
+        read_raw(p)
+    msg = _one_line(exc)
+    assert msg.startswith(f"{p}: message 2 of /lvdt/raw (log time {START_NS + 100_000_000} ns)")
+    assert words in msg
+
+
+def test_mcap_status_and_log_time_order(tmp_path):
+    msgs = [{"seq": 1, "counts": [1, 2, 3, 4], "status": 0},
+            {"seq": 0, "counts": [5, 6, 7, 8], "status": 2}]
+    p = tmp_path / "order.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start()
+        cid = w.register_channel(RAW_TOPIC, "json", w.register_schema("x", "jsonschema", b"{}"))
+        w.add_message(cid, log_time=START_NS + 50_000_000, publish_time=0,
+                      data=json.dumps(msgs[0]).encode())
+        w.add_message(cid, log_time=START_NS, publish_time=0, data=json.dumps(msgs[1]).encode())
+        w.finish()
+    raw = read_raw(p)
+    np.testing.assert_array_equal(raw.seq, [0, 1])              # ordered by log time
+    np.testing.assert_array_equal(raw.status, [2, 0])
+    np.testing.assert_array_equal(raw.t_s, [0.0, 0.05])
+
+
+def test_writers_check_their_arguments(tmp_path):
+    with pytest.raises(ValueError, match="counts must be integers"):
+        write_csv(tmp_path / "x.csv", [0.0], [[1, 2, 3, 4096]])
+    with pytest.raises(ValueError, match="increasing"):
+        write_mcap(tmp_path / "x.mcap", [0.0, 0.0], [[1, 2, 3, 4]] * 2, start_ns=0)
+    assert not list(tmp_path.iterdir())

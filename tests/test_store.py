@@ -1,0 +1,152 @@
+"""The calibration store: immutable versions, an atomic active pointer, named read errors."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+
+import pytest
+
+from calib.model import PARAMETER_NAMES
+from calib.store import CalibrationRecord, CalibrationStore, StoreError
+
+
+def _write(store: CalibrationStore, model, d03: float = 100.7, **kw):
+    params = model.with_values({"d03": d03}).as_dict()
+    return store.write(parameters=params, std={"d01": 0.01, "d03": 0.02},
+                       identified=["d01", "d02", "d03", "d04"],
+                       fit={"method": "ml", "poses_used": 100, "status": "converged"},
+                       model_source=model.source, data_source="/data/s.mcap", **kw)
+
+
+def test_versions_count_up_and_the_active_pointer_follows(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    assert store.versions() == [] and store.active() is None and store.active_version() is None
+    r1 = _write(store, model, 100.7, notes=["bench gains given with --gains: S3 = 3.731 mm/V"])
+    r2 = _write(store, model, 100.9)
+    assert (r1.version, r2.version) == (1, 2)
+    assert (r1.previous, r2.previous) == (None, 1)
+    assert store.versions() == [1, 2] and store.active_version() == 2
+    assert store.active() == r2 == store.get(2)
+    assert (tmp_path / "calibrations" / "active").read_text() == "v0002.json\n"
+    assert r1.notes == ("bench gains given with --gains: S3 = 3.731 mm/V",)
+    assert r1.created.endswith("Z") and "T" in r1.created
+    # nothing but versions and the pointer on disk: no temporary files left behind
+    assert sorted(os.listdir(store.dir)) == ["active", "v0001.json", "v0002.json"]
+
+
+def test_versions_are_never_rewritten_and_rollback_is_a_pointer(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    _write(store, model, 100.7)
+    before = store.path(1).read_bytes()
+    _write(store, model, 101.0)
+    assert store.path(1).read_bytes() == before
+    assert store.activate(1).version == 1
+    assert store.active_version() == 1
+    r3 = _write(store, model, 99.0)
+    assert r3.version == 3 and r3.previous == 1          # previous = what was active
+
+
+def test_json_has_the_spec_shape(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    _write(store, model)
+    doc = json.loads(store.path(1).read_text())
+    assert doc["version"] == 1
+    assert list(doc["parameters"]) == list(PARAMETER_NAMES)      # all, gains included
+    assert doc["parameters"]["d03"] == 100.7 and doc["parameters"]["S1"] == 3.75
+    assert set(doc["std"]) <= set(doc["identified"])
+    assert doc["identified"] == ["d01", "d02", "d03", "d04"]
+    assert doc["fit"]["method"] == "ml"
+    assert CalibrationRecord.from_dict(doc).to_dict() == doc
+
+
+def test_to_model_applies_every_parameter(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    rec = store.write(parameters=model.with_values({"d03": 100.7, "A2x": -29.5}).as_dict(),
+                      std={}, identified=["d03", "A2x"])
+    m = rec.to_model(model)
+    assert m.values["d03"] == 100.7 and m.values["A2x"] == -29.5
+    assert m.values["A3x"] == model.with_values({"A2x": -29.5}).values["A3x"] == 29.5
+
+
+def test_read_errors_name_the_file(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    _write(store, model)
+    with pytest.raises(StoreError, match=r"v0007\.json: no calibration version 7 \(versions: 1\)"):
+        store.get(7)
+
+    p = store.path(1)
+    p.write_text("{broken")
+    with pytest.raises(StoreError, match=rf"^{p}: not valid JSON"):
+        store.get(1)
+    _write(store, model)
+    doc = json.loads(store.path(2).read_text())
+    doc["version"] = 5
+    store.path(2).write_text(json.dumps(doc))
+    with pytest.raises(StoreError, match="key version: file says 5, its name says 2"):
+        store.get(2)
+    doc["version"] = 2
+    doc["parameters"]["d99"] = 1.0
+    store.path(2).write_text(json.dumps(doc))
+    with pytest.raises(StoreError, match="key parameters: unknown parameter 'd99'"):
+        store.get(2)
+    del doc["parameters"]["d99"]
+    doc["parameters"]["d01"] = "97"
+    store.path(2).write_text(json.dumps(doc))
+    with pytest.raises(StoreError, match=r"key parameters: d01 = '97' is not a finite number"):
+        store.get(2)
+    doc["parameters"]["d01"] = 97.0
+    doc["identified"] = ["d01", "k9"]
+    store.path(2).write_text(json.dumps(doc))
+    with pytest.raises(StoreError, match="key identified: 'k9' is not in parameters"):
+        store.get(2)
+
+    (store.dir / "active").write_text("garbage")
+    with pytest.raises(StoreError, match=r"active: expected a version file name"):
+        store.active()
+
+
+def test_a_pointer_to_a_missing_version(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    _write(store, model)
+    with pytest.raises(StoreError, match="no calibration version 3"):
+        store.activate(3)
+    assert store.active_version() == 1
+
+
+def test_write_into_an_unwritable_place(tmp_path, model):
+    blocker = tmp_path / "state"
+    blocker.write_text("a file where the state directory should be")
+    with pytest.raises(StoreError, match="cannot create"):
+        _write(CalibrationStore(blocker), model)
+
+
+def test_a_stale_temporary_file_is_not_a_version(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    store.dir.mkdir(parents=True)
+    (store.dir / ".tmp-abc.json").write_text("{}")
+    (store.dir / "v12.json").write_text("{}")            # not the vNNNN pattern
+    assert store.versions() == []
+    assert _write(store, model).version == 1
+
+
+def _worker(args):
+    state_dir, n = args
+    from calib.model import default_model
+    store = CalibrationStore(state_dir)
+    return [_write(store, default_model(), 100.0 + i / 100).version for i in range(n)]
+
+
+def test_concurrent_writers_never_share_a_version(tmp_path):
+    ctx = mp.get_context("fork")
+    with ctx.Pool(4) as pool:
+        got = pool.map(_worker, [(str(tmp_path), 6)] * 4)
+    versions = sorted(v for vs in got for v in vs)
+    assert versions == list(range(1, 25))
+    store = CalibrationStore(tmp_path)
+    assert store.versions() == versions
+    for v in versions:
+        assert store.get(v).version == v                  # each file whole and its own
+    assert store.active_version() in versions
+    assert not [n for n in os.listdir(store.dir) if n.startswith(".tmp-")]
