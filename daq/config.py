@@ -1,19 +1,24 @@
-"""The daemon's TOML configuration: ``[driver]``, ``[paths]`` and their defaults.
+"""The daemon's TOML configuration: ``[driver]``, ``[paths]``, ``[robot]``, ``[session]``,
+``[control]`` and their defaults.
 
 Both ``daqd --config FILE`` and ``daqctl --config FILE`` read it, so they agree on
-the state directory (sessions, calibrations) and the control socket. Unknown keys
-and bad values are refused with the key named.
+the state directory (sessions, calibrations) and the control socket. Unknown tables,
+unknown keys and bad values are refused with the key named (``file: key session.x:
+...``); the ``[driver]`` table is checked by the driver it names.
 """
 
 from __future__ import annotations
 
+import math
 import os
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
-__all__ = ["ConfigError", "Paths", "DaemonConfig", "load_config", "resolve_config_path",
+__all__ = ["ConfigError", "Paths", "RobotInfo", "SessionSettings", "ControlSettings",
+           "DaemonConfig", "load_config", "parse_config", "resolve_config_path",
            "DEFAULT_CONFIG", "DEFAULT_STATE_DIR", "DEFAULT_RUNTIME_DIR"]
 
 DEFAULT_CONFIG = Path("/etc/daqd/daqd.toml")
@@ -44,14 +49,67 @@ class Paths:
 
 
 @dataclass(frozen=True)
+class RobotInfo:
+    """``[robot]``: who and what a session belongs to (written as MCAP metadata).
+
+    ``model``: a shoulder model TOML (spec section 1) to use as the base model instead
+    of the built-in blueprint; the active calibration is applied on top of it.
+    """
+
+    id: str = "shoulder"
+    operator: str = ""
+    model: Path | None = None
+
+
+@dataclass(frozen=True)
+class SessionSettings:
+    """``[session]``: how sessions are written.
+
+    ``chunk_seconds``: an open MCAP chunk is closed and written at least this often,
+    so a kill -9 or power loss costs at most about this much data (plus the queue).
+    ``chunk_size_kb``: a chunk is also closed when it grows past this size.
+    ``fsync``: ``"chunk"`` fsyncs the file after every chunk (power-loss safe),
+    ``"close"`` only when the file is finished (the page cache survives a kill -9,
+    not a power cut). ``queue_samples``: samples buffered between the acquisition
+    loop and the writer (a slow disk fills it; overflows are counted and logged).
+    ``split_duration_s`` / ``split_size_mb``: default file splitting, 0 = off.
+    """
+
+    chunk_seconds: float = 0.5
+    chunk_size_kb: int = 256
+    fsync: str = "chunk"
+    queue_samples: int = 6000
+    split_duration_s: float = 0.0
+    split_size_mb: float = 0.0
+
+
+@dataclass(frozen=True)
+class ControlSettings:
+    """``[control]``: the Unix control socket.
+
+    ``socket_mode``: permissions as an octal string, ``"0660"`` or stricter (group
+    members may use ``daqctl``; others may not). ``max_request_bytes``: a longer
+    request line is refused. ``max_clients``: connections served at once.
+    """
+
+    socket_mode: int = 0o660
+    max_request_bytes: int = 4096
+    max_clients: int = 8
+
+
+@dataclass(frozen=True)
 class DaemonConfig:
     """The parsed configuration. ``driver`` is the raw ``[driver]`` table; the driver
-    validates its own keys."""
+    validates its own keys. ``text`` is the file as read (recorded in sessions)."""
 
     paths: Paths = field(default_factory=Paths)
     driver: dict[str, Any] = field(default_factory=lambda: {"name": "sim"})
     extra: dict[str, Any] = field(default_factory=dict)
     source: str | None = None
+    robot: RobotInfo = field(default_factory=RobotInfo)
+    session: SessionSettings = field(default_factory=SessionSettings)
+    control: ControlSettings = field(default_factory=ControlSettings)
+    text: str = ""
 
 
 def resolve_config_path(path: str | os.PathLike | None) -> Path | None:
@@ -65,22 +123,126 @@ def resolve_config_path(path: str | os.PathLike | None) -> Path | None:
 
 
 def load_config(path: str | os.PathLike | None = None) -> DaemonConfig:
-    """Read the configuration (or the defaults when there is no file)."""
+    """Read the configuration (or the defaults when there is no file).
+
+    Raises
+    ------
+    ConfigError
+        The file cannot be read, is not TOML, or has an unknown key or a bad value.
+    """
     p = resolve_config_path(path)
     if p is None:
         return DaemonConfig()
     try:
-        doc = tomllib.loads(p.read_text(encoding="utf-8"))
+        text = p.read_text(encoding="utf-8")
+        doc = tomllib.loads(text)
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read configuration: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    return parse_config(doc, source=str(p))
+    return parse_config(doc, source=str(p), text=text)
 
 
-def parse_config(doc: dict[str, Any], source: str = "<config>") -> DaemonConfig:
-    known = {"driver", "paths"}
-    extra = {k: v for k, v in doc.items() if k not in known}
+# -- value checks -----------------------------------------------------------------------
+
+def _number(lo: float, hi: float, *, integer: bool = False, lo_open: bool = False
+            ) -> Callable[[str, Any], Any]:
+    def check(key: str, v: Any) -> Any:
+        kind = "an integer" if integer else "a number"
+        ok_type = isinstance(v, int) if integer else isinstance(v, (int, float))
+        if isinstance(v, bool) or not ok_type or not math.isfinite(v):
+            raise ValueError(f"expected {kind}, got {v!r}")
+        if v < lo or v > hi or (lo_open and v == lo):
+            left = "(" if lo_open else "["
+            raise ValueError(f"expected {kind} in {left}{lo:g}, {hi:g}], got {v!r}")
+        return int(v) if integer else float(v)
+    return check
+
+
+def _text(max_len: int) -> Callable[[str, Any], Any]:
+    def check(key: str, v: Any) -> Any:
+        if not isinstance(v, str):
+            raise ValueError(f"expected a string, got {v!r}")
+        if len(v) > max_len or any(ord(ch) < 32 for ch in v):
+            raise ValueError(f"expected at most {max_len} printable characters, got {v!r}")
+        return v
+    return check
+
+
+def _choice(*values: str) -> Callable[[str, Any], Any]:
+    def check(key: str, v: Any) -> Any:
+        if v not in values:
+            raise ValueError(f"expected one of {', '.join(map(repr, values))}, got {v!r}")
+        return v
+    return check
+
+
+def _mode(key: str, v: Any) -> int:
+    if not isinstance(v, str) or not re.fullmatch(r"0?[0-7]{3}", v):
+        raise ValueError(f"expected an octal string such as \"0660\", got {v!r}")
+    mode = int(v, 8)
+    if mode & 0o117:
+        raise ValueError(f"must not give others access or execute bits (0660 or stricter), "
+                         f"got {v!r}")
+    return mode
+
+
+_SCHEMAS: dict[str, dict[str, Callable[[str, Any], Any]]] = {
+    "robot": {"id": _text(64), "operator": _text(128), "model": _text(4096)},
+    "session": {
+        "chunk_seconds": _number(0.05, 10.0),
+        "chunk_size_kb": _number(4, 65536, integer=True),
+        "fsync": _choice("chunk", "close"),
+        "queue_samples": _number(10, 10_000_000, integer=True),
+        "split_duration_s": _number(0.0, 1e7),
+        "split_size_mb": _number(0.0, 1e6),
+    },
+    "control": {
+        "socket_mode": _mode,
+        "max_request_bytes": _number(256, 1 << 20, integer=True),
+        "max_clients": _number(1, 256, integer=True),
+    },
+}
+
+
+def _table(doc: dict[str, Any], name: str, source: str) -> dict[str, Any]:
+    raw = doc.get(name, {})
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: key {name}: expected a table")
+    allowed = _SCHEMAS[name]
+    out: dict[str, Any] = {}
+    for key, value in raw.items():
+        if key not in allowed:
+            raise ConfigError(f"{source}: unknown key {name}.{key} "
+                              f"(expected one of: {', '.join(allowed)})")
+        try:
+            out[key] = allowed[key](key, value)
+        except ValueError as exc:
+            raise ConfigError(f"{source}: key {name}.{key}: {exc}") from None
+    return out
+
+
+def _resolve(base: Path, value: str) -> Path:
+    return Path(value) if os.path.isabs(value) else base / value
+
+
+def parse_config(doc: dict[str, Any], source: str = "<config>", text: str = ""
+                 ) -> DaemonConfig:
+    """Check a parsed TOML document and build the configuration (relative paths are
+    taken from the file's directory).
+
+    Raises
+    ------
+    ConfigError
+        Naming the unknown table or key, or the bad value and what was expected.
+    """
+    known = ("driver", "paths", *_SCHEMAS)
+    for key in doc:
+        if key not in known:
+            raise ConfigError(f"{source}: unknown key {key} "
+                              f"(expected tables: {', '.join(known)})")
     paths_doc = doc.get("paths", {})
     if not isinstance(paths_doc, dict):
         raise ConfigError(f"{source}: key paths: expected a table")
@@ -92,8 +254,15 @@ def parse_config(doc: dict[str, Any], source: str = "<config>") -> DaemonConfig:
                               "(expected state_dir, runtime_dir)")
         if not isinstance(value, str) or not value:
             raise ConfigError(f"{source}: key paths.{key}: expected a path string, got {value!r}")
-        kw[key] = (base / value) if not os.path.isabs(value) else Path(value)
+        kw[key] = _resolve(base, value)
     driver = doc.get("driver", {"name": "sim"})
     if not isinstance(driver, dict):
         raise ConfigError(f"{source}: key driver: expected a table")
-    return DaemonConfig(paths=Paths(**kw), driver=dict(driver), extra=extra, source=source)
+    robot = _table(doc, "robot", source)
+    if "model" in robot:
+        robot["model"] = _resolve(base, robot["model"])
+    session = _table(doc, "session", source)
+    control = _table(doc, "control", source)
+    return DaemonConfig(paths=Paths(**kw), driver=dict(driver), source=source,
+                        robot=RobotInfo(**robot), session=SessionSettings(**session),
+                        control=ControlSettings(**control), text=text)

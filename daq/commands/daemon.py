@@ -1,9 +1,213 @@
-"""daqctl commands: daemon (to be filled in)."""
+"""daqctl commands that talk to a running daemon: ``status``, ``record``, ``tail``, ``reload``,
+and ``demo`` (which starts one).
+
+They reach ``daqd`` over its control socket (``runtime_dir/daqd.sock`` of the same
+configuration file, :mod:`daq.control`). Without a daemon they exit 1 with one line
+saying so.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import sys
+import time
+from typing import Any
+
+from ..errors import CliError
+
+__all__ = ["register"]
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this module's commands to ``daqctl``."""
+    """Add ``status``, ``record``, ``tail``, ``reload`` and ``demo`` to ``daqctl``."""
+    p = sub.add_parser("status", help="what the daemon is doing",
+                       description="Driver and port, achieved rate, drops, CRC errors, faults, "
+                                   "active calibration, recording state and disk space.")
+    p.add_argument("--json", action="store_true", help="print the daemon's JSON object")
+    p.set_defaults(func=cmd_status)
+
+    r = sub.add_parser("record", help="start or stop recording a session")
+    rsub = r.add_subparsers(dest="record_command", metavar="SUBCOMMAND", required=True)
+    start = rsub.add_parser("start", help="start a session (returns once it has begun)")
+    start.add_argument("--name", metavar="N", help="a label for the session (not a path)")
+    start.add_argument("--duration", type=_positive, metavar="S",
+                       help="stop by itself after S seconds")
+    start.add_argument("--split-duration", type=_positive, metavar="S",
+                       help="start a new file every S seconds")
+    start.add_argument("--split-size", type=_positive, metavar="MB",
+                       help="start a new file every MB megabytes")
+    start.add_argument("--json", action="store_true", help="print the session as JSON")
+    start.set_defaults(func=cmd_record_start)
+    stop = rsub.add_parser("stop", help="finish the session being recorded")
+    stop.add_argument("--json", action="store_true", help="print the session as JSON")
+    stop.set_defaults(func=cmd_record_stop)
+
+    t = sub.add_parser("tail", help="live values in the terminal",
+                       description="Counts, lengths, orientation and the consistency residual "
+                                   "of the newest sample, refreshed until Ctrl-C.")
+    t.add_argument("--interval", type=_positive, default=0.5, metavar="S",
+                   help="seconds between lines (default 0.5)")
+    t.add_argument("--count", type=int, metavar="N", help="stop after N lines")
+    t.add_argument("--json", action="store_true", help="one JSON object a line")
+    t.set_defaults(func=cmd_tail)
+
+    rl = sub.add_parser("reload", help="make the daemon load the active calibration now")
+    rl.set_defaults(func=cmd_reload)
+
+    d = sub.add_parser(
+        "demo", help="the main job on the simulator: record a session, recalibrate from it",
+        description="Start daqd on the sim driver (a shoulder whose LVDT 3 was replaced: "
+                    "true d03 = 100.7 mm instead of the blueprint's 97), record a session "
+                    "of hand motion, stop the daemon, and fit a new calibration from the "
+                    "recording with 'daqctl recalibrate'. Prints where everything is.")
+    d.add_argument("--seconds", type=_positive, default=60.0, metavar="S",
+                   help="length of the recording (default 60)")
+    d.add_argument("--workdir", metavar="DIR",
+                   help="where to put the configuration, state and socket "
+                        "(default: a new temporary directory, kept)")
+    d.set_defaults(func=cmd_demo)
+
+
+# -- helpers ----------------------------------------------------------------------------
+
+def _socket(args: argparse.Namespace):
+    from ..config import ConfigError, load_config
+    try:
+        return load_config(args.config).paths.socket_path
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _call(args: argparse.Namespace, cmd: str, timeout: float = 10.0, **kw: Any) -> Any:
+    from ..control import ControlError, request
+    try:
+        return request(_socket(args), cmd, timeout=timeout, **kw)
+    except ControlError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _bytes(n: int | None) -> str:
+    if n is None:
+        return "?"
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if n < 1000 or unit == "TB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{n} B"
+        n /= 1000
+    return str(n)
+
+
+# -- commands -----------------------------------------------------------------------------
+
+def cmd_status(args: argparse.Namespace) -> int:
+    st = _call(args, "status")
+    if args.json:
+        print(json.dumps(st, indent=1))
+        return 0
+    rec = st["recording"]
+    d = st["drops"]
+    lines = [
+        f"daqd {st['version']} (pid {st['pid']}), up {st['uptime_s']:.0f} s",
+        f"driver       {st['driver']}",
+        f"rate         {st['rate_hz']:.2f} Hz ({st['samples']} samples)",
+        f"drops        {d['missing']} missing in {d['gaps']} gap(s), "
+        f"{d['queue_overflows']} writer-queue overflow(s)",
+        f"CRC errors   {st['crc_errors']}; faults {st['faults']}; "
+        f"loop errors {st['loop_errors']}",
+        f"calibration  {st['calibration']['label']}",
+    ]
+    if rec["recording"]:
+        lines.append(f"recording    {rec['id']} ({rec['name']}): {rec['samples']} samples, "
+                     f"{rec['duration_s']:.1f} s" + (f" of {rec['limit_s']:g} s"
+                                                     if rec.get("limit_s") else "")
+                     + f", {rec['file']}")
+    else:
+        lines.append("recording    no" + (f" (last: {rec['last_session']})"
+                                          if rec.get("last_session") else ""))
+    if rec.get("last_error"):
+        lines.append(f"writer error {rec['last_error']}")
+    lines.append(f"disk         {_bytes(st['disk']['free_bytes'])} free in {st['state_dir']}")
+    print("\n".join(lines))
+    return 0
+
+
+def _print_session(info: dict[str, Any], as_json: bool, verb: str) -> None:
+    if as_json:
+        print(json.dumps(info, indent=1))
+    else:
+        print(f"{verb} session {info['id']} ({info['name']}): {info['path']}"
+              + (f", {info['samples']} samples, {info['duration_s']:.1f} s"
+                 if info.get("samples") else ""))
+
+
+def cmd_record_start(args: argparse.Namespace) -> int:
+    kw: dict[str, Any] = {}
+    if args.name is not None:
+        kw["name"] = args.name
+    if args.duration is not None:
+        kw["duration_s"] = args.duration
+    if args.split_duration is not None:
+        kw["split_duration_s"] = args.split_duration
+    if args.split_size is not None:
+        kw["split_size_mb"] = args.split_size
+    _print_session(_call(args, "record_start", **kw), args.json, "recording")
+    return 0
+
+
+def cmd_record_stop(args: argparse.Namespace) -> int:
+    _print_session(_call(args, "record_stop", timeout=60.0), args.json, "finished")
+    return 0
+
+
+def cmd_reload(args: argparse.Namespace) -> int:
+    r = _call(args, "reload")
+    print(f"calibration {r['label']} in force from the next sample")
+    return 0
+
+
+def cmd_tail(args: argparse.Namespace) -> int:
+    from ..control import ControlClient, ControlError
+    n = 0
+    try:
+        with ControlClient(_socket(args)) as c:
+            if not args.json:
+                print(f"{'seq':>6} {'c1':>5} {'c2':>5} {'c3':>5} {'c4':>5} | "
+                      f"{'d1':>7} {'d2':>7} {'d3':>7} {'d4':>7} mm | "
+                      f"{'alpha':>7} {'beta':>6} {'gamma':>7} deg | consist. mm")
+            last_seq = None
+            while args.count is None or n < args.count:
+                v = c.call("live")
+                if "seq" in v and v["seq"] != last_seq:
+                    last_seq = v["seq"]
+                    n += 1
+                    if args.json:
+                        print(json.dumps(v))
+                    else:
+                        print(f"{v['seq']:>6} " + " ".join(f"{x:>5}" for x in v["counts"])
+                              + " | " + " ".join(f"{x:7.2f}" for x in v["lengths_mm"])
+                              + " | " + f"{v['zyz_deg'][0]:7.1f} {v['zyz_deg'][1]:6.1f} "
+                              f"{v['zyz_deg'][2]:7.1f} | {v['consistency_mm']:8.3f}"
+                              + ("" if v["converged"] else "  (not converged)"))
+                    sys.stdout.flush()
+                time.sleep(args.interval)
+    except ControlError as exc:
+        raise CliError(str(exc)) from None
+    except KeyboardInterrupt:
+        return 0
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from ..demo import run_demo
+    return run_demo(seconds=args.seconds, workdir=args.workdir)

@@ -1,9 +1,190 @@
-"""daqctl commands: sessions (to be filled in)."""
+"""daqctl commands: ``sessions list|info|export|recover``.
+
+They read ``state_dir/sessions`` directly (the index files and the MCAP files), so
+they work with the daemon stopped. A session is named by its id, its name (the
+newest of that name) or ``latest``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from ..errors import CliError
+
+__all__ = ["register"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this module's commands to ``daqctl``."""
+    """Add ``sessions`` and its subcommands to ``daqctl``."""
+    p = sub.add_parser("sessions", help="list, inspect, export or recover recorded sessions",
+                       description="Read the sessions in the state directory (no daemon needed).")
+    ssub = p.add_subparsers(dest="sessions_command", metavar="SUBCOMMAND", required=True)
+
+    ls = ssub.add_parser("list", help="every session, oldest first")
+    _state_dir(ls)
+    ls.add_argument("--json", action="store_true",
+                    help="a JSON array: id, name, path, files, start_time, duration_s, "
+                         "samples, status, ...")
+    ls.set_defaults(func=cmd_list)
+
+    info = ssub.add_parser("info", help="one session: index, channels, metadata, attachments")
+    info.add_argument("session", metavar="SESSION", help="id, name or 'latest'")
+    _state_dir(info)
+    info.add_argument("--json", action="store_true", help="print JSON")
+    info.set_defaults(func=cmd_info)
+
+    ex = ssub.add_parser("export", help="write a session's raw samples as CSV (spec section 2)")
+    ex.add_argument("session", metavar="SESSION", help="id, name or 'latest'")
+    ex.add_argument("--csv", action="store_true", required=True,
+                    help="CSV t_s,c1,c2,c3,c4 (the offline tools read it)")
+    ex.add_argument("--out", metavar="FILE", help="default: <id>.csv in the current directory")
+    _state_dir(ex)
+    ex.set_defaults(func=cmd_export)
+
+    rc = ssub.add_parser("recover", help="make a truncated session file complete and indexed",
+                         description="Rewrite every record before the cut into a complete MCAP "
+                                     "file. In place by default, keeping the damaged original "
+                                     "as FILE.damaged.")
+    rc.add_argument("file", metavar="FILE", help="the MCAP file")
+    rc.add_argument("--out", metavar="OUT", help="write the result here; leave FILE as it is")
+    rc.add_argument("--json", action="store_true", help="print what was done as JSON")
+    rc.set_defaults(func=cmd_recover)
+
+
+def _state_dir(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--state-dir", metavar="DIR",
+                   help="the daemon's state directory (default: from the configuration)")
+
+
+def _sessions_dir(args: argparse.Namespace) -> Path:
+    if getattr(args, "state_dir", None):
+        return Path(args.state_dir) / "sessions"
+    from ..config import ConfigError, load_config
+    try:
+        return load_config(args.config).paths.sessions_dir
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _find(args: argparse.Namespace):
+    from ..session import SessionError, find_session
+    d = _sessions_dir(args)
+    try:
+        return d, find_session(d, args.session)
+    except SessionError as exc:
+        raise CliError(str(exc)) from None
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    from ..session import list_sessions
+    d = _sessions_dir(args)
+    sessions = list_sessions(d)
+    if args.json:
+        print(json.dumps([s.as_json(d) for s in sessions], indent=1))
+        return 0
+    if not sessions:
+        print(f"no sessions in {d}")
+        return 0
+    print(f"{'id':<20} {'name':<24} {'start (UTC)':<24} {'duration':>9} {'samples':>8} "
+          f"{'status':<10} files")
+    for s in sessions:
+        j = s.as_json(d)
+        print(f"{s.id:<20} {s.name[:24]:<24} {j['start_time'] or '-':<24} "
+              f"{s.duration_s:8.1f}s {s.samples:>8} {s.status:<10} {len(s.files)}")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from mcap.reader import make_reader
+
+    d, s = _find(args)
+    out: dict[str, Any] = s.as_json(d)
+    parts = []
+    for f in out["files"]:
+        part: dict[str, Any] = {"file": f}
+        try:
+            with open(f, "rb") as fh:
+                r = make_reader(fh)
+                summ = r.get_summary()
+                if summ is None or summ.statistics is None:
+                    raise ValueError("no summary")
+                part["channels"] = {summ.channels[cid].topic: n for cid, n in
+                                    summ.statistics.channel_message_counts.items()}
+                part["chunks"] = len(summ.chunk_indexes)
+                part["metadata"] = {m.name: dict(m.metadata) for m in r.iter_metadata()}
+                part["attachments"] = [a.name for a in r.iter_attachments()]
+        except Exception as exc:  # noqa: BLE001 - report, don't fail: it may need recovering
+            part["error"] = (f"cannot read its summary ({type(exc).__name__}); "
+                             f"'daqctl sessions recover {f}' may help")
+        parts.append(part)
+    out["parts"] = parts
+    if args.json:
+        print(json.dumps(out, indent=1))
+        return 0
+    print(f"session   {s.id}  ({s.name})\nstatus    {s.status}\n"
+          f"start     {out['start_time']}\nduration  {s.duration_s:.2f} s\n"
+          f"samples   {s.samples}  (writer-queue overflows {s.overflows})\n"
+          f"driver    {s.driver}\nrobot     {s.robot_id}  operator {s.operator or '-'}\n"
+          f"calib.    {'blueprint' if s.calibration_version is None else 'v%d' % s.calibration_version}")
+    for p in parts:
+        print(f"file      {p['file']}")
+        if "error" in p:
+            print(f"          {p['error']}")
+            continue
+        for topic, n in p["channels"].items():
+            print(f"          {topic:<24} {n} messages")
+        print(f"          {p['chunks']} chunks; attachments: {', '.join(p['attachments'])}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ..rawfile import write_csv
+    from ..session import SessionError, iter_raw
+
+    d, s = _find(args)
+    try:
+        rows = list(iter_raw([d / f for f in s.files]))
+    except SessionError as exc:
+        raise CliError(str(exc)) from None
+    if not rows:
+        raise CliError(f"session {s.id} has no raw samples")
+    t_ns = np.array([r[0] for r in rows], dtype=np.int64)
+    counts = np.array([r[2] for r in rows], dtype=np.int64)
+    out = Path(args.out) if args.out else Path.cwd() / f"{s.id}.csv"
+    try:
+        write_csv(out, (t_ns - t_ns[0]) / 1e9, counts,
+                  comment=f"session {s.id} ({s.name}), {len(rows)} samples, "
+                          f"driver {s.driver}")
+    except (OSError, ValueError) as exc:
+        raise CliError(f"{out}: {exc}") from None
+    print(f"wrote {len(rows)} samples to {out}")
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from ..session import SessionError, recover_file
+
+    try:
+        r = recover_file(args.file, args.out)
+    except SessionError as exc:
+        raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise CliError(f"{exc.filename or args.file}: {exc.strerror or exc}") from None
+    if args.json:
+        print(json.dumps({"path": str(r.path), "backup": str(r.backup) if r.backup else None,
+                          "messages": r.messages, "raw_samples": r.raw_samples,
+                          "already_complete": r.already_complete, "stopped": r.stopped}))
+    elif r.already_complete:
+        print(f"{args.file} is complete; nothing to recover")
+    else:
+        print(f"recovered {r.raw_samples} samples ({r.messages} messages) into {r.path}"
+              + (f"; damaged original kept as {r.backup}" if r.backup else ""))
+        if r.stopped:
+            print(f"  (reading stopped at: {r.stopped})", file=sys.stderr)
+    return 0

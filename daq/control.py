@@ -1,0 +1,264 @@
+"""The control socket: a Unix stream socket in ``runtime_dir``, JSON lines both ways.
+
+Protocol. A client sends one JSON object per line, ``{"cmd": "status"}`` with the
+command's arguments beside ``cmd``; the daemon answers each with one line,
+``{"ok": true, "result": {...}}`` or ``{"ok": false, "error": "one line"}``. A
+connection may carry many requests (``daqctl tail`` polls on one).
+
+Robustness. The socket is created ``0660`` (or the configured stricter mode) so
+only the service's user and group reach it. A request line longer than
+``max_request_bytes``, not UTF-8, not JSON, not an object, or naming an unknown
+command gets an error reply (an oversized one then closes the connection); at most
+``max_clients`` connections are served at once (more are told so and closed); an
+idle or slow client is dropped after a timeout. Handlers run in the connection's
+own thread and only copy shared state, so nothing here ever blocks acquisition.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import stat
+import threading
+from pathlib import Path
+from typing import Any, Callable
+
+__all__ = ["ControlError", "ControlServer", "ControlClient", "request", "DaemonNotRunning"]
+
+log = logging.getLogger(__name__)
+
+Handler = Callable[[str, dict[str, Any]], Any]
+
+
+class ControlError(Exception):
+    """A request the daemon refused, or a failure to talk to it; one line."""
+
+
+class DaemonNotRunning(ControlError):
+    """No daemon listens on the socket."""
+
+
+class ControlServer:
+    """Serve ``handler(cmd, args) -> result`` on a Unix socket.
+
+    ``handler`` raises :class:`ControlError` (or ``ValueError``) for a refusal;
+    anything else is reported as an internal error and logged, never fatal.
+    """
+
+    def __init__(self, path: Path, handler: Handler, *, mode: int = 0o660,
+                 max_request_bytes: int = 4096, max_clients: int = 8,
+                 idle_timeout: float = 60.0) -> None:
+        self.path = Path(path)
+        self.handler = handler
+        self.mode = mode
+        self.max_request_bytes = max_request_bytes
+        self.idle_timeout = idle_timeout
+        self._slots = threading.BoundedSemaphore(max_clients)
+        self._sock: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._closing = threading.Event()
+        self.requests = 0
+        self.rejected = 0
+
+    def start(self) -> None:
+        """Bind (replacing a stale socket file), set the mode, and serve in a thread.
+
+        Raises
+        ------
+        ControlError
+            Another daemon answers on the socket, or it cannot be created.
+        """
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.path.exists() or self.path.is_symlink():
+            if _answers(self.path):
+                raise ControlError(f"another daqd is already listening on {self.path}")
+            if not stat.S_ISSOCK(os.lstat(self.path).st_mode):
+                raise ControlError(f"{self.path} exists and is not a socket; not replacing it")
+            self.path.unlink()
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        old = os.umask(0o777 & ~self.mode)       # never world-accessible, not even briefly
+        try:
+            sock.bind(str(self.path))
+        except OSError as exc:
+            sock.close()
+            raise ControlError(f"cannot create the control socket {self.path}: "
+                               f"{exc.strerror or exc}") from None
+        finally:
+            os.umask(old)
+        os.chmod(self.path, self.mode)
+        sock.listen(16)
+        sock.settimeout(0.5)
+        self._sock = sock
+        self._thread = threading.Thread(target=self._accept, name="control", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop accepting and remove the socket file; safe to call twice."""
+        self._closing.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+            try:
+                self.path.unlink()
+            except FileNotFoundError:
+                pass
+
+    def _accept(self) -> None:
+        assert self._sock is not None
+        while not self._closing.is_set():
+            try:
+                conn, _ = self._sock.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                if self._closing.is_set():
+                    return
+                continue
+            if not self._slots.acquire(blocking=False):
+                self.rejected += 1
+                _send_quietly(conn, {"ok": False, "error": "too many clients; try again"})
+                conn.close()
+                continue
+            threading.Thread(target=self._serve, args=(conn,), name="control-client",
+                             daemon=True).start()
+
+    def _serve(self, conn: socket.socket) -> None:
+        try:
+            conn.settimeout(self.idle_timeout)
+            buf = b""
+            while not self._closing.is_set():
+                nl = buf.find(b"\n")
+                if nl < 0:
+                    if len(buf) > self.max_request_bytes:
+                        self._reply(conn, {"ok": False, "error":
+                                           f"request longer than {self.max_request_bytes} bytes"})
+                        return
+                    chunk = conn.recv(65536)
+                    if not chunk:
+                        return
+                    buf += chunk
+                    continue
+                line, buf = buf[:nl], buf[nl + 1:]
+                if len(line) > self.max_request_bytes:
+                    self._reply(conn, {"ok": False, "error":
+                                       f"request longer than {self.max_request_bytes} bytes"})
+                    return
+                if line.strip():
+                    self._reply(conn, self._dispatch(line))
+        except (OSError, TimeoutError):
+            pass
+        finally:
+            conn.close()
+            self._slots.release()
+
+    def _reply(self, conn: socket.socket, msg: dict[str, Any]) -> None:
+        conn.sendall(json.dumps(msg, separators=(",", ":"), default=str).encode() + b"\n")
+
+    def _dispatch(self, line: bytes) -> dict[str, Any]:
+        self.requests += 1
+        try:
+            req = json.loads(line.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError) as exc:
+            return {"ok": False, "error": f"not a JSON line: {exc}"}
+        if not isinstance(req, dict):
+            return {"ok": False, "error": f"expected a JSON object, got {type(req).__name__}"}
+        cmd = req.pop("cmd", None)
+        if not isinstance(cmd, str):
+            return {"ok": False, "error": "missing \"cmd\" (a string)"}
+        try:
+            return {"ok": True, "result": self.handler(cmd, req)}
+        except (ControlError, ValueError) as exc:
+            return {"ok": False, "error": str(exc)}
+        except Exception as exc:  # noqa: BLE001 - a request must never stop the daemon
+            log.exception("control request %r failed", cmd)
+            return {"ok": False, "error": f"internal error in {cmd}: {type(exc).__name__}: {exc}"}
+
+
+def _send_quietly(conn: socket.socket, msg: dict[str, Any]) -> None:
+    try:
+        conn.settimeout(1.0)
+        conn.sendall(json.dumps(msg).encode() + b"\n")
+    except OSError:
+        pass
+
+
+def _answers(path: Path) -> bool:
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(1.0)
+    try:
+        s.connect(str(path))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+class ControlClient:
+    """A connection to the daemon; :meth:`call` sends one request and waits for its reply.
+
+    Raises
+    ------
+    DaemonNotRunning
+        Nothing listens on ``path``.
+    ControlError
+        Permission denied, a timeout, or a refusal (the daemon's one-line reason).
+    """
+
+    def __init__(self, path: Path, timeout: float = 10.0) -> None:
+        self.path = Path(path)
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        self._sock.settimeout(timeout)
+        try:
+            self._sock.connect(str(self.path))
+        except (FileNotFoundError, ConnectionRefusedError):
+            self._sock.close()
+            raise DaemonNotRunning(f"daqd is not running (no control socket at {self.path})"
+                                   ) from None
+        except PermissionError:
+            self._sock.close()
+            raise ControlError(f"permission denied on {self.path} (are you in the service's "
+                               "group?)") from None
+        except OSError as exc:
+            self._sock.close()
+            raise ControlError(f"cannot reach daqd at {self.path}: {exc.strerror or exc}"
+                               ) from None
+        self._buf = b""
+
+    def call(self, cmd: str, **args: Any) -> Any:
+        """Send ``cmd`` with ``args``; the ``result`` of the reply."""
+        try:
+            self._sock.sendall(json.dumps({"cmd": cmd, **args}).encode() + b"\n")
+            while b"\n" not in self._buf:
+                chunk = self._sock.recv(1 << 20)
+                if not chunk:
+                    raise ControlError("daqd closed the connection")
+                self._buf += chunk
+        except TimeoutError:
+            raise ControlError(f"daqd did not answer {cmd!r} in time") from None
+        except OSError as exc:
+            raise ControlError(f"talking to daqd: {exc.strerror or exc}") from None
+        line, self._buf = self._buf.split(b"\n", 1)
+        reply = json.loads(line)
+        if not reply.get("ok"):
+            raise ControlError(reply.get("error", "request refused"))
+        return reply.get("result")
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def __enter__(self) -> "ControlClient":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def request(path: Path, cmd: str, timeout: float = 10.0, **args: Any) -> Any:
+    """One request on a fresh connection (``request(paths.socket_path, "reload")``)."""
+    with ControlClient(path, timeout=timeout) as c:
+        return c.call(cmd, **args)

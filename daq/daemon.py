@@ -1,0 +1,363 @@
+"""``daqd``: the acquisition daemon (``daqd --config FILE``).
+
+Start-up, in order: read the configuration (unknown keys and bad values refused with
+the key named), recover sessions a crash left open, load the active calibration (or
+the blueprint model, saying so), open the driver, start the acquisition loop, the
+session writer and the control socket, and tell systemd ``READY=1`` once the first
+sample has arrived. Then the main thread only waits for signals and writes
+``STATUS=`` every few seconds; the acquisition loop pings the watchdog itself.
+
+Signals: SIGTERM and SIGINT finish an open session (a complete, indexed file) and
+exit 0; SIGHUP re-reads the configuration (robot, session and control settings for
+new sessions; driver and paths need a restart) and the active calibration, without
+interrupting a recording. Exit codes: 0 after a clean stop, 1 when start-up fails
+(one line saying why), 2 for a usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import logging
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+from drivers.base import Driver, DriverError, open_driver
+
+from . import __version__
+from .acquisition import AcquisitionLoop
+from .config import ConfigError, DaemonConfig, load_config
+from .control import ControlError, ControlServer
+from .journal import setup_logging
+from .live import ActiveCalibration, Deriver, LiveState, load_active_calibration, load_base_model
+from .notify import Notifier
+from .recorder import Recorder, RecordError, RecordRequest
+from .session import SessionContext, SessionInfo, SplitPolicy, recover_leftovers
+
+__all__ = ["Daemon", "StartupError", "main"]
+
+log = logging.getLogger("daqd")
+
+#: Seconds between ``STATUS=`` updates to systemd.
+STATUS_PERIOD_S = 5.0
+
+
+class StartupError(Exception):
+    """The daemon cannot start; one line saying why."""
+
+
+class Daemon:
+    """Everything ``daqd`` runs, wired together; :meth:`run` until a stop signal."""
+
+    def __init__(self, config: DaemonConfig, notifier: Notifier | None = None) -> None:
+        self.config = config
+        self.notifier = notifier or Notifier()
+        self._stop = threading.Event()
+        self._reload = threading.Event()
+        self.started_ns = time.time_ns()
+        self.driver: Driver | None = None
+        self.control: ControlServer | None = None
+        self.loop: AcquisitionLoop | None = None
+        self.recorder: Recorder | None = None
+
+    # -- signals ----------------------------------------------------------------------------
+    def request_stop(self, *_: object) -> None:
+        self._stop.set()
+
+    def request_reload(self, *_: object) -> None:
+        self._reload.set()
+
+    def install_signal_handlers(self) -> None:
+        signal.signal(signal.SIGTERM, self.request_stop)
+        signal.signal(signal.SIGINT, self.request_stop)
+        signal.signal(signal.SIGHUP, self.request_reload)
+
+    # -- start-up ---------------------------------------------------------------------------
+    def start(self) -> None:
+        """Everything up to READY (except waiting for the first sample).
+
+        Raises
+        ------
+        StartupError
+        """
+        cfg = self.config
+        paths = cfg.paths
+        try:
+            paths.sessions_dir.mkdir(parents=True, exist_ok=True)
+            paths.runtime_dir.mkdir(parents=True, exist_ok=True, mode=0o750)
+        except OSError as exc:
+            raise StartupError(f"cannot create {exc.filename}: {exc.strerror}") from None
+        for info, results in recover_leftovers(paths.sessions_dir):
+            log.warning("recovered session %s left open by an earlier run: %d samples kept "
+                        "(damaged originals kept as %s)", info.id, info.samples,
+                        ", ".join(str(r.backup) for r in results if r.backup) or "-")
+        try:
+            self.base_model = load_base_model(cfg.robot.model)
+            self.calibration = load_active_calibration(paths.state_dir, self.base_model)
+        except Exception as exc:  # noqa: BLE001 - any unreadable model or store refuses start
+            raise StartupError(f"calibration: {exc}") from None
+        if self.calibration.version is None:
+            log.warning("no calibration in %s yet: using the blueprint model (%s) for live "
+                        "values", paths.calibrations_dir, self.base_model.source)
+        else:
+            log.info("calibration %s in force", self.calibration.label)
+        try:
+            self.driver = open_driver(cfg.driver)
+        except DriverError as exc:
+            where = f"{cfg.source}: " if cfg.source else ""
+            raise StartupError(f"{where}{exc}") from None
+        log.info("driver open: %s", self.driver.describe())
+        self.live = LiveState()
+        self.deriver = Deriver(self.calibration)
+        self.recorder = Recorder(paths.sessions_dir, cfg.session, self._session_context,
+                                 rate_hz=self.driver.rate_hz)
+        self.loop = AcquisitionLoop(self.driver, self.deriver, self.live, self.recorder,
+                                    watchdog=self.notifier.watchdog)
+        self.recorder.start_thread()
+        self.loop.start()
+        c = cfg.control
+        self.control = ControlServer(paths.socket_path, self.handle, mode=c.socket_mode,
+                                     max_request_bytes=c.max_request_bytes,
+                                     max_clients=c.max_clients)
+        try:
+            self.control.start()
+        except ControlError as exc:
+            raise StartupError(str(exc)) from None
+        log.info("control socket %s", paths.socket_path)
+
+    def _session_context(self) -> SessionContext:
+        cal = self.deriver.calibration
+        return SessionContext(robot_id=self.config.robot.id, operator=self.config.robot.operator,
+                              driver=self.driver.describe(), config_text=self.config.text,
+                              calibration_version=cal.version, calibration_json=cal.json_text)
+
+    # -- running ------------------------------------------------------------------------------
+    def run(self) -> int:
+        """Start, serve until SIGTERM/SIGINT, stop cleanly; the exit code."""
+        try:
+            self.start()
+            waited = 0.0
+            while not self.loop.first_sample.wait(0.5):
+                if self._stop.is_set():
+                    return 0
+                self.notifier.watchdog()        # the loop passes too; this covers the wait
+                waited += 0.5
+                if waited == 10.0:
+                    log.warning("no sample from %s after 10 s; still waiting",
+                                self.driver.describe())
+            self.notifier.ready(status=self.status_line())
+            log.info("acquiring (%s)", self.driver.describe())
+            next_status = time.monotonic() + STATUS_PERIOD_S
+            while not self._stop.wait(0.5):
+                if self._reload.is_set():
+                    self._reload.clear()
+                    self.reload_all()
+                if time.monotonic() >= next_status:
+                    self.notifier.status(self.status_line())
+                    next_status = time.monotonic() + STATUS_PERIOD_S
+            return 0
+        finally:
+            self.shutdown()
+
+    def shutdown(self) -> None:
+        """Finish the open session, stop the threads, close the driver and the socket."""
+        self.notifier.stopping(status="finishing the session" if self.recorder
+                               and self.recorder.recording else "stopping")
+        if self.recorder is not None:
+            info = self.recorder.shutdown()
+            if info is not None:
+                log.info("session %s finished at shutdown (%d samples)", info.id, info.samples)
+        if self.loop is not None:
+            self.loop.stop()
+        if self.control is not None:
+            self.control.close()
+        if self.driver is not None:
+            self.driver.close()
+
+    def status_line(self) -> str:
+        """The one line for ``systemctl status``."""
+        st = self.driver.stats if self.driver else None
+        rec = self.recorder.status() if self.recorder else {}
+        dropped = (st.missing if st else 0) + rec.get("overflows", 0)
+        state = f"recording {rec['id']}" if rec.get("recording") else "idle"
+        return (f"{self.live.rate_hz():.1f} Hz, {dropped} dropped, "
+                f"{st.crc_errors if st else 0} CRC errors, calibration "
+                f"{self.deriver.calibration.label}, {state}")
+
+    # -- reloading ------------------------------------------------------------------------
+    def reload_calibration(self) -> ActiveCalibration:
+        """Load the active calibration and swap it in between two samples.
+
+        Raises
+        ------
+        ControlError
+            The store cannot be read; the calibration in force stays.
+        """
+        try:
+            cal = load_active_calibration(self.config.paths.state_dir, self.base_model)
+        except Exception as exc:  # noqa: BLE001 - keep the one in force
+            raise ControlError(f"reload: cannot load the active calibration: {exc}") from None
+        self.calibration = cal
+        self.loop.swap_calibration(cal)
+        log.info("calibration %s loaded; in force from the next sample", cal.label)
+        return cal
+
+    def reload_all(self) -> None:
+        """SIGHUP: the configuration (what can change live) and the calibration."""
+        self.notifier.reloading(status="reloading")
+        source = self.config.source
+        try:
+            new = load_config(source) if source else self.config
+        except ConfigError as exc:
+            log.error("reload refused, keeping the running configuration: %s", exc)
+            self.loop.event("error", f"configuration reload refused: {exc}")
+            new = self.config
+        if new is not self.config:
+            for what in ("driver", "paths"):
+                if getattr(new, what) != getattr(self.config, what):
+                    log.warning("reload: [%s] changed; it takes effect at the next restart", what)
+            self.config = DaemonConfig(paths=self.config.paths, driver=self.config.driver,
+                                       source=new.source, robot=new.robot, session=new.session,
+                                       control=new.control, text=new.text)
+            self.recorder.settings = new.session
+            if new.robot.model != self.base_model.source and new.robot.model is not None:
+                try:
+                    self.base_model = load_base_model(new.robot.model)
+                except Exception as exc:  # noqa: BLE001
+                    log.error("reload: model %s: %s; keeping the one in force",
+                              new.robot.model, exc)
+            self.loop.event("info", "configuration reloaded")
+        try:
+            self.reload_calibration()
+        except ControlError as exc:
+            log.error("%s", exc)
+            self.loop.event("error", str(exc))
+        self.notifier.ready(status=self.status_line())
+
+    # -- control requests -----------------------------------------------------------------
+    def handle(self, cmd: str, args: dict[str, Any]) -> Any:
+        """Serve one control request (runs in a control-socket thread)."""
+        handlers = {"ping": self._ping, "status": self._status, "live": self._live,
+                    "record_start": self._record_start, "record_stop": self._record_stop,
+                    "reload": self._reload_cmd}
+        fn = handlers.get(cmd)
+        if fn is None:
+            raise ControlError(f"unknown command {cmd[:40]!r} "
+                               f"(expected one of: {', '.join(handlers)})")
+        return fn(**_only(cmd, args, tuple(inspect.signature(fn).parameters)))
+
+    def _ping(self) -> dict[str, Any]:
+        return {"pid": os.getpid(), "version": __version__}
+
+    def _live(self) -> dict[str, Any]:
+        return self.live.snapshot()
+
+    def _status(self) -> dict[str, Any]:
+        st = self.driver.stats.as_dict()
+        rec = self.recorder.status()
+        try:
+            du = shutil.disk_usage(self.config.paths.state_dir)
+            disk = {"free_bytes": du.free, "total_bytes": du.total}
+        except OSError:
+            disk = {"free_bytes": None, "total_bytes": None}
+        cal = self.deriver.calibration
+        return {
+            "pid": os.getpid(), "version": __version__,
+            "uptime_s": round((time.time_ns() - self.started_ns) / 1e9, 1),
+            "driver": self.driver.describe(), "driver_stats": st,
+            "rate_hz": round(self.live.rate_hz(), 3), "samples": self.live.samples,
+            "drops": {"missing": st.get("missing", 0), "gaps": st.get("gaps", 0),
+                      "queue_overflows": rec["overflows"]},
+            "crc_errors": st.get("crc_errors", 0), "faults": st.get("faults", 0),
+            "loop_errors": self.loop.errors, "last_error": self.loop.last_error,
+            "calibration": {"version": cal.version, "label": cal.label, "source": cal.source},
+            "recording": rec, "disk": disk,
+            "state_dir": str(self.config.paths.state_dir),
+            "socket": str(self.config.paths.socket_path),
+        }
+
+    def _record_start(self, name: Any = None, duration_s: Any = None,
+                      split_duration_s: Any = None, split_size_mb: Any = None) -> dict[str, Any]:
+        if name is not None and not isinstance(name, str):
+            raise ControlError(f"name: expected a string, got {type(name).__name__}")
+        duration = _positive("duration_s", duration_s)
+        split = None
+        if split_duration_s is not None or split_size_mb is not None:
+            split = SplitPolicy(_positive("split_duration_s", split_duration_s) or 0.0,
+                                _positive("split_size_mb", split_size_mb) or 0.0)
+        try:
+            info = self.recorder.start(RecordRequest(name=name, duration_s=duration, split=split))
+        except RecordError as exc:
+            raise ControlError(str(exc)) from None
+        return _info(self, info)
+
+    def _record_stop(self) -> dict[str, Any]:
+        try:
+            info = self.recorder.stop()
+        except RecordError as exc:
+            raise ControlError(str(exc)) from None
+        return _info(self, info)
+
+    def _reload_cmd(self) -> dict[str, Any]:
+        cal = self.reload_calibration()
+        return {"version": cal.version, "label": cal.label}
+
+
+def _info(d: Daemon, info: SessionInfo) -> dict[str, Any]:
+    return info.as_json(d.config.paths.sessions_dir)
+
+
+def _only(cmd: str, args: dict[str, Any], allowed: tuple[str, ...]) -> dict[str, Any]:
+    for key in args:
+        if key not in allowed:
+            raise ControlError(f"{cmd}: unknown argument {str(key)[:40]!r}"
+                               + (f" (expected: {', '.join(allowed)})" if allowed else ""))
+    return args
+
+
+def _positive(key: str, value: Any) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 \
+            or value != value or value == float("inf"):
+        raise ControlError(f"{key}: expected a positive number, got {value!r}")
+    return float(value)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="daqd", description="The shoulder DAQ acquisition daemon.")
+    p.add_argument("--config", metavar="FILE",
+                   help="configuration (default: $DAQD_CONFIG or /etc/daqd/daqd.toml if it "
+                        "exists, else built-in defaults)")
+    p.add_argument("--log-level", default="info",
+                   choices=("debug", "info", "warning", "error"), help="default: info")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level.upper())
+    notifier = Notifier(unset_environment=True)
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        log.error("%s", exc)
+        return 1
+    daemon = Daemon(config, notifier)
+    daemon.install_signal_handlers()
+    try:
+        return daemon.run()
+    except StartupError as exc:
+        log.error("cannot start: %s", exc)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

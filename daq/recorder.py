@@ -1,0 +1,279 @@
+"""The recorder: a bounded queue between the acquisition loop and a session-writer thread.
+
+The loop never waits on disk: :meth:`Recorder.offer` is a ``put_nowait`` and a full
+queue drops the sample, counts it and says so on ``/daq/log`` (an overflow is never
+hidden). The writer thread owns the :class:`~daq.session.SessionWriter`: it writes
+samples, events and calibration changes in the order the loop produced them, closes
+a chunk every ``chunk_seconds`` even when no sample comes, and ends a session by
+itself after ``--duration``. ``record start``/``stop`` come from the control socket.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from .config import SessionSettings
+from .session import SessionContext, SessionInfo, SessionWriter, SplitPolicy, check_name
+
+__all__ = ["Recorder", "RecordError", "RecordRequest"]
+
+log = logging.getLogger(__name__)
+
+
+class RecordError(Exception):
+    """A record command that cannot be carried out; one line saying why."""
+
+
+@dataclass(frozen=True)
+class RecordRequest:
+    """``record start`` arguments: a label, an optional duration (s) and split policy."""
+
+    name: str | None = None
+    duration_s: float | None = None
+    split: SplitPolicy | None = None
+
+
+_STOP = "stop"
+_SAMPLE = "sample"
+_LOG = "log"
+_CALIB = "calib"
+
+
+class Recorder:
+    """Queue plus writer thread; one session at a time.
+
+    Parameters
+    ----------
+    sessions_dir : Path
+    settings : SessionSettings
+        Chunking, fsync, queue size, default split.
+    context : callable
+        Returns the :class:`~daq.session.SessionContext` for a new session (robot,
+        driver, configuration, calibration in force at that moment).
+    rate_hz : float
+        The board's nominal rate: ``--duration D`` keeps the samples whose arrival is
+        within ``D`` minus half a period of the first (``D * rate_hz`` of them), so
+        arrival jitter does not add or remove one at the end.
+    """
+
+    def __init__(self, sessions_dir: Path, settings: SessionSettings,
+                 context: Callable[[], SessionContext], rate_hz: float = 20.0) -> None:
+        self.sessions_dir = sessions_dir
+        self.half_period_ns = int(0.5e9 / rate_hz)
+        self.settings = settings
+        self._context = context
+        self._q: queue.Queue[tuple] = queue.Queue(maxsize=settings.queue_samples)
+        self._lock = threading.Lock()          # guards _writer and the session fields
+        self._writer: SessionWriter | None = None
+        self._duration_ns: int | None = None
+        self._end_ns: int | None = None
+        self._first_mono: int | None = None
+        self.recording = False                 # read by the loop without the lock
+        self.overflows = 0                     # samples dropped, over the daemon's life
+        self._overflows_logged = 0
+        self.last_session: SessionInfo | None = None
+        self.last_error: str | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="session-writer", daemon=True)
+
+    # -- the loop's side (never blocks) -----------------------------------------------------
+    def offer(self, sample: Any, derived: Any) -> None:
+        """Queue a sample for the open session; drop and count it if the queue is full."""
+        if not self.recording:
+            return
+        try:
+            self._q.put_nowait((_SAMPLE, sample, derived))
+        except queue.Full:
+            self.overflows += 1
+
+    def log(self, level: str, message: str, t_wall_ns: int | None = None) -> None:
+        """An event for ``/daq/log`` of the open session (dropped when not recording)."""
+        if not self.recording:
+            return
+        try:
+            self._q.put_nowait((_LOG, level, message, t_wall_ns or time.time_ns()))
+        except queue.Full:
+            self.overflows += 1
+
+    def calibration_changed(self, version: int | None, json_text: str, label: str) -> None:
+        """Attach a calibration that came into force, in sample order."""
+        if not self.recording:
+            return
+        try:
+            self._q.put_nowait((_CALIB, version, json_text, label, time.time_ns()))
+        except queue.Full:
+            self.overflows += 1
+
+    # -- control ----------------------------------------------------------------------------
+    def start_thread(self) -> None:
+        self._thread.start()
+
+    def start(self, req: RecordRequest) -> SessionInfo:
+        """Open a new session; returns once its file exists and samples flow into it.
+
+        Raises
+        ------
+        RecordError
+            Already recording, a bad name, or the file cannot be created.
+        """
+        if req.name is not None:
+            try:
+                check_name(req.name)
+            except ValueError as exc:
+                raise RecordError(str(exc)) from None
+        s = self.settings
+        split = req.split or SplitPolicy(s.split_duration_s, s.split_size_mb)
+        with self._lock:
+            if self._writer is not None:
+                raise RecordError(f"already recording session {self._writer.info.id} "
+                                  f"({self._writer.info.name}); 'daqctl record stop' first")
+            try:
+                w = SessionWriter(self.sessions_dir, req.name, self._context(), split=split,
+                                  chunk_seconds=s.chunk_seconds, chunk_size_kb=s.chunk_size_kb,
+                                  fsync=s.fsync)
+                w.open()
+            except OSError as exc:
+                raise RecordError(f"cannot create a session in {self.sessions_dir}: "
+                                  f"{exc.strerror or exc}") from None
+            self._writer = w
+            self._duration_ns = int(req.duration_s * 1e9) if req.duration_s else None
+            self._end_ns = (self._duration_ns - self.half_period_ns
+                            if self._duration_ns else None)
+            self._first_mono = None
+            self.last_error = None
+            w.write_log("info", f"session {w.info.id} ({w.info.name}) started", time.time_ns())
+            self.recording = True
+            log.info("recording session %s (%s) to %s", w.info.id, w.info.name, w.current_file)
+            return _copy(w.info)
+
+    def stop(self, timeout: float = 30.0) -> SessionInfo:
+        """Write what is queued, finish the file(s) and return the session.
+
+        Raises
+        ------
+        RecordError
+            Not recording, or the writer did not finish within ``timeout``.
+        """
+        with self._lock:
+            if self._writer is None:
+                raise RecordError("not recording")
+        self.recording = False
+        done = threading.Event()
+        try:
+            self._q.put((_STOP, done), timeout=timeout)
+        except queue.Full:
+            raise RecordError("the session writer is stuck (queue full)") from None
+        if not done.wait(timeout):
+            raise RecordError(f"the session writer did not finish within {timeout:g} s")
+        assert self.last_session is not None
+        return self.last_session
+
+    def status(self) -> dict[str, Any]:
+        """Recording state for ``daqctl status``."""
+        with self._lock:
+            w = self._writer
+            out: dict[str, Any] = {"recording": w is not None, "overflows": self.overflows,
+                                   "queue": self._q.qsize(), "last_error": self.last_error}
+            if w is not None:
+                i = w.info
+                out.update({"id": i.id, "name": i.name, "file": str(w.current_file),
+                            "parts": len(i.files), "samples": i.samples,
+                            "duration_s": round(i.duration_s, 3),
+                            "limit_s": self._duration_ns / 1e9 if self._duration_ns else None})
+            elif self.last_session is not None:
+                out["last_session"] = self.last_session.id
+        return out
+
+    def shutdown(self, timeout: float = 30.0) -> SessionInfo | None:
+        """Finish an open session (SIGTERM) and end the writer thread."""
+        info = None
+        if self._writer is not None:
+            try:
+                info = self.stop(timeout)
+            except RecordError as exc:
+                log.error("finishing the session at shutdown: %s", exc)
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+        return info
+
+    # -- the writer thread ------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                item = self._q.get(timeout=0.1)
+            except queue.Empty:
+                item = None
+            with self._lock:
+                try:
+                    self._handle(item)
+                except Exception as exc:  # noqa: BLE001 - a full disk must not kill the thread
+                    self._fail(exc)
+
+    def _handle(self, item: tuple | None) -> None:
+        w = self._writer
+        if item is not None and item[0] == _STOP:
+            if w is not None:
+                self._finish("complete")
+            item[1].set()
+            return
+        if w is None:
+            return                       # left in the queue after a duration stop
+        if item is not None:
+            kind = item[0]
+            if kind == _SAMPLE:
+                sample, derived = item[1], item[2]
+                if self._first_mono is None:
+                    self._first_mono = sample.t_mono_ns
+                elif (self._end_ns is not None
+                      and sample.t_mono_ns - self._first_mono >= self._end_ns):
+                    self.recording = False
+                    self._finish("complete")
+                    return
+                w.write_sample(sample, derived)
+            elif kind == _LOG:
+                w.write_log(item[1], item[2], item[3])
+            elif kind == _CALIB:
+                _, version, text, label, t = item
+                w.write_calibration(version, text, t)
+                w.write_log("info", f"calibration {label} in force from here on", t)
+        if self.overflows != self._overflows_logged:
+            n = self.overflows - self._overflows_logged
+            self._overflows_logged = self.overflows
+            log.warning("session writer queue full: %d sample(s) dropped", n)
+            w.write_log("warning", f"writer queue overflow: {n} sample(s) dropped "
+                                   f"(slow disk?)", time.time_ns())
+        w.maybe_flush()
+
+    def _finish(self, status: str) -> None:
+        w = self._writer
+        self._writer = None
+        self.recording = False
+        w.write_log("info", f"session {w.info.id} {status}: {w.info.samples} samples",
+                    w.info.end_ns or time.time_ns())
+        self.last_session = _copy(w.close(status))
+        log.info("session %s %s: %d samples in %s", w.info.id, status, w.info.samples,
+                 ", ".join(w.info.files))
+
+    def _fail(self, exc: Exception) -> None:
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        log.error("session writer failed, recording stopped: %s", self.last_error)
+        w, self._writer = self._writer, None
+        self.recording = False
+        if w is not None:
+            try:
+                self.last_session = _copy(w.close("failed"))
+            except Exception as exc2:  # noqa: BLE001 - the disk is gone; recover later
+                log.error("could not finish %s: %s", w.current_file, exc2)
+                self.last_session = _copy(w.info)
+
+
+def _copy(info: SessionInfo) -> SessionInfo:
+    return dataclasses.replace(info, files=list(info.files))
