@@ -328,7 +328,6 @@ def _notify_daemon(args: argparse.Namespace, state_dir: Path) -> bool:
 # -- recalibrate ---------------------------------------------------------------------
 
 def cmd_recalibrate(args: argparse.Namespace) -> int:
-    from calib import estimate
     start = _Start(args)
     names = _param_names(args.params)
     raw, report = _read_checked(args.source, names, start.model)
@@ -339,6 +338,7 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     if isinstance(args.poses, int) and args.poses < report.poses_required:
         raise CliError(f"--poses {args.poses}: too few poses for {len(names)} parameters "
                        f"(need at least {report.poses_required})")
+    from calib import estimate
     try:
         result = estimate.fit(counts, start.model, names, method=args.method,
                               poses=args.poses, loss=args.loss)
@@ -474,10 +474,10 @@ def cmd_activate(args: argparse.Namespace) -> int:
 # -- identifiability -----------------------------------------------------------------
 
 def cmd_identifiability(args: argparse.Namespace) -> int:
-    from calib import estimate
     start = _Start(args)
     names = _param_names(args.params)
     raw, report = _read_checked(args.source, names, start.model)
+    from calib import estimate
     try:
         ident = estimate.identifiability(raw.counts[report.usable], start.model, names,
                                          method=args.method)

@@ -1,0 +1,199 @@
+"""daqctl recalibrate / calib / simulate: argument handling and bad input (no fit needed).
+
+Every refusal is one line on stderr, exit code 1, no traceback and no version written.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from calib.simulate import simulate
+from daq.cli import main
+from daq.rawfile import write_csv, write_mcap
+
+
+@pytest.fixture(scope="module")
+def sim(model):
+    return simulate(model, 60.0, seed=21, truth={"d03": 100.7})
+
+
+@pytest.fixture
+def state(tmp_path):
+    return tmp_path / "state"
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def refused(capsys, state, *argv) -> str:
+    """Run a command that must refuse: exit 1, one stderr line, no version written."""
+    code, out, err = run(capsys, *argv)
+    assert code == 1, (out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("daqctl: "), err
+    assert "Traceback" not in err
+    assert not (state / "calibrations").exists() or not list(
+        (state / "calibrations").glob("v*.json"))
+    return lines[0]
+
+
+def test_malformed_csv_names_file_and_line(tmp_path, capsys, state, sim):
+    p = tmp_path / "s.csv"
+    write_csv(p, sim.t_s, sim.counts)
+    lines = p.read_text().splitlines()
+    lines[40] = lines[40] + ",17"
+    p.write_text("\n".join(lines) + "\n")
+    line = refused(capsys, state, "recalibrate", "--from", p, "--state-dir", state)
+    assert line == f"daqctl: {p}: line 41: expected 5 columns (t_s,c1,c2,c3,c4), got 6"
+
+
+def test_truncated_header_and_garbage_mcap(tmp_path, capsys, state, sim):
+    good = tmp_path / "good.mcap"
+    write_mcap(good, sim.t_s, sim.counts, start_ns=0)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(good.read_bytes()[:50])
+    line = refused(capsys, state, "recalibrate", "--from", cut, "--state-dir", state)
+    assert f"{cut}: truncated MCAP with no complete /lvdt/raw message" in line
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x00" * 1000)
+    line = refused(capsys, state, "recalibrate", "--from", junk, "--state-dir", state)
+    assert line == f"daqctl: {junk}: not an MCAP file (bad magic bytes)"
+    line = refused(capsys, state, "recalibrate", "--from", tmp_path / "none.csv",
+                   "--state-dir", state)
+    assert "none.csv: cannot read: No such file or directory" in line
+
+
+def test_dead_channel_is_refused_naming_the_lvdt(tmp_path, capsys, state, sim):
+    c = sim.counts.copy()
+    c[:, 1] = 2100
+    p = tmp_path / "dead.csv"
+    write_csv(p, sim.t_s, c)
+    line = refused(capsys, state, "recalibrate", "--from", p, "--state-dir", state)
+    assert f"{p}: refused: LVDT 2 is dead: all 1200 samples within 0 counts" in line
+
+
+def test_saturated_and_stuck_channels(tmp_path, capsys, state, sim):
+    c = sim.counts.copy()
+    c[::5, 0] = 4095
+    p = tmp_path / "sat.mcap"
+    write_mcap(p, sim.t_s, c, start_ns=0)
+    line = refused(capsys, state, "recalibrate", "--from", p, "--state-dir", state)
+    assert "LVDT 1 is saturated: 20.0 % of samples at 0 or 4095" in line
+    c = sim.counts.copy()
+    c[:600, 3] = 3000
+    write_mcap(p, sim.t_s, c, start_ns=0)
+    line = refused(capsys, state, "recalibrate", "--from", p, "--state-dir", state)
+    assert "LVDT 4 is stuck: 50.0 % of samples read exactly 3000 counts" in line
+
+
+def test_fault_bits_from_an_mcap_session(tmp_path, capsys, state, sim):
+    status = np.zeros(len(sim.t_s), dtype=np.int64)
+    status[::10] = 0b1000
+    p = tmp_path / "fault.mcap"
+    write_mcap(p, sim.t_s, sim.counts, start_ns=0, status=status)
+    line = refused(capsys, state, "recalibrate", "--from", p, "--state-dir", state)
+    assert "LVDT 4 reports a fault (status bit 3) in 10.0 % of samples" in line
+
+
+def test_too_few_poses(tmp_path, capsys, state, sim):
+    p = tmp_path / "short.csv"
+    write_csv(p, sim.t_s[:12], sim.counts[:12])
+    line = refused(capsys, state, "recalibrate", "--from", p, "--params", "offsets,geometry",
+                   "--state-dir", state)
+    assert "too few samples: 12 usable, need at least 17 for 7 parameters" in line
+    p = tmp_path / "ok.csv"
+    write_csv(p, sim.t_s, sim.counts)
+    line = refused(capsys, state, "recalibrate", "--from", p, "--poses", "5",
+                   "--state-dir", state)
+    assert "--poses 5: too few poses for 4 parameters (need at least 14)" in line
+    line = refused(capsys, state, "recalibrate", "--from", p, "--poses", "5000",
+                   "--state-dir", state)
+    assert "--poses 5000: only 1200 usable samples" in line
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--params", "offsets,d07"], "--params: unknown parameter 'd07'"),
+    (["--gains", "3.75,3.75"], "--gains: expected four gains S1,S2,S3,S4"),
+    (["--gains", "3.75,x,3.75,3.75"], "--gains: S2 = 'x' is not a number"),
+    (["--gains", "S3=-1"], "--gains: S3 = -1 must be a positive number"),
+    (["--gains", "S5=3.7"], "--gains: item 'S5=3.7': expected S1..S4=VALUE"),
+    (["--model", "/nonexistent/model.toml"], "/nonexistent/model.toml: cannot read model file"),
+])
+def test_bad_options_are_one_line(tmp_path, capsys, state, sim, args, words):
+    p = tmp_path / "ok.csv"
+    write_csv(p, sim.t_s, sim.counts)
+    line = refused(capsys, state, "recalibrate", "--from", p, "--state-dir", state, *args)
+    assert words in line
+
+
+def test_bad_model_key_is_named(tmp_path, capsys, state, sim):
+    m = tmp_path / "m.toml"
+    m.write_text("[sensors]\ngain_mm_per_V = [3.75, 3.75, 3.75]\n")
+    p = tmp_path / "ok.csv"
+    write_csv(p, sim.t_s, sim.counts)
+    line = refused(capsys, state, "recalibrate", "--from", p, "--model", m,
+                   "--state-dir", state)
+    assert f"{m}: " in line and "key" in line
+
+
+@pytest.mark.parametrize("args", [["--poses", "0"], ["--poses", "some"],
+                                  ["--method", "magic"], ["--loss", "cauchy"]])
+def test_usage_errors_exit_2(tmp_path, capsys, args):
+    with pytest.raises(SystemExit) as exc:
+        main(["recalibrate", "--from", str(tmp_path / "x.csv"), *args])
+    assert exc.value.code == 2
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_show_and_list_without_calibrations(capsys, state):
+    line = refused(capsys, state, "calib", "show", "--state-dir", state)
+    assert line == f"daqctl: {state}/calibrations: no active calibration (run daqctl recalibrate)"
+    line = refused(capsys, state, "calib", "show", "3", "--state-dir", state)
+    assert "v0003.json: no calibration version 3 (no versions yet)" in line
+    code, out, _ = run(capsys, "calib", "list", "--state-dir", state, "--json")
+    assert code == 0 and json.loads(out) == {"active": None, "versions": []}
+    line = refused(capsys, state, "calib", "activate", "2", "--state-dir", state)
+    assert "no calibration version 2" in line
+
+
+def test_state_dir_from_the_config(tmp_path, capsys, model):
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text('[paths]\nstate_dir = "st"\nruntime_dir = "run"\n')
+    from calib.store import CalibrationStore
+    CalibrationStore(tmp_path / "st").write(parameters=model.as_dict(), std={},
+                                            identified=["d01"])
+    code, out, _ = run(capsys, "--config", cfg, "calib", "show", "--json")
+    assert code == 0 and json.loads(out)["version"] == 1
+
+
+def test_simulate_writes_csv_and_mcap_with_the_same_samples(tmp_path, capsys):
+    from daq.rawfile import read_raw
+    code, out, _ = run(capsys, "simulate", "--seconds", "10", "--out", tmp_path / "a.csv",
+                       "--truth", "d03=100.7,S3=3.731", "--seed", "4")
+    assert code == 0 and "wrote 200 samples (10 s at 20 Hz)" in out
+    assert "truth: d03=100.7,S3=3.731; seed 4" in out
+    code, _, _ = run(capsys, "simulate", "--seconds", "10", "--out", tmp_path / "a.mcap",
+                     "--truth", "d03=100.7,S3=3.731", "--seed", "4")
+    a, b = read_raw(tmp_path / "a.csv"), read_raw(tmp_path / "a.mcap")
+    np.testing.assert_array_equal(a.counts, b.counts)
+    np.testing.assert_array_equal(a.t_s, b.t_s)
+    assert b.start_ns > 1_700_000_000 * 10**9                  # a wall-clock log time
+
+
+def test_simulate_bad_arguments(tmp_path, capsys, state):
+    line = refused(capsys, state, "simulate", "--seconds", "5", "--out", tmp_path / "a.txt")
+    assert "expected a file name ending in .csv or .mcap" in line
+    line = refused(capsys, state, "simulate", "--seconds", "5", "--out", tmp_path / "a.csv",
+                   "--truth", "d03=abc")
+    assert "--truth: truth item 'd03=abc': 'abc' is not a number" in line
+    line = refused(capsys, state, "simulate", "--seconds", "5", "--out", tmp_path / "a.csv",
+                   "--truth", "q9=1")
+    assert "unknown parameter 'q9'" in line
+    line = refused(capsys, state, "simulate", "--seconds", "0.01", "--out", tmp_path / "a.csv")
+    assert "shorter than one sample" in line
