@@ -40,8 +40,8 @@ import numpy as np
 from .base import Frame
 from .framing import encode_ascii, encode_binary, encode_can
 
-__all__ = ["EmulatorFaults", "PtyLink", "BoardEmulator", "frames_from_file",
-           "frames_from_simulation", "EMULATOR_FRAMINGS"]
+__all__ = ["EmulatorFaults", "PtyLink", "BoardEmulator", "EmulatorProcess", "read_sent_log",
+           "frames_from_file", "frames_from_simulation", "EMULATOR_FRAMINGS"]
 
 EMULATOR_FRAMINGS = ("binary", "ascii", "slcan")
 #: Bytes queued for a pty nobody reads before new samples count as ``unsent``.
@@ -215,12 +215,17 @@ class BoardEmulator:
     count
         Stop sending after this many samples (None: until the frames run out); the
         pty stays until :meth:`stop`.
+    frame_id
+        The CAN identifier of SLCAN frames.
+    start_delay_s
+        Seconds between creating the link and the first sample (time for a reader
+        to open the port: opening flushes what is already buffered).
     """
 
     def __init__(self, frames: Iterator[Frame], framing: str, link: str | Path, rate_hz: float,
                  faults: EmulatorFaults = EmulatorFaults(), seed: int = 0,
                  sent_log: IO[str] | None = None, count: int | None = None,
-                 frame_id: int = 0x181) -> None:
+                 frame_id: int = 0x181, start_delay_s: float = 0.0) -> None:
         if framing not in EMULATOR_FRAMINGS:
             raise ValueError(f"framing {framing!r}: expected one of {', '.join(EMULATOR_FRAMINGS)}")
         if not rate_hz > 0:
@@ -234,6 +239,7 @@ class BoardEmulator:
         self._log = sent_log
         self._count = count
         self._frame_id = frame_id
+        self._start_delay = float(start_delay_s)
         self._out = bytearray()
         self._cmd = bytearray()
         self._slcan_open = False
@@ -352,7 +358,7 @@ class BoardEmulator:
         f = self.faults
         self.pty.plug()
         self._record(event="plug", link=str(self.pty.link), tty=self.pty.tty)
-        t0 = time.monotonic()
+        t0 = time.monotonic() + self._start_delay
         k = 0
         unplugs = 0
         next_unplug = None if f.unplug_after_s is None else t0 + f.unplug_after_s
@@ -402,6 +408,60 @@ class BoardEmulator:
                     time.sleep(timeout)
         finally:
             self.pty.unplug()
+
+
+class EmulatorProcess:
+    """``daqctl emulate-board`` in a child process, for tests and benchmarks.
+
+    A context manager: enters once the link exists (or raises RuntimeError with the
+    child's stderr), leaves by SIGTERM (the child removes its link). ``args`` are the
+    command's options after ``--link``, e.g. ``["--framing", "ascii", "--rate", "200"]``.
+    """
+
+    def __init__(self, link: str | Path, args: list[str], startup_s: float = 30.0) -> None:
+        self.link = Path(link)
+        self.args = list(args)
+        self.startup_s = startup_s
+        self.proc: "subprocess.Popen[str] | None" = None
+        self.stderr = ""                       # the child's stderr, once stopped
+
+    def __enter__(self) -> "EmulatorProcess":
+        import subprocess
+
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "daq.cli", "emulate-board", "--link", str(self.link),
+             *self.args], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+        deadline = time.monotonic() + self.startup_s
+        while not self.link.exists():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError(f"emulator did not start: {self.stderr}")
+            time.sleep(0.01)
+        return self
+
+    def stop(self) -> int:
+        """SIGTERM the child and wait; its exit code."""
+        assert self.proc is not None
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        try:
+            self.proc.wait(10)
+        except Exception:  # noqa: BLE001 - never leave a child behind
+            self.proc.kill()
+            self.proc.wait()
+        if self.proc.stderr is not None:
+            self.stderr = self.proc.stderr.read()
+            self.proc.stderr.close()
+        return self.proc.returncode
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def read_sent_log(path: str | Path) -> list[dict]:
+    """The sent log's entries, in order."""
+    with open(path, encoding="utf-8") as fh:
+        return [json.loads(line) for line in fh if line.strip()]
 
 
 def install_signal_handlers(emulator: BoardEmulator) -> None:

@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import TYPE_CHECKING, Iterator
 
 from ..errors import CliError
+
+if TYPE_CHECKING:
+    from drivers.base import Frame
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,6 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="true parameters of the simulated shoulder, e.g. d03=100.7,S3=3.731")
     e.add_argument("--model", metavar="FILE", help="model TOML for the simulation")
     e.add_argument("--count", type=int, metavar="N", help="stop sending after N samples")
+    e.add_argument("--start-delay", type=float, default=0.0, metavar="S",
+                   help="wait S seconds after creating the link before streaming (0)")
     e.add_argument("--frame-id", type=lambda s: int(s, 0), default=0x181, metavar="ID",
                    help="CAN identifier for --framing slcan (0x181)")
     g = e.add_argument_group("faults")
@@ -115,7 +121,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     try:
         emu = BoardEmulator(frames, args.framing, args.link, args.rate or 20.0, faults=faults,
                             seed=args.seed, sent_log=log, count=args.count,
-                            frame_id=args.frame_id)
+                            frame_id=args.frame_id, start_delay_s=args.start_delay)
         install_signal_handlers(emu)
         report(f"{args.framing} at {emu.rate_hz:g} Hz on {args.link}"
                + (f" from {args.source}" if args.source else " (simulated shoulder)"))
@@ -130,6 +136,6 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _chain(first, rest):
+def _chain(first: Frame, rest: Iterator[Frame]) -> Iterator[Frame]:
     yield first
     yield from rest

@@ -1,0 +1,142 @@
+"""The serial driver through a real pseudo-terminal, against the emulator in another process.
+
+Each test checks the delivered samples against the emulator's sent log: every sample
+delivered is one the board sent intact (never a corrupted, dropped or unsent one), and
+between two delivered samples nothing the board sent intact is missing, except across
+an unplug (what sat in the dead pty's buffer is gone); the driver's ``gap`` on each
+sample equals the seqs skipped.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from drivers.base import DriverIOError, open_driver
+from drivers.emulator import EmulatorProcess, read_sent_log
+
+RATE = 200.0
+
+
+def collect(drv, n: int, limit_s: float = 20.0) -> list:
+    """Up to ``n`` samples, giving up after ``limit_s`` (a hang fails the test, it does not
+    block the suite)."""
+    out = []
+    end = time.monotonic() + limit_s
+    while len(out) < n and time.monotonic() < end:
+        s = drv.read(0.5)
+        if s is not None:
+            out.append(s)
+    return out
+
+
+def check_against_log(samples: list, log: list[dict]) -> dict[str, int]:
+    """Assert the sent-log contract; returns how many of each fate lay between deliveries."""
+    frames = [e for e in log if "seq" in e]
+    pos = {}
+    for i, e in enumerate(log):
+        if "seq" in e:
+            pos.setdefault(e["seq"], i)
+    assert len(pos) == len(frames), "test runs must stay below one seq wrap"
+    fates: dict[str, int] = {}
+    prev = None
+    for s in samples:
+        i = pos[s.seq]
+        entry = log[i]
+        assert entry["fate"] == "sent", f"seq {s.seq} delivered but {entry['fate']}"
+        assert tuple(entry["counts"]) == s.counts and entry["status"] == s.status
+        if prev is not None:
+            assert i > prev, "delivered out of order"
+            between = log[prev + 1:i]
+            unplugged = any(e.get("event") == "unplug" for e in between)
+            for e in between:
+                if "seq" in e:
+                    fates[e["fate"]] = fates.get(e["fate"], 0) + 1
+                    if not unplugged:
+                        assert e["fate"] != "sent", f"seq {e['seq']} was sent intact but lost"
+            assert s.gap == sum(1 for e in between if "seq" in e)
+        prev = i
+    return fates
+
+
+@pytest.fixture
+def link(tmp_path: Path) -> Path:
+    return tmp_path / "usb-LVDT_ADC-if00"
+
+
+@pytest.mark.parametrize("framing", ["binary", "ascii"])
+def test_clean_stream(framing, link, tmp_path):
+    log = tmp_path / "sent.jsonl"
+    with EmulatorProcess(link, ["--framing", framing, "--rate", str(RATE), "--seed", "4",
+                                "--sent-log", str(log)]):
+        with open_driver({"name": "serial", "port": str(link), "framing": framing,
+                          "rate_hz": RATE}) as drv:
+            got = collect(drv, 200)
+            assert drv.stats.crc_errors == 0 and drv.stats.invalid == 0
+            assert drv.stats.gaps == 0
+    assert len(got) == 200
+    check_against_log(got, read_sent_log(log))
+
+
+@pytest.mark.parametrize("framing", ["binary", "ascii", "auto"])
+def test_corruption_garbage_and_drops(framing, link, tmp_path):
+    log = tmp_path / "sent.jsonl"
+    board = "ascii" if framing == "auto" else framing
+    with EmulatorProcess(link, ["--framing", board, "--rate", str(RATE), "--seed", "9",
+                                "--garbage-rate", "0.2", "--corrupt-rate", "0.1",
+                                "--drop-rate", "0.05", "--sent-log", str(log)]):
+        with open_driver({"name": "serial", "port": str(link), "framing": framing,
+                          "rate_hz": RATE}) as drv:
+            got = collect(drv, 300)
+            stats = drv.stats.as_dict()
+            if framing == "auto":
+                assert drv.describe().endswith("auto->ascii")
+    assert len(got) == 300
+    fates = check_against_log(got, read_sent_log(log))
+    assert fates.get("corrupted", 0) > 5 and fates.get("dropped", 0) > 2
+    # a corrupted frame is a checksum failure, or noise if its start byte was hit
+    assert 0 < stats["crc_errors"] + stats["invalid"] <= fates["corrupted"]
+    assert stats["bytes_skipped"] > 0
+    assert stats["missing"] == fates["corrupted"] + fates["dropped"]
+
+
+def test_unplug_and_replug_behind_the_same_link(link, tmp_path):
+    log = tmp_path / "sent.jsonl"
+    with EmulatorProcess(link, ["--framing", "binary", "--rate", str(RATE), "--seed", "1",
+                                "--unplug-after", "1.0", "--replug-after", "0.6",
+                                "--sent-log", str(log)]):
+        with open_driver({"name": "serial", "port": str(link), "rate_hz": RATE,
+                          "reconnect_min_s": 0.05, "reconnect_max_s": 0.2}) as drv:
+            got = collect(drv, int(2.5 * RATE))
+            events = [e.message for e in drv.pop_events()]
+            assert drv.stats.reconnects == 1
+    entries = read_sent_log(log)
+    ttys = [e["tty"] for e in entries if e.get("event") in ("plug", "replug")]
+    assert len(ttys) == 2
+    check_against_log(got, entries)
+    assert any("lost" in m for m in events) and any("reopened" in m for m in events)
+    big = [s for s in got if s.gap]
+    assert len(big) == 1 and big[0].gap >= 0.5 * RATE   # the outage, reported as one gap
+
+
+def test_waits_for_a_port_that_appears_later(link, tmp_path):
+    log = tmp_path / "sent.jsonl"
+    with open_driver({"name": "serial", "port": str(link), "framing": "ascii",
+                      "wait_for_port": True, "reconnect_min_s": 0.02,
+                      "reconnect_max_s": 0.05}) as drv:
+        assert drv.read(0.1) is None and "disconnected" in drv.describe()
+        with EmulatorProcess(link, ["--framing", "ascii", "--rate", str(RATE),
+                                    "--start-delay", "1.0", "--count", "40",
+                                    "--sent-log", str(log)]):
+            got = collect(drv, 40)
+    assert [s.seq for s in got] == list(range(40))    # all of them: opened before streaming
+    check_against_log(got, read_sent_log(log))
+
+
+def test_port_is_opened_exclusively(link):
+    with EmulatorProcess(link, ["--rate", "20"]):
+        with open_driver({"name": "serial", "port": str(link)}):
+            with pytest.raises(DriverIOError, match="lock"):
+                open_driver({"name": "serial", "port": str(link)})
