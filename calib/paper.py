@@ -44,7 +44,8 @@ from .observability import column_scale, observability, sandwich_covariance
 from .result import CalibResult
 from .sensors import counts_to_volts
 
-__all__ = ["PaperEvaluation", "evaluate", "pose_jacobian", "residual_covariance", "fit_paper"]
+__all__ = ["MIN_MARGIN", "PaperEvaluation", "evaluate", "residual_covariance",
+           "identification_terms", "pose_jacobian", "fit_paper"]
 
 #: Sub-chains per predicted leg (0-based): (k of the first sphere at O, its two legs),
 #: (k of the second sphere at O, its leg). The second sphere pair closes on k3.
@@ -191,18 +192,35 @@ def _check_counts(counts: np.ndarray) -> np.ndarray:
     return c
 
 
-def pose_jacobian(counts: np.ndarray, model: ShoulderModel,
-                  names: str | Iterable[str], *, min_margin: float = MIN_MARGIN) -> np.ndarray:
-    """Per-pose blocks of the eq. 6 Jacobian at the model's parameters, (N, 4, n).
+def identification_terms(counts: np.ndarray, model: ShoulderModel,
+                         names: str | Iterable[str], *, min_margin: float = MIN_MARGIN
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pose eq. 6 blocks and residual covariances at the model's parameters.
 
-    For pose selection (:func:`calib.poses.select_poses`). Blocks of poses with a
-    singular sub-chain are zero, so they are never chosen.
+    Returns
+    -------
+    jac : ndarray, shape (N, 4, n)
+        df/dx for the fitted ``names`` (mm^2 per parameter unit); zero for poses with
+        a (nearly) singular sub-chain, so pose selection never picks them.
+    residual_cov : ndarray, shape (N, 4, 4)
+        ``Sigma_f`` of each pose from the model's sensor noise (mm^4).
     """
     names = parse_param_list(names)
     param = model.parameterization(names)
     volts = counts_to_volts(_check_counts(counts), model)
-    ev = evaluate(volts, model, param.full(param.x0), jac=True, min_margin=min_margin)
-    return ev.jac_full @ param.T
+    full = param.full(param.x0)
+    ev = evaluate(volts, model, full, jac=True, min_margin=min_margin)
+    return ev.jac_full @ param.T, residual_covariance(ev, _noise_mm(model, full))
+
+
+def pose_jacobian(counts: np.ndarray, model: ShoulderModel,
+                  names: str | Iterable[str], *, min_margin: float = MIN_MARGIN) -> np.ndarray:
+    """Per-pose blocks of the eq. 6 Jacobian at the model's parameters, (N, 4, n).
+
+    For pose selection (:func:`calib.poses.select_poses`); see
+    :func:`identification_terms`.
+    """
+    return identification_terms(counts, model, names, min_margin=min_margin)[0]
 
 
 def _result(status: int, param: Parameterization, model: ShoulderModel, x: np.ndarray,

@@ -1,0 +1,234 @@
+"""The calibration entry point: raw counts in, :class:`CalibResult` out.
+
+``daq/`` calls :func:`fit` and :func:`identifiability` only; they check their
+arguments (``ValueError`` naming the argument, in the manner of scipy), choose the
+poses, and dispatch to an estimator:
+
+- ``"paper"``: :func:`calib.paper.fit_paper`, eq. 4 and Gauss-Newton (1994);
+- ``"ml"``: :func:`calib.ml.fit_ml`, the maximum-likelihood implicit-loop method,
+  imported only when asked for.
+
+Poses: ``poses=M`` selects M poses (:func:`calib.poses.select_poses`, with the
+method's own identification Jacobian at the starting parameters) and fits on those;
+``"all"`` fits on every sample; ``None`` is the method's default: the paper's
+procedure for ``paper`` (the 50 poses of largest sigma_min, sections 4.1.3 and 4.2,
+or every sample when there are no more than 50), every sample for ``ml``.
+``result.diagnostics["poses"]`` says which was used.
+"""
+
+from __future__ import annotations
+
+import inspect
+from types import ModuleType
+from typing import Any, Iterable
+
+import numpy as np
+
+from .model import ShoulderModel, parse_param_list
+from .observability import IdentifiabilityReport
+from .observability import identifiability as _report
+from .poses import PoseSelection, select_poses
+from .result import CalibResult
+
+__all__ = ["METHODS", "LOSSES", "PAPER_POSES", "check_counts", "pose_jacobian", "fit",
+           "identifiability"]
+
+METHODS = ("ml", "paper")
+LOSSES = ("linear", "soft_l1", "huber")
+#: Poses the paper's procedure fits on (section 4.1.3: "no need to use more than 50").
+PAPER_POSES = 50
+
+
+def check_counts(counts: Any, model: ShoulderModel) -> np.ndarray:
+    """Raw counts as an (N, 4) integer array, or a ``ValueError`` naming what is wrong."""
+    c = np.asarray(counts)
+    if c.ndim != 2 or c.shape[1] != 4:
+        raise ValueError(f"counts: expected shape (N, 4), got {c.shape}")
+    if c.shape[0] == 0:
+        raise ValueError("counts: no samples")
+    if not np.issubdtype(c.dtype, np.number) or np.issubdtype(c.dtype, np.complexfloating):
+        raise ValueError(f"counts: expected integer A/D counts, got dtype {c.dtype}")
+    if not np.all(np.isfinite(c)) or np.any(c != np.rint(c)):
+        k, i = np.argwhere(~np.isfinite(c) | (c != np.rint(c)))[0]
+        raise ValueError(f"counts: sample {k}, LVDT {i + 1}: {c[k, i]!r} is not an integer count")
+    bad = (c < 0) | (c > model.counts_max)
+    if bad.any():
+        k, i = np.argwhere(bad)[0]
+        raise ValueError(f"counts: sample {k}, LVDT {i + 1}: {c[k, i]} outside "
+                         f"0..{model.counts_max}")
+    return c.astype(np.int64)
+
+
+def _ml() -> ModuleType:
+    try:
+        from . import ml
+    except ImportError as exc:
+        raise ValueError(f"method 'ml' is not available (calib.ml: {exc}); "
+                         "use method='paper'") from None
+    return ml
+
+
+def _method(method: Any) -> str:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(map(repr, METHODS))}, "
+                         f"got {method!r}")
+    return method
+
+
+def _poses(poses: Any, n_samples: int, n_params: int) -> None:
+    if poses is None or poses == "all":
+        return
+    if isinstance(poses, bool) or not isinstance(poses, (int, np.integer)):
+        raise ValueError(f"poses must be None, 'all' or a number of poses, got {poses!r}")
+    if poses < n_params:
+        raise ValueError(f"poses={poses} is fewer than the {n_params} parameters to fit")
+    if poses > n_samples:
+        raise ValueError(f"poses={poses} is more than the {n_samples} samples given")
+
+
+def pose_jacobian(counts: Any, model: ShoulderModel, params: str | Iterable[str], *,
+                  method: str = "ml") -> np.ndarray:
+    """Per-pose identification Jacobian blocks of ``method`` at the model's values.
+
+    Returns
+    -------
+    ndarray, shape (N, r, n)
+        r = 4 for ``paper`` (eq. 4), 1 for ``ml`` (its reduced residual).
+    """
+    method = _method(method)
+    names = parse_param_list(params)
+    c = check_counts(counts, model)
+    if method == "paper":
+        from . import paper
+        return paper.pose_jacobian(c, model, names)
+    return _ml().pose_jacobian(c, model, names)
+
+
+def _select(c: np.ndarray, model: ShoulderModel, names: tuple[str, ...], method: str,
+            m: int) -> PoseSelection:
+    return select_poses(pose_jacobian(c, model, names, method=method), m)
+
+
+def _options(func: Any, method: str, options: dict[str, Any]) -> None:
+    accepted = [p for p in inspect.signature(func).parameters.values()
+                if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name != "loss"]
+    names = {p.name for p in accepted}
+    for key in options:
+        if key not in names:
+            raise ValueError(f"unknown option {key!r} for method {method!r} (accepted: "
+                             f"{', '.join(sorted(names)) or 'none'})")
+
+
+def fit(counts: Any, model: ShoulderModel, params: str | Iterable[str], *,
+        method: str = "ml", poses: None | str | int = None, loss: str = "linear",
+        **options: Any) -> CalibResult:
+    """Identify ``params`` from raw counts.
+
+    Parameters
+    ----------
+    counts : array_like, shape (N, 4)
+        Raw A/D counts of LVDT 1..4, integers within the converter's range.
+    model : ShoulderModel
+        Starting values; parameters not fitted keep their values.
+    params : str or iterable of str
+        Names or groups (``"offsets,geometry"``), see :func:`calib.model.parse_param_list`.
+    method : {"ml", "paper"}
+    poses : None, "all" or int
+        Which samples to fit on (see the module docstring).
+    loss : {"linear", "soft_l1", "huber"}
+        Robust loss; only ``ml`` offers more than ``linear``.
+    **options
+        Passed to the estimator (:func:`calib.paper.fit_paper`, :func:`calib.ml.fit_ml`).
+
+    Returns
+    -------
+    CalibResult
+        ``samples`` is N; ``diagnostics["poses"]`` describes the poses used,
+        ``diagnostics["pose_indices"]`` lists them when selected and
+        ``diagnostics["pose_selection"]`` gives the conditioning the selection reached.
+
+    Raises
+    ------
+    ValueError
+        For an unknown method, loss or option, bad counts, parameter names or poses.
+    """
+    method = _method(method)
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {', '.join(map(repr, LOSSES))}, got {loss!r}")
+    if method == "paper" and loss != "linear":
+        raise ValueError(f"loss={loss!r} needs method='ml'; the paper's method is "
+                         "plain least squares")
+    if not isinstance(model, ShoulderModel):
+        raise ValueError(f"model must be a ShoulderModel, got {type(model).__name__}")
+    names = parse_param_list(params)
+    c = check_counts(counts, model)
+    _poses(poses, len(c), len(names))
+    if method == "paper":
+        from . import paper
+        estimator = paper.fit_paper
+    else:
+        estimator = _ml().fit_ml
+    _options(estimator, method, options)
+
+    target = PAPER_POSES if poses is None and method == "paper" else poses
+    selection = None
+    if isinstance(target, (int, np.integer)) and target < len(c):
+        selection = _select(c, model, names, method, int(target))
+        idx = selection.indices
+    else:
+        idx = np.arange(len(c))
+    if method == "paper":
+        result = estimator(c[idx], model, names, **options)
+    else:
+        result = estimator(c[idx], model, names, loss=loss, **options)
+
+    diag = result.diagnostics
+    if "excluded_indices" in diag:
+        diag["excluded_indices"] = idx[np.asarray(diag["excluded_indices"], dtype=int)].tolist()
+    default = " (method default)" if poses is None else ""
+    if selection is None:
+        diag["poses"] = f"all {len(c)} samples{default}"
+    else:
+        diag["poses"] = (f"{len(idx)} of {len(c)} samples selected for the largest "
+                         f"sigma_min{default}")
+        diag["pose_indices"] = idx.tolist()
+        diag["pose_selection"] = {k: v for k, v in selection.to_dict().items()
+                                  if k != "indices"}
+    result.samples = len(c)
+    return result
+
+
+def identifiability(counts: Any, model: ShoulderModel, params: str | Iterable[str], *,
+                    method: str = "ml", poses: str | int = "all",
+                    threshold: float = 0.95) -> IdentifiabilityReport:
+    """Identifiability of ``params`` from these samples (paper section 4.1.2, redone).
+
+    The identification Jacobian of ``method`` at the model's values, with the
+    standard deviations it predicts for the model's sensor noise: a sandwich over
+    each pose's correlated residuals for ``paper``, whitened residuals for ``ml``.
+    ``poses=M`` first selects M poses as :func:`fit` would.
+
+    Raises
+    ------
+    ValueError
+        For an unknown method, bad counts, parameter names or poses.
+    """
+    method = _method(method)
+    if not isinstance(model, ShoulderModel):
+        raise ValueError(f"model must be a ShoulderModel, got {type(model).__name__}")
+    names = parse_param_list(params)
+    c = check_counts(counts, model)
+    if poses is None:
+        raise ValueError("poses must be 'all' or a number of poses, got None")
+    _poses(poses, len(c), len(names))
+    if isinstance(poses, (int, np.integer)) and poses < len(c):
+        c = c[_select(c, model, names, method, int(poses)).indices]
+    if method == "paper":
+        from . import paper
+        jac, cov = paper.identification_terms(c, model, names)
+        used = np.abs(jac).sum(axis=(1, 2)) > 0
+        report = _report(jac[used], names, residual_cov=cov[used], threshold=threshold)
+    else:
+        report = _report(_ml().pose_jacobian(c, model, names), names, noise_std=1.0,
+                         threshold=threshold)
+    return report
