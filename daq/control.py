@@ -134,8 +134,7 @@ class ControlServer:
                 nl = buf.find(b"\n")
                 if nl < 0:
                     if len(buf) > self.max_request_bytes:
-                        self._reply(conn, {"ok": False, "error":
-                                           f"request longer than {self.max_request_bytes} bytes"})
+                        self._refuse_oversized(conn)
                         return
                     chunk = conn.recv(65536)
                     if not chunk:
@@ -144,8 +143,7 @@ class ControlServer:
                     continue
                 line, buf = buf[:nl], buf[nl + 1:]
                 if len(line) > self.max_request_bytes:
-                    self._reply(conn, {"ok": False, "error":
-                                       f"request longer than {self.max_request_bytes} bytes"})
+                    self._refuse_oversized(conn)
                     return
                 if line.strip():
                     self._reply(conn, self._dispatch(line))
@@ -154,6 +152,20 @@ class ControlServer:
         finally:
             conn.close()
             self._slots.release()
+
+    def _refuse_oversized(self, conn: socket.socket) -> None:
+        """Reply, then close without losing the reply: a close with unread input
+        resets the connection, so discard what the client still sends (bounded)."""
+        self._reply(conn, {"ok": False,
+                           "error": f"request longer than {self.max_request_bytes} bytes"})
+        conn.shutdown(socket.SHUT_WR)
+        conn.settimeout(1.0)
+        budget = 1 << 20
+        while budget > 0:
+            chunk = conn.recv(65536)
+            if not chunk:
+                break
+            budget -= len(chunk)
 
     def _reply(self, conn: socket.socket, msg: dict[str, Any]) -> None:
         conn.sendall(json.dumps(msg, separators=(",", ":"), default=str).encode() + b"\n")

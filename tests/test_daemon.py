@@ -1,0 +1,330 @@
+"""daqd end to end on the sim driver: a real daemon process, daqctl, the control socket,
+MCAP read back by the mcap library and by @mcap/core under node."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import stat
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from calib.model import default_model
+from calib.store import CalibrationStore
+from daq.control import request
+from daq.rawfile import read_csv, read_mcap
+from daq.session import is_complete, load_info, recover_file
+
+ROOT = Path(__file__).resolve().parents[1]
+JS_DIR = ROOT / "tests" / "js"
+PERIOD_NS = 50_000_000
+
+
+class Daqd:
+    """A daqd process on a temporary configuration, and daqctl against it."""
+
+    def __init__(self, work: Path, driver: str = 'name = "sim"\nseed = 3', extra: str = ""):
+        self.work = work
+        self.config = work / "daqd.toml"
+        self.config.write_text(f"[driver]\n{driver}\n\n[paths]\nstate_dir = \"state\"\n"
+                               f"runtime_dir = \"run\"\n\n[robot]\nid = \"rig-7\"\n"
+                               f"operator = \"tester\"\n{extra}", encoding="utf-8")
+        self.state = work / "state"
+        self.sessions = self.state / "sessions"
+        self.socket = work / "run" / "daqd.sock"
+        self.log = work / "daqd.log"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, timeout: float = 30.0) -> "Daqd":
+        env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG")}
+        with open(self.log, "ab") as log:
+            self.proc = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config",
+                                          str(self.config)], stdout=log, stderr=log, env=env)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            assert self.proc.poll() is None, f"daqd exited at start:\n{self.log.read_text()}"
+            try:
+                if request(self.socket, "status", timeout=2)["samples"] > 0:
+                    return self
+            except Exception:  # noqa: BLE001 - not up yet
+                pass
+            time.sleep(0.1)
+        raise AssertionError(f"daqd did not start:\n{self.log.read_text()}")
+
+    def ctl(self, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+        r = subprocess.run([sys.executable, "-m", "daq.cli", "--config", str(self.config), *args],
+                           capture_output=True, text=True, timeout=120)
+        if check:
+            assert r.returncode == 0, f"daqctl {' '.join(args)}: {r.stderr}"
+        return r
+
+    def call(self, cmd: str, **kw):
+        return request(self.socket, cmd, **kw)
+
+    def wait_idle(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while self.call("status")["recording"]["recording"]:
+            assert time.monotonic() < deadline, "the recording did not end by itself"
+            time.sleep(0.2)
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 30.0) -> int:
+        assert self.proc is not None
+        self.proc.send_signal(sig)
+        return self.proc.wait(timeout)
+
+    def close(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+@pytest.fixture
+def daqd(tmp_path):
+    d = Daqd(tmp_path)
+    yield d
+    d.close()
+
+
+def messages(path: Path) -> dict[str, list]:
+    """topic -> [(log_time, decoded JSON)], read with the mcap library's seeking reader."""
+    out: dict[str, list] = {}
+    with open(path, "rb") as f:
+        for _schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            out.setdefault(channel.topic, []).append((msg.log_time, json.loads(msg.data)))
+    return out
+
+
+def node_summary(path: Path) -> dict:
+    """The session as @mcap/core reads it (tests/js/read-session.mjs)."""
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if node is None or npm is None:
+        pytest.fail("node and npm are needed to check sessions with @mcap/core "
+                    "(install Node.js 20); this check is part of the contract, not optional")
+    if not (JS_DIR / "node_modules" / "@mcap" / "core").is_dir():
+        r = subprocess.run([npm, "install", "--no-audit", "--no-fund"], cwd=JS_DIR,
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, f"npm install in {JS_DIR} failed:\n{r.stderr}"
+    r = subprocess.run([node, str(JS_DIR / "read-session.mjs"), str(path)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, f"@mcap/core could not read {path}:\n{r.stderr}"
+    return json.loads(r.stdout)
+
+
+def test_ten_second_session_is_complete_valid_and_readable_by_foxglove_reader(daqd, tmp_path):
+    daqd.start()
+    out = daqd.ctl("record", "start", "--name", "ten seconds", "--duration", "10", "--json")
+    started = json.loads(out.stdout)
+    assert started["name"] == "ten seconds" and started["status"] == "recording"
+    # record start returns once recording has begun: the file exists already
+    assert Path(started["path"]).is_file()
+    daqd.wait_idle(timeout=30)
+
+    listing = json.loads(daqd.ctl("sessions", "list", "--json").stdout)
+    assert len(listing) == 1
+    s = listing[0]
+    for key in ("id", "name", "path", "files", "start_time", "duration_s", "samples"):
+        assert key in s
+    path = Path(s["path"])
+    assert path.parent == daqd.sessions and s["status"] == "complete"
+
+    msgs = messages(path)
+    raw = msgs["/lvdt/raw"]
+    assert abs(len(raw) - 200) <= 1
+    assert s["samples"] == len(raw)
+    seq = np.array([m["seq"] for _, m in raw])
+    assert np.all(np.diff(seq) % 65536 == 1), "seq must be contiguous"
+    t = np.array([lt for lt, _ in raw], dtype=np.int64)
+    assert np.all(t > 0)
+    dt = np.diff(t)
+    # log times are the acquisition times of a 20 Hz board: 50 ms apart
+    assert abs(np.median(dt) - PERIOD_NS) < 2_000_000
+    assert np.all((dt > 0.2 * PERIOD_NS) & (dt < 3 * PERIOD_NS))
+    assert abs((t[-1] - t[0]) / (len(t) - 1) - PERIOD_NS) < 1_000_000
+
+    # one derived message per raw sample, on every derived channel, at the same log time
+    for topic in ("/lvdt/length", "/shoulder/tf", "/shoulder/orientation",
+                  "/shoulder/consistency"):
+        assert [lt for lt, _ in msgs[topic]] == list(t), topic
+    tf = msgs["/shoulder/tf"][0][1]
+    assert tf["parent_frame_id"] == "base" and tf["child_frame_id"] == "end_plate"
+    q = np.array([tf["rotation"][k] for k in "xyzw"])
+    assert abs(np.linalg.norm(q) - 1) < 1e-9
+    # the sim shoulder is the blueprint: the redundant sensor agrees to noise level
+    cons = np.array([m["consistency_mm"] for _, m in msgs["/shoulder/consistency"]])
+    assert np.median(cons) < 0.5
+    logs = [m["message"] for _, m in msgs["/daq/log"]]
+    assert any("started" in m for m in logs)
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        schemas = {summary.channels[c].topic: summary.schemas[summary.channels[c].schema_id]
+                   for c in summary.channels}
+        assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}["session"]
+        attachments = {a.name: a for a in reader.iter_attachments()}
+    for key in ("robot_id", "operator", "host", "software_version", "config", "driver"):
+        assert meta[key], key
+    assert meta["robot_id"] == "rig-7" and "[driver]" in meta["config"]
+    assert json.loads(attachments["calibration-blueprint.json"].data)["parameters"]["d01"] == 97.0
+    assert schemas["/shoulder/tf"].name == "foxglove.FrameTransform"
+    assert schemas["/daq/log"].name == "foxglove.Log"
+
+    # every message validates against its channel's inline JSON schema
+    for topic, items in msgs.items():
+        sch = schemas[topic]
+        assert sch.encoding == "jsonschema" and b"$ref" not in sch.data
+        validator = jsonschema.Draft202012Validator(json.loads(sch.data))
+        for _, m in items:
+            validator.validate(m)
+
+    # the independent reader Foxglove uses agrees
+    js = node_summary(path)
+    assert js["compression"] == ["zstd"] and js["zeroLogTimes"] == 0
+    assert js["channels"]["/shoulder/tf"]["schemaName"] == "foxglove.FrameTransform"
+    assert all(c["messageEncoding"] == "json" and c["schemaEncoding"] == "jsonschema"
+               for c in js["channels"].values())
+    assert js["counts"] == {k: len(v) for k, v in msgs.items()}
+    assert [[int(r[0]), r[1], *r[2:]] for r in js["raw"]] == \
+        [[lt, m["seq"], *m["counts"]] for lt, m in raw]
+    assert set(js["metadata"]) == {"session"} and js["attachments"] == ["calibration-blueprint.json"]
+
+    # the CSV export reads back to the same samples as the MCAP session
+    csv = tmp_path / "out.csv"
+    daqd.ctl("sessions", "export", s["id"], "--csv", "--out", str(csv))
+    a, b = read_csv(csv), read_mcap(path)
+    assert np.array_equal(a.counts, b.counts)
+    assert np.allclose(a.t_s, b.t_s, atol=1e-6)
+    assert daqd.stop() == 0
+
+
+def test_kill9_loses_at_most_a_second_and_start_recovers(daqd, tmp_path):
+    daqd.start()
+    info = daqd.call("record_start", name="crash")
+    time.sleep(4.0)
+    rec = daqd.call("status")["recording"]
+    assert rec["recording"]
+    daqd.proc.send_signal(signal.SIGKILL)
+    t_kill = time.time_ns()
+    daqd.proc.wait(10)
+    path = Path(info["path"])
+    assert not is_complete(path)
+    copy = tmp_path / "copy.mcap"
+    shutil.copy(path, copy)
+
+    # daqctl sessions recover --out leaves the damaged file alone
+    out = tmp_path / "fixed.mcap"
+    daqd.ctl("sessions", "recover", str(copy), "--out", str(out))
+    assert is_complete(out) and not is_complete(copy)
+    raw = messages(out)["/lvdt/raw"]
+    t_first = raw[0][0]
+    acquired = (t_kill - t_first) / PERIOD_NS          # samples made before the kill
+    assert acquired - len(raw) <= 20, f"lost {acquired - len(raw):.1f} samples (> 1 s)"
+    seq = np.array([m["seq"] for _, m in raw])
+    assert np.all(np.diff(seq) == 1)
+
+    # a new daemon recovers the leftover at start, in place, keeping the original
+    daqd.start()
+    s = load_info(daqd.sessions / f"{info['id']}.json")
+    assert s.status == "recovered" and s.samples == len(raw)
+    assert is_complete(path)
+    assert path.with_name(path.name + ".damaged").is_file()
+    assert [m["seq"] for _, m in messages(path)["/lvdt/raw"]] == list(seq)
+    assert daqd.stop() == 0
+
+
+def test_sigterm_finalises_reload_swaps_calibration_and_socket_survives_abuse(daqd):
+    daqd.start()
+    mode = stat.S_IMODE(os.stat(daqd.socket).st_mode)
+    assert mode & 0o007 == 0, f"socket mode {mode:o} gives others access"
+    info = daqd.call("record_start", name="reload")
+    time.sleep(1.0)
+
+    # hostile and malformed requests get errors, and never stop the daemon
+    def raw_exchange(payload: bytes) -> bytes:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as c:
+            c.settimeout(10)
+            c.connect(str(daqd.socket))
+            c.sendall(payload)
+            c.shutdown(socket.SHUT_WR)
+            data = b""
+            while chunk := c.recv(65536):
+                data += chunk
+            return data
+
+    for payload in (b"\x00\xff garbage\n", b"[1,2,3]\n", b'{"cmd": 5}\n', b'{"cmd":"nope"}\n',
+                    b'{"cmd":"record_start","duration_s":"abc"}\n',
+                    b'{"cmd":"record_start","name":"../../etc/x"}\n',
+                    b'{"cmd":"status","evil":1}\n', b"{" * 100000 + b"\n"):
+        reply = json.loads(raw_exchange(payload).splitlines()[0])
+        assert reply["ok"] is False and reply["error"], payload[:40]
+
+    results, errors = [], []
+
+    def client():
+        try:
+            for _ in range(5):
+                results.append(request(daqd.socket, "live")["samples"])
+        except Exception as exc:  # noqa: BLE001
+            errors.append(exc)
+
+    threads = [threading.Thread(target=client) for _ in range(6)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(30)
+    assert len(results) + len(errors) == 30 and len(results) >= 25
+    assert all("too many clients" in str(e) for e in errors)
+
+    # a new calibration version, then 'reload': swapped between two samples, logged
+    store = CalibrationStore(daqd.state)
+    params = default_model().as_dict()
+    params["d03"] = 100.7
+    store.write(parameters=params, std={"d03": 0.05}, identified=("d03",))
+    r = daqd.ctl("reload")
+    assert "v1" in r.stdout
+    time.sleep(1.0)
+    assert daqd.call("status")["calibration"]["version"] == 1
+    assert daqd.proc.poll() is None
+
+    assert daqd.stop(signal.SIGTERM) == 0
+    path = Path(info["path"])
+    assert is_complete(path)
+    s = load_info(daqd.sessions / f"{info['id']}.json")
+    assert s.status == "complete"
+    msgs = messages(path)
+    versions = [m["calibration_version"] for _, m in msgs["/shoulder/consistency"]]
+    k = versions.index(1)
+    assert set(versions[:k]) == {None} and set(versions[k:]) == {1}
+    assert len(msgs["/lvdt/raw"]) == len(versions)
+    assert any("calibration v1" in m["message"] for _, m in msgs["/daq/log"])
+    with open(path, "rb") as f:
+        names = [a.name for a in make_reader(f).iter_attachments()]
+    assert names == ["calibration-blueprint.json", "calibration-v0001.json"]
+    assert not daqd.socket.exists()
+
+
+@pytest.mark.parametrize("extra, driver, needle", [
+    ("[session]\nchunk_seconds = -1\n", 'name = "sim"', "session.chunk_seconds"),
+    ("[sesion]\n", 'name = "sim"', "sesion"),
+    ("", 'name = "sim"\nbaud = 9600', "driver.baud"),
+    ("[control]\nsocket_mode = \"0666\"\n", 'name = "sim"', "control.socket_mode"),
+])
+def test_daqd_refuses_bad_configuration_naming_the_key(tmp_path, extra, driver, needle):
+    d = Daqd(tmp_path, driver=driver, extra=extra)
+    r = subprocess.run([sys.executable, "-m", "daq.daemon", "--config", str(d.config)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1
+    assert needle in r.stderr and str(d.config) in r.stderr
+    assert not d.socket.exists()
