@@ -94,60 +94,23 @@ def frames_from_simulation(seed: int = 0, rate_hz: float | None = None,
 def frames_from_file(path: str | Path) -> Iterator[Frame]:
     """The samples of a CSV (spec 2) or MCAP (spec 3) file of counts, in order.
 
-    CSV rows have no seq: it is the row index. MCAP messages keep theirs.
+    Read by :func:`daq.rawfile.read_raw` (imported here, late: the file formats belong
+    to the daemon's side). Without a ``seq`` column the row index is the seq; a
+    missing status is 0; status bits 4..7, which the board never sets, are cleared.
 
     Raises
     ------
     ValueError
-        A bad row or message, naming the file and line (or message index).
+        :class:`daq.rawfile.RawFileError`: one line naming the file and the line.
     """
-    p = Path(path)
-    if p.suffix.lower() == ".mcap":
-        yield from _frames_from_mcap(p)
-        return
-    try:
-        fh = p.open(encoding="utf-8")
-    except OSError as exc:
-        raise ValueError(f"{p}: cannot read: {exc.strerror or exc}") from None
-    with fh:
-        header_seen = False
-        k = 0
-        for lineno, line in enumerate(fh, 1):
-            text = line.strip()
-            if not text or text.startswith("#"):
-                continue
-            cols = [c.strip() for c in text.split(",")]
-            if not header_seen:
-                if cols != ["t_s", "c1", "c2", "c3", "c4"]:
-                    raise ValueError(f"{p}:{lineno}: expected the header t_s,c1,c2,c3,c4")
-                header_seen = True
-                continue
-            if len(cols) != 5:
-                raise ValueError(f"{p}:{lineno}: expected 5 columns, got {len(cols)}")
-            try:
-                counts = tuple(int(c) for c in cols[1:])
-            except ValueError:
-                raise ValueError(f"{p}:{lineno}: counts must be integers") from None
-            if not all(0 <= c <= 4095 for c in counts):
-                raise ValueError(f"{p}:{lineno}: count outside 0..4095")
-            yield Frame(counts, k % 65536, 0)  # type: ignore[arg-type]
-            k += 1
+    from daq.rawfile import read_raw
 
-
-def _frames_from_mcap(p: Path) -> Iterator[Frame]:
-    from mcap.reader import make_reader
-
-    with p.open("rb") as fh:
-        for i, (_, _, msg) in enumerate(make_reader(fh).iter_messages(topics=["/lvdt/raw"])):
-            try:
-                doc = json.loads(msg.data)
-                counts = tuple(int(c) for c in doc["counts"])
-                seq = int(doc["seq"]) % 65536
-            except (ValueError, KeyError, TypeError) as exc:
-                raise ValueError(f"{p}: /lvdt/raw message {i}: {exc}") from None
-            if len(counts) != 4 or not all(0 <= c <= 4095 for c in counts):
-                raise ValueError(f"{p}: /lvdt/raw message {i}: counts {list(counts)} invalid")
-            yield Frame(counts, seq, int(doc.get("status", 0)) & 0x0F)  # type: ignore[arg-type]
+    raw = read_raw(path)
+    n = len(raw)
+    seq = (raw.seq if raw.seq is not None else np.arange(n)) % 65536
+    status = (raw.status if raw.status is not None else np.zeros(n, dtype=np.int64)) & 0x0F
+    for c, s, st in zip(raw.counts.tolist(), seq.tolist(), status.tolist()):
+        yield Frame((c[0], c[1], c[2], c[3]), s, st)
 
 
 class PtyLink:
