@@ -34,7 +34,8 @@ import numpy as np
 from scipy import optimize, stats
 
 from . import kinematics
-from .model import GAINS, OFFSETS, PARAMETER_NAMES, Parameterization, ShoulderModel
+from .model import (GAINS, OFFSETS, PARAMETER_NAMES, Parameterization, ShoulderModel,
+                    parse_param_list)
 from .result import CalibResult
 from .sensors import counts_to_volts
 
@@ -51,6 +52,11 @@ _I_D0 = np.array([PARAMETER_NAMES.index(n) for n in OFFSETS])
 _I_S = np.array([PARAMETER_NAMES.index(n) for n in GAINS])
 _I_A = PARAMETER_NAMES.index("A1x")
 _I_K = PARAMETER_NAMES.index("k1")
+
+#: Inner solve: Gauss-Newton steps at most, and the converged step (rad^2). A step of
+#: 1e-8 rad leaves the residual orthogonal to the orientation to 1e-5 sigma.
+_INNER_ITER = 25
+_INNER_TOL = 1e-16
 
 
 def sigma_volts(model: ShoulderModel) -> float:
@@ -199,9 +205,10 @@ def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
     S, d0 = full[_I_S], full[_I_D0]
     lengths, w = volts * S + d0, 1.0 / (S * sig)
     fk = kinematics.forward_kinematics(geom, lengths, weights=w, R_init=R_init,
-                                       max_iter=50, tol=1e-20)
+                                       max_iter=_INNER_ITER, tol=_INNER_TOL)
     if R_init is not None and cold_check:
-        cold = kinematics.forward_kinematics(geom, lengths, weights=w, max_iter=50, tol=1e-20)
+        cold = kinematics.forward_kinematics(geom, lengths, weights=w, max_iter=_INNER_ITER,
+                                             tol=_INNER_TOL)
         better = cold.consistency_mm < fk.consistency_mm - 1e-9
         if better.any():
             fk = kinematics.ForwardResult(
@@ -228,34 +235,6 @@ def scaled_conditioning(jac: np.ndarray) -> tuple[float, float, np.ndarray, np.n
     smin = float(s[-1])
     cond = float(s[0] / smin) if smin > 0 else math.inf
     return smin, cond, s, vt
-
-
-# -- robust losses --------------------------------------------------------------------------
-
-def _psi(e: np.ndarray, loss: str, c: float) -> tuple[np.ndarray, np.ndarray]:
-    """Influence ``psi = d rho/d e`` and curvature ``d psi/d e`` of a per-pose loss.
-
-    ``rho(e) = c^2 rho_scipy(e^2 / c^2) / 2`` as in ``least_squares(loss, f_scale=c)``.
-    """
-    if loss == "linear":
-        return e, np.ones_like(e)
-    z = (e / c) ** 2
-    if loss == "soft_l1":
-        return e / np.sqrt(1.0 + z), (1.0 + z) ** -1.5
-    if loss == "huber":
-        inside = z <= 1.0
-        return np.where(inside, e, c * np.sign(e)), inside.astype(float)
-    raise ValueError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
-
-
-def _covariance(jac: np.ndarray, e: np.ndarray, loss: str, c: float) -> np.ndarray:
-    """Parameter covariance: ``(J^T J)^-1`` for ``linear``, the Huber sandwich otherwise."""
-    if loss == "linear":
-        return np.linalg.pinv(jac.T @ jac, rcond=1e-14, hermitian=True)
-    psi, dpsi = _psi(e, loss, c)
-    A = np.linalg.pinv((jac * dpsi[:, None]).T @ jac, rcond=1e-14, hermitian=True)
-    Bm = (jac * (psi ** 2)[:, None]).T @ jac
-    return A @ Bm @ A
 
 
 # -- the fit ----------------------------------------------------------------------------------
@@ -314,7 +293,9 @@ class _Problem:
 
 
 def _solve(model: ShoulderModel, param: Parameterization, volts: np.ndarray, x0: np.ndarray,
-           loss: str, f_scale: float, max_nfev: int, *, cold_check: bool) -> _Run:
+           loss: str, f_scale: float, max_nfev: int, *, cold_check: bool,
+           x0_report: np.ndarray | None = None, before: _Run | None = None) -> _Run:
+    """One least-squares run from ``x0``; ``before`` (an earlier stage) adds its counts."""
     prob = _Problem(model, param, volts, None, cold_check)
     try:
         sol = optimize.least_squares(prob.fun, x0, jac=prob.jac, method="trf", loss=loss,
@@ -337,9 +318,11 @@ def _solve(model: ShoulderModel, param: Parameterization, volts: np.ndarray, x0:
                                  r=np.full((n, 4), np.nan), nvec=np.full((n, 4), np.nan),
                                  R=np.broadcast_to(np.eye(3), (n, 3, 3)).copy(),
                                  inner_converged=np.zeros(n, bool))
-    psi_cost = _robust_cost(terms.e, loss, f_scale)
-    return _Run(x0=x0, x=x, cost=psi_cost, lsq_status=status, nfev=nfev, njev=njev,
-                terms=terms)
+    if before is not None:
+        nfev, njev = nfev + before.nfev, njev + before.njev
+    return _Run(x0=x0 if x0_report is None else x0_report, x=x,
+                cost=_robust_cost(terms.e, loss, f_scale), lsq_status=status, nfev=nfev,
+                njev=njev, terms=terms)
 
 
 def _robust_cost(e: np.ndarray, loss: str, c: float) -> float:
@@ -355,7 +338,7 @@ def _robust_cost(e: np.ndarray, loss: str, c: float) -> float:
     return float(0.5 * c * c * np.sum(rho))
 
 
-def _start_points(param: Parameterization, model: ShoulderModel, starts: int,
+def _start_points(param: Parameterization, starts: int,
                   offset_spread_mm: float, gain_spread: float, seed: int) -> list[np.ndarray]:
     """The model's own values first, then ``starts - 1`` deterministic perturbations.
 
@@ -383,7 +366,7 @@ def _subsample(n: int, size: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, size).round().astype(int))
 
 
-def fit_ml(counts: np.ndarray, model: ShoulderModel, names: Iterable[str], *,
+def fit_ml(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str], *,
            loss: str = "linear", f_scale: float = 3.0, flag_sigma: float = 5.0,
            starts: int = 4, start_offset_mm: float = 20.0, start_gain: float = 0.02,
            screen_poses: int = 1500, max_nfev: int = 100, chi2_alpha: float = 1e-3,
@@ -397,9 +380,9 @@ def fit_ml(counts: np.ndarray, model: ShoulderModel, names: Iterable[str], *,
     model : ShoulderModel
         The start point and the fixed parameters (and the A/D noise, which weights
         every leg: ``sigma_i = S_i sigma_V``, ``model.noise_mm``).
-    names : iterable of str
-        Spec names of the parameters to fit (blueprint ties via
-        ``model.parameterization``).
+    names : str or iterable of str
+        Spec names of the parameters to fit, or a list with groups such as
+        ``"offsets,geometry"`` (blueprint ties via ``model.parameterization``).
     loss : {"linear", "soft_l1", "huber"}
         Per-pose loss on ``e_k`` (sigma units); ``linear`` is the plain ML estimate.
     f_scale : float
@@ -434,7 +417,7 @@ def fit_ml(counts: np.ndarray, model: ShoulderModel, names: Iterable[str], *,
     ValueError
         For bad ``counts``, ``names``, ``loss`` or option values.
     """
-    names = tuple(names)
+    names = parse_param_list(names) if isinstance(names, str) else tuple(names)
     if loss not in LOSSES:
         raise ValueError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
     for key, val in (("f_scale", f_scale), ("flag_sigma", flag_sigma)):
@@ -450,18 +433,50 @@ def fit_ml(counts: np.ndarray, model: ShoulderModel, names: Iterable[str], *,
     if m <= n:
         return _too_few(model, param, m, loss)
 
-    # Screening: every start on an evenly spaced subset, then the best on all poses.
+    # Screening: every start on an evenly spaced subset (plain least squares first, which
+    # has the wider basin, then the robust loss), then the best on all poses.
     sub = _subsample(m, screen_poses)
-    runs = [_solve(model, param, volts[sub], x0, loss, f_scale, max_nfev, cold_check=True)
-            for x0 in _start_points(param, model, starts, start_offset_mm, start_gain, seed)]
+    runs = []
+    for x0 in _start_points(param, starts, start_offset_mm, start_gain, seed):
+        run = _solve(model, param, volts[sub], x0, "linear", f_scale, max_nfev, cold_check=True)
+        if loss != "linear":
+            run = _solve(model, param, volts[sub], run.x, loss, f_scale, max_nfev,
+                         cold_check=True, x0_report=x0, before=run)
+        runs.append(run)
     best = _pick(runs, param.x0)
-    if len(sub) == m:
-        final = best
-    else:
-        final = _solve(model, param, volts, best.x, loss, f_scale, max_nfev, cold_check=False)
+    final = best if len(sub) == m else _solve(model, param, volts, best.x, loss, f_scale,
+                                              max_nfev, cold_check=False, before=best)
+    keep = np.ones(m, dtype=bool)
+    if loss != "linear":
+        final, keep = _reject(model, param, volts, final, flag_sigma, f_scale, max_nfev)
     start_report = _compare_starts(runs, best, param)
-    return _result(model, param, volts, final, loss, f_scale, flag_sigma, chi2_alpha,
+    return _result(model, param, volts, final, keep, loss, f_scale, flag_sigma, chi2_alpha,
                    start_report, screened_on=len(sub))
+
+
+def _reject(model: ShoulderModel, param: Parameterization, volts: np.ndarray, run: _Run,
+            flag_sigma: float, f_scale: float, max_nfev: int) -> tuple[_Run, np.ndarray]:
+    """After a robust fit: drop poses beyond ``flag_sigma``, refit by plain ML, repeat.
+
+    A bounded-influence loss still lets every outlier pull by about ``f_scale``; the
+    rejection removes that bias and leaves the ML estimate (and its covariance) of the
+    clean poses. Stops when the flagged set no longer changes (three rounds at most).
+    """
+    keep = np.abs(run.terms.e) <= flag_sigma
+    for _ in range(3):
+        if keep.all() or keep.sum() <= len(run.x):
+            break
+        inl = _solve(model, param, volts[keep], run.x, "linear", f_scale, max_nfev,
+                     cold_check=False, before=run)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            terms = reduced_terms(model, param, inl.x, volts, run.terms.R)
+        run = _Run(x0=run.x0, x=inl.x, cost=inl.cost, lsq_status=inl.lsq_status,
+                   nfev=inl.nfev, njev=inl.njev, terms=terms)
+        new = np.abs(terms.e) <= flag_sigma
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    return run, keep
 
 
 def _too_few(model: ShoulderModel, param: Parameterization, m: int, loss: str) -> CalibResult:
@@ -525,10 +540,11 @@ def _compare_starts(runs: Sequence[_Run], best: _Run, param: Parameterization) -
 
 
 def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, run: _Run,
-            loss: str, f_scale: float, flag_sigma: float, alpha: float,
+            keep: np.ndarray, loss: str, f_scale: float, flag_sigma: float, alpha: float,
             start_report: dict[str, Any], screened_on: int) -> CalibResult:
     t = run.terms
     m, n = len(volts), len(param.names)
+    Jk, ek = t.jac[keep], t.e[keep]
     status = _LSQ_STATUS.get(run.lsq_status, -1)
     message = _LSQ_MESSAGE.get(run.lsq_status, "")
     finite = np.all(np.isfinite(t.e)) and np.all(np.isfinite(t.jac))
@@ -540,8 +556,8 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
     except ValueError:
         fitted, status, message = model, -1, ""
     if finite:
-        smin, cond, svals, vt = scaled_conditioning(t.jac)
-        cov = _covariance(t.jac, t.e, loss, f_scale)
+        smin, cond, svals, vt = scaled_conditioning(Jk)
+        cov = np.linalg.pinv(Jk.T @ Jk, rcond=1e-14, hermitian=True)
     else:
         smin, cond, svals, vt = 0.0, math.inf, np.zeros(n), np.eye(n)
         cov = np.full((n, n), np.nan)
@@ -549,28 +565,24 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
         status, message = -2, ""
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
     sig_mm = sigma_volts(model) * fitted.gains
-    rms_mm = float(np.sqrt(np.mean(t.e ** 2)) * np.sqrt(np.mean(sig_mm ** 2)))
-    diagnostics: dict[str, Any] = {"loss": loss, "f_scale": f_scale}
+    rms_mm = float(np.sqrt(np.mean(ek ** 2)) * np.sqrt(np.mean(sig_mm ** 2)))
+    diagnostics: dict[str, Any] = {"loss": loss, "f_scale": f_scale,
+                                   "rejected": int(m - keep.sum())}
     if finite:
         diagnostics.update(diagnose(fitted, param, volts, t, flag_sigma, alpha))
-    diagnostics["correlation"] = _corr(cov).tolist()
     diagnostics["identifiability"] = _identifiability(param.names, svals, vt, cond, smin)
     diagnostics.update(start_report)
     diagnostics["screened_on_poses"] = screened_on
     diagnostics["inner_unconverged_poses"] = int(np.sum(~t.inner_converged))
     if start_report.get("starts_disagree") and status > 0:
         message = (message or "converged") + "; warning: starts reached different optima"
-    return CalibResult(
+    res = CalibResult(
         method="ml", names=param.names, x=run.x.copy(), std=std, cov=cov, model=fitted,
         status=status, iterations=run.njev, nfev=run.nfev, residual_rms_mm=rms_mm,
-        sigma_min=smin, condition=cond, samples=m, poses_used=m, jac=t.jac,
+        sigma_min=smin, condition=cond, samples=m, poses_used=int(keep.sum()), jac=t.jac,
         message=message, diagnostics=diagnostics)
-
-
-def _corr(cov: np.ndarray) -> np.ndarray:
-    s = np.sqrt(np.clip(np.diag(cov), 0, None))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return cov / np.outer(s, s)
+    res.diagnostics["correlation"] = res.correlation.tolist()
+    return res
 
 
 def _identifiability(names: tuple[str, ...], svals: np.ndarray, vt: np.ndarray,
@@ -670,7 +682,8 @@ def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarr
 
 # -- for pose selection and the simulator ----------------------------------------------------
 
-def pose_jacobian(counts: np.ndarray, model: ShoulderModel, names: Iterable[str]) -> np.ndarray:
+def pose_jacobian(counts: np.ndarray, model: ShoulderModel,
+                  names: str | Iterable[str]) -> np.ndarray:
     """Per-pose rows of the reduced identification Jacobian at the model's values.
 
     Returns
@@ -685,12 +698,14 @@ def pose_jacobian(counts: np.ndarray, model: ShoulderModel, names: Iterable[str]
         For bad ``counts`` or ``names``.
     """
     volts = counts_to_volts(check_counts(counts, model), model)
-    param = model.parameterization(tuple(names))
+    param = model.parameterization(
+        parse_param_list(names) if isinstance(names, str) else tuple(names))
     t = reduced_terms(model, param, param.x0, volts)
     return t.jac[:, None, :]
 
 
-def cramer_rao(model_true: ShoulderModel, R_true: np.ndarray, names: Iterable[str]) -> np.ndarray:
+def cramer_rao(model_true: ShoulderModel, R_true: np.ndarray,
+               names: str | Iterable[str]) -> np.ndarray:
     """Cramer-Rao bound on the covariance of ``names`` for given true orientations.
 
     The Fisher information of all four legs (Gaussian A/D noise ``sigma_V``, the model's)
@@ -713,7 +728,8 @@ def cramer_rao(model_true: ShoulderModel, R_true: np.ndarray, names: Iterable[st
     R = np.asarray(R_true, dtype=float)
     if R.ndim != 3 or R.shape[1:] != (3, 3):
         raise ValueError(f"R_true: expected shape (N, 3, 3), got {R.shape}")
-    param = model_true.parameterization(tuple(names))
+    param = model_true.parameterization(
+        parse_param_list(names) if isinstance(names, str) else tuple(names))
     full = model_true.full_vector()
     geom = model_true.geometry()
     d = kinematics.inverse_kinematics(geom, R)
