@@ -10,7 +10,7 @@ from .estimate import LOSSES, METHODS, PAPER_POSES, check_counts, fit, identifia
 from .model import (GROUPS, PARAMETER_NAMES, ModelError, Parameterization, ShoulderModel,
                     default_model, load_file, load_string, parse_param_list)
 from .observability import (IdentifiabilityReport, Observability, WeakDirection, column_scale,
-                            observability, sandwich_covariance)
+                            observability_indices, sandwich_covariance)
 from .paper import fit_paper
 from .poses import PoseSelection, select_poses, subset_observability
 from .result import STATUS_MESSAGES, CalibResult
@@ -25,7 +25,7 @@ __all__ = [
     "default_model", "load_file", "load_string", "parse_param_list",
     # estimators and their analysis
     "fit_paper", "CalibResult", "STATUS_MESSAGES",
-    "observability", "Observability", "column_scale", "sandwich_covariance",
+    "observability_indices", "Observability", "column_scale", "sandwich_covariance",
     "IdentifiabilityReport", "WeakDirection",
     "select_poses", "PoseSelection", "subset_observability",
     # simulation

@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-__all__ = ["column_scale", "Observability", "observability", "sandwich_covariance",
+__all__ = ["column_scale", "Observability", "observability_indices", "sandwich_covariance",
            "WeakDirection", "IdentifiabilityReport", "identifiability"]
 
 #: Singular values below this fraction of the largest count as zero (rank deficiency).
@@ -102,7 +102,7 @@ class Observability:
                 "measurements": self.measurements, "column_scaled": self.scaled}
 
 
-def observability(jac: np.ndarray, *, scale: bool = True,
+def observability_indices(jac: np.ndarray, *, scale: bool = True,
                   measurements: int | None = None) -> Observability:
     """Singular values and indices of ``jac``, column-scaled first (eq. 7) by default.
 
@@ -329,7 +329,7 @@ def identifiability(jac: np.ndarray, names: Sequence[str], *,
         J = g[:, None, :]
         cov = sandwich_covariance(J, np.full((g.shape[0], 1, 1), noise_std ** 2))
         poses = int(np.asarray(jac).shape[0])
-    ix = observability(g)
+    ix = observability_indices(g)
     gh = column_scale(g)[0]
     # Right singular vectors, all n of them even with fewer rows than parameters.
     Vt = np.linalg.svd(gh if gh.shape[0] >= n else gh.T @ gh, full_matrices=False)[2]

@@ -40,7 +40,7 @@ import numpy as np
 
 from . import kinematics
 from .model import ModelError, Parameterization, ShoulderModel, parse_param_list
-from .observability import column_scale, observability, sandwich_covariance
+from .observability import column_scale, observability_indices, sandwich_covariance
 from .result import CalibResult
 from .sensors import counts_to_volts
 
@@ -224,24 +224,22 @@ def pose_jacobian(counts: np.ndarray, model: ShoulderModel,
 
 
 def _result(status: int, param: Parameterization, model: ShoulderModel, x: np.ndarray,
-            ev: PaperEvaluation | None, it: int, nfev: int, samples: int,
-            extra: dict) -> CalibResult:
+            ev: PaperEvaluation | None, u: np.ndarray | None, it: int, nfev: int,
+            samples: int, extra: dict) -> CalibResult:
     n = len(param.names)
     fitted = param.apply(model, x)
-    if ev is None or ev.usable.sum() == 0:
+    if ev is None or u is None or u.sum() == 0:
         return CalibResult(method="paper", names=param.names, x=x, std=np.full(n, np.inf),
                            cov=np.full((n, n), np.nan), model=fitted, status=status,
                            iterations=it, nfev=nfev, residual_rms_mm=float("nan"),
                            sigma_min=0.0, condition=float("inf"), samples=samples,
-                           poses_used=0 if ev is None else int(ev.usable.sum()),
-                           diagnostics=extra)
-    u = ev.usable
+                           poses_used=0, diagnostics=extra)
     blocks = ev.jac_full[u] @ param.T                        # (m, 4, n)
     J = blocks.reshape(-1, n)
     full = param.full(x)
     Sigma = residual_covariance(ev, _noise_mm(model, full))[u]
     cov = sandwich_covariance(blocks, Sigma)
-    obs = observability(J)
+    obs = observability_indices(J)
     f = ev.f[u].ravel()
     dof = max(f.size - n, 1)
     Jh, h = column_scale(J)
@@ -321,17 +319,29 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
     try:
         ev = evaluate(volts, model, param.full(x), min_margin=min_margin)
     except ModelError as exc:
-        return _result(-1, param, model, x, None, 0, nfev, len(c), {"error": str(exc)})
+        return _result(-1, param, model, x, None, None, 0, nfev, len(c), {"error": str(exc)})
+    # The poses in use only ever shrink: a pose that drifts across the margin while
+    # the parameters move is dropped for good, so the cost never switches between
+    # two pose sets and the iteration cannot cycle.
+    u = ev.usable.copy()
     status, it = 0, 0
     for it in range(1, max_iter + 1):
-        u = ev.usable
         if u.sum() < n:
             status = -3
             break
         J = (ev.jac_full[u] @ param.T).reshape(-1, n)
         f = ev.f[u].ravel()
         Jh, h = column_scale(J)
-        dx = h * np.linalg.lstsq(Jh, -f, rcond=None)[0]
+        dxh = np.linalg.lstsq(Jh, -f, rcond=None)[0]
+        dx = h * dxh
+        cost = float(f @ f)
+        predicted = cost - float(np.sum((f + Jh @ dxh) ** 2))
+        if np.linalg.norm(dx) <= xtol * (xtol + np.linalg.norm(x)):
+            status = 1
+            break
+        if predicted <= ftol * cost:
+            status = 2                 # the linear model promises no further reduction
+            break
         t, accepted = 1.0, None
         for _ in range(max_halvings + 1):
             try:
@@ -341,11 +351,11 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
                 trial = None
             nfev += 1
             if trial is not None:
-                both = ev.usable & trial.usable
+                both = u & trial.usable
                 old = float(np.sum(ev.f[both] ** 2))
                 new = float(np.sum(trial.f[both] ** 2))
                 if both.sum() >= n and new <= old:
-                    accepted = (trial, old, new)
+                    accepted = (trial, both, old, new)
                     break
             t *= 0.5
         if accepted is None:
@@ -353,7 +363,7 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
             break
         step = t * dx
         x = x + step
-        ev, old, new = accepted
+        ev, u, old, new = accepted
         if np.linalg.norm(step) <= xtol * (xtol + np.linalg.norm(x)):
             status = 1
             break
@@ -362,9 +372,9 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
             break
     result_status = status
     if status > 0:
-        obs = observability((ev.jac_full[ev.usable] @ param.T).reshape(-1, n))
+        obs = observability_indices((ev.jac_full[u] @ param.T).reshape(-1, n))
         if not obs.condition <= max_condition:
             result_status = -2
-    excluded = np.flatnonzero(~ev.usable)
-    return _result(result_status, param, model, x, ev, it, nfev, len(c), {
+    excluded = np.flatnonzero(~u)
+    return _result(result_status, param, model, x, ev, u, it, nfev, len(c), {
         "excluded_poses": int(excluded.size), "excluded_indices": excluded.tolist()})
