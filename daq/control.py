@@ -243,11 +243,17 @@ class ControlClient:
 
     def call(self, cmd: str, **args: Any) -> Any:
         """Send ``cmd`` with ``args``; the ``result`` of the reply."""
+        sent: OSError | None = None
         try:
-            self._sock.sendall(json.dumps({"cmd": cmd, **args}).encode() + b"\n")
+            try:
+                self._sock.sendall(json.dumps({"cmd": cmd, **args}).encode() + b"\n")
+            except (BrokenPipeError, ConnectionResetError) as exc:
+                sent = exc                  # it may have said why before closing: read it
             while b"\n" not in self._buf:
                 chunk = self._sock.recv(1 << 20)
                 if not chunk:
+                    if sent is not None:
+                        raise sent
                     raise ControlError("daqd closed the connection")
                 self._buf += chunk
         except TimeoutError:

@@ -238,11 +238,13 @@ class SessionWriter:
                  split: SplitPolicy = SplitPolicy(), chunk_seconds: float = 0.5,
                  chunk_size_kb: int = 256, fsync: str = "chunk",
                  start_ns: int | None = None) -> None:
+        if name is not None:
+            check_name(name)
         self.sessions_dir = Path(sessions_dir)
         self.sessions_dir.mkdir(parents=True, exist_ok=True)
         now = time.time_ns() if start_ns is None else start_ns
         sid = new_session_id(self.sessions_dir, now)
-        self.info = SessionInfo(id=sid, name=check_name(name) if name else sid, files=[],
+        self.info = SessionInfo(id=sid, name=sid if name is None else name, files=[],
                                 driver=context.driver, robot_id=context.robot_id,
                                 operator=context.operator,
                                 calibration_version=context.calibration_version)

@@ -1,0 +1,149 @@
+"""The control socket on a real Unix socket: protocol, limits, hostile input, permissions."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import stat
+import threading
+
+import pytest
+
+from daq.control import ControlClient, ControlError, ControlServer, DaemonNotRunning, request
+
+
+def handler(cmd, args):
+    if cmd == "echo":
+        return args
+    if cmd == "boom":
+        raise RuntimeError("kaput")
+    if cmd == "refuse":
+        raise ControlError("no, because")
+    if cmd == "wait":
+        threading.Event().wait(float(args.get("s", 0)))
+        return "done"
+    raise ControlError(f"unknown command {cmd!r}")
+
+
+@pytest.fixture
+def server(tmp_path):
+    s = ControlServer(tmp_path / "run" / "daqd.sock", handler, max_request_bytes=1024,
+                      max_clients=3, idle_timeout=5.0)
+    s.start()
+    yield s
+    s.close()
+
+
+def exchange(path, payload: bytes) -> list[dict]:
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as c:
+        c.settimeout(10)
+        c.connect(str(path))
+        c.sendall(payload)
+        c.shutdown(socket.SHUT_WR)
+        data = b""
+        while chunk := c.recv(65536):
+            data += chunk
+    return [json.loads(line) for line in data.splitlines()]
+
+
+def test_requests_and_replies_as_json_lines(server):
+    assert request(server.path, "echo", a=1, b="x") == {"a": 1, "b": "x"}
+    with ControlClient(server.path) as c:          # many requests on one connection
+        assert [c.call("echo", i=i)["i"] for i in range(5)] == list(range(5))
+    replies = exchange(server.path, b'{"cmd":"echo","n":1}\n\n{"cmd":"echo","n":2}\n')
+    assert [r["result"]["n"] for r in replies] == [1, 2]
+
+
+@pytest.mark.parametrize("payload, needle", [
+    (b"\xff\xfe\n", "not a JSON line"),
+    (b"{not json\n", "not a JSON line"),
+    (b"[1]\n", "expected a JSON object"),
+    (b'"cmd"\n', "expected a JSON object"),
+    (b'{"args": 1}\n', "missing \\\"cmd\\\""),
+    (b'{"cmd": null}\n', "missing"),
+    (b'{"cmd": "refuse"}\n', "no, because"),
+    (b'{"cmd": "boom"}\n', "internal error in boom: RuntimeError: kaput"),
+])
+def test_malformed_requests_get_an_error_and_the_server_carries_on(server, payload, needle):
+    (reply,) = exchange(server.path, payload)
+    assert reply["ok"] is False and needle.replace("\\", "") in reply["error"]
+    assert request(server.path, "echo", still="here") == {"still": "here"}
+
+
+def test_oversized_request_is_refused_without_newline_or_with(server):
+    for payload in (b"x" * 100_000, b'{"cmd":"echo","pad":"' + b"y" * 5000 + b'"}\n'):
+        (reply,) = exchange(server.path, payload)
+        assert reply == {"ok": False, "error": "request longer than 1024 bytes"}
+    assert request(server.path, "echo") == {}
+
+
+def test_client_limit_then_service_resumes(server):
+    holders = [ControlClient(server.path) for _ in range(3)]
+    for h in holders:
+        h.call("echo")                               # each holds a slot
+    with pytest.raises(ControlError, match="too many clients"):
+        request(server.path, "echo")
+    for h in holders:
+        h.close()
+    for _ in range(50):
+        try:
+            assert request(server.path, "echo", ok=1) == {"ok": 1}
+            break
+        except ControlError:
+            threading.Event().wait(0.05)             # slots are released as threads end
+    else:
+        pytest.fail("slots were not released")
+    assert server.rejected >= 1
+
+
+def test_concurrent_clients_each_get_their_own_replies(server):
+    errors, got = [], []
+
+    def worker(k):
+        try:
+            with ControlClient(server.path) as c:
+                for i in range(20):
+                    assert c.call("echo", k=k, i=i) == {"k": k, "i": i}
+            got.append(k)
+        except Exception as exc:  # noqa: BLE001
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert not errors and sorted(got) == [0, 1, 2]
+
+
+def test_socket_mode_and_single_instance(server, tmp_path):
+    mode = stat.S_IMODE(os.stat(server.path).st_mode)
+    assert mode == 0o660
+    other = ControlServer(server.path, handler)
+    with pytest.raises(ControlError, match="already listening"):
+        other.start()
+
+
+def test_stale_socket_is_replaced_and_removed_on_close(tmp_path):
+    path = tmp_path / "daqd.sock"
+    stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    stale.bind(str(path))
+    stale.close()                                    # a socket file nobody listens on
+    s = ControlServer(path, handler, mode=0o600)
+    s.start()
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
+    assert request(path, "echo", x=1) == {"x": 1}
+    s.close()
+    assert not path.exists()
+    s.close()                                        # twice is fine
+    with pytest.raises(DaemonNotRunning, match="daqd is not running"):
+        request(path, "echo")
+
+
+def test_refuses_to_replace_a_file_that_is_not_a_socket(tmp_path):
+    path = tmp_path / "daqd.sock"
+    path.write_text("precious")
+    with pytest.raises(ControlError, match="not a socket"):
+        ControlServer(path, handler).start()
+    assert path.read_text() == "precious"

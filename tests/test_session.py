@@ -1,0 +1,126 @@
+"""The session writer: channels, messages, split parts, the index, names that stay labels."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import jsonschema
+import pytest
+from mcap.reader import make_reader
+
+from daq.live import Derived
+from daq.schemas import CHANNELS
+from daq.session import (SessionContext, SessionWriter, SplitPolicy, check_name, find_session,
+                         is_complete, iter_raw, list_sessions, SessionError)
+from drivers.base import Sample
+
+CTX = SessionContext(robot_id="r1", operator="op", driver="test", config_text="[driver]\n",
+                     calibration_version=None, calibration_json='{"version": null}')
+DERIVED = Derived(lengths_mm=[97.0, 97.1, 97.2, 97.3], quaternion=[0.0, 0.0, 0.0, 1.0],
+                  zyz_deg=[0.0, 0.0, 0.0], consistency_mm=0.02,
+                  residual_mm=[0.01, -0.01, 0.0, 0.0], converged=True, calibration_version=None)
+
+
+def samples(n: int, t0_ns: int = 1_800_000_000_000_000_000, seq0: int = 65530):
+    """n samples 50 ms apart whose seq wraps at 65536."""
+    return [Sample(counts=(2048 + i % 7, 2000, 1999, 4095), seq=(seq0 + i) % 65536,
+                   status=0, t_mono_ns=10**9 + i * 50_000_000,
+                   t_wall_ns=t0_ns + i * 50_000_000, gap=0) for i in range(n)]
+
+
+def write(tmp_path, n, **kw):
+    w = SessionWriter(tmp_path, kw.pop("name", "bench run"), CTX, **kw)
+    w.open()
+    for s in samples(n):
+        w.write_sample(s, DERIVED)
+    w.write_log("warning", "a gap", time.time_ns())
+    return w, w.close()
+
+
+def test_one_message_per_channel_per_sample_and_valid_schemas(tmp_path):
+    w, info = write(tmp_path, 30)
+    assert info.status == "complete" and info.samples == 30 and len(info.files) == 1
+    path = tmp_path / info.files[0]
+    assert is_complete(path)
+    validators = {c.topic: jsonschema.Draft202012Validator(c.schema) for c in CHANNELS}
+    seen: dict[str, int] = {}
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        for schema, channel, msg in r.iter_messages():
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+            assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+            validators[channel.topic].validate(json.loads(msg.data))
+            assert msg.log_time > 0
+    assert seen == {"/lvdt/raw": 30, "/lvdt/length": 30, "/shoulder/tf": 30,
+                    "/shoulder/orientation": 30, "/shoulder/consistency": 30, "/daq/log": 1}
+    rows = list(iter_raw([path]))
+    assert [r[1] for r in rows][:8] == [65530, 65531, 65532, 65533, 65534, 65535, 0, 1]
+    assert rows[0][2] == [2048, 2000, 1999, 4095]
+
+
+def test_schemas_name_foxglove_fields_exactly():
+    by_topic = {c.topic: c.schema for c in CHANNELS}
+    tf, log = by_topic["/shoulder/tf"], by_topic["/daq/log"]
+    assert tf["title"] == "foxglove.FrameTransform"
+    assert set(tf["properties"]) == {"timestamp", "parent_frame_id", "child_frame_id",
+                                     "translation", "rotation"}
+    assert set(tf["properties"]["rotation"]["properties"]) == set("xyzw")
+    assert log["title"] == "foxglove.Log"
+    assert set(log["properties"]) == {"timestamp", "level", "message", "name", "file", "line"}
+    assert "$ref" not in json.dumps(list(by_topic.values()))
+    jsonschema.Draft202012Validator.check_schema(tf)
+
+
+def test_split_by_duration_makes_parts_that_each_explain_themselves(tmp_path):
+    # 100 samples = 5 s, split every 2 s -> 3 parts
+    w, info = write(tmp_path, 100, split=SplitPolicy(duration_s=2.0))
+    assert len(info.files) == 3 and info.samples == 100
+    total = 0
+    for name in info.files:
+        with open(tmp_path / name, "rb") as f:
+            r = make_reader(f)
+            assert [a.name for a in r.iter_attachments()] == ["calibration-blueprint.json"]
+            meta = {m.name: m.metadata for m in r.iter_metadata()}["session"]
+            assert meta["robot_id"] == "r1" and meta["id"] == info.id
+        total += sum(1 for _ in iter_raw([tmp_path / name]))
+    assert total == 100
+    seqs = [r[1] for r in iter_raw([tmp_path / f for f in info.files])]
+    assert len(seqs) == 100 and all((b - a) % 65536 == 1 for a, b in zip(seqs, seqs[1:]))
+
+
+def test_split_by_size(tmp_path):
+    w, info = write(tmp_path, 400, split=SplitPolicy(size_mb=0.02), chunk_size_kb=4)
+    assert len(info.files) >= 2
+    assert sum(1 for _ in iter_raw([tmp_path / f for f in info.files])) == 400
+
+
+def test_index_lists_and_finds_sessions(tmp_path):
+    _, a = write(tmp_path, 3, name="first")
+    _, b = write(tmp_path, 3, name="second")
+    assert a.id != b.id                       # same second: the id gets a suffix
+    listed = list_sessions(tmp_path)
+    assert [s.name for s in listed] == ["first", "second"]
+    assert find_session(tmp_path, "latest").id == b.id
+    assert find_session(tmp_path, "first").id == a.id
+    assert find_session(tmp_path, a.id).name == "first"
+    with pytest.raises(SessionError, match="no session 'third'"):
+        find_session(tmp_path, "third")
+    j = listed[0].as_json(tmp_path)
+    assert j["path"] == str(tmp_path / a.files[0]) and j["samples"] == 3
+    assert j["start_time"].endswith("Z") and j["duration_s"] == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "../etc", "..", "x\\y", "tab\there", "x" * 81])
+def test_a_session_name_is_a_label_never_a_path(bad, tmp_path):
+    with pytest.raises(ValueError, match="session name"):
+        check_name(bad)
+    with pytest.raises(ValueError):
+        SessionWriter(tmp_path, bad, CTX)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_names_are_labels_files_are_named_by_id(tmp_path):
+    _, info = write(tmp_path, 2, name="Réglage LVDT 3 — after swap")
+    assert info.files == [f"{info.id}.mcap"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"{info.id}.json", f"{info.id}.mcap"]
