@@ -1,0 +1,263 @@
+"""Driver benchmarks: parser throughput, and the highest rate each driver sustains.
+
+1. Parsers (drivers.framing): frames per second through ``feed`` in 4 KiB chunks,
+   for clean streams and for streams with noise and corrupted frames between good ones,
+   and CAN payload decoding (built-in layout and cantools via the shipped DBC).
+2. Drivers end to end: the emulator (another process) streams at increasing rates
+   through a pty (serial binary, serial ASCII) or as an SLCAN adapter (can), and this
+   process reads with the driver for a few seconds. A rate is *sustained* when, between
+   the first and last sample received, every sample the emulator sent was delivered
+   (sent log vs received) and the emulator never had to hold back (``unsent``). The
+   ``sim`` driver is sustained when it delivers ``rate x duration`` samples on time
+   (no lag above 20 ms by the end of the run).
+
+Run ``.venv/bin/python bench/bench_drivers.py`` (about 3 minutes; ``--quick``: about
+one) and it rewrites the ``## Drivers`` section of docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from drivers.base import Frame, open_driver  # noqa: E402
+from drivers.emulator import EmulatorProcess, read_sent_log  # noqa: E402
+from drivers.framing import (AsciiParser, AutoParser, BinaryParser, DbcLayout,  # noqa: E402
+                             Lvdt53Layout, encode_ascii, encode_binary, encode_can)
+
+
+def make_frames(n: int) -> list[Frame]:
+    rng = np.random.default_rng(1)
+    c = rng.integers(0, 4096, (n, 4)).tolist()
+    return [Frame(tuple(c[k]), k % 65536, k % 16) for k in range(n)]
+
+
+def noisy(encoded: list[bytes], forbidden: int) -> bytes:
+    """Every 10th frame corrupted (one byte), 5..20 noise bytes before every 5th."""
+    rng = np.random.default_rng(2)
+    out = bytearray()
+    for k, b in enumerate(encoded):
+        if k % 5 == 0:
+            g = rng.integers(0, 256, int(rng.integers(5, 21)), dtype=np.uint8)
+            out += g[g != forbidden].tobytes()
+        if k % 10 == 3:
+            b = bytearray(b)
+            b[len(b) // 2] ^= 0x01
+        out += b
+    return bytes(out)
+
+
+def parse_rate(make_parser, stream: bytes, repeats: int) -> tuple[float, int]:
+    best = 0.0
+    frames = 0
+    for _ in range(repeats):
+        p = make_parser()
+        t = time.perf_counter()
+        frames = 0
+        for i in range(0, len(stream), 4096):
+            frames += len(p.feed(stream[i:i + 4096]))
+        best = max(best, frames / (time.perf_counter() - t))
+    return best, frames
+
+
+def bench_parsers(n: int, repeats: int) -> list[tuple[str, float]]:
+    fs = make_frames(n)
+    binary = [encode_binary(f) for f in fs]
+    ascii_ = [encode_ascii(f) for f in fs]
+    rows = []
+    for label, cls, data in [
+        ("binary, clean", BinaryParser, b"".join(binary)),
+        ("binary, noise + 10% corrupted", BinaryParser, noisy(binary, 0xA5)),
+        ("ascii, clean", AsciiParser, b"".join(ascii_)),
+        ("ascii, noise + 10% corrupted", AsciiParser, noisy(ascii_, ord("$"))),
+        ("auto (binary stream)", AutoParser, b"".join(binary)),
+    ]:
+        rate, _ = parse_rate(cls, data, repeats)
+        rows.append((label, rate))
+    payloads = [encode_can(f) for f in fs]
+    for label, layout in [("can, built-in 5.3 layout", Lvdt53Layout()),
+                          ("can, cantools (lvdt-adc.dbc)",
+                           DbcLayout(ROOT / "drivers" / "lvdt-adc.dbc", 0x181))]:
+        best = 0.0
+        for _ in range(repeats):
+            m = n if isinstance(layout, Lvdt53Layout) else n // 10
+            t = time.perf_counter()
+            for d in payloads[:m]:
+                layout.decode(d)
+            best = max(best, m / (time.perf_counter() - t))
+        rows.append((label, best))
+    return rows
+
+
+def run_driver(kind: str, rate: float, seconds: float, tmp: Path) -> dict:
+    """Stream at ``rate`` for ``seconds``; what was received against what was sent."""
+    link, log = tmp / f"link-{kind}-{rate:g}", tmp / f"sent-{kind}-{rate:g}.jsonl"
+    framing = {"serial-binary": "binary", "serial-ascii": "ascii", "can-slcan": "slcan"}[kind]
+    if kind == "can-slcan":
+        cfg = {"name": "can", "interface": "slcan", "channel": str(link), "rate_hz": rate,
+               "bus_options": {"sleep_after_open": 0.0}}
+    else:
+        cfg = {"name": "serial", "port": str(link), "framing": framing, "rate_hz": rate}
+    got = []
+    with EmulatorProcess(link, ["--framing", framing, "--rate", str(rate),
+                                "--sent-log", str(log)]):
+        with open_driver(cfg) as drv:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                s = drv.read(0.2)
+                if s is not None:
+                    got.append(s.seq)
+            stats = drv.stats.as_dict()
+    entries = [e for e in read_sent_log(log) if "seq" in e]
+    mod = 256 if kind == "can-slcan" else 65536
+    # locate the first received sample in the log, then walk forward
+    first = next((i for i, e in enumerate(entries) if e["seq"] % mod == got[0]), None) \
+        if got else None
+    if first is None:
+        return {"received": 0, "lost": None, "unsent": None, "stats": stats}
+    window = entries[first:first + len(got) + stats["missing"]]
+    unsent = sum(1 for e in window if e["fate"] == "unsent")
+    sent = sum(1 for e in window if e["fate"] == "sent")
+    return {"received": len(got), "lost": sent - len(got) + unsent, "unsent": unsent,
+            "stats": stats}
+
+
+def run_sim(rate: float, seconds: float) -> dict:
+    with open_driver({"name": "sim", "rate_hz": rate}) as drv:
+        t0 = time.monotonic_ns()
+        n = int(rate * seconds)
+        late = []
+        for k in range(n):
+            s = drv.read(1.0)
+            late.append((s.t_mono_ns - t0) * 1e-9 - k / rate)
+    tail = late[-max(1, n // 10):]
+    return {"received": n, "mean_late_s": float(np.mean(late)),
+            "sustained": max(tail) < 0.02}       # no growing lag by the end
+
+
+def sweep(rates: list[float], seconds: float, tmp: Path) -> dict[str, tuple[float, str]]:
+    best: dict[str, tuple[float, str]] = {}
+    for kind in ("serial-binary", "serial-ascii", "can-slcan"):
+        ok = 0.0
+        note = ""
+        for rate in rates:
+            r = run_driver(kind, rate, seconds, tmp)
+            print(f"  {kind:14s} {rate:8g} Hz: received {r['received']}, lost {r['lost']}, "
+                  f"unsent {r['unsent']}", flush=True)
+            expected = rate * seconds
+            if r["lost"] == 0 and r["received"] >= 0.95 * expected:
+                ok = rate
+            elif r["lost"]:
+                note = f"at {rate:g} Hz: {r['lost']} lost of {r['received'] + r['lost']}"
+                break
+            else:
+                note = (f"at {rate:g} Hz: no loss, but {r['received']} of {expected:.0f} "
+                        "arrived in time (falling behind)")
+                break
+        best[kind] = (ok, note or f"no loss up to the highest rate tried ({rates[-1]:g} Hz)")
+    ok = 0.0
+    note = ""
+    for rate in rates:
+        r = run_sim(rate, min(seconds, 2.0))
+        print(f"  sim            {rate:8g} Hz: mean lateness {r['mean_late_s'] * 1e3:.2f} ms",
+              flush=True)
+        if r["sustained"]:
+            ok = rate
+        else:
+            note = f"falls behind at {rate:g} Hz (lag > 20 ms by the end)"
+            break
+    best["sim"] = (ok, note or f"on time up to the highest rate tried ({rates[-1]:g} Hz)")
+    return best
+
+
+def machine() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        model = re.search(r"Model name:\s*(.+)", out).group(1).strip()
+        cpus = re.search(r"^CPU\(s\):\s*(\d+)", out, re.M).group(1)
+        return f"{model}, {cpus} cores"
+    except (OSError, AttributeError):
+        return platform.processor() or platform.machine()
+
+
+def write_section(text: str) -> None:
+    path = ROOT / "docs" / "benchmarks.md"
+    doc = path.read_text(encoding="utf-8")
+    m = re.search(r"^## Drivers\n.*?(?=^## |\Z)", doc, re.S | re.M)
+    if m:
+        doc = doc[:m.start()] + text + doc[m.end():]
+    else:
+        doc = doc.rstrip("\n") + "\n\n" + text
+    path.write_text(doc, encoding="utf-8")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer frames, rates and seconds")
+    ap.add_argument("--no-write", action="store_true", help="print only")
+    args = ap.parse_args()
+    n, repeats = (20_000, 2) if args.quick else (100_000, 3)
+    rates = ([200, 1000, 5000, 20000] if args.quick
+             else [200, 500, 1000, 2000, 5000, 10000, 20000, 50000])
+    seconds = 1.5 if args.quick else 3.0
+
+    print("parsers:", flush=True)
+    prow = bench_parsers(n, repeats)
+    for label, rate in prow:
+        print(f"  {label:32s} {rate:12,.0f} frames/s", flush=True)
+    print("drivers:", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        best = sweep(rates, seconds, Path(tmp))
+
+    lines = [
+        "## Drivers",
+        "",
+        f"`bench/bench_drivers.py{' --quick' if args.quick else ''}`, "
+        f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {machine()}, "
+        f"Python {platform.python_version()}; the machine was shared with other jobs, "
+        "so rates are lower bounds.",
+        "",
+        f"Parser throughput (best of {repeats}, {n:,} frames, 4 KiB chunks; noisy streams: "
+        "noise before every 5th frame, every 10th frame corrupted):",
+        "",
+        "| parser | frames/s |",
+        "|---|---:|",
+        *[f"| {label} | {rate:,.0f} |" for label, rate in prow],
+        "",
+        f"Highest rate sustained without loss ({seconds:g} s per rate; emulator in another "
+        f"process; rates tried: {', '.join(f'{r:g}' for r in rates)} Hz):",
+        "",
+        "| driver | path | sustained | note |",
+        "|---|---|---:|---|",
+        f"| serial (binary) | pty | {best['serial-binary'][0]:,.0f} Hz | "
+        f"{best['serial-binary'][1]} |",
+        f"| serial (ascii) | pty | {best['serial-ascii'][0]:,.0f} Hz | "
+        f"{best['serial-ascii'][1]} |",
+        f"| can | slcan over pty | {best['can-slcan'][0]:,.0f} Hz | {best['can-slcan'][1]} |",
+        f"| sim | in-process, real time | {best['sim'][0]:,.0f} Hz | {best['sim'][1]} |",
+        "",
+        "A pty has no baud rate: on a real 115200-baud line the binary framing tops out at "
+        "768 frames/s (15 bytes of 10 bits) and ASCII at about 290 frames/s (~40 bytes); "
+        "a 500 kbit/s CAN bus carries about 4,000 8-byte frames/s. The board sends 20/s.",
+        "",
+    ]
+    text = "\n".join(lines)
+    print(text)
+    if not args.no_write:
+        write_section(text)
+
+
+if __name__ == "__main__":
+    main()
