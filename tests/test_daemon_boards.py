@@ -1,0 +1,69 @@
+"""Through the daemon, the serial and CAN drivers record exactly what the board sent.
+
+The board is the emulator process on a pseudo-terminal (binary serial frames, or an
+SLCAN serial-CAN adapter carrying the CAN frames), with noise bytes and corrupted
+frames; its sent log says what each sample became. Every raw message in the session
+must be the next intact sample the board sent, with its counts, status and gap.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from drivers.emulator import EmulatorProcess, read_sent_log
+from test_daemon import Daqd, messages
+
+
+def check_against_sent_log(raw: list[dict], log: list[dict], modulus: int) -> None:
+    sent = [e for e in log if "seq" in e]
+    i = 0
+    for k, m in enumerate(raw):
+        start = i
+        while not (sent[i]["seq"] % modulus == m["seq"] and sent[i]["counts"] == m["counts"]):
+            i += 1
+        assert sent[i]["fate"] == "sent" and sent[i]["status"] == m["status"], sent[i]
+        if k:
+            skipped = sent[start:i]
+            assert all(e["fate"] != "sent" for e in skipped), "an intact sample was lost"
+            assert m["gap"] == len(skipped)
+        i += 1
+
+
+BOARDS = {
+    "serial-binary": ('name = "serial"\nport = "{link}"',
+                      ["--framing", "binary", "--garbage-rate", "0.1", "--corrupt-rate", "0.1"],
+                      65536),
+    "can-slcan": ('name = "can"\ninterface = "slcan"\nchannel = "{link}"\n'
+                  'bus_options = {{ sleep_after_open = 0.0 }}',
+                  ["--framing", "slcan", "--garbage-rate", "0.1", "--corrupt-rate", "0.1"],
+                  256),
+}
+
+
+@pytest.mark.parametrize("board", sorted(BOARDS))
+def test_session_holds_exactly_what_the_board_sent(tmp_path, board):
+    driver, emu_args, modulus = BOARDS[board]
+    link, log = tmp_path / "ttyBOARD", tmp_path / "sent.jsonl"
+    with EmulatorProcess(link, [*emu_args, "--seed", "4", "--sent-log", str(log)]):
+        d = Daqd(tmp_path, driver=driver.format(link=link))
+        try:
+            d.start()
+            info = d.call("record_start", name=board, duration_s=3.0)
+            d.wait_idle(timeout=20)
+            status = d.call("status")
+            assert d.stop() == 0
+        finally:
+            d.close()
+    raw = [m for _, m in messages(Path(info["path"]))["/lvdt/raw"]]
+    # 3 s at 20 Hz: 60 samples made by the board, some of them corrupted on the wire
+    assert abs(len(raw) + sum(m["gap"] for m in raw[1:]) - 60) <= 1
+    check_against_sent_log(raw, read_sent_log(log), modulus)
+    corrupted = sum(1 for e in read_sent_log(log) if e.get("fate") == "corrupted")
+    assert corrupted > 0
+    st = status["driver_stats"]
+    assert st["crc_errors"] + st["invalid"] + st["bytes_skipped"] > 0
+    logs = [m["message"] for _, m in messages(Path(info["path"]))["/daq/log"]]
+    assert any("crc errors" in m or "invalid" in m or "gap" in m for m in logs), logs
