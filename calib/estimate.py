@@ -50,7 +50,7 @@ def check_counts(counts: Any, model: ShoulderModel) -> np.ndarray:
         raise ValueError(f"counts: expected integer A/D counts, got dtype {c.dtype}")
     if not np.all(np.isfinite(c)) or np.any(c != np.rint(c)):
         k, i = np.argwhere(~np.isfinite(c) | (c != np.rint(c)))[0]
-        raise ValueError(f"counts: sample {k}, LVDT {i + 1}: {c[k, i]!r} is not an integer count")
+        raise ValueError(f"counts: sample {k}, LVDT {i + 1}: {c[k, i]} is not an integer count")
     bad = (c < 0) | (c > model.counts_max)
     if bad.any():
         k, i = np.argwhere(bad)[0]
