@@ -160,7 +160,9 @@ def sweep(rates: list[float], seconds: float, tmp: Path) -> dict[str, tuple[floa
             if r["lost"] == 0 and r["received"] >= 0.95 * expected:
                 ok = rate
             elif r["lost"]:
-                note = f"at {rate:g} Hz: {r['lost']} lost of {r['received'] + r['lost']}"
+                note = (f"at {rate:g} Hz: {r['lost']} lost of {r['received'] + r['lost']}, "
+                        f"{r['unsent']} of them held back by the emulator (the reader fell "
+                        "behind, its 64 KiB queue overflowed)")
                 break
             else:
                 note = (f"at {rate:g} Hz: no loss, but {r['received']} of {expected:.0f} "

@@ -28,17 +28,21 @@ import json
 import os
 import select
 import signal
+import subprocess
 import sys
 import time
 import tty
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Iterator
+from typing import IO, TYPE_CHECKING, Iterator
 
 import numpy as np
 
 from .base import Frame
 from .framing import encode_ascii, encode_binary, encode_can
+
+if TYPE_CHECKING:
+    from calib.model import ShoulderModel
 
 __all__ = ["EmulatorFaults", "PtyLink", "BoardEmulator", "EmulatorProcess", "read_sent_log",
            "frames_from_file", "frames_from_simulation", "EMULATOR_FRAMINGS"]
@@ -76,13 +80,26 @@ class EmulatorFaults:
 
 def frames_from_simulation(seed: int = 0, rate_hz: float | None = None,
                            truth: dict[str, float] | None = None,
-                           model: str | None = None) -> Iterator[Frame]:
-    """Endless frames of a simulated shoulder; seq wraps at 65536."""
-    from calib.model import default_model, load_file
+                           model: "ShoulderModel | None" = None) -> Iterator[Frame]:
+    """Endless frames of a simulated shoulder (``model``: default the blueprint, with
+    ``truth`` applied); seq wraps at 65536.
+
+    Raises
+    ------
+    calib.model.ModelError
+        An unknown parameter in ``truth``, at once (not at the first frame).
+    """
+    from calib.model import default_model
+
+    true_model = (model or default_model()).with_values(truth or {})
+    return _simulated(true_model, seed, rate_hz)
+
+
+def _simulated(true_model: "ShoulderModel", seed: int, rate_hz: float | None
+               ) -> Iterator[Frame]:
     from calib.simulate import SimulatedShoulder
 
-    base = load_file(model) if model else default_model()
-    sim = SimulatedShoulder(base.with_values(truth or {}), seed=seed, rate_hz=rate_hz)
+    sim = SimulatedShoulder(true_model, seed=seed, rate_hz=rate_hz)
     block = max(1, min(1000, int(sim.rate_hz)))
     k = 0
     while True:
@@ -94,23 +111,26 @@ def frames_from_simulation(seed: int = 0, rate_hz: float | None = None,
 def frames_from_file(path: str | Path) -> Iterator[Frame]:
     """The samples of a CSV (spec 2) or MCAP (spec 3) file of counts, in order.
 
-    Read by :func:`daq.rawfile.read_raw` (imported here, late: the file formats belong
-    to the daemon's side). Without a ``seq`` column the row index is the seq; a
+    Read at once by :func:`daq.rawfile.read_raw` (imported here, late: the file formats
+    belong to the daemon's side). Without a ``seq`` column the row index is the seq; a
     missing status is 0; status bits 4..7, which the board never sets, are cleared.
 
     Raises
     ------
     ValueError
-        :class:`daq.rawfile.RawFileError`: one line naming the file and the line.
+        :class:`daq.rawfile.RawFileError`, one line naming the file and the line; or
+        the file holds no samples.
     """
     from daq.rawfile import read_raw
 
     raw = read_raw(path)
     n = len(raw)
+    if n == 0:
+        raise ValueError(f"{path}: no samples")
     seq = (raw.seq if raw.seq is not None else np.arange(n)) % 65536
     status = (raw.status if raw.status is not None else np.zeros(n, dtype=np.int64)) & 0x0F
-    for c, s, st in zip(raw.counts.tolist(), seq.tolist(), status.tolist()):
-        yield Frame((c[0], c[1], c[2], c[3]), s, st)
+    return (Frame((c[0], c[1], c[2], c[3]), s, st)
+            for c, s, st in zip(raw.counts.tolist(), seq.tolist(), status.tolist()))
 
 
 class PtyLink:
@@ -358,9 +378,9 @@ class BoardEmulator:
                     k += 1
                 self.sent = k
                 self._flush_out()
-                wake = min(t for t in (t0 + k / self.rate_hz if not exhausted else now + 0.1,
-                                       next_unplug or float("inf"), replug_at or float("inf"),
-                                       now + 0.1))
+                next_due = t0 + k / self.rate_hz if not exhausted else float("inf")
+                wake = min(next_due, next_unplug or float("inf"), replug_at or float("inf"),
+                           now + 0.1)        # 0.1 s: notice stop() soon after a signal
                 fds = [self.pty.master] if self.pty.master is not None else []
                 timeout = max(wake - time.monotonic(), 0.0)
                 if fds:
@@ -385,12 +405,10 @@ class EmulatorProcess:
         self.link = Path(link)
         self.args = list(args)
         self.startup_s = startup_s
-        self.proc: "subprocess.Popen[str] | None" = None
+        self.proc: subprocess.Popen[str] | None = None
         self.stderr = ""                       # the child's stderr, once stopped
 
     def __enter__(self) -> "EmulatorProcess":
-        import subprocess
-
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "daq.cli", "emulate-board", "--link", str(self.link),
              *self.args], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)

@@ -167,8 +167,8 @@ class BinaryParser:
         self._buf.clear()
 
 
-_ASCII_LINE = re.compile(
-    rb"\$(LVDT,(\d{1,5}),(\d{1,4}),(\d{1,4}),(\d{1,4}),(\d{1,4}),(\d{1,3}))\*([0-9A-Fa-f]{2})\r?\n")
+#: Fields are plain decimal digits (leading zeros allowed); ranges are checked after.
+_ASCII_LINE = re.compile(rb"\$(LVDT,(\d+),(\d+),(\d+),(\d+),(\d+),(\d+))\*([0-9A-Fa-f]{2})\r?\n")
 _ASCII_CHECKED = re.compile(rb"\$([^$*\r\n]*)\*([0-9A-Fa-f]{2})\r?\n")
 
 

@@ -13,6 +13,9 @@ show as a gap on the next sample.
 nominal rate, to tell a seq wrap from an outage), ``exclusive`` (true),
 ``reconnect_min_s`` (0.1) and ``reconnect_max_s`` (5) for the backoff, ``wait_for_port``
 (false: a port that cannot be opened at start is an error; true: keep trying).
+
+``read(timeout)`` polls the port in slices of 50 ms, so it may return up to that much
+after ``timeout``; a frame is returned as soon as its last byte is in.
 """
 
 from __future__ import annotations

@@ -4,12 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import TYPE_CHECKING, Iterator
 
 from ..errors import CliError
-
-if TYPE_CHECKING:
-    from drivers.base import Frame
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -99,43 +95,33 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(f"--truth: {exc}", exit_code=2) from None
     if args.source:
-        frames = frames_from_file(args.source)
-        try:                                    # fail now on an unreadable file, not mid-run
-            first = next(frames)
-        except StopIteration:
-            raise CliError(f"{args.source}: no samples") from None
-        except ValueError as exc:
-            raise CliError(str(exc)) from None
-        frames = _chain(first, frames)
-    else:
         try:
-            frames = frames_from_simulation(args.seed, args.rate, truth, args.model)
-            first = next(frames)
-        except ValueError as exc:
+            frames = frames_from_file(args.source)
+        except ValueError as exc:               # RawFileError: file and line named
             raise CliError(str(exc)) from None
-        frames = _chain(first, frames)
+        rate = args.rate or 20.0
+    else:
+        from calib.model import default_model, load_file
+        try:
+            model = load_file(args.model) if args.model else default_model()
+            rate = args.rate or model.rate_hz
+            frames = frames_from_simulation(args.seed, rate, truth, model)
+        except ValueError as exc:                # ModelError: file and key named
+            raise CliError(str(exc)) from None
     faults = EmulatorFaults(garbage_rate=args.garbage_rate, corrupt_rate=args.corrupt_rate,
                             drop_rate=args.drop_rate, unplug_after_s=args.unplug_after,
                             replug_after_s=args.replug_after, unplug_count=args.unplug_count)
     log = open(args.sent_log, "w", encoding="utf-8") if args.sent_log else None
     try:
-        emu = BoardEmulator(frames, args.framing, args.link, args.rate or 20.0, faults=faults,
+        emu = BoardEmulator(frames, args.framing, args.link, rate, faults=faults,
                             seed=args.seed, sent_log=log, count=args.count,
                             frame_id=args.frame_id, start_delay_s=args.start_delay)
         install_signal_handlers(emu)
         report(f"{args.framing} at {emu.rate_hz:g} Hz on {args.link}"
                + (f" from {args.source}" if args.source else " (simulated shoulder)"))
-        try:
-            emu.run()
-        except ValueError as exc:               # a bad row further into --from FILE
-            raise CliError(str(exc)) from None
+        emu.run()
         report(f"stopped after {emu.sent} samples")
     finally:
         if log is not None:
             log.close()
     return 0
-
-
-def _chain(first: Frame, rest: Iterator[Frame]) -> Iterator[Frame]:
-    yield first
-    yield from rest
