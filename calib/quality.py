@@ -22,17 +22,24 @@ channel as ``LVDT n``:
 Samples with a clipped count or a fault bit, below those limits, are left out of
 the fit (``usable``) with a warning. The functions are pure: they report, and the
 caller (``daq``) decides to refuse.
+
+After a fit, :func:`check_consistency` measures how well the calibrated model makes
+the four sensors agree on every sample (whatever the estimator), so that a fit that
+converged on a wrong premise (a wrong bench gain) can be refused too.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from .model import ShoulderModel
+
 __all__ = ["QualityLimits", "ChannelStats", "Problem", "QualityReport", "check_samples",
-           "distinct_poses", "required_poses"]
+           "distinct_poses", "required_poses", "Consistency", "check_consistency"]
 
 
 @dataclass(frozen=True)
@@ -288,3 +295,61 @@ def check_samples(counts: np.ndarray, *, n_params: int, counts_max: int = 4095,
             {**{f"span_counts_lvdt{i}": v for i, v in low}, "required": span_min}))
     return QualityReport(problems=tuple(problems), warnings=tuple(warnings), usable=usable,
                          channels=tuple(stats), samples=m, poses=poses, poses_required=need)
+
+
+@dataclass(frozen=True)
+class Consistency:
+    """How well a calibrated model explains samples: the redundant-sensor disagreement.
+
+    With four LVDTs on three degrees of freedom, each sample's best orientation
+    leaves one residual ``e_k`` (sigma units: the legs weighted by their A/D noise,
+    paper section 3.2's closed loop). For a right model ``e_k`` is standard normal.
+
+    Attributes
+    ----------
+    rms_sigma : float
+        RMS of ``e_k`` over the samples within ``flag_sigma``; about 1 when the model
+        and the A/D noise are right.
+    rms_mm : float
+        The same, times the RMS leg noise, mm.
+    samples, flagged : int
+        Samples used, and samples beyond ``flag_sigma`` (left out of the RMS).
+    """
+
+    rms_sigma: float
+    rms_mm: float
+    samples: int
+    flagged: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def check_consistency(counts: np.ndarray, model: "ShoulderModel",
+                      flag_sigma: float = 5.0) -> Consistency:
+    """The redundant-sensor disagreement of ``model`` on ``counts`` (after a fit).
+
+    A fit may converge and still leave the sensors disagreeing (a wrong bench gain,
+    a slipping sensor, too few poses for the parameters): this measures it on every
+    sample, whatever the method.
+
+    Parameters
+    ----------
+    counts : array, shape (N, 4)
+        Raw counts (the usable samples).
+    model : ShoulderModel
+        The calibrated model.
+    flag_sigma : float
+        Samples with ``|e_k|`` above this are counted as flagged and left out.
+    """
+    from . import ml
+    from .sensors import counts_to_volts
+
+    param = model.parameterization(("d01",))
+    terms = ml.reduced_terms(model, param, param.x0, counts_to_volts(counts, model))
+    e = terms.e
+    keep = np.isfinite(e) & (np.abs(e) <= flag_sigma)
+    rms = float(np.sqrt(np.mean(e[keep] ** 2))) if keep.any() else float("inf")
+    leg_mm = float(np.sqrt(np.mean(model.noise_mm ** 2)))
+    return Consistency(rms_sigma=rms, rms_mm=rms * leg_mm, samples=int(keep.sum()),
+                       flagged=int((~keep).sum()))

@@ -140,3 +140,16 @@ def test_bad_arguments(counts):
         check_samples(counts, n_params=0)
     r = check_samples(np.empty((0, 4), dtype=int), n_params=4)
     assert _kinds(r) == [("samples", None)]
+
+
+def test_consistency_of_a_calibrated_model(model):
+    """The right model makes the four LVDTs agree to the A/D noise; a wrong gain does not."""
+    from calib.quality import check_consistency
+    sim = simulate(model, 30.0, seed=12, truth={"d03": 100.7})
+    right = check_consistency(sim.counts, model.with_values({"d03": 100.7}))
+    assert 0.9 < right.rms_sigma < 1.1 and right.flagged == 0 and right.samples == 600
+    assert right.rms_mm == pytest.approx(right.rms_sigma * model.noise_mm[0])
+    wrong_offset = check_consistency(sim.counts, model)             # 3.7 mm off on LVDT 3
+    assert wrong_offset.flagged > 300
+    wrong_gain = check_consistency(sim.counts, model.with_values({"d03": 100.7, "S3": 3.3}))
+    assert wrong_gain.rms_sigma > 2 * right.rms_sigma or wrong_gain.flagged > 30

@@ -24,15 +24,22 @@ from ..errors import CliError
 if TYPE_CHECKING:  # heavy modules load only when a command runs
     from calib.model import ShoulderModel
     from calib.result import CalibResult
+    from calib.quality import Consistency
     from calib.store import CalibrationRecord, CalibrationStore
 
-__all__ = ["register", "MAX_CONDITION", "METHODS", "LOSSES"]
+__all__ = ["register", "refusal", "parse_gains", "MAX_CONDITION", "MAX_DISAGREEMENT_SIGMA",
+           "MAX_FLAGGED", "METHODS", "LOSSES"]
 
 #: Refuse a fit whose column-scaled condition number (eq. 14) exceeds this. A
 #: well-posed offsets+geometry fit over a few minutes of motion is near 10-30; above
 #: 1000 the data do not separate the parameters and the result is noise along the
 #: weakest direction (``daqctl calib identifiability`` shows which).
 MAX_CONDITION = 1000.0
+#: Refuse a calibration that leaves the four LVDTs disagreeing by more than this
+#: (RMS, in units of the A/D noise; 1 is a perfect model) on the usable samples, or
+#: that leaves more than :data:`MAX_FLAGGED` of them beyond 5 sigma.
+MAX_DISAGREEMENT_SIGMA = 2.0
+MAX_FLAGGED = 0.05
 METHODS = ("ml", "paper")
 LOSSES = ("linear", "soft_l1", "huber")
 
@@ -140,6 +147,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "directions and nearly dependent parameters, at the starting point a "
                     "recalibration would use.")
     _add_source_args(ident, params_default=None)
+    ident.add_argument("--poses", type=_poses_arg, default="all", metavar="all|M",
+                       help="every sample (default) or M poses selected as recalibrate would")
     ident.add_argument("--json", action="store_true", help="print JSON")
     ident.set_defaults(func=cmd_identifiability)
 
@@ -180,14 +189,18 @@ def _add_source_args(p: argparse.ArgumentParser, params_default: str | None) -> 
 
 # -- shared steps --------------------------------------------------------------------
 
+def _config(args: argparse.Namespace):  # -> daq.config.DaemonConfig
+    from ..config import ConfigError, load_config
+    try:
+        return load_config(args.config)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+
+
 def _state_dir(args: argparse.Namespace) -> Path:
     if getattr(args, "state_dir", None):
         return Path(args.state_dir)
-    from ..config import ConfigError, load_config
-    try:
-        return load_config(args.config).paths.state_dir
-    except ConfigError as exc:
-        raise CliError(str(exc)) from None
+    return _config(args).paths.state_dir
 
 
 def _store(args: argparse.Namespace) -> "CalibrationStore":
@@ -195,12 +208,19 @@ def _store(args: argparse.Namespace) -> "CalibrationStore":
     return CalibrationStore(_state_dir(args))
 
 
-def _load_model(path: str | None) -> "ShoulderModel":
+def _load_model(path: str | Path | None) -> "ShoulderModel":
     from calib.model import ModelError, default_model, load_file
     try:
         return load_file(path) if path else default_model()
     except ModelError as exc:
         raise CliError(str(exc)) from None
+
+
+def _base_model(args: argparse.Namespace) -> "ShoulderModel":
+    """``--model``, else the daemon's ``[robot] model``, else the blueprint."""
+    if args.model:
+        return _load_model(args.model)
+    return _load_model(_config(args).robot.model)
 
 
 def _store_call(fn, *args):  # noqa: ANN001 - a store method and its arguments
@@ -216,7 +236,7 @@ class _Start:
 
     def __init__(self, args: argparse.Namespace):
         from calib.model import ModelError
-        self.base = _load_model(args.model)
+        self.base = _base_model(args)
         self.store = _store(args)
         self.active = _store_call(self.store.active)
         try:
@@ -258,13 +278,16 @@ def _read_checked(path: str, names: tuple[str, ...], model: "ShoulderModel"):
     return raw, report
 
 
-def refusal(result: "CalibResult", max_condition: float) -> str | None:
+def refusal(result: "CalibResult", consistency: "Consistency | None",
+            max_condition: float) -> str | None:
     """Why a fit must not become a calibration (one line), or None when it may.
 
     Refused: not converged (diverged, ill-conditioned, too few poses, out of
     iterations); condition number above ``max_condition``; a non-finite standard
     deviation; the ML chi-square test failing (residuals larger than the model's A/D
-    noise explains: a slipping sensor, a wrong gain or geometry).
+    noise explains: a slipping sensor, a wrong gain or geometry); the fitted model
+    leaving the sensors disagreeing on the samples by more than
+    :data:`MAX_DISAGREEMENT_SIGMA` or flagging more than :data:`MAX_FLAGGED` of them.
     """
     numbers = (f"residual RMS {result.residual_rms_mm:.4g} mm, sigma_min "
                f"{result.sigma_min:.3g}, condition {result.condition:.4g}, "
@@ -279,26 +302,39 @@ def refusal(result: "CalibResult", max_condition: float) -> str | None:
     bad = [n for n, s in zip(result.names, result.std) if not math.isfinite(float(s))]
     if bad:
         return f"fit refused: no finite standard deviation for {', '.join(bad)}; {numbers}"
+    hint = _suspect(result)
     chi2 = result.diagnostics.get("chi2")
     if isinstance(chi2, dict) and chi2.get("consistent") is False:
-        suspects = result.diagnostics.get("flagged_sensors") or []
-        hint = (f"; suspect LVDT {', '.join(map(str, suspects))}" if suspects else "")
         return (f"fit refused: chi-square test failed: {chi2['statistic']:.1f} for "
                 f"{chi2['dof']} degrees of freedom (reduced {chi2['reduced']:.3f}, p = "
                 f"{chi2['p_value']:.2g} < {chi2['alpha']:g}): the residuals exceed the "
                 f"model's A/D noise{hint}; {numbers}")
+    if consistency is not None:
+        c = consistency
+        frac = c.flagged / max(c.samples + c.flagged, 1)
+        if not c.rms_sigma <= MAX_DISAGREEMENT_SIGMA or frac > MAX_FLAGGED:
+            return (f"fit refused: the fitted model leaves the LVDTs disagreeing by "
+                    f"{c.rms_sigma:.2f} sigma RMS ({c.rms_mm:.3f} mm) with {c.flagged} of "
+                    f"{c.samples + c.flagged} samples beyond 5 sigma (limits "
+                    f"{MAX_DISAGREEMENT_SIGMA:g} sigma, {100 * MAX_FLAGGED:g} %): a wrong "
+                    f"gain, a slipping sensor or too few poses{hint}; {numbers}")
     return None
 
 
-def _poses_choice(requested: str | int | None, result: "CalibResult") -> str:
-    chosen = result.diagnostics.get("poses_selection") or result.diagnostics.get("poses")
-    if requested == "all":
-        return "all samples (--poses all)"
-    if isinstance(requested, int):
-        return f"{result.poses_used} selected poses (--poses {requested})"
-    if isinstance(chosen, str):
-        return f"{chosen} (method default)"
-    return f"{result.poses_used} of {result.samples} samples (method default)"
+def _suspect(result: "CalibResult") -> str:
+    """The ML per-sensor test that explains most, as advice ("" when none is significant)."""
+    tests = [t for t in result.diagnostics.get("sensor_tests") or [] if t.get("significant")]
+    if not tests:
+        return ""
+    t = max(tests, key=lambda t: abs(t["z"]))
+    n = t["lvdt"]
+    if t["effect"] == "gain":
+        gain = result.model.values[f"S{n}"] * (1.0 + t["estimate"])
+        return (f"; most likely LVDT {n}'s gain: the data say {100 * t['estimate']:+.1f} % "
+                f"(about {gain:.3f} mm/V, z = {t['z']:.1f}): measure it and give "
+                f"--gains S{n}=VALUE")
+    return (f"; most likely LVDT {n} slipping: its offset drifts by {t['estimate']:+.2f} mm "
+            f"over the session (z = {t['z']:.1f})")
 
 
 def _notify_daemon(args: argparse.Namespace, state_dir: Path) -> bool:
@@ -306,21 +342,17 @@ def _notify_daemon(args: argparse.Namespace, state_dir: Path) -> bool:
 
     Only when the version went into the daemon's own state directory.
     """
-    import socket
     from ..config import ConfigError, load_config
+    from ..control import ControlError, request
     try:
         paths = load_config(args.config).paths
     except ConfigError:
         return False
-    if Path(paths.state_dir).resolve() != state_dir.resolve() or not paths.socket_path.exists():
+    if paths.state_dir.resolve() != state_dir.resolve() or not paths.socket_path.exists():
         return False
     try:
-        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-            s.settimeout(2.0)
-            s.connect(str(paths.socket_path))
-            s.sendall(b'{"cmd": "reload"}\n')
-            s.recv(4096)
-    except OSError:
+        request(paths.socket_path, "reload", timeout=2.0)
+    except (ControlError, OSError, ValueError):
         return False
     return True
 
@@ -344,12 +376,16 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
                               poses=args.poses, loss=args.loss)
     except ValueError as exc:
         raise CliError(f"{raw.source}: cannot fit: {exc}") from None
-    why = refusal(result, args.max_condition)
+    consistency = None
+    if result.success:
+        from calib.quality import check_consistency
+        consistency = check_consistency(counts, result.model)
+    why = refusal(result, consistency, args.max_condition)
     if why:
         raise CliError(f"{raw.source}: {why}; no version written")
 
     fit = result.fit_dict()
-    fit["poses_selection"] = _poses_choice(args.poses, result)
+    fit["consistency"] = consistency.to_dict()
     fit["data"] = {"format": raw.format, "samples_in_file": len(raw),
                    "samples_usable": report.samples, "distinct_poses": report.poses}
     if start.active is not None:
@@ -377,7 +413,7 @@ def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
            f"  data: {record.data_source} ({data.get('samples_in_file')} samples, "
            f"{data.get('samples_usable')} usable, {data.get('distinct_poses')} distinct poses)",
            f"  method: {fit.get('method')}, loss {fit.get('loss', 'linear')}; poses used: "
-           f"{fit.get('poses_used')} ({fit.get('poses_selection')})",
+           f"{fit.get('poses_used')} ({fit.get('poses', 'as the method chose')})",
            "  parameter        old  ->      new     1-sigma    change"]
     old = before.as_dict()
     for n in record.identified:
@@ -393,6 +429,11 @@ def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
     if isinstance(chi2, dict) and chi2.get("dof"):
         out.append(f"  chi-square {chi2['statistic']:.1f} for {chi2['dof']} degrees of "
                    f"freedom (p = {chi2['p_value']:.3g}): consistent with the A/D noise")
+    agree = fit.get("consistency")
+    if agree:
+        out.append(f"  sensor agreement on all {agree['samples'] + agree['flagged']} samples: "
+                   f"{agree['rms_sigma']:.3f} sigma RMS ({agree['rms_mm']:.3f} mm), "
+                   f"{agree['flagged']} beyond 5 sigma")
     out += [f"  note: {n}" for n in record.notes]
     if reloaded:
         out.append("  the running daemon was told to reload")
@@ -480,7 +521,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     from calib import estimate
     try:
         ident = estimate.identifiability(raw.counts[report.usable], start.model, names,
-                                         method=args.method)
+                                         method=args.method, poses=args.poses)
     except ValueError as exc:
         raise CliError(f"{raw.source}: {exc}") from None
     if args.json:
@@ -508,7 +549,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     kind = out.suffix.lower().lstrip(".")
     if kind not in ("csv", "mcap"):
         raise CliError(f"--out {out}: expected a file name ending in .csv or .mcap")
-    model = _load_model(args.model)
+    model = _base_model(args)
     try:
         truth = parse_truth(args.truth)
         session = simulate(model, args.seconds, truth=truth, seed=args.seed)

@@ -1,0 +1,279 @@
+"""daqctl recalibrate end to end: simulated sessions in, calibration versions out.
+
+In-process through ``daq.cli.main`` (fast), plus a run of the real ``daqctl``
+executable. Each fit is on one or two minutes of simulated hand motion.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calib.model import PARAMETER_NAMES
+from calib.simulate import TABLE1_TRUTH, simulate
+from daq.cli import main
+from daq.rawfile import write_csv, write_mcap
+
+DAQCTL = Path(sys.executable).with_name("daqctl")
+OFFSETS = ["d01", "d02", "d03", "d04"]
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def recalibrate_json(capsys, *argv) -> dict:
+    code, out, err = run(capsys, "recalibrate", *argv, "--json")
+    assert code == 0, err
+    return json.loads(out)
+
+
+def refused(capsys, state, *argv) -> str:
+    code, out, err = run(capsys, "recalibrate", *argv, "--state-dir", state)
+    assert code == 1 and out == "", (out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert not list((state / "calibrations").glob("v*.json")) if (state / "calibrations").exists() \
+        else True
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def replaced(tmp_path_factory, model):
+    """Two minutes of motion after LVDT 3 was replaced (its offset moved to 100.7 mm)."""
+    d = tmp_path_factory.mktemp("replaced")
+    s = simulate(model, 120.0, seed=31, truth={"d03": 100.7})
+    write_csv(d / "s.csv", s.t_s, s.counts)
+    write_mcap(d / "s.mcap", s.t_s, s.counts, start_ns=1_765_000_000_000_000_000)
+    return d
+
+
+def _within(doc: dict, truth: dict[str, float], k: float = 4.0) -> None:
+    for name, value in truth.items():
+        err = doc["parameters"][name] - value
+        assert abs(err) < k * doc["std"][name], (name, doc["parameters"][name], value,
+                                                 doc["std"][name])
+
+
+def test_replaced_sensor_recovered_and_stored(tmp_path, capsys, replaced, model):
+    state = tmp_path / "state"
+    doc = recalibrate_json(capsys, "--from", replaced / "s.mcap", "--state-dir", state)
+    # the replaced sensor's offset is found, the others stay where they are
+    _within(doc, {"d01": 97.0, "d02": 97.0, "d03": 100.7, "d04": 97.0})
+    assert all(0 < doc["std"][n] < 0.05 for n in OFFSETS)
+    # spec section 4: every parameter, std for the identified ones, the fit object
+    assert doc["version"] == 1 and doc["identified"] == OFFSETS
+    assert list(doc["parameters"]) == list(PARAMETER_NAMES)
+    assert set(doc["std"]) == set(OFFSETS)
+    assert {k: doc["parameters"][k] for k in ("S1", "A1x", "k1")} == {
+        k: model.values[k] for k in ("S1", "A1x", "k1")}          # not fitted: unchanged
+    fit = doc["fit"]
+    for key in ("method", "samples", "poses_used", "residual_rms_mm", "sigma_min",
+                "condition", "iterations", "status"):
+        assert key in fit
+    assert fit["method"] == "ml" and fit["status"] == "converged"
+    assert fit["samples"] == fit["poses_used"] == 2400
+    assert 0.12 < fit["residual_rms_mm"] < 0.18                   # ~ the 0.15 mm leg noise
+    assert fit["consistency"]["flagged"] == 0
+    # what was printed is what was stored, and what calib show prints
+    assert json.loads((state / "calibrations" / "v0001.json").read_text()) == doc
+    code, out, _ = run(capsys, "calib", "show", "--state-dir", state, "--json")
+    assert code == 0 and json.loads(out) == doc
+    code, out, _ = run(capsys, "calib", "show", "1", "--state-dir", state, "--json")
+    assert json.loads(out) == doc
+
+
+def test_csv_and_mcap_give_the_same_calibration_to_the_last_digit(tmp_path, capsys, replaced):
+    a = recalibrate_json(capsys, "--from", replaced / "s.csv", "--state-dir", tmp_path / "a")
+    b = recalibrate_json(capsys, "--from", replaced / "s.mcap", "--state-dir", tmp_path / "b")
+    assert a["parameters"] == b["parameters"]
+    assert a["std"] == b["std"]
+    for key in ("residual_rms_mm", "sigma_min", "condition", "iterations", "chi2"):
+        assert a["fit"][key] == b["fit"][key]
+    assert (a["fit"]["data"]["format"], b["fit"]["data"]["format"]) == ("csv", "mcap")
+
+
+def test_summary_names_old_and_new_values(tmp_path, capsys, replaced):
+    state = tmp_path / "state"
+    code, out, err = run(capsys, "recalibrate", "--from", replaced / "s.csv",
+                         "--state-dir", state)
+    assert code == 0, err
+    assert out.startswith(f"calibration v1 written to {state}/calibrations/v0001.json "
+                          "(active; first calibration)")
+    line = next(ln for ln in out.splitlines() if ln.strip().startswith("d03"))
+    old, new = (float(x) for x in line.split()[1:4:2])
+    assert old == 97.0 and abs(new - 100.7) < 0.1 and "+-" in line
+    for words in ("residual RMS", "sigma_min", "condition", "poses used: 2400",
+                  "all 2400 samples (method default)", "chi-square", "sensor agreement"):
+        assert words in out
+
+
+def test_second_version_starts_from_the_active_one_and_rolls_back(tmp_path, capsys,
+                                                                    replaced):
+    state = tmp_path / "state"
+    v1 = recalibrate_json(capsys, "--from", replaced / "s.csv", "--state-dir", state)
+    v2 = recalibrate_json(capsys, "--from", replaced / "s.csv", "--params", "geometry",
+                          "--state-dir", state)
+    assert v2["version"] == 2 and v2["previous"] == 1
+    assert v2["fit"]["started_from_version"] == 1
+    assert {n: v2["parameters"][n] for n in OFFSETS} == {n: v1["parameters"][n] for n in OFFSETS}
+    assert v2["identified"] == ["A1x", "A2x", "A2y"]
+    code, out, _ = run(capsys, "calib", "list", "--state-dir", state, "--json")
+    listing = json.loads(out)
+    assert listing["active"] == 2 and [r["version"] for r in listing["versions"]] == [1, 2]
+    code, out, _ = run(capsys, "calib", "activate", "1", "--state-dir", state)
+    assert code == 0 and out.strip() == "active calibration: v1 (was v2)"
+    code, out, _ = run(capsys, "calib", "show", "--state-dir", state, "--json")
+    assert json.loads(out) == v1
+    code, out, _ = run(capsys, "calib", "list", "--state-dir", state)
+    assert out.splitlines()[0].startswith("* v1") and out.splitlines()[1].startswith("  v2")
+
+
+def test_bench_gain_of_a_replaced_lvdt(tmp_path, capsys, model):
+    s = simulate(model, 90.0, seed=32, truth={"d03": 99.1, "S3": 3.4})
+    p = tmp_path / "s.csv"
+    write_csv(p, s.t_s, s.counts)
+    state = tmp_path / "state"
+    doc = recalibrate_json(capsys, "--from", p, "--gains", "S3=3.4", "--state-dir", state)
+    assert doc["parameters"]["S3"] == 3.4 and doc["parameters"]["S1"] == 3.75
+    assert doc["notes"] == ["bench gains given with --gains: S3 = 3.4 mm/V"]
+    _within(doc, {"d03": 99.1})
+    # the same data with the blueprint gain (3.75, 10 % off): the fit converges but
+    # cannot make the sensors agree (ML chi-square), so no version is written
+    line = refused(capsys, tmp_path / "other", "--from", p)
+    assert "fit refused: chi-square test failed" in line
+    assert "most likely LVDT 3's gain" in line
+    gain = float(line.split("(about ")[1].split(" mm/V")[0])
+    assert abs(gain - 3.4) < 0.03                  # the test sizes the gain error too
+
+
+def test_ill_conditioned_fit_is_refused(tmp_path, capsys, replaced):
+    """Offsets, gains, geometry and k together: lengths scale freely (rank deficient)."""
+    lines = (replaced / "s.csv").read_text().splitlines()
+    short = tmp_path / "short.csv"
+    short.write_text("\n".join(lines[:401]) + "\n")                 # 20 s
+    line = refused(capsys, tmp_path / "state", "--from", short,
+                   "--params", "offsets,gains,geometry,k")
+    assert "ill-conditioned" in line and "condition" in line
+    cond = float(line.split("condition ")[-1].split(",")[0])
+    assert cond > 1e4
+    assert line.endswith("; no version written")
+
+
+def test_condition_limit_is_an_option(tmp_path, capsys, replaced):
+    line = refused(capsys, tmp_path / "state", "--from", replaced / "s.csv",
+                   "--max-condition", "2")
+    assert "fit refused: ill-conditioned: condition number" in line
+    assert "above the limit 2 " in line
+
+
+def test_a_fit_that_does_not_converge_is_refused(tmp_path, capsys, replaced):
+    """Gains off by a factor of 3.75: the paper's Gauss-Newton cannot reach a fit, or
+    reaches one that leaves the sensors disagreeing; either way no version."""
+    line = refused(capsys, tmp_path / "state", "--from", replaced / "s.csv",
+                   "--method", "paper", "--gains", "1,1,1,1")
+    assert line.startswith(f"daqctl: {replaced / 's.csv'}: fit ")
+    assert ("fit failed" in line or "disagreeing" in line) and "condition" in line
+
+
+def test_paper_method_and_selected_poses(tmp_path, capsys, model):
+    """The issue's command on Table 1 truth: 450 samples spread over five minutes."""
+    s = simulate(model, 300.0, seed=33, truth=TABLE1_TRUTH)
+    idx = np.linspace(0, len(s.t_s) - 1, 450).round().astype(int)
+    p = tmp_path / "t1.csv"
+    write_csv(p, s.t_s[idx], s.counts[idx])
+    doc = recalibrate_json(capsys, "--from", p, "--params", "offsets,geometry", "--method",
+                           "paper", "--poses", "all", "--state-dir", tmp_path / "a")
+    assert doc["fit"]["method"] == "paper" and doc["fit"]["poses"].startswith("all 450")
+    _within(doc, TABLE1_TRUTH)
+    sel = recalibrate_json(capsys, "--from", p, "--params", "offsets,geometry", "--poses",
+                           "60", "--state-dir", tmp_path / "b")
+    assert sel["fit"]["poses_used"] == 60 and "60 of 450 samples selected" in sel["fit"]["poses"]
+    _within(sel, TABLE1_TRUTH)
+
+
+def test_identifiability_command(tmp_path, capsys, replaced):
+    code, out, err = run(capsys, "calib", "identifiability", "--from", replaced / "s.mcap",
+                         "--params", "offsets,geometry", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["parameters"] == OFFSETS + ["A1x", "A2x", "A2y"]
+    assert doc["condition"] > 1 and doc["sigma_min"] > 0 and doc["method"] == "ml"
+    assert set(doc["std"]) == set(doc["parameters"])
+    code, out, _ = run(capsys, "calib", "identifiability", "--from", replaced / "s.csv",
+                       "--params", "offsets,k", "--method", "paper")
+    assert code == 0 and "sigma_min (eq. 12)" in out and "condition (eq. 14)" in out
+
+
+class _FakeDaemon:
+    """A real AF_UNIX control socket that answers every request line with ok."""
+
+    def __init__(self, path: Path):
+        self.requests: list[dict] = []
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.bind(str(path))
+        self.sock.listen(1)
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        conn, _ = self.sock.accept()
+        with conn:
+            line = conn.makefile("rb").readline()
+            self.requests.append(json.loads(line))
+            conn.sendall(b'{"ok": true, "result": {}}\n')
+
+    def close(self) -> None:
+        self.thread.join(10)
+        self.sock.close()
+
+
+def test_a_running_daemon_is_told_to_reload(tmp_path, capsys, replaced):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text('[paths]\nstate_dir = "state"\nruntime_dir = "run"\n')
+    daemon = _FakeDaemon(run_dir / "daqd.sock")
+    try:
+        code, out, err = run(capsys, "--config", cfg, "recalibrate", "--from",
+                             replaced / "s.csv")
+    finally:
+        daemon.close()
+    assert code == 0, err
+    assert daemon.requests == [{"cmd": "reload"}]
+    assert "the running daemon was told to reload" in out
+    assert (tmp_path / "state" / "calibrations" / "v0001.json").exists()
+    # a stale socket (no daemon) is no reason to fail
+    code, out, err = run(capsys, "--config", cfg, "recalibrate", "--from", replaced / "s.csv")
+    assert code == 0 and "told to reload" not in out
+
+
+def test_the_real_executable(tmp_path):
+    env = {**os.environ, "DAQD_CONFIG": ""}
+    sim = subprocess.run([DAQCTL, "simulate", "--seconds", "60", "--out", tmp_path / "s.mcap",
+                          "--truth", "d02=95.5", "--seed", "3"], capture_output=True,
+                         text=True, env=env, timeout=120)
+    assert sim.returncode == 0, sim.stderr
+    rc = subprocess.run([DAQCTL, "recalibrate", "--from", tmp_path / "s.mcap", "--state-dir",
+                         tmp_path / "state", "--json"], capture_output=True, text=True,
+                        env=env, timeout=300)
+    assert rc.returncode == 0, rc.stderr
+    doc = json.loads(rc.stdout)
+    _within(doc, {"d02": 95.5, "d03": 97.0})
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t_s,c1,c2,c3,c4\n0,1,2,3,4\n0.05,1,2,3\n")
+    rc = subprocess.run([DAQCTL, "recalibrate", "--from", bad, "--state-dir",
+                         tmp_path / "state"], capture_output=True, text=True, env=env,
+                        timeout=120)
+    assert rc.returncode == 1 and rc.stdout == ""
+    assert rc.stderr == f"daqctl: {bad}: line 3: expected 5 columns (t_s,c1,c2,c3,c4), got 4\n"
