@@ -25,6 +25,7 @@ complement of the joint problem). :mod:`calib.ml_joint` solves the joint problem
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from dataclasses import dataclass
@@ -57,6 +58,9 @@ _I_K = PARAMETER_NAMES.index("k1")
 #: 1e-8 rad leaves the residual orthogonal to the orientation to 1e-5 sigma.
 _INNER_ITER = 25
 _INNER_TOL = 1e-16
+#: With ``cold_check``, poses whose warm-started misfit exceeds this (sigma units) are
+#: also solved from the sub-chains.
+_COLD_SIGMA = 3.0
 
 
 def sigma_volts(model: ShoulderModel) -> float:
@@ -108,7 +112,7 @@ def _plate_point_derivatives(k: np.ndarray, frame: np.ndarray) -> np.ndarray:
 
 
 def leg_residuals(model: ShoulderModel, full: np.ndarray, volts: np.ndarray,
-                  R: np.ndarray, *, derivatives: bool = True
+                  R: np.ndarray, *, derivatives: bool = True, parameters: bool = True
                   ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Leg residuals in sigma units and their derivatives, for orientations ``R``.
 
@@ -130,7 +134,8 @@ def leg_residuals(model: ShoulderModel, full: np.ndarray, volts: np.ndarray,
     jac_w : ndarray, shape (N, 4, 3)
         Derivative with respect to a left rotation-vector perturbation of ``R``.
     jac_p : ndarray, shape (N, 4, 23)
-        Derivative with respect to the full parameter vector.
+        Derivative with respect to the full parameter vector (None if not
+        ``parameters``).
     """
     full = np.asarray(full, dtype=float)
     geom = model.geometry(full)
@@ -143,6 +148,8 @@ def leg_residuals(model: ShoulderModel, full: np.ndarray, volts: np.ndarray,
         return r, None, None
     u = L / d[..., None]                                      # (N, 4, 3)
     jac_w = kinematics.orientation_jacobian(B, L, d) * scale[None, :, None]
+    if not parameters:
+        return r, jac_w, None
     n = len(r)
     jac_p = np.zeros((n, 4, len(PARAMETER_NAMES)))
     legs = np.arange(4)
@@ -176,13 +183,13 @@ class ReducedTerms:
     """The reduced (poses eliminated) problem at one parameter vector.
 
     ``e`` (N,) scalar residual per pose, sigma units; ``jac`` (N, n) its derivative
-    with respect to the fitted parameters; ``r`` (N, 4) the leg residuals at the inner
+    with respect to the fitted parameters (None until asked for); ``r`` (N, 4) the leg residuals at the inner
     optimum (``r = e n``); ``nvec`` (N, 4) the unit null vectors; ``R`` (N, 3, 3) the
     inner orientations; ``inner_converged`` (N,).
     """
 
     e: np.ndarray
-    jac: np.ndarray
+    jac: np.ndarray | None
     r: np.ndarray
     nvec: np.ndarray
     R: np.ndarray
@@ -191,36 +198,46 @@ class ReducedTerms:
 
 def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
                   volts: np.ndarray, R_init: np.ndarray | None = None,
-                  *, cold_check: bool = False) -> ReducedTerms:
+                  *, cold_check: bool = False, with_jac: bool = True) -> ReducedTerms:
     """Solve every pose's orientation at ``x`` and return the reduced residuals.
 
     The inner solve starts from ``R_init`` when given, else from the sub-chain
-    solutions. With ``cold_check`` it also starts from the sub-chains and keeps, per
-    pose, the better of the two: far from the optimum (offsets 20 mm off) a warm
-    start can stay in a pose's secondary minimum and lead the outer fit astray.
+    solutions. With ``cold_check``, poses left more than :data:`_COLD_SIGMA` from
+    consistent are solved again from the sub-chains, keeping the better of the two:
+    far from the optimum (offsets 20 mm off) a warm start can stay in a pose's
+    secondary minimum and lead the outer fit astray. ``with_jac=False`` leaves
+    ``jac`` as None (see :func:`reduced_jacobian`).
     """
     full = param.full(x)
     geom = model.geometry(full)
-    sig = sigma_volts(model)
     S, d0 = full[_I_S], full[_I_D0]
-    lengths, w = volts * S + d0, 1.0 / (S * sig)
+    lengths, w = volts * S + d0, 1.0 / (S * sigma_volts(model))
     fk = kinematics.forward_kinematics(geom, lengths, weights=w, R_init=R_init,
                                        max_iter=_INNER_ITER, tol=_INNER_TOL)
+    R, converged = fk.R, fk.converged
     if R_init is not None and cold_check:
-        cold = kinematics.forward_kinematics(geom, lengths, weights=w, max_iter=_INNER_ITER,
-                                             tol=_INNER_TOL)
-        better = cold.consistency_mm < fk.consistency_mm - 1e-9
-        if better.any():
-            fk = kinematics.ForwardResult(
-                R=np.where(better[:, None, None], cold.R, fk.R),
-                residual_mm=fk.residual_mm, consistency_mm=fk.consistency_mm,
-                converged=np.where(better, cold.converged, fk.converged),
-                iterations=fk.iterations)
-    r, jac_w, jac_p = leg_residuals(model, full, volts, fk.R)
+        misfit = fk.consistency_mm / np.sqrt(np.mean(w ** -2.0))      # sigma units
+        redo = np.flatnonzero(~(misfit <= _COLD_SIGMA))
+        if redo.size:
+            cold = kinematics.forward_kinematics(geom, lengths[redo], weights=w,
+                                                 max_iter=_INNER_ITER, tol=_INNER_TOL)
+            better = cold.consistency_mm < fk.consistency_mm[redo] - 1e-12
+            R, converged = R.copy(), converged.copy()
+            R[redo[better]] = cold.R[better]
+            converged[redo[better]] = cold.converged[better]
+    r, jac_w, _ = leg_residuals(model, full, volts, R, derivatives=True, parameters=False)
     nvec = _left_null(jac_w)
     e = np.einsum("nk,nk->n", nvec, r)
-    g = np.einsum("nk,nkp->np", nvec, jac_p) @ param.T
-    return ReducedTerms(e=e, jac=g, r=r, nvec=nvec, R=fk.R, inner_converged=fk.converged)
+    t = ReducedTerms(e=e, jac=None, r=r, nvec=nvec, R=R, inner_converged=converged)
+    return reduced_jacobian(model, param, x, volts, t) if with_jac else t
+
+
+def reduced_jacobian(model: ShoulderModel, param: Parameterization, x: np.ndarray,
+                     volts: np.ndarray, terms: ReducedTerms) -> ReducedTerms:
+    """``terms`` with ``jac = n_k^T dr_k/dx`` (N, n) filled in, at the same poses."""
+    _, _, jac_p = leg_residuals(model, param.full(x), volts, terms.R)
+    g = np.einsum("nk,nkp->np", terms.nvec, jac_p) @ param.T
+    return dataclasses.replace(terms, jac=g)
 
 
 def scaled_conditioning(jac: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
@@ -271,12 +288,17 @@ class _Problem:
         self.cost_best = math.inf
         self._last: tuple[np.ndarray, ReducedTerms] | None = None
 
-    def terms(self, x: np.ndarray) -> ReducedTerms:
+    def terms(self, x: np.ndarray, with_jac: bool = True) -> ReducedTerms:
         if self._last is not None and np.array_equal(self._last[0], x):
-            return self._last[1]
+            t = self._last[1]
+            if with_jac and t.jac is None:
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    t = reduced_jacobian(self.model, self.param, x, self.volts, t)
+                self._last = (self._last[0], t)
+            return t
         with np.errstate(invalid="ignore", divide="ignore"):
             t = reduced_terms(self.model, self.param, x, self.volts, self.R_best,
-                              cold_check=self.cold_check)
+                              cold_check=self.cold_check, with_jac=with_jac)
         self._last = (x.copy(), t)
         cost = float(np.dot(t.e, t.e))
         if np.isfinite(cost) and cost < self.cost_best:
@@ -284,7 +306,7 @@ class _Problem:
         return t
 
     def fun(self, x: np.ndarray) -> np.ndarray:
-        e = self.terms(x).e
+        e = self.terms(x, with_jac=False).e
         return np.where(np.isfinite(e), e, 1e6)
 
     def jac(self, x: np.ndarray) -> np.ndarray:
@@ -369,7 +391,7 @@ def _subsample(n: int, size: int) -> np.ndarray:
 def fit_ml(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str], *,
            loss: str = "linear", f_scale: float = 3.0, flag_sigma: float = 5.0,
            starts: int = 4, start_offset_mm: float = 20.0, start_gain: float = 0.02,
-           screen_poses: int = 1500, max_nfev: int = 100, chi2_alpha: float = 1e-3,
+           screen_poses: int = 600, max_nfev: int = 100, chi2_alpha: float = 1e-3,
            seed: int = 0) -> CalibResult:
     """Maximum-likelihood calibration from raw counts (implicit loops, poses eliminated).
 

@@ -1,0 +1,189 @@
+"""Monte Carlo of the maximum-likelihood calibration against the Cramer-Rao bound.
+
+For each case (450 poses spread over a 10-minute session, 5,000 consecutive samples),
+``--sets`` simulated data sets with the Table-1 truth (new motion and noise each),
+fitted from the blueprint by ``ml`` and by ``paper`` (``calib.paper.fit_paper``) for
+``offsets,geometry``. Per parameter: the RMS error of each method, the RMS Cramer-Rao
+standard deviation over the same sets, their ratio, the mean reported std. Then the
+calibration time of ``ml`` for 450, 5,000 and 72,000 samples (one hour), all samples,
+with peak memory. Prints a Markdown section for docs/benchmarks.md.
+
+    .venv/bin/python bench/bench_ml.py [--quick] [--sets N] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import platform
+import subprocess
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+
+from calib import ml
+from calib.model import default_model, parse_param_list
+from calib.simulate import TABLE1_TRUTH, simulate
+
+NAMES = parse_param_list("offsets,geometry")
+CASES = {  # label -> (seconds simulated, samples used, how)
+    "450 spread": (600.0, 450, "spread"),
+    "5,000": (250.0, 5000, "consecutive"),
+}
+
+
+def _data(model, seconds: float, n: int, how: str, seed: int):
+    ses = simulate(model, seconds, truth=TABLE1_TRUTH, seed=seed)
+    if how == "spread":
+        idx = np.linspace(0, len(ses.counts) - 1, n).round().astype(int)
+    else:
+        idx = np.arange(n)
+    return ses.counts[idx], ses.R_true[idx], ses.truth
+
+
+def _paper():
+    try:
+        from calib.paper import fit_paper
+    except ImportError:
+        return None
+    return fit_paper
+
+
+def monte_carlo(sets: int, seed0: int) -> dict:
+    model = default_model()
+    fit_paper = _paper()
+    out = {}
+    for label, (secs, n, how) in CASES.items():
+        err = {"ml": [], "paper": []}
+        rep = {"ml": [], "paper": []}
+        fails = {"ml": 0, "paper": 0}
+        crb_var, times = [], {"ml": [], "paper": []}
+        for s in range(sets):
+            counts, R, truth = _data(model, secs, n, how, seed0 + s)
+            x_true = truth.vector(NAMES)
+            crb_var.append(np.diag(ml.cramer_rao(truth, R, NAMES)))
+            methods = {"ml": lambda c: ml.fit_ml(c, model, NAMES)}
+            if fit_paper is not None:
+                methods["paper"] = lambda c: fit_paper(c, model, NAMES)
+            for name, fit in methods.items():
+                t0 = time.perf_counter()
+                res = fit(counts)
+                times[name].append(time.perf_counter() - t0)
+                if not res.success:
+                    fails[name] += 1
+                    continue
+                err[name].append(res.x - x_true)
+                rep[name].append(res.std)
+            print(f"  {label}: set {s + 1}/{sets}", file=sys.stderr, end="\r")
+        print(file=sys.stderr)
+        crb = np.sqrt(np.mean(crb_var, axis=0))
+        row = {"crb": crb, "fails": fails, "sets": sets,
+               "time": {k: float(np.median(v)) for k, v in times.items() if v}}
+        for name in ("ml", "paper"):
+            if err[name]:
+                e = np.array(err[name])
+                row[name] = {"rms": np.sqrt(np.mean(e ** 2, axis=0)), "bias": e.mean(axis=0),
+                             "reported": np.sqrt(np.mean(np.square(rep[name]), axis=0))}
+        out[label] = row
+    return out
+
+
+def timing(repeats: int) -> list[tuple[int, float, float, float]]:
+    """(samples, median seconds, peak traced MB, max sigma error) of ``ml`` on all samples."""
+    model = default_model()
+    rows = []
+    for n, secs in ((450, 600.0), (5000, 250.0), (72000, 3600.0)):
+        ses = simulate(model, secs, truth=TABLE1_TRUTH, seed=99)
+        counts = ses.counts if n != 450 else ses.counts[
+            np.linspace(0, len(ses.counts) - 1, 450).round().astype(int)]
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = ml.fit_ml(counts, model, NAMES)
+            ts.append(time.perf_counter() - t0)
+        tracemalloc.start()
+        ml.fit_ml(counts, model, NAMES)
+        peak = tracemalloc.get_traced_memory()[1] / 2 ** 20
+        tracemalloc.stop()
+        z = np.max(np.abs(res.x - ses.truth.vector(NAMES)) / res.std)
+        rows.append((n, float(np.median(ts)), peak, float(z)))
+    return rows
+
+
+def _machine() -> str:
+    try:
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        name = next(line.split(":", 1)[1].strip() for line in lscpu.splitlines()
+                    if line.startswith("Model name"))
+    except (OSError, subprocess.CalledProcessError, StopIteration):
+        name = platform.processor() or "unknown CPU"
+    import os
+    return f"{name}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def report(mc: dict, tm: list, quick: bool) -> str:
+    lines = ["## Maximum-likelihood calibration", "",
+             f"`bench/bench_ml.py{' --quick' if quick else ''}`, "
+             f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {_machine()}.", "",
+             "Table-1 truth, `offsets,geometry`, every fit started from the blueprint. "
+             "\"450 spread\": 450 samples evenly spaced over a 10-minute simulated "
+             "session (the paper's 450 poses were spread over the workspace; 450 "
+             "consecutive samples at 20 Hz barely move). \"5,000\": 250 s of consecutive "
+             "samples. CRB: the Cramer-Rao standard deviation, RMS over the same data "
+             "sets. ratio = RMS error / CRB. Errors in mm.", ""]
+    for label, row in mc.items():
+        has_paper = "paper" in row
+        lines.append(f"### {label} ({row['sets']} data sets; failed fits: ml "
+                     f"{row['fails']['ml']}" + (f", paper {row['fails']['paper']}"
+                                               if has_paper else "") + ")")
+        lines.append("")
+        head = "| parameter | CRB std | ml RMS | ml ratio | ml bias | ml reported std |"
+        sep = "|---|---|---|---|---|---|"
+        if has_paper:
+            head += " paper RMS | paper ratio | paper bias |"
+            sep += "---|---|---|"
+        lines += [head, sep]
+        for j, n in enumerate(NAMES):
+            mlr = row["ml"]
+            cells = [n, f"{row['crb'][j]:.4f}", f"{mlr['rms'][j]:.4f}",
+                     f"{mlr['rms'][j] / row['crb'][j]:.2f}", f"{mlr['bias'][j]:+.4f}",
+                     f"{mlr['reported'][j]:.4f}"]
+            if has_paper:
+                p = row["paper"]
+                cells += [f"{p['rms'][j]:.4f}", f"{p['rms'][j] / row['crb'][j]:.2f}",
+                          f"{p['bias'][j]:+.4f}"]
+            lines.append("| " + " | ".join(cells) + " |")
+        t = row["time"]
+        lines += ["", "Median time per fit: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items())
+                  + ".", ""]
+    lines += ["### Calibration time, `ml`, all samples", "",
+              "| samples | time (median) | peak traced memory | max abs error / reported std |",
+              "|---|---|---|---|"]
+    for n, t, peak, z in tm:
+        lines.append(f"| {n:,} | {t:.2f} s | {peak:.0f} MB | {z:.2f} |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="10 data sets, one timing run")
+    ap.add_argument("--sets", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--out", help="also write the section to this file")
+    args = ap.parse_args(argv)
+    sets = 10 if args.quick else args.sets
+    mc = monte_carlo(sets, args.seed)
+    tm = timing(1 if args.quick else 3)
+    text = report(mc, tm, args.quick)
+    print(text)
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as fh:
+            fh.write(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
