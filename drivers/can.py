@@ -8,9 +8,10 @@ arguments (``tty_baudrate``, ``sleep_after_open`` for slcan, ``receive_own_messa
 file (``dbc``, optionally ``message`` and ``signals``) for a board with another layout.
 
 Frames are read in the caller's thread (no :class:`can.Notifier`, whose thread dies on
-the first exception). Error frames (bus-off included) and exceptions from ``recv``
-are counted in ``bus_errors`` and reported as events, at most one per second with
-the count in between; an exception also reopens the bus with backoff, which is how
+the first exception). Error frames (bus-off included), changes of the controller's
+``state`` (for interfaces that track it: error-passive, bus-off) and exceptions from
+``recv`` are counted in ``bus_errors`` and reported as events, at most one per second
+with the count in between; an exception also reopens the bus with backoff, which is how
 an adapter that went away or a bus-off controller comes back.
 
 ``[driver]`` keys: ``interface`` (required), ``channel`` (required), ``bitrate``
@@ -67,6 +68,8 @@ class CanDriver(Driver):
         self._lost_at: float | None = None
         self._pending_errors = 0
         self._last_event = -math.inf
+        self._state = can.BusState.ACTIVE
+        self._next_state_check = 0.0
         self._bus: can.BusABC | None = self._open()
         super().__init__(rate_hz=rate_hz)
 
@@ -170,6 +173,27 @@ class CanDriver(Driver):
                 "controller problem" if cls & _CAN_ERR_CRTL else "error frame")
         self._bus_error(f"{kind} (class {cls:#x}, data {bytes(msg.data).hex(' ')})")
 
+    def _check_state(self, now: float) -> None:
+        """Report changes of the controller state (error-passive, bus-off), once a second.
+
+        Interfaces that do not track it (``state`` raises or stays ACTIVE) cost nothing.
+        """
+        if now < self._next_state_check or self._bus is None:
+            return
+        self._next_state_check = now + _EVENT_INTERVAL_S
+        try:
+            state = self._bus.state
+        except (NotImplementedError, can.CanError, OSError):
+            return
+        if state != self._state:
+            if state == can.BusState.ACTIVE:
+                self.emit("info", f"can: controller back to {state.name}")
+            else:
+                self._bus_error(f"controller {state.name}"
+                                + (" (bus-off or error-passive)" if state == can.BusState.ERROR
+                                   else ""))
+            self._state = state
+
     def _read_internal(self, timeout: float | None) -> Frame | None:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
@@ -187,8 +211,10 @@ class CanDriver(Driver):
                     if timeout == 0:
                         return None
                 continue
+            self._check_state(now)
             try:
-                msg = self._bus.recv(left)
+                msg = self._bus.recv(_EVENT_INTERVAL_S if left is None
+                                     else min(left, _EVENT_INTERVAL_S))
             except ValueError as exc:          # a garbled line from a serial adapter
                 self._bus_error(f"unreadable frame from {self.interface} ({exc})")
                 continue

@@ -103,7 +103,7 @@ class SimFaults:
 
 
 class SimDriver(Driver):
-    """Streams :class:`calib.simulate.SimulatedShoulder` as the board would."""
+    """The simulated shoulder (calib.simulate), streamed in real time as the board would."""
 
     name = "sim"
     seq_modulus = _SEQ_MODULUS

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import can
 import cantools
+from can.interfaces.virtual import VirtualBus
 import pytest
 
 from drivers.base import Frame, open_driver
@@ -79,6 +80,40 @@ def test_virtual_bus_ignores_other_traffic_counts_bad_frames_and_errors(channel)
     assert got[1].gap == 1                    # seq 1 never arrived intact
     assert stats.invalid == 2 and stats.bus_errors == 6
     assert len(events) == 1 and "bus-off" in events[0]       # a burst is one event
+
+
+class StatefulVirtual(VirtualBus):
+    """A virtual bus whose controller state a test can set (as pcan/kvaser report it)."""
+
+    instances: list["StatefulVirtual"] = []
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._state = can.BusState.ACTIVE
+        StatefulVirtual.instances.append(self)
+
+    @property
+    def state(self) -> can.BusState:
+        return self._state
+
+
+def test_controller_state_changes_are_reported(channel, monkeypatch):
+    from drivers.can import CanDriver
+    # register it as python-can registers its backends (a plugin would use entry points)
+    monkeypatch.setitem(can.interfaces.BACKENDS, "stateful-virtual",
+                        (__name__, "StatefulVirtual"))
+    monkeypatch.setattr(can.util, "VALID_INTERFACES",
+                        can.util.VALID_INTERFACES | {"stateful-virtual"})
+    with CanDriver("stateful-virtual", channel) as drv:
+        bus = StatefulVirtual.instances[-1]
+        bus._state = can.BusState.ERROR
+        assert drv.read(1.5) is None
+        assert drv.stats.bus_errors == 1
+        bus._state = can.BusState.ACTIVE
+        assert drv.read(1.5) is None
+        events = [e.message for e in drv.pop_events()]
+    assert events == ["can: controller ERROR (bus-off or error-passive)",
+                      "can: controller back to ACTIVE"]
 
 
 def test_virtual_bus_with_a_user_dbc(channel, tmp_path):
