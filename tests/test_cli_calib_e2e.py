@@ -157,6 +157,23 @@ def test_bench_gain_of_a_replaced_lvdt(tmp_path, capsys, model):
     assert abs(gain - 3.4) < 0.03                  # the test sizes the gain error too
 
 
+def test_a_small_gain_error_is_pointed_out_and_can_be_fitted(tmp_path, capsys, model):
+    """0.8 % off on LVDT 3: the chi-square still passes, the per-sensor test does not."""
+    s = simulate(model, 120.0, seed=34, truth={"d03": 98.2, "S3": 3.72})
+    p = tmp_path / "s.csv"
+    write_csv(p, s.t_s, s.counts)
+    code, out, err = run(capsys, "recalibrate", "--from", p, "--state-dir", tmp_path / "a",
+                         "--json")
+    assert code == 0
+    assert err.startswith(f"daqctl: warning: {p}: most likely LVDT 3's gain: the data say -0.")
+    doc = json.loads(out)
+    assert any("LVDT 3's gain" in n for n in doc["notes"])
+    fitted = recalibrate_json(capsys, "--from", p, "--params", "offsets,S3",
+                              "--state-dir", tmp_path / "b")
+    _within(fitted, {"S3": 3.72, "d03": 98.2, "d01": 97.0})
+    assert fitted["notes"] == []
+
+
 def test_ill_conditioned_fit_is_refused(tmp_path, capsys, replaced):
     """Offsets, gains, geometry and k together: lengths scale freely (rank deficient)."""
     lines = (replaced / "s.csv").read_text().splitlines()

@@ -303,6 +303,7 @@ def refusal(result: "CalibResult", consistency: "Consistency | None",
     if bad:
         return f"fit refused: no finite standard deviation for {', '.join(bad)}; {numbers}"
     hint = _suspect(result)
+    hint = f"; {hint}" if hint else ""
     chi2 = result.diagnostics.get("chi2")
     if isinstance(chi2, dict) and chi2.get("consistent") is False:
         return (f"fit refused: chi-square test failed: {chi2['statistic']:.1f} for "
@@ -330,11 +331,11 @@ def _suspect(result: "CalibResult") -> str:
     n = t["lvdt"]
     if t["effect"] == "gain":
         gain = result.model.values[f"S{n}"] * (1.0 + t["estimate"])
-        return (f"; most likely LVDT {n}'s gain: the data say {100 * t['estimate']:+.1f} % "
-                f"(about {gain:.3f} mm/V, z = {t['z']:.1f}): measure it and give "
-                f"--gains S{n}=VALUE")
-    return (f"; most likely LVDT {n} slipping: its offset drifts by {t['estimate']:+.2f} mm "
-            f"over the session (z = {t['z']:.1f})")
+        return (f"most likely LVDT {n}'s gain: the data say {100 * t['estimate']:+.2f} % "
+                f"(about {gain:.3f} mm/V, z = {t['z']:.1f}): give its bench gain with "
+                f"--gains S{n}=VALUE or fit it with --params offsets,S{n}")
+    return (f"most likely LVDT {n} slipping: its offset drifts by {t['estimate']:+.2f} mm "
+            f"over the session (z = {t['z']:.1f}); check its mounting")
 
 
 def _notify_daemon(args: argparse.Namespace, state_dir: Path) -> bool:
@@ -384,6 +385,10 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     if why:
         raise CliError(f"{raw.source}: {why}; no version written")
 
+    advice = _suspect(result)
+    if advice:
+        start.notes.append(f"the ML per-sensor test is significant: {advice}")
+        print(f"daqctl: warning: {raw.source}: {advice}", file=sys.stderr)
     fit = result.fit_dict()
     fit["consistency"] = consistency.to_dict()
     fit["data"] = {"format": raw.format, "samples_in_file": len(raw),
