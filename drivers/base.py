@@ -116,6 +116,8 @@ class Driver(abc.ABC):
 
     name: ClassVar[str] = "abstract"
     seq_modulus: ClassVar[int] = 65536
+    #: See :meth:`_gap`: how far (in seconds of samples) a seq may run ahead of the clock.
+    SEQ_JUMP_S: ClassVar[float] = 60.0
     _is_shutdown: bool = True
 
     def __init__(self, rate_hz: float = 20.0) -> None:
@@ -176,7 +178,13 @@ class Driver(abc.ABC):
 
     def _gap(self, seq: int, t_mono: int) -> int:
         """Samples missing before ``seq``: the count congruent to the seq step that
-        best matches the elapsed time (a counter wraps quickly on CAN)."""
+        best matches the elapsed time (a counter wraps quickly on CAN).
+
+        A step more than :attr:`SEQ_JUMP_S` seconds' worth of samples beyond what the
+        elapsed time allows cannot be a gap (samples do not come faster than the
+        rate): the board's counter restarted or jumped. The gap is then estimated
+        from the clock alone, and an event says so.
+        """
         if self._last is None:
             return 0
         last_seq, last_t = self._last
@@ -185,6 +193,12 @@ class Driver(abc.ABC):
         expected = (t_mono - last_t) * 1e-9 * self.rate_hz
         if expected > m:                            # longer than a wrap: use the clock
             step += m * int(round((expected - step) / m))
+        elif step > expected + self.SEQ_JUMP_S * self.rate_hz:
+            estimate = max(int(round(expected)) - 1, 0)
+            self.emit("warning", f"seq jumped from {last_seq} to {seq} after "
+                                 f"{expected / self.rate_hz:.2f} s (board restarted?); "
+                                 f"gap estimated from the clock: {estimate}")
+            return estimate
         return max(step - 1, 0)
 
     def emit(self, level: str, message: str) -> None:

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from calib.simulate import SimulatedShoulder
-from drivers.base import (DriverConfigError, DriverNotAvailable, available_drivers, load_driver,
-                          open_driver)
+from drivers.base import (Driver, DriverConfigError, DriverNotAvailable, Frame,
+                          available_drivers, load_driver, open_driver)
 from drivers.sim import SimDriver
 
 DAQCTL = Path(sys.executable).with_name("daqctl")
@@ -254,3 +254,35 @@ def test_sim_hang_after_blocks_until_close():
 def test_sim_describe():
     with open_driver({"name": "sim", "seed": 2, "truth": {"d03": 100.7}}) as drv:
         assert drv.describe() == "sim seed=2 rate=20 Hz truth d03=100.7"
+
+
+# -- gaps, worked out by the base class -------------------------------------------------------
+
+class Scripted(Driver):
+    """Frames from a list, as fast as read() is called (tests the base class's gap logic)."""
+
+    name = "scripted"
+
+    def __init__(self, seqs, modulus=65536):
+        self._seqs = list(seqs)
+        self.seq_modulus = modulus
+        super().__init__(rate_hz=20.0)
+
+    @classmethod
+    def from_config(cls, config):
+        return cls(**config)
+
+    def _read_internal(self, timeout):
+        return Frame((0, 0, 0, 0), self._seqs.pop(0), 0) if self._seqs else None
+
+
+def test_gaps_wraps_and_counter_restarts():
+    with Scripted([65534, 65535, 1, 4]) as drv:
+        assert [drv.read(0).gap for _ in range(4)] == [0, 0, 1, 2]
+        assert drv.stats.missing == 3 and drv.stats.gaps == 2
+    with Scripted([200, 254, 3], modulus=256) as drv:    # CAN: wraps fast, steps are gaps
+        assert [drv.read(0).gap for _ in range(3)] == [0, 53, 4]
+    with Scripted([5000, 5001, 0, 1]) as drv:             # the board restarted its counter
+        assert [drv.read(0).gap for _ in range(4)] == [0, 0, 0, 0]
+        (event,) = drv.pop_events()
+        assert "seq jumped from 5001 to 0" in event.message
