@@ -147,14 +147,29 @@ class PtyLink:
         self.tty: str | None = None
 
     def plug(self) -> None:
+        """Make a new pty and point the link at it (replacing an older link, never a file).
+
+        Raises
+        ------
+        OSError
+            The link's directory is missing or not writable, or a non-link is in the way.
+        """
+        if self.link.exists() and not self.link.is_symlink():
+            raise FileExistsError(f"{self.link}: exists and is not a symlink; not replacing it")
         master, slave = os.openpty()
         tty.setraw(slave)
         os.set_blocking(master, False)
         self.master, self._slave, self.tty = master, slave, os.ttyname(slave)
         tmp = self.link.with_name(f".{self.link.name}.{os.getpid()}.tmp")
-        tmp.unlink(missing_ok=True)
-        os.symlink(self.tty, tmp)
-        os.replace(tmp, self.link)           # atomic re-point, like udev
+        try:
+            tmp.unlink(missing_ok=True)
+            os.symlink(self.tty, tmp)
+            os.replace(tmp, self.link)       # atomic re-point, like udev
+        except OSError:
+            os.close(master)
+            os.close(slave)
+            self.master = self._slave = None
+            raise
 
     def unplug(self) -> None:
         if self.master is None:
@@ -336,11 +351,22 @@ class BoardEmulator:
         """Stop :meth:`run` (also a signal handler)."""
         self._running = False
 
+    def open(self) -> None:
+        """Create the pty and the link (before :meth:`run`, which does it if needed).
+
+        Raises
+        ------
+        OSError
+            The link cannot be made (see :meth:`PtyLink.plug`).
+        """
+        if not self.pty.plugged:
+            self.pty.plug()
+            self._record(event="plug", link=str(self.pty.link), tty=self.pty.tty)
+
     def run(self) -> None:
-        """Stream until :meth:`stop`, a signal, or (with ``count``) forever idle after it."""
+        """Stream until :meth:`stop` or a signal; the link is removed on the way out."""
         f = self.faults
-        self.pty.plug()
-        self._record(event="plug", link=str(self.pty.link), tty=self.pty.tty)
+        self.open()
         t0 = time.monotonic() + self._start_delay
         k = 0
         unplugs = 0

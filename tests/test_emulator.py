@@ -69,6 +69,17 @@ def test_bad_file_is_one_line_naming_file_and_line(tmp_path):
     assert not (tmp_path / "tty").exists()
 
 
+def test_link_never_replaces_a_file_or_needs_a_directory(tmp_path):
+    victim = tmp_path / "ttyUSB0"
+    victim.write_text("not a link")
+    r = emulate("--link", str(victim))
+    assert r.returncode == 1 and "not a symlink" in r.stderr
+    assert victim.read_text() == "not a link"
+    r = emulate("--link", str(tmp_path / "missing" / "tty"))
+    assert r.returncode == 1 and r.stderr.startswith("daqctl: --link ")
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
 @pytest.mark.parametrize("args,match", [(["--rate", "0"], "--rate"),
                                         (["--drop-rate", "2"], "--drop-rate"),
                                         (["--truth", "d09=1"], "--truth")])

@@ -22,7 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "through a symlink, from a simulated shoulder or a CSV/MCAP file of "
                     "counts, with fault injection; or act as an SLCAN serial-CAN adapter. "
                     "Runs until interrupted.")
-    e.add_argument("--framing", choices=("binary", "ascii", "slcan"), default="binary")
+    e.add_argument("--framing", choices=("binary", "ascii", "slcan"), default="binary",
+                   help="binary (spec 5.1, default), ascii (5.2), or slcan: a LAWICEL "
+                        "serial-CAN adapter carrying 5.3 frames")
     e.add_argument("--link", required=True, metavar="PATH",
                    help="symlink to create, pointing at the pty (like /dev/serial/by-id/...)")
     e.add_argument("--from", dest="source", metavar="FILE",
@@ -116,6 +118,10 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         emu = BoardEmulator(frames, args.framing, args.link, rate, faults=faults,
                             seed=args.seed, sent_log=log, count=args.count,
                             frame_id=args.frame_id, start_delay_s=args.start_delay)
+        try:
+            emu.open()
+        except OSError as exc:                   # the link cannot be made
+            raise CliError(f"--link {args.link}: {exc.strerror or exc}") from None
         install_signal_handlers(emu)
         report(f"{args.framing} at {emu.rate_hz:g} Hz on {args.link}"
                + (f" from {args.source}" if args.source else " (simulated shoulder)"))
