@@ -1,0 +1,255 @@
+"""Playing systemd for a real ``daqd``: notify socket, watchdog, SIGHUP, SIGTERM.
+
+Each test binds an AF_UNIX datagram socket as systemd does for a ``Type=notify``
+service, starts the installed ``daqd`` console script on the sim driver with
+``NOTIFY_SOCKET`` and ``WATCHDOG_USEC`` set, and talks to it the way systemd and
+``daqctl`` would: datagrams in, signals and control-socket requests out. Sessions
+are read back with mcap's ``SeekingReader``, which needs the summary a clean stop
+writes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+DAQD = Path(sys.executable).with_name("daqd")
+WATCHDOG_USEC = 2_000_000                       # 2 s: pings due at least every 1 s
+
+
+@dataclass
+class Datagram:
+    t: float            # time.monotonic() on arrival
+    pid: int            # sender's pid from SCM_CREDENTIALS
+    fields: dict[str, str]
+
+
+class NotifySocket:
+    """The receiving end of sd_notify, with the sender's credentials like systemd's."""
+
+    def __init__(self, directory: Path) -> None:
+        self.path = str(directory / "notify")
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(self.path)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_PASSCRED, 1)
+        self.log: list[Datagram] = []
+
+    def receive(self, timeout: float) -> Datagram | None:
+        if timeout <= 0:
+            return None
+        self.sock.settimeout(timeout)
+        try:
+            data, anc, _, _ = self.sock.recvmsg(4096, socket.CMSG_SPACE(12))
+        except TimeoutError:
+            return None
+        pid = -1
+        for level, kind, payload in anc:
+            if level == socket.SOL_SOCKET and kind == socket.SCM_CREDENTIALS:
+                pid, _, _ = struct.unpack("iII", payload[:12])
+        fields = dict(line.split("=", 1) for line in data.decode().split("\n") if line)
+        d = Datagram(time.monotonic(), pid, fields)
+        self.log.append(d)
+        return d
+
+    def wait_for(self, key: str, timeout: float = 30.0) -> Datagram:
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            d = self.receive(left)
+            if d is not None and key in d.fields:
+                return d
+        raise AssertionError(f"no {key} within {timeout} s; got {[d.fields for d in self.log]}")
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.fixture
+def short_dir():
+    """A directory with a short path: AF_UNIX addresses are limited to 107 bytes."""
+    with tempfile.TemporaryDirectory(prefix="dq", dir="/tmp") as d:
+        yield Path(d)
+
+
+@pytest.fixture
+def notify(short_dir):
+    n = NotifySocket(short_dir)
+    yield n
+    n.close()
+
+
+def write_config(tmp_path: Path, runtime_dir: Path, extra: str = "", operator: str = "ci") -> Path:
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text(f"""
+[driver]
+name = "sim"
+seed = 7
+{extra}
+
+[paths]
+state_dir = "{tmp_path / 'state'}"
+runtime_dir = "{runtime_dir}"
+
+[robot]
+id = "test-shoulder"
+operator = "{operator}"
+""")
+    return cfg
+
+
+def no_core_dumps() -> None:
+    resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
+
+
+def start_daqd(cfg: Path, notify: NotifySocket, tmp_path: Path) -> subprocess.Popen:
+    assert DAQD.exists(), f"{DAQD}: the project is not installed in this environment"
+    env = {k: v for k, v in os.environ.items() if k not in ("JOURNAL_STREAM", "DAQD_CONFIG")}
+    env.update(NOTIFY_SOCKET=notify.path, WATCHDOG_USEC=str(WATCHDOG_USEC))
+    err = open(tmp_path / "daqd.stderr", "wb")
+    try:
+        return subprocess.Popen([str(DAQD), "--config", str(cfg)], env=env, cwd=tmp_path,
+                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=err, preexec_fn=no_core_dumps)
+    finally:
+        err.close()
+
+
+def stderr_of(tmp_path: Path) -> str:
+    return (tmp_path / "daqd.stderr").read_text(errors="replace")
+
+
+def control(sock_path: Path, cmd: str, **args) -> dict:
+    """One request over the control socket's JSON-lines protocol."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(10)
+        s.connect(str(sock_path))
+        s.sendall(json.dumps({"cmd": cmd, **args}).encode() + b"\n")
+        buf = b""
+        while not buf.endswith(b"\n"):
+            chunk = s.recv(65536)
+            assert chunk, "daqd closed the control connection"
+            buf += chunk
+    reply = json.loads(buf)
+    assert reply["ok"], reply
+    return reply["result"]
+
+
+@pytest.fixture
+def stop_at_end():
+    procs: list[subprocess.Popen] = []
+    yield procs.append
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+            p.wait(10)
+
+
+def test_ready_after_driver_open_watchdog_from_the_loop_until_it_hangs(
+        tmp_path, short_dir, notify, stop_at_end):
+    cfg = write_config(tmp_path, short_dir / "run", extra="[driver.faults]\nhang_after_s = 4.0")
+    proc = start_daqd(cfg, notify, tmp_path)
+    stop_at_end(proc)
+
+    ready = notify.wait_for("READY")
+    # the driver was open (and logged so) before READY=1 was sent, from the main process
+    assert "driver open: sim" in stderr_of(tmp_path)
+    assert ready.pid == proc.pid
+    assert "Hz" in ready.fields["STATUS"] and "dropped" in ready.fields["STATUS"]
+    assert control(short_dir / "run" / "daqd.sock", "status")["samples"] >= 1
+
+    # pings from the acquisition loop until the sim driver's read blocks for good
+    # (STATUS= keeps coming from the main thread: silence means no WATCHDOG=1 for a while)
+    pings: list[Datagram] = []
+    silence = 3 * WATCHDOG_USEC / 1e6
+    deadline = time.monotonic() + 60
+    last = ready.t
+    while time.monotonic() < deadline and time.monotonic() - last < silence:
+        d = notify.receive(timeout=max(0.0, last + silence - time.monotonic()))
+        if d is not None and "WATCHDOG" in d.fields:
+            assert d.fields["WATCHDOG"] == "1" and d.pid == proc.pid
+            pings.append(d)
+            last = d.t
+    assert time.monotonic() < deadline, "the pings never stopped"
+    assert proc.poll() is None, "daqd died instead of hanging:\n" + stderr_of(tmp_path)
+    assert "hang_after_s" in stderr_of(tmp_path)
+    times = [ready.t] + [p.t for p in pings]
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    assert len(pings) >= 4, f"only {len(pings)} pings in about 4 s"
+    print(f"watchdog: {len(pings)} pings, largest gap {max(gaps):.3f} s")
+    assert max(gaps) <= WATCHDOG_USEC / 2e6, f"watchdog gaps {gaps}"
+
+    # systemd's WatchdogSignal (SIGABRT) ends it; Restart=on-failure would start anew
+    proc.send_signal(signal.SIGABRT)
+    assert proc.wait(15) == -signal.SIGABRT
+
+
+def test_no_ready_when_the_driver_cannot_open(tmp_path, short_dir, notify, stop_at_end):
+    cfg = write_config(tmp_path, short_dir / "run", extra="[driver.faults]\ndead_channel = 9")
+    proc = start_daqd(cfg, notify, tmp_path)
+    stop_at_end(proc)
+    assert proc.wait(60) == 1
+    assert not any("READY" in d.fields for d in iter(lambda: notify.receive(0.1), None))
+    err = stderr_of(tmp_path).strip().splitlines()
+    assert any("driver.faults.dead_channel" in line for line in err), err
+
+
+def read_session(path: Path):
+    """(raw seqs, raw log times, /daq/log entries) from a complete MCAP file."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None, f"{path}: no summary"
+        seqs, times, logs = [], [], []
+        for _, channel, message in reader.iter_messages(topics=["/lvdt/raw", "/daq/log"]):
+            body = json.loads(message.data)
+            if channel.topic == "/lvdt/raw":
+                seqs.append(body["seq"])
+                times.append(message.log_time)
+            else:
+                logs.append((message.log_time, body["message"]))
+    return seqs, times, logs
+
+
+def test_sighup_reloads_without_dropping_and_sigterm_finalises(
+        tmp_path, short_dir, notify, stop_at_end):
+    run = short_dir / "run"
+    cfg = write_config(tmp_path, run)
+    proc = start_daqd(cfg, notify, tmp_path)
+    stop_at_end(proc)
+    notify.wait_for("READY")
+    started = control(run / "daqd.sock", "record_start", name="service-test")
+    time.sleep(1.5)
+
+    write_config(tmp_path, run, operator="after-reload")      # what SIGHUP must pick up
+    proc.send_signal(signal.SIGHUP)
+    reloading = notify.wait_for("RELOADING", timeout=10)
+    assert int(reloading.fields["MONOTONIC_USEC"]) > 0
+    notify.wait_for("READY", timeout=10)                      # reload finished
+    assert control(run / "daqd.sock", "status")["recording"]["recording"]
+    time.sleep(1.5)
+
+    proc.send_signal(signal.SIGTERM)
+    notify.wait_for("STOPPING", timeout=10)
+    assert proc.wait(60) == 0, stderr_of(tmp_path)
+
+    files = [Path(p) for p in started["files"]]
+    assert len(files) == 1 and files[0].is_file()
+    seqs, times, logs = read_session(files[0])
+    assert len(seqs) >= 40, f"{len(seqs)} samples in about 3 s at 20 Hz"
+    assert all((b - a) % 65536 == 1 for a, b in zip(seqs, seqs[1:])), "seq not contiguous"
+    reloaded = [t for t, text in logs if "configuration reloaded" in text]
+    assert len(reloaded) == 1, logs
+    assert times[0] < reloaded[0] < times[-1], "the reload happened inside the recording"
+    assert not list(files[0].parent.glob("*.mcap.*")), "left a file to recover"
