@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 import numpy as np
 
-__all__ = ["RawSamples", "RawFileError", "read_raw", "read_csv", "read_mcap",
+__all__ = ["RawSamples", "RawFileError", "read_raw", "read_csv", "read_mcap", "read_parts",
            "write_csv", "write_mcap", "detect_format",
            "RAW_TOPIC", "RAW_SCHEMA", "CSV_COLUMNS", "MCAP_MAGIC", "COUNTS_MAX"]
 
@@ -128,6 +128,41 @@ def read_raw(path: str | os.PathLike) -> RawSamples:
         One line naming the file and what is wrong where.
     """
     return read_mcap(path) if detect_format(path) == "mcap" else read_csv(path)
+
+
+def read_parts(paths: list[str | os.PathLike]) -> RawSamples:
+    """Read the MCAP parts of one split session as one set of samples, in log-time order.
+
+    ``t_s`` counts from the first sample of all parts; ``source`` lists the parts.
+
+    Raises
+    ------
+    RawFileError
+        As :func:`read_mcap`, for the first part that cannot be read, or when a part
+        is not an MCAP session.
+    """
+    if not paths:
+        raise ValueError("read_parts: no files given")
+    parts = [read_raw(p) for p in paths]
+    if len(parts) == 1:
+        return parts[0]
+    csv = [r.source for r in parts if r.start_ns is None]
+    if csv:
+        raise RawFileError(f"{csv[0]}: a part of a split session must be MCAP")
+    log_ns = np.concatenate([r.start_ns + np.rint(r.t_s * 1e9).astype(np.int64)
+                             for r in parts])
+    order = np.argsort(log_ns, kind="stable")
+    start = int(log_ns[order[0]])
+    status = None
+    if any(r.status is not None for r in parts):
+        status = np.concatenate([r.status if r.status is not None
+                                 else np.zeros(len(r), dtype=np.int64) for r in parts])[order]
+    return RawSamples(
+        t_s=(log_ns[order] - start).astype(np.float64) / 1e9,
+        counts=np.concatenate([r.counts for r in parts])[order],
+        seq=np.concatenate([r.seq for r in parts])[order], status=status,
+        source=",".join(r.source for r in parts), format="mcap", start_ns=start,
+        warnings=tuple(w for r in parts for w in r.warnings))
 
 
 # -- CSV -----------------------------------------------------------------------------

@@ -18,18 +18,18 @@ from calib.simulate import simulate
 from daq.cli import main
 from daq.live import Derived
 from daq.rawfile import read_raw, write_csv
-from daq.session import SessionContext, SessionWriter
+from daq.session import SessionContext, SessionWriter, SplitPolicy
 from drivers.base import Sample
 
 START_NS = 1_765_432_100_000_000_000
 PERIOD_NS = 50_000_000
 
 
-def _writer(tmp_path) -> SessionWriter:
+def _writer(tmp_path, split: SplitPolicy = SplitPolicy()) -> SessionWriter:
     ctx = SessionContext(robot_id="shoulder-1", operator="test", driver="sim",
                          config_text="", calibration_version=None, calibration_json="{}")
     w = SessionWriter(tmp_path / "sessions", "recal", ctx, chunk_seconds=0.5,
-                      chunk_size_kb=16, fsync="close", start_ns=START_NS)
+                      chunk_size_kb=16, fsync="close", start_ns=START_NS, split=split)
     w.open()
     return w
 
@@ -101,3 +101,25 @@ def test_fault_bits_recorded_by_the_daemon_reach_the_gates(tmp_path, sim, capsys
     err = capsys.readouterr().err
     assert code == 1
     assert "LVDT 2 reports a fault (status bit 1) in 50.0 % of samples" in err
+
+
+def test_a_split_session_by_name_reads_all_its_parts(tmp_path, sim, capsys):
+    w = _writer(tmp_path, SplitPolicy(duration_s=25.0))
+    _feed(w, sim.counts)
+    info = w.close()
+    assert len(info.files) == 3                              # 60 s in 25 s parts
+    state = tmp_path                                         # sessions/ is under it
+    csv = tmp_path / "same.csv"
+    write_csv(csv, sim.t_s, sim.counts)
+    docs = []
+    for src, where in (("recal", state), (str(csv), tmp_path / "other")):
+        code = main(["recalibrate", "--from", src, "--state-dir", str(where), "--json"])
+        assert code == 0
+        docs.append(json.loads(capsys.readouterr().out))
+    assert docs[0]["parameters"] == docs[1]["parameters"]
+    assert docs[0]["fit"]["data"]["samples_in_file"] == len(sim.counts)
+    assert docs[0]["data_source"].count(",") == 2
+    assert docs[0]["previous"] is None and docs[1]["previous"] is None   # both from the blueprint
+    code = main(["recalibrate", "--from", "nosuch", "--state-dir", str(state)])
+    err = capsys.readouterr().err
+    assert code == 1 and "nosuch: no such file, nor a session of that id or name" in err

@@ -172,7 +172,8 @@ def _add_state_dir(p: argparse.ArgumentParser) -> None:
 
 def _add_source_args(p: argparse.ArgumentParser, params_default: str | None) -> None:
     p.add_argument("--from", dest="source", required=True, metavar="FILE",
-                   help="raw samples: a CSV (t_s,c1,c2,c3,c4) or an MCAP session")
+                   help="raw samples: a CSV (t_s,c1,c2,c3,c4) or an MCAP session file, or "
+                        "a recorded session's id, name or 'latest' (all its parts)")
     p.add_argument("--model", metavar="TOML", help="model file (default: the blueprint)")
     p.add_argument("--params", metavar="LIST", default=params_default,
                    required=params_default is None,
@@ -259,14 +260,30 @@ def _param_names(text: str) -> tuple[str, ...]:
         raise CliError(f"--params: {exc}") from None
 
 
-def _read_checked(path: str, names: tuple[str, ...], model: "ShoulderModel"):
-    """Read the raw file and run the data gates; refuse on any problem."""
-    from calib.quality import check_samples
-    from ..rawfile import RawFileError, read_raw
+def _read_source(args: argparse.Namespace):  # -> daq.rawfile.RawSamples
+    """``--from``: a CSV or MCAP file, else a recorded session's id, name or ``latest``
+    in the state directory (all its parts)."""
+    from ..rawfile import RawFileError, read_parts, read_raw
+    from ..session import SessionError, find_session
+    path = Path(args.source)
     try:
-        raw = read_raw(path)
+        if path.exists() or path.suffix.lower() in (".csv", ".mcap") or "/" in args.source:
+            return read_raw(path)
+        sessions = _state_dir(args) / "sessions"
+        try:
+            info = find_session(sessions, args.source)
+        except SessionError:
+            raise CliError(f"{args.source}: no such file, nor a session of that id or name "
+                           f"in {sessions}") from None
+        return read_parts([sessions / f for f in info.files])
     except RawFileError as exc:
         raise CliError(str(exc)) from None
+
+
+def _read_checked(args: argparse.Namespace, names: tuple[str, ...], model: "ShoulderModel"):
+    """Read the raw samples of ``--from`` and run the data gates; refuse on any problem."""
+    from calib.quality import check_samples
+    raw = _read_source(args)
     for w in raw.warnings:
         print(f"daqctl: warning: {w}", file=sys.stderr)
     report = check_samples(raw.counts, n_params=len(names), counts_max=model.counts_max,
@@ -363,7 +380,7 @@ def _notify_daemon(args: argparse.Namespace, state_dir: Path) -> bool:
 def cmd_recalibrate(args: argparse.Namespace) -> int:
     start = _Start(args)
     names = _param_names(args.params)
-    raw, report = _read_checked(args.source, names, start.model)
+    raw, report = _read_checked(args, names, start.model)
     counts = raw.counts[report.usable]
     if isinstance(args.poses, int) and args.poses > len(counts):
         raise CliError(f"--poses {args.poses}: only {len(counts)} usable samples in "
@@ -397,7 +414,8 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
         fit["started_from_version"] = start.active.version
     record = _store_call(lambda: start.store.write(
         parameters=result.parameters, std=result.std_by_name, identified=result.names,
-        fit=fit, model_source=start.base.source, data_source=str(Path(raw.source).resolve()),
+        fit=fit, model_source=start.base.source,
+        data_source=raw.source if "," in raw.source else str(Path(raw.source).resolve()),
         notes=start.notes))
     reloaded = _notify_daemon(args, start.store.state_dir)
     if args.json:
@@ -522,7 +540,7 @@ def cmd_activate(args: argparse.Namespace) -> int:
 def cmd_identifiability(args: argparse.Namespace) -> int:
     start = _Start(args)
     names = _param_names(args.params)
-    raw, report = _read_checked(args.source, names, start.model)
+    raw, report = _read_checked(args, names, start.model)
     from calib import estimate
     try:
         ident = estimate.identifiability(raw.counts[report.usable], start.model, names,
