@@ -159,7 +159,16 @@ class Driver(abc.ABC):
 
     # -- shared behaviour -----------------------------------------------------------------
     def read(self, timeout: float | None = None) -> Sample | None:
-        """The next sample, stamped on arrival, or None if none came within ``timeout``."""
+        """The next sample, stamped on arrival, or None if none came within ``timeout``.
+
+        ``timeout``: seconds; None waits for ever, 0 polls. Drivers that recover from
+        a lost device (serial, can) keep returning None while they reconnect.
+
+        Raises
+        ------
+        DriverIOError
+            The device failed in a way the driver does not recover from.
+        """
         frame = self._read_internal(timeout)
         if frame is None:
             return None
