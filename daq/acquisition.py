@@ -2,8 +2,10 @@
 
 One thread reads the driver at the board's rate (the driver's ``read`` blocks until
 a frame arrives), swaps in a new calibration between two samples when one is
-pending, derives lengths, orientation and consistency (:mod:`daq.live`), updates the
-live state and offers the sample to the recorder's queue, which never blocks. It
+pending, tags the sample with the calibration in force, updates the live state and
+offers the sample to the recorder's queue, which never blocks. (Lengths, orientation
+and consistency are derived from the tagged samples in vectorised batches by the
+recorder, and on demand for ``status``/``tail``: :mod:`daq.live`.) It
 pings the systemd watchdog itself on every pass, so a loop stuck in a driver read
 stops the pings and systemd restarts the service. Driver events (reconnects, bus
 errors), gaps in the board's sequence and CRC errors go to the log and, while
@@ -19,7 +21,7 @@ from typing import Any, Callable
 
 from drivers.base import Driver, DriverIOError
 
-from .live import ActiveCalibration, Deriver, LiveState
+from .live import ActiveCalibration, CalibrationSwitch, LiveState
 from .recorder import Recorder
 
 __all__ = ["AcquisitionLoop"]
@@ -37,7 +39,8 @@ class AcquisitionLoop:
     ----------
     driver : Driver
         Open driver; the loop reads it but does not close it.
-    deriver : Deriver
+    switch : CalibrationSwitch
+        The calibration in force; each sample is tagged with it.
     live : LiveState
     recorder : Recorder
     watchdog : callable
@@ -46,10 +49,11 @@ class AcquisitionLoop:
         Seconds a read may wait before the loop passes again (pings, swaps).
     """
 
-    def __init__(self, driver: Driver, deriver: Deriver, live: LiveState, recorder: Recorder,
+    def __init__(self, driver: Driver, switch: CalibrationSwitch, live: LiveState,
+                 recorder: Recorder,
                  watchdog: Callable[[], Any] = lambda: None, read_timeout: float = 0.25) -> None:
         self.driver = driver
-        self.deriver = deriver
+        self.switch = switch
         self.live = live
         self.recorder = recorder
         self.watchdog = watchdog
@@ -78,7 +82,7 @@ class AcquisitionLoop:
 
     def swap_calibration(self, cal: ActiveCalibration) -> None:
         """Use ``cal`` from the next sample on; it is logged when it takes effect."""
-        self.deriver.swap(cal)
+        self.switch.swap(cal)
 
     def event(self, level: str, message: str, t_wall_ns: int | None = None) -> None:
         """Log an event and put it on ``/daq/log`` of the open session."""
@@ -109,7 +113,7 @@ class AcquisitionLoop:
         self.last_error = text
 
     def _pass(self) -> None:
-        cal = self.deriver.take_swap()
+        cal = self.switch.take_swap()
         if cal is not None:
             self.event("info", f"calibration {cal.label} now in force ({cal.source})")
             self.recorder.calibration_changed(cal.version, cal.json_text, cal.label)
@@ -131,9 +135,8 @@ class AcquisitionLoop:
         if self._quiet_warned:
             self._quiet_warned = False
             self.event("info", "samples flowing again")
-        derived = self.deriver.derive(sample.counts)
-        self.live.update(sample, derived)
-        self.recorder.offer(sample, derived)
+        self.live.update(sample, self.switch.current)
+        self.recorder.offer(sample, self.switch.current)
         if sample.gap:
             self.event("warning", f"gap: {sample.gap} sample(s) missing before seq {sample.seq}",
                        sample.t_wall_ns)

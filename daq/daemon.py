@@ -35,7 +35,8 @@ from .acquisition import AcquisitionLoop
 from .config import ConfigError, DaemonConfig, load_config
 from .control import ControlError, ControlServer
 from .journal import setup_logging
-from .live import ActiveCalibration, Deriver, LiveState, load_active_calibration, load_base_model
+from .live import (ActiveCalibration, CalibrationSwitch, LiveState, load_active_calibration,
+                   load_base_model)
 from .notify import Notifier
 from .recorder import Recorder, RecordError, RecordRequest
 from .session import SessionContext, SessionInfo, SplitPolicy, recover_leftovers
@@ -114,10 +115,10 @@ class Daemon:
             raise StartupError(f"{where}{exc}") from None
         log.info("driver open: %s", self.driver.describe())
         self.live = LiveState()
-        self.deriver = Deriver(self.calibration)
+        self.switch = CalibrationSwitch(self.calibration)
         self.recorder = Recorder(paths.sessions_dir, cfg.session, self._session_context,
                                  rate_hz=self.driver.rate_hz)
-        self.loop = AcquisitionLoop(self.driver, self.deriver, self.live, self.recorder,
+        self.loop = AcquisitionLoop(self.driver, self.switch, self.live, self.recorder,
                                     watchdog=self.notifier.watchdog)
         self.recorder.start_thread()
         self.loop.start()
@@ -132,7 +133,7 @@ class Daemon:
         log.info("control socket %s", paths.socket_path)
 
     def _session_context(self) -> SessionContext:
-        cal = self.deriver.calibration
+        cal = self.switch.current
         return SessionContext(robot_id=self.config.robot.id, operator=self.config.robot.operator,
                               driver=self.driver.describe(), config_text=self.config.text,
                               calibration_version=cal.version, calibration_json=cal.json_text)
@@ -188,7 +189,7 @@ class Daemon:
         state = f"recording {rec['id']}" if rec.get("recording") else "idle"
         return (f"{self.live.rate_hz():.1f} Hz, {dropped} dropped, "
                 f"{st.crc_errors if st else 0} CRC errors, calibration "
-                f"{self.deriver.calibration.label}, {state}")
+                f"{self.switch.current.label}, {state}")
 
     # -- reloading ------------------------------------------------------------------------
     def reload_calibration(self) -> ActiveCalibration:
@@ -266,7 +267,7 @@ class Daemon:
             disk = {"free_bytes": du.free, "total_bytes": du.total}
         except OSError:
             disk = {"free_bytes": None, "total_bytes": None}
-        cal = self.deriver.calibration
+        cal = self.switch.current
         return {
             "pid": os.getpid(), "version": __version__,
             "uptime_s": round((time.time_ns() - self.started_ns) / 1e9, 1),

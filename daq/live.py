@@ -1,44 +1,40 @@
 """Live values: each sample's leg lengths, orientation and consistency residual.
 
-The acquisition loop calls :meth:`Deriver.derive` once per sample with the
-calibration in force: counts -> lengths by eq. 3 (``calib.sensors``), lengths ->
-orientation by forward kinematics on all four legs (``calib.kinematics``, weighted
-by the inverse sensor sigmas, warm-started from the previous pose so one sample
-costs a few Gauss-Newton steps), and the redundant sensor's disagreement
-(``consistency_mm``, ``residual_mm``; the paper's closed-loop residual, eq. 4, seen
-live). A new calibration is swapped in between two samples (:meth:`Deriver.swap`).
+For every sample, with the calibration in force when it arrived: counts -> lengths
+by eq. 3 (``calib.sensors``), lengths -> orientation by forward kinematics on all
+four legs (``calib.kinematics``, weighted by the inverse sensor sigmas), and the
+redundant sensor's disagreement (``consistency_mm``, ``residual_mm``: the paper's
+closed-loop residual, eq. 4, seen live).
 
-:class:`LiveState` is what ``daqctl status`` and ``daqctl tail`` read: the last
-sample and its values, the achieved rate, counters. Readers copy it under a lock
-held for a copy only.
+Where the work happens, and why. The acquisition loop only tags each sample with
+the calibration in force (:class:`CalibrationSwitch`, swapped between two samples)
+and stores it in :class:`LiveState`. The recorder derives the samples of each
+``chunk_seconds`` window in one vectorised call (:func:`derive`): forward
+kinematics costs about the same for ten poses as for one, so this is several times
+cheaper than one call per sample and keeps the daemon near its CPU budget. ``daqctl
+status``/``tail`` derive the newest sample on demand, in the control thread.
 """
 
 from __future__ import annotations
 
 import json
-import logging
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from calib.kinematics import forward_kinematics
-from calib.model import ShoulderModel, default_model, load_file
+from calib.model import Geometry, ShoulderModel, default_model, load_file
 from calib.sensors import lengths_from_counts
 from calib.store import CalibrationStore
 
-__all__ = ["ActiveCalibration", "Derived", "Deriver", "LiveState", "load_active_calibration",
-           "load_base_model"]
-
-log = logging.getLogger(__name__)
-
-#: A warm-started solution this far off (mm) is retried from the sub-chain start.
-_RESTART_MM = 5.0
-
+__all__ = ["ActiveCalibration", "Derived", "derive", "CalibrationSwitch", "LiveState",
+           "load_active_calibration", "load_base_model"]
 
 @dataclass(frozen=True)
 class ActiveCalibration:
@@ -49,6 +45,15 @@ class ActiveCalibration:
     version: int | None
     json_text: str
     source: str
+
+    @cached_property
+    def geometry(self) -> Geometry:
+        return self.model.geometry()
+
+    @cached_property
+    def weights(self) -> np.ndarray:
+        """Inverse one-sigma length noise per leg, 1/mm: forward-kinematics weights."""
+        return 1.0 / self.model.noise_mm
 
     @property
     def label(self) -> str:
@@ -105,93 +110,106 @@ class Derived:
     calibration_version: int | None
 
 
-class Deriver:
-    """Computes :class:`Derived` values sample by sample with the active calibration."""
+def derive(cal: ActiveCalibration, counts: np.ndarray) -> list[Derived]:
+    """Live values of a batch of samples under one calibration.
+
+    Vectorised: forward kinematics costs about the same for 10 poses as for one
+    (numpy call overhead dominates), so the recorder derives what arrived in the
+    last ``chunk_seconds`` at once. Each pose starts from its sub-chain solution.
+
+    Parameters
+    ----------
+    cal : ActiveCalibration
+    counts : array, shape (N, 4)
+        Raw counts.
+    """
+    model = cal.model
+    lengths = lengths_from_counts(np.asarray(counts, dtype=float).reshape(-1, 4), model)
+    res = forward_kinematics(cal.geometry, lengths, weights=cal.weights)
+    q, z = res.quaternion.tolist(), res.zyz_deg.tolist()
+    cons, resid = res.consistency_mm.tolist(), res.residual_mm.tolist()
+    conv, lens = res.converged.tolist(), lengths.tolist()
+    return [Derived(lens[i], q[i], z[i], cons[i], resid[i], conv[i], cal.version)
+            for i in range(len(lens))]
+
+
+class CalibrationSwitch:
+    """The calibration in force, and one waiting to be swapped in between two samples.
+
+    The control thread calls :meth:`swap`; the acquisition loop calls
+    :meth:`take_swap` before each read, so every sample is tagged with exactly one
+    calibration.
+    """
 
     def __init__(self, calibration: ActiveCalibration) -> None:
+        self.current = calibration
         self._pending: ActiveCalibration | None = None
         self._lock = threading.Lock()
-        self._set(calibration)
-
-    def _set(self, cal: ActiveCalibration) -> None:
-        self.calibration = cal
-        self._geom = cal.model.geometry()
-        self._weights = 1.0 / cal.model.noise_mm
-        self._R: np.ndarray | None = None
 
     def swap(self, calibration: ActiveCalibration) -> None:
-        """Use ``calibration`` from the next sample on (thread-safe)."""
         with self._lock:
             self._pending = calibration
 
     def take_swap(self) -> ActiveCalibration | None:
-        """Apply a pending swap now (between two samples); the new calibration or None."""
+        """Apply a pending swap now; the new calibration, or None if there was none."""
         if self._pending is None:
             return None
         with self._lock:
             cal, self._pending = self._pending, None
         if cal is not None:
-            self._set(cal)
+            self.current = cal
         return cal
-
-    def derive(self, counts: tuple[int, int, int, int]) -> Derived:
-        """The live values for one sample's counts."""
-        model = self.calibration.model
-        lengths = lengths_from_counts(np.asarray(counts, dtype=float)[None, :], model)
-        res = forward_kinematics(self._geom, lengths, weights=self._weights, R_init=self._R)
-        if self._R is not None and (not res.converged[0] or res.consistency_mm[0] > _RESTART_MM):
-            cold = forward_kinematics(self._geom, lengths, weights=self._weights)
-            if cold.consistency_mm[0] < res.consistency_mm[0]:
-                res = cold
-        self._R = res.R if res.converged[0] else None
-        return Derived(lengths_mm=lengths[0].tolist(), quaternion=res.quaternion[0].tolist(),
-                       zyz_deg=res.zyz_deg[0].tolist(),
-                       consistency_mm=float(res.consistency_mm[0]),
-                       residual_mm=res.residual_mm[0].tolist(),
-                       converged=bool(res.converged[0]),
-                       calibration_version=self.calibration.version)
 
 
 class LiveState:
-    """The newest sample and its values, the achieved rate and counters (thread-safe).
+    """The newest sample, the calibration it was taken under, the achieved rate.
 
-    The loop calls :meth:`update` per sample; readers call :meth:`snapshot`, which
-    copies under the lock and formats outside it.
+    The loop calls :meth:`update` per sample (a few assignments under a lock); the
+    live values are derived when someone asks (:meth:`snapshot`, for ``daqctl tail``
+    and ``status``), in the asking thread, so watching costs the loop nothing.
     """
 
     def __init__(self, window: int = 100) -> None:
         self._lock = threading.Lock()
         self._times: deque[int] = deque(maxlen=window)
         self._sample: Any = None
-        self._derived: Derived | None = None
+        self._cal: ActiveCalibration | None = None
+        self._cache: tuple[Any, Derived] | None = None
         self.samples = 0
-        self.started_mono_ns = time.monotonic_ns()
 
-    def update(self, sample: Any, derived: Derived) -> None:
+    def update(self, sample: Any, cal: ActiveCalibration) -> None:
         with self._lock:
             self._sample = sample
-            self._derived = derived
+            self._cal = cal
             self._times.append(sample.t_mono_ns)
             self.samples += 1
 
     def rate_hz(self) -> float:
-        """Samples per second over the last window (0 before two samples)."""
+        """Samples per second over the last window (0 before two samples, or when
+        nothing came for 2 s)."""
         with self._lock:
             times = list(self._times)
         now = time.monotonic_ns()
-        if len(times) < 2 or now - times[-1] > 2e9:     # nothing for 2 s: not acquiring
+        if len(times) < 2 or now - times[-1] > 2e9:
             return 0.0
         return (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
 
     def snapshot(self) -> dict[str, Any]:
-        """The newest values as a JSON-ready dict (empty values before the first sample)."""
+        """The newest values as a JSON-ready dict (just counters before the first sample)."""
         with self._lock:
-            s, d, n = self._sample, self._derived, self.samples
+            s, cal, n, cache = self._sample, self._cal, self.samples, self._cache
         out: dict[str, Any] = {"samples": n, "rate_hz": round(self.rate_hz(), 3)}
-        if s is None or d is None:
+        if s is None or cal is None:
             return out
+        if cache is not None and cache[0] is s:
+            d = cache[1]
+        else:
+            d = derive(cal, np.array([s.counts]))[0]
+            with self._lock:
+                self._cache = (s, d)
         out.update({"seq": s.seq, "counts": list(s.counts), "status": s.status,
-                    "t_wall_ns": s.t_wall_ns, "age_s": round((time.monotonic_ns() - s.t_mono_ns) / 1e9, 3),
+                    "gap": s.gap, "t_wall_ns": s.t_wall_ns,
+                    "age_s": round((time.monotonic_ns() - s.t_mono_ns) / 1e9, 3),
                     "lengths_mm": d.lengths_mm, "quaternion": d.quaternion,
                     "zyz_deg": d.zyz_deg, "consistency_mm": d.consistency_mm,
                     "residual_mm": d.residual_mm, "converged": d.converged,

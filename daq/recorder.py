@@ -2,10 +2,12 @@
 
 The loop never waits on disk: :meth:`Recorder.offer` is a ``put_nowait`` and a full
 queue drops the sample, counts it and says so on ``/daq/log`` (an overflow is never
-hidden). The writer thread owns the :class:`~daq.session.SessionWriter`: it writes
-samples, events and calibration changes in the order the loop produced them, closes
-a chunk every ``chunk_seconds`` even when no sample comes, and ends a session by
-itself after ``--duration``. ``record start``/``stop`` come from the control socket.
+hidden). The writer thread owns the :class:`~daq.session.SessionWriter`. Every
+``chunk_seconds`` it takes what is queued, derives the live values of those samples
+in one vectorised call per calibration (:func:`daq.live.derive`), writes samples,
+events and calibration changes in the order the loop produced them, and closes the
+chunk (fsync): a kill -9 loses at most the last ``chunk_seconds``. It ends a session
+by itself after ``--duration``. ``record start``/``stop`` come from the control socket.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .config import SessionSettings
+from .live import ActiveCalibration, derive
 from .session import SessionContext, SessionInfo, SessionWriter, SplitPolicy, check_name
 
 __all__ = ["Recorder", "RecordError", "RecordRequest"]
@@ -81,15 +84,17 @@ class Recorder:
         self.last_session: SessionInfo | None = None
         self.last_error: str | None = None
         self._stop = threading.Event()
+        self._wake = threading.Event()
         self._thread = threading.Thread(target=self._run, name="session-writer", daemon=True)
 
     # -- the loop's side (never blocks) -----------------------------------------------------
-    def offer(self, sample: Any, derived: Any) -> None:
-        """Queue a sample for the open session; drop and count it if the queue is full."""
+    def offer(self, sample: Any, cal: ActiveCalibration) -> None:
+        """Queue a sample (and the calibration it was taken under) for the open
+        session; drop and count it if the queue is full."""
         if not self.recording:
             return
         try:
-            self._q.put_nowait((_SAMPLE, sample, derived))
+            self._q.put_nowait((_SAMPLE, sample, cal))
         except queue.Full:
             self.overflows += 1
 
@@ -136,8 +141,7 @@ class Recorder:
                                   f"({self._writer.info.name}); 'daqctl record stop' first")
             try:
                 w = SessionWriter(self.sessions_dir, req.name, self._context(), split=split,
-                                  chunk_seconds=s.chunk_seconds, chunk_size_kb=s.chunk_size_kb,
-                                  fsync=s.fsync)
+                                  chunk_size_kb=s.chunk_size_kb, fsync=s.fsync)
                 w.open()
             except OSError as exc:
                 raise RecordError(f"cannot create a session in {self.sessions_dir}: "
@@ -170,6 +174,7 @@ class Recorder:
             self._q.put((_STOP, done), timeout=timeout)
         except queue.Full:
             raise RecordError("the session writer is stuck (queue full)") from None
+        self._wake.set()
         if not done.wait(timeout):
             raise RecordError(f"the session writer did not finish within {timeout:g} s")
         assert self.last_session is not None
@@ -200,57 +205,85 @@ class Recorder:
             except RecordError as exc:
                 log.error("finishing the session at shutdown: %s", exc)
         self._stop.set()
+        self._wake.set()
         if self._thread.is_alive():
             self._thread.join(timeout)
         return info
 
     # -- the writer thread ------------------------------------------------------------------
     def _run(self) -> None:
+        """Every ``chunk_seconds`` (or at once for a stop): take everything queued,
+        derive the samples in batches, write, close the chunk."""
         while not self._stop.is_set():
-            try:
-                item = self._q.get(timeout=0.1)
-            except queue.Empty:
-                item = None
+            self._wake.wait(self.settings.chunk_seconds)
+            self._wake.clear()
+            items = []
+            while True:
+                try:
+                    items.append(self._q.get_nowait())
+                except queue.Empty:
+                    break
             with self._lock:
                 try:
-                    self._handle(item)
+                    self._handle(items)
                 except Exception as exc:  # noqa: BLE001 - a full disk must not kill the thread
                     self._fail(exc)
+                    for item in items:
+                        if item[0] == _STOP:
+                            item[1].set()
 
-    def _handle(self, item: tuple | None) -> None:
+    def _handle(self, items: list[tuple]) -> None:
+        batch: list[tuple] = []
+        for item in items:
+            if item[0] == _SAMPLE and (not batch or batch[-1][2] is item[2]):
+                batch.append(item)
+                continue
+            self._write_samples(batch)
+            batch = [item] if item[0] == _SAMPLE else []
+            if item[0] != _SAMPLE:
+                self._handle_other(item)
+        self._write_samples(batch)
         w = self._writer
-        if item is not None and item[0] == _STOP:
-            if w is not None:
-                self._finish("complete")
-            item[1].set()
-            return
         if w is None:
-            return                       # left in the queue after a duration stop
-        if item is not None:
-            kind = item[0]
-            if kind == _SAMPLE:
-                sample, derived = item[1], item[2]
-                if self._first_mono is None:
-                    self._first_mono = sample.t_mono_ns
-                elif (self._end_ns is not None
-                      and sample.t_mono_ns - self._first_mono >= self._end_ns):
-                    self.recording = False
-                    self._finish("complete")
-                    return
-                w.write_sample(sample, derived)
-            elif kind == _LOG:
-                w.write_log(item[1], item[2], item[3])
-            elif kind == _CALIB:
-                _, version, text, label, t = item
-                w.write_calibration(version, text, t)
-                w.write_log("info", f"calibration {label} in force from here on", t)
+            return
         if self.overflows != self._overflows_logged:
             n = self.overflows - self._overflows_logged
             self._overflows_logged = self.overflows
             log.warning("session writer queue full: %d sample(s) dropped", n)
             w.write_log("warning", f"writer queue overflow: {n} sample(s) dropped "
                                    f"(slow disk?)", time.time_ns())
-        w.maybe_flush()
+        w.flush()
+
+    def _write_samples(self, batch: list[tuple]) -> None:
+        """Samples taken under one calibration: derive at once, write in order."""
+        if not batch or self._writer is None:
+            return
+        samples = [item[1] for item in batch]
+        for sample, derived in zip(samples, derive(batch[0][2], [s.counts for s in samples])):
+            w = self._writer
+            if w is None:                     # the duration ended inside this batch
+                return
+            if self._first_mono is None:
+                self._first_mono = sample.t_mono_ns
+            elif self._end_ns is not None and sample.t_mono_ns - self._first_mono >= self._end_ns:
+                self._finish("complete")
+                return
+            w.write_sample(sample, derived)
+
+    def _handle_other(self, item: tuple) -> None:
+        w = self._writer
+        if item[0] == _STOP:
+            if w is not None:
+                self._finish("complete")
+            item[1].set()
+        elif w is None:
+            return                            # left in the queue after a duration stop
+        elif item[0] == _LOG:
+            w.write_log(item[1], item[2], item[3])
+        elif item[0] == _CALIB:
+            _, version, text, label, t = item
+            w.write_calibration(version, text, t)
+            w.write_log("info", f"calibration {label} in force from here on", t)
 
     def _finish(self, status: str) -> None:
         w = self._writer

@@ -6,11 +6,11 @@ A session is one MCAP file, or several parts when split by duration or size, in
 of :mod:`daq.schemas`; every raw sample gets one message on each derived channel, all
 with the sample's acquisition time as log time.
 
-Crash safety. ``mcap.Writer`` keeps the open chunk in memory, so the writer closes
-it at least every ``chunk_seconds`` (:meth:`SessionWriter.maybe_flush`) and, with
-``fsync = "chunk"``, fsyncs the file: a kill -9 or a power cut loses at most the
-open chunk. Such a file has no summary; :func:`recover_file` rebuilds a complete,
-indexed file from the records before the cut.
+Crash safety. ``mcap.Writer`` keeps the open chunk in memory, so the recorder
+calls :meth:`SessionWriter.flush` every ``chunk_seconds``, which closes the chunk
+and, with ``fsync = "chunk"``, fsyncs the file: a kill -9 or a power cut loses at
+most the samples of the last ``chunk_seconds``. Such a file has no summary;
+:func:`recover_file` rebuilds a complete, indexed file from the records before the cut.
 """
 
 from __future__ import annotations
@@ -218,8 +218,8 @@ class SessionWriter:
     """Writes one session: raw and derived messages, events, split parts, the index.
 
     Not thread-safe: one thread (the recorder) owns it. Open with :meth:`open`, feed
-    :meth:`write_sample` and :meth:`write_log`, call :meth:`maybe_flush` regularly,
-    and :meth:`close` in a ``finally``.
+    :meth:`write_sample` and :meth:`write_log`, call :meth:`flush` regularly (each
+    call closes a chunk), and :meth:`close` in a ``finally``.
 
     Parameters
     ----------
@@ -230,13 +230,17 @@ class SessionWriter:
     context : SessionContext
         Metadata and the calibration in force.
     split : SplitPolicy
-    chunk_seconds, chunk_size_kb, fsync
+    chunk_size_kb, fsync
         See :class:`daq.config.SessionSettings`.
+    chunk_seconds
+        For writers that go sample by sample: :meth:`maybe_flush` closes the chunk
+        when this much (monotonic) time passed since the last close. The daemon's
+        recorder calls :meth:`flush` itself after each batch instead.
     """
 
     def __init__(self, sessions_dir: Path, name: str | None, context: SessionContext, *,
-                 split: SplitPolicy = SplitPolicy(), chunk_seconds: float = 0.5,
-                 chunk_size_kb: int = 256, fsync: str = "chunk",
+                 split: SplitPolicy = SplitPolicy(), chunk_size_kb: int = 256,
+                 chunk_seconds: float = 0.5, fsync: str = "chunk",
                  start_ns: int | None = None) -> None:
         if name is not None:
             check_name(name)
@@ -250,15 +254,14 @@ class SessionWriter:
                                 calibration_version=context.calibration_version)
         self.context = context
         self.split = split
-        self.chunk_ns = int(chunk_seconds * 1e9)
         self.chunk_size = chunk_size_kb * 1024
+        self.chunk_ns = int(chunk_seconds * 1e9)
+        self._last_flush_ns = time.monotonic_ns()
         self.fsync = fsync
         self._writer: Writer | None = None
         self._file = None
         self._channel_ids: dict[str, int] = {}
         self._part_start_ns: int | None = None
-        self._last_flush_ns = time.monotonic_ns()
-        self._dirty = False
         self._clock0: tuple[int, int] | None = None      # (wall, monotonic) of sample 1
         self.closed = False
 
@@ -328,7 +331,6 @@ class SessionWriter:
         data = json.dumps(payload, separators=(",", ":")).encode()
         self._writer.add_message(self._channel_ids[topic], log_time=t_ns, data=data,
                                  publish_time=t_ns, sequence=seq & 0xFFFFFFFF)
-        self._dirty = True
 
     def write_sample(self, sample: Any, derived: Any) -> None:
         """One raw sample and its four derived messages, all at the sample's log time.
@@ -388,10 +390,9 @@ class SessionWriter:
     def maybe_flush(self, now_mono_ns: int | None = None) -> bool:
         """Close the open chunk if ``chunk_seconds`` passed since the last; True if it did."""
         now = time.monotonic_ns() if now_mono_ns is None else now_mono_ns
-        if not self._dirty or now - self._last_flush_ns < self.chunk_ns:
+        if now - self._last_flush_ns < self.chunk_ns:
             return False
         self.flush()
-        self._last_flush_ns = now
         return True
 
     def flush(self) -> None:
@@ -399,7 +400,7 @@ class SessionWriter:
         if self._writer is None:
             return
         self._writer.flush()
-        self._dirty = False
+        self._last_flush_ns = time.monotonic_ns()
         self._sync()
 
     def _sync(self) -> None:

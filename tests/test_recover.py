@@ -17,7 +17,7 @@ from test_session import CTX, DERIVED, samples
 def crashed_file(tmp_path, n=200, flush_every=10):
     """A session written as the daemon does (a chunk closed every 10 samples, 0.5 s),
     then left unfinished: the file a kill -9 leaves behind."""
-    w = SessionWriter(tmp_path / "s", "crash", CTX, chunk_seconds=0.5)
+    w = SessionWriter(tmp_path / "s", "crash", CTX)
     w.open()
     for i, s in enumerate(samples(n)):
         w.write_sample(s, DERIVED)

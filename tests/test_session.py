@@ -124,3 +124,34 @@ def test_names_are_labels_files_are_named_by_id(tmp_path):
     _, info = write(tmp_path, 2, name="Réglage LVDT 3 — after swap")
     assert info.files == [f"{info.id}.mcap"]
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"{info.id}.json", f"{info.id}.mcap"]
+
+
+def test_foxglove_layout_plots_fields_that_exist():
+    """Every message path in foxglove/shoulder-layout.json names a real topic and field."""
+    import re
+    from pathlib import Path
+
+    layout = json.loads((Path(__file__).resolve().parents[1] / "foxglove"
+                         / "shoulder-layout.json").read_text())
+    schemas = {c.topic: c.schema for c in CHANNELS}
+    panels = layout["configById"]
+    paths = [p["value"] for cfg in panels.values() for p in cfg.get("paths", [])]
+    assert len(paths) >= 12
+    for value in paths:
+        topic, _, field = value.partition(".")
+        node = schemas[topic]
+        for part in field.split("."):
+            m = re.fullmatch(r"(\w+)(\[(\d+)\])?", part)
+            node = node["properties"][m.group(1)]
+            if m.group(2):
+                assert node["type"] == "array" and int(m.group(3)) < node["maxItems"]
+                node = node["items"]
+        assert node["type"] in ("number", "integer"), value
+    kinds = {k.split("!")[0] for k in panels}
+    assert {"Plot", "3D", "Log"} <= kinds
+    assert panels["3D!shoulder"]["topics"] == {"/shoulder/tf": {"visible": True}}
+    assert panels["Log!events"]["topicToRender"] == "/daq/log"
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+    assert sorted(leaves(layout["layout"])) == sorted(panels)

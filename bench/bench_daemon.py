@@ -1,0 +1,259 @@
+"""Benchmarks of daqd: CPU at 20 Hz, timestamp jitter, MCAP writing against a bare mcap loop.
+
+Run ``.venv/bin/python bench/bench_daemon.py`` (10 minutes of acquisition) or with
+``--quick`` (30 s); ``--write-docs`` replaces the "## Daemon" section of
+docs/benchmarks.md with the results.
+
+1. A real ``daqd`` process on the ``sim`` driver records a session for the whole
+   window; its CPU time (user + system, from ``/proc/PID/stat``) over the window is
+   the daemon's cost at the board's 20 Hz, as a percentage of one core.
+2. Timestamp jitter: the recorded log times of ``/lvdt/raw`` against the board's
+   period. "interval" is ``|t[k+1] - t[k] - 50 ms|``; "schedule" is the distance of
+   each stamp from the best straight line ``t0 + k * T`` (what a consumer fitting the
+   clock sees). p50/p99/max in ms.
+3. MCAP writing: samples per second through :class:`daq.session.SessionWriter` (five
+   JSON messages a sample, a chunk closed every ten samples as the recorder does at
+   20 Hz, no fsync) against a bare loop over ``mcap.writer.Writer`` writing the same
+   five messages into default 1 MiB chunks; the ratio is the overhead.
+   The per-sample cost of the live derivation (eq. 3 plus warm-started forward
+   kinematics) is reported beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from daq.control import request  # noqa: E402
+from daq.live import derive, load_active_calibration  # noqa: E402
+from daq.session import SessionContext, SessionWriter, iter_raw  # noqa: E402
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK          # utime + stime
+
+
+def machine() -> str:
+    model = "unknown CPU"
+    try:
+        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
+            if line.startswith("Model name:"):
+                model = line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def bench_daemon(seconds: float, work: Path) -> dict:
+    cfg = work / "daqd.toml"
+    cfg.write_text('[driver]\nname = "sim"\nseed = 11\n[paths]\nstate_dir = "state"\n'
+                   'runtime_dir = "run"\n', encoding="utf-8")
+    sock = work / "run" / "daqd.sock"
+    env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
+    with open(work / "daqd.log", "wb") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config", str(cfg)],
+                                stdout=log, stderr=log, env=env, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                if request(sock, "status", timeout=2)["samples"] > 0:
+                    break
+            except Exception:  # noqa: BLE001 - not up yet
+                if time.monotonic() > deadline:
+                    raise
+            time.sleep(0.1)
+        time.sleep(2.0)                                   # start-up imports are not the cost
+        c0, w0 = cpu_seconds(proc.pid), time.monotonic()
+        time.sleep(min(10.0, seconds / 3))
+        idle = (cpu_seconds(proc.pid) - c0) / (time.monotonic() - w0)
+        info = request(sock, "record_start", name="bench", duration_s=seconds)
+        c0, w0 = cpu_seconds(proc.pid), time.monotonic()
+        while request(sock, "status")["recording"]["recording"]:
+            time.sleep(1.0)
+        rec = (cpu_seconds(proc.pid) - c0) / (time.monotonic() - w0)
+        status = request(sock, "status")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(30)
+    t = np.array([row[0] for row in iter_raw([Path(info["path"])])], dtype=np.int64)
+    period = 1e9 / 20.0
+    dt = np.diff(t)
+    interval = np.abs(dt - period) / 1e6
+    k = np.arange(len(t))
+    fit = np.polyfit(k, (t - t[0]).astype(float), 1)
+    schedule = np.abs((t - t[0]) - np.polyval(fit, k)) / 1e6
+    return {"cpu_idle_pct": 100 * idle, "cpu_recording_pct": 100 * rec, "samples": len(t),
+            "seconds": seconds, "drops": status["drops"],
+            "interval_ms": [float(np.percentile(interval, q)) for q in (50, 99)] + [float(interval.max())],
+            "schedule_ms": [float(np.percentile(schedule, q)) for q in (50, 99)] + [float(schedule.max())],
+            "period_fit_ms": fit[0] / 1e6}
+
+
+class _Sample:
+    __slots__ = ("counts", "seq", "status", "t_mono_ns", "t_wall_ns", "gap")
+
+    def __init__(self, counts, seq, t_ns):
+        self.counts, self.seq, self.status, self.gap = counts, seq, 0, 0
+        self.t_mono_ns = self.t_wall_ns = t_ns
+
+
+def bench_writer(n: int, work: Path) -> dict:
+    from calib.model import default_model
+    from calib.simulate import simulate
+    from mcap.well_known import MessageEncoding, SchemaEncoding
+    from mcap.writer import CompressionType, Writer
+
+    from daq.schemas import CHANNELS, schema_bytes, time_obj
+
+    model = default_model()
+    counts = simulate(model, n / 20.0, seed=3).counts.tolist()
+    cal = load_active_calibration(work / "no-state", model)
+    t0 = time.perf_counter()
+    derived = [derive(cal, [c])[0] for c in counts[:500]]
+    derive_one_us = (time.perf_counter() - t0) / 500 * 1e6
+    t0 = time.perf_counter()
+    derived = [d for i in range(0, n, 10) for d in derive(cal, counts[i:i + 10])]
+    derive_us = (time.perf_counter() - t0) / n * 1e6
+    base_t = time.time_ns()
+    samples = [_Sample(tuple(c), i % 65536, base_t + i * 50_000_000) for i, c in enumerate(counts)]
+    ctx = SessionContext("bench", "", "bench", "", None, cal.json_text)
+
+    def ours() -> float:
+        d = work / f"w{time.monotonic_ns()}"
+        w = SessionWriter(d, "bench", ctx, fsync="close")
+        w.open()
+        t = time.perf_counter()
+        for i, (s, dv) in enumerate(zip(samples, derived)):
+            w.write_sample(s, dv)
+            if i % 10 == 9:                   # the recorder closes a chunk every 0.5 s
+                w.flush()
+        w.close()
+        return n / (time.perf_counter() - t)
+
+    def bare() -> float:
+        path = work / f"b{time.monotonic_ns()}.mcap"
+        t = time.perf_counter()
+        with open(path, "wb") as f:
+            w = Writer(f, compression=CompressionType.ZSTD)
+            w.start()
+            ids = {}
+            for ch in CHANNELS:
+                sid = w.register_schema(ch.schema_name, SchemaEncoding.JSONSchema, schema_bytes(ch))
+                ids[ch.topic] = w.register_channel(ch.topic, MessageEncoding.JSON, sid)
+            for s, dv in zip(samples, derived):
+                tt = s.t_wall_ns
+                q = dict(zip("xyzw", dv.quaternion))
+                for topic, payload in (
+                        ("/lvdt/raw", {"seq": s.seq, "counts": list(s.counts), "status": 0, "gap": 0}),
+                        ("/lvdt/length", {"seq": s.seq, "lengths_mm": dv.lengths_mm}),
+                        ("/shoulder/tf", {"timestamp": time_obj(tt), "parent_frame_id": "base",
+                                          "child_frame_id": "end_plate",
+                                          "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
+                                          "rotation": q}),
+                        ("/shoulder/orientation", {"seq": s.seq, "quaternion": q,
+                                                   "zyz_deg": dict(zip(("alpha", "beta", "gamma"),
+                                                                       dv.zyz_deg)),
+                                                   "converged": True}),
+                        ("/shoulder/consistency", {"seq": s.seq, "consistency_mm": dv.consistency_mm,
+                                                   "residual_mm": dv.residual_mm,
+                                                   "calibration_version": None})):
+                    w.add_message(ids[topic], tt, json.dumps(payload, separators=(",", ":")).encode(),
+                                  tt, s.seq)
+            w.finish()
+        return n / (time.perf_counter() - t)
+
+    ours_rate = max(ours() for _ in range(3))
+    bare_rate = max(bare() for _ in range(3))
+    return {"n": n, "ours_samples_s": ours_rate, "bare_samples_s": bare_rate,
+            "ratio": bare_rate / ours_rate, "derive_us": derive_us,
+            "derive_one_us": derive_one_us}
+
+
+def markdown(d: dict, w: dict, quick: bool) -> str:
+    iv, sc = d["interval_ms"], d["schedule_ms"]
+    return f"""## Daemon
+
+`bench/bench_daemon.py{' --quick' if quick else ''}`, {time.strftime('%Y-%m-%d', time.gmtime())}, {machine()}.
+The machine is shared with other jobs, so CPU and jitter are upper bounds.
+
+A `daqd` process on the `sim` driver at 20 Hz, recording one session of {d['seconds']:g} s
+({d['samples']} samples; drops: {d['drops']['missing']} missing, {d['drops']['queue_overflows']} queue overflows).
+
+| measure | value |
+|---|---|
+| CPU, acquiring, not recording | {d['cpu_idle_pct']:.2f} % of one core |
+| CPU, acquiring and recording (target < 1 %) | {d['cpu_recording_pct']:.2f} % of one core |
+| log-time interval deviation from 50 ms, p50 / p99 / max | {iv[0]:.3f} / {iv[1]:.3f} / {iv[2]:.3f} ms |
+| log time vs fitted schedule t0 + k*T, p50 / p99 / max | {sc[0]:.3f} / {sc[1]:.3f} / {sc[2]:.3f} ms |
+| fitted period T | {d['period_fit_ms']:.4f} ms |
+
+MCAP writing, {w['n']} samples (5 JSON messages each), zstd chunks, best of 3, no fsync:
+
+| writer | samples/s |
+|---|---|
+| bare loop over `mcap.writer.Writer`, same messages | {w['bare_samples_s']:,.0f} |
+| `daq.session.SessionWriter`, a chunk closed every 10 samples (0.5 s at 20 Hz) | {w['ours_samples_s']:,.0f} |
+| overhead ratio (bare / ours) | {w['ratio']:.2f} |
+
+Live derivation (eq. 3 + forward kinematics on four legs): {w['derive_one_us']:.0f} us for one
+sample alone, {w['derive_us']:.0f} us per sample in the batches of ten the recorder uses
+(0.5 s at 20 Hz), i.e. {w['derive_us'] * 20 / 1e4:.2f} % of one core at 20 Hz instead of
+{w['derive_one_us'] * 20 / 1e4:.2f} %. Writing needs {20 / w['ours_samples_s'] * 100:.3f} % of one core
+at 20 Hz; the rest of the daemon's CPU is the per-sample wake-ups of the driver and the loop,
+the sim driver's own simulation, and the chunk close and fsync twice a second.
+"""
+
+
+def write_docs(section: str) -> None:
+    path = ROOT / "docs" / "benchmarks.md"
+    text = path.read_text(encoding="utf-8")
+    lines = text.splitlines(keepends=True)
+    start = next((i for i, ln in enumerate(lines) if ln.strip() == "## Daemon"), None)
+    if start is None:
+        new = text.rstrip("\n") + "\n\n" + section
+    else:
+        end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")),
+                   len(lines))
+        new = "".join(lines[:start]) + section + ("\n" if end < len(lines) else "") \
+            + "".join(lines[end:])
+    path.write_text(new, encoding="utf-8")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="30 s of acquisition instead of 10 min")
+    p.add_argument("--seconds", type=float, help="acquisition window (overrides --quick)")
+    p.add_argument("--write-docs", action="store_true",
+                   help="replace the '## Daemon' section of docs/benchmarks.md")
+    args = p.parse_args()
+    seconds = args.seconds or (30.0 if args.quick else 600.0)
+    with tempfile.TemporaryDirectory(prefix="bench-daqd-") as tmp:
+        work = Path(tmp)
+        w = bench_writer(2000 if args.quick else 20000, work)
+        d = bench_daemon(seconds, work)
+    section = markdown(d, w, args.quick)
+    print(section)
+    if args.write_docs:
+        write_docs(section)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
