@@ -194,7 +194,7 @@ def read_csv(path: str | os.PathLike) -> RawSamples:
     """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        text = p.read_text(encoding="utf-8-sig")          # a BOM from spreadsheet exports
     except UnicodeDecodeError as exc:
         line = p.read_bytes()[:exc.start].count(b"\n") + 1
         raise RawFileError(f"{p}: line {line}: not UTF-8 text (is it a CSV file?)") from None

@@ -53,6 +53,14 @@ def test_csv_comments_blank_lines_and_optional_columns(tmp_path):
     np.testing.assert_array_equal(raw.t_s, [0.0, 0.05])
 
 
+def test_csv_from_a_spreadsheet_export(tmp_path):
+    """A byte-order mark, CRLF line ends and spaces around fields are not errors."""
+    p = tmp_path / "excel.csv"
+    p.write_bytes(b"\xef\xbb\xbft_s, c1, c2, c3, c4\r\n0.0, 1, 2, 3, 4\r\n0.05, 5, 6, 7, 8\r\n")
+    raw = read_csv(p)
+    np.testing.assert_array_equal(raw.counts, [[1, 2, 3, 4], [5, 6, 7, 8]])
+
+
 def test_csv_columns_in_another_order(tmp_path):
     p = tmp_path / "o.csv"
     p.write_text("c4,c3,c2,c1,t_s\n1,2,3,4,0.5\n")
