@@ -590,6 +590,8 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
     rms_mm = float(np.sqrt(np.mean(ek ** 2)) * np.sqrt(np.mean(sig_mm ** 2)))
     diagnostics: dict[str, Any] = {"loss": loss, "f_scale": f_scale,
                                    "rejected": int(m - keep.sum())}
+    if loss != "linear":
+        diagnostics["excluded_indices"] = np.flatnonzero(~keep).tolist()
     if finite:
         diagnostics.update(diagnose(fitted, param, volts, t, flag_sigma, alpha))
     diagnostics["identifiability"] = _identifiability(param.names, svals, vt, cond, smin)

@@ -145,6 +145,7 @@ def test_robust_loss_survives_one_percent_outliers(model, truth, session):
     flagged = set(robust.diagnostics["flagged"]["samples"])
     assert len(flagged & set(bad.tolist())) >= 8 and len(flagged - set(bad.tolist())) <= 1
     assert robust.poses_used == 1000 - len(flagged)
+    assert set(robust.diagnostics["excluded_indices"]) == flagged
     assert robust.diagnostics["chi2"]["consistent"]          # the rest is clean
     plain = ml.fit_ml(counts, model, OG, loss="linear", starts=1)
     assert np.max(np.abs(plain.x - truth.vector(OG)) / crb) > 5  # why the loss matters
@@ -178,6 +179,8 @@ def test_drift_test_names_a_slipping_sensor(model, truth):
     drift = [t for t in res.diagnostics["sensor_tests"] if t["effect"] == "drift"]
     top = max(drift, key=lambda t: abs(t["z"]))
     assert top["lvdt"] == 3 and top["significant"]
+    # Its offset (length at 0 V) grew by 1.5 mm: the same length now reads lower.
+    assert top["estimate"] == pytest.approx(1.5, abs=0.3)
     assert 3 in res.diagnostics["flagged_sensors"]
 
 
