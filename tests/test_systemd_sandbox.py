@@ -1,0 +1,288 @@
+"""daqd under the unit's seccomp sandbox, built the way systemd 252 builds it.
+
+No systemd runs here, so this file rebuilds the kernel-enforced part of
+``daqd.service`` with libseccomp (the library systemd itself uses) and runs the real
+daqd inside it:
+
+- ``SystemCallFilter=`` (both lines, resolved by ``systemd-analyze syscall-filter``)
+  with ``SystemCallErrorNumber=EPERM``;
+- ``MemoryDenyWriteExecute=yes``: systemd's seccomp rules (no mmap W+X, no mprotect or
+  pkey_mprotect to X, no shmat with SHM_EXEC), which is what numpy, scipy,
+  zstandard and mcap must live with;
+- ``RestrictAddressFamilies=``: socket() of any other family fails EAFNOSUPPORT;
+- ``NoNewPrivileges=yes`` and ``UMask=``.
+
+Run as a script, this file is the launcher: ``python test_systemd_sandbox.py
+POLICY.json PROGRAM ARGS...`` installs the filters and execs PROGRAM.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import errno
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+UNIT = ROOT / "systemd" / "daqd.service"
+
+# -- the launcher (no pytest: it runs in the sandboxed process before exec) --------------
+
+SCMP_ACT_ALLOW = 0x7FFF0000
+SCMP_CMP_EQ, SCMP_CMP_MASKED_EQ = 4, 7
+PROT_WRITE, PROT_EXEC, SHM_EXEC = 0x2, 0x4, 0o100000
+PR_SET_NO_NEW_PRIVS = 38
+AF_NAMES = {"AF_UNIX": 1, "AF_INET": 2, "AF_INET6": 10, "AF_NETLINK": 16, "AF_PACKET": 17,
+            "AF_CAN": 29, "AF_BLUETOOTH": 31}
+AF_MAX = 46
+
+
+def scmp_act_errno(code: int) -> int:
+    return 0x00050000 | (code & 0xFFFF)
+
+
+class ArgCmp(ctypes.Structure):
+    _fields_ = [("arg", ctypes.c_uint), ("op", ctypes.c_int),
+                ("datum_a", ctypes.c_uint64), ("datum_b", ctypes.c_uint64)]
+
+
+class Seccomp:
+    """One libseccomp filter context (a thin ctypes binding)."""
+
+    lib = None
+
+    def __init__(self, default_action: int) -> None:
+        if Seccomp.lib is None:
+            lib = ctypes.CDLL(ctypes.util.find_library("seccomp") or "libseccomp.so.2",
+                              use_errno=True)
+            lib.seccomp_init.restype = ctypes.c_void_p
+            lib.seccomp_init.argtypes = [ctypes.c_uint32]
+            lib.seccomp_syscall_resolve_name.argtypes = [ctypes.c_char_p]
+            lib.seccomp_rule_add_array.argtypes = [ctypes.c_void_p, ctypes.c_uint32, ctypes.c_int,
+                                                   ctypes.c_uint, ctypes.POINTER(ArgCmp)]
+            lib.seccomp_load.argtypes = [ctypes.c_void_p]
+            Seccomp.lib = lib
+        self.ctx = self.lib.seccomp_init(default_action)
+        if not self.ctx:
+            raise OSError("seccomp_init failed")
+
+    def nr(self, name: str) -> int:
+        return self.lib.seccomp_syscall_resolve_name(name.encode())
+
+    def rule(self, action: int, name: str, *cmps: tuple[int, int, int, int]) -> None:
+        nr = self.nr(name)
+        if nr < 0:                      # not a system call on this architecture
+            return
+        arr = (ArgCmp * max(1, len(cmps)))(*[ArgCmp(*c) for c in cmps])
+        rc = self.lib.seccomp_rule_add_array(self.ctx, action, nr, len(cmps), arr)
+        if rc < 0:
+            raise OSError(-rc, f"seccomp_rule_add({name}): {os.strerror(-rc)}")
+
+    def load(self) -> None:
+        rc = self.lib.seccomp_load(self.ctx)
+        if rc < 0:
+            raise OSError(-rc, f"seccomp_load: {os.strerror(-rc)}")
+
+
+def enter_sandbox(policy: dict) -> None:
+    """Install the filters described by ``policy`` in this process (irreversible)."""
+    os.umask(policy["umask"])
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0) != 0:
+        raise OSError(ctypes.get_errno(), "prctl(PR_SET_NO_NEW_PRIVS)")
+    allow = Seccomp(scmp_act_errno(policy["errno"]))
+    for name in policy["syscalls"]:
+        allow.rule(SCMP_ACT_ALLOW, name)
+    mdwe = Seccomp(SCMP_ACT_ALLOW)
+    eperm = scmp_act_errno(errno.EPERM)
+    wx = PROT_WRITE | PROT_EXEC
+    mdwe.rule(eperm, "mmap", (2, SCMP_CMP_MASKED_EQ, wx, wx))
+    mdwe.rule(eperm, "mmap2", (2, SCMP_CMP_MASKED_EQ, wx, wx))
+    mdwe.rule(eperm, "mprotect", (2, SCMP_CMP_MASKED_EQ, PROT_EXEC, PROT_EXEC))
+    mdwe.rule(eperm, "pkey_mprotect", (2, SCMP_CMP_MASKED_EQ, PROT_EXEC, PROT_EXEC))
+    mdwe.rule(eperm, "shmat", (2, SCMP_CMP_MASKED_EQ, SHM_EXEC, SHM_EXEC))
+    families = Seccomp(SCMP_ACT_ALLOW)
+    for family in range(AF_MAX):
+        if family not in policy["families"]:
+            families.rule(scmp_act_errno(errno.EAFNOSUPPORT), "socket",
+                          (0, SCMP_CMP_EQ, family, 0))
+    for f in (families, mdwe, allow):       # the allow list last: loading needs prctl
+        f.load()
+
+
+if __name__ == "__main__":
+    enter_sandbox(json.loads(Path(sys.argv[1]).read_text()))
+    os.execv(sys.argv[2], sys.argv[2:])
+
+
+# -- the tests ----------------------------------------------------------------------------
+
+import pytest  # noqa: E402  (the launcher above must not need pytest)
+
+analyze = shutil.which("systemd-analyze")
+pytestmark = pytest.mark.skipif(
+    analyze is None or ctypes.util.find_library("seccomp") is None,
+    reason="needs systemd-analyze and libseccomp (Debian's systemd package brings both)")
+
+
+def unit_settings() -> dict[str, list[str]]:
+    """The unit's [Service] assignments, each key with its values in order."""
+    out: dict[str, list[str]] = {}
+    for line in UNIT.read_text().splitlines():
+        m = re.match(r"^([A-Za-z]+)=(.*)$", line.strip())
+        if m:
+            out.setdefault(m.group(1), []).append(m.group(2))
+    return out
+
+
+def syscall_groups() -> dict[str, list[str]]:
+    """Every ``@group`` systemd knows, with its members (names or nested groups)."""
+    text = subprocess.run([analyze, "syscall-filter"], capture_output=True, text=True,
+                          check=True, timeout=60).stdout
+    groups: dict[str, list[str]] = {}
+    current = None
+    for line in text.splitlines():
+        if line.startswith("@"):
+            current = groups.setdefault(line.strip(), [])
+        elif line.startswith("    ") and not line.strip().startswith("#") and current is not None:
+            current.append(line.strip())
+        elif line.startswith("#"):
+            current = None
+    return groups
+
+
+def expand(item: str, groups: dict[str, list[str]]) -> set[str]:
+    if not item.startswith("@"):
+        return {item}
+    return set().union(*(expand(m, groups) for m in groups[item]))
+
+
+def policy_from_unit() -> dict:
+    """The allow list, errno, address families and umask the unit asks for."""
+    s = unit_settings()
+    groups = syscall_groups()
+    allowed: set[str] | None = None
+    for value in s["SystemCallFilter"]:
+        deny = value.startswith("~")
+        items = set().union(*(expand(i, groups) for i in value.lstrip("~").split()))
+        if deny:
+            assert allowed is not None, "a deny list without an allow list"
+            allowed -= items
+        else:
+            allowed = items if allowed is None else allowed | items
+    assert s["SystemCallErrorNumber"] == ["EPERM"]
+    assert s["MemoryDenyWriteExecute"] == ["yes"] and s["NoNewPrivileges"] == ["yes"]
+    families = [AF_NAMES[f] for f in s["RestrictAddressFamilies"][0].split()]
+    return {"syscalls": sorted(allowed), "errno": errno.EPERM, "families": families,
+            "umask": int(s["UMask"][0], 8)}
+
+
+@pytest.fixture(scope="module")
+def policy_file(tmp_path_factory) -> Path:
+    p = tmp_path_factory.mktemp("sandbox") / "policy.json"
+    p.write_text(json.dumps(policy_from_unit()))
+    return p
+
+
+def sandboxed(policy_file: Path, *argv: str) -> list[str]:
+    return [sys.executable, __file__, str(policy_file), *argv]
+
+
+PROBE = r"""
+import errno, mmap, os, socket, sys
+def code(f):
+    try:
+        f(); return 0
+    except OSError as e:
+        return e.errno
+r = {
+  "inet": code(lambda: socket.socket(socket.AF_INET, socket.SOCK_STREAM).close()),
+  "unix": code(lambda: socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM).close()),
+  "can": code(lambda: socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()),
+  "wx": code(lambda: mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)),
+  "setpriority": code(lambda: os.setpriority(os.PRIO_PROCESS, 0, 5)),
+  "chroot": code(lambda: os.chroot("/")),
+}
+print(__import__('json').dumps(r))
+"""
+
+
+def probe(argv: list[str]) -> dict[str, int]:
+    out = subprocess.run([*argv, sys.executable, "-c", PROBE], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def test_the_sandbox_is_enforced(policy_file):
+    # the harness is not a no-op: what the unit forbids fails inside and works outside
+    outside = probe([])
+    inside = probe(sandboxed(policy_file))
+    assert outside["inet"] == 0 and inside["inet"] == errno.EAFNOSUPPORT
+    assert outside["wx"] == 0 and inside["wx"] == errno.EPERM           # MemoryDenyWriteExecute
+    assert outside["setpriority"] == 0 and inside["setpriority"] == errno.EPERM   # ~@resources
+    assert inside["chroot"] == errno.EPERM                               # ~@privileged
+    # what daqd needs is left alone (AF_CAN fails the same way without the can module)
+    assert inside["unix"] == 0 and inside["can"] == outside["can"]
+
+
+def test_numpy_scipy_zstd_mcap_work_under_the_sandbox(policy_file):
+    code = ("import numpy as np, scipy.optimize as so, zstandard, mcap.writer, io;"
+            "r = so.least_squares(lambda x: np.array([x[0] - 3.0, x[1] + 1.0]), [0.0, 0.0]);"
+            "np.linalg.svd(np.random.default_rng(0).normal(size=(200, 23)));"
+            "assert zstandard.ZstdDecompressor().decompress("
+            "zstandard.ZstdCompressor().compress(b'x' * 1000)) == b'x' * 1000;"
+            "print(round(r.x[0], 6), round(r.x[1], 6))")
+    out = subprocess.run(sandboxed(policy_file, sys.executable, "-c", code),
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["3.0", "-1.0"]
+
+
+def test_daqd_records_and_stops_cleanly_inside_the_sandbox(policy_file, tmp_path):
+    from mcap.reader import make_reader
+
+    daqd = Path(sys.executable).with_name("daqd")
+    with tempfile.TemporaryDirectory(prefix="dq", dir="/tmp") as short:
+        run = Path(short) / "run"
+        cfg = tmp_path / "daqd.toml"
+        cfg.write_text(f'[driver]\nname = "sim"\n[paths]\nstate_dir = "{tmp_path / "state"}"\n'
+                       f'runtime_dir = "{run}"\n')
+        env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG")}
+        with open(tmp_path / "stderr", "wb") as err:
+            proc = subprocess.Popen(sandboxed(policy_file, str(daqd), "--config", str(cfg)),
+                                    env=env, stdin=subprocess.DEVNULL,
+                                    stdout=subprocess.DEVNULL, stderr=err)
+        try:
+            sock = run / "daqd.sock"
+            deadline = time.monotonic() + 60
+            while not sock.exists() and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert sock.exists(), (tmp_path / "stderr").read_text()
+            from daq.control import request          # the control socket works in the sandbox
+            started = request(sock, "record_start", name="sandboxed")
+            time.sleep(2.0)
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(60) == 0, (tmp_path / "stderr").read_text()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    log = (tmp_path / "stderr").read_text()
+    assert "Operation not permitted" not in log and "Traceback" not in log, log
+    path = Path(started["files"][0])
+    assert path.stat().st_mode & 0o027 == 0, "UMask=0027 not honoured"
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        raw = sum(1 for _ in reader.iter_messages(topics=["/lvdt/raw"]))
+    assert raw >= 20, f"{raw} raw samples in about 2 s at 20 Hz"
