@@ -90,16 +90,22 @@ def run_demo(seconds: float = 60.0, workdir: str | os.PathLike | None = None) ->
         _say(f"3. recording      {info['path']}\n   ({seconds:g} s of simulated hand motion; "
              f"'daqctl --config {cfg} tail' shows it live)")
         t0 = time.monotonic()
+        next_line = t0 + 10.0
         while True:
             time.sleep(1.0)
             rec = request(sock, "status", timeout=5.0)["recording"]
             if not rec["recording"]:
                 break
-            print(f"\r   {rec['samples']:6d} samples, {rec['duration_s']:5.1f} s", end="",
-                  flush=True)
+            if sys.stdout.isatty():
+                print(f"\r   {rec['samples']:6d} samples, {rec['duration_s']:5.1f} s", end="",
+                      flush=True)
+            elif time.monotonic() >= next_line:
+                _say(f"   {rec['samples']:6d} samples, {rec['duration_s']:5.1f} s")
+                next_line += 10.0
             if time.monotonic() - t0 > seconds + 30:
                 raise CliError("the recording did not end by itself; see " + str(log))
-        print()
+        if sys.stdout.isatty():
+            print()
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
