@@ -158,12 +158,13 @@ def report(mc: dict, tm: list, quick: bool) -> str:
         t = row["time"]
         lines += ["", "Median time per fit: " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items())
                   + ".", ""]
-    lines += ["### Calibration time, `ml`, all samples", "",
-              "| samples | time (median) | peak traced memory | max abs error / reported std |",
-              "|---|---|---|---|"]
-    for n, t, peak, z in tm:
-        lines.append(f"| {n:,} | {t:.2f} s | {peak:.0f} MB | {z:.2f} |")
-    lines.append("")
+    if tm:
+        lines += ["### Calibration time, `ml`, all samples", "",
+                  "| samples | time (median) | peak traced memory | max abs error / "
+                  "reported std |", "|---|---|---|---|"]
+        for n, t, peak, z in tm:
+            lines.append(f"| {n:,} | {t:.2f} s | {peak:.0f} MB | {z:.2f} |")
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -172,11 +173,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="10 data sets, one timing run")
     ap.add_argument("--sets", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--only", choices=("mc", "timing"), help="run one part only")
     ap.add_argument("--out", help="also write the section to this file")
     args = ap.parse_args(argv)
     sets = 10 if args.quick else args.sets
-    mc = monte_carlo(sets, args.seed)
-    tm = timing(1 if args.quick else 3)
+    mc = monte_carlo(sets, args.seed) if args.only != "timing" else {}
+    tm = timing(1 if args.quick else 3) if args.only != "mc" else []
     text = report(mc, tm, args.quick)
     print(text)
     if args.out:

@@ -281,10 +281,10 @@ class _Problem:
     """
 
     def __init__(self, model: ShoulderModel, param: Parameterization, volts: np.ndarray,
-                 R0: np.ndarray | None, cold_check: bool):
+                 cold_check: bool):
         self.model, self.param, self.volts = model, param, volts
         self.cold_check = cold_check
-        self.R_best = R0
+        self.R_best: np.ndarray | None = None
         self.cost_best = math.inf
         self._last: tuple[np.ndarray, ReducedTerms] | None = None
 
@@ -318,7 +318,7 @@ def _solve(model: ShoulderModel, param: Parameterization, volts: np.ndarray, x0:
            loss: str, f_scale: float, max_nfev: int, *, cold_check: bool,
            x0_report: np.ndarray | None = None, before: _Run | None = None) -> _Run:
     """One least-squares run from ``x0``; ``before`` (an earlier stage) adds its counts."""
-    prob = _Problem(model, param, volts, None, cold_check)
+    prob = _Problem(model, param, volts, cold_check)
     try:
         sol = optimize.least_squares(prob.fun, x0, jac=prob.jac, method="trf", loss=loss,
                                      f_scale=f_scale, x_scale="jac", xtol=1e-10,

@@ -131,14 +131,15 @@ def test_covariance_matches_the_monte_carlo_spread(model, truth):
     np.testing.assert_allclose(np.mean(vars_, axis=0), bound, rtol=0.1)
 
 
-def test_robust_loss_survives_one_percent_outliers(model, truth, session):
+@pytest.mark.parametrize("loss", ["soft_l1", "huber"])
+def test_robust_loss_survives_one_percent_outliers(model, truth, session, loss):
     counts, R = spread(session, 1000)
     counts = counts.copy()
     rng = np.random.default_rng(4)
     bad = rng.choice(len(counts), 10, replace=False)
     counts[bad, rng.integers(0, 4, 10)] = rng.integers(0, 4096, 10)
     crb = np.sqrt(np.diag(ml.cramer_rao(truth, R, OG)))
-    robust = ml.fit_ml(counts, model, OG, loss="soft_l1")
+    robust = ml.fit_ml(counts, model, OG, loss=loss)
     assert robust.success
     err = np.abs(robust.x - truth.vector(OG))
     assert np.all(err < 3 * crb), dict(zip(OG, err / crb))
