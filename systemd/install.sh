@@ -51,17 +51,19 @@ fi
 
 # 3. the unit, its documentation, and a configuration if there is none yet
 install -D -m 0644 "$here/daqd.service" "$root/etc/systemd/system/daqd.service"
-install -D -m 0644 "$source_path/docs/systemd.md" "$prefix/share/doc/systemd.md" 2>/dev/null || true
+if [ -f "$source_path/docs/systemd.md" ]; then       # the unit's Documentation=
+    install -D -m 0644 "$source_path/docs/systemd.md" "$prefix/share/doc/systemd.md"
+fi
 if [ ! -e "$root/etc/daqd/daqd.toml" ]; then
-    example="$("$prefix/venv/bin/python" -c 'import daq.config as c; print(c.example_config_path())' 2>/dev/null || true)"
-    if [ -n "$example" ] && [ -f "$example" ]; then
-        install -D -m 0644 "$example" "$root/etc/daqd/daqd.toml"
+    if [ -f "$source_path/examples/daqd.toml" ]; then     # the annotated example (sim driver)
+        install -D -m 0644 "$source_path/examples/daqd.toml" "$root/etc/daqd/daqd.toml"
     else
         install -d -m 0755 "$root/etc/daqd"
-        printf '# daqd configuration: see docs/systemd.md\n[driver]\nname = "sim"\n' \
+        printf '# daqd configuration: see examples/daqd.toml in the source\n[driver]\nname = "sim"\n' \
             > "$root/etc/daqd/daqd.toml"
         chmod 0644 "$root/etc/daqd/daqd.toml"
     fi
+    echo "install.sh: wrote /etc/daqd/daqd.toml (the sim driver): set [driver] for your board"
 fi
 
 # 4. daqctl for a person: membership of the group daqd
