@@ -445,8 +445,10 @@ class _Collector:
         seq = np.empty(n, dtype=np.int64)
         status = np.zeros(n, dtype=np.int64)
         any_status = False
+        docs = _parse_all([data for _, data in self.messages])
         for i, (t, data) in enumerate(self.messages):
-            s, c, st = _decode(data, f"{p}: message {i} of {RAW_TOPIC} (log time {t} ns)")
+            where = f"{p}: message {i} of {RAW_TOPIC} (log time {t} ns)"
+            s, c, st = _check_message(_parse(data, where) if docs is None else docs[i], where)
             log_ns[i], counts[i], seq[i] = t, c, s
             if st is not None:
                 status[i] = st
@@ -459,11 +461,25 @@ class _Collector:
                           format="mcap", start_ns=start, warnings=warnings)
 
 
-def _decode(data: bytes, where: str) -> tuple[int, list[int], int | None]:
+def _parse_all(datas: list[bytes]) -> list | None:
+    """Every message parsed in one ``json.loads`` (several times faster than one call
+    each), or None when some message is not valid JSON on its own: then each is parsed
+    alone, so that the bad one is named."""
     try:
-        msg = json.loads(data)
+        docs = json.loads(b"[" + b",".join(datas) + b"]")
+    except (ValueError, UnicodeDecodeError):
+        return None
+    return docs if len(docs) == len(datas) else None
+
+
+def _parse(data: bytes, where: str) -> object:
+    try:
+        return json.loads(data)
     except (ValueError, UnicodeDecodeError) as exc:
         raise RawFileError(f"{where}: not valid JSON: {_reason(exc)}") from None
+
+
+def _check_message(msg: object, where: str) -> tuple[int, list[int], int | None]:
     if not isinstance(msg, dict):
         raise RawFileError(f"{where}: expected a JSON object, got {type(msg).__name__}")
     seq, counts, status = msg.get("seq"), msg.get("counts"), msg.get("status")

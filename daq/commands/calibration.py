@@ -6,8 +6,8 @@ and write a calibration version (:mod:`calib.store`). Every refusal is one line 
 stderr with the numbers that decided it, exit code 1, and no version written.
 
 The starting point of a fit is the active calibration applied to the model
-(``--model`` or the blueprint), then the bench gains of ``--gains``; parameters not
-fitted keep those values.
+(``--model``, else ``[robot] model`` of the configuration, else the blueprint), then
+the bench gains of ``--gains``; parameters not fitted keep those values.
 """
 
 from __future__ import annotations
@@ -23,17 +23,20 @@ from ..errors import CliError
 
 if TYPE_CHECKING:  # heavy modules load only when a command runs
     from calib.model import ShoulderModel
+    from calib.quality import Consistency, QualityReport
     from calib.result import CalibResult
-    from calib.quality import Consistency
     from calib.store import CalibrationRecord, CalibrationStore
+
+    from ..config import DaemonConfig
+    from ..rawfile import RawSamples
 
 __all__ = ["register", "refusal", "parse_gains", "MAX_CONDITION", "MAX_DISAGREEMENT_SIGMA",
            "MAX_FLAGGED", "METHODS", "LOSSES"]
 
-#: Refuse a fit whose column-scaled condition number (eq. 14) exceeds this. A
-#: well-posed offsets+geometry fit over a few minutes of motion is near 10-30; above
-#: 1000 the data do not separate the parameters and the result is noise along the
-#: weakest direction (``daqctl calib identifiability`` shows which).
+#: Refuse a fit whose column-scaled condition number (eq. 14) exceeds this: "condition
+#: numbers of up to 1000 are acceptable in the present case" (paper, section 5; with
+#: all parameters it found more than 10000 and erroneous results). Offsets over a few
+#: minutes of motion give about 10, offsets and geometry 20-40.
 MAX_CONDITION = 1000.0
 #: Refuse a calibration that leaves the four LVDTs disagreeing by more than this
 #: (RMS, in units of the A/D noise; 1 is a perfect model) on the usable samples, or
@@ -190,7 +193,7 @@ def _add_source_args(p: argparse.ArgumentParser, params_default: str | None) -> 
 
 # -- shared steps --------------------------------------------------------------------
 
-def _config(args: argparse.Namespace):  # -> daq.config.DaemonConfig
+def _config(args: argparse.Namespace) -> "DaemonConfig":
     from ..config import ConfigError, load_config
     try:
         return load_config(args.config)
@@ -260,7 +263,7 @@ def _param_names(text: str) -> tuple[str, ...]:
         raise CliError(f"--params: {exc}") from None
 
 
-def _read_source(args: argparse.Namespace):  # -> daq.rawfile.RawSamples
+def _read_source(args: argparse.Namespace) -> "RawSamples":
     """``--from``: a CSV or MCAP file, else a recorded session's id, name or ``latest``
     in the state directory (all its parts)."""
     from ..rawfile import RawFileError, read_parts, read_raw
@@ -280,7 +283,8 @@ def _read_source(args: argparse.Namespace):  # -> daq.rawfile.RawSamples
         raise CliError(str(exc)) from None
 
 
-def _read_checked(args: argparse.Namespace, names: tuple[str, ...], model: "ShoulderModel"):
+def _read_checked(args: argparse.Namespace, names: tuple[str, ...],
+                  model: "ShoulderModel") -> tuple["RawSamples", "QualityReport"]:
     """Read the raw samples of ``--from`` and run the data gates; refuse on any problem."""
     from calib.quality import check_samples
     raw = _read_source(args)
