@@ -168,8 +168,8 @@ class BinaryParser:
 
 
 #: Fields are plain decimal digits (leading zeros allowed); ranges are checked after.
-_ASCII_LINE = re.compile(rb"\$(LVDT,(\d+),(\d+),(\d+),(\d+),(\d+),(\d+))\*([0-9A-Fa-f]{2})\r?\n")
-_ASCII_CHECKED = re.compile(rb"\$([^$*\r\n]*)\*([0-9A-Fa-f]{2})\r?\n")
+_ASCII_LINE = re.compile(rb"\$(LVDT,(\d+),(\d+),(\d+),(\d+),(\d+),(\d+))\*([0-9A-F]{2})\r\n")
+_ASCII_CHECKED = re.compile(rb"\$([^$*\r\n]*)\*([0-9A-F]{2})\r\n")
 
 
 class AsciiParser:
@@ -177,7 +177,9 @@ class AsciiParser:
 
     A line runs from ``$`` to ``\\n``; another ``$`` before the ``\\n`` means the first
     line was cut short, so parsing restarts at that ``$``. A line whose checksum
-    matches but whose fields are not six decimal numbers in range is ``invalid``.
+    matches but whose fields are not six decimal numbers in range is ``invalid``, as
+    is one not ending ``*XX\r\n`` with upper-case hex digits: the board never sends
+    those, and accepting them would let a flipped bit (``A`` -> ``a``) through.
     """
 
     name = "ascii"

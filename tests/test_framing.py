@@ -177,6 +177,15 @@ def test_ascii_checksummed_but_invalid(body):
     assert p.counts.invalid == 1 and p.counts.crc_errors == 0
 
 
+@pytest.mark.parametrize("mangle", [lambda b: b.replace(b"*3F", b"*3f"),     # bit 5 of 'F'
+                                    lambda b: b.replace(b"\r\n", b"\n")])
+def test_ascii_only_exactly_as_specified(mangle):
+    line = encode_ascii(Frame((2048, 2051, 1999, 2100), 17, 0))
+    p = AsciiParser()
+    assert p.feed(mangle(line)) == []
+    assert p.counts.invalid == 1
+
+
 def test_ascii_runaway_line_without_end():
     good = frames(1)[0]
     p = AsciiParser()

@@ -72,3 +72,32 @@ def test_auto_garbage_between_frames(data, framing):
     for i in range(0, len(stream), 7):
         out += p.feed(stream[i:i + 7])
     assert out == fs and p.detected == framing
+
+
+def flip(data: bytes, where: int, bit: int) -> bytes:
+    b = bytearray(data)
+    b[where % len(b)] ^= 1 << bit
+    return bytes(b)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data(), st.sampled_from(["binary", "ascii"]))
+def test_corrupted_frames_between_good_ones(data, framing):
+    """Frames with one bit flipped (anywhere: sync, body, CRC, line end) between good
+    ones: the good ones come out, in order, and no corrupted one does. For ASCII this
+    is exact (a one-bit change always breaks the XOR or the framing). For binary a
+    false sync inside a corrupted frame would need a 16-bit CRC collision with the
+    bytes that follow: 2^-16 per false sync, not worth excluding."""
+    encode = encode_binary if framing == "binary" else encode_ascii
+    parser = BinaryParser() if framing == "binary" else AsciiParser()
+    good = data.draw(st.lists(frame_st, min_size=1, max_size=15), label="good")
+    stream = bytearray()
+    for f in good:
+        for bad in data.draw(st.lists(st.tuples(frame_st, st.integers(0, 63),
+                                                st.integers(0, 7)), max_size=2)):
+            stream += flip(encode(bad[0]), bad[1], bad[2])
+        stream += encode(f)
+    out = []
+    for i in range(0, len(stream), 11):
+        out += parser.feed(bytes(stream[i:i + 11]))
+    assert out == good
