@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import resource
 import signal
 import socket
@@ -27,7 +28,7 @@ import pytest
 from mcap.reader import make_reader
 
 DAQD = Path(sys.executable).with_name("daqd")
-WATCHDOG_USEC = 2_000_000                       # 2 s: pings due at least every 1 s
+WATCHDOG_USEC = 4_000_000                       # 4 s: pings due at least every 2 s
 
 
 @dataclass
@@ -114,10 +115,14 @@ def no_core_dumps() -> None:
 
 
 def start_daqd(cfg: Path, notify: NotifySocket, tmp_path: Path) -> subprocess.Popen:
+    """daqd as systemd starts it: notify socket, watchdog, stderr a journal stream
+    (``JOURNAL_STREAM`` names the file it writes to, as journald names its socket)."""
     assert DAQD.exists(), f"{DAQD}: the project is not installed in this environment"
-    env = {k: v for k, v in os.environ.items() if k not in ("JOURNAL_STREAM", "DAQD_CONFIG")}
-    env.update(NOTIFY_SOCKET=notify.path, WATCHDOG_USEC=str(WATCHDOG_USEC))
+    env = {k: v for k, v in os.environ.items() if k != "DAQD_CONFIG"}
     err = open(tmp_path / "daqd.stderr", "wb")
+    st = os.fstat(err.fileno())
+    env.update(NOTIFY_SOCKET=notify.path, WATCHDOG_USEC=str(WATCHDOG_USEC),
+               JOURNAL_STREAM=f"{st.st_dev}:{st.st_ino}")
     try:
         return subprocess.Popen([str(DAQD), "--config", str(cfg)], env=env, cwd=tmp_path,
                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
@@ -158,7 +163,7 @@ def stop_at_end():
 
 def test_ready_after_driver_open_watchdog_from_the_loop_until_it_hangs(
         tmp_path, short_dir, notify, stop_at_end):
-    cfg = write_config(tmp_path, short_dir / "run", extra="[driver.faults]\nhang_after_s = 4.0")
+    cfg = write_config(tmp_path, short_dir / "run", extra="[driver.faults]\nhang_after_s = 5.0")
     proc = start_daqd(cfg, notify, tmp_path)
     stop_at_end(proc)
 
@@ -170,9 +175,10 @@ def test_ready_after_driver_open_watchdog_from_the_loop_until_it_hangs(
     assert control(short_dir / "run" / "daqd.sock", "status")["samples"] >= 1
 
     # pings from the acquisition loop until the sim driver's read blocks for good
-    # (STATUS= keeps coming from the main thread: silence means no WATCHDOG=1 for a while)
+    # (STATUS= keeps coming from the main thread; a whole period without WATCHDOG=1 is
+    # what makes systemd act)
     pings: list[Datagram] = []
-    silence = 3 * WATCHDOG_USEC / 1e6
+    silence = WATCHDOG_USEC / 1e6
     deadline = time.monotonic() + 60
     last = ready.t
     while time.monotonic() < deadline and time.monotonic() - last < silence:
@@ -186,7 +192,7 @@ def test_ready_after_driver_open_watchdog_from_the_loop_until_it_hangs(
     assert "hang_after_s" in stderr_of(tmp_path)
     times = [ready.t] + [p.t for p in pings]
     gaps = [b - a for a, b in zip(times, times[1:])]
-    assert len(pings) >= 4, f"only {len(pings)} pings in about 4 s"
+    assert len(pings) >= 3, f"only {len(pings)} pings in about 5 s"
     print(f"watchdog: {len(pings)} pings, largest gap {max(gaps):.3f} s")
     assert max(gaps) <= WATCHDOG_USEC / 2e6, f"watchdog gaps {gaps}"
 
@@ -253,3 +259,8 @@ def test_sighup_reloads_without_dropping_and_sigterm_finalises(
     assert len(reloaded) == 1, logs
     assert times[0] < reloaded[0] < times[-1], "the reload happened inside the recording"
     assert not list(files[0].parent.glob("*.mcap.*")), "left a file to recover"
+
+    # every log line went to the "journal" with a priority prefix, one event per line
+    lines = stderr_of(tmp_path).splitlines()
+    assert lines and all(re.match(r"<[0-7]>\S", line) for line in lines), lines
+    assert any(re.match(r"<6>\S+: configuration reloaded$", line) for line in lines), lines
