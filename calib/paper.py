@@ -58,12 +58,14 @@ _CHAINS = (
 
 _N_FULL = 23
 
-#: Default ``min_margin`` of the fit: a sub-chain whose out-of-plane distance is
-#: below 20% of its radius (about 18 mm) moves by several times the length noise
-#: per unit of noise; there eq. 4 is far from linear in the noise and its huge
-#: derivatives would let a few such poses dominate the unweighted sum of squares
-#: (measured in docs/estimators.md).
-MIN_MARGIN = 0.2
+#: Default ``min_margin`` of the fit. Where a sub-chain's out-of-plane distance h
+#: is small, length noise moves it by about ``r sigma_d / h``: below roughly
+#: ``sqrt(sigma_d / r)`` (0.04 for the blueprint) eq. 4 is far from linear in the
+#: noise, and its huge derivatives let a few such poses dominate the unweighted sum
+#: of squares. Excluding them costs ~10% of the poses; the value is the measured
+#: best for accuracy at 450 and 5,000 samples with an honest std
+#: (docs/estimators.md, bench/bench_calibration.py).
+MIN_MARGIN = 0.1
 
 
 @dataclass(frozen=True)
