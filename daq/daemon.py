@@ -39,7 +39,8 @@ from .live import (ActiveCalibration, CalibrationSwitch, LiveState, load_active_
                    load_base_model)
 from .notify import Notifier
 from .recorder import Recorder, RecordError, RecordRequest
-from .session import SessionContext, SessionInfo, SplitPolicy, recover_leftovers
+from .session import (SessionContext, SessionError, SessionInfo, SplitPolicy, StateLock,
+                      recover_leftovers)
 
 __all__ = ["Daemon", "StartupError", "main"]
 
@@ -66,6 +67,7 @@ class Daemon:
         self.control: ControlServer | None = None
         self.loop: AcquisitionLoop | None = None
         self.recorder: Recorder | None = None
+        self.lock = StateLock(config.paths.sessions_dir)
 
     # -- signals ----------------------------------------------------------------------------
     def request_stop(self, *_: object) -> None:
@@ -94,6 +96,10 @@ class Daemon:
             paths.runtime_dir.mkdir(parents=True, exist_ok=True, mode=0o750)
         except OSError as exc:
             raise StartupError(f"cannot create {exc.filename}: {exc.strerror}") from None
+        try:
+            self.lock.acquire()               # before recovering: never another daemon's file
+        except SessionError as exc:
+            raise StartupError(str(exc)) from None
         for info, results in recover_leftovers(paths.sessions_dir):
             log.warning("recovered session %s left open by an earlier run: %d samples kept "
                         "(damaged originals kept as %s)", info.id, info.samples,
@@ -180,6 +186,7 @@ class Daemon:
             self.control.close()
         if self.driver is not None:
             self.driver.close()
+        self.lock.release()
 
     def status_line(self) -> str:
         """The one line for ``systemctl status``."""

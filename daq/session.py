@@ -16,6 +16,7 @@ most the samples of the last ``chunk_seconds``. Such a file has no summary;
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
 import os
 import re
@@ -37,7 +38,7 @@ from mcap.writer import CompressionType, Writer
 from . import __version__
 from .schemas import CHANNELS, LOG_LEVELS, schema_bytes, time_obj
 
-__all__ = ["SessionError", "SessionInfo", "SplitPolicy", "SessionWriter", "RecoverResult",
+__all__ = ["SessionError", "SessionInfo", "StateLock", "SplitPolicy", "SessionWriter", "RecoverResult",
            "check_name", "new_session_id", "list_sessions", "load_info", "find_session",
            "write_info", "recover_file", "recover_leftovers", "iter_raw", "is_complete",
            "PROFILE"]
@@ -186,6 +187,56 @@ def new_session_id(sessions_dir: Path, t_ns: int) -> str:
         n += 1
         sid = f"{base}-{n}"
     return sid
+
+
+class StateLock:
+    """An exclusive ``flock`` on the sessions directory, held by the daemon while it runs.
+
+    It keeps a second daemon on the same ``state_dir`` from recovering (and so
+    replacing) the file the first is writing, and lets ``daqctl sessions recover``
+    refuse to touch a session that is being recorded.
+    """
+
+    def __init__(self, sessions_dir: Path) -> None:
+        self.sessions_dir = Path(sessions_dir)
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        """Take the lock.
+
+        Raises
+        ------
+        SessionError
+            Another process (a running daqd) holds it.
+        """
+        self.sessions_dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.sessions_dir, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise SessionError(f"another daqd is using {self.sessions_dir}") from None
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    @staticmethod
+    def held(sessions_dir: Path) -> bool:
+        """True when a running daemon holds the lock on ``sessions_dir``."""
+        try:
+            fd = os.open(sessions_dir, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        except OSError:
+            return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            return False
+        except BlockingIOError:
+            return True
+        finally:
+            os.close(fd)
 
 
 # -- writing --------------------------------------------------------------------------------

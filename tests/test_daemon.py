@@ -328,3 +328,18 @@ def test_daqd_refuses_bad_configuration_naming_the_key(tmp_path, extra, driver, 
     assert r.returncode == 1
     assert needle in r.stderr and str(d.config) in r.stderr
     assert not d.socket.exists()
+
+
+def test_a_second_daemon_on_the_same_state_refuses_and_leaves_the_recording_alone(daqd, tmp_path):
+    daqd.start()
+    info = daqd.call("record_start", name="live")
+    other = tmp_path / "other.toml"
+    other.write_text(daqd.config.read_text().replace('runtime_dir = "run"', 'runtime_dir = "run2"'))
+    r = subprocess.run([sys.executable, "-m", "daq.daemon", "--config", str(other)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "another daqd is using" in r.stderr
+    r = daqd.ctl("sessions", "recover", info["path"], check=False)
+    assert r.returncode == 1 and "daqd is recording" in r.stderr
+    assert not Path(info["path"] + ".damaged").exists()
+    assert daqd.call("status")["recording"]["recording"]
+    assert daqd.stop() == 0 and is_complete(Path(info["path"]))

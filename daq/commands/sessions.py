@@ -168,8 +168,14 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    from ..session import SessionError, recover_file
+    from ..session import SessionError, StateLock, list_sessions, recover_file
 
+    src = Path(args.file).resolve()
+    if args.out is None and StateLock.held(src.parent):
+        for s in list_sessions(src.parent):
+            if s.status == "recording" and src.name in s.files:
+                raise CliError(f"{args.file} belongs to session {s.id}, which daqd is recording "
+                               "now; stop it first, or recover a copy with --out")
     try:
         r = recover_file(args.file, args.out)
     except SessionError as exc:
