@@ -1,0 +1,163 @@
+"""Raw-sample files, data gates, the calibration store and ``daqctl recalibrate`` timed.
+
+How long reading a long session takes before a fit starts (CSV and MCAP, complete
+and truncated), the data gates and the post-fit sensor agreement, writing versions,
+and one recalibration end to end split into its steps. Run
+``.venv/bin/python bench/bench_rawfile.py [--quick] [--no-write]``; it rewrites the
+``## Raw files, gates and the calibration store`` section of docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as dt
+import io
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from calib import estimate  # noqa: E402
+from calib.model import default_model  # noqa: E402
+from calib.quality import check_consistency, check_samples  # noqa: E402
+from calib.simulate import simulate  # noqa: E402
+from calib.store import CalibrationStore  # noqa: E402
+from daq.cli import main as daqctl  # noqa: E402
+from daq.rawfile import read_raw, write_csv, write_mcap  # noqa: E402
+
+SECTION = "## Raw files, gates and the calibration store"
+
+
+def best(fn, repeats: int) -> float:
+    """Best wall time of ``repeats`` calls, seconds."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def machine() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        model = next(ln.split(":", 1)[1].strip() for ln in out.splitlines()
+                     if ln.startswith("Model name"))
+    except (OSError, subprocess.CalledProcessError, StopIteration):
+        model = platform.processor() or "unknown CPU"
+    import os
+    return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def run(quick: bool) -> tuple[list[tuple[str, str, str]], list[tuple[str, float]]]:
+    model = default_model()
+    minutes = (10,) if quick else (5, 60)
+    repeats = 2 if quick else 3
+    rows: list[tuple[str, str, str]] = []
+    tmp = Path(tempfile.mkdtemp(prefix="bench-rawfile-"))
+    for m in minutes:
+        sim = simulate(model, 60.0 * m, seed=1, truth={"d03": 100.7})
+        n = len(sim.t_s)
+        csv, mc = tmp / f"s{m}.csv", tmp / f"s{m}.mcap"
+        label = f"{m} min ({n:,} samples)"
+        rows.append((label, "write CSV", f"{best(lambda: write_csv(csv, sim.t_s, sim.counts), repeats):.3f} s"))
+        rows.append((label, "write MCAP", f"{best(lambda: write_mcap(mc, sim.t_s, sim.counts, start_ns=0), repeats):.3f} s"))
+        rows.append((label, "read CSV", f"{best(lambda: read_raw(csv), repeats):.3f} s"))
+        rows.append((label, "read MCAP", f"{best(lambda: read_raw(mc), repeats):.3f} s"))
+        cut = tmp / f"cut{m}.mcap"
+        data = mc.read_bytes()
+        cut.write_bytes(data[: len(data) * 2 // 3])
+        rows.append((label, "read MCAP cut at 2/3", f"{best(lambda: read_raw(cut), repeats):.3f} s"))
+        rows.append((label, "data gates", f"{best(lambda: check_samples(sim.counts, n_params=7), repeats):.3f} s"))
+        fitted = model.with_values({"d03": 100.7})
+        rows.append((label, "sensor agreement (post-fit)",
+                     f"{best(lambda: check_consistency(sim.counts, fitted), repeats):.3f} s"))
+        rows.append((label, "file size CSV / MCAP",
+                     f"{csv.stat().st_size / 1e6:.2f} / {mc.stat().st_size / 1e6:.2f} MB"))
+
+    store = CalibrationStore(tmp / "state")
+    k = 20 if quick else 100
+    t0 = time.perf_counter()
+    for _ in range(k):
+        store.write(parameters=model.as_dict(), std={"d01": 0.01}, identified=["d01"],
+                    fit={"method": "ml"})
+    per = (time.perf_counter() - t0) / k
+    rows.append(("store", f"write + activate a version ({k} in a row, fsync'ed)",
+                 f"{1e3 * per:.2f} ms each"))
+    rows.append(("store", "read the active version",
+                 f"{1e3 * best(store.active, repeats):.2f} ms"))
+
+    # one recalibration, step by step, on 5 minutes of motion
+    sim = simulate(model, 300.0, seed=2, truth={"d03": 100.7})
+    mc = tmp / "recal.mcap"
+    write_mcap(mc, sim.t_s, sim.counts, start_ns=0)
+    steps: list[tuple[str, float]] = []
+    t0 = time.perf_counter()
+    raw = read_raw(mc)
+    steps.append(("read MCAP", time.perf_counter() - t0))
+    t0 = time.perf_counter()
+    report = check_samples(raw.counts, n_params=4, status=raw.status)
+    steps.append(("data gates", time.perf_counter() - t0))
+    t0 = time.perf_counter()
+    result = estimate.fit(raw.counts[report.usable], model, "offsets")
+    steps.append(("fit (ml, offsets, all samples)", time.perf_counter() - t0))
+    t0 = time.perf_counter()
+    check_consistency(raw.counts[report.usable], result.model)
+    steps.append(("sensor agreement", time.perf_counter() - t0))
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = daqctl(["recalibrate", "--from", str(mc), "--state-dir", str(tmp / "s2"),
+                       "--json"])
+    assert code == 0
+    steps.append(("daqctl recalibrate --json, whole command in-process",
+                  time.perf_counter() - t0))
+    return rows, steps
+
+
+def render(rows, steps, quick: bool) -> str:
+    now = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    out = [SECTION, "",
+           f"`bench/bench_rawfile.py{' --quick' if quick else ''}`, {now}, {machine()}; "
+           "the machine was shared with other jobs. Best of 2-3 runs. Simulated hand "
+           "motion at 20 Hz.", "",
+           "| data | step | time |", "|---|---|---:|"]
+    out += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    out += ["", "One recalibration after an LVDT replacement (5 minutes, 6,000 samples, "
+            "offsets):", "", "| step | time |", "|---|---:|"]
+    out += [f"| {name} | {t:.3f} s |" for name, t in steps]
+    out.append("")
+    return "\n".join(out)
+
+
+def write_section(text: str) -> None:
+    path = ROOT / "docs" / "benchmarks.md"
+    doc = path.read_text(encoding="utf-8")
+    m = re.search(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", doc, re.S | re.M)
+    if m:
+        doc = doc[:m.start()] + text + doc[m.end():]
+    else:
+        doc = doc.rstrip("\n") + "\n\n" + text
+    path.write_text(doc, encoding="utf-8")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="10 minutes of samples, fewer repeats")
+    ap.add_argument("--no-write", action="store_true", help="print only")
+    args = ap.parse_args()
+    rows, steps = run(args.quick)
+    text = render(rows, steps, args.quick)
+    print(text)
+    if not args.no_write:
+        write_section(text)
+
+
+if __name__ == "__main__":
+    main()
