@@ -8,9 +8,9 @@ sample has arrived. Then the main thread only waits for signals and writes
 ``STATUS=`` every few seconds; the acquisition loop pings the watchdog itself.
 
 Signals: SIGTERM and SIGINT finish an open session (a complete, indexed file) and
-exit 0; SIGHUP re-reads the configuration (robot, session and control settings for
-new sessions; driver and paths need a restart) and the active calibration, without
-interrupting a recording. Exit codes: 0 after a clean stop, 1 when start-up fails
+exit 0; SIGHUP re-reads the configuration (``[robot]`` and ``[session]``, for new
+sessions; ``[driver]``, ``[paths]`` and ``[control]`` need a restart) and the active
+calibration, without interrupting a recording. Exit codes: 0 after a clean stop, 1 when start-up fails
 (one line saying why), 2 for a usage error.
 """
 
@@ -25,7 +25,6 @@ import signal
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Any, Sequence
 
 from drivers.base import Driver, DriverError, open_driver
@@ -227,19 +226,19 @@ class Daemon:
             self.loop.event("error", f"configuration reload refused: {exc}")
             new = self.config
         if new is not self.config:
-            for what in ("driver", "paths"):
+            for what in ("driver", "paths", "control"):
                 if getattr(new, what) != getattr(self.config, what):
                     log.warning("reload: [%s] changed; it takes effect at the next restart", what)
+            if new.robot.model != self.config.robot.model:
+                try:
+                    self.base_model = load_base_model(new.robot.model)
+                except Exception as exc:  # noqa: BLE001 - keep the model in force
+                    log.error("reload: model %s: %s; keeping the one in force",
+                              new.robot.model, exc)
             self.config = DaemonConfig(paths=self.config.paths, driver=self.config.driver,
                                        source=new.source, robot=new.robot, session=new.session,
                                        control=new.control, text=new.text)
             self.recorder.settings = new.session
-            if new.robot.model != self.base_model.source and new.robot.model is not None:
-                try:
-                    self.base_model = load_base_model(new.robot.model)
-                except Exception as exc:  # noqa: BLE001
-                    log.error("reload: model %s: %s; keeping the one in force",
-                              new.robot.model, exc)
             self.loop.event("info", "configuration reloaded")
         try:
             self.reload_calibration()

@@ -24,7 +24,7 @@ from calib.model import default_model
 from calib.store import CalibrationStore
 from daq.control import request
 from daq.rawfile import read_csv, read_mcap
-from daq.session import is_complete, load_info, recover_file
+from daq.session import is_complete, load_info
 
 ROOT = Path(__file__).resolve().parents[1]
 JS_DIR = ROOT / "tests" / "js"
@@ -343,3 +343,31 @@ def test_a_second_daemon_on_the_same_state_refuses_and_leaves_the_recording_alon
     assert not Path(info["path"] + ".damaged").exists()
     assert daqd.call("status")["recording"]["recording"]
     assert daqd.stop() == 0 and is_complete(Path(info["path"]))
+
+
+def test_sighup_reloads_configuration_and_calibration_without_dropping_the_recording(daqd):
+    daqd.start()
+    info = daqd.call("record_start", name="hup")
+    time.sleep(1.0)
+    daqd.config.write_text(daqd.config.read_text().replace('id = "rig-7"', 'id = "rig-8"'))
+    params = default_model().as_dict()
+    params["d01"] = 96.5
+    CalibrationStore(daqd.state).write(parameters=params, std={"d01": 0.05}, identified=("d01",))
+    daqd.proc.send_signal(signal.SIGHUP)
+    deadline = time.monotonic() + 10
+    while daqd.call("status")["calibration"]["version"] != 1:
+        assert time.monotonic() < deadline, daqd.log.read_text()
+        time.sleep(0.1)
+    time.sleep(0.6)
+    first = daqd.call("record_stop")
+    assert first["id"] == info["id"] and first["status"] == "complete"
+    raw = messages(Path(first["path"]))["/lvdt/raw"]
+    seq = [m["seq"] for _, m in raw]
+    assert seq == list(range(seq[0], seq[0] + len(seq)))     # nothing dropped across SIGHUP
+    second = daqd.call("record_start", name="after")
+    time.sleep(0.6)
+    daqd.call("record_stop")
+    with open(second["path"], "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}["session"]
+    assert meta["robot_id"] == "rig-8" and meta["calibration_version"] == "1"
+    assert daqd.stop() == 0

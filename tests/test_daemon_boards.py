@@ -8,7 +8,6 @@ must be the next intact sample the board sent, with its counts, status and gap.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import pytest
