@@ -184,6 +184,9 @@ class Notifier:
         if not self.watchdog_enabled:
             return False
         now = time.monotonic_ns()
+        last = self._last_ping_ns                 # unlocked fast path: the common case
+        if not force and last is not None and now - last < self._ping_interval_ns:
+            return False
         with self._lock:
             last = self._last_ping_ns
             if not force and last is not None and now - last < self._ping_interval_ns:
