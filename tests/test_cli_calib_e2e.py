@@ -294,3 +294,44 @@ def test_the_real_executable(tmp_path):
                         timeout=120)
     assert rc.returncode == 1 and rc.stdout == ""
     assert rc.stderr == f"daqctl: {bad}: line 3: expected 5 columns (t_s,c1,c2,c3,c4), got 4\n"
+
+
+def test_a_refused_fit_leaves_the_active_version_alone(tmp_path, capsys, replaced, sim_dead):
+    state = tmp_path / "state"
+    v1 = recalibrate_json(capsys, "--from", replaced / "s.csv", "--state-dir", state)
+    before = (state / "calibrations" / "active").read_bytes()
+    for argv in (["--from", sim_dead], ["--from", replaced / "s.csv", "--max-condition", "2"]):
+        code, out, err = run(capsys, "recalibrate", *argv, "--state-dir", state)
+        assert code == 1 and out == "" and len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in (state / "calibrations").iterdir()) == ["active", "v0001.json"]
+    assert (state / "calibrations" / "active").read_bytes() == before
+    code, out, _ = run(capsys, "calib", "show", "--state-dir", state, "--json")
+    assert json.loads(out) == v1
+
+
+@pytest.fixture
+def sim_dead(tmp_path, replaced):
+    lines = (replaced / "s.csv").read_text().splitlines()
+    rows = [ln.split(",") for ln in lines[1:]]
+    p = tmp_path / "dead.csv"
+    p.write_text("\n".join([lines[0]] + [",".join(r[:4] + ["0"]) for r in rows]) + "\n")
+    return p
+
+
+def test_activate_tells_the_daemon_too(tmp_path, capsys, model):
+    from calib.store import CalibrationStore
+    (tmp_path / "run").mkdir()
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text('[paths]\nstate_dir = "state"\nruntime_dir = "run"\n')
+    store = CalibrationStore(tmp_path / "state")
+    for d03 in (100.0, 101.0):
+        store.write(parameters=model.with_values({"d03": d03}).as_dict(), std={},
+                    identified=["d03"])
+    daemon = _FakeDaemon(tmp_path / "run" / "daqd.sock")
+    try:
+        code, out, _ = run(capsys, "--config", cfg, "calib", "activate", "1")
+    finally:
+        daemon.close()
+    assert code == 0 and daemon.requests == [{"cmd": "reload"}]
+    assert out.strip() == "active calibration: v1 (was v2); the running daemon was told to reload"
+    assert store.active_version() == 1
