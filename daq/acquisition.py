@@ -114,8 +114,8 @@ class AcquisitionLoop:
 
     def _pass(self) -> None:
         cal = self.switch.take_swap()
-        if cal is not None:
-            self.event("info", f"calibration {cal.label} now in force ({cal.source})")
+        if cal is not None:               # the recorder puts it on /daq/log, in sample order
+            log.info("calibration %s now in force (%s)", cal.label, cal.source)
             self.recorder.calibration_changed(cal.version, cal.json_text, cal.label)
         sample = self.driver.read(self.read_timeout)
         for ev in self.driver.pop_events():

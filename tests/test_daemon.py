@@ -128,6 +128,16 @@ def test_ten_second_session_is_complete_valid_and_readable_by_foxglove_reader(da
     assert started["name"] == "ten seconds" and started["status"] == "recording"
     # record start returns once recording has begun: the file exists already
     assert Path(started["path"]).is_file()
+    tail = [json.loads(line) for line in
+            daqd.ctl("tail", "--count", "3", "--interval", "0.1", "--json").stdout.splitlines()]
+    assert len(tail) == 3 and tail[0]["seq"] < tail[1]["seq"] < tail[2]["seq"]
+    assert {"counts", "lengths_mm", "zyz_deg", "consistency_mm"} <= set(tail[0])
+    st = json.loads(daqd.ctl("status", "--json").stdout)
+    assert st["driver"].startswith("sim") and st["recording"]["recording"]
+    assert st["calibration"]["version"] is None and st["disk"]["free_bytes"] > 0
+    assert abs(st["rate_hz"] - 20) < 2 and st["crc_errors"] == 0
+    text = daqd.ctl("status").stdout
+    assert "blueprint" in text and "recording    " + started["id"] in text
     daqd.wait_idle(timeout=30)
 
     listing = json.loads(daqd.ctl("sessions", "list", "--json").stdout)
@@ -308,7 +318,7 @@ def test_sigterm_finalises_reload_swaps_calibration_and_socket_survives_abuse(da
     k = versions.index(1)
     assert set(versions[:k]) == {None} and set(versions[k:]) == {1}
     assert len(msgs["/lvdt/raw"]) == len(versions)
-    assert any("calibration v1" in m["message"] for _, m in msgs["/daq/log"])
+    assert sum("calibration v1" in m["message"] for _, m in msgs["/daq/log"]) == 1
     with open(path, "rb") as f:
         names = [a.name for a in make_reader(f).iter_attachments()]
     assert names == ["calibration-blueprint.json", "calibration-v0001.json"]
