@@ -215,8 +215,8 @@ class CanDriver(Driver):
             try:
                 msg = self._bus.recv(_EVENT_INTERVAL_S if left is None
                                      else min(left, _EVENT_INTERVAL_S))
-            except ValueError as exc:          # a garbled line from a serial adapter
-                self._bus_error(f"unreadable frame from {self.interface} ({exc})")
+            except ValueError:                 # a garbled line from a serial adapter
+                self.stats.invalid += 1
                 continue
             except (can.CanError, OSError) as exc:
                 self._lose(exc)

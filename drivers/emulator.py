@@ -61,7 +61,8 @@ class EmulatorFaults:
     ``garbage_rate``: random noise bytes (1..40) before a frame; for serial framings
     they never contain a sync byte (``A5``) or ``$`` (noise that does is a frame
     boundary and may legitimately merge with what follows); for SLCAN the noise is a
-    frame of another identifier (``7FF``), other traffic on the bus.
+    frame of another identifier (``7FF``, other traffic on the bus) or a line with a
+    garbled identifier (``tZZZ...``, which python-can cannot parse).
     ``corrupt_rate``: a frame sent with one byte altered (serial) or with a wrong
     length of 7 bytes (SLCAN).
     ``drop_rate``: a sample never sent (its seq is skipped).
@@ -253,8 +254,10 @@ class BoardEmulator:
         return b"t%03X8%s\r" % (self._frame_id, encode_can(frame).hex().upper().encode())
 
     def _garbage(self) -> bytes:
-        if self.framing == "slcan":
-            return b"t7FF8%s\r" % self._rng.bytes(8).hex().upper().encode()
+        if self.framing == "slcan":              # other traffic, or a line nobody can read
+            if self._rng.random() < 0.5:
+                return b"t7FF8%s\r" % self._rng.bytes(8).hex().upper().encode()
+            return b"tZZZ8%s\r" % self._rng.bytes(8).hex().upper().encode()
         noise = self._rng.integers(0, 256, int(self._rng.integers(1, 41)), dtype=np.uint8)
         noise = noise[(noise != 0xA5) & (noise != ord("$"))]
         return noise.tobytes()

@@ -158,9 +158,12 @@ def test_unknown_message_in_dbc_is_a_config_error(tmp_path):
 
 # -- slcan across processes ------------------------------------------------------------------
 
-def check_can_log(samples: list, log: list[dict]) -> None:
-    """Each delivered sample is the next intact one the board sent (8-bit seq on CAN)."""
+def check_can_log(samples: list, log: list[dict]) -> list[dict]:
+    """Each delivered sample is the next intact one the board sent (8-bit seq on CAN).
+
+    Returns the log entries from the first delivered sample to the last."""
     i = 0
+    first = None
     for s in samples:
         start = i
         while not ("seq" in log[i] and log[i]["seq"] % 256 == s.seq
@@ -172,7 +175,9 @@ def check_can_log(samples: list, log: list[dict]) -> None:
             assert all(e["fate"] != "sent" for e in between if "seq" in e)
         if start:
             assert s.gap == sum(1 for e in between if "seq" in e)
+        first = i if first is None else first
         i += 1
+    return log[first:i]
 
 
 def slcan_config(link: Path) -> dict:
@@ -190,9 +195,11 @@ def test_slcan_against_emulator(tmp_path):
             got = [drv.read(2.0) for _ in range(300)]
             stats = drv.stats
     assert None not in got
-    check_can_log(got, read_sent_log(log))
-    assert stats.invalid > 5                          # the 7-byte frames
-    assert stats.missing >= stats.invalid
+    span = check_can_log(got, read_sent_log(log))
+    corrupted = sum(1 for e in span if e.get("fate") == "corrupted")
+    assert corrupted > 5
+    # the 7-byte frames, plus the unreadable lines among the noise; neither a bus error
+    assert stats.invalid > corrupted and stats.bus_errors == 0
 
 
 def test_slcan_survives_adapter_unplug(tmp_path):
