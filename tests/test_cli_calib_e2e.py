@@ -335,3 +335,27 @@ def test_activate_tells_the_daemon_too(tmp_path, capsys, model):
     assert code == 0 and daemon.requests == [{"cmd": "reload"}]
     assert out.strip() == "active calibration: v1 (was v2); the running daemon was told to reload"
     assert store.active_version() == 1
+
+
+def test_glitches_are_pointed_out_and_a_robust_loss_resists_them(tmp_path, capsys, model):
+    """1 % of samples with a spike of 300 counts on LVDT 2."""
+    s = simulate(model, 120.0, seed=5, truth={"d03": 100.7})
+    c = s.counts.copy()
+    idx = np.random.default_rng(0).choice(len(c), 24, replace=False)
+    c[idx, 1] = np.clip(c[idx, 1] + 300, 0, 4094)
+    p = tmp_path / "glitchy.csv"
+    write_csv(p, s.t_s, c)
+    code, out, err = run(capsys, "recalibrate", "--from", p, "--state-dir", tmp_path / "a",
+                         "--json")
+    assert code == 0
+    n_flagged = int(err.split(": ")[-1].split(" samples disagree")[0])
+    assert 20 <= n_flagged <= 24 and "(glitches?)" in err    # a spike can hide in a pose
+    linear = json.loads(out)
+    robust = recalibrate_json(capsys, "--from", p, "--loss", "soft_l1",
+                              "--state-dir", tmp_path / "b")
+    assert robust["fit"]["loss"] == "soft_l1" and robust["notes"] == []
+    truth = {"d01": 97.0, "d02": 97.0, "d03": 100.7, "d04": 97.0}
+    worst = {k: max(abs(d["parameters"][n] - v) / d["std"][n] for n, v in truth.items())
+             for k, d in (("linear", linear), ("robust", robust))}
+    assert worst["robust"] < worst["linear"]
+    _within(robust, truth)

@@ -43,6 +43,9 @@ MAX_CONDITION = 1000.0
 #: that leaves more than :data:`MAX_FLAGGED` of them beyond 5 sigma.
 MAX_DISAGREEMENT_SIGMA = 2.0
 MAX_FLAGGED = 0.05
+#: Samples beyond 5 sigma from which a linear-loss fit warns (a right model gives one
+#: in about two million).
+MIN_GLITCHES = 3
 METHODS = ("ml", "paper")
 LOSSES = ("linear", "soft_l1", "huber")
 
@@ -410,6 +413,11 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     if advice:
         start.notes.append(f"the ML per-sensor test is significant: {advice}")
         print(f"daqctl: warning: {raw.source}: {advice}", file=sys.stderr)
+    if consistency.flagged >= MIN_GLITCHES and args.loss == "linear":
+        glitches = (f"{consistency.flagged} samples disagree by more than 5 sigma "
+                    "(glitches?); a robust fit (--loss soft_l1) is less affected by them")
+        start.notes.append(glitches)
+        print(f"daqctl: warning: {raw.source}: {glitches}", file=sys.stderr)
     fit = result.fit_dict()
     fit["consistency"] = consistency.to_dict()
     fit["data"] = {"format": raw.format, "samples_in_file": len(raw),
