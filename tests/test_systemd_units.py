@@ -6,6 +6,7 @@ these tests need no running systemd.
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -125,3 +126,49 @@ def test_sysusers_creates_a_system_user_and_group(tmp_path):
     assert (name, gname, home) == ("daqd", "daqd", "/var/lib/daqd")
     assert gid == ggid and int(uid) < 1000, "not a system account"
     assert shell.endswith("nologin")
+
+
+def unit_values(key: str) -> list[str]:
+    return re.findall(rf"^{key}=(.*)$", UNIT.read_text(), re.M)
+
+
+def test_unit_directories_are_the_daemons_defaults():
+    # what systemd creates and unlocks is where daqd and daqctl look by default
+    from daq.config import DEFAULT_CONFIG, DEFAULT_RUNTIME_DIR, DEFAULT_STATE_DIR, load_config
+
+    assert unit_values("StateDirectory") == [DEFAULT_STATE_DIR.name]
+    assert DEFAULT_STATE_DIR.parent == Path("/var/lib")
+    assert unit_values("RuntimeDirectory") == [DEFAULT_RUNTIME_DIR.name]
+    assert DEFAULT_RUNTIME_DIR.parent == Path("/run")
+    assert unit_values("ConfigurationDirectory") == [DEFAULT_CONFIG.parent.name]
+    assert unit_values("ExecStart") == [f"{INSTALLED_DAQD} --config {DEFAULT_CONFIG}"]
+    example = load_config(ROOT / "examples" / "daqd.toml")       # what install.sh installs
+    assert (example.paths.state_dir, example.paths.runtime_dir) == (DEFAULT_STATE_DIR,
+                                                                    DEFAULT_RUNTIME_DIR)
+    # the control socket is reachable by the group only: directory 0750, socket 0660
+    assert unit_values("RuntimeDirectoryMode") == ["0750"]
+    assert example.control.socket_mode & 0o007 == 0
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(sysusers is None, reason="systemd-sysusers not installed")
+def test_install_script_stages_the_layout_the_unit_expects(tmp_path):
+    # DESTDIR staging: venv, user, unit, configuration; PIP_NO_DEPS keeps it to our package
+    root = tmp_path / "root"
+    env = dict(os.environ, DESTDIR=str(root), PIP_NO_DEPS="1", PYTHON=sys.executable)
+    result = subprocess.run(["bash", str(ROOT / "systemd" / "install.sh")], env=env,
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    daqd = root / INSTALLED_DAQD.lstrip("/")
+    assert daqd.is_file() and os.access(daqd, os.X_OK), "ExecStart= would not find daqd"
+    assert (root / "etc/systemd/system/daqd.service").read_text() == UNIT.read_text()
+    assert (root / "etc/sysusers.d/daqd.conf").read_text() == SYSUSERS.read_text()
+    assert (root / "etc/passwd").read_text().startswith("daqd:x:")
+    assert (root / "etc/daqd/daqd.toml").read_text() == (ROOT / "examples/daqd.toml").read_text()
+    assert (root / "opt/daqd/share/doc/systemd.md").is_file()       # the unit's Documentation=
+    # a second run keeps the configuration an operator edited
+    (root / "etc/daqd/daqd.toml").write_text('[driver]\nname = "serial"\nport = "/dev/ttyUSB0"\n')
+    again = subprocess.run(["bash", str(ROOT / "systemd" / "install.sh")], env=env,
+                           capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert "ttyUSB0" in (root / "etc/daqd/daqd.toml").read_text()
