@@ -197,11 +197,14 @@ class CanDriver(Driver):
     def _read_internal(self, timeout: float | None) -> Frame | None:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
+            if self._is_shutdown:             # closed from another thread: do not reopen
+                return None
             now = time.monotonic()
             left = None if deadline is None else deadline - now
             if left is not None and left < 0:
                 return None
-            if self._bus is None:
+            bus = self._bus
+            if bus is None:
                 if now >= self._next_attempt:
                     self._try_reopen(now)
                 if self._bus is None:
@@ -213,12 +216,13 @@ class CanDriver(Driver):
                 continue
             self._check_state(now)
             try:
-                msg = self._bus.recv(_EVENT_INTERVAL_S if left is None
-                                     else min(left, _EVENT_INTERVAL_S))
+                msg = bus.recv(_EVENT_INTERVAL_S if left is None else min(left, _EVENT_INTERVAL_S))
             except ValueError:                 # a garbled line from a serial adapter
                 self.stats.invalid += 1
                 continue
             except (can.CanError, OSError) as exc:
+                if self._is_shutdown:         # close() shut the bus from under us
+                    return None
                 self._lose(exc)
                 continue
             if msg is None:

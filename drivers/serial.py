@@ -147,10 +147,13 @@ class SerialDriver(Driver):
     def _read_internal(self, timeout: float | None) -> Frame | None:
         deadline = None if timeout is None else time.monotonic() + timeout
         while not self._pending:
+            if self._is_shutdown:             # closed from another thread: do not reopen
+                return None
             now = time.monotonic()
             if deadline is not None and now >= deadline and timeout != 0:
                 return None
-            if self._ser is None:
+            ser = self._ser
+            if ser is None:
                 if now < self._next_attempt:
                     wake = self._next_attempt if deadline is None else min(self._next_attempt,
                                                                            deadline)
@@ -161,9 +164,11 @@ class SerialDriver(Driver):
                     return None
                 continue
             try:
-                waiting = self._ser.in_waiting
-                data = self._ser.read(waiting or 1)
-            except (pyserial.SerialException, OSError) as exc:
+                data = ser.read(ser.in_waiting or 1)
+            except (pyserial.SerialException, OSError, TypeError) as exc:
+                # TypeError: close() in another thread cleared pyserial's fd mid-read
+                if self._is_shutdown:         # close() pulled the port from under us
+                    return None
                 self._lose(exc)
                 continue
             if data:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import socket
+import threading
 import time
 from pathlib import Path
 
@@ -114,6 +115,19 @@ def test_controller_state_changes_are_reported(channel, monkeypatch):
         events = [e.message for e in drv.pop_events()]
     assert events == ["can: controller ERROR (bus-off or error-passive)",
                       "can: controller back to ACTIVE"]
+
+
+def test_close_from_another_thread_ends_a_blocked_read(channel):
+    drv = open_driver({"name": "can", "interface": "virtual", "channel": channel})
+    result = []
+    t = threading.Thread(target=lambda: result.append(drv.read(None)), daemon=True)
+    t.start()
+    t.join(0.3)
+    assert t.is_alive()
+    drv.close()
+    t.join(5)
+    assert not t.is_alive() and result == [None]
+    assert drv.stats.reconnects == 0 and drv.stats.bus_errors == 0
 
 
 def test_virtual_bus_with_a_user_dbc(channel, tmp_path):

@@ -9,6 +9,7 @@ sample equals the seqs skipped.
 
 from __future__ import annotations
 
+import threading
 import time
 from pathlib import Path
 
@@ -140,3 +141,18 @@ def test_port_is_opened_exclusively(link):
         with open_driver({"name": "serial", "port": str(link)}):
             with pytest.raises(DriverIOError, match="lock"):
                 open_driver({"name": "serial", "port": str(link)})
+
+
+def test_close_from_another_thread_ends_a_blocked_read(link):
+    """The daemon stops by closing the driver while its loop waits in read(None)."""
+    with EmulatorProcess(link, ["--rate", "20", "--count", "0"]):   # a silent board
+        drv = open_driver({"name": "serial", "port": str(link)})
+        result = []
+        t = threading.Thread(target=lambda: result.append(drv.read(None)), daemon=True)
+        t.start()
+        t.join(0.3)
+        assert t.is_alive()
+        drv.close()
+        t.join(5)
+        assert not t.is_alive() and result == [None]
+        assert drv.stats.reconnects == 0 and drv.pop_events() == []
