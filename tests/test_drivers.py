@@ -286,3 +286,34 @@ def test_gaps_wraps_and_counter_restarts():
         assert [drv.read(0).gap for _ in range(4)] == [0, 0, 0, 0]
         (event,) = drv.pop_events()
         assert "seq jumped from 5001 to 0" in event.message
+
+
+def test_the_plugin_example_in_the_docs_works(tmp_path, monkeypatch):
+    """docs/drivers.md's UDP driver, installed as its own distribution, reads frames."""
+    import re
+    import socket
+
+    from drivers.framing import encode_ascii
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "drivers.md").read_text()
+    code = re.search(r"```python\n# udp_adc/__init__.py[^\n]*\n(.*?)```", doc, re.S).group(1)
+    name, target = re.search(r'\[project\.entry-points\."daq\.drivers"\]\n(\w+) = "([^"]+)"',
+                             doc).groups()
+    (tmp_path / "udp_adc").mkdir()
+    (tmp_path / "udp_adc" / "__init__.py").write_text(code)
+    info = tmp_path / "udp_adc-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: udp-adc\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[daq.drivers]\n{name} = {target}\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]           # a free port, released for the driver
+    frames = [Frame((1, 2, 3, k), k, 0) for k in range(3)]
+    with open_driver({"name": "udp", "port": port}) as drv, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        for f in frames:
+            tx.sendto(encode_ascii(f), ("127.0.0.1", port))
+        got = [drv.read(2.0) for _ in frames]
+        assert drv.read(0.05) is None
+    assert [(s.counts, s.seq) for s in got] == [(f.counts, f.seq) for f in frames]
