@@ -114,12 +114,13 @@ def no_core_dumps() -> None:
     resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
 
 
-def start_daqd(cfg: Path, notify: NotifySocket, tmp_path: Path) -> subprocess.Popen:
+def start_daqd(cfg: Path, notify: NotifySocket, tmp_path: Path,
+               stderr_name: str = "daqd.stderr") -> subprocess.Popen:
     """daqd as systemd starts it: notify socket, watchdog, stderr a journal stream
     (``JOURNAL_STREAM`` names the file it writes to, as journald names its socket)."""
     assert DAQD.exists(), f"{DAQD}: the project is not installed in this environment"
     env = {k: v for k, v in os.environ.items() if k != "DAQD_CONFIG"}
-    err = open(tmp_path / "daqd.stderr", "wb")
+    err = open(tmp_path / stderr_name, "wb")
     st = os.fstat(err.fileno())
     env.update(NOTIFY_SOCKET=notify.path, WATCHDOG_USEC=str(WATCHDOG_USEC),
                JOURNAL_STREAM=f"{st.st_dev}:{st.st_ino}")
@@ -131,8 +132,8 @@ def start_daqd(cfg: Path, notify: NotifySocket, tmp_path: Path) -> subprocess.Po
         err.close()
 
 
-def stderr_of(tmp_path: Path) -> str:
-    return (tmp_path / "daqd.stderr").read_text(errors="replace")
+def stderr_of(tmp_path: Path, name: str = "daqd.stderr") -> str:
+    return (tmp_path / name).read_text(errors="replace")
 
 
 def control(sock_path: Path, cmd: str, **args) -> dict:
@@ -163,7 +164,8 @@ def stop_at_end():
 
 def test_ready_after_driver_open_watchdog_from_the_loop_until_it_hangs(
         tmp_path, short_dir, notify, stop_at_end):
-    cfg = write_config(tmp_path, short_dir / "run", extra="[driver.faults]\nhang_after_s = 5.0")
+    run = short_dir / "run"
+    cfg = write_config(tmp_path, run, extra="[driver.faults]\nhang_after_s = 5.0")
     proc = start_daqd(cfg, notify, tmp_path)
     stop_at_end(proc)
 
@@ -172,7 +174,8 @@ def test_ready_after_driver_open_watchdog_from_the_loop_until_it_hangs(
     assert "driver open: sim" in stderr_of(tmp_path)
     assert ready.pid == proc.pid
     assert "Hz" in ready.fields["STATUS"] and "dropped" in ready.fields["STATUS"]
-    assert control(short_dir / "run" / "daqd.sock", "status")["samples"] >= 1
+    assert control(run / "daqd.sock", "status")["samples"] >= 1
+    session = control(run / "daqd.sock", "record_start", name="hung")
 
     # pings from the acquisition loop until the sim driver's read blocks for good
     # (STATUS= keeps coming from the main thread; a whole period without WATCHDOG=1 is
@@ -196,9 +199,22 @@ def test_ready_after_driver_open_watchdog_from_the_loop_until_it_hangs(
     print(f"watchdog: {len(pings)} pings, largest gap {max(gaps):.3f} s")
     assert max(gaps) <= WATCHDOG_USEC / 2e6, f"watchdog gaps {gaps}"
 
-    # systemd's WatchdogSignal (SIGABRT) ends it; Restart=on-failure would start anew
+    written = control(run / "daqd.sock", "status")["recording"]["samples"]
+
+    # systemd's WatchdogSignal (SIGABRT) ends it, and Restart=on-failure starts it anew:
+    # the session the hang left open is recovered, at most 1 s of it lost
     proc.send_signal(signal.SIGABRT)
     assert proc.wait(15) == -signal.SIGABRT
+    again = start_daqd(cfg, notify, tmp_path, "restarted.stderr")
+    stop_at_end(again)
+    notify.wait_for("READY")
+    again.send_signal(signal.SIGTERM)
+    assert again.wait(60) == 0
+    assert "recovered session" in stderr_of(tmp_path, "restarted.stderr")
+    seqs, _, _ = read_session(Path(session["files"][0]))
+    print(f"hung session: {written} samples written, {len(seqs)} recovered")
+    assert written - 20 <= len(seqs) <= written, (len(seqs), written)
+    assert all((b - a) % 65536 == 1 for a, b in zip(seqs, seqs[1:]))
 
 
 def test_no_ready_when_the_driver_cannot_open(tmp_path, short_dir, notify, stop_at_end):
