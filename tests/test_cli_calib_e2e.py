@@ -165,7 +165,8 @@ def test_a_small_gain_error_is_pointed_out_and_can_be_fitted(tmp_path, capsys, m
     code, out, err = run(capsys, "recalibrate", "--from", p, "--state-dir", tmp_path / "a",
                          "--json")
     assert code == 0
-    assert err.startswith(f"daqctl: warning: {p}: most likely LVDT 3's gain: the data say -0.")
+    assert err.startswith(f"daqctl: warning: {p}: the ML per-sensor test is significant: "
+                          "most likely LVDT 3's gain: the data say -0.")
     doc = json.loads(out)
     assert any("LVDT 3's gain" in n for n in doc["notes"])
     fitted = recalibrate_json(capsys, "--from", p, "--params", "offsets,S3",
@@ -359,3 +360,44 @@ def test_glitches_are_pointed_out_and_a_robust_loss_resists_them(tmp_path, capsy
              for k, d in (("linear", linear), ("robust", robust))}
     assert worst["robust"] < worst["linear"]
     _within(robust, truth)
+
+
+def test_a_noisier_board_is_kept_with_honest_deviations(tmp_path, capsys, model):
+    """55 mV of A/D noise where the model says 40: no sensor stands out, so the fit is
+    kept, its deviations scaled as if the model had said 55 mV, and a warning says so."""
+    s = simulate(model, 120.0, seed=35, truth={"d03": 100.7}, noise_V_rms=0.055)
+    p = tmp_path / "noisy.csv"
+    write_csv(p, s.t_s, s.counts)
+    code, out, err = run(capsys, "recalibrate", "--from", p, "--state-dir", tmp_path / "a",
+                         "--json")
+    assert code == 0 and "noisier than 40 mV (set [adc] noise_V_rms" in err
+    scaled = json.loads(out)
+    assert any("standard deviations are scaled by 1.3" in n for n in scaled["notes"])
+    from importlib import resources
+    text = resources.files("calib").joinpath("data/reference-shoulder.toml").read_text()
+    m55 = tmp_path / "noisy-board.toml"
+    m55.write_text(text.replace("noise_V_rms = 0.040", "noise_V_rms = 0.055"))
+    told = recalibrate_json(capsys, "--from", p, "--model", m55, "--state-dir", tmp_path / "b")
+    assert told["notes"] == []
+    for n in OFFSETS:
+        assert scaled["std"][n] == pytest.approx(told["std"][n], rel=0.1)
+        assert scaled["parameters"][n] == pytest.approx(told["parameters"][n], abs=0.01)
+    # far noisier than modelled (twice): refused, with the same advice
+    s = simulate(model, 60.0, seed=35, truth={"d03": 100.7}, noise_V_rms=0.09)
+    write_csv(p, s.t_s, s.counts)
+    line = refused(capsys, tmp_path / "c", "--from", p)
+    assert "chi-square test failed" in line and "set [adc] noise_V_rms" in line
+
+
+def test_a_truncated_session_is_fitted_up_to_the_cut(tmp_path, capsys, replaced):
+    data = (replaced / "s.mcap").read_bytes()
+    cut = tmp_path / "killed.mcap"
+    cut.write_bytes(data[: len(data) * 3 // 4])
+    code, out, err = run(capsys, "recalibrate", "--from", cut, "--state-dir", tmp_path / "s",
+                         "--json")
+    assert code == 0
+    assert err.startswith(f"daqctl: warning: {cut}: MCAP truncated at byte ")
+    doc = json.loads(out)
+    assert 1200 < doc["fit"]["data"]["samples_in_file"] < 2400
+    assert any("MCAP truncated" in n for n in doc["notes"])
+    _within(doc, {"d03": 100.7})

@@ -31,7 +31,7 @@ if TYPE_CHECKING:  # heavy modules load only when a command runs
     from ..rawfile import RawSamples
 
 __all__ = ["register", "refusal", "parse_gains", "MAX_CONDITION", "MAX_DISAGREEMENT_SIGMA",
-           "MAX_FLAGGED", "METHODS", "LOSSES"]
+           "MAX_FLAGGED", "MAX_REDUCED_CHI2", "MIN_GLITCHES", "METHODS", "LOSSES"]
 
 #: Refuse a fit whose column-scaled condition number (eq. 14) exceeds this: "condition
 #: numbers of up to 1000 are acceptable in the present case" (paper, section 5; with
@@ -46,6 +46,12 @@ MAX_FLAGGED = 0.05
 #: Samples beyond 5 sigma from which a linear-loss fit warns (a right model gives one
 #: in about two million).
 MIN_GLITCHES = 3
+#: A failed ML chi-square test refuses the fit when a per-sensor test singles out an
+#: LVDT, or when the reduced chi-square exceeds this (residuals twice the model's
+#: noise, as :data:`MAX_DISAGREEMENT_SIGMA`); below it, with no sensor singled out, the
+#: board is taken to be noisier than the model says: the fit is kept, its standard
+#: deviations scaled by ``sqrt(reduced chi-square)``, with a warning.
+MAX_REDUCED_CHI2 = MAX_DISAGREEMENT_SIGMA ** 2
 METHODS = ("ml", "paper")
 LOSSES = ("linear", "soft_l1", "huber")
 
@@ -286,20 +292,25 @@ def _read_source(args: argparse.Namespace) -> "RawSamples":
         raise CliError(str(exc)) from None
 
 
-def _read_checked(args: argparse.Namespace, names: tuple[str, ...],
-                  model: "ShoulderModel") -> tuple["RawSamples", "QualityReport"]:
-    """Read the raw samples of ``--from`` and run the data gates; refuse on any problem."""
+def _read_checked(args: argparse.Namespace, names: tuple[str, ...], model: "ShoulderModel"
+                  ) -> tuple["RawSamples", "QualityReport", list[str]]:
+    """Read the raw samples of ``--from`` and run the data gates; refuse on any problem.
+
+    Returns the samples, the gates' report and the warnings to print if the command
+    succeeds (a refusal is one line, without them).
+    """
     from calib.quality import check_samples
     raw = _read_source(args)
-    for w in raw.warnings:
-        print(f"daqctl: warning: {w}", file=sys.stderr)
     report = check_samples(raw.counts, n_params=len(names), counts_max=model.counts_max,
                            status=raw.status)
     if not report.ok:
         raise CliError(f"{raw.source}: refused: {report.summary()}")
-    for w in report.warnings:
-        print(f"daqctl: warning: {raw.source}: {w}", file=sys.stderr)
-    return raw, report
+    return raw, report, list(raw.warnings) + [f"{raw.source}: {w}" for w in report.warnings]
+
+
+def _warn(warnings: list[str]) -> None:
+    for w in warnings:
+        print(f"daqctl: warning: {w}", file=sys.stderr)
 
 
 def refusal(result: "CalibResult", consistency: "Consistency | None",
@@ -309,7 +320,8 @@ def refusal(result: "CalibResult", consistency: "Consistency | None",
     Refused: not converged (diverged, ill-conditioned, too few poses, out of
     iterations); condition number above ``max_condition``; a non-finite standard
     deviation; the ML chi-square test failing (residuals larger than the model's A/D
-    noise explains: a slipping sensor, a wrong gain or geometry); the fitted model
+    noise explains: a slipping sensor, a wrong gain or geometry) with an LVDT singled
+    out or a reduced chi-square above :data:`MAX_REDUCED_CHI2`; the fitted model
     leaving the sensors disagreeing on the samples by more than
     :data:`MAX_DISAGREEMENT_SIGMA` or flagging more than :data:`MAX_FLAGGED` of them.
     """
@@ -329,7 +341,10 @@ def refusal(result: "CalibResult", consistency: "Consistency | None",
     hint = _suspect(result)
     hint = f"; {hint}" if hint else ""
     chi2 = result.diagnostics.get("chi2")
-    if isinstance(chi2, dict) and chi2.get("consistent") is False:
+    if _chi2_failed(chi2) and (hint or not chi2["reduced"] <= MAX_REDUCED_CHI2):
+        hint = hint or (f"; no sensor stands out: a wrong geometry, or a board noisier than "
+                        f"{result.model.noise_V_rms * 1e3:g} mV (set [adc] noise_V_rms in the "
+                        "model file)")
         return (f"fit refused: chi-square test failed: {chi2['statistic']:.1f} for "
                 f"{chi2['dof']} degrees of freedom (reduced {chi2['reduced']:.3f}, p = "
                 f"{chi2['p_value']:.2g} < {chi2['alpha']:g}): the residuals exceed the "
@@ -344,6 +359,28 @@ def refusal(result: "CalibResult", consistency: "Consistency | None",
                     f"{MAX_DISAGREEMENT_SIGMA:g} sigma, {100 * MAX_FLAGGED:g} %): a wrong "
                     f"gain, a slipping sensor or too few poses{hint}; {numbers}")
     return None
+
+
+def _chi2_failed(chi2: Any) -> bool:
+    return isinstance(chi2, dict) and chi2.get("consistent") is False
+
+
+def _noise_note(result: "CalibResult") -> str | None:
+    """A mild chi-square failure with no sensor singled out: more noise than modelled.
+
+    The fit is kept, its standard deviations scaled by ``sqrt(reduced chi-square)``
+    (the noise the residuals show instead of the model's), and this says so.
+    """
+    chi2 = result.diagnostics.get("chi2")
+    if not _chi2_failed(chi2):
+        return None
+    factor = math.sqrt(chi2["reduced"])
+    result.std = result.std * factor
+    return (f"the residuals are {100 * (factor - 1):.0f} % larger than the model's A/D noise "
+            f"explains (reduced chi-square {chi2['reduced']:.3f}, p = {chi2['p_value']:.2g}) "
+            f"and no sensor stands out: the board is noisier than {result.model.noise_V_rms * 1e3:g} mV "
+            f"(set [adc] noise_V_rms in the model file)? The standard deviations are scaled "
+            f"by {factor:.3f}")
 
 
 def _suspect(result: "CalibResult") -> str:
@@ -387,7 +424,7 @@ def _notify_daemon(args: argparse.Namespace, state_dir: Path) -> bool:
 def cmd_recalibrate(args: argparse.Namespace) -> int:
     start = _Start(args)
     names = _param_names(args.params)
-    raw, report = _read_checked(args, names, start.model)
+    raw, report, warnings = _read_checked(args, names, start.model)
     counts = raw.counts[report.usable]
     if isinstance(args.poses, int) and args.poses > len(counts):
         raise CliError(f"--poses {args.poses}: only {len(counts)} usable samples in "
@@ -409,15 +446,18 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     if why:
         raise CliError(f"{raw.source}: {why}; no version written")
 
+    noted = []
+    noisy = _noise_note(result)
+    if noisy:
+        noted.append(noisy)
     advice = _suspect(result)
     if advice:
-        start.notes.append(f"the ML per-sensor test is significant: {advice}")
-        print(f"daqctl: warning: {raw.source}: {advice}", file=sys.stderr)
+        noted.append(f"the ML per-sensor test is significant: {advice}")
     if consistency.flagged >= MIN_GLITCHES and args.loss == "linear":
-        glitches = (f"{consistency.flagged} samples disagree by more than 5 sigma "
-                    "(glitches?); a robust fit (--loss soft_l1) is less affected by them")
-        start.notes.append(glitches)
-        print(f"daqctl: warning: {raw.source}: {glitches}", file=sys.stderr)
+        noted.append(f"{consistency.flagged} samples disagree by more than 5 sigma "
+                     "(glitches?); a robust fit (--loss soft_l1) is less affected by them")
+    start.notes += list(raw.warnings) + noted
+    warnings += [f"{raw.source}: {n}" for n in noted]
     fit = result.fit_dict()
     fit["consistency"] = consistency.to_dict()
     fit["data"] = {"format": raw.format, "samples_in_file": len(raw),
@@ -430,6 +470,7 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
         data_source=raw.source if "," in raw.source else str(Path(raw.source).resolve()),
         notes=start.notes))
     reloaded = _notify_daemon(args, start.store.state_dir)
+    _warn(warnings)
     if args.json:
         print(json.dumps(record.to_dict(), indent=2))
     else:
@@ -552,13 +593,14 @@ def cmd_activate(args: argparse.Namespace) -> int:
 def cmd_identifiability(args: argparse.Namespace) -> int:
     start = _Start(args)
     names = _param_names(args.params)
-    raw, report = _read_checked(args, names, start.model)
+    raw, report, warnings = _read_checked(args, names, start.model)
     from calib import estimate
     try:
         ident = estimate.identifiability(raw.counts[report.usable], start.model, names,
                                          method=args.method, poses=args.poses)
     except ValueError as exc:
         raise CliError(f"{raw.source}: {exc}") from None
+    _warn(warnings)
     if args.json:
         doc = ident.to_dict()
         doc["method"] = args.method
