@@ -6,7 +6,9 @@ rejects. When the port fails (a USB adapter unplugged: the device node and its
 ``/dev/serial/by-id`` link vanish, and may come back as another node behind the same
 link), the driver reopens the configured path with exponential backoff inside
 :meth:`read`, emitting an event on loss and on recovery; the samples lost meanwhile
-show as a gap on the next sample.
+show as a gap on the next sample. Bytes the OS buffered between the device's return
+and the reopen are kept (pyserial would discard them), so they come late, stamped
+when read, rather than not at all.
 
 ``[driver]`` keys: ``port`` (required), ``baudrate`` (115200), ``framing``
 (``binary`` | ``ascii`` | ``auto``; default ``binary``), ``rate_hz`` (20, the board's
@@ -34,6 +36,31 @@ __all__ = ["SerialDriver"]
 
 #: The longest a read of the port blocks before the deadline is checked again, s.
 _POLL_S = 0.05
+
+
+class _Port(pyserial.Serial):
+    """pyserial's port, optionally opened without discarding what the OS buffered.
+
+    pyserial flushes the input on open. At start that drops stale bytes of unknown
+    age, as it should; after a reconnect the buffered bytes are samples the board sent
+    while the driver was backing off (a pty, or an adapter that buffers), so they are
+    kept: they arrive late, but they are not lost.
+    """
+
+    keep_input_on_open = False
+    _opening = False
+
+    def open(self) -> None:
+        self._opening = True
+        try:
+            super().open()
+        finally:
+            self._opening = False
+
+    def _reset_input_buffer(self) -> None:
+        if self._opening and self.keep_input_on_open:
+            return
+        super()._reset_input_buffer()
 
 
 class SerialDriver(Driver):
@@ -105,12 +132,16 @@ class SerialDriver(Driver):
         return f"serial {self.port} {self.baudrate} baud {framing}{state}"
 
     # -- I/O ------------------------------------------------------------------------------
-    def _open(self) -> pyserial.Serial:
+    def _open(self, keep_input: bool = False) -> pyserial.Serial:
+        """Open the port; ``keep_input``: keep what the OS buffered (see :class:`_Port`)."""
+        port = _Port(None, self.baudrate, timeout=_POLL_S, exclusive=self.exclusive)
+        port.port = self.port
+        port.keep_input_on_open = keep_input
         try:
-            return pyserial.Serial(self.port, self.baudrate, timeout=_POLL_S,
-                                   exclusive=self.exclusive)
+            port.open()
         except (pyserial.SerialException, OSError, ValueError) as exc:
             raise DriverIOError(f"cannot open {self.port}: {exc}") from exc
+        return port
 
     def _lose(self, exc: BaseException) -> None:
         """The port failed: close it, drop the partial frame, schedule a reopen."""
@@ -129,7 +160,7 @@ class SerialDriver(Driver):
 
     def _try_reopen(self, now: float) -> None:
         try:
-            self._ser = self._open()
+            self._ser = self._open(keep_input=True)
         except DriverIOError:
             self._backoff = min(self._backoff * 2.0, self._backoff_max)
             self._next_attempt = now + self._backoff

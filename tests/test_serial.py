@@ -2,9 +2,9 @@
 
 Each test checks the delivered samples against the emulator's sent log: every sample
 delivered is one the board sent intact (never a corrupted, dropped or unsent one), and
-between two delivered samples nothing the board sent intact is missing, except across
-an unplug (what sat in the dead pty's buffer is gone); the driver's ``gap`` on each
-sample equals the seqs skipped.
+between two delivered samples nothing the board sent intact is missing, except what
+sat unread in a pty when it was unplugged (what the new pty received before the
+driver reopened it is kept); the driver's ``gap`` on each sample equals the seqs skipped.
 """
 
 from __future__ import annotations
@@ -51,11 +51,13 @@ def check_against_log(samples: list, log: list[dict]) -> dict[str, int]:
         if prev is not None:
             assert i > prev, "delivered out of order"
             between = log[prev + 1:i]
-            unplugged = any(e.get("event") == "unplug" for e in between)
-            for e in between:
+            # what sat in a pty when it was unplugged is gone; nothing sent after a replug is
+            replug = max((k for k, e in enumerate(between) if e.get("event") == "replug"),
+                         default=-1)
+            for k, e in enumerate(between):
                 if "seq" in e:
                     fates[e["fate"]] = fates.get(e["fate"], 0) + 1
-                    if not unplugged:
+                    if k > replug:
                         assert e["fate"] != "sent", f"seq {e['seq']} was sent intact but lost"
             assert s.gap == sum(1 for e in between if "seq" in e)
         prev = i
