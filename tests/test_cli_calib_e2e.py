@@ -401,3 +401,20 @@ def test_a_truncated_session_is_fitted_up_to_the_cut(tmp_path, capsys, replaced)
     assert 1200 < doc["fit"]["data"]["samples_in_file"] < 2400
     assert any("MCAP truncated" in n for n in doc["notes"])
     _within(doc, {"d03": 100.7})
+
+
+def test_indices_in_the_fit_are_rows_of_the_file(tmp_path, capsys, replaced):
+    """Clipped samples are left out before the fit; reported indices still name file rows."""
+    lines = (replaced / "s.csv").read_text().splitlines()
+    rows = [ln.split(",") for ln in lines[1:]]
+    for k in range(0, 40, 4):                    # ten samples with LVDT 2 at the rail
+        rows[k][2] = "4095"
+    rows[101][3] = str(min(int(rows[101][3]) + 400, 4094))   # a glitch at row 101
+    p = tmp_path / "s.csv"
+    p.write_text("\n".join([lines[0]] + [",".join(r) for r in rows]) + "\n")
+    doc = recalibrate_json(capsys, "--from", p, "--state-dir", tmp_path / "a")
+    assert doc["fit"]["data"]["samples_usable"] == 2390
+    assert doc["fit"]["flagged"]["samples"] == [101]
+    sel = recalibrate_json(capsys, "--from", p, "--poses", "200", "--state-dir", tmp_path / "b")
+    assert not set(sel["fit"]["pose_indices"]) & set(range(0, 40, 4))
+    assert len(set(sel["fit"]["pose_indices"])) == 200

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 from ..errors import CliError
 
 if TYPE_CHECKING:  # heavy modules load only when a command runs
+    import numpy as np
     from calib.model import ShoulderModel
     from calib.quality import Consistency, QualityReport
     from calib.result import CalibResult
@@ -458,7 +459,7 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
                      "(glitches?); a robust fit (--loss soft_l1) is less affected by them")
     start.notes += list(raw.warnings) + noted
     warnings += [f"{raw.source}: {n}" for n in noted]
-    fit = result.fit_dict()
+    fit = _file_rows(result.fit_dict(), report.usable)
     fit["consistency"] = consistency.to_dict()
     fit["data"] = {"format": raw.format, "samples_in_file": len(raw),
                    "samples_usable": report.samples, "distinct_poses": report.poses}
@@ -476,6 +477,26 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     else:
         print(render_summary(record, start.model, result, start.store, reloaded))
     return 0
+
+
+def _file_rows(fit: dict[str, Any], usable: "np.ndarray") -> dict[str, Any]:
+    """Sample indices in ``fit`` as rows of the file (0-based), not of the usable samples.
+
+    The estimator numbers the samples it was given (those the gates kept), and the
+    ML method its own poses; a reader wants the samples of the file.
+    """
+    import numpy as np
+    rows = np.flatnonzero(usable)
+    poses = rows[np.asarray(fit["pose_indices"], dtype=int)] if "pose_indices" in fit else rows
+    if "pose_indices" in fit:
+        fit["pose_indices"] = poses.tolist()
+    if "excluded_indices" in fit:
+        fit["excluded_indices"] = rows[np.asarray(fit["excluded_indices"], dtype=int)].tolist()
+    flagged = fit.get("flagged")
+    if isinstance(flagged, dict) and "samples" in flagged:
+        flagged["samples"] = poses[np.asarray(flagged["samples"], dtype=int)].tolist()
+    fit["indices"] = "rows of the data file, 0-based"
+    return fit
 
 
 def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
