@@ -17,7 +17,8 @@ an adapter that went away or a bus-off controller comes back.
 ``[driver]`` keys: ``interface`` (required), ``channel`` (required), ``bitrate``
 (500000), ``frame_id`` (0x181), ``extended_id`` (false), ``dbc``, ``message``,
 ``signals`` (table: field -> DBC signal name), ``rate_hz`` (20), ``bus_options``
-(table), ``reconnect_min_s`` (0.1), ``reconnect_max_s`` (5).
+(table), ``reconnect_min_s`` (0.1), ``reconnect_max_s`` (5), ``wait_for_bus`` (false:
+an interface that cannot be opened at start is an error; true: keep trying).
 """
 
 from __future__ import annotations
@@ -46,13 +47,13 @@ class CanDriver(Driver):
     KEYS = {"interface": str, "channel": (str, int), "bitrate": int, "frame_id": int,
             "extended_id": bool, "dbc": str, "message": str, "signals": dict,
             "rate_hz": (int, float), "bus_options": dict, "reconnect_min_s": (int, float),
-            "reconnect_max_s": (int, float)}
+            "reconnect_max_s": (int, float), "wait_for_bus": bool}
 
     def __init__(self, interface: str, channel: str | int, *, bitrate: int = 500000,
                  frame_id: int | None = None, extended_id: bool = False,
                  layout: CanLayout | None = None, rate_hz: float = 20.0,
                  bus_options: Mapping[str, Any] | None = None, reconnect_min_s: float = 0.1,
-                 reconnect_max_s: float = 5.0) -> None:
+                 reconnect_max_s: float = 5.0, wait_for_bus: bool = False) -> None:
         self.interface = interface
         self.channel = channel
         self.bitrate = bitrate
@@ -70,8 +71,17 @@ class CanDriver(Driver):
         self._last_event = -math.inf
         self._state = can.BusState.ACTIVE
         self._next_state_check = 0.0
-        self._bus: can.BusABC | None = self._open()
+        self._bus: can.BusABC | None = None
+        try:
+            self._bus = self._open()
+        except DriverIOError as exc:
+            if not wait_for_bus:
+                raise
+            self._lost_at = time.monotonic()
+            first_failure = str(exc)
         super().__init__(rate_hz=rate_hz)
+        if self._bus is None:
+            self.emit("warning", f"{first_failure}; waiting for it")
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> "CanDriver":
@@ -110,7 +120,8 @@ class CanDriver(Driver):
                     raise DriverConfigError(f"driver.{key}: only meaningful with driver.dbc")
             layout = Lvdt53Layout()
         kwargs = {k: config[k] for k in ("bitrate", "extended_id", "rate_hz", "bus_options",
-                                         "reconnect_min_s", "reconnect_max_s") if k in config}
+                                         "reconnect_min_s", "reconnect_max_s", "wait_for_bus")
+                  if k in config}
         return cls(config["interface"], config["channel"], frame_id=fid, layout=layout, **kwargs)
 
     def describe(self) -> str:

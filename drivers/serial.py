@@ -93,10 +93,10 @@ class SerialDriver(Driver):
             if not wait_for_port:
                 raise
             self._lost_at = time.monotonic()
-            self._first_failure = str(exc)
+            first_failure = str(exc)
         super().__init__(rate_hz=rate_hz)
         if self._ser is None:
-            self.emit("warning", f"serial: {self._first_failure}; waiting for it")
+            self.emit("warning", f"serial: {first_failure}; waiting for it")
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> "SerialDriver":

@@ -233,6 +233,17 @@ def test_slcan_survives_adapter_unplug(tmp_path):
     assert sum(1 for s in got if s.gap > 50) == 1
 
 
+def test_slcan_adapter_plugged_in_after_start(tmp_path):
+    link = tmp_path / "slcan0"
+    with open_driver(dict(slcan_config(link), wait_for_bus=True)) as drv:
+        assert drv.read(0.1) is None and "reconnecting" in drv.describe()
+        with EmulatorProcess(link, ["--framing", "slcan", "--rate", str(RATE)]):
+            got = [drv.read(5.0) for _ in range(20)]
+        assert drv.stats.reconnects == 1
+    assert None not in got
+    assert [s.seq for s in got] == [(got[0].seq + k) % 256 for k in range(20)]
+
+
 # -- SocketCAN -------------------------------------------------------------------------------
 
 def _vcan() -> str | None:
