@@ -4,7 +4,8 @@ What the acquisition loop pays for calling ``Notifier.watchdog()`` on every pass
 (rate-limited: usually a clock read), what a sent datagram and a journal log line
 cost, how long a real ``daqd`` takes from exec to ``READY=1`` (what
 ``TimeoutStartSec=`` must cover) and how far apart its watchdog pings are with the
-unit's ``WatchdogSec=10s``. Run ``.venv/bin/python bench/bench_notify.py [--quick]
+unit's ``WatchdogSec=10s``, and how long SIGTERM takes to finalise a recording
+(what ``TimeoutStopSec=`` must cover). Run ``.venv/bin/python bench/bench_notify.py [--quick]
 [--no-write]``; it rewrites the ``## systemd notify and journal`` section of
 docs/benchmarks.md.
 """
@@ -30,6 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from daq.control import request  # noqa: E402
 from daq.journal import JournalFormatter  # noqa: E402
 from daq.notify import Notifier  # noqa: E402
 
@@ -121,16 +123,21 @@ def daqd_run(seconds: float, d: Path) -> dict[str, float]:
             if ready is None and b"READY=1" in data:
                 ready = now
                 deadline = now + seconds
+                request(d / "run" / "daqd.sock", "record_start", name="bench")
             elif ready is not None and data == b"WATCHDOG=1":
                 pings.append(now)
     finally:
-        proc.terminate()
-        proc.wait(60)
+        t_term = time.monotonic()
+        proc.terminate()                 # SIGTERM with a recording open
+        code = proc.wait(60)
+        stop_s = time.monotonic() - t_term
         sock.close()
+    if code != 0:
+        raise SystemExit(f"bench_notify: daqd exited {code} after SIGTERM")
     if ready is None:
         raise SystemExit("bench_notify: daqd sent no READY=1")
     gaps = np.diff([ready, *pings])
-    return {"ready_s": ready - t_spawn, "pings": len(pings), "gap_mean_s": float(gaps.mean()),
+    return {"ready_s": ready - t_spawn, "stop_s": stop_s, "pings": len(pings), "gap_mean_s": float(gaps.mean()),
             "gap_max_s": float(gaps.max()), "seconds": seconds}
 
 
@@ -161,10 +168,12 @@ def render(micro_ns: dict[str, float], run: dict[str, float], quick: bool) -> st
               f"| exec to `READY=1` (imports, driver open, first sample) | {run['ready_s']:.2f} s |",
               f"| `WATCHDOG=1` pings | {run['pings']} |",
               f"| mean gap between pings | {run['gap_mean_s']:.2f} s |",
-              f"| largest gap | {run['gap_max_s']:.2f} s |", "",
-              "`TimeoutStartSec=60s` leaves a wide margin over the start-up time even on a "
-              "slow controller; the pings sit at a quarter period plus one sample, half of "
-              "what the convention allows.", ""]
+              f"| largest gap | {run['gap_max_s']:.2f} s |",
+              f"| SIGTERM to exit 0, finalising the {run['seconds']:g} s recording | "
+              f"{run['stop_s']:.2f} s |", "",
+              "`TimeoutStartSec=60s` and `TimeoutStopSec=60s` leave wide margins over start-up "
+              "and finalisation even on a slow controller; the pings sit at a quarter period "
+              "plus one sample, half of what the convention allows.", ""]
     return "\n".join(lines)
 
 

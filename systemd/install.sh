@@ -41,6 +41,10 @@ fi
 "$prefix/venv/bin/pip" install --quiet --upgrade "$source_path"
 "$prefix/venv/bin/python" -m compileall -q "$prefix/venv/lib" >/dev/null || true
 
+# daqctl on everyone's PATH (daqd itself is only ever started by systemd)
+install -d -m 0755 "$root/usr/local/bin"
+ln -sfn /opt/daqd/venv/bin/daqctl "$root/usr/local/bin/daqctl"
+
 # 2. the system user and group
 install -D -m 0644 "$here/daqd.sysusers.conf" "$root/etc/sysusers.d/daqd.conf"
 if [ -n "$root" ]; then

@@ -166,6 +166,8 @@ def test_install_script_stages_the_layout_the_unit_expects(tmp_path):
     assert (root / "etc/passwd").read_text().startswith("daqd:x:")
     assert (root / "etc/daqd/daqd.toml").read_text() == (ROOT / "examples/daqd.toml").read_text()
     assert (root / "opt/daqd/share/doc/systemd.md").is_file()       # the unit's Documentation=
+    assert os.readlink(root / "usr/local/bin/daqctl") == "/opt/daqd/venv/bin/daqctl"
+    assert (root / "opt/daqd/venv/bin/daqctl").is_file()
     # a second run keeps the configuration an operator edited
     (root / "etc/daqd/daqd.toml").write_text('[driver]\nname = "serial"\nport = "/dev/ttyUSB0"\n')
     again = subprocess.run(["bash", str(ROOT / "systemd" / "install.sh")], env=env,
