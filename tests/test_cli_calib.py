@@ -197,3 +197,19 @@ def test_simulate_bad_arguments(tmp_path, capsys, state):
     assert "unknown parameter 'q9'" in line
     line = refused(capsys, state, "simulate", "--seconds", "0.01", "--out", tmp_path / "a.csv")
     assert "shorter than one sample" in line
+
+
+def test_list_shows_an_unreadable_version_and_fails(tmp_path, capsys, model):
+    from calib.store import CalibrationStore
+    store = CalibrationStore(tmp_path)
+    for _ in range(2):
+        store.write(parameters=model.as_dict(), std={}, identified=["d01"])
+    store.path(1).write_text("{oops")
+    code, out, _ = run(capsys, "calib", "list", "--state-dir", tmp_path)
+    lines = out.splitlines()
+    assert code == 1 and len(lines) == 2
+    assert lines[0].startswith(f"  v1    unreadable: {store.path(1)}: not valid JSON")
+    assert lines[1].startswith("* v2 ")
+    code, out, _ = run(capsys, "calib", "list", "--state-dir", tmp_path, "--json")
+    doc = json.loads(out)
+    assert code == 1 and "error" in doc["versions"][0] and doc["active"] == 2

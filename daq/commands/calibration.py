@@ -574,28 +574,38 @@ def _num(v: Any) -> str:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
+    """Every version; an unreadable one is listed with its error (exit code 1)."""
+    from calib.store import StoreError
     store = _store(args)
     versions = _store_call(store.versions)
     active = _store_call(store.active_version)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for v in versions:
-        rec = _store_call(store.get, v)
+        try:
+            rec = store.get(v)
+        except StoreError as exc:
+            rows.append({"version": v, "active": v == active, "error": str(exc)})
+            continue
         fit = rec.fit or {}
         rows.append({"version": v, "active": v == active, "created": rec.created,
                      "identified": list(rec.identified), "method": fit.get("method"),
                      "residual_rms_mm": fit.get("residual_rms_mm"),
                      "data_source": rec.data_source})
+    code = 1 if any("error" in r for r in rows) else 0
     if args.json:
         print(json.dumps({"active": active, "versions": rows}, indent=2))
-        return 0
+        return code
     if not rows:
         print(f"no calibrations in {store.dir}")
-        return 0
     for r in rows:
-        print(f"{'*' if r['active'] else ' '} v{r['version']:<4} {r['created']}  "
+        mark = "*" if r["active"] else " "
+        if "error" in r:
+            print(f"{mark} v{r['version']:<4} unreadable: {r['error']}")
+            continue
+        print(f"{mark} v{r['version']:<4} {r['created']}  "
               f"{r['method'] or '-':<5} rms {_num(r['residual_rms_mm'])} mm  "
               f"{','.join(r['identified'])}  {r['data_source'] or ''}")
-    return 0
+    return code
 
 
 def cmd_activate(args: argparse.Namespace) -> int:
