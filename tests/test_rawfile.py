@@ -285,3 +285,23 @@ def test_writers_check_their_arguments(tmp_path):
     with pytest.raises(ValueError, match="increasing"):
         write_mcap(tmp_path / "x.mcap", [0.0, 0.0], [[1, 2, 3, 4]] * 2, start_ns=0)
     assert not list(tmp_path.iterdir())
+
+
+def test_parts_of_a_split_session_merge_in_log_time_order(tmp_path, session):
+    from daq.rawfile import read_parts
+    n = len(session.t_s)
+    half = n // 2
+    a, b = tmp_path / "p1.mcap", tmp_path / "p2.mcap"
+    write_mcap(a, session.t_s[:half], session.counts[:half], start_ns=START_NS)
+    t2 = session.t_s[half:] - session.t_s[half]
+    write_mcap(b, t2, session.counts[half:], start_ns=START_NS + int(round(session.t_s[half] * 1e9)),
+               seq=np.arange(half, n))
+    raw = read_parts([b, a])                       # any order: log time decides
+    np.testing.assert_array_equal(raw.counts, session.counts)
+    np.testing.assert_array_equal(raw.seq, np.arange(n))
+    np.testing.assert_allclose(raw.t_s, session.t_s, atol=1e-9)
+    assert raw.source == f"{b},{a}" and raw.start_ns == START_NS
+    c = tmp_path / "p.csv"
+    write_csv(c, session.t_s, session.counts)
+    with pytest.raises(RawFileError, match="a part of a split session must be MCAP"):
+        read_parts([a, c])
