@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Install daqd on a robot controller as a systemd service (see docs/systemd.md).
 #
-#   sudo systemd/install.sh [--source PATH] [--add-user USER] [--no-start]
+#   sudo systemd/install.sh [--source PATH] [--add-user USER] [--serial-only] [--no-start]
 #
 # --source PATH   what to pip-install into the venv: this checkout (default) or a wheel
 # --add-user USER put USER in the group daqd so that they may use daqctl
+# --serial-only   also install the serial-only.conf drop-in (no host network, no CAN)
 # --no-start      install and enable, but do not start now
 #
 # DESTDIR=/some/root stages everything under that root instead (packaging, tests):
@@ -14,13 +15,15 @@ set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 source_path="$(dirname "$here")"
 add_user=""
+serial_only=0
 start=1
 while [ $# -gt 0 ]; do
     case "$1" in
         --source) source_path="$2"; shift 2 ;;
         --add-user) add_user="$2"; shift 2 ;;
+        --serial-only) serial_only=1; shift ;;
         --no-start) start=0; shift ;;
-        -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
         *) echo "install.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -55,6 +58,10 @@ fi
 
 # 3. the unit, its documentation, and a configuration if there is none yet
 install -D -m 0644 "$here/daqd.service" "$root/etc/systemd/system/daqd.service"
+if [ "$serial_only" -eq 1 ]; then
+    install -D -m 0644 "$here/serial-only.conf" \
+        "$root/etc/systemd/system/daqd.service.d/serial-only.conf"
+fi
 if [ -f "$source_path/docs/systemd.md" ]; then       # the unit's Documentation=
     install -D -m 0644 "$source_path/docs/systemd.md" "$prefix/share/doc/systemd.md"
 fi

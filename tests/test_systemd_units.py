@@ -94,6 +94,20 @@ def test_security_exposure_is_low_and_recorded_in_docs():
 
 
 @needs_analyze
+def test_serial_only_drop_in_verifies_and_lowers_the_score(tmp_path):
+    daqd = Path(sys.executable).with_name("daqd")
+    unit = unit_with_execstart(tmp_path, str(daqd))
+    (tmp_path / "daqd.service.d").mkdir()
+    shutil.copy(ROOT / "systemd" / "serial-only.conf", tmp_path / "daqd.service.d")
+    assert complaints(run_analyze("verify", str(unit))) == []
+    score = exposure(unit)
+    assert score < exposure(UNIT)
+    recorded = re.findall(r"exposure level for daqd\.service with serial-only\.conf: (\d+\.\d)",
+                          DOC.read_text())
+    assert [float(r) for r in recorded] == [score], f"{DOC}: record {score} for serial-only.conf"
+
+
+@needs_analyze
 def test_security_checks_the_hardening_items(tmp_path):
     # the score reacts to the unit: dropping the sandbox raises it far above the limit
     daqd = Path(sys.executable).with_name("daqd")
@@ -170,7 +184,10 @@ def test_install_script_stages_the_layout_the_unit_expects(tmp_path):
     assert (root / "opt/daqd/venv/bin/daqctl").is_file()
     # a second run keeps the configuration an operator edited
     (root / "etc/daqd/daqd.toml").write_text('[driver]\nname = "serial"\nport = "/dev/ttyUSB0"\n')
-    again = subprocess.run(["bash", str(ROOT / "systemd" / "install.sh")], env=env,
-                           capture_output=True, text=True, timeout=300)
+    assert not (root / "etc/systemd/system/daqd.service.d").exists()
+    again = subprocess.run(["bash", str(ROOT / "systemd" / "install.sh"), "--serial-only"],
+                           env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
     assert "ttyUSB0" in (root / "etc/daqd/daqd.toml").read_text()
+    drop_in = root / "etc/systemd/system/daqd.service.d/serial-only.conf"
+    assert drop_in.read_text() == (ROOT / "systemd" / "serial-only.conf").read_text()
