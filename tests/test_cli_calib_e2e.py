@@ -113,8 +113,8 @@ def test_summary_names_old_and_new_values(tmp_path, capsys, replaced):
     line = next(ln for ln in out.splitlines() if ln.strip().startswith("d03"))
     old, new = (float(x) for x in line.split()[1:4:2])
     assert old == 97.0 and abs(new - 100.7) < 0.1 and "+-" in line
-    for words in ("residual RMS", "sigma_min", "condition", "poses used: 2400",
-                  "all 2400 samples (method default)", "chi-square", "sensor agreement"):
+    for words in ("residual RMS", "sigma_min", "condition", "chi-square", "sensor agreement",
+                  "poses: all 2400 samples (method default), 2400 used"):
         assert words in out
 
 

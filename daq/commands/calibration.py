@@ -509,8 +509,8 @@ def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
            f"(active; {prev})",
            f"  data: {record.data_source} ({data.get('samples_in_file')} samples, "
            f"{data.get('samples_usable')} usable, {data.get('distinct_poses')} distinct poses)",
-           f"  method: {fit.get('method')}, loss {fit.get('loss', 'linear')}; poses used: "
-           f"{fit.get('poses_used')} ({fit.get('poses', 'as the method chose')})",
+           f"  method: {fit.get('method')}, loss {fit.get('loss', 'linear')}; poses: "
+           f"{fit.get('poses', 'as the method chose')}, {fit.get('poses_used')} used",
            "  parameter        old  ->      new     1-sigma    change"]
     old = before.as_dict()
     for n in record.identified:
