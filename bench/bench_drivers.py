@@ -11,8 +11,11 @@
    ``sim`` driver is sustained when it delivers ``rate x duration`` samples on time
    (no lag above 20 ms by the end of the run).
 
-Run ``.venv/bin/python bench/bench_drivers.py`` (about 3 minutes; ``--quick``: about
-one) and it rewrites the ``## Drivers`` section of docs/benchmarks.md.
+3. Latency at the board's 20 Hz: from the emulator writing a frame to the driver
+   returning its sample, per path.
+
+Run ``.venv/bin/python bench/bench_drivers.py`` (about 4 minutes; ``--quick``: about
+one and a half) and it rewrites the ``## Drivers`` section of docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -102,7 +105,12 @@ def bench_parsers(n: int, repeats: int) -> list[tuple[str, float]]:
 
 
 def run_driver(kind: str, rate: float, seconds: float, tmp: Path) -> dict:
-    """Stream at ``rate`` for ``seconds``; what was received against what was sent."""
+    """Stream at ``rate`` for ``seconds``; what was received against what was sent.
+
+    Each received sample is matched to its sent-log entry (seq and counts, walking
+    forward); between two matches, an entry sent intact or held back (``unsent``) is
+    a loss. ``latency_s``: host arrival minus the emulator's send time, per sample.
+    """
     link, log = tmp / f"link-{kind}-{rate:g}", tmp / f"sent-{kind}-{rate:g}.jsonl"
     framing = {"serial-binary": "binary", "serial-ascii": "ascii", "can-slcan": "slcan"}[kind]
     if kind == "can-slcan":
@@ -118,20 +126,25 @@ def run_driver(kind: str, rate: float, seconds: float, tmp: Path) -> dict:
             while time.monotonic() < end:
                 s = drv.read(0.2)
                 if s is not None:
-                    got.append(s.seq)
+                    got.append(s)
             stats = drv.stats.as_dict()
     entries = [e for e in read_sent_log(log) if "seq" in e]
     mod = 256 if kind == "can-slcan" else 65536
-    # locate the first received sample in the log, then walk forward
-    first = next((i for i, e in enumerate(entries) if e["seq"] % mod == got[0]), None) \
-        if got else None
-    if first is None:
-        return {"received": 0, "lost": None, "unsent": None, "stats": stats}
-    window = entries[first:first + len(got) + stats["missing"]]
-    unsent = sum(1 for e in window if e["fate"] == "unsent")
-    sent = sum(1 for e in window if e["fate"] == "sent")
-    return {"received": len(got), "lost": sent - len(got) + unsent, "unsent": unsent,
-            "stats": stats}
+    lost = unsent = 0
+    latency = []
+    i = None
+    for s in got:
+        j = i + 1 if i is not None else 0
+        while not (entries[j]["seq"] % mod == s.seq and tuple(entries[j]["counts"]) == s.counts):
+            j += 1
+        if i is not None:
+            between = entries[i + 1:j]
+            unsent += sum(1 for e in between if e["fate"] == "unsent")
+            lost += sum(1 for e in between if e["fate"] in ("sent", "unsent"))
+        latency.append((s.t_wall_ns - entries[j]["t_ns"]) * 1e-9)
+        i = j
+    return {"received": len(got), "lost": lost, "unsent": unsent, "stats": stats,
+            "latency_s": np.array(latency)}
 
 
 def run_sim(rate: float, seconds: float) -> dict:
@@ -184,6 +197,18 @@ def sweep(rates: list[float], seconds: float, tmp: Path) -> dict[str, tuple[floa
     return best
 
 
+def latencies(rate: float, seconds: float, tmp: Path) -> list[tuple[str, int, np.ndarray]]:
+    """Send-to-arrival latency per path at ``rate`` (the board's own 20 Hz by default)."""
+    rows = []
+    for kind in ("serial-binary", "serial-ascii", "can-slcan"):
+        r = run_driver(kind, rate, seconds, tmp)
+        lat = r["latency_s"]
+        print(f"  {kind:14s} {rate:g} Hz: latency median {np.median(lat) * 1e3:.2f} ms, "
+              f"p99 {np.percentile(lat, 99) * 1e3:.2f} ms over {len(lat)}", flush=True)
+        rows.append((kind, r["lost"], lat))
+    return rows
+
+
 def machine() -> str:
     try:
         out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
@@ -221,6 +246,8 @@ def main() -> None:
         print(f"  {label:32s} {rate:12,.0f} frames/s", flush=True)
     print("drivers:", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
+        print("latency at the board's rate:", flush=True)
+        lat = latencies(20.0, 4.0 if args.quick else 10.0, Path(tmp))
         best = sweep(rates, seconds, Path(tmp))
 
     lines = [
@@ -237,6 +264,16 @@ def main() -> None:
         "| parser | frames/s |",
         "|---|---:|",
         *[f"| {label} | {rate:,.0f} |" for label, rate in prow],
+        "",
+        "Latency at the board's 20 Hz, from the emulator writing a frame (its sent log's "
+        "`t_ns`) to the driver returning the sample (`t_wall_ns`), emulator in another "
+        "process:",
+        "",
+        "| path | samples | lost | median | p99 | max |",
+        "|---|---:|---:|---:|---:|---:|",
+        *[f"| {kind} | {len(v)} | {lost} | {np.median(v) * 1e3:.2f} ms | "
+          f"{np.percentile(v, 99) * 1e3:.2f} ms | {v.max() * 1e3:.2f} ms |"
+          for kind, lost, v in lat],
         "",
         f"Highest rate sustained without loss ({seconds:g} s per rate; emulator in another "
         f"process; rates tried: {', '.join(f'{r:g}' for r in rates)} Hz):",

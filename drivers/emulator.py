@@ -13,7 +13,8 @@ Samples come from :class:`calib.simulate.SimulatedShoulder` or from a file of co
 *sent log* (JSON lines), so a test can check that everything a driver delivered was
 sent intact, and that nothing else is missing.
 
-Sent-log lines: ``{"seq": s, "counts": [c1..c4], "status": st, "fate": F}`` with ``F``
+Sent-log lines: ``{"seq": s, "counts": [c1..c4], "status": st, "t_ns": T, "fate": F}``
+(``T``: wall clock, ns, when the frame was queued for the pty) with ``F``
 one of ``sent`` (all its bytes are in the pty or queued for it), ``dropped`` (a
 ``--drop-rate`` fault: never sent), ``corrupted`` (sent with one byte flipped: must
 not be delivered), ``unsent`` (the reader was not keeping up and the pty was full, or
@@ -332,7 +333,8 @@ class BoardEmulator:
     def _send(self, frame: Frame) -> None:
         f = self.faults
         u_drop, u_garbage, u_corrupt = self._rng.random(3)
-        entry = {"seq": frame.seq, "counts": list(frame.counts), "status": frame.status}
+        entry = {"seq": frame.seq, "counts": list(frame.counts), "status": frame.status,
+                 "t_ns": time.time_ns()}
         if u_drop < f.drop_rate:
             self._record(**entry, fate="dropped")
             return
