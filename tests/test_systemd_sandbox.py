@@ -18,6 +18,7 @@ POLICY.json PROGRAM ARGS...`` installs the filters and execs PROGRAM.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import errno
@@ -248,16 +249,35 @@ def test_numpy_scipy_zstd_mcap_work_under_the_sandbox(policy_file):
     assert out.stdout.split() == ["3.0", "-1.0"]
 
 
-def test_daqd_records_and_stops_cleanly_inside_the_sandbox(policy_file, tmp_path):
+#: The boards daqd reads inside the sandbox: the simulator, and the emulator (outside the
+#: sandbox, as the board is) on a pty speaking binary serial frames or SLCAN.
+BOARDS = {
+    "sim": ('name = "sim"', None),
+    "serial-binary": ('name = "serial"\nport = "{link}"', ["--framing", "binary"]),
+    "can-slcan": ('name = "can"\ninterface = "slcan"\nchannel = "{link}"\n'
+                  'bus_options = {{ sleep_after_open = 0.0 }}', ["--framing", "slcan"]),
+}
+
+
+@pytest.mark.parametrize("board", sorted(BOARDS))
+def test_daqd_records_and_stops_cleanly_inside_the_sandbox(policy_file, tmp_path, board):
     from mcap.reader import make_reader
 
-    daqd = Path(sys.executable).with_name("daqd")
-    with tempfile.TemporaryDirectory(prefix="dq", dir="/tmp") as short:
-        run = Path(short) / "run"
+    from daq.control import request
+    from drivers.emulator import EmulatorProcess
+
+    driver, emulator_args = BOARDS[board]
+    link = tmp_path / "ttyBOARD"
+    with contextlib.ExitStack() as stack:
+        if emulator_args is not None:
+            stack.enter_context(EmulatorProcess(link, emulator_args))
+        short = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dq", dir="/tmp")))
+        run = short / "run"
         cfg = tmp_path / "daqd.toml"
-        cfg.write_text(f'[driver]\nname = "sim"\n[paths]\nstate_dir = "{tmp_path / "state"}"\n'
-                       f'runtime_dir = "{run}"\n')
+        cfg.write_text(f'[driver]\n{driver.format(link=link)}\n[paths]\n'
+                       f'state_dir = "{tmp_path / "state"}"\nruntime_dir = "{run}"\n')
         env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG")}
+        daqd = Path(sys.executable).with_name("daqd")
         with open(tmp_path / "stderr", "wb") as err:
             proc = subprocess.Popen(sandboxed(policy_file, str(daqd), "--config", str(cfg)),
                                     env=env, stdin=subprocess.DEVNULL,
@@ -268,8 +288,7 @@ def test_daqd_records_and_stops_cleanly_inside_the_sandbox(policy_file, tmp_path
             while not sock.exists() and proc.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.1)
             assert sock.exists(), (tmp_path / "stderr").read_text()
-            from daq.control import request          # the control socket works in the sandbox
-            started = request(sock, "record_start", name="sandboxed")
+            started = request(sock, "record_start", name="sandboxed")   # the control socket
             time.sleep(2.0)
             proc.send_signal(signal.SIGTERM)
             assert proc.wait(60) == 0, (tmp_path / "stderr").read_text()
