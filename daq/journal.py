@@ -55,7 +55,8 @@ def stderr_is_journal(stream: IO[str] | None = None,
 
 
 class JournalFormatter(logging.Formatter):
-    """``<N>logger: message`` on one line; newlines and the traceback escaped as ``\\n``."""
+    """``<N>logger: message`` on one line; newlines (tracebacks too) written as ``\\n``
+    and backslashes doubled, so the escaping can be undone."""
 
     def __init__(self) -> None:
         super().__init__("%(name)s: %(message)s")

@@ -6,6 +6,7 @@ import logging
 import os
 import socket
 import tempfile
+import time
 import uuid
 from pathlib import Path
 
@@ -63,6 +64,10 @@ def test_ready_status_and_stopping_arrive_as_assignments(listener):
     n.close()
 
 
+def time_us() -> int:
+    return time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000
+
+
 def test_reloading_carries_monotonic_usec(listener):
     sock, path = listener
     n = Notifier(environ={"NOTIFY_SOCKET": path})
@@ -71,11 +76,6 @@ def test_reloading_carries_monotonic_usec(listener):
     lines = dict(line.split("=", 1) for line in sock.recv(4096).decode().split("\n"))
     assert lines["RELOADING"] == "1"
     assert before <= int(lines["MONOTONIC_USEC"]) <= time_us()
-
-
-def time_us() -> int:
-    import time
-    return time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000
 
 
 def test_abstract_namespace_address():

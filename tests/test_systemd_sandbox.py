@@ -116,7 +116,7 @@ def enter_sandbox(policy: dict) -> None:
         if family not in policy["families"]:
             families.rule(scmp_act_errno(errno.EAFNOSUPPORT), "socket",
                           (0, SCMP_CMP_EQ, family, 0))
-    for f in (families, mdwe, allow):       # the allow list last: loading needs prctl
+    for f in (families, mdwe, allow):       # the allow list last: it does not allow seccomp()
         f.load()
 
 
