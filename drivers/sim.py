@@ -198,8 +198,8 @@ class SimDriver(Driver):
                 if deadline is not None and due > deadline:
                     self._closed.wait(max(deadline - now, 0.0))
                     return None
-                if due > now:
-                    self._closed.wait(due - now)
+                if due > now and self._closed.wait(due - now):
+                    return None          # closed while waiting
             if not self._queue:
                 self._refill()
             frame, kept = self._queue.pop()
