@@ -97,6 +97,16 @@ def test_daqctl_drivers_lists_plugins(plugin_dir):
     assert "A third-party test driver" in out
 
 
+def test_daqctl_drivers_json():
+    import json
+    out = subprocess.run([str(DAQCTL), "drivers", "--json"], capture_output=True, text=True,
+                         check=True).stdout
+    rows = {d["name"]: d for d in map(json.loads, out.splitlines())}
+    assert rows["can"] == {"name": "can", "target": "drivers.can:CanDriver", "status": "ok",
+                           "summary": "The board on a CAN bus, through any python-can interface."}
+    assert {"sim", "serial"} <= rows.keys()
+
+
 def test_open_driver_needs_a_name():
     with pytest.raises(DriverConfigError, match="driver.name: missing"):
         open_driver({"seed": 1})
