@@ -17,7 +17,7 @@ an adapter that went away or a bus-off controller comes back.
 ``[driver]`` keys: ``interface`` (required), ``channel`` (required), ``bitrate``
 (500000), ``frame_id`` (0x181), ``extended_id`` (false), ``dbc``, ``message``,
 ``signals`` (table: field -> DBC signal name), ``rate_hz`` (20), ``bus_options``
-(table), ``reconnect_min_s`` (0.1), ``reconnect_max_s`` (5), ``wait_for_bus`` (false:
+(table), ``reconnect_min_s`` (0.1), ``reconnect_max_s`` (2), ``wait_for_bus`` (false:
 an interface that cannot be opened at start is an error; true: keep trying).
 """
 
@@ -53,7 +53,7 @@ class CanDriver(Driver):
                  frame_id: int | None = None, extended_id: bool = False,
                  layout: CanLayout | None = None, rate_hz: float = 20.0,
                  bus_options: Mapping[str, Any] | None = None, reconnect_min_s: float = 0.1,
-                 reconnect_max_s: float = 5.0, wait_for_bus: bool = False) -> None:
+                 reconnect_max_s: float = 2.0, wait_for_bus: bool = False) -> None:
         self.interface = interface
         self.channel = channel
         self.bitrate = bitrate
@@ -106,6 +106,10 @@ class CanDriver(Driver):
             v = config.get(key)
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise DriverConfigError(f"driver.{key}: {v!r} must be a positive number")
+        lo, hi = config.get("reconnect_min_s", 0.1), config.get("reconnect_max_s", 2.0)
+        if lo > hi:
+            raise DriverConfigError(f"driver.reconnect_min_s: {lo!r} exceeds "
+                                    f"driver.reconnect_max_s = {hi!r}")
         if "dbc" in config:
             try:
                 layout: CanLayout = DbcLayout(config["dbc"],

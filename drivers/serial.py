@@ -13,7 +13,7 @@ when read, rather than not at all.
 ``[driver]`` keys: ``port`` (required), ``baudrate`` (115200), ``framing``
 (``binary`` | ``ascii`` | ``auto``; default ``binary``), ``rate_hz`` (20, the board's
 nominal rate, to tell a seq wrap from an outage), ``exclusive`` (true),
-``reconnect_min_s`` (0.1) and ``reconnect_max_s`` (5) for the backoff, ``wait_for_port``
+``reconnect_min_s`` (0.1) and ``reconnect_max_s`` (2) for the backoff, ``wait_for_port``
 (false: a port that cannot be opened at start is an error; true: keep trying).
 
 ``read(timeout)`` polls the port in slices of 50 ms, so it may return up to that much
@@ -74,7 +74,7 @@ class SerialDriver(Driver):
 
     def __init__(self, port: str, *, baudrate: int = 115200, framing: str = "binary",
                  rate_hz: float = 20.0, exclusive: bool = True, reconnect_min_s: float = 0.1,
-                 reconnect_max_s: float = 5.0, wait_for_port: bool = False) -> None:
+                 reconnect_max_s: float = 2.0, wait_for_port: bool = False) -> None:
         self.port = port
         self.baudrate = baudrate
         self.framing = framing
@@ -117,7 +117,7 @@ class SerialDriver(Driver):
             v = config.get(key)
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise DriverConfigError(f"driver.{key}: {v!r} must be a positive number")
-        lo, hi = config.get("reconnect_min_s", 0.1), config.get("reconnect_max_s", 5.0)
+        lo, hi = config.get("reconnect_min_s", 0.1), config.get("reconnect_max_s", 2.0)
         if lo > hi:
             raise DriverConfigError(f"driver.reconnect_min_s: {lo!r} exceeds "
                                     f"driver.reconnect_max_s = {hi!r}")

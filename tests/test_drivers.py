@@ -140,6 +140,8 @@ def test_open_driver_needs_a_name():
      r"driver\.dbc: .*cannot read DBC"),
     ({"name": "can", "interface": "virtual", "channel": "x", "bitrate": "fast"},
      r"driver\.bitrate: expected an integer"),
+    ({"name": "can", "interface": "virtual", "channel": "x", "reconnect_min_s": 3},
+     r"driver\.reconnect_min_s: 3 exceeds driver\.reconnect_max_s = 2\.0"),
 ])
 def test_bad_config_names_the_key(table, match):
     with pytest.raises(DriverConfigError, match=match):
