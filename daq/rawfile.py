@@ -189,7 +189,7 @@ def read_csv(path: str | os.PathLike) -> RawSamples:
     ------
     RawFileError
         ``FILE: line N: ...`` for a missing or bad header, a wrong column count, a
-        non-integer or out-of-range count, a bad or non-increasing time; or for a
+        non-integer or out-of-range count, a bad time or one going backwards; or for a
         file without samples.
     """
     p = Path(path)
@@ -209,7 +209,7 @@ def read_csv(path: str | os.PathLike) -> RawSamples:
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
-        fields = [f.strip() for f in line.split(",")]
+        fields = [f.strip().strip('"').strip() for f in line.split(",")]
         where = f"{p}: line {lineno}"
         if columns is None:
             columns = _parse_header(fields, where)
@@ -227,9 +227,9 @@ def read_csv(path: str | os.PathLike) -> RawSamples:
             raise RawFileError(f"{where}: t_s = {fields[col_t]!r} is not a number") from None
         if not math.isfinite(t):
             raise RawFileError(f"{where}: t_s = {fields[col_t]!r} is not a finite number")
-        if times and t <= times[-1]:
-            raise RawFileError(f"{where}: time goes backwards or repeats: t_s = {t:g} "
-                               f"after {times[-1]:g}")
+        if times and t < times[-1]:
+            raise RawFileError(f"{where}: time goes backwards: t_s = {t:g} after "
+                               f"{times[-1]:g}")
         values = []
         for i, name in zip(col_int, int_names):
             if name in ("seq", "status"):
@@ -297,7 +297,7 @@ def write_csv(path: str | os.PathLike, t_s: np.ndarray, counts: np.ndarray,
     Parameters
     ----------
     t_s : array, shape (N,)
-        Seconds since the start, increasing.
+        Seconds since the start, never decreasing.
     counts : array, shape (N, 4)
         Integer counts 0..4095.
     comment : str, optional
@@ -317,8 +317,8 @@ def _check_samples(t_s: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.
         raise ValueError(f"expected t_s (N,) and counts (N, 4), got {t.shape} and {c.shape}")
     if not np.issubdtype(c.dtype, np.integer) or c.size and (c.min() < 0 or c.max() > COUNTS_MAX):
         raise ValueError(f"counts must be integers 0..{COUNTS_MAX}")
-    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
-        raise ValueError("t_s must be finite and increasing")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) < 0):
+        raise ValueError("t_s must be finite and never decrease")
     return t, c.astype(np.int64)
 
 
@@ -509,7 +509,7 @@ def write_mcap(path: str | os.PathLike, t_s: np.ndarray, counts: np.ndarray, *,
     Parameters
     ----------
     t_s : array, shape (N,)
-        Seconds since the start, increasing.
+        Seconds since the start, never decreasing.
     counts : array, shape (N, 4)
         Integer counts 0..4095.
     start_ns : int

@@ -61,6 +61,15 @@ def test_csv_from_a_spreadsheet_export(tmp_path):
     np.testing.assert_array_equal(raw.counts, [[1, 2, 3, 4], [5, 6, 7, 8]])
 
 
+def test_csv_quoted_fields_and_repeated_times(tmp_path):
+    """A quoting exporter, and a logger whose clock ticks slower than it samples."""
+    p = tmp_path / "quoted.csv"
+    p.write_text('"t_s","c1","c2","c3","c4"\n0.000,1,2,3,4\n0.000,5,6,7,8\n0.001,9,9,9,9\n')
+    raw = read_csv(p)
+    np.testing.assert_array_equal(raw.t_s, [0.0, 0.0, 0.001])
+    assert raw.counts[1].tolist() == [5, 6, 7, 8]
+
+
 def test_csv_columns_in_another_order(tmp_path):
     p = tmp_path / "o.csv"
     p.write_text("c4,c3,c2,c1,t_s\n1,2,3,4,0.5\n")
@@ -81,7 +90,6 @@ GOOD = "0.000,2051,1987,2210,1899\n"
     (HEADER + GOOD + "0.050,2052,1988,4096,1901\n", 3, "c3 = 4096 is outside"),
     (HEADER + GOOD + "0.050,-1,1988,2209,1901\n", 3, "c1 = -1 is outside"),
     (HEADER + GOOD + "0.100,1,1,1,1\n0.050,2052,1988,2209,1901\n", 4, "time goes backwards"),
-    (HEADER + GOOD + "0.000,2052,1988,2209,1901\n", 3, "repeats"),
     (HEADER + "abc,1,2,3,4\n", 2, "t_s = 'abc' is not a number"),
     (HEADER + "nan,1,2,3,4\n", 2, "not a finite number"),
     ("# no header here\n" + GOOD, 2, "missing header"),
@@ -282,8 +290,8 @@ def test_mcap_status_and_log_time_order(tmp_path):
 def test_writers_check_their_arguments(tmp_path):
     with pytest.raises(ValueError, match="counts must be integers"):
         write_csv(tmp_path / "x.csv", [0.0], [[1, 2, 3, 4096]])
-    with pytest.raises(ValueError, match="increasing"):
-        write_mcap(tmp_path / "x.mcap", [0.0, 0.0], [[1, 2, 3, 4]] * 2, start_ns=0)
+    with pytest.raises(ValueError, match="never decrease"):
+        write_mcap(tmp_path / "x.mcap", [0.1, 0.0], [[1, 2, 3, 4]] * 2, start_ns=0)
     assert not list(tmp_path.iterdir())
 
 
