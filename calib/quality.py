@@ -7,8 +7,9 @@ channel as ``LVDT n``:
 
 - dead: a channel whose counts do not vary (peak to peak within ``dead_ptp_counts``);
 - stuck: one exact count value held by more than ``stuck_fraction`` of the samples
-  (with 40 mV of A/D noise, about 8 counts rms, a live channel rarely repeats a
-  value more than a few per cent of the time, even at rest);
+  while another channel moves over ``min_span_fraction`` of the range (with 40 mV of
+  A/D noise, about 8 counts rms, a live channel rarely repeats a value more than a
+  few per cent of the time; on a quieter converter all four hold still at rest);
 - saturated: more than ``saturated_fraction`` of samples at 0 or the top count;
 - faults: more than ``fault_fraction`` of samples with the channel's status bit set
   (spec 5.1: bit i-1 = channel i);
@@ -165,6 +166,24 @@ def distinct_poses(counts: np.ndarray, radius_counts: int = QualityLimits.pose_r
     return poses
 
 
+def _stuck_value(c: np.ndarray, j: int, values: np.ndarray, freq: np.ndarray,
+                 fraction: float, span_min: float) -> tuple[int, float, float] | None:
+    """A count that channel ``j`` holds in more than ``fraction`` of the samples while
+    another channel moves over ``span_min`` (5th-95th percentile): ``(value, fraction,
+    span)``, or None. All four holding still together is the shoulder at rest (on a
+    quiet converter), not a stuck channel."""
+    n = len(c)
+    for k in np.argsort(-freq):
+        if freq[k] <= fraction * n:
+            return None
+        held = np.delete(c[c[:, j] == values[k]], j, axis=1)
+        p5, p95 = np.percentile(held, [5, 95], axis=0)
+        moved = float(np.max(p95 - p5))
+        if moved >= span_min:
+            return int(values[k]), float(freq[k] / n), moved
+    return None
+
+
 def _pct(x: float) -> str:
     return f"{100.0 * x:.1f} %"
 
@@ -250,12 +269,14 @@ def check_samples(counts: np.ndarray, *, n_params: int, counts_max: int = 4095,
                 f"samples at 0 or {counts_max} (limit {_pct(limits.saturated_fraction)})",
                 j + 1, {"saturated_fraction": s.saturated_fraction,
                         "limit": limits.saturated_fraction}))
-        elif s.mode_fraction > limits.stuck_fraction:
+        elif stuck := _stuck_value(c, j, values, freq, limits.stuck_fraction, span_min):
+            value, fraction, moved = stuck
             problems.append(Problem(
-                "stuck", f"{name} is stuck: {_pct(s.mode_fraction)} of samples read "
-                f"exactly {s.mode} counts (limit {_pct(limits.stuck_fraction)})", j + 1,
-                {"mode": s.mode, "mode_fraction": s.mode_fraction,
-                 "limit": limits.stuck_fraction}))
+                "stuck", f"{name} is stuck: {_pct(fraction)} of samples read exactly "
+                f"{value} counts while another LVDT moved over {moved:.0f} (limit "
+                f"{_pct(limits.stuck_fraction)})", j + 1,
+                {"value": value, "fraction": fraction, "limit": limits.stuck_fraction,
+                 "others_span_counts": moved}))
         elif s.fault_fraction > limits.fault_fraction:
             problems.append(Problem(
                 "fault", f"{name} reports a fault (status bit {j}) in "

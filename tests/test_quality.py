@@ -47,8 +47,10 @@ def test_stuck_channel(counts):
     c[: len(c) // 2, 1] = 1234                     # stuck for the first half
     r = check_samples(c, n_params=4)
     assert _kinds(r) == [("stuck", 2)]
-    assert "50.0 % of samples read exactly 1234 counts (limit 25.0 %)" in r.problems[0].message
-    assert r.problems[0].values["mode"] == 1234
+    msg = r.problems[0].message
+    assert msg.startswith("LVDT 2 is stuck: 50.0 % of samples read exactly 1234 counts while "
+                          "another LVDT moved over ") and msg.endswith("(limit 25.0 %)")
+    assert r.problems[0].values["value"] == 1234
 
 
 def test_saturated_channel_refused_and_a_few_clipped_samples_left_out(counts):
@@ -153,3 +155,18 @@ def test_consistency_of_a_calibrated_model(model):
     assert wrong_offset.flagged > 300
     wrong_gain = check_consistency(sim.counts, model.with_values({"d03": 100.7, "S3": 3.3}))
     assert wrong_gain.rms_sigma > 2 * right.rms_sigma or wrong_gain.flagged > 30
+
+
+def test_rest_on_a_quiet_converter_is_not_a_stuck_channel(model):
+    """No A/D noise and a minute at rest: every channel repeats one value half the time,
+    but they all hold still together, so the shoulder rested; nothing is stuck."""
+    sim = simulate(model, 60.0, seed=13, noise_V_rms=0.0)
+    rest = np.repeat(sim.counts[:1], len(sim.counts), axis=0)
+    c = np.concatenate([rest, sim.counts])
+    assert max(np.unique(c[:, j], return_counts=True)[1].max() for j in range(4)) > 0.5 * len(c)
+    r = check_samples(c, n_params=4)
+    assert r.ok, r.summary()
+    c[len(rest):len(rest) + 900, 2] = 1234        # now LVDT 3 sticks while the others move
+    r = check_samples(c, n_params=4)
+    assert _kinds(r) == [("stuck", 3)]
+    assert "while another LVDT moved over" in r.problems[0].message
