@@ -60,10 +60,10 @@ def machine() -> str:
     return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
-def bench_daemon(seconds: float, work: Path) -> dict:
+def bench_daemon(seconds: float, work: Path, fsync: str = "chunk") -> dict:
     cfg = work / "daqd.toml"
     cfg.write_text('[driver]\nname = "sim"\nseed = 11\n[paths]\nstate_dir = "state"\n'
-                   'runtime_dir = "run"\n', encoding="utf-8")
+                   f'runtime_dir = "run"\n[session]\nfsync = "{fsync}"\n', encoding="utf-8")
     sock = work / "run" / "daqd.sock"
     env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
     with open(work / "daqd.log", "wb") as log:
@@ -99,11 +99,26 @@ def bench_daemon(seconds: float, work: Path) -> dict:
     k = np.arange(len(t))
     fit = np.polyfit(k, (t - t[0]).astype(float), 1)
     schedule = np.abs((t - t[0]) - np.polyval(fit, k)) / 1e6
-    return {"cpu_idle_pct": 100 * idle, "cpu_recording_pct": 100 * rec, "samples": len(t),
+    return {"fsync": fsync, "cpu_idle_pct": 100 * idle, "cpu_recording_pct": 100 * rec, "samples": len(t),
             "seconds": seconds, "drops": status["drops"],
             "interval_ms": [float(np.percentile(interval, q)) for q in (50, 99)] + [float(interval.max())],
             "schedule_ms": [float(np.percentile(schedule, q)) for q in (50, 99)] + [float(schedule.max())],
             "period_fit_ms": fit[0] / 1e6}
+
+
+def bench_driver_alone(seconds: float) -> float:
+    """CPU (% of one core) of the sim driver read in a bare loop: the share of the
+    daemon's cost that is the simulated board itself (a real board costs less)."""
+    from drivers.base import open_driver
+
+    drv = open_driver({"name": "sim", "seed": 11})
+    try:
+        t0, c0 = time.monotonic(), time.process_time()
+        while time.monotonic() - t0 < seconds:
+            drv.read(0.25)
+        return 100 * (time.process_time() - c0) / (time.monotonic() - t0)
+    finally:
+        drv.close()
 
 
 class _Sample:
@@ -186,18 +201,20 @@ def bench_writer(n: int, work: Path) -> dict:
             "derive_one_us": derive_one_us}
 
 
-def markdown(d: dict, w: dict, quick: bool) -> str:
+def markdown(d: dict, w: dict, drv: float, quick: bool) -> str:
     iv, sc = d["interval_ms"], d["schedule_ms"]
     return f"""## Daemon
 
 `bench/bench_daemon.py{' --quick' if quick else ''}`, {time.strftime('%Y-%m-%d', time.gmtime())}, {machine()}.
-The machine is shared with other jobs, so CPU and jitter are upper bounds.
+The machine is shared with other jobs (load average {os.getloadavg()[0]:.1f} on 2 cores at the
+end of the run), so CPU and jitter are upper bounds: under load every wake-up costs more.
 
-A `daqd` process on the `sim` driver at 20 Hz, recording one session of {d['seconds']:g} s
+A `daqd` process on the `sim` driver at 20 Hz (`fsync = "{d['fsync']}"`), recording one session of {d['seconds']:g} s
 ({d['samples']} samples; drops: {d['drops']['missing']} missing, {d['drops']['queue_overflows']} queue overflows).
 
 | measure | value |
 |---|---|
+| CPU of the sim driver alone, read in a bare loop (the simulated board's share) | {drv:.2f} % of one core |
 | CPU, acquiring, not recording | {d['cpu_idle_pct']:.2f} % of one core |
 | CPU, acquiring and recording (target < 1 %) | {d['cpu_recording_pct']:.2f} % of one core |
 | log-time interval deviation from 50 ms, p50 / p99 / max | {iv[0]:.3f} / {iv[1]:.3f} / {iv[2]:.3f} ms |
@@ -240,6 +257,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="30 s of acquisition instead of 10 min")
     p.add_argument("--seconds", type=float, help="acquisition window (overrides --quick)")
+    p.add_argument("--fsync", choices=("chunk", "close"), default="chunk",
+                   help="the daemon's [session] fsync policy (default chunk, the default)")
     p.add_argument("--write-docs", action="store_true",
                    help="replace the '## Daemon' section of docs/benchmarks.md")
     args = p.parse_args()
@@ -247,8 +266,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="bench-daqd-") as tmp:
         work = Path(tmp)
         w = bench_writer(2000 if args.quick else 20000, work)
-        d = bench_daemon(seconds, work)
-    section = markdown(d, w, args.quick)
+        drv = bench_driver_alone(10.0 if args.quick else 30.0)
+        d = bench_daemon(seconds, work, args.fsync)
+    section = markdown(d, w, drv, args.quick)
     print(section)
     if args.write_docs:
         write_docs(section)

@@ -47,6 +47,8 @@ log = logging.getLogger("daqd")
 
 #: Seconds between ``STATUS=`` updates to systemd.
 STATUS_PERIOD_S = 5.0
+#: Python's thread switch interval in the daemon (see :meth:`Daemon.start`).
+SWITCH_INTERVAL_S = 0.001
 
 
 class StartupError(Exception):
@@ -90,6 +92,10 @@ class Daemon:
         """
         cfg = self.config
         paths = cfg.paths
+        # A frame is stamped when the acquisition thread gets the GIL back after its
+        # read; while the recorder derives a batch, that takes up to one switch
+        # interval (5 ms by default); 1 ms shortens that wait fivefold.
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         try:
             paths.sessions_dir.mkdir(parents=True, exist_ok=True)
             paths.runtime_dir.mkdir(parents=True, exist_ok=True, mode=0o750)
