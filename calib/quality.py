@@ -5,7 +5,8 @@ moved, is wrong and looks right. These gates look at the raw counts alone, befor
 any fit, and say what is wrong in numbers a technician can act on, naming the
 channel as ``LVDT n``:
 
-- dead: a channel whose counts do not vary (peak to peak within ``dead_ptp_counts``);
+- dead: a channel whose counts do not vary (peak to peak within ``dead_ptp_counts``)
+  while another moves (if none moves, the arm rested: too little motion);
 - stuck: one exact count value held by more than ``stuck_fraction`` of the samples
   while another channel moves over ``min_span_fraction`` of the range (with 40 mV of
   A/D noise, about 8 counts rms, a live channel rarely repeats a value more than a
@@ -241,6 +242,8 @@ def check_samples(counts: np.ndarray, *, n_params: int, counts_max: int = 4095,
             warnings=(), usable=usable, channels=(), samples=0, poses=0, poses_required=need)
 
     span_min = limits.min_span_fraction * (counts_max + 1)
+    spans = np.diff(np.percentile(c, [5, 95], axis=0), axis=0)[0]
+    moving = spans >= span_min          # a dead channel is told apart from a resting arm
     cu = c[usable]
     channel_bad = [False] * 4
     for j in range(4):
@@ -257,11 +260,11 @@ def check_samples(counts: np.ndarray, *, n_params: int, counts_max: int = 4095,
         stats.append(s)
         name = f"LVDT {j + 1}"
         ptp = s.max - s.min
-        if ptp <= limits.dead_ptp_counts:
+        if ptp <= limits.dead_ptp_counts and moving.any():
             problems.append(Problem(
                 "dead", f"{name} is dead: all {n} samples within {ptp} counts "
-                f"({s.min}..{s.max}; a live channel varies by more than "
-                f"{limits.dead_ptp_counts})", j + 1,
+                f"({s.min}..{s.max}) while LVDT {int(np.argmax(spans)) + 1} moved over "
+                f"{spans.max():.0f}", j + 1,
                 {"ptp_counts": ptp, "min": s.min, "max": s.max, "samples": n}))
         elif s.saturated_fraction > limits.saturated_fraction:
             problems.append(Problem(

@@ -36,7 +36,8 @@ def test_dead_channel_is_named_with_its_numbers(counts):
     r = check_samples(c, n_params=4)
     assert _kinds(r) == [("dead", 3)]
     msg = r.problems[0].message
-    assert msg.startswith("LVDT 3 is dead") and "within 0 counts (2047..2047" in msg
+    assert msg.startswith("LVDT 3 is dead: all 1200 samples within 0 counts (2047..2047) "
+                          "while LVDT ") and " moved over " in msg
     # noise of one count is still no signal
     c[:, 2] = 2047 + (np.arange(len(c)) % 2)
     assert _kinds(check_samples(c, n_params=4)) == [("dead", 3)]
@@ -170,3 +171,10 @@ def test_rest_on_a_quiet_converter_is_not_a_stuck_channel(model):
     r = check_samples(c, n_params=4)
     assert _kinds(r) == [("stuck", 3)]
     assert "while another LVDT moved over" in r.problems[0].message
+
+
+def test_a_resting_arm_on_a_quiet_converter_is_too_little_motion_not_dead(model):
+    c = np.repeat(simulate(model, 1.0, seed=14, noise_V_rms=0.0).counts[:1], 500, axis=0)
+    r = check_samples(c, n_params=4)
+    assert [p.kind for p in r.problems] == ["poses", "motion"]
+    assert "too little motion: LVDT 1, 2, 3, 4 span 0, 0, 0, 0 counts" in r.summary()
