@@ -224,7 +224,8 @@ def write_section(text: str) -> None:
     doc = path.read_text(encoding="utf-8")
     m = re.search(r"^## Drivers\n.*?(?=^## |\Z)", doc, re.S | re.M)
     if m:
-        doc = doc[:m.start()] + text + doc[m.end():]
+        tail = doc[m.end():]
+        doc = doc[:m.start()] + text.rstrip("\n") + ("\n\n" if tail else "\n") + tail
     else:
         doc = doc.rstrip("\n") + "\n\n" + text
     path.write_text(doc, encoding="utf-8")
