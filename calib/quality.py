@@ -11,7 +11,9 @@ channel as ``LVDT n``:
   while another channel moves over ``min_span_fraction`` of the range (with 40 mV of
   A/D noise, about 8 counts rms, a live channel rarely repeats a value more than a
   few per cent of the time; on a quieter converter all four hold still at rest);
-- saturated: more than ``saturated_fraction`` of samples at 0 or the top count;
+- saturated: more than ``saturated_fraction`` of samples at 0 or the top count (a
+  sensor mounted off its range; a few clipped samples at the workspace's edge are
+  only left out);
 - faults: more than ``fault_fraction`` of samples with the channel's status bit set
   (spec 5.1: bit i-1 = channel i);
 - too few samples, or too few distinct poses for the number of parameters: each
@@ -50,7 +52,7 @@ class QualityLimits:
 
     dead_ptp_counts: int = 2
     stuck_fraction: float = 0.25
-    saturated_fraction: float = 0.02
+    saturated_fraction: float = 0.10
     fault_fraction: float = 0.02
     min_span_fraction: float = 0.10
     #: Samples within this many counts of a pose's first sample on every channel

@@ -56,10 +56,10 @@ def test_stuck_channel(counts):
 
 def test_saturated_channel_refused_and_a_few_clipped_samples_left_out(counts):
     c = counts.copy()
-    c[::10, 3] = 4095                              # 10 %
+    c[::5, 3] = 4095                               # 20 %
     r = check_samples(c, n_params=4)
     assert _kinds(r) == [("saturated", 4)]
-    assert "LVDT 4 is saturated: 10.0 % of samples at 0 or 4095 (limit 2.0 %)" \
+    assert "LVDT 4 is saturated: 20.0 % of samples at 0 or 4095 (limit 10.0 %)" \
         == r.problems[0].message
 
     c = counts.copy()
