@@ -210,6 +210,10 @@ def test_ten_second_session_is_complete_valid_and_readable_by_foxglove_reader(da
         [[lt, m["seq"], *m["counts"]] for lt, m in raw]
     assert set(js["metadata"]) == {"session"} and js["attachments"] == ["calibration-blueprint.json"]
 
+    info_text = daqd.ctl("sessions", "info", "latest").stdout
+    assert f"/lvdt/raw                {len(raw)} messages" in info_text
+    assert "calibration-blueprint.json" in info_text
+
     # the CSV export reads back to the same samples as the MCAP session
     csv = tmp_path / "out.csv"
     daqd.ctl("sessions", "export", s["id"], "--csv", "--out", str(csv))
@@ -381,3 +385,13 @@ def test_sighup_reloads_configuration_and_calibration_without_dropping_the_recor
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}["session"]
     assert meta["robot_id"] == "rig-8" and meta["calibration_version"] == "1"
     assert daqd.stop() == 0
+
+
+def test_daqctl_without_a_daemon_says_so_in_one_line(tmp_path):
+    d = Daqd(tmp_path)
+    for args in (("status",), ("record", "stop"), ("tail", "--count", "1"), ("reload",)):
+        r = d.ctl(*args, check=False)
+        assert r.returncode == 1, args
+        assert r.stderr.strip() == f"daqctl: daqd is not running (no control socket at {d.socket})"
+    r = d.ctl("sessions", "list")                     # these work without the daemon
+    assert r.returncode == 0 and "no sessions" in r.stdout
