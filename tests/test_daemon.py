@@ -247,6 +247,8 @@ def test_kill9_loses_at_most_a_second_and_start_recovers(daqd, tmp_path):
     assert acquired - len(raw) <= 20, f"lost {acquired - len(raw):.1f} samples (> 1 s)"
     seq = np.array([m["seq"] for _, m in raw])
     assert np.all(np.diff(seq) == 1)
+    js = node_summary(out)                           # Foxglove's reader opens it too
+    assert js["counts"]["/lvdt/raw"] == len(raw) and js["compression"] == ["zstd"]
 
     # a new daemon recovers the leftover at start, in place, keeping the original
     daqd.start()
