@@ -14,6 +14,7 @@ import json
 import os
 import re
 import resource
+import shutil
 import signal
 import socket
 import struct
@@ -280,3 +281,94 @@ def test_sighup_reloads_without_dropping_and_sigterm_finalises(
     lines = stderr_of(tmp_path).splitlines()
     assert lines and all(re.match(r"<[0-7]>\S", line) for line in lines), lines
     assert any(re.match(r"<6>\S+: configuration reloaded$", line) for line in lines), lines
+
+
+SERVICE_ID, MEMBER_ID, OUTSIDER_ID = 23456, 34567, 45678     # uids/gids with no names
+SETPRIV = shutil.which("setpriv")
+
+
+def as_user(uid: int, groups: list[int], argv: list[str]) -> list[str]:
+    """``argv`` run as ``uid`` (primary group the same number) with exactly ``groups``,
+    through util-linux's setpriv, as User=/Group=/SupplementaryGroups= or a login would."""
+    grp = f"--groups={','.join(map(str, groups))}" if groups else "--clear-groups"
+    return [SETPRIV, f"--reuid={uid}", f"--regid={uid}", grp, "--", *argv]
+
+
+def unit_value(key: str) -> str:
+    unit = Path(__file__).resolve().parents[1] / "systemd" / "daqd.service"
+    (value,) = re.findall(rf"^{key}=(.*)$", unit.read_text(), re.M)
+    return value
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or SETPRIV is None,
+                    reason="needs root and setpriv to run daqd as a service user and daqctl "
+                    "as other users, as systemd and a login would")
+def test_daqctl_works_for_members_of_the_service_group_only(stop_at_end):
+    probe = subprocess.run(as_user(OUTSIDER_ID, [], [str(DAQD.with_name("daqctl")), "--version"]),
+                           capture_output=True, text=True)
+    if probe.returncode != 0:
+        pytest.skip(f"the test environment is not usable by other users: {probe.stderr[-200:]}")
+    base = Path(tempfile.mkdtemp(prefix="dq", dir="/tmp"))
+    try:
+        base.chmod(0o755)
+        state, run = base / "state", base / "run"
+        # what StateDirectory=/RuntimeDirectory= create: owned by the service, their modes
+        for d, mode in ((state, unit_value("StateDirectoryMode")),
+                        (run, unit_value("RuntimeDirectoryMode"))):
+            d.mkdir()
+            os.chown(d, SERVICE_ID, SERVICE_ID)
+            d.chmod(int(mode, 8))
+        cfg = base / "daqd.toml"
+        cfg.write_text(f'[driver]\nname = "sim"\n[paths]\nstate_dir = "{state}"\n'
+                       f'runtime_dir = "{run}"\n')
+        cfg.chmod(0o644)
+        env = {k: v for k, v in os.environ.items()
+               if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "DAQD_CONFIG", "JOURNAL_STREAM")}
+        umask = int(unit_value("UMask"), 8)
+        proc = subprocess.Popen(
+            as_user(SERVICE_ID, [], [str(DAQD), "--config", str(cfg)]), env=env, cwd=base,
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+            preexec_fn=lambda: os.umask(umask))
+        stop_at_end(proc)
+        deadline = time.monotonic() + 60
+        while not (run / "daqd.sock").exists() and proc.poll() is None:
+            assert time.monotonic() < deadline, "no control socket"
+            time.sleep(0.1)
+
+        daqctl = DAQD.with_name("daqctl")
+
+        def run_as(uid: int, groups: list[int], *args: str) -> subprocess.CompletedProcess:
+            return subprocess.run(as_user(uid, groups, [str(daqctl), "--config", str(cfg), *args]),
+                                  env=env, capture_output=True, text=True, timeout=60)
+
+        member = [SERVICE_ID]                           # usermod -a -G daqd alice
+        st = run_as(MEMBER_ID, member, "status", "--json")
+        assert st.returncode == 0, st.stderr
+        assert json.loads(st.stdout)["pid"] == proc.pid
+        rec = run_as(MEMBER_ID, member, "record", "start", "--name", "by-a-member",
+                     "--duration", "1", "--json")
+        assert rec.returncode == 0, rec.stderr
+        session = Path(json.loads(rec.stdout)["files"][0])
+        deadline = time.monotonic() + 30                 # --duration 1 ends it by itself
+        while json.loads(run_as(MEMBER_ID, member, "status", "--json").stdout)[
+                "recording"]["recording"]:
+            assert time.monotonic() < deadline, "the 1 s recording did not end"
+            time.sleep(0.2)
+        listed = run_as(MEMBER_ID, member, "sessions", "list", "--json")
+        assert listed.returncode == 0, listed.stderr
+        assert [s["name"] for s in json.loads(listed.stdout)] == ["by-a-member"]
+        assert session.stat().st_uid == SERVICE_ID and session.stat().st_mode & 0o777 == 0o640
+
+        # someone outside the group reaches neither the daemon nor the sessions
+        out = run_as(OUTSIDER_ID, [], "status")
+        assert out.returncode == 1 and out.stdout == ""
+        assert out.stderr.startswith("daqctl: permission denied") and \
+            len(out.stderr.strip().splitlines()) == 1, out.stderr
+        out = run_as(OUTSIDER_ID, [], "sessions", "list", "--json")
+        assert out.returncode != 0 and out.stdout == ""
+        assert "Permission denied" in out.stderr, out.stderr
+
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 0, proc.stderr.read().decode()
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
