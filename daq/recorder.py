@@ -249,6 +249,7 @@ class Recorder:
         if self.overflows != self._overflows_logged:
             n = self.overflows - self._overflows_logged
             self._overflows_logged = self.overflows
+            w.info.overflows += n
             log.warning("session writer queue full: %d sample(s) dropped", n)
             w.write_log("warning", f"writer queue overflow: {n} sample(s) dropped "
                                    f"(slow disk?)", time.time_ns())

@@ -45,7 +45,7 @@ def test_stuck_writer_never_blocks_the_loop_and_overflows_are_logged(tmp_path):
         assert r.overflows == 40
     done = r.stop()
     msgs = read(tmp_path / info.files[0])
-    assert len(msgs["/lvdt/raw"]) == 10 and done.samples == 10
+    assert len(msgs["/lvdt/raw"]) == 10 and done.samples == 10 and done.overflows == 40
     assert any("overflow: 40 sample(s) dropped" in m["message"] for m in msgs["/daq/log"])
     r.shutdown()
 
