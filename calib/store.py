@@ -252,13 +252,26 @@ class CalibrationStore:
         m = _VERSION_RE.match(text)
         if not m:
             raise StoreError(f"{p}: expected a version file name such as v0001.json, "
-                             f"got {text[:40]!r}")
+                             f"got {text[:40]!r} (repair it with daqctl calib activate "
+                             "VERSION)")
         return int(m.group(1))
 
     def active(self) -> CalibrationRecord | None:
-        """The active version, or None when nothing was ever activated."""
+        """The active version, or None when nothing was ever activated.
+
+        Raises
+        ------
+        StoreError
+            If the pointer or the version it names cannot be read.
+        """
         v = self.active_version()
-        return None if v is None else self.get(v)
+        if v is None:
+            return None
+        try:
+            return self.get(v)
+        except StoreError as exc:
+            raise StoreError(f"active calibration: {exc} (roll back with daqctl calib "
+                             "activate VERSION)") from None
 
     def write(self, *, parameters: Mapping[str, float], std: Mapping[str, float],
               identified: Iterable[str], fit: Mapping[str, Any] | None = None,

@@ -213,3 +213,19 @@ def test_list_shows_an_unreadable_version_and_fails(tmp_path, capsys, model):
     code, out, _ = run(capsys, "calib", "list", "--state-dir", tmp_path, "--json")
     doc = json.loads(out)
     assert code == 1 and "error" in doc["versions"][0] and doc["active"] == 2
+
+
+def test_a_damaged_active_pointer_is_named_and_repaired_by_activate(tmp_path, capsys, model):
+    from calib.store import CalibrationStore
+    store = CalibrationStore(tmp_path)
+    store.write(parameters=model.as_dict(), std={}, identified=["d01"])
+    (store.dir / "active").write_text("v00x1.json")
+    code, _, err = run(capsys, "calib", "show", "--state-dir", tmp_path)
+    assert code == 1 and "active: expected a version file name" in err
+    assert "daqctl calib activate VERSION" in err
+    code, out, _ = run(capsys, "calib", "activate", "1", "--state-dir", tmp_path)
+    assert code == 0 and out.strip() == "active calibration: v1 (was unreadable)"
+    store.path(1).unlink()
+    code, _, err = run(capsys, "calib", "show", "--state-dir", tmp_path)
+    assert code == 1 and err.startswith("daqctl: active calibration: ")
+    assert "no calibration version 1" in err

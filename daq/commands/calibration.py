@@ -609,11 +609,16 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def cmd_activate(args: argparse.Namespace) -> int:
+    """Point ``active`` at a version; also the repair for a damaged pointer."""
+    from calib.store import StoreError
     store = _store(args)
-    before = _store_call(store.active_version)
+    try:
+        before = store.active_version()
+        was = f"v{before}" if before else "none"
+    except StoreError:
+        was = "unreadable"
     rec = _store_call(store.activate, args.version)
     reloaded = _notify_daemon(args, store.state_dir)
-    was = f"v{before}" if before else "none"
     print(f"active calibration: v{rec.version} (was {was})"
           + ("; the running daemon was told to reload" if reloaded else ""))
     return 0
