@@ -5,7 +5,8 @@ service, starts the installed ``daqd`` console script on the sim driver with
 ``NOTIFY_SOCKET`` and ``WATCHDOG_USEC`` set, and talks to it the way systemd and
 ``daqctl`` would: datagrams in, signals and control-socket requests out. Sessions
 are read back with mcap's ``SeekingReader``, which needs the summary a clean stop
-writes.
+writes. As root, one test also runs daqd as a service uid and daqctl as a member of
+its group and as an outsider.
 """
 
 from __future__ import annotations
@@ -199,6 +200,12 @@ def test_ready_after_driver_open_watchdog_from_the_loop_until_it_hangs(
     assert len(pings) >= 3, f"only {len(pings)} pings in about 5 s"
     print(f"watchdog: {len(pings)} pings, largest gap {max(gaps):.3f} s")
     assert max(gaps) <= WATCHDOG_USEC / 2e6, f"watchdog gaps {gaps}"
+
+    # STATUS= updates came meanwhile, from the main process, with the recording state
+    updates = [d for d in notify.log if d.t > ready.t and "STATUS" in d.fields]
+    assert any("recording" in d.fields["STATUS"] and "Hz" in d.fields["STATUS"]
+               for d in updates), [d.fields for d in updates]
+    assert all(d.pid == proc.pid for d in updates)
 
     written = control(run / "daqd.sock", "status")["recording"]["samples"]
 
