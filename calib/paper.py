@@ -67,6 +67,9 @@ _N_FULL = 23
 #: (docs/estimators.md, bench/bench_calibration.py).
 MIN_MARGIN = 0.1
 
+#: Times the fit re-admits poses usable again at a converged solution.
+_RESTARTS = 6
+
 
 @dataclass(frozen=True)
 class PaperEvaluation:
@@ -265,7 +268,7 @@ def _result(status: int, param: Parameterization, model: ShoulderModel, x: np.nd
 
 
 def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str], *,
-              max_iter: int = 50, xtol: float = 1e-9, ftol: float = 1e-12,
+              max_iter: int = 100, xtol: float = 1e-9, ftol: float = 1e-12,
               max_halvings: int = 10, max_condition: float = 1e7,
               min_margin: float = MIN_MARGIN) -> CalibResult:
     """Identify ``names`` from raw counts by the paper's method (eqs. 4-8).
@@ -326,7 +329,8 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
     # the parameters move is dropped for good, so the cost never switches between
     # two pose sets and the iteration cannot cycle.
     u = ev.usable.copy()
-    status, it = 0, 0
+    status, it, restarts = 0, 0, 0
+    converged = None                   # the last converged state, should a restart fail
     for it in range(1, max_iter + 1):
         if u.sum() < n:
             status = -3
@@ -340,37 +344,48 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
         predicted = cost - float(np.sum((f + Jh @ dxh) ** 2))
         if np.linalg.norm(dx) <= xtol * (xtol + np.linalg.norm(x)):
             status = 1
-            break
-        if predicted <= ftol * cost:
+        elif predicted <= ftol * cost:
             status = 2                 # the linear model promises no further reduction
-            break
-        t, accepted = 1.0, None
-        for _ in range(max_halvings + 1):
-            try:
-                trial = evaluate(volts, model, param.full(x + t * dx), R_init=ev.R,
-                                 min_margin=min_margin)
-            except ModelError:
-                trial = None
-            nfev += 1
-            if trial is not None:
-                both = u & trial.usable
-                old = float(np.sum(ev.f[both] ** 2))
-                new = float(np.sum(trial.f[both] ** 2))
-                if both.sum() >= n and new <= old:
-                    accepted = (trial, both, old, new)
-                    break
-            t *= 0.5
-        if accepted is None:
-            status = -1
-            break
-        step = t * dx
-        x = x + step
-        ev, u, old, new = accepted
-        if np.linalg.norm(step) <= xtol * (xtol + np.linalg.norm(x)):
-            status = 1
-            break
-        if old - new <= ftol * old:
-            status = 2
+        else:
+            t, accepted = 1.0, None
+            for _ in range(max_halvings + 1):
+                try:
+                    trial = evaluate(volts, model, param.full(x + t * dx), R_init=ev.R,
+                                     min_margin=min_margin)
+                except ModelError:
+                    trial = None
+                nfev += 1
+                if trial is not None:
+                    both = u & trial.usable
+                    old = float(np.sum(ev.f[both] ** 2))
+                    new = float(np.sum(trial.f[both] ** 2))
+                    if both.sum() >= n and new <= old:
+                        accepted = (trial, both, old, new)
+                        break
+                t *= 0.5
+            if accepted is None:
+                status = -1
+                if converged is not None:          # a restart went nowhere: keep the fit
+                    x, ev, u, status = converged
+                break
+            step = t * dx
+            x = x + step
+            ev, u, old, new = accepted
+            if np.linalg.norm(step) <= xtol * (xtol + np.linalg.norm(x)):
+                status = 1
+            elif old - new <= ftol * old:
+                status = 2
+        if status > 0:
+            # Converged on the poses in use. Poses dropped on the way (many, from a
+            # far start) that the solution makes usable again are re-admitted, so the
+            # fit does not depend on the path; if that goes nowhere (a pose toggling
+            # at the margin), the converged state stands.
+            if restarts < _RESTARTS and (ev.usable & ~u).any():
+                converged = (x, ev, u, status)
+                u = ev.usable.copy()
+                restarts += 1
+                status = 0
+                continue
             break
     result_status = status
     if status > 0:
@@ -379,4 +394,5 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
             result_status = -2
     excluded = np.flatnonzero(~u)
     return _result(result_status, param, model, x, ev, u, it, nfev, len(c), {
-        "excluded_poses": int(excluded.size), "excluded_indices": excluded.tolist()})
+        "excluded_poses": int(excluded.size), "excluded_indices": excluded.tolist(),
+        "restarts": restarts})

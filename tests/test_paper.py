@@ -168,3 +168,19 @@ def test_bad_arguments_name_the_argument(session, model):
         paper.fit_paper(session.counts, model, OG, xtol=-1.0)
     with pytest.raises(ValueError, match="unknown parameter"):
         paper.fit_paper(session.counts, model, "d05")
+
+
+def test_converges_from_offsets_ten_mm_off(table1_model, model):
+    """Sensor replacement moves offsets by a few mm; every start reaches the same fit."""
+    counts = simulate(table1_model, 300, seed=12, rate_hz=1.0).counts
+    rng = np.random.default_rng(9)
+    fits = []
+    for _ in range(4):
+        start = model.with_values({n: TABLE1_TRUTH[n] + rng.uniform(-10, 10)
+                                   for n in ("d01", "d02", "d03", "d04")})
+        r = paper.fit_paper(counts, start, OG)
+        assert r.success, r.message
+        fits.append(r.x)
+    np.testing.assert_allclose(fits, np.broadcast_to(fits[0], (4, 7)), atol=1e-5)
+    truth = np.array([TABLE1_TRUTH[n] for n in OG])
+    assert np.all(np.abs(fits[0] - truth) < 3 * r.std)
