@@ -97,6 +97,8 @@ def watchdog_period(environ: Mapping[str, str] | None = None,
 class Notifier:
     """A connection to systemd's notify socket; every method is safe without one.
 
+    Thread-safe: the acquisition thread pings while the main thread sends status.
+
     Parameters
     ----------
     environ : mapping, optional
