@@ -32,14 +32,13 @@ which biases it at second order in the noise: see ``docs/estimators.md``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Iterable
 
 import numpy as np
 
 from . import kinematics
-from .model import ModelError, Parameterization, ShoulderModel, parse_param_list
+from .model import PARAMETER_NAMES, ModelError, Parameterization, ShoulderModel, parse_param_list
 from .observability import column_scale, observability_indices, sandwich_covariance
 from .result import CalibResult
 from .sensors import counts_to_volts
@@ -56,7 +55,7 @@ _CHAINS = (
     ((0, 0, 1), (1, 2)),      # leg 4: B1 from legs 1, 2; B2 from leg 3 and B1
 )
 
-_N_FULL = 23
+_N_FULL = len(PARAMETER_NAMES)
 
 #: Default ``min_margin`` of the fit. Where a sub-chain's out-of-plane distance h
 #: is small, length noise moves it by about ``r sigma_d / h``: below roughly

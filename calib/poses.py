@@ -60,14 +60,19 @@ class PoseSelection:
                 "candidates": self.candidates}
 
 
-def _scaled_eigh(M: np.ndarray, vectors: bool = False):
-    """Eigen-decomposition of ``D M D`` (batched), ``D = diag(M)^-1/2``."""
+def _scaled(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``D M D`` and ``D = diag(M)^-1/2`` (1 for empty columns), batched: eq. 7 on M."""
     dg = np.diagonal(M, axis1=-2, axis2=-1)
     D = np.where(dg > 0.0, 1.0 / np.sqrt(np.where(dg > 0.0, dg, 1.0)), 1.0)
-    Ms = M * D[..., :, None] * D[..., None, :]
+    return M * D[..., :, None] * D[..., None, :], D
+
+
+def _scaled_eigh(M: np.ndarray, vectors: bool = False):
+    """Eigenvalues (and vectors, and D) of the scaled information matrix, batched."""
+    Ms, D = _scaled(M)
     if vectors:
         lam, V = np.linalg.eigh(Ms)
-        return lam, V, D, Ms
+        return lam, V, D
     return np.linalg.eigvalsh(Ms), D
 
 
@@ -171,16 +176,13 @@ def select_poses(jac_blocks: np.ndarray, m: int, *, screen: int = 1024, tries: i
 
     # -- greedy start ------------------------------------------------------------------
     for _ in range(m):
-        lam, V, D, Ms = _scaled_eigh(M, vectors=True)
+        lam, V, D = _scaled_eigh(M, vectors=True)
         if lam[0] <= _LOGDET_DELTA * max(lam[-1], 1.0):
             # Not yet identifying everything: D-optimal step (Fedorov's variance function).
             cand = shortlist(D, V, 1.0 / (np.clip(lam, 0.0, None) + _LOGDET_DELTA))
             if cand.size == 0:
                 break
-            Mc = M + G[cand]
-            dg = np.diagonal(Mc, axis1=-2, axis2=-1)
-            Dc = np.where(dg > 0, 1.0 / np.sqrt(np.where(dg > 0, dg, 1.0)), 1.0)
-            Ms_c = Mc * Dc[:, :, None] * Dc[:, None, :] + _LOGDET_DELTA * np.eye(n)
+            Ms_c = _scaled(M + G[cand])[0] + _LOGDET_DELTA * np.eye(n)
             k = cand[int(np.argmax(np.linalg.slogdet(Ms_c)[1]))]
         else:
             # Then A-optimal: sum of 1/sigma^2, a smooth stand-in for sigma_min that
@@ -202,7 +204,7 @@ def select_poses(jac_blocks: np.ndarray, m: int, *, screen: int = 1024, tries: i
     exchanges = 0
     it = 0
     for it in range(1, max_iter + 1):
-        lam, V, D, _ = _scaled_eigh(M, vectors=True)
+        lam, V, D = _scaled_eigh(M, vectors=True)
         q = min(n, 3)
         cand = shortlist(D, V[:, :q], 1.0 / (np.clip(lam[:q], 0.0, None) + _LOGDET_DELTA * lam[-1]))
         if cand.size == 0:
