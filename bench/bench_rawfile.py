@@ -67,18 +67,20 @@ def run(quick: bool) -> tuple[list[tuple[str, str, str]], list[tuple[str, float]
         n = len(sim.t_s)
         csv, mc = tmp / f"s{m}.csv", tmp / f"s{m}.mcap"
         label = f"{m} min ({n:,} samples)"
-        rows.append((label, "write CSV", f"{best(lambda: write_csv(csv, sim.t_s, sim.counts), repeats):.3f} s"))
-        rows.append((label, "write MCAP", f"{best(lambda: write_mcap(mc, sim.t_s, sim.counts, start_ns=0), repeats):.3f} s"))
-        rows.append((label, "read CSV", f"{best(lambda: read_raw(csv), repeats):.3f} s"))
-        rows.append((label, "read MCAP", f"{best(lambda: read_raw(mc), repeats):.3f} s"))
+        def timed(step: str, fn) -> None:  # noqa: ANN001 - a callable to time
+            rows.append((label, step, f"{best(fn, repeats):.3f} s"))
+
+        timed("write CSV", lambda: write_csv(csv, sim.t_s, sim.counts))
+        timed("write MCAP", lambda: write_mcap(mc, sim.t_s, sim.counts, start_ns=0))
+        timed("read CSV", lambda: read_raw(csv))
+        timed("read MCAP", lambda: read_raw(mc))
         cut = tmp / f"cut{m}.mcap"
         data = mc.read_bytes()
         cut.write_bytes(data[: len(data) * 2 // 3])
-        rows.append((label, "read MCAP cut at 2/3", f"{best(lambda: read_raw(cut), repeats):.3f} s"))
-        rows.append((label, "data gates", f"{best(lambda: check_samples(sim.counts, n_params=7), repeats):.3f} s"))
+        timed("read MCAP cut at 2/3", lambda: read_raw(cut))
+        timed("data gates", lambda: check_samples(sim.counts, n_params=7))
         fitted = model.with_values({"d03": 100.7})
-        rows.append((label, "sensor agreement (post-fit)",
-                     f"{best(lambda: check_consistency(sim.counts, fitted), repeats):.3f} s"))
+        timed("sensor agreement (post-fit)", lambda: check_consistency(sim.counts, fitted))
         rows.append((label, "file size CSV / MCAP",
                      f"{csv.stat().st_size / 1e6:.2f} / {mc.stat().st_size / 1e6:.2f} MB"))
 

@@ -142,7 +142,8 @@ def required_poses(n_params: int, limits: QualityLimits = QualityLimits()) -> in
     return max(2 * n_params, n_params + limits.min_extra_poses)
 
 
-def distinct_poses(counts: np.ndarray, radius_counts: int = QualityLimits.pose_radius_counts) -> int:
+def distinct_poses(counts: np.ndarray,
+                   radius_counts: int = QualityLimits.pose_radius_counts) -> int:
     """Number of distinct poses in time-ordered samples.
 
     A pose starts at a sample and holds every following sample within

@@ -370,7 +370,8 @@ def test_a_noisier_board_is_kept_with_honest_deviations(tmp_path, capsys, model)
     write_csv(p, s.t_s, s.counts)
     code, out, err = run(capsys, "recalibrate", "--from", p, "--state-dir", tmp_path / "a",
                          "--json")
-    assert code == 0 and "noisier than 40 mV (set [adc] noise_V_rms" in err
+    assert code == 0 and "taken to be noisier than 40 mV" in err
+    assert "(set [adc] noise_V_rms in the model file to the board's noise)" in err
     scaled = json.loads(out)
     assert any("standard deviations are scaled by 1.3" in n for n in scaled["notes"])
     from importlib import resources

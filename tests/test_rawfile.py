@@ -302,8 +302,8 @@ def test_parts_of_a_split_session_merge_in_log_time_order(tmp_path, session):
     a, b = tmp_path / "p1.mcap", tmp_path / "p2.mcap"
     write_mcap(a, session.t_s[:half], session.counts[:half], start_ns=START_NS)
     t2 = session.t_s[half:] - session.t_s[half]
-    write_mcap(b, t2, session.counts[half:], start_ns=START_NS + int(round(session.t_s[half] * 1e9)),
-               seq=np.arange(half, n))
+    start_b = START_NS + int(round(session.t_s[half] * 1e9))
+    write_mcap(b, t2, session.counts[half:], start_ns=start_b, seq=np.arange(half, n))
     raw = read_parts([b, a])                       # any order: log time decides
     np.testing.assert_array_equal(raw.counts, session.counts)
     np.testing.assert_array_equal(raw.seq, np.arange(n))

@@ -366,22 +366,24 @@ def _chi2_failed(chi2: Any) -> bool:
     return isinstance(chi2, dict) and chi2.get("consistent") is False
 
 
-def _noise_note(result: "CalibResult") -> str | None:
+def _noise_scale(result: "CalibResult") -> tuple[float, str | None]:
     """A mild chi-square failure with no sensor singled out: more noise than modelled.
 
-    The fit is kept, its standard deviations scaled by ``sqrt(reduced chi-square)``
-    (the noise the residuals show instead of the model's), and this says so.
+    Returns the factor ``sqrt(reduced chi-square)`` by which to scale the standard
+    deviations (the noise the residuals show instead of the model's) and a note
+    saying so; ``(1.0, None)`` when the test passed.
     """
     chi2 = result.diagnostics.get("chi2")
     if not _chi2_failed(chi2):
-        return None
+        return 1.0, None
     factor = math.sqrt(chi2["reduced"])
-    result.std = result.std * factor
-    return (f"the residuals are {100 * (factor - 1):.0f} % larger than the model's A/D noise "
-            f"explains (reduced chi-square {chi2['reduced']:.3f}, p = {chi2['p_value']:.2g}) "
-            f"and no sensor stands out: the board is noisier than {result.model.noise_V_rms * 1e3:g} mV "
-            f"(set [adc] noise_V_rms in the model file)? The standard deviations are scaled "
-            f"by {factor:.3f}")
+    mv = result.model.noise_V_rms * 1e3
+    return factor, (
+        f"the residuals are {100 * (factor - 1):.0f} % larger than the model's A/D noise "
+        f"explains (reduced chi-square {chi2['reduced']:.3f}, p = {chi2['p_value']:.2g}) and "
+        f"no sensor stands out, so the board is taken to be noisier than {mv:g} mV: the "
+        f"standard deviations are scaled by {factor:.3f} (set [adc] noise_V_rms in the "
+        "model file to the board's noise)")
 
 
 def _suspect(result: "CalibResult") -> str:
@@ -448,8 +450,9 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
         raise CliError(f"{raw.source}: {why}; no version written")
 
     noted = []
-    noisy = _noise_note(result)
+    factor, noisy = _noise_scale(result)
     if noisy:
+        result.std = result.std * factor
         noted.append(noisy)
     advice = _suspect(result)
     if advice:
