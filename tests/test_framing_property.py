@@ -10,11 +10,15 @@ start bytes) are covered by the example tests and by the emulator tests.
 
 from __future__ import annotations
 
+import functools
+from pathlib import Path
+
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.base import Frame
-from drivers.framing import AsciiParser, AutoParser, BinaryParser, encode_ascii, encode_binary
+from drivers.framing import (AsciiParser, AutoParser, BinaryParser, Lvdt53Layout, encode_ascii,
+                             encode_binary, encode_can)
 
 count = st.integers(0, 4095)
 frame_st = st.builds(lambda c, s, x: Frame(tuple(c), s, x),
@@ -101,3 +105,22 @@ def test_corrupted_frames_between_good_ones(data, framing):
     for i in range(0, len(stream), 11):
         out += parser.feed(bytes(stream[i:i + 11]))
     assert out == good
+
+
+@settings(max_examples=300, deadline=None)
+@given(frame_st)
+def test_can_layout_matches_cantools_for_any_frame(f):
+    """Spec 5.3 packing, ours against cantools reading the shipped lvdt-adc.dbc."""
+    msg = _dbc_message()
+    data = encode_can(f)
+    want = msg.decode(data)
+    assert (want["c1"], want["c2"], want["c3"], want["c4"], want["seq"], want["status"]) == \
+        (*f.counts, f.seq % 256, f.status)
+    assert Lvdt53Layout().decode(data) == Frame(f.counts, f.seq % 256, f.status)
+
+
+@functools.cache
+def _dbc_message():
+    import cantools
+    dbc = Path(__file__).resolve().parents[1] / "drivers" / "lvdt-adc.dbc"
+    return cantools.database.load_file(str(dbc)).get_message_by_frame_id(0x181)
