@@ -173,7 +173,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--truth", metavar="NAME=VALUE,...", default="",
                    help="true parameters that differ from the model, e.g. d03=98.3,S3=3.731")
     s.add_argument("--seed", type=int, default=0, metavar="N")
-    s.add_argument("--model", metavar="TOML", help="model file (default: the blueprint)")
+    s.add_argument("--model", metavar="TOML",
+                   help="model file (default: [robot] model of --config, else the blueprint)")
     s.set_defaults(func=cmd_simulate)
 
 
@@ -187,7 +188,8 @@ def _add_source_args(p: argparse.ArgumentParser, params_default: str | None) -> 
     p.add_argument("--from", dest="source", required=True, metavar="FILE",
                    help="raw samples: a CSV (t_s,c1,c2,c3,c4) or an MCAP session file, or "
                         "a recorded session's id, name or 'latest' (all its parts)")
-    p.add_argument("--model", metavar="TOML", help="model file (default: the blueprint)")
+    p.add_argument("--model", metavar="TOML",
+                   help="model file (default: [robot] model of --config, else the blueprint)")
     p.add_argument("--params", metavar="LIST", default=params_default,
                    required=params_default is None,
                    help="parameters to fit: names and groups offsets (d01..d04), geometry "
