@@ -273,6 +273,22 @@ class CalibrationStore:
             raise StoreError(f"active calibration: {exc} (roll back with daqctl calib "
                              "activate VERSION)") from None
 
+    def draft(self, *, parameters: Mapping[str, float], std: Mapping[str, float],
+              identified: Iterable[str], fit: Mapping[str, Any] | None = None,
+              model_source: str = "", data_source: str | None = None,
+              notes: Iterable[str] = ()) -> CalibrationRecord:
+        """The record :meth:`write` would make now, without writing it (a dry run).
+
+        Its version is the next free number, not reserved: a write in between takes it.
+
+        Raises
+        ------
+        StoreError
+            If the store cannot be read or the record is invalid.
+        """
+        return self._record(self._next_version(), self.active_version(), parameters, std,
+                            identified, fit, model_source, data_source, notes)
+
     def write(self, *, parameters: Mapping[str, float], std: Mapping[str, float],
               identified: Iterable[str], fit: Mapping[str, Any] | None = None,
               model_source: str = "", data_source: str | None = None,
@@ -294,23 +310,38 @@ class CalibrationStore:
         except OSError as exc:
             raise StoreError(f"{self.dir}: cannot create: {exc.strerror or exc}") from None
         previous = self.active_version()
-        created = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-        version = (self.versions() or [0])[-1] + 1
+        identified, notes = list(identified), list(notes)
+        version = self._next_version()
         while True:
-            rec = CalibrationRecord.from_dict({
-                "version": version, "created": created,
-                "parameters": {n: float(v) for n, v in parameters.items()},
-                "std": {n: float(v) for n, v in std.items()},
-                "identified": list(identified), "fit": None if fit is None else dict(fit),
-                "model_source": model_source, "data_source": data_source,
-                "notes": list(notes), "previous": previous}, source="new calibration")
-            text = json.dumps(rec.to_dict(), indent=2, allow_nan=False) + "\n"
+            rec = self._record(version, previous, parameters, std, identified, fit,
+                               model_source, data_source, notes)
+            try:
+                text = json.dumps(rec.to_dict(), indent=2, allow_nan=False) + "\n"
+            except ValueError as exc:
+                raise StoreError(f"{self.path(version)}: cannot write: {exc}") from None
             if self._publish(self.path(version), text.encode("utf-8")):
                 break
-            version = max(version, (self.versions() or [0])[-1]) + 1
+            version = max(version, self._next_version() - 1) + 1
         if activate:
             self.activate(version)
         return rec
+
+    def _next_version(self) -> int:
+        return (self.versions() or [0])[-1] + 1
+
+    @staticmethod
+    def _record(version: int, previous: int | None, parameters: Mapping[str, float],
+                std: Mapping[str, float], identified: Iterable[str],
+                fit: Mapping[str, Any] | None, model_source: str, data_source: str | None,
+                notes: Iterable[str]) -> CalibrationRecord:
+        return CalibrationRecord.from_dict({
+            "version": version,
+            "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "parameters": {n: float(v) for n, v in parameters.items()},
+            "std": {n: float(v) for n, v in std.items()},
+            "identified": list(identified), "fit": None if fit is None else dict(fit),
+            "model_source": model_source, "data_source": data_source,
+            "notes": list(notes), "previous": previous}, source="new calibration")
 
     def _publish(self, target: Path, data: bytes) -> bool:
         """Make ``target`` appear with ``data``, complete; False if the name is taken."""

@@ -419,3 +419,19 @@ def test_indices_in_the_fit_are_rows_of_the_file(tmp_path, capsys, replaced):
     sel = recalibrate_json(capsys, "--from", p, "--poses", "200", "--state-dir", tmp_path / "b")
     assert not set(sel["fit"]["pose_indices"]) & set(range(0, 40, 4))
     assert len(set(sel["fit"]["pose_indices"])) == 200
+
+
+def test_dry_run_fits_and_writes_nothing(tmp_path, capsys, replaced):
+    state = tmp_path / "state"
+    code, out, err = run(capsys, "recalibrate", "--from", replaced / "s.csv", "--dry-run",
+                         "--state-dir", state)
+    assert code == 0, err
+    assert out.startswith("calibration not written (--dry-run); it would be v1 "
+                          "(first calibration)")
+    assert not state.exists()
+    draft = recalibrate_json(capsys, "--from", replaced / "s.csv", "--dry-run",
+                             "--state-dir", state)
+    real = recalibrate_json(capsys, "--from", replaced / "s.csv", "--state-dir", state)
+    assert draft["version"] == real["version"] == 1
+    assert draft["parameters"] == real["parameters"] and draft["std"] == real["std"]
+    assert sorted(p.name for p in (state / "calibrations").iterdir()) == ["active", "v0001.json"]

@@ -150,3 +150,26 @@ def test_concurrent_writers_never_share_a_version(tmp_path):
         assert store.get(v).version == v                  # each file whole and its own
     assert store.active_version() in versions
     assert not [n for n in os.listdir(store.dir) if n.startswith(".tmp-")]
+
+
+def test_draft_is_the_next_write_without_writing(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    kw = dict(parameters=model.as_dict(), std={"d01": 0.01}, identified=iter(["d01"]),
+              notes=iter(["a note"]))
+    d = store.draft(**kw)
+    assert d.version == 1 and d.previous is None and not store.dir.exists()
+    _write(store, model)
+    d = store.draft(parameters=model.as_dict(), std={}, identified=["d01"])
+    assert (d.version, d.previous) == (2, 1) and store.versions() == [1]
+    # iterables are read once (a taken number makes write() build the record again)
+    rec = store.write(parameters=model.as_dict(), std={"d01": 0.01},
+                      identified=iter(["d01"]), notes=iter(["n"]))
+    assert rec.identified == ("d01",) and rec.notes == ("n",)
+
+
+def test_a_value_json_cannot_hold_is_a_store_error(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    with pytest.raises(StoreError, match="cannot write: Out of range float values"):
+        store.write(parameters=model.as_dict(), std={}, identified=["d01"],
+                    fit={"condition": float("inf")})
+    assert store.versions() == []

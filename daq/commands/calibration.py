@@ -130,6 +130,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-condition", type=_positive_float, default=MAX_CONDITION,
                    metavar="C", help=f"refuse a fit above this condition number "
                                      f"(default {MAX_CONDITION:g})")
+    p.add_argument("--dry-run", action="store_true",
+                   help="fit, check and print, but write no version")
     p.add_argument("--json", action="store_true",
                    help="print the version written as JSON (spec section 4)")
     p.set_defaults(func=cmd_recalibrate)
@@ -470,17 +472,19 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
                    "samples_usable": report.samples, "distinct_poses": report.poses}
     if start.active is not None:
         fit["started_from_version"] = start.active.version
-    record = _store_call(lambda: start.store.write(
+    make = start.store.draft if args.dry_run else start.store.write
+    record = _store_call(lambda: make(
         parameters=result.parameters, std=result.std_by_name, identified=result.names,
         fit=fit, model_source=start.base.source,
         data_source=raw.source if "," in raw.source else str(Path(raw.source).resolve()),
         notes=start.notes))
-    reloaded = _notify_daemon(args, start.store.state_dir)
+    reloaded = not args.dry_run and _notify_daemon(args, start.store.state_dir)
     _warn(warnings)
     if args.json:
         print(json.dumps(record.to_dict(), indent=2))
     else:
-        print(render_summary(record, start.model, result, start.store, reloaded))
+        print(render_summary(record, start.model, result, start.store,
+                             written=not args.dry_run, reloaded=reloaded))
     return 0
 
 
@@ -505,13 +509,16 @@ def _file_rows(fit: dict[str, Any], usable: "np.ndarray") -> dict[str, Any]:
 
 
 def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
-                   result: "CalibResult", store: "CalibrationStore", reloaded: bool) -> str:
+                   result: "CalibResult", store: "CalibrationStore", *, written: bool,
+                   reloaded: bool) -> str:
     """The readable recalibration summary: old -> new with 1-sigma, and the fit's numbers."""
     fit = record.fit or {}
     data = fit.get("data", {})
     prev = f"previous v{record.previous}" if record.previous else "first calibration"
-    out = [f"calibration v{record.version} written to {store.path(record.version)} "
-           f"(active; {prev})",
+    head = (f"calibration v{record.version} written to {store.path(record.version)} "
+            f"(active; {prev})" if written else
+            f"calibration not written (--dry-run); it would be v{record.version} ({prev})")
+    out = [head,
            f"  data: {record.data_source} ({data.get('samples_in_file')} samples, "
            f"{data.get('samples_usable')} usable, {data.get('distinct_poses')} distinct poses)",
            f"  method: {fit.get('method')}, loss {fit.get('loss', 'linear')}; poses: "
