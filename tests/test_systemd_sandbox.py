@@ -10,7 +10,11 @@ daqd inside it:
   pkey_mprotect to X, no shmat with SHM_EXEC), which is what numpy, scipy,
   zstandard and mcap must live with;
 - ``RestrictAddressFamilies=``: socket() of any other family fails EAFNOSUPPORT;
-- ``NoNewPrivileges=yes`` and ``UMask=``.
+- ``NoNewPrivileges=yes`` and ``UMask=``;
+- as root, ``ProtectSystem=strict``: a private mount namespace where everything but
+  ``/dev``, ``/proc`` and ``/sys`` is read-only, except the state and runtime
+  directories (``PrivateTmp=`` and ``ProtectHome=`` are left out: the tests' files
+  live in /tmp, and the interpreter may live under /root).
 
 Run as a script, this file is the launcher: ``python test_systemd_sandbox.py
 POLICY.json PROGRAM ARGS...`` installs the filters and execs PROGRAM.
@@ -94,8 +98,54 @@ class Seccomp:
             raise OSError(-rc, f"seccomp_load: {os.strerror(-rc)}")
 
 
+CLONE_NEWNS, MS_REC, MS_BIND, MS_PRIVATE = 0x00020000, 0x4000, 0x1000, 1 << 18
+SYS_MOUNT_SETATTR, MOUNT_ATTR_RDONLY = 442, 0x1      # the same number on x86_64 and arm64
+API_FILESYSTEMS = ("/dev", "/proc", "/sys")            # left alone by ProtectSystem=strict
+
+
+class MountAttr(ctypes.Structure):
+    _fields_ = [("attr_set", ctypes.c_uint64), ("attr_clr", ctypes.c_uint64),
+                ("propagation", ctypes.c_uint64), ("userns_fd", ctypes.c_uint64)]
+
+
+def mount_points() -> list[str]:
+    """This namespace's mount points, from /proc/self/mountinfo (octal escapes undone)."""
+    points = []
+    for line in Path("/proc/self/mountinfo").read_text().splitlines():
+        raw = line.split()[4]
+        points.append(re.sub(r"\\([0-7]{3})", lambda m: chr(int(m.group(1), 8)), raw))
+    return points
+
+
+def protect_system_strict(writable: list[str]) -> None:
+    """``ProtectSystem=strict`` plus ``ReadWritePaths=writable`` in a new mount namespace:
+    every mount read-only except the API file systems, then each writable path bound
+    onto itself and made writable again (what StateDirectory=/RuntimeDirectory= get)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+
+    def check(rc: int, what: str) -> None:
+        if rc != 0:
+            raise OSError(ctypes.get_errno(), f"{what}: {os.strerror(ctypes.get_errno())}")
+
+    def setattr_(path: str, attr_set: int, attr_clr: int) -> None:
+        attr = MountAttr(attr_set, attr_clr, 0, 0)
+        check(libc.syscall(SYS_MOUNT_SETATTR, -100, path.encode(), 0, ctypes.byref(attr),
+                           ctypes.sizeof(attr)), f"mount_setattr({path})")
+
+    check(libc.unshare(CLONE_NEWNS), "unshare(CLONE_NEWNS)")
+    check(libc.mount(b"none", b"/", None, MS_REC | MS_PRIVATE, None), "mount --make-rprivate /")
+    for mp in mount_points():
+        if not any(mp == a or mp.startswith(a + "/") for a in API_FILESYSTEMS):
+            setattr_(mp, MOUNT_ATTR_RDONLY, 0)
+    for path in writable:
+        check(libc.mount(path.encode(), path.encode(), None, MS_BIND, None), f"bind {path}")
+        setattr_(path, 0, MOUNT_ATTR_RDONLY)
+
+
 def enter_sandbox(policy: dict) -> None:
     """Install the filters described by ``policy`` in this process (irreversible)."""
+    if policy.get("writable") is not None:
+        protect_system_strict(policy["writable"])
     os.umask(policy["umask"])
     libc = ctypes.CDLL(None, use_errno=True)
     if libc.prctl(PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0) != 0:
@@ -198,6 +248,20 @@ def sandboxed(policy_file: Path, *argv: str) -> list[str]:
     return [sys.executable, __file__, str(policy_file), *argv]
 
 
+IS_ROOT = os.geteuid() == 0
+
+
+def with_writable(policy_file: Path, tmp_path: Path, writable: list[Path]) -> Path:
+    """The policy plus ``ProtectSystem=strict`` with ``writable`` (as root; else unchanged)."""
+    if not IS_ROOT:
+        return policy_file
+    policy = json.loads(policy_file.read_text())
+    policy["writable"] = [str(w) for w in writable]
+    p = tmp_path / "policy.json"
+    p.write_text(json.dumps(policy))
+    return p
+
+
 PROBE = r"""
 import errno, mmap, os, socket, sys
 def code(f):
@@ -212,22 +276,30 @@ r = {
   "wx": code(lambda: mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)),
   "setpriority": code(lambda: os.setpriority(os.PRIO_PROCESS, 0, 5)),
   "chroot": code(lambda: os.chroot("/")),
+  "write_state": code(lambda: open(os.path.join(sys.argv[1], "f"), "w").close()),
+  "write_elsewhere": code(lambda: open(os.path.join(sys.argv[2], "f"), "w").close()),
 }
 print(__import__('json').dumps(r))
 """
 
 
-def probe(argv: list[str]) -> dict[str, int]:
-    out = subprocess.run([*argv, sys.executable, "-c", PROBE], capture_output=True, text=True,
-                         timeout=60)
+def probe(argv: list[str], state: Path, elsewhere: Path) -> dict[str, int]:
+    out = subprocess.run([*argv, sys.executable, "-c", PROBE, str(state), str(elsewhere)],
+                         capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)
 
 
-def test_the_sandbox_is_enforced(policy_file):
+def test_the_sandbox_is_enforced(policy_file, tmp_path):
     # the harness is not a no-op: what the unit forbids fails inside and works outside
-    outside = probe([])
-    inside = probe(sandboxed(policy_file))
+    state, elsewhere = tmp_path / "state", tmp_path / "elsewhere"
+    state.mkdir()
+    elsewhere.mkdir()
+    outside = probe([], state, elsewhere)
+    inside = probe(sandboxed(with_writable(policy_file, tmp_path, [state])), state, elsewhere)
+    if IS_ROOT:                                                # ProtectSystem=strict
+        assert outside["write_elsewhere"] == 0 and inside["write_elsewhere"] == errno.EROFS
+        assert inside["write_state"] == 0
     assert outside["inet"] == 0 and inside["inet"] == errno.EAFNOSUPPORT
     assert outside["wx"] == 0 and inside["wx"] == errno.EPERM           # MemoryDenyWriteExecute
     assert outside["setpriority"] == 0 and inside["setpriority"] == errno.EPERM   # ~@resources
@@ -272,14 +344,17 @@ def test_daqd_records_and_stops_cleanly_inside_the_sandbox(policy_file, tmp_path
         if emulator_args is not None:
             stack.enter_context(EmulatorProcess(link, emulator_args))
         short = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dq", dir="/tmp")))
-        run = short / "run"
+        run, state = short / "run", tmp_path / "state"
+        run.mkdir()                   # as RuntimeDirectory=/StateDirectory= would, before exec
+        state.mkdir()
+        policy = with_writable(policy_file, tmp_path, [state, run])
         cfg = tmp_path / "daqd.toml"
         cfg.write_text(f'[driver]\n{driver.format(link=link)}\n[paths]\n'
-                       f'state_dir = "{tmp_path / "state"}"\nruntime_dir = "{run}"\n')
+                       f'state_dir = "{state}"\nruntime_dir = "{run}"\n')
         env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG")}
         daqd = Path(sys.executable).with_name("daqd")
         with open(tmp_path / "stderr", "wb") as err:
-            proc = subprocess.Popen(sandboxed(policy_file, str(daqd), "--config", str(cfg)),
+            proc = subprocess.Popen(sandboxed(policy, str(daqd), "--config", str(cfg)),
                                     env=env, stdin=subprocess.DEVNULL,
                                     stdout=subprocess.DEVNULL, stderr=err)
         try:
@@ -297,7 +372,8 @@ def test_daqd_records_and_stops_cleanly_inside_the_sandbox(policy_file, tmp_path
                 proc.kill()
                 proc.wait()
     log = (tmp_path / "stderr").read_text()
-    assert "Operation not permitted" not in log and "Traceback" not in log, log
+    for complaint in ("Operation not permitted", "Read-only file system", "Traceback"):
+        assert complaint not in log, log
     path = Path(started["files"][0])
     assert path.stat().st_mode & 0o027 == 0, "UMask=0027 not honoured"
     with open(path, "rb") as f:
