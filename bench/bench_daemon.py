@@ -6,7 +6,10 @@ docs/benchmarks.md with the results.
 
 1. A real ``daqd`` process on the ``sim`` driver records a session for the whole
    window; its CPU time (user + system, from ``/proc/PID/stat``) over the window is
-   the daemon's cost at the board's 20 Hz, as a percentage of one core.
+   the daemon's cost at the board's 20 Hz, as a percentage of one core. The sim
+   driver simulates the shoulder inside the daemon, so its own cost is measured
+   alone, and the daemon is measured again on the serial driver against the board
+   emulator in another process (the configuration of a real controller).
 2. Timestamp jitter: the recorded log times of ``/lvdt/raw`` against the board's
    period. "interval" is ``|t[k+1] - t[k] - 50 ms|``; "schedule" is the distance of
    each stamp from the best straight line ``t0 + k * T`` (what a consumer fitting the
@@ -60,9 +63,10 @@ def machine() -> str:
     return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
-def bench_daemon(seconds: float, work: Path, fsync: str = "chunk") -> dict:
+def bench_daemon(seconds: float, work: Path, fsync: str = "chunk",
+                 driver: str = 'name = "sim"\nseed = 11') -> dict:
     cfg = work / "daqd.toml"
-    cfg.write_text('[driver]\nname = "sim"\nseed = 11\n[paths]\nstate_dir = "state"\n'
+    cfg.write_text(f'[driver]\n{driver}\n[paths]\nstate_dir = "state"\n'
                    f'runtime_dir = "run"\n[session]\nfsync = "{fsync}"\n', encoding="utf-8")
     sock = work / "run" / "daqd.sock"
     env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
@@ -104,6 +108,18 @@ def bench_daemon(seconds: float, work: Path, fsync: str = "chunk") -> dict:
             "interval_ms": [float(np.percentile(interval, q)) for q in (50, 99)] + [float(interval.max())],
             "schedule_ms": [float(np.percentile(schedule, q)) for q in (50, 99)] + [float(schedule.max())],
             "period_fit_ms": fit[0] / 1e6}
+
+
+def bench_serial_board(seconds: float, work: Path, fsync: str) -> dict:
+    """daqd on the serial driver, the board emulated in another process on a pty:
+    the daemon's own CPU with a real driver (no simulation in the process)."""
+    from drivers.emulator import EmulatorProcess
+
+    sub = work / "serial"
+    sub.mkdir()
+    link = sub / "ttyBOARD"
+    with EmulatorProcess(link, ["--framing", "binary", "--seed", "11"]):
+        return bench_daemon(seconds, sub, fsync, f'name = "serial"\nport = "{link}"')
 
 
 def bench_driver_alone(seconds: float) -> float:
@@ -201,7 +217,7 @@ def bench_writer(n: int, work: Path) -> dict:
             "derive_one_us": derive_one_us}
 
 
-def markdown(d: dict, w: dict, drv: float, quick: bool) -> str:
+def markdown(d: dict, w: dict, drv: float, ser: dict, quick: bool) -> str:
     iv, sc = d["interval_ms"], d["schedule_ms"]
     return f"""## Daemon
 
@@ -217,6 +233,8 @@ A `daqd` process on the `sim` driver at 20 Hz (`fsync = "{d['fsync']}"`), record
 | CPU of the sim driver alone, read in a bare loop (the simulated board's share) | {drv:.2f} % of one core |
 | CPU, acquiring, not recording | {d['cpu_idle_pct']:.2f} % of one core |
 | CPU, acquiring and recording (target < 1 %) | {d['cpu_recording_pct']:.2f} % of one core |
+| CPU, serial driver on the emulated board (pty, {ser['seconds']:g} s), not recording | {ser['cpu_idle_pct']:.2f} % of one core |
+| CPU, serial driver on the emulated board, recording | {ser['cpu_recording_pct']:.2f} % of one core |
 | log-time interval deviation from 50 ms, p50 / p99 / max | {iv[0]:.3f} / {iv[1]:.3f} / {iv[2]:.3f} ms |
 | log time vs fitted schedule t0 + k*T, p50 / p99 / max | {sc[0]:.3f} / {sc[1]:.3f} / {sc[2]:.3f} ms |
 | fitted period T | {d['period_fit_ms']:.4f} ms |
@@ -268,7 +286,8 @@ def main() -> int:
         w = bench_writer(2000 if args.quick else 20000, work)
         drv = bench_driver_alone(10.0 if args.quick else 30.0)
         d = bench_daemon(seconds, work, args.fsync)
-    section = markdown(d, w, drv, args.quick)
+        ser = bench_serial_board(20.0 if args.quick else 120.0, work, args.fsync)
+    section = markdown(d, w, drv, ser, args.quick)
     print(section)
     if args.write_docs:
         write_docs(section)
