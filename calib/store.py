@@ -326,6 +326,12 @@ class CalibrationStore:
             self.activate(version)
         return rec
 
+    def _temp(self, suffix: str) -> tuple[int, str]:
+        try:
+            return tempfile.mkstemp(dir=self.dir, prefix=".tmp-", suffix=suffix)
+        except OSError as exc:
+            raise StoreError(f"{self.dir}: cannot write: {exc.strerror or exc}") from None
+
     def _next_version(self) -> int:
         return (self.versions() or [0])[-1] + 1
 
@@ -345,21 +351,20 @@ class CalibrationStore:
 
     def _publish(self, target: Path, data: bytes) -> bool:
         """Make ``target`` appear with ``data``, complete; False if the name is taken."""
-        fd, tmp = tempfile.mkstemp(dir=self.dir, prefix=".tmp-", suffix=".json")
+        fd, tmp = self._temp(".json")
         try:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
                 f.flush()
                 os.fsync(f.fileno())
-            try:
-                os.link(tmp, target)
-            except FileExistsError:
-                return False
-            except OSError as exc:
-                raise StoreError(f"{target}: cannot write: {exc.strerror or exc}") from None
+            os.link(tmp, target)                  # fails if the number is taken
+            _fsync_dir(self.dir)
+        except FileExistsError:
+            return False
+        except OSError as exc:                    # disk full, read-only, no hard links
+            raise StoreError(f"{target}: cannot write: {exc.strerror or exc}") from None
         finally:
             Path(tmp).unlink(missing_ok=True)
-        _fsync_dir(self.dir)
         return True
 
     def activate(self, version: int) -> CalibrationRecord:
@@ -371,7 +376,7 @@ class CalibrationStore:
             If the version does not exist or is invalid, or the pointer cannot be written.
         """
         rec = self.get(version)
-        fd, tmp = tempfile.mkstemp(dir=self.dir, prefix=".tmp-", suffix=".active")
+        fd, tmp = self._temp(".active")
         try:
             with os.fdopen(fd, "w", encoding="utf-8") as f:
                 f.write(_version_name(version) + "\n")
