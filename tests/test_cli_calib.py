@@ -197,6 +197,9 @@ def test_simulate_bad_arguments(tmp_path, capsys, state):
     assert "unknown parameter 'q9'" in line
     line = refused(capsys, state, "simulate", "--seconds", "0.01", "--out", tmp_path / "a.csv")
     assert "shorter than one sample" in line
+    line = refused(capsys, state, "simulate", "--seconds", "1", "--out",
+                   tmp_path / "no" / "such" / "dir" / "a.mcap")
+    assert line.endswith("a.mcap: cannot write: No such file or directory")
 
 
 def test_list_shows_an_unreadable_version_and_fails(tmp_path, capsys, model):
