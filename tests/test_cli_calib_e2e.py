@@ -93,13 +93,19 @@ def test_replaced_sensor_recovered_and_stored(tmp_path, capsys, replaced, model)
     assert json.loads(out) == doc
 
 
-def test_csv_and_mcap_give_the_same_calibration_to_the_last_digit(tmp_path, capsys, replaced):
-    a = recalibrate_json(capsys, "--from", replaced / "s.csv", "--state-dir", tmp_path / "a")
-    b = recalibrate_json(capsys, "--from", replaced / "s.mcap", "--state-dir", tmp_path / "b")
+@pytest.mark.parametrize("method", ["ml", "paper"])
+def test_csv_and_mcap_give_the_same_calibration_to_the_last_digit(tmp_path, capsys, replaced,
+                                                                  method):
+    a = recalibrate_json(capsys, "--from", replaced / "s.csv", "--method", method,
+                         "--params", "offsets,geometry", "--state-dir", tmp_path / "a")
+    b = recalibrate_json(capsys, "--from", replaced / "s.mcap", "--method", method,
+                         "--params", "offsets,geometry", "--state-dir", tmp_path / "b")
     assert a["parameters"] == b["parameters"]
     assert a["std"] == b["std"]
-    for key in ("residual_rms_mm", "sigma_min", "condition", "iterations", "chi2"):
+    for key in ("residual_rms_mm", "sigma_min", "condition", "iterations", "poses",
+                "consistency"):
         assert a["fit"][key] == b["fit"][key]
+    assert a["fit"].get("pose_indices") == b["fit"].get("pose_indices")
     assert (a["fit"]["data"]["format"], b["fit"]["data"]["format"]) == ("csv", "mcap")
 
 
