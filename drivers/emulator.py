@@ -17,7 +17,7 @@ Sent-log lines: ``{"seq": s, "counts": [c1..c4], "status": st, "t_ns": T, "fate"
 (``T``: wall clock, ns, when the frame was queued for the pty) with ``F``
 one of ``sent`` (all its bytes are in the pty or queued for it), ``dropped`` (a
 ``--drop-rate`` fault: never sent), ``corrupted`` (sent with one byte flipped: must
-not be delivered), ``unsent`` (the reader was not keeping up and the pty was full, or
+not be delivered), ``truncated`` (cut short: must not be delivered), ``unsent`` (the reader was not keeping up and the pty was full, or
 the SLCAN channel was closed); and ``{"event": "unplug" | "replug", "link": path,
 "tty": slave}``.
 """
@@ -66,6 +66,9 @@ class EmulatorFaults:
     garbled identifier (``tZZZ...``, which python-can cannot parse).
     ``corrupt_rate``: a frame sent with one byte altered (serial) or with a wrong
     length of 7 bytes (SLCAN).
+    ``truncate_rate``: a frame cut short (serial framings only), its start and sync
+    intact, so the parser's window over it runs into the next frame: the false-sync
+    case, which must not cost that next frame.
     ``drop_rate``: a sample never sent (its seq is skipped).
     ``unplug_after_s``: seconds of streaming before the link is removed, then
     ``replug_after_s`` later a new pty and link appear; ``unplug_count`` times
@@ -74,6 +77,7 @@ class EmulatorFaults:
 
     garbage_rate: float = 0.0
     corrupt_rate: float = 0.0
+    truncate_rate: float = 0.0
     drop_rate: float = 0.0
     unplug_after_s: float | None = None
     replug_after_s: float = 1.0
@@ -332,7 +336,7 @@ class BoardEmulator:
 
     def _send(self, frame: Frame) -> None:
         f = self.faults
-        u_drop, u_garbage, u_corrupt = self._rng.random(3)
+        u_drop, u_garbage, u_corrupt, u_truncate = self._rng.random(4)
         entry = {"seq": frame.seq, "counts": list(frame.counts), "status": frame.status,
                  "t_ns": time.time_ns()}
         if u_drop < f.drop_rate:
@@ -349,6 +353,9 @@ class BoardEmulator:
         if u_corrupt < f.corrupt_rate:
             data = self._corrupt(data)
             fate = "corrupted"
+        elif u_truncate < f.truncate_rate and self.framing != "slcan":
+            data = data[:int(self._rng.integers(2, len(data)))]
+            fate = "truncated"
         self._out += data
         self._record(**entry, fate=fate)
 

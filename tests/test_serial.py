@@ -89,7 +89,8 @@ def test_corruption_garbage_and_drops(framing, link, tmp_path):
     board = "ascii" if framing == "auto" else framing
     with EmulatorProcess(link, ["--framing", board, "--rate", str(RATE), "--seed", "9",
                                 "--garbage-rate", "0.2", "--corrupt-rate", "0.1",
-                                "--drop-rate", "0.05", "--sent-log", str(log)]):
+                                "--truncate-rate", "0.1", "--drop-rate", "0.05",
+                                "--sent-log", str(log)]):
         with open_driver({"name": "serial", "port": str(link), "framing": framing,
                           "rate_hz": RATE}) as drv:
             got = collect(drv, 300)
@@ -97,12 +98,17 @@ def test_corruption_garbage_and_drops(framing, link, tmp_path):
             if framing == "auto":
                 assert drv.describe().endswith("auto->ascii")
     assert len(got) == 300
-    fates = check_against_log(got, read_sent_log(log))
+    entries = read_sent_log(log)
+    fates = check_against_log(got, entries)
+    broken = sum(1 for e in entries if e.get("fate") in ("corrupted", "truncated"))
     assert fates.get("corrupted", 0) > 5 and fates.get("dropped", 0) > 2
-    # a corrupted frame is a checksum failure, or noise if its start byte was hit
-    assert 0 < stats["crc_errors"] + stats["invalid"] <= fates["corrupted"]
+    assert fates.get("truncated", 0) > 5           # each one a false sync over the next frame
+    # a corrupted frame is a checksum failure, or noise if its start byte was hit; a
+    # truncated one a CRC failure (binary) or a cut line (ascii); the parser may have
+    # rejected a few beyond the last sample taken, so compare with the whole log
+    assert 0 < stats["crc_errors"] + stats["invalid"] <= broken
     assert stats["bytes_skipped"] > 0
-    assert stats["missing"] == fates["corrupted"] + fates["dropped"]
+    assert stats["missing"] == fates["corrupted"] + fates["truncated"] + fates["dropped"]
 
 
 def test_unplug_and_replug_behind_the_same_link(link, tmp_path):

@@ -45,6 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="probability of noise bytes before a frame")
     g.add_argument("--corrupt-rate", type=float, default=0.0, metavar="P",
                    help="probability a frame is sent with a byte altered")
+    g.add_argument("--truncate-rate", type=float, default=0.0, metavar="P",
+                   help="probability a frame is cut short (serial framings)")
     g.add_argument("--drop-rate", type=float, default=0.0, metavar="P",
                    help="probability a sample is never sent")
     g.add_argument("--unplug-after", type=float, metavar="S",
@@ -54,7 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--unplug-count", type=int, default=1, metavar="N",
                    help="how many times to unplug (1; 0 = every --unplug-after seconds)")
     e.add_argument("--sent-log", metavar="FILE",
-                   help="write each sample's fate (sent/dropped/corrupted/unsent) as JSON lines")
+                   help="write each sample's fate (sent/dropped/corrupted/truncated/unsent) "
+                        "as JSON lines")
     e.set_defaults(func=_cmd_emulate)
 
 
@@ -85,7 +88,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     from drivers.emulator import (BoardEmulator, EmulatorFaults, frames_from_file,
                                   frames_from_simulation, install_signal_handlers, report)
 
-    for name in ("garbage_rate", "corrupt_rate", "drop_rate"):
+    for name in ("garbage_rate", "corrupt_rate", "truncate_rate", "drop_rate"):
         v = getattr(args, name)
         if not 0.0 <= v <= 1.0:
             raise CliError(f"--{name.replace('_', '-')}: {v} is not a probability in [0, 1]",
@@ -111,6 +114,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         except ValueError as exc:                # ModelError: file and key named
             raise CliError(str(exc)) from None
     faults = EmulatorFaults(garbage_rate=args.garbage_rate, corrupt_rate=args.corrupt_rate,
+                            truncate_rate=args.truncate_rate,
                             drop_rate=args.drop_rate, unplug_after_s=args.unplug_after,
                             replug_after_s=args.replug_after, unplug_count=args.unplug_count)
     log = open(args.sent_log, "w", encoding="utf-8") if args.sent_log else None
