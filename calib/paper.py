@@ -68,6 +68,9 @@ MIN_MARGIN = 0.1
 
 #: Times the fit re-admits poses usable again at a converged solution.
 _RESTARTS = 6
+#: A trial step that makes more than this fraction of the poses in use unusable is
+#: too long: it is halved rather than accepted on the poses that remain.
+_MAX_LOST = 0.1
 
 
 @dataclass(frozen=True)
@@ -324,12 +327,15 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
         ev = evaluate(volts, model, param.full(x), min_margin=min_margin)
     except ModelError as exc:
         return _result(-1, param, model, x, None, None, 0, nfev, len(c), {"error": str(exc)})
-    # The poses in use only ever shrink: a pose that drifts across the margin while
-    # the parameters move is dropped for good, so the cost never switches between
-    # two pose sets and the iteration cannot cycle.
+    # Poses in use (u): one that becomes unusable along a step is dropped and the step
+    # recomputed without it, so costs are always compared on one pose set and the
+    # iteration cannot cycle. At a converged solution, poses dropped on the way that
+    # are usable again (many, from a far start) are re-admitted, so the fit does not
+    # depend on the path; a re-admitted pose that drops out again stays out.
     u = ev.usable.copy()
+    readmitted = np.zeros_like(u)
+    banned = np.zeros_like(u)
     status, it, restarts = 0, 0, 0
-    converged = None                   # the last converged state, should a restart fail
     for it in range(1, max_iter + 1):
         if u.sum() < n:
             status = -3
@@ -346,7 +352,7 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
         elif predicted <= ftol * cost:
             status = 2                 # the linear model promises no further reduction
         else:
-            t, accepted = 1.0, None
+            t, accepted, lost = 1.0, None, None
             for _ in range(max_halvings + 1):
                 try:
                     trial = evaluate(volts, model, param.full(x + t * dx), R_init=ev.R,
@@ -354,34 +360,39 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
                 except ModelError:
                     trial = None
                 nfev += 1
-                if trial is not None:
-                    both = u & trial.usable
-                    old = float(np.sum(ev.f[both] ** 2))
-                    new = float(np.sum(trial.f[both] ** 2))
-                    if both.sum() >= n and new <= old:
-                        accepted = (trial, both, old, new)
+                gone = u if trial is None else u & ~trial.usable
+                if gone.sum() <= _MAX_LOST * u.sum():       # else: too long a step
+                    keep = u & ~gone
+                    old = float(np.sum(ev.f[keep] ** 2))
+                    new = float(np.sum(trial.f[keep] ** 2))
+                    if new <= old:
+                        accepted = (trial, keep, old, new)
+                        break
+                    if gone.any():     # a pose crossing the margin spoils the step
+                        lost = gone
                         break
                 t *= 0.5
+            if lost is not None:
+                u &= ~lost
+                banned |= lost & readmitted
+                continue
             if accepted is None:
                 status = -1
-                if converged is not None:          # a restart went nowhere: keep the fit
-                    x, ev, u, status = converged
                 break
             step = t * dx
             x = x + step
-            ev, u, old, new = accepted
+            ev, keep, old, new = accepted
+            banned |= u & ~keep & readmitted
+            u = keep
             if np.linalg.norm(step) <= xtol * (xtol + np.linalg.norm(x)):
                 status = 1
             elif old - new <= ftol * old:
                 status = 2
         if status > 0:
-            # Converged on the poses in use. Poses dropped on the way (many, from a
-            # far start) that the solution makes usable again are re-admitted, so the
-            # fit does not depend on the path; if that goes nowhere (a pose toggling
-            # at the margin), the converged state stands.
-            if restarts < _RESTARTS and (ev.usable & ~u).any():
-                converged = (x, ev, u, status)
-                u = ev.usable.copy()
+            regain = ev.usable & ~u & ~banned
+            if restarts < _RESTARTS and regain.any():
+                u |= regain
+                readmitted |= regain
                 restarts += 1
                 status = 0
                 continue

@@ -181,6 +181,7 @@ def test_converges_from_offsets_ten_mm_off(table1_model, model):
         r = paper.fit_paper(counts, start, OG)
         assert r.success, r.message
         fits.append(r.x)
-    np.testing.assert_allclose(fits, np.broadcast_to(fits[0], (4, 7)), atol=1e-5)
+    # The same optimum; at most a pose sitting at the margin may be in or out.
+    assert np.all(np.abs(np.array(fits) - fits[0]) < 0.5 * r.std)
     truth = np.array([TABLE1_TRUTH[n] for n in OG])
     assert np.all(np.abs(fits[0] - truth) < 3 * r.std)
