@@ -72,6 +72,10 @@ _RESTARTS = 6
 #: too long: it is halved rather than accepted on the poses that remain.
 _MAX_LOST = 0.1
 
+#: Excluded poses listed by index in the diagnostics (all are counted); the list
+#: goes into every calibration file.
+_LISTED = 100
+
 
 @dataclass(frozen=True)
 class PaperEvaluation:
@@ -301,9 +305,10 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
     Returns
     -------
     CalibResult
-        ``diagnostics`` holds ``excluded_poses`` (singular sub-chains, counted at the
-        solution), the classic Gauss-Newton std for comparison, the cost and the
-        noise used for the covariance.
+        ``diagnostics`` holds ``excluded_poses`` (poses with a nearly singular
+        sub-chain at the solution, or dropped on the way; the first 100 by index in
+        ``excluded_indices``), ``restarts``, the classic Gauss-Newton std for
+        comparison, the cost and the noise used for the covariance.
 
     Raises
     ------
@@ -404,5 +409,6 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
             result_status = -2
     excluded = np.flatnonzero(~u)
     return _result(result_status, param, model, x, ev, u, it, nfev, len(c), {
-        "excluded_poses": int(excluded.size), "excluded_indices": excluded.tolist(),
+        "excluded_poses": int(excluded.size),
+        "excluded_indices": excluded[:_LISTED].tolist(),
         "restarts": restarts})
