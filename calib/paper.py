@@ -20,7 +20,9 @@ It is computed for the full parameter vector and mapped to the fitted names
 through ``Parameterization.T`` (blueprint ties included).
 
 Gauss-Newton with column scaling (eqs. 7-8) minimises ``f^T f`` (eq. 5), with step
-halving when a full step does not reduce the cost.
+halving when a full step does not reduce the cost. A pose that crosses the margin
+along a step is dropped and the step recomputed; at convergence, poses usable
+again are re-admitted, so the result does not depend on the path from the start.
 
 Uncertainty: the four residuals of a pose share its four noisy lengths and every
 LVDT is noisy, so the covariance is the sandwich
