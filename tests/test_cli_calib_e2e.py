@@ -441,3 +441,17 @@ def test_dry_run_fits_and_writes_nothing(tmp_path, capsys, replaced):
     assert draft["version"] == real["version"] == 1
     assert draft["parameters"] == real["parameters"] and draft["std"] == real["std"]
     assert sorted(p.name for p in (state / "calibrations").iterdir()) == ["active", "v0001.json"]
+
+
+def test_a_base_off_the_blueprint_is_suggested(tmp_path, capsys, model):
+    """Table 1 geometry (A off the blueprint by 0.2-0.3 mm), offsets fitted alone: the
+    per-sensor tests see it as a small gain error; the advice names the geometry too."""
+    s = simulate(model, 150.0, seed=9, truth=TABLE1_TRUTH)
+    p = tmp_path / "t1.csv"
+    write_csv(p, s.t_s, s.counts)
+    code, out, err = run(capsys, "recalibrate", "--from", p, "--state-dir", tmp_path / "a")
+    assert "try --params offsets,geometry" in err
+    both = recalibrate_json(capsys, "--from", p, "--params", "offsets,geometry",
+                            "--state-dir", tmp_path / "b")
+    assert both["notes"] == []
+    _within(both, TABLE1_TRUTH)

@@ -347,9 +347,11 @@ def refusal(result: "CalibResult", consistency: "Consistency | None",
     hint = f"; {hint}" if hint else ""
     chi2 = result.diagnostics.get("chi2")
     if _chi2_failed(chi2) and (hint or not chi2["reduced"] <= MAX_REDUCED_CHI2):
-        hint = hint or (f"; no sensor stands out: a wrong geometry, or a board noisier than "
-                        f"{result.model.noise_V_rms * 1e3:g} mV (set [adc] noise_V_rms in the "
-                        "model file)")
+        if not hint:
+            geometry = _geometry_advice(result)
+            hint = (f"; no sensor stands out: {geometry + ' or ' if geometry else ''}a board "
+                    f"noisier than {result.model.noise_V_rms * 1e3:g} mV (set [adc] "
+                    "noise_V_rms in the model file)")
         return (f"fit refused: chi-square test failed: {chi2['statistic']:.1f} for "
                 f"{chi2['dof']} degrees of freedom (reduced {chi2['reduced']:.3f}, p = "
                 f"{chi2['p_value']:.2g} < {chi2['alpha']:g}): the residuals exceed the "
@@ -399,11 +401,22 @@ def _suspect(result: "CalibResult") -> str:
     n = t["lvdt"]
     if t["effect"] == "gain":
         gain = result.model.values[f"S{n}"] * (1.0 + t["estimate"])
+        geometry = _geometry_advice(result)
         return (f"most likely LVDT {n}'s gain: the data say {100 * t['estimate']:+.2f} % "
                 f"(about {gain:.3f} mm/V, z = {t['z']:.1f}): give its bench gain with "
-                f"--gains S{n}=VALUE or fit it with --params offsets,S{n}")
+                f"--gains S{n}=VALUE or fit it with --params offsets,S{n}"
+                + (f"; or, if that gain is known, {geometry}" if geometry else ""))
     return (f"most likely LVDT {n} slipping: its offset drifts by {t['estimate']:+.2f} mm "
             f"over the session (z = {t['z']:.1f}); check its mounting")
+
+
+def _geometry_advice(result: "CalibResult") -> str:
+    """Advice to fit the geometry too, when it was not (a base off the blueprint looks
+    like a small gain error to the per-sensor tests)."""
+    from calib.model import GROUPS
+    if set(GROUPS["geometry"]) <= set(result.names):
+        return ""
+    return "a base geometry off the blueprint (try --params offsets,geometry)"
 
 
 def _notify_daemon(args: argparse.Namespace, state_dir: Path) -> bool:
