@@ -58,6 +58,33 @@ def replaced(tmp_path_factory, model):
     return d
 
 
+#: Spec section 4, as a JSON schema: what ``calib show --json`` and ``recalibrate --json``
+#: must print (at least).
+SPEC4 = {
+    "type": "object",
+    "required": ["version", "parameters", "std", "identified", "fit"],
+    "properties": {
+        "version": {"type": "integer", "minimum": 1},
+        "parameters": {"type": "object", "required": list(PARAMETER_NAMES),
+                       "additionalProperties": {"type": "number"}},
+        "std": {"type": "object", "additionalProperties": {"type": "number", "minimum": 0}},
+        "identified": {"type": "array", "items": {"enum": list(PARAMETER_NAMES)},
+                       "minItems": 1, "uniqueItems": True},
+        "fit": {"type": "object",
+                "required": ["method", "samples", "poses_used", "residual_rms_mm",
+                             "sigma_min", "condition", "iterations", "status"],
+                "properties": {"method": {"enum": ["ml", "paper"]},
+                               "samples": {"type": "integer"},
+                               "poses_used": {"type": "integer"},
+                               "residual_rms_mm": {"type": "number"},
+                               "sigma_min": {"type": "number"},
+                               "condition": {"type": "number"},
+                               "iterations": {"type": "integer"},
+                               "status": {"const": "converged"}}},
+    },
+}
+
+
 def _within(doc: dict, truth: dict[str, float], k: float = 4.0) -> None:
     for name, value in truth.items():
         err = doc["parameters"][name] - value
@@ -85,6 +112,9 @@ def test_replaced_sensor_recovered_and_stored(tmp_path, capsys, replaced, model)
     assert fit["samples"] == fit["poses_used"] == 2400
     assert 0.12 < fit["residual_rms_mm"] < 0.18                   # ~ the 0.15 mm leg noise
     assert fit["consistency"]["flagged"] == 0
+    import jsonschema
+    jsonschema.validate(doc, SPEC4)
+    assert set(doc["std"]) == set(doc["identified"])
     # what was printed is what was stored, and what calib show prints
     assert json.loads((state / "calibrations" / "v0001.json").read_text()) == doc
     code, out, _ = run(capsys, "calib", "show", "--state-dir", state, "--json")
