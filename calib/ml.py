@@ -595,6 +595,11 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
     if finite:
         diagnostics.update(diagnose(fitted, param, volts, t, flag_sigma, alpha))
     diagnostics["identifiability"] = _identifiability(param.names, svals, vt, cond, smin)
+    if finite and status > 0:
+        diagnostics["identifiability"]["gain_twins"] = gain_twins(
+            fitted, param, volts[keep], dataclasses.replace(
+                t, e=t.e[keep], jac=Jk, r=t.r[keep], nvec=t.nvec[keep], R=t.R[keep],
+                inner_converged=t.inner_converged[keep]))
     diagnostics.update(start_report)
     diagnostics["screened_on_poses"] = screened_on
     diagnostics["inner_unconverged_poses"] = int(np.sum(~t.inner_converged))
@@ -619,6 +624,52 @@ def _identifiability(names: tuple[str, ...], svals: np.ndarray, vt: np.ndarray,
 
 
 # -- diagnostics ------------------------------------------------------------------------------
+
+def gain_twins(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
+               terms: ReducedTerms) -> list[dict[str, Any]]:
+    """The inverse-point twins of a fit that has gains, offsets and a base joint free.
+
+    A base joint ``A`` and its inverse ``A' = (k/|A|)^2 A`` in the sphere of radius
+    ``k`` (the end-plate joint's) see every point of that sphere at the fixed distance
+    ratio ``lam = k/|A|`` (Apollonius), so scaling the leg's gain and offset by ``lam``
+    fits the same data with the same orientations. For each base joint whose
+    coordinates, legs' gains and offsets are all fitted, this builds the twin and
+    evaluates its cost: ``indistinguishable`` when ``chi2_difference`` is below the
+    99.9 % point of chi2(n). Then the data cannot tell the two apart (docs/ml.md), and
+    only the blueprint (or a bench gain) can.
+    """
+    names = set(param.names)
+    full = fitted.full_vector()
+    geom = fitted.geometry()
+    limit = float(stats.chi2.ppf(0.999, len(param.names)))
+    out: list[dict[str, Any]] = []
+    for i in range(4):
+        coords = [PARAMETER_NAMES[_I_A + 3 * i + c] for c in range(3)]
+        free = [c for c in coords if c in names]
+        if not free:
+            continue
+        tw = full.copy()
+        legs = [j for j in range(4) if np.any(param.T[_I_A + 3 * j:_I_A + 3 * j + 3]
+                                              [:, [param.names.index(c) for c in free]])]
+        if not all(GAINS[j] in names and OFFSETS[j] in names for j in legs):
+            continue
+        for j in legs:
+            A = geom.A[j]
+            lam = geom.k[kinematics.LEG_JOINT[j]] / np.linalg.norm(A)
+            tw[_I_A + 3 * j:_I_A + 3 * j + 3] = A * lam ** 2
+            tw[_I_S[j]] *= lam
+            tw[_I_D0[j]] *= lam
+        x_tw = np.array([tw[PARAMETER_NAMES.index(n)] for n in param.names])
+        tw_terms = reduced_terms(fitted, param, x_tw, volts, terms.R, with_jac=False)
+        out.append({"joint": f"A{i + 1}", "legs": [j + 1 for j in legs],
+                    "ratio": float(geom.k[kinematics.LEG_JOINT[i]]
+                                   / np.linalg.norm(geom.A[i])),
+                    "twin": {n: float(v) for n, v in zip(param.names, x_tw)
+                             if abs(v - full[PARAMETER_NAMES.index(n)]) > 1e-12},
+                    "chi2_difference": float(np.sum(tw_terms.e ** 2) - np.sum(terms.e ** 2))})
+        out[-1]["indistinguishable"] = bool(abs(out[-1]["chi2_difference"]) < limit)
+    return out
+
 
 def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
              terms: ReducedTerms, flag_sigma: float = 5.0,

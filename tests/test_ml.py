@@ -238,9 +238,17 @@ def test_inverse_point_geometry_is_an_exact_twin_when_gains_are_fitted(model, tr
         p = m.parameterization(names)
         costs.append(float(np.sum(ml.reduced_terms(m, p, p.x0, volts).e ** 2)))
     assert costs[1] == pytest.approx(costs[0], rel=2e-3)
-    # The fit from the blueprint takes the physical one.
+    # The fit from the blueprint takes the physical one, and names both twins.
     res = ml.fit_ml(counts, model, names)
     assert abs(res.model.values["A2y"] - truth.values["A2y"]) < 5.0
+    twins = {t["joint"]: t for t in res.diagnostics["identifiability"]["gain_twins"]}
+    assert set(twins) == {"A1", "A2"} and all(t["indistinguishable"] for t in twins.values())
+    fit = res.model.values
+    lam_fit = fit["k1"] / np.hypot(fit["A2x"], fit["A2y"])
+    assert twins["A2"]["twin"]["A2y"] == pytest.approx(fit["A2y"] * lam_fit ** 2)
+    assert twins["A2"]["twin"]["S3"] == pytest.approx(fit["S3"] * lam_fit, rel=1e-3)
+    assert ml.fit_ml(counts, model, "offsets,gains").diagnostics[
+        "identifiability"]["gain_twins"] == []           # geometry known: no twin
 
 
 # -- the bound and pose rows ---------------------------------------------------------------
