@@ -25,6 +25,17 @@ MAX_EXPOSURE = 2.5
 #: The one complaint `verify` may make on a machine without the install.
 ALLOWED = re.compile(rf"^daqd\.service: Command {re.escape(INSTALLED_DAQD)} is not executable: "
                      r"No such file or directory$")
+#: Where systemd looks for a command given without a path (ExecReload=kill ...).
+SYSTEMD_PATH = "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin"
+#: A slim container may lack procps' kill, which every controller has: then that
+#: complaint is the machine's, not the unit's.
+NO_KILL = (re.compile(r"^daqd\.service: Command kill is not executable: No such file or directory$")
+           if shutil.which("kill", path=SYSTEMD_PATH) is None else None)
+
+
+def unexpected(lines: list[str], allowed: list[re.Pattern]) -> list[str]:
+    patterns = [p for p in (*allowed, NO_KILL) if p is not None]
+    return [line for line in lines if not any(p.match(line) for p in patterns)]
 
 analyze = shutil.which("systemd-analyze")
 needs_analyze = pytest.mark.skipif(analyze is None, reason="systemd-analyze not installed "
@@ -52,9 +63,8 @@ def unit_with_execstart(tmp_path: Path, executable: str) -> Path:
 def test_verify_complains_only_about_the_missing_install():
     result = run_analyze("verify", str(UNIT))
     lines = complaints(result)
-    unexpected = [line for line in lines if not ALLOWED.match(line)]
-    assert unexpected == [], "systemd-analyze verify:\n" + "\n".join(lines)
-    if Path(INSTALLED_DAQD).exists():          # a controller with the install: silent
+    assert unexpected(lines, [ALLOWED]) == [], "systemd-analyze verify:\n" + "\n".join(lines)
+    if Path(INSTALLED_DAQD).exists() and NO_KILL is None:    # a controller: silent
         assert lines == [] and result.returncode == 0
 
 
@@ -64,7 +74,8 @@ def test_verify_is_silent_when_daqd_exists(tmp_path):
     daqd = Path(sys.executable).with_name("daqd")
     assert daqd.exists(), f"{daqd}: the project is not installed in this environment"
     result = run_analyze("verify", str(unit_with_execstart(tmp_path, str(daqd))))
-    assert complaints(result) == [] and result.returncode == 0
+    assert unexpected(complaints(result), []) == []
+    assert NO_KILL is not None or result.returncode == 0
 
 
 @needs_analyze
@@ -99,7 +110,7 @@ def test_serial_only_drop_in_verifies_and_lowers_the_score(tmp_path):
     unit = unit_with_execstart(tmp_path, str(daqd))
     (tmp_path / "daqd.service.d").mkdir()
     shutil.copy(ROOT / "systemd" / "serial-only.conf", tmp_path / "daqd.service.d")
-    assert complaints(run_analyze("verify", str(unit))) == []
+    assert unexpected(complaints(run_analyze("verify", str(unit))), []) == []
     score = exposure(unit)
     assert score < exposure(UNIT)
     recorded = re.findall(r"exposure level for daqd\.service with serial-only\.conf: (\d+\.\d)",
