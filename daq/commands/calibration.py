@@ -528,7 +528,7 @@ def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
     fit = record.fit or {}
     data = fit.get("data", {})
     prev = f"previous v{record.previous}" if record.previous else "first calibration"
-    head = (f"calibration v{record.version} written to {store.path(record.version)} "
+    head = (f"calibration v{record.version} written to {store.path(record.version).absolute()} "
             f"(active; {prev})" if written else
             f"calibration not written (--dry-run); it would be v{record.version} ({prev})")
     out = [head,
