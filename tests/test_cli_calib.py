@@ -124,6 +124,7 @@ def test_too_few_poses(tmp_path, capsys, state, sim):
     (["--gains", "S3=-1"], "--gains: S3 = -1 must be a positive number"),
     (["--gains", "S5=3.7"], "--gains: item 'S5=3.7': expected S1..S4=VALUE"),
     (["--model", "/nonexistent/model.toml"], "/nonexistent/model.toml: cannot read model file"),
+    (["--method", "paper", "--loss", "huber"], "cannot fit: loss='huber' needs method='ml'"),
 ])
 def test_bad_options_are_one_line(tmp_path, capsys, state, sim, args, words):
     p = tmp_path / "ok.csv"
