@@ -11,7 +11,7 @@ daqd inside it:
   zstandard and mcap must live with;
 - ``RestrictAddressFamilies=``: socket() of any other family fails EAFNOSUPPORT;
 - ``NoNewPrivileges=yes`` and ``UMask=``;
-- as root, ``ProtectSystem=strict``: a private mount namespace where everything but
+- where mount namespaces are usable (root), ``ProtectSystem=strict``: a private mount namespace where everything but
   ``/dev``, ``/proc`` and ``/sys`` is read-only, except the state and runtime
   directories (``PrivateTmp=`` and ``ProtectHome=`` are left out: the tests' files
   live in /tmp, and the interpreter may live under /root).
@@ -26,6 +26,7 @@ import contextlib
 import ctypes
 import ctypes.util
 import errno
+import functools
 import json
 import os
 import re
@@ -248,12 +249,24 @@ def sandboxed(policy_file: Path, *argv: str) -> list[str]:
     return [sys.executable, __file__, str(policy_file), *argv]
 
 
-IS_ROOT = os.geteuid() == 0
+@functools.cache
+def can_protect_system() -> bool:
+    """Whether a child may build a private read-only mount namespace (root with
+    CAP_SYS_ADMIN and mount_setattr; not in an unprivileged container). Probed on
+    first use, never at import: the probe itself imports this module."""
+    if os.geteuid() != 0:
+        return False
+    with tempfile.TemporaryDirectory() as d:
+        code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+                f"import test_systemd_sandbox as t; t.protect_system_strict([{d!r}])")
+        return subprocess.run([sys.executable, "-c", code], capture_output=True,
+                              timeout=60).returncode == 0
 
 
 def with_writable(policy_file: Path, tmp_path: Path, writable: list[Path]) -> Path:
-    """The policy plus ``ProtectSystem=strict`` with ``writable`` (as root; else unchanged)."""
-    if not IS_ROOT:
+    """The policy plus ``ProtectSystem=strict`` with ``writable`` (where mount namespaces
+    are usable; else unchanged)."""
+    if not can_protect_system():
         return policy_file
     policy = json.loads(policy_file.read_text())
     policy["writable"] = [str(w) for w in writable]
@@ -297,7 +310,7 @@ def test_the_sandbox_is_enforced(policy_file, tmp_path):
     elsewhere.mkdir()
     outside = probe([], state, elsewhere)
     inside = probe(sandboxed(with_writable(policy_file, tmp_path, [state])), state, elsewhere)
-    if IS_ROOT:                                                # ProtectSystem=strict
+    if can_protect_system():                                        # ProtectSystem=strict
         assert outside["write_elsewhere"] == 0 and inside["write_elsewhere"] == errno.EROFS
         assert inside["write_state"] == 0
     assert outside["inet"] == 0 and inside["inet"] == errno.EAFNOSUPPORT
