@@ -65,7 +65,8 @@ def _poses_arg(text: str) -> str | int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected 'all' or a number of poses, got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"expected 'all' or a number of poses, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive number of poses, got {value}")
     return value
@@ -75,7 +76,7 @@ def _positive_float(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
     return value
