@@ -242,6 +242,13 @@ def policy_from_unit() -> dict:
 def policy_file(tmp_path_factory) -> Path:
     p = tmp_path_factory.mktemp("sandbox") / "policy.json"
     p.write_text(json.dumps(policy_from_unit()))
+    trial = subprocess.run([sys.executable, __file__, str(p), sys.executable, "-c", "pass"],
+                           capture_output=True, text=True, timeout=60)
+    if trial.returncode != 0 and ("seccomp_load" in trial.stderr
+                                  or "PR_SET_NO_NEW_PRIVS" in trial.stderr):
+        pytest.skip(f"this kernel or container refuses seccomp filters: "
+                    f"{trial.stderr.strip().splitlines()[-1]}")
+    assert trial.returncode == 0, trial.stderr
     return p
 
 
