@@ -281,10 +281,10 @@ class _Problem:
     """
 
     def __init__(self, model: ShoulderModel, param: Parameterization, volts: np.ndarray,
-                 cold_check: bool):
+                 cold_check: bool, R0: np.ndarray | None):
         self.model, self.param, self.volts = model, param, volts
         self.cold_check = cold_check
-        self.R_best: np.ndarray | None = None
+        self.R_best = R0
         self.cost_best = math.inf
         self._last: tuple[np.ndarray, ReducedTerms] | None = None
 
@@ -316,9 +316,11 @@ class _Problem:
 
 def _solve(model: ShoulderModel, param: Parameterization, volts: np.ndarray, x0: np.ndarray,
            loss: str, f_scale: float, max_nfev: int, *, cold_check: bool,
-           x0_report: np.ndarray | None = None, before: _Run | None = None) -> _Run:
-    """One least-squares run from ``x0``; ``before`` (an earlier stage) adds its counts."""
-    prob = _Problem(model, param, volts, cold_check)
+           x0_report: np.ndarray | None = None, before: _Run | None = None,
+           R0: np.ndarray | None = None) -> _Run:
+    """One least-squares run from ``x0`` (orientations from ``R0`` if given, else from
+    the sub-chains); ``before`` (an earlier stage) adds its evaluation counts."""
+    prob = _Problem(model, param, volts, cold_check, R0)
     try:
         sol = optimize.least_squares(prob.fun, x0, jac=prob.jac, method="trf", loss=loss,
                                      f_scale=f_scale, x_scale="jac", xtol=1e-10,
@@ -466,11 +468,19 @@ def fit_ml(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str],
                          cold_check=True, x0_report=x0, before=run)
         runs.append(run)
     best = _pick(runs, param.x0)
-    final = best if len(sub) == m else _solve(model, param, volts, best.x, loss, f_scale,
-                                              max_nfev, cold_check=False, before=best)
     keep = np.ones(m, dtype=bool)
-    if loss != "linear":
-        final, keep = _reject(model, param, volts, final, flag_sigma, f_scale, max_nfev)
+    if loss == "linear":
+        final = best if len(sub) == m else _solve(model, param, volts, best.x, loss, f_scale,
+                                                  max_nfev, cold_check=False, before=best)
+    else:
+        # The robust screening solution is close enough to flag outliers on all poses;
+        # the rejection then refits the clean ones.
+        start = best
+        if len(sub) < m:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                start = dataclasses.replace(
+                    best, terms=reduced_terms(model, param, best.x, volts, with_jac=False))
+        final, keep = _reject(model, param, volts, start, flag_sigma, f_scale, max_nfev)
     start_report = _compare_starts(runs, best, param)
     return _result(model, param, volts, final, keep, loss, f_scale, flag_sigma, chi2_alpha,
                    start_report, screened_on=len(sub))
@@ -486,10 +496,10 @@ def _reject(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
     """
     keep = np.abs(run.terms.e) <= flag_sigma
     for _ in range(3):
-        if keep.all() or keep.sum() <= len(run.x):
+        if keep.sum() <= len(run.x):
             break
         inl = _solve(model, param, volts[keep], run.x, "linear", f_scale, max_nfev,
-                     cold_check=False, before=run)
+                     cold_check=False, before=run, R0=run.terms.R[keep])
         with np.errstate(invalid="ignore", divide="ignore"):
             terms = reduced_terms(model, param, inl.x, volts, run.terms.R)
         run = _Run(x0=run.x0, x=inl.x, cost=inl.cost, lsq_status=inl.lsq_status,
@@ -498,6 +508,10 @@ def _reject(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
         if np.array_equal(new, keep):
             break
         keep = new
+    if run.terms.jac is None:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            run = dataclasses.replace(
+                run, terms=reduced_jacobian(model, param, run.x, volts, run.terms))
     return run, keep
 
 
@@ -585,6 +599,10 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
         cov = np.full((n, n), np.nan)
     if status > 0 and not cond < 1e8:
         status, message = -2, ""
+    if keep.sum() <= n:
+        status = -3
+        message = (f"too few usable poses for the number of parameters: {int(keep.sum())} of "
+                   f"{m} poses within {flag_sigma:g} sigma, {n} parameters")
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
     sig_mm = sigma_volts(model) * fitted.gains
     rms_mm = float(np.sqrt(np.mean(ek ** 2)) * np.sqrt(np.mean(sig_mm ** 2)))
