@@ -87,8 +87,12 @@ if [ -n "$add_user" ]; then
     fi
 fi
 
-# 5. enable (and start)
-if [ -z "$root" ]; then
+# 5. enable (and start); staged, only the boot-time link
+if [ -n "$root" ]; then
+    if command -v systemctl >/dev/null 2>&1; then
+        systemctl --root="$root" enable daqd.service
+    fi
+else
     systemctl daemon-reload
     if [ "$start" -eq 1 ]; then
         systemctl enable --now daqd.service

@@ -132,6 +132,24 @@ def test_security_checks_the_hardening_items(tmp_path):
     assert exposure(bare) > 5.0 > MAX_EXPOSURE
 
 
+systemctl = shutil.which("systemctl")
+
+
+@pytest.mark.skipif(systemctl is None, reason="systemctl not installed")
+def test_enable_starts_it_at_boot(tmp_path):
+    # `systemctl enable` needs an [Install] section; offline on a root directory it
+    # makes the same multi-user.target.wants link it makes on a controller
+    units = tmp_path / "etc" / "systemd" / "system"
+    units.mkdir(parents=True)
+    shutil.copy(UNIT, units / "daqd.service")
+    result = subprocess.run([systemctl, f"--root={tmp_path}", "enable", "daqd.service"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "no installation config" not in result.stdout + result.stderr
+    link = units / "multi-user.target.wants" / "daqd.service"
+    assert os.readlink(link) == "/etc/systemd/system/daqd.service"
+
+
 sysusers = shutil.which("systemd-sysusers")
 
 
@@ -193,6 +211,8 @@ def test_install_script_stages_the_layout_the_unit_expects(tmp_path):
     assert (root / "opt/daqd/share/doc/systemd.md").is_file()       # the unit's Documentation=
     assert os.readlink(root / "usr/local/bin/daqctl") == "/opt/daqd/venv/bin/daqctl"
     assert (root / "opt/daqd/venv/bin/daqctl").is_file()
+    if systemctl is not None:                                        # enabled for boot
+        assert (root / "etc/systemd/system/multi-user.target.wants/daqd.service").is_symlink()
     # a second run keeps the configuration an operator edited
     (root / "etc/daqd/daqd.toml").write_text('[driver]\nname = "serial"\nport = "/dev/ttyUSB0"\n')
     assert not (root / "etc/systemd/system/daqd.service.d").exists()
