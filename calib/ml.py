@@ -705,6 +705,8 @@ def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
       (when not fitted) or a drift of its offset along the session (a slipping
       sensor: ``d0_i + beta_i * (k/N - 1/2)``) were added, ``z`` and p-value, and the
       estimated size. They point at the sensor behind an unmodelled effect.
+    - Geometry (when ``A1x A2x A2y`` are not all fitted): the joint score test for
+      freeing them, chi2(q), with the change in mm the data ask for.
     """
     e, nvec = terms.e, terms.nvec
     m, n = len(e), len(param.names)
@@ -721,7 +723,7 @@ def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
             "consistent": bool(p_value >= alpha) if dof > 0 else False,
             "per_sensor": contrib.tolist(), "expected_per_sensor": expected.tolist()}
 
-    sensor_tests = _score_tests(fitted, param, volts, terms, keep, alpha)
+    sensor_tests, geometry_test = _score_tests(fitted, param, volts, terms, keep, alpha)
     share = (nvec[flagged] ** 2).sum(axis=0) if flagged.any() else np.zeros(4)
     idx = np.flatnonzero(flagged)
     flag_report = {
@@ -731,14 +733,20 @@ def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
         "by_sensor": share.tolist(),
     }
     suspects = sorted({t["lvdt"] for t in sensor_tests if t["significant"]})
-    return {"chi2": chi2, "sensor_tests": sensor_tests, "flagged": flag_report,
-            "flagged_sensors": suspects,
-            "unmodelled_effect": (not chi2["consistent"]) or bool(suspects)}
+    geometry_off = bool(geometry_test and geometry_test["significant"])
+    return {"chi2": chi2, "sensor_tests": sensor_tests, "geometry_test": geometry_test,
+            "flagged": flag_report, "flagged_sensors": suspects,
+            "unmodelled_effect": (not chi2["consistent"]) or bool(suspects) or geometry_off}
 
 
 def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
-                 terms: ReducedTerms, keep: np.ndarray, alpha: float) -> list[dict[str, Any]]:
-    """Rao score tests for one extra parameter at a time (see :func:`diagnose`)."""
+                 terms: ReducedTerms, keep: np.ndarray, alpha: float
+                 ) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
+    """Rao score tests: one extra parameter at a time, and the unfitted geometry jointly.
+
+    See :func:`diagnose`. The geometry test frees those of ``A1x A2x A2y`` that are not
+    fitted (with their blueprint ties): chi2 with as many degrees of freedom.
+    """
     e, nvec = terms.e[keep], terms.nvec[keep]
     J = terms.jac[keep]
     full = fitted.full_vector()
@@ -758,7 +766,7 @@ def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarr
     Cp = C - Q @ (Q.T @ C)
     norm2 = np.einsum("ij,ij->j", Cp, Cp)
     score = Cp.T @ e
-    out = []
+    out: list[dict[str, Any]] = []
     bonferroni = alpha / len(labels)
     for j, (lvdt, kind) in enumerate(labels):
         if norm2[j] <= 1e-12 * max(m, 1):
@@ -770,7 +778,21 @@ def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarr
                     "estimate": size, "std": float(1.0 / math.sqrt(norm2[j])),
                     "unit": "relative" if kind == "gain" else "mm over the session",
                     "significant": bool(p < bonferroni)})
-    return out
+    return out, _geometry_test(fitted, param, per_leg, Q, e, alpha)
+
+
+def _geometry_test(fitted: ShoulderModel, param: Parameterization, per_leg: np.ndarray,
+                   Q: np.ndarray, e: np.ndarray, alpha: float) -> dict[str, Any] | None:
+    missing = tuple(n for n in ("A1x", "A2x", "A2y") if n not in param.names)
+    if not missing:
+        return None
+    C = per_leg @ fitted.parameterization(missing).T
+    Cp = C - Q @ (Q.T @ C)
+    step, *_ = np.linalg.lstsq(Cp, -e, rcond=None)
+    stat = float(np.sum((Cp @ step) ** 2))
+    p = float(stats.chi2.sf(stat, len(missing)))
+    return {"params": list(missing), "statistic": stat, "dof": len(missing), "p_value": p,
+            "estimate_mm": dict(zip(missing, step.tolist())), "significant": bool(p < alpha)}
 
 
 # -- for pose selection and the simulator ----------------------------------------------------

@@ -296,3 +296,17 @@ def test_too_few_poses_is_a_result_not_an_exception(model, session):
     res = ml.fit_ml(session.counts[:7], model, OG)
     assert res.status == -3 and not res.success
     assert "7 poses, 7 parameters" in res.message
+
+
+def test_geometry_test_flags_a_wrong_blueprint_and_sizes_it(model):
+    ses = simulate(model, 300.0, truth=TABLE1_TRUTH, seed=5)
+    wrong = ml.fit_ml(ses.counts, model, "offsets")          # blueprint A: 0.1-0.3 mm off
+    g = wrong.diagnostics["geometry_test"]
+    assert g["significant"] and g["dof"] == 3 and wrong.diagnostics["unmodelled_effect"]
+    for name in ("A1x", "A2x", "A2y"):
+        assert g["estimate_mm"][name] == pytest.approx(
+            TABLE1_TRUTH[name] - model.values[name], abs=0.06)
+    right = ml.fit_ml(ses.counts, model.with_values(
+        {n: TABLE1_TRUTH[n] for n in ("A1x", "A2x", "A2y")}), "offsets")
+    assert not right.diagnostics["geometry_test"]["significant"]
+    assert ml.fit_ml(ses.counts[::10], model, OG).diagnostics["geometry_test"] is None
