@@ -235,6 +235,24 @@ def test_no_ready_when_the_driver_cannot_open(tmp_path, short_dir, notify, stop_
     assert any("driver.faults.dead_channel" in line for line in err), err
 
 
+def test_no_ready_while_no_sample_arrives_and_sigterm_still_stops(
+        tmp_path, short_dir, notify, stop_at_end):
+    # a loop stuck before its first sample never reports ready: TimeoutStartSec= is what
+    # catches it, and the SIGTERM systemd then sends ends it cleanly
+    cfg = write_config(tmp_path, short_dir / "run", extra="[driver.faults]\nhang_after_s = 0")
+    proc = start_daqd(cfg, notify, tmp_path)
+    stop_at_end(proc)
+    deadline = time.monotonic() + 60
+    while "hang_after_s" not in stderr_of(tmp_path):
+        assert proc.poll() is None and time.monotonic() < deadline, stderr_of(tmp_path)
+        time.sleep(0.1)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60) == 0, stderr_of(tmp_path)
+    assert not any("READY" in d.fields for d in [*notify.log, *iter(lambda: notify.receive(0.1),
+                                                                    None)])
+
+
 def read_session(path: Path):
     """(raw seqs, raw log times, /daq/log entries) from a complete MCAP file."""
     with open(path, "rb") as f:
