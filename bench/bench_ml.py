@@ -28,19 +28,28 @@ from calib.model import default_model, parse_param_list
 from calib.simulate import TABLE1_TRUTH, simulate
 
 NAMES = parse_param_list("offsets,geometry")
-CASES = {  # label -> (seconds simulated, samples used, how)
-    "450 spread": (600.0, 450, "spread"),
-    "5,000": (250.0, 5000, "consecutive"),
+CASES = {  # label -> (seconds simulated, samples used, how, outlier fraction)
+    "450 spread": (600.0, 450, "spread", 0.0),
+    "5,000": (250.0, 5000, "consecutive", 0.0),
+    "5,000, 1 % outliers, soft_l1": (250.0, 5000, "consecutive", 0.01),
 }
 
 
-def _data(model, seconds: float, n: int, how: str, seed: int):
+def _data(model, seconds: float, n: int, how: str, outliers: float, seed: int):
+    """Counts, true orientations and truth; ``outliers``: that fraction of samples gets
+    one channel replaced by a uniformly random count."""
     ses = simulate(model, seconds, truth=TABLE1_TRUTH, seed=seed)
     if how == "spread":
         idx = np.linspace(0, len(ses.counts) - 1, n).round().astype(int)
     else:
         idx = np.arange(n)
-    return ses.counts[idx], ses.R_true[idx], ses.truth
+    counts = ses.counts[idx].copy()
+    if outliers:
+        rng = np.random.default_rng(seed)
+        k = int(round(outliers * n))
+        rows = rng.choice(n, k, replace=False)
+        counts[rows, rng.integers(0, 4, k)] = rng.integers(0, model.counts_max + 1, k)
+    return counts, ses.R_true[idx], ses.truth
 
 
 def _paper():
@@ -51,21 +60,23 @@ def _paper():
     return fit_paper
 
 
-def monte_carlo(sets: int, seed0: int) -> dict:
+def monte_carlo(sets: int, seed0: int, cases: list[str]) -> dict:
     model = default_model()
     fit_paper = _paper()
     out = {}
-    for label, (secs, n, how) in CASES.items():
+    for label in cases:
+        secs, n, how, outliers = CASES[label]
         err = {"ml": [], "paper": []}
         rep = {"ml": [], "paper": []}
         fails = {"ml": 0, "paper": 0}
         crb_var, times = [], {"ml": [], "paper": []}
         for s in range(sets):
-            counts, R, truth = _data(model, secs, n, how, seed0 + s)
+            counts, R, truth = _data(model, secs, n, how, outliers, seed0 + s)
             x_true = truth.vector(NAMES)
             crb_var.append(np.diag(ml.cramer_rao(truth, R, NAMES)))
-            methods = {"ml": lambda c: ml.fit_ml(c, model, NAMES)}
-            if fit_paper is not None:
+            loss = "soft_l1" if outliers else "linear"
+            methods = {"ml": lambda c: ml.fit_ml(c, model, NAMES, loss=loss)}
+            if fit_paper is not None and not outliers:     # plain least squares only
                 methods["paper"] = lambda c: fit_paper(c, model, NAMES)
             for name, fit in methods.items():
                 t0 = time.perf_counter()
@@ -132,7 +143,10 @@ def report(mc: dict, tm: list, quick: bool) -> str:
              "session (the paper's 450 poses were spread over the workspace; 450 "
              "consecutive samples at 20 Hz barely move). \"5,000\": 250 s of consecutive "
              "samples. CRB: the Cramer-Rao standard deviation, RMS over the same data "
-             "sets. ratio = RMS error / CRB. Errors in mm.", ""]
+             "sets. ratio = RMS error / CRB. Errors in mm. With outliers: 1 % of the "
+             "samples have one channel replaced by a random count; `ml` with "
+             "`loss=\"soft_l1\"` (then rejection beyond 5 sigma), the paper's method "
+             "has no robust loss.", ""]
     for label, row in mc.items():
         has_paper = "paper" in row
         lines.append(f"### {label} ({row['sets']} data sets; failed fits: ml "
@@ -174,10 +188,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sets", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--only", choices=("mc", "timing"), help="run one part only")
+    ap.add_argument("--case", action="append", choices=list(CASES),
+                    help="Monte Carlo case (repeatable; default all)")
     ap.add_argument("--out", help="also write the section to this file")
     args = ap.parse_args(argv)
     sets = 10 if args.quick else args.sets
-    mc = monte_carlo(sets, args.seed) if args.only != "timing" else {}
+    mc = monte_carlo(sets, args.seed, args.case or list(CASES)) if args.only != "timing" else {}
     tm = timing(1 if args.quick else 3) if args.only != "mc" else []
     text = report(mc, tm, args.quick)
     print(text)
