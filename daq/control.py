@@ -174,7 +174,7 @@ class ControlServer:
         self.requests += 1
         try:
             req = json.loads(line.decode("utf-8"))
-        except (UnicodeDecodeError, ValueError) as exc:
+        except (UnicodeDecodeError, ValueError, RecursionError) as exc:
             return {"ok": False, "error": f"not a JSON line: {exc}"}
         if not isinstance(req, dict):
             return {"ok": False, "error": f"expected a JSON object, got {type(req).__name__}"}

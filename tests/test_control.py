@@ -58,6 +58,7 @@ def test_requests_and_replies_as_json_lines(server):
 @pytest.mark.parametrize("payload, needle", [
     (b"\xff\xfe\n", "not a JSON line"),
     (b"{not json\n", "not a JSON line"),
+    (b"[" * 1000 + b"\n", "not a JSON line"),               # nested beyond the parser's limit
     (b"[1]\n", "expected a JSON object"),
     (b'"cmd"\n', "expected a JSON object"),
     (b'{"args": 1}\n', "missing \\\"cmd\\\""),
