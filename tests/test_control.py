@@ -148,3 +148,25 @@ def test_refuses_to_replace_a_file_that_is_not_a_socket(tmp_path):
     with pytest.raises(ControlError, match="not a socket"):
         ControlServer(path, handler).start()
     assert path.read_text() == "precious"
+
+
+def test_random_request_lines_always_get_one_reply(tmp_path):
+    from hypothesis import HealthCheck, given, settings, strategies as st
+
+    s = ControlServer(tmp_path / "fuzz.sock", handler, max_request_bytes=1024)
+    s.start()
+    try:
+        @settings(max_examples=60, deadline=None,
+                  suppress_health_check=[HealthCheck.function_scoped_fixture])
+        @given(st.binary(max_size=600).map(lambda b: b.replace(b"\n", b" ")))
+        def one_line_one_reply(line):
+            replies = exchange(s.path, line + b"\n")
+            if line.strip():
+                assert len(replies) == 1 and isinstance(replies[0]["ok"], bool)
+            else:
+                assert replies == []                     # blank lines are skipped
+
+        one_line_one_reply()
+        assert request(s.path, "echo", alive=True) == {"alive": True}
+    finally:
+        s.close()
