@@ -37,12 +37,13 @@ from scipy import optimize, stats
 from . import kinematics
 from .model import (GAINS, OFFSETS, PARAMETER_NAMES, Parameterization, ShoulderModel,
                     parse_param_list)
-from .result import CalibResult
+from .result import STATUS_MESSAGES, CalibResult
 from .sensors import counts_to_volts
 
 __all__ = [
-    "LOSSES", "sigma_volts", "leg_residuals", "reduced_terms", "ReducedTerms",
-    "fit_ml", "pose_jacobian", "cramer_rao", "check_counts", "scaled_conditioning",
+    "LOSSES", "sigma_volts", "check_counts", "leg_residuals", "ReducedTerms",
+    "reduced_terms", "reduced_jacobian", "scaled_conditioning", "fit_ml", "diagnose",
+    "gain_twins", "pose_jacobian", "cramer_rao",
 ]
 
 #: Robust losses accepted by :func:`fit_ml` (those of ``scipy.optimize.least_squares``
@@ -591,7 +592,7 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
         fitted.geometry()
     except ValueError:
         fitted, status, message = model, -1, ""
-    if finite:
+    if finite and keep.sum() > n:
         smin, cond, svals, vt = scaled_conditioning(Jk)
         cov = np.linalg.pinv(Jk.T @ Jk, rcond=1e-14, hermitian=True)
     else:
@@ -613,7 +614,7 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
     if finite:
         diagnostics.update(diagnose(fitted, param, volts, t, flag_sigma, alpha))
     diagnostics["identifiability"] = _identifiability(param.names, svals, vt, cond, smin)
-    if finite and status > 0:
+    if status > 0:
         diagnostics["identifiability"]["gain_twins"] = gain_twins(
             fitted, param, volts[keep], dataclasses.replace(
                 t, e=t.e[keep], jac=Jk, r=t.r[keep], nvec=t.nvec[keep], R=t.R[keep],
@@ -622,7 +623,8 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
     diagnostics["screened_on_poses"] = screened_on
     diagnostics["inner_unconverged_poses"] = int(np.sum(~t.inner_converged))
     if start_report.get("starts_disagree") and status > 0:
-        message = (message or "converged") + "; warning: starts reached different optima"
+        message = ((message or STATUS_MESSAGES[status])
+                   + "; warning: starts reached different optima the data cannot tell apart")
     res = CalibResult(
         method="ml", names=param.names, x=run.x.copy(), std=std, cov=cov, model=fitted,
         status=status, iterations=run.njev, nfev=run.nfev, residual_rms_mm=rms_mm,
