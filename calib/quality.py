@@ -21,7 +21,9 @@ channel as ``LVDT n``:
   section 3.2), so ``m`` poses bound the rank of the identification Jacobian by ``m``;
 - too little motion: a channel whose 5th-95th percentile span covers less than
   ``min_span_fraction`` of the A/D range (information grows with pose diversity,
-  not with samples taken at rest; paper section 4.1.3).
+  not with samples taken at rest; paper section 4.1.3);
+- unresponsive: a channel that barely varies (under a quarter of that span) while
+  another covers three times it: a live but detached sensor, or a floating input.
 
 Samples with a clipped count or a fault bit, below those limits, are left out of
 the fit (``usable``) with a warning. The functions are pure: they report, and the
@@ -308,15 +310,28 @@ def check_samples(counts: np.ndarray, *, n_params: int, counts_max: int = 4095,
             "poses", f"too few distinct poses: {poses} among {m} samples, need at least "
             f"{need} for {n_params} parameters (move the shoulder through its workspace)",
             None, {"poses": poses, "required": need, "n_params": n_params}))
-    low = [(s.lvdt, s.p95 - s.p5) for j, s in enumerate(stats)
-           if m and not channel_bad[j] and s.p95 - s.p5 < span_min]
+    used = np.array([s.p95 - s.p5 for s in stats]) if m else np.zeros(4)
+    widest = int(np.argmax(used))
+    low = []
+    for j, s in enumerate(stats):
+        span = float(used[j])
+        if not m or channel_bad[j] or span >= span_min:
+            continue
+        if used[widest] >= 3 * span_min and span < span_min / 4:
+            problems.append(Problem(
+                "unresponsive", f"LVDT {j + 1} does not follow the motion: it spans "
+                f"{span:.0f} counts while LVDT {widest + 1} spans {used[widest]:.0f} "
+                "(5th to 95th percentile; a detached core or a broken cable?)", j + 1,
+                {"span_counts": span, "widest_span_counts": float(used[widest])}))
+        else:
+            low.append((j + 1, span))
     if low:
         names = ", ".join(str(i) for i, _ in low)
-        spans = ", ".join(f"{v:.0f}" for _, v in low)
+        spans_text = ", ".join(f"{v:.0f}" for _, v in low)
         verb = "spans" if len(low) == 1 else "span"
         problems.append(Problem(
-            "motion", f"too little motion: LVDT {names} {verb} {spans} counts between the "
-            f"5th and 95th percentiles, need {span_min:.0f} "
+            "motion", f"too little motion: LVDT {names} {verb} {spans_text} counts between "
+            f"the 5th and 95th percentiles, need {span_min:.0f} "
             f"({_pct(limits.min_span_fraction)} of the A/D range)",
             low[0][0] if len(low) == 1 else None,
             {**{f"span_counts_lvdt{i}": v for i, v in low}, "required": span_min}))

@@ -178,3 +178,15 @@ def test_a_resting_arm_on_a_quiet_converter_is_too_little_motion_not_dead(model)
     r = check_samples(c, n_params=4)
     assert [p.kind for p in r.problems] == ["poses", "motion"]
     assert "too little motion: LVDT 1, 2, 3, 4 span 0, 0, 0, 0 counts" in r.summary()
+
+
+def test_a_channel_that_only_shows_noise_while_the_others_move(model):
+    """A detached core or an open input: noise of a few counts, no motion."""
+    sim = simulate(model, 60.0, seed=15)
+    c = sim.counts.copy()
+    c[:, 0] = 2048 + np.random.default_rng(3).integers(-12, 13, len(c))
+    r = check_samples(c, n_params=4)
+    assert _kinds(r) == [("unresponsive", 1)]
+    msg = r.problems[0].message
+    assert msg.startswith("LVDT 1 does not follow the motion: it spans ")
+    assert "a detached core or a broken cable?" in msg
