@@ -46,6 +46,9 @@ __all__ = ["SessionError", "SessionInfo", "StateLock", "SplitPolicy", "SessionWr
 #: MCAP header profile of our session files (not a registered ROS profile).
 PROFILE = "shoulder-daq"
 
+#: How often (ns) an open session's index is rewritten with its progress.
+INDEX_PERIOD_NS = 5_000_000_000
+
 _NAME_RE = re.compile(r"[^\x00-\x1f\x7f/\\]{1,80}")
 _ID_RE = re.compile(r"\d{8}T\d{6}Z(-\d+)?")
 
@@ -308,6 +311,7 @@ class SessionWriter:
         self.chunk_size = chunk_size_kb * 1024
         self.chunk_ns = int(chunk_seconds * 1e9)
         self._last_flush_ns = time.monotonic_ns()
+        self._last_index_ns = self._last_flush_ns
         self.fsync = fsync
         self._writer: Writer | None = None
         self._file = None
@@ -451,8 +455,12 @@ class SessionWriter:
         if self._writer is None:
             return
         self._writer.flush()
-        self._last_flush_ns = time.monotonic_ns()
+        now = time.monotonic_ns()
+        self._last_flush_ns = now
         self._sync()
+        if now - self._last_index_ns >= INDEX_PERIOD_NS:      # 'sessions list' while recording
+            write_info(self.sessions_dir, self.info)
+            self._last_index_ns = now
 
     def _sync(self) -> None:
         self._file.flush()

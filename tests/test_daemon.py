@@ -226,9 +226,11 @@ def test_ten_second_session_is_complete_valid_and_readable_by_foxglove_reader(da
 def test_kill9_loses_at_most_a_second_and_start_recovers(daqd, tmp_path):
     daqd.start()
     info = daqd.call("record_start", name="crash")
-    time.sleep(4.0)
+    time.sleep(5.8)
     rec = daqd.call("status")["recording"]
     assert rec["recording"]
+    progress = json.loads(daqd.ctl("sessions", "list", "--json").stdout)[0]
+    assert progress["status"] == "recording" and progress["samples"] >= 80   # index kept fresh
     daqd.proc.send_signal(signal.SIGKILL)
     t_kill = time.time_ns()
     daqd.proc.wait(10)
