@@ -25,6 +25,13 @@ def state(tmp_path):
     return tmp_path / "state"
 
 
+@pytest.fixture(autouse=True)
+def _no_system_config(monkeypatch, tmp_path):
+    """Hermetic: no /etc/daqd/daqd.toml or $DAQD_CONFIG of the machine running the tests."""
+    monkeypatch.delenv("DAQD_CONFIG", raising=False)
+    monkeypatch.setattr("daq.config.DEFAULT_CONFIG", tmp_path / "no-system-config.toml")
+
+
 def run(capsys, *argv):
     code = main([str(a) for a in argv])
     out, err = capsys.readouterr()

@@ -26,6 +26,13 @@ DAQCTL = Path(sys.executable).with_name("daqctl")
 OFFSETS = ["d01", "d02", "d03", "d04"]
 
 
+@pytest.fixture(autouse=True)
+def _no_system_config(monkeypatch, tmp_path):
+    """Hermetic: no /etc/daqd/daqd.toml or $DAQD_CONFIG of the machine running the tests."""
+    monkeypatch.delenv("DAQD_CONFIG", raising=False)
+    monkeypatch.setattr("daq.config.DEFAULT_CONFIG", tmp_path / "no-system-config.toml")
+
+
 def run(capsys, *argv):
     code = main([str(a) for a in argv])
     out, err = capsys.readouterr()
@@ -313,7 +320,9 @@ def test_a_running_daemon_is_told_to_reload(tmp_path, capsys, replaced):
 
 
 def test_the_real_executable(tmp_path):
-    env = {**os.environ, "DAQD_CONFIG": ""}
+    cfg = tmp_path / "daqd.toml"                       # hermetic: an empty configuration
+    cfg.write_text("")
+    env = {**os.environ, "DAQD_CONFIG": str(cfg)}
     sim = subprocess.run([DAQCTL, "simulate", "--seconds", "60", "--out", tmp_path / "s.mcap",
                           "--truth", "d02=95.5", "--seed", "3"], capture_output=True,
                          text=True, env=env, timeout=120)
