@@ -101,6 +101,32 @@ def monte_carlo(sets: int, seed0: int, cases: list[str]) -> dict:
     return out
 
 
+def identifiability(seconds: tuple[float, ...] = (300.0, 3600.0)) -> str:
+    """Markdown table: sigma_min, condition and Cramer-Rao std per parameter set.
+
+    Gains among the parameters (docs/ml.md, "Gains as parameters"). One session of
+    hand motion, Table-1 truth; the reduced Jacobian at the truth.
+    """
+    model = default_model()
+    ses = simulate(model, max(seconds), truth=TABLE1_TRUTH, seed=3)
+    truth = ses.truth
+    lines = ["| parameters | seconds | sigma_min | condition | std d0 (mm) | std S (mm/V) |",
+             "|---|---|---|---|---|---|"]
+    for spec in ("offsets", "offsets,geometry", "offsets,gains", "offsets,geometry,gains",
+                 "offsets,geometry,gains,k"):
+        names = parse_param_list(spec)
+        for secs in seconds:
+            n = int(secs * model.rate_hz)
+            std = np.sqrt(np.diag(ml.cramer_rao(truth, ses.R_true[:n], names)))
+            smin, cond, _, _ = ml.scaled_conditioning(
+                ml.pose_jacobian(ses.counts[:n], truth, names)[:, 0])
+            d0 = np.mean([s for nm, s in zip(names, std) if nm.startswith("d0")])
+            s_ = [s for nm, s in zip(names, std) if nm.startswith("S")]
+            lines.append(f"| {spec} | {secs:g} | {smin:.3g} | {cond:.3g} | {d0:.4f} | "
+                         + (f"{np.mean(s_):.4f}" if s_ else "-") + " |")
+    return "\n".join(lines) + "\n"
+
+
 def timing(repeats: int) -> list[tuple[int, float, float, float]]:
     """(samples, median seconds, peak traced MB, max sigma error) of ``ml`` on all samples."""
     model = default_model()
@@ -187,12 +213,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="10 data sets, one timing run")
     ap.add_argument("--sets", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1000)
-    ap.add_argument("--only", choices=("mc", "timing"), help="run one part only")
+    ap.add_argument("--only", choices=("mc", "timing", "identifiability"),
+                    help="run one part only")
     ap.add_argument("--case", action="append", choices=list(CASES),
                     help="Monte Carlo case (repeatable; default all)")
     ap.add_argument("--out", help="also write the section to this file")
     args = ap.parse_args(argv)
     sets = 10 if args.quick else args.sets
+    if args.only == "identifiability":
+        print(identifiability())
+        return 0
     mc = monte_carlo(sets, args.seed, args.case or list(CASES)) if args.only != "timing" else {}
     tm = timing(1 if args.quick else 3) if args.only != "mc" else []
     text = report(mc, tm, args.quick)
