@@ -6,15 +6,17 @@ rejects. When the port fails (a USB adapter unplugged: the device node and its
 ``/dev/serial/by-id`` link vanish, and may come back as another node behind the same
 link), the driver reopens the configured path with exponential backoff inside
 :meth:`read`, emitting an event on loss and on recovery; the samples lost meanwhile
-show as a gap on the next sample. Bytes the OS buffered between the device's return
-and the reopen are kept (pyserial would discard them), so they come late, stamped
-when read, rather than not at all.
+show as a gap on the next sample. Bytes the OS buffered before an open are kept
+(pyserial would discard them), so they come late, stamped when read, rather than not
+at all.
 
 ``[driver]`` keys: ``port`` (required), ``baudrate`` (115200), ``framing``
 (``binary`` | ``ascii`` | ``auto``; default ``binary``), ``rate_hz`` (20, the board's
 nominal rate, to tell a seq wrap from an outage), ``exclusive`` (true),
 ``reconnect_min_s`` (0.1) and ``reconnect_max_s`` (2) for the backoff, ``wait_for_port``
-(false: a port that cannot be opened at start is an error; true: keep trying).
+(false: a port that cannot be opened at start is an error; true: keep trying),
+``flush_on_open`` (false: bytes the port held before the first open are kept, see
+:class:`_Port`; true: discarded, as pyserial does).
 
 ``read(timeout)`` polls the port in slices of 50 ms, so it may return up to that much
 after ``timeout``; a frame is returned as soon as its last byte is in.
@@ -41,10 +43,12 @@ _POLL_S = 0.05
 class _Port(pyserial.Serial):
     """pyserial's port, optionally opened without discarding what the OS buffered.
 
-    pyserial flushes the input on open. At start that drops stale bytes of unknown
-    age, as it should; after a reconnect the buffered bytes are samples the board sent
-    while the driver was backing off (a pty, or an adapter that buffers), so they are
-    kept: they arrive late, but they are not lost.
+    pyserial flushes the input on open. What a port holds before it is opened can
+    only have come from the board (a USB adapter holds nothing; a pty holds what its
+    master wrote), so by default it is kept: those samples arrive late, stamped when
+    read, but none is lost. ``flush_on_open`` restores pyserial's flush for the first
+    open; a reopen after an outage never flushes (that would drop samples the board
+    sent while the driver was backing off).
     """
 
     keep_input_on_open = False
@@ -70,11 +74,12 @@ class SerialDriver(Driver):
     seq_modulus = 65536
     KEYS = {"port": str, "baudrate": int, "framing": str, "rate_hz": (int, float),
             "exclusive": bool, "reconnect_min_s": (int, float), "reconnect_max_s": (int, float),
-            "wait_for_port": bool}
+            "wait_for_port": bool, "flush_on_open": bool}
 
     def __init__(self, port: str, *, baudrate: int = 115200, framing: str = "binary",
                  rate_hz: float = 20.0, exclusive: bool = True, reconnect_min_s: float = 0.1,
-                 reconnect_max_s: float = 2.0, wait_for_port: bool = False) -> None:
+                 reconnect_max_s: float = 2.0, wait_for_port: bool = False,
+                 flush_on_open: bool = False) -> None:
         self.port = port
         self.baudrate = baudrate
         self.framing = framing
@@ -88,7 +93,7 @@ class SerialDriver(Driver):
         self._lost_at: float | None = None
         self._ser: pyserial.Serial | None = None
         try:
-            self._ser = self._open()
+            self._ser = self._open(keep_input=not flush_on_open)
         except DriverIOError as exc:
             if not wait_for_port:
                 raise

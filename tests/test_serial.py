@@ -10,6 +10,10 @@ driver reopened it is kept); the driver's ``gap`` on each sample equals the seqs
 from __future__ import annotations
 
 import threading
+import json
+import subprocess
+import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -164,3 +168,52 @@ def test_close_from_another_thread_ends_a_blocked_read(link):
         t.join(5)
         assert not t.is_alive() and result == [None]
         assert drv.stats.reconnects == 0 and drv.pop_events() == []
+
+
+#: A board written from spec 5.1 alone (no code shared with drivers/), which handles its
+#: pty unlike our emulator: it does not keep the slave open, and it starts streaming at
+#: once, before any reader has opened the port.
+INDEPENDENT_BOARD = textwrap.dedent("""\
+    import binascii, json, os, struct, sys, time, tty
+    link, log, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    name = os.ttyname(slave)
+    os.close(slave)
+    os.symlink(name, link)
+    out = open(log, "w")
+    t0 = time.monotonic()
+    for k in range(n):
+        time.sleep(max(0.0, t0 + k / 100 - time.monotonic()))
+        counts = [(k * 7 + i * 1000) % 4096 for i in range(4)]
+        body = struct.pack("<H4HB", (k + 65500) % 65536, *counts, k % 3)
+        os.write(master, b"\\xa5\\x5a" + body
+                 + struct.pack("<H", binascii.crc_hqx(body, 0xFFFF)))
+        out.write(json.dumps([(k + 65500) % 65536, counts, k % 3]) + "\\n")
+        out.flush()
+    time.sleep(60)
+    """)
+
+
+@pytest.mark.parametrize("flush", [False, True])
+def test_independent_board_nothing_missing_from_its_first_sample(tmp_path, flush):
+    script, link, log = tmp_path / "board.py", tmp_path / "ttyINDEP", tmp_path / "sent.jsonl"
+    script.write_text(INDEPENDENT_BOARD)
+    board = subprocess.Popen([sys.executable, str(script), str(link), str(log), "150"])
+    try:
+        while not log.exists() or len(log.read_text().splitlines()) < 20:
+            assert board.poll() is None, "the board died"
+            time.sleep(0.01)                   # it is streaming, and nobody reads yet
+        with open_driver({"name": "serial", "port": str(link), "rate_hz": 100.0,
+                          "flush_on_open": flush}) as drv:
+            got = collect(drv, 150, limit_s=3.0 if flush else 20.0)
+            assert drv.stats.gaps == 0 and drv.stats.bytes_skipped == 0
+    finally:
+        board.kill()
+        board.wait()
+    sent = [json.loads(line) for line in log.read_text().splitlines()]
+    received = [[s.seq, list(s.counts), s.status] for s in got]
+    if flush:                                  # what it sent before the open is gone
+        assert len(received) <= 130 and received == sent[-len(received):]
+    else:                                      # all of it, from seq 65500 through the wrap
+        assert received == sent
