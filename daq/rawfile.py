@@ -16,10 +16,10 @@ MCAP one is deliberately minimal (one channel, inline JSON schema, zstd chunks).
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
-import struct
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -340,8 +340,8 @@ def _atomic_write(path: Path, data: bytes) -> None:
 def read_mcap(path: str | os.PathLike) -> RawSamples:
     """Read the ``/lvdt/raw`` messages of an MCAP session (spec section 3).
 
-    Records are read in file order, so a file cut short (no summary, no footer)
-    yields its samples up to the last complete chunk, with a warning.
+    Records are read in file order, so a file cut short (no summary, no footer, no
+    closing magic) yields its samples up to the last complete chunk, with a warning.
 
     Raises
     ------
@@ -350,53 +350,44 @@ def read_mcap(path: str | os.PathLike) -> RawSamples:
         channel or no samples, or holds a message that is not a valid raw sample
         (naming its index and log time).
     """
-    from mcap.exceptions import McapError
     from mcap.stream_reader import CRCValidationError, StreamReader
 
     p = Path(path)
     try:
-        f = open(p, "rb")
-    except OSError as exc:
+        data = p.read_bytes()        # sessions are MBs; a damaged length field then never
+    except OSError as exc:           # makes the library allocate what the file lacks
         raise RawFileError(f"{p}: cannot read: {exc.strerror or exc}") from None
-    with f:
-        size = os.fstat(f.fileno()).st_size
-        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-            raise RawFileError(f"{p}: not an MCAP file (bad magic bytes)")
-        f.seek(0)
-        reader = StreamReader(f, validate_crcs=True, record_size_limit=1 << 30)
-        collected = _Collector(p)
-        warnings: list[str] = []
-        complete = False
-        try:
-            for record in reader.records:
-                complete = collected.take(record) or complete
-        except CRCValidationError as exc:
-            raise RawFileError(f"{p}: corrupt MCAP at byte {f.tell()}: {exc}") from None
-        except RawFileError:
-            raise
-        except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError,
-                _zstd_error()) as exc:
-            if f.tell() < size:
-                raise RawFileError(f"{p}: corrupt MCAP at byte {f.tell()} of {size}: "
-                                   f"{_reason(exc)}") from None
-            if not collected.messages:
-                raise RawFileError(f"{p}: truncated MCAP with no complete {RAW_TOPIC} "
-                                   f"message (cut at byte {size})") from None
-            warnings.append(f"{p}: MCAP truncated at byte {size} (no summary, the writer "
-                            f"did not finish); read {len(collected.messages)} samples up "
-                            "to the cut")
-        else:
-            if not complete:
-                warnings.append(f"{p}: MCAP has no footer; read up to its end")
-    return collected.samples(tuple(warnings))
-
-
-def _zstd_error() -> type[BaseException]:
+    if not data.startswith(MCAP_MAGIC):
+        raise RawFileError(f"{p}: not an MCAP file (bad magic bytes)")
+    size = len(data)
+    stream = io.BytesIO(data)
+    reader = StreamReader(stream, validate_crcs=True)
+    collected = _Collector(p)
+    warnings: list[str] = []
+    complete = False
     try:
-        import zstandard
-    except ImportError:  # pragma: no cover - zstandard is a core dependency
-        return ValueError
-    return zstandard.ZstdError
+        for record in reader.records:
+            complete = collected.take(record) or complete
+    except CRCValidationError as exc:
+        raise RawFileError(f"{p}: corrupt MCAP at byte {stream.tell()}: {exc}") from None
+    except RawFileError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any failure of the parser on these bytes
+        # A file cut short stops inside its last record and lacks the closing magic;
+        # a failure before the end, or in a file the writer finished, is damage.
+        if stream.tell() < size or data.endswith(MCAP_MAGIC):
+            raise RawFileError(f"{p}: corrupt MCAP at byte {stream.tell()} of {size}: "
+                               f"{_reason(exc)}") from None
+        if not collected.messages:
+            raise RawFileError(f"{p}: truncated MCAP with no complete {RAW_TOPIC} "
+                               f"message (cut at byte {size})") from None
+        warnings.append(f"{p}: MCAP truncated at byte {size} (no summary, the writer "
+                        f"did not finish); read {len(collected.messages)} samples up "
+                        "to the cut")
+    else:
+        if not complete:
+            warnings.append(f"{p}: MCAP has no footer; read up to its end")
+    return collected.samples(tuple(warnings))
 
 
 def _reason(exc: BaseException) -> str:
