@@ -134,9 +134,12 @@ class CalibrationRecord:
         notes = doc.get("notes", [])
         if not isinstance(notes, list) or not all(isinstance(n, str) for n in notes):
             raise StoreError(f"{source}: key notes: expected a list of strings")
-        return cls(version=version, created=str(doc.get("created", "")), parameters=params,
+        for key in ("created", "model_source", "data_source"):
+            if doc.get(key) is not None and not isinstance(doc[key], str):
+                raise StoreError(f"{source}: key {key}: expected a string, got {doc[key]!r}")
+        return cls(version=version, created=doc.get("created") or "", parameters=params,
                    std=std, identified=tuple(identified), fit=fit,
-                   model_source=str(doc.get("model_source", "")),
+                   model_source=doc.get("model_source") or "",
                    data_source=doc.get("data_source"), notes=tuple(notes), previous=previous)
 
     def to_model(self, base: ShoulderModel) -> ShoulderModel:

@@ -173,3 +173,31 @@ def test_a_value_json_cannot_hold_is_a_store_error(tmp_path, model):
         store.write(parameters=model.as_dict(), std={}, identified=["d01"],
                     fit={"condition": float("inf")})
     assert store.versions() == []
+
+
+def test_any_json_in_a_version_file_is_a_record_or_a_store_error(tmp_path, model):
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    store = CalibrationStore(tmp_path)
+    good = json.loads(store.path(_write(store, model).version).read_text())
+    scalars = st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=5))
+    values = st.recursive(scalars, lambda inner: st.lists(inner, max_size=3)
+                          | st.dictionaries(st.text(max_size=4), inner, max_size=3), max_leaves=6)
+
+    @settings(max_examples=200, deadline=None,
+              suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(key=st.sampled_from(sorted(good)), value=values)
+    def check(key, value):
+        doc = dict(good, **{key: value})
+        store.path(1).write_text(json.dumps(doc))
+        try:
+            rec = store.get(1)
+        except StoreError as exc:
+            assert str(store.path(1)) in str(exc)
+            return
+        assert rec.to_dict()["version"] == 1
+        assert all(isinstance(getattr(rec, k), str) for k in ("created", "model_source"))
+        rec.to_model(model)
+
+    check()
