@@ -184,9 +184,11 @@ class ReducedTerms:
     """The reduced (poses eliminated) problem at one parameter vector.
 
     ``e`` (N,) scalar residual per pose, sigma units; ``jac`` (N, n) its derivative
-    with respect to the fitted parameters (None until asked for); ``r`` (N, 4) the leg residuals at the inner
-    optimum (``r = e n``); ``nvec`` (N, 4) the unit null vectors; ``R`` (N, 3, 3) the
-    inner orientations; ``inner_converged`` (N,).
+    with respect to the fitted parameters (None until asked for); ``r`` (N, 4) the leg
+    residuals at the inner optimum (``r = e n``); ``nvec`` (N, 4) the unit null
+    vectors; ``R`` (N, 3, 3) the inner orientations; ``inner_converged`` (N,);
+    ``dw_dx`` (N, 3, n), with ``jac``: how the inner optimum's rotation vector moves
+    with ``x`` (to predict the next warm start).
     """
 
     e: np.ndarray
@@ -195,6 +197,7 @@ class ReducedTerms:
     nvec: np.ndarray
     R: np.ndarray
     inner_converged: np.ndarray
+    dw_dx: np.ndarray | None = None
 
 
 def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
@@ -235,10 +238,17 @@ def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
 
 def reduced_jacobian(model: ShoulderModel, param: Parameterization, x: np.ndarray,
                      volts: np.ndarray, terms: ReducedTerms) -> ReducedTerms:
-    """``terms`` with ``jac = n_k^T dr_k/dx`` (N, n) filled in, at the same poses."""
-    _, _, jac_p = leg_residuals(model, param.full(x), volts, terms.R)
-    g = np.einsum("nk,nkp->np", terms.nvec, jac_p) @ param.T
-    return dataclasses.replace(terms, jac=g)
+    """``terms`` with ``jac = n_k^T dr_k/dx`` (N, n) and ``dw_dx`` filled in.
+
+    ``dw_dx = -(Jw^T Jw)^-1 Jw^T dr/dx`` per pose: the first-order move of the inner
+    optimum (implicit function theorem, residual curvature neglected).
+    """
+    _, jac_w, jac_p = leg_residuals(model, param.full(x), volts, terms.R)
+    jx = jac_p @ param.T                                                 # (N, 4, n)
+    g = np.einsum("nk,nkp->np", terms.nvec, jx)
+    jwt = np.swapaxes(jac_w, 1, 2)
+    dw = -np.linalg.solve(jwt @ jac_w + 1e-12 * np.eye(3), jwt @ jx)
+    return dataclasses.replace(terms, jac=g, dw_dx=dw)
 
 
 def scaled_conditioning(jac: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
@@ -277,8 +287,9 @@ class _Run:
 class _Problem:
     """Residual and Jacobian callbacks for least_squares, sharing one inner solve.
 
-    Warm starts every inner solve from the orientations of the best point so far, so
-    that a rejected trial step cannot drag the poses onto another branch.
+    Warm starts every inner solve from the orientations of the best point so far
+    (moved to first order by the parameter step once its Jacobian is known), so that a
+    rejected trial step cannot drag the poses onto another branch.
     """
 
     def __init__(self, model: ShoulderModel, param: Parameterization, volts: np.ndarray,
@@ -287,7 +298,16 @@ class _Problem:
         self.cold_check = cold_check
         self.R_best = R0
         self.cost_best = math.inf
+        self._best: tuple[np.ndarray, ReducedTerms] | None = None
         self._last: tuple[np.ndarray, ReducedTerms] | None = None
+
+    def _warm_start(self, x: np.ndarray) -> np.ndarray | None:
+        """The best point's orientations, moved to first order towards ``x``."""
+        if self._best is None or self._best[1].dw_dx is None:
+            return self.R_best
+        xb, tb = self._best
+        w = tb.dw_dx @ (x - xb)
+        return np.einsum("nij,njk->nik", kinematics.exp_rotvec(w), tb.R)
 
     def terms(self, x: np.ndarray, with_jac: bool = True) -> ReducedTerms:
         if self._last is not None and np.array_equal(self._last[0], x):
@@ -296,14 +316,17 @@ class _Problem:
                 with np.errstate(invalid="ignore", divide="ignore"):
                     t = reduced_jacobian(self.model, self.param, x, self.volts, t)
                 self._last = (self._last[0], t)
+                if self._best is not None and np.array_equal(self._best[0], x):
+                    self._best = self._last
             return t
         with np.errstate(invalid="ignore", divide="ignore"):
-            t = reduced_terms(self.model, self.param, x, self.volts, self.R_best,
+            t = reduced_terms(self.model, self.param, x, self.volts, self._warm_start(x),
                               cold_check=self.cold_check, with_jac=with_jac)
         self._last = (x.copy(), t)
         cost = float(np.dot(t.e, t.e))
         if np.isfinite(cost) and cost < self.cost_best:
             self.cost_best, self.R_best = cost, t.R
+            self._best = self._last
         return t
 
     def fun(self, x: np.ndarray) -> np.ndarray:
