@@ -17,6 +17,9 @@ Run ``.venv/bin/python bench/bench_calibration.py`` (a few minutes) or with
    does not shrink with more samples.
 4. The sub-chain margin below which poses are excluded (``min_margin``): honesty,
    accuracy and poses kept, at 450 and 5,000 samples.
+5. Convergence: offsets started up to 5, 10 and 20 mm off the truth (uniform, every
+   LVDT), geometry at the blueprint: how often the fit succeeds and lands within 4
+   reported sigma of the truth.
 """
 
 from __future__ import annotations
@@ -171,7 +174,7 @@ def margins(reps: int) -> list[str]:
             "|---|---|---|---|---|---|---|"]
     for n, count in ((450, reps), (5000, max(reps // 4, 5))):
         sessions = [spread(n, 9000 + k) for k in range(count)]
-        for mm in (0.001, 0.05, 0.1, 0.15, 0.2):
+        for mm in (0.001, 0.05, 0.1, 0.15, 0.2, 0.3):
             est, std, used = [], [], []
             for c in sessions:
                 r = paper.fit_paper(c, model, OG, min_margin=mm)
@@ -186,6 +189,32 @@ def margins(reps: int) -> list[str]:
                         f"| {ratio.min():.2f}-{ratio.max():.2f} | {rms:.3f} mm "
                         f"| {std.mean():.3f} mm | {bias.max():.2f} |")
             print(rows[-1], flush=True)
+    return rows
+
+
+def convergence(starts: int) -> list[str]:
+    model = default_model()
+    sets = [spread(450, 4000 + k) for k in range(2)]
+    rows = ["| offset error at the start | converged | within 4 sigma of the truth "
+            "| iterations (median, max) | failures |", "|---|---|---|---|---|"]
+    rng = np.random.default_rng(11)
+    for err in (5.0, 10.0, 20.0):
+        ok, near, its, fails = 0, 0, [], {}
+        for k in range(starts):
+            counts = sets[k % len(sets)]
+            start = model.with_values({n: TABLE1_TRUTH[n] + rng.uniform(-err, err)
+                                       for n in OG[:4]})
+            r = paper.fit_paper(counts, start, OG)
+            ok += r.success
+            near += bool(r.success and np.all(np.abs(r.x - TRUTH) < 4 * r.std))
+            its.append(r.iterations)
+            if not r.success:
+                key = r.message.split(":")[0]
+                fails[key] = fails.get(key, 0) + 1
+        why = ", ".join(f"{v} {k}" for k, v in fails.items()) or "none"
+        rows.append(f"| +-{err:g} mm | {ok}/{starts} | {near}/{starts} "
+                    f"| {int(np.median(its))}, {max(its)} | {why} |")
+        print(rows[-1], flush=True)
     return rows
 
 
@@ -206,12 +235,14 @@ def main() -> None:
     ap.add_argument("--write-docs", action="store_true",
                     help=f"replace the '{SECTION}' section of docs/benchmarks.md")
     args = ap.parse_args()
-    reps_honest, reps_bias, reps_margin = (20, 8, 10) if args.quick else (200, 60, 100)
+    reps_honest, reps_bias, reps_margin, starts = ((20, 8, 10, 6) if args.quick
+                                                   else (200, 60, 100, 40))
     t0 = time.time()
     t_rows = timing(args.quick)
     h_rows, h = honesty(reps_honest)
     b_rows = eiv_bias(reps_bias)
     m_rows = margins(reps_margin)
+    c_rows = convergence(starts)
     when = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     text = "\n".join([
         SECTION, "",
@@ -235,13 +266,19 @@ def main() -> None:
         *h_rows, "",
         "### Errors in variables: the paper's bias", "",
         f"The same true poses with fresh noise ({reps_bias} repetitions per row; the "
-        "model's noise set to the simulated one). The bias stays as the samples grow "
-        "while the std shrinks, and it grows with the noise (about fourfold for twice "
-        "the noise: second order).", "",
+        "model's noise set to the simulated one). The bias does not shrink as the "
+        "samples grow while the std does, so at 5,000 samples it exceeds the std; there, "
+        "where it is measured well, twice the noise gives about four times the bias "
+        "(second order in the noise). At 450 samples the bias is within its own "
+        "Monte-Carlo error of about std / 8.", "",
         *b_rows, "",
         "### Excluding nearly singular sub-chains (`min_margin`, default "
         f"{paper.MIN_MARGIN:g})", "",
         *m_rows, "",
+        f"### Convergence from wrong offsets ({starts} starts per row, 450 samples)", "",
+        "A failure is reported as such (status and message), never as a converged fit.",
+        "",
+        *c_rows, "",
     ])
     print(text)
     if args.write_docs:

@@ -62,11 +62,11 @@ _N_FULL = len(PARAMETER_NAMES)
 #: Default ``min_margin`` of the fit. Where a sub-chain's out-of-plane distance h
 #: is small, length noise moves it by about ``r sigma_d / h``: below roughly
 #: ``sqrt(sigma_d / r)`` (0.04 for the blueprint) eq. 4 is far from linear in the
-#: noise, and its huge derivatives let a few such poses dominate the unweighted sum
-#: of squares. Excluding them costs ~10% of the poses; the value is the measured
-#: best for accuracy at 450 and 5,000 samples with an honest std
+#: noise, and its large derivatives let a few such poses dominate the unweighted
+#: sum of squares. Excluding them costs ~12% of the poses; the value is the
+#: measured best for accuracy at 450 and 5,000 samples, with an honest std
 #: (docs/estimators.md, bench/bench_calibration.py).
-MIN_MARGIN = 0.1
+MIN_MARGIN = 0.2
 
 #: Times the fit re-admits poses usable again at a converged solution.
 _RESTARTS = 6
