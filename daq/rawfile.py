@@ -27,7 +27,7 @@ import numpy as np
 
 __all__ = ["RawSamples", "RawFileError", "read_raw", "read_csv", "read_mcap", "read_parts",
            "write_csv", "write_mcap", "detect_format",
-           "RAW_TOPIC", "RAW_SCHEMA", "CSV_COLUMNS", "MCAP_MAGIC", "COUNTS_MAX"]
+           "RAW_TOPIC", "CSV_COLUMNS", "MCAP_MAGIC", "COUNTS_MAX"]
 
 #: MCAP topic of the raw samples (spec section 3).
 RAW_TOPIC = "/lvdt/raw"
@@ -38,23 +38,6 @@ _CSV_OPTIONAL = ("seq", "status")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: Largest valid 12-bit count.
 COUNTS_MAX = 4095
-#: The JSON schema of a ``/lvdt/raw`` message (spec section 3), as written by :func:`write_mcap`.
-RAW_SCHEMA: dict = {
-    "title": "lvdt.Raw",
-    "description": "One sample of the four LVDT channels, raw 12-bit A/D counts",
-    "type": "object",
-    "properties": {
-        "seq": {"type": "integer", "description": "board sequence counter"},
-        "counts": {"type": "array", "items": {"type": "integer", "minimum": 0,
-                                              "maximum": COUNTS_MAX},
-                   "minItems": 4, "maxItems": 4, "description": "c1..c4, counts"},
-        "status": {"type": "integer", "minimum": 0, "maximum": 255,
-                   "description": "bit i-1 set: channel i reports a fault"},
-    },
-    "required": ["seq", "counts"],
-}
-
-
 class RawFileError(ValueError):
     """A raw-sample file that cannot be used; the message is one line naming the file."""
 
@@ -492,10 +475,12 @@ def _is_int(v: object) -> bool:
 def write_mcap(path: str | os.PathLike, t_s: np.ndarray, counts: np.ndarray, *,
                start_ns: int, seq: np.ndarray | None = None,
                status: np.ndarray | None = None, chunk_size: int = 64 * 1024) -> None:
-    """Write samples as a minimal MCAP session: ``/lvdt/raw``, JSON, zstd chunks.
+    """Write samples as a minimal MCAP session: ``/lvdt/raw`` only, JSON, zstd chunks.
 
-    Log time of sample i is ``start_ns + round(t_s[i] * 1e9)``; ``seq`` defaults to
-    ``0, 1, 2, ...`` (wrapping at 65536 as the serial board's does).
+    The channel and its schema are the daemon's (:mod:`daq.schemas`), so a simulated
+    file reads like a recorded one. Log time of sample i is
+    ``start_ns + round(t_s[i] * 1e9)``; ``seq`` defaults to ``0, 1, 2, ...`` (wrapping
+    at 65536 as the serial board's does), ``status`` to 0, ``gap`` is 0.
 
     Parameters
     ----------
@@ -510,6 +495,8 @@ def write_mcap(path: str | os.PathLike, t_s: np.ndarray, counts: np.ndarray, *,
     from mcap.well_known import MessageEncoding, SchemaEncoding
     from mcap.writer import CompressionType, Writer
 
+    from .schemas import TOPICS, schema_bytes
+
     t, c = _check_samples(t_s, counts)
     n = len(t)
     seq_v = (np.arange(n) % 65536) if seq is None else np.asarray(seq, dtype=np.int64)
@@ -520,16 +507,17 @@ def write_mcap(path: str | os.PathLike, t_s: np.ndarray, counts: np.ndarray, *,
         with os.fdopen(fd, "wb") as f:
             writer = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
             writer.start(profile="", library="shoulder-daq daq.rawfile")
+            raw = TOPICS[RAW_TOPIC]                # the daemon's own schema for the topic
             schema_id = writer.register_schema(
-                name="lvdt.Raw", encoding=SchemaEncoding.JSONSchema,
-                data=json.dumps(RAW_SCHEMA).encode("utf-8"))
+                name=raw.schema_name, encoding=SchemaEncoding.JSONSchema,
+                data=schema_bytes(raw))
             channel_id = writer.register_channel(
                 topic=RAW_TOPIC, message_encoding=MessageEncoding.JSON, schema_id=schema_id,
                 metadata={})
-            for i, (lt, sq, row) in enumerate(zip(log_ns.tolist(), seq_v.tolist(), c.tolist())):
-                msg: dict = {"seq": sq, "counts": row}
-                if status is not None:
-                    msg["status"] = int(status[i])
+            st = np.zeros(n, dtype=np.int64) if status is None else np.asarray(status)
+            for i, (lt, sq, row, sb) in enumerate(zip(log_ns.tolist(), seq_v.tolist(),
+                                                      c.tolist(), st.tolist())):
+                msg = {"seq": sq, "counts": row, "status": int(sb), "gap": 0}
                 writer.add_message(channel_id, log_time=lt, publish_time=lt, sequence=i,
                                    data=json.dumps(msg, separators=(",", ":")).encode())
             writer.finish()

@@ -10,8 +10,9 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from calib.simulate import simulate
-from daq.rawfile import (RAW_SCHEMA, RAW_TOPIC, RawFileError, detect_format, read_csv,
+from daq.rawfile import (RAW_TOPIC, RawFileError, detect_format, read_csv,
                          read_mcap, read_raw, write_csv, write_mcap)
+from daq.schemas import TOPICS
 
 START_NS = 1_765_000_000_123_000_000
 
@@ -145,7 +146,7 @@ def test_mcap_round_trip_equals_csv(tmp_path, session, mcap_file):
     np.testing.assert_array_equal(a.counts, b.counts)
     np.testing.assert_array_equal(a.t_s, b.t_s)
     np.testing.assert_array_equal(b.seq, np.arange(len(session.t_s)))
-    assert b.status is None
+    np.testing.assert_array_equal(b.status, np.zeros(len(session.t_s)))
 
 
 def test_mcap_read_back_by_the_seeking_reader(mcap_file, session):
@@ -160,12 +161,13 @@ def test_mcap_read_back_by_the_seeking_reader(mcap_file, session):
         schema = summary.schemas[channel.schema_id]
         assert (channel.topic, channel.message_encoding) == (RAW_TOPIC, "json")
         assert schema.encoding == "jsonschema"
-        assert json.loads(schema.data) == RAW_SCHEMA
+        raw_schema = TOPICS[RAW_TOPIC].schema               # the daemon's, as the spec's
+        assert json.loads(schema.data) == raw_schema and schema.name == "daq.LvdtRaw"
         assert all(ci.compression == "zstd" for ci in summary.chunk_indexes)
         times, counts = [], []
         for _, _, msg in reader.iter_messages(topics=[RAW_TOPIC]):
             doc = json.loads(msg.data)
-            jsonschema.validate(doc, RAW_SCHEMA)
+            jsonschema.validate(doc, raw_schema)
             times.append(msg.log_time)
             counts.append(doc["counts"])
     np.testing.assert_array_equal(counts, session.counts)
