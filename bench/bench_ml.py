@@ -127,25 +127,29 @@ def identifiability(seconds: tuple[float, ...] = (300.0, 3600.0)) -> str:
     return "\n".join(lines) + "\n"
 
 
-def timing(repeats: int) -> list[tuple[int, float, float, float]]:
-    """(samples, median seconds, peak traced MB, max sigma error) of ``ml`` on all samples."""
+def timing(repeats: int) -> list[tuple[int, float, float, float, float, float]]:
+    """``ml`` on all samples: (samples, best and median wall seconds, CPU seconds of the
+    best run, peak traced MB, max error / std). The best of the repeats is the one least
+    disturbed by other jobs on a shared machine."""
     model = default_model()
     rows = []
     for n, secs in ((450, 600.0), (5000, 250.0), (72000, 3600.0)):
         ses = simulate(model, secs, truth=TABLE1_TRUTH, seed=99)
         counts = ses.counts if n != 450 else ses.counts[
             np.linspace(0, len(ses.counts) - 1, 450).round().astype(int)]
-        ts = []
+        ts, cpu = [], []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = ml.fit_ml(counts, model, NAMES)
             ts.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
         tracemalloc.start()
         ml.fit_ml(counts, model, NAMES)
         peak = tracemalloc.get_traced_memory()[1] / 2 ** 20
         tracemalloc.stop()
         z = np.max(np.abs(res.x - ses.truth.vector(NAMES)) / res.std)
-        rows.append((n, float(np.median(ts)), peak, float(z)))
+        best = int(np.argmin(ts))
+        rows.append((n, ts[best], float(np.median(ts)), cpu[best], peak, float(z)))
     return rows
 
 
@@ -200,10 +204,11 @@ def report(mc: dict, tm: list, quick: bool) -> str:
                   + ".", ""]
     if tm:
         lines += ["### Calibration time, `ml`, all samples", "",
-                  "| samples | time (median) | peak traced memory | max abs error / "
-                  "reported std |", "|---|---|---|---|"]
-        for n, t, peak, z in tm:
-            lines.append(f"| {n:,} | {t:.2f} s | {peak:.0f} MB | {z:.2f} |")
+                  "| samples | wall time, best / median | CPU time (best run) | peak traced "
+                  "memory | max abs error / reported std |", "|---|---|---|---|---|"]
+        for n, t, tmed, c, peak, z in tm:
+            lines.append(f"| {n:,} | {t:.2f} s / {tmed:.2f} s | {c:.2f} s | {peak:.0f} MB | "
+                         f"{z:.2f} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -224,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
         print(identifiability())
         return 0
     mc = monte_carlo(sets, args.seed, args.case or list(CASES)) if args.only != "timing" else {}
-    tm = timing(1 if args.quick else 3) if args.only != "mc" else []
+    tm = timing(1 if args.quick else 5) if args.only != "mc" else []
     text = report(mc, tm, args.quick)
     print(text)
     if args.out:
