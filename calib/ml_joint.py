@@ -96,7 +96,9 @@ def fit_ml_joint(counts: np.ndarray, model: ShoulderModel, names: Iterable[str],
     J = jac(sol.x).toarray()
     cov = np.linalg.pinv(J.T @ J, hermitian=True)[:n, :n]
     x = sol.x[:n]
-    smin, cond, _, _ = scaled_conditioning(J[:, :n])
+    # Conditioning of the parameters with the poses eliminated (as the reduced fit's):
+    # a square root of the Schur complement, inv(cov) = L L^T.
+    smin, cond, _, _ = scaled_conditioning(np.linalg.cholesky(np.linalg.inv(cov)).T)
     r = sol.fun.reshape(N, 4)
     fitted = param.apply(model, x)
     sig_mm = sigma_volts(model) * fitted.gains

@@ -194,6 +194,7 @@ def test_joint_and_reduced_formulations_agree(model, session):
     np.testing.assert_allclose(a.cov, b.cov, rtol=1e-6, atol=1e-8 * a.cov.max())
     assert a.diagnostics["chi2"]["statistic"] == pytest.approx(
         b.diagnostics["chi2_statistic"], rel=1e-9)
+    assert (a.sigma_min, a.condition) == pytest.approx((b.sigma_min, b.condition), rel=1e-5)
 
 
 def test_converges_from_20_mm_offset_errors(model, truth, session):
