@@ -79,6 +79,7 @@ def test_recalibrate_from_the_latest_session_and_the_daemon_applies_it(daemon, c
     assert "the running daemon was told to reload" in out
     d02 = next(float(ln.split()[3]) for ln in out.splitlines() if ln.strip().startswith("d02"))
     assert abs(d02 - 95.9) < 0.3
-    status = request(sock, "status")
-    assert status["calibration"]["version"] == 1
+    # the daemon swaps calibrations between two samples: in force from the next one
+    status = _wait(lambda: (st := request(sock, "status"))["calibration"]["version"] == 1
+                   and st, 30.0, "the daemon to apply v1")
     assert status["calibration"]["source"].endswith("v0001.json")
