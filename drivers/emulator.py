@@ -51,6 +51,8 @@ __all__ = ["EmulatorFaults", "PtyLink", "BoardEmulator", "EmulatorProcess", "rea
 EMULATOR_FRAMINGS = ("binary", "ascii", "slcan")
 #: Bytes queued for a pty nobody reads before new samples count as ``unsent``.
 _MAX_BACKLOG = 1 << 16
+#: With --baud, how far ahead of the line the emulator writes, s.
+_LINE_AHEAD_S = 0.001
 _SLCAN_VERSION = b"V1013\r"
 _SLCAN_SERIAL = b"NEMU1\r"
 
@@ -222,18 +224,24 @@ class BoardEmulator:
     frame_id
         The CAN identifier of SLCAN frames.
     start_delay_s
-        Seconds between creating the link and the first sample (time for a reader
-        to open the port: opening flushes what is already buffered).
+        Seconds between creating the link and the first sample.
+    baud
+        Pace the bytes as a serial line of this many baud would (10 bits a byte, 8N1);
+        None: as fast as the pty takes them. Samples the line cannot carry pile up
+        and become ``unsent``, as they would on the board.
     """
 
     def __init__(self, frames: Iterator[Frame], framing: str, link: str | Path, rate_hz: float,
                  faults: EmulatorFaults = EmulatorFaults(), seed: int = 0,
                  sent_log: IO[str] | None = None, count: int | None = None,
-                 frame_id: int = 0x181, start_delay_s: float = 0.0) -> None:
+                 frame_id: int = 0x181, start_delay_s: float = 0.0,
+                 baud: int | None = None) -> None:
         if framing not in EMULATOR_FRAMINGS:
             raise ValueError(f"framing {framing!r}: expected one of {', '.join(EMULATOR_FRAMINGS)}")
         if not rate_hz > 0:
             raise ValueError(f"rate {rate_hz!r}: must be > 0")
+        if baud is not None and not baud > 0:
+            raise ValueError(f"baud {baud!r}: must be > 0")
         self.framing = framing
         self.rate_hz = float(rate_hz)
         self.faults = faults
@@ -244,6 +252,8 @@ class BoardEmulator:
         self._count = count
         self._frame_id = frame_id
         self._start_delay = float(start_delay_s)
+        self._byte_s = None if baud is None else 10.0 / baud   # one byte on the line, s
+        self._line_free = 0.0            # monotonic time the line finishes what it has
         self._out = bytearray()
         self._cmd = bytearray()
         self._slcan_open = False
@@ -287,8 +297,15 @@ class BoardEmulator:
     def _flush_out(self) -> None:
         if not self._out or self.pty.master is None:
             return
+        chunk = self._out
+        if self._byte_s is not None:     # a line: keep ~3 ms (or a byte) in flight
+            now = time.monotonic()
+            if self._line_free > now + _LINE_AHEAD_S:
+                return
+            room = now + 3 * _LINE_AHEAD_S - max(self._line_free, now)
+            chunk = self._out[:max(1, int(room / self._byte_s))]
         try:
-            n = os.write(self.pty.master, self._out)
+            n = os.write(self.pty.master, chunk)
         except BlockingIOError:
             return
         except OSError as exc:
@@ -296,6 +313,8 @@ class BoardEmulator:
                 return
             raise
         del self._out[:n]
+        if self._byte_s is not None:
+            self._line_free = max(self._line_free, time.monotonic()) + n * self._byte_s
 
     def _serve_slcan(self) -> None:
         """Answer LAWICEL commands from the host (python-can's slcan sends S6, O, C ...)."""
@@ -419,11 +438,16 @@ class BoardEmulator:
                 next_due = t0 + k / self.rate_hz if not exhausted else float("inf")
                 wake = min(next_due, next_unplug or float("inf"), replug_at or float("inf"),
                            now + 0.1)        # 0.1 s: notice stop() soon after a signal
+                # pacing a line: the next write is when it has room (a full pty: select)
+                line_busy = (bool(self._out) and self._byte_s is not None
+                             and self._line_free > time.monotonic() + _LINE_AHEAD_S)
+                if line_busy:
+                    wake = min(wake, self._line_free - _LINE_AHEAD_S)
                 fds = [self.pty.master] if self.pty.master is not None else []
                 timeout = max(wake - time.monotonic(), 0.0)
                 if fds:
                     rd = fds if self.framing == "slcan" else []
-                    wr = fds if self._out else []
+                    wr = fds if self._out and not line_busy else []
                     select.select(rd, wr, [], timeout)
                 else:
                     time.sleep(timeout)

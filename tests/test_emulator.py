@@ -125,3 +125,26 @@ def test_sigterm_removes_the_link(tmp_path):
         assert link.is_symlink() and Path(link.resolve()).exists()
     assert emu.proc.returncode == 0 and not link.exists() and not link.is_symlink()
     assert "stopped after" in emu.stderr      # a clean exit on SIGTERM (EmulatorProcess.stop)
+
+
+@pytest.mark.parametrize("framing", ["binary", "ascii"])
+def test_baud_paced_line_delivers_frames_in_pieces(tmp_path, framing):
+    """At 2400 baud a frame takes 60-170 ms to cross the line, so the driver reads
+    it in pieces: reassembled, every one intact and none missing."""
+    link, log = tmp_path / "tty", tmp_path / "sent.jsonl"
+    with EmulatorProcess(link, ["--framing", framing, "--rate", "5", "--baud", "2400",
+                                "--sent-log", str(log)]):
+        with open_driver({"name": "serial", "port": str(link), "framing": framing,
+                          "rate_hz": 5.0}) as drv:
+            got = [drv.read(5.0) for _ in range(6)]
+            assert drv.stats.bytes_skipped == 0 and drv.stats.crc_errors == 0
+    assert None not in got
+    sent = {e["seq"]: e for e in read_sent_log(log) if "seq" in e}
+    seqs = [s.seq for s in got]
+    assert seqs == list(range(seqs[0], seqs[0] + 6))
+    assert all(tuple(sent[s.seq]["counts"]) == s.counts for s in got)
+
+
+def test_bad_baud_is_a_usage_error(tmp_path):
+    r = emulate("--link", str(tmp_path / "tty"), "--baud", "0")
+    assert r.returncode == 2 and "--baud" in r.stderr

@@ -38,6 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--count", type=int, metavar="N", help="stop sending after N samples")
     e.add_argument("--start-delay", type=float, default=0.0, metavar="S",
                    help="wait S seconds after creating the link before streaming (0)")
+    e.add_argument("--baud", type=int, metavar="N",
+                   help="pace bytes as a serial line of N baud would (8N1); default: "
+                        "as fast as the pty takes them")
     e.add_argument("--frame-id", type=lambda s: int(s, 0), default=0x181, metavar="ID",
                    help="CAN identifier for --framing slcan (0x181)")
     g = e.add_argument_group("faults")
@@ -95,6 +98,8 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
                            exit_code=2)
     if args.rate is not None and not args.rate > 0:
         raise CliError(f"--rate: {args.rate} must be > 0", exit_code=2)
+    if args.baud is not None and not args.baud > 0:
+        raise CliError(f"--baud: {args.baud} must be > 0", exit_code=2)
     try:
         truth = parse_truth(args.truth)
     except ValueError as exc:
@@ -121,7 +126,8 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     try:
         emu = BoardEmulator(frames, args.framing, args.link, rate, faults=faults,
                             seed=args.seed, sent_log=log, count=args.count,
-                            frame_id=args.frame_id, start_delay_s=args.start_delay)
+                            frame_id=args.frame_id, start_delay_s=args.start_delay,
+                            baud=args.baud)
         try:
             emu.open()
         except OSError as exc:                   # the link cannot be made
