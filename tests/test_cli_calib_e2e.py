@@ -494,3 +494,19 @@ def test_a_base_off_the_blueprint_is_suggested(tmp_path, capsys, model):
                             "--state-dir", tmp_path / "b")
     assert both["notes"] == []
     _within(both, TABLE1_TRUTH)
+
+
+def test_a_fit_on_few_poses_that_misses_the_rest_is_refused(tmp_path, capsys, model):
+    """The paper's 50 selected poses of a two-minute session: the fit converges but
+    leaves many of the 2400 samples beyond 5 sigma; on every sample it is fine."""
+    s = simulate(model, 120.0, seed=212, truth=TABLE1_TRUTH)
+    p = tmp_path / "t1.csv"
+    write_csv(p, s.t_s, s.counts)
+    line = refused(capsys, tmp_path / "a", "--from", p, "--method", "paper",
+                   "--params", "offsets,geometry")
+    assert "fit refused: the fitted model leaves the LVDTs disagreeing" in line
+    assert "samples: try --poses all" in line
+    doc = recalibrate_json(capsys, "--from", p, "--method", "paper", "--params",
+                           "offsets,geometry", "--poses", "all", "--state-dir", tmp_path / "b")
+    assert doc["fit"]["consistency"]["flagged"] == 0
+    _within(doc, TABLE1_TRUTH)

@@ -361,11 +361,13 @@ def refusal(result: "CalibResult", consistency: "Consistency | None",
         c = consistency
         frac = c.flagged / max(c.samples + c.flagged, 1)
         if not c.rms_sigma <= MAX_DISAGREEMENT_SIGMA or frac > MAX_FLAGGED:
+            fewer = (f"; it was fitted on {result.poses_used} of {result.samples} samples: "
+                     "try --poses all" if result.poses_used < result.samples else "")
             return (f"fit refused: the fitted model leaves the LVDTs disagreeing by "
                     f"{c.rms_sigma:.2f} sigma RMS ({c.rms_mm:.3f} mm) with {c.flagged} of "
                     f"{c.samples + c.flagged} samples beyond 5 sigma (limits "
                     f"{MAX_DISAGREEMENT_SIGMA:g} sigma, {100 * MAX_FLAGGED:g} %): a wrong "
-                    f"gain, a slipping sensor or too few poses{hint}; {numbers}")
+                    f"gain, a slipping sensor or too few poses{hint}{fewer}; {numbers}")
     return None
 
 
