@@ -250,6 +250,17 @@ def test_inverse_point_geometry_is_an_exact_twin_when_gains_are_fitted(model, tr
     assert twins["A2"]["twin"]["S3"] == pytest.approx(fit["S3"] * lam_fit, rel=1e-3)
     assert ml.fit_ml(counts, model, "offsets,gains").diagnostics[
         "identifiability"]["gain_twins"] == []           # geometry known: no twin
+    # Some start perturbations land on the twin: the result says so and keeps the other.
+    for seed in range(8):
+        res = ml.fit_ml(counts, model, names, seed=seed)
+        assert abs(res.model.values["A2y"] - truth.values["A2y"]) < 5.0
+        if res.diagnostics["starts_disagree"]:
+            break
+    else:
+        pytest.fail("no start reached the twin in 8 seeds")
+    assert "starts reached different optima" in res.message and res.success
+    other = [s for s in res.diagnostics["starts"] if s["ambiguous"]]
+    assert other and all(abs(s["x"]["A2y"]) > 90 or s["x"]["A1x"] > 90 for s in other)
 
 
 # -- the bound and pose rows ---------------------------------------------------------------
