@@ -157,10 +157,13 @@ def bench_writer(n: int, work: Path) -> dict:
     counts = simulate(model, n / 20.0, seed=3).counts.tolist()
     cal = load_active_calibration(work / "no-state", model)
     t0 = time.perf_counter()
-    derived = [derive(cal, [c])[0] for c in counts[:500]]
+    derived = [derive(cal, [c])[0][0] for c in counts[:500]]
     derive_one_us = (time.perf_counter() - t0) / 500 * 1e6
     t0 = time.perf_counter()
-    derived = [d for i in range(0, n, 10) for d in derive(cal, counts[i:i + 10])]
+    derived, start = [], None
+    for i in range(0, n, 10):
+        values, start = derive(cal, counts[i:i + 10], start)
+        derived.extend(values)
     derive_us = (time.perf_counter() - t0) / n * 1e6
     base_t = time.time_ns()
     samples = [_Sample(tuple(c), i % 65536, base_t + i * 50_000_000) for i, c in enumerate(counts)]
@@ -248,7 +251,7 @@ MCAP writing, {w['n']} samples (5 JSON messages each), zstd chunks, best of 3, n
 | overhead ratio (bare / ours) | {w['ratio']:.2f} |
 
 Live derivation (eq. 3 + forward kinematics on four legs): {w['derive_one_us']:.0f} us for one
-sample alone, {w['derive_us']:.0f} us per sample in the batches of ten the recorder uses
+sample alone, {w['derive_us']:.0f} us per sample in the warm-started batches of ten the recorder uses
 (0.5 s at 20 Hz), i.e. {w['derive_us'] * 20 / 1e4:.2f} % of one core at 20 Hz instead of
 {w['derive_one_us'] * 20 / 1e4:.2f} %. Writing needs {20 / w['ours_samples_s'] * 100:.3f} % of one core
 at 20 Hz; the rest of the daemon's CPU is the per-sample wake-ups of the driver and the loop,

@@ -9,9 +9,10 @@ closed-loop residual, eq. 4, seen live).
 Where the work happens, and why. The acquisition loop only tags each sample with
 the calibration in force (:class:`CalibrationSwitch`, swapped between two samples)
 and stores it in :class:`LiveState`. The recorder derives the samples of each
-``chunk_seconds`` window in one vectorised call (:func:`derive`): forward
-kinematics costs about the same for ten poses as for one, so this is several times
-cheaper than one call per sample and keeps the daemon near its CPU budget. ``daqctl
+``chunk_seconds`` window in one vectorised call (:func:`derive`, warm-started from
+the previous window's last pose): forward kinematics costs about the same for ten
+poses as for one, so this is several times cheaper than one call per sample and
+keeps the daemon near its CPU budget. ``daqctl
 status``/``tail`` derive the newest sample on demand, in the control thread.
 """
 
@@ -28,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from calib.kinematics import forward_kinematics
+from calib.kinematics import forward_kinematics, to_quaternion, to_zyz_deg
 from calib.model import Geometry, ShoulderModel, default_model, load_file
 from calib.sensors import lengths_from_counts
 from calib.store import CalibrationStore
@@ -110,27 +111,56 @@ class Derived:
     calibration_version: int | None
 
 
-def derive(cal: ActiveCalibration, counts: np.ndarray) -> list[Derived]:
+#: A warm-started pose whose legs disagree by more than this (mm), or that did not
+#: converge, is solved again from its sub-chain start (a fast move, a bad sample).
+_RESTART_MM = 5.0
+
+
+def derive(cal: ActiveCalibration, counts: np.ndarray, start: np.ndarray | None = None
+           ) -> tuple[list[Derived], np.ndarray]:
     """Live values of a batch of samples under one calibration.
 
-    Vectorised: forward kinematics costs about the same for 10 poses as for one
-    (numpy call overhead dominates), so the recorder derives what arrived in the
-    last ``chunk_seconds`` at once. Each pose starts from its sub-chain solution.
+    Vectorised: forward kinematics costs about the same for ten poses as for one
+    (numpy call overhead dominates), so the recorder derives what arrived in the last
+    ``chunk_seconds`` at once. With ``start`` (the last orientation of the previous
+    batch) every pose starts there, a third cheaper than from the sub-chain
+    solutions; poses that do not converge from it or end far off are solved again
+    from their sub-chains.
 
     Parameters
     ----------
     cal : ActiveCalibration
     counts : array, shape (N, 4)
         Raw counts.
+    start : array, shape (3, 3), optional
+        Starting orientation for every pose.
+
+    Returns
+    -------
+    list of Derived, and the last pose's rotation matrix, shape (3, 3)
     """
     model = cal.model
     lengths = lengths_from_counts(np.asarray(counts, dtype=float).reshape(-1, 4), model)
-    res = forward_kinematics(cal.geometry, lengths, weights=cal.weights)
-    q, z = res.quaternion.tolist(), res.zyz_deg.tolist()
-    cons, resid = res.consistency_mm.tolist(), res.residual_mm.tolist()
-    conv, lens = res.converged.tolist(), lengths.tolist()
-    return [Derived(lens[i], q[i], z[i], cons[i], resid[i], conv[i], cal.version)
-            for i in range(len(lens))]
+    n = len(lengths)
+    if start is None:
+        res = forward_kinematics(cal.geometry, lengths, weights=cal.weights)
+        R, cons, resid, conv = res.R, res.consistency_mm, res.residual_mm, res.converged
+    else:
+        res = forward_kinematics(cal.geometry, lengths, weights=cal.weights,
+                                 R_init=np.broadcast_to(start, (n, 3, 3)))
+        R, cons, resid, conv = res.R, res.consistency_mm, res.residual_mm, res.converged
+        redo = np.flatnonzero(~conv | (cons > _RESTART_MM))
+        if redo.size:
+            cold = forward_kinematics(cal.geometry, lengths[redo], weights=cal.weights)
+            better = cold.converged | (cold.consistency_mm < cons[redo])
+            take = redo[better]
+            R, cons, resid, conv = R.copy(), cons.copy(), resid.copy(), conv.copy()
+            R[take], cons[take] = cold.R[better], cold.consistency_mm[better]
+            resid[take], conv[take] = cold.residual_mm[better], cold.converged[better]
+    q, z = to_quaternion(R).tolist(), to_zyz_deg(R).tolist()
+    c, r, ok, lens = cons.tolist(), resid.tolist(), conv.tolist(), lengths.tolist()
+    return ([Derived(lens[i], q[i], z[i], c[i], r[i], ok[i], cal.version) for i in range(n)],
+            R[-1])
 
 
 class CalibrationSwitch:
@@ -204,7 +234,7 @@ class LiveState:
         if cache is not None and cache[0] is s:
             d = cache[1]
         else:
-            d = derive(cal, np.array([s.counts]))[0]
+            d = derive(cal, np.array([s.counts]))[0][0]
             with self._lock:
                 self._cache = (s, d)
         out.update({"seq": s.seq, "counts": list(s.counts), "status": s.status,

@@ -78,6 +78,7 @@ class Recorder:
         self._duration_ns: int | None = None
         self._end_ns: int | None = None
         self._first_mono: int | None = None
+        self._last_pose: tuple[ActiveCalibration, Any] | None = None   # warm start
         self.recording = False                 # read by the loop without the lock
         self.overflows = 0                     # samples dropped, over the daemon's life
         self._overflows_logged = 0
@@ -260,7 +261,11 @@ class Recorder:
         if not batch or self._writer is None:
             return
         samples = [item[1] for item in batch]
-        for sample, derived in zip(samples, derive(batch[0][2], [s.counts for s in samples])):
+        cal = batch[0][2]
+        start = self._last_pose[1] if self._last_pose and self._last_pose[0] is cal else None
+        values, last = derive(cal, [s.counts for s in samples], start)
+        self._last_pose = (cal, last)
+        for sample, derived in zip(samples, values):
             w = self._writer
             if w is None:                     # the duration ended inside this batch
                 return

@@ -80,3 +80,33 @@ def test_duration_keeps_duration_times_rate_samples(tmp_path):
         time.sleep(0.05)
     assert r.last_session.samples == 20 and r.last_session.status == "complete"
     r.shutdown()
+
+
+def test_warm_started_batches_match_the_cold_solution_and_the_truth():
+    import numpy as np
+
+    from calib.kinematics import from_zyz_deg
+    from calib.simulate import simulate
+    from daq.live import derive
+
+    sim = simulate(default_model(), 30.0, seed=5)
+    cold, _ = derive(BLUEPRINT, sim.counts)
+    warm, start = [], None
+    for i in range(0, len(sim.counts), 10):
+        values, start = derive(BLUEPRINT, sim.counts[i:i + 10], start)
+        warm.extend(values)
+    q_cold = np.array([d.quaternion for d in cold])
+    q_warm = np.array([d.quaternion for d in warm])
+    assert np.allclose(np.abs(np.sum(q_cold * q_warm, axis=1)), 1.0, atol=1e-9)
+    assert np.allclose([d.consistency_mm for d in cold], [d.consistency_mm for d in warm],
+                       atol=1e-9)
+    # the orientation found is the true one, to noise level (0.15 mm legs ~ 0.1 deg)
+    R = from_zyz_deg(np.array([d.zyz_deg for d in warm]))
+    err = np.degrees(np.arccos(np.clip((np.einsum("nij,nij->n", R, sim.R_true) - 1) / 2, -1, 1)))
+    assert np.median(err) < 0.3
+    # a start far from the batch (a 60 degree jump) falls back to the sub-chain start
+    far = from_zyz_deg(np.array([[60.0, 40.0, -60.0]]))[0]
+    jumped, _ = derive(BLUEPRINT, sim.counts[:10], far)
+    assert all(d.converged for d in jumped)
+    assert np.allclose([d.consistency_mm for d in jumped],
+                       [d.consistency_mm for d in cold[:10]], atol=1e-6)
