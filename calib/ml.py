@@ -432,17 +432,23 @@ def fit_ml(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str],
         Spec names of the parameters to fit, or a list with groups such as
         ``"offsets,geometry"`` (blueprint ties via ``model.parameterization``).
     loss : {"linear", "soft_l1", "huber"}
-        Per-pose loss on ``e_k`` (sigma units); ``linear`` is the plain ML estimate.
+        Per-pose loss on ``e_k`` (sigma units); ``linear`` is the plain ML estimate on
+        every pose. A robust loss finds the outliers; poses beyond ``flag_sigma`` are
+        then rejected and the rest refitted by plain ML (``poses_used`` counts them).
     f_scale : float
         Where a robust loss bends, in sigma units.
     flag_sigma : float
         Poses with ``|e_k|`` above this (sigma units) are reported as flagged and left
-        out of the chi-square test.
+        out of the chi-square test (and rejected, with a robust loss).
     starts : int
         Number of starts: the model's values, then perturbations of offsets by up to
         ``start_offset_mm`` and gains by ``start_gain`` (relative). They are screened
         on at most ``screen_poses`` evenly spaced poses; the best is refined on all
         poses. Starts that end at different optima are reported.
+    start_offset_mm, start_gain : float
+        Spread of the start perturbations (mm; relative).
+    screen_poses : int
+        Poses (evenly spaced in time) on which the starts are compared.
     max_nfev : int
         Outer evaluations allowed per start.
     chi2_alpha : float
