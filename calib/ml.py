@@ -767,7 +767,32 @@ def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
     geometry_off = bool(geometry_test and geometry_test["significant"])
     return {"chi2": chi2, "sensor_tests": sensor_tests, "geometry_test": geometry_test,
             "flagged": flag_report, "flagged_sensors": suspects,
+            "likely_cause": _likely_cause(sensor_tests, geometry_test),
             "unmodelled_effect": (not chi2["consistent"]) or bool(suspects) or geometry_off}
+
+
+def _likely_cause(sensor_tests: list[dict[str, Any]],
+                  geometry_test: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The significant test with the smallest p-value (and the runner-up), or None.
+
+    A wrong blueprint geometry also makes the gain tests fire (gains absorb part of
+    it), and a wrong gain part of the geometry test: the smaller p-value is the better
+    explanation of the residuals.
+    """
+    keys = ("p_value", "log10_p_value")
+    candidates = [{"effect": t["effect"], "lvdt": t["lvdt"], "estimate": t["estimate"],
+                   "unit": t["unit"], **{k: t[k] for k in keys}}
+                  for t in sensor_tests if t["significant"]]
+    if geometry_test and geometry_test["significant"]:
+        candidates.append({"effect": "geometry", "lvdt": None, "unit": "mm",
+                           "estimate": geometry_test["estimate_mm"],
+                           **{k: geometry_test[k] for k in keys}})
+    if not candidates:
+        return None
+    ranked = sorted(candidates, key=lambda c: c["log10_p_value"])
+    # The runner-up shows how sharply the data point at one cause: a gain error on
+    # LVDT 2 is nearly as well explained by an opposite one on LVDT 3 (docs/ml.md).
+    return {**ranked[0], "runner_up": ranked[1] if len(ranked) > 1 else None}
 
 
 def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
@@ -803,9 +828,11 @@ def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarr
         if norm2[j] <= 1e-12 * max(m, 1):
             continue
         z = float(score[j] / math.sqrt(norm2[j]))
-        p = float(2.0 * stats.norm.sf(abs(z)))
+        logp = float(math.log(2.0) + stats.norm.logsf(abs(z)))
+        p = math.exp(logp)
         size = float(-score[j] / norm2[j])
         out.append({"lvdt": lvdt, "effect": kind, "z": z, "p_value": p,
+                    "log10_p_value": logp / math.log(10.0),
                     "estimate": size, "std": float(1.0 / math.sqrt(norm2[j])),
                     "unit": "relative" if kind == "gain" else "mm over the session",
                     "significant": bool(p < bonferroni)})
@@ -821,8 +848,10 @@ def _geometry_test(fitted: ShoulderModel, param: Parameterization, per_leg: np.n
     Cp = C - Q @ (Q.T @ C)
     step, *_ = np.linalg.lstsq(Cp, -e, rcond=None)
     stat = float(np.sum((Cp @ step) ** 2))
-    p = float(stats.chi2.sf(stat, len(missing)))
+    logp = float(stats.chi2.logsf(stat, len(missing)))
+    p = math.exp(logp)
     return {"params": list(missing), "statistic": stat, "dof": len(missing), "p_value": p,
+            "log10_p_value": logp / math.log(10.0),
             "estimate_mm": dict(zip(missing, step.tolist())), "significant": bool(p < alpha)}
 
 

@@ -164,6 +164,8 @@ def test_chi_square_flags_a_wrong_gain_and_names_the_sensor(model):
     top = max(gains, key=lambda t: abs(t["z"]))
     assert top["lvdt"] == 2 and top["significant"]
     assert top["estimate"] == pytest.approx(0.02, abs=0.006)
+    cause = res.diagnostics["likely_cause"]
+    assert (cause["effect"], cause["lvdt"]) == ("gain", 2)
     # The same data with the right gain: no alarm.
     ok = ml.fit_ml(counts, model.with_values({"S2": S2}), OG)
     assert ok.diagnostics["chi2"]["consistent"] and not ok.diagnostics["flagged_sensors"]
@@ -183,6 +185,8 @@ def test_drift_test_names_a_slipping_sensor(model, truth):
     # Its offset (length at 0 V) grew by 1.5 mm: the same length now reads lower.
     assert top["estimate"] == pytest.approx(1.5, abs=0.3)
     assert 3 in res.diagnostics["flagged_sensors"]
+    assert res.diagnostics["likely_cause"]["effect"] == "drift"
+    assert res.diagnostics["likely_cause"]["lvdt"] == 3
 
 
 def test_joint_and_reduced_formulations_agree(model, session):
@@ -315,10 +319,12 @@ def test_geometry_test_flags_a_wrong_blueprint_and_sizes_it(model):
     wrong = ml.fit_ml(ses.counts, model, "offsets")          # blueprint A: 0.1-0.3 mm off
     g = wrong.diagnostics["geometry_test"]
     assert g["significant"] and g["dof"] == 3 and wrong.diagnostics["unmodelled_effect"]
+    assert wrong.diagnostics["likely_cause"]["effect"] == "geometry"  # not a gain
     for name in ("A1x", "A2x", "A2y"):
         assert g["estimate_mm"][name] == pytest.approx(
             TABLE1_TRUTH[name] - model.values[name], abs=0.06)
     right = ml.fit_ml(ses.counts, model.with_values(
         {n: TABLE1_TRUTH[n] for n in ("A1x", "A2x", "A2y")}), "offsets")
     assert not right.diagnostics["geometry_test"]["significant"]
+    assert right.diagnostics["likely_cause"] is None
     assert ml.fit_ml(ses.counts[::10], model, OG).diagnostics["geometry_test"] is None
