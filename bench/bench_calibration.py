@@ -133,6 +133,27 @@ def honesty(reps: int) -> tuple[list[str], dict]:
     return rows, summary
 
 
+def honesty_selected(reps: int) -> list[str]:
+    """The paper's own procedure: the method's default, 50 selected poses of 450."""
+    model = default_model()
+    est, std = [], []
+    for k in range(reps):
+        r = estimate.fit(spread(450, 6000 + k), model, OG, method="paper")
+        est.append(r.x)
+        std.append(r.std)
+    est, std = np.array(est), np.array(std)
+    z = np.abs(est - TRUTH) / std
+    ratio = est.std(axis=0, ddof=1) / std.mean(axis=0)
+    rms = np.sqrt(np.mean((est - TRUTH) ** 2, axis=0))
+    rows = ["| parameter | RMS error | mean reported std | spread / std | within 2 sigma "
+            "| within 3 sigma |", "|---|---|---|---|---|---|"]
+    for i, n in enumerate(OG):
+        rows.append(f"| {n} | {rms[i]:.3f} | {std[:, i].mean():.3f} | {ratio[i]:.2f} "
+                    f"| {np.mean(z[:, i] < 2):.0%} | {np.mean(z[:, i] < 3):.0%} |")
+    print("\n".join(rows), flush=True)
+    return rows
+
+
 def eiv_bias(reps: int) -> list[str]:
     """Fixed true poses, fresh noise: bias vs noise level and vs sample count."""
     model = default_model()
@@ -240,6 +261,7 @@ def main() -> None:
     t0 = time.time()
     t_rows = timing(args.quick)
     h_rows, h = honesty(reps_honest)
+    s_rows = honesty_selected(reps_honest // 2)
     b_rows = eiv_bias(reps_bias)
     m_rows = margins(reps_margin)
     c_rows = convergence(starts)
@@ -264,6 +286,9 @@ def main() -> None:
         "with the per-pose residual covariance from the sensor noise "
         "(docs/estimators.md).", "",
         *h_rows, "",
+        f"The paper's own procedure, `fit(..., method='paper')` with its default of 50 "
+        f"poses selected from the 450 ({reps_honest // 2} data sets):", "",
+        *s_rows, "",
         "### Errors in variables: the paper's bias", "",
         f"The same true poses with fresh noise ({reps_bias} repetitions per row; the "
         "model's noise set to the simulated one). The bias does not shrink as the "
