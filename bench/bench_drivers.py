@@ -104,7 +104,8 @@ def bench_parsers(n: int, repeats: int) -> list[tuple[str, float]]:
     return rows
 
 
-def run_driver(kind: str, rate: float, seconds: float, tmp: Path) -> dict:
+def run_driver(kind: str, rate: float, seconds: float, tmp: Path,
+               baud: int | None = None) -> dict:
     """Stream at ``rate`` for ``seconds``; what was received against what was sent.
 
     Each received sample is matched to its sent-log entry (seq and counts, walking
@@ -119,8 +120,9 @@ def run_driver(kind: str, rate: float, seconds: float, tmp: Path) -> dict:
     else:
         cfg = {"name": "serial", "port": str(link), "framing": framing, "rate_hz": rate}
     got = []
+    extra = ["--baud", str(baud)] if baud else []
     with EmulatorProcess(link, ["--framing", framing, "--rate", str(rate),
-                                "--sent-log", str(log)]):
+                                "--sent-log", str(log), *extra]):
         with open_driver(cfg) as drv:
             end = time.monotonic() + seconds
             while time.monotonic() < end:
@@ -160,14 +162,20 @@ def run_sim(rate: float, seconds: float) -> dict:
             "sustained": max(tail) < 0.02}       # no growing lag by the end
 
 
-def sweep(rates: list[float], seconds: float, tmp: Path) -> dict[str, tuple[float, str]]:
+def sweep(rates: list[float], seconds: float, tmp: Path,
+          line_rates: dict[str, list[float]]) -> dict[str, tuple[float, str]]:
+    """Highest lossless rate per path; ``line_rates``: per serial framing, the rates
+    tried over a 115200-baud line (``--baud``)."""
     best: dict[str, tuple[float, str]] = {}
-    for kind in ("serial-binary", "serial-ascii", "can-slcan"):
+    plans = [(kind, rates, None) for kind in ("serial-binary", "serial-ascii", "can-slcan")]
+    plans += [(kind, r, 115200) for kind, r in line_rates.items()]
+    for kind, kind_rates, baud in plans:
         ok = 0.0
         note = ""
-        for rate in rates:
-            r = run_driver(kind, rate, seconds, tmp)
-            print(f"  {kind:14s} {rate:8g} Hz: received {r['received']}, lost {r['lost']}, "
+        for rate in kind_rates:
+            r = run_driver(kind, rate, seconds, tmp, baud=baud)
+            print(f"  {kind:14s} {baud or '':>6} {rate:8g} Hz: received {r['received']}, "
+                  f"lost {r['lost']}, "
                   f"unsent {r['unsent']}", flush=True)
             expected = rate * seconds
             if r["lost"] == 0 and r["received"] >= 0.95 * expected:
@@ -178,10 +186,13 @@ def sweep(rates: list[float], seconds: float, tmp: Path) -> dict[str, tuple[floa
                         "behind, its 64 KiB queue overflowed)")
                 break
             else:
+                why = "the line is full" if baud else "falling behind"
                 note = (f"at {rate:g} Hz: no loss, but {r['received']} of {expected:.0f} "
-                        "arrived in time (falling behind)")
+                        f"arrived in time ({why})")
                 break
-        best[kind] = (ok, note or f"no loss up to the highest rate tried ({rates[-1]:g} Hz)")
+        label = kind if baud is None else f"{kind}@{baud}"
+        best[label] = (ok, note or f"no loss up to the highest rate tried "
+                                   f"({kind_rates[-1]:g} Hz)")
     ok = 0.0
     note = ""
     for rate in rates:
@@ -249,7 +260,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         print("latency at the board's rate:", flush=True)
         lat = latencies(20.0, 4.0 if args.quick else 10.0, Path(tmp))
-        best = sweep(rates, seconds, Path(tmp))
+        line_rates = ({"serial-binary": [500, 700, 800], "serial-ascii": [200, 300, 380]}
+                      if args.quick else
+                      {"serial-binary": [500, 650, 700, 740, 800],
+                       "serial-ascii": [200, 280, 320, 340, 360, 380]})
+        best = sweep(rates, seconds, Path(tmp), line_rates)
 
     lines = [
         "## Drivers",
@@ -286,11 +301,16 @@ def main() -> None:
         f"| serial (ascii) | pty | {best['serial-ascii'][0]:,.0f} Hz | "
         f"{best['serial-ascii'][1]} |",
         f"| can | slcan over pty | {best['can-slcan'][0]:,.0f} Hz | {best['can-slcan'][1]} |",
+        f"| serial (binary) | pty paced at 115200 baud | "
+        f"{best['serial-binary@115200'][0]:,.0f} Hz | {best['serial-binary@115200'][1]} |",
+        f"| serial (ascii) | pty paced at 115200 baud | "
+        f"{best['serial-ascii@115200'][0]:,.0f} Hz | {best['serial-ascii@115200'][1]} |",
         f"| sim | in-process, real time | {best['sim'][0]:,.0f} Hz | {best['sim'][1]} |",
         "",
-        "A pty has no baud rate: on a real 115200-baud line the binary framing tops out at "
-        "768 frames/s (15 bytes of 10 bits) and ASCII at about 290 frames/s (~40 bytes); "
-        "a 500 kbit/s CAN bus carries about 4,000 8-byte frames/s. The board sends 20/s.",
+        "A pty has no baud rate; the emulator's `--baud 115200` paces it like the board's "
+        "line, where binary frames top out at 768/s (15 bytes of 10 bits) and ASCII lines at "
+        "290-350/s (40-33 bytes). A 500 kbit/s CAN bus carries about 4,000 8-byte "
+        "frames/s. The board sends 20/s.",
         "",
     ]
     text = "\n".join(lines)
