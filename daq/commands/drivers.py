@@ -71,6 +71,7 @@ def _cmd_drivers(args: argparse.Namespace) -> int:
     if not found:
         raise CliError("no drivers installed (entry-point group daq.drivers is empty)")
     width = max(len(n) for n in found)
+    twidth = max(len(t) for t in found.values())
     for name, target in sorted(found.items()):
         try:
             cls = load_driver(name)
@@ -82,7 +83,7 @@ def _cmd_drivers(args: argparse.Namespace) -> int:
             print(json.dumps({"name": name, "target": target, "status": status,
                               "summary": summary}))
         else:
-            print(f"{name:<{width}}  {status:<11}  {target}  {summary}")
+            print(f"{name:<{width}}  {status:<11}  {target:<{twidth}}  {summary}")
     return 0
 
 
