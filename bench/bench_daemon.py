@@ -256,6 +256,11 @@ sample alone, {w['derive_us']:.0f} us per sample in the warm-started batches of 
 {w['derive_one_us'] * 20 / 1e4:.2f} %. Writing needs {20 / w['ours_samples_s'] * 100:.3f} % of one core
 at 20 Hz; the rest of the daemon's CPU is the per-sample wake-ups of the driver and the loop,
 the sim driver's own simulation, and the chunk close and fsync twice a second.
+
+Reading: acquiring without recording costs about what the driver itself costs; recording
+adds {d['cpu_recording_pct'] - d['cpu_idle_pct']:.2f} % of one core, more than the sum of its measured parts
+(derivation + writing, {(w['derive_us'] + 1e6 / w['ours_samples_s']) * 20 / 1e4:.2f} %): the recorder wakes twice a second with cold
+caches. The < 1 % target holds while acquiring, not while recording, on this machine.
 """
 
 
