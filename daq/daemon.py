@@ -103,9 +103,13 @@ class Daemon:
             raise StartupError(f"cannot create {exc.filename}: {exc.strerror}") from None
         try:
             self.lock.acquire()               # before recovering: never another daemon's file
+            leftovers = recover_leftovers(paths.sessions_dir)
         except SessionError as exc:
             raise StartupError(str(exc)) from None
-        for info, results in recover_leftovers(paths.sessions_dir):
+        except OSError as exc:
+            raise StartupError(f"{exc.filename or paths.sessions_dir}: "
+                               f"{exc.strerror or exc}") from None
+        for info, results in leftovers:
             log.warning("recovered session %s left open by an earlier run: %d samples kept "
                         "(damaged originals kept as %s)", info.id, info.samples,
                         ", ".join(str(r.backup) for r in results if r.backup) or "-")

@@ -151,12 +151,26 @@ def load_info(path: Path) -> SessionInfo:
 
 
 def list_sessions(sessions_dir: Path) -> list[SessionInfo]:
-    """All sessions in ``sessions_dir``, oldest first; unreadable index files skipped."""
+    """All sessions in ``sessions_dir``, oldest first; unreadable index files skipped.
+
+    A missing directory has no sessions.
+
+    Raises
+    ------
+    SessionError
+        The directory itself cannot be read (permission denied); the message names it.
+    """
     out = []
-    if not sessions_dir.is_dir():
+    try:
+        names = sorted(os.listdir(sessions_dir))
+    except (FileNotFoundError, NotADirectoryError):
         return out
-    for p in sorted(sessions_dir.glob("*.json")):
-        if _ID_RE.fullmatch(p.stem):
+    except OSError as exc:
+        raise SessionError(f"cannot read the sessions directory {exc.filename or sessions_dir}: "
+                           f"{exc.strerror or exc}") from None
+    for name in names:
+        p = sessions_dir / name
+        if p.suffix == ".json" and _ID_RE.fullmatch(p.stem):
             try:
                 out.append(load_info(p))
             except SessionError:

@@ -390,8 +390,10 @@ def test_daqctl_works_for_members_of_the_service_group_only(stop_at_end):
         assert out.stderr.startswith("daqctl: permission denied") and \
             len(out.stderr.strip().splitlines()) == 1, out.stderr
         out = run_as(OUTSIDER_ID, [], "sessions", "list", "--json")
-        assert out.returncode != 0 and out.stdout == ""
-        assert "Permission denied" in out.stderr, out.stderr
+        assert out.returncode == 1 and out.stdout == ""
+        assert out.stderr.startswith(f"daqctl: cannot read the sessions directory {state}") \
+            and "Permission denied" in out.stderr \
+            and len(out.stderr.strip().splitlines()) == 1, out.stderr
 
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(60) == 0, proc.stderr.read().decode()

@@ -80,9 +80,12 @@ def _find(args: argparse.Namespace):
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    from ..session import list_sessions
+    from ..session import SessionError, list_sessions
     d = _sessions_dir(args)
-    sessions = list_sessions(d)
+    try:
+        sessions = list_sessions(d)
+    except SessionError as exc:
+        raise CliError(str(exc)) from None
     if args.json:
         print(json.dumps([s.as_json(d) for s in sessions], indent=1))
         return 0
@@ -171,12 +174,12 @@ def cmd_recover(args: argparse.Namespace) -> int:
     from ..session import SessionError, StateLock, list_sessions, recover_file
 
     src = Path(args.file).resolve()
-    if args.out is None and StateLock.held(src.parent):
-        for s in list_sessions(src.parent):
-            if s.status == "recording" and src.name in s.files:
-                raise CliError(f"{args.file} belongs to session {s.id}, which daqd is recording "
-                               "now; stop it first, or recover a copy with --out")
     try:
+        if args.out is None and StateLock.held(src.parent):
+            for s in list_sessions(src.parent):
+                if s.status == "recording" and src.name in s.files:
+                    raise CliError(f"{args.file} belongs to session {s.id}, which daqd is "
+                                   "recording now; stop it first, or recover a copy with --out")
         r = recover_file(args.file, args.out)
     except SessionError as exc:
         raise CliError(str(exc)) from None
