@@ -10,8 +10,15 @@ sample has arrived. Then the main thread only waits for signals and writes
 Signals: SIGTERM and SIGINT finish an open session (a complete, indexed file) and
 exit 0; SIGHUP re-reads the configuration (``[robot]`` and ``[session]``, for new
 sessions; ``[driver]``, ``[paths]`` and ``[control]`` need a restart) and the active
-calibration, without interrupting a recording. Exit codes: 0 after a clean stop, 1 when start-up fails
-(one line saying why), 2 for a usage error.
+calibration, without interrupting a recording.
+
+Exit codes (one line on stderr saying why, for each failure): 0 after a clean stop;
+78 (``EX_CONFIG``) for a configuration that cannot be read or has a bad key or value,
+including the ``[driver]`` keys and an unknown driver name (the unit's
+``RestartPreventExitStatus=78`` keeps systemd from restarting into the same error);
+69 (``EX_UNAVAILABLE``) when the driver cannot open its device (a board not plugged
+in: systemd retries); 1 for any other start-up failure (another daemon on the state
+directory or socket, an unreadable calibration store); 2 for a usage error.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ import threading
 import time
 from typing import Any, Sequence
 
-from drivers.base import Driver, DriverError, open_driver
+from drivers.base import Driver, DriverConfigError, DriverError, DriverNotAvailable, open_driver
 
 from . import __version__
 from .acquisition import AcquisitionLoop
@@ -41,18 +48,28 @@ from .recorder import Recorder, RecordError, RecordRequest
 from .session import (SessionContext, SessionError, SessionInfo, SplitPolicy, StateLock,
                       recover_leftovers)
 
-__all__ = ["Daemon", "StartupError", "main"]
+__all__ = ["Daemon", "StartupError", "main", "EXIT_CONFIG", "EXIT_DRIVER", "EXIT_STARTUP"]
 
 log = logging.getLogger("daqd")
 
 #: Seconds between ``STATUS=`` updates to systemd.
 STATUS_PERIOD_S = 5.0
+#: Exit code for a bad or unreadable configuration (sysexits.h ``EX_CONFIG``).
+EXIT_CONFIG = 78
+#: Exit code for a driver that cannot open its device (sysexits.h ``EX_UNAVAILABLE``).
+EXIT_DRIVER = 69
+#: Exit code for any other start-up failure.
+EXIT_STARTUP = 1
 #: Python's thread switch interval in the daemon (see :meth:`Daemon.start`).
 SWITCH_INTERVAL_S = 0.001
 
 
 class StartupError(Exception):
-    """The daemon cannot start; one line saying why."""
+    """The daemon cannot start; one line saying why, and the exit code that says what kind."""
+
+    def __init__(self, message: str, exit_code: int = EXIT_STARTUP) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
 
 
 class Daemon:
@@ -127,7 +144,9 @@ class Daemon:
             self.driver = open_driver(cfg.driver)
         except DriverError as exc:
             where = f"{cfg.source}: " if cfg.source else ""
-            raise StartupError(f"{where}{exc}") from None
+            code = EXIT_CONFIG if isinstance(exc, (DriverConfigError, DriverNotAvailable)) \
+                else EXIT_DRIVER
+            raise StartupError(f"{where}{exc}", code) from None
         log.info("driver open: %s", self.driver.describe())
         self.live = LiveState()
         self.switch = CalibrationSwitch(self.calibration)
@@ -366,14 +385,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = load_config(args.config)
     except ConfigError as exc:
         log.error("%s", exc)
-        return 1
+        return EXIT_CONFIG
     daemon = Daemon(config, notifier)
     daemon.install_signal_handlers()
     try:
         return daemon.run()
     except StartupError as exc:
         log.error("cannot start: %s", exc)
-        return 1
+        return exc.exit_code
 
 
 if __name__ == "__main__":

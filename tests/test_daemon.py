@@ -23,6 +23,7 @@ from mcap.reader import make_reader
 from calib.model import default_model
 from calib.store import CalibrationStore
 from daq.control import request
+from daq.daemon import EXIT_CONFIG, EXIT_DRIVER
 from daq.rawfile import read_csv, read_mcap
 from daq.session import is_complete, load_info
 
@@ -345,8 +346,42 @@ def test_daqd_refuses_bad_configuration_naming_the_key(tmp_path, extra, driver, 
     d = Daqd(tmp_path, driver=driver, extra=extra)
     r = subprocess.run([sys.executable, "-m", "daq.daemon", "--config", str(d.config)],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 1
+    assert r.returncode == EXIT_CONFIG == 78, r.stderr        # RestartPreventExitStatus=78
     assert needle in r.stderr and str(d.config) in r.stderr
+    assert len([ln for ln in r.stderr.splitlines() if " ERROR " in ln]) == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    assert not d.socket.exists()
+
+
+@pytest.mark.parametrize("driver, needle", [
+    ('name = "no-such-driver"', "no-such-driver"),
+    ('name = "sim"\n[driver.faults]\ndead_channel = 9', "driver.faults.dead_channel"),
+])
+def test_daqd_exits_78_for_a_driver_configuration_error(tmp_path, driver, needle):
+    d = Daqd(tmp_path, driver=driver)
+    r = subprocess.run([sys.executable, "-m", "daq.daemon", "--config", str(d.config)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == EXIT_CONFIG, r.stderr
+    assert str(d.config) in r.stderr and needle in r.stderr
+
+
+def test_daqd_exits_78_for_an_unreadable_configuration(tmp_path):
+    cfg = tmp_path / "daqd.toml"
+    cfg.mkdir()                                       # unreadable as a file, even for root
+    r = subprocess.run([sys.executable, "-m", "daq.daemon", "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == EXIT_CONFIG, r.stderr
+    assert str(cfg) in r.stderr and "cannot read configuration" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_daqd_exits_69_when_the_driver_cannot_open_its_device(tmp_path):
+    port = tmp_path / "ttyUSB-not-plugged-in"
+    d = Daqd(tmp_path, driver=f'name = "serial"\nport = "{port}"')
+    r = subprocess.run([sys.executable, "-m", "daq.daemon", "--config", str(d.config)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == EXIT_DRIVER == 69, r.stderr        # not 78: systemd retries it
+    assert str(port) in r.stderr
     assert not d.socket.exists()
 
 

@@ -225,14 +225,31 @@ def test_ready_after_driver_open_watchdog_from_the_loop_until_it_hangs(
     assert all((b - a) % 65536 == 1 for a, b in zip(seqs, seqs[1:]))
 
 
-def test_no_ready_when_the_driver_cannot_open(tmp_path, short_dir, notify, stop_at_end):
+def test_no_ready_and_no_restart_for_a_driver_configuration_error(tmp_path, short_dir, notify,
+                                                                   stop_at_end):
     cfg = write_config(tmp_path, short_dir / "run", extra="[driver.faults]\ndead_channel = 9")
     proc = start_daqd(cfg, notify, tmp_path)
     stop_at_end(proc)
-    assert proc.wait(60) == 1
+    # EX_CONFIG, which the unit's RestartPreventExitStatus= keeps systemd from restarting
+    assert proc.wait(60) == 78 == int(unit_value("RestartPreventExitStatus"))
     assert not any("READY" in d.fields for d in iter(lambda: notify.receive(0.1), None))
     err = stderr_of(tmp_path).strip().splitlines()
     assert any("driver.faults.dead_channel" in line for line in err), err
+
+
+def test_no_ready_when_the_driver_cannot_open(tmp_path, short_dir, notify, stop_at_end):
+    port = tmp_path / "ttyUSB-not-plugged-in"
+    cfg = write_config(tmp_path, short_dir / "run")
+    cfg.write_text(cfg.read_text().replace('name = "sim"\nseed = 7',
+                                           f'name = "serial"\nport = "{port}"'))
+    proc = start_daqd(cfg, notify, tmp_path)
+    stop_at_end(proc)
+    code = proc.wait(60)
+    assert code == 69, code                  # not 78: Restart=on-failure retries it
+    assert str(code) not in unit_value("RestartPreventExitStatus").split()
+    assert not any("READY" in d.fields for d in iter(lambda: notify.receive(0.1), None))
+    err = stderr_of(tmp_path).strip().splitlines()
+    assert any(str(port) in line for line in err), err
 
 
 def test_no_ready_while_no_sample_arrives_and_sigterm_still_stops(
