@@ -7,7 +7,9 @@ session writer and the control socket, and tell systemd ``READY=1`` once the fir
 sample has arrived. Then the main thread only waits for signals and writes
 ``STATUS=`` every few seconds; the acquisition loop pings the watchdog itself.
 
-Signals: SIGTERM and SIGINT finish an open session (a complete, indexed file) and
+Signals: SIGABRT (systemd's watchdog), SIGSEGV, SIGFPE, SIGBUS and SIGILL write every
+thread's Python stack to stderr (:mod:`faulthandler`) before the process dies.
+SIGTERM and SIGINT finish an open session (a complete, indexed file) and
 exit 0; SIGHUP re-reads the configuration (``[robot]`` and ``[session]``, for new
 sessions; ``[driver]``, ``[paths]`` and ``[control]`` need a restart) and the active
 calibration, without interrupting a recording.
@@ -24,6 +26,7 @@ directory or socket, an unreadable calibration store); 2 for a usage error.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import inspect
 import logging
 import os
@@ -379,6 +382,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # systemd's watchdog kills a hung loop with SIGABRT (WatchdogSignal=): dump every
+    # thread's stack to stderr (the journal) first, so the stuck call is on record
+    faulthandler.enable(file=sys.stderr, all_threads=True)
     setup_logging(args.log_level.upper())
     notifier = Notifier(unset_environment=True)
     try:

@@ -211,8 +211,18 @@ def test_ready_after_driver_open_watchdog_from_the_loop_until_it_hangs(
 
     # systemd's WatchdogSignal (SIGABRT) ends it, and Restart=on-failure starts it anew:
     # the session the hang left open is recovered, at most 1 s of it lost
+    assert unit_value("WatchdogSignal") == "SIGABRT"
     proc.send_signal(signal.SIGABRT)
     assert proc.wait(15) == -signal.SIGABRT
+    # faulthandler put every thread's stack in the journal: the hung read is named
+    dump = stderr_of(tmp_path)
+    assert "Fatal Python error: Aborted" in dump, dump[-2000:]
+    threads = dump.split("Fatal Python error: Aborted", 1)[1].split("\n\n")
+    stuck = [t for t in threads if "_run" in t and "acquisition.py" in t]
+    assert len(stuck) == 1, dump[-3000:]
+    assert re.search(r'drivers/sim\.py", line \d+ in _read_internal', stuck[0]), stuck[0]
+    assert re.search(r'drivers/base\.py", line \d+ in read', stuck[0]), stuck[0]
+    assert re.search(r"(Current thread|Thread) 0x[0-9a-f]+", stuck[0]), stuck[0]
     again = start_daqd(cfg, notify, tmp_path, "restarted.stderr")
     stop_at_end(again)
     notify.wait_for("READY")
