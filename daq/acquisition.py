@@ -71,10 +71,19 @@ class AcquisitionLoop:
     def start(self) -> None:
         self._thread.start()
 
-    def stop(self, timeout: float = 5.0) -> None:
+    def request_stop(self) -> None:
+        """Ask the loop to end after the current read (without waiting for it)."""
+        self._stop.set()
+
+    def stop(self, timeout: float = 5.0) -> bool:
+        """End the loop and wait up to ``timeout`` s for it; True when it has ended.
+
+        A read blocked in the driver returns only when the driver is closed
+        (:meth:`Daemon.shutdown` closes it first)."""
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout)
+        return not self._thread.is_alive()
 
     @property
     def alive(self) -> bool:
@@ -98,10 +107,14 @@ class AcquisitionLoop:
                 self._pass()
                 backoff = 0.1
             except DriverIOError as exc:
+                if self._stop.is_set():      # the driver was closed under a read to stop
+                    break
                 self._error(f"driver: {exc}")
                 self._stop.wait(backoff)
                 backoff = min(backoff * 2, 2.0)
             except Exception as exc:  # noqa: BLE001 - the loop must outlive any one sample
+                if self._stop.is_set():
+                    break
                 self._error(f"acquisition loop: {type(exc).__name__}: {exc}")
                 log.debug("loop error", exc_info=True)
                 self._stop.wait(0.1)

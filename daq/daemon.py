@@ -204,19 +204,28 @@ class Daemon:
             self.shutdown()
 
     def shutdown(self) -> None:
-        """Finish the open session, stop the threads, close the driver and the socket."""
+        """Stop acquiring, finish the open session, close the socket.
+
+        The driver is closed before the loop is joined: that makes a read blocked in
+        it (a board gone silent, a hung device) return at once, so a stop never waits
+        for the loop's join timeout. The session then gets every sample read before
+        the stop and is finalised as usual.
+        """
         self.notifier.stopping(status="finishing the session" if self.recorder
                                and self.recorder.recording else "stopping")
+        if self.loop is not None:
+            self.loop.request_stop()
+        if self.driver is not None:
+            self.driver.close()
+        if self.loop is not None and not self.loop.stop():
+            log.warning("the acquisition loop did not end after the driver was closed; "
+                        "finishing the session anyway")
         if self.recorder is not None:
             info = self.recorder.shutdown()
             if info is not None:
                 log.info("session %s finished at shutdown (%d samples)", info.id, info.samples)
-        if self.loop is not None:
-            self.loop.stop()
         if self.control is not None:
             self.control.close()
-        if self.driver is not None:
-            self.driver.close()
         self.lock.release()
 
     def status_line(self) -> str:
