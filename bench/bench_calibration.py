@@ -26,10 +26,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import os
-import platform
-import re
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -44,22 +40,11 @@ from calib.model import default_model, parse_param_list  # noqa: E402
 from calib.poses import select_poses, subset_observability  # noqa: E402
 from calib.sensors import volts_from_lengths, volts_to_counts  # noqa: E402
 from calib.simulate import TABLE1_TRUTH, simulate  # noqa: E402
+from report import machine, write_section  # noqa: E402
 
 SECTION = "## Calibration and pose selection"
 OG = parse_param_list("offsets,geometry")
 TRUTH = np.array([TABLE1_TRUTH[n] for n in OG])
-
-
-def machine() -> str:
-    model = "unknown CPU"
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                model = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def best_time(fn, repeat: int) -> float:
@@ -239,17 +224,6 @@ def convergence(starts: int) -> list[str]:
     return rows
 
 
-def write_docs(text: str) -> None:
-    path = ROOT / "docs" / "benchmarks.md"
-    doc = path.read_text(encoding="utf-8")
-    pattern = re.compile(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", re.S | re.M)
-    if pattern.search(doc):
-        doc = pattern.sub(lambda _: text, doc)
-    else:
-        doc = doc.rstrip("\n") + "\n\n" + text
-    path.write_text(doc, encoding="utf-8")
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="few repetitions (under a minute)")
@@ -307,7 +281,7 @@ def main() -> None:
     ])
     print(text)
     if args.write_docs:
-        write_docs(text)
+        write_section(SECTION, text)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ from calib import ml
 from calib.model import GAINS, OFFSETS, default_model, parse_param_list
 from calib.simulate import TABLE1_TRUTH, simulate
 
-from bench_ml import _machine  # noqa: E402  (sibling script)
+from report import machine  # sibling module in bench/
 
 CASES = [  # (params, offset error mm, relative gain error)
     ("offsets,geometry", 5.0, 0.0),
@@ -81,7 +81,7 @@ def run(n_starts: int, seed: int) -> list[dict]:
 def report(rows: list[dict], quick: bool) -> str:
     lines = ["### Convergence from wrong offsets and gains", "",
              f"`bench/bench_convergence.py{' --quick' if quick else ''}`, "
-             f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {_machine()}.", "",
+             f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {machine()}.", "",
              "450 samples spread over 10 minutes (Table-1 truth); starts with every offset "
              "off by a uniform random amount up to the size, gains (when fitted) likewise "
              "in relative terms, fitted geometry at the blueprint. Success: within 0.1 sigma of "

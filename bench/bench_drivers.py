@@ -22,9 +22,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import platform
-import re
-import subprocess
 import sys
 import tempfile
 import time
@@ -39,6 +36,9 @@ from drivers.base import Frame, open_driver  # noqa: E402
 from drivers.emulator import EmulatorProcess, read_sent_log  # noqa: E402
 from drivers.framing import (AsciiParser, AutoParser, BinaryParser, DbcLayout,  # noqa: E402
                              Lvdt53Layout, encode_ascii, encode_binary, encode_can)
+from report import machine, write_section  # noqa: E402
+
+SECTION = "## Drivers"
 
 
 def make_frames(n: int) -> list[Frame]:
@@ -220,28 +220,6 @@ def latencies(rate: float, seconds: float, tmp: Path) -> list[tuple[str, int, np
     return rows
 
 
-def machine() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        model = re.search(r"Model name:\s*(.+)", out).group(1).strip()
-        cpus = re.search(r"^CPU\(s\):\s*(\d+)", out, re.M).group(1)
-        return f"{model}, {cpus} cores"
-    except (OSError, AttributeError):
-        return platform.processor() or platform.machine()
-
-
-def write_section(text: str) -> None:
-    path = ROOT / "docs" / "benchmarks.md"
-    doc = path.read_text(encoding="utf-8")
-    m = re.search(r"^## Drivers\n.*?(?=^## |\Z)", doc, re.S | re.M)
-    if m:
-        tail = doc[m.end():]
-        doc = doc[:m.start()] + text.rstrip("\n") + ("\n\n" if tail else "\n") + tail
-    else:
-        doc = doc.rstrip("\n") + "\n\n" + text
-    path.write_text(doc, encoding="utf-8")
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer frames, rates and seconds")
@@ -267,12 +245,11 @@ def main() -> None:
         best = sweep(rates, seconds, Path(tmp), line_rates)
 
     lines = [
-        "## Drivers",
+        SECTION,
         "",
         f"`bench/bench_drivers.py{' --quick' if args.quick else ''}`, "
-        f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {machine()}, "
-        f"Python {platform.python_version()}; the machine was shared with other jobs, "
-        "so rates are lower bounds.",
+        f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {machine()}; "
+        "the machine was shared with other jobs, so rates are lower bounds.",
         "",
         f"Parser throughput (best of {repeats}, {n:,} frames, 4 KiB chunks; noisy streams: "
         "noise before every 5th frame, every 10th frame corrupted):",
@@ -316,7 +293,7 @@ def main() -> None:
     text = "\n".join(lines)
     print(text)
     if not args.no_write:
-        write_section(text)
+        write_section(SECTION, text)
 
 
 if __name__ == "__main__":

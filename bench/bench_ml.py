@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import platform
-import subprocess
 import sys
 import time
 import tracemalloc
@@ -26,6 +24,7 @@ import numpy as np
 from calib import ml
 from calib.model import default_model, parse_param_list
 from calib.simulate import TABLE1_TRUTH, simulate
+from report import machine  # sibling module in bench/
 
 NAMES = parse_param_list("offsets,geometry")
 CASES = {  # label -> (seconds simulated, samples used, how, outlier fraction)
@@ -153,21 +152,10 @@ def timing(repeats: int) -> list[tuple[int, float, float, float, float, float]]:
     return rows
 
 
-def _machine() -> str:
-    try:
-        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        name = next(line.split(":", 1)[1].strip() for line in lscpu.splitlines()
-                    if line.startswith("Model name"))
-    except (OSError, subprocess.CalledProcessError, StopIteration):
-        name = platform.processor() or "unknown CPU"
-    import os
-    return f"{name}, {os.cpu_count()} cores, Python {platform.python_version()}"
-
-
 def report(mc: dict, tm: list, quick: bool) -> str:
     lines = ["## Maximum-likelihood calibration", "",
              f"`bench/bench_ml.py{' --quick' if quick else ''}`, "
-             f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {_machine()}.", "",
+             f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {machine()}.", "",
              "Table-1 truth, `offsets,geometry`, every fit started from the blueprint. "
              "\"450 spread\": 450 samples evenly spaced over a 10-minute simulated "
              "session (the paper's 450 poses were spread over the workspace; 450 "

@@ -17,8 +17,6 @@ import datetime as dt
 import io
 import logging
 import os
-import platform
-import re
 import socket
 import subprocess
 import sys
@@ -34,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 from daq.control import request  # noqa: E402
 from daq.journal import JournalFormatter  # noqa: E402
 from daq.notify import Notifier  # noqa: E402
+from report import machine, write_section  # noqa: E402
 
 SECTION = "## systemd notify and journal"
 UNIT_WATCHDOG_USEC = 10_000_000          # WatchdogSec=10s in systemd/daqd.service
@@ -142,18 +141,10 @@ def daqd_run(seconds: float, d: Path) -> dict[str, float]:
 
 
 def render(micro_ns: dict[str, float], run: dict[str, float], quick: bool) -> str:
-    cpu = "unknown CPU"
-    try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-            if line.startswith("Model name:"):
-                cpu = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
     now = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     lines = [SECTION, "",
-             f"`bench/bench_notify.py{' --quick' if quick else ''}`, {now}, {cpu}, "
-             f"{os.cpu_count()} cores, Python {platform.python_version()}; the machine was "
-             "shared with other jobs.", "",
+             f"`bench/bench_notify.py{' --quick' if quick else ''}`, {now}, {machine()}; "
+             "the machine was shared with other jobs.", "",
              "| call | ns per call |", "|---|---:|"]
     lines += [f"| {k} | {v:,.0f} |" for k, v in micro_ns.items()]
     lines += ["",
@@ -177,17 +168,6 @@ def render(micro_ns: dict[str, float], run: dict[str, float], quick: bool) -> st
     return "\n".join(lines)
 
 
-def write_section(text: str) -> None:
-    path = ROOT / "docs" / "benchmarks.md"
-    doc = path.read_text()
-    pattern = re.compile(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", re.S | re.M)
-    if pattern.search(doc):
-        doc = pattern.sub(lambda _: text + "\n", doc)
-    else:
-        doc = doc.rstrip("\n") + "\n\n" + text + "\n"
-    path.write_text(doc)
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="fewer calls, a 12 s daqd run")
@@ -199,7 +179,7 @@ def main() -> None:
     text = render(m, run, args.quick)
     print(text)
     if not args.no_write:
-        write_section(text)
+        write_section(SECTION, text)
 
 
 if __name__ == "__main__":

@@ -13,9 +13,6 @@ import argparse
 import contextlib
 import datetime as dt
 import io
-import platform
-import re
-import subprocess
 import sys
 import tempfile
 import time
@@ -31,6 +28,7 @@ from calib.simulate import simulate  # noqa: E402
 from calib.store import CalibrationStore  # noqa: E402
 from daq.cli import main as daqctl  # noqa: E402
 from daq.rawfile import read_raw, write_csv, write_mcap  # noqa: E402
+from report import machine, write_section  # noqa: E402
 
 SECTION = "## Raw files, gates and the calibration store"
 
@@ -43,17 +41,6 @@ def best(fn, repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return min(times)
-
-
-def machine() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        model = next(ln.split(":", 1)[1].strip() for ln in out.splitlines()
-                     if ln.startswith("Model name"))
-    except (OSError, subprocess.CalledProcessError, StopIteration):
-        model = platform.processor() or "unknown CPU"
-    import os
-    return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def run(quick: bool) -> tuple[list[tuple[str, str, str]], list[tuple[str, float]]]:
@@ -138,17 +125,6 @@ def render(rows, steps, quick: bool) -> str:
     return "\n".join(out)
 
 
-def write_section(text: str) -> None:
-    path = ROOT / "docs" / "benchmarks.md"
-    doc = path.read_text(encoding="utf-8")
-    m = re.search(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", doc, re.S | re.M)
-    if m:
-        doc = doc[:m.start()] + text + doc[m.end():]
-    else:
-        doc = doc.rstrip("\n") + "\n\n" + text
-    path.write_text(doc, encoding="utf-8")
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="10 minutes of samples, fewer repeats")
@@ -158,7 +134,7 @@ def main() -> None:
     text = render(rows, steps, args.quick)
     print(text)
     if not args.no_write:
-        write_section(text)
+        write_section(SECTION, text)
 
 
 if __name__ == "__main__":
