@@ -31,6 +31,8 @@ import can
 
 from .base import Driver, DriverConfigError, DriverIOError, Frame, check_keys
 from .framing import CanLayout, DbcLayout, FrameError, Lvdt53Layout
+from .reconnect import (RECONNECT_MAX_S, RECONNECT_MIN_S, Backoff,
+                        check_rate_and_backoff)
 
 __all__ = ["CanDriver"]
 
@@ -52,8 +54,9 @@ class CanDriver(Driver):
     def __init__(self, interface: str, channel: str | int, *, bitrate: int = 500000,
                  frame_id: int | None = None, extended_id: bool = False,
                  layout: CanLayout | None = None, rate_hz: float = 20.0,
-                 bus_options: Mapping[str, Any] | None = None, reconnect_min_s: float = 0.1,
-                 reconnect_max_s: float = 2.0, wait_for_bus: bool = False) -> None:
+                 bus_options: Mapping[str, Any] | None = None,
+                 reconnect_min_s: float = RECONNECT_MIN_S,
+                 reconnect_max_s: float = RECONNECT_MAX_S, wait_for_bus: bool = False) -> None:
         self.interface = interface
         self.channel = channel
         self.bitrate = bitrate
@@ -63,22 +66,13 @@ class CanDriver(Driver):
         self.extended_id = extended_id
         self.seq_modulus = self.layout.seq_modulus
         self._bus_options = dict(bus_options or {})
-        self._backoff_min, self._backoff_max = float(reconnect_min_s), float(reconnect_max_s)
-        self._backoff = self._backoff_min
-        self._next_attempt = 0.0
-        self._lost_at: float | None = None
+        self._backoff = Backoff(reconnect_min_s, reconnect_max_s)
         self._pending_errors = 0
         self._last_event = -math.inf
         self._state = can.BusState.ACTIVE
         self._next_state_check = 0.0
-        self._bus: can.BusABC | None = None
-        try:
-            self._bus = self._open()
-        except DriverIOError as exc:
-            if not wait_for_bus:
-                raise
-            self._lost_at = time.monotonic()
-            first_failure = str(exc)
+        self._bus: can.BusABC | None
+        self._bus, first_failure = self._backoff.open_or_wait(self._open, wait_for_bus)
         super().__init__(rate_hz=rate_hz)
         if self._bus is None:
             self.emit("warning", f"{first_failure}; waiting for it")
@@ -102,14 +96,7 @@ class CanDriver(Driver):
         if fid is not None and not 0 <= fid < (1 << (29 if ext else 11)):
             raise DriverConfigError(f"driver.frame_id: {fid:#x} does not fit a "
                                     f"{'29' if ext else '11'}-bit identifier")
-        for key in ("rate_hz", "reconnect_min_s", "reconnect_max_s"):
-            v = config.get(key)
-            if v is not None and not (math.isfinite(v) and v > 0):
-                raise DriverConfigError(f"driver.{key}: {v!r} must be a positive number")
-        lo, hi = config.get("reconnect_min_s", 0.1), config.get("reconnect_max_s", 2.0)
-        if lo > hi:
-            raise DriverConfigError(f"driver.reconnect_min_s: {lo!r} exceeds "
-                                    f"driver.reconnect_max_s = {hi!r}")
+        check_rate_and_backoff(config)
         if "dbc" in config:
             try:
                 layout: CanLayout = DbcLayout(config["dbc"],
@@ -166,21 +153,17 @@ class CanDriver(Driver):
         except (can.CanError, OSError):
             pass
         self._bus = None
-        self._lost_at = time.monotonic()
-        self._backoff = self._backoff_min
-        self._next_attempt = self._lost_at + self._backoff
+        self._backoff.lost()
 
     def _try_reopen(self, now: float) -> None:
         try:
             self._bus = self._open()
         except (DriverIOError, DriverConfigError):
-            self._backoff = min(self._backoff * 2.0, self._backoff_max)
-            self._next_attempt = now + self._backoff
+            self._backoff.failed(now)
             return
         self.stats.reconnects += 1
-        self.emit("info", f"can: {self.interface}:{self.channel} reopened after "
-                          f"{now - (self._lost_at or now):.1f} s")
-        self._lost_at = None
+        away = self._backoff.reopened(now)
+        self.emit("info", f"can: {self.interface}:{self.channel} reopened after {away:.1f} s")
 
     def _error_frame(self, msg: can.Message) -> None:
         cls = msg.arbitration_id
@@ -220,11 +203,11 @@ class CanDriver(Driver):
                 return None
             bus = self._bus
             if bus is None:
-                if now >= self._next_attempt:
+                if now >= self._backoff.next_attempt:
                     self._try_reopen(now)
                 if self._bus is None:
-                    wake = self._next_attempt if deadline is None else min(self._next_attempt,
-                                                                           deadline)
+                    next_attempt = self._backoff.next_attempt
+                    wake = next_attempt if deadline is None else min(next_attempt, deadline)
                     time.sleep(max(wake - now, 0.0))
                     if timeout == 0:
                         return None

@@ -24,7 +24,6 @@ after ``timeout``; a frame is returned as soon as its last byte is in.
 
 from __future__ import annotations
 
-import math
 import time
 from collections import deque
 from typing import Any, Mapping
@@ -33,6 +32,8 @@ import serial as pyserial
 
 from .base import Driver, DriverConfigError, DriverIOError, Frame, check_keys
 from .framing import FRAMINGS, make_parser
+from .reconnect import (RECONNECT_MAX_S, RECONNECT_MIN_S, Backoff,
+                        check_rate_and_backoff)
 
 __all__ = ["SerialDriver"]
 
@@ -77,8 +78,9 @@ class SerialDriver(Driver):
             "wait_for_port": bool, "flush_on_open": bool}
 
     def __init__(self, port: str, *, baudrate: int = 115200, framing: str = "binary",
-                 rate_hz: float = 20.0, exclusive: bool = True, reconnect_min_s: float = 0.1,
-                 reconnect_max_s: float = 2.0, wait_for_port: bool = False,
+                 rate_hz: float = 20.0, exclusive: bool = True,
+                 reconnect_min_s: float = RECONNECT_MIN_S,
+                 reconnect_max_s: float = RECONNECT_MAX_S, wait_for_port: bool = False,
                  flush_on_open: bool = False) -> None:
         self.port = port
         self.baudrate = baudrate
@@ -86,19 +88,10 @@ class SerialDriver(Driver):
         self.exclusive = exclusive
         self._parser = make_parser(framing)
         self._pending: deque[Frame] = deque()
-        self._backoff_min = float(reconnect_min_s)
-        self._backoff_max = float(reconnect_max_s)
-        self._backoff = self._backoff_min
-        self._next_attempt = 0.0
-        self._lost_at: float | None = None
-        self._ser: pyserial.Serial | None = None
-        try:
-            self._ser = self._open(keep_input=not flush_on_open)
-        except DriverIOError as exc:
-            if not wait_for_port:
-                raise
-            self._lost_at = time.monotonic()
-            first_failure = str(exc)
+        self._backoff = Backoff(reconnect_min_s, reconnect_max_s)
+        self._ser: pyserial.Serial | None
+        self._ser, first_failure = self._backoff.open_or_wait(
+            lambda: self._open(keep_input=not flush_on_open), wait_for_port)
         super().__init__(rate_hz=rate_hz)
         if self._ser is None:
             self.emit("warning", f"serial: {first_failure}; waiting for it")
@@ -118,14 +111,7 @@ class SerialDriver(Driver):
         if framing not in FRAMINGS:
             raise DriverConfigError(
                 f"driver.framing: {framing!r} is not one of {', '.join(FRAMINGS)}")
-        for key in ("rate_hz", "reconnect_min_s", "reconnect_max_s"):
-            v = config.get(key)
-            if v is not None and not (math.isfinite(v) and v > 0):
-                raise DriverConfigError(f"driver.{key}: {v!r} must be a positive number")
-        lo, hi = config.get("reconnect_min_s", 0.1), config.get("reconnect_max_s", 2.0)
-        if lo > hi:
-            raise DriverConfigError(f"driver.reconnect_min_s: {lo!r} exceeds "
-                                    f"driver.reconnect_max_s = {hi!r}")
+        check_rate_and_backoff(config)
         return cls(config["port"], **{k: v for k, v in config.items() if k != "port"})
 
     def describe(self) -> str:
@@ -159,21 +145,17 @@ class SerialDriver(Driver):
         self._ser = None
         self._parser.reset()
         self._sync_counts()
-        self._lost_at = time.monotonic()
-        self._backoff = self._backoff_min
-        self._next_attempt = self._lost_at + self._backoff
+        self._backoff.lost()
 
     def _try_reopen(self, now: float) -> None:
         try:
             self._ser = self._open(keep_input=True)
         except DriverIOError:
-            self._backoff = min(self._backoff * 2.0, self._backoff_max)
-            self._next_attempt = now + self._backoff
+            self._backoff.failed(now)
             return
         self.stats.reconnects += 1
-        away = now - (self._lost_at or now)
+        away = self._backoff.reopened(now)
         self.emit("info", f"serial: {self.port} reopened after {away:.1f} s")
-        self._lost_at = None
 
     def _sync_counts(self) -> None:
         c = self._parser.counts
@@ -190,9 +172,9 @@ class SerialDriver(Driver):
                 return None
             ser = self._ser
             if ser is None:
-                if now < self._next_attempt:
-                    wake = self._next_attempt if deadline is None else min(self._next_attempt,
-                                                                           deadline)
+                next_attempt = self._backoff.next_attempt
+                if now < next_attempt:
+                    wake = next_attempt if deadline is None else min(next_attempt, deadline)
                     time.sleep(max(wake - now, 0.0))
                 else:
                     self._try_reopen(now)
