@@ -36,7 +36,7 @@ __all__ = [
     "SphereSolution", "intersect_spheres", "sphere_intersection_inverse",
     "branch_of", "solve_B1_from_legs", "solve_B2_from_legs", "solve_B1_from_B2", "solve_B2_from_B1",
     "predict_leg", "to_quaternion", "from_quaternion", "to_zyz_deg", "from_zyz_deg",
-    "exp_rotvec",
+    "exp_rotvec", "cross3", "to_quaternion_and_zyz_deg",
 ]
 
 #: Leg i (0-based) ends at joint LEG_JOINT[i] (0: B1, 1: B2).
@@ -49,10 +49,39 @@ SINGULAR_MARGIN = 1e-3
 
 # -- rotations ------------------------------------------------------------------------
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross(a, b)`` of 3-vectors along the last axis (broadcast), by components.
+
+    The same numbers as ``np.cross``, without its axis handling, which costs more than
+    the arithmetic for the few poses of a live batch.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
+
+
 def to_quaternion(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) to unit quaternions (N, 4), scalar last, w >= 0."""
     q = Rotation.from_matrix(R).as_quat()
     return q * np.where(q[..., 3:4] < 0, -1.0, 1.0)
+
+
+def to_quaternion_and_zyz_deg(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`to_quaternion` and :func:`to_zyz_deg` of the same matrices (N, 3, 3) from
+    one conversion (the live path needs both for every sample)."""
+    import warnings
+    rot = Rotation.from_matrix(R)
+    q = rot.as_quat()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)      # beta = 0: see to_zyz_deg
+        zyz = rot.as_euler("ZYZ", degrees=True)
+    return q * np.where(q[..., 3:4] < 0, -1.0, 1.0), zyz
 
 
 def from_quaternion(q: np.ndarray) -> np.ndarray:
@@ -76,8 +105,31 @@ def from_zyz_deg(angles: np.ndarray) -> np.ndarray:
 
 
 def exp_rotvec(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices for rotation vectors ``w`` (N, 3), radians."""
-    return Rotation.from_rotvec(w).as_matrix()
+    """Rotation matrices (N, 3, 3) for rotation vectors ``w`` (N, 3), radians.
+
+    Rodrigues' formula ``R = I + a [w]x + b [w]x^2`` with ``a = sin t / t`` and
+    ``b = (1 - cos t) / t^2`` (``t = |w|``), both through ``np.sinc``, so exact at
+    ``t = 0``; ``[w]x^2 = w w^T - t^2 I``. (What ``scipy``'s ``from_rotvec`` gives,
+    without building Rotation objects in every Gauss-Newton step.)
+    """
+    w = np.asarray(w, dtype=float)
+    t2 = np.einsum("...i,...i->...", w, w)
+    t = np.sqrt(t2)
+    a = np.sinc(t / np.pi)
+    b = 0.5 * np.sinc(t / (2 * np.pi)) ** 2
+    R = b[..., None, None] * w[..., :, None] * w[..., None, :]
+    diag = 1.0 - b * t2
+    aw = a[..., None] * w
+    R[..., 0, 0] += diag
+    R[..., 1, 1] += diag
+    R[..., 2, 2] += diag
+    R[..., 0, 1] -= aw[..., 2]
+    R[..., 1, 0] += aw[..., 2]
+    R[..., 0, 2] += aw[..., 1]
+    R[..., 2, 0] -= aw[..., 1]
+    R[..., 1, 2] -= aw[..., 0]
+    R[..., 2, 1] += aw[..., 0]
+    return R
 
 
 # -- inverse kinematics -----------------------------------------------------------------
@@ -108,7 +160,7 @@ def orientation_jacobian(B: np.ndarray, L: np.ndarray, d: np.ndarray) -> np.ndar
     ``u_i . (w x B_j) = w . (B_j x u_i)``, ``u_i`` the unit leg vector.
     """
     u = L / d[..., None]
-    return np.cross(B[:, LEG_JOINT, :], u)
+    return cross3(B[:, LEG_JOINT, :], u)
 
 
 # -- sphere intersections (section 3.1) -------------------------------------------------

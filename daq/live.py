@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from calib.kinematics import forward_kinematics, to_quaternion, to_zyz_deg
+from calib.kinematics import forward_kinematics, to_quaternion_and_zyz_deg
 from calib.model import Geometry, ShoulderModel, default_model, load_file
 from calib.sensors import lengths_from_counts
 from calib.store import CalibrationStore
@@ -157,7 +157,8 @@ def derive(cal: ActiveCalibration, counts: np.ndarray, start: np.ndarray | None 
             R, cons, resid, conv = R.copy(), cons.copy(), resid.copy(), conv.copy()
             R[take], cons[take] = cold.R[better], cold.consistency_mm[better]
             resid[take], conv[take] = cold.residual_mm[better], cold.converged[better]
-    q, z = to_quaternion(R).tolist(), to_zyz_deg(R).tolist()
+    quat, zyz = to_quaternion_and_zyz_deg(R)
+    q, z = quat.tolist(), zyz.tolist()
     c, r, ok, lens = cons.tolist(), resid.tolist(), conv.tolist(), lengths.tolist()
     return ([Derived(lens[i], q[i], z[i], c[i], r[i], ok[i], cal.version) for i in range(n)],
             R[-1])

@@ -125,3 +125,37 @@ def test_sphere_intersection_derivative(model, poses):
     # dX/d(rP) = inv(G) @ [0, rP, 0]
     expect = Ginv[:, :, 1] * d[:, 0:1]
     assert np.allclose((up - dn) / (2 * h), expect, atol=1e-5)
+
+
+# -- the hand-written fast paths against numpy and scipy --------------------------------
+
+@pytest.mark.parametrize("shape_a, shape_b", [((3,), (3,)), ((7, 3), (7, 3)), ((5, 4, 3), (5, 4, 3)),
+                                              ((3,), (6, 3)), ((6, 1, 3), (1, 4, 3))])
+def test_cross3_is_np_cross(shape_a, shape_b):
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=shape_a) * 50, rng.normal(size=shape_b) * 50
+    np.testing.assert_allclose(K.cross3(a, b), np.cross(a, b), rtol=1e-15, atol=1e-12)
+    assert K.cross3(a, b).shape == np.cross(a, b).shape
+
+
+def test_exp_rotvec_is_scipys_rotation_including_zero_and_tiny_angles():
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(4)
+    w = np.concatenate([rng.normal(size=(50, 3)),                 # up to a few radians
+                        rng.normal(size=(20, 3)) * 1e-9,           # Gauss-Newton's last steps
+                        np.zeros((1, 3)), [[np.pi, 0, 0], [0, 0, -3.0]]])
+    R = K.exp_rotvec(w)
+    np.testing.assert_allclose(R, Rotation.from_rotvec(w).as_matrix(), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", R, R), np.broadcast_to(np.eye(3), R.shape),
+                               atol=1e-14)
+    np.testing.assert_allclose(K.exp_rotvec(w[0]), Rotation.from_rotvec(w[0]).as_matrix(),
+                               atol=1e-14)
+
+
+def test_quaternion_and_zyz_together_equal_the_separate_conversions():
+    R = K.from_zyz_deg(np.array([[10.0, 20.0, -30.0], [0.0, 0.0, 0.0], [170.0, 90.0, 5.0],
+                                 [-120.0, 45.0, 179.0]]))
+    q, z = K.to_quaternion_and_zyz_deg(R)
+    np.testing.assert_array_equal(q, K.to_quaternion(R))
+    np.testing.assert_array_equal(z, K.to_zyz_deg(R))
+    assert np.all(q[:, 3] >= 0)
