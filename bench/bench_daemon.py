@@ -15,11 +15,15 @@ docs/benchmarks.md with the results.
    each stamp from the best straight line ``t0 + k * T`` (what a consumer fitting the
    clock sees). p50/p99/max in ms.
 3. MCAP writing: samples per second through :class:`daq.session.SessionWriter` (five
-   JSON messages a sample, a chunk closed every ten samples as the recorder does at
-   20 Hz, no fsync) against a bare loop over ``mcap.writer.Writer`` writing the same
+   JSON messages a sample, a chunk closed every ``chunk_seconds`` of samples as the
+   recorder does at 20 Hz, no fsync) against a bare loop over ``mcap.writer.Writer`` writing the same
    five messages into default 1 MiB chunks; the ratio is the overhead.
    The per-sample cost of the live derivation (eq. 3 plus warm-started forward
    kinematics) is reported beside it.
+4. The recorder's own work, without sleeping: its queue fed 20 Hz of simulated samples
+   and drained a chunk at a time as its thread does (derive, write, close the chunk,
+   fsync), CPU from ``time.thread_time``, per second of data, for several
+   ``chunk_seconds``: the deterministic part of "recording" in 1.
 """
 
 from __future__ import annotations
@@ -42,7 +46,11 @@ sys.path.insert(0, str(ROOT))
 
 from daq.control import request  # noqa: E402
 from daq.live import derive, load_active_calibration  # noqa: E402
+from daq.config import SessionSettings  # noqa: E402
 from daq.session import SessionContext, SessionWriter, iter_raw  # noqa: E402
+
+#: Samples per chunk (and per derivation batch) at 20 Hz with the default chunk_seconds.
+PER_CHUNK = round(SessionSettings().chunk_seconds * 20)
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -161,8 +169,8 @@ def bench_writer(n: int, work: Path) -> dict:
     derive_one_us = (time.perf_counter() - t0) / 500 * 1e6
     t0 = time.perf_counter()
     derived, start = [], None
-    for i in range(0, n, 10):
-        values, start = derive(cal, counts[i:i + 10], start)
+    for i in range(0, n, PER_CHUNK):
+        values, start = derive(cal, counts[i:i + PER_CHUNK], start)
         derived.extend(values)
     derive_us = (time.perf_counter() - t0) / n * 1e6
     base_t = time.time_ns()
@@ -176,7 +184,7 @@ def bench_writer(n: int, work: Path) -> dict:
         t = time.perf_counter()
         for i, (s, dv) in enumerate(zip(samples, derived)):
             w.write_sample(s, dv)
-            if i % 10 == 9:                   # the recorder closes a chunk every 0.5 s
+            if i % PER_CHUNK == PER_CHUNK - 1:    # the recorder closes a chunk every chunk_seconds
                 w.flush()
         w.close()
         return n / (time.perf_counter() - t)
@@ -220,8 +228,52 @@ def bench_writer(n: int, work: Path) -> dict:
             "derive_one_us": derive_one_us}
 
 
-def markdown(d: dict, w: dict, drv: float, ser: dict, quick: bool) -> str:
+def bench_recorder(seconds: float, work: Path, chunks_s: tuple[float, ...] = (0.5, 0.75, 1.0)
+                   ) -> dict:
+    """CPU (% of one core) of the recorder's work on 20 Hz data for each chunk_seconds,
+    with fsync after every chunk: thread time of offer + derive + write + close + fsync."""
+    import queue
+
+    from calib.model import default_model
+    from calib.simulate import simulate
+
+    from daq.recorder import Recorder, RecordRequest
+
+    model = default_model()
+    counts = simulate(model, seconds, seed=5).counts.tolist()
+    cal = load_active_calibration(work / "no-state", model)
+    t0 = time.time_ns()
+    samples = [_Sample(tuple(c), i % 65536, t0 + i * 50_000_000) for i, c in enumerate(counts)]
+    out = {}
+    for chunk_s in chunks_s:
+        per = round(chunk_s * 20)
+        rec = Recorder(work / f"rec{per}", SessionSettings(chunk_seconds=chunk_s, fsync="chunk"),
+                       lambda: SessionContext("bench", "", "sim", "", None, cal.json_text))
+        rec.start(RecordRequest(name="cost"))
+        cpu = 0.0
+        for k in range(0, len(samples), per):
+            c = time.thread_time()
+            for s in samples[k:k + per]:
+                rec.offer(s, cal)
+            items = []
+            while True:
+                try:
+                    items.append(rec._q.get_nowait())
+                except queue.Empty:
+                    break
+            with rec._lock:
+                rec._handle(items)
+            cpu += time.thread_time() - c
+        with rec._lock:
+            rec._finish("complete")
+        out[chunk_s] = 100 * cpu / (len(samples) / 20.0)
+    return {"seconds": seconds, "cpu": out}
+
+
+def markdown(d: dict, w: dict, drv: float, ser: dict, rc: dict, quick: bool) -> str:
     iv, sc = d["interval_ms"], d["schedule_ms"]
+    rows = "".join(f"| {k:g}{' (default)' if round(k * 20) == PER_CHUNK else ''} | {v:.3f} |\n"
+                   for k, v in rc["cpu"].items())
     return f"""## Daemon
 
 `bench/bench_daemon.py{' --quick' if quick else ''}`, {time.strftime('%Y-%m-%d', time.gmtime())}, {machine()}.
@@ -247,20 +299,27 @@ MCAP writing, {w['n']} samples (5 JSON messages each), zstd chunks, best of 3, n
 | writer | samples/s |
 |---|---|
 | bare loop over `mcap.writer.Writer`, same messages | {w['bare_samples_s']:,.0f} |
-| `daq.session.SessionWriter`, a chunk closed every 10 samples (0.5 s at 20 Hz) | {w['ours_samples_s']:,.0f} |
+| `daq.session.SessionWriter`, a chunk closed every {PER_CHUNK} samples ({PER_CHUNK / 20:g} s at 20 Hz) | {w['ours_samples_s']:,.0f} |
 | overhead ratio (bare / ours) | {w['ratio']:.2f} |
 
 Live derivation (eq. 3 + forward kinematics on four legs): {w['derive_one_us']:.0f} us for one
-sample alone, {w['derive_us']:.0f} us per sample in the warm-started batches of ten the recorder uses
-(0.5 s at 20 Hz), i.e. {w['derive_us'] * 20 / 1e4:.2f} % of one core at 20 Hz instead of
+sample alone, {w['derive_us']:.0f} us per sample in the warm-started batches of {PER_CHUNK} the recorder uses
+({PER_CHUNK / 20:g} s at 20 Hz), i.e. {w['derive_us'] * 20 / 1e4:.2f} % of one core at 20 Hz instead of
 {w['derive_one_us'] * 20 / 1e4:.2f} %. Writing needs {20 / w['ours_samples_s'] * 100:.3f} % of one core
 at 20 Hz; the rest of the daemon's CPU is the per-sample wake-ups of the driver and the loop,
-the sim driver's own simulation, and the chunk close and fsync twice a second.
+the sim driver's own simulation, and the chunk close and fsync every {PER_CHUNK / 20:g} s.
 
+The recorder's work alone (queue, derivation, writing, chunk close, fsync; thread CPU time,
+no sleeping, {rc['seconds']:g} s of 20 Hz data), by `chunk_seconds`:
+
+| chunk_seconds | recorder CPU, % of one core |
+|---|---|
+{rows}
 Reading: acquiring without recording costs about what the driver itself costs; recording
-adds {d['cpu_recording_pct'] - d['cpu_idle_pct']:.2f} % of one core, more than the sum of its measured parts
-(derivation + writing, {(w['derive_us'] + 1e6 / w['ours_samples_s']) * 20 / 1e4:.2f} %): the recorder wakes twice a second with cold
-caches. The < 1 % target holds while acquiring, not while recording, on this machine.
+adds {d['cpu_recording_pct'] - d['cpu_idle_pct']:.2f} % of one core, more than the recorder's own work
+({rc['cpu'].get(PER_CHUNK / 20, float('nan')):.2f} %): the rest is the recorder thread's wake-ups and
+cold caches in a process whose other threads run at 20 Hz. The < 1 % target holds while
+acquiring, {'and' if d['cpu_recording_pct'] < 1 else 'not'} while recording, on this machine.
 """
 
 
@@ -295,7 +354,8 @@ def main() -> int:
         drv = bench_driver_alone(10.0 if args.quick else 30.0)
         d = bench_daemon(seconds, work, args.fsync)
         ser = bench_serial_board(20.0 if args.quick else 120.0, work, args.fsync)
-    section = markdown(d, w, drv, ser, args.quick)
+        rc = bench_recorder(30.0 if args.quick else 300.0, work)
+    section = markdown(d, w, drv, ser, rc, args.quick)
     print(section)
     if args.write_docs:
         write_docs(section)

@@ -75,7 +75,7 @@ class SessionSettings:
     ``split_duration_s`` / ``split_size_mb``: default file splitting, 0 = off.
     """
 
-    chunk_seconds: float = 0.5
+    chunk_seconds: float = 0.75
     chunk_size_kb: int = 256
     fsync: str = "chunk"
     queue_samples: int = 6000

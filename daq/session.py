@@ -49,6 +49,10 @@ PROFILE = "shoulder-daq"
 #: How often (ns) an open session's index is rewritten with its progress.
 INDEX_PERIOD_NS = 5_000_000_000
 
+#: Compact JSON for message payloads; one encoder for all (``json.dumps`` with
+#: ``separators=`` builds a new one per call, six times a sample).
+_encode_json = json.JSONEncoder(separators=(",", ":")).encode
+
 _NAME_RE = re.compile(r"[^\x00-\x1f\x7f/\\]{1,80}")
 _ID_RE = re.compile(r"\d{8}T\d{6}Z(-\d+)?")
 
@@ -308,7 +312,7 @@ class SessionWriter:
 
     def __init__(self, sessions_dir: Path, name: str | None, context: SessionContext, *,
                  split: SplitPolicy = SplitPolicy(), chunk_size_kb: int = 256,
-                 chunk_seconds: float = 0.5, fsync: str = "chunk",
+                 chunk_seconds: float = 0.75, fsync: str = "chunk",
                  start_ns: int | None = None) -> None:
         if name is not None:
             check_name(name)
@@ -397,7 +401,7 @@ class SessionWriter:
 
     # -- messages -----------------------------------------------------------------------------
     def _add(self, topic: str, t_ns: int, payload: dict[str, Any], seq: int = 0) -> None:
-        data = json.dumps(payload, separators=(",", ":")).encode()
+        data = _encode_json(payload).encode()
         self._writer.add_message(self._channel_ids[topic], log_time=t_ns, data=data,
                                  publish_time=t_ns, sequence=seq & 0xFFFFFFFF)
 

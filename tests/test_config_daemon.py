@@ -18,7 +18,9 @@ def test_defaults_and_relative_paths(tmp_path):
     assert c.paths.state_dir == tmp_path / "st"
     assert c.paths.socket_path == Path("/run/daqd/daqd.sock")
     assert c.robot.id == "arm-2" and c.robot.model == tmp_path / "m.toml"
-    assert c.session.chunk_seconds == 0.5 and c.session.fsync == "chunk"
+    # a chunk (and its fsync) every 0.75 s: fewer wake-ups and larger derivation batches
+    # than 0.5 s, and still under the 1 s a kill -9 may cost, with room for the wake-up
+    assert c.session.chunk_seconds == 0.75 and c.session.fsync == "chunk"
     assert c.control.socket_mode == 0o660
     assert c.text.startswith("[paths]")
     assert parse_config({}).driver == {"name": "sim"}
