@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import signal
 import subprocess
 import sys
@@ -48,6 +47,7 @@ from daq.control import request  # noqa: E402
 from daq.live import derive, load_active_calibration  # noqa: E402
 from daq.config import SessionSettings  # noqa: E402
 from daq.session import SessionContext, SessionWriter, iter_raw  # noqa: E402
+from report import machine, write_section  # noqa: E402
 
 #: Samples per chunk (and per derivation batch) at 20 Hz with the default chunk_seconds.
 PER_CHUNK = round(SessionSettings().chunk_seconds * 20)
@@ -58,17 +58,6 @@ CLK_TCK = os.sysconf("SC_CLK_TCK")
 def cpu_seconds(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / CLK_TCK          # utime + stime
-
-
-def machine() -> str:
-    model = "unknown CPU"
-    try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-            if line.startswith("Model name:"):
-                model = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def bench_daemon(seconds: float, work: Path, fsync: str = "chunk",
@@ -323,21 +312,6 @@ acquiring, {'and' if d['cpu_recording_pct'] < 1 else 'not'} while recording, on 
 """
 
 
-def write_docs(section: str) -> None:
-    path = ROOT / "docs" / "benchmarks.md"
-    text = path.read_text(encoding="utf-8")
-    lines = text.splitlines(keepends=True)
-    start = next((i for i, ln in enumerate(lines) if ln.strip() == "## Daemon"), None)
-    if start is None:
-        new = text.rstrip("\n") + "\n\n" + section
-    else:
-        end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")),
-                   len(lines))
-        new = "".join(lines[:start]) + section + ("\n" if end < len(lines) else "") \
-            + "".join(lines[end:])
-    path.write_text(new, encoding="utf-8")
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="30 s of acquisition instead of 10 min")
@@ -358,7 +332,7 @@ def main() -> int:
     section = markdown(d, w, drv, ser, rc, args.quick)
     print(section)
     if args.write_docs:
-        write_docs(section)
+        write_section("## Daemon", section)
     return 0
 
 
