@@ -1,4 +1,4 @@
-"""Shared fixtures: the blueprint model and the Table 1 truth."""
+"""Shared fixtures: the blueprint model, the Table 1 truth, a hermetic daqctl."""
 
 from __future__ import annotations
 
@@ -16,3 +16,18 @@ def model() -> ShoulderModel:
 @pytest.fixture(scope="session")
 def table1_model(model: ShoulderModel) -> ShoulderModel:
     return model.with_values(TABLE1_TRUTH)
+
+
+@pytest.fixture
+def no_system_config(monkeypatch, tmp_path):
+    """Hermetic: no /etc/daqd/daqd.toml or $DAQD_CONFIG of the machine running the tests."""
+    monkeypatch.delenv("DAQD_CONFIG", raising=False)
+    monkeypatch.setattr("daq.config.DEFAULT_CONFIG", tmp_path / "no-system-config.toml")
+
+
+def run_daqctl(capsys, *argv) -> tuple[int, str, str]:
+    """Run ``daqctl`` in-process: (exit code, stdout, stderr)."""
+    from daq.cli import main
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err

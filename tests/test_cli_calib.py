@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from calib.simulate import simulate
+from conftest import run_daqctl
 from daq.cli import main
 from daq.rawfile import write_csv, write_mcap
 
@@ -25,17 +26,12 @@ def state(tmp_path):
     return tmp_path / "state"
 
 
-@pytest.fixture(autouse=True)
-def _no_system_config(monkeypatch, tmp_path):
-    """Hermetic: no /etc/daqd/daqd.toml or $DAQD_CONFIG of the machine running the tests."""
-    monkeypatch.delenv("DAQD_CONFIG", raising=False)
-    monkeypatch.setattr("daq.config.DEFAULT_CONFIG", tmp_path / "no-system-config.toml")
+pytestmark = pytest.mark.usefixtures("no_system_config")
 
 
 def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
+    """daqctl in-process: (exit code, stdout, stderr)."""
+    return run_daqctl(capsys, *argv)
 
 
 def refused(capsys, state, *argv) -> str:

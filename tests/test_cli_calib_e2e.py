@@ -19,24 +19,19 @@ import pytest
 
 from calib.model import PARAMETER_NAMES
 from calib.simulate import TABLE1_TRUTH, simulate
-from daq.cli import main
+from conftest import run_daqctl
 from daq.rawfile import write_csv, write_mcap
 
 DAQCTL = Path(sys.executable).with_name("daqctl")
 OFFSETS = ["d01", "d02", "d03", "d04"]
 
 
-@pytest.fixture(autouse=True)
-def _no_system_config(monkeypatch, tmp_path):
-    """Hermetic: no /etc/daqd/daqd.toml or $DAQD_CONFIG of the machine running the tests."""
-    monkeypatch.delenv("DAQD_CONFIG", raising=False)
-    monkeypatch.setattr("daq.config.DEFAULT_CONFIG", tmp_path / "no-system-config.toml")
+pytestmark = pytest.mark.usefixtures("no_system_config")
 
 
 def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
+    """daqctl in-process: (exit code, stdout, stderr)."""
+    return run_daqctl(capsys, *argv)
 
 
 def recalibrate_json(capsys, *argv) -> dict:

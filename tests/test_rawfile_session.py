@@ -25,11 +25,7 @@ START_NS = 1_765_432_100_000_000_000
 PERIOD_NS = 50_000_000
 
 
-@pytest.fixture(autouse=True)
-def _no_system_config(monkeypatch, tmp_path):
-    """Hermetic: no /etc/daqd/daqd.toml or $DAQD_CONFIG of the machine running the tests."""
-    monkeypatch.delenv("DAQD_CONFIG", raising=False)
-    monkeypatch.setattr("daq.config.DEFAULT_CONFIG", tmp_path / "no-system-config.toml")
+pytestmark = pytest.mark.usefixtures("no_system_config")
 
 
 def _writer(tmp_path, split: SplitPolicy = SplitPolicy()) -> SessionWriter:
