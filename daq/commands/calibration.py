@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..errors import CliError
+from . import positive_float
 
 if TYPE_CHECKING:  # heavy modules load only when a command runs
     import numpy as np
@@ -72,16 +73,6 @@ def _poses_arg(text: str) -> str | int:
     return value
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
 def parse_gains(text: str) -> dict[str, float]:
     """``--gains``: four gains ``S1,S2,S3,S4`` or named ones ``S3=3.731``, mm/V.
 
@@ -128,7 +119,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(default: the method's choice, shown in the summary)")
     p.add_argument("--loss", choices=LOSSES, default="linear",
                    help="per-pose loss: linear (maximum likelihood) or a robust one")
-    p.add_argument("--max-condition", type=_positive_float, default=MAX_CONDITION,
+    p.add_argument("--max-condition", type=positive_float, default=MAX_CONDITION,
                    metavar="C", help=f"refuse a fit above this condition number "
                                      f"(default {MAX_CONDITION:g})")
     p.add_argument("--dry-run", action="store_true",
@@ -171,7 +162,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("simulate", help="write a simulated session (CSV or MCAP)",
                        description="Simulate the shoulder moved by hand through its "
                                    "workspace and write the raw samples.")
-    s.add_argument("--seconds", type=_positive_float, required=True, metavar="S")
+    s.add_argument("--seconds", type=positive_float, required=True, metavar="S")
     s.add_argument("--out", required=True, metavar="FILE.{csv,mcap}")
     s.add_argument("--truth", metavar="NAME=VALUE,...", default="",
                    help="true parameters that differ from the model, e.g. d03=98.3,S3=3.731")

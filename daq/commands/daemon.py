@@ -10,24 +10,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from typing import Any
 
 from ..errors import CliError
+from . import positive_float
 
 __all__ = ["register"]
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -42,11 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     rsub = r.add_subparsers(dest="record_command", metavar="SUBCOMMAND", required=True)
     start = rsub.add_parser("start", help="start a session (returns once it has begun)")
     start.add_argument("--name", metavar="N", help="a label for the session (not a path)")
-    start.add_argument("--duration", type=_positive, metavar="S",
+    start.add_argument("--duration", type=positive_float, metavar="S",
                        help="stop by itself after S seconds")
-    start.add_argument("--split-duration", type=_positive, metavar="S",
+    start.add_argument("--split-duration", type=positive_float, metavar="S",
                        help="start a new file every S seconds")
-    start.add_argument("--split-size", type=_positive, metavar="MB",
+    start.add_argument("--split-size", type=positive_float, metavar="MB",
                        help="start a new file every MB megabytes")
     start.add_argument("--json", action="store_true", help="print the session as JSON")
     start.set_defaults(func=cmd_record_start)
@@ -57,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser("tail", help="live values in the terminal",
                        description="Counts, lengths, orientation and the consistency residual "
                                    "of the newest sample, refreshed until Ctrl-C.")
-    t.add_argument("--interval", type=_positive, default=0.5, metavar="S",
+    t.add_argument("--interval", type=positive_float, default=0.5, metavar="S",
                    help="seconds between lines (default 0.5)")
     t.add_argument("--count", type=int, metavar="N", help="stop after N lines")
     t.add_argument("--json", action="store_true", help="one JSON object a line")
@@ -72,7 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "true d03 = 100.7 mm instead of the blueprint's 97), record a session "
                     "of hand motion, stop the daemon, and fit a new calibration from the "
                     "recording with 'daqctl recalibrate'. Prints where everything is.")
-    d.add_argument("--seconds", type=_positive, default=60.0, metavar="S",
+    d.add_argument("--seconds", type=positive_float, default=60.0, metavar="S",
                    help="length of the recording (default 60)")
     d.add_argument("--workdir", metavar="DIR",
                    help="where to put the configuration, state and socket "
