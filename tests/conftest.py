@@ -31,3 +31,17 @@ def run_daqctl(capsys, *argv) -> tuple[int, str, str]:
     code = main([str(a) for a in argv])
     out, err = capsys.readouterr()
     return code, out, err
+
+
+def assert_close_ends_blocked_read(drv) -> None:
+    """The daemon stops a driver by closing it while its loop waits in ``read(None)``:
+    the read must return None at once, not hang."""
+    import threading
+    result = []
+    t = threading.Thread(target=lambda: result.append(drv.read(None)), daemon=True)
+    t.start()
+    t.join(0.3)
+    assert t.is_alive()
+    drv.close()
+    t.join(5)
+    assert not t.is_alive() and result == [None]

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import itertools
 import socket
-import threading
 import time
 from pathlib import Path
 
@@ -14,6 +13,7 @@ import cantools
 from can.interfaces.virtual import VirtualBus
 import pytest
 
+from conftest import assert_close_ends_blocked_read
 from drivers.base import Frame, open_driver
 from drivers.emulator import EmulatorProcess, read_sent_log
 from drivers.framing import encode_can
@@ -119,14 +119,7 @@ def test_controller_state_changes_are_reported(channel, monkeypatch):
 
 def test_close_from_another_thread_ends_a_blocked_read(channel):
     drv = open_driver({"name": "can", "interface": "virtual", "channel": channel})
-    result = []
-    t = threading.Thread(target=lambda: result.append(drv.read(None)), daemon=True)
-    t.start()
-    t.join(0.3)
-    assert t.is_alive()
-    drv.close()
-    t.join(5)
-    assert not t.is_alive() and result == [None]
+    assert_close_ends_blocked_read(drv)
     assert drv.stats.reconnects == 0 and drv.stats.bus_errors == 0
 
 

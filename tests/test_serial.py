@@ -9,7 +9,6 @@ driver reopened it is kept); the driver's ``gap`` on each sample equals the seqs
 
 from __future__ import annotations
 
-import threading
 import json
 import subprocess
 import sys
@@ -19,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import assert_close_ends_blocked_read
 from drivers.base import DriverIOError, open_driver
 from drivers.emulator import EmulatorProcess, read_sent_log
 
@@ -159,14 +159,7 @@ def test_close_from_another_thread_ends_a_blocked_read(link):
     """The daemon stops by closing the driver while its loop waits in read(None)."""
     with EmulatorProcess(link, ["--rate", "20", "--count", "0"]):   # a silent board
         drv = open_driver({"name": "serial", "port": str(link)})
-        result = []
-        t = threading.Thread(target=lambda: result.append(drv.read(None)), daemon=True)
-        t.start()
-        t.join(0.3)
-        assert t.is_alive()
-        drv.close()
-        t.join(5)
-        assert not t.is_alive() and result == [None]
+        assert_close_ends_blocked_read(drv)
         assert drv.stats.reconnects == 0 and drv.pop_events() == []
 
 
