@@ -89,14 +89,21 @@ class ControlServer:
             os.umask(old)
         os.chmod(self.path, self.mode)
         sock.listen(16)
-        sock.settimeout(0.5)
         self._sock = sock
         self._thread = threading.Thread(target=self._accept, name="control", daemon=True)
         self._thread.start()
 
     def close(self) -> None:
-        """Stop accepting and remove the socket file; safe to call twice."""
+        """Stop accepting and remove the socket file; safe to call twice.
+
+        The accept thread blocks without a timeout (no wake-ups while nobody
+        asks); shutting the listening socket down makes its ``accept`` return."""
         self._closing.set()
+        if self._sock is not None:
+            try:
+                self._sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
         if self._thread is not None:
             self._thread.join(2.0)
         if self._sock is not None:
@@ -112,11 +119,10 @@ class ControlServer:
         while not self._closing.is_set():
             try:
                 conn, _ = self._sock.accept()
-            except TimeoutError:
-                continue
             except OSError:
                 if self._closing.is_set():
                     return
+                self._closing.wait(0.1)       # out of descriptors, say: do not spin
                 continue
             if not self._slots.acquire(blocking=False):
                 self.rejected += 1

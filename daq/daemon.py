@@ -30,6 +30,7 @@ import faulthandler
 import inspect
 import logging
 import os
+import select
 import shutil
 import signal
 import sys
@@ -67,6 +68,41 @@ EXIT_STARTUP = 1
 SWITCH_INTERVAL_S = 0.001
 
 
+class _Wakeup:
+    """Wakes the main thread, from a signal handler or another thread: a self-pipe.
+
+    A signal handler must not take a lock: ``threading.Event.set`` does, and a signal
+    landing while the main thread holds that Event's lock deadlocks it. So the
+    handlers only set a flag and write a byte here; the main thread sleeps in
+    ``select`` until then (or until its next status update), instead of polling.
+    """
+
+    def __init__(self) -> None:
+        self._r, self._w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
+
+    def set(self) -> None:
+        try:
+            os.write(self._w, b"!")
+        except BlockingIOError:             # the pipe is full: a wake-up is pending anyway
+            pass
+
+    def wait(self, timeout: float) -> None:
+        """Until :meth:`set` (or a set before this call) or ``timeout`` s."""
+        if select.select([self._r], [], [], max(timeout, 0.0))[0]:
+            try:
+                while os.read(self._r, 512):
+                    pass
+            except BlockingIOError:
+                pass
+
+    def __del__(self) -> None:
+        for fd in (self._r, self._w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
 class StartupError(Exception):
     """The daemon cannot start; one line saying why, and the exit code that says what kind."""
 
@@ -81,8 +117,9 @@ class Daemon:
     def __init__(self, config: DaemonConfig, notifier: Notifier | None = None) -> None:
         self.config = config
         self.notifier = notifier or Notifier()
-        self._stop = threading.Event()
-        self._reload = threading.Event()
+        self._stop_requested = False
+        self._reload_requested = False
+        self._wakeup = _Wakeup()
         self.started_ns = time.time_ns()
         self.driver: Driver | None = None
         self.control: ControlServer | None = None
@@ -92,10 +129,14 @@ class Daemon:
 
     # -- signals ----------------------------------------------------------------------------
     def request_stop(self, *_: object) -> None:
-        self._stop.set()
+        """SIGTERM/SIGINT (or any thread): finish and exit. Lock-free, see :class:`_Wakeup`."""
+        self._stop_requested = True
+        self._wakeup.set()
 
     def request_reload(self, *_: object) -> None:
-        self._reload.set()
+        """SIGHUP: re-read the configuration and the active calibration."""
+        self._reload_requested = True
+        self._wakeup.set()
 
     def install_signal_handlers(self) -> None:
         signal.signal(signal.SIGTERM, self.request_stop)
@@ -180,28 +221,35 @@ class Daemon:
         """Start, serve until SIGTERM/SIGINT, stop cleanly; the exit code."""
         try:
             self.start()
-            waited = 0.0
-            while not self.loop.first_sample.wait(0.5):
-                if self._stop.is_set():
-                    return 0
-                self.notifier.watchdog()        # the loop passes too; this covers the wait
-                waited += 0.5
-                if waited == 10.0:
-                    log.warning("no sample from %s after 10 s; still waiting",
-                                self.driver.describe())
-            self.notifier.ready(status=self.status_line())
-            log.info("acquiring (%s)", self.driver.describe())
-            next_status = time.monotonic() + STATUS_PERIOD_S
-            while not self._stop.wait(0.5):
-                if self._reload.is_set():
-                    self._reload.clear()
-                    self.reload_all()
-                if time.monotonic() >= next_status:
-                    self.notifier.status(self.status_line())
-                    next_status = time.monotonic() + STATUS_PERIOD_S
-            return 0
+            return self.serve()
         finally:
             self.shutdown()
+
+    def serve(self) -> int:
+        """After :meth:`start`: READY=1 once the first sample is in, then sleep until a
+        stop request (0), waking only for a reload or the next ``STATUS=`` update."""
+        waited = 0.0
+        while not self.loop.first_sample.wait(0.5):
+            if self._stop_requested:
+                return 0
+            self.notifier.watchdog()        # the loop passes too; this covers the wait
+            waited += 0.5
+            if waited == 10.0:
+                log.warning("no sample from %s after 10 s; still waiting",
+                            self.driver.describe())
+        self.notifier.ready(status=self.status_line())
+        log.info("acquiring (%s)", self.driver.describe())
+        next_status = time.monotonic() + STATUS_PERIOD_S
+        while True:                          # asleep until a signal or a status update
+            self._wakeup.wait(next_status - time.monotonic())
+            if self._stop_requested:
+                return 0
+            if self._reload_requested:
+                self._reload_requested = False
+                self.reload_all()
+            if time.monotonic() >= next_status:
+                self.notifier.status(self.status_line())
+                next_status = time.monotonic() + STATUS_PERIOD_S
 
     def shutdown(self) -> None:
         """Stop acquiring, finish the open session, close the socket.

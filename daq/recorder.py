@@ -155,6 +155,7 @@ class Recorder:
             self.last_error = None
             w.write_log("info", f"session {w.info.id} ({w.info.name}) started", time.time_ns())
             self.recording = True
+            self._wake.set()                   # the writer thread now wakes every chunk
             log.info("recording session %s (%s) to %s", w.info.id, w.info.name, w.current_file)
             return _copy(w.info)
 
@@ -216,7 +217,9 @@ class Recorder:
         """Every ``chunk_seconds`` (or at once for a stop): take everything queued,
         derive the samples in batches, write, close the chunk."""
         while not self._stop.is_set():
-            self._wake.wait(self.settings.chunk_seconds)
+            # asleep between sessions: start(), stop() and shutdown() wake it
+            self._wake.wait(self.settings.chunk_seconds
+                            if self.recording or not self._q.empty() else None)
             self._wake.clear()
             items = []
             while True:

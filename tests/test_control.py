@@ -137,6 +137,8 @@ def test_stale_socket_is_replaced_and_removed_on_close(tmp_path):
     assert request(path, "echo", x=1) == {"x": 1}
     s.close()
     assert not path.exists()
+    # the accept thread blocks without a timeout; close() ended it, not the join's limit
+    assert not s._thread.is_alive()
     s.close()                                        # twice is fine
     with pytest.raises(DaemonNotRunning, match="daqd is not running"):
         request(path, "echo")
