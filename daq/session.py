@@ -36,6 +36,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from . import __version__
+from .payloads import SAMPLE_TOPICS, sample_messages
 from .schemas import CHANNELS, LOG_LEVELS, schema_bytes, time_obj
 
 __all__ = ["SessionError", "SessionInfo", "StateLock", "SplitPolicy", "SessionWriter", "RecoverResult",
@@ -334,6 +335,7 @@ class SessionWriter:
         self._writer: Writer | None = None
         self._file = None
         self._channel_ids: dict[str, int] = {}
+        self._sample_channel_ids: tuple[int, ...] = ()   # in sample_messages' order
         self._part_start_ns: int | None = None
         self._clock0: tuple[int, int] | None = None      # (wall, monotonic) of sample 1
         self.closed = False
@@ -360,6 +362,7 @@ class SessionWriter:
         for ch in CHANNELS:
             sid = w.register_schema(ch.schema_name, SchemaEncoding.JSONSchema, schema_bytes(ch))
             self._channel_ids[ch.topic] = w.register_channel(ch.topic, MessageEncoding.JSON, sid)
+        self._sample_channel_ids = tuple(self._channel_ids[t] for t in SAMPLE_TOPICS)
         c = self.context
         w.add_metadata("session", {
             "id": self.info.id, "name": self.info.name, "part": str(len(self.info.files)),
@@ -426,24 +429,10 @@ class SessionWriter:
         self.info.end_ns = t
         self.info.samples += 1
         seq = int(sample.seq)
-        self._add("/lvdt/raw", t, {"seq": seq, "counts": [int(c) for c in sample.counts],
-                                   "status": int(sample.status), "gap": int(sample.gap)}, seq)
-        self._add("/lvdt/length", t, {"seq": seq, "lengths_mm": derived.lengths_mm}, seq)
-        qx, qy, qz, qw = derived.quaternion
-        quat = {"x": qx, "y": qy, "z": qz, "w": qw}
-        self._add("/shoulder/tf", t, {"timestamp": time_obj(t), "parent_frame_id": "base",
-                                      "child_frame_id": "end_plate",
-                                      "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
-                                      "rotation": quat}, seq)
-        a, b, g = derived.zyz_deg
-        self._add("/shoulder/orientation", t, {"seq": seq, "quaternion": quat,
-                                               "zyz_deg": {"alpha": a, "beta": b, "gamma": g},
-                                               "converged": derived.converged}, seq)
-        self._add("/shoulder/consistency", t, {"seq": seq,
-                                               "consistency_mm": derived.consistency_mm,
-                                               "residual_mm": derived.residual_mm,
-                                               "calibration_version": derived.calibration_version},
-                  seq)
+        add, ids, sq = self._writer.add_message, self._sample_channel_ids, seq & 0xFFFFFFFF
+        for channel_id, data in zip(ids, sample_messages(seq, sample.counts, sample.status,
+                                                         sample.gap, t, derived)):
+            add(channel_id, log_time=t, data=data, publish_time=t, sequence=sq)
 
     def write_log(self, level: str, message: str, t_ns: int, name: str = "daqd") -> None:
         """An event on ``/daq/log`` (``level``: debug, info, warning, error, fatal)."""
