@@ -23,7 +23,11 @@ docs/benchmarks.md with the results.
 4. The recorder's own work, without sleeping: its queue fed 20 Hz of simulated samples
    and drained a chunk at a time as its thread does (derive, write, close the chunk,
    fsync), CPU from ``time.thread_time``, per second of data, for several
-   ``chunk_seconds``: the deterministic part of "recording" in 1.
+   ``chunk_seconds``: the deterministic part of "recording" in 1; and the same batches
+   with the thread asleep ``chunk_seconds`` between them, as in the daemon, where
+   every batch starts with cold caches.
+5. kill -9: trials at random times during a recording, each recovered; the seconds
+   of samples lost.
 """
 
 from __future__ import annotations
@@ -62,24 +66,8 @@ def cpu_seconds(pid: int) -> float:
 
 def bench_daemon(seconds: float, work: Path, fsync: str = "chunk",
                  driver: str = 'name = "sim"\nseed = 11') -> dict:
-    cfg = work / "daqd.toml"
-    cfg.write_text(f'[driver]\n{driver}\n[paths]\nstate_dir = "state"\n'
-                   f'runtime_dir = "run"\n[session]\nfsync = "{fsync}"\n', encoding="utf-8")
-    sock = work / "run" / "daqd.sock"
-    env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
-    with open(work / "daqd.log", "wb") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config", str(cfg)],
-                                stdout=log, stderr=log, env=env, cwd=ROOT)
+    proc, sock = _start_daqd(work, driver, fsync)
     try:
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                if request(sock, "status", timeout=2)["samples"] > 0:
-                    break
-            except Exception:  # noqa: BLE001 - not up yet
-                if time.monotonic() > deadline:
-                    raise
-            time.sleep(0.1)
         time.sleep(2.0)                                   # start-up imports are not the cost
         c0, w0 = cpu_seconds(proc.pid), time.monotonic()
         time.sleep(min(10.0, seconds / 3))
@@ -117,6 +105,56 @@ def bench_serial_board(seconds: float, work: Path, fsync: str) -> dict:
     link = sub / "ttyBOARD"
     with EmulatorProcess(link, ["--framing", "binary", "--seed", "11"]):
         return bench_daemon(seconds, sub, fsync, f'name = "serial"\nport = "{link}"')
+
+
+def _start_daqd(work: Path, driver: str, fsync: str) -> tuple[subprocess.Popen, Path]:
+    """A ``daqd`` on ``work`` with its own state, once it has a sample; (process, socket)."""
+    cfg = work / "daqd.toml"
+    cfg.write_text(f'[driver]\n{driver}\n[paths]\nstate_dir = "state"\n'
+                   f'runtime_dir = "run"\n[session]\nfsync = "{fsync}"\n', encoding="utf-8")
+    sock = work / "run" / "daqd.sock"
+    env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
+    with open(work / "daqd.log", "ab") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config", str(cfg)],
+                                stdout=log, stderr=log, env=env, cwd=ROOT)
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            if request(sock, "status", timeout=2)["samples"] > 0:
+                return proc, sock
+        except Exception:  # noqa: BLE001 - not up yet
+            if time.monotonic() > deadline or proc.poll() is not None:
+                proc.kill()
+                raise
+        time.sleep(0.1)
+
+
+def bench_kill9(trials: int, work: Path, seed: int = 1) -> list[float]:
+    """Seconds of samples lost by a kill -9 during a recording, per trial.
+
+    Each trial records for a random 2-5 s, kills the daemon with SIGKILL, recovers
+    the file (:func:`daq.session.recover_file`) and compares the samples in it with
+    the samples the board made before the kill (the clock from the first log time)."""
+    from daq.session import recover_file
+
+    rng = np.random.default_rng(seed)
+    lost = []
+    for k in range(trials):
+        sub = work / f"kill{k}"
+        sub.mkdir()
+        proc, sock = _start_daqd(sub, 'name = "sim"\nseed = 11', "chunk")
+        try:
+            info = request(sock, "record_start", name="kill9")
+            time.sleep(rng.uniform(2.0, 5.0))
+        finally:
+            proc.send_signal(signal.SIGKILL)
+            t_kill = time.time_ns()
+            proc.wait(30)
+        fixed = sub / "fixed.mcap"
+        recover_file(info["path"], fixed)
+        t = [row[0] for row in iter_raw([fixed])]
+        lost.append(max((t_kill - t[0]) / 50e6 - len(t), 0.0) / 20.0)
+    return lost
 
 
 def bench_driver_alone(seconds: float) -> float:
@@ -217,10 +255,14 @@ def bench_writer(n: int, work: Path) -> dict:
             "derive_one_us": derive_one_us}
 
 
-def bench_recorder(seconds: float, work: Path, chunks_s: tuple[float, ...] = (0.5, 0.75, 1.0)
-                   ) -> dict:
+def bench_recorder(seconds: float, work: Path, chunks_s: tuple[float, ...] = (0.5, 0.75, 1.0),
+                   cold_seconds: float = 30.0) -> dict:
     """CPU (% of one core) of the recorder's work on 20 Hz data for each chunk_seconds,
-    with fsync after every chunk: thread time of offer + derive + write + close + fsync."""
+    with fsync after every chunk: thread time of offer + derive + write + close + fsync.
+
+    Back to back (warm caches) for every ``chunks_s``; and for the default
+    chunk_seconds, ``cold_seconds`` of data with the thread asleep between batches as
+    in the daemon (each batch then starts with cold caches)."""
     import queue
 
     from calib.model import default_model
@@ -233,14 +275,17 @@ def bench_recorder(seconds: float, work: Path, chunks_s: tuple[float, ...] = (0.
     cal = load_active_calibration(work / "no-state", model)
     t0 = time.time_ns()
     samples = [_Sample(tuple(c), i % 65536, t0 + i * 50_000_000) for i, c in enumerate(counts)]
-    out = {}
-    for chunk_s in chunks_s:
+
+    def run(chunk_s: float, n: int, pause: bool) -> float:
         per = round(chunk_s * 20)
-        rec = Recorder(work / f"rec{per}", SessionSettings(chunk_seconds=chunk_s, fsync="chunk"),
+        rec = Recorder(work / f"rec{per}{'c' if pause else ''}",
+                       SessionSettings(chunk_seconds=chunk_s, fsync="chunk"),
                        lambda: SessionContext("bench", "", "sim", "", None, cal.json_text))
         rec.start(RecordRequest(name="cost"))
         cpu = 0.0
-        for k in range(0, len(samples), per):
+        for k in range(0, n, per):
+            if pause:
+                time.sleep(chunk_s)
             c = time.thread_time()
             for s in samples[k:k + per]:
                 rec.offer(s, cal)
@@ -255,11 +300,20 @@ def bench_recorder(seconds: float, work: Path, chunks_s: tuple[float, ...] = (0.
             cpu += time.thread_time() - c
         with rec._lock:
             rec._finish("complete")
-        out[chunk_s] = 100 * cpu / (len(samples) / 20.0)
-    return {"seconds": seconds, "cpu": out}
+        return 100 * cpu / (n / 20.0)
+
+    warm = {chunk_s: run(chunk_s, len(samples), False) for chunk_s in chunks_s}
+    default = SessionSettings().chunk_seconds
+    cold = run(default, min(len(samples), int(cold_seconds * 20)), True)
+    return {"seconds": seconds, "cpu": warm, "cold_cpu": cold, "cold_seconds": cold_seconds}
 
 
-def markdown(d: dict, w: dict, drv: float, ser: dict, rc: dict, quick: bool) -> str:
+def _verdict(pct: float) -> str:
+    return f"met ({pct:.2f} %)" if pct < 1.0 else f"missed ({pct:.2f} %)"
+
+
+def markdown(d: dict, w: dict, drv: float, ser: dict, rc: dict, lost: list[float],
+             quick: bool) -> str:
     iv, sc = d["interval_ms"], d["schedule_ms"]
     rows = "".join(f"| {k:g}{' (default)' if round(k * 20) == PER_CHUNK else ''} | {v:.3f} |\n"
                    for k, v in rc["cpu"].items())
@@ -304,11 +358,19 @@ no sleeping, {rc['seconds']:g} s of 20 Hz data), by `chunk_seconds`:
 | chunk_seconds | recorder CPU, % of one core |
 |---|---|
 {rows}
-Reading: acquiring without recording costs about what the driver itself costs; recording
-adds {d['cpu_recording_pct'] - d['cpu_idle_pct']:.2f} % of one core, more than the recorder's own work
-({rc['cpu'].get(PER_CHUNK / 20, float('nan')):.2f} %): the rest is the recorder thread's wake-ups and
-cold caches in a process whose other threads run at 20 Hz. The < 1 % target holds while
-acquiring, {'and' if d['cpu_recording_pct'] < 1 else 'not'} while recording, on this machine.
+The same work at the default chunk_seconds with the thread asleep between batches, as in the
+daemon ({rc['cold_seconds']:g} s of data): {rc['cold_cpu']:.3f} % of one core, {rc['cold_cpu'] / rc['cpu'][PER_CHUNK / 20]:.2f} times
+the back-to-back figure: each batch starts with cold caches.
+
+kill -9 during a recording (`fsync = "chunk"`, chunk_seconds {PER_CHUNK / 20:g}), {len(lost)} trials at random
+times, then `recover`: seconds of samples lost, min / median / max
+{min(lost):.2f} / {float(np.median(lost)):.2f} / {max(lost):.2f} (the design bound: chunk_seconds plus the
+time to write one chunk).
+
+Reading: recording adds {d['cpu_recording_pct'] - d['cpu_idle_pct']:.2f} % of one core to acquiring; the recorder's
+work back to back is {rc['cpu'].get(PER_CHUNK / 20, float('nan')):.2f} % and {rc['cold_cpu']:.2f} % with cold caches, as it runs in the
+daemon. The < 1 % target, on this machine: {_verdict(d['cpu_idle_pct'])} acquiring and {_verdict(d['cpu_recording_pct'])} recording
+on the sim driver; {_verdict(ser['cpu_idle_pct'])} acquiring and {_verdict(ser['cpu_recording_pct'])} recording on the serial driver.
 """
 
 
@@ -328,8 +390,10 @@ def main() -> int:
         drv = bench_driver_alone(10.0 if args.quick else 30.0)
         d = bench_daemon(seconds, work, args.fsync)
         ser = bench_serial_board(20.0 if args.quick else 120.0, work, args.fsync)
-        rc = bench_recorder(30.0 if args.quick else 300.0, work)
-    section = markdown(d, w, drv, ser, rc, args.quick)
+        rc = bench_recorder(30.0 if args.quick else 300.0, work,
+                            cold_seconds=10.0 if args.quick else 60.0)
+        lost = bench_kill9(3 if args.quick else 10, work)
+    section = markdown(d, w, drv, ser, rc, lost, args.quick)
     print(section)
     if args.write_docs:
         write_section("## Daemon", section)
