@@ -18,12 +18,20 @@ nominal rate, to tell a seq wrap from an outage), ``exclusive`` (true),
 ``flush_on_open`` (false: bytes the port held before the first open are kept, see
 :class:`_Port`; true: discarded, as pyserial does).
 
-``read(timeout)`` polls the port in slices of 50 ms, so it may return up to that much
-after ``timeout``; a frame is returned as soon as its last byte is in.
+pyserial opens and configures the port, but :meth:`read` does its own reading: one
+``select`` on the port and on a pipe :meth:`close` writes, with the time left to the
+deadline, then one ``os.read`` of what is there. pyserial's read loop costs two
+selects, two reads and two ioctls per frame and polls in Python-level timeouts: at
+the board's 20 Hz, a quarter of the driver's CPU (``bench/bench_driver_cpu.py``). A
+frame is returned as soon as its last byte is in; ``close()`` from another thread
+ends a blocked read at once, also one waiting to reconnect.
 """
 
 from __future__ import annotations
 
+import os
+import select
+import threading
 import time
 from collections import deque
 from typing import Any, Mapping
@@ -37,8 +45,8 @@ from .reconnect import (RECONNECT_MAX_S, RECONNECT_MIN_S, Backoff,
 
 __all__ = ["SerialDriver"]
 
-#: The longest a read of the port blocks before the deadline is checked again, s.
-_POLL_S = 0.05
+#: The most one ``os.read`` of the port takes, bytes (a frame is 15, a line about 40).
+_READ_BYTES = 4096
 
 
 class _Port(pyserial.Serial):
@@ -92,6 +100,9 @@ class SerialDriver(Driver):
         self._ser: pyserial.Serial | None
         self._ser, first_failure = self._backoff.open_or_wait(
             lambda: self._open(keep_input=not flush_on_open), wait_for_port)
+        self._abort_r, self._abort_w = os.pipe()    # close() writes it: a blocked read ends
+        self._io_lock = threading.Lock()            # hands the port over, see _close_internal
+        self._reading = False
         super().__init__(rate_hz=rate_hz)
         if self._ser is None:
             self.emit("warning", f"serial: {first_failure}; waiting for it")
@@ -125,7 +136,7 @@ class SerialDriver(Driver):
     # -- I/O ------------------------------------------------------------------------------
     def _open(self, keep_input: bool = False) -> pyserial.Serial:
         """Open the port; ``keep_input``: keep what the OS buffered (see :class:`_Port`)."""
-        port = _Port(None, self.baudrate, timeout=_POLL_S, exclusive=self.exclusive)
+        port = _Port(None, self.baudrate, exclusive=self.exclusive)
         port.port = self.port
         port.keep_input_on_open = keep_input
         try:
@@ -163,32 +174,43 @@ class SerialDriver(Driver):
         st.crc_errors, st.invalid, st.bytes_skipped = c.crc_errors, c.invalid, c.bytes_skipped
 
     def _read_internal(self, timeout: float | None) -> Frame | None:
+        with self._io_lock:
+            if self._is_shutdown:
+                return None
+            self._reading = True
+        try:
+            return self._next_frame(timeout)
+        finally:
+            with self._io_lock:
+                self._reading = False
+                if self._is_shutdown:         # close() came meanwhile and left it to us
+                    self._release()
+
+    def _next_frame(self, timeout: float | None) -> Frame | None:
         deadline = None if timeout is None else time.monotonic() + timeout
         while not self._pending:
             if self._is_shutdown:             # closed from another thread: do not reopen
                 return None
-            now = time.monotonic()
-            if deadline is not None and now >= deadline and timeout != 0:
-                return None
+            wait = None
+            if deadline is not None:
+                wait = deadline - time.monotonic()
+                if wait <= 0.0:
+                    if timeout != 0:
+                        return None
+                    wait = 0.0
             ser = self._ser
             if ser is None:
+                now = time.monotonic()
                 next_attempt = self._backoff.next_attempt
                 if now < next_attempt:
-                    wake = next_attempt if deadline is None else min(next_attempt, deadline)
-                    time.sleep(max(wake - now, 0.0))
+                    self._pause(next_attempt - now if wait is None
+                                else min(next_attempt - now, wait))
                 else:
                     self._try_reopen(now)
                 if timeout == 0 and self._ser is None:
                     return None
                 continue
-            try:
-                data = ser.read(ser.in_waiting or 1)
-            except (pyserial.SerialException, OSError, TypeError) as exc:
-                # TypeError: close() in another thread cleared pyserial's fd mid-read
-                if self._is_shutdown:         # close() pulled the port from under us
-                    return None
-                self._lose(exc)
-                continue
+            data = self._read_port(ser, wait)
             if data:
                 self._pending.extend(self._parser.feed(data))
                 self._sync_counts()
@@ -196,10 +218,51 @@ class SerialDriver(Driver):
                 return None
         return self._pending.popleft()
 
+    def _read_port(self, ser: pyserial.Serial, wait: float | None) -> bytes:
+        """What the port holds within ``wait`` s (None: until it holds something), or
+        b"" on timeout, on close() and when the port failed (then it is lost, see
+        :meth:`_lose`). Python retries EINTR itself (PEP 475).
+        """
+        fd = ser.fd
+        try:
+            ready, _, _ = select.select([fd, self._abort_r], [], [], wait)
+            if fd not in ready:               # timed out, or close() wrote the abort pipe
+                return b""
+            data = os.read(fd, _READ_BYTES)
+        except BlockingIOError:               # readable, then drained: nothing after all
+            return b""
+        except OSError as exc:                # EIO: a pty whose board side closed
+            self._lose(exc)
+            return b""
+        if not data:                          # readable but empty: the device is gone
+            self._lose(DriverIOError("readable but no data (device disconnected?)"))
+        return data
+
+    def _pause(self, seconds: float) -> None:
+        """Wait ``seconds`` before a reopen, or less if close() comes meanwhile."""
+        select.select([self._abort_r], [], [], seconds)
+
     def _close_internal(self) -> None:
+        """Release the port now, or, if a read is under way in another thread, end it
+        and let it release the port on its way out: closing an fd under a thread
+        blocked on it neither wakes it nor stops it reading whatever file reuses the
+        number next.
+        """
+        with self._io_lock:
+            if self._reading:
+                os.write(self._abort_w, b"x")
+            else:
+                self._release()
+
+    def _release(self) -> None:
+        """Close the port and the abort pipe; a second call does nothing (I/O lock held)."""
         if self._ser is not None:
             try:
                 self._ser.close()
             except (pyserial.SerialException, OSError):
                 pass
             self._ser = None
+        if self._abort_r >= 0:
+            os.close(self._abort_r)
+            os.close(self._abort_w)
+            self._abort_r = self._abort_w = -1

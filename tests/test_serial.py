@@ -10,6 +10,7 @@ driver reopened it is kept); the driver's ``gap`` on each sample equals the seqs
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -155,12 +156,65 @@ def test_port_is_opened_exclusively(link):
                 open_driver({"name": "serial", "port": str(link)})
 
 
+def open_fds() -> int:
+    return len(os.listdir("/proc/self/fd"))
+
+
 def test_close_from_another_thread_ends_a_blocked_read(link):
-    """The daemon stops by closing the driver while its loop waits in read(None)."""
+    """The daemon stops by closing the driver while its loop waits in read(None); the
+    reading thread releases the port (and the driver's pipe) on its way out."""
     with EmulatorProcess(link, ["--rate", "20", "--count", "0"]):   # a silent board
+        before = open_fds()
         drv = open_driver({"name": "serial", "port": str(link)})
         assert_close_ends_blocked_read(drv)
         assert drv.stats.reconnects == 0 and drv.pop_events() == []
+        assert open_fds() == before
+        open_driver({"name": "serial", "port": str(link)}).close()    # the lock is free
+
+
+def test_close_ends_a_read_waiting_to_reconnect(tmp_path):
+    """A read waiting out the reopen backoff (here 60 s) ends at close() too."""
+    drv = open_driver({"name": "serial", "port": str(tmp_path / "ttyGONE"),
+                       "wait_for_port": True, "reconnect_min_s": 30.0, "reconnect_max_s": 60.0})
+    assert drv.read(0) is None                # the first reopen fails: next one in 60 s
+    assert_close_ends_blocked_read(drv)
+    assert drv.stats.reconnects == 0
+
+
+def test_polling_with_timeout_zero(link, tmp_path):
+    log = tmp_path / "sent.jsonl"
+    with EmulatorProcess(link, ["--rate", str(RATE), "--seed", "2", "--sent-log", str(log)]):
+        with open_driver({"name": "serial", "port": str(link), "rate_hz": RATE}) as drv:
+            got, empty = [], 0
+            end = time.monotonic() + 20.0
+            while len(got) < 50 and time.monotonic() < end:
+                if (s := drv.read(0)) is None:
+                    empty += 1
+                    time.sleep(0.001)
+                else:
+                    got.append(s)
+    assert len(got) == 50 and empty > 0       # a poll between two frames finds none
+    check_against_log(got, read_sent_log(log))
+
+
+def test_a_port_readable_with_no_data_is_lost_and_reopened(link):
+    """What an unplugged USB adapter does (a pty fails with EIO instead): select says
+    readable and a read returns nothing. Played by putting an empty pipe behind the
+    open port's descriptor."""
+    with EmulatorProcess(link, ["--rate", str(RATE)]):
+        with open_driver({"name": "serial", "port": str(link), "rate_hz": RATE,
+                          "reconnect_min_s": 0.05}) as drv:
+            assert collect(drv, 5, limit_s=5.0)
+            r, w = os.pipe()
+            os.close(w)                       # r: readable, at end of file
+            real, drv._ser.fd = drv._ser.fd, r
+            os.close(real)                    # releases its lock for the reopen
+            after = collect(drv, 20)
+            events = [e.message for e in drv.pop_events()]
+            assert drv.stats.reconnects == 1
+    assert len(after) == 20
+    assert any("lost (readable but no data" in m for m in events)
+    assert any("reopened" in m for m in events)
 
 
 #: A board written from spec 5.1 alone (no code shared with drivers/), which handles its
