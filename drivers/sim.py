@@ -3,7 +3,11 @@
 Sample ``k`` is due at ``t0 + k / rate_hz`` on the monotonic clock (deadlines, not
 sleeps, so the rate does not drift); ``seq`` counts every sample the board would have
 made, dropped ones included, and wraps at 65536. Everything a sample holds (counts,
-drops, spikes) is a function of ``seed`` alone; only the arrival times are real.
+drops, spikes) is a function of ``seed`` alone, not of how the stream is cut into the
+blocks it is generated in; only the arrival times are real. A block holds 5 s of
+samples (at most 1000), so the simulation's per-call overhead is paid every 5 s, and
+it is generated before the wait for its first sample, out of the idle time rather
+than that sample's latency.
 
 ``[driver]`` keys: ``seed`` (0), ``rate_hz`` (the model's), ``truth`` (a table of
 spec parameter names -> true values, a replaced sensor), ``model`` (a model TOML path;
@@ -39,6 +43,9 @@ if TYPE_CHECKING:
 __all__ = ["SimFaults", "SimDriver"]
 
 _SEQ_MODULUS = 65536
+#: Samples generated at a time: this many seconds' worth, at most ``_BLOCK_MAX``.
+_BLOCK_S = 5.0
+_BLOCK_MAX = 1000
 
 
 @dataclass(frozen=True)
@@ -82,15 +89,17 @@ class SimFaults:
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Faulty copies of ``counts`` (n, 4): (counts, status (n,), kept mask (n,)).
 
-        Draws the same random numbers whatever the settings, so enabling one fault
-        does not change where another strikes.
+        Draws three uniforms per sample, in sample order, whatever the settings: enabling
+        one fault does not change where another strikes, and applying it to a stream
+        in blocks of any size gives what applying it to the whole stream gives.
         """
         n = len(counts)
         counts = counts.copy()
         status = np.zeros(n, dtype=np.int64)
-        drop_u, spike_u = rng.random(n), rng.random(n)
-        spike_ch = rng.integers(0, 4, n)
-        spike_sign = rng.choice(np.array([-1, 1]), n)
+        u = rng.random((n, 3))
+        drop_u, spike_u = u[:, 0], u[:, 1]
+        pick = (u[:, 2] * 8).astype(np.int64)          # 8 equally likely: channel and sign
+        spike_ch, spike_sign = pick >> 1, 2 * (pick & 1) - 1
         hit = spike_u < self.spike_rate
         counts[hit, spike_ch[hit]] += spike_sign[hit] * self.spike_counts
         np.clip(counts, 0, 4095, out=counts)
@@ -130,11 +139,14 @@ class SimDriver(Driver):
         self.realtime = realtime
         self._rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EED]))
         self._seq0 = start_seq
-        self._block = max(1, min(1000, int(self._shoulder.rate_hz)))
+        self._block = max(1, min(_BLOCK_MAX, int(_BLOCK_S * self._shoulder.rate_hz)))
         self._queue: list[tuple[Frame, bool]] = []
         self._k = 0                      # samples generated so far (dropped ones too)
         self._t0: float | None = None
-        self._closed = threading.Event()
+        # held until close() releases it: acquire(timeout=...) is a sleep close() ends,
+        # a C-level lock wait, about a third less CPU than Event.wait's Condition
+        self._closed = threading.Lock()
+        self._closed.acquire()
         super().__init__(rate_hz=self._shoulder.rate_hz)
 
     @classmethod
@@ -180,28 +192,38 @@ class SimDriver(Driver):
             for j, (c, s, keep) in enumerate(zip(counts.tolist(), status.tolist(), kept.tolist()))]
         self._queue.reverse()            # pop() from the end is O(1)
 
+    def _sleep(self, seconds: float | None) -> bool:
+        """Wait ``seconds`` (None: until close); True if the driver was closed."""
+        if seconds is None:
+            closed = self._closed.acquire()
+        else:
+            closed = self._closed.acquire(timeout=max(seconds, 0.0))
+        if closed:
+            self._closed.release()      # closed stays closed for any other waiter
+        return closed
+
     def _read_internal(self, timeout: float | None) -> Frame | None:
         now = time.monotonic()
         if self._t0 is None:
             self._t0 = now
         deadline = None if timeout is None else now + timeout
         hang = self.faults.hang_after_s
-        while not self._closed.is_set():
+        while not self._is_shutdown:
             rel = self._k / self.rate_hz
             if hang is not None and rel >= hang:
                 self.emit("warning", f"sim: hang_after_s={hang:g} fault: read() now blocks")
-                self._closed.wait()
+                self._sleep(None)
                 return None
+            if not self._queue:
+                self._refill()           # before the wait: it delays no sample
             if self.realtime:
                 due = self._t0 + rel
                 now = time.monotonic()
                 if deadline is not None and due > deadline:
-                    self._closed.wait(max(deadline - now, 0.0))
+                    self._sleep(deadline - now)
                     return None
-                if due > now and self._closed.wait(due - now):
+                if due > now and self._sleep(due - now):
                     return None          # closed while waiting
-            if not self._queue:
-                self._refill()
             frame, kept = self._queue.pop()
             self._k += 1
             if kept:
@@ -209,4 +231,4 @@ class SimDriver(Driver):
         return None
 
     def _close_internal(self) -> None:
-        self._closed.set()
+        self._closed.release()

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from calib.simulate import SimulatedShoulder
+from conftest import assert_close_ends_blocked_read
 from drivers.base import (Driver, DriverConfigError, DriverNotAvailable, Frame,
                           available_drivers, load_driver, open_driver)
 from drivers.sim import SimDriver
@@ -261,6 +262,31 @@ def test_sim_hang_after_blocks_until_close():
     t.join(5)
     assert not t.is_alive()
     assert any("hang_after_s" in e.message for e in drv.pop_events())
+
+
+def test_sim_faults_do_not_depend_on_the_block_size(monkeypatch):
+    """Drops and spikes strike the same samples whatever block size the driver generates in."""
+    table = {"name": "sim", "seed": 8, "realtime": False,
+             "faults": {"drop_rate": 0.2, "spike_rate": 0.2}}
+
+    def stream(block_max):
+        monkeypatch.setattr("drivers.sim._BLOCK_MAX", block_max)
+        with open_driver(table) as drv:
+            return [(s.seq, s.counts, s.status) for s in take(drv, 300)], drv.stats.missing
+
+    one_block, missing = stream(1000)         # 100 samples (5 s at 20 Hz) a block
+    with open_driver(dict(table, faults={})) as drv:
+        clean = {s.seq: s.counts for s in take(drv, 400)}
+    assert missing > 30                       # the faults did strike
+    assert sum(clean[seq] != counts for seq, counts, _ in one_block) > 20
+    for block_max in (1, 7, 20):
+        assert stream(block_max) == (one_block, missing)
+
+
+def test_sim_close_ends_a_read_waiting_for_the_next_sample():
+    drv = open_driver({"name": "sim", "rate_hz": 0.01})     # sample 1 is due in 100 s
+    assert drv.read(None).seq == 0
+    assert_close_ends_blocked_read(drv)
 
 
 def test_sim_describe():
