@@ -218,6 +218,8 @@ class Driver(abc.ABC):
 
     def pop_events(self) -> list[DriverEvent]:
         """Events since the last call, oldest first."""
+        if not self._events:          # the usual case, once per sample: skip the lock
+            return []
         with self._events_lock:
             out = list(self._events)
             self._events.clear()
