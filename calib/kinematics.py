@@ -66,22 +66,105 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+#: Levi-Civita symbol: ``(a x b)_i = _EPS[i, j, k] a_j b_k``.
+_EPS = np.zeros((3, 3, 3))
+_EPS[[0, 1, 2], [1, 2, 0], [2, 0, 1]] = 1.0
+_EPS[[0, 1, 2], [2, 0, 1], [1, 2, 0]] = -1.0
+
+
+def _shepperd_map() -> tuple[np.ndarray, np.ndarray]:
+    """``(T, c)`` (9, 16), (16,): ``R.ravel() @ T + c`` is ``4 q q^T`` (flattened) for
+    the unit quaternion q (x, y, z, w) of a rotation matrix R.
+
+    Shepperd's symmetric matrix: ``K[i, i] = 1 + 2 R[i, i] - tr R`` and
+    ``K[i, j] = R[i, j] + R[j, i]`` (i, j < 3), ``K[3, 3] = 1 + tr R``,
+    ``K[i, 3] = R[k, j] - R[j, k]`` ((i, j, k) cyclic).
+    """
+    T = np.zeros((3, 3, 4, 4))
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        T[[0, 1, 2], [0, 1, 2], i, i] = -1.0
+        T[i, i, i, i] = 1.0
+        T[i, j, [i, j], [j, i]] = T[j, i, [i, j], [j, i]] = 1.0
+        T[k, j, [i, 3], [3, i]] = 1.0
+        T[j, k, [i, 3], [3, i]] = -1.0
+    T[[0, 1, 2], [0, 1, 2], 3, 3] = 1.0
+    return T.reshape(9, 16), np.eye(4).ravel()
+
+
+def _matrix_map() -> np.ndarray:
+    """``Q`` (16, 9): ``(q q^T).ravel() @ Q`` is the rotation matrix (flattened) of a unit
+    quaternion q (x, y, z, w): ``R = (w^2 - v.v) I + 2 v v^T + 2 w [v]x``, v = (x, y, z)."""
+    eye = np.eye(3)
+    Q = np.zeros((4, 4, 3, 3))
+    Q[3, 3] = eye
+    Q[[0, 1, 2], [0, 1, 2]] = -eye
+    for m in range(3):
+        Q[m, :3, m, :] += eye
+        Q[:3, m, m, :] += eye
+    Q[3, :3] += _EPS.transpose(1, 0, 2)          # [v]x[m, k] = eps_mjk v_j
+    Q[:3, 3] += _EPS.transpose(1, 0, 2)
+    return Q.reshape(16, 9)
+
+
+_SHEPPERD_T, _SHEPPERD_C = _shepperd_map()
+_MATRIX_Q = _matrix_map()
+
+#: Z-Y-Z ``beta`` within this of 0 or pi (rad) is gimbal lock (scipy's threshold).
+_GIMBAL_RAD = 1e-7
+
+
+def _quaternion(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions (N, 4), scalar last, w >= 0, of rotation matrices R (N, 3, 3).
+
+    Shepperd's method: of the rows of ``K = 4 q q^T`` the one with the largest
+    diagonal (>= 1) is normalised, so no component is found from a small number.
+    """
+    K = (R.reshape(-1, 9) @ _SHEPPERD_T + _SHEPPERD_C).reshape(-1, 4, 4)
+    row = K[np.arange(len(K)), K.reshape(-1, 16)[:, ::5].argmax(axis=1)]
+    scale = np.copysign(1.0 / np.sqrt(np.einsum("ni,ni->n", row, row)), row[:, 3])
+    return row * scale[:, None]
+
+
+def _zyz_rad(q: np.ndarray) -> np.ndarray:
+    """Intrinsic Z-Y-Z angles (N, 3), radians, of unit quaternions q (N, 4), scalar last.
+
+    scipy's conventions: ``beta = 2 atan2(|(x, y)|, |(z, w)|)`` in [0, pi];
+    ``alpha, gamma = atan2(z, w) +- atan2(-x, y)`` wrapped to [-pi, pi]. Within
+    :data:`_GIMBAL_RAD` of beta = 0 or pi only ``alpha +- gamma`` is defined and
+    gamma = 0: alpha = 2 atan2(z, w), or 2 atan2(-x, y) at beta = pi.
+    """
+    x, y, z, w = q.T
+    half_sum, half_diff = np.arctan2(z, w), np.arctan2(-x, y)
+    beta = 2.0 * np.arctan2(np.hypot(x, y), np.hypot(z, w))
+    at_0, at_pi = beta <= _GIMBAL_RAD, beta >= np.pi - _GIMBAL_RAD
+    alpha = np.where(at_0, 2.0 * half_sum,
+                     np.where(at_pi, 2.0 * half_diff, half_sum + half_diff))
+    gamma = np.where(at_0 | at_pi, 0.0, half_sum - half_diff)
+    ang = np.stack([alpha, beta, gamma], axis=-1)
+    ang[ang > np.pi] -= 2.0 * np.pi
+    ang[ang < -np.pi] += 2.0 * np.pi
+    return ang
+
+
 def to_quaternion(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) to unit quaternions (N, 4), scalar last, w >= 0."""
-    q = Rotation.from_matrix(R).as_quat()
-    return q * np.where(q[..., 3:4] < 0, -1.0, 1.0)
+    """Rotation matrices (N, 3, 3) to unit quaternions (N, 4), scalar last, w >= 0.
+
+    The matrices must be rotations (orthonormal to rounding, det +1): unlike scipy's
+    ``from_matrix`` this neither checks nor re-orthogonalises them.
+    """
+    R = np.asarray(R, dtype=float)
+    return _quaternion(R).reshape(R.shape[:-2] + (4,))
 
 
 def to_quaternion_and_zyz_deg(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`to_quaternion` and :func:`to_zyz_deg` of the same matrices (N, 3, 3) from
     one conversion (the live path needs both for every sample)."""
-    import warnings
-    rot = Rotation.from_matrix(R)
-    q = rot.as_quat()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)      # beta = 0: see to_zyz_deg
-        zyz = rot.as_euler("ZYZ", degrees=True)
-    return q * np.where(q[..., 3:4] < 0, -1.0, 1.0), zyz
+    R = np.asarray(R, dtype=float)
+    q = _quaternion(R)
+    zyz = np.degrees(_zyz_rad(q))
+    lead = R.shape[:-2]
+    return q.reshape(lead + (4,)), zyz.reshape(lead + (3,))
 
 
 def from_quaternion(q: np.ndarray) -> np.ndarray:
@@ -90,13 +173,12 @@ def from_quaternion(q: np.ndarray) -> np.ndarray:
 
 
 def to_zyz_deg(R: np.ndarray) -> np.ndarray:
-    """Z-Y-Z Euler angles (alpha, beta, gamma), degrees, shape (N, 3)."""
-    import warnings
-    with warnings.catch_warnings():
-        # At beta = 0 (the home pose) alpha and gamma are not separable; scipy warns
-        # and sets gamma = 0, which is the convention we want.
-        warnings.simplefilter("ignore", UserWarning)
-        return Rotation.from_matrix(R).as_euler("ZYZ", degrees=True)
+    """Z-Y-Z Euler angles (alpha, beta, gamma), degrees, shape (N, 3).
+
+    At beta = 0 (the home pose) alpha and gamma are not separable; gamma = 0 there
+    (and at beta = 180 deg), as scipy's ``as_euler`` does.
+    """
+    return to_quaternion_and_zyz_deg(R)[1]
 
 
 def from_zyz_deg(angles: np.ndarray) -> np.ndarray:
@@ -107,29 +189,22 @@ def from_zyz_deg(angles: np.ndarray) -> np.ndarray:
 def exp_rotvec(w: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) for rotation vectors ``w`` (N, 3), radians.
 
-    Rodrigues' formula ``R = I + a [w]x + b [w]x^2`` with ``a = sin t / t`` and
-    ``b = (1 - cos t) / t^2`` (``t = |w|``), both through ``np.sinc``, so exact at
-    ``t = 0``; ``[w]x^2 = w w^T - t^2 I``. (What ``scipy``'s ``from_rotvec`` gives,
-    without building Rotation objects in every Gauss-Newton step.)
+    The matrix of the quaternion ``(sin(t/2) w / t, cos(t/2))``, ``t = |w|``: what
+    ``scipy``'s ``from_rotvec`` gives, without building Rotation objects in every
+    Gauss-Newton step. Exact at ``t = 0``, where the vector part is 0 whatever the
+    factor.
     """
     w = np.asarray(w, dtype=float)
-    t2 = np.einsum("...i,...i->...", w, w)
+    return _exp_rotvec(w, np.einsum("...i,...i->...", w, w))
+
+
+def _exp_rotvec(w: np.ndarray, t2: np.ndarray) -> np.ndarray:
+    """:func:`exp_rotvec` given ``t2 = |w|^2`` (the Gauss-Newton loop has it already)."""
     t = np.sqrt(t2)
-    a = np.sinc(t / np.pi)
-    b = 0.5 * np.sinc(t / (2 * np.pi)) ** 2
-    R = b[..., None, None] * w[..., :, None] * w[..., None, :]
-    diag = 1.0 - b * t2
-    aw = a[..., None] * w
-    R[..., 0, 0] += diag
-    R[..., 1, 1] += diag
-    R[..., 2, 2] += diag
-    R[..., 0, 1] -= aw[..., 2]
-    R[..., 1, 0] += aw[..., 2]
-    R[..., 0, 2] += aw[..., 1]
-    R[..., 2, 0] -= aw[..., 1]
-    R[..., 1, 2] -= aw[..., 0]
-    R[..., 2, 1] += aw[..., 0]
-    return R
+    q = np.concatenate([(np.sin(0.5 * t) / np.maximum(t, 1e-300))[..., None] * w,
+                        np.cos(0.5 * t)[..., None]], axis=-1)
+    qq = (q[..., :, None] * q[..., None, :]).reshape(t.shape + (16,))
+    return (qq @ _MATRIX_Q).reshape(t.shape + (3, 3))
 
 
 # -- inverse kinematics -----------------------------------------------------------------
@@ -331,6 +406,77 @@ def _triad(geom: Geometry, B1: np.ndarray, B2: np.ndarray) -> np.ndarray:
     return np.einsum("nij,njk->nki", U, Vt)
 
 
+#: The last geometry :func:`_leg_map` saw and its map (the live path keeps one geometry
+#: for hours; building the map costs about as much as a Gauss-Newton iteration).
+_LEG_MAP: tuple[Geometry, np.ndarray] | None = None
+
+
+def _leg_map(geom: Geometry) -> np.ndarray:
+    """``M`` (9, 24) with ``R.ravel() @ M`` = (B, C) flattened, each (3, 4): column i is
+    ``B = R b_j`` of leg i's joint j and ``C = A_i x B`` (linear in R, so one product
+    gives both for every leg)."""
+    global _LEG_MAP
+    cached = _LEG_MAP
+    if cached is not None and cached[0] is geom:
+        return cached[1]
+    b = np.stack([geom.b1, geom.b2])[LEG_JOINT]                     # (4, 3), plate frame
+    to_B = np.einsum("km,il->klmi", np.eye(3), b)                  # B_m = R_ml b_l
+    to_C = np.einsum("mjk,ij,il->klmi", _EPS, geom.A, b)           # C_m = eps_mjk A_j B_k
+    M = np.concatenate([to_B, to_C], axis=2).reshape(9, 24)
+    _LEG_MAP = (geom, M)
+    return M
+
+
+def _moments_and_lengths(M: np.ndarray, A_cols: np.ndarray, R: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """``C`` (N, 3, 4), column i ``A_i x B_j``, and the leg lengths ``d`` (N, 4) (eq. 2)
+    for orientations R (N, 3, 3); ``A_cols`` (3, 4) holds the base joints as columns."""
+    X = (R.reshape(-1, 9) @ M).reshape(-1, 2, 3, 4)
+    L = X[:, 0] - A_cols                                            # B_j - A_i
+    return X[:, 1], np.sqrt(np.einsum("nmi,nmi->ni", L, L))
+
+
+def _cofactor_index() -> np.ndarray:
+    """(4, 9) positions in a flattened 3 x 3 matrix M such that the cofactor matrix is
+    ``M[P] * M[Q] - M[R] * M[S]``: ``C[i, j] = M[i+1, j+1] M[i+2, j+2] - M[i+1, j+2]
+    M[i+2, j+1]``, indices mod 3."""
+    i, j = np.divmod(np.arange(9), 3)
+    i1, i2, j1, j2 = (i + 1) % 3, (i + 2) % 3, (j + 1) % 3, (j + 2) % 3
+    return np.stack([3 * i1 + j1, 3 * i2 + j2, 3 * i1 + j2, 3 * i2 + j1])
+
+
+_COFACTOR = _cofactor_index()
+
+
+def _solve_symmetric3(S: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``S^-1 b`` for symmetric 3 x 3 matrices S (N, 3, 3), b (N, 3), by the adjugate
+    (the cofactor matrix, S being symmetric) over the determinant: a dozen numpy
+    calls, where ``np.linalg.solve``'s checks cost more than the arithmetic."""
+    Sf = S.reshape(-1, 9)
+    G = Sf[:, _COFACTOR]
+    cof = G[:, 0] * G[:, 1] - G[:, 2] * G[:, 3]
+    det = np.einsum("ni,ni->n", Sf[:, :3], cof[:, :3])
+    return (cof.reshape(-1, 3, 3) @ b[:, :, None])[:, :, 0] / det[:, None]
+
+
+#: Added to the normal equations, so that they are never exactly singular.
+_DAMPING = 1e-12 * np.eye(3)
+
+
+def _gauss_newton_step(M: np.ndarray, A_cols: np.ndarray, R: np.ndarray, w: np.ndarray,
+                       wl: np.ndarray) -> np.ndarray:
+    """The weighted Gauss-Newton step (N, 3) on the rotation vector (left perturbation)
+    towards weighted lengths ``wl`` (N, 4).
+
+    The Jacobian of :func:`orientation_jacobian`: ``B_j x u_i = (A_i x B_j) / d_i``
+    (``B_j x B_j = 0``), here as columns (N, 3, 4), weighted.
+    """
+    C, d = _moments_and_lengths(M, A_cols, R)
+    J = C * (w / d)[:, None, :]
+    JtJ = J @ J.transpose(0, 2, 1) + _DAMPING
+    return -_solve_symmetric3(JtJ, (J @ (d * w - wl)[:, :, None])[:, :, 0])
+
+
 def forward_kinematics(geom: Geometry, lengths: np.ndarray, *,
                        weights: np.ndarray | None = None,
                        R_init: np.ndarray | None = None,
@@ -340,7 +486,8 @@ def forward_kinematics(geom: Geometry, lengths: np.ndarray, *,
     Minimises ``sum_i w_i^2 (d_i(R) - l_i)^2`` over the three rotation coordinates of
     every pose; ``weights`` (4,) are inverse sensor sigmas (default equal). Starts from
     ``R_init`` or from the sub-chain solutions (legs 1-2 give B1, legs 3-4 give B2);
-    where those have no real solution, from the home pose.
+    where those have no real solution, from the home pose. A pose stops (converged)
+    once its squared step is below ``tol``.
 
     Parameters
     ----------
@@ -359,25 +506,30 @@ def forward_kinematics(geom: Geometry, lengths: np.ndarray, *,
             R[ok] = _triad(geom, s1.X[ok], s2.X[ok])
     else:
         R = np.array(R_init, dtype=float).reshape(n, 3, 3)
+    M, A_cols = _leg_map(geom), geom.A.T
     converged = np.zeros(n, dtype=bool)
     it = 0
-    active = np.arange(n)
+    active = None                   # the poses still iterating; None: all (no copies)
+    R_act, wl_act = R, d_meas * w
     for it in range(1, max_iter + 1):
-        B, L, d = leg_vectors(geom, R[active])
-        J = orientation_jacobian(B, L, d) * w[None, :, None]
-        r = (d - d_meas[active]) * w
-        JtJ = np.einsum("nki,nkj->nij", J, J) + 1e-12 * np.eye(3)
-        step = -np.linalg.solve(JtJ, np.einsum("nki,nk->ni", J, r)[..., None])[..., 0]
-        R[active] = np.einsum("nij,njk->nik", exp_rotvec(step), R[active])
-        done = np.einsum("ni,ni->n", step, step) < tol
-        converged[active[done]] = True
-        active = active[~done]
-        if active.size == 0:
+        step = _gauss_newton_step(M, A_cols, R_act, w, wl_act)
+        step2 = np.einsum("ni,ni->n", step, step)
+        R_act = _exp_rotvec(step, step2) @ R_act
+        done = step2 < tol
+        if active is None:
+            R, converged = R_act, done
+        else:
+            R[active] = R_act
+            converged[active[done]] = True
+        if done.all():
             break
-    _, _, d = leg_vectors(geom, R)
-    res = d - d_meas
+        if done.any():
+            keep = ~done
+            active = np.flatnonzero(keep) if active is None else active[keep]
+            R_act, wl_act = R_act[keep], wl_act[keep]
+    res = _moments_and_lengths(M, A_cols, R)[1] - d_meas
     wres = res * w
     scale = np.sqrt(np.mean(w ** -2)) if weights is not None else 1.0
-    consistency = np.sqrt(np.sum(wres ** 2, axis=1)) * scale
+    consistency = np.sqrt(np.einsum("ni,ni->n", wres, wres)) * scale
     return ForwardResult(R=R, residual_mm=res, consistency_mm=consistency,
                          converged=converged, iterations=it)

@@ -159,3 +159,99 @@ def test_quaternion_and_zyz_together_equal_the_separate_conversions():
     np.testing.assert_array_equal(q, K.to_quaternion(R))
     np.testing.assert_array_equal(z, K.to_zyz_deg(R))
     assert np.all(q[:, 3] >= 0)
+
+
+def _scipy_quaternion_and_zyz(R):
+    import warnings
+    from scipy.spatial.transform import Rotation
+    rot = Rotation.from_matrix(R)
+    q = rot.as_quat()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)          # gimbal lock
+        zyz = rot.as_euler("ZYZ", degrees=True)
+    return q * np.where(q[:, 3:4] < 0, -1.0, 1.0), zyz
+
+
+def _assert_same_rotation_coordinates(R, atol_deg=1e-9):
+    """Our quaternion and Z-Y-Z angles are scipy's: same conventions, same branch."""
+    q, zyz = K.to_quaternion_and_zyz_deg(R)
+    q_ref, zyz_ref = _scipy_quaternion_and_zyz(R)
+    assert np.all(q[:, 3] >= 0)
+    # at w = 0 both signs are valid: compare up to sign there only
+    flip = np.where(np.abs(q_ref[:, 3]) < 1e-12, np.sign(np.einsum("ni,ni->n", q, q_ref)), 1.0)
+    np.testing.assert_allclose(q * flip[:, None], q_ref, rtol=0, atol=1e-12)
+    # alpha and gamma may come out as +180 or -180 at the wrap
+    dz = (zyz - zyz_ref + 180.0) % 360.0 - 180.0
+    np.testing.assert_allclose(dz, 0.0, rtol=0, atol=atol_deg)
+    assert np.all((zyz >= -180.0) & (zyz <= 180.0))
+    assert np.all((zyz[:, 1] >= 0.0) & (zyz[:, 1] <= 180.0))
+    np.testing.assert_array_equal(q, K.to_quaternion(R))
+    np.testing.assert_array_equal(zyz, K.to_zyz_deg(R))
+    return q, zyz
+
+
+def test_quaternion_and_zyz_are_scipys_on_random_rotations():
+    from scipy.spatial.transform import Rotation
+    R = Rotation.random(5000, rng=np.random.default_rng(11)).as_matrix()
+    q, zyz = _assert_same_rotation_coordinates(R)
+    np.testing.assert_allclose(K.from_quaternion(q), R, atol=1e-14)
+    np.testing.assert_allclose(K.from_zyz_deg(zyz), R, atol=1e-12)
+    # one matrix alone: shapes (4,) and (3,)
+    assert K.to_quaternion(R[0]).shape == (4,) and K.to_zyz_deg(R[0]).shape == (3,)
+    np.testing.assert_array_equal(K.to_zyz_deg(R[0]), zyz[0])
+
+
+@pytest.mark.parametrize("beta_deg", [0.0, 1e-9, 1e-6, 1e-5, 0.5, 90.0, 179.5,
+                                      180.0 - 1e-5, 180.0 - 1e-6, 180.0 - 1e-9, 180.0])
+def test_quaternion_and_zyz_are_scipys_at_and_near_gimbal_lock(beta_deg):
+    """scipy's gimbal-lock rule: beta within 1e-7 rad (5.7e-6 deg) of 0 or 180 deg puts
+    gamma = 0; just outside it, alpha and gamma are separate again."""
+    alpha_gamma = np.array([[0.0, 0.0], [30.0, 40.0], [-170.0, 175.0], [179.0, 179.0],
+                            [-90.0, 45.0], [120.0, -120.0]])
+    angles = np.column_stack([alpha_gamma[:, 0], np.full(len(alpha_gamma), beta_deg),
+                              alpha_gamma[:, 1]])
+    R = K.from_zyz_deg(angles)
+    _, zyz = _assert_same_rotation_coordinates(R)
+    off_lock_rad = np.deg2rad(min(beta_deg, 180.0 - beta_deg))
+    locked = off_lock_rad < 1e-7
+    if locked:
+        assert np.all(zyz[:, 2] == 0.0)
+    else:                                   # the angles we started from
+        np.testing.assert_allclose((zyz - angles + 180.0) % 360.0 - 180.0, 0.0, atol=1e-6)
+    # locked, the angles describe R only up to the tilt that was dropped
+    np.testing.assert_allclose(K.from_zyz_deg(zyz), R, atol=1e-12 + 2 * locked * off_lock_rad)
+
+
+def test_identity_is_the_unit_quaternion_and_zero_angles():
+    q, zyz = K.to_quaternion_and_zyz_deg(np.eye(3)[None])
+    np.testing.assert_array_equal(q, [[0.0, 0.0, 0.0, 1.0]])
+    np.testing.assert_array_equal(np.abs(zyz), [[0.0, 0.0, 0.0]])
+
+
+def test_half_turns_have_w_zero_and_valid_quaternions():
+    R = np.array([np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
+                  np.diag([-1.0, -1.0, 1.0])])
+    q, _ = _assert_same_rotation_coordinates(R)
+    np.testing.assert_allclose(np.abs(q), np.eye(4)[:3], atol=1e-15)
+
+
+def test_forward_kinematics_of_a_batch_is_each_pose_alone(model, poses):
+    """Poses stop iterating at different steps; the batch must not mix them up."""
+    g = model.geometry()
+    d_true = K.inverse_kinematics(g, poses[:40])
+    d = d_true + np.random.default_rng(2).normal(0, 0.15, d_true.shape)
+    w = 1.0 / np.array([0.1, 0.15, 0.2, 0.12])
+    start = np.broadcast_to(poses[40], (40, 3, 3))
+    batch = K.forward_kinematics(g, d, weights=w, R_init=start)
+    alone = [K.forward_kinematics(g, d[i:i + 1], weights=w, R_init=start[:1]) for i in range(40)]
+    assert len({a.iterations for a in alone}) > 1          # the batch had stragglers
+    assert batch.iterations == max(a.iterations for a in alone)
+    np.testing.assert_allclose(batch.R, np.concatenate([a.R for a in alone]), atol=1e-13)
+    np.testing.assert_allclose(batch.residual_mm, np.concatenate([a.residual_mm for a in alone]),
+                               atol=1e-10)
+    assert list(batch.converged) == [bool(a.converged[0]) for a in alone]
+    # too few iterations for some: the flags say which, per pose
+    short = K.forward_kinematics(g, d, weights=w, R_init=start, max_iter=5)
+    assert 0 < short.converged.sum() < 40
+    assert list(short.converged) == [a.iterations <= 5 for a in alone]
+    np.testing.assert_allclose(short.R[short.converged], batch.R[short.converged], atol=1e-13)
