@@ -34,7 +34,6 @@ import select
 import shutil
 import signal
 import sys
-import threading
 import time
 from typing import Any, Sequence
 
