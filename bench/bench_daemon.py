@@ -263,8 +263,6 @@ def bench_recorder(seconds: float, work: Path, chunks_s: tuple[float, ...] = (0.
     Back to back (warm caches) for every ``chunks_s``; and for the default
     chunk_seconds, ``cold_seconds`` of data with the thread asleep between batches as
     in the daemon (each batch then starts with cold caches)."""
-    import queue
-
     from calib.model import default_model
     from calib.simulate import simulate
 
@@ -289,12 +287,7 @@ def bench_recorder(seconds: float, work: Path, chunks_s: tuple[float, ...] = (0.
             c = time.thread_time()
             for s in samples[k:k + per]:
                 rec.offer(s, cal)
-            items = []
-            while True:
-                try:
-                    items.append(rec._q.get_nowait())
-                except queue.Empty:
-                    break
+            items = [rec._q.popleft() for _ in range(len(rec._q))]
             with rec._lock:
                 rec._handle(items)
             cpu += time.thread_time() - c

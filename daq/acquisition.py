@@ -154,7 +154,8 @@ class AcquisitionLoop:
             self.event("warning", f"gap: {sample.gap} sample(s) missing before seq {sample.seq}",
                        sample.t_wall_ns)
         self.last_error = None
-        self.first_sample.set()
+        if not self.first_sample.is_set():  # Event.set takes a Condition: once, not per sample
+            self.first_sample.set()
 
     def _check_counters(self) -> None:
         stats = self.driver.stats

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import queue
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -72,7 +72,9 @@ class Recorder:
         self.half_period_ns = int(0.5e9 / rate_hz)
         self.settings = settings
         self._context = context
-        self._q: queue.Queue[tuple] = queue.Queue(maxsize=settings.queue_samples)
+        # deque: append and popleft are atomic, and cost the loop one C call (a
+        # queue.Queue put is a Condition, a lock and a notify in Python, per sample)
+        self._q: deque[tuple] = deque()
         self._lock = threading.Lock()          # guards _writer and the session fields
         self._writer: SessionWriter | None = None
         self._duration_ns: int | None = None
@@ -92,30 +94,24 @@ class Recorder:
     def offer(self, sample: Any, cal: ActiveCalibration) -> None:
         """Queue a sample (and the calibration it was taken under) for the open
         session; drop and count it if the queue is full."""
-        if not self.recording:
-            return
-        try:
-            self._q.put_nowait((_SAMPLE, sample, cal))
-        except queue.Full:
-            self.overflows += 1
+        if self.recording:
+            self._put((_SAMPLE, sample, cal))
 
     def log(self, level: str, message: str, t_wall_ns: int | None = None) -> None:
         """An event for ``/daq/log`` of the open session (dropped when not recording)."""
-        if not self.recording:
-            return
-        try:
-            self._q.put_nowait((_LOG, level, message, t_wall_ns or time.time_ns()))
-        except queue.Full:
-            self.overflows += 1
+        if self.recording:
+            self._put((_LOG, level, message, t_wall_ns or time.time_ns()))
 
     def calibration_changed(self, version: int | None, json_text: str, label: str) -> None:
         """Attach a calibration that came into force, in sample order."""
-        if not self.recording:
-            return
-        try:
-            self._q.put_nowait((_CALIB, version, json_text, label, time.time_ns()))
-        except queue.Full:
+        if self.recording:
+            self._put((_CALIB, version, json_text, label, time.time_ns()))
+
+    def _put(self, item: tuple) -> None:
+        if len(self._q) >= self.settings.queue_samples:
             self.overflows += 1
+        else:
+            self._q.append(item)
 
     # -- control ----------------------------------------------------------------------------
     def start_thread(self) -> None:
@@ -172,10 +168,7 @@ class Recorder:
                 raise RecordError("not recording")
         self.recording = False
         done = threading.Event()
-        try:
-            self._q.put((_STOP, done), timeout=timeout)
-        except queue.Full:
-            raise RecordError("the session writer is stuck (queue full)") from None
+        self._q.append((_STOP, done))          # past the bound: it is not a sample
         self._wake.set()
         if not done.wait(timeout):
             raise RecordError(f"the session writer did not finish within {timeout:g} s")
@@ -187,7 +180,7 @@ class Recorder:
         with self._lock:
             w = self._writer
             out: dict[str, Any] = {"recording": w is not None, "overflows": self.overflows,
-                                   "queue": self._q.qsize(), "last_error": self.last_error}
+                                   "queue": len(self._q), "last_error": self.last_error}
             if w is not None:
                 i = w.info
                 out.update({"id": i.id, "name": i.name, "file": str(w.current_file),
@@ -219,14 +212,9 @@ class Recorder:
         while not self._stop.is_set():
             # asleep between sessions: start(), stop() and shutdown() wake it
             self._wake.wait(self.settings.chunk_seconds
-                            if self.recording or not self._q.empty() else None)
+                            if self.recording or self._q else None)
             self._wake.clear()
-            items = []
-            while True:
-                try:
-                    items.append(self._q.get_nowait())
-                except queue.Empty:
-                    break
+            items = [self._q.popleft() for _ in range(len(self._q))]
             with self._lock:
                 try:
                     self._handle(items)
@@ -250,6 +238,11 @@ class Recorder:
         w = self._writer
         if w is None:
             return
+        self._log_overflows(w)
+        w.flush()
+
+    def _log_overflows(self, w: SessionWriter) -> None:
+        """Put the samples dropped since the last call on the session's record."""
         if self.overflows != self._overflows_logged:
             n = self.overflows - self._overflows_logged
             self._overflows_logged = self.overflows
@@ -257,7 +250,6 @@ class Recorder:
             log.warning("session writer queue full: %d sample(s) dropped", n)
             w.write_log("warning", f"writer queue overflow: {n} sample(s) dropped "
                                    f"(slow disk?)", time.time_ns())
-        w.flush()
 
     def _write_samples(self, batch: list[tuple]) -> None:
         """Samples taken under one calibration: derive at once, write in order."""
@@ -298,6 +290,7 @@ class Recorder:
         w = self._writer
         self._writer = None
         self.recording = False
+        self._log_overflows(w)                 # drops up to the end count in this session
         w.write_log("info", f"session {w.info.id} {status}: {w.info.samples} samples",
                     w.info.end_ns or time.time_ns())
         self.last_session = _copy(w.close(status))
