@@ -25,7 +25,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .model import Geometry
 
@@ -168,8 +167,12 @@ def to_quaternion_and_zyz_deg(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def from_quaternion(q: np.ndarray) -> np.ndarray:
-    """Quaternions (N, 4), scalar last, to rotation matrices (N, 3, 3)."""
-    return Rotation.from_quat(q).as_matrix()
+    """Quaternions (N, 4), scalar last (normalised here), to rotation matrices (N, 3, 3)."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
+    lead = q.shape[:-1]
+    qq = (q[..., :, None] * q[..., None, :]).reshape(lead + (16,))
+    return (qq @ _MATRIX_Q).reshape(lead + (3, 3))
 
 
 def to_zyz_deg(R: np.ndarray) -> np.ndarray:
@@ -182,8 +185,15 @@ def to_zyz_deg(R: np.ndarray) -> np.ndarray:
 
 
 def from_zyz_deg(angles: np.ndarray) -> np.ndarray:
-    """Rotation matrices from Z-Y-Z Euler angles in degrees, shape (N, 3)."""
-    return Rotation.from_euler("ZYZ", angles, degrees=True).as_matrix()
+    """Rotation matrices ``Rz(alpha) Ry(beta) Rz(gamma)`` from intrinsic Z-Y-Z angles in
+    degrees, shape (N, 3) (scipy's ``from_euler("ZYZ")``), through the quaternion
+    ``(-sin(b/2) sin((a-g)/2), sin(b/2) cos((a-g)/2), cos(b/2) sin((a+g)/2),
+    cos(b/2) cos((a+g)/2))``."""
+    a, b, g = np.moveaxis(np.radians(np.asarray(angles, dtype=float)), -1, 0)
+    sb, cb = np.sin(0.5 * b), np.cos(0.5 * b)
+    hs, hd = 0.5 * (a + g), 0.5 * (a - g)
+    q = np.stack([-sb * np.sin(hd), sb * np.cos(hd), cb * np.sin(hs), cb * np.cos(hs)], axis=-1)
+    return from_quaternion(q)
 
 
 def exp_rotvec(w: np.ndarray) -> np.ndarray:

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from . import kinematics
 from .model import ShoulderModel, parse_param_list
@@ -31,6 +30,10 @@ TABLE1_TRUTH: dict[str, float] = {
     "d01": 96.8, "d02": 98.8, "d03": 94.6, "d04": 99.6,
     "A1x": 69.0, "A2x": -28.9, "A2y": 62.2,
 }
+
+
+#: The home pose as a unit quaternion (x, y, z, w).
+_HOME = np.array([0.0, 0.0, 0.0, 1.0])
 
 
 def parse_truth(text: str) -> dict[str, float]:
@@ -109,27 +112,39 @@ class HandMotion:
         self._dt = 1.0 / rate_hz
         self._speed = speed_deg_s
         self._pause = pause_s
-        self._current = Rotation.identity()
+        self._current = _HOME                 # unit quaternion (x, y, z, w)
         self._buffer = np.empty((0, 3, 3))
 
     def _segment(self) -> np.ndarray:
         for _ in range(50):
-            goal = Rotation.from_matrix(random_poses(self._model, 1, self._rng)[0])
-            poses = self._path(goal)
+            goal = kinematics.to_quaternion(random_poses(self._model, 1, self._rng))[0]
+            poses, end = self._path(goal)
             if reachable(self._model, poses).all():
+                self._current = end
                 return poses
-        return self._path(Rotation.identity())  # home is always a safe way out
+        poses, self._current = self._path(_HOME)   # home is always a safe way out
+        return poses
 
-    def _path(self, goal: Rotation) -> np.ndarray:
-        angle = np.degrees((goal * self._current.inv()).magnitude())
-        duration = max(angle / self._speed, 0.5)
+    def _path(self, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The move to ``goal`` (a quaternion) and the pause after it, as matrices, and
+        the quaternion it ends at: slerp on the shorter arc, minimum-jerk in time."""
+        q0, q1 = self._current, goal
+        cos_half = float(np.dot(q0, q1))
+        if cos_half < 0.0:                     # q and -q are one rotation: the shorter arc
+            q1, cos_half = -q1, -cos_half
+        half = np.arccos(min(cos_half, 1.0))   # half the rotation angle between them
+        duration = max(np.degrees(2.0 * half) / self._speed, 0.5)
         n = max(int(round(duration / self._dt)), 1)
         s = np.arange(1, n + 1) / n
         s = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5          # minimum jerk
-        slerp = Slerp([0.0, 1.0], Rotation.concatenate([self._current, goal]))
-        move = slerp(s).as_matrix()
+        if half < 1e-9:
+            q = np.broadcast_to(q1, (n, 4))
+        else:
+            q = (np.sin((1.0 - s) * half)[:, None] * q0
+                 + np.sin(s * half)[:, None] * q1) / np.sin(half)
+        move = kinematics.from_quaternion(q)
         hold = int(self._rng.uniform(0.0, self._pause) / self._dt)
-        return np.concatenate([move, np.repeat(move[-1:], hold, axis=0)])
+        return np.concatenate([move, np.repeat(move[-1:], hold, axis=0)]), q1
 
     def take(self, n: int) -> np.ndarray:
         """The next ``n`` orientations, shape (n, 3, 3)."""
@@ -137,7 +152,6 @@ class HandMotion:
         have = len(self._buffer)
         while have < n:
             seg = self._segment()
-            self._current = Rotation.from_matrix(seg[-1])
             parts.append(seg)
             have += len(seg)
         allp = np.concatenate(parts)

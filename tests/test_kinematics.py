@@ -201,6 +201,21 @@ def test_quaternion_and_zyz_are_scipys_on_random_rotations():
     np.testing.assert_array_equal(K.to_zyz_deg(R[0]), zyz[0])
 
 
+def test_from_zyz_and_from_quaternion_are_scipys():
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(4)
+    angles = np.column_stack([rng.uniform(-360, 360, 3000), rng.uniform(-10, 190, 3000),
+                              rng.uniform(-360, 360, 3000)])
+    angles[:4] = [[0, 0, 0], [30, 0, -30], [10, 180, 20], [-170, 90, 170]]
+    np.testing.assert_allclose(K.from_zyz_deg(angles),
+                               Rotation.from_euler("ZYZ", angles, degrees=True).as_matrix(),
+                               atol=1e-14)
+    q = rng.normal(size=(3000, 4)) * rng.uniform(0.1, 10, (3000, 1))   # not normalised
+    np.testing.assert_allclose(K.from_quaternion(q), Rotation.from_quat(q).as_matrix(),
+                               atol=1e-14)
+    assert K.from_zyz_deg(angles[1]).shape == (3, 3) and K.from_quaternion(q[0]).shape == (3, 3)
+
+
 @pytest.mark.parametrize("beta_deg", [0.0, 1e-9, 1e-6, 1e-5, 0.5, 90.0, 179.5,
                                       180.0 - 1e-5, 180.0 - 1e-6, 180.0 - 1e-9, 180.0])
 def test_quaternion_and_zyz_are_scipys_at_and_near_gimbal_lock(beta_deg):
