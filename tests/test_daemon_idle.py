@@ -40,18 +40,20 @@ def daemon(tmp_path):
     d.start()
     try:
         assert d.loop.first_sample.wait(30)
+        time.sleep(0.5)          # every thread reaches its wait (a start-up switch is not a wake)
         yield d
     finally:
         d.shutdown()
 
 
-def _by_name() -> dict[str, threading.Thread]:
-    return {t.name: t for t in threading.enumerate()}
+def _threads(d: Daemon) -> dict[str, threading.Thread]:
+    """This daemon's threads (not another test's that happen to share the names)."""
+    return {"control": d.control._thread, "session-writer": d.recorder._thread,
+            "acquisition": d.loop._thread}
 
 
 def test_between_sessions_only_the_acquisition_thread_wakes(daemon):
-    threads = _by_name()
-    watched = {name: threads[name] for name in ("control", "session-writer", "acquisition")}
+    watched = _threads(daemon)
     before = {name: _switches(t) for name, t in watched.items()}
     time.sleep(WINDOW_S)
     woke = {name: _switches(t) - before[name] for name, t in watched.items()}
@@ -63,7 +65,7 @@ def test_between_sessions_only_the_acquisition_thread_wakes(daemon):
 
 
 def test_the_writer_wakes_per_chunk_while_recording_and_sleeps_again_after(daemon):
-    writer = _by_name()["session-writer"]
+    writer = _threads(daemon)["session-writer"]
     daemon.recorder.start(RecordRequest(name="wakes"))
     time.sleep(0.5)
     n0 = _switches(writer)
