@@ -9,7 +9,9 @@ docs/benchmarks.md with the results.
    the daemon's cost at the board's 20 Hz, as a percentage of one core. The sim
    driver simulates the shoulder inside the daemon, so its own cost is measured
    alone, and the daemon is measured again on the serial driver against the board
-   emulator in another process (the configuration of a real controller).
+   emulator in another process (the configuration of a real controller), and once
+   more on the sim driver with the process pinned to one CPU (what ``CPUAffinity=``
+   does under systemd).
 2. Timestamp jitter: the recorded log times of ``/lvdt/raw`` against the board's
    period. "interval" is ``|t[k+1] - t[k] - 50 ms|``; "schedule" is the distance of
    each stamp from the best straight line ``t0 + k * T`` (what a consumer fitting the
@@ -65,8 +67,8 @@ def cpu_seconds(pid: int) -> float:
 
 
 def bench_daemon(seconds: float, work: Path, fsync: str = "chunk",
-                 driver: str = 'name = "sim"\nseed = 11') -> dict:
-    proc, sock = _start_daqd(work, driver, fsync)
+                 driver: str = 'name = "sim"\nseed = 11', cpu: int | None = None) -> dict:
+    proc, sock = _start_daqd(work, driver, fsync, cpu)
     try:
         time.sleep(2.0)                                   # start-up imports are not the cost
         c0, w0 = cpu_seconds(proc.pid), time.monotonic()
@@ -107,8 +109,12 @@ def bench_serial_board(seconds: float, work: Path, fsync: str) -> dict:
         return bench_daemon(seconds, sub, fsync, f'name = "serial"\nport = "{link}"')
 
 
-def _start_daqd(work: Path, driver: str, fsync: str) -> tuple[subprocess.Popen, Path]:
-    """A ``daqd`` on ``work`` with its own state, once it has a sample; (process, socket)."""
+def _start_daqd(work: Path, driver: str, fsync: str, cpu: int | None = None
+                ) -> tuple[subprocess.Popen, Path]:
+    """A ``daqd`` on ``work`` with its own state, once it has a sample; (process, socket).
+
+    ``cpu``: pin the process (all its threads) to that CPU, as systemd's
+    ``CPUAffinity=`` would."""
     cfg = work / "daqd.toml"
     cfg.write_text(f'[driver]\n{driver}\n[paths]\nstate_dir = "state"\n'
                    f'runtime_dir = "run"\n[session]\nfsync = "{fsync}"\n', encoding="utf-8")
@@ -116,7 +122,9 @@ def _start_daqd(work: Path, driver: str, fsync: str) -> tuple[subprocess.Popen, 
     env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
     with open(work / "daqd.log", "ab") as log:
         proc = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config", str(cfg)],
-                                stdout=log, stderr=log, env=env, cwd=ROOT)
+                                stdout=log, stderr=log, env=env, cwd=ROOT,
+                                preexec_fn=None if cpu is None
+                                else lambda: os.sched_setaffinity(0, {cpu}))
     deadline = time.monotonic() + 30
     while True:
         try:
@@ -305,8 +313,8 @@ def _verdict(pct: float) -> str:
     return f"met ({pct:.2f} %)" if pct < 1.0 else f"missed ({pct:.2f} %)"
 
 
-def markdown(d: dict, w: dict, drv: float, ser: dict, rc: dict, lost: list[float],
-             quick: bool) -> str:
+def markdown(d: dict, w: dict, drv: float, ser: dict, pin: dict, rc: dict,
+             lost: list[float], quick: bool) -> str:
     iv, sc = d["interval_ms"], d["schedule_ms"]
     rows = "".join(f"| {k:g}{' (default)' if round(k * 20) == PER_CHUNK else ''} | {v:.3f} |\n"
                    for k, v in rc["cpu"].items())
@@ -326,6 +334,8 @@ A `daqd` process on the `sim` driver at 20 Hz (`fsync = "{d['fsync']}"`), record
 | CPU, acquiring and recording (target < 1 %) | {d['cpu_recording_pct']:.2f} % of one core |
 | CPU, serial driver on the emulated board (pty, {ser['seconds']:g} s), not recording | {ser['cpu_idle_pct']:.2f} % of one core |
 | CPU, serial driver on the emulated board, recording | {ser['cpu_recording_pct']:.2f} % of one core |
+| CPU, sim driver, the process pinned to one CPU ({pin['seconds']:g} s), not recording | {pin['cpu_idle_pct']:.2f} % of one core |
+| CPU, sim driver, pinned to one CPU, recording | {pin['cpu_recording_pct']:.2f} % of one core |
 | log-time interval deviation from 50 ms, p50 / p99 / max | {iv[0]:.3f} / {iv[1]:.3f} / {iv[2]:.3f} ms |
 | log time vs fitted schedule t0 + k*T, p50 / p99 / max | {sc[0]:.3f} / {sc[1]:.3f} / {sc[2]:.3f} ms |
 | fitted period T | {d['period_fit_ms']:.4f} ms |
@@ -364,6 +374,9 @@ Reading: recording adds {d['cpu_recording_pct'] - d['cpu_idle_pct']:.2f} % of on
 work back to back is {rc['cpu'].get(PER_CHUNK / 20, float('nan')):.2f} % and {rc['cold_cpu']:.2f} % with cold caches, as it runs in the
 daemon. The < 1 % target, on this machine: {_verdict(d['cpu_idle_pct'])} acquiring and {_verdict(d['cpu_recording_pct'])} recording
 on the sim driver; {_verdict(ser['cpu_idle_pct'])} acquiring and {_verdict(ser['cpu_recording_pct'])} recording on the serial driver.
+Pinning the process to one CPU (`CPUAffinity=` in a drop-in, docs/systemd.md) keeps its threads,
+which Python's GIL runs one at a time anyway, on warm caches: recording then costs
+{pin['cpu_recording_pct'] / d['cpu_recording_pct']:.2f} times as much as unpinned on this machine.
 """
 
 
@@ -383,10 +396,14 @@ def main() -> int:
         drv = bench_driver_alone(10.0 if args.quick else 30.0)
         d = bench_daemon(seconds, work, args.fsync)
         ser = bench_serial_board(20.0 if args.quick else 120.0, work, args.fsync)
+        pinned = work / "pinned"
+        pinned.mkdir()
+        pin = bench_daemon(20.0 if args.quick else 120.0, pinned, args.fsync,
+                           cpu=max(os.sched_getaffinity(0)))
         rc = bench_recorder(30.0 if args.quick else 300.0, work,
                             cold_seconds=10.0 if args.quick else 60.0)
         lost = bench_kill9(3 if args.quick else 10, work)
-    section = markdown(d, w, drv, ser, rc, lost, args.quick)
+    section = markdown(d, w, drv, ser, pin, rc, lost, args.quick)
     print(section)
     if args.write_docs:
         write_section("## Daemon", section)

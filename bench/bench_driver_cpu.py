@@ -15,7 +15,8 @@ counts, so this measures what one sample costs the thread that reads it
 at git revision ``REV`` (with today's ``drivers/base.py``) and measures them in the same
 run, interleaved round by round, so a change shows as a ratio on the same noisy machine.
 Run ``.venv/bin/python bench/bench_driver_cpu.py [--quick] [--against HEAD~1]``
-(about 3 minutes; ``--quick`` about 1). It prints only.
+(about 3 minutes; ``--quick`` about 1). ``--write-docs`` puts the table in
+docs/benchmarks.md ("## Driver CPU").
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 import drivers.serial  # noqa: E402
 import drivers.sim  # noqa: E402
 from drivers.emulator import EmulatorProcess  # noqa: E402
-from report import machine  # noqa: E402
+from report import machine, write_section  # noqa: E402
 
 RATE = 20.0
 
@@ -133,6 +134,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer rounds, shorter windows")
     ap.add_argument("--against", metavar="REV",
                     help="also measure drivers/serial.py and drivers/sim.py as at git REV")
+    ap.add_argument("--write-docs", action="store_true",
+                    help="replace the '## Driver CPU' section of docs/benchmarks.md")
     args = ap.parse_args()
     rounds, seconds, n_gen = (2, 4.0, 2_000) if args.quick else (4, 8.0, 10_000)
 
@@ -162,16 +165,25 @@ def main() -> None:
                     add(f"sim read, {name}", sim_cpu(sim_cls, seconds))
                     add(f"sim generation only, {name}", sim_generation(sim_cls, n_gen))
 
-    print(f"\nthread CPU per sample (median of {rounds} rounds):")
     med = {label: float(np.median(v)) for label, v in rows.items()}
-    for label, v in med.items():
-        print(f"  {label:34s} {v:8.1f} us  ({v * RATE / 1e4:.3f} % of a core at 20 Hz)")
+    lines = ["## Driver CPU\n",
+             f"`bench/bench_driver_cpu.py{' --quick' if args.quick else ''}"
+             f"{' --against ' + args.against if args.against else ''}`, "
+             f"{time.strftime('%Y-%m-%d', time.gmtime())}, {machine()}.\n",
+             f"Thread CPU per sample at {RATE:g} Hz in the daemon's loop (`read(0.25)` then "
+             f"`pop_events()`), median of {rounds} rounds of {seconds:g} s; the floors are this "
+             f"machine's cost of a wake-up and of the least a serial read can do.\n",
+             "| what | us per sample | % of one core at 20 Hz |", "|---|---|---|"]
+    lines += [f"| {label} | {v:.1f} | {v * RATE / 1e4:.3f} |" for label, v in med.items()]
     if args.against:
-        print(f"\ncurrent / {args.against} (median of per-round ratios):")
-        for what in ("serial read", "sim read", "sim generation only"):
-            ratio = np.median(np.array(rows[f"{what}, current"])
-                              / np.array(rows[f"{what}, {args.against}"]))
-            print(f"  {what:34s} {ratio:8.2f}")
+        lines += ["", f"current / {args.against}, median of the per-round ratios: "
+                  + ", ".join(f"{what} {np.median(np.array(rows[f'{what}, current']) / np.array(rows[f'{what}, {args.against}'])):.2f}"
+                              for what in ("serial read", "sim read", "sim generation only"))
+                  + "."]
+    text = "\n".join(lines) + "\n"
+    print("\n" + text)
+    if args.write_docs:
+        write_section("## Driver CPU", text)
 
 
 if __name__ == "__main__":

@@ -7,9 +7,9 @@ per batch, back to back (warm caches) and with the writer's 0.75 s sleep between
 batches (cold caches: what the daemon pays), plus the whole ``derive`` call.
 ``--against REV`` also times ``calib/sensors.py`` and ``calib/kinematics.py`` as of a
 git revision in the same run, interleaved, and prints new/old ratios and how far the
-two disagree. Prints a markdown table; writes nothing.
+two disagree. Prints a markdown section; ``--write-docs`` puts it in docs/benchmarks.md.
 
-    .venv/bin/python bench/bench_live.py [--quick] [--against REV]
+    .venv/bin/python bench/bench_live.py [--quick] [--against REV] [--write-docs]
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from calib.model import default_model
 from calib.simulate import simulate
 from daq.live import ActiveCalibration, derive, load_active_calibration
 
-from report import machine  # sibling module in bench/
+from report import machine, write_section  # sibling module in bench/
 
 ROOT = Path(__file__).resolve().parents[1]
 PER_BATCH = 15                     # 0.75 s at 20 Hz: the recorder's chunk
@@ -154,6 +154,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="fewer passes and cold batches (~30 s)")
     p.add_argument("--against", metavar="REV", help="also time calib/ as of this git revision")
+    p.add_argument("--write-docs", action="store_true",
+                   help="replace the '## Live derivation' section of docs/benchmarks.md")
     args = p.parse_args()
     passes, cold = (3, 12) if args.quick else (20, 40)
 
@@ -171,16 +173,22 @@ def main() -> None:
                      [run_derive(cal, batches, 0.0) for _ in range(passes)])) * 1e6,
                  "cold": np.median(run_derive(cal, batches[:cold], SLEEP_S)) * 1e6}
 
-    print(f"Live derivation per batch of {PER_BATCH} samples, thread CPU, median "
-          f"(warm: {passes} x {len(batches)} batches back to back; cold: {cold} batches, "
-          f"each after a {SLEEP_S} s sleep){', against ' + args.against if args.against else ''}.")
-    print(f"`bench/bench_live.py{' --quick' if args.quick else ''}`, "
-          f"{time.strftime('%Y-%m-%d', time.gmtime())}, {machine()}.\n")
-    print(table(res, derive_us))
+    against = f" --against {args.against}" if args.against else ""
+    text = (f"## Live derivation\n\n"
+            f"`bench/bench_live.py{' --quick' if args.quick else ''}{against}`, "
+            f"{time.strftime('%Y-%m-%d', time.gmtime())}, {machine()}.\n\n"
+            f"The session writer's `daq.live.derive` per batch of {PER_BATCH} samples "
+            f"(0.75 s at 20 Hz), thread CPU, median (warm: {passes} x {len(batches)} batches "
+            f"back to back; cold: {cold} batches, each after a {SLEEP_S} s sleep, as in the "
+            f"daemon){', old = calib/ as of ' + args.against if args.against else ''}.\n\n"
+            + table(res, derive_us) + "\n")
     if args.against:
         d = disagreement(impls[0], impls[1])
-        print("\nLargest new - old difference over the cold batches: "
-              + ", ".join(f"{k} {v:.1e}" for k, v in d.items()) + ".")
+        text += ("\nLargest new - old difference over the cold batches: "
+                 + ", ".join(f"{k} {v:.1e}" for k, v in d.items()) + ".\n")
+    print(text)
+    if args.write_docs:
+        write_section("## Live derivation", text)
 
 
 if __name__ == "__main__":
