@@ -46,6 +46,10 @@ _SEQ_MODULUS = 65536
 #: Samples generated at a time: this many seconds' worth, at most ``_BLOCK_MAX``.
 _BLOCK_S = 5.0
 _BLOCK_MAX = 1000
+#: Waits up to this long (s) sleep instead of waiting on the close lock: a wake-up from
+#: ``time.sleep`` costs about 45 us less CPU than one from ``Lock.acquire(timeout=)``
+#: (75 vs 121 us here, bench/bench_driver_cpu.py's floors), 20 times a second.
+_SHORT_WAIT_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -144,7 +148,8 @@ class SimDriver(Driver):
         self._k = 0                      # samples generated so far (dropped ones too)
         self._t0: float | None = None
         # held until close() releases it: acquire(timeout=...) is a sleep close() ends,
-        # a C-level lock wait, about a third less CPU than Event.wait's Condition
+        # a C-level lock wait, about a third less CPU than Event.wait's Condition (the
+        # long waits; short ones sleep, see _sleep)
         self._closed = threading.Lock()
         self._closed.acquire()
         super().__init__(rate_hz=self._shoulder.rate_hz)
@@ -193,7 +198,14 @@ class SimDriver(Driver):
         self._queue.reverse()            # pop() from the end is O(1)
 
     def _sleep(self, seconds: float | None) -> bool:
-        """Wait ``seconds`` (None: until close); True if the driver was closed."""
+        """Wait ``seconds`` (None: until close); True if the driver was closed.
+
+        A wait of at most :data:`_SHORT_WAIT_S` (the pacing at 10 Hz and up) is a plain
+        ``time.sleep``, which close() ends at its end; a longer one blocks on the held
+        lock, which close() releases at once."""
+        if seconds is not None and seconds <= _SHORT_WAIT_S:
+            time.sleep(max(seconds, 0.0))
+            return self._is_shutdown
         if seconds is None:
             closed = self._closed.acquire()
         else:

@@ -289,6 +289,28 @@ def test_sim_close_ends_a_read_waiting_for_the_next_sample():
     assert_close_ends_blocked_read(drv)
 
 
+def test_sim_close_during_the_pacing_sleep_ends_the_stream_with_none():
+    """At 20 Hz the wait for the next sample is a plain sleep: close() ends it at its end
+    (within one period), and the read then returns None, not one more sample."""
+    import threading
+    drv = open_driver({"name": "sim", "rate_hz": 20})
+    results = []
+
+    def reader():
+        while (s := drv.read(None)) is not None:
+            results.append(s)
+        results.append(None)
+
+    t = threading.Thread(target=reader, daemon=True)
+    t.start()
+    t.join(0.3)
+    assert t.is_alive() and len(results) >= 3
+    drv.close()
+    t.join(2)
+    assert not t.is_alive() and results[-1] is None
+    assert all(s is not None for s in results[:-1])
+
+
 def test_sim_describe():
     with open_driver({"name": "sim", "seed": 2, "truth": {"d03": 100.7}}) as drv:
         assert drv.describe() == "sim seed=2 rate=20 Hz truth d03=100.7"
