@@ -208,6 +208,11 @@ def test_ready_after_driver_open_watchdog_from_the_loop_until_it_hangs(
     assert all(d.pid == proc.pid for d in updates)
 
     written = control(run / "daqd.sock", "status")["recording"]["samples"]
+    # faulthandler walks every thread's frames without locking: a control thread still
+    # closing the connection of that last request can crash the dump (SIGSEGV instead
+    # of SIGABRT, seen once in CI). In the field a request at that very moment would
+    # make the dump partial; systemd restarts daqd all the same (Restart=on-failure).
+    time.sleep(0.5)
 
     # systemd's WatchdogSignal (SIGABRT) ends it, and Restart=on-failure starts it anew:
     # the session the hang left open is recovered, at most 1 s of it lost
