@@ -169,7 +169,11 @@ def to_quaternion_and_zyz_deg(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def from_quaternion(q: np.ndarray) -> np.ndarray:
     """Quaternions (N, 4), scalar last (normalised here), to rotation matrices (N, 3, 3)."""
     q = np.asarray(q, dtype=float)
-    q = q / np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
+    return _unit_quaternion_matrix(q / np.sqrt(np.einsum("...i,...i->...", q, q))[..., None])
+
+
+def _unit_quaternion_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of unit quaternions q (..., 4), by one product."""
     lead = q.shape[:-1]
     qq = (q[..., :, None] * q[..., None, :]).reshape(lead + (16,))
     return (qq @ _MATRIX_Q).reshape(lead + (3, 3))
@@ -211,10 +215,9 @@ def exp_rotvec(w: np.ndarray) -> np.ndarray:
 def _exp_rotvec(w: np.ndarray, t2: np.ndarray) -> np.ndarray:
     """:func:`exp_rotvec` given ``t2 = |w|^2`` (the Gauss-Newton loop has it already)."""
     t = np.sqrt(t2)
-    q = np.concatenate([(np.sin(0.5 * t) / np.maximum(t, 1e-300))[..., None] * w,
-                        np.cos(0.5 * t)[..., None]], axis=-1)
-    qq = (q[..., :, None] * q[..., None, :]).reshape(t.shape + (16,))
-    return (qq @ _MATRIX_Q).reshape(t.shape + (3, 3))
+    return _unit_quaternion_matrix(np.concatenate(
+        [(np.sin(0.5 * t) / np.maximum(t, 1e-300))[..., None] * w, np.cos(0.5 * t)[..., None]],
+        axis=-1))
 
 
 # -- inverse kinematics -----------------------------------------------------------------
