@@ -1,7 +1,7 @@
 """The recorder: a bounded queue between the acquisition loop and a session-writer thread.
 
-The loop never waits on disk: :meth:`Recorder.offer` is a ``put_nowait`` and a full
-queue drops the sample, counts it and says so on ``/daq/log`` (an overflow is never
+The loop never waits on disk: :meth:`Recorder.offer` appends to a bounded deque and a
+full one drops the sample, counts it and says so on ``/daq/log`` (an overflow is never
 hidden). The writer thread owns the :class:`~daq.session.SessionWriter`. Every
 ``chunk_seconds`` it takes what is queued, derives the live values of those samples
 in one vectorised call per calibration (:func:`daq.live.derive`), writes samples,

@@ -47,8 +47,8 @@ _SEQ_MODULUS = 65536
 _BLOCK_S = 5.0
 _BLOCK_MAX = 1000
 #: Waits up to this long (s) sleep instead of waiting on the close lock: a wake-up from
-#: ``time.sleep`` costs about 45 us less CPU than one from ``Lock.acquire(timeout=)``
-#: (75 vs 121 us here, bench/bench_driver_cpu.py's floors), 20 times a second.
+#: ``time.sleep`` costs about 30-45 us less CPU than one from ``Lock.acquire(timeout=)``
+#: (108 vs 137 us in bench/bench_driver_cpu.py's floors on a 2-core VM), 20 times a second.
 _SHORT_WAIT_S = 0.1
 
 
@@ -147,9 +147,8 @@ class SimDriver(Driver):
         self._queue: list[tuple[Frame, bool]] = []
         self._k = 0                      # samples generated so far (dropped ones too)
         self._t0: float | None = None
-        # held until close() releases it: acquire(timeout=...) is a sleep close() ends,
-        # a C-level lock wait, about a third less CPU than Event.wait's Condition (the
-        # long waits; short ones sleep, see _sleep)
+        # held until close() releases it: a long wait, acquire(timeout=...), is a sleep
+        # that close() ends at once (short ones are plain sleeps, see _sleep)
         self._closed = threading.Lock()
         self._closed.acquire()
         super().__init__(rate_hz=self._shoulder.rate_hz)
