@@ -23,6 +23,8 @@ COMMAND_MODULES = (
     "daq.commands.daemon",
     "daq.commands.sessions",
     "daq.commands.calibration",
+    "daq.commands.store",
+    "daq.commands.simulate",
     "daq.commands.drivers",
 )
 

@@ -1,8 +1,8 @@
-"""daqctl commands: ``recalibrate``, ``calib show|list|activate|identifiability``, ``simulate``.
+"""daqctl ``recalibrate``: fit a new calibration version from a recorded session.
 
-These run offline, without the daemon: they read a raw-sample file (CSV or MCAP,
-:mod:`daq.rawfile`), check it (:mod:`calib.quality`), fit (:func:`calib.estimate.fit`)
-and write a calibration version (:mod:`calib.store`). Every refusal is one line on
+It runs offline, without the daemon: it reads a raw-sample file (CSV or MCAP,
+:mod:`daq.rawfile`), checks it (:mod:`calib.quality`), fits (:func:`calib.estimate.fit`)
+and writes a calibration version (:mod:`calib.store`). Every refusal is one line on
 stderr with the numbers that decided it, exit code 1, and no version written.
 
 The starting point of a fit is the active calibration applied to the model
@@ -17,7 +17,7 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
 from ..errors import CliError
 from . import positive_float
@@ -107,7 +107,7 @@ def parse_gains(text: str) -> dict[str, float]:
 # -- registration --------------------------------------------------------------------
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``recalibrate``, ``calib`` and ``simulate`` to ``daqctl``."""
+    """Add ``recalibrate`` to ``daqctl``."""
     p = sub.add_parser(
         "recalibrate", help="fit a new calibration from a recorded session",
         description="Fit LVDT offsets (and other parameters) from a CSV or MCAP session and "
@@ -128,48 +128,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="print the version written as JSON (spec section 4)")
     p.set_defaults(func=cmd_recalibrate)
 
-    c = sub.add_parser("calib", help="show, list or activate calibration versions",
-                       description="Inspect the calibration store and the identifiability "
-                                   "of a parameter set.")
-    csub = c.add_subparsers(dest="calib_command", metavar="SUBCOMMAND", required=True)
-    show = csub.add_parser("show", help="print a version (default: the active one)")
-    show.add_argument("version", nargs="?", type=int, metavar="VERSION")
-    _add_state_dir(show)
-    show.add_argument("--json", action="store_true", help="print JSON (spec section 4)")
-    show.set_defaults(func=cmd_show)
-
-    ls = csub.add_parser("list", help="list every version, marking the active one")
-    _add_state_dir(ls)
-    ls.add_argument("--json", action="store_true", help="print JSON")
-    ls.set_defaults(func=cmd_list)
-
-    act = csub.add_parser("activate", help="make VERSION the active calibration (rollback)")
-    act.add_argument("version", type=int, metavar="VERSION")
-    _add_state_dir(act)
-    act.set_defaults(func=cmd_activate)
-
-    ident = csub.add_parser(
-        "identifiability", help="how well a session determines a parameter set",
-        description="Observability indices (paper eqs. 12-14), predicted 1-sigma, weakest "
-                    "directions and nearly dependent parameters, at the starting point a "
-                    "recalibration would use.")
-    _add_source_args(ident, params_default=None)
-    ident.add_argument("--poses", type=_poses_arg, default="all", metavar="all|M",
-                       help="every sample (default) or M poses selected as recalibrate would")
-    ident.add_argument("--json", action="store_true", help="print JSON")
-    ident.set_defaults(func=cmd_identifiability)
-
-    s = sub.add_parser("simulate", help="write a simulated session (CSV or MCAP)",
-                       description="Simulate the shoulder moved by hand through its "
-                                   "workspace and write the raw samples.")
-    s.add_argument("--seconds", type=positive_float, required=True, metavar="S")
-    s.add_argument("--out", required=True, metavar="FILE.{csv,mcap}")
-    s.add_argument("--truth", metavar="NAME=VALUE,...", default="",
-                   help="true parameters that differ from the model, e.g. d03=98.3,S3=3.731")
-    s.add_argument("--seed", type=int, default=0, metavar="N")
-    s.add_argument("--model", metavar="TOML",
-                   help="model file (default: [robot] model of --config, else the blueprint)")
-    s.set_defaults(func=cmd_simulate)
 
 
 def _add_state_dir(p: argparse.ArgumentParser) -> None:
@@ -233,7 +191,11 @@ def _base_model(args: argparse.Namespace) -> "ShoulderModel":
     return _load_model(_config(args).robot.model)
 
 
-def _store_call(fn, *args):  # noqa: ANN001 - a store method and its arguments
+_T = TypeVar("_T")
+
+
+def _store_call(fn: Callable[..., _T], *args: Any) -> _T:
+    """``fn(*args)``, a store call, with a :class:`StoreError` as a one-line CliError."""
     from calib.store import StoreError
     try:
         return fn(*args)
@@ -554,152 +516,3 @@ def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
     if reloaded:
         out.append("  the running daemon was told to reload")
     return "\n".join(out)
-
-
-# -- calib show / list / activate ----------------------------------------------------
-
-def cmd_show(args: argparse.Namespace) -> int:
-    store = _store(args)
-    if args.version is None:
-        rec = _store_call(store.active)
-        if rec is None:
-            raise CliError(f"{store.dir}: no active calibration (run daqctl recalibrate)")
-    else:
-        rec = _store_call(store.get, args.version)
-    if args.json:
-        print(json.dumps(rec.to_dict(), indent=2))
-        return 0
-    active = _store_call(store.active_version)
-    fit = rec.fit or {}
-    out = [f"calibration v{rec.version}" + (" (active)" if active == rec.version else "")
-           + f", created {rec.created}" + (f", previous v{rec.previous}" if rec.previous
-                                           else ""),
-           f"  model: {rec.model_source}", f"  data: {rec.data_source}"]
-    if fit:
-        out.append(f"  fit: {fit.get('method')}, {fit.get('poses_used')} poses, residual RMS "
-                   f"{_num(fit.get('residual_rms_mm'))} mm, sigma_min "
-                   f"{_num(fit.get('sigma_min'))}, condition {_num(fit.get('condition'))}")
-    for n, v in rec.parameters.items():
-        s = rec.std.get(n)
-        mark = f" +- {s:.4f}" if s is not None else ""
-        out.append(f"  {n:<5} {v:10.4f}{mark}")
-    out += [f"  note: {n}" for n in rec.notes]
-    print("\n".join(out))
-    return 0
-
-
-def _num(v: Any) -> str:
-    return f"{v:.4g}" if isinstance(v, (int, float)) else "?"
-
-
-def cmd_list(args: argparse.Namespace) -> int:
-    """Every version; an unreadable one is listed with its error (exit code 1)."""
-    from calib.store import StoreError
-    store = _store(args)
-    versions = _store_call(store.versions)
-    active = _store_call(store.active_version)
-    rows: list[dict[str, Any]] = []
-    for v in versions:
-        try:
-            rec = store.get(v)
-        except StoreError as exc:
-            rows.append({"version": v, "active": v == active, "error": str(exc)})
-            continue
-        fit = rec.fit or {}
-        rows.append({"version": v, "active": v == active, "created": rec.created,
-                     "identified": list(rec.identified), "method": fit.get("method"),
-                     "residual_rms_mm": fit.get("residual_rms_mm"),
-                     "data_source": rec.data_source})
-    code = 1 if any("error" in r for r in rows) else 0
-    if args.json:
-        print(json.dumps({"active": active, "versions": rows}, indent=2))
-        return code
-    if not rows:
-        print(f"no calibrations in {store.dir}")
-    for r in rows:
-        mark = "*" if r["active"] else " "
-        if "error" in r:
-            print(f"{mark} v{r['version']:<4} unreadable: {r['error']}")
-            continue
-        print(f"{mark} v{r['version']:<4} {r['created']}  "
-              f"{r['method'] or '-':<5} rms {_num(r['residual_rms_mm'])} mm  "
-              f"{','.join(r['identified'])}  {r['data_source'] or ''}")
-    return code
-
-
-def cmd_activate(args: argparse.Namespace) -> int:
-    """Point ``active`` at a version; also the repair for a damaged pointer."""
-    from calib.store import StoreError
-    store = _store(args)
-    try:
-        before = store.active_version()
-        was = f"v{before}" if before else "none"
-    except StoreError:
-        was = "unreadable"
-    rec = _store_call(store.activate, args.version)
-    reloaded = _notify_daemon(args, store.state_dir)
-    print(f"active calibration: v{rec.version} (was {was})"
-          + ("; the running daemon was told to reload" if reloaded else ""))
-    return 0
-
-
-# -- identifiability -----------------------------------------------------------------
-
-def cmd_identifiability(args: argparse.Namespace) -> int:
-    start = _Start(args)
-    names = _param_names(args.params)
-    raw, report, warnings = _read_checked(args, names, start.model)
-    from calib import estimate
-    try:
-        ident = estimate.identifiability(raw.counts[report.usable], start.model, names,
-                                         method=args.method, poses=args.poses)
-    except ValueError as exc:
-        raise CliError(f"{raw.source}: {exc}") from None
-    _warn(warnings)
-    if args.json:
-        doc = ident.to_dict()
-        doc["method"] = args.method
-        doc["data_source"] = raw.source
-        print(json.dumps(doc, indent=2))
-    else:
-        print(f"{raw.source}: {report.samples} usable samples, {report.poses} distinct "
-              f"poses, method {args.method}")
-        print(ident.render())
-    return 0
-
-
-# -- simulate ------------------------------------------------------------------------
-
-def cmd_simulate(args: argparse.Namespace) -> int:
-    import time
-
-    from calib.model import ModelError
-    from calib.simulate import parse_truth, simulate
-    from ..rawfile import write_csv, write_mcap
-
-    out = Path(args.out)
-    kind = out.suffix.lower().lstrip(".")
-    if kind not in ("csv", "mcap"):
-        raise CliError(f"--out {out}: expected a file name ending in .csv or .mcap")
-    model = _base_model(args)
-    try:
-        truth = parse_truth(args.truth)
-        session = simulate(model, args.seconds, truth=truth, seed=args.seed)
-    except (ValueError, ModelError) as exc:
-        raise CliError(f"--truth: {exc}") from None
-    if len(session.t_s) == 0:
-        raise CliError(f"--seconds {args.seconds:g}: shorter than one sample at "
-                       f"{model.rate_hz:g} Hz")
-    described = ",".join(f"{n}={v:g}" for n, v in truth.items()) or "the model"
-    try:
-        if kind == "csv":
-            write_csv(out, session.t_s, session.counts,
-                      comment=f"simulated by daqctl simulate: truth {described}, seed "
-                              f"{args.seed}, model {model.source}")
-        else:
-            write_mcap(out, session.t_s, session.counts, start_ns=time.time_ns())
-    except OSError as exc:
-        raise CliError(f"--out {out}: cannot write: {exc.strerror or exc}") from None
-    print(f"wrote {len(session.t_s)} samples ({args.seconds:g} s at {model.rate_hz:g} Hz) "
-          f"to {out} (truth: {described}; seed {args.seed})")
-    return 0
