@@ -2,11 +2,11 @@
 
 A calibration is evidence: which parameters were identified, from what data, how
 well. So versions are never rewritten. Each write takes the next free number and
-appears complete or not at all (written to a temporary file, fsync'ed, then
-hard-linked to its final name, which fails if that name exists: two writers can
-never take the same number). The ``active`` file names the version the daemon
-applies; it is replaced atomically (``os.replace``), so a reader sees the old or
-the new pointer, never half of one. Rolling back is pointing ``active`` at an
+appears complete or not at all (:func:`calib.files.atomic_write`: a temporary
+file, fsync'ed, then hard-linked to its final name, which fails if that name
+exists: two writers can never take the same number). The ``active`` file names
+the version the daemon applies; it is replaced atomically (``os.replace``), so a
+reader sees the old or the new pointer, never half of one. Rolling back is pointing ``active`` at an
 older version. A failed calibration writes nothing, so it never replaces the
 active one.
 
@@ -23,12 +23,12 @@ import json
 import math
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from .files import atomic_write
 from .model import PARAMETER_NAMES, ShoulderModel
 
 __all__ = ["StoreError", "CalibrationRecord", "CalibrationStore", "ACTIVE_NAME"]
@@ -165,14 +165,6 @@ def _named_numbers(obj: Any, where: str) -> dict[str, float]:
             raise StoreError(f"{where}: {name} = {value!r} is not a finite number")
         out[name] = float(value)
     return out
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 @dataclass
@@ -329,12 +321,6 @@ class CalibrationStore:
             self.activate(version)
         return rec
 
-    def _temp(self, suffix: str) -> tuple[int, str]:
-        try:
-            return tempfile.mkstemp(dir=self.dir, prefix=".tmp-", suffix=suffix)
-        except OSError as exc:
-            raise StoreError(f"{self.dir}: cannot write: {exc.strerror or exc}") from None
-
     def _next_version(self) -> int:
         return (self.versions() or [0])[-1] + 1
 
@@ -354,20 +340,12 @@ class CalibrationStore:
 
     def _publish(self, target: Path, data: bytes) -> bool:
         """Make ``target`` appear with ``data``, complete; False if the name is taken."""
-        fd, tmp = self._temp(".json")
         try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.link(tmp, target)                  # fails if the number is taken
-            _fsync_dir(self.dir)
+            atomic_write(target, data, exclusive=True, owner_from_dir=True)
         except FileExistsError:
             return False
         except OSError as exc:                    # disk full, read-only, no hard links
             raise StoreError(f"{target}: cannot write: {exc.strerror or exc}") from None
-        finally:
-            Path(tmp).unlink(missing_ok=True)
         return True
 
     def activate(self, version: int) -> CalibrationRecord:
@@ -379,16 +357,10 @@ class CalibrationStore:
             If the version does not exist or is invalid, or the pointer cannot be written.
         """
         rec = self.get(version)
-        fd, tmp = self._temp(".active")
         try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(_version_name(version) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.dir / ACTIVE_NAME)
+            atomic_write(self.dir / ACTIVE_NAME, _version_name(version) + "\n",
+                         owner_from_dir=True)
         except OSError as exc:
-            Path(tmp).unlink(missing_ok=True)
             raise StoreError(f"{self.dir / ACTIVE_NAME}: cannot write: "
                              f"{exc.strerror or exc}") from None
-        _fsync_dir(self.dir)
         return rec
