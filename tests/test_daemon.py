@@ -433,6 +433,13 @@ def test_daqctl_without_a_daemon_says_so_in_one_line(tmp_path):
     for args in (("status",), ("record", "stop"), ("tail", "--count", "1"), ("reload",)):
         r = d.ctl(*args, check=False)
         assert r.returncode == 1, args
-        assert r.stderr.strip() == f"daqctl: daqd is not running (no control socket at {d.socket})"
+        assert r.stderr.strip() == (
+            f"daqctl: daqd is not running: its runtime directory {d.socket.parent} does not "
+            f"exist (paths from {d.config}; if daqd runs with another configuration, pass "
+            "--config FILE or set $DAQD_CONFIG)")
+    r = d.ctl("sessions", "list", check=False)        # never started: no state directory
+    assert r.returncode == 1 and r.stderr.strip().startswith(
+        f"daqctl: state directory {d.state} does not exist (paths from {d.config};")
+    d.sessions.mkdir(parents=True)
     r = d.ctl("sessions", "list")                     # these work without the daemon
     assert r.returncode == 0 and "no sessions" in r.stdout

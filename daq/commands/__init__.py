@@ -1,11 +1,19 @@
-"""daqctl command groups, one module each, plus the argument types they share."""
+"""daqctl command groups, one module each, plus what they share: argument types and the
+one way to say that a configured path is missing."""
 
 from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
+from typing import TYPE_CHECKING
 
-__all__ = ["positive_float"]
+from ..errors import CliError
+
+if TYPE_CHECKING:
+    from ..config import DaemonConfig
+
+__all__ = ["positive_float", "config_of", "config_hint", "require_dir"]
 
 
 def positive_float(text: str) -> float:
@@ -17,3 +25,37 @@ def positive_float(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
     return value
+
+
+def config_of(args: argparse.Namespace) -> "DaemonConfig":
+    """The configuration ``--config``/``$DAQD_CONFIG`` names; a bad one is a refusal."""
+    from ..config import ConfigError, load_config
+    try:
+        return load_config(getattr(args, "config", None))
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+
+
+def config_hint(args: argparse.Namespace) -> str:
+    """Where daqctl took its paths from, and how to point it at the daemon's own."""
+    from ..config import DEFAULT_CONFIG, resolve_config_path
+    source = resolve_config_path(getattr(args, "config", None))
+    where = (f"paths from {source}" if source is not None
+             else f"default paths: there is no {DEFAULT_CONFIG}")
+    return (f"{where}; if daqd runs with another configuration, pass --config FILE "
+            "or set $DAQD_CONFIG")
+
+
+def require_dir(path: Path, what: str, args: argparse.Namespace) -> Path:
+    """``path`` if it is a directory; else a refusal naming it as missing (not empty).
+
+    ``what`` says which directory it is ("state directory", "sessions directory").
+    When ``--state-dir`` gave it, the hint is about that option instead of the
+    configuration.
+    """
+    if path.is_dir():
+        return path
+    state = "is not a directory" if path.exists() else "does not exist"
+    hint = ("given by --state-dir" if getattr(args, "state_dir", None)
+            else config_hint(args))
+    raise CliError(f"{what} {path} {state} ({hint})")

@@ -12,15 +12,16 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 from ..errors import CliError
-from . import positive_float
+from . import config_hint, config_of, positive_float
 
 __all__ = ["register"]
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     """Add ``status``, ``record``, ``tail``, ``reload`` and ``demo`` to ``daqctl``."""
     p = sub.add_parser("status", help="what the daemon is doing",
                        description="Driver and port, achieved rate, drops, CRC errors, faults, "
@@ -72,23 +73,33 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # -- helpers ----------------------------------------------------------------------------
 
-def _socket(args: argparse.Namespace):
-    from ..config import ConfigError, load_config
-    try:
-        return load_config(args.config).paths.socket_path
-    except ConfigError as exc:
-        raise CliError(str(exc)) from None
+def _socket(args: argparse.Namespace) -> Path:
+    return config_of(args).paths.socket_path
+
+
+def _not_running(args: argparse.Namespace, sock: Path) -> CliError:
+    """The refusal for a socket nobody listens on, naming a missing directory as such."""
+    if not sock.parent.is_dir():
+        what = f"its runtime directory {sock.parent} does not exist"
+    elif not sock.exists():
+        what = f"no control socket at {sock}"
+    else:
+        what = f"nothing listens on {sock}"
+    return CliError(f"daqd is not running: {what} ({config_hint(args)})")
 
 
 def _call(args: argparse.Namespace, cmd: str, timeout: float = 10.0, **kw: Any) -> Any:
-    from ..control import ControlError, request
+    from ..control import ControlError, DaemonNotRunning, request
+    sock = _socket(args)
     try:
-        return request(_socket(args), cmd, timeout=timeout, **kw)
+        return request(sock, cmd, timeout=timeout, **kw)
+    except DaemonNotRunning:
+        raise _not_running(args, sock) from None
     except ControlError as exc:
         raise CliError(str(exc)) from None
 
 
-def _bytes(n: int | None) -> str:
+def _bytes(n: float | None) -> str:
     if n is None:
         return "?"
     for unit in ("B", "KB", "MB", "GB", "TB"):
@@ -167,10 +178,11 @@ def cmd_reload(args: argparse.Namespace) -> int:
 
 
 def cmd_tail(args: argparse.Namespace) -> int:
-    from ..control import ControlClient, ControlError
+    from ..control import ControlClient, ControlError, DaemonNotRunning
     n = 0
+    sock = _socket(args)
     try:
-        with ControlClient(_socket(args)) as c:
+        with ControlClient(sock) as c:
             if not args.json:
                 print(f"{'seq':>6} {'c1':>5} {'c2':>5} {'c3':>5} {'c4':>5} | "
                       f"{'d1':>7} {'d2':>7} {'d3':>7} {'d4':>7} mm | "
@@ -191,6 +203,8 @@ def cmd_tail(args: argparse.Namespace) -> int:
                               + ("" if v["converged"] else "  (not converged)"))
                     sys.stdout.flush()
                 time.sleep(args.interval)
+    except DaemonNotRunning:
+        raise _not_running(args, sock) from None
     except ControlError as exc:
         raise CliError(str(exc)) from None
     except KeyboardInterrupt:

@@ -11,14 +11,18 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..errors import CliError
+from . import config_of, require_dir
+
+if TYPE_CHECKING:
+    from ..session import SessionInfo
 
 __all__ = ["register"]
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     """Add ``sessions`` and its subcommands to ``daqctl``."""
     p = sub.add_parser("sessions", help="list, inspect, export or recover recorded sessions",
                        description="Read the sessions in the state directory (no daemon needed).")
@@ -61,16 +65,16 @@ def _state_dir(p: argparse.ArgumentParser) -> None:
 
 
 def _sessions_dir(args: argparse.Namespace) -> Path:
+    """``state_dir/sessions``; a state directory that does not exist is refused by name
+    (it is a wrong --config or --state-dir, not a daemon that has recorded nothing)."""
     if getattr(args, "state_dir", None):
-        return Path(args.state_dir) / "sessions"
-    from ..config import ConfigError, load_config
-    try:
-        return load_config(args.config).paths.sessions_dir
-    except ConfigError as exc:
-        raise CliError(str(exc)) from None
+        state = Path(args.state_dir)
+    else:
+        state = config_of(args).paths.state_dir
+    return require_dir(state, "state directory", args) / "sessions"
 
 
-def _find(args: argparse.Namespace):
+def _find(args: argparse.Namespace) -> "tuple[Path, SessionInfo]":
     from ..session import SessionError, find_session
     d = _sessions_dir(args)
     try:

@@ -1,0 +1,171 @@
+"""daqctl's command-line habits: --config anywhere, help when a command is incomplete,
+missing paths named as missing, colour only on a terminal, completion from the parser."""
+
+from __future__ import annotations
+
+import os
+import pty
+import re
+import select
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import run_daqctl
+
+ROOT = Path(__file__).resolve().parent.parent
+ESC = "\x1b["
+
+
+@pytest.fixture
+def config(tmp_path, no_system_config) -> Path:
+    """A configuration whose state directory holds one (empty) sessions directory."""
+    (tmp_path / "state" / "sessions").mkdir(parents=True)
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text('[paths]\nstate_dir = "state"\nruntime_dir = "run"\n', encoding="utf-8")
+    return cfg
+
+
+def test_config_is_accepted_before_or_after_the_subcommand(capsys, config, monkeypatch):
+    before = run_daqctl(capsys, "--config", config, "sessions", "list")
+    after = run_daqctl(capsys, "sessions", "list", "--config", config)
+    monkeypatch.setenv("DAQD_CONFIG", str(config))
+    from_env = run_daqctl(capsys, "sessions", "list")
+    expected = (0, f"no sessions in {config.parent / 'state' / 'sessions'}\n", "")
+    assert before == after == from_env == expected
+
+
+def test_config_after_a_nested_subcommand_is_the_one_used(capsys, config, tmp_path):
+    code, _, err = run_daqctl(capsys, "--config", tmp_path / "other.toml", "record", "stop",
+                              "--config", config)
+    assert code == 1
+    assert f"{config.parent / 'run'}" in err and "other.toml" not in err
+
+
+def test_daqctl_alone_prints_the_help(capsys):
+    code, out, err = run_daqctl(capsys)
+    assert code == 0 and err == ""
+    assert out.startswith("usage: daqctl")
+    from daq.cli import build_parser
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    assert set(sub.choices) <= set(re.findall(r"^    (\S+)", out, re.M))
+
+
+def test_a_group_without_its_subcommand_prints_its_help_as_a_usage_error(capsys):
+    code, out, err = run_daqctl(capsys, "sessions")
+    assert code == 2 and out == ""
+    assert err.startswith("usage: daqctl sessions") and "recover" in err
+
+
+def test_a_missing_state_directory_is_named_as_missing(capsys, tmp_path, no_system_config):
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text('[paths]\nstate_dir = "nothing-here"\n', encoding="utf-8")
+    code, out, err = run_daqctl(capsys, "sessions", "list", "--config", cfg)
+    assert (code, out) == (1, "")
+    assert err == (f"daqctl: state directory {tmp_path / 'nothing-here'} does not exist (paths "
+                   f"from {cfg}; if daqd runs with another configuration, pass --config FILE "
+                   "or set $DAQD_CONFIG)\n")
+    code, _, err = run_daqctl(capsys, "sessions", "info", "latest", "--state-dir", tmp_path / "x")
+    assert code == 1 and err == f"daqctl: state directory {tmp_path / 'x'} does not exist " \
+                                "(given by --state-dir)\n"
+
+
+def test_without_a_configuration_the_hint_says_the_defaults_were_used(no_system_config):
+    import argparse
+
+    from daq.commands import config_hint
+    from daq.config import DEFAULT_CONFIG
+    assert config_hint(argparse.Namespace(config=None)) == (
+        f"default paths: there is no {DEFAULT_CONFIG}; if daqd runs with another "
+        "configuration, pass --config FILE or set $DAQD_CONFIG")
+
+
+def test_a_socket_nobody_serves_is_named(capsys, config):
+    (config.parent / "run").mkdir()
+    code, _, err = run_daqctl(capsys, "--config", config, "reload")
+    assert code == 1
+    assert err.startswith(f"daqctl: daqd is not running: no control socket at "
+                          f"{config.parent / 'run' / 'daqd.sock'} (paths from {config};")
+
+
+def test_every_daqctl_command_the_example_configuration_names_exists():
+    text = (ROOT / "examples" / "daqd.toml").read_text(encoding="utf-8")
+    named = re.findall(r"'(daqctl [^']+)'", text)
+    assert named, "the example names no daqctl command"
+    from daq.cli import build_parser
+    for line in named:
+        words = shlex.split(line)[1:]
+        with pytest.raises(SystemExit) as e:                 # --help exits 0 when it parses
+            build_parser().parse_args([*words, "--help"])
+        assert e.value.code == 0, line
+
+
+# -- colour --------------------------------------------------------------------------
+
+def _daqctl_on_a_pty(args: list[str], env: dict[str, str]) -> tuple[int, str]:
+    """Run daqctl with its stderr on a pseudo-terminal: (exit code, what the terminal got)."""
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "daq.cli", *args], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=slave, env=env, cwd=ROOT)
+    os.close(slave)
+    got = b""
+    while True:
+        r, _, _ = select.select([master], [], [], 30)
+        if not r:
+            break
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:                                     # EIO: the child closed it
+            break
+        if not chunk:
+            break
+        got += chunk
+    os.close(master)
+    return proc.wait(30), got.decode()
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("NO_COLOR", "DAQD_CONFIG")}
+    env["TERM"] = "xterm"
+    env.update(extra)
+    return env
+
+
+def test_a_refusal_is_coloured_on_a_terminal_only(tmp_path):
+    missing = str(tmp_path / "missing.toml")
+    code, tty = _daqctl_on_a_pty(["status", "--config", missing], _env())
+    assert code == 1
+    assert f"{ESC}1;31mdaqctl: {missing}: cannot read configuration" in tty
+    code, tty = _daqctl_on_a_pty(["status", "--config", missing], _env(NO_COLOR="1"))
+    assert code == 1 and ESC not in tty and f"daqctl: {missing}: cannot read" in tty
+    piped = subprocess.run([sys.executable, "-m", "daq.cli", "status", "--config", missing],
+                           capture_output=True, text=True, env=_env(), cwd=ROOT, timeout=60)
+    assert piped.returncode == 1 and ESC not in piped.stderr
+    assert piped.stderr.startswith(f"daqctl: {missing}: cannot read configuration")
+
+
+def test_a_usage_error_is_coloured_on_a_terminal(tmp_path):
+    code, tty = _daqctl_on_a_pty(["tail", "--interval", "-1"], _env())
+    assert code == 2 and f"{ESC}1;31mdaqctl tail: error: argument --interval" in tty
+
+
+def test_colour_module_decides_per_stream(monkeypatch):
+    from daq import colour
+
+    class Tty:
+        def isatty(self) -> bool:
+            return True
+
+    monkeypatch.delenv("NO_COLOR", raising=False)
+    monkeypatch.setenv("TERM", "xterm")
+    assert colour.paint("x", "warning", Tty()) == f"{ESC}33mx{ESC}0m"  # type: ignore[arg-type]
+    monkeypatch.setenv("NO_COLOR", "")                # empty: not set (no-color.org)
+    assert colour.enabled(Tty())                      # type: ignore[arg-type]
+    monkeypatch.setenv("NO_COLOR", "yes")
+    assert colour.paint("x", "warning", Tty()) == "x"  # type: ignore[arg-type]
+    monkeypatch.delenv("NO_COLOR")
+    monkeypatch.setenv("TERM", "dumb")
+    assert not colour.enabled(Tty())                  # type: ignore[arg-type]

@@ -1,0 +1,42 @@
+"""Regenerate docs/commands.md from the parsers of daqd and daqctl.
+
+Run ``python tools/commands_md.py`` after changing a command or an option; the page
+is every ``--help`` at 100 columns, in the parsers' order, under the header below.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+HEADER = """# Commands
+
+Every command and option, as `--help` prints them (generated from the parsers by
+`tools/commands_md.py`; `tests/test_docs.py` fails when a command or option is missing
+here).
+
+Exit codes of `daqctl`: 0 success; 1 a refusal or failure, with one line on stderr
+saying why; 2 a usage error (a command group without its subcommand prints the group's
+help); 130 interrupted. `daqctl` alone prints its help. `--config FILE` is accepted
+before or after the subcommand. `daqd` exit codes are in [daemon.md](daemon.md).
+"""
+
+
+def main() -> None:
+    os.environ["COLUMNS"] = "100"
+    from daq.cli import build_parser, iter_parsers
+    from daq.daemon import build_parser as daqd_parser
+
+    parts = [HEADER, "## daqd\n\n```\n" + daqd_parser().format_help() + "```\n"]
+    for p in iter_parsers(build_parser()):
+        head = "## daqctl" if p.prog == "daqctl" else f"### {p.prog}"
+        parts.append(f"{head}\n\n```\n{p.format_help()}```\n")
+    (ROOT / "docs" / "commands.md").write_text("\n".join(parts), encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main()
