@@ -29,6 +29,7 @@ COMMAND_MODULES = (
     "daq.commands.store",
     "daq.commands.simulate",
     "daq.commands.drivers",
+    "daq.commands.completion",
 )
 
 CONFIG_HELP = ("daemon configuration (default: $DAQD_CONFIG or /etc/daqd/daqd.toml if it "

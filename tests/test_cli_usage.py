@@ -169,3 +169,62 @@ def test_colour_module_decides_per_stream(monkeypatch):
     monkeypatch.delenv("NO_COLOR")
     monkeypatch.setenv("TERM", "dumb")
     assert not colour.enabled(Tty())                  # type: ignore[arg-type]
+
+
+# -- completion ----------------------------------------------------------------------
+
+def _complete_bash(script: Path, line: str) -> list[str]:
+    """What bash completes for ``line`` (ending in the word being completed) with the
+    daqctl completion script loaded."""
+    words = shlex.split(line) + ([""] if line.endswith(" ") else [])
+    prog = (f"source {shlex.quote(str(script))}\n"
+            f"COMP_WORDS=({' '.join(shlex.quote(w) for w in words)})\n"
+            f"COMP_CWORD={len(words) - 1}\nCOMP_LINE={shlex.quote(line)}\n"
+            f"COMP_POINT={len(line)}\n"
+            f"_shtab_daqctl daqctl {shlex.quote(words[-1])} {shlex.quote(words[-2])}\n"
+            'printf "%s\\n" "${COMPREPLY[@]}"\n')
+    r = subprocess.run(["bash", "--norc", "--noprofile"], input=prog, capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    return r.stdout.split()
+
+
+def test_bash_completion_completes_commands_and_options(capsys, tmp_path):
+    code, out, _ = run_daqctl(capsys, "completion", "bash")
+    assert code == 0
+    script = tmp_path / "daqctl.bash"
+    script.write_text(out, encoding="utf-8")
+    assert _complete_bash(script, "daqctl st") == ["status"]
+    assert set(_complete_bash(script, "daqctl sessions ")) == {"list", "info", "export",
+                                                                "recover"}
+    assert "--duration" in _complete_bash(script, "daqctl record start --")
+    assert _complete_bash(script, "daqctl completion f") == ["fish"]
+
+
+@pytest.mark.parametrize("shell", ["zsh", "fish"])
+def test_zsh_and_fish_scripts_cover_every_subcommand(capsys, shell):
+    code, out, _ = run_daqctl(capsys, "completion", shell)
+    assert code == 0
+    from daq.cli import build_parser, iter_parsers
+    for p in iter_parsers(build_parser()):
+        for a in p._actions:
+            for name in getattr(a, "choices", None) or ():
+                if isinstance(a.choices, dict):                 # a subcommand
+                    assert name in out, (shell, name)
+            for opt in a.option_strings:
+                if opt.startswith("--"):                       # fish spells it -l name
+                    assert opt.removeprefix("--" if shell == "fish" else "") in out, \
+                        (shell, opt)
+
+
+def test_completion_refuses_an_unknown_shell(capsys):
+    code, _, err = run_daqctl_exit(capsys, "completion", "powershell")
+    assert code == 2 and "invalid choice: 'powershell'" in err
+
+
+def run_daqctl_exit(capsys, *argv) -> tuple[int, str, str]:
+    """``run_daqctl`` for a usage error, which argparse ends with SystemExit."""
+    with pytest.raises(SystemExit) as e:
+        run_daqctl(capsys, *argv)
+    out, err = capsys.readouterr()
+    return int(e.value.code or 0), out, err
