@@ -269,6 +269,10 @@ def test_identifiability_command(tmp_path, capsys, replaced):
     code, out, _ = run(capsys, "calib", "identifiability", "--from", replaced / "s.csv",
                        "--params", "offsets,k", "--method", "paper")
     assert code == 0 and "sigma_min (eq. 12)" in out and "condition (eq. 14)" in out
+    code, out, err = run(capsys, "calib", "identifiability", "--from", replaced / "s.csv",
+                         "--json")                       # --params defaults to offsets,
+    assert code == 0, err                                # as for recalibrate
+    assert json.loads(out)["parameters"] == OFFSETS
 
 
 class _FakeDaemon:

@@ -152,6 +152,21 @@ def test_a_usage_error_is_coloured_on_a_terminal(tmp_path):
     assert code == 2 and f"{ESC}1;31mdaqctl tail: error: argument --interval" in tty
 
 
+def test_a_warning_is_coloured_on_a_terminal(tmp_path):
+    """A truncated recording is read up to the cut, with a warning (yellow on a tty)."""
+    from calib.model import default_model
+    from calib.simulate import simulate
+    from daq.rawfile import write_mcap
+    s = simulate(default_model(), 20.0, seed=5)
+    whole = tmp_path / "s.mcap"
+    write_mcap(whole, s.t_s, s.counts, start_ns=1_765_000_000_000_000_000)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size * 2 // 3])
+    code, tty = _daqctl_on_a_pty(["calib", "identifiability", "--from", str(cut)], _env())
+    assert code == 0, tty
+    assert f"{ESC}33mdaqctl: warning: {cut}: MCAP truncated at byte" in tty
+
+
 def test_colour_module_decides_per_stream(monkeypatch):
     from daq import colour
 

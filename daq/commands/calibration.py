@@ -15,10 +15,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
+from .. import colour
 from ..errors import CliError
 from . import positive_float
 
@@ -269,7 +269,7 @@ def _read_checked(args: argparse.Namespace, names: tuple[str, ...], model: "Shou
 
 def _warn(warnings: list[str]) -> None:
     for w in warnings:
-        print(f"daqctl: warning: {w}", file=sys.stderr)
+        colour.warning(w)
 
 
 def refusal(result: "CalibResult", consistency: "Consistency | None",

@@ -55,7 +55,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
         description="Observability indices (paper eqs. 12-14), predicted 1-sigma, weakest "
                     "directions and nearly dependent parameters, at the starting point a "
                     "recalibration would use.")
-    _add_source_args(ident, params_default=None)
+    _add_source_args(ident, params_default="offsets")
     ident.add_argument("--poses", type=_poses_arg, default="all", metavar="all|M",
                        help="every sample (default) or M poses selected as recalibrate would")
     ident.add_argument("--json", action="store_true", help="print JSON")
