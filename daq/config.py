@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from .errors import DaqError
+
 __all__ = ["ConfigError", "Paths", "RobotInfo", "SessionSettings", "ControlSettings",
            "DaemonConfig", "load_config", "parse_config", "resolve_config_path",
            "DEFAULT_CONFIG", "DEFAULT_STATE_DIR", "DEFAULT_RUNTIME_DIR"]
@@ -26,7 +28,7 @@ DEFAULT_STATE_DIR = Path("/var/lib/daqd")
 DEFAULT_RUNTIME_DIR = Path("/run/daqd")
 
 
-class ConfigError(ValueError):
+class ConfigError(DaqError, ValueError):
     """A configuration file that cannot be used; the message names file and key."""
 
 
@@ -112,7 +114,7 @@ class DaemonConfig:
     text: str = ""
 
 
-def resolve_config_path(path: str | os.PathLike | None) -> Path | None:
+def resolve_config_path(path: str | os.PathLike[str] | None) -> Path | None:
     """The file to read: the argument, else $DAQD_CONFIG, else the system default if present."""
     if path:
         return Path(path)
@@ -122,7 +124,7 @@ def resolve_config_path(path: str | os.PathLike | None) -> Path | None:
     return DEFAULT_CONFIG if DEFAULT_CONFIG.exists() else None
 
 
-def load_config(path: str | os.PathLike | None = None) -> DaemonConfig:
+def load_config(path: str | os.PathLike[str] | None = None) -> DaemonConfig:
     """Read the configuration (or the defaults when there is no file).
 
     Raises

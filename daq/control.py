@@ -25,6 +25,8 @@ import threading
 from pathlib import Path
 from typing import Any, Callable
 
+from .errors import DaqError
+
 __all__ = ["ControlError", "ControlServer", "ControlClient", "request", "DaemonNotRunning"]
 
 log = logging.getLogger(__name__)
@@ -32,7 +34,7 @@ log = logging.getLogger(__name__)
 Handler = Callable[[str, dict[str, Any]], Any]
 
 
-class ControlError(Exception):
+class ControlError(DaqError):
     """A request the daemon refused, or a failure to talk to it; one line."""
 
 
@@ -43,8 +45,9 @@ class DaemonNotRunning(ControlError):
 class ControlServer:
     """Serve ``handler(cmd, args) -> result`` on a Unix socket.
 
-    ``handler`` raises :class:`ControlError` (or ``ValueError``) for a refusal;
-    anything else is reported as an internal error and logged, never fatal.
+    ``handler`` raises :class:`ControlError` (or another :class:`~daq.errors.DaqError`)
+    for a refusal, which is the whole reply; anything else is a bug, logged with its
+    traceback and answered as an internal error, never fatal.
     """
 
     def __init__(self, path: Path, handler: Handler, *, mode: int = 0o660,
@@ -189,7 +192,7 @@ class ControlServer:
             return {"ok": False, "error": "missing \"cmd\" (a string)"}
         try:
             return {"ok": True, "result": self.handler(cmd, req)}
-        except (ControlError, ValueError) as exc:
+        except DaqError as exc:
             return {"ok": False, "error": str(exc)}
         except Exception as exc:  # noqa: BLE001 - a request must never stop the daemon
             log.exception("control request %r failed", cmd)

@@ -20,7 +20,12 @@ including the ``[driver]`` keys and an unknown driver name (the unit's
 ``RestartPreventExitStatus=78`` keeps systemd from restarting into the same error);
 69 (``EX_UNAVAILABLE``) when the driver cannot open its device (a board not plugged
 in: systemd retries); 1 for any other start-up failure (another daemon on the state
-directory or socket, an unreadable calibration store); 2 for a usage error.
+directory or socket, an unreadable calibration store); 2 for a usage error; 70
+(``EX_SOFTWARE``) for an internal error, a bug, logged with its traceback. Expected
+failures (a :class:`daq.errors.DaqError`, a driver's, model's or store's error) are
+one line; nothing else is folded into one. The configuration, the ``[robot] model``
+and the driver are checked before anything is created: a bad configuration exits 78
+and leaves no directory behind.
 """
 
 from __future__ import annotations
@@ -37,12 +42,15 @@ import sys
 import time
 from typing import Any, Sequence
 
+from calib.model import ModelError
+from calib.store import StoreError
 from drivers.base import Driver, DriverConfigError, DriverError, DriverNotAvailable, open_driver
 
 from . import __version__
 from .acquisition import AcquisitionLoop
 from .config import ConfigError, DaemonConfig, load_config
 from .control import ControlError, ControlServer
+from .errors import DaqError
 from .journal import setup_logging
 from .live import (ActiveCalibration, CalibrationSwitch, LiveState, load_active_calibration,
                    load_base_model)
@@ -51,7 +59,8 @@ from .recorder import Recorder, RecordError, RecordRequest
 from .session import (SessionContext, SessionError, SessionInfo, SplitPolicy, StateLock,
                       recover_leftovers)
 
-__all__ = ["Daemon", "StartupError", "main", "EXIT_CONFIG", "EXIT_DRIVER", "EXIT_STARTUP"]
+__all__ = ["Daemon", "StartupError", "main", "EXIT_CONFIG", "EXIT_DRIVER", "EXIT_STARTUP",
+           "EXIT_SOFTWARE"]
 
 log = logging.getLogger("daqd")
 
@@ -63,6 +72,11 @@ EXIT_CONFIG = 78
 EXIT_DRIVER = 69
 #: Exit code for any other start-up failure.
 EXIT_STARTUP = 1
+#: Exit code for an internal error, a bug (sysexits.h ``EX_SOFTWARE``); logged with its
+#: traceback.
+EXIT_SOFTWARE = 70
+#: What an unreadable model, calibration store or version raises: expected, one line.
+CALIBRATION_ERRORS = (StoreError, ModelError, OSError)
 #: Python's thread switch interval in the daemon (see :meth:`Daemon.start`).
 SWITCH_INTERVAL_S = 0.001
 
@@ -102,7 +116,7 @@ class _Wakeup:
                 pass
 
 
-class StartupError(Exception):
+class StartupError(DaqError):
     """The daemon cannot start; one line saying why, and the exit code that says what kind."""
 
     def __init__(self, message: str, exit_code: int = EXIT_STARTUP) -> None:
@@ -152,50 +166,58 @@ class Daemon:
         """
         cfg = self.config
         paths = cfg.paths
+        where = f"{cfg.source}: " if cfg.source else ""
         # A frame is stamped when the acquisition thread gets the GIL back after its
         # read; while the recorder derives a batch, that takes up to one switch
         # interval (5 ms by default); 1 ms shortens that wait fivefold.
         sys.setswitchinterval(SWITCH_INTERVAL_S)
+        # What the configuration names (the model, the driver and its keys) is checked
+        # before anything is created: a bad configuration leaves nothing behind.
+        try:
+            self.base_model = load_base_model(cfg.robot.model)
+        except ModelError as exc:
+            raise StartupError(f"{where}key robot.model: {exc}", EXIT_CONFIG) from exc
+        if StateLock.held(paths.sessions_dir):    # before opening a device it may be using
+            raise StartupError(f"another daqd is using {paths.sessions_dir}")
+        try:
+            self.driver = open_driver(cfg.driver)
+        except DriverError as exc:
+            code = EXIT_CONFIG if isinstance(exc, (DriverConfigError, DriverNotAvailable)) \
+                else EXIT_DRIVER
+            raise StartupError(f"{where}{exc}", code) from exc
+        driver = self.driver
+        log.info("driver open: %s", driver.describe())
         try:
             paths.sessions_dir.mkdir(parents=True, exist_ok=True)
             paths.runtime_dir.mkdir(parents=True, exist_ok=True, mode=0o750)
         except OSError as exc:
-            raise StartupError(f"cannot create {exc.filename}: {exc.strerror}") from None
+            raise StartupError(f"cannot create {exc.filename}: {exc.strerror}") from exc
         try:
             self.lock.acquire()               # before recovering: never another daemon's file
             leftovers = recover_leftovers(paths.sessions_dir)
         except SessionError as exc:
-            raise StartupError(str(exc)) from None
+            raise StartupError(str(exc)) from exc
         except OSError as exc:
             raise StartupError(f"{exc.filename or paths.sessions_dir}: "
-                               f"{exc.strerror or exc}") from None
+                               f"{exc.strerror or exc}") from exc
         for info, results in leftovers:
             log.warning("recovered session %s left open by an earlier run: %d samples kept "
                         "(damaged originals kept as %s)", info.id, info.samples,
                         ", ".join(str(r.backup) for r in results if r.backup) or "-")
         try:
-            self.base_model = load_base_model(cfg.robot.model)
             self.calibration = load_active_calibration(paths.state_dir, self.base_model)
-        except Exception as exc:  # noqa: BLE001 - any unreadable model or store refuses start
-            raise StartupError(f"calibration: {exc}") from None
+        except CALIBRATION_ERRORS as exc:     # an unreadable store refuses start
+            raise StartupError(f"calibration: {exc}") from exc
         if self.calibration.version is None:
             log.warning("no calibration in %s yet: using the blueprint model (%s) for live "
                         "values", paths.calibrations_dir, self.base_model.source)
         else:
             log.info("calibration %s in force", self.calibration.label)
-        try:
-            self.driver = open_driver(cfg.driver)
-        except DriverError as exc:
-            where = f"{cfg.source}: " if cfg.source else ""
-            code = EXIT_CONFIG if isinstance(exc, (DriverConfigError, DriverNotAvailable)) \
-                else EXIT_DRIVER
-            raise StartupError(f"{where}{exc}", code) from None
-        log.info("driver open: %s", self.driver.describe())
         self.live = LiveState()
         self.switch = CalibrationSwitch(self.calibration)
         self.recorder = Recorder(paths.sessions_dir, cfg.session, self._session_context,
-                                 rate_hz=self.driver.rate_hz)
-        self.loop = AcquisitionLoop(self.driver, self.switch, self.live, self.recorder,
+                                 rate_hz=driver.rate_hz)
+        self.loop = AcquisitionLoop(driver, self.switch, self.live, self.recorder,
                                     watchdog=self.notifier.watchdog)
         self.recorder.start_thread()
         self.loop.start()
@@ -206,13 +228,20 @@ class Daemon:
         try:
             self.control.start()
         except ControlError as exc:
-            raise StartupError(str(exc)) from None
+            raise StartupError(str(exc)) from exc
         log.info("control socket %s", paths.socket_path)
+
+    def _parts(self) -> tuple[Driver, AcquisitionLoop, Recorder]:
+        """The driver, loop and recorder, for what runs only after :meth:`start`."""
+        if self.driver is None or self.loop is None or self.recorder is None:
+            raise RuntimeError("daqd has not started")
+        return self.driver, self.loop, self.recorder
 
     def _session_context(self) -> SessionContext:
         cal = self.switch.current
+        driver, _, _ = self._parts()
         return SessionContext(robot_id=self.config.robot.id, operator=self.config.robot.operator,
-                              driver=self.driver.describe(), config_text=self.config.text,
+                              driver=driver.describe(), config_text=self.config.text,
                               calibration_version=cal.version, calibration_json=cal.json_text)
 
     # -- running ------------------------------------------------------------------------------
@@ -227,17 +256,18 @@ class Daemon:
     def serve(self) -> int:
         """After :meth:`start`: READY=1 once the first sample is in, then sleep until a
         stop request (0), waking only for a reload or the next ``STATUS=`` update."""
+        driver, loop, _ = self._parts()
         waited = 0.0
-        while not self.loop.first_sample.wait(0.5):
+        while not loop.first_sample.wait(0.5):
             if self._stop_requested:
                 return 0
             self.notifier.watchdog()        # the loop passes too; this covers the wait
             waited += 0.5
             if waited == 10.0:
                 log.warning("no sample from %s after 10 s; still waiting",
-                            self.driver.describe())
+                            driver.describe())
         self.notifier.ready(status=self.status_line())
-        log.info("acquiring (%s)", self.driver.describe())
+        log.info("acquiring (%s)", driver.describe())
         next_status = time.monotonic() + STATUS_PERIOD_S
         while True:                          # asleep until a signal or a status update
             self._wakeup.wait(next_status - time.monotonic())
@@ -245,7 +275,11 @@ class Daemon:
                 return 0
             if self._reload_requested:
                 self._reload_requested = False
-                self.reload_all()
+                try:
+                    self.reload_all()
+                except Exception:  # noqa: BLE001 - a bug: on record, and acquisition goes on
+                    log.exception("reload failed by an internal error; the running "
+                                  "configuration stays")
             if time.monotonic() >= next_status:
                 self.notifier.status(self.status_line())
                 next_status = time.monotonic() + STATUS_PERIOD_S
@@ -296,22 +330,23 @@ class Daemon:
         """
         try:
             cal = load_active_calibration(self.config.paths.state_dir, self.base_model)
-        except Exception as exc:  # noqa: BLE001 - keep the one in force
-            raise ControlError(f"reload: cannot load the active calibration: {exc}") from None
+        except CALIBRATION_ERRORS as exc:     # keep the one in force
+            raise ControlError(f"reload: cannot load the active calibration: {exc}") from exc
         self.calibration = cal
-        self.loop.swap_calibration(cal)
+        self._parts()[1].swap_calibration(cal)
         log.info("calibration %s loaded; in force from the next sample", cal.label)
         return cal
 
     def reload_all(self) -> None:
         """SIGHUP: the configuration (what can change live) and the calibration."""
+        _, loop, recorder = self._parts()
         self.notifier.reloading(status="reloading")
         source = self.config.source
         try:
             new = load_config(source) if source else self.config
         except ConfigError as exc:
             log.error("reload refused, keeping the running configuration: %s", exc)
-            self.loop.event("error", f"configuration reload refused: {exc}")
+            loop.event("error", f"configuration reload refused: {exc}")
             new = self.config
         if new is not self.config:
             for what in ("driver", "paths", "control"):
@@ -320,19 +355,19 @@ class Daemon:
             if new.robot.model != self.config.robot.model:
                 try:
                     self.base_model = load_base_model(new.robot.model)
-                except Exception as exc:  # noqa: BLE001 - keep the model in force
+                except ModelError as exc:     # keep the model in force
                     log.error("reload: model %s: %s; keeping the one in force",
                               new.robot.model, exc)
             self.config = DaemonConfig(paths=self.config.paths, driver=self.config.driver,
                                        source=new.source, robot=new.robot, session=new.session,
                                        control=new.control, text=new.text)
-            self.recorder.settings = new.session
-            self.loop.event("info", "configuration reloaded")
+            recorder.settings = new.session
+            loop.event("info", "configuration reloaded")
         try:
             self.reload_calibration()
         except ControlError as exc:
             log.error("%s", exc)
-            self.loop.event("error", str(exc))
+            loop.event("error", str(exc))
         self.notifier.ready(status=self.status_line())
 
     # -- control requests -----------------------------------------------------------------
@@ -354,8 +389,10 @@ class Daemon:
         return self.live.snapshot()
 
     def _status(self) -> dict[str, Any]:
-        st = self.driver.stats.as_dict()
-        rec = self.recorder.status()
+        driver, loop, recorder = self._parts()
+        st = driver.stats.as_dict()
+        rec = recorder.status()
+        disk: dict[str, int | None]
         try:
             du = shutil.disk_usage(self.config.paths.state_dir)
             disk = {"free_bytes": du.free, "total_bytes": du.total}
@@ -365,12 +402,12 @@ class Daemon:
         return {
             "pid": os.getpid(), "version": __version__,
             "uptime_s": round((time.time_ns() - self.started_ns) / 1e9, 1),
-            "driver": self.driver.describe(), "driver_stats": st,
+            "driver": driver.describe(), "driver_stats": st,
             "rate_hz": round(self.live.rate_hz(), 3), "samples": self.live.samples,
             "drops": {"missing": st.get("missing", 0), "gaps": st.get("gaps", 0),
                       "queue_overflows": rec["overflows"]},
             "crc_errors": st.get("crc_errors", 0), "faults": st.get("faults", 0),
-            "loop_errors": self.loop.errors, "last_error": self.loop.last_error,
+            "loop_errors": loop.errors, "last_error": loop.last_error,
             "calibration": {"version": cal.version, "label": cal.label, "source": cal.source},
             "recording": rec, "disk": disk,
             "state_dir": str(self.config.paths.state_dir),
@@ -387,16 +424,17 @@ class Daemon:
             split = SplitPolicy(_positive("split_duration_s", split_duration_s) or 0.0,
                                 _positive("split_size_mb", split_size_mb) or 0.0)
         try:
-            info = self.recorder.start(RecordRequest(name=name, duration_s=duration, split=split))
+            info = self._parts()[2].start(RecordRequest(name=name, duration_s=duration,
+                                                        split=split))
         except RecordError as exc:
-            raise ControlError(str(exc)) from None
+            raise ControlError(str(exc)) from exc
         return _info(self, info)
 
     def _record_stop(self) -> dict[str, Any]:
         try:
-            info = self.recorder.stop()
+            info = self._parts()[2].stop()
         except RecordError as exc:
-            raise ControlError(str(exc)) from None
+            raise ControlError(str(exc)) from exc
         return _info(self, info)
 
     def _reload_cmd(self) -> dict[str, Any]:
@@ -455,6 +493,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except StartupError as exc:
         log.error("cannot start: %s", exc)
         return exc.exit_code
+    except Exception:  # noqa: BLE001 - a bug: on record with its traceback, then exit
+        log.critical("daqd stopped by an internal error", exc_info=True)
+        return EXIT_SOFTWARE
 
 
 if __name__ == "__main__":

@@ -245,17 +245,19 @@ class Notifier:
 
     # -- internals ------------------------------------------------------------------------
     def _send(self, payload: bytes) -> bool:
+        address = self.address
+        if address is None:
+            return False
         try:
             with self._lock:
                 if self._sock is None:
                     self._sock = socket.socket(socket.AF_UNIX,
                                                socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
                 sock = self._sock
-            sock.sendto(payload, socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL, self.address)
+            sock.sendto(payload, socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL, address)
             return True
-        except Exception as exc:  # noqa: BLE001 -- a notification must never stop the caller
+        except OSError as exc:        # systemd gone, a full queue: never stop the caller
             level = logging.DEBUG if self._failed else logging.WARNING
             self._failed = True
-            log.log(level, "cannot notify systemd at %s: %s",
-                    (self.address or "").replace("\0", "@", 1), exc)
+            log.log(level, "cannot notify systemd at %s: %s", address.replace("\0", "@", 1), exc)
             return False

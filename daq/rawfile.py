@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 import numpy as np
 
+from .errors import DaqError
+
 __all__ = ["RawSamples", "RawFileError", "read_raw", "read_csv", "read_mcap", "read_parts",
            "write_csv", "write_mcap", "detect_format",
            "RAW_TOPIC", "CSV_COLUMNS", "MCAP_MAGIC", "COUNTS_MAX"]
@@ -38,7 +40,7 @@ _CSV_OPTIONAL = ("seq", "status")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: Largest valid 12-bit count.
 COUNTS_MAX = 4095
-class RawFileError(ValueError):
+class RawFileError(DaqError, ValueError):
     """A raw-sample file that cannot be used; the message is one line naming the file."""
 
 

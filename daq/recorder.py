@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .config import SessionSettings
+from .errors import DaqError
 from .live import ActiveCalibration, derive
 from .session import SessionContext, SessionInfo, SessionWriter, SplitPolicy, check_name
 
@@ -30,7 +31,7 @@ __all__ = ["Recorder", "RecordError", "RecordRequest"]
 log = logging.getLogger(__name__)
 
 
-class RecordError(Exception):
+class RecordError(DaqError):
     """A record command that cannot be carried out; one line saying why."""
 
 

@@ -36,6 +36,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from . import __version__
+from .errors import DaqError
 from .payloads import SAMPLE_TOPICS, sample_messages
 from .schemas import CHANNELS, LOG_LEVELS, schema_bytes, time_obj
 
@@ -58,7 +59,7 @@ _NAME_RE = re.compile(r"[^\x00-\x1f\x7f/\\]{1,80}")
 _ID_RE = re.compile(r"\d{8}T\d{6}Z(-\d+)?")
 
 
-class SessionError(Exception):
+class SessionError(DaqError):
     """A session that cannot be written, found or read; the message names it."""
 
 

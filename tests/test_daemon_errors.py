@@ -1,0 +1,79 @@
+"""daqd's errors: an expected failure is one line with its exit code and leaves nothing
+behind; a bug keeps its traceback (issue 14: one exception base in daq/)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from daq.config import ConfigError
+from daq.control import ControlError
+from daq.daemon import EXIT_CONFIG, EXIT_SOFTWARE, StartupError
+from daq.errors import CliError, DaqError
+from daq.rawfile import RawFileError
+from daq.recorder import RecordError
+from daq.session import SessionError
+
+
+def write_config(work: Path, driver: str = 'name = "sim"', extra: str = "") -> Path:
+    cfg = work / "daqd.toml"
+    cfg.write_text(f"[driver]\n{driver}\n\n[paths]\nstate_dir = \"state\"\n"
+                   f"runtime_dir = \"run\"\n\n{extra}", encoding="utf-8")
+    return cfg
+
+
+def test_every_daq_error_has_the_one_base():
+    for cls in (CliError, ConfigError, ControlError, StartupError, RawFileError, RecordError,
+                SessionError):
+        assert issubclass(cls, DaqError), cls
+    assert issubclass(ConfigError, ValueError) and issubclass(RawFileError, ValueError)
+
+
+@pytest.mark.parametrize("driver, extra, needle", [
+    ('name = "no-such-driver"', "", "no-such-driver"),
+    ('name = "sim"\nbaud = 9600', "", "driver.baud"),
+    ('name = "sim"', '[robot]\nmodel = "missing-model.toml"\n', "robot.model"),
+    ('name = "sim"', '[robot]\nmodel = "bad-model.toml"\n', "robot.model"),
+    ('name = "sim"', "[session]\nchunk_seconds = 0\n", "session.chunk_seconds"),
+])
+def test_a_bad_configuration_exits_78_in_one_line_and_creates_nothing(tmp_path, driver, extra,
+                                                                       needle):
+    (tmp_path / "bad-model.toml").write_text("[geometry]\nnot_a_key = 1\n")
+    cfg = write_config(tmp_path, driver, extra)
+    r = subprocess.run([sys.executable, "-m", "daq.daemon", "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == EXIT_CONFIG, r.stderr
+    assert needle in r.stderr and str(cfg) in r.stderr
+    assert "Traceback" not in r.stderr
+    assert len([ln for ln in r.stderr.splitlines() if " ERROR " in ln]) == 1, r.stderr
+    assert not (tmp_path / "state").exists() and not (tmp_path / "run").exists()
+
+
+def run_daqd(cfg: Path, inject: str = "") -> subprocess.CompletedProcess:
+    """daqd in a process of its own, after ``inject`` (Python run first: the fault)."""
+    code = f"import sys, daq.daemon\n{inject}\nsys.exit(daq.daemon.main(['--config', {str(cfg)!r}]))"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60)
+
+
+def test_a_bug_at_start_keeps_its_traceback_and_exits_70(tmp_path):
+    bug = ("def broken(*args):\n    return {}['no such key']\n"
+           "daq.daemon.load_active_calibration = broken")
+    r = run_daqd(write_config(tmp_path), bug)
+    assert r.returncode == EXIT_SOFTWARE == 70, r.stderr
+    assert "internal error" in r.stderr and "Traceback" in r.stderr and "KeyError" in r.stderr
+    assert "in broken" in r.stderr                 # where it happened, not just what
+    assert "cannot start" not in r.stderr
+
+
+def test_an_unreadable_calibration_store_is_one_line(tmp_path):
+    cfg = write_config(tmp_path)
+    cal = tmp_path / "state" / "calibrations"
+    cal.mkdir(parents=True)
+    (cal / "active").write_text("v0007.json\n")      # a pointer to a version that is not there
+    r = run_daqd(cfg)
+    assert r.returncode == 1, r.stderr
+    assert "cannot start: calibration:" in r.stderr and "Traceback" not in r.stderr
