@@ -115,7 +115,7 @@ class Driver(abc.ABC):
     """
 
     name: ClassVar[str] = "abstract"
-    seq_modulus: ClassVar[int] = 65536
+    seq_modulus: int = 65536
     #: See :meth:`_gap`: how far (in seconds of samples) a seq may run ahead of the clock.
     SEQ_JUMP_S: ClassVar[float] = 60.0
     _is_shutdown: bool = True
@@ -212,7 +212,7 @@ class Driver(abc.ABC):
 
     def emit(self, level: str, message: str) -> None:
         """Record an event for the session log (thread-safe)."""
-        getattr(log, level if level != "warning" else "warning")(message)
+        getattr(log, level)(message)
         with self._events_lock:
             self._events.append(DriverEvent(level, message))
 
@@ -248,7 +248,8 @@ class Driver(abc.ABC):
 
 # -- configuration helpers ----------------------------------------------------------------
 
-def check_keys(driver: str, config: Mapping[str, Any], allowed: Mapping[str, type | tuple],
+def check_keys(driver: str, config: Mapping[str, Any],
+               allowed: Mapping[str, type | tuple[type, ...]],
                prefix: str = "driver") -> None:
     """Reject keys not in ``allowed`` and values of the wrong type, naming the key.
 
@@ -266,7 +267,7 @@ def check_keys(driver: str, config: Mapping[str, Any], allowed: Mapping[str, typ
             raise DriverConfigError(f"{prefix}.{key}: expected {_tname(types)}, got {value!r}")
 
 
-def _tname(types: type | tuple) -> str:
+def _tname(types: type | tuple[type, ...]) -> str:
     ts = types if isinstance(types, tuple) else (types,)
     return " or ".join({int: "an integer", float: "a number", str: "a string",
                         bool: "true or false", dict: "a table", list: "a list"}.get(t, t.__name__)

@@ -10,9 +10,10 @@ file (``dbc``, optionally ``message`` and ``signals``) for a board with another 
 Frames are read in the caller's thread (no :class:`can.Notifier`, whose thread dies on
 the first exception). Error frames (bus-off included), changes of the controller's
 ``state`` (for interfaces that track it: error-passive, bus-off) and exceptions from
-``recv`` are counted in ``bus_errors`` and reported as events, at most one per second
-with the count in between; an exception also reopens the bus with backoff, which is how
-an adapter that went away or a bus-off controller comes back.
+``recv`` are counted in ``bus_errors``; error frames and state changes are reported as
+events, at most one per second with the count in between. An exception also reopens
+the bus with backoff (the loop of :class:`~drivers.reconnect.ReconnectingDriver`), which
+is how an adapter that went away or a bus-off controller comes back.
 
 ``[driver]`` keys: ``interface`` (required), ``channel`` (required), ``bitrate``
 (500000), ``frame_id`` (0x181), ``extended_id`` (false), ``dbc``, ``message``,
@@ -29,9 +30,9 @@ from typing import Any, Mapping
 
 import can
 
-from .base import Driver, DriverConfigError, DriverIOError, Frame, check_keys
+from .base import DriverConfigError, DriverIOError, Frame, check_keys
 from .framing import CanLayout, DbcLayout, FrameError, Lvdt53Layout
-from .reconnect import (RECONNECT_MAX_S, RECONNECT_MIN_S, Backoff,
+from .reconnect import (RECONNECT_MAX_S, RECONNECT_MIN_S, ReconnectingDriver,
                         check_rate_and_backoff)
 
 __all__ = ["CanDriver"]
@@ -40,13 +41,16 @@ __all__ = ["CanDriver"]
 _CAN_ERR_BUSOFF = 0x40
 _CAN_ERR_CRTL = 0x04
 _EVENT_INTERVAL_S = 1.0
+#: The longest one ``recv`` waits, s: python-can cannot wake it, so this bounds how long
+#: a close() from another thread waits for a read on a silent bus to end.
+_RECV_MAX_S = 0.2
 
 
-class CanDriver(Driver):
+class CanDriver(ReconnectingDriver[can.BusABC]):
     """The board on a CAN bus, through any python-can interface."""
 
     name = "can"
-    KEYS = {"interface": str, "channel": (str, int), "bitrate": int, "frame_id": int,
+    KEYS: dict[str, type | tuple[type, ...]] = {"interface": str, "channel": (str, int), "bitrate": int, "frame_id": int,
             "extended_id": bool, "dbc": str, "message": str, "signals": dict,
             "rate_hz": (int, float), "bus_options": dict, "reconnect_min_s": (int, float),
             "reconnect_max_s": (int, float), "wait_for_bus": bool}
@@ -66,16 +70,13 @@ class CanDriver(Driver):
         self.extended_id = extended_id
         self.seq_modulus = self.layout.seq_modulus
         self._bus_options = dict(bus_options or {})
-        self._backoff = Backoff(reconnect_min_s, reconnect_max_s)
         self._pending_errors = 0
         self._last_event = -math.inf
         self._state = can.BusState.ACTIVE
         self._next_state_check = 0.0
-        self._bus: can.BusABC | None
-        self._bus, first_failure = self._backoff.open_or_wait(self._open, wait_for_bus)
-        super().__init__(rate_hz=rate_hz)
-        if self._bus is None:
-            self.emit("warning", f"{first_failure}; waiting for it")
+        super().__init__(f"{interface}:{channel}", rate_hz=rate_hz,
+                         reconnect_min_s=reconnect_min_s, reconnect_max_s=reconnect_max_s,
+                         wait_for_device=wait_for_bus)
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> "CanDriver":
@@ -116,12 +117,12 @@ class CanDriver(Driver):
         return cls(config["interface"], config["channel"], frame_id=fid, layout=layout, **kwargs)
 
     def describe(self) -> str:
-        state = "" if self._bus is not None else " (reconnecting)"
+        state = "" if self.connected else " (reconnecting)"
         layout = (f" dbc {self.layout.path.name}" if isinstance(self.layout, DbcLayout) else "")
         return (f"can {self.interface}:{self.channel} {self.bitrate} bit/s "
                 f"id {self.frame_id:#x}{layout}{state}")
 
-    # -- the bus -------------------------------------------------------------------------
+    # -- the bus: open, poll, shut -----------------------------------------------------------
     def _open(self) -> can.BusABC:
         try:
             return can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate,
@@ -130,7 +131,7 @@ class CanDriver(Driver):
             raise DriverConfigError(f"driver.interface: {self.interface!r} unusable here: "
                                     f"{exc}") from exc
         except (can.CanError, OSError, ValueError, TypeError) as exc:
-            raise DriverIOError(f"can: cannot open {self.interface} channel "
+            raise DriverIOError(f"cannot open {self.interface} channel "
                                 f"{self.channel!r}: {exc}") from exc
 
     def _bus_error(self, what: str) -> None:
@@ -145,42 +146,22 @@ class CanDriver(Driver):
             self._pending_errors = 0
             self._last_event = now
 
-    def _lose(self, exc: BaseException) -> None:
-        self._bus_error(f"{self.interface}:{self.channel} failed ({exc}); reopening")
-        try:
-            if self._bus is not None:
-                self._bus.shutdown()
-        except (can.CanError, OSError):
-            pass
-        self._bus = None
-        self._backoff.lost()
-
-    def _try_reopen(self, now: float) -> None:
-        try:
-            self._bus = self._open()
-        except (DriverIOError, DriverConfigError):
-            self._backoff.failed(now)
-            return
-        self.stats.reconnects += 1
-        away = self._backoff.reopened(now)
-        self.emit("info", f"can: {self.interface}:{self.channel} reopened after {away:.1f} s")
-
     def _error_frame(self, msg: can.Message) -> None:
         cls = msg.arbitration_id
         kind = ("bus-off" if cls & _CAN_ERR_BUSOFF else
                 "controller problem" if cls & _CAN_ERR_CRTL else "error frame")
         self._bus_error(f"{kind} (class {cls:#x}, data {bytes(msg.data).hex(' ')})")
 
-    def _check_state(self, now: float) -> None:
+    def _check_state(self, bus: can.BusABC, now: float) -> None:
         """Report changes of the controller state (error-passive, bus-off), once a second.
 
         Interfaces that do not track it (``state`` raises or stays ACTIVE) cost nothing.
         """
-        if now < self._next_state_check or self._bus is None:
+        if now < self._next_state_check:
             return
         self._next_state_check = now + _EVENT_INTERVAL_S
         try:
-            state = self._bus.state
+            state = bus.state
         except (NotImplementedError, can.CanError, OSError):
             return
         if state != self._state:
@@ -192,56 +173,35 @@ class CanDriver(Driver):
                                    else ""))
             self._state = state
 
-    def _read_internal(self, timeout: float | None) -> Frame | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            if self._is_shutdown:             # closed from another thread: do not reopen
-                return None
-            now = time.monotonic()
-            left = None if deadline is None else deadline - now
-            if left is not None and left < 0:
-                return None
-            bus = self._bus
-            if bus is None:
-                if now >= self._backoff.next_attempt:
-                    self._try_reopen(now)
-                if self._bus is None:
-                    next_attempt = self._backoff.next_attempt
-                    wake = next_attempt if deadline is None else min(next_attempt, deadline)
-                    time.sleep(max(wake - now, 0.0))
-                    if timeout == 0:
-                        return None
-                continue
-            self._check_state(now)
-            try:
-                msg = bus.recv(_EVENT_INTERVAL_S if left is None else min(left, _EVENT_INTERVAL_S))
-            except ValueError:                 # a garbled line from a serial adapter
-                self.stats.invalid += 1
-                continue
-            except (can.CanError, OSError) as exc:
-                if self._is_shutdown:         # close() shut the bus from under us
-                    return None
-                self._lose(exc)
-                continue
-            if msg is None:
-                if timeout == 0:
-                    return None
-                continue
-            if msg.is_error_frame:
-                self._error_frame(msg)
-                continue
-            if (msg.arbitration_id != self.frame_id or msg.is_extended_id != self.extended_id
-                    or msg.is_remote_frame):
-                continue                       # other traffic on the bus
-            try:
-                return self.layout.decode(bytes(msg.data))
-            except FrameError:
-                self.stats.invalid += 1
+    def _poll(self, device: can.BusABC, timeout: float | None) -> Frame | None:
+        self._check_state(device, time.monotonic())
+        try:
+            msg = device.recv(_RECV_MAX_S if timeout is None else min(timeout, _RECV_MAX_S))
+        except ValueError:                     # a garbled line from a serial adapter
+            self.stats.invalid += 1
+            return None
+        except (can.CanError, OSError) as exc:
+            raise DriverIOError(str(exc)) from exc
+        if msg is None:
+            return None
+        if msg.is_error_frame:
+            self._error_frame(msg)
+            return None
+        if (msg.arbitration_id != self.frame_id or msg.is_extended_id != self.extended_id
+                or msg.is_remote_frame):
+            return None                        # other traffic on the bus
+        try:
+            return self.layout.decode(bytes(msg.data))
+        except FrameError:
+            self.stats.invalid += 1
+            return None
 
-    def _close_internal(self) -> None:
-        if self._bus is not None:
-            try:
-                self._bus.shutdown()
-            except (can.CanError, OSError):
-                pass
-            self._bus = None
+    def _lost(self, exc: DriverIOError) -> None:
+        """A failed interface is a bus error too (docs/drivers.md, the counters)."""
+        self.stats.bus_errors += 1
+
+    def _shut(self, device: can.BusABC) -> None:
+        try:
+            device.shutdown()
+        except (can.CanError, OSError):
+            pass

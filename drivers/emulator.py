@@ -35,7 +35,7 @@ import time
 import tty
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Iterator
+from typing import IO, TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 
@@ -275,7 +275,7 @@ class BoardEmulator:
             return b"tZZZ8%s\r" % self._rng.bytes(8).hex().upper().encode()
         noise = self._rng.integers(0, 256, int(self._rng.integers(1, 41)), dtype=np.uint8)
         noise = noise[(noise != 0xA5) & (noise != ord("$"))]
-        return noise.tobytes()
+        return bytes(noise.tobytes())
 
     def _corrupt(self, data: bytes) -> bytes:
         if self.framing == "slcan":           # a 7-byte frame: the board's layout is 8
@@ -401,7 +401,8 @@ class BoardEmulator:
         t0 = time.monotonic() + self._start_delay
         k = 0
         unplugs = 0
-        next_unplug = None if f.unplug_after_s is None else t0 + f.unplug_after_s
+        plugged_s = f.unplug_after_s
+        next_unplug = None if plugged_s is None else t0 + plugged_s
         replug_at: float | None = None
         exhausted = False
         try:
@@ -415,8 +416,9 @@ class BoardEmulator:
                     unplugs += 1
                     self._record(event="unplug", link=str(self.pty.link))
                     replug_at = now + f.replug_after_s
-                    next_unplug = (None if f.unplug_count and unplugs >= f.unplug_count
-                                   else replug_at + f.unplug_after_s)
+                    next_unplug = (None if plugged_s is None
+                                   or (f.unplug_count and unplugs >= f.unplug_count)
+                                   else replug_at + plugged_s)
                 if replug_at is not None and now >= replug_at:
                     self.pty.plug()
                     replug_at = None
@@ -501,7 +503,7 @@ class EmulatorProcess:
         self.stop()
 
 
-def read_sent_log(path: str | Path) -> list[dict]:
+def read_sent_log(path: str | Path) -> list[dict[str, Any]]:
     """The sent log's entries, in order."""
     with open(path, encoding="utf-8") as fh:
         return [json.loads(line) for line in fh if line.strip()]

@@ -294,8 +294,10 @@ class AutoParser:
 
 def make_parser(framing: str) -> BinaryParser | AsciiParser | AutoParser:
     """A fresh parser for ``framing`` (one of :data:`FRAMINGS`)."""
+    parsers: dict[str, type[BinaryParser | AsciiParser | AutoParser]] = {
+        "binary": BinaryParser, "ascii": AsciiParser, "auto": AutoParser}
     try:
-        return {"binary": BinaryParser, "ascii": AsciiParser, "auto": AutoParser}[framing]()
+        return parsers[framing]()
     except KeyError:
         raise ValueError(f"framing {framing!r}: expected one of {', '.join(FRAMINGS)}") from None
 
@@ -337,6 +339,13 @@ def encode_can(frame: Frame) -> bytes:
     return v.to_bytes(8, "little")
 
 
+def _integer(value: object) -> int:
+    """A raw (unscaled) signal value as the integer it is."""
+    if not isinstance(value, (int, float)):
+        raise FrameError(f"signal value {value!r} is not a number")
+    return int(value)
+
+
 class DbcLayout:
     """A layout read from a DBC file with cantools.
 
@@ -362,15 +371,22 @@ class DbcLayout:
     def __init__(self, path: str | Path, frame_id: int | None = None, message: str | None = None,
                  signals: Mapping[str, str] | None = None) -> None:
         import cantools  # heavy: only when a DBC is configured
+        from cantools.database.errors import UnsupportedDatabaseFormatError
 
         self.path = Path(path)
         try:
             db = cantools.database.load_file(str(self.path), database_format="dbc")
-        except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+        except (OSError, UnsupportedDatabaseFormatError) as exc:
             raise ValueError(f"{self.path}: cannot read DBC file: {exc}") from None
+        if not isinstance(db, cantools.database.can.Database):   # "dbc" gives a CAN one
+            raise ValueError(f"{self.path}: not a CAN database")
         try:
-            msg = (db.get_message_by_name(message) if message is not None
-                   else db.get_message_by_frame_id(frame_id))
+            if message is not None:
+                msg = db.get_message_by_name(message)
+            elif frame_id is not None:
+                msg = db.get_message_by_frame_id(frame_id)
+            else:
+                raise ValueError(f"{self.path}: which message? (give frame_id or message)")
         except KeyError:
             what = f"message {message!r}" if message is not None else f"frame id {frame_id:#x}"
             raise ValueError(f"{self.path}: no {what} (has: "
@@ -396,6 +412,7 @@ class DbcLayout:
             raw = self.message.decode(bytes(data), decode_choices=False, scaling=False)
         except Exception as exc:  # noqa: BLE001 - cantools raises several kinds
             raise FrameError(f"{self.message.name}: {exc}") from None
-        c1, c2, c3, c4, seq, status = (int(raw[n]) for n in self._names)
+        assert isinstance(raw, Mapping)       # not a container message: one signal dict
+        c1, c2, c3, c4, seq, status = (_integer(raw[n]) for n in self._names)
         _check_frame((c1, c2, c3, c4), seq, status, self.seq_modulus - 1)
         return Frame((c1, c2, c3, c4), seq, status)

@@ -5,8 +5,9 @@ incremental parser of :mod:`drivers.framing`, which resynchronises and counts wh
 rejects. When the port fails (a USB adapter unplugged: the device node and its
 ``/dev/serial/by-id`` link vanish, and may come back as another node behind the same
 link), the driver reopens the configured path with exponential backoff inside
-:meth:`read`, emitting an event on loss and on recovery; the samples lost meanwhile
-show as a gap on the next sample. Bytes the OS buffered before an open are kept
+:meth:`read` (the loop of :class:`~drivers.reconnect.ReconnectingDriver`), emitting an
+event on loss and on recovery; the samples lost meanwhile show as a gap on the next
+sample. Bytes the OS buffered before an open are kept
 (pyserial would discard them), so they come late, stamped when read, rather than not
 at all.
 
@@ -19,7 +20,7 @@ nominal rate, to tell a seq wrap from an outage), ``exclusive`` (true),
 :class:`_Port`; true: discarded, as pyserial does).
 
 pyserial opens and configures the port, but :meth:`read` does its own reading: one
-``select`` on the port and on a pipe :meth:`close` writes, with the time left to the
+``select`` on the port and on the pipe :meth:`close` writes, with the time left to the
 deadline, then one ``os.read`` of what is there. pyserial's read loop costs two
 selects, two reads and two ioctls per frame and polls in Python-level timeouts: at
 the board's 20 Hz, a quarter of the driver's CPU (``bench/bench_driver_cpu.py``). A
@@ -31,16 +32,14 @@ from __future__ import annotations
 
 import os
 import select
-import threading
-import time
 from collections import deque
 from typing import Any, Mapping
 
 import serial as pyserial
 
-from .base import Driver, DriverConfigError, DriverIOError, Frame, check_keys
+from .base import DriverConfigError, DriverIOError, Frame, check_keys
 from .framing import FRAMINGS, make_parser
-from .reconnect import (RECONNECT_MAX_S, RECONNECT_MIN_S, Backoff,
+from .reconnect import (RECONNECT_MAX_S, RECONNECT_MIN_S, ReconnectingDriver,
                         check_rate_and_backoff)
 
 __all__ = ["SerialDriver"]
@@ -49,7 +48,7 @@ __all__ = ["SerialDriver"]
 _READ_BYTES = 4096
 
 
-class _Port(pyserial.Serial):
+class _Port(pyserial.Serial):  # type: ignore[misc]  # pyserial ships no type hints
     """pyserial's port, optionally opened without discarding what the OS buffered.
 
     pyserial flushes the input on open. What a port holds before it is opened can
@@ -76,14 +75,15 @@ class _Port(pyserial.Serial):
         super()._reset_input_buffer()
 
 
-class SerialDriver(Driver):
+class SerialDriver(ReconnectingDriver[pyserial.Serial]):
     """The board behind a serial port (a USB adapter, a UART, a pseudo-terminal)."""
 
     name = "serial"
     seq_modulus = 65536
-    KEYS = {"port": str, "baudrate": int, "framing": str, "rate_hz": (int, float),
-            "exclusive": bool, "reconnect_min_s": (int, float), "reconnect_max_s": (int, float),
-            "wait_for_port": bool, "flush_on_open": bool}
+    KEYS: dict[str, type | tuple[type, ...]] = {
+        "port": str, "baudrate": int, "framing": str, "rate_hz": (int, float),
+        "exclusive": bool, "reconnect_min_s": (int, float), "reconnect_max_s": (int, float),
+        "wait_for_port": bool, "flush_on_open": bool}
 
     def __init__(self, port: str, *, baudrate: int = 115200, framing: str = "binary",
                  rate_hz: float = 20.0, exclusive: bool = True,
@@ -96,16 +96,9 @@ class SerialDriver(Driver):
         self.exclusive = exclusive
         self._parser = make_parser(framing)
         self._pending: deque[Frame] = deque()
-        self._backoff = Backoff(reconnect_min_s, reconnect_max_s)
-        self._ser: pyserial.Serial | None
-        self._ser, first_failure = self._backoff.open_or_wait(
-            lambda: self._open(keep_input=not flush_on_open), wait_for_port)
-        self._abort_r, self._abort_w = os.pipe()    # close() writes it: a blocked read ends
-        self._io_lock = threading.Lock()            # hands the port over, see _close_internal
-        self._reading = False
-        super().__init__(rate_hz=rate_hz)
-        if self._ser is None:
-            self.emit("warning", f"serial: {first_failure}; waiting for it")
+        self._keep_input = not flush_on_open       # the first open only: see _Port
+        super().__init__(port, rate_hz=rate_hz, reconnect_min_s=reconnect_min_s,
+                         reconnect_max_s=reconnect_max_s, wait_for_device=wait_for_port)
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> "SerialDriver":
@@ -130,139 +123,66 @@ class SerialDriver(Driver):
         detected = getattr(self._parser, "detected", None)
         if detected:
             framing += f"->{detected}"
-        state = "" if self._ser is not None else " (disconnected)"
+        state = "" if self.connected else " (disconnected)"
         return f"serial {self.port} {self.baudrate} baud {framing}{state}"
 
-    # -- I/O ------------------------------------------------------------------------------
-    def _open(self, keep_input: bool = False) -> pyserial.Serial:
-        """Open the port; ``keep_input``: keep what the OS buffered (see :class:`_Port`)."""
+    # -- the device: open, poll, shut -------------------------------------------------------
+    def _open(self) -> pyserial.Serial:
+        """Open the port, keeping what the OS buffered except at a first open with
+        ``flush_on_open`` (see :class:`_Port`)."""
         port = _Port(None, self.baudrate, exclusive=self.exclusive)
         port.port = self.port
-        port.keep_input_on_open = keep_input
+        port.keep_input_on_open, self._keep_input = self._keep_input, True
         try:
             port.open()
         except (pyserial.SerialException, OSError, ValueError) as exc:
             raise DriverIOError(f"cannot open {self.port}: {exc}") from exc
         return port
 
-    def _lose(self, exc: BaseException) -> None:
-        """The port failed: close it, drop the partial frame, schedule a reopen."""
-        self.emit("warning", f"serial: {self.port} lost ({exc}); reconnecting")
+    def _poll(self, device: pyserial.Serial, timeout: float | None) -> Frame | None:
+        if not self._pending:
+            data = self._read_port(device, timeout)
+            if data:
+                self._pending.extend(self._parser.feed(data))
+                self._sync_counts()
+        return self._pending.popleft() if self._pending else None
+
+    def _read_port(self, ser: pyserial.Serial, wait: float | None) -> bytes:
+        """What the port holds within ``wait`` s (None: until it holds something), or
+        b"" on timeout and on close(). Python retries EINTR itself (PEP 475).
+
+        Raises
+        ------
+        DriverIOError
+            The port failed (EIO: a pty whose board side closed; readable but empty:
+            a USB adapter unplugged, as pyserial reports it).
+        """
+        fd = ser.fd
         try:
-            if self._ser is not None:
-                self._ser.close()
+            ready, _, _ = select.select([fd, self._wake_fd], [], [], wait)
+            if fd not in ready:               # timed out, or close() wrote the wake pipe
+                return b""
+            data = os.read(fd, _READ_BYTES)
+        except BlockingIOError:               # readable, then drained: nothing after all
+            return b""
+        except OSError as exc:
+            raise DriverIOError(str(exc)) from exc
+        if not data:
+            raise DriverIOError("readable but no data (device disconnected?)")
+        return data
+
+    def _shut(self, device: pyserial.Serial) -> None:
+        try:
+            device.close()
         except (pyserial.SerialException, OSError):
             pass
-        self._ser = None
+
+    def _lost(self, exc: DriverIOError) -> None:
+        """Drop the partial frame: the next port's bytes do not continue it."""
         self._parser.reset()
         self._sync_counts()
-        self._backoff.lost()
-
-    def _try_reopen(self, now: float) -> None:
-        try:
-            self._ser = self._open(keep_input=True)
-        except DriverIOError:
-            self._backoff.failed(now)
-            return
-        self.stats.reconnects += 1
-        away = self._backoff.reopened(now)
-        self.emit("info", f"serial: {self.port} reopened after {away:.1f} s")
 
     def _sync_counts(self) -> None:
         c = self._parser.counts
         st = self.stats
         st.crc_errors, st.invalid, st.bytes_skipped = c.crc_errors, c.invalid, c.bytes_skipped
-
-    def _read_internal(self, timeout: float | None) -> Frame | None:
-        with self._io_lock:
-            if self._is_shutdown:
-                return None
-            self._reading = True
-        try:
-            return self._next_frame(timeout)
-        finally:
-            with self._io_lock:
-                self._reading = False
-                if self._is_shutdown:         # close() came meanwhile and left it to us
-                    self._release()
-
-    def _next_frame(self, timeout: float | None) -> Frame | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while not self._pending:
-            if self._is_shutdown:             # closed from another thread: do not reopen
-                return None
-            wait = None
-            if deadline is not None:
-                wait = deadline - time.monotonic()
-                if wait <= 0.0:
-                    if timeout != 0:
-                        return None
-                    wait = 0.0
-            ser = self._ser
-            if ser is None:
-                now = time.monotonic()
-                next_attempt = self._backoff.next_attempt
-                if now < next_attempt:
-                    self._pause(next_attempt - now if wait is None
-                                else min(next_attempt - now, wait))
-                else:
-                    self._try_reopen(now)
-                if timeout == 0 and self._ser is None:
-                    return None
-                continue
-            data = self._read_port(ser, wait)
-            if data:
-                self._pending.extend(self._parser.feed(data))
-                self._sync_counts()
-            elif timeout == 0:
-                return None
-        return self._pending.popleft()
-
-    def _read_port(self, ser: pyserial.Serial, wait: float | None) -> bytes:
-        """What the port holds within ``wait`` s (None: until it holds something), or
-        b"" on timeout, on close() and when the port failed (then it is lost, see
-        :meth:`_lose`). Python retries EINTR itself (PEP 475).
-        """
-        fd = ser.fd
-        try:
-            ready, _, _ = select.select([fd, self._abort_r], [], [], wait)
-            if fd not in ready:               # timed out, or close() wrote the abort pipe
-                return b""
-            data = os.read(fd, _READ_BYTES)
-        except BlockingIOError:               # readable, then drained: nothing after all
-            return b""
-        except OSError as exc:                # EIO: a pty whose board side closed
-            self._lose(exc)
-            return b""
-        if not data:                          # readable but empty: the device is gone
-            self._lose(DriverIOError("readable but no data (device disconnected?)"))
-        return data
-
-    def _pause(self, seconds: float) -> None:
-        """Wait ``seconds`` before a reopen, or less if close() comes meanwhile."""
-        select.select([self._abort_r], [], [], seconds)
-
-    def _close_internal(self) -> None:
-        """Release the port now, or, if a read is under way in another thread, end it
-        and let it release the port on its way out: closing an fd under a thread
-        blocked on it neither wakes it nor stops it reading whatever file reuses the
-        number next.
-        """
-        with self._io_lock:
-            if self._reading:
-                os.write(self._abort_w, b"x")
-            else:
-                self._release()
-
-    def _release(self) -> None:
-        """Close the port and the abort pipe; a second call does nothing (I/O lock held)."""
-        if self._ser is not None:
-            try:
-                self._ser.close()
-            except (pyserial.SerialException, OSError):
-                pass
-            self._ser = None
-        if self._abort_r >= 0:
-            os.close(self._abort_r)
-            os.close(self._abort_w)
-            self._abort_r = self._abort_w = -1

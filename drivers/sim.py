@@ -31,7 +31,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any, ClassVar, Mapping
 
 import numpy as np
 
@@ -64,9 +64,10 @@ class SimFaults:
     spike_counts: int = 400
     hang_after_s: float | None = None
 
-    KEYS = {"drop_rate": (int, float), "dead_channel": int, "saturated_channel": int,
-            "flag_status": bool, "spike_rate": (int, float), "spike_counts": int,
-            "hang_after_s": (int, float)}
+    KEYS: ClassVar[dict[str, type | tuple[type, ...]]] = {
+        "drop_rate": (int, float), "dead_channel": int, "saturated_channel": int,
+        "flag_status": bool, "spike_rate": (int, float), "spike_counts": int,
+        "hang_after_s": (int, float)}
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any]) -> "SimFaults":
@@ -87,7 +88,9 @@ class SimFaults:
         hang = table.get("hang_after_s")
         if hang is not None and not (math.isfinite(hang) and hang >= 0):
             raise DriverConfigError(f"driver.faults.hang_after_s: {hang!r} is not a time >= 0")
-        return cls(**{k: (float(v) if cls.KEYS[k] == (int, float) else v) for k, v in table.items()})
+        values: dict[str, Any] = {k: (float(v) if cls.KEYS[k] == (int, float) else v)
+                                  for k, v in table.items()}
+        return cls(**values)
 
     def apply(self, counts: np.ndarray, rng: np.random.Generator
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -120,7 +123,8 @@ class SimDriver(Driver):
 
     name = "sim"
     seq_modulus = _SEQ_MODULUS
-    KEYS = {"seed": int, "rate_hz": (int, float), "truth": dict, "model": str,
+    KEYS: dict[str, type | tuple[type, ...]] = {
+        "seed": int, "rate_hz": (int, float), "truth": dict, "model": str,
             "noise_V_rms": (int, float), "realtime": bool, "start_seq": int, "faults": dict}
 
     def __init__(self, *, seed: int = 0, rate_hz: float | None = None,

@@ -207,7 +207,7 @@ def test_a_port_readable_with_no_data_is_lost_and_reopened(link):
             assert collect(drv, 5, limit_s=5.0)
             r, w = os.pipe()
             os.close(w)                       # r: readable, at end of file
-            real, drv._ser.fd = drv._ser.fd, r
+            real, drv._device.fd = drv._device.fd, r
             os.close(real)                    # releases its lock for the reopen
             after = collect(drv, 20)
             events = [e.message for e in drv.pop_events()]
