@@ -22,11 +22,13 @@ SAMPLE_TOPICS = ("/lvdt/raw", "/lvdt/length", "/shoulder/tf", "/shoulder/orienta
 
 
 def sample_messages(seq: int, counts: Sequence[int], status: int, gap: int, t_ns: int,
-                    derived: Any) -> tuple[bytes, bytes, bytes, bytes, bytes]:
+                    derived: Any, delay_ns: int = 0) -> tuple[bytes, bytes, bytes, bytes, bytes]:
     """The payloads of one sample on :data:`SAMPLE_TOPICS`, in that order.
 
     ``derived`` is a :class:`daq.live.Derived`; ``t_ns`` the sample's log time (ns
-    since the epoch), which the transform carries as its ``timestamp``.
+    since the epoch), which the transform carries as its ``timestamp``; ``delay_ns``
+    how much later than that the host read it (``Sample.delay_ns``): the raw message
+    carries the arrival, ``t_ns + delay_ns``, as ``arrival``.
     """
     c1, c2, c3, c4 = (int(c) for c in counts)
     l1, l2, l3, l4 = derived.lengths_mm
@@ -35,10 +37,11 @@ def sample_messages(seq: int, counts: Sequence[int], status: int, gap: int, t_ns
     r1, r2, r3, r4 = derived.residual_mm
     version = derived.calibration_version
     sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    a_sec, a_nsec = divmod(int(t_ns) + int(delay_ns), 1_000_000_000)
     quat = f'{{"x":{qx!r},"y":{qy!r},"z":{qz!r},"w":{qw!r}}}'
     return (
         f'{{"seq":{seq},"counts":[{c1},{c2},{c3},{c4}],"status":{int(status)},'
-        f'"gap":{int(gap)}}}'.encode(),
+        f'"gap":{int(gap)},"arrival":{{"sec":{a_sec},"nsec":{a_nsec}}}}}'.encode(),
         f'{{"seq":{seq},"lengths_mm":[{l1!r},{l2!r},{l3!r},{l4!r}]}}'.encode(),
         f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"parent_frame_id":"base",'
         f'"child_frame_id":"end_plate","translation":{{"x":0.0,"y":0.0,"z":0.0}},'

@@ -50,6 +50,10 @@ RAW = {
                    "description": "bit i-1 set: channel i reports a fault"},
         "gap": {"type": "integer", "minimum": 0,
                 "description": "samples missing just before this one"},
+        "arrival": dict(_TIME, description="when the daemon read it (absent from simulated "
+                                           "files); the log time is the board's sample "
+                                           "instant, estimated from seq and the arrivals "
+                                           "(drivers/clock.py)"),
     },
     "required": ["seq", "counts", "status", "gap"],
     "additionalProperties": False,

@@ -18,11 +18,12 @@ SCHEMAS = {ch.topic: ch.schema for ch in CHANNELS}
 finite = st.floats(allow_nan=False, allow_infinity=False)
 
 
-def reference(seq, counts, status, gap, t_ns, d) -> list[bytes]:
+def reference(seq, counts, status, gap, t_ns, d, delay_ns=0) -> list[bytes]:
     """The same five payloads as dicts through json.dumps (how they were written before)."""
     quat = dict(zip("xyzw", d.quaternion))
     payloads = [
-        {"seq": seq, "counts": [int(c) for c in counts], "status": status, "gap": gap},
+        {"seq": seq, "counts": [int(c) for c in counts], "status": status, "gap": gap,
+         "arrival": time_obj(t_ns + delay_ns)},
         {"seq": seq, "lengths_mm": d.lengths_mm},
         {"timestamp": time_obj(t_ns), "parent_frame_id": "base", "child_frame_id": "end_plate",
          "translation": {"x": 0.0, "y": 0.0, "z": 0.0}, "rotation": quat},
@@ -37,15 +38,15 @@ def reference(seq, counts, status, gap, t_ns, d) -> list[bytes]:
 @settings(max_examples=300, deadline=None)
 @given(seq=st.integers(0, 65535), counts=st.lists(st.integers(0, 4095), min_size=4, max_size=4),
        status=st.integers(0, 255), gap=st.integers(0, 10**6),
-       t_ns=st.integers(1, 2**63 - 1),
+       t_ns=st.integers(1, 2**62), delay_ns=st.integers(0, 2**62),
        floats=st.lists(finite, min_size=16, max_size=16), converged=st.booleans(),
        version=st.one_of(st.none(), st.integers(1, 9999)))
 def test_bytes_equal_the_json_module_for_any_finite_values(seq, counts, status, gap, t_ns,
-                                                           floats, converged, version):
+                                                           delay_ns, floats, converged, version):
     d = Derived(floats[0:4], floats[4:8], floats[8:11], floats[11], floats[12:16], converged,
                 version)
-    assert list(sample_messages(seq, counts, status, gap, t_ns, d)) == \
-        reference(seq, counts, status, gap, t_ns, d)
+    assert list(sample_messages(seq, counts, status, gap, t_ns, d, delay_ns)) == \
+        reference(seq, counts, status, gap, t_ns, d, delay_ns)
 
 
 def test_derived_values_give_schema_valid_json(model, tmp_path):
@@ -53,8 +54,9 @@ def test_derived_values_give_schema_valid_json(model, tmp_path):
     cal = load_active_calibration(tmp_path / "none", model)
     values, _ = derive(cal, counts)
     for k, (c, d) in enumerate(zip(counts, values)):
-        messages = sample_messages(k, c, 0, 0, 1_765_700_000_123_456_789, d)
-        assert list(messages) == reference(k, c, 0, 0, 1_765_700_000_123_456_789, d)
+        messages = sample_messages(k, c, 0, 0, 1_765_700_000_123_456_789, d, 1_234_567 * k)
+        assert list(messages) == reference(k, c, 0, 0, 1_765_700_000_123_456_789, d,
+                                           1_234_567 * k)
         for topic, data in zip(SAMPLE_TOPICS, messages):
             doc = json.loads(data)
             jsonschema.validate(doc, SCHEMAS[topic])
