@@ -1,15 +1,16 @@
-"""The acquisition loop: driver -> live values -> recorder, one sample at a time.
+"""The acquisition loop: driver -> listeners, one sample at a time.
 
 One thread reads the driver at the board's rate (the driver's ``read`` blocks until
 a frame arrives), swaps in a new calibration between two samples when one is
-pending, tags the sample with the calibration in force, updates the live state and
-offers the sample to the recorder's queue, which never blocks. (Lengths, orientation
-and consistency are derived from the tagged samples in vectorised batches by the
-recorder, and on demand for ``status``/``tail``: :mod:`daq.live`.) It
-pings the systemd watchdog itself on every pass, so a loop stuck in a driver read
-stops the pings and systemd restarts the service. Driver events (reconnects, bus
-errors), gaps in the board's sequence and CRC errors go to the log and, while
-recording, to ``/daq/log``.
+pending, tags the sample with the calibration in force and hands the one
+:class:`~daq.listeners.TaggedSample` to every subscribed listener (the live state,
+the recorder, the calibration worker, ...: :mod:`daq.listeners`), none of which may
+block. (Lengths, orientation and consistency are derived from the tagged samples in
+vectorised batches by the recorder, and on demand for ``status``/``tail``:
+:mod:`daq.live`.) It pings the systemd watchdog itself on every pass, so a loop
+stuck in a driver read stops the pings and systemd restarts the service. Driver
+events (reconnects, bus errors), gaps in the board's sequence and CRC errors go to
+the log and to every listener (the recorder puts them on ``/daq/log``).
 """
 
 from __future__ import annotations
@@ -17,12 +18,12 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 from drivers.base import Driver, DriverIOError
 
-from .live import ActiveCalibration, CalibrationSwitch, LiveState
-from .recorder import Recorder
+from .listeners import CalibrationChange, Listener, LogEvent, TaggedSample
+from .live import ActiveCalibration, CalibrationSwitch
 
 __all__ = ["AcquisitionLoop"]
 
@@ -41,21 +42,24 @@ class AcquisitionLoop:
         Open driver; the loop reads it but does not close it.
     switch : CalibrationSwitch
         The calibration in force; each sample is tagged with it.
-    live : LiveState
-    recorder : Recorder
+    listeners : iterable of Listener
+        The first subscribers (more come and go with :meth:`add_listener`).
     watchdog : callable
         Called on every pass (``Notifier.watchdog``; it rate-limits itself).
     read_timeout : float
         Seconds a read may wait before the loop passes again (pings, swaps).
     """
 
-    def __init__(self, driver: Driver, switch: CalibrationSwitch, live: LiveState,
-                 recorder: Recorder,
+    def __init__(self, driver: Driver, switch: CalibrationSwitch,
+                 listeners: Iterable[Listener] = (),
                  watchdog: Callable[[], Any] = lambda: None, read_timeout: float = 0.25) -> None:
         self.driver = driver
         self.switch = switch
-        self.live = live
-        self.recorder = recorder
+        # replaced, never mutated: the loop reads the tuple once a pass without a lock
+        self._listeners: tuple[Listener, ...] = tuple(listeners)
+        self._subscribe_lock = threading.Lock()
+        self.listener_errors = 0
+        self._failing: set[str] = set()    # listeners whose error was logged once
         self.watchdog = watchdog
         self.read_timeout = read_timeout
         self.first_sample = threading.Event()
@@ -89,15 +93,46 @@ class AcquisitionLoop:
     def alive(self) -> bool:
         return self._thread.is_alive()
 
+    def add_listener(self, listener: Listener) -> None:
+        """Subscribe ``listener`` from the next sample on (from any thread)."""
+        with self._subscribe_lock:
+            self._listeners = (*self._listeners, listener)
+
+    def remove_listener(self, listener: Listener) -> None:
+        """Unsubscribe ``listener``; it gets nothing after the current pass."""
+        with self._subscribe_lock:
+            self._listeners = tuple(x for x in self._listeners if x is not listener)
+
+    @property
+    def listeners(self) -> tuple[Listener, ...]:
+        return self._listeners
+
     def swap_calibration(self, cal: ActiveCalibration) -> None:
         """Use ``cal`` from the next sample on; it is logged when it takes effect."""
         self.switch.swap(cal)
 
     def event(self, level: str, message: str, t_wall_ns: int | None = None) -> None:
-        """Log an event and put it on ``/daq/log`` of the open session."""
+        """Log an event and hand it to every listener (``/daq/log`` of the open
+        session); from any thread."""
         log.log(logging.getLevelName(level.upper()) if level != "fatal" else logging.CRITICAL,
                 message)
-        self.recorder.log(level, message, t_wall_ns)
+        self._publish_event(LogEvent(level, message, t_wall_ns or time.time_ns()))
+
+    def _publish_event(self, ev: LogEvent) -> None:
+        for listener in self._listeners:
+            try:
+                listener.on_event(ev)
+            except Exception as exc:  # noqa: BLE001 - one bad listener must not stop the rest
+                self._listener_failed(listener, exc)
+
+    def _listener_failed(self, listener: Listener, exc: Exception) -> None:
+        """Count a listener's exception; log it (with its traceback) once per listener."""
+        self.listener_errors += 1
+        if listener.name not in self._failing:
+            self._failing.add(listener.name)
+            log.error("listener %s failed (%s: %s); it keeps being called, further "
+                      "failures are only counted", listener.name, type(exc).__name__, exc,
+                      exc_info=exc)
 
     def _run(self) -> None:
         backoff = 0.1
@@ -129,10 +164,15 @@ class AcquisitionLoop:
         cal = self.switch.take_swap()
         if cal is not None:               # the recorder puts it on /daq/log, in sample order
             log.info("calibration %s now in force (%s)", cal.label, cal.source)
-            self.recorder.calibration_changed(cal.version, cal.json_text, cal.label)
+            change = CalibrationChange(cal, time.time_ns())
+            for listener in self._listeners:
+                try:
+                    listener.on_calibration(change)
+                except Exception as exc:  # noqa: BLE001 - see _listener_failed
+                    self._listener_failed(listener, exc)
         sample = self.driver.read(self.read_timeout)
         for ev in self.driver.pop_events():
-            self.recorder.log(ev.level, ev.message, ev.t_wall_ns)
+            self._publish_event(LogEvent(ev.level, ev.message, ev.t_wall_ns))
         now = time.monotonic_ns()
         if now >= self._next_check_ns:
             self._check_counters()
@@ -148,8 +188,12 @@ class AcquisitionLoop:
         if self._quiet_warned:
             self._quiet_warned = False
             self.event("info", "samples flowing again")
-        self.live.update(sample, self.switch.current)
-        self.recorder.offer(sample, self.switch.current)
+        item = TaggedSample(sample, self.switch.current)
+        for listener in self._listeners:
+            try:
+                listener.on_sample(item)
+            except Exception as exc:  # noqa: BLE001 - see _listener_failed
+                self._listener_failed(listener, exc)
         if sample.gap:
             self.event("warning", f"gap: {sample.gap} sample(s) missing before seq {sample.seq}",
                        sample.t_wall_ns)

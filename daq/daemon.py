@@ -217,7 +217,7 @@ class Daemon:
         self.switch = CalibrationSwitch(self.calibration)
         self.recorder = Recorder(paths.sessions_dir, cfg.session, self._session_context,
                                  rate_hz=driver.rate_hz)
-        self.loop = AcquisitionLoop(driver, self.switch, self.live, self.recorder,
+        self.loop = AcquisitionLoop(driver, self.switch, (self.live, self.recorder),
                                     watchdog=self.notifier.watchdog)
         self.recorder.start_thread()
         self.loop.start()

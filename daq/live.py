@@ -34,6 +34,8 @@ from calib.model import Geometry, ShoulderModel, default_model, load_file
 from calib.sensors import lengths_from_counts
 from calib.store import CalibrationStore
 
+from .listeners import Listener, TaggedSample
+
 __all__ = ["ActiveCalibration", "Derived", "derive", "CalibrationSwitch", "LiveState",
            "load_active_calibration", "load_base_model"]
 
@@ -192,10 +194,10 @@ class CalibrationSwitch:
         return cal
 
 
-class LiveState:
+class LiveState(Listener):
     """The newest sample, the calibration it was taken under, the achieved rate.
 
-    The loop calls :meth:`update` per sample (a few assignments under a lock); the
+    A listener of the loop: :meth:`on_sample` is a few assignments under a lock; the
     live values are derived when someone asks (:meth:`snapshot`, for ``daqctl tail``
     and ``status``), in the asking thread, so watching costs the loop nothing.
     """
@@ -208,11 +210,13 @@ class LiveState:
         self._cache: tuple[Any, Derived] | None = None
         self.samples = 0
 
-    def update(self, sample: Any, cal: ActiveCalibration) -> None:
+    name = "live"
+
+    def on_sample(self, item: TaggedSample) -> None:
         with self._lock:
-            self._sample = sample
-            self._cal = cal
-            self._times.append(sample.t_mono_ns)
+            self._sample = item.sample
+            self._cal = item.cal
+            self._times.append(item.sample.t_mono_ns)
             self.samples += 1
 
     def rate_hz(self) -> float:

@@ -1,8 +1,8 @@
-"""The recorder: a bounded queue between the acquisition loop and a session-writer thread.
+"""The recorder: a listener of the acquisition loop with a session-writer thread.
 
-The loop never waits on disk: :meth:`Recorder.offer` appends to a bounded deque and a
-full one drops the sample, counts it and says so on ``/daq/log`` (an overflow is never
-hidden). The writer thread owns the :class:`~daq.session.SessionWriter`. Every
+The loop never waits on disk: :meth:`Recorder.on_sample` puts the tagged sample in a
+bounded :class:`~daq.listeners.Mailbox` and a full one drops the sample, counts it
+and says so on ``/daq/log`` (an overflow is never hidden). The writer thread owns the :class:`~daq.session.SessionWriter`. Every
 ``chunk_seconds`` it takes what is queued, derives the live values of those samples
 in one vectorised call per calibration (:func:`daq.live.derive`), writes samples,
 events and calibration changes in the order the loop produced them, and closes the
@@ -16,17 +16,19 @@ import dataclasses
 import logging
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Union
+
+import numpy as np
 
 from .config import SessionSettings
 from .errors import DaqError
+from .listeners import CalibrationChange, Listener, LogEvent, Mailbox, TaggedSample
 from .live import ActiveCalibration, derive
 from .session import SessionContext, SessionInfo, SessionWriter, SplitPolicy, check_name
 
-__all__ = ["Recorder", "RecordError", "RecordRequest"]
+__all__ = ["Recorder", "RecordError", "RecordRequest", "TopicMessage"]
 
 log = logging.getLogger(__name__)
 
@@ -44,13 +46,27 @@ class RecordRequest:
     split: SplitPolicy | None = None
 
 
-_STOP = "stop"
-_SAMPLE = "sample"
-_LOG = "log"
-_CALIB = "calib"
+@dataclass(frozen=True, slots=True)
+class TopicMessage:
+    """A message for an on-demand channel of the open session (``/calibration/progress``)."""
+
+    topic: str
+    payload: dict[str, Any]
+    t_wall_ns: int
 
 
-class Recorder:
+@dataclass(frozen=True, slots=True)
+class _Stop:
+    """Finish the session; ``done`` is set once the file is complete."""
+
+    done: threading.Event
+
+
+#: What the recorder's queue carries, in the order the loop produced it.
+_Item = Union[TaggedSample, LogEvent, CalibrationChange, TopicMessage, _Stop]
+
+
+class Recorder(Listener):
     """Queue plus writer thread; one session at a time.
 
     Parameters
@@ -71,11 +87,9 @@ class Recorder:
                  context: Callable[[], SessionContext], rate_hz: float = 20.0) -> None:
         self.sessions_dir = sessions_dir
         self.half_period_ns = int(0.5e9 / rate_hz)
+        self._q: Mailbox[_Item] = Mailbox(settings.queue_samples)
         self.settings = settings
         self._context = context
-        # deque: append and popleft are atomic, and cost the loop one C call (a
-        # queue.Queue put is a Condition, a lock and a notify in Python, per sample)
-        self._q: deque[tuple] = deque()
         self._lock = threading.Lock()          # guards _writer and the session fields
         self._writer: SessionWriter | None = None
         self._duration_ns: int | None = None
@@ -83,7 +97,6 @@ class Recorder:
         self._first_mono: int | None = None
         self._last_pose: tuple[ActiveCalibration, Any] | None = None   # warm start
         self.recording = False                 # read by the loop without the lock
-        self.overflows = 0                     # samples dropped, over the daemon's life
         self._overflows_logged = 0
         self.last_session: SessionInfo | None = None
         self.last_error: str | None = None
@@ -91,28 +104,44 @@ class Recorder:
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._run, name="session-writer", daemon=True)
 
-    # -- the loop's side (never blocks) -----------------------------------------------------
-    def offer(self, sample: Any, cal: ActiveCalibration) -> None:
-        """Queue a sample (and the calibration it was taken under) for the open
-        session; drop and count it if the queue is full."""
-        if self.recording:
-            self._put((_SAMPLE, sample, cal))
+    name = "recorder"
 
-    def log(self, level: str, message: str, t_wall_ns: int | None = None) -> None:
+    @property
+    def settings(self) -> SessionSettings:
+        return self._settings
+
+    @settings.setter
+    def settings(self, value: SessionSettings) -> None:
+        """New settings (SIGHUP) apply to new sessions, and the queue bound at once."""
+        self._settings = value
+        self._q.capacity = value.queue_samples
+
+    @property
+    def overflows(self) -> int:
+        """Items dropped because the queue was full, over the daemon's life."""
+        return self._q.overflows
+
+    # -- the loop's side (never blocks) -----------------------------------------------------
+    def on_sample(self, item: TaggedSample) -> None:
+        """Queue a sample for the open session; drop and count it if the queue is full."""
+        if self.recording:
+            self._q.put(item)
+
+    def on_event(self, event: LogEvent) -> None:
         """An event for ``/daq/log`` of the open session (dropped when not recording)."""
         if self.recording:
-            self._put((_LOG, level, message, t_wall_ns or time.time_ns()))
+            self._q.put(event)
 
-    def calibration_changed(self, version: int | None, json_text: str, label: str) -> None:
+    def on_calibration(self, change: CalibrationChange) -> None:
         """Attach a calibration that came into force, in sample order."""
         if self.recording:
-            self._put((_CALIB, version, json_text, label, time.time_ns()))
+            self._q.put(change)
 
-    def _put(self, item: tuple) -> None:
-        if len(self._q) >= self.settings.queue_samples:
-            self.overflows += 1
-        else:
-            self._q.append(item)
+    def publish(self, message: TopicMessage) -> None:
+        """Put a message on its topic in the open session (from any thread; dropped and
+        counted like a sample when the queue is full, dropped when not recording)."""
+        if self.recording:
+            self._q.put(message)
 
     # -- control ----------------------------------------------------------------------------
     def start_thread(self) -> None:
@@ -169,7 +198,7 @@ class Recorder:
                 raise RecordError("not recording")
         self.recording = False
         done = threading.Event()
-        self._q.append((_STOP, done))          # past the bound: it is not a sample
+        self._q.put_always(_Stop(done))        # past the bound: it is not a sample
         self._wake.set()
         if not done.wait(timeout):
             raise RecordError(f"the session writer did not finish within {timeout:g} s")
@@ -215,26 +244,28 @@ class Recorder:
             self._wake.wait(self.settings.chunk_seconds
                             if self.recording or self._q else None)
             self._wake.clear()
-            items = [self._q.popleft() for _ in range(len(self._q))]
+            items = self._q.drain()
             with self._lock:
                 try:
                     self._handle(items)
                 except Exception as exc:  # noqa: BLE001 - a full disk must not kill the thread
                     self._fail(exc)
                     for item in items:
-                        if item[0] == _STOP:
-                            item[1].set()
+                        if isinstance(item, _Stop):
+                            item.done.set()
 
-    def _handle(self, items: list[tuple]) -> None:
-        batch: list[tuple] = []
+    def _handle(self, items: list[_Item]) -> None:
+        batch: list[TaggedSample] = []
         for item in items:
-            if item[0] == _SAMPLE and (not batch or batch[-1][2] is item[2]):
+            if isinstance(item, TaggedSample):
+                if batch and batch[-1].cal is not item.cal:
+                    self._write_samples(batch)
+                    batch = []
                 batch.append(item)
                 continue
             self._write_samples(batch)
-            batch = [item] if item[0] == _SAMPLE else []
-            if item[0] != _SAMPLE:
-                self._handle_other(item)
+            batch = []
+            self._handle_other(item)
         self._write_samples(batch)
         w = self._writer
         if w is None:
@@ -252,14 +283,14 @@ class Recorder:
             w.write_log("warning", f"writer queue overflow: {n} sample(s) dropped "
                                    f"(slow disk?)", time.time_ns())
 
-    def _write_samples(self, batch: list[tuple]) -> None:
+    def _write_samples(self, batch: list[TaggedSample]) -> None:
         """Samples taken under one calibration: derive at once, write in order."""
         if not batch or self._writer is None:
             return
-        samples = [item[1] for item in batch]
-        cal = batch[0][2]
+        samples = [item.sample for item in batch]
+        cal = batch[0].cal
         start = self._last_pose[1] if self._last_pose and self._last_pose[0] is cal else None
-        values, last = derive(cal, [s.counts for s in samples], start)
+        values, last = derive(cal, np.array([s.counts for s in samples]), start)
         self._last_pose = (cal, last)
         for sample, derived in zip(samples, values):
             w = self._writer
@@ -272,23 +303,26 @@ class Recorder:
                 return
             w.write_sample(sample, derived)
 
-    def _handle_other(self, item: tuple) -> None:
+    def _handle_other(self, item: LogEvent | CalibrationChange | TopicMessage | _Stop) -> None:
         w = self._writer
-        if item[0] == _STOP:
+        if isinstance(item, _Stop):
             if w is not None:
                 self._finish("complete")
-            item[1].set()
+            item.done.set()
         elif w is None:
             return                            # left in the queue after a duration stop
-        elif item[0] == _LOG:
-            w.write_log(item[1], item[2], item[3])
-        elif item[0] == _CALIB:
-            _, version, text, label, t = item
-            w.write_calibration(version, text, t)
-            w.write_log("info", f"calibration {label} in force from here on", t)
+        elif isinstance(item, LogEvent):
+            w.write_log(item.level, item.message, item.t_wall_ns)
+        elif isinstance(item, TopicMessage):
+            w.write_message(item.topic, item.t_wall_ns, item.payload)
+        else:
+            cal, t = item.cal, item.t_wall_ns
+            w.write_calibration(cal.version, cal.json_text, t)
+            w.write_log("info", f"calibration {cal.label} in force from here on", t)
 
     def _finish(self, status: str) -> None:
         w = self._writer
+        assert w is not None, "_finish without an open session"
         self._writer = None
         self.recording = False
         self._log_overflows(w)                 # drops up to the end count in this session

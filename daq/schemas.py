@@ -15,7 +15,7 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["Channel", "CHANNELS", "TOPICS", "LOG_LEVELS", "schema_bytes", "time_obj"]
+__all__ = ["Channel", "CHANNELS", "ON_DEMAND_CHANNELS", "TOPICS", "LOG_LEVELS", "schema_bytes", "time_obj"]
 
 _TIME = {
     "type": "object",
@@ -133,6 +133,42 @@ LOG = {
     "required": ["timestamp", "level", "message", "name", "file", "line"],
 }
 
+PROGRESS = {
+    "title": "daq.CalibrationProgress",
+    "description": "The calibration worker's progress, at least once a second while a "
+                   "'daqctl recalibrate --live' job runs, and its final record.",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "job": {"type": "string", "description": "the job's id"},
+        "state": {"type": "string",
+                  "enum": ["running", "deciding", "accepted", "refused", "cancelled",
+                           "failed"]},
+        "elapsed_s": {"type": "number", "minimum": 0},
+        "usable_poses": {"type": "integer", "minimum": 0,
+                         "description": "samples usable as poses so far"},
+        "kept_poses": {"type": "integer", "minimum": 0,
+                       "description": "the bounded, informative subset kept for the fit"},
+        "target_sigma": {"type": "number", "minimum": 0,
+                         "description": "1-sigma every fitted parameter must reach (mm)"},
+        "parameters": {
+            "type": "array",
+            "items": {"type": "object",
+                      "properties": {"name": {"type": "string"},
+                                     "sigma": {"type": ["number", "null"],
+                                               "description": "predicted 1-sigma; null "
+                                                              "while not identified"},
+                                     "unit": {"type": "string"}},
+                      "required": ["name", "sigma", "unit"]}},
+        "coverage": {"type": "number", "minimum": 0, "maximum": 1,
+                     "description": "fraction of the tilt/swivel workspace cells visited"},
+        "next_move": {"type": "string", "description": "where to move next, in words"},
+        "message": {"type": "string", "description": "the decision, once made"},
+    },
+    "required": ["timestamp", "job", "state", "elapsed_s", "usable_poses", "kept_poses",
+                 "target_sigma", "parameters", "coverage", "next_move"],
+}
+
 
 @dataclass(frozen=True)
 class Channel:
@@ -143,7 +179,7 @@ class Channel:
 
     @property
     def schema_name(self) -> str:
-        return self.schema["title"]
+        return str(self.schema["title"])
 
 
 #: Channels in the order they are registered in every session file.
@@ -155,7 +191,11 @@ CHANNELS: tuple[Channel, ...] = (
     Channel("/shoulder/consistency", CONSISTENCY),
     Channel("/daq/log", LOG),
 )
-TOPICS = {c.topic: c for c in CHANNELS}
+#: Channels registered in a session file only once something is written on them.
+ON_DEMAND_CHANNELS: tuple[Channel, ...] = (
+    Channel("/calibration/progress", PROGRESS),
+)
+TOPICS = {c.topic: c for c in CHANNELS + ON_DEMAND_CHANNELS}
 
 
 def schema_bytes(channel: Channel) -> bytes:

@@ -38,7 +38,7 @@ from mcap.writer import CompressionType, Writer
 from . import __version__
 from .errors import DaqError
 from .payloads import SAMPLE_TOPICS, sample_messages
-from .schemas import CHANNELS, LOG_LEVELS, schema_bytes, time_obj
+from .schemas import CHANNELS, LOG_LEVELS, TOPICS, schema_bytes, time_obj
 
 __all__ = ["SessionError", "SessionInfo", "StateLock", "SplitPolicy", "SessionWriter", "RecoverResult",
            "check_name", "new_session_id", "list_sessions", "load_info", "find_session",
@@ -442,6 +442,17 @@ class SessionWriter:
         self._add("/daq/log", t_ns, {"timestamp": time_obj(t_ns),
                                      "level": LOG_LEVELS.get(level, 0), "message": message,
                                      "name": name, "file": "", "line": 0})
+
+    def write_message(self, topic: str, t_ns: int, payload: dict[str, Any]) -> None:
+        """A message on an on-demand channel (``schemas.ON_DEMAND_CHANNELS``), which is
+        registered in the open part when its first message comes."""
+        if topic not in self._channel_ids:
+            ch = TOPICS[topic]
+            sid = self._writer.register_schema(ch.schema_name, SchemaEncoding.JSONSchema,
+                                               schema_bytes(ch))
+            self._channel_ids[topic] = self._writer.register_channel(topic, MessageEncoding.JSON,
+                                                                     sid)
+        self._add(topic, t_ns, payload)
 
     def write_calibration(self, version: int | None, text: str, t_ns: int) -> None:
         """Attach a calibration that came into force during the session."""

@@ -10,6 +10,7 @@ from mcap.reader import make_reader
 
 from calib.model import default_model
 from daq.config import SessionSettings
+from daq.listeners import CalibrationChange, TaggedSample
 from daq.live import ActiveCalibration
 from daq.recorder import Recorder, RecordRequest
 from daq.session import SessionContext
@@ -40,7 +41,7 @@ def test_stuck_writer_never_blocks_the_loop_and_overflows_are_logged(tmp_path):
     with r._lock:                            # the writer is stuck (a disk that hangs)
         t0 = time.monotonic()
         for s in samples(50):
-            r.offer(s, BLUEPRINT)            # returns at once, full or not
+            r.on_sample(TaggedSample(s, BLUEPRINT))     # returns at once, full or not
         assert time.monotonic() - t0 < 1.0
         assert r.overflows == 40
     done = r.stop()
@@ -55,10 +56,10 @@ def test_calibration_switches_between_two_samples(tmp_path):
     info = r.start(RecordRequest(name="swap"))
     batch = samples(20)
     for s in batch[:7]:
-        r.offer(s, BLUEPRINT)
-    r.calibration_changed(1, V1.json_text, "v1")
+        r.on_sample(TaggedSample(s, BLUEPRINT))
+    r.on_calibration(CalibrationChange(V1, time.time_ns()))
     for s in batch[7:]:
-        r.offer(s, V1)
+        r.on_sample(TaggedSample(s, V1))
     r.stop()
     msgs = read(tmp_path / info.files[0])
     versions = [m["calibration_version"] for m in msgs["/shoulder/consistency"]]
@@ -73,7 +74,7 @@ def test_duration_keeps_duration_times_rate_samples(tmp_path):
     r = recorder(tmp_path)
     r.start(RecordRequest(name="timed", duration_s=1.0))
     for s in samples(40):                    # 2 s of samples, 50 ms apart
-        r.offer(s, BLUEPRINT)
+        r.on_sample(TaggedSample(s, BLUEPRINT))
     deadline = time.monotonic() + 10
     while r.status()["recording"]:
         assert time.monotonic() < deadline
@@ -110,3 +111,27 @@ def test_warm_started_batches_match_the_cold_solution_and_the_truth():
     assert all(d.converged for d in jumped)
     assert np.allclose([d.consistency_mm for d in jumped],
                        [d.consistency_mm for d in cold[:10]], atol=1e-6)
+
+
+def test_a_progress_message_lands_on_its_own_channel_with_its_schema(tmp_path):
+    import jsonschema
+
+    from daq.recorder import TopicMessage
+    from daq.schemas import TOPICS
+    r = recorder(tmp_path)
+    info = r.start(RecordRequest(name="progress"))
+    for s in samples(5):
+        r.on_sample(TaggedSample(s, BLUEPRINT))
+    payload = {"timestamp": {"sec": 1, "nsec": 0}, "job": "j1", "state": "running",
+               "elapsed_s": 1.0, "usable_poses": 5, "kept_poses": 5, "target_sigma": 0.05,
+               "parameters": [{"name": "d03", "sigma": 0.4, "unit": "mm"}],
+               "coverage": 0.1, "next_move": "tilt forward"}
+    r.publish(TopicMessage("/calibration/progress", payload, time.time_ns()))
+    r.stop()
+    with open(tmp_path / info.files[0], "rb") as f:
+        got = [(s.name, m.data) for s, ch, m in make_reader(f).iter_messages(
+            topics=["/calibration/progress"])]
+    assert [json.loads(d) for _, d in got] == [payload]
+    assert got[0][0] == "daq.CalibrationProgress"
+    jsonschema.Draft202012Validator(TOPICS["/calibration/progress"].schema).validate(payload)
+    r.shutdown()
