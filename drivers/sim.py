@@ -12,7 +12,9 @@ than that sample's latency.
 ``[driver]`` keys: ``seed`` (0), ``rate_hz`` (the model's), ``truth`` (a table of
 spec parameter names -> true values, a replaced sensor), ``model`` (a model TOML path;
 default the blueprint), ``noise_V_rms`` (the model's), ``realtime`` (true; false
-streams as fast as read() is called), ``start_seq`` (0) and ``faults``:
+streams as fast as read() is called), ``speed`` (1: with ``realtime``, the stream runs
+this many times faster than real time; the samples are the same), ``start_seq`` (0)
+and ``faults``:
 
 ========================  ==================================================================
 ``drop_rate``             probability a sample is lost (seq still advances)
@@ -125,13 +127,14 @@ class SimDriver(Driver):
     seq_modulus = _SEQ_MODULUS
     KEYS: dict[str, type | tuple[type, ...]] = {
         "seed": int, "rate_hz": (int, float), "truth": dict, "model": str,
-            "noise_V_rms": (int, float), "realtime": bool, "start_seq": int, "faults": dict}
+            "noise_V_rms": (int, float), "realtime": bool, "speed": (int, float),
+            "start_seq": int, "faults": dict}
 
     def __init__(self, *, seed: int = 0, rate_hz: float | None = None,
                  truth: Mapping[str, float] | None = None,
                  model: "ShoulderModel | str | None" = None,
-                 noise_V_rms: float | None = None, realtime: bool = True, start_seq: int = 0,
-                 faults: SimFaults | None = None) -> None:
+                 noise_V_rms: float | None = None, realtime: bool = True, speed: float = 1.0,
+                 start_seq: int = 0, faults: SimFaults | None = None) -> None:
         from calib.model import default_model, load_file
         from calib.simulate import SimulatedShoulder
 
@@ -145,6 +148,7 @@ class SimDriver(Driver):
         self.seed = seed
         self.faults = faults or SimFaults()
         self.realtime = realtime
+        self.speed = float(speed)
         self._rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EED]))
         self._seq0 = start_seq
         self._block = max(1, min(_BLOCK_MAX, int(_BLOCK_S * self._shoulder.rate_hz)))
@@ -168,6 +172,9 @@ class SimDriver(Driver):
         noise = config.get("noise_V_rms")
         if noise is not None and not (math.isfinite(noise) and noise >= 0):
             raise DriverConfigError(f"driver.noise_V_rms: {noise!r} is not a voltage >= 0")
+        speed = config.get("speed", 1.0)
+        if not (math.isfinite(speed) and 0 < speed <= 1000):
+            raise DriverConfigError(f"driver.speed: {speed!r} is not a factor in (0, 1000]")
         if not 0 <= config.get("start_seq", 0) < _SEQ_MODULUS:
             raise DriverConfigError(f"driver.start_seq: {config['start_seq']!r} outside 0..65535")
         truth = config.get("truth", {})
@@ -184,12 +191,13 @@ class SimDriver(Driver):
         except ModelError as exc:
             raise DriverConfigError(f"driver.truth: {exc}") from None
         return cls(seed=config.get("seed", 0), rate_hz=rate, truth=truth, model=model,
-                   noise_V_rms=noise, realtime=config.get("realtime", True),
+                   noise_V_rms=noise, realtime=config.get("realtime", True), speed=speed,
                    start_seq=config.get("start_seq", 0), faults=faults)
 
     def describe(self) -> str:
         truth = ",".join(f"{k}={v:g}" for k, v in self.truth.items())
         return (f"sim seed={self.seed} rate={self.rate_hz:g} Hz"
+                + (f" x{self.speed:g}" if self.speed != 1.0 else "")
                 + (f" truth {truth}" if truth else ""))
 
     def _refill(self) -> None:
@@ -232,7 +240,7 @@ class SimDriver(Driver):
             if not self._queue:
                 self._refill()           # before the wait: it delays no sample
             if self.realtime:
-                due = self._t0 + rel
+                due = self._t0 + rel / self.speed
                 now = time.monotonic()
                 if deadline is not None and due > deadline:
                     self._sleep(deadline - now)

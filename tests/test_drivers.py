@@ -173,6 +173,18 @@ def test_sim_streams_the_simulated_shoulder(model):
     assert not np.array_equal(expect[:, 2], blueprint[:, 2])     # the replaced sensor shows
 
 
+def test_sim_speed_streams_the_same_samples_faster(model):
+    with open_driver({"name": "sim", "seed": 7, "speed": 20.0}) as drv:
+        t0 = time.monotonic()
+        got = take(drv, 41)                  # 2 s of stream at 20 Hz
+        took = time.monotonic() - t0
+    assert 0.09 <= took < 1.0                # 2 s / 20 = 0.1 s, not 2 s
+    expect = SimulatedShoulder(model, seed=7).take(41).counts
+    assert np.array_equal(np.array([s.counts for s in got]), expect)
+    with pytest.raises(DriverConfigError, match=r"driver\.speed: 0 "):
+        open_driver({"name": "sim", "speed": 0})
+
+
 def test_sim_is_deterministic_with_faults():
     table = {"name": "sim", "seed": 11, "realtime": False,
              "faults": {"drop_rate": 0.2, "spike_rate": 0.1}}
