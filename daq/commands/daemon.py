@@ -15,8 +15,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .. import colour
 from ..errors import CliError
 from . import config_hint, config_of, positive_float
+from .tail import cmd_tail
 
 __all__ = ["register"]
 
@@ -39,6 +41,10 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                        help="start a new file every S seconds")
     start.add_argument("--split-size", type=positive_float, metavar="MB",
                        help="start a new file every MB megabytes")
+    start.add_argument("--wait", action="store_true",
+                       help="follow the recording to its end with a progress line (elapsed "
+                            "of total, samples, drops); Ctrl-C then stops it and finishes "
+                            "the file")
     start.add_argument("--json", action="store_true", help="print the session as JSON")
     start.set_defaults(func=cmd_record_start)
     stop = rsub.add_parser("stop", help="finish the session being recorded")
@@ -47,11 +53,19 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
 
     t = sub.add_parser("tail", help="live values in the terminal",
                        description="Counts, lengths, orientation and the consistency residual "
-                                   "of the newest sample, refreshed until Ctrl-C.")
+                                   "of the newest sample, with its age and the calibration "
+                                   "in force, until Ctrl-C. On a terminal a full-screen view "
+                                   "updated in place; otherwise one line per new sample. A "
+                                   "sample older than 1 s is marked STALE, and while none "
+                                   "arrive it says 'no samples for N s'.")
     t.add_argument("--interval", type=positive_float, default=0.5, metavar="S",
-                   help="seconds between lines (default 0.5)")
-    t.add_argument("--count", type=int, metavar="N", help="stop after N lines")
-    t.add_argument("--json", action="store_true", help="one JSON object a line")
+                   help="seconds between refreshes (default 0.5)")
+    t.add_argument("--count", type=int, metavar="N", help="stop after N samples")
+    t.add_argument("--plain", action="store_true",
+                   help="one line per sample even on a terminal")
+    t.add_argument("--json", action="store_true",
+                   help="one JSON object a line: the live snapshot, or {\"no_samples_s\": N} "
+                        "while none arrive")
     t.set_defaults(func=cmd_tail)
 
     rl = sub.add_parser("reload", help="make the daemon load the active calibration now")
@@ -162,8 +176,78 @@ def cmd_record_start(args: argparse.Namespace) -> int:
         kw["split_duration_s"] = args.split_duration
     if args.split_size is not None:
         kw["split_size_mb"] = args.split_size
-    _print_session(_call(args, "record_start", **kw), args.json, "recording")
+    info = _call(args, "record_start", **kw)
+    if args.wait:
+        return _wait_for_end(args, info)
+    _print_session(info, args.json, "recording")
     return 0
+
+
+#: Without a terminal, ``record start --wait`` prints a progress line this often.
+PLAIN_PROGRESS_EVERY_S = 5.0
+
+
+def _progress(rec: dict[str, Any], dropped: int, out: Any) -> str:
+    total = f" of {rec['limit_s']:g}" if rec.get("limit_s") else ""
+    drops = f"{dropped} drop(s)"
+    return (f"{rec['id']}: {rec['duration_s']:.1f}{total} s, {rec['samples']} samples, "
+            + (colour.fault(drops, out) if dropped else drops)
+            + (f", {rec['parts']} parts" if rec.get("parts", 1) > 1 else ""))
+
+
+def _drops(st: dict[str, Any]) -> int:
+    return int(st["drops"]["missing"]) + int(st["drops"]["queue_overflows"])
+
+
+def _wait_for_end(args: argparse.Namespace, info: dict[str, Any]) -> int:
+    """Follow the session ``info`` until it ends (``--duration``, or stopped elsewhere);
+    Ctrl-C stops it. Drops are the daemon's missing samples and queue overflows since it
+    began. The finished session is printed as ``record stop`` prints it."""
+    out = sys.stdout
+    tty = out.isatty() and not args.json
+    st = _call(args, "status")
+    base = _drops(st)
+    if not args.json:
+        print(f"recording session {info['id']} ({info['name']}): {info['path']}"
+              + ("" if tty else "; Ctrl-C stops it"), file=out)
+    last_print = 0.0
+    try:
+        while True:
+            st = _call(args, "status")
+            rec = st["recording"]
+            if not rec.get("recording") or rec.get("id") != info["id"]:
+                break
+            now = time.monotonic()
+            if args.json:
+                pass
+            elif tty:
+                out.write("\r" + _progress(rec, _drops(st) - base, out)
+                          + "  (Ctrl-C stops it)\x1b[K")
+                out.flush()
+            elif now - last_print >= PLAIN_PROGRESS_EVERY_S:
+                last_print = now
+                print(_progress(rec, _drops(st) - base, out), file=out, flush=True)
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        if tty:
+            out.write("\n")
+        _print_session(_call(args, "record_stop", timeout=60.0), args.json, "finished")
+        return 0
+    if tty:
+        out.write("\n")
+    _print_session(_finished(args, info), args.json, "finished")
+    return 0
+
+
+def _finished(args: argparse.Namespace, info: dict[str, Any]) -> dict[str, Any]:
+    """The index entry of a session that ended by itself (as ``sessions list --json``)."""
+    from ..session import SessionError, find_session
+    d = config_of(args).paths.sessions_dir
+    try:
+        return dict(find_session(d, info["id"]).as_json(d))
+    except SessionError as exc:
+        raise CliError(f"session {info['id']} ended, but its index cannot be read: {exc}"
+                       ) from None
 
 
 def cmd_record_stop(args: argparse.Namespace) -> int:
@@ -174,41 +258,6 @@ def cmd_record_stop(args: argparse.Namespace) -> int:
 def cmd_reload(args: argparse.Namespace) -> int:
     r = _call(args, "reload")
     print(f"calibration {r['label']} in force from the next sample")
-    return 0
-
-
-def cmd_tail(args: argparse.Namespace) -> int:
-    from ..control import ControlClient, ControlError, DaemonNotRunning
-    n = 0
-    sock = _socket(args)
-    try:
-        with ControlClient(sock) as c:
-            if not args.json:
-                print(f"{'seq':>6} {'c1':>5} {'c2':>5} {'c3':>5} {'c4':>5} | "
-                      f"{'d1':>7} {'d2':>7} {'d3':>7} {'d4':>7} mm | "
-                      f"{'alpha':>7} {'beta':>6} {'gamma':>7} deg | consist. mm")
-            last_seq = None
-            while args.count is None or n < args.count:
-                v = c.call("live")
-                if "seq" in v and v["seq"] != last_seq:
-                    last_seq = v["seq"]
-                    n += 1
-                    if args.json:
-                        print(json.dumps(v))
-                    else:
-                        print(f"{v['seq']:>6} " + " ".join(f"{x:>5}" for x in v["counts"])
-                              + " | " + " ".join(f"{x:7.2f}" for x in v["lengths_mm"])
-                              + " | " + f"{v['zyz_deg'][0]:7.1f} {v['zyz_deg'][1]:6.1f} "
-                              f"{v['zyz_deg'][2]:7.1f} | {v['consistency_mm']:8.3f}"
-                              + ("" if v["converged"] else "  (not converged)"))
-                    sys.stdout.flush()
-                time.sleep(args.interval)
-    except DaemonNotRunning:
-        raise _not_running(args, sock) from None
-    except ControlError as exc:
-        raise CliError(str(exc)) from None
-    except KeyboardInterrupt:
-        return 0
     return 0
 
 
