@@ -63,13 +63,13 @@ def run(n_starts: int, seed: int) -> list[dict]:
                 res = ml.fit_ml(counts, start, names, starts=starts)
                 out[f"time_{kind}"].append(time.perf_counter() - t0)
                 dz = np.abs(res.x - ref.x) / ref.std
-                same_cost = abs(res.diagnostics["chi2"]["statistic"]
-                                - ref.diagnostics["chi2"]["statistic"]) < 1e-3
+                same_cost = abs(res.diagnostics.chi2.statistic
+                                - ref.diagnostics.chi2.statistic) < 1e-3
                 if res.success and np.all(dz < 0.1):
                     out[kind] += 1
                 elif res.success and same_cost:
                     out[f"twin_{kind}"] += 1
-                if kind == "multi" and res.diagnostics.get("starts_disagree"):
+                if kind == "multi" and res.diagnostics.starts.disagree:
                     out["disagree"] += 1
             print(f"  {spec} +-{off_mm} mm, {gain_rel:.0%}: {k + 1}/{n_starts}",
                   file=sys.stderr, end="\r")

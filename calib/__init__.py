@@ -6,6 +6,7 @@ read. The public names are re-exported here; modules hold one concept each
 :mod:`calib.ml` and is reached through :func:`fit` (``method="ml"``).
 """
 
+from .decision import Decision, Refusal, SigmaLimits, recalibrate
 from .estimate import LOSSES, METHODS, PAPER_POSES, check_counts, fit, identifiability, pose_jacobian
 from .model import (GROUPS, PARAMETER_NAMES, ModelError, Parameterization, ShoulderModel,
                     default_model, load_file, load_string, parse_param_list)
@@ -17,7 +18,8 @@ from .result import STATUS_MESSAGES, CalibResult
 from .simulate import TABLE1_TRUTH, SimulatedSession, SimulatedShoulder, simulate
 
 __all__ = [
-    # the entry point
+    # the decision (gates) and the entry point
+    "recalibrate", "Decision", "Refusal", "SigmaLimits",
     "fit", "identifiability", "pose_jacobian", "check_counts", "METHODS", "LOSSES",
     "PAPER_POSES",
     # model

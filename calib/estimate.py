@@ -13,17 +13,19 @@ method's own identification Jacobian at the starting parameters) and fits on tho
 ``"all"`` fits on every sample; ``None`` is the method's default: the paper's
 procedure for ``paper`` (the 50 poses of largest sigma_min, sections 4.1.3 and 4.2,
 or every sample when there are no more than 50), every sample for ``ml``.
-``result.diagnostics["poses"]`` says which was used.
+``result.diagnostics.poses`` says which was used.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 from types import ModuleType
 from typing import Any, Iterable
 
 import numpy as np
 
+from .diagnostics import PoseChoice
 from .model import ShoulderModel, parse_param_list
 from .observability import IdentifiabilityReport
 from .observability import identifiability as _report
@@ -143,9 +145,9 @@ def fit(counts: Any, model: ShoulderModel, params: str | Iterable[str], *,
     Returns
     -------
     CalibResult
-        ``samples`` is N; ``diagnostics["poses"]`` describes the poses used,
-        ``diagnostics["pose_indices"]`` lists them when selected and
-        ``diagnostics["pose_selection"]`` gives the conditioning the selection reached.
+        ``samples`` is N; ``diagnostics.poses`` describes the poses used (their
+        indices when selected, and the conditioning the selection reached);
+        ``diagnostics.excluded_indices`` numbers the N samples given.
 
     Raises
     ------
@@ -183,17 +185,18 @@ def fit(counts: Any, model: ShoulderModel, params: str | Iterable[str], *,
         result = estimator(c[idx], model, names, loss=loss, **options)
 
     diag = result.diagnostics
-    if "excluded_indices" in diag:
-        diag["excluded_indices"] = idx[np.asarray(diag["excluded_indices"], dtype=int)].tolist()
+    excluded = diag.excluded_indices
+    if excluded is not None:
+        excluded = tuple(int(i) for i in idx[np.asarray(excluded, dtype=int)])
     default = " (method default)" if poses is None else ""
     if selection is None:
-        diag["poses"] = f"all {len(c)} samples{default}"
+        choice = PoseChoice(f"all {len(c)} samples{default}")
     else:
-        diag["poses"] = (f"{len(idx)} of {len(c)} samples selected for the largest "
-                         f"sigma_min{default}")
-        diag["pose_indices"] = idx.tolist()
-        diag["pose_selection"] = {k: v for k, v in selection.to_dict().items()
-                                  if k != "indices"}
+        choice = PoseChoice(
+            f"{len(idx)} of {len(c)} samples selected for the largest sigma_min{default}",
+            indices=tuple(int(i) for i in idx),
+            selection={k: v for k, v in selection.to_dict().items() if k != "indices"})
+    result.diagnostics = dataclasses.replace(diag, excluded_indices=excluded, poses=choice)
     result.samples = len(c)
     return result
 

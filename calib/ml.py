@@ -37,6 +37,8 @@ from scipy import optimize, stats
 from . import kinematics
 from .model import (GAINS, OFFSETS, PARAMETER_NAMES, Parameterization, ShoulderModel,
                     parse_param_list)
+from .diagnostics import (Cause, Chi2Test, Diagnostics, Flagged, GainTwin, GeometryTest,
+                          Identifiability, MLDetails, SensorTest, StartOutcome, Starts)
 from .result import STATUS_MESSAGES, CalibResult
 from .sensors import counts_to_volts
 
@@ -555,7 +557,7 @@ def _too_few(model: ShoulderModel, param: Parameterization, m: int, loss: str) -
         message=f"too few usable poses for the number of parameters: {m} poses, "
                 f"{n} parameters (one redundant equation per pose: need more poses "
                 "than parameters)",
-        diagnostics={"loss": loss})
+        diagnostics=Diagnostics(loss=loss))
 
 
 def _pick(runs: Sequence[_Run], x_model: np.ndarray) -> _Run:
@@ -574,7 +576,7 @@ def _pick(runs: Sequence[_Run], x_model: np.ndarray) -> _Run:
     return min(rivals, key=lambda r: float(np.sum(((r.x - x_model) / scale) ** 2)))
 
 
-def _compare_starts(runs: Sequence[_Run], best: _Run, param: Parameterization) -> dict[str, Any]:
+def _compare_starts(runs: Sequence[_Run], best: _Run, param: Parameterization) -> Starts:
     """Where the starts ended, and whether two of them disagree.
 
     A start that ends more than 3 sigma (of the best start's covariance) from the best
@@ -596,18 +598,19 @@ def _compare_starts(runs: Sequence[_Run], best: _Run, param: Parameterization) -
         lr = 2.0 * (r.cost - best.cost)
         ambiguous = far and r.lsq_status > 0 and abs(lr) < limit
         disagree |= ambiguous
-        rows.append({"x0": dict(zip(param.names, r.x0)), "x": dict(zip(param.names, r.x)),
-                     "cost": r.cost, "converged": r.lsq_status > 0, "at_best": not far,
-                     "likelihood_ratio": lr, "ambiguous": ambiguous})
-    return {"starts": rows, "starts_disagree": disagree,
-            "starts_at_best": int(sum(row["at_best"] for row in rows)),
-            "local_minima": int(sum(not row["at_best"] and not row["ambiguous"]
-                                    for row in rows))}
+        rows.append(StartOutcome(
+            x0=dict(zip(param.names, map(float, r.x0))),
+            x=dict(zip(param.names, map(float, r.x))), cost=r.cost,
+            converged=r.lsq_status > 0, at_best=not far, likelihood_ratio=lr,
+            ambiguous=bool(ambiguous)))
+    return Starts(outcomes=tuple(rows), disagree=bool(disagree),
+                  at_best=sum(o.at_best for o in rows),
+                  local_minima=sum(not o.at_best and not o.ambiguous for o in rows))
 
 
 def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, run: _Run,
             keep: np.ndarray, loss: str, f_scale: float, flag_sigma: float, alpha: float,
-            start_report: dict[str, Any], screened_on: int) -> CalibResult:
+            starts: Starts, screened_on: int) -> CalibResult:
     t = run.terms
     m, n = len(volts), len(param.names)
     Jk, ek = t.jac[keep], t.e[keep]
@@ -636,46 +639,51 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
     sig_mm = sigma_volts(model) * fitted.gains
     rms_mm = float(np.sqrt(np.mean(ek ** 2)) * np.sqrt(np.mean(sig_mm ** 2)))
-    diagnostics: dict[str, Any] = {"loss": loss, "f_scale": f_scale,
-                                   "rejected": int(m - keep.sum())}
-    if loss != "linear":
-        diagnostics["excluded_indices"] = np.flatnonzero(~keep).tolist()
-    if finite:
-        diagnostics.update(diagnose(fitted, param, volts, t, flag_sigma, alpha))
-    diagnostics["identifiability"] = _identifiability(param.names, svals, vt, cond, smin)
+    tests = diagnose(fitted, param, volts, t, flag_sigma, alpha) if finite else Diagnostics()
+    twins = None
     if status > 0:
-        diagnostics["identifiability"]["gain_twins"] = gain_twins(
-            fitted, param, volts[keep], dataclasses.replace(
-                t, e=t.e[keep], jac=Jk, r=t.r[keep], nvec=t.nvec[keep], R=t.R[keep],
-                inner_converged=t.inner_converged[keep]))
-    diagnostics.update(start_report)
-    diagnostics["screened_on_poses"] = screened_on
-    diagnostics["inner_unconverged_poses"] = int(np.sum(~t.inner_converged))
-    if start_report.get("starts_disagree") and status > 0:
+        twins = gain_twins(fitted, param, volts[keep], dataclasses.replace(
+            t, e=t.e[keep], jac=Jk, r=t.r[keep], nvec=t.nvec[keep], R=t.R[keep],
+            inner_converged=t.inner_converged[keep]))
+    if starts.disagree and status > 0:
         message = ((message or STATUS_MESSAGES[status])
                    + "; warning: starts reached different optima the data cannot tell apart")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sd = np.sqrt(np.diag(cov))
+        correlation = cov / np.outer(sd, sd)
+    diagnostics = dataclasses.replace(
+        tests, loss=loss, starts=starts,
+        identifiability=_identifiability(param.names, svals, vt, cond, smin, twins),
+        excluded_indices=(tuple(int(i) for i in np.flatnonzero(~keep))
+                          if loss != "linear" else None),
+        details=MLDetails(f_scale=f_scale, rejected=int(m - keep.sum()),
+                          screened_on_poses=screened_on,
+                          inner_unconverged_poses=int(np.sum(~t.inner_converged)),
+                          correlation=tuple(tuple(float(v) for v in row)
+                                            for row in correlation)))
     res = CalibResult(
         method="ml", names=param.names, x=run.x.copy(), std=std, cov=cov, model=fitted,
         status=status, iterations=run.njev, nfev=run.nfev, residual_rms_mm=rms_mm,
         sigma_min=smin, condition=cond, samples=m, poses_used=int(keep.sum()), jac=t.jac,
         message=message, diagnostics=diagnostics)
-    res.diagnostics["correlation"] = res.correlation.tolist()
     return res
 
 
 def _identifiability(names: tuple[str, ...], svals: np.ndarray, vt: np.ndarray,
-                     cond: float, smin: float) -> dict[str, Any]:
+                     cond: float, smin: float,
+                     twins: tuple[GainTwin, ...] | None) -> Identifiability:
     weakest = vt[-1]
     order = np.argsort(-np.abs(weakest))
-    return {"sigma_min": smin, "condition": cond, "singular_values": svals.tolist(),
-            "weakest_direction": {names[j]: float(weakest[j]) for j in order
-                                  if abs(weakest[j]) > 0.1}}
+    return Identifiability(
+        sigma_min=smin, condition=cond, singular_values=tuple(float(v) for v in svals),
+        weakest_direction={names[j]: float(weakest[j]) for j in order
+                           if abs(weakest[j]) > 0.1}, gain_twins=twins)
 
 
 # -- diagnostics ------------------------------------------------------------------------------
 
 def gain_twins(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
-               terms: ReducedTerms) -> list[dict[str, Any]]:
+               terms: ReducedTerms) -> tuple[GainTwin, ...]:
     """The inverse-point twins of a fit that has gains, offsets and a base joint free.
 
     A base joint ``A`` and its inverse ``A' = (k/|A|)^2 A`` in the sphere of radius
@@ -691,7 +699,7 @@ def gain_twins(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray
     full = fitted.full_vector()
     geom = fitted.geometry()
     limit = float(stats.chi2.ppf(0.999, len(param.names)))
-    out: list[dict[str, Any]] = []
+    out: list[GainTwin] = []
     for i in range(4):
         coords = [PARAMETER_NAMES[_I_A + 3 * i + c] for c in range(3)]
         free = [c for c in coords if c in names]
@@ -710,20 +718,23 @@ def gain_twins(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray
             tw[_I_D0[j]] *= lam
         x_tw = np.array([tw[PARAMETER_NAMES.index(n)] for n in param.names])
         tw_terms = reduced_terms(fitted, param, x_tw, volts, terms.R, with_jac=False)
-        out.append({"joint": f"A{i + 1}", "legs": [j + 1 for j in legs],
-                    "ratio": float(geom.k[kinematics.LEG_JOINT[i]]
-                                   / np.linalg.norm(geom.A[i])),
-                    "twin": {n: float(v) for n, v in zip(param.names, x_tw)
-                             if abs(v - full[PARAMETER_NAMES.index(n)]) > 1e-12},
-                    "chi2_difference": float(np.sum(tw_terms.e ** 2) - np.sum(terms.e ** 2))})
-        out[-1]["indistinguishable"] = bool(abs(out[-1]["chi2_difference"]) < limit)
-    return out
+        diff = float(np.sum(tw_terms.e ** 2) - np.sum(terms.e ** 2))
+        out.append(GainTwin(
+            joint=f"A{i + 1}", legs=tuple(j + 1 for j in legs),
+            ratio=float(geom.k[kinematics.LEG_JOINT[i]] / np.linalg.norm(geom.A[i])),
+            twin={n: float(v) for n, v in zip(param.names, x_tw)
+                  if abs(v - full[PARAMETER_NAMES.index(n)]) > 1e-12},
+            chi2_difference=diff, indistinguishable=bool(abs(diff) < limit)))
+    return tuple(out)
 
 
 def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
              terms: ReducedTerms, flag_sigma: float = 5.0,
-             alpha: float = 1e-3) -> dict[str, Any]:
+             alpha: float = 1e-3) -> Diagnostics:
     """Flagged poses, the chi-square test and per-sensor tests at a fitted solution.
+
+    Returns :class:`~calib.diagnostics.Diagnostics` with ``chi2``, ``sensor_tests``,
+    ``geometry_test``, ``flagged`` and ``likely_cause`` filled in.
 
     - Flagged samples: ``|e_k| > flag_sigma``. One pose has one redundant equation, so
       it cannot say which of its four sensors is wrong: each flagged pose's residual
@@ -749,55 +760,52 @@ def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
     p_value = float(stats.chi2.sf(stat, dof)) if dof > 0 else math.nan
     contrib = np.sum((e[keep, None] * nvec[keep]) ** 2, axis=0)
     expected = np.sum(nvec[keep] ** 2, axis=0) * (dof / mk if mk else 0.0)
-    chi2 = {"statistic": stat, "dof": dof, "p_value": p_value,
-            "reduced": stat / dof if dof > 0 else math.nan, "alpha": alpha,
-            "consistent": bool(p_value >= alpha) if dof > 0 else False,
-            "per_sensor": contrib.tolist(), "expected_per_sensor": expected.tolist()}
+    chi2 = Chi2Test(statistic=stat, dof=dof, p_value=p_value,
+                    reduced=stat / dof if dof > 0 else math.nan, alpha=alpha,
+                    consistent=bool(p_value >= alpha) if dof > 0 else False,
+                    per_sensor=tuple(float(v) for v in contrib),
+                    expected_per_sensor=tuple(float(v) for v in expected))
 
     sensor_tests, geometry_test = _score_tests(fitted, param, volts, terms, keep, alpha)
     share = (nvec[flagged] ** 2).sum(axis=0) if flagged.any() else np.zeros(4)
     idx = np.flatnonzero(flagged)
-    flag_report = {
-        "threshold_sigma": flag_sigma, "count": int(flagged.sum()),
-        "fraction": float(flagged.mean()) if m else 0.0,
-        "samples": idx.tolist(), "e_sigma": e[idx].tolist(),
-        "by_sensor": share.tolist(),
-    }
-    suspects = sorted({t["lvdt"] for t in sensor_tests if t["significant"]})
-    geometry_off = bool(geometry_test and geometry_test["significant"])
-    return {"chi2": chi2, "sensor_tests": sensor_tests, "geometry_test": geometry_test,
-            "flagged": flag_report, "flagged_sensors": suspects,
-            "likely_cause": _likely_cause(sensor_tests, geometry_test),
-            "unmodelled_effect": (not chi2["consistent"]) or bool(suspects) or geometry_off}
+    flag_report = Flagged(
+        threshold_sigma=flag_sigma, count=int(flagged.sum()),
+        fraction=float(flagged.mean()) if m else 0.0,
+        samples=tuple(int(i) for i in idx), e_sigma=tuple(float(v) for v in e[idx]),
+        by_sensor=tuple(float(v) for v in share))
+    return Diagnostics(chi2=chi2, sensor_tests=sensor_tests, geometry_test=geometry_test,
+                       flagged=flag_report,
+                       likely_cause=_likely_cause(sensor_tests, geometry_test))
 
 
-def _likely_cause(sensor_tests: list[dict[str, Any]],
-                  geometry_test: dict[str, Any] | None) -> dict[str, Any] | None:
+def _likely_cause(sensor_tests: tuple[SensorTest, ...],
+                  geometry_test: GeometryTest | None) -> Cause | None:
     """The significant test with the smallest p-value (and the runner-up), or None.
 
     A wrong blueprint geometry also makes the gain tests fire (gains absorb part of
     it), and a wrong gain part of the geometry test: the smaller p-value is the better
     explanation of the residuals.
     """
-    keys = ("p_value", "log10_p_value")
-    candidates = [{"effect": t["effect"], "lvdt": t["lvdt"], "estimate": t["estimate"],
-                   "unit": t["unit"], **{k: t[k] for k in keys}}
-                  for t in sensor_tests if t["significant"]]
-    if geometry_test and geometry_test["significant"]:
-        candidates.append({"effect": "geometry", "lvdt": None, "unit": "mm",
-                           "estimate": geometry_test["estimate_mm"],
-                           **{k: geometry_test[k] for k in keys}})
+    candidates = [Cause(effect=t.effect, lvdt=t.lvdt, estimate=t.estimate, unit=t.unit,
+                        p_value=t.p_value, log10_p_value=t.log10_p_value)
+                  for t in sensor_tests if t.significant]
+    if geometry_test and geometry_test.significant:
+        candidates.append(Cause(effect="geometry", lvdt=None, unit="mm",
+                                estimate=geometry_test.estimate_mm,
+                                p_value=geometry_test.p_value,
+                                log10_p_value=geometry_test.log10_p_value))
     if not candidates:
         return None
-    ranked = sorted(candidates, key=lambda c: c["log10_p_value"])
+    ranked = sorted(candidates, key=lambda c: c.log10_p_value)
     # The runner-up shows how sharply the data point at one cause: a gain error on
     # LVDT 2 is nearly as well explained by an opposite one on LVDT 3 (docs/ml.md).
-    return {**ranked[0], "runner_up": ranked[1] if len(ranked) > 1 else None}
+    return dataclasses.replace(ranked[0], runner_up=ranked[1] if len(ranked) > 1 else None)
 
 
 def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
                  terms: ReducedTerms, keep: np.ndarray, alpha: float
-                 ) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
+                 ) -> tuple[tuple[SensorTest, ...], GeometryTest | None]:
     """Rao score tests: one extra parameter at a time, and the unfitted geometry jointly.
 
     See :func:`diagnose`. The geometry test frees those of ``A1x A2x A2y`` that are not
@@ -822,7 +830,7 @@ def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarr
     Cp = C - Q @ (Q.T @ C)
     norm2 = np.einsum("ij,ij->j", Cp, Cp)
     score = Cp.T @ e
-    out: list[dict[str, Any]] = []
+    out: list[SensorTest] = []
     bonferroni = alpha / len(labels)
     for j, (lvdt, kind) in enumerate(labels):
         if norm2[j] <= 1e-12 * max(m, 1):
@@ -831,16 +839,16 @@ def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarr
         logp = float(math.log(2.0) + stats.norm.logsf(abs(z)))
         p = math.exp(logp)
         size = float(-score[j] / norm2[j])
-        out.append({"lvdt": lvdt, "effect": kind, "z": z, "p_value": p,
-                    "log10_p_value": logp / math.log(10.0),
-                    "estimate": size, "std": float(1.0 / math.sqrt(norm2[j])),
-                    "unit": "relative" if kind == "gain" else "mm over the session",
-                    "significant": bool(p < bonferroni)})
-    return out, _geometry_test(fitted, param, per_leg, Q, e, alpha)
+        out.append(SensorTest(lvdt=lvdt, effect=kind, z=z, p_value=p,
+                              log10_p_value=logp / math.log(10.0), estimate=size,
+                              std=float(1.0 / math.sqrt(norm2[j])),
+                              unit="relative" if kind == "gain" else "mm over the session",
+                              significant=bool(p < bonferroni)))
+    return tuple(out), _geometry_test(fitted, param, per_leg, Q, e, alpha)
 
 
 def _geometry_test(fitted: ShoulderModel, param: Parameterization, per_leg: np.ndarray,
-                   Q: np.ndarray, e: np.ndarray, alpha: float) -> dict[str, Any] | None:
+                   Q: np.ndarray, e: np.ndarray, alpha: float) -> GeometryTest | None:
     missing = tuple(n for n in ("A1x", "A2x", "A2y") if n not in param.names)
     if not missing:
         return None
@@ -850,9 +858,10 @@ def _geometry_test(fitted: ShoulderModel, param: Parameterization, per_leg: np.n
     stat = float(np.sum((Cp @ step) ** 2))
     logp = float(stats.chi2.logsf(stat, len(missing)))
     p = math.exp(logp)
-    return {"params": list(missing), "statistic": stat, "dof": len(missing), "p_value": p,
-            "log10_p_value": logp / math.log(10.0),
-            "estimate_mm": dict(zip(missing, step.tolist())), "significant": bool(p < alpha)}
+    return GeometryTest(params=missing, statistic=stat, dof=len(missing), p_value=p,
+                        log10_p_value=logp / math.log(10.0),
+                        estimate_mm=dict(zip(missing, (float(v) for v in step))),
+                        significant=bool(p < alpha))
 
 
 # -- for pose selection and the simulator ----------------------------------------------------

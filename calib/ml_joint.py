@@ -19,6 +19,7 @@ from scipy import optimize, sparse
 
 from . import kinematics
 from .ml import check_counts, leg_residuals, sigma_volts, scaled_conditioning
+from .diagnostics import Diagnostics, JointDetails
 from .model import ShoulderModel
 from .result import CalibResult
 from .sensors import counts_to_volts
@@ -53,7 +54,7 @@ def fit_ml_joint(counts: np.ndarray, model: ShoulderModel, names: Iterable[str],
     Returns
     -------
     CalibResult
-        ``method="ml"``, ``diagnostics["formulation"] = "joint"``; ``jac`` (4N, n)
+        ``method="ml"``, ``diagnostics.details`` a :class:`~calib.diagnostics.JointDetails`; ``jac`` (4N, n)
         the parameter columns of the joint Jacobian.
 
     Raises
@@ -108,5 +109,5 @@ def fit_ml_joint(counts: np.ndarray, model: ShoulderModel, names: Iterable[str],
         nfev=int(sol.nfev), residual_rms_mm=float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))
                                                    * np.sqrt(np.mean(sig_mm ** 2))),
         sigma_min=smin, condition=cond, samples=N, poses_used=N, jac=J[:, :n],
-        diagnostics={"formulation": "joint", "loss": loss,
-                     "chi2_statistic": float(np.sum(r ** 2)), "dof": 4 * N - 3 * N - n})
+        diagnostics=Diagnostics(loss=loss, details=JointDetails(
+            formulation="joint", chi2_statistic=float(np.sum(r ** 2)), dof=4 * N - 3 * N - n)))

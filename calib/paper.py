@@ -34,12 +34,14 @@ which biases it at second order in the noise: see ``docs/estimators.md``.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Iterable
 
 import numpy as np
 
 from . import kinematics
+from .diagnostics import Diagnostics, PaperDetails
 from .model import PARAMETER_NAMES, ModelError, Parameterization, ShoulderModel, parse_param_list
 from .observability import column_scale, observability_indices, sandwich_covariance
 from .result import CalibResult
@@ -238,7 +240,8 @@ def pose_jacobian(counts: np.ndarray, model: ShoulderModel,
 
 def _result(status: int, param: Parameterization, model: ShoulderModel, x: np.ndarray,
             ev: PaperEvaluation | None, u: np.ndarray | None, it: int, nfev: int,
-            samples: int, extra: dict) -> CalibResult:
+            samples: int, extra: PaperDetails,
+            excluded: tuple[int, ...] | None = None) -> CalibResult:
     n = len(param.names)
     fitted = param.apply(model, x)
     if ev is None or u is None or u.sum() == 0:
@@ -246,7 +249,8 @@ def _result(status: int, param: Parameterization, model: ShoulderModel, x: np.nd
                            cov=np.full((n, n), np.nan), model=fitted, status=status,
                            iterations=it, nfev=nfev, residual_rms_mm=float("nan"),
                            sigma_min=0.0, condition=float("inf"), samples=samples,
-                           poses_used=0, diagnostics=extra)
+                           poses_used=0, diagnostics=Diagnostics(
+                               excluded_indices=excluded, details=extra))
     blocks = ev.jac_full[u] @ param.T                        # (m, 4, n)
     J = blocks.reshape(-1, n)
     full = param.full(x)
@@ -258,21 +262,19 @@ def _result(status: int, param: Parameterization, model: ShoulderModel, x: np.nd
     Jh, h = column_scale(J)
     with np.errstate(divide="ignore", invalid="ignore"):
         plain = np.linalg.pinv(Jh.T @ Jh) * np.outer(h, h) * (f @ f / dof)
-    extra = dict(extra)
-    extra.update({
-        "covariance": "sandwich",
-        "std_gauss_newton": np.sqrt(np.abs(np.diag(plain))),
-        "cost_mm4": float(f @ f),
-        "borm_menq": obs.borm_menq,
-        "noise_amplification": obs.noise_amplification,
-        "noise_mm": _noise_mm(model, full),
-    })
+    extra = dataclasses.replace(
+        extra, covariance="sandwich",
+        std_gauss_newton=tuple(float(v) for v in np.sqrt(np.abs(np.diag(plain)))),
+        cost_mm4=float(f @ f), borm_menq=float(obs.borm_menq),
+        noise_amplification=float(obs.noise_amplification),
+        noise_mm=tuple(float(v) for v in _noise_mm(model, full)))
     return CalibResult(
         method="paper", names=param.names, x=x, std=np.sqrt(np.diag(cov)), cov=cov,
         model=fitted, status=status, iterations=it, nfev=nfev,
         residual_rms_mm=float(np.sqrt(np.mean(ev.error_mm[u] ** 2))),
         sigma_min=obs.sigma_min, condition=obs.condition, samples=samples,
-        poses_used=int(u.sum()), jac=J, diagnostics=extra)
+        poses_used=int(u.sum()), jac=J,
+        diagnostics=Diagnostics(excluded_indices=excluded, details=extra))
 
 
 def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str], *,
@@ -333,7 +335,8 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
     try:
         ev = evaluate(volts, model, param.full(x), min_margin=min_margin)
     except ModelError as exc:
-        return _result(-1, param, model, x, None, None, 0, nfev, len(c), {"error": str(exc)})
+        return _result(-1, param, model, x, None, None, 0, nfev, len(c),
+                       PaperDetails(error=str(exc)))
     # Poses in use (u): one that becomes unusable along a step is dropped and the step
     # recomputed without it, so costs are always compared on one pose set and the
     # iteration cannot cycle. At a converged solution, poses dropped on the way that
@@ -410,7 +413,6 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
         if not obs.condition <= max_condition:
             result_status = -2
     excluded = np.flatnonzero(~u)
-    return _result(result_status, param, model, x, ev, u, it, nfev, len(c), {
-        "excluded_poses": int(excluded.size),
-        "excluded_indices": excluded[:_LISTED].tolist(),
-        "restarts": restarts})
+    return _result(result_status, param, model, x, ev, u, it, nfev, len(c),
+                   PaperDetails(excluded_poses=int(excluded.size), restarts=restarts),
+                   excluded=tuple(int(i) for i in excluded[:_LISTED]))

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from .diagnostics import Diagnostics
 from .model import ShoulderModel
 
 __all__ = ["STATUS_MESSAGES", "CalibResult"]
@@ -55,8 +56,9 @@ class CalibResult:
         Samples given and poses the fit used.
     jac : ndarray or None
         Identification Jacobian at the solution, shape (rows, n), unscaled.
-    diagnostics : dict
-        Method-specific extras (chi-square test, flagged samples, starts...).
+    diagnostics : Diagnostics
+        The estimator's tests and extras (chi-square, per-sensor tests, flagged
+        samples, starts...); a test it does not provide is None.
     """
 
     method: str
@@ -75,7 +77,7 @@ class CalibResult:
     poses_used: int
     jac: np.ndarray | None = None
     message: str = ""
-    diagnostics: dict[str, Any] = field(default_factory=dict)
+    diagnostics: Diagnostics = field(default_factory=Diagnostics)
 
     def __post_init__(self) -> None:
         if not self.message:
@@ -114,7 +116,7 @@ class CalibResult:
             "status": "converged" if self.success else _short(self.status),
             "message": self.message,
         }
-        out.update(_jsonable(self.diagnostics))
+        out.update(_jsonable(self.diagnostics.to_dict()))
         return out
 
     def __repr__(self) -> str:

@@ -114,10 +114,10 @@ def test_too_few_poses(tmp_path, capsys, state, sim):
     write_csv(p, sim.t_s, sim.counts)
     line = refused(capsys, state, "recalibrate", "--from", p, "--poses", "5",
                    "--state-dir", state)
-    assert "--poses 5: too few poses for 4 parameters (need at least 14)" in line
+    assert "cannot fit: poses=5: too few poses for 4 parameters (need at least 14)" in line
     line = refused(capsys, state, "recalibrate", "--from", p, "--poses", "5000",
                    "--state-dir", state)
-    assert "--poses 5000: only 1200 usable samples" in line
+    assert "cannot fit: poses=5000: only 1200 usable samples" in line
 
 
 @pytest.mark.parametrize("args, words", [

@@ -178,39 +178,49 @@ def test_second_version_starts_from_the_active_one_and_rolls_back(tmp_path, caps
 
 
 def test_bench_gain_of_a_replaced_lvdt(tmp_path, capsys, model):
-    s = simulate(model, 90.0, seed=32, truth={"d03": 99.1, "S3": 3.4})
+    s = simulate(model, 90.0, seed=32, truth={"d03": 99.1, "S3": 3.6})
     p = tmp_path / "s.csv"
     write_csv(p, s.t_s, s.counts)
     state = tmp_path / "state"
-    doc = recalibrate_json(capsys, "--from", p, "--gains", "S3=3.4", "--state-dir", state)
-    assert doc["parameters"]["S3"] == 3.4 and doc["parameters"]["S1"] == 3.75
-    assert doc["notes"] == ["bench gains given with --gains: S3 = 3.4 mm/V"]
+    doc = recalibrate_json(capsys, "--from", p, "--gains", "S3=3.6", "--state-dir", state)
+    assert doc["parameters"]["S3"] == 3.6 and doc["parameters"]["S1"] == 3.75
+    assert doc["notes"] == ["bench gains given with --gains: S3 = 3.6 mm/V"]
     _within(doc, {"d03": 99.1})
-    # the same data with the blueprint gain (3.75, 10 % off): the fit converges but
+    # the same data with the blueprint gain (3.75, 4 % off): the fit converges but
     # cannot make the sensors agree (ML chi-square), so no version is written
     line = refused(capsys, tmp_path / "other", "--from", p)
     assert "fit refused: chi-square test failed" in line
-    assert "most likely LVDT 3's gain" in line
+    assert "singles out LVDT 3: most likely LVDT 3's gain" in line
     gain = float(line.split("(about ")[1].split(" mm/V")[0])
-    assert abs(gain - 3.4) < 0.03                  # the test sizes the gain error too
+    assert abs(gain - 3.6) < 0.03                  # the test sizes the gain error too
 
 
-def test_a_small_gain_error_is_pointed_out_and_can_be_fitted(tmp_path, capsys, model):
+def test_a_gain_far_from_the_model_is_refused_naming_it(tmp_path, capsys, replaced):
+    """A typing error (37.31 for 3.731) is refused before any fit, naming the gain;
+    ``--force gain`` accepts a sensor of another type, and the version records it."""
+    line = refused(capsys, tmp_path / "a", "--from", replaced / "s.csv", "--gains", "S3=37.31")
+    assert "gain refused: S3 = 37.31 mm/V is 895 % above the model's 3.75" in line
+    line = refused(capsys, tmp_path / "a", "--from", replaced / "s.csv", "--gains", "S2=3.5")
+    assert "S2 = 3.5 mm/V is 7 % below the model's 3.75" in line
+
+
+def test_a_small_gain_error_is_refused_naming_the_lvdt_and_can_be_fitted(tmp_path, capsys,
+                                                                          model):
     """0.8 % off on LVDT 3: the chi-square still passes, the per-sensor test does not."""
     s = simulate(model, 120.0, seed=34, truth={"d03": 98.2, "S3": 3.72})
     p = tmp_path / "s.csv"
     write_csv(p, s.t_s, s.counts)
-    code, out, err = run(capsys, "recalibrate", "--from", p, "--state-dir", tmp_path / "a",
-                         "--json")
-    assert code == 0
-    assert err.startswith(f"daqctl: warning: {p}: the ML per-sensor test is significant: "
-                          "most likely LVDT 3's gain: the data say -0.")
-    doc = json.loads(out)
-    assert any("LVDT 3's gain" in n for n in doc["notes"])
+    line = refused(capsys, tmp_path / "a", "--from", p)
+    assert ("fit refused: the per-sensor test singles out LVDT 3: most likely LVDT 3's "
+            "gain: the data say -0.") in line
     fitted = recalibrate_json(capsys, "--from", p, "--params", "offsets,S3",
                               "--state-dir", tmp_path / "b")
     _within(fitted, {"S3": 3.72, "d03": 98.2, "d01": 97.0})
     assert fitted["notes"] == []
+    replaced = recalibrate_json(capsys, "--from", p, "--replaced", "3",
+                                "--state-dir", tmp_path / "c")
+    assert replaced["identified"] == ["d01", "d02", "d03", "d04", "S3"]
+    _within(replaced, {"S3": 3.72, "d03": 98.2, "d01": 97.0, "d02": 97.0, "d04": 97.0})
 
 
 def test_ill_conditioned_fit_is_refused(tmp_path, capsys, replaced):
@@ -237,7 +247,7 @@ def test_a_fit_that_does_not_converge_is_refused(tmp_path, capsys, replaced):
     """Gains off by a factor of 3.75: the paper's Gauss-Newton cannot reach a fit, or
     reaches one that leaves the sensors disagreeing; either way no version."""
     line = refused(capsys, tmp_path / "state", "--from", replaced / "s.csv",
-                   "--method", "paper", "--gains", "1,1,1,1")
+                   "--method", "paper", "--gains", "1,1,1,1", "--force", "gain")
     assert line.startswith(f"daqctl: {replaced / 's.csv'}: fit ")
     assert ("fit failed" in line or "disagreeing" in line) and "condition" in line
 
@@ -382,7 +392,8 @@ def test_activate_tells_the_daemon_too(tmp_path, capsys, model):
     assert store.active_version() == 1
 
 
-def test_glitches_are_pointed_out_and_a_robust_loss_resists_them(tmp_path, capsys, model):
+def test_glitches_are_excluded_by_default_and_kept_with_a_linear_loss(tmp_path, capsys,
+                                                                      model):
     """1 % of samples with a spike of 300 counts on LVDT 2."""
     s = simulate(model, 120.0, seed=5, truth={"d03": 100.7})
     c = s.counts.copy()
@@ -391,14 +402,17 @@ def test_glitches_are_pointed_out_and_a_robust_loss_resists_them(tmp_path, capsy
     p = tmp_path / "glitchy.csv"
     write_csv(p, s.t_s, c)
     code, out, err = run(capsys, "recalibrate", "--from", p, "--state-dir", tmp_path / "a",
-                         "--json")
+                         "--loss", "linear", "--json")
     assert code == 0
     n_flagged = int(err.split(": ")[-1].split(" samples disagree")[0])
     assert 20 <= n_flagged <= 24 and "(glitches?)" in err    # a spike can hide in a pose
     linear = json.loads(out)
-    robust = recalibrate_json(capsys, "--from", p, "--loss", "soft_l1",
-                              "--state-dir", tmp_path / "b")
-    assert robust["fit"]["loss"] == "soft_l1" and robust["notes"] == []
+    robust = recalibrate_json(capsys, "--from", p, "--state-dir", tmp_path / "b")
+    assert robust["fit"]["loss"] == "soft_l1"
+    excluded = robust["fit"]["excluded_indices"]
+    assert set(excluded) <= set(idx.tolist()) and len(excluded) >= 20
+    assert any(f"{len(excluded)} samples beyond 5 sigma were excluded" in n
+               for n in robust["notes"])
     truth = {"d01": 97.0, "d02": 97.0, "d03": 100.7, "d04": 97.0}
     worst = {k: max(abs(d["parameters"][n] - v) / d["std"][n] for n, v in truth.items())
              for k, d in (("linear", linear), ("robust", robust))}

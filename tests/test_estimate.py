@@ -33,7 +33,7 @@ def test_done_when_recovers_table1_from_the_blueprint(counts, model):
     r = estimate.fit(counts, model, "offsets,geometry", method="paper", poses="all")
     assert r.success, r.message
     assert r.names == OG and r.samples == 450 and r.method == "paper"
-    assert r.diagnostics["poses"].startswith("all 450")
+    assert r.diagnostics.poses.description.startswith("all 450")
     z = (r.x - TRUTH) / r.std
     assert np.all(np.abs(z) < 3.0), dict(zip(OG, z))
     assert np.all(r.std < 0.3)                          # spread samples: well posed
@@ -59,37 +59,38 @@ def test_done_when_reported_std_is_honest_over_repetitions(model):
 
 def test_paper_default_is_the_papers_50_selected_poses(counts, model):
     r = estimate.fit(counts, model, OG, method="paper")
-    assert "50 of 450" in r.diagnostics["poses"] and "method default" in r.diagnostics["poses"]
-    idx = r.diagnostics["pose_indices"]
+    poses = r.diagnostics.poses.description
+    assert "50 of 450" in poses and "method default" in poses
+    idx = r.diagnostics.poses.indices
     assert len(idx) == 50 and len(set(idx)) == 50 and max(idx) < 450
-    sel = r.diagnostics["pose_selection"]
+    sel = r.diagnostics.poses.selection
     assert sel["candidates"] == 450 and sel["sigma_min"] > 0
     assert r.poses_used <= 50 and r.samples == 450
     assert r.success
     json.dumps(r.fit_dict())                             # the spec's fit object is JSON
     # Fewer samples than the paper's 50: all of them.
     few = estimate.fit(counts[:40], model, OG, method="paper")
-    assert few.diagnostics["poses"].startswith("all 40")
+    assert few.diagnostics.poses.description.startswith("all 40")
 
 
 def test_poses_int_selects_that_many_and_records_them(counts, model):
     r = estimate.fit(counts, model, "offsets", method="paper", poses=30)
-    idx = np.array(r.diagnostics["pose_indices"])
+    idx = np.array(r.diagnostics.poses.indices)
     assert len(idx) == 30
-    assert "method default" not in r.diagnostics["poses"]
+    assert "method default" not in r.diagnostics.poses.description
     # The fit used exactly those samples.
     again = estimate.fit(counts[idx], model, "offsets", method="paper", poses="all")
     np.testing.assert_allclose(r.x, again.x)
     # Excluded poses are reported by their index in the samples given.
-    assert set(r.diagnostics["excluded_indices"]) <= set(idx.tolist())
+    assert set(r.diagnostics.excluded_indices) <= set(idx.tolist())
 
 
 def test_ml_method_is_dispatched(counts, model):
     r = estimate.fit(counts[:200], model, "offsets", method="ml")
-    assert r.method == "ml" and r.diagnostics["poses"].startswith("all 200")
+    assert r.method == "ml" and r.diagnostics.poses.description.startswith("all 200")
     assert r.success
     sel = estimate.fit(counts[:200], model, "offsets", method="ml", poses=40)
-    assert sel.poses_used == 40 and len(sel.diagnostics["pose_indices"]) == 40
+    assert sel.poses_used == 40 and len(sel.diagnostics.poses.indices) == 40
     assert estimate.pose_jacobian(counts[:10], model, "offsets", method="ml").shape == (10, 1, 4)
     assert estimate.pose_jacobian(counts[:10], model, "offsets",
                                   method="paper").shape == (10, 4, 4)

@@ -101,7 +101,7 @@ def test_recovers_table1_truth_from_the_blueprint(model, truth, session):
     np.testing.assert_allclose(res.std, crb, rtol=0.1)       # reported sigma ~ the bound
     z = (res.x - truth.vector(OG)) / res.std
     assert np.all(np.abs(z) < 4.5), dict(zip(OG, z))
-    assert res.diagnostics["chi2"]["consistent"]
+    assert res.diagnostics.chi2.consistent
     assert 0.12 < res.residual_rms_mm < 0.18                  # about noise_mm = 0.15
     assert res.model.values["A3x"] == pytest.approx(-res.model.values["A2x"])
     fit = json.loads(json.dumps(res.fit_dict()))              # JSON-safe diagnostics
@@ -143,11 +143,11 @@ def test_robust_loss_survives_one_percent_outliers(model, truth, session, loss):
     assert robust.success
     err = np.abs(robust.x - truth.vector(OG))
     assert np.all(err < 3 * crb), dict(zip(OG, err / crb))
-    flagged = set(robust.diagnostics["flagged"]["samples"])
+    flagged = set(robust.diagnostics.flagged.samples)
     assert len(flagged & set(bad.tolist())) >= 8 and len(flagged - set(bad.tolist())) <= 1
     assert robust.poses_used == 1000 - len(flagged)
-    assert set(robust.diagnostics["excluded_indices"]) == flagged
-    assert robust.diagnostics["chi2"]["consistent"]          # the rest is clean
+    assert set(robust.diagnostics.excluded_indices) == flagged
+    assert robust.diagnostics.chi2.consistent          # the rest is clean
     plain = ml.fit_ml(counts, model, OG, loss="linear", starts=1)
     assert np.max(np.abs(plain.x - truth.vector(OG)) / crb) > 5  # why the loss matters
 
@@ -157,18 +157,18 @@ def test_chi_square_flags_a_wrong_gain_and_names_the_sensor(model):
     ses = simulate(model, 300.0, truth={**TABLE1_TRUTH, "S2": S2}, seed=5)
     counts = ses.counts                        # five minutes, 6000 samples
     res = ml.fit_ml(counts, model, OG)
-    chi2 = res.diagnostics["chi2"]
-    assert not chi2["consistent"] and chi2["p_value"] < 1e-6
-    assert res.diagnostics["unmodelled_effect"]
-    gains = [t for t in res.diagnostics["sensor_tests"] if t["effect"] == "gain"]
-    top = max(gains, key=lambda t: abs(t["z"]))
-    assert top["lvdt"] == 2 and top["significant"]
-    assert top["estimate"] == pytest.approx(0.02, abs=0.006)
-    cause = res.diagnostics["likely_cause"]
-    assert (cause["effect"], cause["lvdt"]) == ("gain", 2)
+    chi2 = res.diagnostics.chi2
+    assert not chi2.consistent and chi2.p_value < 1e-6
+    assert res.diagnostics.unmodelled_effect
+    gains = [t for t in res.diagnostics.sensor_tests if t.effect == "gain"]
+    top = max(gains, key=lambda t: abs(t.z))
+    assert top.lvdt == 2 and top.significant
+    assert top.estimate == pytest.approx(0.02, abs=0.006)
+    cause = res.diagnostics.likely_cause
+    assert (cause.effect, cause.lvdt) == ("gain", 2)
     # The same data with the right gain: no alarm.
     ok = ml.fit_ml(counts, model.with_values({"S2": S2}), OG)
-    assert ok.diagnostics["chi2"]["consistent"] and not ok.diagnostics["flagged_sensors"]
+    assert ok.diagnostics.chi2.consistent and not ok.diagnostics.flagged_sensors
 
 
 def test_drift_test_names_a_slipping_sensor(model, truth):
@@ -179,14 +179,14 @@ def test_drift_test_names_a_slipping_sensor(model, truth):
     counts = counts.copy()
     counts[:, 2] = np.rint(counts[:, 2] - slip_mm / truth.gains[2] / model.lsb_V).astype(int)
     res = ml.fit_ml(counts, model, OG)
-    drift = [t for t in res.diagnostics["sensor_tests"] if t["effect"] == "drift"]
-    top = max(drift, key=lambda t: abs(t["z"]))
-    assert top["lvdt"] == 3 and top["significant"]
+    drift = [t for t in res.diagnostics.sensor_tests if t.effect == "drift"]
+    top = max(drift, key=lambda t: abs(t.z))
+    assert top.lvdt == 3 and top.significant
     # Its offset (length at 0 V) grew by 1.5 mm: the same length now reads lower.
-    assert top["estimate"] == pytest.approx(1.5, abs=0.3)
-    assert 3 in res.diagnostics["flagged_sensors"]
-    assert res.diagnostics["likely_cause"]["effect"] == "drift"
-    assert res.diagnostics["likely_cause"]["lvdt"] == 3
+    assert top.estimate == pytest.approx(1.5, abs=0.3)
+    assert 3 in res.diagnostics.flagged_sensors
+    assert res.diagnostics.likely_cause.effect == "drift"
+    assert res.diagnostics.likely_cause.lvdt == 3
 
 
 def test_joint_and_reduced_formulations_agree(model, session):
@@ -196,8 +196,8 @@ def test_joint_and_reduced_formulations_agree(model, session):
     assert a.success and b.success
     np.testing.assert_allclose(a.x, b.x, atol=1e-6 * a.std.min())
     np.testing.assert_allclose(a.cov, b.cov, rtol=1e-6, atol=1e-8 * a.cov.max())
-    assert a.diagnostics["chi2"]["statistic"] == pytest.approx(
-        b.diagnostics["chi2_statistic"], rel=1e-9)
+    assert a.diagnostics.chi2.statistic == pytest.approx(
+        b.diagnostics.details.chi2_statistic, rel=1e-9)
     assert (a.sigma_min, a.condition) == pytest.approx((b.sigma_min, b.condition), rel=1e-5)
 
 
@@ -223,7 +223,7 @@ def test_gains_fitted_from_two_percent_errors(model, truth, session):
     res = ml.fit_ml(counts, start, names)
     assert res.success
     assert np.all(np.abs(res.x - truth.vector(names)) < 5 * crb)
-    assert res.diagnostics["identifiability"]["condition"] < 100
+    assert res.diagnostics.identifiability.condition < 100
 
 
 def test_inverse_point_geometry_is_an_exact_twin_when_gains_are_fitted(model, truth, session):
@@ -246,25 +246,25 @@ def test_inverse_point_geometry_is_an_exact_twin_when_gains_are_fitted(model, tr
     # The fit from the blueprint takes the physical one, and names both twins.
     res = ml.fit_ml(counts, model, names)
     assert abs(res.model.values["A2y"] - truth.values["A2y"]) < 5.0
-    twins = {t["joint"]: t for t in res.diagnostics["identifiability"]["gain_twins"]}
-    assert set(twins) == {"A1", "A2"} and all(t["indistinguishable"] for t in twins.values())
+    twins = {t.joint: t for t in res.diagnostics.identifiability.gain_twins}
+    assert set(twins) == {"A1", "A2"} and all(t.indistinguishable for t in twins.values())
     fit = res.model.values
     lam_fit = fit["k1"] / np.hypot(fit["A2x"], fit["A2y"])
-    assert twins["A2"]["twin"]["A2y"] == pytest.approx(fit["A2y"] * lam_fit ** 2)
-    assert twins["A2"]["twin"]["S3"] == pytest.approx(fit["S3"] * lam_fit, rel=1e-3)
-    assert ml.fit_ml(counts, model, "offsets,gains").diagnostics[
-        "identifiability"]["gain_twins"] == []           # geometry known: no twin
+    assert twins["A2"].twin["A2y"] == pytest.approx(fit["A2y"] * lam_fit ** 2)
+    assert twins["A2"].twin["S3"] == pytest.approx(fit["S3"] * lam_fit, rel=1e-3)
+    assert ml.fit_ml(counts, model, "offsets,gains").diagnostics.\
+        identifiability.gain_twins == ()           # geometry known: no twin
     # Some start perturbations land on the twin: the result says so and keeps the other.
     for seed in range(8):
         res = ml.fit_ml(counts, model, names, seed=seed)
         assert abs(res.model.values["A2y"] - truth.values["A2y"]) < 5.0
-        if res.diagnostics["starts_disagree"]:
+        if res.diagnostics.starts.disagree:
             break
     else:
         pytest.fail("no start reached the twin in 8 seeds")
     assert "starts reached different optima" in res.message and res.success
-    other = [s for s in res.diagnostics["starts"] if s["ambiguous"]]
-    assert other and all(abs(s["x"]["A2y"]) > 90 or s["x"]["A1x"] > 90 for s in other)
+    other = [s for s in res.diagnostics.starts.outcomes if s.ambiguous]
+    assert other and all(abs(s.x["A2y"]) > 90 or s.x["A1x"] > 90 for s in other)
 
 
 # -- the bound and pose rows ---------------------------------------------------------------
@@ -317,14 +317,14 @@ def test_too_few_poses_is_a_result_not_an_exception(model, session):
 def test_geometry_test_flags_a_wrong_blueprint_and_sizes_it(model):
     ses = simulate(model, 300.0, truth=TABLE1_TRUTH, seed=5)
     wrong = ml.fit_ml(ses.counts, model, "offsets")          # blueprint A: 0.1-0.3 mm off
-    g = wrong.diagnostics["geometry_test"]
-    assert g["significant"] and g["dof"] == 3 and wrong.diagnostics["unmodelled_effect"]
-    assert wrong.diagnostics["likely_cause"]["effect"] == "geometry"  # not a gain
+    g = wrong.diagnostics.geometry_test
+    assert g.significant and g.dof == 3 and wrong.diagnostics.unmodelled_effect
+    assert wrong.diagnostics.likely_cause.effect == "geometry"  # not a gain
     for name in ("A1x", "A2x", "A2y"):
-        assert g["estimate_mm"][name] == pytest.approx(
+        assert g.estimate_mm[name] == pytest.approx(
             TABLE1_TRUTH[name] - model.values[name], abs=0.06)
     right = ml.fit_ml(ses.counts, model.with_values(
         {n: TABLE1_TRUTH[n] for n in ("A1x", "A2x", "A2y")}), "offsets")
-    assert not right.diagnostics["geometry_test"]["significant"]
-    assert right.diagnostics["likely_cause"] is None
-    assert ml.fit_ml(ses.counts[::10], model, OG).diagnostics["geometry_test"] is None
+    assert not right.diagnostics.geometry_test.significant
+    assert right.diagnostics.likely_cause is None
+    assert ml.fit_ml(ses.counts[::10], model, OG).diagnostics.geometry_test is None

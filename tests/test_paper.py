@@ -95,9 +95,9 @@ def test_inconsistent_and_near_singular_poses_are_excluded(session, table1_model
     counts = session.counts[:40].copy()
     counts[5] = [4095, 4095, 0, 0]               # lengths no shoulder can have at once
     r = paper.fit_paper(counts, table1_model, "offsets")
-    assert 5 in r.diagnostics["excluded_indices"]
-    assert r.diagnostics["excluded_poses"] == len(r.diagnostics["excluded_indices"])
-    assert r.poses_used == 40 - r.diagnostics["excluded_poses"]
+    assert 5 in r.diagnostics.excluded_indices
+    assert r.diagnostics.details.excluded_poses == len(r.diagnostics.excluded_indices)
+    assert r.poses_used == 40 - r.diagnostics.details.excluded_poses
     volts = counts_to_volts(session.counts, table1_model)
     loose = paper.evaluate(volts, table1_model, table1_model.full_vector(),
                            min_margin=kinematics.SINGULAR_MARGIN)
@@ -144,7 +144,7 @@ def test_sandwich_std_matches_monte_carlo(table1_model, model):
     assert np.all((ratio > 0.6) & (ratio < 1.5)), ratio
     # The plain Gauss-Newton formula treats the four residuals of a pose as
     # independent, which they are not: it is not what the fit reports.
-    assert not np.allclose(r.diagnostics["std_gauss_newton"], r.std, rtol=0.2)
+    assert not np.allclose(r.diagnostics.details.std_gauss_newton, r.std, rtol=0.2)
 
 
 def test_status_codes(session, model):
@@ -155,7 +155,7 @@ def test_status_codes(session, model):
     assert r.status == -2 and r.condition > 1.0
     broken = model.with_values({"k3": 500.0})          # k1, k2, k3 no triangle
     r = paper.fit_paper(session.counts, broken, OG)
-    assert r.status == -1 and "triangle" in r.diagnostics["error"]
+    assert r.status == -1 and "triangle" in r.diagnostics.details.error
     assert "diverged" in r.message
 
 

@@ -23,39 +23,26 @@ from ..errors import CliError
 from . import positive_float
 
 if TYPE_CHECKING:  # heavy modules load only when a command runs
-    import numpy as np
     from calib.model import ShoulderModel
-    from calib.quality import Consistency, QualityReport
+    from calib.quality import QualityReport
     from calib.result import CalibResult
     from calib.store import CalibrationRecord, CalibrationStore
 
     from ..config import DaemonConfig
     from ..rawfile import RawSamples
 
-__all__ = ["register", "refusal", "parse_gains", "MAX_CONDITION", "MAX_DISAGREEMENT_SIGMA",
-           "MAX_FLAGGED", "MAX_REDUCED_CHI2", "MIN_GLITCHES", "METHODS", "LOSSES"]
+__all__ = ["register", "parse_gains", "METHODS", "LOSSES", "GATES"]
 
-#: Refuse a fit whose column-scaled condition number (eq. 14) exceeds this: "condition
-#: numbers of up to 1000 are acceptable in the present case" (paper, section 5; with
-#: all parameters it found more than 10000 and erroneous results). Offsets over a few
-#: minutes of motion give about 10, offsets and geometry 20-40.
-MAX_CONDITION = 1000.0
-#: Refuse a calibration that leaves the four LVDTs disagreeing by more than this
-#: (RMS, in units of the A/D noise; 1 is a perfect model) on the usable samples, or
-#: that leaves more than :data:`MAX_FLAGGED` of them beyond 5 sigma.
-MAX_DISAGREEMENT_SIGMA = 2.0
-MAX_FLAGGED = 0.05
-#: Samples beyond 5 sigma from which a linear-loss fit warns (a right model gives one
-#: in about two million).
-MIN_GLITCHES = 3
-#: A failed ML chi-square test refuses the fit when a per-sensor test singles out an
-#: LVDT, or when the reduced chi-square exceeds this (residuals twice the model's
-#: noise, as :data:`MAX_DISAGREEMENT_SIGMA`); below it, with no sensor singled out, the
-#: board is taken to be noisier than the model says: the fit is kept, its standard
-#: deviations scaled by ``sqrt(reduced chi-square)``, with a warning.
-MAX_REDUCED_CHI2 = MAX_DISAGREEMENT_SIGMA ** 2
+# The names argparse offers, without importing numpy at start-up; tests/test_decision.py
+# checks they are calib's own.
 METHODS = ("ml", "paper")
 LOSSES = ("linear", "soft_l1", "huber")
+#: Gates ``--force`` can override (calib.decision.FORCEABLE).
+GATES = ("gain", "condition", "starts", "sensor", "chi2", "agreement", "replaced", "sigma")
+#: Defaults of ``--max-sigma`` and ``--max-condition`` (calib.decision.SigmaLimits,
+#: MAX_CONDITION).
+MAX_SIGMA = (0.25, 0.5, 0.5)
+MAX_CONDITION = 1000.0
 
 
 # -- argument types ------------------------------------------------------------------
@@ -71,6 +58,37 @@ def _poses_arg(text: str) -> str | int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive number of poses, got {value}")
     return value
+
+
+def _lvdt_arg(text: str) -> int:
+    if text not in ("1", "2", "3", "4"):
+        raise argparse.ArgumentTypeError(f"expected an LVDT number 1..4, got {text!r}")
+    return int(text)
+
+
+def _max_sigma_arg(text: str) -> tuple[float, float, float]:
+    """``--max-sigma 0.25,0.5,0.5``: offsets mm, geometry mm, gains %; fewer values keep
+    the defaults of the rest."""
+    items = [s.strip() for s in text.split(",")]
+    if not 1 <= len(items) <= 3:
+        raise argparse.ArgumentTypeError(f"expected up to three numbers, got {text!r}")
+    out = list(MAX_SIGMA)
+    for i, item in enumerate(items):
+        try:
+            out[i] = positive_float(item)
+        except argparse.ArgumentTypeError:
+            raise argparse.ArgumentTypeError(
+                f"expected positive numbers OFF[,GEOM[,GAIN%]], got {text!r}") from None
+    return out[0], out[1], out[2]
+
+
+def _force_arg(text: str) -> tuple[str, ...]:
+    gates = tuple(s.strip() for s in text.split(",") if s.strip())
+    bad = [g for g in gates if g not in GATES]
+    if bad or not gates:
+        raise argparse.ArgumentTypeError(
+            f"expected gates among {', '.join(GATES)}, got {text!r}")
+    return gates
 
 
 def parse_gains(text: str) -> dict[str, float]:
@@ -117,11 +135,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--poses", type=_poses_arg, metavar="all|M",
                    help="fit on every sample ('all') or on M selected poses "
                         "(default: the method's choice, shown in the summary)")
-    p.add_argument("--loss", choices=LOSSES, default="linear",
-                   help="per-pose loss: linear (maximum likelihood) or a robust one")
+    p.add_argument("--loss", choices=LOSSES, default=None,
+                   help="linear: keep every sample (plain maximum likelihood); default "
+                        "for ml: a robust first pass excludes samples beyond 5 sigma, then "
+                        "plain maximum likelihood on the rest")
+    p.add_argument("--replaced", type=_lvdt_arg, metavar="N",
+                   help="LVDT N was replaced: fit all four offsets and, with no --gains "
+                        "for it, its gain when the data identify it")
+    p.add_argument("--max-sigma", type=_max_sigma_arg, default=MAX_SIGMA,
+                   metavar="OFF[,GEOM[,GAIN%]]",
+                   help="refuse a fit with a 1-sigma above these: mm for offsets, mm for "
+                        "the geometry, per cent for gains (default 0.25,0.5,0.5)")
     p.add_argument("--max-condition", type=positive_float, default=MAX_CONDITION,
                    metavar="C", help=f"refuse a fit above this condition number "
                                      f"(default {MAX_CONDITION:g})")
+    p.add_argument("--force", type=_force_arg, default=(), metavar="GATE[,GATE]",
+                   help="accept although these gates refuse (recorded in the version): "
+                        + ", ".join(GATES) + "; never bad data")
     p.add_argument("--dry-run", action="store_true",
                    help="fit, check and print, but write no version")
     p.add_argument("--json", action="store_true",
@@ -204,7 +234,7 @@ def _store_call(fn: Callable[..., _T], *args: Any) -> _T:
 
 
 class _Start:
-    """The starting point of a fit: model, active version, gains and notes."""
+    """The starting point of a fit: model, active version, and the bench gains given."""
 
     def __init__(self, args: argparse.Namespace):
         from calib.model import ModelError
@@ -212,15 +242,13 @@ class _Start:
         self.store = _store(args)
         self.active = _store_call(self.store.active)
         try:
-            self.model = self.active.to_model(self.base) if self.active else self.base
+            self.active_model = (self.active.to_model(self.base) if self.active
+                                 else self.base)
         except ModelError as exc:
             raise CliError(f"{self.store.path(self.active.version)}: {exc}") from None
-        self.notes: list[str] = []
-        if args.gains:
-            gains = parse_gains(args.gains)
-            self.model = self.model.with_values(gains)
-            self.notes.append("bench gains given with --gains: " + ", ".join(
-                f"{n} = {v:g} mm/V" for n, v in gains.items()))
+        self.gains = parse_gains(args.gains) if args.gains else {}
+        #: The model with the bench gains applied (what a fit starts from).
+        self.model = self.active_model.with_values(self.gains)
 
 
 def _param_names(text: str) -> tuple[str, ...]:
@@ -272,109 +300,6 @@ def _warn(warnings: list[str]) -> None:
         colour.warning(w)
 
 
-def refusal(result: "CalibResult", consistency: "Consistency | None",
-            max_condition: float) -> str | None:
-    """Why a fit must not become a calibration (one line), or None when it may.
-
-    Refused: not converged (diverged, ill-conditioned, too few poses, out of
-    iterations); condition number above ``max_condition``; a non-finite standard
-    deviation; the ML chi-square test failing (residuals larger than the model's A/D
-    noise explains: a slipping sensor, a wrong gain or geometry) with an LVDT singled
-    out or a reduced chi-square above :data:`MAX_REDUCED_CHI2`; the fitted model
-    leaving the sensors disagreeing on the samples by more than
-    :data:`MAX_DISAGREEMENT_SIGMA` or flagging more than :data:`MAX_FLAGGED` of them.
-    """
-    numbers = (f"residual RMS {result.residual_rms_mm:.4g} mm, sigma_min "
-               f"{result.sigma_min:.3g}, condition {result.condition:.4g}, "
-               f"{result.iterations} iterations")
-    if not result.success:
-        return f"fit failed ({result.fit_dict()['status']}): {result.message}; {numbers}"
-    if not result.condition <= max_condition:
-        return (f"fit refused: ill-conditioned: condition number {result.condition:.4g} "
-                f"above the limit {max_condition:g} (sigma_min {result.sigma_min:.3g}); "
-                "these data cannot separate the parameters (see daqctl calib "
-                "identifiability)")
-    bad = [n for n, s in zip(result.names, result.std) if not math.isfinite(float(s))]
-    if bad:
-        return f"fit refused: no finite standard deviation for {', '.join(bad)}; {numbers}"
-    hint = _suspect(result)
-    hint = f"; {hint}" if hint else ""
-    chi2 = result.diagnostics.get("chi2")
-    if _chi2_failed(chi2) and (hint or not chi2["reduced"] <= MAX_REDUCED_CHI2):
-        if not hint:
-            geometry = _geometry_advice(result)
-            hint = (f"; no sensor stands out: {geometry + ' or ' if geometry else ''}a board "
-                    f"noisier than {result.model.noise_V_rms * 1e3:g} mV (set [adc] "
-                    "noise_V_rms in the model file)")
-        return (f"fit refused: chi-square test failed: {chi2['statistic']:.1f} for "
-                f"{chi2['dof']} degrees of freedom (reduced {chi2['reduced']:.3f}, p = "
-                f"{chi2['p_value']:.2g} < {chi2['alpha']:g}): the residuals exceed the "
-                f"model's A/D noise{hint}; {numbers}")
-    if consistency is not None:
-        c = consistency
-        frac = c.flagged / max(c.samples + c.flagged, 1)
-        if not c.rms_sigma <= MAX_DISAGREEMENT_SIGMA or frac > MAX_FLAGGED:
-            fewer = (f"; it was fitted on {result.poses_used} of {result.samples} samples: "
-                     "try --poses all" if result.poses_used < result.samples else "")
-            return (f"fit refused: the fitted model leaves the LVDTs disagreeing by "
-                    f"{c.rms_sigma:.2f} sigma RMS ({c.rms_mm:.3f} mm) with {c.flagged} of "
-                    f"{c.samples + c.flagged} samples beyond 5 sigma (limits "
-                    f"{MAX_DISAGREEMENT_SIGMA:g} sigma, {100 * MAX_FLAGGED:g} %): a wrong "
-                    f"gain, a slipping sensor or too few poses{hint}{fewer}; {numbers}")
-    return None
-
-
-def _chi2_failed(chi2: Any) -> bool:
-    return isinstance(chi2, dict) and chi2.get("consistent") is False
-
-
-def _noise_scale(result: "CalibResult") -> tuple[float, str | None]:
-    """A mild chi-square failure with no sensor singled out: more noise than modelled.
-
-    Returns the factor ``sqrt(reduced chi-square)`` by which to scale the standard
-    deviations (the noise the residuals show instead of the model's) and a note
-    saying so; ``(1.0, None)`` when the test passed.
-    """
-    chi2 = result.diagnostics.get("chi2")
-    if not _chi2_failed(chi2):
-        return 1.0, None
-    factor = math.sqrt(chi2["reduced"])
-    mv = result.model.noise_V_rms * 1e3
-    return factor, (
-        f"the residuals are {100 * (factor - 1):.0f} % larger than the model's A/D noise "
-        f"explains (reduced chi-square {chi2['reduced']:.3f}, p = {chi2['p_value']:.2g}) and "
-        f"no sensor stands out, so the board is taken to be noisier than {mv:g} mV: the "
-        f"standard deviations are scaled by {factor:.3f} (set [adc] noise_V_rms in the "
-        "model file to the board's noise)")
-
-
-def _suspect(result: "CalibResult") -> str:
-    """The ML per-sensor test that explains most, as advice ("" when none is significant)."""
-    tests = [t for t in result.diagnostics.get("sensor_tests") or [] if t.get("significant")]
-    if not tests:
-        return ""
-    t = max(tests, key=lambda t: abs(t["z"]))
-    n = t["lvdt"]
-    if t["effect"] == "gain":
-        gain = result.model.values[f"S{n}"] * (1.0 + t["estimate"])
-        geometry = _geometry_advice(result)
-        return (f"most likely LVDT {n}'s gain: the data say {100 * t['estimate']:+.2f} % "
-                f"(about {gain:.3f} mm/V, z = {t['z']:.1f}): give its bench gain with "
-                f"--gains S{n}=VALUE or fit it with --params offsets,S{n}"
-                + (f"; or, if that gain is known, {geometry}" if geometry else ""))
-    return (f"most likely LVDT {n} slipping: its offset drifts by {t['estimate']:+.2f} mm "
-            f"over the session (z = {t['z']:.1f}); check its mounting")
-
-
-def _geometry_advice(result: "CalibResult") -> str:
-    """Advice to fit the geometry too, when it was not (a base off the blueprint looks
-    like a small gain error to the per-sensor tests)."""
-    from calib.model import GROUPS
-    if set(GROUPS["geometry"]) <= set(result.names):
-        return ""
-    return "a base geometry off the blueprint (try --params offsets,geometry)"
-
-
 def _notify_daemon(args: argparse.Namespace, state_dir: Path) -> bool:
     """Ask a running daemon to reload its calibration; best effort, never fails.
 
@@ -398,83 +323,44 @@ def _notify_daemon(args: argparse.Namespace, state_dir: Path) -> bool:
 # -- recalibrate ---------------------------------------------------------------------
 
 def cmd_recalibrate(args: argparse.Namespace) -> int:
+    """Parse, call :func:`calib.decision.recalibrate`, print (and write the version)."""
     start = _Start(args)
     names = _param_names(args.params)
-    raw, report, warnings = _read_checked(args, names, start.model)
-    counts = raw.counts[report.usable]
-    if isinstance(args.poses, int) and args.poses > len(counts):
-        raise CliError(f"--poses {args.poses}: only {len(counts)} usable samples in "
-                       f"{raw.source}")
-    if isinstance(args.poses, int) and args.poses < report.poses_required:
-        raise CliError(f"--poses {args.poses}: too few poses for {len(names)} parameters "
-                       f"(need at least {report.poses_required})")
-    from calib import estimate
+    raw = _read_source(args)
+    from calib.decision import SigmaLimits, recalibrate
     try:
-        result = estimate.fit(counts, start.model, names, method=args.method,
-                              poses=args.poses, loss=args.loss)
+        decision = recalibrate(
+            raw.counts, start.active_model, names, status=raw.status, method=args.method,
+            loss=args.loss, poses=args.poses, gains=start.gains, replaced=args.replaced,
+            max_sigma=SigmaLimits(args.max_sigma[0], args.max_sigma[1],
+                                  args.max_sigma[2] / 100.0), max_condition=args.max_condition,
+            force=args.force)
     except ValueError as exc:
         raise CliError(f"{raw.source}: cannot fit: {exc}") from None
-    consistency = None
-    if result.success:
-        from calib.quality import check_consistency
-        consistency = check_consistency(counts, result.model)
-    why = refusal(result, consistency, args.max_condition)
-    if why:
-        raise CliError(f"{raw.source}: {why}; no version written")
-
-    noted = []
-    factor, noisy = _noise_scale(result)
-    if noisy:
-        result.std = result.std * factor
-        noted.append(noisy)
-    advice = _suspect(result)
-    if advice:
-        noted.append(f"the ML per-sensor test is significant: {advice}")
-    if consistency.flagged >= MIN_GLITCHES and args.loss == "linear":
-        noted.append(f"{consistency.flagged} samples disagree by more than 5 sigma "
-                     "(glitches?); a robust fit (--loss soft_l1) is less affected by them")
-    start.notes += list(raw.warnings) + noted
-    warnings += [f"{raw.source}: {n}" for n in noted]
-    fit = _file_rows(result.fit_dict(), report.usable)
-    fit["consistency"] = consistency.to_dict()
-    fit["data"] = {"format": raw.format, "samples_in_file": len(raw),
-                   "samples_usable": report.samples, "distinct_poses": report.poses}
+    if decision.refusal is not None:
+        end = "" if decision.refusal.gate == "data" else "; no version written"
+        raise CliError(f"{raw.source}: {decision.refusal.message}{end}")
+    result = decision.result
+    assert result is not None
+    fit = dict(decision.fit)
+    fit["data"] = {"format": raw.format, **fit["data"]}
     if start.active is not None:
         fit["started_from_version"] = start.active.version
+    notes = list(raw.warnings) + list(decision.notes)
     make = start.store.draft if args.dry_run else start.store.write
     record = _store_call(lambda: make(
-        parameters=result.parameters, std=result.std_by_name, identified=result.names,
+        parameters=decision.parameters, std=dict(decision.std), identified=result.names,
         fit=fit, model_source=start.base.source,
         data_source=raw.source if "," in raw.source else str(Path(raw.source).resolve()),
-        notes=start.notes))
+        notes=notes))
     reloaded = not args.dry_run and _notify_daemon(args, start.store.state_dir)
-    _warn(warnings)
+    _warn(list(raw.warnings) + [f"{raw.source}: {w}" for w in decision.warnings])
     if args.json:
         print(json.dumps(record.to_dict(), indent=2))
     else:
-        print(render_summary(record, start.model, result, start.store,
+        print(render_summary(record, decision.start, result, start.store,
                              written=not args.dry_run, reloaded=reloaded))
     return 0
-
-
-def _file_rows(fit: dict[str, Any], usable: "np.ndarray") -> dict[str, Any]:
-    """Sample indices in ``fit`` as rows of the file (0-based), not of the usable samples.
-
-    The estimator numbers the samples it was given (those the gates kept), and the
-    ML method its own poses; a reader wants the samples of the file.
-    """
-    import numpy as np
-    rows = np.flatnonzero(usable)
-    poses = rows[np.asarray(fit["pose_indices"], dtype=int)] if "pose_indices" in fit else rows
-    if "pose_indices" in fit:
-        fit["pose_indices"] = poses.tolist()
-    if "excluded_indices" in fit:
-        fit["excluded_indices"] = rows[np.asarray(fit["excluded_indices"], dtype=int)].tolist()
-    flagged = fit.get("flagged")
-    if isinstance(flagged, dict) and "samples" in flagged:
-        flagged["samples"] = poses[np.asarray(flagged["samples"], dtype=int)].tolist()
-    fit["indices"] = "rows of the data file, 0-based"
-    return fit
 
 
 def render_summary(record: "CalibrationRecord", before: "ShoulderModel",

@@ -1,0 +1,564 @@
+"""Whether a fit may become a calibration: the gates, in one place.
+
+:func:`recalibrate` is the one decision that ``daqctl recalibrate --from`` and the
+daemon's calibration worker both call: raw counts and a starting model in, a
+:class:`Decision` out -- an accepted calibration with its notes, or a
+:class:`Refusal` naming the gate, its numbers and the LVDT or gain at fault. A
+wrong calibration that becomes active is worse than none (every length and
+orientation after it is wrong), so every gate refuses rather than guesses.
+
+The gates, in the order they run (``docs/calibration.md`` explains each refusal):
+
+``data``
+    :func:`calib.quality.check_samples`: dead, stuck, saturated or faulted channels,
+    too few samples or poses, too little motion. Never overridden by ``force``.
+``gain``
+    A given bench gain more than :data:`MAX_GAIN_CHANGE` from the starting model's
+    (a typo such as 37.31 for 3.731).
+``fit``
+    The estimator did not converge, or left a standard deviation that is not finite.
+    Never overridden: there is no result to accept.
+``condition``
+    Column-scaled condition number (eq. 14) above ``max_condition``.
+``starts``
+    Starts that reached different optima the data cannot tell apart.
+``sensor``
+    The ML per-sensor score tests single out an LVDT (its gain, or its offset
+    slipping during the session).
+``chi2``
+    The ML chi-square test fails with no LVDT singled out and residuals more than
+    twice the model's noise (a mild failure is taken as a noisier board: the
+    deviations are scaled, with a note).
+``agreement``
+    The fitted model leaves the four LVDTs disagreeing on the samples (any method).
+``replaced``
+    ``replaced=N`` without a bench gain for N and data that do not identify its gain.
+``sigma``
+    A fitted parameter's 1-sigma above its limit (:class:`SigmaLimits`): an honest
+    but useless result must not replace a good one.
+
+An estimator that does not provide a test (the paper's has no chi-square or
+per-sensor tests) makes that gate say so in the notes; it is never skipped silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Collection, Iterable, Mapping
+
+import numpy as np
+
+from .estimate import fit as _fit
+from .model import GAINS, GROUPS, OFFSETS, PARAMETER_NAMES, ShoulderModel, parse_param_list
+from .quality import Consistency, QualityReport, check_consistency, check_samples
+from .diagnostics import Chi2Test, Diagnostics, SensorTest
+from .result import CalibResult
+
+__all__ = ["GATES", "FORCEABLE", "MAX_CONDITION", "MAX_DISAGREEMENT_SIGMA", "MAX_FLAGGED",
+           "MAX_REDUCED_CHI2", "MAX_GAIN_CHANGE", "MIN_GLITCHES", "SigmaLimits", "Refusal",
+           "Decision", "recalibrate"]
+
+#: Every gate, in the order they run (see the module docstring).
+GATES = ("data", "gain", "fit", "condition", "starts", "sensor", "chi2", "agreement",
+         "replaced", "sigma")
+#: The gates ``force`` may override: not bad data, not a fit with no result.
+FORCEABLE = tuple(g for g in GATES if g not in ("data", "fit"))
+
+#: "Condition numbers of up to 1000 are acceptable in the present case" (paper,
+#: section 5; with all parameters it found more than 10000 and erroneous results).
+#: Offsets over a few minutes of motion give about 10, offsets and geometry 20-40.
+MAX_CONDITION = 1000.0
+#: Refuse a calibration that leaves the four LVDTs disagreeing by more than this (RMS,
+#: in units of the A/D noise; 1 is a perfect model) on the usable samples, or that
+#: leaves more than :data:`MAX_FLAGGED` of them beyond 5 sigma.
+MAX_DISAGREEMENT_SIGMA = 2.0
+MAX_FLAGGED = 0.05
+#: A linear-loss fit warns from this many samples beyond 5 sigma (a right model gives
+#: one in about two million).
+MIN_GLITCHES = 3
+#: A failed chi-square test with no LVDT singled out refuses the fit above this
+#: reduced chi-square (residuals twice the model's noise); below it the board is taken
+#: to be noisier than the model says and the deviations are scaled.
+MAX_REDUCED_CHI2 = MAX_DISAGREEMENT_SIGMA ** 2
+#: A bench gain further than this (relative) from the starting model's is refused:
+#: LVDTs of one type differ by a per cent or two, a slipped decimal point by 900 %.
+MAX_GAIN_CHANGE = 0.05
+
+
+@dataclass(frozen=True)
+class SigmaLimits:
+    """The largest 1-sigma a fitted parameter may have and still become a calibration.
+
+    ``offsets_mm`` for d01..d04, ``geometry_mm`` for the base and plate coordinates
+    (A.., k..), ``gains_relative`` for S1..S4 as a fraction of the gain. The paper's
+    450-pose procedure gives about 0.03 mm on offsets and 0.1 mm on the geometry.
+    """
+
+    offsets_mm: float = 0.25
+    geometry_mm: float = 0.5
+    gains_relative: float = 0.005
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"max_sigma: {f.name} must be a positive number, got {v!r}")
+
+    def limit(self, name: str, value: float) -> float:
+        """The 1-sigma limit of parameter ``name`` whose value is ``value``."""
+        if name in OFFSETS:
+            return self.offsets_mm
+        if name in GAINS:
+            return self.gains_relative * abs(value)
+        return self.geometry_mm
+
+    def describe(self, name: str) -> str:
+        if name in GAINS:
+            return f"{100 * self.gains_relative:g} %"
+        return f"{self.limit(name, 1.0):g} mm"
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """Why a fit must not become a calibration.
+
+    Attributes
+    ----------
+    gate : str
+        One of :data:`GATES`.
+    message : str
+        One line with the numbers that decided it (no file name: the caller knows
+        where the counts came from).
+    lvdt : int or None
+        The LVDT (1..4) at fault, when one is.
+    gain : str or None
+        The gain (``"S3"``) at fault, when one is.
+    values : mapping
+        The numbers that decided it, by name.
+    """
+
+    gate: str
+    message: str
+    lvdt: int | None = None
+    gain: str | None = None
+    values: Mapping[str, float] = field(default_factory=dict)
+
+    @property
+    def forceable(self) -> bool:
+        return self.gate in FORCEABLE
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The outcome of :func:`recalibrate`.
+
+    Attributes
+    ----------
+    refusal : Refusal or None
+        None when accepted.
+    result : CalibResult or None
+        The fit (None when a gate refused before fitting). Its ``std`` is the
+        estimator's; :attr:`std` is the one to store.
+    start : ShoulderModel
+        The starting model with the given gains applied.
+    quality : QualityReport
+        The data gates' report (``usable`` says which samples were fitted).
+    consistency : Consistency or None
+        The sensors' agreement under the fitted model.
+    std : mapping
+        1-sigma of every identified parameter, scaled for a noisier board if needed.
+    notes : tuple of str
+        What the calibration version should record (gains given, scaling, advice,
+        forced gates).
+    warnings : tuple of str
+        What the caller should show (the notes that are warnings, left-out samples).
+    forced : tuple of str
+        Gates that refused and were overridden by ``force``.
+    fit : dict
+        The spec's ``fit`` object (section 4), sample indices as indices of the
+        ``counts`` given (``"indices"`` says so).
+    """
+
+    refusal: Refusal | None
+    result: CalibResult | None
+    start: ShoulderModel
+    quality: QualityReport
+    consistency: Consistency | None = None
+    std: Mapping[str, float] = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
+    forced: tuple[str, ...] = ()
+    fit: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def accepted(self) -> bool:
+        return self.refusal is None
+
+    @property
+    def identified(self) -> tuple[str, ...]:
+        return self.result.names if self.result is not None else ()
+
+    @property
+    def parameters(self) -> dict[str, float]:
+        """Every model parameter (identified and fixed) of the new calibration."""
+        model = self.result.model if self.result is not None else self.start
+        return model.as_dict()
+
+
+def _gains_model(start: ShoulderModel, gains: Mapping[str, float] | None
+                 ) -> tuple[ShoulderModel, list[str]]:
+    if not gains:
+        return start, []
+    for name, value in gains.items():
+        if name not in GAINS:
+            raise ValueError(f"gains: unknown gain {name!r} (expected S1..S4)")
+        if not (math.isfinite(float(value)) and value > 0):
+            raise ValueError(f"gains: {name} = {value!r} must be a positive number of mm/V")
+    note = "bench gains given with --gains: " + ", ".join(
+        f"{n} = {v:g} mm/V" for n, v in gains.items())
+    return start.with_values(dict(gains)), [note]
+
+
+def _implausible_gain(start: ShoulderModel, gains: Mapping[str, float]) -> Refusal | None:
+    """The given gain furthest from the model's, if beyond :data:`MAX_GAIN_CHANGE`."""
+    changes = {n: float(v) / float(start.values[n]) - 1.0 for n, v in gains.items()}
+    if not changes:
+        return None
+    name = max(changes, key=lambda n: abs(changes[n]))
+    change, given, model_gain = changes[name], float(gains[name]), float(start.values[name])
+    if abs(change) <= MAX_GAIN_CHANGE:
+        return None
+    return Refusal(
+        "gain", f"gain refused: {name} = {given:g} mm/V is {100 * abs(change):.0f} % "
+        f"{'above' if change > 0 else 'below'} the model's {model_gain:g} (limit "
+        f"{100 * MAX_GAIN_CHANGE:g} %): a typing error? LVDTs of one type differ by a per "
+        "cent or two", lvdt=GAINS.index(name) + 1, gain=name,
+        values={"gain": given, "model_gain": model_gain, "change": change,
+                "limit": MAX_GAIN_CHANGE})
+
+
+def _params_for(params: str | Iterable[str], replaced: int | None,
+                gains: Mapping[str, float] | None) -> tuple[str, ...]:
+    names = parse_param_list(params)
+    if replaced is None:
+        return names
+    if replaced not in (1, 2, 3, 4):
+        raise ValueError(f"replaced: expected an LVDT number 1..4, got {replaced!r}")
+    extra = list(OFFSETS)
+    gain = GAINS[replaced - 1]
+    if gain not in (gains or {}):
+        extra.append(gain)
+    return tuple(sorted(set(names) | set(extra), key=PARAMETER_NAMES.index))
+
+
+def _numbers(result: CalibResult) -> str:
+    return (f"residual RMS {result.residual_rms_mm:.4g} mm, sigma_min "
+            f"{result.sigma_min:.3g}, condition {result.condition:.4g}, "
+            f"{result.iterations} iterations")
+
+
+def _chi2_failed(chi2: Chi2Test | None) -> bool:
+    return chi2 is not None and not chi2.consistent
+
+
+def _geometry_advice(result: CalibResult) -> str:
+    """Advice to fit the geometry too, when it was not (a base off the blueprint looks
+    like a small gain error to the per-sensor tests)."""
+    if set(GROUPS["geometry"]) <= set(result.names):
+        return ""
+    return "a base geometry off the blueprint (try --params offsets,geometry)"
+
+
+def _suspect(result: CalibResult) -> tuple[str, SensorTest | None]:
+    """The per-sensor test that explains most, as advice, and the test."""
+    t = result.diagnostics.strongest_sensor_test()
+    if t is None:
+        return "", None
+    n = t.lvdt
+    if t.effect == "gain":
+        gain = result.model.values[f"S{n}"] * (1.0 + t.estimate)
+        geometry = _geometry_advice(result)
+        return (f"most likely LVDT {n}'s gain: the data say {100 * t.estimate:+.2f} % "
+                f"(about {gain:.3f} mm/V, z = {t.z:.1f}): give its bench gain with "
+                f"--gains S{n}=VALUE or fit it with --params offsets,S{n}"
+                + (f"; or, if that gain is known, {geometry}" if geometry else ""), t)
+    return (f"most likely LVDT {n} slipping: its offset drifts by {t.estimate:+.2f} mm "
+            f"over the session (z = {t.z:.1f}); check its mounting", t)
+
+
+def _chi2_text(chi2: Chi2Test) -> str:
+    return (f"chi-square test failed: {chi2.statistic:.1f} for {chi2.dof} degrees of "
+            f"freedom (reduced {chi2.reduced:.3f}, p = {chi2.p_value:.2g} < {chi2.alpha:g}): "
+            "the residuals exceed the model's A/D noise")
+
+
+def _noise_scale(result: CalibResult) -> tuple[float, str | None]:
+    """A mild chi-square failure with no sensor singled out: more noise than modelled.
+
+    The factor ``sqrt(reduced chi-square)`` scales the standard deviations (the noise
+    the residuals show instead of the model's); ``(1.0, None)`` when the test passed.
+    """
+    chi2 = result.diagnostics.chi2
+    if chi2 is None or chi2.consistent:
+        return 1.0, None
+    factor = math.sqrt(chi2.reduced)
+    mv = result.model.noise_V_rms * 1e3
+    return factor, (
+        f"the residuals are {100 * (factor - 1):.0f} % larger than the model's A/D noise "
+        f"explains (reduced chi-square {chi2.reduced:.3f}, p = {chi2.p_value:.2g}) and "
+        f"no sensor stands out, so the board is taken to be noisier than {mv:g} mV: the "
+        f"standard deviations are scaled by {factor:.3f} (set [adc] noise_V_rms in the "
+        "model file to the board's noise)")
+
+
+def _fit_gates(result: CalibResult, consistency: Consistency, std: np.ndarray, *,
+               max_condition: float, max_sigma: SigmaLimits, replaced: int | None,
+               gains: Mapping[str, float] | None) -> list[Refusal]:
+    """Every post-fit gate that refuses, in :data:`GATES` order."""
+    out: list[Refusal] = []
+    numbers = _numbers(result)
+    if not result.condition <= max_condition:
+        out.append(Refusal(
+            "condition", f"fit refused: ill-conditioned: condition number "
+            f"{result.condition:.4g} above the limit {max_condition:g} (sigma_min "
+            f"{result.sigma_min:.3g}); these data cannot separate the parameters (see "
+            "daqctl calib identifiability)",
+            values={"condition": result.condition, "limit": max_condition}))
+    starts = result.diagnostics.starts
+    if starts is not None and starts.disagree:
+        out.append(Refusal(
+            "starts", f"fit refused: the starts reached {starts.optima} different optima "
+            "that the data cannot tell apart (likelihood ratio below the 99.9 % point): "
+            f"more motion, or fewer parameters; {numbers}",
+            values={"optima": starts.optima}))
+    hint, test = _suspect(result)
+    lvdt = test.lvdt if test is not None else None
+    gain = f"S{lvdt}" if test is not None and test.effect == "gain" else None
+    chi2 = result.diagnostics.chi2
+    if test is not None:
+        failed = _chi2_text(chi2) + "; " if chi2 is not None and _chi2_failed(chi2) else ""
+        out.append(Refusal(
+            "sensor", f"fit refused: {failed}the per-sensor test singles out LVDT {lvdt}: "
+            f"{hint}; {numbers}", lvdt=lvdt, gain=gain,
+            values={"z": test.z, "estimate": test.estimate, "p_value": test.p_value}))
+    elif chi2 is not None and _chi2_failed(chi2) and not chi2.reduced <= MAX_REDUCED_CHI2:
+        geometry = _geometry_advice(result)
+        out.append(Refusal(
+            "chi2", f"fit refused: {_chi2_text(chi2)}; no sensor stands out: "
+            f"{geometry + ' or ' if geometry else ''}a board noisier than "
+            f"{result.model.noise_V_rms * 1e3:g} mV (set [adc] noise_V_rms in the model "
+            f"file); {numbers}",
+            values={"statistic": chi2.statistic, "dof": chi2.dof, "reduced": chi2.reduced,
+                    "limit": MAX_REDUCED_CHI2}))
+    c = consistency
+    frac = c.flagged / max(c.samples + c.flagged, 1)
+    if not c.rms_sigma <= MAX_DISAGREEMENT_SIGMA or frac > MAX_FLAGGED:
+        fewer = (f"; it was fitted on {result.poses_used} of {result.samples} samples: "
+                 "try --poses all" if result.poses_used < result.samples else "")
+        out.append(Refusal(
+            "agreement", f"fit refused: the fitted model leaves the LVDTs disagreeing by "
+            f"{c.rms_sigma:.2f} sigma RMS ({c.rms_mm:.3f} mm) with {c.flagged} of "
+            f"{c.samples + c.flagged} samples beyond 5 sigma (limits "
+            f"{MAX_DISAGREEMENT_SIGMA:g} sigma, {100 * MAX_FLAGGED:g} %): a wrong gain, a "
+            f"slipping sensor or too few poses{'; ' + hint if hint else ''}{fewer}; "
+            f"{numbers}", lvdt=lvdt, gain=gain,
+            values={"rms_sigma": c.rms_sigma, "flagged": c.flagged,
+                    "limit_sigma": MAX_DISAGREEMENT_SIGMA, "limit_flagged": MAX_FLAGGED}))
+    values = result.model.values
+    if replaced is not None:
+        g = GAINS[replaced - 1]
+        if g in result.names and g not in (gains or {}):
+            s = float(std[result.names.index(g)])
+            lim = max_sigma.limit(g, float(values[g]))
+            if not s <= lim:
+                out.append(Refusal(
+                    "replaced", f"fit refused: LVDT {replaced} was replaced and these data "
+                    f"do not identify its gain: {g} = {values[g]:.4f} +- {s:.4f} mm/V "
+                    f"({100 * s / values[g]:.2f} %, limit {max_sigma.describe(g)}): measure "
+                    f"it on the bench and give --gains {g}=VALUE", lvdt=replaced, gain=g,
+                    values={"std": s, "limit": lim}))
+    over = [(n, float(s), max_sigma.limit(n, float(values[n])))
+            for n, s in zip(result.names, std)]
+    over = [o for o in over if not o[1] <= o[2]]
+    if over:
+        worst = max(over, key=lambda o: o[1] / o[2])
+        text = ", ".join(f"{n} +- {s:.3g} {'mm/V' if n in GAINS else 'mm'} (limit "
+                         f"{max_sigma.describe(n)})" for n, s, _ in over)
+        n = worst[0]
+        lv = int(n[-1]) if n in OFFSETS or n in GAINS else None
+        out.append(Refusal(
+            "sigma", f"fit refused: too uncertain to replace a calibration: {text}; more "
+            f"motion through the workspace (or fewer parameters) would narrow it; {numbers}",
+            lvdt=lv, gain=n if n in GAINS else None,
+            values={"std": worst[1], "limit": worst[2]}))
+    return out
+
+
+def _as_rows(diag: Diagnostics, usable: np.ndarray) -> Diagnostics:
+    """``diag`` with its sample indices as indices of the counts given.
+
+    The estimator numbers the samples it was given (those the data gates kept), and
+    the ML method's flagged samples its own poses (the selected ones, if any); a
+    reader wants rows of the file, the worker indices of its arrays.
+    """
+    rows = np.flatnonzero(usable)
+    poses = diag.poses
+    fitted_rows = rows
+    if poses is not None and poses.indices is not None:
+        fitted_rows = rows[np.asarray(poses.indices, dtype=int)]
+        poses = dataclasses.replace(poses, indices=tuple(int(i) for i in fitted_rows))
+    excluded = diag.excluded_indices
+    if excluded is not None:
+        excluded = tuple(int(i) for i in rows[np.asarray(excluded, dtype=int)])
+    flagged = diag.flagged
+    if flagged is not None:
+        flagged = dataclasses.replace(flagged, samples=tuple(
+            int(i) for i in fitted_rows[np.asarray(flagged.samples, dtype=int)]))
+    return dataclasses.replace(diag, poses=poses, excluded_indices=excluded, flagged=flagged)
+
+
+def recalibrate(counts: Any, start: ShoulderModel, params: str | Iterable[str], *,
+                status: Any = None, method: str = "ml", loss: str | None = None,
+                poses: None | str | int = None, gains: Mapping[str, float] | None = None,
+                replaced: int | None = None, max_sigma: SigmaLimits = SigmaLimits(),
+                max_condition: float = MAX_CONDITION,
+                force: Collection[str] = ()) -> Decision:
+    """Fit a calibration from raw counts and decide whether it may become active.
+
+    The same call serves a recorded file (``daqctl recalibrate --from``) and live
+    motion (the daemon's calibration worker): pass every sample as acquired, bad ones
+    included; the data gates leave out clipped and faulted samples themselves.
+
+    Parameters
+    ----------
+    counts : array_like, shape (N, 4)
+        Raw A/D counts of LVDT 1..4, in acquisition order (pose counting needs it).
+    start : ShoulderModel
+        The starting point: the active calibration applied to the model. Parameters
+        not fitted keep its values (after ``gains``).
+    params : str or iterable of str
+        Parameters to fit: names and groups (``"offsets"``, ``"offsets,geometry"``).
+    status : array_like, shape (N,), optional
+        Status bits per sample (spec 5.1: bit i-1 = channel i fault).
+    method : {"ml", "paper"}
+        The estimator (:func:`calib.estimate.fit`).
+    loss : {"linear", "soft_l1", "huber"} or None
+        None: the method's default. For ``ml`` a robust first pass finds the samples
+        beyond 5 sigma, excludes and reports them, and the final estimate is plain
+        maximum likelihood on the rest; ``"linear"`` keeps every sample.
+    poses : None, "all" or int
+        Which samples to fit on (see :mod:`calib.estimate`).
+    gains : mapping, optional
+        Bench-measured gains (``{"S3": 3.731}``, mm/V), applied to ``start`` and held
+        fixed; each must be within :data:`MAX_GAIN_CHANGE` of the model's.
+    replaced : int, optional
+        LVDT 1..4 was replaced: all four offsets are fitted (the other three check
+        that nothing else moved) and, without a gain for it in ``gains``, its gain
+        too; if the data do not identify that gain the refusal asks for it.
+    max_sigma : SigmaLimits
+        The largest 1-sigma accepted per kind of parameter.
+    max_condition : float
+        The largest condition number (eq. 14) accepted.
+    force : collection of str
+        Gates (of :data:`FORCEABLE`) whose refusal is overridden; each one that did
+        refuse is listed in ``Decision.forced`` and in the notes.
+
+    Returns
+    -------
+    Decision
+        ``accepted`` with the result, the 1-sigma to store, notes and warnings, and the
+        spec's ``fit`` object; or a ``refusal`` naming the gate.
+
+    Raises
+    ------
+    ValueError
+        For bad arguments (unknown method, loss, parameter, gate; bad counts).
+    """
+    unknown = [g for g in force if g not in FORCEABLE]
+    if unknown:
+        raise ValueError(f"force: {', '.join(map(repr, unknown))} cannot be forced "
+                         f"(gates that can: {', '.join(FORCEABLE)})")
+    if not isinstance(start, ShoulderModel):
+        raise ValueError(f"start must be a ShoulderModel, got {type(start).__name__}")
+    names = _params_for(params, replaced, gains)
+    model, notes = _gains_model(start, gains)
+    c = np.asarray(counts)
+    quality = check_samples(c, n_params=len(names), counts_max=model.counts_max,
+                            status=status)
+    base = Decision(refusal=None, result=None, start=model, quality=quality)
+    if not quality.ok:
+        p = quality.problems[0]
+        return dataclasses.replace(base, refusal=Refusal(
+            "data", f"refused: {quality.summary()}", lvdt=p.lvdt,
+            values=dict(p.values)))
+    forced: list[str] = []
+    implausible = _implausible_gain(start, gains or {})
+    if implausible is not None:
+        if implausible.gate not in force:
+            return dataclasses.replace(base, refusal=implausible)
+        forced.append(implausible.gate)
+    usable = c[quality.usable]
+    if isinstance(poses, (int, np.integer)) and not isinstance(poses, bool):
+        if poses > len(usable):
+            raise ValueError(f"poses={poses}: only {len(usable)} usable samples")
+        if poses < quality.poses_required:
+            raise ValueError(f"poses={poses}: too few poses for {len(names)} parameters "
+                             f"(need at least {quality.poses_required})")
+    if loss is None:
+        loss = "soft_l1" if method == "ml" else "linear"
+    result = _fit(usable, model, names, method=method, poses=poses, loss=loss)
+    result.diagnostics = _as_rows(result.diagnostics, quality.usable)
+    base = dataclasses.replace(base, result=result)
+    if not result.success:
+        why = (f"ill-conditioned: condition number {result.condition:.4g} above the limit "
+               f"{max_condition:g}; these data cannot separate the parameters (see daqctl "
+               "calib identifiability)" if not result.condition <= max_condition else
+               result.message)
+        return dataclasses.replace(base, refusal=Refusal(
+            "fit", f"fit failed ({result.fit_dict()['status']}): {why}; {_numbers(result)}",
+            values={"condition": result.condition}))
+    bad = [n for n, s in zip(result.names, result.std) if not math.isfinite(float(s))]
+    if bad:
+        return dataclasses.replace(base, refusal=Refusal(
+            "fit", f"fit refused: no finite standard deviation for {', '.join(bad)}; "
+            f"{_numbers(result)}"))
+
+    consistency = check_consistency(usable, result.model)
+    factor, noisy = _noise_scale(result)
+    std = result.std * factor
+    noted = [noisy] if noisy else []
+    for refusal in _fit_gates(result, consistency, std, max_condition=max_condition,
+                              max_sigma=max_sigma, replaced=replaced, gains=gains):
+        if refusal.gate not in force:
+            return dataclasses.replace(base, consistency=consistency, refusal=refusal)
+        forced.append(refusal.gate)
+    if result.diagnostics.chi2 is None:
+        noted.append(f"the {result.method} estimator provides no chi-square or per-sensor "
+                     "tests: gates chi2 and sensor could not be applied (the sensor "
+                     "agreement was)")
+    flagged_glitches = consistency.flagged >= MIN_GLITCHES and loss == "linear"
+    if flagged_glitches:
+        noted.append(f"{consistency.flagged} samples disagree by more than 5 sigma "
+                     "(glitches?); the default robust first pass would exclude them")
+    excluded = result.diagnostics.excluded_indices or ()
+    if loss != "linear" and excluded:
+        noted.append(f"{len(excluded)} samples beyond 5 sigma were excluded by the robust "
+                     "first pass (fit['excluded_indices'] lists them); the estimate is "
+                     "plain maximum likelihood on the rest")
+    if forced:
+        noted.append("forced past the gate(s) " + ", ".join(forced) + " (force)")
+    fit = result.fit_dict()
+    fit["indices"] = "rows of the data file, 0-based"
+    fit["consistency"] = consistency.to_dict()
+    fit["data"] = {"samples_in_file": int(len(c)), "samples_usable": quality.samples,
+                   "distinct_poses": quality.poses}
+    if forced:
+        fit["forced_gates"] = list(forced)
+    return Decision(refusal=None, result=result, start=model, quality=quality,
+                    consistency=consistency,
+                    std={n: float(s) for n, s in zip(result.names, std)},
+                    notes=tuple(notes + noted),
+                    warnings=tuple(quality.warnings) + tuple(noted),
+                    forced=tuple(forced), fit=fit)
