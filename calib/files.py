@@ -1,4 +1,4 @@
-"""Files that appear complete or not at all: the one atomic-write helper.
+"""Files that appear complete or not at all (the one atomic-write helper), and their digests.
 
 Every file the project replaces or publishes (calibration versions and the ``active``
 pointer, session index files, exported and recovered sessions) is written the same
@@ -19,7 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO, Iterator
 
-__all__ = ["atomic_write", "atomic_file", "fsync_dir"]
+__all__ = ["atomic_write", "atomic_file", "fsync_dir", "sha256_file"]
 
 
 def fsync_dir(path: str | os.PathLike[str]) -> None:
@@ -90,3 +90,19 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str, *,
     """
     with atomic_file(path, exclusive=exclusive, owner_from_dir=owner_from_dir) as f:
         f.write(data.encode("utf-8") if isinstance(data, str) else data)
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """The SHA-256 of a file's bytes, hex (read in 1 MiB blocks).
+
+    Raises
+    ------
+    OSError
+        When the file cannot be read.
+    """
+    import hashlib
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()

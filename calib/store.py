@@ -1,40 +1,65 @@
 """Versioned calibrations on disk: immutable ``vNNNN.json`` files and an ``active`` pointer.
 
 A calibration is evidence: which parameters were identified, from what data, how
-well. So versions are never rewritten. Each write takes the next free number and
-appears complete or not at all (:func:`calib.files.atomic_write`: a temporary
-file, fsync'ed, then hard-linked to its final name, which fails if that name
-exists: two writers can never take the same number). The ``active`` file names
-the version the daemon applies; it is replaced atomically (``os.replace``), so a
-reader sees the old or the new pointer, never half of one. Rolling back is pointing ``active`` at an
+well, by whom. So versions are never rewritten. Each write takes the next free
+number and appears complete or not at all (:func:`calib.files.atomic_write`: a
+temporary file, fsync'ed, then hard-linked to its final name, which fails if that
+name exists: two writers can never take the same number). The ``active`` file names
+the version the daemon applies; it is replaced atomically, so a reader sees the old
+or the new pointer, never half of one. Rolling back is pointing ``active`` at an
 older version. A failed calibration writes nothing, so it never replaces the
 active one.
 
+Integrity. Each version carries the SHA-256 of its own content (key ``sha256``, over
+the canonical JSON of every other key), so an edit by hand, a truncation or a
+copy from elsewhere is detected when the file is read; a version or pointer that is
+a symbolic link, not a regular file, or a pointer that names anything but a version
+file of this store is refused. A refusal names the file and never echoes what it
+holds (it may be a foreign file such as ``/etc/passwd``).
+
+Permissions. Files are created with the process umask (0640 under the unit's
+``UMask=0027``: readable by the group ``daqd``). Written by root into the daemon's
+store (``sudo daqctl recalibrate``), a file gets the store directory's owner and
+group, so the daemon can read it whatever root's umask.
+
 Layout (``DIR`` = the daemon's state directory)::
 
-    DIR/calibrations/v0001.json     one version (spec section 4 JSON)
+    DIR/calibrations/v0001.json     one version (spec section 4 JSON, plus provenance)
     DIR/calibrations/v0002.json
     DIR/calibrations/active         "v0002.json"
 """
 
 from __future__ import annotations
 
+import dataclasses
+import getpass
+import hashlib
 import json
 import math
 import os
 import re
+import socket
+import stat
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
+from importlib import metadata, resources
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, Sequence
 
-from .files import atomic_write
-from .model import PARAMETER_NAMES, ShoulderModel
+from .files import atomic_write, sha256_file
+from .model import GAINS, PARAMETER_NAMES, ShoulderModel
 
-__all__ = ["StoreError", "CalibrationRecord", "CalibrationStore", "ACTIVE_NAME"]
+__all__ = ["StoreError", "CalibrationRecord", "CalibrationStore", "ACTIVE_NAME",
+           "content_sha256", "parse_version", "row_ranges", "rows_from_ranges"]
 
 ACTIVE_NAME = "active"
 _VERSION_RE = re.compile(r"^v(\d{4,})\.json$")
+#: Larger than any version (a covariance of 23 parameters and row ranges): a file
+#: beyond this is not ours and is not read into memory.
+MAX_VERSION_BYTES = 16 << 20
+MAX_POINTER_BYTES = 64
+#: The built-in model's name as ``ShoulderModel.source`` gives it.
+_BUILTIN_MODEL = "reference-shoulder.toml"
 
 
 class StoreError(Exception):
@@ -45,9 +70,46 @@ def _version_name(version: int) -> str:
     return f"v{version:04d}.json"
 
 
+def parse_version(text: str) -> int:
+    """A version as a user writes it: ``2`` or ``v2`` (or ``v0002``).
+
+    Raises
+    ------
+    ValueError
+        Naming the text.
+    """
+    digits = text[1:] if text[:1] in ("v", "V") else text
+    if not digits.isdigit() or int(digits) < 1:
+        raise ValueError(f"expected a version such as 2 or v2, got {text!r}")
+    return int(digits)
+
+
+def content_sha256(doc: Mapping[str, Any]) -> str:
+    """SHA-256 of a version's canonical JSON (sorted keys, no spaces), without ``sha256``."""
+    body = {k: v for k, v in doc.items() if k != "sha256"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def row_ranges(rows: Iterable[int]) -> list[list[int]]:
+    """Sorted rows as inclusive ``[first, last]`` runs: 6000 contiguous rows are one pair."""
+    out: list[list[int]] = []
+    for r in sorted(set(int(r) for r in rows)):
+        if out and r == out[-1][1] + 1:
+            out[-1][1] = r
+        else:
+            out.append([r, r])
+    return out
+
+
+def rows_from_ranges(ranges: Iterable[Sequence[int]]) -> list[int]:
+    """The rows of :func:`row_ranges` runs, ascending."""
+    return [r for a, b in ranges for r in range(int(a), int(b) + 1)]
+
+
 @dataclass(frozen=True)
 class CalibrationRecord:
-    """One calibration version (spec section 4).
+    """One calibration version (spec section 4, with its provenance).
 
     Attributes
     ----------
@@ -62,16 +124,35 @@ class CalibrationRecord:
     identified : tuple of str
         The parameters the fit identified, in its order.
     fit : dict or None
-        How it was obtained (``CalibResult.fit_dict()``: method, samples, poses_used,
-        residual_rms_mm, sigma_min, condition, iterations, status, ...).
-    model_source : str
-        The model file the fit started from.
+        How it was obtained and how well (``CalibResult.fit_dict()``: method, loss,
+        samples, poses_used, residual_rms_mm, sigma_min, condition, chi2, consistency, ...).
+    model_source, model_sha256 : str
+        The model file the fit started from, and its SHA-256 ("" if unknown).
     data_source : str or None
-        The raw-sample file it was fitted on.
+        The raw-sample file(s) it was fitted on, as given.
     notes : tuple of str
         Things a reader should know (bench gains given with ``--gains``).
     previous : int or None
-        The version that was active when this one was written.
+        The parent: the version that was active when this one was written.
+    host, user, software_version : str
+        Where, by whom (``root (sudo by alice)``) and with which shoulder-daq.
+    covariance : list of list of float, or None
+        Covariance of the identified parameters, in ``identified`` order (mm^2 ...).
+    gains : dict of str to str
+        Where each gain ``S1..S4`` came from: ``model``, ``bench`` (``--gains``), ``fit``.
+    samples_used : dict or None
+        ``{"count": N, "rows": [[first, last], ...]}``: the file rows (0-based, inclusive
+        runs) the fit used; with ``"t0_ns"`` for an MCAP source (log time of row 0).
+    data_files : tuple of dict
+        ``{"file": path, "sha256": hex, "bytes": n}`` per data file read.
+    session_id : str or None
+        The recorded session, when ``--from`` named one.
+    replaced_lvdt : int or None
+        The LVDT replaced before this calibration (``--replaced N``).
+    forced_gates : tuple of str
+        Gates that refused and were overridden with ``--force``.
+    sha256 : str
+        The content hash (:func:`content_sha256`), checked on every read.
     """
 
     version: int
@@ -84,18 +165,47 @@ class CalibrationRecord:
     data_source: str | None = None
     notes: tuple[str, ...] = ()
     previous: int | None = None
+    host: str = ""
+    user: str = ""
+    software_version: str = ""
+    model_sha256: str = ""
+    covariance: list[list[float]] | None = None
+    gains: dict[str, str] = field(default_factory=dict)
+    samples_used: dict[str, Any] | None = None
+    data_files: tuple[dict[str, Any], ...] = ()
+    session_id: str | None = None
+    replaced_lvdt: int | None = None
+    forced_gates: tuple[str, ...] = ()
+    sha256: str = ""
 
-    def to_dict(self) -> dict[str, Any]:
-        """The spec section 4 JSON object."""
+    def body(self) -> dict[str, Any]:
+        """The JSON object without its ``sha256``: what the hash covers."""
         return {"version": self.version, "created": self.created,
                 "parameters": dict(self.parameters), "std": dict(self.std),
                 "identified": list(self.identified), "fit": self.fit,
-                "model_source": self.model_source, "data_source": self.data_source,
-                "notes": list(self.notes), "previous": self.previous}
+                "model_source": self.model_source, "model_sha256": self.model_sha256,
+                "data_source": self.data_source, "data_files": list(self.data_files),
+                "session_id": self.session_id, "samples_used": self.samples_used,
+                "notes": list(self.notes), "previous": self.previous,
+                "host": self.host, "user": self.user,
+                "software_version": self.software_version,
+                "covariance": self.covariance, "gains": dict(self.gains),
+                "replaced_lvdt": self.replaced_lvdt,
+                "forced_gates": list(self.forced_gates)}
+
+    def to_dict(self) -> dict[str, Any]:
+        """The spec section 4 JSON object, with provenance and ``sha256``."""
+        doc = self.body()
+        doc["sha256"] = self.sha256 or content_sha256(doc)
+        return doc
+
+    @property
+    def method(self) -> str | None:
+        return (self.fit or {}).get("method")
 
     @classmethod
     def from_dict(cls, doc: Any, source: str = "<record>") -> "CalibrationRecord":
-        """Check and build a record from its JSON object.
+        """Check and build a record from its JSON object (the hash is not checked here).
 
         Raises
         ------
@@ -110,37 +220,72 @@ class CalibrationRecord:
                 raise StoreError(f"{source}: missing key {key}")
             return doc[key]
 
+        def optional_int(key: str, low: int = 1, high: int | None = None) -> int | None:
+            v = doc.get(key)
+            if v is None:
+                return None
+            if (not isinstance(v, int) or isinstance(v, bool) or v < low
+                    or (high is not None and v > high)):
+                raise StoreError(f"{source}: key {key}: expected an integer"
+                                 + (f" {low}..{high}" if high else "") + " or null")
+            return v
+
+        def strings(key: str) -> tuple[str, ...]:
+            v = doc.get(key, [])
+            if not isinstance(v, list) or not all(isinstance(n, str) for n in v):
+                raise StoreError(f"{source}: key {key}: expected a list of strings")
+            return tuple(v)
+
         version = need("version")
         if not isinstance(version, int) or isinstance(version, bool) or version < 1:
             raise StoreError(f"{source}: key version: expected a positive integer, "
                              f"got {version!r}")
         params = _named_numbers(need("parameters"), f"{source}: key parameters")
         std = _named_numbers(doc.get("std", {}), f"{source}: key std")
-        identified = need("identified")
-        if not isinstance(identified, list) or not all(isinstance(n, str) for n in identified):
-            raise StoreError(f"{source}: key identified: expected a list of names")
+        need("identified")
+        identified = strings("identified")
         for n in identified:
             if n not in params:
                 raise StoreError(f"{source}: key identified: {n!r} is not in parameters")
         for n in std:
             if n not in identified:
                 raise StoreError(f"{source}: key std: {n!r} is not an identified parameter")
-        fit = doc.get("fit")
-        if fit is not None and not isinstance(fit, dict):
-            raise StoreError(f"{source}: key fit: expected an object or null")
-        previous = doc.get("previous")
-        if previous is not None and (not isinstance(previous, int) or isinstance(previous, bool)):
-            raise StoreError(f"{source}: key previous: expected an integer or null")
-        notes = doc.get("notes", [])
-        if not isinstance(notes, list) or not all(isinstance(n, str) for n in notes):
-            raise StoreError(f"{source}: key notes: expected a list of strings")
-        for key in ("created", "model_source", "data_source"):
+        for key in ("fit", "samples_used"):
+            if doc.get(key) is not None and not isinstance(doc[key], dict):
+                raise StoreError(f"{source}: key {key}: expected an object or null")
+        for key in ("created", "model_source", "data_source", "host", "user",
+                    "software_version", "model_sha256", "session_id", "sha256"):
             if doc.get(key) is not None and not isinstance(doc[key], str):
-                raise StoreError(f"{source}: key {key}: expected a string, got {doc[key]!r}")
+                raise StoreError(f"{source}: key {key}: expected a string")
+        cov = doc.get("covariance")
+        if cov is not None:
+            k = len(identified)
+            if (not isinstance(cov, list) or len(cov) != k
+                    or not all(isinstance(r, list) and len(r) == k for r in cov)
+                    or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                               and math.isfinite(x) for r in cov for x in r)):
+                raise StoreError(f"{source}: key covariance: expected a {k} x {k} matrix "
+                                 "of finite numbers (identified order)")
+        gains = doc.get("gains", {})
+        if not isinstance(gains, dict) or not all(
+                g in GAINS and s in ("model", "bench", "fit") for g, s in gains.items()):
+            raise StoreError(f"{source}: key gains: expected S1..S4: model|bench|fit")
+        files = doc.get("data_files", [])
+        if not isinstance(files, list) or not all(isinstance(f, dict) for f in files):
+            raise StoreError(f"{source}: key data_files: expected a list of objects")
         return cls(version=version, created=doc.get("created") or "", parameters=params,
-                   std=std, identified=tuple(identified), fit=fit,
+                   std=std, identified=tuple(identified), fit=doc.get("fit"),
                    model_source=doc.get("model_source") or "",
-                   data_source=doc.get("data_source"), notes=tuple(notes), previous=previous)
+                   data_source=doc.get("data_source"), notes=strings("notes"),
+                   previous=optional_int("previous"), host=doc.get("host") or "",
+                   user=doc.get("user") or "",
+                   software_version=doc.get("software_version") or "",
+                   model_sha256=doc.get("model_sha256") or "",
+                   covariance=None if cov is None else [[float(x) for x in r] for r in cov],
+                   gains=dict(gains), samples_used=doc.get("samples_used"),
+                   data_files=tuple(files), session_id=doc.get("session_id"),
+                   replaced_lvdt=optional_int("replaced_lvdt", 1, 4),
+                   forced_gates=strings("forced_gates"), sha256=doc.get("sha256") or "")
 
     def to_model(self, base: ShoulderModel) -> ShoulderModel:
         """``base`` with this version's parameters applied (each taken as given).
@@ -164,6 +309,74 @@ def _named_numbers(obj: Any, where: str) -> dict[str, float]:
                 or not math.isfinite(value)):
             raise StoreError(f"{where}: {name} = {value!r} is not a finite number")
         out[name] = float(value)
+    return out
+
+
+def _read_regular(path: Path, limit: int, what: str) -> bytes:
+    """The bytes of ``path`` if it is a regular file of at most ``limit`` bytes, opened
+    without following a symbolic link; the error names the file, never its content."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
+                     | getattr(os, "O_NONBLOCK", 0))
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        if os.path.islink(path):
+            raise StoreError(f"{path}: is a symbolic link; a {what} must be a file of the "
+                             "store itself: refused") from None
+        raise StoreError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise StoreError(f"{path}: not a regular file: refused")
+        if st.st_size > limit:
+            raise StoreError(f"{path}: {st.st_size} bytes, more than a {what} can be "
+                             f"({limit}): refused")
+        chunks = []
+        while block := os.read(fd, limit + 1):
+            chunks.append(block)
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
+def _user() -> str:
+    try:
+        name = getpass.getuser()
+    except (KeyError, OSError):
+        name = str(os.geteuid())
+    sudo = os.environ.get("SUDO_USER")
+    return f"{name} (sudo by {sudo})" if sudo and sudo != name else name
+
+
+def _software_version() -> str:
+    try:
+        return "shoulder-daq " + metadata.version("shoulder-daq")
+    except metadata.PackageNotFoundError:
+        return "shoulder-daq 0+unknown"
+
+
+def _model_sha256(source: str) -> str:
+    """The SHA-256 of the model file a fit started from ("" if it cannot be read)."""
+    try:
+        if source == _BUILTIN_MODEL and not Path(source).exists():
+            data = resources.files("calib").joinpath(f"data/{_BUILTIN_MODEL}").read_bytes()
+            return hashlib.sha256(data).hexdigest()
+        return sha256_file(source) if source else ""
+    except OSError:
+        return ""
+
+
+def _data_files(paths: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = []
+    for p in paths:
+        path = Path(p).resolve()
+        try:
+            out.append({"file": str(path), "sha256": sha256_file(path),
+                        "bytes": path.stat().st_size})
+        except OSError as exc:
+            raise StoreError(f"{path}: cannot read the data file to record its SHA-256: "
+                             f"{exc.strerror or exc}") from None
     return out
 
 
@@ -201,27 +414,39 @@ class CalibrationStore:
         return sorted(int(m.group(1)) for m in map(_VERSION_RE.match, names) if m)
 
     def get(self, version: int) -> CalibrationRecord:
-        """Read one version.
+        """Read one version and check it against its content hash.
 
         Raises
         ------
         StoreError
-            If it does not exist or is not a valid record (naming the file).
+            If it does not exist, is a symbolic link or not a regular file, is not
+            valid JSON (truncated), has no or a wrong content hash (edited), or is not
+            a valid record; the message names the file and never quotes its content.
         """
         p = self.path(version)
         try:
-            text = p.read_text(encoding="utf-8")
+            data = _read_regular(p, MAX_VERSION_BYTES, "calibration version")
         except FileNotFoundError:
             have = self.versions()
             listed = f"versions: {', '.join(map(str, have))}" if have else "no versions yet"
             raise StoreError(f"{p}: no calibration version {version} ({listed})") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise StoreError(f"{p}: cannot read: {getattr(exc, 'strerror', None) or exc}") \
-                from None
         try:
-            doc = json.loads(text)
-        except ValueError as exc:
-            raise StoreError(f"{p}: not valid JSON: {exc}") from None
+            doc = json.loads(data.decode("utf-8"))
+        except UnicodeDecodeError:
+            raise StoreError(f"{p}: not UTF-8 text (damaged?): refused") from None
+        except json.JSONDecodeError as exc:
+            raise StoreError(f"{p}: not valid JSON (truncated or damaged; {exc.msg} at "
+                             f"line {exc.lineno} column {exc.colno}): refused") from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("sha256"), str):
+            raise StoreError(f"{p}: has no content hash (sha256): not a version this store "
+                             "wrote, or edited: refused")
+        try:
+            actual = content_sha256(doc)
+        except ValueError:
+            actual = ""
+        if actual != doc["sha256"]:
+            raise StoreError(f"{p}: content does not match its sha256 (edited by hand or "
+                             "damaged since it was written): refused")
         rec = CalibrationRecord.from_dict(doc, source=str(p))
         if rec.version != version:
             raise StoreError(f"{p}: key version: file says {rec.version}, its name says "
@@ -234,20 +459,22 @@ class CalibrationStore:
         Raises
         ------
         StoreError
-            If the pointer is unreadable or does not name a version file.
+            If the pointer is a symbolic link, unreadable, or does not name a version
+            file of this store (its content is never quoted).
         """
         p = self.dir / ACTIVE_NAME
         try:
-            text = p.read_text(encoding="utf-8").strip()
+            data = _read_regular(p, MAX_POINTER_BYTES, "pointer")
         except FileNotFoundError:
             return None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise StoreError(f"{p}: cannot read: {getattr(exc, 'strerror', None) or exc}") \
-                from None
+        try:
+            text = data.decode("ascii").strip()
+        except UnicodeDecodeError:
+            text = ""
         m = _VERSION_RE.match(text)
         if not m:
-            raise StoreError(f"{p}: expected a version file name such as v0001.json, "
-                             f"got {text[:40]!r} (repair it with daqctl calib activate "
+            raise StoreError(f"{p}: does not name a version file of this store (such as "
+                             "v0001.json): refused (repair it with daqctl calib activate "
                              "VERSION)")
         return int(m.group(1))
 
@@ -257,7 +484,7 @@ class CalibrationStore:
         Raises
         ------
         StoreError
-            If the pointer or the version it names cannot be read.
+            If the pointer or the version it names cannot be read or is refused.
         """
         v = self.active_version()
         if v is None:
@@ -268,11 +495,8 @@ class CalibrationStore:
             raise StoreError(f"active calibration: {exc} (roll back with daqctl calib "
                              "activate VERSION)") from None
 
-    def draft(self, *, parameters: Mapping[str, float], std: Mapping[str, float],
-              identified: Iterable[str], fit: Mapping[str, Any] | None = None,
-              model_source: str = "", data_source: str | None = None,
-              notes: Iterable[str] = ()) -> CalibrationRecord:
-        """The record :meth:`write` would make now, without writing it (a dry run).
+    def draft(self, **kwargs: Any) -> CalibrationRecord:
+        """The record :meth:`write` would make now (same arguments), without writing it.
 
         Its version is the next free number, not reserved: a write in between takes it.
 
@@ -281,14 +505,32 @@ class CalibrationStore:
         StoreError
             If the store cannot be read or the record is invalid.
         """
-        return self._record(self._next_version(), self.active_version(), parameters, std,
-                            identified, fit, model_source, data_source, notes)
+        kwargs.pop("activate", None)
+        return self._record(self._next_version(), self.active_version(), **kwargs)
 
     def write(self, *, parameters: Mapping[str, float], std: Mapping[str, float],
               identified: Iterable[str], fit: Mapping[str, Any] | None = None,
               model_source: str = "", data_source: str | None = None,
-              notes: Iterable[str] = (), activate: bool = True) -> CalibrationRecord:
+              notes: Iterable[str] = (), covariance: Any = None,
+              bench_gains: Iterable[str] = (), samples_used: Iterable[int] | None = None,
+              t0_ns: int | None = None, data_files: Iterable[str | os.PathLike[str]] = (),
+              session_id: str | None = None, replaced_lvdt: int | None = None,
+              forced_gates: Iterable[str] = (), activate: bool = True) -> CalibrationRecord:
         """Write the next version (and by default make it active).
+
+        The host, user, software version and the model file's SHA-256 are recorded
+        here; ``data_files`` are hashed here.
+
+        Parameters
+        ----------
+        covariance : array, shape (k, k), optional
+            Of the ``identified`` parameters, in that order.
+        bench_gains : names
+            Gains given from the bench (``--gains``); the others came from the model
+            or, if identified, from the fit.
+        samples_used : ints, optional
+            The data file's rows (0-based) the fit used; ``t0_ns`` the log time of row 0
+            (MCAP).
 
         Returns
         -------
@@ -298,18 +540,20 @@ class CalibrationStore:
         Raises
         ------
         StoreError
-            If the directory cannot be written or the record is invalid.
+            If the directory cannot be written, a data file cannot be hashed, or the
+            record is invalid.
         """
-        try:
-            self.dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise StoreError(f"{self.dir}: cannot create: {exc.strerror or exc}") from None
+        self._make_dir()
         previous = self.active_version()
-        identified, notes = list(identified), list(notes)
+        args = dict(parameters=parameters, std=std, identified=list(identified), fit=fit,
+                    model_source=model_source, data_source=data_source, notes=list(notes),
+                    covariance=covariance, bench_gains=list(bench_gains),
+                    samples_used=None if samples_used is None else list(samples_used),
+                    t0_ns=t0_ns, data_files=list(data_files), session_id=session_id,
+                    replaced_lvdt=replaced_lvdt, forced_gates=list(forced_gates))
         version = self._next_version()
         while True:
-            rec = self._record(version, previous, parameters, std, identified, fit,
-                               model_source, data_source, notes)
+            rec = self._record(version, previous, **args)
             try:
                 text = json.dumps(rec.to_dict(), indent=2, allow_nan=False) + "\n"
             except ValueError as exc:
@@ -321,22 +565,61 @@ class CalibrationStore:
             self.activate(version)
         return rec
 
+    def _make_dir(self) -> None:
+        """Create ``calibrations/``; as root in a state directory owned by another user,
+        give it to that user (as :func:`atomic_write` does with the files)."""
+        if self.dir.is_dir():
+            return
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            if os.geteuid() == 0:
+                st = os.stat(self.state_dir)
+                if st.st_uid != 0:
+                    os.chown(self.dir, st.st_uid, st.st_gid)
+        except OSError as exc:
+            raise StoreError(f"{self.dir}: cannot create: {exc.strerror or exc}") from None
+
     def _next_version(self) -> int:
         return (self.versions() or [0])[-1] + 1
 
     @staticmethod
-    def _record(version: int, previous: int | None, parameters: Mapping[str, float],
+    def _record(version: int, previous: int | None, *, parameters: Mapping[str, float],
                 std: Mapping[str, float], identified: Iterable[str],
-                fit: Mapping[str, Any] | None, model_source: str, data_source: str | None,
-                notes: Iterable[str]) -> CalibrationRecord:
-        return CalibrationRecord.from_dict({
+                fit: Mapping[str, Any] | None = None, model_source: str = "",
+                data_source: str | None = None, notes: Iterable[str] = (),
+                covariance: Any = None, bench_gains: Iterable[str] = (),
+                samples_used: Iterable[int] | None = None, t0_ns: int | None = None,
+                data_files: Iterable[str | os.PathLike[str]] = (),
+                session_id: str | None = None, replaced_lvdt: int | None = None,
+                forced_gates: Iterable[str] = ()) -> CalibrationRecord:
+        identified = list(identified)
+        bench = set(bench_gains)
+        gains = {g: "fit" if g in identified else "bench" if g in bench else "model"
+                 for g in GAINS}
+        used: dict[str, Any] | None = None
+        if samples_used is not None:
+            rows = list(samples_used)
+            used = {"count": len(rows), "rows": row_ranges(rows)}
+            if t0_ns is not None:
+                used["t0_ns"] = int(t0_ns)
+        cov = None if covariance is None else [[float(x) for x in row] for row in covariance]
+        doc = {
             "version": version,
             "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "parameters": {n: float(v) for n, v in parameters.items()},
             "std": {n: float(v) for n, v in std.items()},
-            "identified": list(identified), "fit": None if fit is None else dict(fit),
-            "model_source": model_source, "data_source": data_source,
-            "notes": list(notes), "previous": previous}, source="new calibration")
+            "identified": identified, "fit": None if fit is None else dict(fit),
+            "model_source": model_source, "model_sha256": _model_sha256(model_source),
+            "data_source": data_source, "data_files": _data_files(data_files),
+            "session_id": session_id, "samples_used": used, "notes": list(notes),
+            "previous": previous, "host": socket.gethostname(), "user": _user(),
+            "software_version": _software_version(), "covariance": cov, "gains": gains,
+            "replaced_lvdt": replaced_lvdt, "forced_gates": list(forced_gates)}
+        rec = CalibrationRecord.from_dict(doc, source="new calibration")
+        try:
+            return dataclasses.replace(rec, sha256=content_sha256(rec.body()))
+        except ValueError as exc:                 # a NaN or infinity in ``fit``
+            raise StoreError(f"v{version}: cannot write: {exc}") from None
 
     def _publish(self, target: Path, data: bytes) -> bool:
         """Make ``target`` appear with ``data``, complete; False if the name is taken."""
@@ -349,12 +632,12 @@ class CalibrationStore:
         return True
 
     def activate(self, version: int) -> CalibrationRecord:
-        """Point ``active`` at ``version`` (which must be a valid record): a rollback.
+        """Point ``active`` at ``version`` (which must pass :meth:`get`): a rollback.
 
         Raises
         ------
         StoreError
-            If the version does not exist or is invalid, or the pointer cannot be written.
+            If the version does not exist or is refused, or the pointer cannot be written.
         """
         rec = self.get(version)
         try:
@@ -364,3 +647,25 @@ class CalibrationStore:
             raise StoreError(f"{self.dir / ACTIVE_NAME}: cannot write: "
                              f"{exc.strerror or exc}") from None
         return rec
+
+    def rollback(self) -> tuple[CalibrationRecord, CalibrationRecord]:
+        """Make the active version's parent active again (a new pointer; nothing deleted).
+
+        Returns
+        -------
+        (the version that was active, the parent now active)
+
+        Raises
+        ------
+        StoreError
+            No active version, the active one has no parent (the first calibration),
+            or the parent is refused.
+        """
+        current = self.active()
+        if current is None:
+            raise StoreError(f"{self.dir}: no active calibration to roll back from")
+        if current.previous is None:
+            raise StoreError(f"{self.path(current.version)}: v{current.version} has no parent "
+                             "(it was the first calibration): nothing to roll back to "
+                             "(daqctl calib activate VERSION picks any version)")
+        return current, self.activate(current.previous)

@@ -9,7 +9,8 @@ import os
 import pytest
 
 from calib.model import PARAMETER_NAMES
-from calib.store import CalibrationRecord, CalibrationStore, StoreError
+from calib.store import (CalibrationRecord, CalibrationStore, StoreError, content_sha256,
+                         parse_version, row_ranges, rows_from_ranges)
 
 
 def _write(store: CalibrationStore, model, d03: float = 100.7, **kw):
@@ -70,6 +71,13 @@ def test_to_model_applies_every_parameter(tmp_path, model):
     assert m.values["A3x"] == model.with_values({"A2x": -29.5}).values["A3x"] == 29.5
 
 
+def _reseal(path, doc) -> None:
+    """Write ``doc`` as a version file with a matching content hash (a crafted file)."""
+    doc = dict(doc)
+    doc["sha256"] = content_sha256(doc)
+    path.write_text(json.dumps(doc))
+
+
 def test_read_errors_name_the_file(tmp_path, model):
     store = CalibrationStore(tmp_path)
     _write(store, model)
@@ -82,28 +90,21 @@ def test_read_errors_name_the_file(tmp_path, model):
         store.get(1)
     _write(store, model)
     doc = json.loads(store.path(2).read_text())
-    doc["version"] = 5
-    store.path(2).write_text(json.dumps(doc))
+    _reseal(store.path(2), dict(doc, version=5))
     with pytest.raises(StoreError, match="key version: file says 5, its name says 2"):
         store.get(2)
-    doc["version"] = 2
-    doc["parameters"]["d99"] = 1.0
-    store.path(2).write_text(json.dumps(doc))
+    _reseal(store.path(2), dict(doc, parameters=dict(doc["parameters"], d99=1.0)))
     with pytest.raises(StoreError, match="key parameters: unknown parameter 'd99'"):
         store.get(2)
-    del doc["parameters"]["d99"]
-    doc["parameters"]["d01"] = "97"
-    store.path(2).write_text(json.dumps(doc))
+    _reseal(store.path(2), dict(doc, parameters=dict(doc["parameters"], d01="97")))
     with pytest.raises(StoreError, match=r"key parameters: d01 = '97' is not a finite number"):
         store.get(2)
-    doc["parameters"]["d01"] = 97.0
-    doc["identified"] = ["d01", "k9"]
-    store.path(2).write_text(json.dumps(doc))
+    _reseal(store.path(2), dict(doc, identified=["d01", "k9"]))
     with pytest.raises(StoreError, match="key identified: 'k9' is not in parameters"):
         store.get(2)
 
     (store.dir / "active").write_text("garbage")
-    with pytest.raises(StoreError, match=r"active: expected a version file name"):
+    with pytest.raises(StoreError, match=r"active: does not name a version file"):
         store.active()
 
 
@@ -187,10 +188,13 @@ def test_any_json_in_a_version_file_is_a_record_or_a_store_error(tmp_path, model
 
     @settings(max_examples=200, deadline=None,
               suppress_health_check=[HealthCheck.function_scoped_fixture])
-    @given(key=st.sampled_from(sorted(good)), value=values)
+    @given(key=st.sampled_from(sorted(k for k in good if k != "sha256")), value=values)
     def check(key, value):
         doc = dict(good, **{key: value})
-        store.path(1).write_text(json.dumps(doc))
+        try:
+            _reseal(store.path(1), doc)           # a crafted file that passes the hash
+        except ValueError:                        # NaN: the hash cannot be computed
+            store.path(1).write_text(json.dumps(doc))
         try:
             rec = store.get(1)
         except StoreError as exc:

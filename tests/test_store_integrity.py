@@ -1,0 +1,219 @@
+"""Store attacks (issue 11): edited, truncated, symlinked or foreign files are refused by
+name and never echoed; files follow the umask; root writes for the daemon; provenance."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calib.store import (CalibrationStore, StoreError, parse_version, row_ranges,
+                         rows_from_ranges)
+
+SECRET = "root:x:0:0:the-first-line-of-a-foreign-file:/root:/bin/bash"
+
+
+def _write(store, model, d03=100.7, **kw):
+    return store.write(parameters=model.with_values({"d03": d03}).as_dict(),
+                       std={"d01": 0.01, "d03": 0.02}, identified=["d01", "d02", "d03", "d04"],
+                       fit={"method": "ml", "loss": "linear", "status": "converged"},
+                       model_source=model.source, **kw)
+
+
+@pytest.fixture
+def foreign(tmp_path):
+    """A file outside the store whose content must never appear in a message."""
+    p = tmp_path / "elsewhere" / "passwd"
+    p.parent.mkdir()
+    p.write_text(SECRET + "\nsecond line\n")
+    return p
+
+
+def _refused(fn, name, *forbidden):
+    with pytest.raises(StoreError) as info:
+        fn()
+    msg = str(info.value)
+    assert str(name) in msg, msg
+    for text in (SECRET, "the-first-line", *forbidden):
+        assert text not in msg, msg
+    return msg
+
+
+def test_a_version_edited_by_hand_is_refused(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    _write(store, model)
+    p = store.path(1)
+    doc = json.loads(p.read_text())
+    doc["parameters"]["d03"] = 1e6                      # the issue's hand edit
+    p.write_text(json.dumps(doc, indent=2))
+    msg = _refused(lambda: store.get(1), p)
+    assert "does not match its sha256" in msg and "refused" in msg
+    msg = _refused(store.active, p)                    # as the daemon reads it
+    assert "active calibration" in msg
+    with pytest.raises(StoreError):
+        store.activate(1)                              # nor can it be made active
+    del doc["sha256"]
+    p.write_text(json.dumps(doc))
+    assert "has no content hash" in _refused(lambda: store.get(1), p)
+
+
+def test_a_truncated_version_is_refused(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    _write(store, model)
+    p = store.path(1)
+    data = p.read_bytes()
+    for cut in (len(data) // 2, len(data) - 3, 0):
+        p.write_bytes(data[:cut])
+        assert "not valid JSON (truncated" in _refused(lambda: store.get(1), p)
+
+
+def test_a_symlinked_version_is_refused_and_never_read(tmp_path, model, foreign):
+    store = CalibrationStore(tmp_path)
+    _write(store, model)
+    good = tmp_path / "copy.json"
+    shutil.copy(store.path(1), good)                   # even a valid, sealed file elsewhere
+    for target in (good, foreign):
+        store.path(2).unlink(missing_ok=True)
+        os.symlink(target, store.path(2))
+        msg = _refused(lambda: store.get(2), store.path(2))
+        assert "symbolic link" in msg
+    with pytest.raises(StoreError):
+        store.activate(2)
+    assert store.active_version() == 1
+
+
+def test_a_pointer_to_a_foreign_file_never_echoes_it(tmp_path, model, foreign):
+    store = CalibrationStore(tmp_path)
+    _write(store, model)
+    pointer = store.dir / "active"
+    pointer.unlink()
+    os.symlink(foreign, pointer)                       # active -> /etc/passwd
+    assert "symbolic link" in _refused(store.active_version, pointer)
+    pointer.unlink()
+    for text in (SECRET + "\n", f"{foreign}\n", "../../elsewhere/passwd\n", "v0001.json/..\n",
+                 "/etc/passwd\n", "\x00\xff\xfe"):
+        pointer.write_bytes(text.encode("latin-1"))
+        msg = _refused(store.active_version, pointer, text.strip(), "passwd")
+        assert "does not name a version file" in msg or "more than a pointer can be" in msg
+    pointer.write_text("x" * 5000)
+    _refused(store.active_version, pointer)
+    os.unlink(pointer)
+    os.mkfifo(pointer)                                 # never blocks, never read
+    assert "not a regular file" in _refused(store.active_version, pointer)
+
+
+def test_a_foreign_json_file_copied_in_is_refused_without_quoting_it(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    _write(store, model)
+    store.path(2).write_text(json.dumps({"version": SECRET, "parameters": SECRET}))
+    _refused(lambda: store.get(2), store.path(2))
+
+
+@pytest.mark.parametrize("mask, mode", [(0o027, 0o640), (0o022, 0o644), (0o077, 0o600)])
+def test_versions_and_pointer_follow_the_umask(tmp_path, model, mask, mode):
+    old = os.umask(mask)
+    try:
+        store = CalibrationStore(tmp_path)
+        _write(store, model)
+        _write(store, model)
+        store.activate(1)
+    finally:
+        os.umask(old)
+    for name in ("v0001.json", "v0002.json", "active"):
+        assert stat.S_IMODE((store.dir / name).stat().st_mode) == mode, name
+
+
+def test_rollback_makes_the_parent_active_and_deletes_nothing(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    with pytest.raises(StoreError, match="no active calibration"):
+        store.rollback()
+    _write(store, model, 100.7)
+    with pytest.raises(StoreError, match="has no parent"):
+        store.rollback()
+    _write(store, model, 100.9)
+    _write(store, model, 101.1)
+    was, now = store.rollback()
+    assert (was.version, now.version, store.active_version()) == (3, 2, 2)
+    was, now = store.rollback()
+    assert (was.version, now.version) == (2, 1)
+    assert store.versions() == [1, 2, 3]
+
+
+def test_every_provenance_field_is_recorded(tmp_path, model):
+    data = tmp_path / "s.csv"
+    data.write_text("t_s,c1,c2,c3,c4\n0,1,2,3,4\n")
+    store = CalibrationStore(tmp_path / "state")
+    cov = np.diag([1e-4, 2e-4, 3e-4, 4e-4])
+    rec = _write(store, model, covariance=cov, bench_gains=["S3"],
+                 samples_used=[0, 1, 2, 5, 6, 9], t0_ns=123, data_files=[data],
+                 session_id="20261217T101010Z", replaced_lvdt=3, forced_gates=["sigma"],
+                 notes=["a note"])
+    doc = json.loads(store.path(1).read_text())
+    import hashlib
+    assert doc["data_files"] == [{"file": str(data.resolve()), "bytes": data.stat().st_size,
+                                  "sha256": hashlib.sha256(data.read_bytes()).hexdigest()}]
+    model_bytes = (__import__("calib").__path__[0] + "/data/reference-shoulder.toml")
+    assert doc["model_sha256"] == hashlib.sha256(open(model_bytes, "rb").read()).hexdigest()
+    assert doc["covariance"] == cov.tolist()
+    assert doc["gains"] == {"S1": "model", "S2": "model", "S3": "bench", "S4": "model"}
+    assert doc["samples_used"] == {"count": 6, "rows": [[0, 2], [5, 6], [9, 9]], "t0_ns": 123}
+    assert (doc["session_id"], doc["replaced_lvdt"], doc["forced_gates"]) == (
+        "20261217T101010Z", 3, ["sigma"])
+    assert doc["host"] and doc["user"] and doc["software_version"].startswith("shoulder-daq ")
+    assert doc["fit"]["method"] == "ml" and doc["fit"]["loss"] == "linear"
+    assert doc["previous"] is None and doc["created"].endswith("Z")
+    assert store.get(1) == rec and rec.to_dict() == doc
+
+
+def test_versions_are_given_as_2_or_v2():
+    assert [parse_version(t) for t in ("2", "v2", "V2", "v0002")] == [2, 2, 2, 2]
+    for bad in ("", "v", "0", "v0", "-1", "2.0", "vv2", "two"):
+        with pytest.raises(ValueError, match="expected a version such as 2 or v2"):
+            parse_version(bad)
+
+
+def test_row_ranges_round_trip():
+    rows = [9, 0, 1, 2, 5, 6, 2]
+    assert row_ranges(rows) == [[0, 2], [5, 6], [9, 9]]
+    assert rows_from_ranges(row_ranges(rows)) == [0, 1, 2, 5, 6, 9]
+    assert row_ranges(range(6000)) == [[0, 5999]]
+
+
+# -- root writing for the daemon (sudo daqctl ...) ------------------------------------
+
+SETPRIV = shutil.which("setpriv")
+DAEMON_UID = 45681                                    # the daemon's uid in this test
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or SETPRIV is None,
+                    reason="needs root and setpriv to act as the daemon's user")
+def test_root_writes_a_version_the_daemon_user_can_read(model):
+    import tempfile
+    base = tempfile.mkdtemp(prefix="dqstore", dir="/tmp")   # pytest's tmp is root's 0700
+    os.chmod(base, 0o755)
+    state = Path(base) / "state"
+    state.mkdir(mode=0o750)
+    os.chown(state, DAEMON_UID, DAEMON_UID)           # as StateDirectory= makes it
+    old = os.umask(0o077)                             # root's umask: would lock the daemon out
+    try:
+        store = CalibrationStore(state)
+        _write(store, model)
+    finally:
+        os.umask(old)
+    for p in (store.dir, store.path(1), store.dir / "active"):
+        st = p.lstat()
+        assert (st.st_uid, st.st_gid) == (DAEMON_UID, DAEMON_UID), p
+    code = ("import sys; from calib.store import CalibrationStore;"
+            "print(CalibrationStore(sys.argv[1]).active().version)")
+    out = subprocess.run([SETPRIV, f"--reuid={DAEMON_UID}", f"--regid={DAEMON_UID}",
+                          "--clear-groups", "--", sys.executable, "-c", code, str(state)],
+                         capture_output=True, text=True, timeout=60, cwd="/")
+    shutil.rmtree(base)
+    assert out.returncode == 0 and out.stdout.strip() == "1", out.stderr
