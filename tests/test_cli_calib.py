@@ -228,7 +228,7 @@ def test_a_damaged_active_pointer_is_named_and_repaired_by_activate(tmp_path, ca
     store.write(parameters=model.as_dict(), std={}, identified=["d01"])
     (store.dir / "active").write_text("v00x1.json")
     code, _, err = run(capsys, "calib", "show", "--state-dir", tmp_path)
-    assert code == 1 and "active: expected a version file name" in err
+    assert code == 1 and "active: does not name a version file" in err
     assert "daqctl calib activate VERSION" in err
     code, out, _ = run(capsys, "calib", "activate", "1", "--state-dir", tmp_path)
     assert code == 0 and out.strip() == "active calibration: v1 (was unreadable)"
