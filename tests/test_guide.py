@@ -1,0 +1,110 @@
+"""calib.guide: streaming pose selection keeps a bounded, informative subset; its
+predicted 1-sigma is the Cramer-Rao bound of the kept poses; the advice points where
+the worst sigma falls fastest; unusable samples are left out."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calib import kinematics
+from calib.guide import PoseGuide, tilt_direction_swivel
+from calib.ml import cramer_rao
+from calib.model import default_model
+from calib.sensors import volts_from_lengths, volts_to_counts
+from calib.simulate import SimulatedShoulder, random_poses
+
+MODEL = default_model()
+TRUTH = MODEL.with_values({"d03": 100.7, "S3": 3.731})
+START = MODEL.with_values({"S3": 3.731})
+
+
+def stream(seconds, seed=1):
+    return SimulatedShoulder(TRUTH, seed=seed).take(int(seconds * 20))
+
+
+def test_memory_is_bounded_and_the_kept_subset_beats_the_first_poses():
+    sim = stream(90)
+    guide = PoseGuide(START, "offsets", capacity=300)
+    for i in range(0, len(sim.counts), 20):
+        guide.add(sim.counts[i:i + 20])
+    assert guide.state().kept == 300 and guide.usable == len(sim.counts) == guide.seen
+    idx = guide.kept_index
+    assert np.all(np.diff(idx) > 0) and idx[-1] > 300           # later poses got in
+    assert np.array_equal(guide.kept_counts, sim.counts[idx])
+    first = PoseGuide(START, "offsets", capacity=300)
+    first.add(sim.counts[:300])
+    rng = np.random.default_rng(0)
+    rand = PoseGuide(START, "offsets", capacity=300)
+    rand.add(sim.counts[np.sort(rng.choice(len(sim.counts), 300, replace=False))])
+    worst = max(guide.sigma())
+    assert worst < 0.8 * max(first.sigma()) and worst < max(rand.sigma())
+
+
+def test_predicted_sigma_is_the_cramer_rao_bound_of_the_kept_poses():
+    sim = stream(40, seed=4)
+    guide = PoseGuide(START, "offsets", capacity=400)
+    for i in range(0, len(sim.counts), 20):
+        guide.add(sim.counts[i:i + 20])
+    crb = np.sqrt(np.diag(cramer_rao(TRUTH, sim.R_true[guide.kept_index], "offsets")))
+    # linearised at the start (d03 3.7 mm off), on noisy poses: within 8 %; at the
+    # truth (where the final fit ends), within 2 %
+    assert np.allclose(guide.sigma(), crb, rtol=0.08)
+    guide.relinearize(TRUTH)
+    assert np.allclose(guide.sigma(), crb, rtol=0.02)
+
+
+def test_flagged_clipped_and_unsolvable_samples_are_not_poses():
+    sim = stream(5)
+    counts = sim.counts.copy()
+    status = np.zeros(len(counts), dtype=int)
+    status[:10] = 4                              # channel 3 flagged
+    counts[10:20, 1] = 4095                      # clipped
+    counts[20:25, 0] = 0
+    guide = PoseGuide(START, "offsets")
+    assert guide.add(counts, status) == len(counts) - 25
+    assert guide.seen == len(counts) and guide.state().kept == len(counts) - 25
+    assert guide.kept_index.min() == 25
+
+
+def test_the_advice_points_where_the_worst_sigma_falls_fastest():
+    rng = np.random.default_rng(3)
+    R = random_poses(TRUTH, 4000, rng)
+    tilt, _, swivel = tilt_direction_swivel(R)
+    near = R[(tilt < 15) & (np.abs(swivel) < 30)][:300]        # an operator who barely moves
+
+    def counts_of(R):
+        d = kinematics.inverse_kinematics(TRUTH.geometry(), R)
+        v = volts_from_lengths(d, TRUTH) + rng.normal(0, TRUTH.noise_V_rms, d.shape)
+        return volts_to_counts(v, TRUTH)
+
+    guide = PoseGuide(START, "offsets")
+    guide.add(counts_of(near))
+    state = guide.state()
+    assert not state.done and state.coverage < 0.2
+    region = state.next_move
+    assert region is not None and region.tilt_deg[0] >= 15 or abs(region.swivel_deg[0]) >= 30
+    assert "tilt" in region.words or "swivel" in region.words
+
+    def worst_after(mask):
+        g = PoseGuide(START, "offsets")
+        g.add(counts_of(near))
+        g.add(counts_of(R[mask][:40]))
+        return max(g.sigma())
+
+    t, d, s = tilt_direction_swivel(R)
+    lo, hi = region.tilt_deg
+    inside = (t >= lo) & (t < hi) & (s >= region.swivel_deg[0]) & (s < region.swivel_deg[1])
+    if region.direction_deg is not None:
+        a, b = region.direction_deg
+        inside &= ((d - a) % 360.0) < ((b - a) % 360.0)
+    assert inside.sum() >= 40
+    assert worst_after(inside) < worst_after((tilt < 15) & (np.abs(swivel) < 30))
+
+
+def test_done_when_every_sigma_reaches_its_target_and_gain_targets_scale():
+    guide = PoseGuide(START, "offsets,S3", target_mm=0.05)
+    assert guide.targets[-1] == pytest.approx(0.05 / 10.0) and guide.units[-1] == "mm/V"
+    assert guide.state().sigma == (None,) * 5 and not guide.state().done
+    with pytest.raises(ValueError, match="target_mm"):
+        PoseGuide(START, "offsets", target_mm=0)
