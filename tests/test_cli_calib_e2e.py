@@ -286,7 +286,7 @@ def test_identifiability_command(tmp_path, capsys, replaced):
 
 
 class _FakeDaemon:
-    """A real AF_UNIX control socket that answers every request line with ok."""
+    """A real AF_UNIX control socket that answers a request line with ok: v1 in force."""
 
     def __init__(self, path: Path):
         self.requests: list[dict] = []
@@ -301,7 +301,7 @@ class _FakeDaemon:
         with conn:
             line = conn.makefile("rb").readline()
             self.requests.append(json.loads(line))
-            conn.sendall(b'{"ok": true, "result": {}}\n')
+            conn.sendall(b'{"ok": true, "result": {"version": 1, "label": "v1"}}\n')
 
     def close(self) -> None:
         self.thread.join(10)
@@ -388,7 +388,8 @@ def test_activate_tells_the_daemon_too(tmp_path, capsys, model):
     finally:
         daemon.close()
     assert code == 0 and daemon.requests == [{"cmd": "reload"}]
-    assert out.strip() == "active calibration: v1 (was v2); the running daemon was told to reload"
+    assert out.strip() == ("active calibration: v1 (was v2); the running daemon was told to "
+                           "reload: v1 in force")
     assert store.active_version() == 1
 
 

@@ -23,6 +23,8 @@ from ..errors import CliError
 from . import positive_float
 
 if TYPE_CHECKING:  # heavy modules load only when a command runs
+    import numpy as np
+    from calib.decision import Decision
     from calib.model import ShoulderModel
     from calib.quality import QualityReport
     from calib.result import CalibResult
@@ -262,19 +264,27 @@ def _param_names(text: str) -> tuple[str, ...]:
 def _read_source(args: argparse.Namespace) -> "RawSamples":
     """``--from``: a CSV or MCAP file, else a recorded session's id, name or ``latest``
     in the state directory (all its parts)."""
+    return _read_source_files(args)[0]
+
+
+def _read_source_files(args: argparse.Namespace
+                       ) -> tuple["RawSamples", list[Path], str | None]:
+    """:func:`_read_source`, with the files read and the session id (None for a file),
+    for the version's provenance."""
     from ..rawfile import RawFileError, read_parts, read_raw
     from ..session import SessionError, find_session
     path = Path(args.source)
     try:
         if path.exists() or path.suffix.lower() in (".csv", ".mcap") or "/" in args.source:
-            return read_raw(path)
+            return read_raw(path), [path], None
         sessions = _state_dir(args) / "sessions"
         try:
             info = find_session(sessions, args.source)
         except SessionError:
             raise CliError(f"{args.source}: no such file, nor a session of that id or name "
                            f"in {sessions}") from None
-        return read_parts([sessions / f for f in info.files])
+        files = [sessions / f for f in info.files]
+        return read_parts([str(f) for f in files]), files, info.id
     except RawFileError as exc:
         raise CliError(str(exc)) from None
 
@@ -300,24 +310,38 @@ def _warn(warnings: list[str]) -> None:
         colour.warning(w)
 
 
-def _notify_daemon(args: argparse.Namespace, state_dir: Path) -> bool:
-    """Ask a running daemon to reload its calibration; best effort, never fails.
+def _notify_daemon(args: argparse.Namespace, state_dir: Path, version: int) -> str | None:
+    """Ask a running daemon to load the active calibration (``version``); never fails.
 
-    Only when the version went into the daemon's own state directory.
+    Only when the version went into the daemon's own state directory. Returns None
+    when there is no daemon to tell, else one line saying what it did: the version it
+    has in force, or plainly that it could not load ``version`` and why (then also a
+    warning on stderr).
     """
     from ..config import ConfigError, load_config
     from ..control import ControlError, request
     try:
         paths = load_config(args.config).paths
     except ConfigError:
-        return False
+        return None
     if paths.state_dir.resolve() != state_dir.resolve() or not paths.socket_path.exists():
-        return False
+        return None
     try:
-        request(paths.socket_path, "reload", timeout=2.0)
-    except (ControlError, OSError, ValueError):
-        return False
-    return True
+        reply = request(paths.socket_path, "reload", timeout=5.0)
+    except ControlError as exc:
+        line = (f"the running daemon could not load v{version}: {exc}; it keeps the "
+                "calibration it had (see daqctl status)")
+    except (OSError, ValueError) as exc:
+        line = (f"the running daemon at {paths.socket_path} could not be told to load "
+                f"v{version}: {getattr(exc, 'strerror', None) or exc} (run daqctl reload)")
+    else:
+        got = reply.get("version") if isinstance(reply, dict) else None
+        if got == version:
+            return f"the running daemon was told to reload: v{version} in force"
+        line = (f"the running daemon did not take v{version}: it reports "
+                f"{'v' + str(got) if got else 'no calibration'} in force (see daqctl status)")
+    _warn([line])
+    return line
 
 
 # -- recalibrate ---------------------------------------------------------------------
@@ -326,7 +350,7 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     """Parse, call :func:`calib.decision.recalibrate`, print (and write the version)."""
     start = _Start(args)
     names = _param_names(args.params)
-    raw = _read_source(args)
+    raw, files, session_id = _read_source_files(args)
     from calib.decision import SigmaLimits, recalibrate
     try:
         decision = recalibrate(
@@ -352,8 +376,11 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
         parameters=decision.parameters, std=dict(decision.std), identified=result.names,
         fit=fit, model_source=start.base.source,
         data_source=raw.source if "," in raw.source else str(Path(raw.source).resolve()),
-        notes=notes))
-    reloaded = not args.dry_run and _notify_daemon(args, start.store.state_dir)
+        notes=notes, covariance=_covariance(decision), bench_gains=start.gains,
+        samples_used=_rows_used(decision), t0_ns=raw.start_ns, data_files=files,
+        session_id=session_id, replaced_lvdt=args.replaced, forced_gates=decision.forced))
+    reloaded = None if args.dry_run else _notify_daemon(args, start.store.state_dir,
+                                                        record.version)
     _warn(list(raw.warnings) + [f"{raw.source}: {w}" for w in decision.warnings])
     if args.json:
         print(json.dumps(record.to_dict(), indent=2))
@@ -363,9 +390,36 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rows_used(decision: "Decision") -> list[int]:
+    """The data file's rows the fit used: the selected poses, else every usable sample,
+    less those a robust first pass excluded."""
+    import numpy as np
+    poses = decision.result.diagnostics.poses if decision.result else None
+    if poses is not None and poses.indices is not None:
+        rows = np.asarray(poses.indices, dtype=int)
+    else:
+        rows = np.flatnonzero(decision.quality.usable)
+    excluded = decision.result.diagnostics.excluded_indices if decision.result else None
+    if excluded:
+        rows = np.setdiff1d(rows, np.asarray(excluded, dtype=int))
+    return [int(r) for r in rows]
+
+
+def _covariance(decision: "Decision") -> "np.ndarray":
+    """The identified set's covariance, scaled as its standard deviations were (a noisier
+    board than the model says scales both by the same factor)."""
+    import numpy as np
+    assert decision.result is not None
+    cov = np.asarray(decision.result.cov, dtype=float)
+    sd = np.sqrt(np.diag(cov))
+    want = np.array([decision.std[n] for n in decision.result.names])
+    ratio = np.divide(want, sd, out=np.ones_like(want), where=sd > 0)
+    return cov * np.outer(ratio, ratio)
+
+
 def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
                    result: "CalibResult", store: "CalibrationStore", *, written: bool,
-                   reloaded: bool) -> str:
+                   reloaded: str | None) -> str:
     """The readable recalibration summary: old -> new with 1-sigma, and the fit's numbers."""
     fit = record.fit or {}
     data = fit.get("data", {})
@@ -400,5 +454,5 @@ def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
                    f"{agree['flagged']} beyond 5 sigma")
     out += [f"  note: {n}" for n in record.notes]
     if reloaded:
-        out.append("  the running daemon was told to reload")
+        out.append(f"  {reloaded}")
     return "\n".join(out)

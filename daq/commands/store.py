@@ -143,9 +143,9 @@ def cmd_activate(args: argparse.Namespace) -> int:
     except StoreError:
         was = "unreadable"
     rec = _store_call(store.activate, args.version)
-    reloaded = _notify_daemon(args, store.state_dir)
+    reloaded = _notify_daemon(args, store.state_dir, rec.version)
     print(f"active calibration: v{rec.version} (was {was})"
-          + ("; the running daemon was told to reload" if reloaded else ""))
+          + (f"; {reloaded}" if reloaded else ""))
     return 0
 
 
