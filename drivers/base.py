@@ -2,8 +2,9 @@
 
 Modelled on python-can's ``BusABC``: a backend implements ``_read_internal`` and
 returns a :class:`Frame` (what the board sent) or None on timeout; the public
-:meth:`Driver.read` in the base stamps arrival times and works out gaps from the
-board's sequence counter, so every driver reports them the same way. Backends
+:meth:`Driver.read` in the base stamps arrival times, works out gaps from the board's
+sequence counter and turns the arrival into the board's sample instant
+(:mod:`drivers.clock`), so every driver reports them the same way. Backends
 register in the entry-point group ``daq.drivers`` (ours do too, in pyproject.toml),
 are imported only when named, and validate their own ``[driver]`` keys.
 """
@@ -19,6 +20,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from typing import Any, ClassVar, Mapping
+
+from .clock import ClockModel
 
 __all__ = [
     "Frame", "Sample", "DriverStats", "DriverEvent", "Driver",
@@ -62,12 +65,14 @@ class Frame:
 
 @dataclass(frozen=True, slots=True)
 class Sample:
-    """A frame with host arrival stamps and what is known of the gap before it.
+    """A frame with the instant the board took it and what is known of the gap before it.
 
-    ``t_mono_ns``: ``time.monotonic_ns()`` on arrival (for intervals);
-    ``t_wall_ns``: ``time.time_ns()`` on arrival (the log time);
+    ``t_mono_ns``: the sample instant on ``time.monotonic_ns()``'s clock, estimated
+    from ``seq`` and the arrival times (:mod:`drivers.clock`; for intervals);
+    ``t_wall_ns``: the same instant on ``time.time_ns()``'s clock (the log time);
     ``gap``: samples missing between the previous sample and this one (0 when
-    contiguous); never filled in.
+    contiguous), never filled in; ``delay_ns``: how much later the host read it
+    (>= 0), so the arrival is ``t_mono_ns + delay_ns``.
     """
 
     counts: tuple[int, int, int, int]
@@ -76,6 +81,17 @@ class Sample:
     t_mono_ns: int
     t_wall_ns: int
     gap: int = 0
+    delay_ns: int = 0
+
+    @property
+    def arrival_mono_ns(self) -> int:
+        """``time.monotonic_ns()`` when the host read it."""
+        return self.t_mono_ns + self.delay_ns
+
+    @property
+    def arrival_wall_ns(self) -> int:
+        """``time.time_ns()`` when the host read it."""
+        return self.t_wall_ns + self.delay_ns
 
 
 @dataclass
@@ -118,6 +134,9 @@ class Driver(abc.ABC):
     seq_modulus: int = 65536
     #: See :meth:`_gap`: how far (in seconds of samples) a seq may run ahead of the clock.
     SEQ_JUMP_S: ClassVar[float] = 60.0
+    #: A silence longer than this (s) re-anchors the clock model: across it the count may
+    #: be ambiguous (CAN's counter wraps in 12.8 s at 20 Hz), the board may have restarted.
+    REANCHOR_S: ClassVar[float] = 1.0
     _is_shutdown: bool = True
 
     def __init__(self, rate_hz: float = 20.0) -> None:
@@ -125,7 +144,10 @@ class Driver(abc.ABC):
         self.stats = DriverStats()
         self._events: deque[DriverEvent] = deque(maxlen=1000)
         self._events_lock = threading.Lock()
-        self._last: tuple[int, int] | None = None          # (seq, t_mono_ns)
+        self._last: tuple[int, int] | None = None          # (seq, arrival t_mono_ns)
+        self.clock = ClockModel(self.rate_hz)
+        self._index = 0                 # samples the board made since the first, gaps too
+        self._reconnects_seen = 0
         self._is_shutdown = False
 
     # -- to implement -------------------------------------------------------------------
@@ -159,7 +181,8 @@ class Driver(abc.ABC):
 
     # -- shared behaviour -----------------------------------------------------------------
     def read(self, timeout: float | None = None) -> Sample | None:
-        """The next sample, stamped on arrival, or None if none came within ``timeout``.
+        """The next sample, with its instant on the board, or None if none came within
+        ``timeout``.
 
         ``timeout``: seconds; None waits for ever, 0 polls. Drivers that recover from
         a lost device (serial, can) keep returning None while they reconnect.
@@ -174,8 +197,16 @@ class Driver(abc.ABC):
             return None
         t_mono = time.monotonic_ns()
         t_wall = time.time_ns()
-        gap = self._gap(frame.seq, t_mono)
+        last = self._last
+        gap, counted = self._gap(frame.seq, t_mono)
+        if (not counted or self.stats.reconnects != self._reconnects_seen
+                or (last is not None and t_mono - last[1] > self.REANCHOR_S * 1e9)):
+            self.clock.reset()                      # a replug, a silence, a restart
+            self._reconnects_seen = self.stats.reconnects
         self._last = (frame.seq, t_mono)
+        self._index += gap + 1
+        t_sample = self.clock.update(self._index, t_mono)
+        delay = t_mono - t_sample
         st = self.stats
         st.frames += 1
         if frame.status:
@@ -183,32 +214,36 @@ class Driver(abc.ABC):
         if gap:
             st.gaps += 1
             st.missing += gap
-        return Sample(frame.counts, frame.seq, frame.status, t_mono, t_wall, gap)
+        return Sample(frame.counts, frame.seq, frame.status, t_sample, t_wall - delay, gap,
+                      delay)
 
-    def _gap(self, seq: int, t_mono: int) -> int:
-        """Samples missing before ``seq``: the count congruent to the seq step that
-        best matches the elapsed time (a counter wraps quickly on CAN).
+    def _gap(self, seq: int, t_mono: int) -> tuple[int, bool]:
+        """Samples missing before ``seq``, and whether they were counted (rather than
+        estimated from the clock): the count congruent to the seq step that best
+        matches the elapsed time (a counter wraps quickly on CAN).
 
-        A step more than :attr:`SEQ_JUMP_S` seconds' worth of samples beyond what the
+        Across a silence longer than a wrap the count of wraps comes from the clock. A
+        step more than :attr:`SEQ_JUMP_S` seconds' worth of samples beyond what the
         elapsed time allows cannot be a gap (samples do not come faster than the
         rate): the board's counter restarted or jumped. The gap is then estimated
         from the clock alone, and an event says so.
         """
         if self._last is None:
-            return 0
+            return 0, True
         last_seq, last_t = self._last
         m = self.seq_modulus
         step = (seq - last_seq) % m or m          # a repeated seq means a full wrap
         expected = (t_mono - last_t) * 1e-9 * self.rate_hz
         if expected > m:                            # longer than a wrap: use the clock
             step += m * int(round((expected - step) / m))
-        elif step > expected + self.SEQ_JUMP_S * self.rate_hz:
+            return max(step - 1, 0), False
+        if step > expected + self.SEQ_JUMP_S * self.rate_hz:
             estimate = max(int(round(expected)) - 1, 0)
             self.emit("warning", f"seq jumped from {last_seq} to {seq} after "
                                  f"{expected / self.rate_hz:.2f} s (board restarted?); "
                                  f"gap estimated from the clock: {estimate}")
-            return estimate
-        return max(step - 1, 0)
+            return estimate, False
+        return max(step - 1, 0), True
 
     def emit(self, level: str, message: str) -> None:
         """Record an event for the session log (thread-safe)."""

@@ -142,6 +142,7 @@ def test_can_bus_lost_and_reopened_delivers_what_follows_with_the_gap():
         after = [drv.read(1.0) for _ in range(15)]
         events = [e.message for e in drv.pop_events()]
         assert drv.stats.reconnects == 1 and drv.stats.bus_errors == 1
+        assert drv.clock.anchors == 2         # the clock model started afresh at the reopen
     assert [s.seq for s in first] == list(range(10))
     assert [s.seq for s in after] == list(range(25, 40))
     assert after[0].gap == 15 and all(s.gap == 0 for s in after[1:])
