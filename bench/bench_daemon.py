@@ -181,10 +181,10 @@ def bench_driver_alone(seconds: float) -> float:
 
 
 class _Sample:
-    __slots__ = ("counts", "seq", "status", "t_mono_ns", "t_wall_ns", "gap")
+    __slots__ = ("counts", "seq", "status", "t_mono_ns", "t_wall_ns", "gap", "delay_ns")
 
     def __init__(self, counts, seq, t_ns):
-        self.counts, self.seq, self.status, self.gap = counts, seq, 0, 0
+        self.counts, self.seq, self.status, self.gap, self.delay_ns = counts, seq, 0, 0, 0
         self.t_mono_ns = self.t_wall_ns = t_ns
 
 

@@ -412,9 +412,10 @@ class SessionWriter:
     def write_sample(self, sample: Any, derived: Any) -> None:
         """One raw sample and its four derived messages, all at the sample's log time.
 
-        The log time is the first sample's wall-clock arrival plus the monotonic time
+        The log time is the first sample's wall-clock instant plus the monotonic time
         since (ns since the epoch): a clock step during a session (NTP) cannot make
-        log times go backwards or jump.
+        log times go backwards or jump. The instants are the board's, estimated by the
+        driver (``Sample.t_mono_ns``); the raw message also carries the arrival.
 
         ``sample``: a :class:`drivers.base.Sample`; ``derived``: a
         :class:`daq.live.Derived`.
@@ -432,7 +433,8 @@ class SessionWriter:
         seq = int(sample.seq)
         add, ids, sq = self._writer.add_message, self._sample_channel_ids, seq & 0xFFFFFFFF
         for channel_id, data in zip(ids, sample_messages(seq, sample.counts, sample.status,
-                                                         sample.gap, t, derived)):
+                                                         sample.gap, t, derived,
+                                                         sample.delay_ns)):
             add(channel_id, log_time=t, data=data, publish_time=t, sequence=sq)
 
     def write_log(self, level: str, message: str, t_ns: int, name: str = "daqd") -> None:

@@ -127,8 +127,8 @@ class SimDriver(Driver):
     seq_modulus = _SEQ_MODULUS
     KEYS: dict[str, type | tuple[type, ...]] = {
         "seed": int, "rate_hz": (int, float), "truth": dict, "model": str,
-            "noise_V_rms": (int, float), "realtime": bool, "speed": (int, float),
-            "start_seq": int, "faults": dict}
+        "noise_V_rms": (int, float), "realtime": bool, "speed": (int, float),
+        "start_seq": int, "faults": dict}
 
     def __init__(self, *, seed: int = 0, rate_hz: float | None = None,
                  truth: Mapping[str, float] | None = None,

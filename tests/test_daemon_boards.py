@@ -56,7 +56,15 @@ def test_session_holds_exactly_what_the_board_sent(tmp_path, board):
             assert d.stop() == 0
         finally:
             d.close()
-    raw = [m for _, m in messages(Path(info["path"]))["/lvdt/raw"]]
+    stamped = messages(Path(info["path"]))["/lvdt/raw"]
+    raw = [m for _, m in stamped]
+    # the log time is the board's instant (drivers/clock.py), the arrival is kept: the
+    # first never after the second, and never going back
+    log_times = [t for t, _ in stamped]
+    arrivals = [m["arrival"]["sec"] * 10**9 + m["arrival"]["nsec"] for m in raw]
+    assert log_times == sorted(log_times)
+    assert all(0 <= a - t < 200_000_000 for t, a in zip(log_times, arrivals))
+    assert arrivals != log_times
     # 3 s at 20 Hz: 60 samples made by the board, some of them corrupted on the wire
     assert abs(len(raw) + sum(m["gap"] for m in raw[1:]) - 60) <= 1
     check_against_sent_log(raw, read_sent_log(log), modulus)
