@@ -8,10 +8,16 @@ connection may carry many requests (``daqctl tail`` polls on one).
 Robustness. The socket is created ``0660`` (or the configured stricter mode) so
 only the service's user and group reach it. A request line longer than
 ``max_request_bytes``, not UTF-8, not JSON, not an object, or naming an unknown
-command gets an error reply (an oversized one then closes the connection); at most
-``max_clients`` connections are served at once (more are told so and closed); an
-idle or slow client is dropped after a timeout. Handlers run in the connection's
-own thread and only copy shared state, so nothing here ever blocks acquisition.
+command gets an error reply (an oversized one then closes the connection). A
+request must arrive whole within ``request_timeout`` seconds of its first byte (a
+client trickling one byte at a time is told so and dropped), and a reply that the
+client does not read within that time is abandoned; a connection with no request
+under way is dropped after ``idle_timeout``. At most ``max_clients`` connections are
+served at once; beyond them one more slot always answers a ``status`` (or ``ping``)
+request and closes, so that slow or idle clients can never lock ``daqctl status``
+out; anything else is told "too many clients" and closed. Handlers run in the
+connection's own thread and only copy shared state, so nothing here ever blocks
+acquisition.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import os
 import socket
 import stat
 import threading
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -32,6 +39,9 @@ __all__ = ["ControlError", "ControlServer", "ControlClient", "request", "DaemonN
 log = logging.getLogger(__name__)
 
 Handler = Callable[[str, dict[str, Any]], Any]
+
+#: Commands the reserved slot answers when every other slot is taken.
+RESERVED_COMMANDS = ("status", "ping")
 
 
 class ControlError(DaqError):
@@ -52,18 +62,21 @@ class ControlServer:
 
     def __init__(self, path: Path, handler: Handler, *, mode: int = 0o660,
                  max_request_bytes: int = 4096, max_clients: int = 8,
-                 idle_timeout: float = 60.0) -> None:
+                 idle_timeout: float = 60.0, request_timeout: float = 5.0) -> None:
         self.path = Path(path)
         self.handler = handler
         self.mode = mode
         self.max_request_bytes = max_request_bytes
         self.idle_timeout = idle_timeout
+        self.request_timeout = request_timeout
         self._slots = threading.BoundedSemaphore(max_clients)
+        self._reserved = threading.BoundedSemaphore(1)    # status only, see the module doc
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._closing = threading.Event()
         self.requests = 0
         self.rejected = 0
+        self.dropped = 0                  # clients too slow to send a whole request
 
     def start(self) -> None:
         """Bind (replacing a stale socket file), set the mode, and serve in a thread.
@@ -127,40 +140,79 @@ class ControlServer:
                     return
                 self._closing.wait(0.1)       # out of descriptors, say: do not spin
                 continue
-            if not self._slots.acquire(blocking=False):
+            if self._slots.acquire(blocking=False):
+                slot, only = self._slots, None
+            elif self._reserved.acquire(blocking=False):
+                slot, only = self._reserved, RESERVED_COMMANDS
+            else:
                 self.rejected += 1
                 _send_quietly(conn, {"ok": False, "error": "too many clients; try again"})
                 conn.close()
                 continue
-            threading.Thread(target=self._serve, args=(conn,), name="control-client",
+            threading.Thread(target=self._serve, args=(conn, slot, only), name="control-client",
                              daemon=True).start()
 
-    def _serve(self, conn: socket.socket) -> None:
+    def _serve(self, conn: socket.socket, slot: threading.BoundedSemaphore | None,
+               only: tuple[str, ...] | None = None) -> None:
+        """Serve ``conn`` until it closes; ``only``: answer one of these commands, once."""
         try:
-            conn.settimeout(self.idle_timeout)
             buf = b""
+            started: float | None = None      # when the request under way began to arrive
             while not self._closing.is_set():
                 nl = buf.find(b"\n")
                 if nl < 0:
                     if len(buf) > self.max_request_bytes:
                         self._refuse_oversized(conn)
                         return
-                    chunk = conn.recv(65536)
+                    if buf and started is None:
+                        started = time.monotonic()
+                    if started is None:
+                        conn.settimeout(self.request_timeout if only else self.idle_timeout)
+                    else:
+                        left = started + self.request_timeout - time.monotonic()
+                        if left <= 0:
+                            self._drop_slow(conn)
+                            return
+                        conn.settimeout(left)
+                    try:
+                        chunk = conn.recv(65536)
+                    except TimeoutError:
+                        if started is not None or only:
+                            self._drop_slow(conn)
+                        return
                     if not chunk:
                         return
                     buf += chunk
                     continue
                 line, buf = buf[:nl], buf[nl + 1:]
+                started = None
                 if len(line) > self.max_request_bytes:
                     self._refuse_oversized(conn)
                     return
-                if line.strip():
+                if not line.strip():
+                    continue
+                conn.settimeout(self.request_timeout)   # a reply nobody reads is abandoned
+                if only is None:
                     self._reply(conn, self._dispatch(line))
-        except (OSError, TimeoutError):
+                    continue
+                reply = self._dispatch(line, only)
+                if slot is not None:           # free before the reply: a client asking
+                    slot.release()             # again at once finds the slot free
+                    slot = None
+                self._reply(conn, reply)
+                return
+        except OSError:                    # TimeoutError included: a reply nobody read
             pass
         finally:
             conn.close()
-            self._slots.release()
+            if slot is not None:
+                slot.release()
+
+    def _drop_slow(self, conn: socket.socket) -> None:
+        """A request that did not arrive whole in time: say so (briefly), then close."""
+        self.dropped += 1
+        _send_quietly(conn, {"ok": False, "error": f"request not complete within "
+                                                   f"{self.request_timeout:g} s; closing"})
 
     def _refuse_oversized(self, conn: socket.socket) -> None:
         """Reply, then close without losing the reply: a close with unread input
@@ -179,7 +231,7 @@ class ControlServer:
     def _reply(self, conn: socket.socket, msg: dict[str, Any]) -> None:
         conn.sendall(json.dumps(msg, separators=(",", ":"), default=str).encode() + b"\n")
 
-    def _dispatch(self, line: bytes) -> dict[str, Any]:
+    def _dispatch(self, line: bytes, only: tuple[str, ...] | None = None) -> dict[str, Any]:
         self.requests += 1
         try:
             req = json.loads(line.decode("utf-8"))
@@ -190,6 +242,10 @@ class ControlServer:
         cmd = req.pop("cmd", None)
         if not isinstance(cmd, str):
             return {"ok": False, "error": "missing \"cmd\" (a string)"}
+        if only is not None and cmd not in only:
+            self.rejected += 1
+            return {"ok": False, "error": f"too many clients; try again (only "
+                                          f"{' and '.join(only)} are answered now)"}
         try:
             return {"ok": True, "result": self.handler(cmd, req)}
         except DaqError as exc:

@@ -11,7 +11,9 @@ Signals: SIGABRT (systemd's watchdog), SIGSEGV, SIGFPE, SIGBUS and SIGILL write 
 thread's Python stack to stderr (:mod:`faulthandler`) before the process dies.
 SIGTERM and SIGINT finish an open session (a complete, indexed file) and
 exit 0; SIGHUP re-reads the configuration (``[robot]`` and ``[session]``, for new
-sessions; ``[driver]``, ``[paths]`` and ``[control]`` need a restart) and the active
+sessions; a change to ``[driver]``, ``[paths]`` or ``[control]`` needs a restart, and
+until then the whole running configuration stays, so that new sessions' metadata
+describe what runs; the log says so) and the active
 calibration, without interrupting a recording.
 
 Exit codes (one line on stderr saying why, for each failure): 0 after a clean stop;
@@ -50,6 +52,7 @@ from . import __version__
 from .acquisition import AcquisitionLoop
 from .config import ConfigError, DaemonConfig, load_config
 from .control import ControlError, ControlServer
+from .diagnosis import CounterWatch, Problem, problems
 from .errors import DaqError
 from .journal import setup_logging
 from .live import (ActiveCalibration, CalibrationSwitch, LiveState, load_active_calibration,
@@ -75,6 +78,8 @@ EXIT_STARTUP = 1
 #: Exit code for an internal error, a bug (sysexits.h ``EX_SOFTWARE``); logged with its
 #: traceback.
 EXIT_SOFTWARE = 70
+#: Configuration tables a reload cannot apply: the driver, the paths and the socket.
+RESTART_TABLES = ("driver", "paths", "control")
 #: What an unreadable model, calibration store or version raises: expected, one line.
 CALIBRATION_ERRORS = (StoreError, ModelError, OSError)
 #: Python's thread switch interval in the daemon (see :meth:`Daemon.start`).
@@ -131,6 +136,9 @@ class Daemon:
         self.config = config
         self.notifier = notifier or Notifier()
         self._stop_requested = False
+        self._stop_signal: str | None = None   # the signal that asked for the stop
+        self.watch = CounterWatch()
+        self._problems: list[Problem] = []     # as last logged
         self._reload_requested = False
         self._wakeup = _Wakeup()
         self.started_ns = time.time_ns()
@@ -141,8 +149,10 @@ class Daemon:
         self.lock = StateLock(config.paths.sessions_dir)
 
     # -- signals ----------------------------------------------------------------------------
-    def request_stop(self, *_: object) -> None:
+    def request_stop(self, signum: int | None = None, _frame: object = None) -> None:
         """SIGTERM/SIGINT (or any thread): finish and exit. Lock-free, see :class:`_Wakeup`."""
+        if signum is not None:
+            self._stop_signal = signal.Signals(signum).name
         self._stop_requested = True
         self._wakeup.set()
 
@@ -167,6 +177,8 @@ class Daemon:
         cfg = self.config
         paths = cfg.paths
         where = f"{cfg.source}: " if cfg.source else ""
+        log.info("daqd %s starting (pid %d, configuration %s)", __version__, os.getpid(),
+                 cfg.source or "built-in defaults")
         # A frame is stamped when the acquisition thread gets the GIL back after its
         # read; while the recorder derives a batch, that takes up to one switch
         # interval (5 ms by default); 1 ms shortens that wait fivefold.
@@ -257,15 +269,18 @@ class Daemon:
         """After :meth:`start`: READY=1 once the first sample is in, then sleep until a
         stop request (0), waking only for a reload or the next ``STATUS=`` update."""
         driver, loop, _ = self._parts()
-        waited = 0.0
+        waits = 0                           # of 0.5 s
         while not loop.first_sample.wait(0.5):
             if self._stop_requested:
                 return 0
             self.notifier.watchdog()        # the loop passes too; this covers the wait
-            waited += 0.5
-            if waited == 10.0:
-                log.warning("no sample from %s after 10 s; still waiting",
-                            driver.describe())
+            waits += 1
+            if waits == 20:
+                log.warning("no sample from %s after 10 s; still waiting", driver.describe())
+            if waits % int(2 * STATUS_PERIOD_S) == 0:   # what is wrong, as soon as it shows
+                self._log_problems()
+                self.notifier.status("waiting for the first sample" + "".join(
+                    f"; {p.message}" for p in self._problems))
         self.notifier.ready(status=self.status_line())
         log.info("acquiring (%s)", driver.describe())
         next_status = time.monotonic() + STATUS_PERIOD_S
@@ -281,6 +296,7 @@ class Daemon:
                     log.exception("reload failed by an internal error; the running "
                                   "configuration stays")
             if time.monotonic() >= next_status:
+                self._log_problems()
                 self.notifier.status(self.status_line())
                 next_status = time.monotonic() + STATUS_PERIOD_S
 
@@ -292,6 +308,9 @@ class Daemon:
         for the loop's join timeout. The session then gets every sample read before
         the stop and is finalised as usual.
         """
+        why = f"on {self._stop_signal}" if self._stop_signal else "after a start-up failure" \
+            if self.loop is None or not self.loop.first_sample.is_set() else "by request"
+        log.info("stopping %s (up %.0f s)", why, (time.time_ns() - self.started_ns) / 1e9)
         self.notifier.stopping(status="finishing the session" if self.recorder
                                and self.recorder.recording else "stopping")
         if self.loop is not None:
@@ -308,16 +327,43 @@ class Daemon:
         if self.control is not None:
             self.control.close()
         self.lock.release()
+        log.info("daqd stopped %s", why)
 
     def status_line(self) -> str:
-        """The one line for ``systemctl status``."""
+        """The one line for ``systemctl status``, ending with what is wrong, if anything."""
         st = self.driver.stats if self.driver else None
         rec = self.recorder.status() if self.recorder else {}
         dropped = (st.missing if st else 0) + rec.get("overflows", 0)
         state = f"recording {rec['id']}" if rec.get("recording") else "idle"
         return (f"{self.live.rate_hz():.1f} Hz, {dropped} dropped, "
                 f"{st.crc_errors if st else 0} CRC errors, calibration "
-                f"{self.switch.current.label}, {state}")
+                f"{self.switch.current.label}, {state}"
+                + "".join(f"; {p.message}" for p in self.current_problems()))
+
+    def counters(self) -> dict[str, int]:
+        """Every counter that can move: the driver's, the writer queue's, the loop's."""
+        driver, loop, recorder = self._parts()
+        return {**driver.stats.as_dict(), "queue_overflows": recorder.overflows,
+                "loop_errors": loop.errors}
+
+    def current_problems(self) -> list[Problem]:
+        """What the counters' movement over the last seconds says is wrong."""
+        if self.driver is None or self.loop is None or self.recorder is None:
+            return []
+        return problems(self.watch.movement(time.monotonic(), self.counters()))
+
+    def _log_problems(self) -> None:
+        """A journal line when a problem appears, and one when it is gone (not every tick)."""
+        now = self.current_problems()
+        kinds = {p.kind for p in now}
+        was = {p.kind for p in self._problems}
+        for p in now:
+            if p.kind not in was:
+                log.warning("%s", p.message)
+        for p in self._problems:
+            if p.kind not in kinds:
+                log.info("no longer: %s", p.message)
+        self._problems = now
 
     # -- reloading ------------------------------------------------------------------------
     def reload_calibration(self) -> ActiveCalibration:
@@ -338,7 +384,12 @@ class Daemon:
         return cal
 
     def reload_all(self) -> None:
-        """SIGHUP: the configuration (what can change live) and the calibration."""
+        """SIGHUP: the configuration (what can change live) and the calibration.
+
+        A file whose ``[driver]``, ``[paths]`` or ``[control]`` changed is not applied
+        at all (they need a restart): applying its ``[robot]`` and ``[session]`` alone
+        would record in new sessions a configuration text naming a driver that is
+        not the one running."""
         _, loop, recorder = self._parts()
         self.notifier.reloading(status="reloading")
         source = self.config.source
@@ -348,19 +399,23 @@ class Daemon:
             log.error("reload refused, keeping the running configuration: %s", exc)
             loop.event("error", f"configuration reload refused: {exc}")
             new = self.config
+        restart = [f"[{what}]" for what in RESTART_TABLES
+                   if getattr(new, what) != getattr(self.config, what)]
+        if restart:                           # all or nothing: sessions describe what runs
+            msg = (f"reload: {' and '.join(restart)} changed in {source}, which needs a "
+                   f"restart; until then the running configuration stays, all of it "
+                   f"(driver {self._parts()[0].describe()}), and new sessions record it")
+            log.warning("%s", msg)
+            loop.event("warning", msg)
+            new = self.config
         if new is not self.config:
-            for what in ("driver", "paths", "control"):
-                if getattr(new, what) != getattr(self.config, what):
-                    log.warning("reload: [%s] changed; it takes effect at the next restart", what)
             if new.robot.model != self.config.robot.model:
                 try:
                     self.base_model = load_base_model(new.robot.model)
                 except ModelError as exc:     # keep the model in force
                     log.error("reload: model %s: %s; keeping the one in force",
                               new.robot.model, exc)
-            self.config = DaemonConfig(paths=self.config.paths, driver=self.config.driver,
-                                       source=new.source, robot=new.robot, session=new.session,
-                                       control=new.control, text=new.text)
+            self.config = new
             recorder.settings = new.session
             loop.event("info", "configuration reloaded")
         try:
@@ -399,6 +454,8 @@ class Daemon:
         except OSError:
             disk = {"free_bytes": None, "total_bytes": None}
         cal = self.switch.current
+        counters = {**st, "queue_overflows": rec["overflows"], "loop_errors": loop.errors}
+        moved = self.watch.movement(time.monotonic(), counters)
         return {
             "pid": os.getpid(), "version": __version__,
             "uptime_s": round((time.time_ns() - self.started_ns) / 1e9, 1),
@@ -408,6 +465,9 @@ class Daemon:
                       "queue_overflows": rec["overflows"]},
             "crc_errors": st.get("crc_errors", 0), "faults": st.get("faults", 0),
             "loop_errors": loop.errors, "last_error": loop.last_error,
+            "counters": counters,
+            "moving": {"span_s": moved.span_s, "grew": moved.grew},
+            "problems": [p.message for p in problems(moved)],
             "calibration": {"version": cal.version, "label": cal.label, "source": cal.source},
             "recording": rec, "disk": disk,
             "state_dir": str(self.config.paths.state_dir),

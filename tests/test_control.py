@@ -7,6 +7,7 @@ import os
 import socket
 import stat
 import threading
+import time
 
 import pytest
 
@@ -16,6 +17,8 @@ from daq.control import ControlClient, ControlError, ControlServer, DaemonNotRun
 def handler(cmd, args):
     if cmd == "echo":
         return args
+    if cmd == "status":
+        return {"state": "fine"}
     if cmd == "boom":
         raise RuntimeError("kaput")
     if cmd == "refuse":
@@ -29,7 +32,7 @@ def handler(cmd, args):
 @pytest.fixture
 def server(tmp_path):
     s = ControlServer(tmp_path / "run" / "daqd.sock", handler, max_request_bytes=1024,
-                      max_clients=3, idle_timeout=5.0)
+                      max_clients=3, idle_timeout=5.0, request_timeout=1.0)
     s.start()
     yield s
     s.close()
@@ -96,6 +99,86 @@ def test_client_limit_then_service_resumes(server):
     else:
         pytest.fail("slots were not released")
     assert server.rejected >= 1
+
+
+def trickle(path, stop: threading.Event, period: float = 0.3) -> tuple[socket.socket, list]:
+    """A client sending one byte of a request every ``period`` s, never a whole line;
+    what it received, and when the daemon closed it, go into the returned list."""
+    c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    c.connect(str(path))
+    got: list = []
+
+    def run() -> None:
+        t0 = time.monotonic()
+        for byte in b'{"cmd": "status"' * 100:
+            if stop.is_set():
+                return
+            try:
+                c.sendall(bytes([byte]))
+            except OSError:
+                break
+            stop.wait(period)
+        c.settimeout(5)
+        try:
+            got.append(c.recv(65536))
+        except OSError:
+            pass
+        got.append(time.monotonic() - t0)
+    threading.Thread(target=run, daemon=True).start()
+    return c, got
+
+
+def test_a_client_trickling_bytes_is_dropped_after_the_request_timeout(server):
+    stop = threading.Event()
+    c, got = trickle(server.path, stop)
+    deadline = time.monotonic() + 5
+    while len(got) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    stop.set()
+    c.close()
+    assert len(got) == 2, "the slow client was never dropped"
+    reply, after_s = got
+    assert b"not complete within 1 s" in reply
+    assert 1.0 <= after_s < 2.5 and server.dropped == 1
+
+
+def test_status_is_answered_while_slow_and_idle_clients_hold_every_slot(server):
+    stop = threading.Event()
+    slow, _ = trickle(server.path, stop, period=0.2)  # dropped after 1 s; holds a slot till then
+    idle = [ControlClient(server.path) for _ in range(2)]
+    for c in idle:
+        c.call("echo")                                 # the other two slots, idle now
+    try:
+        with pytest.raises(ControlError, match="too many clients.*only status"):
+            request(server.path, "echo")
+        for _ in range(5):                             # each time, at once
+            t0 = time.monotonic()
+            assert request(server.path, "status", timeout=2) == {"state": "fine"}
+            assert time.monotonic() - t0 < 0.5
+    finally:
+        stop.set()
+        slow.close()
+        for c in idle:
+            c.close()
+
+
+def test_a_reply_nobody_reads_is_abandoned_and_frees_the_slot(server):
+    hogs = []
+    for _ in range(3):
+        c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        c.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        c.connect(str(server.path))
+        c.settimeout(10)
+        try:                                           # until the server gives up on it
+            c.sendall((b'{"cmd": "echo", "x": "' + b"y" * 900 + b'"}\n') * 2000)
+        except OSError:
+            pass
+        hogs.append(c)                                 # it never reads its replies
+    try:
+        assert request(server.path, "echo", ok=2) == {"ok": 2}   # a regular slot again
+    finally:
+        for c in hogs:
+            c.close()
 
 
 def test_concurrent_clients_each_get_their_own_replies(server):

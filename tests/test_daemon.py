@@ -47,7 +47,8 @@ class Daqd:
         self.log = work / "daqd.log"
         self.proc: subprocess.Popen | None = None
 
-    def start(self, timeout: float = 30.0) -> "Daqd":
+    def start(self, timeout: float = 30.0, samples: int = 1) -> "Daqd":
+        """Start daqd; return once its socket answers and ``samples`` samples are in."""
         env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG")}
         with open(self.log, "ab") as log:
             self.proc = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config",
@@ -56,7 +57,7 @@ class Daqd:
         while time.monotonic() < deadline:
             assert self.proc.poll() is None, f"daqd exited at start:\n{self.log.read_text()}"
             try:
-                if request(self.socket, "status", timeout=2)["samples"] > 0:
+                if request(self.socket, "status", timeout=2)["samples"] >= samples:
                     return self
             except Exception:  # noqa: BLE001 - not up yet
                 pass

@@ -26,8 +26,10 @@ __all__ = ["register"]
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     """Add ``status``, ``record``, ``tail``, ``reload`` and ``demo`` to ``daqctl``."""
     p = sub.add_parser("status", help="what the daemon is doing",
-                       description="Driver and port, achieved rate, drops, CRC errors, faults, "
-                                   "active calibration, recording state and disk space.")
+                       description="Driver and port, achieved rate, what is wrong (PROBLEM "
+                                   "lines), every counter that is not zero and how much it "
+                                   "grew lately, active calibration, recording state and "
+                                   "disk space.")
     p.add_argument("--json", action="store_true", help="print the daemon's JSON object")
     p.set_defaults(func=cmd_status)
 
@@ -113,6 +115,19 @@ def _call(args: argparse.Namespace, cmd: str, timeout: float = 10.0, **kw: Any) 
         raise CliError(str(exc)) from None
 
 
+def _counters_line(counters: dict[str, int], moving: dict[str, Any]) -> str:
+    """Every counter that is not zero, and by how much each grew lately: "1203 frames
+    (+200 in 10 s), 6618 bytes skipped (+1240 in 10 s)"."""
+    from ..diagnosis import COUNTER_NAMES
+    grew = moving["grew"]
+    parts = [f"{v} {COUNTER_NAMES.get(k, k.replace('_', ' '))}"
+             + (f" (+{grew[k]} in {moving['span_s']:g} s)" if grew.get(k) else "")
+             for k, v in counters.items() if v]
+    if not any(v for k, v in counters.items() if k != "frames"):
+        parts.append("no errors, drops or faults")
+    return ", ".join(parts)
+
+
 def _bytes(n: float | None) -> str:
     if n is None:
         return "?"
@@ -131,15 +146,12 @@ def cmd_status(args: argparse.Namespace) -> int:
         print(json.dumps(st, indent=1))
         return 0
     rec = st["recording"]
-    d = st["drops"]
     lines = [
         f"daqd {st['version']} (pid {st['pid']}), up {st['uptime_s']:.0f} s",
         f"driver       {st['driver']}",
         f"rate         {st['rate_hz']:.2f} Hz ({st['samples']} samples)",
-        f"drops        {d['missing']} missing in {d['gaps']} gap(s), "
-        f"{d['queue_overflows']} writer-queue overflow(s)",
-        f"CRC errors   {st['crc_errors']}; faults {st['faults']}; "
-        f"loop errors {st['loop_errors']}",
+        *(f"PROBLEM      {p}" for p in st["problems"]),
+        f"counters     {_counters_line(st['counters'], st['moving'])}",
         f"calibration  {st['calibration']['label']}",
     ]
     if rec["recording"]:
