@@ -22,12 +22,17 @@ including the ``[driver]`` keys and an unknown driver name (the unit's
 ``RestartPreventExitStatus=78`` keeps systemd from restarting into the same error);
 69 (``EX_UNAVAILABLE``) when the driver cannot open its device (a board not plugged
 in: systemd retries); 1 for any other start-up failure (another daemon on the state
-directory or socket, an unreadable calibration store); 2 for a usage error; 70
+directory or socket); 2 for a usage error; 70
 (``EX_SOFTWARE``) for an internal error, a bug, logged with its traceback. Expected
 failures (a :class:`daq.errors.DaqError`, a driver's, model's or store's error) are
 one line; nothing else is folded into one. The configuration, the ``[robot] model``
 and the driver are checked before anything is created: a bad configuration exits 78
 and leaves no directory behind.
+
+A calibration never stops acquisition: a missing, unreadable or refused active
+calibration at start leaves none in force (raw counts are recorded, live values come
+from the blueprint model); on a reload the one in force stays. Either way the
+journal, ``/daq/log`` (on reload) and ``status`` (``calibration.problem``) say why.
 """
 
 from __future__ import annotations
@@ -56,7 +61,7 @@ from .diagnosis import CounterWatch, Problem, problems
 from .errors import DaqError
 from .journal import setup_logging
 from .live import (ActiveCalibration, CalibrationSwitch, LiveState, load_active_calibration,
-                   load_base_model)
+                   load_base_model, no_calibration)
 from .notify import Notifier
 from .recorder import Recorder, RecordError, RecordRequest
 from .session import (SessionContext, SessionError, SessionInfo, SplitPolicy, StateLock,
@@ -147,6 +152,8 @@ class Daemon:
         self.loop: AcquisitionLoop | None = None
         self.recorder: Recorder | None = None
         self.lock = StateLock(config.paths.sessions_dir)
+        #: Why the active calibration is not in force (None: it is), for ``status``.
+        self.calibration_problem: str | None = None
 
     # -- signals ----------------------------------------------------------------------------
     def request_stop(self, signum: int | None = None, _frame: object = None) -> None:
@@ -218,12 +225,15 @@ class Daemon:
                         ", ".join(str(r.backup) for r in results if r.backup) or "-")
         try:
             self.calibration = load_active_calibration(paths.state_dir, self.base_model)
-        except CALIBRATION_ERRORS as exc:     # an unreadable store refuses start
-            raise StartupError(f"calibration: {exc}") from exc
-        if self.calibration.version is None:
+        except CALIBRATION_ERRORS as exc:     # never stop acquiring over a calibration
+            self.calibration_problem = f"{exc}"
+            self.calibration = no_calibration(self.base_model, self.calibration_problem)
+            log.error("calibration refused: %s; acquiring with no calibration in force "
+                      "(raw counts recorded; live values from the blueprint model)", exc)
+        if self.calibration.version is None and self.calibration_problem is None:
             log.warning("no calibration in %s yet: using the blueprint model (%s) for live "
                         "values", paths.calibrations_dir, self.base_model.source)
-        else:
+        elif self.calibration.version is not None:
             log.info("calibration %s in force", self.calibration.label)
         self.live = LiveState()
         self.switch = CalibrationSwitch(self.calibration)
@@ -377,7 +387,11 @@ class Daemon:
         try:
             cal = load_active_calibration(self.config.paths.state_dir, self.base_model)
         except CALIBRATION_ERRORS as exc:     # keep the one in force
-            raise ControlError(f"reload: cannot load the active calibration: {exc}") from exc
+            self.calibration_problem = f"{exc}; {self.switch.current.label} stays in force"
+            msg = f"reload: cannot load the active calibration: {self.calibration_problem}"
+            self._parts()[1].event("error", msg)        # the journal and /daq/log
+            raise ControlError(msg) from exc
+        self.calibration_problem = None
         self.calibration = cal
         self._parts()[1].swap_calibration(cal)
         log.info("calibration %s loaded; in force from the next sample", cal.label)
@@ -420,9 +434,8 @@ class Daemon:
             loop.event("info", "configuration reloaded")
         try:
             self.reload_calibration()
-        except ControlError as exc:
-            log.error("%s", exc)
-            loop.event("error", str(exc))
+        except ControlError:
+            pass                              # logged there; the one in force stays
         self.notifier.ready(status=self.status_line())
 
     # -- control requests -----------------------------------------------------------------
@@ -468,7 +481,8 @@ class Daemon:
             "counters": counters,
             "moving": {"span_s": moved.span_s, "grew": moved.grew},
             "problems": [p.message for p in problems(moved)],
-            "calibration": {"version": cal.version, "label": cal.label, "source": cal.source},
+            "calibration": {"version": cal.version, "label": cal.label, "source": cal.source,
+                            "problem": self.calibration_problem},
             "recording": rec, "disk": disk,
             "state_dir": str(self.config.paths.state_dir),
             "socket": str(self.config.paths.socket_path),

@@ -37,7 +37,7 @@ from calib.store import CalibrationStore
 from .listeners import Listener, TaggedSample
 
 __all__ = ["ActiveCalibration", "Derived", "derive", "CalibrationSwitch", "LiveState",
-           "load_active_calibration", "load_base_model"]
+           "load_active_calibration", "load_base_model", "no_calibration"]
 
 @dataclass(frozen=True)
 class ActiveCalibration:
@@ -60,7 +60,11 @@ class ActiveCalibration:
 
     @property
     def label(self) -> str:
-        return "blueprint (no calibration yet)" if self.version is None else f"v{self.version}"
+        if self.version is not None:
+            return f"v{self.version}"
+        return ("blueprint (no calibration yet)" if self.source == self.model.source
+                else "none (the active calibration was refused; blueprint model for live "
+                     "values)")
 
 
 def load_base_model(path: Path | None) -> ShoulderModel:
@@ -72,6 +76,14 @@ def _blueprint(base: ShoulderModel) -> ActiveCalibration:
     doc = {"version": None, "source": base.source, "parameters": base.as_dict(),
            "note": "no calibration yet: the blueprint model"}
     return ActiveCalibration(base, None, json.dumps(doc, indent=1), base.source)
+
+
+def no_calibration(base: ShoulderModel, why: str) -> ActiveCalibration:
+    """No calibration in force because the active one was refused (``why``): live values
+    come from the blueprint model, and sessions record raw counts and say so."""
+    doc = {"version": None, "source": base.source, "parameters": base.as_dict(),
+           "note": f"no calibration in force: {why}"}
+    return ActiveCalibration(base, None, json.dumps(doc, indent=1), "none")
 
 
 def load_active_calibration(state_dir: Path, base: ShoulderModel) -> ActiveCalibration:

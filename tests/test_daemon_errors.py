@@ -67,13 +67,3 @@ def test_a_bug_at_start_keeps_its_traceback_and_exits_70(tmp_path):
     assert "internal error" in r.stderr and "Traceback" in r.stderr and "KeyError" in r.stderr
     assert "in broken" in r.stderr                 # where it happened, not just what
     assert "cannot start" not in r.stderr
-
-
-def test_an_unreadable_calibration_store_is_one_line(tmp_path):
-    cfg = write_config(tmp_path)
-    cal = tmp_path / "state" / "calibrations"
-    cal.mkdir(parents=True)
-    (cal / "active").write_text("v0007.json\n")      # a pointer to a version that is not there
-    r = run_daqd(cfg)
-    assert r.returncode == 1, r.stderr
-    assert "cannot start: calibration:" in r.stderr and "Traceback" not in r.stderr

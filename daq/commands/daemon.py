@@ -154,6 +154,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         f"counters     {_counters_line(st['counters'], st['moving'])}",
         f"calibration  {st['calibration']['label']}",
     ]
+    if st["calibration"].get("problem"):
+        lines.append(f"  refused    {st['calibration']['problem']}")
     if rec["recording"]:
         lines.append(f"recording    {rec['id']} ({rec['name']}): {rec['samples']} samples, "
                      f"{rec['duration_s']:.1f} s" + (f" of {rec['limit_s']:g} s"

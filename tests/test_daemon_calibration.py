@@ -1,0 +1,108 @@
+"""daqd never stops acquiring because of a calibration (issue 11): with a missing,
+refused or foreign active calibration it starts, records raw counts, and says in
+``status`` and the journal which calibration is in force and why; a refused reload
+keeps the previous good one."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import pytest
+from test_daemon import Daqd, messages
+
+from calib.model import default_model
+from calib.store import CalibrationStore
+
+SECRET = "root:x:0:0:a-foreign-first-line:/root:/bin/bash"
+
+
+def _version(store: CalibrationStore, d03: float = 100.7):
+    model = default_model()
+    return store.write(parameters=model.with_values({"d03": d03}).as_dict(), std={"d03": 0.02},
+                       identified=["d03"], fit={"method": "ml", "status": "converged"})
+
+
+def _edit(store: CalibrationStore, version: int) -> None:
+    p = store.path(version)
+    doc = json.loads(p.read_text())
+    doc["parameters"]["d03"] = 1e6                    # by hand, hash left as it was
+    p.write_text(json.dumps(doc))
+
+
+def _symlink_foreign(store: CalibrationStore, version: int) -> None:
+    foreign = store.state_dir.parent / "passwd"
+    foreign.write_text(SECRET + "\n")
+    p = store.dir / "active"
+    p.unlink()
+    os.symlink(foreign, p)
+
+
+def _missing(store: CalibrationStore, version: int) -> None:
+    (store.dir / "active").write_text("v0009.json\n")
+
+
+def _not_a_file(store: CalibrationStore, version: int) -> None:
+    p = store.path(version)
+    p.unlink()
+    p.mkdir()                                          # unreadable as a file
+
+
+@pytest.mark.parametrize("damage, needle", [
+    (_edit, "does not match its sha256"), (_symlink_foreign, "symbolic link"),
+    (_missing, "no calibration version 9"), (_not_a_file, "not a regular file")])
+def test_a_refused_active_calibration_does_not_stop_acquisition(tmp_path, damage, needle):
+    store = CalibrationStore(tmp_path / "state")
+    _version(store)
+    damage(store, 1)
+    daqd = Daqd(tmp_path)
+    try:
+        daqd.start()                                   # it starts and samples flow
+        st = daqd.call("status")
+        cal = st["calibration"]
+        assert cal["version"] is None and cal["label"].startswith("none")
+        assert needle in cal["problem"] and SECRET not in json.dumps(st)
+        human = daqd.ctl("status").stdout
+        assert "calibration  none" in human and needle in human
+        rec = json.loads(daqd.ctl("record", "start", "--duration", "1", "--json").stdout)
+        daqd.wait_idle(20)
+        raw = messages(Path(rec["path"]))["/lvdt/raw"]
+        assert len(raw) >= 15 and all(len(m["counts"]) == 4 for _, m in raw)
+        assert daqd.stop() == 0
+    finally:
+        daqd.close()
+    log = daqd.log.read_text()
+    assert needle in log and "no calibration in force" in log and SECRET not in log
+    assert "Traceback" not in log
+
+
+def test_a_refused_reload_keeps_the_previous_good_one(tmp_path):
+    store = CalibrationStore(tmp_path / "state")
+    _version(store)
+    daqd = Daqd(tmp_path)
+    try:
+        daqd.start()
+        assert daqd.call("status")["calibration"] == {
+            "version": 1, "label": "v1", "source": str(store.path(1)), "problem": None}
+        rec = json.loads(daqd.ctl("record", "start", "--json").stdout)
+        _version(store, 101.0)
+        _edit(store, 2)
+        r = daqd.ctl("reload", check=False)
+        assert r.returncode == 1 and "does not match its sha256" in r.stderr
+        assert "v1 stays in force" in r.stderr
+        cal = daqd.call("status")["calibration"]
+        assert cal["version"] == 1 and "v1 stays in force" in cal["problem"]
+        # the technician rolls back: the problem is gone
+        r = daqd.ctl("calib", "activate", "v1")
+        assert "the running daemon was told to reload: v1 in force" in r.stdout
+        assert daqd.call("status")["calibration"]["problem"] is None
+        time.sleep(0.3)
+        daqd.ctl("record", "stop")
+        logged = [m["message"] for _, m in messages(Path(rec["path"]))
+                  ["/daq/log"]]
+        assert any("cannot load the active calibration" in m and "v0002.json" in m
+                   for m in logged), logged
+    finally:
+        daqd.close()
