@@ -1,5 +1,5 @@
 """The daemon's TOML configuration: ``[driver]``, ``[paths]``, ``[robot]``, ``[session]``,
-``[control]`` and their defaults.
+``[control]``, ``[foxglove]``, ``[metrics]`` and their defaults.
 
 Both ``daqd --config FILE`` and ``daqctl --config FILE`` read it, so they agree on
 the state directory (sessions, calibrations) and the control socket. Unknown tables,
@@ -20,7 +20,8 @@ from typing import Any, Callable
 from .errors import DaqError
 
 __all__ = ["ConfigError", "Paths", "RobotInfo", "SessionSettings", "ControlSettings",
-           "DaemonConfig", "load_config", "parse_config", "resolve_config_path",
+           "FoxgloveSettings", "MetricsSettings", "DaemonConfig", "load_config",
+           "parse_config", "resolve_config_path",
            "DEFAULT_CONFIG", "DEFAULT_STATE_DIR", "DEFAULT_RUNTIME_DIR"]
 
 DEFAULT_CONFIG = Path("/etc/daqd/daqd.toml")
@@ -100,6 +101,23 @@ class ControlSettings:
 
 
 @dataclass(frozen=True)
+class FoxgloveSettings:
+    """``[foxglove]``: the live view (``daqd-foxglove``, docs/daemon.md). ``listen``:
+    ``"HOST:PORT"`` for the Foxglove WebSocket server, an IP literal (loopback unless
+    you mean it: the protocol has no authentication); None, the default: off."""
+
+    listen: tuple[str, int] | None = None
+
+
+@dataclass(frozen=True)
+class MetricsSettings:
+    """``[metrics]``: ``textfile``, a ``*.prom`` file daqd rewrites with its status
+    counters for node_exporter's textfile collector; None, the default: off."""
+
+    textfile: Path | None = None
+
+
+@dataclass(frozen=True)
 class DaemonConfig:
     """The parsed configuration. ``driver`` is the raw ``[driver]`` table; the driver
     validates its own keys. ``text`` is the file as read (recorded in sessions)."""
@@ -111,6 +129,8 @@ class DaemonConfig:
     robot: RobotInfo = field(default_factory=RobotInfo)
     session: SessionSettings = field(default_factory=SessionSettings)
     control: ControlSettings = field(default_factory=ControlSettings)
+    foxglove: FoxgloveSettings = field(default_factory=FoxgloveSettings)
+    metrics: MetricsSettings = field(default_factory=MetricsSettings)
     text: str = ""
 
 
@@ -191,6 +211,29 @@ def _mode(key: str, v: Any) -> int:
     return mode
 
 
+def _listen(key: str, v: Any) -> tuple[str, int]:
+    import ipaddress
+    if not isinstance(v, str) or ":" not in v:
+        raise ValueError(f"expected \"HOST:PORT\" such as \"127.0.0.1:8765\", got {v!r}")
+    host, _, port = v.rpartition(":")
+    host = host.removeprefix("[").removesuffix("]")
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        raise ValueError(f"expected an IP address before the port (\"127.0.0.1:8765\"), "
+                         f"got {v!r}") from None
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"expected a port in [1, 65535] after the host, got {v!r}")
+    return host, int(port)
+
+
+def _prom_file(key: str, v: Any) -> str:
+    if not isinstance(v, str) or not v.endswith(".prom") or len(v) > 4096:
+        raise ValueError(f"expected a path ending in .prom (node_exporter's textfile "
+                         f"collector reads only those), got {v!r}")
+    return v
+
+
 _SCHEMAS: dict[str, dict[str, Callable[[str, Any], Any]]] = {
     "robot": {"id": _text(64), "operator": _text(128), "model": _text(4096)},
     "session": {
@@ -201,6 +244,8 @@ _SCHEMAS: dict[str, dict[str, Callable[[str, Any], Any]]] = {
         "split_duration_s": _number(0.0, 1e7),
         "split_size_mb": _number(0.0, 1e6),
     },
+    "foxglove": {"listen": _listen},
+    "metrics": {"textfile": _prom_file},
     "control": {
         "socket_mode": _mode,
         "max_request_bytes": _number(256, 1 << 20, integer=True),
@@ -265,6 +310,12 @@ def parse_config(doc: dict[str, Any], source: str = "<config>", text: str = ""
         robot["model"] = _resolve(base, robot["model"])
     session = _table(doc, "session", source)
     control = _table(doc, "control", source)
+    foxglove = _table(doc, "foxglove", source)
+    metrics = _table(doc, "metrics", source)
+    if "textfile" in metrics:
+        metrics["textfile"] = _resolve(base, metrics["textfile"])
     return DaemonConfig(paths=Paths(**kw), driver=dict(driver), source=source,
                         robot=RobotInfo(**robot), session=SessionSettings(**session),
-                        control=ControlSettings(**control), text=text)
+                        control=ControlSettings(**control),
+                        foxglove=FoxgloveSettings(**foxglove),
+                        metrics=MetricsSettings(**metrics), text=text)

@@ -30,11 +30,12 @@ import stat
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from .errors import DaqError
 
-__all__ = ["ControlError", "ControlServer", "ControlClient", "request", "DaemonNotRunning"]
+__all__ = ["ControlError", "ControlServer", "ControlClient", "request", "DaemonNotRunning",
+           "Stream"]
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +51,17 @@ class ControlError(DaqError):
 
 class DaemonNotRunning(ControlError):
     """No daemon listens on the socket."""
+
+
+class Stream:
+    """A reply that goes on (a subscription): a handler returns one, the client gets
+    ``{"ok": true, "result": header}``, then the connection belongs to :meth:`run`
+    until it returns (the client went away, or ``closing`` is set)."""
+
+    header: Any = None
+
+    def run(self, conn: socket.socket, closing: threading.Event) -> None:
+        raise NotImplementedError
 
 
 class ControlServer:
@@ -193,7 +205,13 @@ class ControlServer:
                     continue
                 conn.settimeout(self.request_timeout)   # a reply nobody reads is abandoned
                 if only is None:
-                    self._reply(conn, self._dispatch(line))
+                    reply = self._dispatch(line)
+                    stream = reply.get("result")
+                    if isinstance(stream, Stream):   # a subscription: the connection is its
+                        self._reply(conn, {"ok": True, "result": stream.header})
+                        stream.run(conn, self._closing)
+                        return
+                    self._reply(conn, reply)
                     continue
                 reply = self._dispatch(line, only)
                 if slot is not None:           # free before the reply: a client asking
@@ -330,6 +348,27 @@ class ControlClient:
         if not reply.get("ok"):
             raise ControlError(reply.get("error", "request refused"))
         return reply.get("result")
+
+    def subscribe(self, cmd: str, **args: Any) -> tuple[Any, Iterator[bytes]]:
+        """Send a streaming request: its header (the ``result``) and the lines that
+        follow, without their newline, until the daemon closes the connection."""
+        header = self.call(cmd, **args)
+        self._sock.settimeout(None)
+
+        def lines() -> Iterator[bytes]:
+            while True:
+                while b"\n" in self._buf:
+                    line, self._buf = self._buf.split(b"\n", 1)
+                    yield line
+                try:
+                    chunk = self._sock.recv(1 << 16)
+                except OSError:
+                    return
+                if not chunk:
+                    return
+                self._buf += chunk
+
+        return header, lines()
 
     def close(self) -> None:
         self._sock.close()

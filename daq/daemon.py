@@ -60,6 +60,7 @@ from .control import ControlError, ControlServer
 from .diagnosis import CounterWatch, Problem, problems
 from .errors import DaqError
 from .journal import setup_logging
+from .livestream import LiveStream
 from .live import (ActiveCalibration, CalibrationSwitch, LiveState, load_active_calibration,
                    load_base_model, no_calibration)
 from .notify import Notifier
@@ -151,6 +152,7 @@ class Daemon:
         self.control: ControlServer | None = None
         self.loop: AcquisitionLoop | None = None
         self.recorder: Recorder | None = None
+        self.stream = LiveStream()             # subscribers: the Foxglove bridge
         self.lock = StateLock(config.paths.sessions_dir)
         #: Why the active calibration is not in force (None: it is), for ``status``.
         self.calibration_problem: str | None = None
@@ -239,7 +241,7 @@ class Daemon:
         self.switch = CalibrationSwitch(self.calibration)
         self.recorder = Recorder(paths.sessions_dir, cfg.session, self._session_context,
                                  rate_hz=driver.rate_hz)
-        self.loop = AcquisitionLoop(driver, self.switch, (self.live, self.recorder),
+        self.loop = AcquisitionLoop(driver, self.switch, (self.live, self.recorder, self.stream),
                                     watchdog=self.notifier.watchdog)
         self.recorder.start_thread()
         self.loop.start()
@@ -443,7 +445,7 @@ class Daemon:
         """Serve one control request (runs in a control-socket thread)."""
         handlers = {"ping": self._ping, "status": self._status, "live": self._live,
                     "record_start": self._record_start, "record_stop": self._record_stop,
-                    "reload": self._reload_cmd}
+                    "reload": self._reload_cmd, "subscribe": self.stream.subscribe}
         fn = handlers.get(cmd)
         if fn is None:
             raise ControlError(f"unknown command {cmd[:40]!r} "
@@ -483,7 +485,7 @@ class Daemon:
             "problems": [p.message for p in problems(moved)],
             "calibration": {"version": cal.version, "label": cal.label, "source": cal.source,
                             "problem": self.calibration_problem},
-            "recording": rec, "disk": disk,
+            "recording": rec, "disk": disk, "live_stream": self.stream.status(),
             "state_dir": str(self.config.paths.state_dir),
             "socket": str(self.config.paths.socket_path),
         }

@@ -12,9 +12,12 @@ gives for the same payload (floats by ``repr``, as the json module does), which
 
 from __future__ import annotations
 
+import json
 from typing import Any, Sequence
 
-__all__ = ["SAMPLE_TOPICS", "sample_messages"]
+from .schemas import LOG_LEVELS, time_obj
+
+__all__ = ["SAMPLE_TOPICS", "sample_messages", "log_message"]
 
 #: The channels of :func:`sample_messages`' payloads, in its order.
 SAMPLE_TOPICS = ("/lvdt/raw", "/lvdt/length", "/shoulder/tf", "/shoulder/orientation",
@@ -52,3 +55,11 @@ def sample_messages(seq: int, counts: Sequence[int], status: int, gap: int, t_ns
         f'"residual_mm":[{r1!r},{r2!r},{r3!r},{r4!r}],'
         f'"calibration_version":{"null" if version is None else int(version)}}}'.encode(),
     )
+
+
+def log_message(level: str, message: str, t_ns: int, name: str = "daqd") -> bytes:
+    """A ``/daq/log`` payload (``foxglove.Log``); ``level``: debug, info, warning, error,
+    fatal."""
+    return json.dumps({"timestamp": time_obj(t_ns), "level": LOG_LEVELS.get(level, 0),
+                       "message": message, "name": name, "file": "", "line": 0},
+                      separators=(",", ":")).encode()

@@ -222,3 +222,25 @@ def test_install_script_stages_the_layout_the_unit_expects(tmp_path):
     assert "ttyUSB0" in (root / "etc/daqd/daqd.toml").read_text()
     drop_in = root / "etc/systemd/system/daqd.service.d/serial-only.conf"
     assert drop_in.read_text() == (ROOT / "systemd" / "serial-only.conf").read_text()
+
+
+BRIDGE_UNIT = ROOT / "systemd" / "daqd-foxglove.service"
+
+
+@needs_analyze
+def test_the_foxglove_bridge_unit_verifies_beside_daqd_and_allows_loopback_only(tmp_path):
+    """daqd-foxglove.service with its commands installed (this venv's) and daqd.service
+    beside it (BindsTo=): systemd-analyze has nothing to say, and its exposure is low."""
+    venv = Path(sys.executable).parent
+    bridge = tmp_path / "daqd-foxglove.service"
+    bridge.write_text(BRIDGE_UNIT.read_text().replace("/opt/daqd/venv/bin/", f"{venv}/"))
+    unit_with_execstart(tmp_path, str(venv / "daqd"))             # daqd.service beside it
+    assert complaints(run_analyze("verify", str(bridge))) == []
+    text = BRIDGE_UNIT.read_text()
+    assert "IPAddressDeny=any\nIPAddressAllow=localhost\n" in text
+    score = exposure(bridge)
+    assert score <= MAX_EXPOSURE
+    recorded = re.findall(r"exposure level for daqd-foxglove\.service: (\d+\.\d)",
+                          DOC.read_text())
+    assert {float(r) for r in recorded} == {score}, (
+        f"{DOC} records {recorded}, systemd-analyze says {score}: update the docs")

@@ -1,0 +1,150 @@
+"""The live view: daqd on the sim driver, daqd-foxglove fed by it, and a WebSocket client
+speaking the Foxglove protocol, which must receive what the session records."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import websockets
+
+from daq.schemas import CHANNELS, ON_DEMAND_CHANNELS, schema_bytes
+from test_daemon import Daqd, messages
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class BridgeProcess:
+    """``daqd-foxglove`` on a configuration; ready once it logs its server address."""
+
+    def __init__(self, config: Path, log: Path):
+        self.log = log
+        with open(log, "ab") as f:
+            self.proc = subprocess.Popen([sys.executable, "-m", "daq.foxglove_bridge",
+                                          "--config", str(config)], stdout=f, stderr=f,
+                                         cwd=ROOT)
+        deadline = time.monotonic() + 30
+        while "forwarding daqd's live stream" not in log.read_text():
+            assert self.proc.poll() is None, log.read_text()
+            assert time.monotonic() < deadline, log.read_text()
+            time.sleep(0.05)
+
+    def stop(self) -> int:
+        self.proc.terminate()
+        return self.proc.wait(10)
+
+
+async def _collect(port: int, topic: str, until: "asyncio.Future[None]",
+                   subprotocol: str) -> tuple[dict, list[tuple[int, dict]]]:
+    """Subscribe to ``topic``; (its advertised channel, [(log_time, message)]) until
+    ``until`` is done."""
+    got: list[tuple[int, dict]] = []
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[subprotocol],
+                                  max_size=None) as ws:
+        assert ws.subprotocol == subprotocol
+        channels: dict[str, dict] = {}
+        while topic not in channels:
+            msg = json.loads(await asyncio.wait_for(ws.recv(), 10))
+            if msg["op"] == "advertise":
+                channels.update({c["topic"]: c for c in msg["channels"]})
+        await ws.send(json.dumps({"op": "subscribe",
+                                  "subscriptions": [{"id": 5, "channelId":
+                                                     channels[topic]["id"]}]}))
+        while not until.done():
+            try:
+                frame = await asyncio.wait_for(ws.recv(), 0.2)
+            except asyncio.TimeoutError:
+                continue
+            if isinstance(frame, bytes) and frame[0] == 0x01:      # MessageData
+                sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
+                assert sub_id == 5
+                got.append((log_time, json.loads(frame[13:])))
+    return channels, got
+
+
+def test_a_foxglove_client_receives_the_samples_being_recorded(tmp_path):
+    subprotocol = "foxglove.sdk.v1"          # what current Foxglove and Lichtblick speak
+    port = free_port()
+    d = Daqd(tmp_path, extra=f'\n[foxglove]\nlisten = "127.0.0.1:{port}"\n')
+    bridge = None
+    try:
+        d.start()
+        bridge = BridgeProcess(d.config, tmp_path / "bridge.log")
+
+        async def scenario() -> tuple[dict, list, dict]:
+            loop = asyncio.get_running_loop()
+            done: asyncio.Future[None] = loop.create_future()
+            task = asyncio.create_task(_collect(port, "/lvdt/raw", done, subprotocol))
+            await asyncio.sleep(1.0)                       # subscribed and streaming
+            info = await loop.run_in_executor(None, lambda: d.call("record_start",
+                                                                   name="live"))
+            await asyncio.sleep(2.0)
+            await loop.run_in_executor(None, lambda: d.call("record_stop"))
+            await asyncio.sleep(0.5)                       # the last batch arrives
+            done.set_result(None)
+            channels, got = await task
+            return channels, got, info
+
+        channels, got, info = asyncio.run(scenario())
+        assert bridge.stop() == 0
+    finally:
+        d.close()
+        if bridge is not None and bridge.proc.poll() is None:
+            bridge.proc.kill()
+    # every channel a session has, with the session's schema, JSON
+    assert set(channels) == {c.topic for c in CHANNELS + ON_DEMAND_CHANNELS}
+    for c in CHANNELS:
+        adv = channels[c.topic]
+        assert (adv["encoding"], adv["schemaName"], adv["schemaEncoding"]) == \
+            ("json", c.schema_name, "jsonschema")
+        assert adv["schema"].encode() == schema_bytes(c)
+    recorded = [m for _, m in messages(Path(info["path"]))["/lvdt/raw"]]
+    assert len(recorded) >= 30                              # 2 s at 20 Hz
+    live = {m["seq"]: m for _, m in got}
+    assert len(live) == len(got)                            # each sample once
+    seqs = [m["seq"] for _, m in got]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # in order, none lost
+    for m in recorded:                                      # all recorded, all alike
+        assert live[m["seq"]]["counts"] == m["counts"]
+        assert live[m["seq"]]["status"] == m["status"] and live[m["seq"]]["gap"] == m["gap"]
+    times = [t for t, _ in got]
+    assert times == sorted(times) and abs(times[-1] / 1e9 - time.time()) < 60
+
+
+def test_the_bridge_refuses_a_configuration_without_listen(tmp_path):
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text('[paths]\nstate_dir = "s"\nruntime_dir = "r"\n', encoding="utf-8")
+    r = subprocess.run([sys.executable, "-m", "daq.foxglove_bridge", "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 78
+    assert r.stderr.strip() == (f"daqd-foxglove: {cfg} has no [foxglove] listen = "
+                                '"HOST:PORT"; the live view is off')
+
+
+@pytest.mark.parametrize("listen, why", [
+    ("localhost:8765", "expected an IP address before the port"),
+    ("127.0.0.1:70000", "expected a port in [1, 65535]"),
+])
+def test_a_bad_listen_is_refused_by_daqd_and_the_bridge(tmp_path, listen, why):
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text(f'[paths]\nstate_dir = "s"\nruntime_dir = "r"\n[foxglove]\nlisten = '
+                   f'"{listen}"\n', encoding="utf-8")
+    for module in ("daq.foxglove_bridge", "daq.daemon"):
+        r = subprocess.run([sys.executable, "-m", module, "--config", str(cfg)],
+                           capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert r.returncode == 78, (module, r.stderr)
+        assert f"key foxglove.listen: {why}" in r.stderr, (module, r.stderr)
+    assert not (tmp_path / "s").exists()
