@@ -156,5 +156,5 @@ class Subscription(Stream):
             s = item.sample
             t = int(s.t_wall_ns)
             for topic, data in zip(self._topics, sample_messages(
-                    s.seq, s.counts, s.status, s.gap, t, derived)):
+                    s.seq, s.counts, s.status, s.gap, t, derived, s.delay_ns)):
                 out.append(b"%s\t%d\t%s\n" % (topic, t, data))
