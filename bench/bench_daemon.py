@@ -52,7 +52,8 @@ sys.path.insert(0, str(ROOT))
 from daq.control import request  # noqa: E402
 from daq.live import derive, load_active_calibration  # noqa: E402
 from daq.config import SessionSettings  # noqa: E402
-from daq.session import SessionContext, SessionWriter, iter_raw  # noqa: E402
+from daq.rawfile import read_raw  # noqa: E402
+from daq.session import SessionContext, SessionWriter  # noqa: E402
 from report import machine, write_section  # noqa: E402
 
 #: Samples per chunk (and per derivation batch) at 20 Hz with the default chunk_seconds.
@@ -83,7 +84,7 @@ def bench_daemon(seconds: float, work: Path, fsync: str = "chunk",
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(30)
-    t = np.array([row[0] for row in iter_raw([Path(info["path"])])], dtype=np.int64)
+    t = read_raw(Path(info["path"])).log_ns
     period = 1e9 / 20.0
     dt = np.diff(t)
     interval = np.abs(dt - period) / 1e6
@@ -160,7 +161,7 @@ def bench_kill9(trials: int, work: Path, seed: int = 1) -> list[float]:
             proc.wait(30)
         fixed = sub / "fixed.mcap"
         recover_file(info["path"], fixed)
-        t = [row[0] for row in iter_raw([fixed])]
+        t = read_raw(fixed).log_ns.tolist()
         lost.append(max((t_kill - t[0]) / 50e6 - len(t), 0.0) / 20.0)
     return lost
 

@@ -15,12 +15,12 @@ from __future__ import annotations
 import json
 from typing import Any, Sequence
 
-from .schemas import LOG_LEVELS, time_obj
+from .schemas import LOG_LEVELS, RAW_TOPIC, time_obj
 
 __all__ = ["SAMPLE_TOPICS", "sample_messages", "log_message"]
 
 #: The channels of :func:`sample_messages`' payloads, in its order.
-SAMPLE_TOPICS = ("/lvdt/raw", "/lvdt/length", "/shoulder/tf", "/shoulder/orientation",
+SAMPLE_TOPICS = (RAW_TOPIC, "/lvdt/length", "/shoulder/tf", "/shoulder/orientation",
                  "/shoulder/consistency")
 
 

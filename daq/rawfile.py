@@ -6,9 +6,10 @@ same arrays and hence the same calibration, to the last digit. Bad input never
 becomes data: it is a :class:`RawFileError` whose message is one line naming the
 file and, for a CSV, ``line N`` (for an MCAP, the message index and log time).
 
-A session cut short (daemon killed, disk full) has no MCAP summary; it is read in
-order with the non-seeking :class:`mcap.stream_reader.StreamReader` up to the cut,
-and the returned samples carry a warning saying so.
+MCAP is read by :mod:`daq.mcapfile` (the one read path, every chunk CRC-checked). A
+session cut short (daemon killed, disk full) is read up to the cut, and the returned
+samples carry a warning saying so; a damaged chunk is refused, or left out with a
+warning when the caller asks (``skip_damaged``).
 
 The writers (:func:`write_csv`, :func:`write_mcap`) serve ``daqctl simulate``; the
 MCAP one is deliberately minimal (one channel, inline JSON schema, zstd chunks).
@@ -16,30 +17,30 @@ MCAP one is deliberately minimal (one channel, inline JSON schema, zstd chunks).
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+
 import numpy as np
 
 from .errors import DaqError
+from .mcapfile import MCAP_MAGIC, McapFileError, read_mcap_file
+from .schemas import RAW_TOPIC
 
 __all__ = ["RawSamples", "RawFileError", "read_raw", "read_csv", "read_mcap", "read_parts",
            "write_csv", "write_mcap", "detect_format",
            "RAW_TOPIC", "CSV_COLUMNS", "MCAP_MAGIC", "COUNTS_MAX"]
 
-#: MCAP topic of the raw samples (spec section 3).
-RAW_TOPIC = "/lvdt/raw"
 #: Required CSV columns, in the spec's order (section 2); ``seq`` and ``status`` may follow.
 CSV_COLUMNS = ("t_s", "c1", "c2", "c3", "c4")
 _CSV_OPTIONAL = ("seq", "status")
-#: The 8 bytes every MCAP file starts (and ends) with.
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: Largest valid 12-bit count.
 COUNTS_MAX = 4095
+
+
 class RawFileError(DaqError, ValueError):
     """A raw-sample file that cannot be used; the message is one line naming the file."""
 
@@ -81,10 +82,17 @@ class RawSamples:
     def __len__(self) -> int:
         return int(self.counts.shape[0])
 
+    @property
+    def log_ns(self) -> np.ndarray | None:
+        """Log times, int64 ns since the epoch (MCAP only)."""
+        if self.start_ns is None:
+            return None
+        return self.start_ns + np.rint(self.t_s * 1e9).astype(np.int64)
+
 
 # -- format detection ----------------------------------------------------------------
 
-def detect_format(path: str | os.PathLike) -> str:
+def detect_format(path: str | os.PathLike[str]) -> str:
     """``"mcap"`` for a file starting with the MCAP magic or named ``*.mcap``, else ``"csv"``.
 
     Content first: an MCAP session named ``.csv`` is still read as MCAP. A ``.mcap``
@@ -104,18 +112,23 @@ def detect_format(path: str | os.PathLike) -> str:
     return "mcap" if head == MCAP_MAGIC or p.suffix.lower() == ".mcap" else "csv"
 
 
-def read_raw(path: str | os.PathLike) -> RawSamples:
+def read_raw(path: str | os.PathLike[str], *, skip_damaged: bool = False) -> RawSamples:
     """Read a CSV or an MCAP session, whichever the file is (see :func:`detect_format`).
+
+    ``skip_damaged``: see :func:`read_mcap`.
 
     Raises
     ------
     RawFileError
         One line naming the file and what is wrong where.
     """
-    return read_mcap(path) if detect_format(path) == "mcap" else read_csv(path)
+    if detect_format(path) == "mcap":
+        return read_mcap(path, skip_damaged=skip_damaged)
+    return read_csv(path)
 
 
-def read_parts(paths: list[str | os.PathLike]) -> RawSamples:
+def read_parts(paths: list[str | os.PathLike[str]] | list[Path], *,
+               skip_damaged: bool = False) -> RawSamples:
     """Read the MCAP parts of one split session as one set of samples, in log-time order.
 
     ``t_s`` counts from the first sample of all parts; ``source`` lists the parts.
@@ -128,14 +141,13 @@ def read_parts(paths: list[str | os.PathLike]) -> RawSamples:
     """
     if not paths:
         raise ValueError("read_parts: no files given")
-    parts = [read_raw(p) for p in paths]
+    parts = [read_raw(p, skip_damaged=skip_damaged) for p in paths]
     if len(parts) == 1:
         return parts[0]
     csv = [r.source for r in parts if r.start_ns is None]
     if csv:
         raise RawFileError(f"{csv[0]}: a part of a split session must be MCAP")
-    log_ns = np.concatenate([r.start_ns + np.rint(r.t_s * 1e9).astype(np.int64)
-                             for r in parts])
+    log_ns = np.concatenate([r.log_ns for r in parts])
     order = np.argsort(log_ns, kind="stable")
     start = int(log_ns[order[0]])
     status = None
@@ -164,7 +176,7 @@ def _parse_count(text: str, where: str, column: str) -> int:
     return value
 
 
-def read_csv(path: str | os.PathLike) -> RawSamples:
+def read_csv(path: str | os.PathLike[str]) -> RawSamples:
     """Read raw samples from a CSV file (spec section 2).
 
     The first line that is neither blank nor a ``#`` comment is the header; it must
@@ -181,8 +193,8 @@ def read_csv(path: str | os.PathLike) -> RawSamples:
     try:
         text = p.read_text(encoding="utf-8-sig")          # a BOM from spreadsheet exports
     except UnicodeDecodeError as exc:
-        line = p.read_bytes()[:exc.start].count(b"\n") + 1
-        raise RawFileError(f"{p}: line {line}: not UTF-8 text (is it a CSV file?)") from None
+        bad = p.read_bytes()[:exc.start].count(b"\n") + 1
+        raise RawFileError(f"{p}: line {bad}: not UTF-8 text (is it a CSV file?)") from None
     except OSError as exc:
         raise RawFileError(f"{p}: cannot read: {exc.strerror or exc}") from None
 
@@ -190,8 +202,8 @@ def read_csv(path: str | os.PathLike) -> RawSamples:
     rows: list[list[int]] = []
     times: list[float] = []
     lineno = 0
-    for lineno, raw in enumerate(text.splitlines(), start=1):
-        line = raw.strip()
+    for lineno, text_line in enumerate(text.splitlines(), start=1):
+        line = text_line.strip()
         if not line or line.startswith("#"):
             continue
         fields = [f.strip().strip('"').strip() for f in line.split(",")]
@@ -275,7 +287,7 @@ def _parse_field_int(text: str, where: str, name: str) -> int:
     return value
 
 
-def write_csv(path: str | os.PathLike, t_s: np.ndarray, counts: np.ndarray,
+def write_csv(path: str | os.PathLike[str], t_s: np.ndarray, counts: np.ndarray,
               *, comment: str | None = None) -> None:
     """Write samples as a spec section 2 CSV (atomically: temp file, then rename).
 
@@ -322,57 +334,73 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 # -- MCAP ----------------------------------------------------------------------------
 
-def read_mcap(path: str | os.PathLike) -> RawSamples:
+def read_mcap(path: str | os.PathLike[str], *, skip_damaged: bool = False) -> RawSamples:
     """Read the ``/lvdt/raw`` messages of an MCAP session (spec section 3).
 
-    Records are read in file order, so a file cut short (no summary, no footer, no
-    closing magic) yields its samples up to the last complete chunk, with a warning.
+    Read by :func:`daq.mcapfile.read_mcap_file`, every chunk CRC-checked. A file cut
+    short (no summary: the writer was killed or the disk filled) yields its samples up
+    to the last complete chunk, with a warning. A damaged chunk is refused, naming
+    its offset, log-time range and the messages lost; with ``skip_damaged`` its
+    samples are left out and a warning says so.
 
     Raises
     ------
     RawFileError
-        For a file that is not MCAP, is corrupt before its end, has no ``/lvdt/raw``
-        channel or no samples, or holds a message that is not a valid raw sample
-        (naming its index and log time).
+        For a file that is not MCAP, is damaged (unless ``skip_damaged``), has no
+        ``/lvdt/raw`` channel or no samples, or holds a message that is not a valid
+        raw sample (naming its index and log time).
     """
-    from mcap.stream_reader import CRCValidationError, StreamReader
-
     p = Path(path)
     try:
-        data = p.read_bytes()        # sessions are MBs; a damaged length field then never
-    except OSError as exc:           # makes the library allocate what the file lacks
-        raise RawFileError(f"{p}: cannot read: {exc.strerror or exc}") from None
-    if not data.startswith(MCAP_MAGIC):
-        raise RawFileError(f"{p}: not an MCAP file (bad magic bytes)")
-    size = len(data)
-    stream = io.BytesIO(data)
-    reader = StreamReader(stream, validate_crcs=True)
-    collected = _Collector(p)
-    warnings: list[str] = []
-    complete = False
-    try:
-        for record in reader.records:
-            complete = collected.take(record) or complete
-    except CRCValidationError as exc:
-        raise RawFileError(f"{p}: corrupt MCAP at byte {stream.tell()}: {exc}") from None
-    except RawFileError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - any failure of the parser on these bytes
-        # A file cut short stops inside its last record and lacks the closing magic;
-        # a failure before the end, or in a file the writer finished, is damage.
-        if stream.tell() < size or data.endswith(MCAP_MAGIC):
-            raise RawFileError(f"{p}: corrupt MCAP at byte {stream.tell()} of {size}: "
-                               f"{_reason(exc)}") from None
-        if not collected.messages:
+        c = read_mcap_file(p, channels_of={RAW_TOPIC})
+    except McapFileError as exc:
+        raise RawFileError(str(exc)) from None
+    if c.damage and not skip_damaged:
+        raise RawFileError(f"{c.damage[0]}" + (f" (and {len(c.damage) - 1} more damaged "
+                                                 f"range(s))" if len(c.damage) > 1 else "")
+                           + "; --skip-damaged leaves the damaged range(s) out")
+    warnings = [f"{d}; skipped" for d in c.damage] + list(c.warnings)
+    raw = [ch for ch in c.channels.values() if ch.topic == RAW_TOPIC]
+    for ch in raw:
+        if ch.message_encoding != "json":
+            raise RawFileError(f"{p}: channel {RAW_TOPIC} has message encoding "
+                               f"{ch.message_encoding!r}, expected 'json'")
+    if c.cut:
+        if not c.messages:
             raise RawFileError(f"{p}: truncated MCAP with no complete {RAW_TOPIC} "
-                               f"message (cut at byte {size})") from None
-        warnings.append(f"{p}: MCAP truncated at byte {size} (no summary, the writer "
-                        f"did not finish); read {len(collected.messages)} samples up "
-                        "to the cut")
-    else:
-        if not complete:
-            warnings.append(f"{p}: MCAP has no footer; read up to its end")
-    return collected.samples(tuple(warnings))
+                               f"message (cut at byte {c.size})")
+        warnings.append(f"{p}: MCAP {c.cut}; read {len(c.messages)} samples up to the cut")
+    if not raw:
+        found = ", ".join(sorted({ch.topic for ch in c.channels.values()})) or "none"
+        raise RawFileError(f"{p}: no {RAW_TOPIC} channel (topics found: {found})")
+    if not c.messages:
+        raise RawFileError(f"{p}: channel {RAW_TOPIC} has no messages")
+    return _samples(p, [(m.log_time, m.data) for m in c.messages], tuple(warnings))
+
+
+def _samples(p: Path, messages: list[tuple[int, bytes]], warnings: tuple[str, ...]
+             ) -> RawSamples:
+    """The raw samples of ``(log_time, payload)`` pairs, checked, in log-time order."""
+    n = len(messages)
+    log_ns = np.empty(n, dtype=np.int64)
+    counts = np.empty((n, 4), dtype=np.int64)
+    seq = np.empty(n, dtype=np.int64)
+    status = np.zeros(n, dtype=np.int64)
+    any_status = False
+    docs = _parse_all([data for _, data in messages])
+    for i, (t, data) in enumerate(messages):
+        where = f"{p}: message {i} of {RAW_TOPIC} (log time {t} ns)"
+        s, c, st = _check_message(_parse(data, where) if docs is None else docs[i], where)
+        log_ns[i], counts[i], seq[i] = t, c, s
+        if st is not None:
+            status[i] = st
+            any_status = True
+    order = np.argsort(log_ns, kind="stable")
+    log_ns, counts, seq, status = log_ns[order], counts[order], seq[order], status[order]
+    start = int(log_ns[0])
+    return RawSamples(t_s=(log_ns - start).astype(np.float64) / 1e9, counts=counts,
+                      seq=seq, status=status if any_status else None, source=str(p),
+                      format="mcap", start_ns=start, warnings=warnings)
 
 
 def _reason(exc: BaseException) -> str:
@@ -380,64 +408,7 @@ def _reason(exc: BaseException) -> str:
     return text or type(exc).__name__
 
 
-class _Collector:
-    """Keeps the schemas, the raw channel and its messages while records stream by."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self.channels: dict[int, object] = {}
-        self.topics: set[str] = set()
-        self.messages: list[tuple[int, bytes]] = []
-
-    def take(self, record: object) -> bool:
-        """Consume one record; True once the footer is seen."""
-        from mcap.records import Channel, Footer, Message
-
-        if isinstance(record, Channel):
-            self.topics.add(record.topic)
-            if record.topic == RAW_TOPIC:
-                if record.message_encoding != "json":
-                    raise RawFileError(f"{self.path}: channel {RAW_TOPIC} has message "
-                                       f"encoding {record.message_encoding!r}, expected "
-                                       "'json'")
-                self.channels[record.id] = record
-        elif isinstance(record, Message):
-            if record.channel_id in self.channels:
-                self.messages.append((record.log_time, record.data))
-        elif isinstance(record, Footer):
-            return True
-        return False
-
-    def samples(self, warnings: tuple[str, ...]) -> RawSamples:
-        p = self.path
-        if not self.channels:
-            found = ", ".join(sorted(self.topics)) or "none"
-            raise RawFileError(f"{p}: no {RAW_TOPIC} channel (topics found: {found})")
-        if not self.messages:
-            raise RawFileError(f"{p}: channel {RAW_TOPIC} has no messages")
-        n = len(self.messages)
-        log_ns = np.empty(n, dtype=np.int64)
-        counts = np.empty((n, 4), dtype=np.int64)
-        seq = np.empty(n, dtype=np.int64)
-        status = np.zeros(n, dtype=np.int64)
-        any_status = False
-        docs = _parse_all([data for _, data in self.messages])
-        for i, (t, data) in enumerate(self.messages):
-            where = f"{p}: message {i} of {RAW_TOPIC} (log time {t} ns)"
-            s, c, st = _check_message(_parse(data, where) if docs is None else docs[i], where)
-            log_ns[i], counts[i], seq[i] = t, c, s
-            if st is not None:
-                status[i] = st
-                any_status = True
-        order = np.argsort(log_ns, kind="stable")
-        log_ns, counts, seq, status = log_ns[order], counts[order], seq[order], status[order]
-        start = int(log_ns[0])
-        return RawSamples(t_s=(log_ns - start).astype(np.float64) / 1e9, counts=counts,
-                          seq=seq, status=status if any_status else None, source=str(p),
-                          format="mcap", start_ns=start, warnings=warnings)
-
-
-def _parse_all(datas: list[bytes]) -> list | None:
+def _parse_all(datas: list[bytes]) -> list[object] | None:
     """Every message parsed in one ``json.loads`` (several times faster than one call
     each), or None when some message is not valid JSON on its own: then each is parsed
     alone, so that the bad one is named."""
@@ -459,13 +430,14 @@ def _check_message(msg: object, where: str) -> tuple[int, list[int], int | None]
     if not isinstance(msg, dict):
         raise RawFileError(f"{where}: expected a JSON object, got {type(msg).__name__}")
     seq, counts, status = msg.get("seq"), msg.get("counts"), msg.get("status")
-    if not _is_int(seq) or seq < 0:
+    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
         raise RawFileError(f"{where}: key seq: expected a non-negative integer, got {seq!r}")
     if (not isinstance(counts, list) or len(counts) != 4
             or not all(_is_int(c) and 0 <= c <= COUNTS_MAX for c in counts)):
         raise RawFileError(f"{where}: key counts: expected 4 integers 0..{COUNTS_MAX}, "
                            f"got {counts!r}")
-    if status is not None and (not _is_int(status) or not 0 <= status <= 255):
+    if status is not None and (not isinstance(status, int) or isinstance(status, bool)
+                               or not 0 <= status <= 255):
         raise RawFileError(f"{where}: key status: expected an integer 0..255, got {status!r}")
     return seq, counts, status
 
@@ -474,7 +446,7 @@ def _is_int(v: object) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def write_mcap(path: str | os.PathLike, t_s: np.ndarray, counts: np.ndarray, *,
+def write_mcap(path: str | os.PathLike[str], t_s: np.ndarray, counts: np.ndarray, *,
                start_ns: int, seq: np.ndarray | None = None,
                status: np.ndarray | None = None, chunk_size: int = 64 * 1024) -> None:
     """Write samples as a minimal MCAP session: ``/lvdt/raw`` only, JSON, zstd chunks.
@@ -522,7 +494,7 @@ def write_mcap(path: str | os.PathLike, t_s: np.ndarray, counts: np.ndarray, *,
                 msg = {"seq": sq, "counts": row, "status": int(sb), "gap": 0}
                 writer.add_message(channel_id, log_time=lt, publish_time=lt, sequence=i,
                                    data=json.dumps(msg, separators=(",", ":")).encode())
-            writer.finish()
+            writer.finish()  # type: ignore[no-untyped-call]
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, p)

@@ -12,10 +12,15 @@ Unix epoch), spec section 3.
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["Channel", "CHANNELS", "ON_DEMAND_CHANNELS", "TOPICS", "LOG_LEVELS", "schema_bytes", "time_obj"]
+__all__ = ["Channel", "CHANNELS", "ON_DEMAND_CHANNELS", "TOPICS", "RAW_TOPIC", "LOG_LEVELS",
+           "schema_bytes", "time_obj", "iso_time"]
+
+#: MCAP topic of the raw samples (spec section 3).
+RAW_TOPIC = "/lvdt/raw"
 
 _TIME = {
     "type": "object",
@@ -184,7 +189,7 @@ class Channel:
 
 #: Channels in the order they are registered in every session file.
 CHANNELS: tuple[Channel, ...] = (
-    Channel("/lvdt/raw", RAW),
+    Channel(RAW_TOPIC, RAW),
     Channel("/lvdt/length", LENGTH),
     Channel("/shoulder/tf", FRAME_TRANSFORM),
     Channel("/shoulder/orientation", ORIENTATION),
@@ -201,6 +206,12 @@ TOPICS = {c.topic: c for c in CHANNELS + ON_DEMAND_CHANNELS}
 def schema_bytes(channel: Channel) -> bytes:
     """The schema as stored in the file (compact UTF-8 JSON)."""
     return json.dumps(channel.schema, separators=(",", ":")).encode()
+
+
+def iso_time(t_ns: int) -> str:
+    """ns since the epoch -> ISO 8601 UTC to the millisecond (``...T12:00:00.050Z``)."""
+    sec, ns = divmod(int(t_ns), 1_000_000_000)
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(sec)) + f".{ns // 1_000_000:03d}Z"
 
 
 def time_obj(t_ns: int) -> dict[str, int]:

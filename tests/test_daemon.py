@@ -245,7 +245,9 @@ def test_kill9_loses_at_most_a_second_and_start_recovers(daqd, tmp_path):
 
     # daqctl sessions recover --out leaves the damaged file alone
     out = tmp_path / "fixed.mcap"
-    daqd.ctl("sessions", "recover", str(copy), "--out", str(out))
+    r = daqd.ctl("sessions", "recover", str(copy), "--out", str(out), "--json", check=False)
+    # 3 when the kill cut a record short (data lost in the file), 0 when it did not
+    assert r.returncode == (3 if json.loads(r.stdout)["data_lost"] else 0), r.stderr
     assert is_complete(out) and not is_complete(copy)
     raw = messages(out)["/lvdt/raw"]
     t_first = raw[0][0]

@@ -221,7 +221,9 @@ def test_garbage_and_corrupt_mcap(tmp_path, mcap_file):
     bad.write_bytes(bytes(data))
     with pytest.raises(RawFileError) as exc:
         read_raw(bad)
-    assert _one_line(exc).startswith(f"{bad}: corrupt MCAP at byte ")
+    line = _one_line(exc)
+    assert line.startswith(f"{bad}: damaged chunk at byte {middle.chunk_start_offset} ")
+    assert "CRC mismatch" in line and " message(s) lost" in line
 
 
 def _write_custom(path, topic="/lvdt/raw", encoding="json", payloads=()):

@@ -95,5 +95,5 @@ def test_a_huge_length_field_is_corruption_not_a_crash(tmp_path, good):
         b[field + 7] ^= top
         p = tmp_path / f"huge{top}.mcap"
         p.write_bytes(bytes(b))
-        with pytest.raises(RawFileError, match="corrupt MCAP at byte|truncated"):
+        with pytest.raises(RawFileError, match="damaged chunk at byte|truncated"):
             read_raw(p)

@@ -31,7 +31,7 @@ pytestmark = pytest.mark.usefixtures("no_system_config")
 def _writer(tmp_path, split: SplitPolicy = SplitPolicy()) -> SessionWriter:
     ctx = SessionContext(robot_id="shoulder-1", operator="test", driver="sim",
                          config_text="", calibration_version=None, calibration_json="{}")
-    w = SessionWriter(tmp_path / "sessions", "recal", ctx, chunk_seconds=0.5,
+    w = SessionWriter(tmp_path / "sessions", "recal", ctx,
                       chunk_size_kb=16, fsync="close", start_ns=START_NS, split=split)
     w.open()
     return w

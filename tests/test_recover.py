@@ -10,7 +10,8 @@ import sys
 import pytest
 from mcap.reader import make_reader
 
-from daq.session import SessionError, SessionWriter, is_complete, iter_raw, recover_file
+from daq.rawfile import read_raw
+from daq.session import SessionError, SessionWriter, is_complete, recover_file
 from test_session import CTX, DERIVED, samples
 
 
@@ -43,7 +44,7 @@ def test_recover_in_place_keeps_the_damaged_original(tmp_path):
         assert summ.statistics.message_count == 5 * 200
         assert [a.name for a in reader.iter_attachments()] == ["calibration-blueprint.json"]
         assert "session" in {m.name for m in reader.iter_metadata()}
-    seqs = [row[1] for row in iter_raw([path])]
+    seqs = read_raw(path).seq.tolist()
     assert len(seqs) == 200 and all((b - a) % 65536 == 1 for a, b in zip(seqs, seqs[1:]))
     assert recover_file(path).already_complete
 

@@ -10,9 +10,10 @@ import pytest
 from mcap.reader import make_reader
 
 from daq.live import Derived
+from daq.rawfile import read_parts
 from daq.schemas import CHANNELS
 from daq.session import (SessionContext, SessionWriter, SplitPolicy, check_name, find_session,
-                         is_complete, iter_raw, list_sessions, SessionError)
+                         is_complete, list_sessions, SessionError)
 from drivers.base import Sample
 
 CTX = SessionContext(robot_id="r1", operator="op", driver="test", config_text="[driver]\n",
@@ -54,9 +55,9 @@ def test_one_message_per_channel_per_sample_and_valid_schemas(tmp_path):
             assert msg.log_time > 0
     assert seen == {"/lvdt/raw": 30, "/lvdt/length": 30, "/shoulder/tf": 30,
                     "/shoulder/orientation": 30, "/shoulder/consistency": 30, "/daq/log": 1}
-    rows = list(iter_raw([path]))
-    assert [r[1] for r in rows][:8] == [65530, 65531, 65532, 65533, 65534, 65535, 0, 1]
-    assert rows[0][2] == [2048, 2000, 1999, 4095]
+    raw = read_parts([path])
+    assert raw.seq.tolist()[:8] == [65530, 65531, 65532, 65533, 65534, 65535, 0, 1]
+    assert raw.counts[0].tolist() == [2048, 2000, 1999, 4095]
 
 
 def test_schemas_name_foxglove_fields_exactly():
@@ -83,16 +84,16 @@ def test_split_by_duration_makes_parts_that_each_explain_themselves(tmp_path):
             assert [a.name for a in r.iter_attachments()] == ["calibration-blueprint.json"]
             meta = {m.name: m.metadata for m in r.iter_metadata()}["session"]
             assert meta["robot_id"] == "r1" and meta["id"] == info.id
-        total += sum(1 for _ in iter_raw([tmp_path / name]))
+        total += len(read_parts([tmp_path / name]))
     assert total == 100
-    seqs = [r[1] for r in iter_raw([tmp_path / f for f in info.files])]
+    seqs = read_parts([tmp_path / f for f in info.files]).seq.tolist()
     assert len(seqs) == 100 and all((b - a) % 65536 == 1 for a, b in zip(seqs, seqs[1:]))
 
 
 def test_split_by_size(tmp_path):
     w, info = write(tmp_path, 400, split=SplitPolicy(size_mb=0.02), chunk_size_kb=4)
     assert len(info.files) >= 2
-    assert sum(1 for _ in iter_raw([tmp_path / f for f in info.files])) == 400
+    assert len(read_parts([tmp_path / f for f in info.files])) == 400
 
 
 def test_index_lists_and_finds_sessions(tmp_path):

@@ -19,6 +19,9 @@ from . import config_of, require_dir
 if TYPE_CHECKING:
     from ..session import SessionInfo
 
+if TYPE_CHECKING:
+    from ..session import SessionInfo
+
 __all__ = ["register"]
 
 
@@ -42,17 +45,22 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     info.set_defaults(func=cmd_info)
 
     ex = ssub.add_parser("export", help="write a session's raw samples as CSV (spec section 2)")
-    ex.add_argument("session", metavar="SESSION", help="id, name or 'latest'")
+    ex.add_argument("session", metavar="SESSION",
+                    help="a session id, name or 'latest', or an MCAP file")
     ex.add_argument("--csv", action="store_true", required=True,
                     help="CSV t_s,c1,c2,c3,c4 (the offline tools read it)")
     ex.add_argument("--out", metavar="FILE", help="default: <id>.csv in the current directory")
+    ex.add_argument("--skip-damaged", action="store_true",
+                    help="leave a damaged chunk's samples out (and say so) instead of refusing")
     _state_dir(ex)
     ex.set_defaults(func=cmd_export)
 
-    rc = ssub.add_parser("recover", help="make a truncated session file complete and indexed",
-                         description="Rewrite every record before the cut into a complete MCAP "
-                                     "file. In place by default, keeping the damaged original "
-                                     "as FILE.damaged.")
+    rc = ssub.add_parser("recover",
+                         help="make a cut-off or damaged session file complete and indexed",
+                         description="Rewrite every intact record into a complete MCAP file "
+                                     "(a damaged or cut-off chunk is left out). In place by "
+                                     "default, keeping the original as FILE.damaged. Exit "
+                                     "status 3 when data was lost, 0 when none was.")
     rc.add_argument("file", metavar="FILE", help="the MCAP file")
     rc.add_argument("--out", metavar="OUT", help="write the result here; leave FILE as it is")
     rc.add_argument("--json", action="store_true", help="print what was done as JSON")
@@ -106,7 +114,7 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from mcap.reader import make_reader
+    from ..mcapfile import McapFileError, read_mcap_file
 
     d, s = _find(args)
     out: dict[str, Any] = s.as_json(d)
@@ -114,19 +122,22 @@ def cmd_info(args: argparse.Namespace) -> int:
     for f in out["files"]:
         part: dict[str, Any] = {"file": f}
         try:
-            with open(f, "rb") as fh:
-                r = make_reader(fh)
-                summ = r.get_summary()
-                if summ is None or summ.statistics is None:
-                    raise ValueError("no summary")
-                part["channels"] = {summ.channels[cid].topic: n for cid, n in
-                                    summ.statistics.channel_message_counts.items()}
-                part["chunks"] = len(summ.chunk_indexes)
-                part["metadata"] = {m.name: dict(m.metadata) for m in r.iter_metadata()}
-                part["attachments"] = [a.name for a in r.iter_attachments()]
-        except Exception as exc:  # noqa: BLE001 - report, don't fail: it may need recovering
-            part["error"] = (f"cannot read its summary ({type(exc).__name__}); "
-                             f"'daqctl sessions recover {f}' may help")
+            c = read_mcap_file(f, keep=lambda _cid: False)
+        except McapFileError as exc:
+            part["error"] = str(exc)
+            parts.append(part)
+            continue
+        part["channels"] = c.topic_counts()
+        part["chunks"] = c.chunks
+        part["metadata"] = {m.name: dict(m.metadata) for m in c.metadata}
+        part["attachments"] = [a.name for a in c.attachments]
+        part["finished"] = c.finished
+        problems = [str(x) for x in c.damage] + c.warnings
+        if c.cut:
+            problems.append(f"not finished: {c.cut}; 'daqctl sessions recover {f}' makes "
+                            "it complete")
+        if problems:
+            part["problems"] = problems
         parts.append(part)
     out["parts"] = parts
     if args.json:
@@ -145,33 +156,43 @@ def cmd_info(args: argparse.Namespace) -> int:
         for topic, n in p["channels"].items():
             print(f"          {topic:<24} {n} messages")
         print(f"          {p['chunks']} chunks; attachments: {', '.join(p['attachments'])}")
+        for problem in p.get("problems", []):
+            print(f"          {problem}")
     return 0
+
+
+def _export_source(args: argparse.Namespace) -> tuple[list[Path], str, str]:
+    """``SESSION``: a file path, else a session id, name or ``latest``; returns the
+    files, the name for the default output and a description for the CSV comment."""
+    path = Path(args.session)
+    if path.is_file() or path.suffix.lower() == ".mcap" or "/" in args.session:
+        return [path], path.stem, f"file {path.name}"
+    d, s = _find(args)
+    return ([d / f for f in s.files], s.id,
+            f"session {s.id} ({s.name}), driver {s.driver}")
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    import numpy as np
+    from ..rawfile import RawFileError, read_parts, write_csv
 
-    from ..rawfile import write_csv
-    from ..session import SessionError, iter_raw
-
-    d, s = _find(args)
+    files, stem, what = _export_source(args)
     try:
-        rows = list(iter_raw([d / f for f in s.files]))
-    except SessionError as exc:
+        raw = read_parts(files, skip_damaged=args.skip_damaged)
+    except RawFileError as exc:
         raise CliError(str(exc)) from None
-    if not rows:
-        raise CliError(f"session {s.id} has no raw samples")
-    t_ns = np.array([r[0] for r in rows], dtype=np.int64)
-    counts = np.array([r[2] for r in rows], dtype=np.int64)
-    out = Path(args.out) if args.out else Path.cwd() / f"{s.id}.csv"
+    for w in raw.warnings:
+        print(f"daqctl: warning: {w}", file=sys.stderr)
+    out = Path(args.out) if args.out else Path.cwd() / f"{stem}.csv"
     try:
-        write_csv(out, (t_ns - t_ns[0]) / 1e9, counts,
-                  comment=f"session {s.id} ({s.name}), {len(rows)} samples, "
-                          f"driver {s.driver}")
-    except (OSError, ValueError) as exc:
-        raise CliError(f"{out}: {exc}") from None
-    print(f"wrote {len(rows)} samples to {out}")
+        write_csv(out, raw.t_s, raw.counts, comment=f"{what}, {len(raw)} samples")
+    except OSError as exc:
+        raise CliError(f"{out}: cannot write: {exc.strerror or type(exc).__name__}") from None
+    print(f"wrote {len(raw)} samples to {out}")
     return 0
+
+
+#: ``sessions recover`` exit code when data was lost (as the mcap CLI's recover).
+EXIT_DATA_LOST = 3
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
@@ -192,12 +213,15 @@ def cmd_recover(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"path": str(r.path), "backup": str(r.backup) if r.backup else None,
                           "messages": r.messages, "raw_samples": r.raw_samples,
-                          "already_complete": r.already_complete, "stopped": r.stopped}))
+                          "already_complete": r.already_complete, "stopped": r.stopped,
+                          "data_lost": r.data_lost,
+                          "damage": [str(x) for x in r.damage]}))
     elif r.already_complete:
-        print(f"{args.file} is complete; nothing to recover")
+        print(f"{args.file} is complete and intact; nothing to recover")
     else:
         print(f"recovered {r.raw_samples} samples ({r.messages} messages) into {r.path}"
               + (f"; damaged original kept as {r.backup}" if r.backup else ""))
         if r.stopped:
-            print(f"  (reading stopped at: {r.stopped})", file=sys.stderr)
-    return 0
+            print(f"  ({'data lost' if r.data_lost else 'no message lost'}: {r.stopped})",
+                  file=sys.stderr)
+    return EXIT_DATA_LOST if r.data_lost else 0

@@ -1,0 +1,169 @@
+"""Session names and the session index: ``<id>.json`` beside each session's MCAP file(s).
+
+The ``daqctl sessions`` commands read the index without the daemon; a session is
+found by its id, its name (the newest of that name) or ``latest``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import DaqError
+from ..schemas import iso_time
+
+__all__ = ["SessionError", "SessionInfo", "check_name", "new_session_id", "list_sessions",
+           "load_info", "find_session", "write_info"]
+
+_NAME_RE = re.compile(r"[^\x00-\x1f\x7f/\\]{1,80}")
+_ID_RE = re.compile(r"\d{8}T\d{6}Z(-\d+)?")
+
+
+class SessionError(DaqError):
+    """A session that cannot be written, found or read; the message names it."""
+
+
+def check_name(name: str) -> str:
+    """A session name is a label: 1-80 printable characters, no ``/`` or ``\\``.
+
+    Raises
+    ------
+    ValueError
+        Saying what is wrong with it.
+    """
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name) or name.strip() in ("", ".", ".."):
+        raise ValueError(f"session name {name!r}: expected 1-80 printable characters, "
+                         "no '/' or '\\' (it is a label, not a path)")
+    return name
+
+
+@dataclass
+class SessionInfo:
+    """What ``sessions list`` shows, kept in ``<id>.json`` beside the MCAP file(s).
+
+    ``files``: MCAP file names relative to the sessions directory, in order.
+    ``status``: ``recording`` (open, or left by a crash), ``complete`` or
+    ``recovered``. Times are ns since the epoch (log times of the first and last
+    raw sample); ``samples`` counts raw samples; ``overflows`` samples the writer
+    queue dropped.
+    """
+
+    id: str
+    name: str
+    files: list[str]
+    status: str = "recording"
+    start_ns: int | None = None
+    end_ns: int | None = None
+    samples: int = 0
+    overflows: int = 0
+    driver: str = ""
+    robot_id: str = ""
+    operator: str = ""
+    calibration_version: int | None = None
+    created_ns: int = field(default_factory=time.time_ns)
+
+    @property
+    def duration_s(self) -> float:
+        if self.start_ns is None or self.end_ns is None:
+            return 0.0
+        return (self.end_ns - self.start_ns) / 1e9
+
+    def as_json(self, sessions_dir: Path) -> dict[str, Any]:
+        """The ``sessions list --json`` object: ``path`` (first file) and ``files``
+        as absolute paths, times also in ISO 8601."""
+        d = dataclasses.asdict(self)
+        paths = [str(sessions_dir / f) for f in self.files]
+        d["files"] = paths
+        d["path"] = paths[0] if paths else None
+        d["start_time"] = None if self.start_ns is None else iso_time(self.start_ns)
+        d["duration_s"] = round(self.duration_s, 6)
+        return d
+
+
+def write_info(sessions_dir: Path, info: SessionInfo) -> None:
+    """Write the index file atomically (a reader sees the old or the new one)."""
+    path = sessions_dir / f"{info.id}.json"
+    tmp = path.with_suffix(".json.tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(dataclasses.asdict(info), f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_info(path: Path) -> SessionInfo:
+    """Read one index file.
+
+    Raises
+    ------
+    SessionError
+        Not readable or not an index.
+    """
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        names = {f.name for f in dataclasses.fields(SessionInfo)}
+        return SessionInfo(**{k: v for k, v in doc.items() if k in names})
+    except (OSError, ValueError, TypeError) as exc:
+        raise SessionError(f"{path}: not a session index: {exc}") from None
+
+
+def list_sessions(sessions_dir: Path) -> list[SessionInfo]:
+    """All sessions in ``sessions_dir``, oldest first; unreadable index files skipped.
+
+    A missing directory has no sessions.
+
+    Raises
+    ------
+    SessionError
+        The directory itself cannot be read (permission denied); the message names it.
+    """
+    out: list[SessionInfo] = []
+    try:
+        names = sorted(os.listdir(sessions_dir))
+    except (FileNotFoundError, NotADirectoryError):
+        return out
+    except OSError as exc:
+        raise SessionError(f"cannot read the sessions directory {exc.filename or sessions_dir}: "
+                           f"{exc.strerror or exc}") from None
+    for name in names:
+        p = sessions_dir / name
+        if p.suffix == ".json" and _ID_RE.fullmatch(p.stem):
+            try:
+                out.append(load_info(p))
+            except SessionError:
+                continue
+    return sorted(out, key=lambda s: (s.created_ns, s.id))
+
+
+def find_session(sessions_dir: Path, key: str) -> SessionInfo:
+    """A session by id, by name (the newest of that name), or ``latest``.
+
+    Raises
+    ------
+    SessionError
+        No such session.
+    """
+    sessions = list_sessions(sessions_dir)
+    if key == "latest" and sessions:
+        return sessions[-1]
+    for s in reversed(sessions):
+        if s.id == key or s.name == key:
+            return s
+    raise SessionError(f"no session {key!r} in {sessions_dir} "
+                       f"({len(sessions)} session(s); see 'daqctl sessions list')")
+
+
+def new_session_id(sessions_dir: Path, t_ns: int) -> str:
+    """``YYYYmmddTHHMMSSZ`` of the start, with ``-2``, ``-3``... if that is taken."""
+    base = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(t_ns // 1_000_000_000))
+    sid, n = base, 1
+    while (sessions_dir / f"{sid}.json").exists() or list(sessions_dir.glob(f"{sid}*.mcap")):
+        n += 1
+        sid = f"{base}-{n}"
+    return sid

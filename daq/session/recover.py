@@ -1,0 +1,148 @@
+"""Recovery: a cut-off or damaged session file rewritten complete and indexed.
+
+What can be read is read by :func:`daq.mcapfile.read_mcap_file` (the one read path,
+every chunk CRC-checked); every intact record is written again, a damaged chunk or a
+record cut short is left out and reported.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.writer import CompressionType, Writer
+
+from .. import __version__
+from ..mcapfile import Damage, McapContents, McapFileError, read_mcap_file
+from ..schemas import RAW_TOPIC
+from .index import SessionError, SessionInfo, list_sessions, write_info
+from .writer import PROFILE
+
+__all__ = ["RecoverResult", "recover_file", "recover_leftovers"]
+
+
+@dataclass(frozen=True)
+class RecoverResult:
+    """What :func:`recover_file` did.
+
+    ``messages`` in the result (``raw_samples`` of them on ``/lvdt/raw``) and their
+    log-time span; where the output and the damaged original are; ``stopped``: why
+    reading ended early ("" when the file was read to its end); ``damage``: chunks
+    left out. ``data_lost``: some message of the original could not be kept (the
+    ``sessions recover`` exit code 3). ``already_complete``: nothing needed doing.
+    """
+
+    path: Path
+    backup: Path | None
+    messages: int
+    raw_samples: int
+    start_ns: int | None
+    end_ns: int | None
+    stopped: str
+    already_complete: bool = False
+    data_lost: bool = False
+    damage: tuple[Damage, ...] = field(default=())
+
+
+def _raw_span(c: McapContents) -> tuple[int, int | None, int | None]:
+    raw = c.channel_ids(RAW_TOPIC)
+    times = [m.log_time for m in c.messages if m.channel_id in raw]
+    return len(times), (min(times) if times else None), (max(times) if times else None)
+
+
+def recover_file(path: str | os.PathLike[str], out: str | os.PathLike[str] | None = None
+                 ) -> RecoverResult:
+    """Rewrite a cut-off or damaged session file as a complete, indexed one.
+
+    Every intact schema, channel, message, metadata and attachment record is
+    rewritten; a damaged chunk, or one cut in half, is left out. With ``out`` the
+    result goes there and ``path`` is left alone; otherwise it replaces ``path`` and
+    the original is kept as ``<name>.damaged`` (``.damaged.1``, ... if that exists).
+    A finished, intact file is left as it is.
+
+    Raises
+    ------
+    SessionError
+        The file does not exist or is not MCAP at all.
+    """
+    src = Path(path)
+    if not src.is_file():
+        raise SessionError(f"{src}: no such file")
+    try:
+        c = read_mcap_file(src)
+    except McapFileError as exc:
+        raise SessionError(str(exc)) from None
+    raw, t0, t1 = _raw_span(c)
+    if c.finished and not c.damage and not c.warnings:
+        return RecoverResult(src, None, len(c.messages), raw, t0, t1, "", already_complete=True)
+    stopped = "; ".join([c.cut] * bool(c.cut) + [str(d) for d in c.damage] + c.warnings)
+    dst = Path(out) if out is not None else src.with_name(src.name + ".recovering")
+    with open(dst, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile=PROFILE, library=f"daqd-recover/{__version__}")
+        schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data)
+                      for sid, s in sorted(c.schemas.items())}
+        channel_ids = {cid: w.register_channel(ch.topic, ch.message_encoding,
+                                               schema_ids.get(ch.schema_id, 0),
+                                               dict(ch.metadata))
+                       for cid, ch in sorted(c.channels.items())}
+        for m in c.metadata:
+            w.add_metadata(m.name, dict(m.metadata))
+        for a in c.attachments:
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        n = 0
+        for msg in c.messages:
+            if msg.channel_id in channel_ids:
+                w.add_message(channel_ids[msg.channel_id], msg.log_time, msg.data,
+                              msg.publish_time, msg.sequence)
+                n += 1
+        w.add_metadata("recovery", {"source": src.name, "stopped": stopped,
+                                    "software_version": __version__})
+        w.finish()  # type: ignore[no-untyped-call]
+        f.flush()
+        os.fsync(f.fileno())
+    backup = None
+    if out is None:
+        backup = src.with_name(src.name + ".damaged")
+        k = 0
+        while backup.exists():
+            k += 1
+            backup = src.with_name(f"{src.name}.damaged.{k}")
+        os.link(src, backup)
+        os.replace(dst, src)
+        dst = src
+    lost = c.data_lost or n < len(c.messages)
+    return RecoverResult(dst, backup, n, raw, t0, t1, stopped, data_lost=lost,
+                         damage=tuple(c.damage))
+
+
+def recover_leftovers(sessions_dir: Path) -> list[tuple[SessionInfo, list[RecoverResult]]]:
+    """Recover every session still marked ``recording`` (a daemon that did not stop).
+
+    Call only when no daemon is writing (at daemon start). Each such session's parts
+    are recovered in place and its index updated (status ``recovered``, sample count
+    and times from the files).
+    """
+    done = []
+    for info in list_sessions(sessions_dir):
+        if info.status != "recording":
+            continue
+        results = []
+        samples, t0, t1 = 0, None, None
+        for name in info.files:
+            p = sessions_dir / name
+            if not p.exists():
+                continue
+            r = recover_file(p)
+            results.append(r)
+            samples += r.raw_samples
+            if r.start_ns is not None:
+                t0 = r.start_ns if t0 is None else min(t0, r.start_ns)
+            if r.end_ns is not None:
+                t1 = r.end_ns if t1 is None else max(t1, r.end_ns)
+        info.status, info.samples, info.start_ns, info.end_ns = "recovered", samples, t0, t1
+        info.files = [f for f in info.files if (sessions_dir / f).exists()]
+        write_info(sessions_dir, info)
+        done.append((info, results))
+    return done
