@@ -20,11 +20,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from calib.files import atomic_file, atomic_write
 
 from .errors import DaqError
 from .mcapfile import MCAP_MAGIC, McapFileError, read_mcap_file
@@ -304,7 +305,7 @@ def write_csv(path: str | os.PathLike[str], t_s: np.ndarray, counts: np.ndarray,
     lines = [f"# {ln}" for ln in (comment or "").splitlines()]
     lines.append(",".join(CSV_COLUMNS))
     lines.extend(f"{ti:.6f},{a},{b},{d},{e}" for ti, (a, b, d, e) in zip(t.tolist(), c.tolist()))
-    _atomic_write(Path(path), ("\n".join(lines) + "\n").encode("utf-8"))
+    atomic_write(path, "\n".join(lines) + "\n")
 
 
 def _check_samples(t_s: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -317,19 +318,6 @@ def _check_samples(t_s: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.
     if not np.all(np.isfinite(t)) or np.any(np.diff(t) < 0):
         raise ValueError("t_s must be finite and never decrease")
     return t, c.astype(np.int64)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # -- MCAP ----------------------------------------------------------------------------
@@ -475,29 +463,19 @@ def write_mcap(path: str | os.PathLike[str], t_s: np.ndarray, counts: np.ndarray
     n = len(t)
     seq_v = (np.arange(n) % 65536) if seq is None else np.asarray(seq, dtype=np.int64)
     log_ns = int(start_ns) + np.rint(t * 1e9).astype(np.int64)
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            writer = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-            writer.start(profile="", library="shoulder-daq daq.rawfile")
-            raw = TOPICS[RAW_TOPIC]                # the daemon's own schema for the topic
-            schema_id = writer.register_schema(
-                name=raw.schema_name, encoding=SchemaEncoding.JSONSchema,
-                data=schema_bytes(raw))
-            channel_id = writer.register_channel(
-                topic=RAW_TOPIC, message_encoding=MessageEncoding.JSON, schema_id=schema_id,
-                metadata={})
-            st = np.zeros(n, dtype=np.int64) if status is None else np.asarray(status)
-            for i, (lt, sq, row, sb) in enumerate(zip(log_ns.tolist(), seq_v.tolist(),
-                                                      c.tolist(), st.tolist())):
-                msg = {"seq": sq, "counts": row, "status": int(sb), "gap": 0}
-                writer.add_message(channel_id, log_time=lt, publish_time=lt, sequence=i,
-                                   data=json.dumps(msg, separators=(",", ":")).encode())
-            writer.finish()  # type: ignore[no-untyped-call]
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path) as f:
+        writer = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        writer.start(profile="", library="shoulder-daq daq.rawfile")
+        raw = TOPICS[RAW_TOPIC]                # the daemon's own schema for the topic
+        schema_id = writer.register_schema(
+            name=raw.schema_name, encoding=SchemaEncoding.JSONSchema, data=schema_bytes(raw))
+        channel_id = writer.register_channel(
+            topic=RAW_TOPIC, message_encoding=MessageEncoding.JSON, schema_id=schema_id,
+            metadata={})
+        st = np.zeros(n, dtype=np.int64) if status is None else np.asarray(status)
+        for i, (lt, sq, row, sb) in enumerate(zip(log_ns.tolist(), seq_v.tolist(),
+                                                  c.tolist(), st.tolist())):
+            msg = {"seq": sq, "counts": row, "status": int(sb), "gap": 0}
+            writer.add_message(channel_id, log_time=lt, publish_time=lt, sequence=i,
+                               data=json.dumps(msg, separators=(",", ":")).encode())
+        writer.finish()  # type: ignore[no-untyped-call]

@@ -19,9 +19,6 @@ from . import config_of, require_dir
 if TYPE_CHECKING:
     from ..session import SessionInfo
 
-if TYPE_CHECKING:
-    from ..session import SessionInfo
-
 __all__ = ["register"]
 
 

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from calib.files import atomic_write
+
 from ..errors import DaqError
 from ..schemas import iso_time
 
@@ -88,13 +90,7 @@ class SessionInfo:
 
 def write_info(sessions_dir: Path, info: SessionInfo) -> None:
     """Write the index file atomically (a reader sees the old or the new one)."""
-    path = sessions_dir / f"{info.id}.json"
-    tmp = path.with_suffix(".json.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(dataclasses.asdict(info), f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write(sessions_dir / f"{info.id}.json", json.dumps(dataclasses.asdict(info), indent=1))
 
 
 def load_info(path: Path) -> SessionInfo:

@@ -10,8 +10,11 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 from mcap.writer import CompressionType, Writer
+
+from calib.files import atomic_file
 
 from .. import __version__
 from ..mcapfile import Damage, McapContents, McapFileError, read_mcap_file
@@ -77,44 +80,50 @@ def recover_file(path: str | os.PathLike[str], out: str | os.PathLike[str] | Non
     if c.finished and not c.damage and not c.warnings:
         return RecoverResult(src, None, len(c.messages), raw, t0, t1, "", already_complete=True)
     stopped = "; ".join([c.cut] * bool(c.cut) + [str(d) for d in c.damage] + c.warnings)
-    dst = Path(out) if out is not None else src.with_name(src.name + ".recovering")
-    with open(dst, "wb") as f:
-        w = Writer(f, compression=CompressionType.ZSTD)
-        w.start(profile=PROFILE, library=f"daqd-recover/{__version__}")
-        schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data)
-                      for sid, s in sorted(c.schemas.items())}
-        channel_ids = {cid: w.register_channel(ch.topic, ch.message_encoding,
-                                               schema_ids.get(ch.schema_id, 0),
-                                               dict(ch.metadata))
-                       for cid, ch in sorted(c.channels.items())}
-        for m in c.metadata:
-            w.add_metadata(m.name, dict(m.metadata))
-        for a in c.attachments:
-            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-        n = 0
-        for msg in c.messages:
-            if msg.channel_id in channel_ids:
-                w.add_message(channel_ids[msg.channel_id], msg.log_time, msg.data,
-                              msg.publish_time, msg.sequence)
-                n += 1
-        w.add_metadata("recovery", {"source": src.name, "stopped": stopped,
-                                    "software_version": __version__})
-        w.finish()  # type: ignore[no-untyped-call]
-        f.flush()
-        os.fsync(f.fileno())
+    dst = Path(out) if out is not None else src
     backup = None
-    if out is None:
-        backup = src.with_name(src.name + ".damaged")
-        k = 0
-        while backup.exists():
-            k += 1
-            backup = src.with_name(f"{src.name}.damaged.{k}")
-        os.link(src, backup)
-        os.replace(dst, src)
-        dst = src
+    with atomic_file(dst) as f:
+        if out is None:                      # keep the original before it is replaced
+            backup = _free_name(src.with_name(src.name + ".damaged"))
+            os.link(src, backup)
+        n = _rewrite(c, f, src.name, stopped)
     lost = c.data_lost or n < len(c.messages)
     return RecoverResult(dst, backup, n, raw, t0, t1, stopped, data_lost=lost,
                          damage=tuple(c.damage))
+
+
+def _free_name(path: Path) -> Path:
+    """``path``, or ``path.1``, ``path.2``... whichever does not exist yet."""
+    k, candidate = 0, path
+    while candidate.exists():
+        k += 1
+        candidate = path.with_name(f"{path.name}.{k}")
+    return candidate
+
+
+def _rewrite(c: McapContents, f: BinaryIO, source: str, stopped: str) -> int:
+    """Write every record of ``c`` to ``f`` as a finished MCAP file; the messages kept."""
+    w = Writer(f, compression=CompressionType.ZSTD)
+    w.start(profile=PROFILE, library=f"daqd-recover/{__version__}")
+    schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data)
+                  for sid, s in sorted(c.schemas.items())}
+    channel_ids = {cid: w.register_channel(ch.topic, ch.message_encoding,
+                                           schema_ids.get(ch.schema_id, 0), dict(ch.metadata))
+                   for cid, ch in sorted(c.channels.items())}
+    for m in c.metadata:
+        w.add_metadata(m.name, dict(m.metadata))
+    for a in c.attachments:
+        w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+    n = 0
+    for msg in c.messages:
+        if msg.channel_id in channel_ids:
+            w.add_message(channel_ids[msg.channel_id], msg.log_time, msg.data,
+                          msg.publish_time, msg.sequence)
+            n += 1
+    w.add_metadata("recovery", {"source": source, "stopped": stopped,
+                                "software_version": __version__})
+    w.finish()  # type: ignore[no-untyped-call]
+    return n
 
 
 def recover_leftovers(sessions_dir: Path) -> list[tuple[SessionInfo, list[RecoverResult]]]:
