@@ -184,10 +184,12 @@ class AcquisitionLoop:
                 self.event("warning", f"no samples for {(now - last) / 1e9:.1f} s "
                                       f"from {self.driver.describe()}")
             return
+        last = self._last_sample_ns
         self._last_sample_ns = now
         if self._quiet_warned:
             self._quiet_warned = False
-            self.event("info", "samples flowing again")
+            away = (now - last) / 1e9 if last is not None else 0.0
+            self.event("info", f"samples flowing again after {away:.1f} s without any")
         item = TaggedSample(sample, self.switch.current)
         for listener in self._listeners:
             try:

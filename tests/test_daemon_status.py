@@ -94,3 +94,26 @@ def test_sighup_changing_the_driver_keeps_describing_the_running_one(daqd):
     line = next(ln for ln in daqd.log.read_text().splitlines() if "needs a restart" in ln)
     assert "[driver]" in line and "running configuration stays" in line
     assert daqd.stop() == 0
+
+
+def test_the_journal_says_when_the_board_was_lost_and_found_and_for_how_long(tmp_path):
+    link = tmp_path / "ttyBOARD"
+    with EmulatorProcess(link, ["--framing", "binary", "--seed", "5", "--unplug-after", "6",
+                                "--replug-after", "3"]):
+        d = Daqd(tmp_path, driver=f'name = "serial"\nport = "{link}"')
+        try:
+            d.start()                              # before the board goes, 6 s in
+            deadline = time.monotonic() + 30
+            while "samples flowing again" not in d.log.read_text():
+                assert time.monotonic() < deadline, d.log.read_text()
+                time.sleep(0.2)
+            assert d.stop() == 0
+        finally:
+            d.close()
+    log = d.log.read_text().splitlines()
+    lost = [ln for ln in log if "lost" in ln and str(link) in ln]
+    found = [ln for ln in log if "reopened after" in ln]
+    back = [ln for ln in log if "samples flowing again after" in ln]
+    assert len(lost) == 1 and len(found) == 1 and len(back) == 1, "\n".join(log)
+    away = float(back[0].split("after ")[1].split(" s")[0])
+    assert 2.5 <= away <= 8.0                      # the 3 s it was unplugged, and the reopen
