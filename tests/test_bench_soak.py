@@ -1,0 +1,34 @@
+"""The soak bench in its short setting: every fault once at random times, and every
+sample the board made is either recorded intact or lost for a reason the fault gives."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import bench_soak  # noqa: E402
+
+KNOWN = ("corrupted on the wire", "truncated on the wire", "board unplugged", "disk full",
+         "kill -9 and restart", "garbage burst", "corruption burst")
+
+
+@pytest.mark.slow
+def test_short_soak_loses_only_what_the_faults_destroy(tmp_path):
+    r = bench_soak.run_soak(duration_s=40.0, per_kind=1, seed=5, rate_hz=20.0, work=tmp_path,
+                            split_s=8.0)
+    assert sorted(f["kind"] for f in r["faults"]) == sorted(bench_soak.KINDS)
+    assert r["expected"] >= 0.95 * 40 * 20
+    assert r["wrong"] == 0 and r["duplicates"] == 0     # nothing wrong presented as data
+    assert r["recorded"] + r["lost"] == r["expected"]
+    for why in r["lost_by_reason"]:
+        assert why.startswith(KNOWN), r["lost_by_reason"]
+    kill = sum(n for why, n in r["lost_by_reason"].items() if why.startswith("kill -9"))
+    assert 0 < kill < 20 * 15                           # the restart, not the rest of the run
+    assert r["lost"] < 0.25 * r["expected"]
+    assert len(r["daemons"]) == 2 and r["daemons"][1]["end"]["fds"] > 0
+    j = r["journal"]
+    assert j["start"] == 2 and j["stop"] == 1 and j["lost"] >= 1 and j["found"] >= 1
+    assert j["recovered"] == 1                           # the session kill -9 left open
