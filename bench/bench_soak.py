@@ -265,8 +265,9 @@ def inject(f: Fault, board: SoakBoard, daemons: list[Daqd], state: Path, tmpfs: 
         time.sleep(f.duration_s)
         board.command("plug")
     elif f.kind in ("garbage", "corrupt"):
-        rates = {"garbage_rate": 0.3} if f.kind == "garbage" else {"corrupt_rate": 0.2}
-        board.command("faults", dataclasses.replace(board.base_faults, **rates))
+        burst = (dataclasses.replace(board.base_faults, garbage_rate=0.3) if f.kind == "garbage"
+                 else dataclasses.replace(board.base_faults, corrupt_rate=0.2))
+        board.command("faults", burst)
         time.sleep(f.duration_s)
         board.command("faults", board.base_faults)
     elif f.kind == "sighup":
