@@ -19,16 +19,17 @@ KNOWN = ("corrupted on the wire", "truncated on the wire", "board unplugged", "d
 def test_short_soak_loses_only_what_the_faults_destroy(tmp_path):
     r = bench_soak.run_soak(duration_s=40.0, per_kind=1, seed=5, rate_hz=20.0, work=tmp_path,
                             split_s=8.0)
+    said = f"{r['lost_by_reason']}, {r['faults']}, {r['journal']}"   # for a failure
     assert sorted(f["kind"] for f in r["faults"]) == sorted(bench_soak.KINDS)
     assert r["expected"] >= 0.95 * 40 * 20
-    assert r["wrong"] == 0 and r["duplicates"] == 0     # nothing wrong presented as data
+    assert r["wrong"] == 0 and r["duplicates"] == 0, said   # nothing wrong presented as data
     assert r["recorded"] + r["lost"] == r["expected"]
     for why in r["lost_by_reason"]:
         assert why.startswith(KNOWN), r["lost_by_reason"]
     kill = sum(n for why, n in r["lost_by_reason"].items() if why.startswith("kill -9"))
-    assert 0 < kill < 20 * 15                           # the restart, not the rest of the run
-    assert r["lost"] < 0.25 * r["expected"]
+    assert 0 < kill < 20 * 15, said                     # the restart, not the rest of the run
+    assert r["lost"] < 0.25 * r["expected"], said
     assert len(r["daemons"]) == 2 and r["daemons"][1]["end"]["fds"] > 0
     j = r["journal"]
-    assert j["start"] == 2 and j["stop"] == 1 and j["lost"] >= 1 and j["found"] >= 1
-    assert j["recovered"] == 1                           # the session kill -9 left open
+    assert j["start"] == 2 and j["stop"] == 1 and j["lost"] >= 1 and j["found"] >= 1, said
+    assert j["recovered"] == 1, said                    # the session kill -9 left open
