@@ -61,6 +61,7 @@ from .diagnosis import CounterWatch, Problem, problems
 from .errors import DaqError
 from .journal import setup_logging
 from .livestream import LiveStream
+from .metrics import MetricsWriter, render
 from .live import (ActiveCalibration, CalibrationSwitch, LiveState, load_active_calibration,
                    load_base_model, no_calibration)
 from .notify import Notifier
@@ -153,6 +154,7 @@ class Daemon:
         self.loop: AcquisitionLoop | None = None
         self.recorder: Recorder | None = None
         self.stream = LiveStream()             # subscribers: the Foxglove bridge
+        self.metrics: MetricsWriter | None = None
         self.lock = StateLock(config.paths.sessions_dir)
         #: Why the active calibration is not in force (None: it is), for ``status``.
         self.calibration_problem: str | None = None
@@ -198,6 +200,14 @@ class Daemon:
             self.base_model = load_base_model(cfg.robot.model)
         except ModelError as exc:
             raise StartupError(f"{where}key robot.model: {exc}", EXIT_CONFIG) from exc
+        if cfg.metrics.textfile is not None:
+            self.metrics = MetricsWriter(cfg.metrics.textfile, self._status)
+            try:
+                render({})
+            except ImportError:
+                raise StartupError(f"{where}key metrics.textfile: prometheus-client is not "
+                                   "installed (pip install 'shoulder-daq[metrics]')",
+                                   EXIT_CONFIG) from None
         if StateLock.held(paths.sessions_dir):    # before opening a device it may be using
             raise StartupError(f"another daqd is using {paths.sessions_dir}")
         try:
@@ -254,6 +264,9 @@ class Daemon:
         except ControlError as exc:
             raise StartupError(str(exc)) from exc
         log.info("control socket %s", paths.socket_path)
+        if self.metrics is not None:
+            self.metrics.start()
+            log.info("metrics every %g s in %s", self.metrics.period_s, self.metrics.path)
 
     def _parts(self) -> tuple[Driver, AcquisitionLoop, Recorder]:
         """The driver, loop and recorder, for what runs only after :meth:`start`."""
@@ -336,6 +349,8 @@ class Daemon:
             info = self.recorder.shutdown()
             if info is not None:
                 log.info("session %s finished at shutdown (%d samples)", info.id, info.samples)
+        if self.metrics is not None:
+            self.metrics.stop()
         if self.control is not None:
             self.control.close()
         self.lock.release()
