@@ -117,3 +117,17 @@ def test_the_journal_says_when_the_board_was_lost_and_found_and_for_how_long(tmp
     assert len(lost) == 1 and len(found) == 1 and len(back) == 1, "\n".join(log)
     away = float(back[0].split("after ")[1].split(" s")[0])
     assert 2.5 <= away <= 8.0                      # the 3 s it was unplugged, and the reopen
+
+
+def test_the_journal_has_a_line_for_recording_start_split_and_stop(daqd):
+    daqd.start()
+    info = daqd.call("record_start", name="parts", split_duration_s=1.0)
+    time.sleep(2.6)
+    daqd.call("record_stop")
+    assert daqd.stop() == 0
+    log = daqd.log.read_text()
+    sid = info["id"]
+    assert f"recording session {sid} (parts)" in log
+    splits = [ln for ln in log.splitlines() if f"session {sid} split (1 s): part" in ln]
+    assert len(splits) >= 2 and "part 2 is" in splits[0], log
+    assert f"session {sid} complete:" in log

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import socket
 import time
@@ -28,6 +29,8 @@ from .. import __version__
 from ..payloads import SAMPLE_TOPICS, log_message, sample_messages
 from ..schemas import CHANNELS, TOPICS, schema_bytes
 from .index import SessionInfo, check_name, new_session_id, write_info
+
+log = logging.getLogger(__name__)
 
 __all__ = ["PROFILE", "SplitPolicy", "SessionContext", "SessionWriter"]
 
@@ -262,6 +265,9 @@ class SessionWriter:
         if too_long or too_big:
             self._finish_part()
             self._open_part(t_ns)
+            log.info("session %s split (%s): part %d is %s", self.info.id,
+                     f"{self.split.duration_s:g} s" if too_long else f"{self.split.size_mb:g} MB",
+                     len(self.info.files), self.info.files[-1])
 
     @property
     def current_file(self) -> Path | None:
