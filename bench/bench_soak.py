@@ -359,7 +359,8 @@ def journal_counts(log: Path) -> dict[str, int]:
     text = log.read_text(errors="replace")
     needles = {"start": "starting (pid", "stop": "stopping on SIG", "lost": " lost (",
                "found": "reopened after", "flowing again": "samples flowing again after",
-               "recording start": "recording session", "recording stop": " samples in ",
+               "recording start": "recording session", "recording split": " split (",
+               "recording stop": " samples in ",
                "recovered": "recovered session"}
     return {k: text.count(v) for k, v in needles.items()}
 
