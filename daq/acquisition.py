@@ -150,8 +150,10 @@ class AcquisitionLoop:
             except Exception as exc:  # noqa: BLE001 - the loop must outlive any one sample
                 if self._stop.is_set():
                     break
-                self._error(f"acquisition loop: {type(exc).__name__}: {exc}")
-                log.debug("loop error", exc_info=True)
+                text = f"acquisition loop: {type(exc).__name__}: {exc}"
+                if text != self.last_error:  # a bug: on record with its traceback, once
+                    log.error("internal error in the acquisition loop", exc_info=exc)
+                self._error(text)
                 self._stop.wait(0.1)
 
     def _error(self, text: str) -> None:

@@ -3,19 +3,26 @@ behind; a bug keeps its traceback (issue 14: one exception base in daq/)."""
 
 from __future__ import annotations
 
+import logging
 import subprocess
 import sys
+import time
+import traceback
 from pathlib import Path
 
 import pytest
 
+from calib.model import default_model
+from daq.acquisition import AcquisitionLoop
 from daq.config import ConfigError
 from daq.control import ControlError
 from daq.daemon import EXIT_CONFIG, EXIT_SOFTWARE, StartupError
 from daq.errors import CliError, DaqError
+from daq.live import ActiveCalibration, CalibrationSwitch
 from daq.rawfile import RawFileError
 from daq.recorder import RecordError
 from daq.session import SessionError
+from drivers.sim import SimDriver
 
 
 def write_config(work: Path, driver: str = 'name = "sim"', extra: str = "") -> Path:
@@ -67,3 +74,31 @@ def test_a_bug_at_start_keeps_its_traceback_and_exits_70(tmp_path):
     assert "internal error" in r.stderr and "Traceback" in r.stderr and "KeyError" in r.stderr
     assert "in broken" in r.stderr                 # where it happened, not just what
     assert "cannot start" not in r.stderr
+
+
+class BuggyDriver(SimDriver):
+    """The sim driver with a programming error in its third read (a plugin's bug)."""
+
+    reads = 0
+
+    def read(self, timeout=None):
+        self.reads += 1
+        if self.reads == 3:
+            return None + 1                        # TypeError, as a bug would raise
+        return super().read(timeout)
+
+
+def test_a_bug_in_the_acquisition_loop_is_logged_with_its_traceback_and_the_loop_goes_on(
+        caplog):
+    drv = BuggyDriver.from_config({"seed": 1})
+    loop = AcquisitionLoop(drv, CalibrationSwitch(
+        ActiveCalibration(default_model(), None, "{}", "blueprint")), read_timeout=0.05)
+    with caplog.at_level(logging.DEBUG, logger="daq.acquisition"):
+        loop.start()
+        time.sleep(0.6)
+        loop.stop()
+        drv.close()
+    bug = [r for r in caplog.records if r.exc_info and r.levelno >= logging.ERROR]
+    assert len(bug) == 1 and bug[0].exc_info[0] is TypeError
+    assert "in read" in "".join(traceback.format_exception(*bug[0].exc_info))
+    assert loop.errors == 1 and drv.reads > 3       # and it went on reading
