@@ -144,6 +144,7 @@ class Daemon:
         self.notifier = notifier or Notifier()
         self._stop_requested = False
         self._stop_signal: str | None = None   # the signal that asked for the stop
+        self._serving = False                  # start() went through
         self.watch = CounterWatch()
         self._problems: list[Problem] = []     # as last logged
         self._reload_requested = False
@@ -294,6 +295,7 @@ class Daemon:
         """After :meth:`start`: READY=1 once the first sample is in, then sleep until a
         stop request (0), waking only for a reload or the next ``STATUS=`` update."""
         driver, loop, _ = self._parts()
+        self._serving = True
         waits = 0                           # of 0.5 s
         while not loop.first_sample.wait(0.5):
             if self._stop_requested:
@@ -333,8 +335,8 @@ class Daemon:
         for the loop's join timeout. The session then gets every sample read before
         the stop and is finalised as usual.
         """
-        why = f"on {self._stop_signal}" if self._stop_signal else "after a start-up failure" \
-            if self.loop is None or not self.loop.first_sample.is_set() else "by request"
+        why = f"on {self._stop_signal}" if self._stop_signal else "by request" \
+            if self._serving else "after a start-up failure"
         log.info("stopping %s (up %.0f s)", why, (time.time_ns() - self.started_ns) / 1e9)
         self.notifier.stopping(status="finishing the session" if self.recorder
                                and self.recorder.recording else "stopping")
