@@ -55,6 +55,7 @@ from drivers.base import Driver, DriverConfigError, DriverError, DriverNotAvaila
 
 from . import __version__
 from .acquisition import AcquisitionLoop
+from .caljob import CalibrationJobs
 from .config import ConfigError, DaemonConfig, load_config
 from .control import ControlError, ControlServer
 from .diagnosis import CounterWatch, Problem, problems
@@ -156,6 +157,7 @@ class Daemon:
         self.recorder: Recorder | None = None
         self.stream = LiveStream()             # subscribers: the Foxglove bridge
         self.metrics: MetricsWriter | None = None
+        self.jobs: CalibrationJobs | None = None
         self.lock = StateLock(config.paths.sessions_dir)
         #: Why the active calibration is not in force (None: it is), for ``status``.
         self.calibration_problem: str | None = None
@@ -254,6 +256,10 @@ class Daemon:
                                  rate_hz=driver.rate_hz)
         self.loop = AcquisitionLoop(driver, self.switch, (self.live, self.recorder, self.stream),
                                     watchdog=self.notifier.watchdog)
+        self.jobs = CalibrationJobs(loop=self.loop, recorder=self.recorder, switch=self.switch,
+                                    state_dir=paths.state_dir, reload=self.reload_calibration,
+                                    model_source=self.base_model.source,
+                                    rate_hz=driver.rate_hz)
         self.recorder.start_thread()
         self.loop.start()
         c = cfg.control
@@ -340,6 +346,8 @@ class Daemon:
         log.info("stopping %s (up %.0f s)", why, (time.time_ns() - self.started_ns) / 1e9)
         self.notifier.stopping(status="finishing the session" if self.recorder
                                and self.recorder.recording else "stopping")
+        if self.jobs is not None:
+            self.jobs.shutdown()             # before the loop: a job writes nothing half-done
         if self.loop is not None:
             self.loop.request_stop()
         if self.driver is not None:
@@ -462,7 +470,8 @@ class Daemon:
         """Serve one control request (runs in a control-socket thread)."""
         handlers = {"ping": self._ping, "status": self._status, "live": self._live,
                     "record_start": self._record_start, "record_stop": self._record_stop,
-                    "reload": self._reload_cmd, "subscribe": self.stream.subscribe}
+                    "reload": self._reload_cmd, "subscribe": self.stream.subscribe,
+                    **(self.jobs.handlers if self.jobs else {})}
         fn = handlers.get(cmd)
         if fn is None:
             raise ControlError(f"unknown command {cmd[:40]!r} "
@@ -503,6 +512,7 @@ class Daemon:
             "calibration": {"version": cal.version, "label": cal.label, "source": cal.source,
                             "problem": self.calibration_problem},
             "recording": rec, "disk": disk, "live_stream": self.stream.status(),
+            "calibration_job": self.jobs.status() if self.jobs else None,
             "state_dir": str(self.config.paths.state_dir),
             "socket": str(self.config.paths.socket_path),
         }

@@ -147,8 +147,8 @@ PROGRESS = {
         "timestamp": _TIME,
         "job": {"type": "string", "description": "the job's id"},
         "state": {"type": "string",
-                  "enum": ["running", "deciding", "accepted", "refused", "cancelled",
-                           "failed"]},
+                  "enum": ["starting", "running", "deciding", "accepted", "refused",
+                           "cancelled", "failed"]},
         "elapsed_s": {"type": "number", "minimum": 0},
         "usable_poses": {"type": "integer", "minimum": 0,
                          "description": "samples usable as poses so far"},
@@ -163,6 +163,7 @@ PROGRESS = {
                                      "sigma": {"type": ["number", "null"],
                                                "description": "predicted 1-sigma; null "
                                                               "while not identified"},
+                                     "target": {"type": "number"},
                                      "unit": {"type": "string"}},
                       "required": ["name", "sigma", "unit"]}},
         "coverage": {"type": "number", "minimum": 0, "maximum": 1,

@@ -133,7 +133,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Fit LVDT offsets (and other parameters) from a CSV or MCAP session and "
                     "write calibration version N+1. Parameters not fitted come from the "
                     "active calibration (or the model).")
-    _add_source_args(p, params_default="offsets")
+    _add_source_args(p, params_default="offsets", source_required=False)
     p.add_argument("--poses", type=_poses_arg, metavar="all|M",
                    help="fit on every sample ('all') or on M selected poses "
                         "(default: the method's choice, shown in the summary)")
@@ -157,7 +157,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dry-run", action="store_true",
                    help="fit, check and print, but write no version")
     p.add_argument("--json", action="store_true",
-                   help="print the version written as JSON (spec section 4)")
+                   help="print the version written as JSON (spec section 4); with --live "
+                        "only the job's final record")
+    live = p.add_argument_group(
+        "live recalibration (by the running daqd, from the motion you make now)")
+    live.add_argument("--live", action="store_true",
+                      help="ask daqd to recalibrate from live motion: it records the "
+                           "capture, shows the progress and where to move next, stops by "
+                           "itself and decides (instead of --from)")
+    live.add_argument("--cancel", action="store_true",
+                      help="stop daqd's running calibration job; nothing is written")
+    live.add_argument("--target-sigma", type=positive_float, metavar="MM",
+                      help="stop when every fitted parameter's 1-sigma is at most this "
+                           "(default 0.05 mm)")
+    live.add_argument("--duration", type=positive_float, metavar="S",
+                      help="stop after this many seconds of motion at the latest "
+                           "(default 300)")
     p.set_defaults(func=cmd_recalibrate)
 
 
@@ -168,8 +183,9 @@ def _add_state_dir(p: argparse.ArgumentParser) -> None:
                         "state_dir of --config, else /var/lib/daqd)")
 
 
-def _add_source_args(p: argparse.ArgumentParser, params_default: str | None) -> None:
-    p.add_argument("--from", dest="source", required=True, metavar="FILE",
+def _add_source_args(p: argparse.ArgumentParser, params_default: str | None,
+                     source_required: bool = True) -> None:
+    p.add_argument("--from", dest="source", required=source_required, metavar="FILE",
                    help="raw samples: a CSV (t_s,c1,c2,c3,c4) or an MCAP session file, or "
                         "a recorded session's id, name or 'latest' (all its parts)")
     p.add_argument("--model", metavar="TOML",
@@ -348,6 +364,14 @@ def _notify_daemon(args: argparse.Namespace, state_dir: Path, version: int) -> s
 
 def cmd_recalibrate(args: argparse.Namespace) -> int:
     """Parse, call :func:`calib.decision.recalibrate`, print (and write the version)."""
+    modes = [m for m, on in (("--from", args.source is not None), ("--live", args.live),
+                             ("--cancel", args.cancel)) if on]
+    if len(modes) != 1:
+        raise CliError("recalibrate: give one of --from FILE, --live or --cancel"
+                       + (f" (got {' and '.join(modes)})" if modes else ""))
+    if args.live or args.cancel:
+        from .live_recalibrate import run
+        return run(args)
     start = _Start(args)
     names = _param_names(args.params)
     raw, files, session_id = _read_source_files(args)

@@ -166,6 +166,10 @@ def cmd_status(args: argparse.Namespace) -> int:
                                           if rec.get("last_session") else ""))
     if rec.get("last_error"):
         lines.append(f"writer error {rec['last_error']}")
+    from .live_recalibrate import job_line
+    job = job_line(st.get("calibration_job"))
+    if job:
+        lines.append(job)
     lines.append(f"disk         {_bytes(st['disk']['free_bytes'])} free in {st['state_dir']}")
     print("\n".join(lines))
     return 0

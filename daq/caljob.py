@@ -1,0 +1,518 @@
+"""The daemon's calibration job: ``daqctl recalibrate --live`` from start to activation.
+
+A job belongs to the daemon, not to the terminal that asked for it: ``daqctl`` only
+starts it, watches its progress and may cancel it (``recalibrate_start``,
+``recalibrate_status``, ``recalibrate_cancel`` on the control socket). One job at a
+time; a second is refused naming the first.
+
+Its way, in the job's own thread:
+
+1. The capture is recorded as an ordinary session (the open one if a recording is
+   running, else a new one the job ends afterwards): it is the new version's data
+   source, and the job's progress goes into it on ``/calibration/progress``.
+2. The numerics run in a process of their own (:mod:`daq.calworker`, started with
+   ``spawn``): the job subscribes a :class:`~daq.listeners.Listener` to the
+   acquisition loop whose ``on_sample`` is one ``Mailbox.put``, and forwards what it
+   collected to that process four times a second. A fit of seconds there never holds
+   the loop's interpreter lock.
+3. The process stops by itself (every fitted parameter's 1-sigma at most the target,
+   or the duration) and sends :func:`calib.recalibrate`'s decision. On acceptance
+   the job writes the version (its parent is the active one; refused if the active
+   version changed during the job), activates it and swaps it in between two
+   samples (the recorder attaches it to the capture and logs it on ``/daq/log``).
+   A refusal writes nothing and leaves the active version alone.
+
+A cancel (``--cancel``, Ctrl-C in ``daqctl``) or a daemon stop ends the process and
+writes nothing; the capture session stays. The write itself (a version file and the
+``active`` pointer, each atomic) is the only step a stop waits for.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import multiprocessing
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+
+from . import calworker
+from .errors import DaqError
+from .listeners import Listener, Mailbox, TaggedSample
+from .recorder import RecordError, RecordRequest, TopicMessage
+
+if TYPE_CHECKING:
+    from .acquisition import AcquisitionLoop
+    from .live import ActiveCalibration, CalibrationSwitch
+    from .recorder import Recorder
+
+__all__ = ["JobError", "JobRequest", "CalibrationJobs", "PROGRESS_TOPIC"]
+
+log = logging.getLogger(__name__)
+
+PROGRESS_TOPIC = "/calibration/progress"
+#: Samples the job's mailbox holds between two forwards (5 minutes at 20 Hz: the
+#: worker process's start-up is covered; a worker that falls behind drops samples for
+#: the selection, never for the recording).
+MAILBOX_SAMPLES = 6000
+#: Seconds between two forwards of the collected samples to the worker process.
+FORWARD_S = 0.25
+#: Seconds the worker process may take to start (imports).
+START_TIMEOUT_S = 60.0
+#: States a job ends in.
+FINAL_STATES = ("accepted", "refused", "cancelled", "failed")
+
+
+class JobError(DaqError):
+    """A job request the daemon refuses, or a cancel with no job; one line."""
+
+
+@dataclass(frozen=True)
+class JobRequest:
+    """``recalibrate --live`` arguments, checked."""
+
+    params: str = "offsets"
+    replaced: int | None = None
+    gains: dict[str, float] = field(default_factory=dict)
+    target_sigma_mm: float = 0.05
+    duration_s: float = 300.0
+    dry_run: bool = False
+
+    @classmethod
+    def from_args(cls, params: Any = None, replaced: Any = None, gains: Any = None,
+                  target_sigma_mm: Any = None, duration_s: Any = None,
+                  dry_run: Any = False) -> "JobRequest":
+        """From the control request's arguments; :class:`JobError` names a bad one."""
+        from calib.model import GAINS, ModelError, parse_param_list
+        if params is None:
+            params = cls.params
+        if not isinstance(params, str):
+            raise JobError(f"params: expected a string, got {params!r}")
+        try:
+            parse_param_list(params)
+        except (ModelError, ValueError) as exc:
+            raise JobError(f"params: {exc}") from None
+        if replaced is not None and (isinstance(replaced, bool) or replaced not in (1, 2, 3, 4)):
+            raise JobError(f"replaced: expected an LVDT number 1..4, got {replaced!r}")
+        if not isinstance(gains or {}, dict):
+            raise JobError(f"gains: expected an object S1..S4 -> mm/V, got {gains!r}")
+        for k, v in (gains or {}).items():
+            if k not in GAINS or not _positive(v):
+                raise JobError(f"gains: {k} = {v!r}: expected S1..S4 = a positive "
+                               "number of mm/V")
+        for key, value in (("target_sigma_mm", target_sigma_mm), ("duration_s", duration_s)):
+            if value is not None and not _positive(value):
+                raise JobError(f"{key}: expected a positive number, got {value!r}")
+        if not isinstance(dry_run, bool):
+            raise JobError(f"dry_run: expected true or false, got {dry_run!r}")
+        return cls(params=params, replaced=None if replaced is None else int(replaced),
+                   gains={k: float(v) for k, v in (gains or {}).items()},
+                   target_sigma_mm=float(target_sigma_mm or cls.target_sigma_mm),
+                   duration_s=float(duration_s or cls.duration_s), dry_run=dry_run)
+
+
+def _positive(v: Any) -> bool:
+    return (not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+            and v > 0)
+
+
+class _Job(Listener):
+    """One job: the listener, its thread and its worker process."""
+
+    name = "calibration-worker"
+
+    def __init__(self, job_id: str, req: JobRequest, owner: "CalibrationJobs") -> None:
+        self.id = job_id
+        self.req = req
+        self.owner = owner
+        self.box: Mailbox[TaggedSample] = Mailbox(MAILBOX_SAMPLES)
+        self.state = "starting"
+        self.message = ""
+        self.progress: dict[str, Any] | None = None
+        self.record: dict[str, Any] | None = None       # the version written (accepted)
+        self.session: str | None = None
+        self.started_from: dict[str, Any] | None = None
+        self.started_ns = time.time_ns()
+        self.ended_ns: int | None = None
+        self.cancelled = threading.Event()
+        self.stop_reason = "cancelled; nothing written"
+        self.done = threading.Event()
+        self._next_index = 0
+        self._first_seq: int | None = None
+        self._thread = threading.Thread(target=self._run, name=f"calibration-job", daemon=True)
+
+    # -- the loop's side ------------------------------------------------------------------
+    def on_sample(self, item: TaggedSample) -> None:
+        self.box.put(item)
+
+    # -- the job's thread -----------------------------------------------------------------
+    def _run(self) -> None:
+        owner = self.owner
+        owns_session = False
+        proc = None
+        conn = None
+        state, message = "failed", ""
+        try:
+            owns_session = self._open_capture()
+            start = owner.switch.current
+            self.started_from = self._started_from(start)
+            owner.loop.add_listener(self)    # collecting while the worker process starts
+            spec = calworker.JobSpec(
+                job=self.id, start=start.model, params=self.req.params,
+                replaced=self.req.replaced, gains=dict(self.req.gains),
+                target_sigma_mm=self.req.target_sigma_mm, duration_s=self.req.duration_s,
+                rate_hz=owner.rate_hz)
+            ctx = multiprocessing.get_context("spawn")
+            conn, child = ctx.Pipe()
+            proc = ctx.Process(target=calworker.run, args=(child, spec), daemon=True,
+                               name=f"daqd calibration worker {self.id}")
+            proc.start()
+            child.close()
+            deadline = time.monotonic() + START_TIMEOUT_S
+            next_note = 0.0
+            while not conn.poll(FORWARD_S):
+                if time.monotonic() >= next_note:    # a record a second while it starts
+                    self._publish(self._record("starting", "starting the worker process"))
+                    next_note = time.monotonic() + 1.0
+                if self.cancelled.is_set():
+                    raise _Ended("cancelled", self.stop_reason)
+                if time.monotonic() > deadline or not proc.is_alive():
+                    raise _Ended("failed", f"the worker process did not start within "
+                                           f"{START_TIMEOUT_S:g} s")
+            kind, payload = conn.recv()
+            if kind == "error":
+                raise _Ended("failed", f"worker: {payload}")
+            self.state = "running"
+            owner.loop.event("info", f"calibration job {self.id} started: move the joint "
+                                     f"through the workspace ({self._describe()})")
+            decision = self._follow(conn, proc)
+            owner.loop.remove_listener(self)
+            self._conclude(decision, start)
+        except _Ended as end:
+            state, message = end.state, end.message
+        except EOFError:
+            message = "the worker process ended unexpectedly"
+        except Exception as exc:  # noqa: BLE001 - a job's bug must not take the daemon down
+            log.error("calibration job %s failed", self.id, exc_info=True)
+            message = f"{type(exc).__name__}: {exc}"
+        finally:
+            owner.loop.remove_listener(self)
+            if proc is not None and proc.is_alive():
+                if conn is not None:
+                    try:
+                        conn.send(("cancel", None))
+                    except OSError:
+                        pass
+                proc.join(2.0)
+                if proc.is_alive():
+                    proc.kill()
+                    proc.join(2.0)
+            if conn is not None:
+                conn.close()
+            self._finish(owns_session, state, message)
+
+    def _started_from(self, start: "ActiveCalibration") -> dict[str, Any]:
+        """The calibration the job starts from: version, values and (if a version) 1-sigma."""
+        from calib.store import CalibrationStore, StoreError
+        std: dict[str, float] = {}
+        if start.version is not None:
+            try:
+                std = dict(CalibrationStore(self.owner.state_dir).get(start.version).std)
+            except StoreError:
+                pass
+        return {"version": start.version, "label": start.label,
+                "parameters": start.model.as_dict(), "std": std}
+
+    def _describe(self) -> str:
+        r = self.req
+        parts = [f"params {r.params}", f"target {r.target_sigma_mm:g} mm",
+                 f"at most {r.duration_s:g} s"]
+        if r.replaced:
+            parts.insert(0, f"LVDT {r.replaced} replaced")
+        if r.gains:
+            parts.append("gains " + ", ".join(f"{k}={v:g}" for k, v in r.gains.items()))
+        return ", ".join(parts)
+
+    def _open_capture(self) -> bool:
+        """The session that records the capture; True if the job opened it."""
+        rec = self.owner.recorder
+        st = rec.status()
+        if st.get("recording"):
+            self.session = st["id"]
+            return False
+        try:
+            info = rec.start(RecordRequest(name=f"recalibrate {self.id}"))
+        except RecordError as exc:
+            raise _Ended("failed", f"cannot record the capture: {exc}") from None
+        self.session = info.id
+        return True
+
+    def _follow(self, conn: Any, proc: Any) -> dict[str, Any]:
+        """Forward samples, publish progress, until the decision (or a cancel)."""
+        while True:
+            if self.cancelled.wait(FORWARD_S):
+                raise _Ended("cancelled", self.stop_reason)
+            items = self.box.drain()
+            if items:
+                conn.send(("samples", self._arrays(items)))
+            while conn.poll():
+                kind, payload = conn.recv()
+                if kind == "progress":
+                    self._publish(payload)
+                elif kind == "decision":
+                    return dict(payload)
+                elif kind == "error":
+                    raise _Ended("failed", f"worker: {payload}")
+            if not proc.is_alive() and not conn.poll():
+                raise _Ended("failed", f"the worker process died (exit code {proc.exitcode})")
+
+    def _arrays(self, items: list[TaggedSample]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Counts, status and capture index (samples since the job's first, gaps
+        counted) of a batch."""
+        n = len(items)
+        counts = np.empty((n, 4), dtype=np.int64)
+        status = np.empty(n, dtype=np.int64)
+        index = np.empty(n, dtype=np.int64)
+        k = self._next_index
+        for i, it in enumerate(items):
+            s = it.sample
+            if self._first_seq is None:
+                self._first_seq = s.seq
+            else:
+                k += s.gap
+            counts[i] = s.counts
+            status[i] = s.status
+            index[i] = k
+            k += 1
+        self._next_index = k
+        return counts, status, index
+
+    def _record(self, state: str, message: str) -> dict[str, Any]:
+        """A progress record of the daemon's own (starting, or an end the worker did not
+        report), carrying the worker's last numbers."""
+        base = self.progress or {"job": self.id, "elapsed_s": 0.0, "usable_poses": 0,
+                                 "kept_poses": 0, "target_sigma": self.req.target_sigma_mm,
+                                 "parameters": [], "coverage": 0.0, "next_move": ""}
+        t = time.time_ns()
+        return dict(base, state=state, message=message,
+                    timestamp={"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000})
+
+    def _publish(self, record: dict[str, Any]) -> None:
+        self.progress = record
+        t = record["timestamp"]
+        self.owner.recorder.publish(TopicMessage(PROGRESS_TOPIC, record,
+                                                 t["sec"] * 1_000_000_000 + t["nsec"]))
+
+    def _conclude(self, decision: dict[str, Any], start: "ActiveCalibration") -> None:
+        owner = self.owner
+        if not decision["accepted"]:
+            self._publish(decision["progress"])
+            raise _Ended("refused", f"{decision['message']}; no version written, the active "
+                                    f"calibration ({start.label}) stays")
+        if self.req.dry_run:
+            self._publish(decision["progress"])
+            self.record = self._draft(decision, start, write=False)
+            raise _Ended("accepted", f"accepted (--dry-run): v{self.record['version']} "
+                                     "would be written; nothing written")
+        with owner.commit_lock:
+            if self.cancelled.is_set():
+                raise _Ended("cancelled", self.stop_reason)
+            self.record = self._draft(decision, start, write=True)
+        version = self.record["version"]
+        cal = owner.reload()
+        deadline = time.monotonic() + 5.0
+        while owner.switch.current is not cal and time.monotonic() < deadline:
+            time.sleep(0.02)                 # swapped in between two samples by the loop
+        self._publish(dict(decision["progress"], message=f"v{version} written and active"))
+        owner.loop.event("info", f"calibration job {self.id}: v{version} written and in "
+                                 f"force (parent {start.label})")
+        raise _Ended("accepted", f"v{version} written and active")
+
+    def _draft(self, decision: dict[str, Any], start: "ActiveCalibration", *,
+               write: bool) -> dict[str, Any]:
+        """The version's record (written and activated when ``write``)."""
+        from calib.store import CalibrationStore, StoreError
+        store = CalibrationStore(self.owner.state_dir)
+        active = store.active_version()
+        if active != start.version:
+            raise _Ended("refused", f"the active calibration changed during the job "
+                                    f"({start.label} -> v{active}); no version written")
+        kept = decision["kept_index"]
+        fit = dict(decision["fit"])
+        fit["indices"] = ("samples of the capture session counted from the job's first "
+                          "(seq first_seq), gaps included")
+        fit["capture"] = {"job": self.id, "session": self.session,
+                          "first_seq": self._first_seq, "kept_poses": len(kept),
+                          "seconds": round(float(decision["elapsed_s"]), 2)}
+        if start.version is not None:
+            fit["started_from_version"] = start.version
+        notes = [f"live recalibration job {self.id} ({self._describe()}): "
+                 f"{len(kept)} poses kept of {decision['progress']['usable_poses']} usable; "
+                 "the capture was still recording: its files are named, not hashed"]
+        notes += list(decision["notes"])
+        kwargs: dict[str, Any] = dict(
+            parameters=decision["parameters"], std=decision["std"],
+            identified=decision["identified"], fit=fit, model_source=self.owner.model_source,
+            data_source=self._data_source(), notes=notes,
+            covariance=np.asarray(decision["covariance"]), bench_gains=list(self.req.gains),
+            session_id=self.session, replaced_lvdt=self.req.replaced,
+            forced_gates=decision["forced"])
+        try:
+            rec = store.write(**kwargs) if write else store.draft(**kwargs)
+        except StoreError as exc:
+            raise _Ended("failed", f"cannot write the version: {exc}") from None
+        return rec.to_dict()
+
+    def _data_source(self) -> str:
+        from .session import SessionError, find_session
+        sessions = self.owner.recorder.sessions_dir
+        try:
+            info = find_session(sessions, self.session or "")
+        except SessionError:
+            return f"session {self.session}"
+        return ",".join(str((sessions / f).resolve()) for f in info.files)
+
+    def _finish(self, owns_session: bool, state: str, message: str) -> None:
+        """Publish the final record, log it, end the capture if the job opened it; the
+        job's state becomes final last (a client that sees it finds everything done)."""
+        self.message = message
+        if self.progress is None or self.progress.get("state") != state:
+            self._publish(self._record(state, message))
+        level = {"accepted": "info", "cancelled": "warning"}.get(state, "error")
+        self.owner.loop.event(level, f"calibration job {self.id} {state}: {message}")
+        if owns_session:
+            try:
+                self.owner.recorder.stop()
+            except RecordError as exc:
+                log.warning("calibration job %s: ending its capture session: %s", self.id, exc)
+        self.ended_ns = time.time_ns()
+        self.state = state
+        self.done.set()
+
+    def status(self) -> dict[str, Any]:
+        p = self.progress or {}
+        out: dict[str, Any] = {
+            "job": self.id, "state": self.state, "message": self.message,
+            "session": self.session, "started_ns": self.started_ns,
+            "elapsed_s": p.get("elapsed_s", 0.0), "usable_poses": p.get("usable_poses", 0),
+            "kept_poses": p.get("kept_poses", 0), "target_sigma": self.req.target_sigma_mm,
+            "parameters": p.get("parameters", []), "coverage": p.get("coverage", 0.0),
+            "next_move": p.get("next_move", ""), "dropped": self.box.overflows,
+            "request": {"params": self.req.params, "replaced": self.req.replaced,
+                        "gains": self.req.gains, "duration_s": self.req.duration_s,
+                        "dry_run": self.req.dry_run}}
+        if self.started_from is not None:
+            out["started_from"] = self.started_from
+        if self.record is not None:
+            out["version"] = self.record
+        return out
+
+
+class _Ended(Exception):
+    """A job ends in ``state`` (one of :data:`FINAL_STATES`) saying ``message``."""
+
+    def __init__(self, state: str, message: str) -> None:
+        super().__init__(message)
+        self.state = state
+        self.message = message
+
+
+class CalibrationJobs:
+    """The daemon's calibration jobs, one at a time.
+
+    Parameters
+    ----------
+    loop : AcquisitionLoop
+        Jobs subscribe to it and log on ``/daq/log`` through it.
+    recorder : Recorder
+        Records the capture and the progress.
+    switch : CalibrationSwitch
+        The calibration in force (a job starts from it).
+    state_dir : Path
+        The calibration store's directory.
+    reload : callable
+        Loads the active calibration and swaps it in (``Daemon.reload_calibration``).
+    model_source : str
+        The base model's source, recorded in a version.
+    rate_hz : float
+        The board's nominal rate (seconds of motion from sample numbers).
+    """
+
+    def __init__(self, *, loop: "AcquisitionLoop", recorder: "Recorder",
+                 switch: "CalibrationSwitch", state_dir: Path,
+                 reload: "Callable[[], ActiveCalibration]", model_source: str,
+                 rate_hz: float) -> None:
+        self.loop = loop
+        self.recorder = recorder
+        self.switch = switch
+        self.state_dir = state_dir
+        self.reload = reload
+        self.model_source = model_source
+        self.rate_hz = rate_hz
+        self.commit_lock = threading.Lock()    # a stop waits for a version being written
+        self._lock = threading.Lock()
+        self._job: _Job | None = None
+        self._count = 0
+
+    @property
+    def handlers(self) -> dict[str, Callable[..., Any]]:
+        """The control commands of calibration jobs, by name."""
+        return {"recalibrate_start": self.control_start,
+                "recalibrate_status": self.status,
+                "recalibrate_cancel": self.cancel}
+
+    def control_start(self, params: Any = None, replaced: Any = None, gains: Any = None,
+                      target_sigma_mm: Any = None, duration_s: Any = None,
+                      dry_run: Any = False) -> dict[str, Any]:
+        """``recalibrate_start``: the arguments checked, then :meth:`start`."""
+        return self.start(JobRequest.from_args(params, replaced, gains, target_sigma_mm,
+                                               duration_s, dry_run))
+
+    def start(self, req: JobRequest) -> dict[str, Any]:
+        """Start a job; refused (naming it) while one runs."""
+        with self._lock:
+            job = self._job
+            if job is not None and not job.done.is_set():
+                age = (time.time_ns() - job.started_ns) / 1e9
+                raise JobError(f"calibration job {job.id} is already running ({job.state}, "
+                               f"started {age:.0f} s ago); wait for it or stop it with "
+                               "'daqctl recalibrate --cancel'")
+            self._count += 1
+            job_id = time.strftime("live-%Y%m%d-%H%M%S", time.localtime()) + f"-{self._count}"
+            job = _Job(job_id, req, self)
+            self._job = job
+            job._thread.start()
+        return job.status()
+
+    def status(self) -> dict[str, Any] | None:
+        """The running (or last) job's state and progress; None before the first."""
+        job = self._job
+        return None if job is None else job.status()
+
+    def cancel(self, wait: float = 10.0) -> dict[str, Any]:
+        """Stop the running job; it writes nothing.
+
+        Raises
+        ------
+        JobError
+            No job is running.
+        """
+        job = self._job
+        if job is None or job.done.is_set():
+            raise JobError("no calibration job is running")
+        job.cancelled.set()
+        job.done.wait(wait)
+        return job.status()
+
+    def shutdown(self, wait: float = 10.0) -> None:
+        """A daemon stop: cancel a running job (nothing half-done is written)."""
+        job = self._job
+        if job is not None and not job.done.is_set():
+            log.warning("stopping: calibration job %s cancelled, nothing written", job.id)
+            job.stop_reason = "the daemon stopped; nothing written"
+            job.cancelled.set()
+            job.done.wait(wait)

@@ -1,0 +1,203 @@
+"""The calibration worker's own process: pose selection, progress and the decision.
+
+A ``daqctl recalibrate --live`` job runs its numerics here, in a process of its own
+started by the daemon (:mod:`daq.caljob`), so a fit that takes seconds never holds
+the acquisition loop's interpreter lock: the loop's jitter and losses stay what they
+are without a job (``docs/benchmarks.md``, "Calibration worker").
+
+The daemon sends batches of samples over a pipe; this process feeds them to a
+:class:`calib.guide.PoseGuide` (a bounded, informative subset of the poses), sends a
+progress record at least once a second, and stops by itself when every fitted
+parameter's predicted 1-sigma is at most the target or at the job's duration. Then
+:func:`calib.recalibrate` decides on the kept poses (in capture order); an accepted
+fit whose 1-sigma is still above the target while time remains is not the end: the
+guide is re-linearised at the fitted model and the motion goes on. The decision goes
+back to the daemon, which alone writes and activates a version: this process writes
+nothing, and ends when its pipe closes (a daemon that died).
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+__all__ = ["JobSpec", "run", "progress_record", "fitted_names"]
+
+#: Seconds of wall time between two progress records (samples or not; the loop
+#: below passes at least every 0.25 s).
+PROGRESS_S = 0.5
+#: After an accepted fit whose 1-sigma is above the target: seconds of motion before
+#: the next decision.
+RETRY_S = 5.0
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """What the worker process needs: the job, the starting model and the request."""
+
+    job: str
+    start: Any                   # calib.model.ShoulderModel (pickled)
+    params: str
+    replaced: int | None = None
+    gains: dict[str, float] = field(default_factory=dict)
+    target_sigma_mm: float = 0.05
+    duration_s: float = 300.0
+    rate_hz: float = 20.0
+    capacity: int = 1200
+
+
+def fitted_names(params: str, replaced: int | None, gains: dict[str, float]
+                 ) -> tuple[str, ...]:
+    """The parameters a job fits: ``params``; with ``replaced=N`` also the four offsets
+    and, with no bench gain for N, its gain (as :func:`calib.recalibrate` fits them)."""
+    from calib.model import GAINS, OFFSETS, PARAMETER_NAMES, parse_param_list
+    names = set(parse_param_list(params))
+    if replaced is not None:
+        names |= set(OFFSETS)
+        if GAINS[replaced - 1] not in gains:
+            names.add(GAINS[replaced - 1])
+    return tuple(sorted(names, key=PARAMETER_NAMES.index))
+
+
+def progress_record(spec: JobSpec, state: Any, elapsed_s: float, status: str,
+                    message: str = "") -> dict[str, Any]:
+    """The ``/calibration/progress`` message (``daq.schemas.PROGRESS``) for a guide state."""
+    t = time.time_ns()
+    rec: dict[str, Any] = {
+        "timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000},
+        "job": spec.job, "state": status, "elapsed_s": round(elapsed_s, 2),
+        "usable_poses": int(state.usable), "kept_poses": int(state.kept),
+        "target_sigma": spec.target_sigma_mm,
+        "parameters": [{"name": n, "sigma": None if s is None else float(s),
+                        "target": float(tg), "unit": u}
+                       for n, s, tg, u in zip(state.names, state.sigma, state.targets,
+                                              state.units)],
+        "coverage": round(float(state.coverage), 3),
+        "next_move": state.next_move.words if state.next_move is not None else "",
+    }
+    if message:
+        rec["message"] = message
+    return rec
+
+
+def _decide(spec: JobSpec, counts: np.ndarray, index: np.ndarray) -> dict[str, Any]:
+    """:func:`calib.recalibrate` on the kept poses (capture order); a picklable decision
+    whose sample indices are the capture's (``index``)."""
+    from calib import recalibrate
+    d = recalibrate(counts, spec.start, spec.params, gains=spec.gains or None,
+                    replaced=spec.replaced)
+    if d.refusal is not None:
+        return {"accepted": False, "gate": d.refusal.gate, "message": d.refusal.message,
+                "std": dict(d.std)}
+    result = d.result
+    assert result is not None
+    fit = dict(d.fit)
+    for key in ("pose_indices", "excluded_indices"):
+        if fit.get(key) is not None:
+            fit[key] = index[np.asarray(fit[key], dtype=np.int64)].tolist()
+    return {"accepted": True, "gate": None, "message": "accepted",
+            "parameters": d.parameters, "std": dict(d.std), "identified": list(result.names),
+            "fit": fit, "notes": list(d.notes), "warnings": list(d.warnings),
+            "forced": list(d.forced), "covariance": _covariance(d).tolist()}
+
+
+def _covariance(d: Any) -> np.ndarray:
+    """The identified parameters' covariance, scaled as their 1-sigma were (a board
+    noisier than the model scales both by one factor)."""
+    cov = np.asarray(d.result.cov, dtype=float)
+    sd = np.sqrt(np.diag(cov))
+    want = np.array([d.std[n] for n in d.result.names])
+    ratio = np.divide(want, sd, out=np.ones_like(want), where=sd > 0)
+    return cov * np.outer(ratio, ratio)
+
+
+class _Deciding(threading.Thread):
+    """:func:`_decide` on a snapshot of the kept poses, beside the main loop (which goes
+    on taking samples and sending progress while the fit runs)."""
+
+    def __init__(self, spec: JobSpec, guide: Any, state: Any, elapsed: float,
+                 final: bool) -> None:
+        super().__init__(name="decision", daemon=True)
+        self.spec, self.state, self.elapsed, self.final = spec, state, elapsed, final
+        self.index = guide.kept_index
+        self.counts = guide.kept_counts
+        self.decision: dict[str, Any] | None = None
+        self.error: str | None = None
+
+    def run(self) -> None:
+        try:
+            self.decision = _decide(self.spec, self.counts, self.index)
+        except Exception as exc:  # noqa: BLE001 - reported to the daemon: the job fails
+            self.error = f"{type(exc).__name__}: {exc}"
+
+
+def run(conn: Connection, spec: JobSpec) -> None:
+    """The worker process's main: until the decision is sent, a cancel, or EOF."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C at daqd's terminal is daqd's
+    from calib.guide import PoseGuide
+    try:
+        names = fitted_names(spec.params, spec.replaced, spec.gains)
+        start = spec.start.with_values(spec.gains) if spec.gains else spec.start
+        guide = PoseGuide(start, names, target_mm=spec.target_sigma_mm,
+                          capacity=spec.capacity)
+    except Exception as exc:  # noqa: BLE001 - reported to the daemon, which refuses the job
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ready", None))
+    t0 = time.monotonic()
+    last_sent = 0.0
+    stream_s = 0.0
+    next_decision_s = 0.0
+    deciding: _Deciding | None = None
+    while True:
+        if conn.poll(0.25):
+            try:
+                kind, payload = conn.recv()
+            except EOFError:                 # the daemon is gone: write nothing, end
+                return
+            if kind == "cancel":
+                return
+            counts, status, index = payload
+            guide.add(counts, status, index)
+            if len(index):
+                stream_s = (int(index[-1]) + 1) / spec.rate_hz
+        elapsed = max(stream_s, time.monotonic() - t0)
+        now = time.monotonic()
+        state = guide.state()
+        if deciding is None:
+            final = elapsed >= spec.duration_s
+            if (state.done and elapsed >= next_decision_s) or final:
+                deciding = _Deciding(spec, guide, state, elapsed, final)
+                deciding.start()
+                last_sent = 0.0
+        elif not deciding.is_alive():
+            if deciding.error is not None:
+                conn.send(("error", deciding.error))
+                return
+            decision = deciding.decision
+            assert decision is not None
+            decision["kept_index"] = deciding.index.tolist()
+            decision["elapsed_s"] = deciding.elapsed
+            reached = decision["accepted"] and all(
+                decision["std"][n] <= t for n, t in zip(names, deciding.state.targets))
+            if reached or deciding.final or not decision["accepted"]:
+                decision["progress"] = progress_record(
+                    spec, deciding.state, deciding.elapsed,
+                    "accepted" if decision["accepted"] else "refused", decision["message"])
+                conn.send(("decision", decision))
+                return
+            # accepted, but the fit's 1-sigma is above the target: more motion
+            guide.relinearize(start.with_values(
+                {n: decision["parameters"][n] for n in names}))
+            next_decision_s = elapsed + RETRY_S
+            deciding = None
+        if now - last_sent >= PROGRESS_S:
+            conn.send(("progress", progress_record(
+                spec, state, elapsed, "running" if deciding is None else "deciding")))
+            last_sent = now

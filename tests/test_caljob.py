@@ -1,0 +1,191 @@
+"""daqctl recalibrate --live against a real daqd on the sim driver (run 10 times faster
+than real time: the same samples): the issue's done-when, a slow fit that does not
+stall acquisition, Ctrl-C and --cancel, a second job, a daemon stopped mid-job, and a
+refusal that writes nothing."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from calib.model import default_model
+from calib.store import CalibrationStore
+from daq.caljob import JobError, JobRequest
+from daq.schemas import TOPICS
+from daq.session import find_session, load_info
+from test_daemon import Daqd
+
+SIM = ('name = "sim"\nseed = 5\nspeed = 10.0\n\n[driver.truth]\nd03 = 100.7\nS3 = 3.731')
+FINAL = ("accepted", "refused", "cancelled", "failed")
+
+
+@pytest.fixture
+def daqd(tmp_path):
+    d = Daqd(tmp_path, driver=SIM)
+    yield d.start()
+    d.close()
+
+
+def capture(d: Daqd, session_id: str) -> dict[str, list]:
+    """The capture session's messages by topic (decoded), after checking it is complete."""
+    info = find_session(d.sessions, session_id)
+    assert info.status == "complete"
+    out: dict[str, list] = {"attachments": []}
+    for name in info.files:
+        with open(d.sessions / name, "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            for _s, ch, m in reader.iter_messages():
+                out.setdefault(ch.topic, []).append((m.log_time, json.loads(m.data)))
+        with open(d.sessions / name, "rb") as f:
+            out["attachments"] += [a.name for a in make_reader(f).iter_attachments()]
+    return out
+
+
+def assert_no_sample_missing(d: Daqd, msgs: dict[str, list]) -> None:
+    seqs = np.array([m["seq"] for _, m in msgs["/lvdt/raw"]])
+    assert np.all(np.diff(seqs) % 65536 == 1) and all(m["gap"] == 0 for _, m in msgs["/lvdt/raw"])
+    drops = d.call("status")["drops"]
+    assert drops == {"missing": 0, "gaps": 0, "queue_overflows": 0}
+
+
+def wait_job(d: Daqd, states, timeout=60.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        st = d.call("recalibrate_status")
+        if st is not None and st["state"] in states:
+            return st
+        assert time.monotonic() < deadline, f"job still {st and st['state']}"
+        time.sleep(0.1)
+
+
+def test_done_when_replaced_lvdt3_is_found_and_swapped_in(daqd):
+    r = daqd.ctl("recalibrate", "--live", "--replaced", "3", "--gains", "S3=3.731",
+                 "--duration", "150", "--json")
+    final = json.loads(r.stdout)                      # --json: only the final record
+    assert final["state"] == "accepted", final["message"]
+    v = final["version"]
+    p, s = v["parameters"], v["std"]
+    assert abs(p["d03"] - 100.7) <= 3 * s["d03"] and s["d03"] <= 0.05
+    for n in ("d01", "d02", "d04"):                   # the others where they were
+        assert abs(p[n] - 97.0) <= 3 * s[n] and s[n] <= 0.05
+    assert p["S3"] == 3.731 and v["previous"] is None and v["session_id"] == final["session"]
+    store = CalibrationStore(daqd.state)
+    assert store.active_version() == v["version"] == 1
+    st = daqd.call("status")
+    assert st["calibration"]["version"] == 1 and st["calibration_job"]["state"] == "accepted"
+    assert "calib job" in daqd.ctl("status").stdout
+    msgs = capture(daqd, final["session"])
+    assert_no_sample_missing(daqd, msgs)
+    # the progress is in the recording, on its schema, at least once a second of the job
+    schema = jsonschema.Draft202012Validator(TOPICS["/calibration/progress"].schema)
+    progress = msgs["/calibration/progress"]
+    for _, m in progress:
+        schema.validate(m)
+    t = np.array([lt for lt, _ in progress]) / 1e9
+    assert np.max(np.diff(t)) <= 1.5 and progress[-1][1]["state"] == "accepted"
+    assert "calibration-v0001.json" in msgs["attachments"]
+    logs = [m["message"] for _, m in msgs["/daq/log"]]
+    assert any("v1 written and in force" in m for m in logs)
+    # the new calibration is in force from one sample on, in the same session
+    versions = [m["calibration_version"] for _, m in msgs["/shoulder/consistency"]]
+    k = versions.index(1)
+    assert set(versions[:k]) == {None} and set(versions[k:]) == {1}
+
+
+def test_a_slow_fit_does_not_stall_acquisition(daqd):
+    # offsets and the geometry on every kept pose: a decision of seconds
+    st = daqd.call("recalibrate_start", params="offsets,geometry", duration_s=25.0)
+    st = wait_job(daqd, FINAL, timeout=120)
+    msgs = capture(daqd, st["session"])
+    states = [(lt, m["state"]) for lt, m in msgs["/calibration/progress"]]
+    deciding = next(lt for lt, s in states if s == "deciding")
+    decided = next(lt for lt, s in states if s in FINAL)
+    assert (decided - deciding) / 1e9 >= 1.0           # the fit took seconds ...
+    assert_no_sample_missing(daqd, msgs)               # ... and no sample went missing
+    raw = [lt for lt, _ in msgs["/lvdt/raw"] if deciding <= lt <= decided]
+    assert len(raw) >= 0.8 * (decided - deciding) / 5e6   # 200 Hz kept up during it
+
+
+def test_ctrl_c_cancels_a_second_job_is_refused_and_nothing_is_written(daqd):
+    proc = subprocess.Popen([sys.executable, "-m", "daq.cli", "--config", str(daqd.config),
+                             "recalibrate", "--live", "--duration", "300"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        st = wait_job(daqd, ("running",))
+        r = daqd.ctl("recalibrate", "--live", check=False)
+        assert r.returncode == 1
+        assert f"calibration job {st['job']} is already running" in r.stderr
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "cancelled: nothing written" in out
+    lines = [ln for ln in out.splitlines() if "poses" in ln and "sigma" in ln]
+    assert lines                                       # plain progress lines (no terminal)
+    st = daqd.call("recalibrate_status")
+    assert st["state"] == "cancelled"
+    assert CalibrationStore(daqd.state).versions() == []
+    assert daqd.call("status")["calibration"]["version"] is None
+    msgs = capture(daqd, st["session"])                # the capture session stays
+    assert msgs["/calibration/progress"][-1][1]["state"] == "cancelled"
+
+
+def test_cancel_command_stops_the_job_and_says_when_none_runs(daqd):
+    daqd.call("recalibrate_start", duration_s=300.0)
+    wait_job(daqd, ("running",))
+    r = daqd.ctl("recalibrate", "--cancel")
+    assert "cancelled" in r.stdout and "capture session" in r.stdout
+    assert CalibrationStore(daqd.state).versions() == []
+    r = daqd.ctl("recalibrate", "--cancel", check=False)
+    assert r.returncode == 1 and "no calibration job is running" in r.stderr
+
+
+def test_a_daemon_stopped_mid_job_writes_nothing_and_finishes_the_capture(daqd):
+    st = daqd.call("recalibrate_start", duration_s=300.0)
+    wait_job(daqd, ("running",))
+    assert daqd.stop(signal.SIGTERM) == 0
+    assert CalibrationStore(daqd.state).versions() == []
+    session = find_session(daqd.sessions, st["session"] or "latest")
+    assert load_info(daqd.sessions / f"{session.id}.json").status == "complete"
+    with open(daqd.sessions / session.files[0], "rb") as f:
+        last = [json.loads(m.data) for _s, _c, m in make_reader(f).iter_messages(
+            topics=["/calibration/progress"])][-1]
+    assert last["state"] == "cancelled" and "daemon stopped" in last["message"]
+
+
+def test_a_refusal_writes_nothing_and_leaves_the_active_version(daqd):
+    store = CalibrationStore(daqd.state)
+    good = default_model().as_dict()
+    v1 = store.write(parameters=good, std={n: 0.03 for n in ("d01", "d02", "d03", "d04")},
+                     identified=["d01", "d02", "d03", "d04"])
+    daqd.call("reload")
+    # one second of motion cannot identify four offsets to 0.25 mm
+    r = daqd.ctl("recalibrate", "--live", "--duration", "1", "--json", check=False)
+    final = json.loads(r.stdout)
+    assert r.returncode == 1 and final["state"] == "refused", final
+    assert "no version written" in final["message"]
+    assert store.versions() == [v1.version] and store.active_version() == v1.version
+    assert daqd.call("status")["calibration"]["version"] == v1.version
+    assert find_session(daqd.sessions, final["session"]).status == "complete"
+
+
+@pytest.mark.parametrize("args, needle", [
+    ({"replaced": 5}, "replaced: expected an LVDT number 1..4"),
+    ({"gains": {"S9": 3.7}}, "gains: S9"),
+    ({"target_sigma_mm": -1}, "target_sigma_mm: expected a positive number"),
+    ({"params": "d09"}, "params: "),
+    ({"dry_run": "yes"}, "dry_run: expected true or false"),
+])
+def test_bad_job_requests_are_refused_naming_the_argument(args, needle):
+    with pytest.raises(JobError, match=needle):
+        JobRequest.from_args(**args)
