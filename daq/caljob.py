@@ -61,6 +61,9 @@ PROGRESS_TOPIC = "/calibration/progress"
 MAILBOX_SAMPLES = 6000
 #: Seconds between two forwards of the collected samples to the worker process.
 FORWARD_S = 0.25
+#: Samples per message to the worker process: a backlog (the samples collected while
+#: it started) arrives in pieces it takes between two progress records.
+BATCH_SAMPLES = 100
 #: Seconds the worker process may take to start (imports).
 START_TIMEOUT_S = 60.0
 #: States a job ends in.
@@ -257,8 +260,8 @@ class _Job(Listener):
             if self.cancelled.wait(FORWARD_S):
                 raise _Ended("cancelled", self.stop_reason)
             items = self.box.drain()
-            if items:
-                conn.send(("samples", self._arrays(items)))
+            for i in range(0, len(items), BATCH_SAMPLES):    # a backlog in small pieces
+                conn.send(("samples", self._arrays(items[i:i + BATCH_SAMPLES])))
             while conn.poll():
                 kind, payload = conn.recv()
                 if kind == "progress":
