@@ -103,6 +103,9 @@ class McapContents:
     does ("" for a finished one); ``cut_bytes``: bytes of its last, incomplete record
     (lost). ``damage``: chunks and records that failed their checks. ``warnings``:
     problems that lost no message (a damaged summary, rebuilt by ``sessions recover``).
+    ``chunk_bytes``/``chunk_raw_bytes``: the read chunks' compressed and uncompressed
+    sizes (their ratio is the compression); ``start_ns``/``end_ns``: the first and last
+    log time of the messages read (None: none).
     """
 
     path: Path
@@ -122,6 +125,10 @@ class McapContents:
     cut_bytes: int = 0
     damage: list[Damage] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    chunk_bytes: int = 0
+    chunk_raw_bytes: int = 0
+    start_ns: int | None = None
+    end_ns: int | None = None
 
     @property
     def data_lost(self) -> bool:
@@ -255,6 +262,11 @@ class _Reader:
             out.channels.setdefault(rec.id, rec)
         elif isinstance(rec, Message):
             out.counts[rec.channel_id] = out.counts.get(rec.channel_id, 0) + 1
+            t = rec.log_time
+            if out.start_ns is None or t < out.start_ns:
+                out.start_ns = t
+            if out.end_ns is None or t > out.end_ns:
+                out.end_ns = t
             if self.keeps(rec.channel_id):
                 out.messages.append(rec)
         elif isinstance(rec, Metadata):
@@ -307,6 +319,8 @@ class _Reader:
             self.take(rec)
         self.out.chunks += 1
         self.out.compression.add(chunk.compression)
+        self.out.chunk_bytes += len(chunk.data)
+        self.out.chunk_raw_bytes += chunk.uncompressed_size
 
     # -- a finished file, through its summary -------------------------------------------
     def read_indexed(self) -> bool:

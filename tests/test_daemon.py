@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -215,7 +216,7 @@ def test_ten_second_session_is_complete_valid_and_readable_by_foxglove_reader(da
     assert set(js["metadata"]) == {"session"} and js["attachments"] == ["calibration-blueprint.json"]
 
     info_text = daqd.ctl("sessions", "info", "latest").stdout
-    assert f"/lvdt/raw                {len(raw)} messages" in info_text
+    assert re.search(rf"^  /lvdt/raw +{len(raw)} msgs +(19\.9|20\.0)\d Hz  daq\.LvdtRaw$", info_text, re.M)
     assert "calibration-blueprint.json" in info_text
 
     # the CSV export reads back to the same samples as the MCAP session

@@ -13,7 +13,8 @@ from ..errors import CliError
 if TYPE_CHECKING:
     from ..config import DaemonConfig
 
-__all__ = ["positive_float", "config_of", "config_hint", "require_dir"]
+__all__ = ["positive_float", "config_of", "config_hint", "require_dir", "human_bytes",
+           "human_duration"]
 
 
 def positive_float(text: str) -> float:
@@ -59,3 +60,25 @@ def require_dir(path: Path, what: str, args: argparse.Namespace) -> Path:
     hint = ("given by --state-dir" if getattr(args, "state_dir", None)
             else config_hint(args))
     raise CliError(f"{what} {path} {state} ({hint})")
+
+
+def human_bytes(n: float | None) -> str:
+    """A size as people read it (decimal units, as ``mcap info`` and ``df -H``)."""
+    if n is None:
+        return "?"
+    for unit in ("B", "kB", "MB", "GB"):
+        if abs(n) < 1000:
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} TB"
+
+
+def human_duration(seconds: float) -> str:
+    """``42.3 s``, ``5m 00.1s``, ``2h 03m 04s``."""
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    m, s = divmod(seconds, 60)
+    if m < 60:
+        return f"{int(m)}m {s:04.1f}s"
+    h, m = divmod(int(m), 60)
+    return f"{h}h {m:02d}m {int(s):02d}s"

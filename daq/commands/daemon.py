@@ -17,7 +17,7 @@ from typing import Any
 
 from .. import colour
 from ..errors import CliError
-from . import config_hint, config_of, positive_float
+from . import config_hint, config_of, human_bytes, positive_float
 from .tail import cmd_tail
 
 __all__ = ["register"]
@@ -128,16 +128,6 @@ def _counters_line(counters: dict[str, int], moving: dict[str, Any]) -> str:
     return ", ".join(parts)
 
 
-def _bytes(n: float | None) -> str:
-    if n is None:
-        return "?"
-    for unit in ("B", "KB", "MB", "GB", "TB"):
-        if n < 1000 or unit == "TB":
-            return f"{n:.1f} {unit}" if unit != "B" else f"{n} B"
-        n /= 1000
-    return str(n)
-
-
 # -- commands -----------------------------------------------------------------------------
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -170,7 +160,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     job = job_line(st.get("calibration_job"))
     if job:
         lines.append(job)
-    lines.append(f"disk         {_bytes(st['disk']['free_bytes'])} free in {st['state_dir']}")
+    lines.append(f"disk         {human_bytes(st['disk']['free_bytes'])} free in {st['state_dir']}")
     print("\n".join(lines))
     return 0
 

@@ -13,8 +13,10 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .. import colour
 from ..errors import CliError
-from . import config_of, require_dir
+from ..schemas import iso_time
+from . import config_of, human_bytes, human_duration, require_dir
 
 if TYPE_CHECKING:
     from ..session import SessionInfo
@@ -88,6 +90,24 @@ def _find(args: argparse.Namespace) -> "tuple[Path, SessionInfo]":
         raise CliError(str(exc)) from None
 
 
+def _calibration(version: int | None) -> str:
+    return "blueprint" if version is None else f"v{version}"
+
+
+def _rate(n: int, span_s: float) -> float | None:
+    """Messages per second over the time they span: n - 1 intervals (a 20 Hz board's
+    samples give 20.00, whatever the recording's length)."""
+    return (n - 1) / span_s if n > 1 and span_s > 0 else None
+
+
+def _size(d: Path, s: "SessionInfo") -> int | None:
+    """Bytes of the session's files (None when one is missing)."""
+    try:
+        return sum((d / f).stat().st_size for f in s.files)
+    except OSError:
+        return None
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     from ..session import SessionError, list_sessions
     d = _sessions_dir(args)
@@ -96,66 +116,145 @@ def cmd_list(args: argparse.Namespace) -> int:
     except SessionError as exc:
         raise CliError(str(exc)) from None
     if args.json:
-        print(json.dumps([s.as_json(d) for s in sessions], indent=1))
+        print(json.dumps([{**s.as_json(d), "size_bytes": _size(d, s)} for s in sessions],
+                         indent=1))
         return 0
     if not sessions:
         print(f"no sessions in {d}")
         return 0
-    print(f"{'id':<20} {'name':<24} {'start (UTC)':<24} {'duration':>9} {'samples':>8} "
-          f"{'status':<10} files")
+    name_w = min(24, max(4, *(len(s.name) for s in sessions)))
+    print(f"{'id':<16}  {'name':<{name_w}}  {'start (UTC)':<19}  {'duration':>10}  "
+          f"{'samples':>8}  {'rate':>8}  {'size':>8}  parts  {'status':<10} calib.")
     for s in sessions:
-        j = s.as_json(d)
-        print(f"{s.id:<20} {s.name[:24]:<24} {j['start_time'] or '-':<24} "
-              f"{s.duration_s:8.1f}s {s.samples:>8} {s.status:<10} {len(s.files)}")
+        start = "-" if s.start_ns is None else iso_time(s.start_ns)[:19].replace("T", " ")
+        r = _rate(s.samples, s.duration_s)
+        rate = "-" if r is None else f"{r:.2f} Hz"
+        status = s.status if s.status in ("complete",) else colour.fault(s.status)
+        print(f"{s.id:<16}  {s.name[:name_w]:<{name_w}}  {start:<19}  "
+              f"{human_duration(s.duration_s):>10}  {s.samples:>8}  {rate:>8}  "
+              f"{human_bytes(_size(d, s)):>8}  {len(s.files):>5}  "
+              f"{status:<10} {_calibration(s.calibration_version)}")
     return 0
+
+
+def _part(f: str) -> dict[str, Any]:
+    """What one file of a session holds, every chunk checked (the JSON ``parts`` entry)."""
+    from ..mcapfile import McapFileError, read_mcap_file
+    part: dict[str, Any] = {"file": f}
+    try:
+        c = read_mcap_file(f, keep=lambda _cid: False)
+    except McapFileError as exc:
+        part["error"] = str(exc)
+        return part
+    part["channels"] = c.topic_counts()
+    part["schemas"] = {ch.topic: c.schemas[ch.schema_id].name
+                       for ch in c.channels.values() if ch.schema_id in c.schemas}
+    part["chunks"] = c.chunks
+    part["size_bytes"] = c.size
+    part["compression"] = sorted(x or "none" for x in c.compression)
+    part["chunk_bytes"] = c.chunk_bytes
+    part["chunk_raw_bytes"] = c.chunk_raw_bytes
+    part["start_ns"], part["end_ns"] = c.start_ns, c.end_ns
+    part["metadata"] = {m.name: dict(m.metadata) for m in c.metadata}
+    part["attachments"] = [a.name for a in c.attachments]
+    part["calibrations"] = [{"name": a.name, "log_time_ns": a.log_time}
+                            for a in c.attachments if a.name.startswith("calibration-")]
+    part["finished"] = c.finished
+    problems = [str(x) for x in c.damage] + c.warnings
+    if c.cut:
+        problems.append(f"not finished: {c.cut}; 'daqctl sessions recover {f}' makes "
+                        "it complete")
+    if problems:
+        part["problems"] = problems
+    return part
+
+
+def _totals(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """The session as ``mcap info`` sums a file: sizes, compression, per-topic counts and
+    rates over the time the messages span."""
+    ok = [p for p in parts if "error" not in p]
+    starts = [p["start_ns"] for p in ok if p["start_ns"] is not None]
+    ends = [p["end_ns"] for p in ok if p["end_ns"] is not None]
+    span_s = (max(ends) - min(starts)) / 1e9 if starts and ends else 0.0
+    topics: dict[str, dict[str, Any]] = {}
+    for p in ok:
+        for topic, n in p["channels"].items():
+            t = topics.setdefault(topic, {"messages": 0, "schema": p["schemas"].get(topic)})
+            t["messages"] += n
+    for t in topics.values():
+        r = _rate(t["messages"], span_s)
+        t["rate_hz"] = None if r is None else round(r, 3)
+    raw = sum(p["chunk_raw_bytes"] for p in ok)
+    packed = sum(p["chunk_bytes"] for p in ok)
+    return {"size_bytes": sum(p.get("size_bytes", 0) for p in ok),
+            "chunk_bytes": packed, "chunk_raw_bytes": raw,
+            "compression_ratio": round(raw / packed, 2) if packed else None,
+            "compression": sorted({c for p in ok for c in p["compression"]}),
+            "messages": sum(t["messages"] for t in topics.values()),
+            "message_span_s": round(span_s, 6), "topics": topics,
+            "calibrations": [c for p in ok for c in p["calibrations"]]}
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from ..mcapfile import McapFileError, read_mcap_file
-
     d, s = _find(args)
     out: dict[str, Any] = s.as_json(d)
-    parts = []
-    for f in out["files"]:
-        part: dict[str, Any] = {"file": f}
-        try:
-            c = read_mcap_file(f, keep=lambda _cid: False)
-        except McapFileError as exc:
-            part["error"] = str(exc)
-            parts.append(part)
-            continue
-        part["channels"] = c.topic_counts()
-        part["chunks"] = c.chunks
-        part["metadata"] = {m.name: dict(m.metadata) for m in c.metadata}
-        part["attachments"] = [a.name for a in c.attachments]
-        part["finished"] = c.finished
-        problems = [str(x) for x in c.damage] + c.warnings
-        if c.cut:
-            problems.append(f"not finished: {c.cut}; 'daqctl sessions recover {f}' makes "
-                            "it complete")
-        if problems:
-            part["problems"] = problems
-        parts.append(part)
+    parts = [_part(f) for f in out["files"]]
     out["parts"] = parts
+    out["totals"] = _totals(parts)
     if args.json:
         print(json.dumps(out, indent=1))
         return 0
-    print(f"session   {s.id}  ({s.name})\nstatus    {s.status}\n"
-          f"start     {out['start_time']}\nduration  {s.duration_s:.2f} s\n"
-          f"samples   {s.samples}  (writer-queue overflows {s.overflows})\n"
-          f"driver    {s.driver}\nrobot     {s.robot_id}  operator {s.operator or '-'}\n"
-          f"calib.    {'blueprint' if s.calibration_version is None else 'v%d' % s.calibration_version}")
-    for p in parts:
-        print(f"file      {p['file']}")
-        if "error" in p:
-            print(f"          {p['error']}")
-            continue
-        for topic, n in p["channels"].items():
-            print(f"          {topic:<24} {n} messages")
-        print(f"          {p['chunks']} chunks; attachments: {', '.join(p['attachments'])}")
-        for problem in p.get("problems", []):
-            print(f"          {problem}")
+    print("\n".join(_info_lines(s, out)))
     return 0
+
+
+def _info_lines(s: "SessionInfo", out: dict[str, Any]) -> list[str]:
+    tot = out["totals"]
+    status = s.status if s.status == "complete" else colour.fault(s.status)
+    ratio = (f"; chunks {human_bytes(tot['chunk_raw_bytes'])} in "
+             f"{human_bytes(tot['chunk_bytes'])} ({'/'.join(tot['compression'])}, ratio "
+             f"{tot['compression_ratio']:.1f}x)" if tot["compression_ratio"] else "")
+    r = _rate(s.samples, s.duration_s)
+    rate = "" if r is None else f" at {r:.2f} Hz"
+    changes: list[str] = []                  # each part attaches the one in force: once
+    for c in tot["calibrations"]:
+        label = c["name"].removeprefix("calibration-").removesuffix(".json")
+        if not changes or not changes[-1].startswith(label + " "):
+            changes.append(f"{label} from {iso_time(c['log_time_ns'])[11:23]}")
+    cals = ", ".join(changes)
+    lines = [
+        f"session      {s.id}  ({s.name})",
+        f"status       {status}",
+        f"files        {len(s.files)} part(s), {human_bytes(tot['size_bytes'])}{ratio}",
+        f"start        {out['start_time'] or '-'}",
+        f"end          {'-' if s.end_ns is None else iso_time(s.end_ns)}",
+        f"duration     {human_duration(s.duration_s)} ({s.duration_s:.3f} s)",
+        f"samples      {s.samples}{rate}; writer-queue overflows "
+        + (colour.fault(str(s.overflows)) if s.overflows else "0"),
+        f"driver       {s.driver}",
+        f"robot        {s.robot_id}, operator {s.operator or '-'}",
+        f"calibration  {_calibration(s.calibration_version)} at the start"
+        + (f" (attached: {cals})" if cals else ""),
+        f"messages     {tot['messages']} on {len(tot['topics'])} topics",
+    ]
+    width = max([24, *(len(t) for t in tot["topics"])])
+    for topic, t in tot["topics"].items():
+        rate_t = "-" if t["rate_hz"] is None else f"{t['rate_hz']:.2f} Hz"
+        lines.append(f"  {topic:<{width}} {t['messages']:>8} msgs  {rate_t:>9}  "
+                     f"{t['schema'] or '?'}")
+    for i, p in enumerate(out["parts"], 1):
+        lines.append(f"part {i}       {p['file']}")
+        if "error" in p:
+            lines.append("             " + colour.fault(p["error"]))
+            continue
+        span = ("" if p["start_ns"] is None else
+                f", {iso_time(p['start_ns'])[11:23]} to {iso_time(p['end_ns'])[11:23]}")
+        lines.append(f"             {human_bytes(p['size_bytes'])}, {p['chunks']} chunks, "
+                     f"{'complete' if p['finished'] else colour.fault('not finished')}{span}; "
+                     f"attachments: {', '.join(p['attachments']) or '-'}")
+        for problem in p.get("problems", []):
+            lines.append("             " + colour.fault(problem))
+    return lines
 
 
 def _export_source(args: argparse.Namespace) -> tuple[list[Path], str, str]:
