@@ -214,9 +214,12 @@ def test_list_shows_an_unreadable_version_and_fails(tmp_path, capsys, model):
     store.path(1).write_text("{oops")
     code, out, _ = run(capsys, "calib", "list", "--state-dir", tmp_path)
     lines = out.splitlines()
-    assert code == 1 and len(lines) == 2
-    assert lines[0].startswith(f"  v1    unreadable: {store.path(1)}: not valid JSON")
-    assert lines[1].startswith("* v2 ")
+    assert code == 1 and len(lines) == 3
+    assert lines[0].split() == ["VERSION", "CREATED", "METHOD", "SOURCE", "PARENT", "OFFSETS",
+                                "CHANGED"]
+    assert lines[1].split()[:3] == ["v1", "refused:", f"{store.path(1)}:"]
+    assert "not valid JSON" in lines[1]
+    assert lines[2].startswith("*  v2 ") and lines[2].split()[-2:] == ["v1", "?"]
     code, out, _ = run(capsys, "calib", "list", "--state-dir", tmp_path, "--json")
     doc = json.loads(out)
     assert code == 1 and "error" in doc["versions"][0] and doc["active"] == 2

@@ -1,38 +1,50 @@
-"""daqctl ``calib show|list|activate|identifiability``: the calibration store, read offline.
+"""daqctl ``calib show|list|diff|activate|rollback|report|identifiability``: the store.
 
 These read ``state_dir/calibrations`` (:mod:`calib.store`) without the daemon; a
-change of the active version is sent to a running daemon as ``reload``. A version
-is given as ``2`` or ``v2``. ``identifiability`` asks how well a session would
-determine a parameter set, from the starting point ``recalibrate`` would use.
+change of the active version (``activate``, ``rollback``) is sent to a running
+daemon as ``reload``, and what it answered is printed. A version is given as ``2``
+or ``v2``. ``diff`` compares two versions parameter by parameter against their
+combined 1-sigma; ``report`` draws a version's plots (:mod:`daq.report`, the
+``[report]`` extra). ``identifiability`` asks how well a session would determine a
+parameter set, from the starting point ``recalibrate`` would use.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from ..errors import CliError
 from .calibration import (_add_source_args, _add_state_dir, _notify_daemon, _param_names,
                           _poses_arg, _read_checked, _Start, _store, _store_call, _warn)
 
-__all__ = ["register", "version_arg"]
+if TYPE_CHECKING:
+    from calib.store import CalibrationRecord, CalibrationStore
+
+__all__ = ["register", "version_arg", "diff", "MOVED_SIGMA"]
+
+#: A parameter moved between two versions when the change exceeds this many combined
+#: standard deviations (``sqrt(sigma_a**2 + sigma_b**2)``; fixed parameters count 0).
+MOVED_SIGMA = 3.0
 
 
 def version_arg(text: str) -> int:
     """An argparse type: a calibration version, ``2`` or ``v2`` (as ``calib list`` shows it)."""
-    digits = text[1:] if text[:1] in ("v", "V") else text
-    if not digits.isdigit() or int(digits) < 1:
-        raise argparse.ArgumentTypeError(
-            f"expected a version such as 2 or v2, got {text!r}")
-    return int(digits)
+    from calib.store import parse_version
+    try:
+        return parse_version(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     """Add ``calib`` to ``daqctl``."""
-    c = sub.add_parser("calib", help="show, list or activate calibration versions",
-                       description="Inspect the calibration store and the identifiability "
-                                   "of a parameter set.")
+    c = sub.add_parser("calib", help="show, list, compare, activate or roll back calibrations",
+                       description="Inspect the calibration store, switch its active version, "
+                                   "and check the identifiability of a parameter set.")
     csub = c.add_subparsers(dest="calib_command", metavar="SUBCOMMAND", required=True)
     show = csub.add_parser("show", help="print a version (default: the active one)")
     show.add_argument("version", nargs="?", type=version_arg, metavar="VERSION")
@@ -45,10 +57,41 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     ls.add_argument("--json", action="store_true", help="print JSON")
     ls.set_defaults(func=cmd_list)
 
-    act = csub.add_parser("activate", help="make VERSION the active calibration (rollback)")
+    df = csub.add_parser(
+        "diff", help="compare two versions parameter by parameter",
+        description="Every parameter of A and B, the change and its combined 1-sigma; "
+                    f"changes above {MOVED_SIGMA:g} combined sigma are marked; and both "
+                    "versions' provenance.")
+    df.add_argument("a", type=version_arg, metavar="A")
+    df.add_argument("b", type=version_arg, metavar="B")
+    _add_state_dir(df)
+    df.add_argument("--json", action="store_true", help="print JSON")
+    df.set_defaults(func=cmd_diff)
+
+    act = csub.add_parser("activate", help="make VERSION the active calibration")
     act.add_argument("version", type=version_arg, metavar="VERSION")
     _add_state_dir(act)
     act.set_defaults(func=cmd_activate)
+
+    rb = csub.add_parser("rollback", help="make the active version's parent active again",
+                         description="Point 'active' at the parent of the active version "
+                                     "(the one active when it was fitted); no file is "
+                                     "deleted, and a running daemon is told to reload.")
+    _add_state_dir(rb)
+    rb.set_defaults(func=cmd_rollback)
+
+    rp = csub.add_parser(
+        "report", help="plots and a summary of a version (needs the [report] extra)",
+        description="PNG plots and a Markdown summary: residuals per LVDT before (the "
+                    "parent) and after, residuals over time, the poses over the tilt/swivel "
+                    "workspace, parameter changes against the parent with error bars, the "
+                    "correlation matrix and a held-out check (80 %% fitted, 20 %% tested).")
+    rp.add_argument("version", type=version_arg, metavar="VERSION")
+    rp.add_argument("--out", required=True, metavar="DIR", help="directory to write into")
+    rp.add_argument("--model", metavar="TOML",
+                    help="model file (default: [robot] model of --config, else the blueprint)")
+    _add_state_dir(rp)
+    rp.set_defaults(func=cmd_report)
 
     ident = csub.add_parser(
         "identifiability", help="how well a session determines a parameter set",
@@ -62,7 +105,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     ident.set_defaults(func=cmd_identifiability)
 
 
-# -- calib show / list / activate ----------------------------------------------------
+# -- calib show ----------------------------------------------------------------------
 
 def cmd_show(args: argparse.Namespace) -> int:
     store = _store(args)
@@ -78,18 +121,33 @@ def cmd_show(args: argparse.Namespace) -> int:
     active = _store_call(store.active_version)
     fit = rec.fit or {}
     out = [f"calibration v{rec.version}" + (" (active)" if active == rec.version else "")
-           + f", created {rec.created}" + (f", previous v{rec.previous}" if rec.previous
-                                           else ""),
-           f"  model: {rec.model_source}", f"  data: {rec.data_source}"]
+           + f", created {rec.created}" + (f", parent v{rec.previous}" if rec.previous
+                                           else ", first calibration"),
+           f"  by: {rec.user or '?'} on {rec.host or '?'}, {rec.software_version or '?'}",
+           f"  model: {rec.model_source}" + (f" (sha256 {rec.model_sha256[:12]})"
+                                             if rec.model_sha256 else ""),
+           f"  data: {_source(rec)}"]
+    for f in rec.data_files:
+        out.append(f"    {f.get('file')} (sha256 {str(f.get('sha256'))[:12]}, "
+                   f"{f.get('bytes')} bytes)")
+    if rec.samples_used:
+        out.append(f"  samples used: {rec.samples_used.get('count')}")
     if fit:
-        out.append(f"  fit: {fit.get('method')}, {fit.get('poses_used')} poses, residual RMS "
+        out.append(f"  fit: {fit.get('method')}, loss {fit.get('loss', 'linear')}, "
+                   f"{fit.get('poses_used')} poses, residual RMS "
                    f"{_num(fit.get('residual_rms_mm'))} mm, sigma_min "
                    f"{_num(fit.get('sigma_min'))}, condition {_num(fit.get('condition'))}")
+    if rec.replaced_lvdt:
+        out.append(f"  replaced LVDT: {rec.replaced_lvdt}")
+    if rec.forced_gates:
+        out.append(f"  gates overridden with --force: {', '.join(rec.forced_gates)}")
     for n, v in rec.parameters.items():
         s = rec.std.get(n)
         mark = f" +- {s:.4f}" if s is not None else ""
-        out.append(f"  {n:<5} {v:10.4f}{mark}")
+        src = f"  ({rec.gains[n]})" if n in rec.gains else ""
+        out.append(f"  {n:<5} {v:10.4f}{mark}{src}")
     out += [f"  note: {n}" for n in rec.notes]
+    out.append(f"  sha256: {rec.sha256}")
     print("\n".join(out))
     return 0
 
@@ -98,40 +156,155 @@ def _num(v: Any) -> str:
     return f"{v:.4g}" if isinstance(v, (int, float)) else "?"
 
 
+def _source(rec: "CalibrationRecord") -> str:
+    """Where a version's data came from, short: the session id, else the file name(s)."""
+    if rec.session_id:
+        return f"session {rec.session_id}"
+    if rec.data_files:
+        return ",".join(Path(str(f.get("file"))).name for f in rec.data_files)
+    return Path(rec.data_source).name if rec.data_source else "-"
+
+
+# -- calib list ----------------------------------------------------------------------
+
+def _changed_offsets(rec: "CalibrationRecord", parent: "CalibrationRecord | None"
+                     ) -> dict[str, float]:
+    """Offsets that moved against the parent by more than :data:`MOVED_SIGMA`."""
+    from calib.model import OFFSETS
+    if parent is None:
+        return {}
+    return {r["name"]: r["change"] for r in diff(parent, rec)
+            if r["name"] in OFFSETS and r["moved"]}
+
+
 def cmd_list(args: argparse.Namespace) -> int:
-    """Every version; an unreadable one is listed with its error (exit code 1)."""
+    """Every version with a header row; a refused one is listed with its error (exit 1)."""
     from calib.store import StoreError
     store = _store(args)
     versions = _store_call(store.versions)
     active = _store_call(store.active_version)
+    records: dict[int, CalibrationRecord] = {}
     rows: list[dict[str, Any]] = []
     for v in versions:
         try:
-            rec = store.get(v)
+            rec = records[v] = store.get(v)
         except StoreError as exc:
             rows.append({"version": v, "active": v == active, "error": str(exc)})
             continue
         fit = rec.fit or {}
+        parent = records.get(rec.previous) if rec.previous else None
         rows.append({"version": v, "active": v == active, "created": rec.created,
-                     "identified": list(rec.identified), "method": fit.get("method"),
+                     "method": fit.get("method"), "loss": fit.get("loss"),
+                     "source": _source(rec), "parent": rec.previous,
+                     "changed_offsets": (None if rec.previous and parent is None
+                                         else _changed_offsets(rec, parent)),
+                     "identified": list(rec.identified),
                      "residual_rms_mm": fit.get("residual_rms_mm"),
-                     "data_source": rec.data_source})
+                     "data_source": rec.data_source, "session_id": rec.session_id})
     code = 1 if any("error" in r for r in rows) else 0
     if args.json:
         print(json.dumps({"active": active, "versions": rows}, indent=2))
         return code
     if not rows:
         print(f"no calibrations in {store.dir}")
+        return code
+    table = [["", "VERSION", "CREATED", "METHOD", "SOURCE", "PARENT", "OFFSETS CHANGED"]]
     for r in rows:
-        mark = "*" if r["active"] else " "
+        mark = "*" if r["active"] else ""
         if "error" in r:
-            print(f"{mark} v{r['version']:<4} unreadable: {r['error']}")
+            table.append([mark, f"v{r['version']}", "refused: " + r["error"]])
             continue
-        print(f"{mark} v{r['version']:<4} {r['created']}  "
-              f"{r['method'] or '-':<5} rms {_num(r['residual_rms_mm'])} mm  "
-              f"{','.join(r['identified'])}  {r['data_source'] or ''}")
+        changed = r["changed_offsets"]
+        text = ("?" if changed is None else "(first)" if r["parent"] is None else
+                " ".join(f"{n} {d:+.3f}" for n, d in changed.items()) or "none")
+        table.append([mark, f"v{r['version']}", r["created"], r["method"] or "-",
+                      r["source"], f"v{r['parent']}" if r["parent"] else "-", text])
+    print(_columns(table))
     return code
 
+
+def _columns(table: list[list[str]]) -> str:
+    """Rows as left-aligned columns; a refused version's message runs over the rest."""
+    refused = [row[2].startswith("refused: ") for row in table]
+    widths = [max(len(row[i]) for row, bad in zip(table, refused) if not bad or i < 2)
+              for i in range(len(table[0]))]
+    lines = []
+    for row, bad in zip(table, refused):
+        cells = row[:3] if bad else row
+        lines.append("  ".join(f"{c:<{w}}" for c, w in zip(cells, widths)).rstrip())
+    return "\n".join(lines)
+
+
+# -- calib diff ----------------------------------------------------------------------
+
+def diff(a: "CalibrationRecord", b: "CalibrationRecord") -> list[dict[str, Any]]:
+    """Every parameter of ``a`` and ``b``: both values, the change ``b - a``, its combined
+    1-sigma (``sqrt(sa**2 + sb**2)``, a fixed parameter's sigma taken as 0, the two fits
+    taken as independent), ``z`` = change / combined sigma, and ``moved``: the change
+    exceeds :data:`MOVED_SIGMA` combined sigma (or a fixed-in-both parameter changed)."""
+    from calib.model import PARAMETER_NAMES
+    out = []
+    for n in PARAMETER_NAMES:
+        va, vb = a.parameters.get(n), b.parameters.get(n)
+        if va is None or vb is None:
+            continue
+        sa, sb = a.std.get(n), b.std.get(n)
+        combined = math.hypot(sa or 0.0, sb or 0.0)
+        change = vb - va
+        z = change / combined if combined > 0 else None
+        moved = abs(z) > MOVED_SIGMA if z is not None else abs(change) > 1e-9
+        out.append({"name": n, "a": va, "b": vb, "change": change, "std_a": sa, "std_b": sb,
+                    "sigma_combined": combined if combined > 0 else None, "z": z,
+                    "moved": moved})
+    return out
+
+
+def _provenance(rec: "CalibrationRecord") -> dict[str, Any]:
+    fit = rec.fit or {}
+    return {"version": rec.version, "created": rec.created, "parent": rec.previous,
+            "host": rec.host, "user": rec.user, "software_version": rec.software_version,
+            "model_source": rec.model_source, "model_sha256": rec.model_sha256,
+            "method": fit.get("method"), "loss": fit.get("loss"),
+            "identified": list(rec.identified), "residual_rms_mm": fit.get("residual_rms_mm"),
+            "samples_used": (rec.samples_used or {}).get("count"),
+            "data_source": rec.data_source, "data_files": list(rec.data_files),
+            "session_id": rec.session_id, "replaced_lvdt": rec.replaced_lvdt,
+            "forced_gates": list(rec.forced_gates), "notes": list(rec.notes),
+            "sha256": rec.sha256}
+
+
+def cmd_diff(args: argparse.Namespace) -> int:
+    store = _store(args)
+    a, b = _store_call(store.get, args.a), _store_call(store.get, args.b)
+    rows = diff(a, b)
+    moved = [r["name"] for r in rows if r["moved"]]
+    if args.json:
+        print(json.dumps({"a": _provenance(a), "b": _provenance(b), "moved_sigma": MOVED_SIGMA,
+                          "parameters": rows, "moved": moved}, indent=2))
+        return 0
+    out = []
+    for tag, rec in (("A", a), ("B", b)):
+        p = _provenance(rec)
+        out.append(f"{tag}: v{rec.version}, {rec.created}, {p['method'] or '-'} "
+                   f"(loss {p['loss'] or '-'}), from {_source(rec)}, parent "
+                   f"{'v' + str(rec.previous) if rec.previous else '-'}, by {rec.user or '?'} "
+                   f"on {rec.host or '?'}, {rec.software_version or '?'}, residual RMS "
+                   f"{_num(p['residual_rms_mm'])} mm"
+                   + (f", replaced LVDT {rec.replaced_lvdt}" if rec.replaced_lvdt else "")
+                   + (f", forced {','.join(rec.forced_gates)}" if rec.forced_gates else ""))
+    out.append(f"{'':2}{'param':<6}{'A':>11}{'B':>11}{'change':>11}{'sigma':>9}{'z':>8}")
+    for r in rows:
+        sig = f"{r['sigma_combined']:.4f}" if r["sigma_combined"] else "fixed"
+        z = f"{r['z']:+.1f}" if r["z"] is not None else ""
+        out.append(f"{'!' if r['moved'] else ' '} {r['name']:<6}{r['a']:11.4f}{r['b']:11.4f}"
+                   f"{r['change']:+11.4f}{sig:>9}{z:>8}")
+    out.append(f"moved (> {MOVED_SIGMA:g} combined sigma, marked !): "
+               + (", ".join(moved) or "none"))
+    print("\n".join(out))
+    return 0
+
+
+# -- calib activate / rollback -------------------------------------------------------
 
 def cmd_activate(args: argparse.Namespace) -> int:
     """Point ``active`` at a version; also the repair for a damaged pointer."""
@@ -146,6 +319,32 @@ def cmd_activate(args: argparse.Namespace) -> int:
     reloaded = _notify_daemon(args, store.state_dir, rec.version)
     print(f"active calibration: v{rec.version} (was {was})"
           + (f"; {reloaded}" if reloaded else ""))
+    return 0
+
+
+def cmd_rollback(args: argparse.Namespace) -> int:
+    """The active version's parent becomes active: a new pointer, nothing deleted."""
+    store = _store(args)
+    was, now = _store_call(store.rollback)
+    reloaded = _notify_daemon(args, store.state_dir, now.version)
+    print(f"active calibration: v{now.version} (rolled back from v{was.version}, its "
+          "parent; no version deleted)" + (f"; {reloaded}" if reloaded else ""))
+    return 0
+
+
+# -- calib report --------------------------------------------------------------------
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from ..report import ReportError, report_version
+    store: CalibrationStore = _store(args)
+    rec = _store_call(store.get, args.version)
+    parent = _store_call(store.get, rec.previous) if rec.previous else None
+    from .calibration import _base_model
+    try:
+        written = report_version(rec, parent, _base_model(args), Path(args.out))
+    except ReportError as exc:
+        raise CliError(str(exc)) from None
+    print(f"report of v{rec.version} written to {written}")
     return 0
 
 
