@@ -60,6 +60,7 @@ from .config import ConfigError, DaemonConfig, load_config
 from .control import ControlError, ControlServer
 from .diagnosis import CounterWatch, Problem, problems
 from .errors import DaqError
+from .health import DriftWatch
 from .journal import setup_logging
 from .livestream import LiveStream
 from .metrics import MetricsWriter, render
@@ -155,6 +156,7 @@ class Daemon:
         self.control: ControlServer | None = None
         self.loop: AcquisitionLoop | None = None
         self.recorder: Recorder | None = None
+        self.health: DriftWatch | None = None
         self.stream = LiveStream()             # subscribers: the Foxglove bridge
         self.metrics: MetricsWriter | None = None
         self.jobs: CalibrationJobs | None = None
@@ -260,6 +262,9 @@ class Daemon:
                                     state_dir=paths.state_dir, reload=self.reload_calibration,
                                     model_source=self.base_model.source,
                                     rate_hz=driver.rate_hz)
+        self.health = DriftWatch(self.loop.event)
+        self.loop.add_listener(self.health)
+        self.health.start()
         self.recorder.start_thread()
         self.loop.start()
         c = cfg.control
@@ -355,6 +360,8 @@ class Daemon:
         if self.loop is not None and not self.loop.stop():
             log.warning("the acquisition loop did not end after the driver was closed; "
                         "finishing the session anyway")
+        if self.health is not None:
+            self.health.stop()
         if self.recorder is not None:
             info = self.recorder.shutdown()
             if info is not None:
@@ -511,6 +518,7 @@ class Daemon:
             "problems": [p.message for p in problems(moved)],
             "calibration": {"version": cal.version, "label": cal.label, "source": cal.source,
                             "problem": self.calibration_problem},
+            "calibration_health": self.health.status() if self.health else None,
             "recording": rec, "disk": disk, "live_stream": self.stream.status(),
             "calibration_job": self.jobs.status() if self.jobs else None,
             "state_dir": str(self.config.paths.state_dir),

@@ -146,6 +146,9 @@ def cmd_status(args: argparse.Namespace) -> int:
     ]
     if st["calibration"].get("problem"):
         lines.append(f"  refused    {st['calibration']['problem']}")
+    health = st.get("calibration_health")
+    if health:
+        lines.append(f"cal. health  {health['status']}: {health['message']}")
     if rec["recording"]:
         lines.append(f"recording    {rec['id']} ({rec['name']}): {rec['samples']} samples, "
                      f"{rec['duration_s']:.1f} s" + (f" of {rec['limit_s']:g} s"
