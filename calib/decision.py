@@ -31,8 +31,11 @@ The gates, in the order they run (``docs/calibration.md`` explains each refusal)
     deviations are scaled, with a note).
 ``agreement``
     The fitted model leaves the four LVDTs disagreeing on the samples (any method).
+``moved``
+    With ``replaced=N``, another LVDT's offset moved (:data:`UNMOVED_MM`).
 ``replaced``
-    ``replaced=N`` without a bench gain for N and data that do not identify its gain.
+    A replaced LVDT (``replaced=N``, or one whose offset moved by more than
+    :data:`MOVED_MM`) without a bench gain, and data that do not identify its gain.
 ``sigma``
     A fitted parameter's 1-sigma above its limit (:class:`SigmaLimits`): an honest
     but useless result must not replace a good one.
@@ -46,14 +49,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Collection, Iterable, Mapping
+from typing import Any, Collection, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from .estimate import fit as _fit
 from .model import GAINS, GROUPS, OFFSETS, PARAMETER_NAMES, ShoulderModel, parse_param_list
 from .quality import Consistency, QualityReport, check_consistency, check_samples
-from .diagnostics import Chi2Test, Diagnostics, SensorTest
+from .diagnostics import Chi2Test, Diagnostics, SensorTest, Starts
 from .result import CalibResult
 
 __all__ = ["GATES", "FORCEABLE", "MAX_CONDITION", "MAX_DISAGREEMENT_SIGMA", "MAX_FLAGGED",
@@ -62,7 +65,7 @@ __all__ = ["GATES", "FORCEABLE", "MAX_CONDITION", "MAX_DISAGREEMENT_SIGMA", "MAX
 
 #: Every gate, in the order they run (see the module docstring).
 GATES = ("data", "gain", "fit", "condition", "starts", "sensor", "chi2", "agreement",
-         "replaced", "sigma")
+         "moved", "replaced", "sigma")
 #: The gates ``force`` may override: not bad data, not a fit with no result.
 FORCEABLE = tuple(g for g in GATES if g not in ("data", "fit"))
 
@@ -82,6 +85,18 @@ MIN_GLITCHES = 3
 #: reduced chi-square (residuals twice the model's noise); below it the board is taken
 #: to be noisier than the model says and the deviations are scaled.
 MAX_REDUCED_CHI2 = MAX_DISAGREEMENT_SIGMA ** 2
+#: One offset that moved by more than this (and :data:`MOVED_SIGMA`) from the start
+#: while the others stayed belongs to a replaced or remounted LVDT, whose gain is then
+#: not known: it is fitted too, as with ``replaced``. A new LVDT's gain differs from the
+#: old one's by up to a per cent, and 0.5 % moves its offset by several sigma
+#: (docs/calibration.md). Several offsets moving at once is a first calibration from
+#: the blueprint or a reassembly: the model's gains are kept (the per-sensor tests
+#: still watch them).
+MOVED_MM = 0.25
+MOVED_SIGMA = 5.0
+#: With ``replaced=N`` the other offsets check that nothing else moved: one that moved
+#: by more than this (and :data:`MOVED_SIGMA`) is refused.
+UNMOVED_MM = 0.25
 #: A bench gain further than this (relative) from the starting model's is refused:
 #: LVDTs of one type differ by a per cent or two, a slipped decimal point by 900 %.
 MAX_GAIN_CHANGE = 0.05
@@ -313,26 +328,61 @@ def _noise_scale(result: CalibResult) -> tuple[float, str | None]:
         "model file to the board's noise)")
 
 
+def _lvdt_of(name: str) -> int | None:
+    """The LVDT an offset or gain belongs to (None for the geometry)."""
+    return int(name[-1]) if name in OFFSETS or name in GAINS else None
+
+
+def _weakest(result: CalibResult) -> str | None:
+    """The parameter with the largest share of the weakest direction, if known."""
+    ident = result.diagnostics.identifiability
+    if ident is None or not ident.weakest_direction:
+        return None
+    weakest = ident.weakest_direction
+    return max(weakest, key=lambda n: abs(weakest[n]))
+
+
+def _widest_rival(result: CalibResult, starts: Starts) -> tuple[str, float]:
+    """The parameter that differs most (in sigma) between the result and a rival
+    optimum, and its value there."""
+    best: tuple[float, str, float] = (-1.0, result.names[0], math.nan)
+    for o in starts.outcomes:
+        if not o.ambiguous:
+            continue
+        for n, s in zip(result.names, result.std):
+            z = abs(o.x[n] - float(result.model.values[n])) / max(float(s), 1e-12)
+            if z > best[0]:
+                best = (z, n, o.x[n])
+    return best[1], best[2]
+
+
 def _fit_gates(result: CalibResult, consistency: Consistency, std: np.ndarray, *,
-               max_condition: float, max_sigma: SigmaLimits, replaced: int | None,
-               gains: Mapping[str, float] | None) -> list[Refusal]:
+               max_condition: float, max_sigma: SigmaLimits, replaced: Sequence[int],
+               unmoved: Sequence[tuple[str, float, float]]) -> list[Refusal]:
     """Every post-fit gate that refuses, in :data:`GATES` order."""
     out: list[Refusal] = []
     numbers = _numbers(result)
     if not result.condition <= max_condition:
+        weak = _weakest(result)
         out.append(Refusal(
             "condition", f"fit refused: ill-conditioned: condition number "
             f"{result.condition:.4g} above the limit {max_condition:g} (sigma_min "
-            f"{result.sigma_min:.3g}); these data cannot separate the parameters (see "
-            "daqctl calib identifiability)",
+            f"{result.sigma_min:.3g}); these data cannot separate the parameters"
+            + (f", {weak} least of all" if weak else "")
+            + " (see daqctl calib identifiability)", lvdt=_lvdt_of(weak) if weak else None,
+            gain=weak if weak in GAINS else None,
             values={"condition": result.condition, "limit": max_condition}))
     starts = result.diagnostics.starts
     if starts is not None and starts.disagree:
+        name, other = _widest_rival(result, starts)
+        here = float(result.model.values[name])
         out.append(Refusal(
             "starts", f"fit refused: the starts reached {starts.optima} different optima "
-            "that the data cannot tell apart (likelihood ratio below the 99.9 % point): "
-            f"more motion, or fewer parameters; {numbers}",
-            values={"optima": starts.optima}))
+            f"that the data cannot tell apart (likelihood ratio below the 99.9 % point): "
+            f"{name} = {here:.3f} at one, {other:.3f} at another; more motion through the "
+            f"workspace, or fewer parameters; {numbers}",
+            lvdt=_lvdt_of(name), gain=name if name in GAINS else None,
+            values={"optima": starts.optima, name: here, f"{name}_other": other}))
     hint, test = _suspect(result)
     lvdt = test.lvdt if test is not None else None
     gain = f"S{lvdt}" if test is not None and test.effect == "gain" else None
@@ -367,18 +417,26 @@ def _fit_gates(result: CalibResult, consistency: Consistency, std: np.ndarray, *
             values={"rms_sigma": c.rms_sigma, "flagged": c.flagged,
                     "limit_sigma": MAX_DISAGREEMENT_SIGMA, "limit_flagged": MAX_FLAGGED}))
     values = result.model.values
-    if replaced is not None:
-        g = GAINS[replaced - 1]
-        if g in result.names and g not in (gains or {}):
-            s = float(std[result.names.index(g)])
-            lim = max_sigma.limit(g, float(values[g]))
-            if not s <= lim:
-                out.append(Refusal(
-                    "replaced", f"fit refused: LVDT {replaced} was replaced and these data "
-                    f"do not identify its gain: {g} = {values[g]:.4f} +- {s:.4f} mm/V "
-                    f"({100 * s / values[g]:.2f} %, limit {max_sigma.describe(g)}): measure "
-                    f"it on the bench and give --gains {g}=VALUE", lvdt=replaced, gain=g,
-                    values={"std": s, "limit": lim}))
+    for name, change, z in unmoved:
+        out.append(Refusal(
+            "moved", f"fit refused: {name} moved by {change:+.3f} mm ({abs(z):.1f} sigma) "
+            f"although only LVDT {', '.join(map(str, replaced))} was replaced (limit "
+            f"{UNMOVED_MM:g} mm): LVDT {name[-1]} slipped or was disturbed; check its "
+            f"mounting; {numbers}", lvdt=int(name[-1]),
+            values={"change_mm": change, "z": z, "limit_mm": UNMOVED_MM}))
+    for lvdt_n in replaced:
+        g = GAINS[lvdt_n - 1]
+        if g not in result.names:
+            continue
+        g_std = float(std[result.names.index(g)])
+        lim = max_sigma.limit(g, float(values[g]))
+        if not g_std <= lim:
+            out.append(Refusal(
+                "replaced", f"fit refused: LVDT {lvdt_n} was replaced and these data do not "
+                f"identify its gain: {g} = {values[g]:.4f} +- {g_std:.4f} mm/V "
+                f"({100 * g_std / values[g]:.2f} %, limit {max_sigma.describe(g)}): measure "
+                f"it on the bench and give --gains {g}=VALUE (or move more); {numbers}",
+                lvdt=lvdt_n, gain=g, values={"std": g_std, "limit": lim}))
     over = [(n, float(s), max_sigma.limit(n, float(values[n])))
             for n, s in zip(result.names, std)]
     over = [o for o in over if not o[1] <= o[2]]
@@ -387,7 +445,7 @@ def _fit_gates(result: CalibResult, consistency: Consistency, std: np.ndarray, *
         text = ", ".join(f"{n} +- {s:.3g} {'mm/V' if n in GAINS else 'mm'} (limit "
                          f"{max_sigma.describe(n)})" for n, s, _ in over)
         n = worst[0]
-        lv = int(n[-1]) if n in OFFSETS or n in GAINS else None
+        lv = _lvdt_of(n)
         out.append(Refusal(
             "sigma", f"fit refused: too uncertain to replace a calibration: {text}; more "
             f"motion through the workspace (or fewer parameters) would narrow it; {numbers}",
@@ -417,6 +475,38 @@ def _as_rows(diag: Diagnostics, usable: np.ndarray) -> Diagnostics:
         flagged = dataclasses.replace(flagged, samples=tuple(
             int(i) for i in fitted_rows[np.asarray(flagged.samples, dtype=int)]))
     return dataclasses.replace(diag, poses=poses, excluded_indices=excluded, flagged=flagged)
+
+
+def _fit_once(usable: np.ndarray, model: ShoulderModel, names: tuple[str, ...],
+              quality: QualityReport, method: str, poses: None | str | int, loss: str,
+              max_condition: float) -> CalibResult | Refusal:
+    """One fit, or the ``fit`` gate's refusal (not converged, no finite deviation)."""
+    result = _fit(usable, model, names, method=method, poses=poses, loss=loss)
+    result.diagnostics = _as_rows(result.diagnostics, quality.usable)
+    if not result.success:
+        why = (f"ill-conditioned: condition number {result.condition:.4g} above the limit "
+               f"{max_condition:g}; these data cannot separate the parameters (see daqctl "
+               "calib identifiability)" if not result.condition <= max_condition else
+               result.message)
+        return Refusal("fit", f"fit failed ({result.fit_dict()['status']}): {why}; "
+                       f"{_numbers(result)}", values={"condition": result.condition})
+    bad = [n for n, s in zip(result.names, result.std) if not math.isfinite(float(s))]
+    if bad:
+        return Refusal("fit", f"fit refused: no finite standard deviation for "
+                       f"{', '.join(bad)}; {_numbers(result)}")
+    return result
+
+
+def _gain_of(offset: str) -> str:
+    """``"d03"`` -> ``"S3"``."""
+    return GAINS[OFFSETS.index(offset)]
+
+
+def _moves(result: CalibResult, start: ShoulderModel) -> list[tuple[str, float, float]]:
+    """``(offset, change from the start in mm, change in sigma)`` of each fitted offset."""
+    return [(n, float(result.model.values[n] - start.values[n]),
+             float((result.model.values[n] - start.values[n]) / s))
+            for n, s in zip(result.names, result.std) if n in OFFSETS]
 
 
 def recalibrate(counts: Any, start: ShoulderModel, params: str | Iterable[str], *,
@@ -508,29 +598,43 @@ def recalibrate(counts: Any, start: ShoulderModel, params: str | Iterable[str], 
                              f"(need at least {quality.poses_required})")
     if loss is None:
         loss = "soft_l1" if method == "ml" else "linear"
-    result = _fit(usable, model, names, method=method, poses=poses, loss=loss)
-    result.diagnostics = _as_rows(result.diagnostics, quality.usable)
+    attempt = _fit_once(usable, model, names, quality, method, poses, loss, max_condition)
+    replaced_lvdts = [replaced] if replaced is not None else []
+    unmoved: list[tuple[str, float, float]] = []
+    taken: list[str] = []           # the note that an LVDT was taken as replaced
+    if isinstance(attempt, CalibResult):
+        moves = _moves(attempt, model)
+        if replaced is None:
+            remounted = [(n, ch) for n, ch, z in moves
+                       if abs(ch) > MOVED_MM and abs(z) > MOVED_SIGMA
+                       and _gain_of(n) not in names and _gain_of(n) not in (gains or {})]
+            if len(remounted) == 1:
+                replaced_lvdts = [int(n[-1]) for n, _ in remounted]
+                names = tuple(sorted(set(names) | {_gain_of(n) for n, _ in remounted},
+                                     key=PARAMETER_NAMES.index))
+                which = ", ".join(str(i) for i in replaced_lvdts)
+                taken.append(
+                    "; ".join(f"{n} moved by {ch:+.2f} mm" for n, ch in remounted)
+                    + f": LVDT {which} taken as replaced, so "
+                    + ("its gain was" if len(remounted) == 1 else "their gains were")
+                    + " fitted too (--gains holds a bench gain instead)")
+                attempt = _fit_once(usable, model, names, quality, method, poses, loss,
+                                    max_condition)
+        else:
+            unmoved = [(n, ch, z) for n, ch, z in moves if n != OFFSETS[replaced - 1]
+                       and abs(ch) > UNMOVED_MM and abs(z) > MOVED_SIGMA]
+    if isinstance(attempt, Refusal):
+        return dataclasses.replace(base, refusal=attempt, start=model)
+    result = attempt
     base = dataclasses.replace(base, result=result)
-    if not result.success:
-        why = (f"ill-conditioned: condition number {result.condition:.4g} above the limit "
-               f"{max_condition:g}; these data cannot separate the parameters (see daqctl "
-               "calib identifiability)" if not result.condition <= max_condition else
-               result.message)
-        return dataclasses.replace(base, refusal=Refusal(
-            "fit", f"fit failed ({result.fit_dict()['status']}): {why}; {_numbers(result)}",
-            values={"condition": result.condition}))
-    bad = [n for n, s in zip(result.names, result.std) if not math.isfinite(float(s))]
-    if bad:
-        return dataclasses.replace(base, refusal=Refusal(
-            "fit", f"fit refused: no finite standard deviation for {', '.join(bad)}; "
-            f"{_numbers(result)}"))
 
     consistency = check_consistency(usable, result.model)
     factor, noisy = _noise_scale(result)
     std = result.std * factor
     noted = [noisy] if noisy else []
     for refusal in _fit_gates(result, consistency, std, max_condition=max_condition,
-                              max_sigma=max_sigma, replaced=replaced, gains=gains):
+                              max_sigma=max_sigma, replaced=replaced_lvdts,
+                              unmoved=unmoved):
         if refusal.gate not in force:
             return dataclasses.replace(base, consistency=consistency, refusal=refusal)
         forced.append(refusal.gate)
@@ -559,6 +663,6 @@ def recalibrate(counts: Any, start: ShoulderModel, params: str | Iterable[str], 
     return Decision(refusal=None, result=result, start=model, quality=quality,
                     consistency=consistency,
                     std={n: float(s) for n, s in zip(result.names, std)},
-                    notes=tuple(notes + noted),
-                    warnings=tuple(quality.warnings) + tuple(noted),
+                    notes=tuple(notes + taken + noted),
+                    warnings=tuple(quality.warnings) + tuple(taken + noted),
                     forced=tuple(forced), fit=fit)

@@ -333,7 +333,7 @@ def check_samples(counts: np.ndarray, *, n_params: int, counts_max: int = 4095,
             "motion", f"too little motion: LVDT {names} {verb} {spans_text} counts between "
             f"the 5th and 95th percentiles, need {span_min:.0f} "
             f"({_pct(limits.min_span_fraction)} of the A/D range)",
-            low[0][0] if len(low) == 1 else None,
+            min(low, key=lambda item: item[1])[0],
             {**{f"span_counts_lvdt{i}": v for i, v in low}, "required": span_min}))
     return QualityReport(problems=tuple(problems), warnings=tuple(warnings), usable=usable,
                          channels=tuple(stats), samples=m, poses=poses, poses_required=need)

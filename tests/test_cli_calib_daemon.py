@@ -73,7 +73,9 @@ def test_recalibrate_from_the_latest_session_and_the_daemon_applies_it(daemon, c
     request(sock, "record_start", name="recal", duration_s=8.0)
     _wait(lambda: not request(sock, "status")["recording"]["recording"], 60.0,
           "the recording to end")
-    code = main(["--config", str(cfg), "recalibrate", "--from", "latest"])
+    # d02 moved: with its gain given (the simulated LVDT keeps the model's), eight seconds
+    # of motion determine the offsets; without, its gain would be fitted too
+    code = main(["--config", str(cfg), "recalibrate", "--from", "latest", "--gains", "S2=3.75"])
     out, err = capsys.readouterr()
     assert code == 0, err
     assert "the running daemon was told to reload" in out

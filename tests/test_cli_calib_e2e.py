@@ -94,9 +94,21 @@ def _within(doc: dict, truth: dict[str, float], k: float = 4.0) -> None:
                                                  doc["std"][name])
 
 
+def test_a_moved_offset_is_taken_as_a_replaced_lvdt_and_its_gain_fitted(tmp_path, capsys,
+                                                                         replaced):
+    doc = recalibrate_json(capsys, "--from", replaced / "s.mcap", "--state-dir", tmp_path)
+    assert doc["identified"] == OFFSETS + ["S3"]
+    assert doc["notes"][0].startswith("d03 moved by +3.")
+    assert "LVDT 3 taken as replaced, so its gain was fitted too" in doc["notes"][0]
+    _within(doc, {"d01": 97.0, "d02": 97.0, "d03": 100.7, "d04": 97.0, "S3": 3.75})
+    assert doc["std"]["S3"] < 0.005 * 3.75
+
+
 def test_replaced_sensor_recovered_and_stored(tmp_path, capsys, replaced, model):
+    """With its bench gain given, only the offsets are fitted."""
     state = tmp_path / "state"
-    doc = recalibrate_json(capsys, "--from", replaced / "s.mcap", "--state-dir", state)
+    doc = recalibrate_json(capsys, "--from", replaced / "s.mcap", "--gains", "S3=3.75",
+                           "--state-dir", state)
     # the replaced sensor's offset is found, the others stay where they are
     _within(doc, {"d01": 97.0, "d02": 97.0, "d03": 100.7, "d04": 97.0})
     assert all(0 < doc["std"][n] < 0.05 for n in OFFSETS)
@@ -104,8 +116,8 @@ def test_replaced_sensor_recovered_and_stored(tmp_path, capsys, replaced, model)
     assert doc["version"] == 1 and doc["identified"] == OFFSETS
     assert list(doc["parameters"]) == list(PARAMETER_NAMES)
     assert set(doc["std"]) == set(OFFSETS)
-    assert {k: doc["parameters"][k] for k in ("S1", "A1x", "k1")} == {
-        k: model.values[k] for k in ("S1", "A1x", "k1")}          # not fitted: unchanged
+    assert {k: doc["parameters"][k] for k in ("S1", "S3", "A1x", "k1")} == {
+        k: model.values[k] for k in ("S1", "S3", "A1x", "k1")}    # not fitted: unchanged
     fit = doc["fit"]
     for key in ("method", "samples", "poses_used", "residual_rms_mm", "sigma_min",
                 "condition", "iterations", "status"):
@@ -129,9 +141,11 @@ def test_replaced_sensor_recovered_and_stored(tmp_path, capsys, replaced, model)
 def test_csv_and_mcap_give_the_same_calibration_to_the_last_digit(tmp_path, capsys, replaced,
                                                                   method):
     a = recalibrate_json(capsys, "--from", replaced / "s.csv", "--method", method,
-                         "--params", "offsets,geometry", "--state-dir", tmp_path / "a")
+                         "--params", "offsets,geometry", "--gains", "S3=3.75",
+                         "--state-dir", tmp_path / "a")
     b = recalibrate_json(capsys, "--from", replaced / "s.mcap", "--method", method,
-                         "--params", "offsets,geometry", "--state-dir", tmp_path / "b")
+                         "--params", "offsets,geometry", "--gains", "S3=3.75",
+                         "--state-dir", tmp_path / "b")
     assert a["parameters"] == b["parameters"]
     assert a["std"] == b["std"]
     for key in ("residual_rms_mm", "sigma_min", "condition", "iterations", "poses",
@@ -186,13 +200,17 @@ def test_bench_gain_of_a_replaced_lvdt(tmp_path, capsys, model):
     assert doc["parameters"]["S3"] == 3.6 and doc["parameters"]["S1"] == 3.75
     assert doc["notes"] == ["bench gains given with --gains: S3 = 3.6 mm/V"]
     _within(doc, {"d03": 99.1})
-    # the same data with the blueprint gain (3.75, 4 % off): the fit converges but
+    # the same data with the blueprint gain given (3.75, 4 % off): the fit converges but
     # cannot make the sensors agree (ML chi-square), so no version is written
-    line = refused(capsys, tmp_path / "other", "--from", p)
+    line = refused(capsys, tmp_path / "other", "--from", p, "--gains", "S3=3.75")
     assert "fit refused: chi-square test failed" in line
     assert "singles out LVDT 3: most likely LVDT 3's gain" in line
     gain = float(line.split("(about ")[1].split(" mm/V")[0])
     assert abs(gain - 3.6) < 0.03                  # the test sizes the gain error too
+    # with no gain given, the 4 % gain error moves every offset: no single LVDT looks
+    # replaced, and the per-sensor test names the gain
+    line = refused(capsys, tmp_path / "auto", "--from", p)
+    assert "singles out LVDT 3: most likely LVDT 3's gain" in line
 
 
 def test_a_gain_far_from_the_model_is_refused_naming_it(tmp_path, capsys, replaced):
@@ -210,7 +228,7 @@ def test_a_small_gain_error_is_refused_naming_the_lvdt_and_can_be_fitted(tmp_pat
     s = simulate(model, 120.0, seed=34, truth={"d03": 98.2, "S3": 3.72})
     p = tmp_path / "s.csv"
     write_csv(p, s.t_s, s.counts)
-    line = refused(capsys, tmp_path / "a", "--from", p)
+    line = refused(capsys, tmp_path / "a", "--from", p, "--gains", "S3=3.75")
     assert ("fit refused: the per-sensor test singles out LVDT 3: most likely LVDT 3's "
             "gain: the data say -0.") in line
     fitted = recalibrate_json(capsys, "--from", p, "--params", "offsets,S3",
@@ -428,7 +446,7 @@ def test_a_noisier_board_is_kept_with_honest_deviations(tmp_path, capsys, model)
     p = tmp_path / "noisy.csv"
     write_csv(p, s.t_s, s.counts)
     code, out, err = run(capsys, "recalibrate", "--from", p, "--state-dir", tmp_path / "a",
-                         "--json")
+                         "--gains", "S3=3.75", "--json")
     assert code == 0 and "taken to be noisier than 40 mV" in err
     assert "(set [adc] noise_V_rms in the model file to the board's noise)" in err
     scaled = json.loads(out)
@@ -437,8 +455,9 @@ def test_a_noisier_board_is_kept_with_honest_deviations(tmp_path, capsys, model)
     text = resources.files("calib").joinpath("data/reference-shoulder.toml").read_text()
     m55 = tmp_path / "noisy-board.toml"
     m55.write_text(text.replace("noise_V_rms = 0.040", "noise_V_rms = 0.055"))
-    told = recalibrate_json(capsys, "--from", p, "--model", m55, "--state-dir", tmp_path / "b")
-    assert told["notes"] == []
+    told = recalibrate_json(capsys, "--from", p, "--model", m55, "--gains", "S3=3.75",
+                            "--state-dir", tmp_path / "b")
+    assert told["notes"] == ["bench gains given with --gains: S3 = 3.75 mm/V"]
     for n in OFFSETS:
         assert scaled["std"][n] == pytest.approx(told["std"][n], rel=0.1)
         assert scaled["parameters"][n] == pytest.approx(told["parameters"][n], abs=0.01)

@@ -27,10 +27,13 @@ def test_a_good_session_is_accepted_with_rows_of_the_counts_given(model, good):
     counts[7, 1] = model.counts_max                # one clipped sample, left out by the gates
     d = calib.recalibrate(counts, model, "offsets")
     assert d.accepted and d.refusal is None and d.forced == ()
-    assert d.identified == OFFSETS
-    truth = {"d01": 97.0, "d02": 97.0, "d03": 100.7, "d04": 97.0}
+    # d03 moved and the others did not: LVDT 3 was replaced, its gain is fitted too
+    assert d.identified == OFFSETS + ("S3",)
+    assert "LVDT 3 taken as replaced" in d.notes[0] and d.notes[0] in d.warnings
+    truth = {"d01": 97.0, "d02": 97.0, "d03": 100.7, "d04": 97.0, "S3": 3.75}
     for n, v in truth.items():
-        assert abs(d.parameters[n] - v) < 4 * d.std[n] and d.std[n] < 0.25
+        assert abs(d.parameters[n] - v) < 4 * d.std[n]
+        assert d.std[n] <= decision.SigmaLimits().limit(n, v)
     assert d.fit["data"] == {"samples_in_file": len(counts), "samples_usable": len(counts) - 1,
                              "distinct_poses": d.quality.poses}
     assert d.fit["loss"] == "soft_l1" and d.fit["status"] == "converged"
@@ -72,7 +75,7 @@ def test_a_dead_channel_is_a_data_refusal_naming_the_lvdt(model, good):
 
 
 def test_replaced_fits_all_offsets_and_the_gain_when_not_given(model):
-    s = simulate(model, 60.0, seed=42, truth={"d03": 99.4, "S3": 3.74})
+    s = simulate(model, 90.0, seed=42, truth={"d03": 99.4, "S3": 3.74})
     d = calib.recalibrate(s.counts, model, "d03", replaced=3)
     assert d.accepted, d.refusal
     assert d.identified == OFFSETS + ("S3",)
@@ -83,7 +86,8 @@ def test_replaced_fits_all_offsets_and_the_gain_when_not_given(model):
 
 
 def test_an_estimator_without_tests_makes_the_gates_say_so(model, good):
-    d = calib.recalibrate(good.counts[::4], model, "offsets", method="paper")
+    d = calib.recalibrate(good.counts[::4], model, "offsets", method="paper",
+                          gains={"S3": 3.75})
     assert d.accepted, d.refusal
     assert d.result.diagnostics.chi2 is None
     assert any("provides no chi-square or per-sensor tests" in n for n in d.notes)
@@ -100,3 +104,65 @@ def test_the_cli_offers_calibs_own_names():
                              100 * limits.gains_relative)
     assert cli.MAX_CONDITION == decision.MAX_CONDITION
     assert np.isfinite(limits.limit("S1", 3.75))
+
+
+def _wild(model, counts, fraction=0.01, channel=2, seed=0):
+    c = counts.copy()
+    rng = np.random.default_rng(seed)
+    k = rng.choice(len(c), int(len(c) * fraction), replace=False)
+    c[k, channel] = rng.integers(1, model.counts_max, len(k))
+    return c, k
+
+
+#: The issue's bad sessions: (name, truth, seconds, workspace limit in degrees, gains given)
+BAD = [
+    ("two seconds", {"d03": 100.7}, 2.0, None, None),
+    ("six seconds", {"d02": 95.0}, 6.0, None, None),
+    ("very little motion", {"d03": 100.7}, 60.0, 4.0, None),
+    ("new gain 0.5 % off, not given", {"d03": 98.1, "S3": 3.75 * 1.005}, 60.0, None,
+     {"S3": 3.75}),
+    ("gain typo", {"d03": 100.7, "S3": 3.731}, 60.0, None, {"S3": 37.31}),
+]
+
+
+@pytest.mark.parametrize("name, truth, seconds, limit, gains", BAD, ids=[b[0] for b in BAD])
+def test_bad_sessions_are_refused_naming_the_gate_and_the_lvdt_or_gain(model, name, truth,
+                                                                       seconds, limit, gains):
+    import dataclasses
+
+    from calib.simulate import SimulatedShoulder
+    true = model.with_values(truth)
+    if limit is not None:
+        true = dataclasses.replace(true, tilt_max_deg=limit, swivel_max_deg=limit)
+    counts = SimulatedShoulder(true, seed=43).take(int(seconds * model.rate_hz)).counts
+    d = calib.recalibrate(counts, model, "offsets", gains=gains)
+    assert not d.accepted, (name, d.parameters, d.std)
+    r = d.refusal
+    assert r.gate in decision.GATES and r.message
+    assert r.lvdt is not None or r.gain is not None, r
+
+
+def test_wild_samples_are_excluded_and_cannot_move_an_offset_by_its_sigma(model, good):
+    clean = calib.recalibrate(good.counts, model, "offsets", gains={"S3": 3.75})
+    counts, wild = _wild(model, good.counts)
+    d = calib.recalibrate(counts, model, "offsets", gains={"S3": 3.75})
+    assert d.accepted
+    excluded = set(d.fit["excluded_indices"])
+    assert excluded <= set(wild.tolist()) and len(excluded) > 0.8 * len(wild)
+    for n in OFFSETS:
+        assert abs(d.parameters[n] - clean.parameters[n]) < d.std[n]
+    linear = calib.recalibrate(counts, model, "offsets", gains={"S3": 3.75}, loss="linear")
+    assert "excluded_indices" not in linear.fit
+    assert linear.result.poses_used == len(counts)          # every sample kept
+
+
+def test_a_new_lvdt_whose_gain_was_not_given_is_fitted_or_refused_never_wrong(model):
+    truth = {"d03": 98.1, "S3": 3.75 * 1.005}
+    s = simulate(model, 60.0, seed=44, truth=truth)
+    d = calib.recalibrate(s.counts, model, "offsets")
+    if d.accepted:
+        assert "S3" in d.identified
+        for n in d.identified:
+            assert abs(d.parameters[n] - model.with_values(truth).values[n]) < 4 * d.std[n]
+    else:
+        assert d.refusal.lvdt == 3 and d.refusal.gain == "S3"

@@ -40,7 +40,8 @@ __all__ = ["register", "parse_gains", "METHODS", "LOSSES", "GATES"]
 METHODS = ("ml", "paper")
 LOSSES = ("linear", "soft_l1", "huber")
 #: Gates ``--force`` can override (calib.decision.FORCEABLE).
-GATES = ("gain", "condition", "starts", "sensor", "chi2", "agreement", "replaced", "sigma")
+GATES = ("gain", "condition", "starts", "sensor", "chi2", "agreement", "moved", "replaced",
+         "sigma")
 #: Defaults of ``--max-sigma`` and ``--max-condition`` (calib.decision.SigmaLimits,
 #: MAX_CONDITION).
 MAX_SIGMA = (0.25, 0.5, 0.5)
