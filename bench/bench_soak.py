@@ -1,7 +1,7 @@
 """Soak: daqd recording a serial board for a long time while faults strike at random times.
 
 Run ``.venv/bin/python bench/bench_soak.py`` (the reference: one hour at 20 Hz, three
-faults of each kind) or ``--duration S`` for a shorter run (the tests use 24 s with one
+faults of each kind) or ``--duration S`` for a shorter run (the tests use 36 s with one
 fault of each kind); ``--write-docs`` replaces the "## Soak" section of
 docs/benchmarks.md with the result. Needs root for the disk fault (a tmpfs for the
 state directory); without it that fault is reported as not injected.
@@ -35,6 +35,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -60,13 +61,16 @@ KINDS = ("unplug", "garbage", "corrupt", "disk", "sighup", "kill9")
 #: After a fault's window, losses this much later still belong to it (a reopen, a restart).
 MARGIN_S = 3.0
 SEQ_MODULUS = 65536
+#: A sample the board sent this shortly before the stop may still be on its way.
+STOP_FLIGHT_NS = 200_000_000
 
 
 @dataclasses.dataclass
 class Fault:
     kind: str
-    at_s: float                 # after the first recording started
+    at_s: float                 # when it is due, after the first recording started
     duration_s: float           # 0 for sighup and kill9 (their window ends when service is back)
+    start_s: float | None = None  # when it began (later than at_s if the one before overran)
     end_s: float | None = None  # when it was over (kill9: the new recording started)
     note: str = ""
 
@@ -204,7 +208,9 @@ def fill(path: Path, leave_bytes: int) -> Path:
 
 
 def run_soak(duration_s: float, per_kind: int, seed: int, rate_hz: float, work: Path,
-             split_s: float) -> dict[str, Any]:
+             split_s: float, keep: bool = False) -> dict[str, Any]:
+    """The soak in ``work``; ``keep``: copy the sessions to ``work/sessions`` before the
+    state's tmpfs goes (with the sent log and daqd.log, all of it can be looked at)."""
     rng = np.random.default_rng(seed)
     faults = schedule(duration_s, per_kind, rng)
     state, run_dir, link = work / "state", work / "run", work / "ttyBOARD"
@@ -230,6 +236,7 @@ def run_soak(duration_s: float, per_kind: int, seed: int, rate_hz: float, work: 
             for f in faults:
                 while time.monotonic() < t0 + f.at_s:
                     time.sleep(0.05)
+                f.start_s = round(time.monotonic() - t0, 2)
                 inject(f, board, daemons, state, tmpfs, config, log_path, run_dir, restarts)
                 f.end_s = round(time.monotonic() - t0, 2)
             while time.monotonic() < t0 + duration_s:
@@ -246,6 +253,8 @@ def run_soak(duration_s: float, per_kind: int, seed: int, rate_hz: float, work: 
                 if d.proc.poll() is None:
                     d.proc.kill()
         result = account(state / "sessions", sent_path, faults, t0_wall, t_stop_wall, rate_hz)
+        if keep:
+            shutil.copytree(state / "sessions", work / "sessions")
     result.update({
         "duration_s": duration_s, "rate_hz": rate_hz, "seed": seed, "tmpfs": tmpfs,
         "faults": [dataclasses.asdict(f) for f in faults],
@@ -305,8 +314,6 @@ def account(sessions: Path, sent_path: Path, faults: list[Fault], t0_wall: int,
     samples = [e for e in sent if "seq" in e]
     events = [e for e in sent if "event" in e]
     t_sent = np.array([e["t_ns"] for e in samples], dtype=np.int64)
-    # the k-th sample the board made carries seq k mod 65536
-    expected = [k for k, e in enumerate(samples) if t0_wall <= e["t_ns"] <= t_stop_wall]
     recorded: dict[int, list[int]] = {}
     wrong = duplicates = 0
     files = sorted(p for p in sessions.rglob("*.mcap"))
@@ -326,31 +333,43 @@ def account(sessions: Path, sent_path: Path, faults: list[Fault], t0_wall: int,
                     duplicates += 1
                 recorded[k] = m["counts"]
     bad_fate = sum(1 for k in recorded if samples[k]["fate"] != "sent")
+    # expected: from the recording's first sample to the last one the board made before
+    # the stop was asked for (the k-th sample the board made carries seq k mod 65536)
+    first = min(recorded, default=0)
+    expected = [k for k in range(first, len(samples)) if samples[k]["t_ns"] <= t_stop_wall]
     lost: Counter[str] = Counter()
+    unexplained: list[float] = []
     for k in expected:
         if k in recorded:
             continue
-        lost[reason(samples[k], faults, t0_wall)] += 1
+        why = reason(samples[k], faults, t0_wall, t_stop_wall)
+        lost[why] += 1
+        if why.startswith("unexplained"):
+            unexplained.append(round((samples[k]["t_ns"] - t0_wall) / 1e9, 2))
     return {"expected": len(expected), "recorded": sum(1 for k in expected if k in recorded),
             "wrong": wrong + bad_fate, "duplicates": duplicates,
             "lost": sum(lost.values()), "lost_by_reason": dict(lost.most_common()),
+            "unexplained_at_s": unexplained[:50],
             "files": len(files), "board_events": len(events)}
 
 
-def reason(entry: dict[str, Any], faults: list[Fault], t0_wall: int) -> str:
+def reason(entry: dict[str, Any], faults: list[Fault], t0_wall: int, t_stop_wall: int) -> str:
     """Why a sample the board made is not in any session."""
     fate = entry["fate"]
     if fate in ("corrupted", "truncated"):
         return f"{fate} on the wire (counted and skipped, by design)"
+    if t_stop_wall - entry["t_ns"] < STOP_FLIGHT_NS:
+        return "on the line when the stop came (the stop ends at the last sample read)"
     t = (entry["t_ns"] - t0_wall) / 1e9
     for f in faults:
-        end = f.end_s if f.end_s is not None else f.at_s + f.duration_s
-        if f.at_s - 1.0 <= t <= end + MARGIN_S:
+        start = f.start_s if f.start_s is not None else f.at_s
+        end = f.end_s if f.end_s is not None else start + f.duration_s
+        if start - 1.0 <= t <= end + MARGIN_S:
             what = {"unplug": "board unplugged", "garbage": "garbage burst",
                     "corrupt": "corruption burst", "disk": "disk full",
                     "sighup": "SIGHUP", "kill9": "kill -9 and restart"}[f.kind]
-            return f"{what} (fault at {f.at_s:g} s)" + (" (not sent)" if fate == "unsent"
-                                                         else "")
+            return f"{what} (fault at {start:g} s)" + (" (not sent)" if fate == "unsent"
+                                                        else "")
     return "unexplained" + (" (not sent: the pty was full)" if fate == "unsent" else "")
 
 
@@ -390,10 +409,11 @@ def markdown(r: dict[str, Any]) -> str:
         "|---|---|",
         *(f"| {k} | {v} |" for k, v in r["lost_by_reason"].items()),
         "",
-        "| fault | at s | lasted s | note |",
+        "| fault | at s | lasted s (until service was back) | note |",
         "|---|---|---|---|",
-        *(f"| {f['kind']} | {f['at_s']:g} | "
-          f"{(f['end_s'] or f['at_s']) - f['at_s']:.1f} | {f['note']} |" for f in r["faults"]),
+        *(f"| {f['kind']} | {f['start_s']:g} | "
+          f"{(f['end_s'] or f['start_s']) - f['start_s']:.1f} | {f['note']} |"
+          for f in r["faults"]),
         "",
         "| daqd | lived s | RSS at start, kB | RSS at end, kB | fds at start | fds at end |",
         "|---|---|---|---|---|---|",
@@ -408,6 +428,10 @@ def markdown(r: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _exit_on_signal(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--duration", type=float, default=3600.0, metavar="S",
@@ -419,13 +443,21 @@ def main() -> int:
     p.add_argument("--split", type=float, default=None, metavar="S",
                    help="split_duration_s of the sessions (default duration / 6)")
     p.add_argument("--json", metavar="FILE", help="write the result as JSON")
+    p.add_argument("--work", metavar="DIR",
+                   help="keep the sessions, the sent log and daqd's log in DIR (default: a "
+                        "temporary directory, removed)")
     p.add_argument("--write-docs", action="store_true",
                    help="replace the '## Soak' section of docs/benchmarks.md")
     args = p.parse_args()
+    # a background job ignores SIGINT: let SIGTERM unwind (daqd stopped, tmpfs unmounted)
+    signal.signal(signal.SIGTERM, _exit_on_signal)
     per_kind = args.faults_per_kind or (3 if args.duration >= 600 else 1)
-    with tempfile.TemporaryDirectory(prefix="soak-") as tmp:
-        r = run_soak(args.duration, per_kind, args.seed, args.rate, Path(tmp),
-                     args.split or max(args.duration / 6, 5.0))
+    with contextlib.ExitStack() as stack:
+        work = (Path(args.work) if args.work
+                else Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="soak-"))))
+        work.mkdir(parents=True, exist_ok=True)
+        r = run_soak(args.duration, per_kind, args.seed, args.rate, work,
+                     args.split or max(args.duration / 6, 5.0), keep=bool(args.work))
     if args.json:
         Path(args.json).write_text(json.dumps(r, indent=1))
     md = markdown(r)

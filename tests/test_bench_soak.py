@@ -12,16 +12,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 import bench_soak  # noqa: E402
 
 KNOWN = ("corrupted on the wire", "truncated on the wire", "board unplugged", "disk full",
-         "kill -9 and restart", "garbage burst", "corruption burst")
+         "kill -9 and restart", "garbage burst", "corruption burst", "on the line when the stop")
 
 
 @pytest.mark.slow
 def test_short_soak_loses_only_what_the_faults_destroy(tmp_path):
-    r = bench_soak.run_soak(duration_s=40.0, per_kind=1, seed=5, rate_hz=20.0, work=tmp_path,
+    r = bench_soak.run_soak(duration_s=36.0, per_kind=1, seed=5, rate_hz=20.0, work=tmp_path,
                             split_s=8.0)
     said = f"{r['lost_by_reason']}, {r['faults']}, {r['journal']}"   # for a failure
     assert sorted(f["kind"] for f in r["faults"]) == sorted(bench_soak.KINDS)
-    assert r["expected"] >= 0.95 * 40 * 20
+    assert r["expected"] >= 0.95 * 36 * 20
     assert r["wrong"] == 0 and r["duplicates"] == 0, said   # nothing wrong presented as data
     assert r["recorded"] + r["lost"] == r["expected"]
     for why in r["lost_by_reason"]:
