@@ -259,19 +259,37 @@ class _Job(Listener):
         while True:
             if self.cancelled.wait(FORWARD_S):
                 raise _Ended("cancelled", self.stop_reason)
+            decision = self._receive(conn)
+            if decision is not None:
+                return decision
             items = self.box.drain()
-            for i in range(0, len(items), BATCH_SAMPLES):    # a backlog in small pieces
-                conn.send(("samples", self._arrays(items[i:i + BATCH_SAMPLES])))
-            while conn.poll():
-                kind, payload = conn.recv()
-                if kind == "progress":
-                    self._publish(payload)
-                elif kind == "decision":
-                    return dict(payload)
-                elif kind == "error":
-                    raise _Ended("failed", f"worker: {payload}")
+            try:
+                for i in range(0, len(items), BATCH_SAMPLES):    # a backlog in small pieces
+                    conn.send(("samples", self._arrays(items[i:i + BATCH_SAMPLES])))
+            except OSError:                  # it ended: with its decision sent, or died
+                proc.join(5.0)
+                decision = self._receive(conn)
+                if decision is not None:
+                    return decision
+                raise _Ended("failed", f"the worker process died (exit code "
+                                       f"{proc.exitcode})") from None
             if not proc.is_alive() and not conn.poll():
                 raise _Ended("failed", f"the worker process died (exit code {proc.exitcode})")
+
+    def _receive(self, conn: Any) -> dict[str, Any] | None:
+        """Take what the worker sent: progress is published; the decision returned."""
+        while conn.poll():
+            try:
+                kind, payload = conn.recv()
+            except EOFError:
+                return None
+            if kind == "progress":
+                self._publish(payload)
+            elif kind == "decision":
+                return dict(payload)
+            elif kind == "error":
+                raise _Ended("failed", f"worker: {payload}")
+        return None
 
     def _arrays(self, items: list[TaggedSample]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Counts, status and capture index (samples since the job's first, gaps
@@ -399,7 +417,8 @@ class _Job(Listener):
     def status(self) -> dict[str, Any]:
         p = self.progress or {}
         out: dict[str, Any] = {
-            "job": self.id, "state": self.state, "message": self.message,
+            "job": self.id, "state": self.state, "phase": p.get("state", self.state),
+            "message": self.message,
             "session": self.session, "started_ns": self.started_ns,
             "elapsed_s": p.get("elapsed_s", 0.0), "usable_poses": p.get("usable_poses", 0),
             "kept_poses": p.get("kept_poses", 0), "target_sigma": self.req.target_sigma_mm,

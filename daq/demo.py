@@ -1,15 +1,19 @@
 """``daqctl demo``: the product's main job, end to end, on the simulated shoulder.
 
-It does what a technician does after replacing an LVDT: start the daemon, move the
-arm around while a session records, stop, recalibrate from the recording. Here the
-"arm" is the ``sim`` driver with LVDT 3 replaced (true ``d03`` = 100.7 mm where the
-blueprint says 97.0), so the result can be checked against the truth. Nothing is
-hidden: the configuration, the daemon's log, the session and the calibration are
+It does what a technician does after replacing an LVDT: with the daemon running,
+``daqctl recalibrate --live --replaced 3`` and move the arm where the progress line
+says until the job stops by itself. Here the "arm" is the ``sim`` driver with LVDT 3
+replaced (true ``d03`` = 100.7 mm where the blueprint says 97.0, bench gain 3.731
+mm/V), so the result can be checked against the truth: the live leg lengths before
+and after, and whether the offsets that were not touched moved beyond their combined
+1-sigma (the old calibration's and the new one's). Nothing is hidden: the
+configuration, the daemon's log, the capture session and the calibration are
 ordinary files in the work directory, and the commands printed can be rerun by hand.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -17,22 +21,27 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from .control import ControlError, request
 from .errors import CliError
 
-__all__ = ["run_demo", "DEMO_TRUTH"]
+__all__ = ["run_demo", "DEMO_TRUTH", "untouched_report"]
 
-#: The replaced sensor: true offset of LVDT 3, mm.
-DEMO_TRUTH = {"d03": 100.7}
+#: The replaced sensor: true offset and bench gain of LVDT 3.
+DEMO_TRUTH = {"d03": 100.7, "S3": 3.731}
+#: The LVDT the demo replaced.
+REPLACED = 3
 
 _CONFIG = """\
 # daqd configuration written by 'daqctl demo'. See examples/daqd.toml for every key.
 [driver]
-name = "sim"              # the simulated shoulder, streamed in real time at 20 Hz
+name = "sim"              # the simulated shoulder, streamed at 20 Hz
 seed = 7
+speed = {speed}           # 1: real time; more: the same samples, faster
 [driver.truth]            # the simulated hardware: LVDT 3 was replaced
 d03 = {d03}
+S3 = {S3}
 
 [paths]
 state_dir = "state"       # sessions/ and calibrations/ (relative to this file)
@@ -48,7 +57,8 @@ def _say(text: str) -> None:
     print(text, flush=True)
 
 
-def _wait_for_daemon(sock: Path, proc: subprocess.Popen, log: Path, timeout: float) -> None:
+def _wait_for_daemon(sock: Path, proc: subprocess.Popen[bytes], log: Path,
+                     timeout: float) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -63,8 +73,38 @@ def _wait_for_daemon(sock: Path, proc: subprocess.Popen, log: Path, timeout: flo
     raise CliError(f"daqd did not start acquiring within {timeout:g} s; see {log}")
 
 
-def run_demo(seconds: float = 60.0, workdir: str | os.PathLike | None = None) -> int:
-    """Run the demo; 0 when the recalibration succeeded, else the failing step's code.
+def _lengths(sock: Path) -> str:
+    """The newest sample's leg lengths and the sensors' disagreement, in one line."""
+    live = request(sock, "live", timeout=5.0)
+    d = " ".join(f"{v:7.2f}" for v in live["lengths_mm"])
+    return (f"d1..d4 = {d} mm, the four LVDTs disagree by {live['consistency_mm']:.3f} mm "
+            f"(calibration {live['calibration_version'] or 'blueprint'})")
+
+
+def untouched_report(job: dict[str, Any], replaced: int) -> list[str]:
+    """For every fitted offset but the replaced one: how far it moved against the
+    combined 1-sigma of the calibration it started from and the new one."""
+    rec = job["version"]
+    before = job["started_from"]
+    out = []
+    for name in rec["identified"]:
+        if not name.startswith("d0") or name == f"d0{replaced}":
+            continue
+        moved = rec["parameters"][name] - before["parameters"][name]
+        old = before["std"].get(name, 0.0)
+        combined = math.hypot(old, rec["std"][name])
+        verdict = "beyond" if abs(moved) > combined else "within"
+        out.append(f"   {name} moved {moved:+.3f} mm: {verdict} the combined 1-sigma "
+                   f"{combined:.3f} mm" + ("" if old else " (the blueprint has none: the new "
+                                                      "one's alone)"))
+    return out
+
+
+def run_demo(seconds: float = 300.0, workdir: str | os.PathLike[str] | None = None,
+             speed: float = 1.0) -> int:
+    """Run the demo; 0 when the live recalibration was accepted, else 1.
+
+    ``seconds``: the job's ``--duration``; ``speed``: the simulated shoulder's pace.
 
     Raises
     ------
@@ -74,10 +114,11 @@ def run_demo(seconds: float = 60.0, workdir: str | os.PathLike | None = None) ->
     work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="daqd-demo-"))
     work.mkdir(parents=True, exist_ok=True)
     cfg = work / "daqd.toml"
-    cfg.write_text(_CONFIG.format(d03=DEMO_TRUTH["d03"]), encoding="utf-8")
-    state, sock, log = work / "state", work / "run" / "daqd.sock", work / "daqd.log"
-    _say(f"1. configuration  {cfg}\n   (sim driver; the simulated LVDT 3 reads as if its "
-         f"offset were d03 = {DEMO_TRUTH['d03']} mm, the blueprint says 97.0)")
+    cfg.write_text(_CONFIG.format(speed=speed, **DEMO_TRUTH), encoding="utf-8")
+    sock, log = work / "run" / "daqd.sock", work / "daqd.log"
+    _say(f"1. configuration  {cfg}\n   (sim driver; LVDT 3 was replaced: its offset is "
+         f"d03 = {DEMO_TRUTH['d03']} mm where the blueprint says 97.0, its bench gain "
+         f"{DEMO_TRUTH['S3']} mm/V)")
     env = dict(os.environ)
     env.pop("NOTIFY_SOCKET", None)
     with open(log, "ab") as logf:
@@ -86,26 +127,23 @@ def run_demo(seconds: float = 60.0, workdir: str | os.PathLike | None = None) ->
     try:
         _say(f"2. daqd started   pid {proc.pid}, log {log}")
         _wait_for_daemon(sock, proc, log, timeout=30.0)
-        info = request(sock, "record_start", name="demo", duration_s=float(seconds))
-        _say(f"3. recording      {info['path']}\n   ({seconds:g} s of simulated hand motion; "
-             f"'daqctl --config {cfg} tail' shows it live)")
-        t0 = time.monotonic()
-        next_line = t0 + 10.0
-        while True:
-            time.sleep(1.0)
-            rec = request(sock, "status", timeout=5.0)["recording"]
-            if not rec["recording"]:
-                break
-            if sys.stdout.isatty():
-                print(f"\r   {rec['samples']:6d} samples, {rec['duration_s']:5.1f} s", end="",
-                      flush=True)
-            elif time.monotonic() >= next_line:
-                _say(f"   {rec['samples']:6d} samples, {rec['duration_s']:5.1f} s")
-                next_line += 10.0
-            if time.monotonic() - t0 > seconds + 30:
-                raise CliError("the recording did not end by itself; see " + str(log))
-        if sys.stdout.isatty():
-            print()
+        _say(f"3. live lengths before: {_lengths(sock)}")
+        argv = ["--config", str(cfg), "recalibrate", "--live", "--replaced", str(REPLACED),
+                "--gains", f"S3={DEMO_TRUTH['S3']}", "--duration", f"{seconds:g}"]
+        _say(f"4. recalibrating  daqctl {' '.join(argv)}\n   (the simulated hand moves "
+             "by itself; at the machine you would move where 'next:' says)")
+        from .cli import main as daqctl
+        code = daqctl(argv)
+        job = request(sock, "recalibrate_status", timeout=5.0)
+        if code != 0 or job is None or job["state"] != "accepted":
+            _say(f"   the recalibration was not accepted (exit {code}); the reason is "
+                 f"printed above. A longer one ('--seconds 600') gives it more poses.")
+            return 1
+        time.sleep(0.5)                        # a sample under the new calibration
+        _say(f"5. live lengths after:  {_lengths(sock)}")
+        _say("6. the offsets not replaced (they check that nothing else moved):")
+        for line in untouched_report(job, REPLACED):
+            _say(line)
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
@@ -114,21 +152,8 @@ def run_demo(seconds: float = 60.0, workdir: str | os.PathLike | None = None) ->
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-    _say(f"4. daqd stopped   exit code {proc.returncode}")
-    from .session import find_session
-    s = find_session(state / "sessions", "demo")
-    mcap = state / "sessions" / s.files[0]
-    _say(f"   session {s.id}: {s.samples} samples, {s.duration_s:.1f} s, status {s.status}")
-    argv = ["recalibrate", "--from", str(mcap), "--state-dir", str(state)]
-    _say(f"5. recalibrating  daqctl {' '.join(argv)}")
-    from .cli import main as daqctl
-    code = daqctl(argv)
-    if code != 0:
-        _say(f"   recalibration refused (exit {code}); the reason is printed above. A longer "
-             f"recording ('--seconds 120') gives it more poses.")
-        return code
-    _say(f"6. done. Everything is in {work}:\n"
-         f"   daqctl --config {cfg} sessions list\n"
-         f"   daqctl --config {cfg} calib show\n"
+    _say(f"7. done (daqd stopped, exit code {proc.returncode}). Everything is in {work}:\n"
+         f"   daqctl --config {cfg} sessions list      # the capture session\n"
+         f"   daqctl --config {cfg} calib show         # the version the job wrote\n"
          f"   (expected: d03 close to {DEMO_TRUTH['d03']} mm, the others close to 97.0)")
     return 0

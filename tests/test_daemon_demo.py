@@ -1,27 +1,39 @@
-"""``daqctl demo``: daemon on the sim driver, a recording, a recalibration from it."""
+"""``daqctl demo``: daemon on the sim driver, a guided live recalibration of the replaced
+LVDT 3, live lengths before and after, the untouched offsets checked."""
 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
 
-def test_demo_records_and_recalibrates_the_replaced_sensor(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "daq.cli", "demo", "--seconds", "15",
-                        "--workdir", str(tmp_path)], capture_output=True, text=True, timeout=180)
+def test_demo_recalibrates_the_replaced_sensor_live(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "daq.cli", "demo", "--speed", "10",
+                        "--workdir", str(tmp_path)], capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "daqd stopped   exit code 0" in r.stdout
+    out = r.stdout
+    assert "daqd stopped, exit code 0" in out
+    before = re.search(r"lengths before: .* disagree by ([0-9.]+) mm", out)
+    after = re.search(r"lengths after: .* disagree by ([0-9.]+) mm \(calibration 1\)", out)
+    assert before and after
+    # 3.7 mm off on one leg before; noise level (about 0.15 mm a leg) after
+    assert float(before.group(1)) > 1.0 and float(after.group(1)) < 0.6
+    untouched = re.findall(r"(d0[124]) moved ([-+][0-9.]+) mm: (within|beyond) the combined "
+                           r"1-sigma ([0-9.]+) mm", out)
+    assert sorted(u[0] for u in untouched) == ["d01", "d02", "d04"]
+    for _, moved, verdict, combined in untouched:    # the verdict is the numbers' own
+        assert verdict == ("beyond" if abs(float(moved)) > float(combined) else "within")
     sessions = json.loads(subprocess.run(
         [sys.executable, "-m", "daq.cli", "--config", str(tmp_path / "daqd.toml"), "sessions",
          "list", "--json"], capture_output=True, text=True, timeout=60).stdout)
     assert len(sessions) == 1 and sessions[0]["status"] == "complete"
-    assert abs(sessions[0]["samples"] - 300) <= 1
     active = json.loads(subprocess.run(
         [sys.executable, "-m", "daq.cli", "calib", "show", "--json", "--state-dir",
          str(tmp_path / "state")], capture_output=True, text=True, timeout=60).stdout)
     p, std = active["parameters"], active["std"]
-    assert active["version"] == 1
-    assert abs(p["d03"] - 100.7) < 5 * std["d03"] + 0.05          # the replaced sensor found
+    assert active["version"] == 1 and p["S3"] == 3.731
+    assert abs(p["d03"] - 100.7) < 3 * std["d03"] and std["d03"] <= 0.05
     for name in ("d01", "d02", "d04"):
-        assert abs(p[name] - 97.0) < 5 * std[name] + 0.05
+        assert abs(p[name] - 97.0) < 3 * std[name]

@@ -74,13 +74,18 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     rl.set_defaults(func=cmd_reload)
 
     d = sub.add_parser(
-        "demo", help="the main job on the simulator: record a session, recalibrate from it",
+        "demo", help="the main job on the simulator: a guided live recalibration",
         description="Start daqd on the sim driver (a shoulder whose LVDT 3 was replaced: "
-                    "true d03 = 100.7 mm instead of the blueprint's 97), record a session "
-                    "of hand motion, stop the daemon, and fit a new calibration from the "
-                    "recording with 'daqctl recalibrate'. Prints where everything is.")
-    d.add_argument("--seconds", type=positive_float, default=60.0, metavar="S",
-                   help="length of the recording (default 60)")
+                    "true d03 = 100.7 mm instead of the blueprint's 97, bench gain 3.731 "
+                    "mm/V), run 'daqctl recalibrate --live --replaced 3' with its progress "
+                    "line, and show the live leg lengths before and after and whether the "
+                    "other offsets moved. Prints where everything is.")
+    d.add_argument("--seconds", type=positive_float, default=300.0, metavar="S",
+                   help="the recalibration's --duration: at most this many seconds of "
+                        "motion (default 300; it usually stops by itself within a minute)")
+    d.add_argument("--speed", type=positive_float, default=1.0, metavar="X",
+                   help="run the simulated shoulder X times faster than real time (the "
+                        "same samples; default 1)")
     d.add_argument("--workdir", metavar="DIR",
                    help="where to put the configuration, state and socket "
                         "(default: a new temporary directory, kept)")
@@ -274,4 +279,4 @@ def cmd_reload(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from ..demo import run_demo
-    return run_demo(seconds=args.seconds, workdir=args.workdir)
+    return run_demo(seconds=args.seconds, workdir=args.workdir, speed=args.speed)

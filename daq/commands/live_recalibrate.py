@@ -42,6 +42,8 @@ def progress_line(st: dict[str, Any]) -> str:
     sigmas = " ".join(f"{p['name']} {_sigma(p)}" for p in params)
     target = st.get("target_sigma")
     parts = [f"{st.get('elapsed_s', 0.0):5.1f} s", f"{st.get('usable_poses', 0)} poses"]
+    if st.get("phase", st.get("state")) == "deciding":
+        parts.insert(0, "deciding on the kept poses:")
     if sigmas:
         parts.append(f"sigma {sigmas} (target {target:g} mm)")
     parts.append(f"coverage {100 * st.get('coverage', 0.0):.0f} %")
