@@ -4,6 +4,9 @@ two versions from two sessions, the second after LVDT 3 moved."""
 from __future__ import annotations
 
 import json
+import struct
+import zlib
+from pathlib import Path
 
 import pytest
 from conftest import run_daqctl as run
@@ -92,3 +95,86 @@ def test_versions_as_2_or_v2_everywhere(two_versions, capsys, no_system_config):
     with pytest.raises(SystemExit):
         run(capsys, "calib", "show", "vx", "--state-dir", two_versions)
     assert "expected a version such as 2 or v2, got 'vx'" in capsys.readouterr().err
+
+
+def _png(path: Path) -> tuple[int, int]:
+    """A valid PNG with content: signature, IHDR CRC, decodable, not a blank canvas."""
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", path
+    length, kind = struct.unpack(">I4s", data[8:16])
+    assert kind == b"IHDR" and length == 13
+    ihdr = data[16:29]
+    assert struct.unpack(">I", data[29:33])[0] == zlib.crc32(b"IHDR" + ihdr)
+    width, height = struct.unpack(">II", ihdr[:8])
+    import matplotlib.image
+    pixels = matplotlib.image.imread(path)
+    assert pixels.shape[:2] == (height, width)
+    assert pixels[..., :3].std() > 0.02, f"{path} is blank"        # something was drawn
+    return width, height
+
+
+def test_report_writes_valid_plots_and_a_summary(two_versions, capsys, no_system_config,
+                                                 tmp_path):
+    from daq.report import FIGURES
+    out = tmp_path / "rep"
+    code, stdout, err = run(capsys, "calib", "report", "v2", "--out", out,
+                            "--state-dir", two_versions)
+    assert code == 0, err
+    assert stdout.strip() == f"report of v2 written to {out / 'report.md'}"
+    assert sorted(p.name for p in out.iterdir()) == sorted([*FIGURES, "report.md"])
+    for name in FIGURES:
+        w, h = _png(out / name)
+        assert w >= 400 and h >= 300
+    md = (out / "report.md").read_text()
+    for name in FIGURES:
+        assert f"]({name})" in md
+    assert "# Calibration v2" in md and "parent: v1" in md and "s2.csv" in md
+    assert "| d03 |" in md and "Held-out check" in md and "ratio" in md
+    ratio = float(md.split("(ratio ")[1].split(";")[0])
+    assert 0.8 < ratio < 1.25                            # the fit does not fit noise
+
+
+def test_recalibrate_report_also_for_a_refused_fit(tmp_path, capsys, no_system_config, model):
+    from daq.report import FIGURES
+    s = simulate(model, 40.0, seed=43, truth={"d03": D03_MOVED})
+    write_csv(tmp_path / "s.csv", s.t_s, s.counts)
+    out = tmp_path / "why"
+    code, stdout, err = run(capsys, "recalibrate", "--from", tmp_path / "s.csv",
+                            "--state-dir", tmp_path / "state", "--max-condition", "1.01",
+                            "--report", out)
+    assert code == 1 and stdout == "" and len(err.strip().splitlines()) == 1
+    assert "condition" in err and f"(report: {out / 'report.md'})" in err
+    assert not (tmp_path / "state" / "calibrations").exists()   # nothing written
+    md = (out / "report.md").read_text()
+    assert md.startswith("# Refused recalibration") and "**refused** (gate `condition`)" in md
+    for name in ("residuals_per_lvdt.png", "residuals_over_time.png", "poses.png"):
+        assert name in FIGURES and _png(out / name)
+    # an accepted fit names its version in the summary and the report
+    code, stdout, _ = run(capsys, "recalibrate", "--from", tmp_path / "s.csv",
+                          "--state-dir", tmp_path / "state", "--report", tmp_path / "ok")
+    assert code == 0 and f"  report: {tmp_path / 'ok' / 'report.md'}" in stdout
+    assert "v1" in (tmp_path / "ok" / "report.md").read_text()
+
+
+def test_report_refuses_changed_data_and_says_how_to_get_matplotlib(two_versions, capsys,
+                                                                   no_system_config, tmp_path,
+                                                                   monkeypatch):
+    import shutil
+    state = tmp_path / "state"
+    shutil.copytree(two_versions, state)
+    rec = CalibrationStore(state).get(2)
+    data = Path(rec.data_files[0]["file"])
+    copy = tmp_path / "s2.csv"
+    shutil.copy(data, copy)
+    try:
+        with open(data, "a") as f:
+            f.write("# appended\n")
+        code, _, err = run(capsys, "calib", "report", "2", "--out", tmp_path / "r",
+                           "--state-dir", state)
+        assert code == 1 and f"{data}: changed since v2 was fitted" in err
+    finally:
+        shutil.copy(copy, data)
+    monkeypatch.setitem(__import__("sys").modules, "matplotlib", None)
+    code, _, err = run(capsys, "calib", "report", "2", "--out", tmp_path / "r",
+                       "--state-dir", state)
+    assert code == 1 and "pip install 'shoulder-daq[report]'" in err

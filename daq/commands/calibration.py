@@ -155,6 +155,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", type=_force_arg, default=(), metavar="GATE[,GATE]",
                    help="accept although these gates refuse (recorded in the version): "
                         + ", ".join(GATES) + "; never bad data")
+    p.add_argument("--report", metavar="DIR",
+                   help="also write PNG plots and a summary of the fit into DIR, refused or "
+                        "not (needs the [report] extra)")
     p.add_argument("--dry-run", action="store_true",
                    help="fit, check and print, but write no version")
     p.add_argument("--json", action="store_true",
@@ -301,7 +304,7 @@ def _read_source_files(args: argparse.Namespace
             raise CliError(f"{args.source}: no such file, nor a session of that id or name "
                            f"in {sessions}") from None
         files = [sessions / f for f in info.files]
-        return read_parts([str(f) for f in files]), files, info.id
+        return read_parts(files), files, info.id
     except RawFileError as exc:
         raise CliError(str(exc)) from None
 
@@ -388,6 +391,8 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
         raise CliError(f"{raw.source}: cannot fit: {exc}") from None
     if decision.refusal is not None:
         end = "" if decision.refusal.gate == "data" else "; no version written"
+        if args.report:
+            end += f" (report: {_report(args, decision, raw, start)})"
         raise CliError(f"{raw.source}: {decision.refusal.message}{end}")
     result = decision.result
     assert result is not None
@@ -407,12 +412,27 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     reloaded = None if args.dry_run else _notify_daemon(args, start.store.state_dir,
                                                         record.version)
     _warn(list(raw.warnings) + [f"{raw.source}: {w}" for w in decision.warnings])
+    report = _report(args, decision, raw, start, f"v{record.version}") if args.report else None
     if args.json:
         print(json.dumps(record.to_dict(), indent=2))
     else:
         print(render_summary(record, decision.start, result, start.store,
-                             written=not args.dry_run, reloaded=reloaded))
+                             written=not args.dry_run, reloaded=reloaded)
+              + (f"\n  report: {report}" if report else ""))
     return 0
+
+
+def _report(args: argparse.Namespace, decision: "Decision", raw: "RawSamples",
+            start: _Start, after: str | None = None) -> Path:
+    """``--report DIR``: the fit's plots and summary (:mod:`daq.report`); ``after`` names
+    the version written (None: refused)."""
+    from ..report import ReportError, report_decision
+    try:
+        return report_decision(decision, raw, Path(args.report),
+                               f"v{start.active.version}" if start.active else "model",
+                               after_name=after)
+    except ReportError as exc:
+        raise CliError(f"--report {args.report}: {exc}") from None
 
 
 def _rows_used(decision: "Decision") -> list[int]:
