@@ -54,6 +54,8 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: chunk sizes come from its CRC-checked index instead).
 _CHUNK_LIMIT = 1 << 30
 
+_HEAD = struct.Struct("<BQ")                  # opcode, record length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")        # channel id, sequence, log time, publish time
 _FOOTER_SIZE = 1 + 8 + 8 + 8 + 4          # opcode, length, summary_start, offset_start, crc
 _RECORD_HEAD = 9                          # opcode and length
 
@@ -100,8 +102,8 @@ class McapContents:
     ``messages``: the kept messages (see ``keep``), in file order; ``counts``: messages
     read per channel id (all of them, kept or not). ``finished``: the file has a
     footer and a summary whose CRC holds. ``cut``: why an unfinished file ends where it
-    does ("" for a finished one); ``cut_bytes``: bytes of its last, incomplete record
-    (lost). ``damage``: chunks and records that failed their checks. ``warnings``:
+    does ("" for a finished one); ``cut_bytes``: bytes of its last, incomplete record;
+    ``cut_lost``: that record held data (a chunk, a message...; not an index). ``damage``: chunks and records that failed their checks. ``warnings``:
     problems that lost no message (a damaged summary, rebuilt by ``sessions recover``).
     ``chunk_bytes``/``chunk_raw_bytes``: the read chunks' compressed and uncompressed
     sizes (their ratio is the compression); ``start_ns``/``end_ns``: the first and last
@@ -123,6 +125,7 @@ class McapContents:
     finished: bool = False
     cut: str = ""
     cut_bytes: int = 0
+    cut_lost: bool = False
     damage: list[Damage] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     chunk_bytes: int = 0
@@ -131,10 +134,16 @@ class McapContents:
     end_ns: int | None = None
 
     @property
+    def messages_lost(self) -> list[Damage]:
+        """The damage that lost messages (a chunk, or records past an unreadable one);
+        a damaged attachment or metadata record loses none."""
+        return [d for d in self.damage if d.what not in ("attachment", "metadata")]
+
+    @property
     def data_lost(self) -> bool:
         """True when some message in the file could not be read (damage, or a record
         cut short at the end)."""
-        return bool(self.damage) or self.cut_bytes > 0
+        return bool(self.messages_lost) or self.cut_lost
 
     def topic_counts(self) -> dict[str, int]:
         """Messages read per topic."""
@@ -298,29 +307,50 @@ class _Reader:
             raise ValueError("decompressed size does not match the chunk header")
         if chunk.uncompressed_crc != 0 and zlib.crc32(raw) != chunk.uncompressed_crc:
             raise ValueError("CRC mismatch")
-        records = []
+        records: list[Any] = []
         pos = 0
+        unpack_head, unpack_msg = _HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
         while pos < len(raw):
             if pos + _RECORD_HEAD > len(raw):
                 raise ValueError("record cut short inside the chunk")
-            opcode = raw[pos]
-            (length,) = struct.unpack_from("<Q", raw, pos + 1)
-            nxt = pos + _RECORD_HEAD + length
+            opcode, length = unpack_head(raw, pos)
+            body = pos + _RECORD_HEAD
+            nxt = body + length
             if nxt > len(raw):
                 raise ValueError("record cut short inside the chunk")
-            if opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):
-                records.append(self.parse(opcode, raw[pos + _RECORD_HEAD:nxt]))
+            if opcode == Opcode.MESSAGE:       # the bulk: unpacked here, not record by record
+                if length < _MESSAGE_HEAD.size:
+                    raise ValueError("message record too short")
+                records.append((*unpack_msg(raw, body), raw, body + _MESSAGE_HEAD.size, nxt))
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                records.append(self.parse(opcode, raw[body:nxt]))
             pos = nxt
         return records
 
     def take_chunk(self, chunk: Chunk, size_limit: int) -> None:
-        records = self.chunk_records(chunk, size_limit)      # all or nothing
-        for rec in records:
-            self.take(rec)
-        self.out.chunks += 1
-        self.out.compression.add(chunk.compression)
-        self.out.chunk_bytes += len(chunk.data)
-        self.out.chunk_raw_bytes += chunk.uncompressed_size
+        """Take a chunk's records, all or none (:meth:`chunk_records` checks it first)."""
+        out = self.out
+        counts, keep = out.counts, self.keeps
+        t0, t1 = out.start_ns, out.end_ns
+        for rec in self.chunk_records(chunk, size_limit):
+            if isinstance(rec, tuple):
+                cid, seq, log_time, publish_time, raw, a, b = rec
+                counts[cid] = counts.get(cid, 0) + 1
+                if t0 is None or log_time < t0:
+                    t0 = log_time
+                if t1 is None or log_time > t1:
+                    t1 = log_time
+                if keep(cid):
+                    out.messages.append(Message(channel_id=cid, log_time=log_time,
+                                                data=raw[a:b], publish_time=publish_time,
+                                                sequence=seq))
+            else:
+                self.take(rec)
+        out.start_ns, out.end_ns = t0, t1
+        out.chunks += 1
+        out.compression.add(chunk.compression)
+        out.chunk_bytes += len(chunk.data)
+        out.chunk_raw_bytes += chunk.uncompressed_size
 
     # -- a finished file, through its summary -------------------------------------------
     def read_indexed(self) -> bool:
@@ -367,8 +397,8 @@ class _Reader:
             opcode, body, _ = self.record_at(len(MCAP_MAGIC))
             if opcode == Opcode.HEADER:
                 self.take(self.parse(opcode, body))
-        except Exception:  # noqa: BLE001
-            out.damage.append(Damage(out.path, len(MCAP_MAGIC), 0, "header", "unreadable"))
+        except Exception as exc:  # noqa: BLE001 - no message is in the header
+            out.warnings.append(f"{out.path}: the header record is damaged ({_reason(exc)})")
         for ci in sorted(chunk_indexes, key=lambda c: c.chunk_start_offset):
             self._indexed_chunk(ci)
         for offset, length, what in sorted(other):
@@ -428,6 +458,7 @@ class _Reader:
                 opcode, body, nxt = self.record_at(pos)
             except EOFError:
                 out.cut_bytes = len(data) - pos
+                out.cut_lost = data[pos] not in _INDEX_OPCODES
                 out.cut = self._cut_text(pos)
                 break
             try:
@@ -508,6 +539,11 @@ def _reason(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
     return text or type(exc).__name__
 
+
+#: Records that only index others: cutting one short loses no data.
+_INDEX_OPCODES = frozenset({Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX,
+                            Opcode.METADATA_INDEX, Opcode.STATISTICS, Opcode.SUMMARY_OFFSET,
+                            Opcode.DATA_END, Opcode.FOOTER})
 
 _RECORD_READERS: dict[int, Callable[[ReadDataStream], Any]] = {
     Opcode.HEADER: Header.read, Opcode.FOOTER: Footer.read, Opcode.SCHEMA: Schema.read,

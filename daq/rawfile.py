@@ -343,11 +343,12 @@ def read_mcap(path: str | os.PathLike[str], *, skip_damaged: bool = False) -> Ra
         c = read_mcap_file(p, channels_of={RAW_TOPIC})
     except McapFileError as exc:
         raise RawFileError(str(exc)) from None
-    if c.damage and not skip_damaged:
-        raise RawFileError(f"{c.damage[0]}" + (f" (and {len(c.damage) - 1} more damaged "
-                                                 f"range(s))" if len(c.damage) > 1 else "")
-                           + "; --skip-damaged leaves the damaged range(s) out")
-    warnings = [f"{d}; skipped" for d in c.damage] + list(c.warnings)
+    lost = c.messages_lost
+    if lost and not skip_damaged:
+        more = f" (and {len(lost) - 1} more damaged range(s))" if len(lost) > 1 else ""
+        raise RawFileError(f"{lost[0]}{more}; --skip-damaged leaves the damaged "
+                           "range(s) out")
+    warnings = [f"{d}; skipped" if d in lost else str(d) for d in c.damage] + c.warnings
     raw = [ch for ch in c.channels.values() if ch.topic == RAW_TOPIC]
     for ch in raw:
         if ch.message_encoding != "json":

@@ -140,12 +140,17 @@ def cmd_list(args: argparse.Namespace) -> int:
 def _part(f: str) -> dict[str, Any]:
     """What one file of a session holds, every chunk checked (the JSON ``parts`` entry)."""
     from ..mcapfile import McapFileError, read_mcap_file
+    from ..schemas import RAW_TOPIC
     part: dict[str, Any] = {"file": f}
     try:
-        c = read_mcap_file(f, keep=lambda _cid: False)
+        c = read_mcap_file(f, channels_of={RAW_TOPIC})
     except McapFileError as exc:
         part["error"] = str(exc)
         return part
+    raw_times = [m.log_time for m in c.messages]
+    part["samples"] = len(raw_times)
+    part["raw_start_ns"] = min(raw_times) if raw_times else None
+    part["raw_end_ns"] = max(raw_times) if raw_times else None
     part["channels"] = c.topic_counts()
     part["schemas"] = {ch.topic: c.schemas[ch.schema_id].name
                        for ch in c.channels.values() if ch.schema_id in c.schemas}
@@ -195,10 +200,25 @@ def _totals(parts: list[dict[str, Any]]) -> dict[str, Any]:
             "calibrations": [c for p in ok for c in p["calibrations"]]}
 
 
+def _from_files(s: "SessionInfo", parts: list[dict[str, Any]]) -> "SessionInfo":
+    """``s`` with its samples and times from its files' ``/lvdt/raw`` messages."""
+    import dataclasses
+    ok = [p for p in parts if "error" not in p]
+    starts = [int(p["raw_start_ns"]) for p in ok if p["raw_start_ns"] is not None]
+    ends = [int(p["raw_end_ns"]) for p in ok if p["raw_end_ns"] is not None]
+    return dataclasses.replace(s, files=list(s.files), samples=sum(int(p["samples"]) for p in ok),
+                               start_ns=min(starts) if starts else None,
+                               end_ns=max(ends) if ends else None)
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     d, s = _find(args)
+    parts = [_part(str(d / f)) for f in s.files]
+    from_files = s.status == "recording" and any("error" not in p for p in parts)
+    if from_files:                       # the index lags (kill -9): count the files' samples
+        s = _from_files(s, parts)
     out: dict[str, Any] = s.as_json(d)
-    parts = [_part(f) for f in out["files"]]
+    out["from_files"] = from_files
     out["parts"] = parts
     out["totals"] = _totals(parts)
     if args.json:
