@@ -22,6 +22,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -128,7 +129,7 @@ def read_raw(path: str | os.PathLike[str], *, skip_damaged: bool = False) -> Raw
     return read_csv(path)
 
 
-def read_parts(paths: list[str | os.PathLike[str]] | list[Path], *,
+def read_parts(paths: Sequence[str | os.PathLike[str]], *,
                skip_damaged: bool = False) -> RawSamples:
     """Read the MCAP parts of one split session as one set of samples, in log-time order.
 

@@ -222,3 +222,21 @@ def test_sessions_info_reads_an_unfinished_files_messages(tmp_path, capsys):
     assert doc["parts"][0]["channels"]["/lvdt/raw"] == 75
     assert any("not finished" in p for p in doc["parts"][0]["problems"])
     w._file.close()
+
+
+def test_recalibrate_refuses_a_damaged_session_or_skips_with_the_option(tmp_path, capsys):
+    from calib.model import default_model
+    from calib.simulate import simulate
+    from daq.rawfile import write_mcap
+    s = simulate(default_model(), 60.0, seed=5)
+    good = tmp_path / "good.mcap"
+    write_mcap(good, s.t_s, s.counts, start_ns=1_765_000_000_000_000_000, chunk_size=8192)
+    p, ci, _ = _chunk_flip(tmp_path, good.read_bytes(), k=5)
+    args = ["recalibrate", "--from", str(p), "--state-dir", str(tmp_path / "state"),
+            "--dry-run"]
+    assert daqctl(args) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{p}: damaged chunk at byte {ci.chunk_start_offset}" in err
+    assert daqctl(args + ["--skip-damaged"]) == 0
+    err = capsys.readouterr().err
+    assert f"damaged chunk at byte {ci.chunk_start_offset}" in err and "skipped" in err

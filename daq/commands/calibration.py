@@ -158,6 +158,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--report", metavar="DIR",
                    help="also write PNG plots and a summary of the fit into DIR, refused or "
                         "not (needs the [report] extra)")
+    p.add_argument("--skip-damaged", action="store_true",
+                   help="leave a damaged MCAP chunk's samples out (and say so) instead of "
+                        "refusing the session")
     p.add_argument("--dry-run", action="store_true",
                    help="fit, check and print, but write no version")
     p.add_argument("--json", action="store_true",
@@ -294,9 +297,10 @@ def _read_source_files(args: argparse.Namespace
     from ..rawfile import RawFileError, read_parts, read_raw
     from ..session import SessionError, find_session
     path = Path(args.source)
+    skip = bool(getattr(args, "skip_damaged", False))
     try:
         if path.exists() or path.suffix.lower() in (".csv", ".mcap") or "/" in args.source:
-            return read_raw(path), [path], None
+            return read_raw(path, skip_damaged=skip), [path], None
         sessions = _state_dir(args) / "sessions"
         try:
             info = find_session(sessions, args.source)
@@ -304,7 +308,7 @@ def _read_source_files(args: argparse.Namespace
             raise CliError(f"{args.source}: no such file, nor a session of that id or name "
                            f"in {sessions}") from None
         files = [sessions / f for f in info.files]
-        return read_parts(files), files, info.id
+        return read_parts(files, skip_damaged=skip), files, info.id
     except RawFileError as exc:
         raise CliError(str(exc)) from None
 
