@@ -48,6 +48,7 @@ from .recorder import RecordError, RecordRequest, TopicMessage
 if TYPE_CHECKING:
     from .acquisition import AcquisitionLoop
     from .live import ActiveCalibration, CalibrationSwitch
+    from .livestream import LiveStream
     from .recorder import Recorder
 
 __all__ = ["JobError", "JobRequest", "CalibrationJobs", "PROGRESS_TOPIC"]
@@ -325,8 +326,10 @@ class _Job(Listener):
     def _publish(self, record: dict[str, Any]) -> None:
         self.progress = record
         t = record["timestamp"]
-        self.owner.recorder.publish(TopicMessage(PROGRESS_TOPIC, record,
-                                                 t["sec"] * 1_000_000_000 + t["nsec"]))
+        message = TopicMessage(PROGRESS_TOPIC, record, t["sec"] * 1_000_000_000 + t["nsec"])
+        self.owner.recorder.publish(message)
+        if self.owner.live is not None:
+            self.owner.live.publish(message)
 
     def _conclude(self, decision: dict[str, Any], start: "ActiveCalibration") -> None:
         owner = self.owner
@@ -462,14 +465,17 @@ class CalibrationJobs:
         The base model's source, recorded in a version.
     rate_hz : float
         The board's nominal rate (seconds of motion from sample numbers).
+    live : LiveStream, optional
+        Also gets the progress (the live view's ``/calibration/progress``).
     """
 
     def __init__(self, *, loop: "AcquisitionLoop", recorder: "Recorder",
                  switch: "CalibrationSwitch", state_dir: Path,
                  reload: "Callable[[], ActiveCalibration]", model_source: str,
-                 rate_hz: float) -> None:
+                 rate_hz: float, live: "LiveStream | None" = None) -> None:
         self.loop = loop
         self.recorder = recorder
+        self.live = live
         self.switch = switch
         self.state_dir = state_dir
         self.reload = reload

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import socket
 import threading
-from dataclasses import dataclass
+import json
 from typing import Any, Union
 
 import numpy as np
@@ -27,22 +27,13 @@ import numpy as np
 from .control import ControlError, Stream
 from .listeners import Listener, LogEvent, Mailbox, TaggedSample
 from .payloads import SAMPLE_TOPICS, log_message, sample_messages
+from .recorder import TopicMessage
 from .schemas import CHANNELS, ON_DEMAND_CHANNELS, schema_bytes
 
-__all__ = ["LiveStream", "Subscription", "TopicPayload"]
+__all__ = ["LiveStream", "Subscription"]
 
 
-@dataclass(frozen=True, slots=True)
-class TopicPayload:
-    """A message for a topic that is not a sample's (``/calibration/progress``): its
-    JSON bytes and log time."""
-
-    topic: str
-    data: bytes
-    t_wall_ns: int
-
-
-_Item = Union[TaggedSample, LogEvent, TopicPayload]
+_Item = Union[TaggedSample, LogEvent, TopicMessage]
 
 
 class LiveStream(Listener):
@@ -69,10 +60,11 @@ class LiveStream(Listener):
         for sub in self._subs:
             sub.box.put(event)
 
-    def publish(self, topic: str, data: bytes, t_wall_ns: int) -> None:
-        """A message on a topic other than a sample's (from any thread)."""
+    def publish(self, message: TopicMessage) -> None:
+        """A message on a topic other than a sample's (``/calibration/progress``), from
+        any thread; encoded in the subscribers' threads."""
         for sub in self._subs:
-            sub.box.put(TopicPayload(topic, data, t_wall_ns))
+            sub.box.put(message)
 
     # -- subscribers --------------------------------------------------------------------
     def subscribe(self) -> "Subscription":
@@ -140,7 +132,8 @@ class Subscription(Stream):
                 out.append(b"/daq/log\t%d\t%s\n" % (
                     item.t_wall_ns, log_message(item.level, item.message, item.t_wall_ns)))
             else:
-                out.append(b"%s\t%d\t%s\n" % (item.topic.encode(), item.t_wall_ns, item.data))
+                data = json.dumps(item.payload, separators=(",", ":")).encode()
+                out.append(b"%s\t%d\t%s\n" % (item.topic.encode(), item.t_wall_ns, data))
         self._samples(batch, out)
         return b"".join(out)
 

@@ -148,3 +148,58 @@ def test_a_bad_listen_is_refused_by_daqd_and_the_bridge(tmp_path, listen, why):
         assert r.returncode == 78, (module, r.stderr)
         assert f"key foxglove.listen: {why}" in r.stderr, (module, r.stderr)
     assert not (tmp_path / "s").exists()
+
+
+FINAL = ("accepted", "refused", "cancelled", "failed")
+
+
+def test_calibration_progress_is_live_during_a_guided_recalibration(tmp_path):
+    """recalibrate --live's progress reaches a Foxglove client as it happens, each record
+    valid against the topic's schema, the final one saying how the job ended."""
+    import jsonschema
+
+    from daq.schemas import TOPICS
+    port = free_port()
+    d = Daqd(tmp_path, driver='name = "sim"\nseed = 5\nspeed = 10.0',   # 10x real time
+             extra=f'\n[foxglove]\nlisten = "127.0.0.1:{port}"\n')
+    bridge = None
+    try:
+        d.start()
+        bridge = BridgeProcess(d.config, tmp_path / "bridge.log")
+
+        async def scenario() -> list:
+            loop = asyncio.get_running_loop()
+            done: asyncio.Future[None] = loop.create_future()
+            task = asyncio.create_task(_collect(port, "/calibration/progress", done,
+                                                "foxglove.sdk.v1"))
+            await asyncio.sleep(1.0)
+            await loop.run_in_executor(None, lambda: d.call("recalibrate_start",
+                                                            duration_s=120.0))
+            deadline = time.monotonic() + 90
+            while (await loop.run_in_executor(None, lambda: d.call("recalibrate_status"))
+                   )["state"] not in FINAL:
+                assert time.monotonic() < deadline, "the job did not end"
+                await asyncio.sleep(0.2)
+            await asyncio.sleep(0.5)
+            done.set_result(None)
+            _, got = await task
+            return got
+
+        got = asyncio.run(scenario())
+        assert bridge.stop() == 0
+    finally:
+        d.close()
+        if bridge is not None and bridge.proc.poll() is None:
+            bridge.proc.kill()
+    schema = TOPICS["/calibration/progress"].schema
+    for _, m in got:
+        jsonschema.validate(m, schema)
+    states = [m["state"] for _, m in got]
+    assert "running" in states and states[-1] in FINAL, states
+    assert len({m["job"] for _, m in got}) == 1
+    # the capture session recorded the same records (those published while it was open)
+    from daq.session import list_sessions
+    capture = list_sessions(d.sessions)[-1]
+    recorded = [m for f in capture.files
+                for _, m in messages(d.sessions / f).get("/calibration/progress", [])]
+    assert recorded and all(m in [g for _, g in got] for m in recorded)
