@@ -239,7 +239,9 @@ def run_soak(duration_s: float, per_kind: int, seed: int, rate_hz: float, work: 
                 f.start_s = round(time.monotonic() - t0, 2)
                 inject(f, board, daemons, state, tmpfs, config, log_path, run_dir, restarts)
                 f.end_s = round(time.monotonic() - t0, 2)
-            while time.monotonic() < t0 + duration_s:
+            # the last fault gets its calm too, even if faults overran the duration
+            until = max(t0 + duration_s, time.monotonic() + (3.0 if duration_s < 600 else 6.0))
+            while time.monotonic() < until:
                 time.sleep(0.2)
             _ensure_recording(daemons[-1], restarts, "the end")
             t_stop_wall = time.time_ns()
@@ -350,7 +352,18 @@ def account(sessions: Path, sent_path: Path, faults: list[Fault], t0_wall: int,
             "wrong": wrong + bad_fate, "duplicates": duplicates,
             "lost": sum(lost.values()), "lost_by_reason": dict(lost.most_common()),
             "unexplained_at_s": unexplained[:50],
+            "lost_before_each_kill": [_lost_before(f, expected, recorded, samples, t0_wall)
+                                      for f in faults if f.kind == "kill9"],
             "files": len(files), "board_events": len(events)}
+
+
+def _lost_before(kill: Fault, expected: list[int], recorded: dict[int, list[int]],
+                 samples: list[dict[str, Any]], t0_wall: int) -> int:
+    """Samples the board sent in the 5 s before a kill -9 that no session holds: what
+    the kill itself destroyed (the open chunk and the queue), not the restart."""
+    at_ns = t0_wall + int((kill.start_s or kill.at_s) * 1e9)
+    return sum(1 for k in expected if at_ns - 5_000_000_000 <= samples[k]["t_ns"] < at_ns
+               and k not in recorded and samples[k]["fate"] == "sent")
 
 
 def reason(entry: dict[str, Any], faults: list[Fault], t0_wall: int, t_stop_wall: int) -> str:

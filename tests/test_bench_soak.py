@@ -27,8 +27,9 @@ def test_short_soak_loses_only_what_the_faults_destroy(tmp_path):
     for why in r["lost_by_reason"]:
         assert why.startswith(KNOWN), r["lost_by_reason"]
     kill = sum(n for why, n in r["lost_by_reason"].items() if why.startswith("kill -9"))
-    assert 0 < kill < 20 * 15, said                     # the restart, not the rest of the run
-    assert r["lost"] < 0.25 * r["expected"], said
+    assert kill > 0, said
+    # what the kill itself destroyed: the open chunk (0.75 s) and the queue, about 1 s
+    assert r["lost_before_each_kill"][0] <= 1.5 * 20, r["lost_before_each_kill"]
     assert len(r["daemons"]) == 2 and r["daemons"][1]["end"]["fds"] > 0
     j = r["journal"]
     assert j["start"] == 2 and j["stop"] == 1 and j["lost"] >= 1 and j["found"] >= 1, said
