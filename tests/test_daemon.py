@@ -108,16 +108,24 @@ def messages(path: Path) -> dict[str, list]:
     return out
 
 
-def node_summary(path: Path) -> dict:
-    """The session as @mcap/core reads it (tests/js/read-session.mjs)."""
+def js_node() -> str:
+    """node, with tests/js's packages (package.json, pinned by its lockfile) installed."""
     node, npm = shutil.which("node"), shutil.which("npm")
     if node is None or npm is None:
-        pytest.fail("node and npm are needed to check sessions with @mcap/core "
-                    "(install Node.js 20); this check is part of the contract, not optional")
-    if not (JS_DIR / "node_modules" / "@mcap" / "core").is_dir():
+        pytest.fail("node and npm are needed to check sessions with @mcap/core and the "
+                    "foxglove schemas (install Node.js 20); these checks are part of the "
+                    "contract, not optional")
+    wanted = json.loads((JS_DIR / "package.json").read_text())["dependencies"]
+    if not all((JS_DIR / "node_modules" / name).is_dir() for name in wanted):
         r = subprocess.run([npm, "install", "--no-audit", "--no-fund"], cwd=JS_DIR,
                            capture_output=True, text=True, timeout=600)
         assert r.returncode == 0, f"npm install in {JS_DIR} failed:\n{r.stderr}"
+    return node
+
+
+def node_summary(path: Path) -> dict:
+    """The session as @mcap/core reads it (tests/js/read-session.mjs)."""
+    node = js_node()
     r = subprocess.run([node, str(JS_DIR / "read-session.mjs"), str(path)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, f"@mcap/core could not read {path}:\n{r.stderr}"
