@@ -62,6 +62,8 @@ log = logging.getLogger(__name__)
 #: the four LVDTs, short enough that a calibration's own error (0.02-0.05 mm) stays
 #: far below the alarm.
 WINDOW_S = 60.0
+#: The spans (seconds of the newest motion) judged besides the whole window.
+SUFFIXES_S = (10.0, 20.0, 40.0, WINDOW_S)
 #: No verdict before this much motion is in the window.
 MIN_MOTION_S = 8.0
 #: A sample joins the window when the joint has turned this far since the last one kept.
@@ -170,85 +172,107 @@ class DriftWindow:
         return len(k)
 
     def verdict(self) -> Verdict:
-        """The state now (with hysteresis between calls)."""
+        """The state now (with hysteresis between calls).
+
+        Judged over the last :data:`SUFFIXES_S` seconds of motion as well as the whole
+        window, taking the span that shows the strongest disagreement: a move that
+        happened inside the window is seen sooner, and without the poses from before
+        it, in a shorter span.
+        """
         label = self.cal.label
-        n = self.poses
         if self.motion_s < MIN_MOTION_S:
             self._state = "unknown"
             return Verdict("unknown", None, None, self.motion_s,
                            f"not enough motion yet under {label}: {self.motion_s:.0f} of "
                            f"{MIN_MOTION_S:g} s", calibration=label)
-        e, g = self._e, self._g
-        a = g.T @ e                                       # (8,)
-        b = np.einsum("nj,nj->j", g, g)
-        reduction = np.where(b > 0, a * a / np.where(b > 0, b, 1.0), 0.0)
-        delta = np.where(b > 0, -a / np.where(b > 0, b, 1.0), 0.0)
-        chi2 = float(e @ e)
-        best = int(np.argmax(reduction))
-        s2 = max(1.0, (chi2 - float(reduction[best])) / max(n - 1, 1))
-        z = np.sqrt(reduction / s2)
-        name = _HYPOTHESES[best]
-        is_gain = name in GAINS
+        rate = self.model.rate_hz
+        spans = sorted({min(self.poses, int(round(t * rate))) for t in SUFFIXES_S
+                        if t * rate <= self.poses or t == SUFFIXES_S[-1]})
+        j = max((self._judge(n) for n in spans if n >= MIN_MOTION_S * rate),
+                key=lambda x: x.z)
+        name = _HYPOTHESES[j.best]
         lvdt = int(name[-1])
-        if is_gain:
-            stroke = float(np.sqrt(np.mean(self._v[:, lvdt - 1] ** 2)))
-            size = abs(delta[best]) / self.model.values[name]
-            big = size > MIN_GAIN_FRACTION
-            estimate = float(delta[best] * stroke)
-        else:
-            big = abs(delta[best]) > MIN_OFFSET_MM
-            estimate = float(delta[best])
-        zb = float(z[best])
-        alarm = zb > Z_SUSPECT and big
-        clear = zb < Z_OK or not big
+        alarm = j.z > Z_SUSPECT and j.big
+        clear = j.z < Z_OK or not j.big
+        span_s = j.poses / rate
         if alarm or (self._state == "suspect" and not clear):
             self._state = "suspect"
-            named = self._named(best, a, s2)
-            effect = "gain" if is_gain else "offset"
-            what = (f"LVDT {lvdt}'s {effect}" if named else
+            what = (f"LVDT {lvdt}'s {j.effect}" if j.named else
                     "one LVDT (not yet clear which; keep moving the joint)")
-            how = (f"{100 * delta[best] / self.model.values[name]:+.2f} % "
-                   f"({estimate:+.2f} mm at the RMS stroke)" if is_gain
-                   else f"{estimate:+.2f} mm")
-            return Verdict("suspect", lvdt if named else None, estimate, self.motion_s,
+            how = (f"{100 * j.delta / self.model.values[name]:+.2f} % "
+                   f"({j.estimate_mm:+.2f} mm at the RMS stroke)" if j.effect == "gain"
+                   else f"{j.estimate_mm:+.2f} mm")
+            return Verdict("suspect", lvdt if j.named else None, j.estimate_mm, span_s,
                            f"the four LVDTs disagree under {label} beyond the A/D noise "
-                           f"(z = {zb:.1f} over {self.motion_s:.0f} s of motion): most "
-                           f"likely {what} moved by {how}; recalibrate "
-                           f"(daqctl recalibrate{' --replaced ' + str(lvdt) if named else ''})",
-                           effect=effect if named else None, z=zb, calibration=label)
+                           f"(z = {j.z:.1f} over the last {span_s:.0f} s of motion): most "
+                           f"likely {what} moved by {how}; recalibrate (daqctl recalibrate"
+                           f"{' --replaced ' + str(lvdt) if j.named else ''})",
+                           effect=j.effect if j.named else None, z=j.z, calibration=label)
         self._state = "ok"
-        return Verdict("ok", None, estimate, self.motion_s,
+        return Verdict("ok", None, j.estimate_mm, self.motion_s,
                        f"the four LVDTs agree under {label} within the A/D noise over "
-                       f"{self.motion_s:.0f} s of motion (largest z {zb:.1f}, {name})",
-                       z=zb, calibration=label)
+                       f"{self.motion_s:.0f} s of motion (largest z {j.z:.1f}, {name})",
+                       z=j.z, calibration=label)
+
+    def _judge(self, n: int) -> "_Judgement":
+        """The hypotheses fitted to the newest ``n`` poses of the window."""
+        e, g, v = self._e[-n:], self._g[-n:], self._v[-n:]
+        a = g.T @ e                                         # (8,)
+        gram = g.T @ g                                      # (8, 8)
+        b = np.diag(gram)
+        safe = np.where(b > 0, b, 1.0)
+        reduction = np.where(b > 0, a * a / safe, 0.0)
+        best = int(np.argmax(reduction))
+        s2 = max(1.0, (float(e @ e) - float(reduction[best])) / max(n - 1, 1))
+        delta = float(-a[best] / safe[best])
+        name = _HYPOTHESES[best]
+        if name in GAINS:
+            stroke = float(np.sqrt(np.mean(v[:, int(name[-1]) - 1] ** 2)))
+            big = abs(delta) / self.model.values[name] > MIN_GAIN_FRACTION
+            estimate, effect = delta * stroke, "gain"
+        else:
+            big, estimate, effect = abs(delta) > MIN_OFFSET_MM, delta, "offset"
+        return _Judgement(n, best, math.sqrt(float(reduction[best]) / s2), delta, estimate,
+                          effect, big, _named(best, a, gram, s2))
 
 
-    def _named(self, best: int, a: np.ndarray, s2: float) -> bool:
-        """Whether the best hypothesis' LVDT is told apart from every other LVDT: with
-        each other LVDT's offset or gain ``j`` fitted together with ``best``, ``j`` adds
-        nothing (z below :data:`Z_EXTRA`) and ``best`` adds what ``j`` cannot explain
-        (z above :data:`Z_NAME`). Legs 2 and 3 mirror each other (their offsets'
-        patterns correlate at about 0.98), so a plain comparison of the single fits
-        would name the wrong one of the two by chance."""
-        g = self._g
-        lvdt = _HYPOTHESES[best][-1]
-        gb = g[:, best]
-        bb = float(gb @ gb)
-        for j, h in enumerate(_HYPOTHESES):
-            if h[-1] == lvdt:
-                continue
-            gj = g[:, j]
-            M = np.array([[bb, float(gb @ gj)], [float(gb @ gj), float(gj @ gj)]])
-            v = np.array([a[best], a[j]])
-            try:
-                both = float(v @ np.linalg.solve(M, v))
-            except np.linalg.LinAlgError:
-                return False
-            extra_j = max(both - a[best] ** 2 / bb, 0.0) / s2
-            extra_best = max(both - a[j] ** 2 / M[1, 1], 0.0) / s2
-            if extra_j > Z_EXTRA ** 2 or extra_best < Z_NAME ** 2:
-                return False
-        return True
+@dataclass(frozen=True)
+class _Judgement:
+    """One span's best hypothesis: its index, z, move, whether it is large enough to be
+    a drift and whether its LVDT is told apart from the others."""
+
+    poses: int
+    best: int
+    z: float
+    delta: float
+    estimate_mm: float
+    effect: str
+    big: bool
+    named: bool
+
+
+def _named(best: int, a: np.ndarray, gram: np.ndarray, s2: float) -> bool:
+    """Whether the best hypothesis' LVDT is told apart from every other LVDT: with each
+    other LVDT's offset or gain ``j`` fitted together with ``best``, ``j`` adds nothing
+    (z below :data:`Z_EXTRA`) and ``best`` adds what ``j`` cannot explain (z above
+    :data:`Z_NAME`). Legs 2 and 3 mirror each other (their offsets' patterns correlate
+    at about 0.98), so a plain comparison of the single fits would name the wrong one
+    of the two by chance."""
+    lvdt = _HYPOTHESES[best][-1]
+    for j, h in enumerate(_HYPOTHESES):
+        if h[-1] == lvdt:
+            continue
+        M = gram[np.ix_([best, j], [best, j])]
+        v = a[[best, j]]
+        det = M[0, 0] * M[1, 1] - M[0, 1] ** 2
+        if not det > 1e-12 * M[0, 0] * M[1, 1]:
+            return False
+        both = float(v @ np.linalg.solve(M, v))
+        extra_j = max(both - a[best] ** 2 / M[0, 0], 0.0) / s2
+        extra_best = max(both - a[j] ** 2 / M[1, 1], 0.0) / s2
+        if extra_j > Z_EXTRA ** 2 or extra_best < Z_NAME ** 2:
+            return False
+    return True
 
 
 class DriftWatch(Listener):
