@@ -106,12 +106,8 @@ def bench_parsers(n: int, repeats: int) -> list[tuple[str, float]]:
 
 def run_driver(kind: str, rate: float, seconds: float, tmp: Path,
                baud: int | None = None) -> dict:
-    """Stream at ``rate`` for ``seconds``; what was received against what was sent.
-
-    Each received sample is matched to its sent-log entry (seq and counts, walking
-    forward); between two matches, an entry sent intact or held back (``unsent``) is
-    a loss. ``latency_s``: host arrival minus the emulator's send time, per sample.
-    """
+    """Stream at ``rate`` for ``seconds``; what was received against what was sent
+    (:func:`against_sent_log`)."""
     link, log = tmp / f"link-{kind}-{rate:g}", tmp / f"sent-{kind}-{rate:g}.jsonl"
     framing = {"serial-binary": "binary", "serial-ascii": "ascii", "can-slcan": "slcan"}[kind]
     if kind == "can-slcan":
@@ -130,8 +126,15 @@ def run_driver(kind: str, rate: float, seconds: float, tmp: Path,
                 if s is not None:
                     got.append(s)
             stats = drv.stats.as_dict()
-    entries = [e for e in read_sent_log(log) if "seq" in e]
-    mod = 256 if kind == "can-slcan" else 65536
+    r = against_sent_log(got, read_sent_log(log), 256 if kind == "can-slcan" else 65536)
+    return dict(r, stats=stats)
+
+
+def against_sent_log(got: list, log: list[dict], mod: int) -> dict:
+    """Each received sample matched to its sent-log entry (seq and counts, walking
+    forward); between two matches, an entry sent intact or held back (``unsent``) is a
+    loss. ``latency_s``: host arrival minus the emulator's send time, per sample."""
+    entries = [e for e in log if "seq" in e]
     lost = unsent = 0
     latency = []
     i = None
@@ -143,9 +146,9 @@ def run_driver(kind: str, rate: float, seconds: float, tmp: Path,
             between = entries[i + 1:j]
             unsent += sum(1 for e in between if e["fate"] == "unsent")
             lost += sum(1 for e in between if e["fate"] in ("sent", "unsent"))
-        latency.append((s.t_wall_ns - entries[j]["t_ns"]) * 1e-9)
+        latency.append((s.arrival_wall_ns - entries[j]["t_ns"]) * 1e-9)
         i = j
-    return {"received": len(got), "lost": lost, "unsent": unsent, "stats": stats,
+    return {"received": len(got), "lost": lost, "unsent": unsent,
             "latency_s": np.array(latency)}
 
 
@@ -156,7 +159,7 @@ def run_sim(rate: float, seconds: float) -> dict:
         late = []
         for k in range(n):
             s = drv.read(1.0)
-            late.append((s.t_mono_ns - t0) * 1e-9 - k / rate)
+            late.append((s.arrival_mono_ns - t0) * 1e-9 - k / rate)
     tail = late[-max(1, n // 10):]
     return {"received": n, "mean_late_s": float(np.mean(late)),
             "sustained": max(tail) < 0.02}       # no growing lag by the end
@@ -259,7 +262,7 @@ def main() -> None:
         *[f"| {label} | {rate:,.0f} |" for label, rate in prow],
         "",
         "Latency at the board's 20 Hz, from the emulator writing a frame (its sent log's "
-        "`t_ns`) to the driver returning the sample (`t_wall_ns`), emulator in another "
+        "`t_ns`) to the driver returning the sample (`arrival_wall_ns`), emulator in another "
         "process:",
         "",
         "| path | samples | lost | median | p99 | max |",

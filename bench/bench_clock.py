@@ -1,0 +1,161 @@
+"""Log-time jitter: the board's clock model (drivers/clock.py) against the arrival times.
+
+The emulator (``daqctl emulate-board``, another process) streams binary frames at
+20 Hz over a pty; this process reads them with the ``serial`` driver in the daemon's
+loop (``read(0.25)`` then ``pop_events()``) for a while, once on a quiet machine and
+once with every core busy (one busy-looping process per core, started and stopped
+here). For each sample it keeps the arrival (``Sample.arrival_mono_ns``) and the log
+time (``Sample.t_mono_ns``, the estimated instant), and reports, for both:
+
+- interval jitter: ``|interval - 50 ms|`` between consecutive samples (gaps left out),
+  median, p99 and max;
+- the deviation from the board's schedule: sample k is due at ``t0 + k / rate`` on the
+  emulator's monotonic clock (the host's), so ``t_k - k / rate`` should be constant;
+  its spread around the median, p99 and max.
+
+Each is given for the whole run and for the run after its first 10 s (the model's
+first fit). Run ``.venv/bin/python bench/bench_clock.py [--seconds 180] [--quick]``
+(``--quick``: 30 s per condition); ``--write-docs`` replaces "## Board clock" in
+docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from drivers.base import open_driver  # noqa: E402
+from drivers.emulator import EmulatorProcess  # noqa: E402
+from report import machine, write_section  # noqa: E402
+
+SECTION = "## Board clock"
+RATE = 20.0
+SETTLE_S = 10.0
+
+
+class CpuLoad:
+    """One busy-looping child process per core, for the duration of a ``with``."""
+
+    def __init__(self, processes: int) -> None:
+        self.processes = processes
+        self._children: list[subprocess.Popen[bytes]] = []
+
+    def __enter__(self) -> "CpuLoad":
+        for _ in range(self.processes):
+            self._children.append(subprocess.Popen([sys.executable, "-c", "while True: pass"]))
+        time.sleep(1.0)                                # let them reach full speed
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for child in self._children:                   # ours, by handle
+            child.kill()
+        for child in self._children:
+            child.wait()
+
+
+def record(seconds: float, tmp: Path, label: str) -> dict[str, np.ndarray | int]:
+    """Samples read for ``seconds``: index (gaps counted), arrival and log time, ns."""
+    link = tmp / f"usb-{label}"
+    index, arrival, log_time = [], [], []
+    with EmulatorProcess(link, ["--framing", "binary", "--rate", str(RATE), "--seed", "6"]):
+        with open_driver({"name": "serial", "port": str(link), "rate_hz": RATE}) as drv:
+            k = -1
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                s = drv.read(0.25)
+                drv.pop_events()
+                if s is None:
+                    continue
+                k += s.gap + 1
+                index.append(k)
+                arrival.append(s.arrival_mono_ns)
+                log_time.append(s.t_mono_ns)
+            anchors = drv.clock.anchors
+            missing = drv.stats.missing
+    return {"index": np.array(index), "arrival": np.array(arrival, dtype=np.int64),
+            "log": np.array(log_time, dtype=np.int64), "anchors": anchors, "missing": missing}
+
+
+def figures(index: np.ndarray, t: np.ndarray, first_s: float = 0.0) -> dict[str, float]:
+    """Interval jitter and schedule deviation of times ``t`` (ns), in ms."""
+    keep = (t - t[0]) >= first_s * 1e9
+    index, t = index[keep], t[keep]
+    period = 1e9 / RATE
+    steps = np.diff(index)
+    iv = np.diff(t)[steps == 1].astype(float)
+    jitter = np.abs(iv - period) / 1e6
+    dev = (t - index * period).astype(float)
+    dev = np.abs(dev - np.median(dev)) / 1e6
+    return {"n": float(len(iv)), "j50": float(np.median(jitter)),
+            "j99": float(np.percentile(jitter, 99)), "jmax": float(jitter.max()),
+            "d99": float(np.percentile(dev, 99)), "dmax": float(dev.max())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=180.0, help="per condition")
+    ap.add_argument("--quick", action="store_true", help="30 s per condition")
+    ap.add_argument("--write-docs", action="store_true",
+                    help="replace the '## Board clock' section of docs/benchmarks.md")
+    args = ap.parse_args()
+    seconds = 30.0 if args.quick else args.seconds
+    cores = os.cpu_count() or 1
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for condition in ("quiet", "loaded"):
+            print(f"{condition}: {seconds:g} s at {RATE:g} Hz", flush=True)
+            if condition == "loaded":
+                with CpuLoad(cores):
+                    r = record(seconds, Path(tmp), condition)
+            else:
+                r = record(seconds, Path(tmp), condition)
+            for what in ("arrival", "log"):
+                for first in (0.0, SETTLE_S):
+                    f = figures(r["index"], r[what], first)  # type: ignore[arg-type]
+                    rows.append((condition, what, first, f, r["anchors"], r["missing"]))
+                    print(f"  {what:8s} from {first:4g} s: intervals {f['n']:.0f}, jitter "
+                          f"p50 {f['j50']:.4f} p99 {f['j99']:.4f} max {f['jmax']:.3f} ms; "
+                          f"schedule p99 {f['d99']:.4f} max {f['dmax']:.3f} ms", flush=True)
+
+    names = {"arrival": "arrival (what the log time was)", "log": "log time (clock model)"}
+    lines = [
+        SECTION, "",
+        f"`bench/bench_clock.py{' --quick' if args.quick else f' --seconds {seconds:g}'}`, "
+        f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {machine()}; the machine "
+        "was shared with other jobs. The emulator streams binary frames at 20 Hz over a "
+        "pty (another process); the serial driver reads them in the daemon's loop, "
+        f"{seconds:g} s quiet, then {seconds:g} s with {cores} busy-looping processes "
+        "(every core busy). Jitter: |interval - 50 ms| between consecutive samples; "
+        "schedule: the spread of `t_k - k x 50 ms` around its median (the board's own "
+        "schedule is a constant). ms; \"from 10 s\": after the model's first fit.", "",
+        "| machine | times | from | intervals | jitter p50 | jitter p99 | jitter max | "
+        "schedule p99 | schedule max |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for condition, what, first, f, _, _ in rows:
+        lines.append(f"| {condition} | {names[what]} | {first:g} s | {f['n']:.0f} | "
+                     f"{f['j50']:.4f} | {f['j99']:.4f} | {f['jmax']:.3f} | "
+                     f"{f['d99']:.4f} | {f['dmax']:.3f} |")
+    anchors = {c: a for c, _, _, _, a, _ in rows}
+    missing = {c: m for c, _, _, _, _, m in rows}
+    lines += ["", "Re-anchors of the model: " + ", ".join(
+        f"{c} {a} (samples missing: {missing[c]})" for c, a in anchors.items()) + ".", ""]
+    text = "\n".join(lines)
+    print("\n" + text)
+    if args.write_docs:
+        write_section(SECTION, text)
+
+
+if __name__ == "__main__":
+    main()
