@@ -15,16 +15,13 @@ time (``Sample.t_mono_ns``, the estimated instant), and reports, for both:
 
 Each is given for the whole run and for the run after its first 10 s (the model's
 first fit). Run ``.venv/bin/python bench/bench_clock.py [--seconds 180] [--quick]``
-(``--quick``: 30 s per condition); ``--write-docs`` replaces "## Board clock" in
-docs/benchmarks.md.
+(``--quick``: 30 s per condition; about 7 minutes without); ``--write-docs`` replaces
+"## Board clock" in docs/benchmarks.md.
 """
 
 from __future__ import annotations
 
-import argparse
 import datetime as dt
-import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -37,31 +34,12 @@ sys.path.insert(0, str(ROOT))
 
 from drivers.base import open_driver  # noqa: E402
 from drivers.emulator import EmulatorProcess  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from load import CONDITIONS, CORES, machine_as, timed_run_args  # noqa: E402
+from report import machine, publish  # noqa: E402
 
 SECTION = "## Board clock"
 RATE = 20.0
 SETTLE_S = 10.0
-
-
-class CpuLoad:
-    """One busy-looping child process per core, for the duration of a ``with``."""
-
-    def __init__(self, processes: int) -> None:
-        self.processes = processes
-        self._children: list[subprocess.Popen[bytes]] = []
-
-    def __enter__(self) -> "CpuLoad":
-        for _ in range(self.processes):
-            self._children.append(subprocess.Popen([sys.executable, "-c", "while True: pass"]))
-        time.sleep(1.0)                                # let them reach full speed
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for child in self._children:                   # ours, by handle
-            child.kill()
-        for child in self._children:
-            child.wait()
 
 
 def record(seconds: float, tmp: Path, label: str) -> dict[str, np.ndarray | int]:
@@ -103,22 +81,12 @@ def figures(index: np.ndarray, t: np.ndarray, first_s: float = 0.0) -> dict[str,
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=180.0, help="per condition")
-    ap.add_argument("--quick", action="store_true", help="30 s per condition")
-    ap.add_argument("--write-docs", action="store_true",
-                    help="replace the '## Board clock' section of docs/benchmarks.md")
-    args = ap.parse_args()
-    seconds = 30.0 if args.quick else args.seconds
-    cores = os.cpu_count() or 1
+    args, seconds = timed_run_args(__doc__ or "", SECTION, 180.0, 30.0)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for condition in ("quiet", "loaded"):
+        for condition in CONDITIONS:
             print(f"{condition}: {seconds:g} s at {RATE:g} Hz", flush=True)
-            if condition == "loaded":
-                with CpuLoad(cores):
-                    r = record(seconds, Path(tmp), condition)
-            else:
+            with machine_as(condition):
                 r = record(seconds, Path(tmp), condition)
             for what in ("arrival", "log"):
                 for first in (0.0, SETTLE_S):
@@ -135,7 +103,7 @@ def main() -> None:
         f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {machine()}; the machine "
         "was shared with other jobs. The emulator streams binary frames at 20 Hz over a "
         "pty (another process); the serial driver reads them in the daemon's loop, "
-        f"{seconds:g} s quiet, then {seconds:g} s with {cores} busy-looping processes "
+        f"{seconds:g} s quiet, then {seconds:g} s with {CORES} busy-looping processes "
         "(every core busy). Jitter: |interval - 50 ms| between consecutive samples; "
         "schedule: the spread of `t_k - k x 50 ms` around its median (the board's own "
         "schedule is a constant). ms; \"from 10 s\": after the model's first fit.", "",
@@ -151,10 +119,7 @@ def main() -> None:
     missing = {c: m for c, _, _, _, _, m in rows}
     lines += ["", "Re-anchors of the model: " + ", ".join(
         f"{c} {a} (samples missing: {missing[c]})" for c, a in anchors.items()) + ".", ""]
-    text = "\n".join(lines)
-    print("\n" + text)
-    if args.write_docs:
-        write_section(SECTION, text)
+    publish(SECTION, lines, args.write_docs)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ Run ``.venv/bin/python bench/bench_headroom.py [--seconds 60] [--quick]`` (``--q
 
 from __future__ import annotations
 
-import argparse
 import datetime as dt
 import gc
 import os
@@ -33,11 +32,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_clock import CpuLoad  # noqa: E402
 from bench_drivers import against_sent_log  # noqa: E402
 from drivers.base import open_driver  # noqa: E402
 from drivers.emulator import EmulatorProcess, read_sent_log  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from load import CONDITIONS, CORES, machine_as, timed_run_args  # noqa: E402
+from report import machine, publish  # noqa: E402
 
 SECTION = "## Headroom"
 RATE = 1000.0
@@ -134,24 +133,13 @@ def run_sim(seconds: float) -> dict[str, Any]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=60.0, help="per run")
-    ap.add_argument("--quick", action="store_true", help="15 s per run")
-    ap.add_argument("--write-docs", action="store_true",
-                    help="replace the '## Headroom' section of docs/benchmarks.md")
-    args = ap.parse_args()
-    seconds = 15.0 if args.quick else args.seconds
-    cores = os.cpu_count() or 1
+    args, seconds = timed_run_args(__doc__ or "", SECTION, 60.0, 15.0)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for condition in ("quiet", "loaded"):
+        for condition in CONDITIONS:
             for driver in ("sim", "serial"):
                 print(f"{driver} {condition}: {seconds:g} s at {RATE:g} Hz", flush=True)
-                if condition == "loaded":
-                    with CpuLoad(cores):
-                        r = run_sim(seconds) if driver == "sim" else \
-                            run_serial(seconds, Path(tmp), condition)
-                else:
+                with machine_as(condition):
                     r = run_sim(seconds) if driver == "sim" else \
                         run_serial(seconds, Path(tmp), condition)
                 r["jitter_us"] = jitter_p99_us(r["got"])
@@ -169,7 +157,7 @@ def main() -> None:
         f"`bench/bench_headroom.py{' --quick' if args.quick else f' --seconds {seconds:g}'}`, "
         f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {machine()}; the machine "
         f"was shared with other jobs. {seconds:g} s per run at {RATE:g} Hz (the board sends "
-        f"20 Hz) in the daemon's loop; \"loaded\": {cores} busy-looping processes, every "
+        f"20 Hz) in the daemon's loop; \"loaded\": {CORES} busy-looping processes, every "
         "core busy. serial: the emulator in another process over a pty, every sample "
         "matched against its sent log (lost: sent intact or held back, never delivered). "
         "CPU: the reading thread's, as a share of one core. RSS and open descriptors of "
@@ -190,10 +178,7 @@ def main() -> None:
             f"{r['end']['rss'] / 1024:.1f} MiB | {r['start']['fds']} -> {r['end']['fds']} -> "
             f"{r['closed']['fds']} |")
     lines.append("")
-    text = "\n".join(lines)
-    print("\n" + text)
-    if args.write_docs:
-        write_section(SECTION, text)
+    publish(SECTION, lines, args.write_docs)
 
 
 if __name__ == "__main__":

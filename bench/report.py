@@ -45,3 +45,12 @@ def write_section(title: str, text: str, path: Path = BENCHMARKS_MD) -> None:
     else:
         doc = doc.rstrip("\n") + "\n\n" + text + "\n"
     path.write_text(doc, encoding="utf-8")
+
+
+def publish(title: str, lines: list[str], write: bool) -> None:
+    """Print the section made of ``lines`` (starting with its heading ``title``) and,
+    with ``write``, put it in docs/benchmarks.md (:func:`write_section`)."""
+    text = "\n".join(lines)
+    print("\n" + text)
+    if write:
+        write_section(title, text)
