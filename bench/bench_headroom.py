@@ -61,12 +61,12 @@ class Received:
     memory measured is the driver's, not a growing list of samples)."""
 
     def __init__(self, capacity: int) -> None:
-        self.n = 0
-        self.seq = np.zeros(capacity, dtype=np.int64)
-        self.counts = np.zeros((capacity, 4), dtype=np.int64)
-        self.gap = np.zeros(capacity, dtype=np.int64)
-        self.t_mono = np.zeros(capacity, dtype=np.int64)
-        self.arrival = np.zeros(capacity, dtype=np.int64)
+        self.n = 0                           # np.full writes every page: resident now
+        self.seq = np.full(capacity, -1, dtype=np.int64)
+        self.counts = np.full((capacity, 4), -1, dtype=np.int64)
+        self.gap = np.full(capacity, -1, dtype=np.int64)
+        self.t_mono = np.full(capacity, -1, dtype=np.int64)
+        self.arrival = np.full(capacity, -1, dtype=np.int64)
 
     def add(self, s: Any) -> None:
         i = self.n
