@@ -10,6 +10,8 @@ counts, so this measures what one sample costs the thread that reads it
 2. ``serial`` (binary framing) on the pty of ``daqctl emulate-board --seed 3`` running
    in another process, and ``sim`` in real time, both at 20 Hz.
 3. ``sim`` with ``realtime = false``: the generation cost per sample alone (no waiting).
+4. The clock model alone (:class:`drivers.clock.ClockModel`, which ``Driver.read`` runs
+   for every sample): ``update`` over a recorded-like stream at 20 Hz, refits included.
 
 ``--against REV`` also loads ``drivers/serial.py`` and ``drivers/sim.py`` as they were
 at git revision ``REV`` (with today's ``drivers/base.py``) and measures them in the same
@@ -42,6 +44,7 @@ sys.path.insert(0, str(ROOT))
 
 import drivers.serial  # noqa: E402
 import drivers.sim  # noqa: E402
+from drivers.clock import ClockModel  # noqa: E402
 from drivers.emulator import EmulatorProcess  # noqa: E402
 from report import machine, write_section  # noqa: E402
 
@@ -129,6 +132,19 @@ def sim_generation(cls, n: int) -> float:
         return (time.thread_time() - c0) / n * 1e6
 
 
+def clock_update(n: int) -> float:
+    """Thread CPU per ``ClockModel.update``, us, over ``n`` samples at 20 Hz with
+    exponential delays (a refit every 20 samples)."""
+    rng = np.random.default_rng(0)
+    arrival = (10**12 + np.arange(n) * 1e9 / RATE + rng.exponential(2e6, n)).astype(np.int64)
+    pairs = list(zip(range(n), arrival.tolist()))
+    model = ClockModel(RATE)
+    c0 = time.thread_time()
+    for k, a in pairs:
+        model.update(k, a)
+    return (time.thread_time() - c0) / n * 1e6
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer rounds, shorter windows")
@@ -164,6 +180,7 @@ def main() -> None:
                     add(f"serial read, {name}", serial_cpu(serial_cls, link, seconds))
                     add(f"sim read, {name}", sim_cpu(sim_cls, seconds))
                     add(f"sim generation only, {name}", sim_generation(sim_cls, n_gen))
+                add("clock model update only", clock_update(n_gen * 2))
 
     med = {label: float(np.median(v)) for label, v in rows.items()}
     lines = ["## Driver CPU\n",
