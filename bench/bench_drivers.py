@@ -32,13 +32,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import drivers.can as drivers_can  # noqa: E402
+import drivers.serial as drivers_serial  # noqa: E402
 from drivers.base import Frame, open_driver  # noqa: E402
 from drivers.emulator import EmulatorProcess, read_sent_log  # noqa: E402
 from drivers.framing import (AsciiParser, AutoParser, BinaryParser, DbcLayout,  # noqa: E402
                              Lvdt53Layout, encode_ascii, encode_binary, encode_can)
-from report import machine, write_section  # noqa: E402
+from report import machine, publish, write_section  # noqa: E402
 
 SECTION = "## Drivers"
+AGAINST = "## Drivers against an earlier revision"
 
 
 def make_frames(n: int) -> list[Frame]:
@@ -105,9 +108,10 @@ def bench_parsers(n: int, repeats: int) -> list[tuple[str, float]]:
 
 
 def run_driver(kind: str, rate: float, seconds: float, tmp: Path,
-               baud: int | None = None) -> dict:
+               baud: int | None = None, driver_cls: type | None = None) -> dict:
     """Stream at ``rate`` for ``seconds``; what was received against what was sent
-    (:func:`against_sent_log`)."""
+    (:func:`against_sent_log`). ``driver_cls``: the driver class to use instead of the
+    installed one (``--against``)."""
     link, log = tmp / f"link-{kind}-{rate:g}", tmp / f"sent-{kind}-{rate:g}.jsonl"
     framing = {"serial-binary": "binary", "serial-ascii": "ascii", "can-slcan": "slcan"}[kind]
     if kind == "can-slcan":
@@ -119,7 +123,9 @@ def run_driver(kind: str, rate: float, seconds: float, tmp: Path,
     extra = ["--baud", str(baud)] if baud else []
     with EmulatorProcess(link, ["--framing", framing, "--rate", str(rate),
                                 "--sent-log", str(log), *extra]):
-        with open_driver(cfg) as drv:
+        drv = (open_driver(cfg) if driver_cls is None else
+               driver_cls.from_config({k: v for k, v in cfg.items() if k != "name"}))
+        with drv:
             end = time.monotonic() + seconds
             while time.monotonic() < end:
                 s = drv.read(0.2)
@@ -165,6 +171,49 @@ def run_sim(rate: float, seconds: float) -> dict:
             "sustained": max(tail) < 0.02}       # no growing lag by the end
 
 
+def highest(kind: str, rates: list[float], seconds: float, tmp: Path, baud: int | None = None,
+            driver_cls: type | None = None, tag: str = "") -> tuple[float, str]:
+    """The highest of ``rates`` (increasing) sustained without loss on path ``kind``,
+    and a note on the first rate that was not."""
+    ok = 0.0
+    for rate in rates:
+        r = run_driver(kind, rate, seconds, tmp, baud=baud, driver_cls=driver_cls)
+        print(f"  {kind:14s} {baud or '':>6} {rate:8g} Hz{tag}: received {r['received']}, "
+              f"lost {r['lost']}, unsent {r['unsent']}", flush=True)
+        expected = rate * seconds
+        if r["lost"] == 0 and r["received"] >= 0.95 * expected:
+            ok = rate
+        elif r["lost"]:
+            return ok, (f"at {rate:g} Hz: {r['lost']} lost of {r['received'] + r['lost']}, "
+                        f"{r['unsent']} of them held back by the emulator (the reader fell "
+                        "behind, its 64 KiB queue overflowed)")
+        else:
+            why = "the line is full" if baud else "falling behind"
+            return ok, (f"at {rate:g} Hz: no loss, but {r['received']} of {expected:.0f} "
+                        f"arrived in time ({why})")
+    return ok, f"no loss up to the highest rate tried ({rates[-1]:g} Hz)"
+
+
+def against(rev: str, rates: list[float], seconds: float, tmp: Path,
+            rounds: int) -> list[tuple[str, list[float], list[float]]]:
+    """Highest lossless rate of the serial (binary) and can (slcan) paths, with today's
+    drivers/serial.py and drivers/can.py and with those of git ``rev`` (inside today's
+    package, as bench_driver_cpu.py loads them), alternating, ``rounds`` times."""
+    from bench_driver_cpu import module_at
+    classes = {"serial-binary": (drivers_serial.SerialDriver,
+                                 module_at(rev, "serial").SerialDriver),
+               "can-slcan": (drivers_can.CanDriver, module_at(rev, "can").CanDriver)}
+    rows = []
+    for kind, (current, old) in classes.items():
+        now, then = [], []
+        for r in range(rounds):
+            pair = [(now, current, ""), (then, old, f" {rev}")]
+            for out, cls, tag in pair[::1 if r % 2 == 0 else -1]:
+                out.append(highest(kind, rates, seconds, tmp, driver_cls=cls, tag=tag)[0])
+        rows.append((kind, now, then))
+    return rows
+
+
 def sweep(rates: list[float], seconds: float, tmp: Path,
           line_rates: dict[str, list[float]]) -> dict[str, tuple[float, str]]:
     """Highest lossless rate per path; ``line_rates``: per serial framing, the rates
@@ -173,29 +222,8 @@ def sweep(rates: list[float], seconds: float, tmp: Path,
     plans = [(kind, rates, None) for kind in ("serial-binary", "serial-ascii", "can-slcan")]
     plans += [(kind, r, 115200) for kind, r in line_rates.items()]
     for kind, kind_rates, baud in plans:
-        ok = 0.0
-        note = ""
-        for rate in kind_rates:
-            r = run_driver(kind, rate, seconds, tmp, baud=baud)
-            print(f"  {kind:14s} {baud or '':>6} {rate:8g} Hz: received {r['received']}, "
-                  f"lost {r['lost']}, "
-                  f"unsent {r['unsent']}", flush=True)
-            expected = rate * seconds
-            if r["lost"] == 0 and r["received"] >= 0.95 * expected:
-                ok = rate
-            elif r["lost"]:
-                note = (f"at {rate:g} Hz: {r['lost']} lost of {r['received'] + r['lost']}, "
-                        f"{r['unsent']} of them held back by the emulator (the reader fell "
-                        "behind, its 64 KiB queue overflowed)")
-                break
-            else:
-                why = "the line is full" if baud else "falling behind"
-                note = (f"at {rate:g} Hz: no loss, but {r['received']} of {expected:.0f} "
-                        f"arrived in time ({why})")
-                break
         label = kind if baud is None else f"{kind}@{baud}"
-        best[label] = (ok, note or f"no loss up to the highest rate tried "
-                                   f"({kind_rates[-1]:g} Hz)")
+        best[label] = highest(kind, kind_rates, seconds, tmp, baud)
     ok = 0.0
     note = ""
     for rate in rates:
@@ -227,7 +255,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer frames, rates and seconds")
     ap.add_argument("--no-write", action="store_true", help="print only")
+    ap.add_argument("--against", metavar="REV",
+                    help="only the serial and can sustained rates, today's drivers against "
+                         "those of git REV, alternating; rewrites '## Drivers against REV'")
     args = ap.parse_args()
+    if args.against:
+        main_against(args.against, args.quick, not args.no_write)
+        return
     n, repeats = (20_000, 2) if args.quick else (100_000, 3)
     rates = ([200, 1000, 5000, 20000] if args.quick
              else [200, 500, 1000, 2000, 5000, 10000, 20000, 50000])
@@ -297,6 +331,27 @@ def main() -> None:
     print(text)
     if not args.no_write:
         write_section(SECTION, text)
+
+
+def main_against(rev: str, quick: bool, write: bool) -> None:
+    rates = [250, 500, 1000, 2000, 5000, 10000, 20000]
+    seconds, rounds = (1.5, 1) if quick else (3.0, 3)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = against(rev, rates, seconds, Path(tmp), rounds)
+    publish(AGAINST, [
+        AGAINST, "",
+        f"`bench/bench_drivers.py --against {rev}{' --quick' if quick else ''}`, "
+        f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {machine()}; the machine "
+        "was shared with other jobs. The highest rate sustained without loss (as in "
+        f"\"## Drivers\", {seconds:g} s per rate, rates tried: "
+        f"{', '.join(f'{r:g}' for r in rates)} Hz), today's drivers/serial.py and "
+        f"drivers/can.py against those of {rev} loaded inside today's package (so both "
+        "run today's base class and its clock model), alternating, "
+        f"{rounds} round{'s' if rounds > 1 else ''}:", "",
+        f"| path | today | {rev} |", "|---|---|---|",
+        *[f"| {kind} | {', '.join(f'{v:g}' for v in now)} Hz | "
+          f"{', '.join(f'{v:g}' for v in then)} Hz |" for kind, now, then in rows], ""],
+        write)
 
 
 if __name__ == "__main__":
