@@ -104,9 +104,12 @@ def main() -> None:
         "was shared with other jobs. The emulator streams binary frames at 20 Hz over a "
         "pty (another process); the serial driver reads them in the daemon's loop, "
         f"{seconds:g} s quiet, then {seconds:g} s with {CORES} busy-looping processes "
-        "(every core busy). Jitter: |interval - 50 ms| between consecutive samples; "
-        "schedule: the spread of `t_k - k x 50 ms` around its median (the board's own "
-        "schedule is a constant). ms; \"from 10 s\": after the model's first fit.", "",
+        "(every core busy). In ms: jitter, |interval - 50 ms| between consecutive samples; "
+        "schedule, the spread of `t_k - k x 50 ms` around its median (on the board's own "
+        "schedule it is a constant); \"from 10 s\": after the model's first fits. The "
+        "log time's worst intervals in the whole run are its first: the frames the pty "
+        "held before the open arrive at once (the emulator starts first), and a log time "
+        "is never later than its arrival.", "",
         "| machine | times | from | intervals | jitter p50 | jitter p99 | jitter max | "
         "schedule p99 | schedule max |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|",
