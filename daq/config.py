@@ -75,7 +75,13 @@ class SessionSettings:
     ``"close"`` only when the file is finished (the page cache survives a kill -9,
     not a power cut). ``queue_samples``: samples buffered between the acquisition
     loop and the writer (a slow disk fills it; overflows are counted and logged).
-    ``split_duration_s`` / ``split_size_mb``: default file splitting, 0 = off.
+    ``split_duration_s`` / ``split_size_mb``: default file splitting, 0 = off, else at
+    least :data:`MIN_SPLIT_DURATION_S` / :data:`MIN_SPLIT_SIZE_MB`.
+    ``min_free_mb``: a recording pauses (its part finished cleanly) when the sessions'
+    file system has less free space than this, and goes on in a new part when space
+    returns. ``keep_days`` / ``max_total_gb``: opt-in retention (0 = off): the oldest
+    sessions are deleted beyond that age or total size, never one a calibration version
+    was fitted from.
     """
 
     chunk_seconds: float = 0.75
@@ -84,6 +90,29 @@ class SessionSettings:
     queue_samples: int = 6000
     split_duration_s: float = 0.0
     split_size_mb: float = 0.0
+    min_free_mb: float = 100.0
+    keep_days: float = 0.0
+    max_total_gb: float = 0.0
+
+
+#: Smallest split limits: a part per second or per 100 kB at most (0 turns splitting off).
+MIN_SPLIT_DURATION_S = 1.0
+MIN_SPLIT_SIZE_MB = 0.1
+
+
+def _off_or_at_least(lo: float, hi: float) -> Callable[[str, Any], Any]:
+    """0 (off), or a number in [lo, hi]."""
+    number = _number(lo, hi)
+
+    def check(key: str, v: Any) -> Any:
+        if not isinstance(v, bool) and isinstance(v, (int, float)) and v == 0:
+            return 0.0
+        try:
+            return number(key, v)
+        except ValueError:
+            raise ValueError(f"expected 0 (off) or a number in [{lo:g}, {hi:g}], "
+                             f"got {v!r}") from None
+    return check
 
 
 @dataclass(frozen=True)
@@ -241,8 +270,11 @@ _SCHEMAS: dict[str, dict[str, Callable[[str, Any], Any]]] = {
         "chunk_size_kb": _number(4, 65536, integer=True),
         "fsync": _choice("chunk", "close"),
         "queue_samples": _number(10, 10_000_000, integer=True),
-        "split_duration_s": _number(0.0, 1e7),
-        "split_size_mb": _number(0.0, 1e6),
+        "split_duration_s": _off_or_at_least(MIN_SPLIT_DURATION_S, 1e7),
+        "split_size_mb": _off_or_at_least(MIN_SPLIT_SIZE_MB, 1e6),
+        "min_free_mb": _number(0.0, 1e7),
+        "keep_days": _number(0.0, 1e5),
+        "max_total_gb": _number(0.0, 1e6),
     },
     "foxglove": {"listen": _listen},
     "metrics": {"textfile": _prom_file},

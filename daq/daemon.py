@@ -378,7 +378,7 @@ class Daemon:
         st = self.driver.stats if self.driver else None
         rec = self.recorder.status() if self.recorder else {}
         dropped = (st.missing if st else 0) + rec.get("overflows", 0)
-        state = f"recording {rec['id']}" if rec.get("recording") else "idle"
+        state = rec.get("state") or "idle"    # "recording ID", or why it is paused
         return (f"{self.live.rate_hz():.1f} Hz, {dropped} dropped, "
                 f"{st.crc_errors if st else 0} CRC errors, calibration "
                 f"{self.switch.current.label}, {state}"

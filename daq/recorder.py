@@ -8,12 +8,24 @@ in one vectorised call per calibration (:func:`daq.live.derive`), writes samples
 events and calibration changes in the order the loop produced them, and closes the
 chunk (fsync): a kill -9 loses at most the last ``chunk_seconds``. It ends a session
 by itself after ``--duration``. ``record start``/``stop`` come from the control socket.
+
+The disk. Before each chunk the thread checks the free space of the sessions' file
+system: below ``[session] min_free_mb`` the open part is finished cleanly and the
+session *pauses* (index status ``paused``; ``status``, the journal, ``STATUS=`` and the
+next part's ``/daq/log`` say why); samples meanwhile are counted, not queued. When
+space returns the session goes on by itself in a new part, and the gap is logged. A
+write that fails with ENOSPC anyway cuts the part back to its last flushed chunk (a
+readable file), pauses the same way, and that part is made complete on resume.
+Retention (opt-in) runs when the thread starts and after each session.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import logging
+import os
+import shutil
 import threading
 import time
 from dataclasses import dataclass
@@ -26,7 +38,10 @@ from .config import SessionSettings
 from .errors import DaqError
 from .listeners import CalibrationChange, Listener, LogEvent, Mailbox, TaggedSample
 from .live import ActiveCalibration, derive
-from .session import SessionContext, SessionInfo, SessionWriter, SplitPolicy, check_name
+from .session import (SessionContext, SessionInfo, SessionWriter, SplitPolicy, check_name,
+                      recover_file)
+from .session.retention import apply_retention
+from .session.writer import check_split
 
 __all__ = ["Recorder", "RecordError", "RecordRequest", "TopicMessage"]
 
@@ -84,8 +99,11 @@ class Recorder(Listener):
     """
 
     def __init__(self, sessions_dir: Path, settings: SessionSettings,
-                 context: Callable[[], SessionContext], rate_hz: float = 20.0) -> None:
+                 context: Callable[[], SessionContext], rate_hz: float = 20.0,
+                 calibrations_dir: Path | None = None) -> None:
         self.sessions_dir = sessions_dir
+        self.calibrations_dir = (calibrations_dir if calibrations_dir is not None
+                                 else Path(sessions_dir).parent / "calibrations")
         self.half_period_ns = int(0.5e9 / rate_hz)
         self._q: Mailbox[_Item] = Mailbox(settings.queue_samples)
         self.settings = settings
@@ -100,6 +118,12 @@ class Recorder(Listener):
         self._overflows_logged = 0
         self.last_session: SessionInfo | None = None
         self.last_error: str | None = None
+        self.paused: str | None = None         # why the open session waits for disk space
+        self._pause_wall_ns = 0
+        self._pause_mono_ns = 0
+        self._paused_samples = 0                # samples not recorded during this pause
+        self._abandoned: Path | None = None     # a part cut back after ENOSPC
+        self._index_due = False                 # an index write that failed (full disk)
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._run, name="session-writer", daemon=True)
@@ -162,6 +186,14 @@ class Recorder(Listener):
                 raise RecordError(str(exc)) from None
         s = self.settings
         split = req.split or SplitPolicy(s.split_duration_s, s.split_size_mb)
+        try:
+            check_split(split)
+        except ValueError as exc:
+            raise RecordError(str(exc)) from None
+        free = self.free_mb()
+        if free is not None and free < s.min_free_mb:
+            raise RecordError(f"only {free:.0f} MB free in {self.sessions_dir} "
+                              f"(min_free_mb = {s.min_free_mb:g}); free some space first")
         with self._lock:
             if self._writer is not None:
                 raise RecordError(f"already recording session {self._writer.info.id} "
@@ -179,6 +211,8 @@ class Recorder(Listener):
                             if self._duration_ns else None)
             self._first_mono = None
             self.last_error = None
+            self.paused = None
+            self._abandoned = None
             w.write_log("info", f"session {w.info.id} ({w.info.name}) started", time.time_ns())
             self.recording = True
             self._wake.set()                   # the writer thread now wakes every chunk
@@ -211,8 +245,14 @@ class Recorder(Listener):
             w = self._writer
             out: dict[str, Any] = {"recording": w is not None, "overflows": self.overflows,
                                    "queue": len(self._q), "last_error": self.last_error}
+            out["state"] = "idle"
+            out["free_mb"] = self.free_mb()
+            out["min_free_mb"] = self.settings.min_free_mb
             if w is not None:
                 i = w.info
+                out["state"] = (f"recording {i.id}" if self.paused is None
+                                else f"paused {i.id}: {self.paused}")
+                out["paused"] = self.paused
                 out.update({"id": i.id, "name": i.name, "file": str(w.current_file),
                             "parts": len(i.files), "samples": i.samples,
                             "duration_s": round(i.duration_s, 3),
@@ -239,6 +279,7 @@ class Recorder(Listener):
     def _run(self) -> None:
         """Every ``chunk_seconds`` (or at once for a stop): take everything queued,
         derive the samples in batches, write, close the chunk."""
+        self._retention()
         while not self._stop.is_set():
             # asleep between sessions: start(), stop() and shutdown() wake it
             self._wake.wait(self.settings.chunk_seconds
@@ -247,12 +288,113 @@ class Recorder(Listener):
             items = self._q.drain()
             with self._lock:
                 try:
+                    self._check_disk()
                     self._handle(items)
-                except Exception as exc:  # noqa: BLE001 - a full disk must not kill the thread
-                    self._fail(exc)
-                    for item in items:
-                        if isinstance(item, _Stop):
-                            item.done.set()
+                except OSError as exc:
+                    if exc.errno not in (errno.ENOSPC, errno.EDQUOT) or self._writer is None:
+                        self._fail_and_release(exc, items)
+                    else:
+                        self._disk_full(exc)
+                        try:
+                            self._finish_stops(items)
+                        except Exception as exc2:  # noqa: BLE001
+                            self._fail_and_release(exc2, items)
+                except Exception as exc:  # noqa: BLE001 - a bug must not kill the thread
+                    self._fail_and_release(exc, items)
+
+    def _fail_and_release(self, exc: Exception, items: list[_Item]) -> None:
+        self._fail(exc)
+        for item in items:
+            if isinstance(item, _Stop):
+                item.done.set()
+
+    def _finish_stops(self, items: list[_Item]) -> None:
+        """A stop that came with the batch a full disk interrupted: finish anyway."""
+        for item in items:
+            if isinstance(item, _Stop):
+                if self._writer is not None:
+                    self._finish("complete")
+                item.done.set()
+
+    # -- disk space ---------------------------------------------------------------------------
+    def free_mb(self) -> float | None:
+        """Free space (MB) for unprivileged writers on the sessions' file system."""
+        try:
+            return shutil.disk_usage(self.sessions_dir).free / 1e6
+        except OSError:
+            return None
+
+    def _check_disk(self) -> None:
+        """Pause below ``min_free_mb``; resume above it (plus a margin, so that a disk
+        at the limit does not make a part per chunk)."""
+        w = self._writer
+        if w is None:
+            return
+        if self._index_due:
+            self._write_index(w)
+        free = self.free_mb()
+        if free is None:
+            return
+        low = self.settings.min_free_mb
+        if self.paused is None and free < low:
+            reason = (f"only {free:.0f} MB free in {self.sessions_dir} (min_free_mb "
+                      f"{low:g}); recording resumes when space returns")
+            w.write_log("warning", f"recording paused: {reason}", time.time_ns())
+            w.flush()
+            w.end_part()
+            self._pause(w, reason)
+        elif self.paused is not None and free >= low + max(1.0, 0.05 * low):
+            self._resume(w, free)
+
+    def _pause(self, w: SessionWriter, reason: str) -> None:
+        self.paused = reason
+        self.last_error = f"recording paused: {reason}"
+        self._pause_wall_ns, self._pause_mono_ns = time.time_ns(), time.monotonic_ns()
+        self._paused_samples = 0
+        log.warning("session %s paused: %s", w.info.id, reason)
+        self._write_index(w, "paused")
+
+    def _write_index(self, w: SessionWriter, status: str | None = None) -> None:
+        try:
+            w.write_index(status or w.info.status)
+            self._index_due = False
+        except OSError:
+            if status:
+                w.info.status = status
+            self._index_due = True            # the disk is full: next time
+
+    def _disk_full(self, exc: OSError) -> None:
+        """ENOSPC (or a quota) while writing: keep what was flushed, pause."""
+        w = self._writer
+        assert w is not None
+        try:
+            self._abandoned = w.abandon_part()
+        except OSError as exc2:
+            log.error("cutting %s back to its last chunk: %s", w.current_file, exc2)
+        w.release_reserve()                   # room for the index to say 'paused'
+        self._pause(w, f"the disk is full ({exc.strerror or exc}) writing "
+                       f"{w.current_file}; recording resumes when space returns")
+
+    def _resume(self, w: SessionWriter, free: float) -> None:
+        gap_s = (time.monotonic_ns() - self._pause_mono_ns) / 1e9
+        self._complete_abandoned()
+        w.new_part(time.time_ns())
+        text = (f"recording resumed in part {len(w.info.files)} after {gap_s:.1f} s "
+                f"without disk space ({self._paused_samples} sample(s) not recorded; "
+                f"{free:.0f} MB free)")
+        w.write_log("warning", text, time.time_ns())
+        log.warning("session %s: %s", w.info.id, text)
+        self.paused = None
+        self.last_error = None
+        self._write_index(w, "recording")
+
+    def _retention(self) -> None:
+        s = self.settings
+        try:
+            apply_retention(self.sessions_dir, self.calibrations_dir, keep_days=s.keep_days,
+                            max_total_gb=s.max_total_gb)
+        except OSError as exc:
+            log.error("retention: %s", exc)
 
     def _handle(self, items: list[_Item]) -> None:
         batch: list[TaggedSample] = []
@@ -268,7 +410,7 @@ class Recorder(Listener):
             self._handle_other(item)
         self._write_samples(batch)
         w = self._writer
-        if w is None:
+        if w is None or not w.part_open:
             return
         self._log_overflows(w)
         w.flush()
@@ -288,6 +430,16 @@ class Recorder(Listener):
         if not batch or self._writer is None:
             return
         samples = [item.sample for item in batch]
+        if self.paused is not None:          # no part to write to: count, keep the clock
+            for sample in samples:
+                if self._first_mono is None:
+                    self._first_mono = sample.t_mono_ns
+                elif (self._end_ns is not None
+                      and sample.t_mono_ns - self._first_mono >= self._end_ns):
+                    self._finish("complete")
+                    return
+                self._paused_samples += 1
+            return
         cal = batch[0].cal
         start = self._last_pose[1] if self._last_pose and self._last_pose[0] is cal else None
         values, last = derive(cal, np.array([s.counts for s in samples]), start)
@@ -314,7 +466,8 @@ class Recorder(Listener):
         elif isinstance(item, LogEvent):
             w.write_log(item.level, item.message, item.t_wall_ns)
         elif isinstance(item, TopicMessage):
-            w.write_message(item.topic, item.t_wall_ns, item.payload)
+            if w.part_open:
+                w.write_message(item.topic, item.t_wall_ns, item.payload)
         else:
             cal, t = item.cal, item.t_wall_ns
             w.write_calibration(cal.version, cal.json_text, t)
@@ -328,21 +481,48 @@ class Recorder(Listener):
         self._log_overflows(w)                 # drops up to the end count in this session
         w.write_log("info", f"session {w.info.id} {status}: {w.info.samples} samples",
                     w.info.end_ns or time.time_ns())
-        self.last_session = _copy(w.close(status))
-        log.info("session %s %s: %d samples in %s", w.info.id, status, w.info.samples,
-                 ", ".join(w.info.files))
+        self._complete_abandoned()             # stopped while paused after ENOSPC
+        self.paused = None
+        self.last_session = self._close(w, status)
+        log.info("session %s %s: %d samples in %s", w.info.id, self.last_session.status,
+                 w.info.samples, ", ".join(w.info.files))
+        self._retention()
+
+    def _close(self, w: SessionWriter, status: str) -> SessionInfo:
+        """Close ``w``; if that fails (a full disk), cut the part back to its last chunk
+        (readable, recoverable) and mark the index ``failed``, never ``recording``."""
+        try:
+            return _copy(w.close(status))
+        except Exception as exc:  # noqa: BLE001 - the disk is gone; keep what is there
+            log.error("could not finish %s: %s", w.current_file, exc)
+            try:
+                w.abandon_part()
+                w.release_reserve()
+                w.write_index("failed")
+            except OSError as exc2:
+                log.error("could not mark session %s failed: %s", w.info.id, exc2)
+            return _copy(w.info)
+
+    def _complete_abandoned(self) -> None:
+        """Make the part a full disk cut back complete (space has returned)."""
+        if self._abandoned is None:
+            return
+        try:
+            tmp = self._abandoned.with_name(self._abandoned.name + ".recovering")
+            recover_file(self._abandoned, tmp)
+            os.replace(tmp, self._abandoned)
+        except Exception as exc:  # noqa: BLE001 - readable as it is; recover later
+            log.error("completing %s: %s", self._abandoned, exc)
+        self._abandoned = None
 
     def _fail(self, exc: Exception) -> None:
         self.last_error = f"{type(exc).__name__}: {exc}"
         log.error("session writer failed, recording stopped: %s", self.last_error)
         w, self._writer = self._writer, None
         self.recording = False
+        self.paused = None
         if w is not None:
-            try:
-                self.last_session = _copy(w.close("failed"))
-            except Exception as exc2:  # noqa: BLE001 - the disk is gone; recover later
-                log.error("could not finish %s: %s", w.current_file, exc2)
-                self.last_session = _copy(w.info)
+            self.last_session = self._close(w, "failed")
 
 
 def _copy(info: SessionInfo) -> SessionInfo:

@@ -162,7 +162,9 @@ def cmd_status(args: argparse.Namespace) -> int:
     else:
         lines.append("recording    no" + (f" (last: {rec['last_session']})"
                                           if rec.get("last_session") else ""))
-    if rec.get("last_error"):
+    if rec.get("paused"):
+        lines.append(f"  paused     {rec['paused']}")
+    elif rec.get("last_error"):
         lines.append(f"writer error {rec['last_error']}")
     from .live_recalibrate import job_line
     job = job_line(st.get("calibration_job"))

@@ -7,6 +7,7 @@ record cut short is left out and reported.
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +24,8 @@ from .index import SessionError, SessionInfo, list_sessions, write_info
 from .writer import PROFILE
 
 __all__ = ["RecoverResult", "recover_file", "recover_leftovers"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -135,23 +138,34 @@ def recover_leftovers(sessions_dir: Path) -> list[tuple[SessionInfo, list[Recove
     """
     done = []
     for info in list_sessions(sessions_dir):
-        if info.status != "recording":
+        if info.status not in ("recording", "paused"):
             continue
-        results = []
-        samples, t0, t1 = 0, None, None
-        for name in info.files:
-            p = sessions_dir / name
-            if not p.exists():
-                continue
-            r = recover_file(p)
-            results.append(r)
-            samples += r.raw_samples
-            if r.start_ns is not None:
-                t0 = r.start_ns if t0 is None else min(t0, r.start_ns)
-            if r.end_ns is not None:
-                t1 = r.end_ns if t1 is None else max(t1, r.end_ns)
-        info.status, info.samples, info.start_ns, info.end_ns = "recovered", samples, t0, t1
-        info.files = [f for f in info.files if (sessions_dir / f).exists()]
-        write_info(sessions_dir, info)
-        done.append((info, results))
+        try:
+            done.append(_recover_session(sessions_dir, info))
+        except OSError as exc:               # a full disk must not stop the daemon's start
+            log.error("could not recover session %s left open by an earlier run: %s; it "
+                      "stays '%s' and is recovered at the next start", info.id,
+                      exc.strerror or exc, info.status)
     return done
+
+
+def _recover_session(sessions_dir: Path, info: SessionInfo
+                 ) -> tuple[SessionInfo, list[RecoverResult]]:
+    """Recover the parts of one session left open and update its index."""
+    results: list[RecoverResult] = []
+    samples, t0, t1 = 0, None, None
+    for name in info.files:
+        p = sessions_dir / name
+        if not p.exists():
+            continue
+        r = recover_file(p)
+        results.append(r)
+        samples += r.raw_samples
+        if r.start_ns is not None:
+            t0 = r.start_ns if t0 is None else min(t0, r.start_ns)
+        if r.end_ns is not None:
+            t1 = r.end_ns if t1 is None else max(t1, r.end_ns)
+    info.status, info.samples, info.start_ns, info.end_ns = "recovered", samples, t0, t1
+    info.files = [f for f in info.files if (sessions_dir / f).exists()]
+    write_info(sessions_dir, info)
+    return info, results

@@ -26,16 +26,20 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from .. import __version__
+from ..config import MIN_SPLIT_DURATION_S, MIN_SPLIT_SIZE_MB
 from ..payloads import SAMPLE_TOPICS, log_message, sample_messages
 from ..schemas import CHANNELS, TOPICS, schema_bytes
 from .index import SessionInfo, check_name, new_session_id, write_info
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PROFILE", "SplitPolicy", "SessionContext", "SessionWriter"]
+__all__ = ["PROFILE", "SplitPolicy", "SessionContext", "SessionWriter", "check_split"]
 
 #: MCAP header profile of our session files (not a registered ROS profile).
 PROFILE = "shoulder-daq"
+
+#: Bytes kept free for the index while a session is open (see ``_make_reserve``).
+RESERVE_BYTES = 64 * 1024
 
 #: How often (ns) an open session's index is rewritten with its progress.
 INDEX_PERIOD_NS = 5_000_000_000
@@ -55,6 +59,24 @@ class SplitPolicy:
     @property
     def enabled(self) -> bool:
         return self.duration_s > 0 or self.size_mb > 0
+
+
+def check_split(split: SplitPolicy) -> SplitPolicy:
+    """``split`` if its limits are off (0) or sane (one part per second or per 100 kB
+    at most: ``--split-size 0.000001`` once made one file per sample).
+
+    Raises
+    ------
+    ValueError
+        Naming the limit.
+    """
+    if 0 < split.duration_s < MIN_SPLIT_DURATION_S:
+        raise ValueError(f"split duration {split.duration_s:g} s: expected 0 (off) or at "
+                         f"least {MIN_SPLIT_DURATION_S:g} s")
+    if 0 < split.size_mb < MIN_SPLIT_SIZE_MB:
+        raise ValueError(f"split size {split.size_mb:g} MB: expected 0 (off) or at least "
+                         f"{MIN_SPLIT_SIZE_MB:g} MB")
+    return split
 
 
 @dataclass(frozen=True)
@@ -113,15 +135,33 @@ class SessionWriter:
         self._sample_channel_ids: tuple[int, ...] = ()   # in sample_messages' order
         self._part_start_ns: int | None = None
         self._clock0: tuple[int, int] | None = None      # (wall, monotonic) of sample 1
+        self._synced_size = 0                            # file size at the last flush
+        self._pending_logs: list[tuple[str, str, int, str]] = []   # while no part is open
+        self._reserve = self.sessions_dir / f".{sid}.reserve"
         self.closed = False
 
     # -- lifecycle ----------------------------------------------------------------------------
     def open(self) -> None:
-        """Create the first part and the index (status ``recording``)."""
-        self._open_part(time.time_ns())
+        """Create the first part and the index (status ``recording``).
+
+        Raises
+        ------
+        OSError
+            The files cannot be created; nothing is left behind.
+        """
+        try:
+            self._open_part(time.time_ns())
+            self._make_reserve()
+        except BaseException:
+            if self._file is not None:
+                self._file.close()
+                self._file = self._writer = None
+            for name in [f"{self.info.id}.json", *self.info.files, self._reserve.name]:
+                (self.sessions_dir / name).unlink(missing_ok=True)
+            raise
 
     def _part_name(self, index: int) -> str:
-        if self.split.enabled:
+        if self.split.enabled or index > 1:   # a part after a pause for disk space too
             return f"{self.info.id}-{index:03d}.mcap"
         return f"{self.info.id}.mcap"
 
@@ -149,6 +189,9 @@ class SessionWriter:
         self._attach_calibration(c.calibration_version, c.calibration_json, t_ns)
         self._part_start_ns = None
         self._sync()
+        pending, self._pending_logs = self._pending_logs, []
+        for level, message, t, who in pending:
+            self.write_log(level, message, t, who)
 
     def _open_writer(self) -> Writer:
         if self._writer is None:
@@ -168,6 +211,7 @@ class SessionWriter:
         self._finish_part()
         self.info.status = status
         write_info(self.sessions_dir, self.info)
+        self.release_reserve()
         return self.info
 
     def _finish_part(self) -> None:
@@ -212,9 +256,14 @@ class SessionWriter:
             add(channel_id, log_time=t, data=data, publish_time=t, sequence=sq)
 
     def write_log(self, level: str, message: str, t_ns: int, name: str = "daqd") -> None:
-        """An event on ``/daq/log`` (``level``: debug, info, warning, error, fatal)."""
+        """An event on ``/daq/log`` (``level``: debug, info, warning, error, fatal);
+        while no part is open (a pause for disk space) it goes into the next part."""
         if t_ns <= 0:
             t_ns = time.time_ns()
+        if self._writer is None and not self.closed:
+            if len(self._pending_logs) < 1000:
+                self._pending_logs.append((level, message, t_ns, name))
+            return
         data = log_message(level, message, t_ns, name)
         self._open_writer().add_message(self._channel_ids["/daq/log"], log_time=t_ns,
                                         data=data, publish_time=t_ns, sequence=0)
@@ -234,7 +283,8 @@ class SessionWriter:
         """Attach a calibration that came into force during the session."""
         self.context = dataclasses.replace(self.context, calibration_version=version,
                                            calibration_json=text)
-        self._attach_calibration(version, text, t_ns)
+        if self._writer is not None:          # else the next part attaches it
+            self._attach_calibration(version, text, t_ns)
 
     # -- durability and splitting ---------------------------------------------------------
     def flush(self) -> None:
@@ -254,6 +304,64 @@ class SessionWriter:
         self._file.flush()
         if self.fsync == "chunk":
             os.fsync(self._file.fileno())
+        self._synced_size = self._file.tell()
+
+    # -- pauses for disk space ------------------------------------------------------------
+    @property
+    def part_open(self) -> bool:
+        return self._writer is not None
+
+    def end_part(self) -> None:
+        """Finish the open part (summary, index: a complete file); the session goes on
+        in a new part at :meth:`new_part`."""
+        self._finish_part()
+
+    def abandon_part(self) -> Path | None:
+        """After a failed write (ENOSPC): cut the open part back to its last flush (a
+        file that ends at a record boundary, readable and recoverable), close it, and
+        return it; :meth:`new_part` goes on in a new file."""
+        if self._file is None:
+            return None
+        path = self.current_file
+        f, self._file, self._writer = self._file, None, None
+        fd = f.fileno()
+        try:
+            os.ftruncate(fd, self._synced_size)       # frees the half-written chunk
+        finally:
+            # what is still in Python's buffer must not reach the file when it closes:
+            # point the descriptor at /dev/null first (closing it instead could let
+            # another thread's new file take its number before the buffer is flushed)
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, fd)
+            os.close(null)
+            try:
+                f.close()
+            except OSError:
+                pass
+        return path
+
+    def new_part(self, t_ns: int) -> None:
+        """Open the next part (after :meth:`end_part` or :meth:`abandon_part`)."""
+        if self._writer is None and not self.closed:
+            self._open_part(t_ns)
+            self._make_reserve()
+
+    def _make_reserve(self) -> None:
+        """A small file kept beside an open session, deleted when the disk is full, so
+        that the index can still say so (a full file system has no page for it)."""
+        try:
+            with open(self._reserve, "wb") as f:
+                f.write(b"\0" * RESERVE_BYTES)
+        except OSError:
+            self._reserve.unlink(missing_ok=True)
+
+    def release_reserve(self) -> None:
+        self._reserve.unlink(missing_ok=True)
+
+    def write_index(self, status: str) -> None:
+        """Rewrite the index now with ``status`` (``recording``, ``paused``...)."""
+        self.info.status = status
+        write_info(self.sessions_dir, self.info)
 
     def _maybe_split(self, t_ns: int) -> None:
         if not self.split.enabled or self._part_start_ns is None or self._file is None:
