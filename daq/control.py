@@ -106,17 +106,24 @@ class ControlServer:
                 raise ControlError(f"{self.path} exists and is not a socket; not replacing it")
             self.path.unlink()
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        # Bound and listening under a private name first, then renamed into place: a
+        # client that sees the socket file can always connect (no window between bind
+        # and listen where it would be refused and take the daemon for dead).
+        staging = self.path.with_name(f".{self.path.name}.{os.getpid()}")
         old = os.umask(0o777 & ~self.mode)       # never world-accessible, not even briefly
         try:
-            sock.bind(str(self.path))
+            staging.unlink(missing_ok=True)
+            sock.bind(str(staging))
+            os.chmod(staging, self.mode)
+            sock.listen(16)
+            os.rename(staging, self.path)
         except OSError as exc:
             sock.close()
+            staging.unlink(missing_ok=True)
             raise ControlError(f"cannot create the control socket {self.path}: "
                                f"{exc.strerror or exc}") from None
         finally:
             os.umask(old)
-        os.chmod(self.path, self.mode)
-        sock.listen(16)
         self._sock = sock
         self._thread = threading.Thread(target=self._accept, name="control", daemon=True)
         self._thread.start()

@@ -255,3 +255,25 @@ def test_random_request_lines_always_get_one_reply(tmp_path):
         assert request(s.path, "echo", alive=True) == {"alive": True}
     finally:
         s.close()
+
+
+def test_a_socket_file_that_exists_always_answers(tmp_path):
+    """The socket appears only once it listens (bound under a private name, then renamed):
+    a client that sees the file is never refused, however the start-up is scheduled. Under
+    load the old bind-then-listen order let the sandbox test see a refused connection."""
+    refused = 0
+    for i in range(100):
+        path = tmp_path / f"d{i}.sock"
+        s = ControlServer(path, handler)
+        t = threading.Thread(target=s.start)
+        t.start()
+        while not path.exists():
+            pass                                 # as fast as a client can look
+        try:
+            request(path, "echo", x=i)
+        except DaemonNotRunning:
+            refused += 1
+        t.join()
+        s.close()
+        assert sorted(p.name for p in tmp_path.iterdir()) == [], "staging name left behind"
+    assert refused == 0
