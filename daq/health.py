@@ -26,7 +26,8 @@ hypothesis (d01..d04, S1..S4) by least squares and scores it:
 :data:`MIN_OFFSET_MM` (:data:`MIN_GAIN_FRACTION`): a calibration's own 1-sigma of a few
 hundredths of a mm, seen through a long window, is not a drift. The LVDT is named when
 its hypothesis explains what every other LVDT's cannot, and not the reverse (a nested
-test of each pair, :data:`Z_NAME`, :data:`Z_EXTRA`); back to ``ok`` below :data:`Z_OK`
+test of each pair, :data:`Z_NAME`, :data:`Z_EXTRA`), in :data:`NAME_PERSIST` verdicts in
+a row; back to ``ok`` below :data:`Z_OK`
 (hysteresis); ``unknown``
 until :data:`MIN_MOTION_S` of motion are in the window, and after a calibration change
 (the window starts again).
@@ -78,6 +79,9 @@ MIN_GAIN_FRACTION = 0.003
 #: still add z above Z_NAME, and the other's must add less than Z_EXTRA.
 Z_NAME = 4.0
 Z_EXTRA = 3.0
+#: ... in this many verdicts in a row (seconds): just after a move, a span holding poses
+#: from before and after it can single out the wrong LVDT for a moment.
+NAME_PERSIST = 3
 #: Seconds between two evaluations (the watch thread's period).
 PERIOD_S = 1.0
 _HYPOTHESES = OFFSETS + GAINS
@@ -131,6 +135,8 @@ class DriftWindow:
         self._v = np.zeros((0, 4))
         self._last_R: np.ndarray | None = None
         self._state = "unknown"
+        self._candidate: tuple[int, str] | None = None    # the LVDT and effect last told apart
+        self._seen = 0                                     # in that many verdicts in a row
 
     @property
     def poses(self) -> int:
@@ -195,19 +201,23 @@ class DriftWindow:
         alarm = j.z > Z_SUSPECT and j.big
         clear = j.z < Z_OK or not j.big
         span_s = j.poses / rate
+        candidate = (lvdt, j.effect) if j.named else None
+        self._seen = self._seen + 1 if candidate and candidate == self._candidate else 1
+        self._candidate = candidate
+        named = candidate is not None and self._seen >= NAME_PERSIST
         if alarm or (self._state == "suspect" and not clear):
             self._state = "suspect"
-            what = (f"LVDT {lvdt}'s {j.effect}" if j.named else
+            what = (f"LVDT {lvdt}'s {j.effect}" if named else
                     "one LVDT (not yet clear which; keep moving the joint)")
             how = (f"{100 * j.delta / self.model.values[name]:+.2f} % "
                    f"({j.estimate_mm:+.2f} mm at the RMS stroke)" if j.effect == "gain"
                    else f"{j.estimate_mm:+.2f} mm")
-            return Verdict("suspect", lvdt if j.named else None, j.estimate_mm, span_s,
+            return Verdict("suspect", lvdt if named else None, j.estimate_mm, span_s,
                            f"the four LVDTs disagree under {label} beyond the A/D noise "
                            f"(z = {j.z:.1f} over the last {span_s:.0f} s of motion): most "
                            f"likely {what} moved by {how}; recalibrate (daqctl recalibrate"
-                           f"{' --replaced ' + str(lvdt) if j.named else ''})",
-                           effect=j.effect if j.named else None, z=j.z, calibration=label)
+                           f"{' --replaced ' + str(lvdt) if named else ''})",
+                           effect=j.effect if named else None, z=j.z, calibration=label)
         self._state = "ok"
         return Verdict("ok", None, j.estimate_mm, self.motion_s,
                        f"the four LVDTs agree under {label} within the A/D noise over "

@@ -178,3 +178,52 @@ def test_report_refuses_changed_data_and_says_how_to_get_matplotlib(two_versions
     code, _, err = run(capsys, "calib", "report", "2", "--out", tmp_path / "r",
                        "--state-dir", state)
     assert code == 1 and "pip install 'shoulder-daq[report]'" in err
+
+
+class _RefusingDaemon:
+    """A real control socket whose daemon cannot load the calibration it is told to."""
+
+    def __init__(self, path: Path, reply: bytes):
+        import socket
+        import threading
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.bind(str(path))
+        self.sock.listen(1)
+        self.reply = reply
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        conn, _ = self.sock.accept()
+        with conn:
+            conn.makefile("rb").readline()
+            conn.sendall(self.reply)
+
+    def close(self) -> None:
+        self.thread.join(10)
+        self.sock.close()
+
+
+@pytest.mark.parametrize("reply, said", [
+    (b'{"ok": false, "error": "reload: cannot load the active calibration: v0001.json: '
+     b'cannot read: Permission denied; blueprint (no calibration yet) stays in force"}\n',
+     "the running daemon could not load v1: reload: cannot load the active calibration: "),
+    (b'{"ok": true, "result": {"version": null, "label": "blueprint"}}\n',
+     "the running daemon did not take v1: it reports no calibration in force")])
+def test_recalibrate_says_plainly_when_the_daemon_could_not_load_it(tmp_path, capsys, model,
+                                                                    reply, said):
+    s = simulate(model, 40.0, seed=44)
+    write_csv(tmp_path / "s.csv", s.t_s, s.counts)
+    (tmp_path / "run").mkdir()
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text(f'[paths]\nstate_dir = "{tmp_path / "state"}"\n'
+                   f'runtime_dir = "{tmp_path / "run"}"\n')
+    daemon = _RefusingDaemon(tmp_path / "run" / "daqd.sock", reply)
+    try:
+        code, out, err = run(capsys, "--config", cfg, "recalibrate", "--from",
+                             tmp_path / "s.csv")
+    finally:
+        daemon.close()
+    assert code == 0                                   # the version is written and active
+    assert f"  {said}" in out and said in err and "warning" in err
+    assert "told to reload" not in out

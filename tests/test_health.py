@@ -25,9 +25,9 @@ def _feed(window: DriftWindow, counts: np.ndarray, batch: int = 20):
 
 
 @pytest.mark.parametrize("lvdt", [1, 2, 3, 4])
-def test_a_0_3_mm_offset_shift_is_named_with_its_size(model, blueprint, lvdt):
+def test_a_0_3_mm_offset_shift_is_named_within_60_s_of_motion(model, blueprint, lvdt):
     name = f"d0{lvdt}"
-    s = simulate(model, 40.0, seed=10 + lvdt, truth={name: model.values[name] + 0.3})
+    s = simulate(model, 60.0, seed=10 + lvdt, truth={name: model.values[name] + 0.3})
     v = _feed(DriftWindow(blueprint), s.counts)[-1]
     assert (v.status, v.suspect_lvdt, v.effect) == ("suspect", lvdt, "offset"), v
     assert 0.2 < v.estimate_mm < 0.4 and f"LVDT {lvdt}'s offset" in v.message
