@@ -457,7 +457,7 @@ def write_mcap(path: str | os.PathLike[str], t_s: np.ndarray, counts: np.ndarray
     seq, status : array, shape (N,), optional
     """
     from mcap.well_known import MessageEncoding, SchemaEncoding
-    from mcap.writer import CompressionType, Writer
+    from mcap.writer import CompressionType, IndexType, Writer
 
     from .schemas import TOPICS, schema_bytes
 
@@ -466,7 +466,9 @@ def write_mcap(path: str | os.PathLike[str], t_s: np.ndarray, counts: np.ndarray
     seq_v = (np.arange(n) % 65536) if seq is None else np.asarray(seq, dtype=np.int64)
     log_ns = int(start_ns) + np.rint(t * 1e9).astype(np.int64)
     with atomic_file(path) as f:
-        writer = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        writer = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+                        # no attachment or metadata: no empty index groups for them
+                        index_types=IndexType.CHUNK | IndexType.MESSAGE)
         writer.start(profile="", library="shoulder-daq daq.rawfile")
         raw = TOPICS[RAW_TOPIC]                # the daemon's own schema for the topic
         schema_id = writer.register_schema(

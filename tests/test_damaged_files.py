@@ -240,3 +240,21 @@ def test_recalibrate_refuses_a_damaged_session_or_skips_with_the_option(tmp_path
     assert daqctl(args + ["--skip-damaged"]) == 0
     err = capsys.readouterr().err
     assert f"damaged chunk at byte {ci.chunk_start_offset}" in err and "skipped" in err
+
+
+def test_exports_and_simulate_output_follow_the_umask(tmp_path, finished):
+    import os
+    import stat
+    data, _ = finished
+    f = tmp_path / "session.mcap"
+    f.write_bytes(data)
+    old = os.umask(0o022)
+    try:
+        assert daqctl(["sessions", "export", str(f), "--csv", "--out",
+                       str(tmp_path / "e.csv")]) == 0
+        assert daqctl(["simulate", "--seconds", "1", "--out", str(tmp_path / "s.mcap")]) == 0
+        assert daqctl(["simulate", "--seconds", "1", "--out", str(tmp_path / "s.csv")]) == 0
+    finally:
+        os.umask(old)
+    for name in ("e.csv", "s.mcap", "s.csv"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644, name

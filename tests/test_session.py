@@ -112,13 +112,54 @@ def test_index_lists_and_finds_sessions(tmp_path):
     assert j["start_time"].endswith("Z") and j["duration_s"] == pytest.approx(0.1)
 
 
-@pytest.mark.parametrize("bad", ["", "a/b", "../etc", "..", "x\\y", "tab\there", "x" * 81])
+@pytest.mark.parametrize("bad", ["", "a/b", "../etc", "..", "x\\y", "tab\there", "x" * 81,
+                                 "lone \ud800 surrogate", "bidi \u202e override",
+                                 "zero\u200bwidth", " padded", "latest", "20261217T120000Z",
+                                 "20261217T120000Z-2"])
 def test_a_session_name_is_a_label_never_a_path(bad, tmp_path):
     with pytest.raises(ValueError, match="session name"):
         check_name(bad)
     with pytest.raises(ValueError):
         SessionWriter(tmp_path, bad, CTX)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_refused_name_leaves_nothing_behind_in_the_daemon_either(tmp_path):
+    from daq.recorder import RecordError, Recorder, RecordRequest
+    from daq.config import SessionSettings
+    r = Recorder(tmp_path / "sessions", SessionSettings(), lambda: CTX)
+    for bad in ("a\ud800", "latest", "20260101T000000Z"):
+        with pytest.raises(RecordError, match="session name"):
+            r.start(RecordRequest(name=bad))
+    assert not (tmp_path / "sessions").exists() or not list((tmp_path / "sessions").iterdir())
+
+
+def test_an_id_is_never_hidden_by_a_name(tmp_path):
+    """Sessions written before names were checked may be named like another's id or
+    'latest': an id still finds its own session, 'latest' the newest."""
+    _, a = write(tmp_path, 3, name="first")
+    _, b = write(tmp_path, 3, name="second")
+    doc = json.loads((tmp_path / f"{b.id}.json").read_text())
+    doc["name"] = a.id                        # an old index, before names were checked
+    (tmp_path / f"{b.id}.json").write_text(json.dumps(doc))
+    assert find_session(tmp_path, a.id).id == a.id
+    _, c = write(tmp_path, 3, name="third")
+    doc = json.loads((tmp_path / f"{a.id}.json").read_text())
+    doc["name"] = "latest"
+    (tmp_path / f"{a.id}.json").write_text(json.dumps(doc))
+    assert find_session(tmp_path, "latest").id == c.id
+
+
+def test_an_old_index_with_an_unprintable_name_never_breaks_sessions_list(tmp_path, capsys):
+    from daq.cli import main as daqctl
+    _, a = write(tmp_path / "sessions", 3, name="ok")
+    doc = json.loads((tmp_path / "sessions" / f"{a.id}.json").read_text())
+    doc["name"] = "bad \ud800 name"
+    (tmp_path / "sessions" / f"{a.id}.json").write_text(json.dumps(doc))
+    assert daqctl(["sessions", "list", "--state-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    out.encode("utf-8")                      # printable: no lone surrogate reached stdout
+    assert a.id in out
 
 
 def test_names_are_labels_files_are_named_by_id(tmp_path):

@@ -23,7 +23,6 @@ from ..schemas import iso_time
 __all__ = ["SessionError", "SessionInfo", "check_name", "new_session_id", "list_sessions",
            "load_info", "find_session", "write_info"]
 
-_NAME_RE = re.compile(r"[^\x00-\x1f\x7f/\\]{1,80}")
 _ID_RE = re.compile(r"\d{8}T\d{6}Z(-\d+)?")
 
 
@@ -32,16 +31,30 @@ class SessionError(DaqError):
 
 
 def check_name(name: str) -> str:
-    """A session name is a label: 1-80 printable characters, no ``/`` or ``\\``.
+    """A session name is a label: 1-80 printable characters, no ``/`` or ``\\``, no
+    leading or trailing space, and never something that names another session (an id
+    such as ``20261217T120000Z``, or ``latest``).
+
+    Printable as :meth:`str.isprintable` says: no control or format characters (a
+    bidirectional override), no lone surrogates (one once left an unreadable index
+    that broke ``sessions list``), no separators but the plain space.
 
     Raises
     ------
     ValueError
         Saying what is wrong with it.
     """
-    if not isinstance(name, str) or not _NAME_RE.fullmatch(name) or name.strip() in ("", ".", ".."):
-        raise ValueError(f"session name {name!r}: expected 1-80 printable characters, "
-                         "no '/' or '\\' (it is a label, not a path)")
+    what = f"session name {name!r}"
+    if not isinstance(name, str) or not 1 <= len(name) <= 80:
+        raise ValueError(f"{what}: expected 1-80 characters (it is a label, not a path)")
+    if not name.isprintable() or "/" in name or "\\" in name:
+        raise ValueError(f"{what}: expected printable characters, no '/' or '\\' (it is "
+                         "a label, not a path)")
+    if name != name.strip() or name in (".", ".."):
+        raise ValueError(f"{what}: no leading or trailing spaces, not '.' or '..'")
+    if name == "latest" or _ID_RE.fullmatch(name):
+        raise ValueError(f"{what}: it would name another session ('latest' and session "
+                         "ids are how sessions are found)")
     return name
 
 
@@ -93,6 +106,14 @@ def write_info(sessions_dir: Path, info: SessionInfo) -> None:
     atomic_write(sessions_dir / f"{info.id}.json", json.dumps(dataclasses.asdict(info), indent=1))
 
 
+def _printable(v: Any) -> Any:
+    """A string from an old index as something a terminal can show (a lone surrogate
+    written before names were checked becomes ``\\ud800``)."""
+    if isinstance(v, str):
+        return v.encode("utf-8", "backslashreplace").decode("utf-8")
+    return v
+
+
 def load_info(path: Path) -> SessionInfo:
     """Read one index file.
 
@@ -104,7 +125,7 @@ def load_info(path: Path) -> SessionInfo:
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
         names = {f.name for f in dataclasses.fields(SessionInfo)}
-        return SessionInfo(**{k: v for k, v in doc.items() if k in names})
+        return SessionInfo(**{k: _printable(v) for k, v in doc.items() if k in names})
     except (OSError, ValueError, TypeError) as exc:
         raise SessionError(f"{path}: not a session index: {exc}") from None
 
@@ -146,10 +167,13 @@ def find_session(sessions_dir: Path, key: str) -> SessionInfo:
         No such session.
     """
     sessions = list_sessions(sessions_dir)
+    for s in sessions:                     # an id first: a name never hides one
+        if s.id == key:
+            return s
     if key == "latest" and sessions:
         return sessions[-1]
     for s in reversed(sessions):
-        if s.id == key or s.name == key:
+        if s.name == key:
             return s
     raise SessionError(f"no session {key!r} in {sessions_dir} "
                        f"({len(sessions)} session(s); see 'daqctl sessions list')")

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from calib.files import atomic_file
 
@@ -106,7 +106,14 @@ def _free_name(path: Path) -> Path:
 
 def _rewrite(c: McapContents, f: BinaryIO, source: str, stopped: str) -> int:
     """Write every record of ``c`` to ``f`` as a finished MCAP file; the messages kept."""
-    w = Writer(f, compression=CompressionType.ZSTD)
+    # an empty summary group is an error to MCAP checkers: only the groups there are
+    kinds = IndexType.METADATA                                     # 'recovery' at least
+    if c.attachments:
+        kinds |= IndexType.ATTACHMENT
+    if c.messages:
+        kinds |= IndexType.CHUNK | IndexType.MESSAGE
+    w = Writer(f, compression=CompressionType.ZSTD, index_types=kinds,
+               repeat_schemas=bool(c.schemas), repeat_channels=bool(c.channels))
     w.start(profile=PROFILE, library=f"daqd-recover/{__version__}")
     schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data)
                   for sid, s in sorted(c.schemas.items())}
