@@ -95,8 +95,8 @@ class SessionSettings:
     max_total_gb: float = 0.0
 
 
-#: Smallest split limits: a part per second or per 100 kB at most (0 turns splitting off).
-MIN_SPLIT_DURATION_S = 1.0
+#: Smallest split limits: a part per half second or per 100 kB at most (0 turns splitting off).
+MIN_SPLIT_DURATION_S = 0.5
 MIN_SPLIT_SIZE_MB = 0.1
 
 

@@ -62,7 +62,7 @@ class SplitPolicy:
 
 
 def check_split(split: SplitPolicy) -> SplitPolicy:
-    """``split`` if its limits are off (0) or sane (one part per second or per 100 kB
+    """``split`` if its limits are off (0) or sane (a part per half second or per 100 kB
     at most: ``--split-size 0.000001`` once made one file per sample).
 
     Raises
