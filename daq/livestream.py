@@ -79,7 +79,7 @@ class LiveStream(Listener):
     def _remove(self, sub: "Subscription") -> None:
         with self._lock:
             self._subs = tuple(s for s in self._subs if s is not sub)
-            self.dropped += sub.box.overflows
+            self.dropped += sub.box.overflows + len(sub.box)     # and what it never got
 
     def status(self) -> dict[str, Any]:
         subs = self._subs

@@ -175,3 +175,22 @@ def test_sample_line_and_screen_mark_an_old_sample():
     assert "age 301.20 s  STALE" in screen and "no samples for 301 s" in screen
     fresh = "\n".join(screen_lines({**v, "age_s": 0.02}, 0.02, sys.stdout))
     assert "STALE" not in fresh and "no samples" not in fresh
+
+
+def test_stale_samples_and_silence_are_faults_in_colour_on_a_terminal(monkeypatch):
+    import io
+
+    from daq.commands.tail import sample_line, silent_line
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    monkeypatch.delenv("NO_COLOR", raising=False)
+    monkeypatch.setenv("TERM", "xterm")
+    v = {"seq": 7, "counts": [1, 2, 3, 4], "lengths_mm": [1.0] * 4, "zyz_deg": [0.0] * 3,
+         "consistency_mm": 0.01, "converged": True, "age_s": 3.0, "calibration_version": None}
+    assert sample_line(v, Tty()).endswith("blueprint\x1b[31m  STALE: 3.0 s old\x1b[0m")
+    assert silent_line(12.0, Tty()) == "\x1b[31mno samples for 12 s\x1b[0m"
+    monkeypatch.setenv("NO_COLOR", "1")
+    assert silent_line(12.0, Tty()) == "no samples for 12 s"

@@ -145,12 +145,12 @@ def cmd_status(args: argparse.Namespace) -> int:
         f"daqd {st['version']} (pid {st['pid']}), up {st['uptime_s']:.0f} s",
         f"driver       {st['driver']}",
         f"rate         {st['rate_hz']:.2f} Hz ({st['samples']} samples)",
-        *(f"PROBLEM      {p}" for p in st["problems"]),
+        *(colour.fault(f"PROBLEM      {p}") for p in st["problems"]),
         f"counters     {_counters_line(st['counters'], st['moving'])}",
         f"calibration  {st['calibration']['label']}",
     ]
     if st["calibration"].get("problem"):
-        lines.append(f"  refused    {st['calibration']['problem']}")
+        lines.append(colour.fault(f"  refused    {st['calibration']['problem']}"))
     health = st.get("calibration_health")
     if health:
         lines.append(f"cal. health  {health['status']}: {health['message']}")
@@ -163,9 +163,9 @@ def cmd_status(args: argparse.Namespace) -> int:
         lines.append("recording    no" + (f" (last: {rec['last_session']})"
                                           if rec.get("last_session") else ""))
     if rec.get("paused"):
-        lines.append(f"  paused     {rec['paused']}")
+        lines.append(colour.fault(f"  paused     {rec['paused']}"))
     elif rec.get("last_error"):
-        lines.append(f"writer error {rec['last_error']}")
+        lines.append(colour.fault(f"writer error {rec['last_error']}"))
     from .live_recalibrate import job_line
     job = job_line(st.get("calibration_job"))
     if job:
