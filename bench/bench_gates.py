@@ -37,7 +37,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from calib.decision import Decision, SigmaLimits, recalibrate  # noqa: E402
+from calib.decision import Decision, recalibrate  # noqa: E402
+from calib.gates import SigmaLimits  # noqa: E402
 from calib.model import ShoulderModel, default_model  # noqa: E402
 from calib.simulate import SimulatedShoulder  # noqa: E402
 from report import machine, write_section  # noqa: E402

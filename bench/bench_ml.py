@@ -22,6 +22,7 @@ import tracemalloc
 import numpy as np
 
 from calib import ml
+from calib.observability import scaled_conditioning
 from calib.model import default_model, parse_param_list
 from calib.simulate import TABLE1_TRUTH, simulate
 from report import machine  # sibling module in bench/
@@ -117,7 +118,7 @@ def identifiability(seconds: tuple[float, ...] = (300.0, 3600.0)) -> str:
         for secs in seconds:
             n = int(secs * model.rate_hz)
             std = np.sqrt(np.diag(ml.cramer_rao(truth, ses.R_true[:n], names)))
-            smin, cond, _, _ = ml.scaled_conditioning(
+            smin, cond, _, _ = scaled_conditioning(
                 ml.pose_jacobian(ses.counts[:n], truth, names)[:, 0])
             d0 = np.mean([s for nm, s in zip(names, std) if nm.startswith("d0")])
             s_ = [s for nm, s in zip(names, std) if nm.startswith("S")]

@@ -1,35 +1,62 @@
 """Self-calibration of the 3-DOF redundant shoulder (Nahvi, Hollerbach, Hayward 1994).
 
 Arrays in, result objects out; no I/O beyond the files this package is asked to
-read. The public names are re-exported here; modules hold one concept each
-(see ``docs/architecture.md``). The maximum-likelihood estimator lives in
-:mod:`calib.ml` and is reached through :func:`fit` (``method="ml"``).
+read. The public names are re-exported here, each loaded on first use (PEP 562), so
+that ``import calib.names`` or ``calib.gates`` costs no numerics; modules hold one
+concept each (see ``docs/architecture.md``). The decision whether a fit may become a
+calibration is :func:`recalibrate`; the estimators are reached through :func:`fit`.
 """
 
-from .decision import Decision, Refusal, SigmaLimits, recalibrate
-from .estimate import LOSSES, METHODS, PAPER_POSES, check_counts, fit, identifiability, pose_jacobian
-from .model import (GROUPS, PARAMETER_NAMES, ModelError, Parameterization, ShoulderModel,
-                    default_model, load_file, load_string, parse_param_list)
-from .observability import (IdentifiabilityReport, Observability, WeakDirection, column_scale,
-                            observability_indices, sandwich_covariance)
-from .paper import fit_paper
-from .poses import PoseSelection, select_poses, subset_observability
-from .result import STATUS_MESSAGES, CalibResult
-from .simulate import TABLE1_TRUTH, SimulatedSession, SimulatedShoulder, simulate
+from __future__ import annotations
 
-__all__ = [
-    # the decision (gates) and the entry point
-    "recalibrate", "Decision", "Refusal", "SigmaLimits",
-    "fit", "identifiability", "pose_jacobian", "check_counts", "METHODS", "LOSSES",
-    "PAPER_POSES",
-    # model
-    "ShoulderModel", "Parameterization", "ModelError", "PARAMETER_NAMES", "GROUPS",
-    "default_model", "load_file", "load_string", "parse_param_list",
-    # estimators and their analysis
-    "fit_paper", "CalibResult", "STATUS_MESSAGES",
-    "observability_indices", "Observability", "column_scale", "sandwich_covariance",
-    "IdentifiabilityReport", "WeakDirection",
-    "select_poses", "PoseSelection", "subset_observability",
-    # simulation
-    "simulate", "SimulatedShoulder", "SimulatedSession", "TABLE1_TRUTH",
-]
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .decision import Decision, recalibrate
+    from .estimate import fit, identifiability, pose_jacobian
+    from .estimators import ESTIMATORS, LOSSES, METHODS, PAPER_POSES
+    from .gates import GATES, Refusal, SigmaLimits
+    from .model import (GROUPS, PARAMETER_NAMES, ModelError, Parameterization,
+                        ShoulderModel, default_model, load_file, load_string,
+                        parse_param_list)
+    from .observability import (IdentifiabilityReport, Observability, WeakDirection,
+                                column_scale, observability_indices, sandwich_covariance)
+    from .paper import fit_paper
+    from .poses import PoseSelection, select_poses, subset_observability
+    from .result import STATUS_MESSAGES, CalibResult
+    from .sensors import check_counts
+    from .simulate import TABLE1_TRUTH, SimulatedSession, SimulatedShoulder, simulate
+
+#: Public name -> the module that defines it.
+_HOMES = {
+    **dict.fromkeys(("recalibrate", "Decision"), "decision"),
+    **dict.fromkeys(("GATES", "Refusal", "SigmaLimits"), "gates"),
+    **dict.fromkeys(("fit", "identifiability", "pose_jacobian"), "estimate"),
+    **dict.fromkeys(("ESTIMATORS", "METHODS", "LOSSES", "PAPER_POSES"), "estimators"),
+    "check_counts": "sensors",
+    **dict.fromkeys(("ShoulderModel", "Parameterization", "ModelError", "PARAMETER_NAMES",
+                     "GROUPS", "default_model", "load_file", "load_string",
+                     "parse_param_list"), "model"),
+    "fit_paper": "paper",
+    **dict.fromkeys(("CalibResult", "STATUS_MESSAGES"), "result"),
+    **dict.fromkeys(("observability_indices", "Observability", "column_scale",
+                     "sandwich_covariance", "IdentifiabilityReport", "WeakDirection"),
+                    "observability"),
+    **dict.fromkeys(("select_poses", "PoseSelection", "subset_observability"), "poses"),
+    **dict.fromkeys(("simulate", "SimulatedShoulder", "SimulatedSession", "TABLE1_TRUTH"),
+                    "simulate"),
+}
+
+__all__ = sorted(_HOMES)
+
+
+def __getattr__(name: str) -> Any:
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module 'calib' has no attribute {name!r}")
+    return getattr(importlib.import_module(f".{home}", __name__), name)
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_HOMES))

@@ -5,8 +5,9 @@ arguments (``ValueError`` naming the argument, in the manner of scipy), choose t
 poses, and dispatch to an estimator:
 
 - ``"paper"``: :func:`calib.paper.fit_paper`, eq. 4 and Gauss-Newton (1994);
-- ``"ml"``: :func:`calib.ml.fit_ml`, the maximum-likelihood implicit-loop method,
-  imported only when asked for.
+- ``"ml"``: :func:`calib.ml.fit_ml`, the maximum-likelihood implicit-loop method;
+
+one row each of :data:`calib.estimators.ESTIMATORS`, imported only when asked for.
 
 Poses: ``poses=M`` selects M poses (:func:`calib.poses.select_poses`, with the
 method's own identification Jacobian at the starting parameters) and fits on those;
@@ -20,61 +21,20 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-from types import ModuleType
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
 from .diagnostics import PoseChoice
+from .estimators import LOSSES, METHODS, Estimator, estimator
 from .model import ShoulderModel, parse_param_list
 from .observability import IdentifiabilityReport
 from .observability import identifiability as _report
 from .poses import PoseSelection, select_poses
 from .result import CalibResult
+from .sensors import check_counts
 
-__all__ = ["METHODS", "LOSSES", "PAPER_POSES", "check_counts", "pose_jacobian", "fit",
-           "identifiability"]
-
-METHODS = ("ml", "paper")
-LOSSES = ("linear", "soft_l1", "huber")
-#: Poses the paper's procedure fits on (section 4.1.3: "no need to use more than 50").
-PAPER_POSES = 50
-
-
-def check_counts(counts: Any, model: ShoulderModel) -> np.ndarray:
-    """Raw counts as an (N, 4) integer array, or a ``ValueError`` naming what is wrong."""
-    c = np.asarray(counts)
-    if c.ndim != 2 or c.shape[1] != 4:
-        raise ValueError(f"counts: expected shape (N, 4), got {c.shape}")
-    if c.shape[0] == 0:
-        raise ValueError("counts: no samples")
-    if not np.issubdtype(c.dtype, np.number) or np.issubdtype(c.dtype, np.complexfloating):
-        raise ValueError(f"counts: expected integer A/D counts, got dtype {c.dtype}")
-    if not np.all(np.isfinite(c)) or np.any(c != np.rint(c)):
-        k, i = np.argwhere(~np.isfinite(c) | (c != np.rint(c)))[0]
-        raise ValueError(f"counts: sample {k}, LVDT {i + 1}: {c[k, i]} is not an integer count")
-    bad = (c < 0) | (c > model.counts_max)
-    if bad.any():
-        k, i = np.argwhere(bad)[0]
-        raise ValueError(f"counts: sample {k}, LVDT {i + 1}: {c[k, i]} outside "
-                         f"0..{model.counts_max}")
-    return c.astype(np.int64)
-
-
-def _ml() -> ModuleType:
-    try:
-        from . import ml
-    except ImportError as exc:
-        raise ValueError(f"method 'ml' is not available (calib.ml: {exc}); "
-                         "use method='paper'") from None
-    return ml
-
-
-def _method(method: Any) -> str:
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(map(repr, METHODS))}, "
-                         f"got {method!r}")
-    return method
+__all__ = ["pose_jacobian", "fit", "identifiability"]
 
 
 def _poses(poses: Any, n_samples: int, n_params: int) -> None:
@@ -88,6 +48,22 @@ def _poses(poses: Any, n_samples: int, n_params: int) -> None:
         raise ValueError(f"poses={poses} is more than the {n_samples} samples given")
 
 
+def _model(model: Any) -> ShoulderModel:
+    if not isinstance(model, ShoulderModel):
+        raise ValueError(f"model must be a ShoulderModel, got {type(model).__name__}")
+    return model
+
+
+def _loss(est: Estimator, loss: Any) -> str:
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {', '.join(map(repr, LOSSES))}, got {loss!r}")
+    if loss not in est.losses:
+        offered = [m for m in METHODS if loss in estimator(m).losses]
+        raise ValueError(f"loss={loss!r} needs method={offered[0]!r}; the {est.name} method "
+                         f"offers {', '.join(map(repr, est.losses))}")
+    return str(loss)
+
+
 def pose_jacobian(counts: Any, model: ShoulderModel, params: str | Iterable[str], *,
                   method: str = "ml") -> np.ndarray:
     """Per-pose identification Jacobian blocks of ``method`` at the model's values.
@@ -97,13 +73,11 @@ def pose_jacobian(counts: Any, model: ShoulderModel, params: str | Iterable[str]
     ndarray, shape (N, r, n)
         r = 4 for ``paper`` (eq. 4), 1 for ``ml`` (its reduced residual).
     """
-    method = _method(method)
+    est = estimator(method)
     names = parse_param_list(params)
-    c = check_counts(counts, model)
-    if method == "paper":
-        from . import paper
-        return paper.pose_jacobian(c, model, names)
-    return _ml().pose_jacobian(c, model, names)
+    c = check_counts(counts, _model(model))
+    jac: np.ndarray = est.load().pose_jacobian(c, model, names)
+    return jac
 
 
 def _select(c: np.ndarray, model: ShoulderModel, names: tuple[str, ...], method: str,
@@ -111,7 +85,7 @@ def _select(c: np.ndarray, model: ShoulderModel, names: tuple[str, ...], method:
     return select_poses(pose_jacobian(c, model, names, method=method), m)
 
 
-def _options(func: Any, method: str, options: dict[str, Any]) -> None:
+def _options(func: Callable[..., Any], method: str, options: dict[str, Any]) -> None:
     accepted = [p for p in inspect.signature(func).parameters.values()
                 if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name != "loss"]
     names = {p.name for p in accepted}
@@ -154,35 +128,22 @@ def fit(counts: Any, model: ShoulderModel, params: str | Iterable[str], *,
     ValueError
         For an unknown method, loss or option, bad counts, parameter names or poses.
     """
-    method = _method(method)
-    if loss not in LOSSES:
-        raise ValueError(f"loss must be one of {', '.join(map(repr, LOSSES))}, got {loss!r}")
-    if method == "paper" and loss != "linear":
-        raise ValueError(f"loss={loss!r} needs method='ml'; the paper's method is "
-                         "plain least squares")
-    if not isinstance(model, ShoulderModel):
-        raise ValueError(f"model must be a ShoulderModel, got {type(model).__name__}")
+    est = estimator(method)
+    loss = _loss(est, loss)
     names = parse_param_list(params)
-    c = check_counts(counts, model)
+    c = check_counts(counts, _model(model))
     _poses(poses, len(c), len(names))
-    if method == "paper":
-        from . import paper
-        estimator = paper.fit_paper
-    else:
-        estimator = _ml().fit_ml
-    _options(estimator, method, options)
+    fit_fn = est.fit_function()
+    _options(fit_fn, method, options)
 
-    target = PAPER_POSES if poses is None and method == "paper" else poses
+    target = est.default_poses if poses is None else poses
     selection = None
     if isinstance(target, (int, np.integer)) and target < len(c):
         selection = _select(c, model, names, method, int(target))
         idx = selection.indices
     else:
         idx = np.arange(len(c))
-    if method == "paper":
-        result = estimator(c[idx], model, names, **options)
-    else:
-        result = estimator(c[idx], model, names, loss=loss, **options)
+    result: CalibResult = fit_fn(c[idx], model, names, loss=loss, **options)
 
     diag = result.diagnostics
     excluded = diag.excluded_indices
@@ -216,22 +177,16 @@ def identifiability(counts: Any, model: ShoulderModel, params: str | Iterable[st
     ValueError
         For an unknown method, bad counts, parameter names or poses.
     """
-    method = _method(method)
-    if not isinstance(model, ShoulderModel):
-        raise ValueError(f"model must be a ShoulderModel, got {type(model).__name__}")
+    est = estimator(method)
     names = parse_param_list(params)
-    c = check_counts(counts, model)
+    c = check_counts(counts, _model(model))
     if poses is None:
         raise ValueError("poses must be 'all' or a number of poses, got None")
     _poses(poses, len(c), len(names))
     if isinstance(poses, (int, np.integer)) and poses < len(c):
         c = c[_select(c, model, names, method, int(poses)).indices]
-    if method == "paper":
-        from . import paper
-        jac, cov = paper.identification_terms(c, model, names)
-        used = np.abs(jac).sum(axis=(1, 2)) > 0
-        report = _report(jac[used], names, residual_cov=cov[used], threshold=threshold)
-    else:
-        report = _report(_ml().pose_jacobian(c, model, names), names, noise_std=1.0,
-                         threshold=threshold)
-    return report
+    jac, cov = est.load().identification_terms(c, model, names)
+    used = np.abs(jac).sum(axis=(1, 2)) > 0        # poses the estimator could not use
+    if cov is None:
+        return _report(jac[used], names, noise_std=1.0, threshold=threshold)
+    return _report(jac[used], names, residual_cov=cov[used], threshold=threshold)

@@ -122,7 +122,8 @@ def _quaternion(R: np.ndarray) -> np.ndarray:
     K = (R.reshape(-1, 9) @ _SHEPPERD_T + _SHEPPERD_C).reshape(-1, 4, 4)
     row = K[np.arange(len(K)), K.reshape(-1, 16)[:, ::5].argmax(axis=1)]
     scale = np.copysign(1.0 / np.sqrt(np.einsum("ni,ni->n", row, row)), row[:, 3])
-    return row * scale[:, None]
+    out: np.ndarray = row * scale[:, None]
+    return out
 
 
 def _zyz_rad(q: np.ndarray) -> np.ndarray:
@@ -176,7 +177,8 @@ def _unit_quaternion_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) of unit quaternions q (..., 4), by one product."""
     lead = q.shape[:-1]
     qq = (q[..., :, None] * q[..., None, :]).reshape(lead + (16,))
-    return (qq @ _MATRIX_Q).reshape(lead + (3, 3))
+    out: np.ndarray = (qq @ _MATRIX_Q).reshape(lead + (3, 3))
+    return out
 
 
 def to_zyz_deg(R: np.ndarray) -> np.ndarray:
@@ -272,7 +274,7 @@ class SphereSolution:
 
 
 def intersect_spheres(P: np.ndarray, Q: np.ndarray, r0: np.ndarray, rP: np.ndarray,
-                      rQ: np.ndarray, branch: float) -> SphereSolution:
+                      rQ: np.ndarray, branch: float | np.ndarray) -> SphereSolution:
     """Intersect the spheres (O, r0), (P, rP), (Q, rQ); keep ``sign(det[P, Q, X]) = branch``.
 
     From ``|X|^2 = r0^2`` and ``|X - P|^2 = rP^2``: ``P.X = (r0^2 + |P|^2 - rP^2)/2``,
@@ -317,7 +319,8 @@ def sphere_intersection_inverse(X: np.ndarray, P: np.ndarray, Q: np.ndarray) -> 
 
 def branch_of(P: np.ndarray, Q: np.ndarray, X: np.ndarray) -> np.ndarray:
     """The branch a point X is on: ``sign(det[P, Q, X])``, broadcast over poses."""
-    return np.sign(np.einsum("...i,...i", np.cross(P, Q), X))
+    out: np.ndarray = np.sign(np.einsum("...i,...i", np.cross(P, Q), X))
+    return out
 
 
 def solve_B1_from_legs(geom: Geometry, d1: np.ndarray, d2: np.ndarray,
@@ -416,27 +419,21 @@ def _triad(geom: Geometry, B1: np.ndarray, B2: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(H)
     D = np.sign(np.linalg.det(np.einsum("nij,njk->nik", U, Vt)))
     U[:, :, 2] *= D[:, None]
-    return np.einsum("nij,njk->nki", U, Vt)
-
-
-#: The last geometry :func:`_leg_map` saw and its map (the live path keeps one geometry
-#: for hours; building the map costs about as much as a Gauss-Newton iteration).
-_LEG_MAP: tuple[Geometry, np.ndarray] | None = None
+    out: np.ndarray = np.einsum("nij,njk->nki", U, Vt)
+    return out
 
 
 def _leg_map(geom: Geometry) -> np.ndarray:
     """``M`` (9, 24) with ``R.ravel() @ M`` = (B, C) flattened, each (3, 4): column i is
     ``B = R b_j`` of leg i's joint j and ``C = A_i x B`` (linear in R, so one product
-    gives both for every leg)."""
-    global _LEG_MAP
-    cached = _LEG_MAP
-    if cached is not None and cached[0] is geom:
-        return cached[1]
-    b = np.stack([geom.b1, geom.b2])[LEG_JOINT]                     # (4, 3), plate frame
-    to_B = np.einsum("km,il->klmi", np.eye(3), b)                  # B_m = R_ml b_l
-    to_C = np.einsum("mjk,ij,il->klmi", _EPS, geom.A, b)           # C_m = eps_mjk A_j B_k
-    M = np.concatenate([to_B, to_C], axis=2).reshape(9, 24)
-    _LEG_MAP = (geom, M)
+    gives both for every leg). Kept in ``geom.derived``: building it costs about as
+    much as a Gauss-Newton iteration."""
+    M = geom.derived.get("leg_map")
+    if M is None:
+        b = np.stack([geom.b1, geom.b2])[LEG_JOINT]                 # (4, 3), plate frame
+        to_B = np.einsum("km,il->klmi", np.eye(3), b)              # B_m = R_ml b_l
+        to_C = np.einsum("mjk,ij,il->klmi", _EPS, geom.A, b)       # C_m = eps_mjk A_j B_k
+        M = geom.derived["leg_map"] = np.concatenate([to_B, to_C], axis=2).reshape(9, 24)
     return M
 
 
@@ -469,7 +466,8 @@ def _solve_symmetric3(S: np.ndarray, b: np.ndarray) -> np.ndarray:
     G = Sf[:, _COFACTOR]
     cof = G[:, 0] * G[:, 1] - G[:, 2] * G[:, 3]
     det = np.einsum("ni,ni->n", Sf[:, :3], cof[:, :3])
-    return (cof.reshape(-1, 3, 3) @ b[:, :, None])[:, :, 0] / det[:, None]
+    out: np.ndarray = (cof.reshape(-1, 3, 3) @ b[:, :, None])[:, :, 0] / det[:, None]
+    return out
 
 
 #: Added to the normal equations, so that they are never exactly singular.

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
 import numpy as np
-from scipy import optimize, stats
+from scipy import optimize, special
 
 from . import kinematics
 from .model import (GAINS, OFFSETS, PARAMETER_NAMES, Parameterization, ShoulderModel,
@@ -40,17 +40,14 @@ from .model import (GAINS, OFFSETS, PARAMETER_NAMES, Parameterization, ShoulderM
 from .diagnostics import (Cause, Chi2Test, Diagnostics, Flagged, GainTwin, GeometryTest,
                           Identifiability, MLDetails, SensorTest, StartOutcome, Starts)
 from .result import STATUS_MESSAGES, CalibResult
-from .sensors import counts_to_volts
+from .estimators import LOSSES
+from .observability import scaled_conditioning
+from .sensors import check_counts, counts_to_volts
 
 __all__ = [
-    "LOSSES", "sigma_volts", "check_counts", "leg_residuals", "ReducedTerms",
-    "reduced_terms", "reduced_jacobian", "scaled_conditioning", "fit_ml", "diagnose",
-    "gain_twins", "pose_jacobian", "cramer_rao",
+    "leg_residuals", "ReducedTerms", "reduced_terms", "reduced_jacobian", "fit_ml",
+    "diagnose", "gain_twins", "pose_jacobian", "identification_terms", "cramer_rao",
 ]
-
-#: Robust losses accepted by :func:`fit_ml` (those of ``scipy.optimize.least_squares``
-#: that have a bounded influence, plus the plain maximum likelihood).
-LOSSES = ("linear", "soft_l1", "huber")
 
 _I_D0 = np.array([PARAMETER_NAMES.index(n) for n in OFFSETS])
 _I_S = np.array([PARAMETER_NAMES.index(n) for n in GAINS])
@@ -66,32 +63,21 @@ _INNER_TOL = 1e-16
 _COLD_SIGMA = 3.0
 
 
-def sigma_volts(model: ShoulderModel) -> float:
-    """One-sigma A/D noise in volts, quantisation included (``noise_mm / S``)."""
-    return math.sqrt(model.noise_V_rms ** 2 + model.lsb_V ** 2 / 12.0)
+# -- chi-square tails (scipy.special: scipy.stats costs more to import than the fit) ----------
+
+def _chi2_999(dof: int) -> float:
+    """The 99.9 % point of chi2(dof)."""
+    return float(special.chdtri(dof, 1e-3))
 
 
-def check_counts(counts: np.ndarray, model: ShoulderModel) -> np.ndarray:
-    """Validate raw counts: shape (N, 4), integers within the converter's range.
-
-    Raises
-    ------
-    ValueError
-        Naming the argument and what is wrong with it.
-    """
-    c = np.asarray(counts)
-    if c.ndim != 2 or c.shape[1] != 4:
-        raise ValueError(f"counts: expected shape (N, 4), got {c.shape}")
-    if not np.issubdtype(c.dtype, np.number) or not np.all(np.isfinite(c)):
-        raise ValueError("counts: expected finite numbers")
-    if np.any(c != np.rint(c)):
-        raise ValueError("counts: expected integer A/D counts")
-    bad = (c < 0) | (c > model.counts_max)
-    if bad.any():
-        k, i = np.argwhere(bad)[0]
-        raise ValueError(f"counts: sample {k}, LVDT {i + 1}: {c[k, i]} outside "
-                         f"0..{model.counts_max}")
-    return c.astype(float)
+def _chi2_logsf(stat: float, dof: int) -> float:
+    """``log P(chi2(dof) > stat)``, also where the tail underflows to 0 (then the
+    leading term of the upper incomplete gamma function's asymptotic series)."""
+    p = float(special.chdtrc(dof, stat))
+    if p > 0.0:
+        return math.log(p)
+    a, x = dof / 2.0, stat / 2.0
+    return float((a - 1.0) * math.log(x) - x - special.gammaln(a))
 
 
 # -- the residual model -------------------------------------------------------------------
@@ -111,7 +97,8 @@ def _plate_point_derivatives(k: np.ndarray, frame: np.ndarray) -> np.ndarray:
     dc[0, 0, 0] = 1.0
     dc[1, 0] = dx
     dc[1, 1] = dy
-    return np.einsum("ij,bjk->bik", frame, dc)
+    out: np.ndarray = np.einsum("ij,bjk->bik", frame, dc)
+    return out
 
 
 def leg_residuals(model: ShoulderModel, full: np.ndarray, volts: np.ndarray,
@@ -142,7 +129,7 @@ def leg_residuals(model: ShoulderModel, full: np.ndarray, volts: np.ndarray,
     """
     full = np.asarray(full, dtype=float)
     geom = model.geometry(full)
-    sig = sigma_volts(model)
+    sig = model.sigma_V
     S, d0 = full[_I_S], full[_I_D0]
     B, L, d = kinematics.leg_vectors(geom, R)
     scale = 1.0 / (S * sig)                                   # (4,)
@@ -201,6 +188,12 @@ class ReducedTerms:
     inner_converged: np.ndarray
     dw_dx: np.ndarray | None = None
 
+    def jacobian(self) -> np.ndarray:
+        """``jac``, which the caller knows was computed."""
+        if self.jac is None:
+            raise ValueError("reduced terms computed without their Jacobian")
+        return self.jac
+
 
 def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
                   volts: np.ndarray, R_init: np.ndarray | None = None,
@@ -217,7 +210,7 @@ def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
     full = param.full(x)
     geom = model.geometry(full)
     S, d0 = full[_I_S], full[_I_D0]
-    lengths, w = volts * S + d0, 1.0 / (S * sigma_volts(model))
+    lengths, w = volts * S + d0, 1.0 / (S * model.sigma_V)
     fk = kinematics.forward_kinematics(geom, lengths, weights=w, R_init=R_init,
                                        max_iter=_INNER_ITER, tol=_INNER_TOL)
     R, converged = fk.R, fk.converged
@@ -232,6 +225,7 @@ def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
             R[redo[better]] = cold.R[better]
             converged[redo[better]] = cold.converged[better]
     r, jac_w, _ = leg_residuals(model, full, volts, R, derivatives=True, parameters=False)
+    assert jac_w is not None
     nvec = _left_null(jac_w)
     e = np.einsum("nk,nk->n", nvec, r)
     t = ReducedTerms(e=e, jac=None, r=r, nvec=nvec, R=R, inner_converged=converged)
@@ -246,25 +240,12 @@ def reduced_jacobian(model: ShoulderModel, param: Parameterization, x: np.ndarra
     optimum (implicit function theorem, residual curvature neglected).
     """
     _, jac_w, jac_p = leg_residuals(model, param.full(x), volts, terms.R)
+    assert jac_w is not None and jac_p is not None
     jx = jac_p @ param.T                                                 # (N, 4, n)
     g = np.einsum("nk,nkp->np", terms.nvec, jx)
     jwt = np.swapaxes(jac_w, 1, 2)
     dw = -np.linalg.solve(jwt @ jac_w + 1e-12 * np.eye(3), jwt @ jx)
     return dataclasses.replace(terms, jac=g, dw_dx=dw)
-
-
-def scaled_conditioning(jac: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
-    """Column-scaled (eqs. 7-8) singular values of ``jac`` (rows, n).
-
-    Returns ``sigma_min`` (eq. 12), the condition number (eq. 14), the singular values
-    and the right singular vectors (rows of ``Vt``), in the scaled coordinates.
-    """
-    norms = np.linalg.norm(jac, axis=0)
-    h = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
-    _, s, vt = np.linalg.svd(jac * h, full_matrices=False)
-    smin = float(s[-1])
-    cond = float(s[0] / smin) if smin > 0 else math.inf
-    return smin, cond, s, vt
 
 
 # -- the fit ----------------------------------------------------------------------------------
@@ -309,7 +290,8 @@ class _Problem:
             return self.R_best
         xb, tb = self._best
         w = tb.dw_dx @ (x - xb)
-        return np.einsum("nij,njk->nik", kinematics.exp_rotvec(w), tb.R)
+        out: np.ndarray = np.einsum("nij,njk->nik", kinematics.exp_rotvec(w), tb.R)
+        return out
 
     def terms(self, x: np.ndarray, with_jac: bool = True) -> ReducedTerms:
         if self._last is not None and np.array_equal(self._last[0], x):
@@ -336,7 +318,7 @@ class _Problem:
         return np.where(np.isfinite(e), e, 1e6)
 
     def jac(self, x: np.ndarray) -> np.ndarray:
-        g = self.terms(x).jac
+        g = self.terms(x).jacobian()
         return np.where(np.isfinite(g), g, 0.0)
 
 
@@ -489,37 +471,36 @@ def fit_ml(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str],
     if m <= n:
         return _too_few(model, param, m, loss)
 
-    # Screening: every start on an evenly spaced subset (plain least squares first, which
-    # has the wider basin, then the robust loss), then the best on all poses.
+    # Screening: every start on an evenly spaced subset by plain least squares (which has
+    # the wider basin), the best on all poses; a robust loss then starts from the best.
     sub = _subsample(m, screen_poses)
-    runs = []
-    for x0 in _start_points(param, starts, start_offset_mm, start_gain, seed):
-        run = _solve(model, param, volts[sub], x0, "linear", f_scale, max_nfev, cold_check=True)
-        if loss != "linear":
-            run = _solve(model, param, volts[sub], run.x, loss, f_scale, max_nfev,
-                         cold_check=True, x0_report=x0, before=run)
-        runs.append(run)
+    runs = [_solve(model, param, volts[sub], x0, "linear", f_scale, max_nfev, cold_check=True)
+            for x0 in _start_points(param, starts, start_offset_mm, start_gain, seed)]
     best = _pick(runs, param.x0)
+    start_report = _compare_starts(runs, best, param)
     keep = np.ones(m, dtype=bool)
     if loss == "linear":
         final = best if len(sub) == m else _solve(model, param, volts, best.x, loss, f_scale,
                                                   max_nfev, cold_check=False, before=best)
     else:
-        # The robust screening solution is close enough to flag outliers on all poses;
-        # the rejection then refits the clean ones.
-        start = best
+        # The robust solution is close enough to flag outliers on all poses; the
+        # rejection then refits the clean ones (the plain fit already is that refit
+        # when it was on every pose and nothing is flagged).
+        start = _solve(model, param, volts[sub], best.x, loss, f_scale, max_nfev,
+                       cold_check=True, before=best)
         if len(sub) < m:
             with np.errstate(invalid="ignore", divide="ignore"):
                 start = dataclasses.replace(
-                    best, terms=reduced_terms(model, param, best.x, volts, with_jac=False))
-        final, keep = _reject(model, param, volts, start, flag_sigma, f_scale, max_nfev)
-    start_report = _compare_starts(runs, best, param)
+                    start, terms=reduced_terms(model, param, start.x, volts, with_jac=False))
+        final, keep = _reject(model, param, volts, start, flag_sigma, f_scale, max_nfev,
+                              plain=best if len(sub) == m else None)
     return _result(model, param, volts, final, keep, loss, f_scale, flag_sigma, chi2_alpha,
                    start_report, screened_on=len(sub))
 
 
 def _reject(model: ShoulderModel, param: Parameterization, volts: np.ndarray, run: _Run,
-            flag_sigma: float, f_scale: float, max_nfev: int) -> tuple[_Run, np.ndarray]:
+            flag_sigma: float, f_scale: float, max_nfev: int,
+            plain: _Run | None = None) -> tuple[_Run, np.ndarray]:
     """After a robust fit: drop poses beyond ``flag_sigma``, refit by plain ML, repeat.
 
     A bounded-influence loss still lets every outlier pull by about ``f_scale``; the
@@ -527,6 +508,8 @@ def _reject(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
     clean poses. Stops when the flagged set no longer changes (three rounds at most).
     """
     keep = np.abs(run.terms.e) <= flag_sigma
+    if plain is not None and keep.all():
+        return dataclasses.replace(plain, nfev=run.nfev, njev=run.njev), keep
     for _ in range(3):
         if keep.sum() <= len(run.x):
             break
@@ -568,7 +551,7 @@ def _pick(runs: Sequence[_Run], x_model: np.ndarray) -> _Run:
     ratio, absorbed by ``S_i`` and ``d0_i`` (docs/ml.md). The blueprint tells them apart.
     """
     lowest = min(runs, key=lambda r: r.cost)
-    limit = float(stats.chi2.ppf(0.999, len(x_model)))
+    limit = _chi2_999(len(x_model))
     rivals = [r for r in runs if r.lsq_status > 0 and 2.0 * (r.cost - lowest.cost) < limit]
     if not rivals:
         return lowest
@@ -584,11 +567,11 @@ def _compare_starts(runs: Sequence[_Run], best: _Run, param: Parameterization) -
     (``2 (cost - cost_best)`` above the 99.9% point of chi2(n)); otherwise the data
     cannot choose between the two and ``starts_disagree`` is set.
     """
-    t = best.terms
-    cov = np.linalg.pinv(t.jac.T @ t.jac, hermitian=True) if np.all(np.isfinite(t.jac)) \
+    jac = best.terms.jacobian()
+    cov = np.linalg.pinv(jac.T @ jac, hermitian=True) if np.all(np.isfinite(jac)) \
         else np.full((len(best.x),) * 2, np.nan)
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
-    limit = float(stats.chi2.ppf(0.999, len(best.x)))
+    limit = _chi2_999(len(best.x))
     rows = []
     disagree = False
     for r in runs:
@@ -613,10 +596,11 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
             starts: Starts, screened_on: int) -> CalibResult:
     t = run.terms
     m, n = len(volts), len(param.names)
-    Jk, ek = t.jac[keep], t.e[keep]
+    J = t.jacobian()
+    Jk, ek = J[keep], t.e[keep]
     status = _LSQ_STATUS.get(run.lsq_status, -1)
     message = _LSQ_MESSAGE.get(run.lsq_status, "")
-    finite = np.all(np.isfinite(t.e)) and np.all(np.isfinite(t.jac))
+    finite = np.all(np.isfinite(t.e)) and np.all(np.isfinite(J))
     if not finite:
         status, message = -1, ""
     try:
@@ -637,7 +621,7 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
         message = (f"too few usable poses for the number of parameters: {int(keep.sum())} of "
                    f"{m} poses within {flag_sigma:g} sigma, {n} parameters")
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
-    sig_mm = sigma_volts(model) * fitted.gains
+    sig_mm = model.sigma_V * fitted.gains
     rms_mm = float(np.sqrt(np.mean(ek ** 2)) * np.sqrt(np.mean(sig_mm ** 2)))
     tests = diagnose(fitted, param, volts, t, flag_sigma, alpha) if finite else Diagnostics()
     twins = None
@@ -698,7 +682,7 @@ def gain_twins(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray
     names = set(param.names)
     full = fitted.full_vector()
     geom = fitted.geometry()
-    limit = float(stats.chi2.ppf(0.999, len(param.names)))
+    limit = _chi2_999(len(param.names))
     out: list[GainTwin] = []
     for i in range(4):
         coords = [PARAMETER_NAMES[_I_A + 3 * i + c] for c in range(3)]
@@ -757,7 +741,7 @@ def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
     mk = int(keep.sum())
     stat = float(np.sum(e[keep] ** 2))
     dof = mk - n
-    p_value = float(stats.chi2.sf(stat, dof)) if dof > 0 else math.nan
+    p_value = float(special.chdtrc(dof, stat)) if dof > 0 else math.nan
     contrib = np.sum((e[keep, None] * nvec[keep]) ** 2, axis=0)
     expected = np.sum(nvec[keep] ** 2, axis=0) * (dof / mk if mk else 0.0)
     chi2 = Chi2Test(statistic=stat, dof=dof, p_value=p_value,
@@ -812,9 +796,10 @@ def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarr
     fitted (with their blueprint ties): chi2 with as many degrees of freedom.
     """
     e, nvec = terms.e[keep], terms.nvec[keep]
-    J = terms.jac[keep]
+    J = terms.jacobian()[keep]
     full = fitted.full_vector()
     _, _, jac_p = leg_residuals(fitted, full, volts[keep], terms.R[keep])
+    assert jac_p is not None
     per_leg = np.einsum("nk,nkp->np", nvec, jac_p)            # (m', 23)
     m = len(e)
     tpos = (np.flatnonzero(keep) / max(len(keep) - 1, 1)) - 0.5
@@ -836,7 +821,7 @@ def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarr
         if norm2[j] <= 1e-12 * max(m, 1):
             continue
         z = float(score[j] / math.sqrt(norm2[j]))
-        logp = float(math.log(2.0) + stats.norm.logsf(abs(z)))
+        logp = float(math.log(2.0) + special.log_ndtr(-abs(z)))
         p = math.exp(logp)
         size = float(-score[j] / norm2[j])
         out.append(SensorTest(lvdt=lvdt, effect=kind, z=z, p_value=p,
@@ -856,7 +841,7 @@ def _geometry_test(fitted: ShoulderModel, param: Parameterization, per_leg: np.n
     Cp = C - Q @ (Q.T @ C)
     step, *_ = np.linalg.lstsq(Cp, -e, rcond=None)
     stat = float(np.sum((Cp @ step) ** 2))
-    logp = float(stats.chi2.logsf(stat, len(missing)))
+    logp = _chi2_logsf(stat, len(missing))
     p = math.exp(logp)
     return GeometryTest(params=missing, statistic=stat, dof=len(missing), p_value=p,
                         log10_p_value=logp / math.log(10.0),
@@ -885,7 +870,14 @@ def pose_jacobian(counts: np.ndarray, model: ShoulderModel,
     param = model.parameterization(
         parse_param_list(names) if isinstance(names, str) else tuple(names))
     t = reduced_terms(model, param, param.x0, volts)
-    return t.jac[:, None, :]
+    return t.jacobian()[:, None, :]
+
+
+def identification_terms(counts: np.ndarray, model: ShoulderModel,
+                         names: str | Iterable[str]) -> tuple[np.ndarray, None]:
+    """:func:`pose_jacobian` and no residual covariance: the reduced residuals are
+    whitened (unit noise), for :func:`calib.estimate.identifiability`."""
+    return pose_jacobian(counts, model, names), None
 
 
 def cramer_rao(model_true: ShoulderModel, R_true: np.ndarray,
@@ -919,6 +911,7 @@ def cramer_rao(model_true: ShoulderModel, R_true: np.ndarray,
     d = kinematics.inverse_kinematics(geom, R)
     volts = (d - full[_I_D0]) / full[_I_S]
     _, jac_w, jac_p = leg_residuals(model_true, full, volts, R)
+    assert jac_w is not None and jac_p is not None
     g = np.einsum("nk,nkp->np", _left_null(jac_w), jac_p) @ param.T
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)

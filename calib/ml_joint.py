@@ -18,11 +18,12 @@ import numpy as np
 from scipy import optimize, sparse
 
 from . import kinematics
-from .ml import check_counts, leg_residuals, sigma_volts, scaled_conditioning
+from .ml import leg_residuals
+from .observability import scaled_conditioning
 from .diagnostics import Diagnostics, JointDetails
 from .model import ShoulderModel
 from .result import CalibResult
-from .sensors import counts_to_volts
+from .sensors import check_counts, counts_to_volts
 
 __all__ = ["fit_ml_joint", "left_jacobian"]
 
@@ -40,7 +41,8 @@ def left_jacobian(w: np.ndarray) -> np.ndarray:
     ths = np.where(small, 1.0, th)
     a = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(ths)) / ths ** 2)
     b = np.where(small, 1.0 / 6.0 - th ** 2 / 120.0, (ths - np.sin(ths)) / ths ** 3)
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+    out: np.ndarray = np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+    return out
 
 
 def fit_ml_joint(counts: np.ndarray, model: ShoulderModel, names: Iterable[str], *,
@@ -68,7 +70,7 @@ def fit_ml_joint(counts: np.ndarray, model: ShoulderModel, names: Iterable[str],
     N, n = len(volts), len(names)
     S, d0 = model.gains, model.offsets
     R0 = kinematics.forward_kinematics(model.geometry(), volts * S + d0,
-                                       weights=1.0 / (S * sigma_volts(model))).R
+                                       weights=1.0 / (S * model.sigma_V)).R
 
     def unpack(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x, w = z[:n], z[n:].reshape(N, 3)
@@ -84,6 +86,7 @@ def fit_ml_joint(counts: np.ndarray, model: ShoulderModel, names: Iterable[str],
     def jac(z: np.ndarray) -> sparse.csr_matrix:
         x, R = unpack(z)
         _, jw, jp = leg_residuals(model, param.full(x), volts, R)
+        assert jw is not None and jp is not None
         jw = np.einsum("nkj,nji->nki", jw, left_jacobian(z[n:].reshape(N, 3)))
         Jw = sparse.csr_matrix((jw.ravel(), (rows, cols)), shape=(4 * N, n + 3 * N))
         Jx = sparse.csr_matrix((jp @ param.T).reshape(4 * N, n))
@@ -102,7 +105,7 @@ def fit_ml_joint(counts: np.ndarray, model: ShoulderModel, names: Iterable[str],
     smin, cond, _, _ = scaled_conditioning(np.linalg.cholesky(np.linalg.inv(cov)).T)
     r = sol.fun.reshape(N, 4)
     fitted = param.apply(model, x)
-    sig_mm = sigma_volts(model) * fitted.gains
+    sig_mm = model.sigma_V * fitted.gains
     return CalibResult(
         method="ml", names=names, x=x, std=np.sqrt(np.diag(cov)), cov=cov, model=fitted,
         status=_STATUS.get(int(sol.status), -1), iterations=int(sol.njev or 0),

@@ -23,9 +23,11 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Any, Iterable, Mapping
 
 import numpy as np
+
+from .names import A_NAMES, GAINS, GROUPS, K_NAMES, OFFSETS, PARAMETER_NAMES
 
 __all__ = [
     "OFFSETS", "GAINS", "A_NAMES", "K_NAMES", "PARAMETER_NAMES", "GROUPS", "TIES",
@@ -33,20 +35,7 @@ __all__ = [
     "load_file", "load_string", "default_model", "parse_param_list",
 ]
 
-OFFSETS = ("d01", "d02", "d03", "d04")
-GAINS = ("S1", "S2", "S3", "S4")
-A_NAMES = tuple(f"A{i}{c}" for i in range(1, 5) for c in "xyz")
-K_NAMES = ("k1", "k2", "k3")
-PARAMETER_NAMES: tuple[str, ...] = OFFSETS + GAINS + A_NAMES + K_NAMES
 _INDEX = {n: i for i, n in enumerate(PARAMETER_NAMES)}
-
-#: Named groups accepted wherever a parameter list is (``--params offsets,geometry``).
-GROUPS: dict[str, tuple[str, ...]] = {
-    "offsets": OFFSETS,
-    "geometry": ("A1x", "A2x", "A2y"),
-    "gains": GAINS,
-    "k": K_NAMES,
-}
 
 #: Blueprint ties (paper 4.1.2 a): derived name -> (source name, factor).
 #: ``None`` as source means the value is held at 0.
@@ -96,13 +85,16 @@ class Geometry:
     """Arrays the kinematics needs, built once from a full parameter vector.
 
     ``A``: shape (4, 3), base joints; ``b1``, ``b2``: shape (3,), end-plate joints in
-    the end-plate frame; ``k``: shape (3,), (k1, k2, k3). All mm.
+    the end-plate frame; ``k``: shape (3,), (k1, k2, k3). All mm. ``derived`` holds
+    what the kinematics computes once per geometry (its leg map): the live path keeps
+    one geometry for hours, and a fit makes a new one per parameter step.
     """
 
     A: np.ndarray
     b1: np.ndarray
     b2: np.ndarray
     k: np.ndarray
+    derived: dict[str, np.ndarray] = field(default_factory=dict, compare=False, repr=False)
 
 
 def _plate_points(k: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -202,10 +194,14 @@ class ShoulderModel:
         return (hi - lo) / (1 << self.adc_bits)
 
     @property
+    def sigma_V(self) -> float:
+        """One-sigma A/D noise in volts, quantisation (``lsb^2 / 12``) included."""
+        return math.sqrt(self.noise_V_rms ** 2 + self.lsb_V ** 2 / 12.0)
+
+    @property
     def noise_mm(self) -> np.ndarray:
-        """One-sigma length noise per leg, mm: A/D noise times gain, with quantisation."""
-        var_V = self.noise_V_rms ** 2 + self.lsb_V ** 2 / 12.0
-        return self.gains * math.sqrt(var_V)
+        """One-sigma length noise per leg, mm: :attr:`sigma_V` times the gain."""
+        return self.gains * self.sigma_V
 
     def geometry(self, full: np.ndarray | None = None) -> Geometry:
         """Kinematic arrays for this model, or for a full parameter vector ``full``."""
@@ -259,7 +255,8 @@ class Parameterization:
 
     def full(self, x: np.ndarray) -> np.ndarray:
         """The full parameter vector, shape (23,), for fitted values ``x``."""
-        return self.base + self.T @ np.asarray(x, dtype=float)
+        out: np.ndarray = self.base + self.T @ np.asarray(x, dtype=float)
+        return out
 
     def apply(self, model: ShoulderModel, x: np.ndarray) -> ShoulderModel:
         """``model`` with the fitted values ``x`` (and their ties) set."""
@@ -282,7 +279,9 @@ _REQUIRED = {("geometry", k) for k in ("A1", "A2", "A3", "A4", "B1", "B2")} | {
     ("sensors", "gain_mm_per_V"), ("sensors", "offset_mm")}
 
 
-def _check(where: str, key: str, kind: str, value: object) -> object:
+def _check(where: str, key: str, kind: str, value: object) -> Any:
+    """``value`` of ``key`` checked against ``kind`` (bool, int, float, vecN): typed
+    by the check, hence ``Any`` to the caller."""
     def fail(expect: str) -> ModelError:
         return ModelError(f"{where}: key {key}: expected {expect}, got {value!r}")
 

@@ -20,12 +20,13 @@ correlated, as in the paper's eq. 4).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
 
-__all__ = ["column_scale", "Observability", "observability_indices", "sandwich_covariance",
+__all__ = ["column_scale", "scaled_conditioning", "Observability", "observability_indices", "sandwich_covariance",
            "WeakDirection", "IdentifiabilityReport", "identifiability"]
 
 #: Singular values below this fraction of the largest count as zero (rank deficiency).
@@ -42,6 +43,18 @@ def column_scale(jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     norms = np.linalg.norm(g, axis=0)
     h = np.where(norms > 0.0, 1.0 / np.where(norms > 0.0, norms, 1.0), 1.0)
     return g * h, h
+
+
+def scaled_conditioning(jac: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """Singular values of ``jac`` (rows, n) after :func:`column_scale` (eqs. 7-8).
+
+    Returns ``sigma_min`` (eq. 12), the condition number (eq. 14), the singular values
+    and the right singular vectors (rows of ``Vt``), in the scaled coordinates.
+    """
+    _, s, vt = np.linalg.svd(column_scale(jac)[0], full_matrices=False)
+    smin = float(s[-1])
+    cond = float(s[0] / smin) if smin > 0 else math.inf
+    return smin, cond, s, vt
 
 
 def _as_rows(jac: np.ndarray) -> np.ndarray:
@@ -167,7 +180,8 @@ def sandwich_covariance(jac: np.ndarray, residual_cov: np.ndarray) -> np.ndarray
         null = np.eye(n) - Vt[:rank].T @ Vt[:rank]
         undetermined = np.abs(null).max(axis=0) > 1e-8
         cov[np.diag_indices(n)] = np.where(undetermined, np.inf, np.diag(cov))
-    return cov
+    out: np.ndarray = cov
+    return out
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ from .diagnostics import Diagnostics, PaperDetails
 from .model import PARAMETER_NAMES, ModelError, Parameterization, ShoulderModel, parse_param_list
 from .observability import column_scale, observability_indices, sandwich_covariance
 from .result import CalibResult
-from .sensors import counts_to_volts
+from .sensors import check_counts, counts_to_volts
 
 __all__ = ["MIN_MARGIN", "PaperEvaluation", "evaluate", "residual_covariance",
            "identification_terms", "pose_jacobian", "fit_paper"]
@@ -97,12 +97,19 @@ class PaperEvaluation:
     usable: np.ndarray
     jac_full: np.ndarray | None
     dfdd: np.ndarray | None
+
+    def jacobian(self) -> np.ndarray:
+        """``jac_full``, which the caller knows was computed (``jac=True``)."""
+        if self.jac_full is None:
+            raise ValueError("the evaluation has no derivatives (evaluate with jac=True)")
+        return self.jac_full
     R: np.ndarray
 
 
 def _lengths(volts: np.ndarray, full: np.ndarray) -> np.ndarray:
     """Eq. 3 with the gains and offsets of a full parameter vector."""
-    return volts * full[4:8] + full[0:4]
+    out: np.ndarray = volts * full[4:8] + full[0:4]
+    return out
 
 
 def evaluate(volts: np.ndarray, model: ShoulderModel, full: np.ndarray, *,
@@ -187,7 +194,7 @@ def evaluate(volts: np.ndarray, model: ShoulderModel, full: np.ndarray, *,
 
 def _noise_mm(model: ShoulderModel, full: np.ndarray) -> np.ndarray:
     """One-sigma length noise per leg (mm) for the gains in ``full``."""
-    return model.noise_mm / model.gains * full[4:8]
+    return model.sigma_V * full[4:8]
 
 
 def residual_covariance(ev: PaperEvaluation, noise_mm: np.ndarray) -> np.ndarray:
@@ -195,16 +202,8 @@ def residual_covariance(ev: PaperEvaluation, noise_mm: np.ndarray) -> np.ndarray
     if ev.dfdd is None:
         raise ValueError("the evaluation has no derivatives (evaluate with jac=True)")
     D = ev.dfdd
-    return np.einsum("nij,j,nkj->nik", D, np.asarray(noise_mm) ** 2, D)
-
-
-def _check_counts(counts: np.ndarray) -> np.ndarray:
-    c = np.asarray(counts)
-    if c.ndim != 2 or c.shape[1] != 4:
-        raise ValueError(f"counts must have shape (N, 4), got {c.shape}")
-    if not np.all(np.isfinite(c)):
-        raise ValueError("counts contain non-finite values")
-    return c
+    out: np.ndarray = np.einsum("nij,j,nkj->nik", D, np.asarray(noise_mm) ** 2, D)
+    return out
 
 
 def identification_terms(counts: np.ndarray, model: ShoulderModel,
@@ -222,7 +221,7 @@ def identification_terms(counts: np.ndarray, model: ShoulderModel,
     """
     names = parse_param_list(names)
     param = model.parameterization(names)
-    volts = counts_to_volts(_check_counts(counts), model)
+    volts = counts_to_volts(check_counts(counts, model), model)
     full = param.full(param.x0)
     ev = evaluate(volts, model, full, jac=True, min_margin=min_margin)
     return ev.jac_full @ param.T, residual_covariance(ev, _noise_mm(model, full))
@@ -251,7 +250,7 @@ def _result(status: int, param: Parameterization, model: ShoulderModel, x: np.nd
                            sigma_min=0.0, condition=float("inf"), samples=samples,
                            poses_used=0, diagnostics=Diagnostics(
                                excluded_indices=excluded, details=extra))
-    blocks = ev.jac_full[u] @ param.T                        # (m, 4, n)
+    blocks = ev.jacobian()[u] @ param.T                      # (m, 4, n)
     J = blocks.reshape(-1, n)
     full = param.full(x)
     Sigma = residual_covariance(ev, _noise_mm(model, full))[u]
@@ -280,7 +279,7 @@ def _result(status: int, param: Parameterization, model: ShoulderModel, x: np.nd
 def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str], *,
               max_iter: int = 100, xtol: float = 1e-9, ftol: float = 1e-12,
               max_halvings: int = 10, max_condition: float = 1e7,
-              min_margin: float = MIN_MARGIN) -> CalibResult:
+              min_margin: float = MIN_MARGIN, loss: str = "linear") -> CalibResult:
     """Identify ``names`` from raw counts by the paper's method (eqs. 4-8).
 
     Parameters
@@ -305,6 +304,8 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
     min_margin : float
         Poses with a sub-chain closer to singular than this (normalised out-of-plane
         distance, see :data:`MIN_MARGIN`) are excluded.
+    loss : {"linear"}
+        The paper's method is plain least squares (eq. 5).
 
     Returns
     -------
@@ -320,7 +321,9 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
         For bad shapes, names or options.
     """
     names = parse_param_list(names)
-    c = _check_counts(counts)
+    if loss != "linear":
+        raise ValueError(f"loss={loss!r}: the paper's method is plain least squares")
+    c = check_counts(counts, model)
     if not (isinstance(max_iter, int) and max_iter >= 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
     for key, val in (("xtol", xtol), ("ftol", ftol), ("max_condition", max_condition),
@@ -350,7 +353,7 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
         if u.sum() < n:
             status = -3
             break
-        J = (ev.jac_full[u] @ param.T).reshape(-1, n)
+        J = (ev.jacobian()[u] @ param.T).reshape(-1, n)
         f = ev.f[u].ravel()
         Jh, h = column_scale(J)
         dxh = np.linalg.lstsq(Jh, -f, rcond=None)[0]
@@ -371,7 +374,7 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
                     trial = None
                 nfev += 1
                 gone = u if trial is None else u & ~trial.usable
-                if gone.sum() <= _MAX_LOST * u.sum():       # else: too long a step
+                if trial is not None and gone.sum() <= _MAX_LOST * u.sum():  # else: too long
                     keep = u & ~gone
                     old = float(np.sum(ev.f[keep] ** 2))
                     new = float(np.sum(trial.f[keep] ** 2))
@@ -409,7 +412,7 @@ def fit_paper(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[st
             break
     result_status = status
     if status > 0:
-        obs = observability_indices((ev.jac_full[u] @ param.T).reshape(-1, n))
+        obs = observability_indices((ev.jacobian()[u] @ param.T).reshape(-1, n))
         if not obs.condition <= max_condition:
             result_status = -2
     excluded = np.flatnonzero(~u)

@@ -28,6 +28,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from typing import Any
+
 import numpy as np
 
 __all__ = ["PoseSelection", "select_poses", "subset_observability"]
@@ -53,7 +55,7 @@ class PoseSelection:
     exchanges: int
     candidates: int
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"indices": self.indices.tolist(), "sigma_min": self.sigma_min,
                 "condition": self.condition, "greedy_sigma_min": self.greedy_sigma_min,
                 "iterations": self.iterations, "exchanges": self.exchanges,
@@ -67,7 +69,13 @@ def _scaled(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return M * D[..., :, None] * D[..., None, :], D
 
 
-def _scaled_eigh(M: np.ndarray, vectors: bool = False):
+def _current(M: np.ndarray) -> tuple[float, float]:
+    """(sigma_min, condition) of the scaled information matrix ``M``."""
+    smin, cond = _criterion(_scaled_eigh(M)[0])
+    return float(smin), float(cond)
+
+
+def _scaled_eigh(M: np.ndarray, vectors: bool = False) -> tuple[np.ndarray, ...]:
     """Eigenvalues (and vectors, and D) of the scaled information matrix, batched."""
     Ms, D = _scaled(M)
     if vectors:
@@ -197,7 +205,7 @@ def select_poses(jac_blocks: np.ndarray, m: int, *, screen: int = 1024, tries: i
         rest = np.flatnonzero(~chosen)[: m - int(chosen.sum())]
         chosen[rest] = True
         M = G[chosen].sum(axis=0)
-    current = tuple(float(v) for v in _criterion(_scaled_eigh(M)[0]))
+    current = _current(M)
     greedy = current[0]
 
     # -- exchange (DETMAX / Fedorov) ---------------------------------------------------
@@ -212,20 +220,21 @@ def select_poses(jac_blocks: np.ndarray, m: int, *, screen: int = 1024, tries: i
         smin, cond = exact(cand)
         order = np.lexsort((cond, -smin))[:tries]
         members = np.flatnonzero(chosen)
-        best_swap, best_val = None, current
+        best_swap: tuple[int, int] | None = None
+        best_val = current
         for k in cand[order]:
             Mk = M + G[k]
             s_rm, c_rm = _criterion(_scaled_eigh(Mk - G[members])[0])
             j = _best(s_rm, c_rm, rtol)
-            val = (float(s_rm[j]), float(c_rm[j]))
-            if _better(val, best_val, rtol):
-                best_swap, best_val = (int(k), int(members[j])), val
+            swap_val = (float(s_rm[j]), float(c_rm[j]))
+            if _better(swap_val, best_val, rtol):
+                best_swap, best_val = (int(k), int(members[j])), swap_val
         if best_swap is None:
             break
         add, drop = best_swap
         chosen[add], chosen[drop] = True, False
         M = G[chosen].sum(axis=0)          # recomputed, so rank-one drift never builds up
-        current = tuple(float(v) for v in _criterion(_scaled_eigh(M)[0]))
+        current = _current(M)
         exchanges += 1
     return PoseSelection(indices=np.flatnonzero(chosen), sigma_min=current[0],
                          condition=current[1], greedy_sigma_min=greedy, iterations=it,

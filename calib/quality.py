@@ -194,7 +194,7 @@ def _pct(x: float) -> str:
     return f"{100.0 * x:.1f} %"
 
 
-def check_samples(counts: np.ndarray, *, n_params: int, counts_max: int = 4095,
+def check_samples(counts: np.ndarray, *, n_params: int, counts_max: int,
                   status: np.ndarray | None = None,
                   limits: QualityLimits = QualityLimits()) -> QualityReport:
     """Run every gate on raw samples.
@@ -206,7 +206,7 @@ def check_samples(counts: np.ndarray, *, n_params: int, counts_max: int = 4095,
     n_params : int
         Number of parameters to identify.
     counts_max : int
-        Top count of the converter (4095 for 12 bits).
+        Top count of the converter (``ShoulderModel.counts_max``).
     status : array, shape (N,), optional
         Status bits per sample (bit i-1 = channel i fault).
     limits : QualityLimits
@@ -234,7 +234,7 @@ def check_samples(counts: np.ndarray, *, n_params: int, counts_max: int = 4095,
             raise ValueError(f"status: expected shape ({n},), got {st.shape}")
         faults = ((st[:, None] >> np.arange(4)) & 1).astype(bool)
     rail = (c <= 0) | (c >= counts_max)
-    usable = ~(rail | faults).any(axis=1)
+    usable: np.ndarray = ~np.any(rail | faults, axis=1)
 
     problems: list[Problem] = []
     warnings: list[str] = []

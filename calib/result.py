@@ -100,7 +100,8 @@ class CalibResult:
     def correlation(self) -> np.ndarray:
         s = np.sqrt(np.diag(self.cov))
         with np.errstate(divide="ignore", invalid="ignore"):
-            return self.cov / np.outer(s, s)
+            out: np.ndarray = self.cov / np.outer(s, s)
+            return out
 
     def fit_dict(self) -> dict[str, Any]:
         """The spec's ``fit`` object (section 4), plus JSON-safe diagnostics."""

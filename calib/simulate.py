@@ -76,9 +76,10 @@ def reachable(model: ShoulderModel, R: np.ndarray, margin_mm: float = 0.5) -> np
     v = volts_from_lengths(d, model)
     vlo, vhi = model.adc_range_V
     vm = margin_mm / model.gains
-    return ((tilt <= model.tilt_max_deg) & (np.abs(swivel) <= model.swivel_max_deg)
-            & np.all((d >= lo + margin_mm) & (d <= hi - margin_mm), axis=1)
-            & np.all((v >= vlo + vm) & (v <= vhi - vm), axis=1))
+    out: np.ndarray = ((tilt <= model.tilt_max_deg) & (np.abs(swivel) <= model.swivel_max_deg)
+                       & np.all((d >= lo + margin_mm) & (d <= hi - margin_mm), axis=1)
+                       & np.all((v >= vlo + vm) & (v <= vhi - vm), axis=1))
+    return out
 
 
 def random_poses(model: ShoulderModel, n: int, rng: np.random.Generator) -> np.ndarray:

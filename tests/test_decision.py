@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import calib
-from calib import decision
+from calib import decision, gates
 from calib.simulate import simulate
 
 OFFSETS = ("d01", "d02", "d03", "d04")
@@ -33,7 +33,7 @@ def test_a_good_session_is_accepted_with_rows_of_the_counts_given(model, good):
     truth = {"d01": 97.0, "d02": 97.0, "d03": 100.7, "d04": 97.0, "S3": 3.75}
     for n, v in truth.items():
         assert abs(d.parameters[n] - v) < 4 * d.std[n]
-        assert d.std[n] <= decision.SigmaLimits().limit(n, v)
+        assert d.std[n] <= gates.SigmaLimits().limit(n, v)
     assert d.fit["data"] == {"samples_in_file": len(counts), "samples_usable": len(counts) - 1,
                              "distinct_poses": d.quality.poses}
     assert d.fit["loss"] == "soft_l1" and d.fit["status"] == "converged"
@@ -50,7 +50,7 @@ def test_a_gain_typo_is_refused_naming_the_gain_before_any_fit(model, good):
 
 
 def test_force_overrides_a_gate_and_is_recorded(model, good):
-    tight = decision.SigmaLimits(offsets_mm=0.001)
+    tight = gates.SigmaLimits(offsets_mm=0.001)
     d = calib.recalibrate(good.counts, model, "offsets", max_sigma=tight)
     assert d.refusal.gate == "sigma" and d.refusal.lvdt in (1, 2, 3, 4)
     assert "(limit 0.001 mm)" in d.refusal.message
@@ -93,17 +93,16 @@ def test_an_estimator_without_tests_makes_the_gates_say_so(model, good):
     assert any("provides no chi-square or per-sensor tests" in n for n in d.notes)
 
 
-def test_the_cli_offers_calibs_own_names():
-    from calib import estimate, ml
-    from daq.commands import calibration as cli
-    assert cli.METHODS == estimate.METHODS
-    assert cli.LOSSES == estimate.LOSSES == ml.LOSSES
-    assert cli.GATES == decision.FORCEABLE
-    limits = decision.SigmaLimits()
-    assert cli.MAX_SIGMA == (limits.offsets_mm, limits.geometry_mm,
-                             100 * limits.gains_relative)
-    assert cli.MAX_CONDITION == decision.MAX_CONDITION
-    assert np.isfinite(limits.limit("S1", 3.75))
+def test_the_cli_imports_no_numerics_to_offer_calibs_names():
+    """daqctl's start-up (every command) must not load numpy for --method/--loss/--force."""
+    import subprocess
+    import sys
+    code = ("import sys; import daq.commands.calibration as c; "
+            "print(sorted(m for m in ('numpy', 'scipy', 'calib.ml') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"
+    assert gates.FORCEABLE == tuple(g for g in gates.GATES if g not in ("data", "fit"))
 
 
 def _wild(model, counts, fraction=0.01, channel=2, seed=0):
@@ -138,7 +137,7 @@ def test_bad_sessions_are_refused_naming_the_gate_and_the_lvdt_or_gain(model, na
     d = calib.recalibrate(counts, model, "offsets", gains=gains)
     assert not d.accepted, (name, d.parameters, d.std)
     r = d.refusal
-    assert r.gate in decision.GATES and r.message
+    assert r.gate in gates.GATES and r.message
     assert r.lvdt is not None or r.gain is not None, r
 
 

@@ -18,12 +18,14 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
+from calib.estimators import LOSSES, METHODS
+from calib.gates import FORCEABLE, MAX_CONDITION, SigmaLimits
+
 from .. import colour
 from ..errors import CliError
 from . import positive_float
 
 if TYPE_CHECKING:  # heavy modules load only when a command runs
-    import numpy as np
     from calib.decision import Decision
     from calib.model import ShoulderModel
     from calib.quality import QualityReport
@@ -33,19 +35,11 @@ if TYPE_CHECKING:  # heavy modules load only when a command runs
     from ..config import DaemonConfig
     from ..rawfile import RawSamples
 
-__all__ = ["register", "parse_gains", "METHODS", "LOSSES", "GATES"]
+__all__ = ["register", "parse_gains"]
 
-# The names argparse offers, without importing numpy at start-up; tests/test_decision.py
-# checks they are calib's own.
-METHODS = ("ml", "paper")
-LOSSES = ("linear", "soft_l1", "huber")
-#: Gates ``--force`` can override (calib.decision.FORCEABLE).
-GATES = ("gain", "condition", "starts", "sensor", "chi2", "agreement", "moved", "replaced",
-         "sigma")
-#: Defaults of ``--max-sigma`` and ``--max-condition`` (calib.decision.SigmaLimits,
-#: MAX_CONDITION).
-MAX_SIGMA = (0.25, 0.5, 0.5)
-MAX_CONDITION = 1000.0
+#: ``--max-sigma`` as given on the command line: offsets mm, geometry mm, gains %.
+MAX_SIGMA = (SigmaLimits.offsets_mm, SigmaLimits.geometry_mm,
+             100.0 * SigmaLimits.gains_relative)
 
 
 # -- argument types ------------------------------------------------------------------
@@ -87,10 +81,10 @@ def _max_sigma_arg(text: str) -> tuple[float, float, float]:
 
 def _force_arg(text: str) -> tuple[str, ...]:
     gates = tuple(s.strip() for s in text.split(",") if s.strip())
-    bad = [g for g in gates if g not in GATES]
+    bad = [g for g in gates if g not in FORCEABLE]
     if bad or not gates:
         raise argparse.ArgumentTypeError(
-            f"expected gates among {', '.join(GATES)}, got {text!r}")
+            f"expected gates among {', '.join(FORCEABLE)}, got {text!r}")
     return gates
 
 
@@ -127,7 +121,7 @@ def parse_gains(text: str) -> dict[str, float]:
 
 # -- registration --------------------------------------------------------------------
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     """Add ``recalibrate`` to ``daqctl``."""
     p = sub.add_parser(
         "recalibrate", help="fit a new calibration from a recorded session",
@@ -154,7 +148,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                      f"(default {MAX_CONDITION:g})")
     p.add_argument("--force", type=_force_arg, default=(), metavar="GATE[,GATE]",
                    help="accept although these gates refuse (recorded in the version): "
-                        + ", ".join(GATES) + "; never bad data")
+                        + ", ".join(FORCEABLE) + "; never bad data")
     p.add_argument("--report", metavar="DIR",
                    help="also write PNG plots and a summary of the fit into DIR, refused or "
                         "not (needs the [report] extra)")
@@ -202,7 +196,7 @@ def _add_source_args(p: argparse.ArgumentParser, params_default: str | None,
                    help="parameters to fit: names and groups offsets (d01..d04), geometry "
                         "(A1x,A2x,A2y), gains, k" + (" (default offsets)" if params_default
                                                      else ""))
-    p.add_argument("--method", choices=METHODS, default="ml",
+    p.add_argument("--method", choices=METHODS, default=METHODS[0],
                    help="ml: maximum likelihood, every sensor noisy (default); paper: the "
                         "1994 estimator (eq. 4)")
     p.add_argument("--gains", metavar="S1,S2,S3,S4",
@@ -265,12 +259,12 @@ class _Start:
         from calib.model import ModelError
         self.base = _base_model(args)
         self.store = _store(args)
-        self.active = _store_call(self.store.active)
+        self.active = active = _store_call(self.store.active)
         try:
-            self.active_model = (self.active.to_model(self.base) if self.active
-                                 else self.base)
+            self.active_model = active.to_model(self.base) if active else self.base
         except ModelError as exc:
-            raise CliError(f"{self.store.path(self.active.version)}: {exc}") from None
+            assert active is not None
+            raise CliError(f"{self.store.path(active.version)}: {exc}") from None
         self.gains = parse_gains(args.gains) if args.gains else {}
         #: The model with the bench gains applied (what a fit starts from).
         self.model = self.active_model.with_values(self.gains)
@@ -383,7 +377,7 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     start = _Start(args)
     names = _param_names(args.params)
     raw, files, session_id = _read_source_files(args)
-    from calib.decision import SigmaLimits, recalibrate
+    from calib.decision import recalibrate
     try:
         decision = recalibrate(
             raw.counts, start.active_model, names, status=raw.status, method=args.method,
@@ -410,8 +404,8 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
         parameters=decision.parameters, std=dict(decision.std), identified=result.names,
         fit=fit, model_source=start.base.source,
         data_source=raw.source if "," in raw.source else str(Path(raw.source).resolve()),
-        notes=notes, covariance=_covariance(decision), bench_gains=start.gains,
-        samples_used=_rows_used(decision), t0_ns=raw.start_ns, data_files=files,
+        notes=notes, covariance=decision.covariance, bench_gains=start.gains,
+        samples_used=list(decision.rows_used), t0_ns=raw.start_ns, data_files=files,
         session_id=session_id, replaced_lvdt=args.replaced, forced_gates=decision.forced))
     reloaded = None if args.dry_run else _notify_daemon(args, start.store.state_dir,
                                                         record.version)
@@ -437,33 +431,6 @@ def _report(args: argparse.Namespace, decision: "Decision", raw: "RawSamples",
                                after_name=after)
     except ReportError as exc:
         raise CliError(f"--report {args.report}: {exc}") from None
-
-
-def _rows_used(decision: "Decision") -> list[int]:
-    """The data file's rows the fit used: the selected poses, else every usable sample,
-    less those a robust first pass excluded."""
-    import numpy as np
-    poses = decision.result.diagnostics.poses if decision.result else None
-    if poses is not None and poses.indices is not None:
-        rows = np.asarray(poses.indices, dtype=int)
-    else:
-        rows = np.flatnonzero(decision.quality.usable)
-    excluded = decision.result.diagnostics.excluded_indices if decision.result else None
-    if excluded:
-        rows = np.setdiff1d(rows, np.asarray(excluded, dtype=int))
-    return [int(r) for r in rows]
-
-
-def _covariance(decision: "Decision") -> "np.ndarray":
-    """The identified set's covariance, scaled as its standard deviations were (a noisier
-    board than the model says scales both by the same factor)."""
-    import numpy as np
-    assert decision.result is not None
-    cov = np.asarray(decision.result.cov, dtype=float)
-    sd = np.sqrt(np.diag(cov))
-    want = np.array([decision.std[n] for n in decision.result.names])
-    ratio = np.divide(want, sd, out=np.ones_like(want), where=sd > 0)
-    return cov * np.outer(ratio, ratio)
 
 
 def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
