@@ -6,6 +6,8 @@ refusal that writes nothing."""
 from __future__ import annotations
 
 import json
+import os
+import select
 import signal
 import subprocess
 import sys
@@ -118,23 +120,38 @@ def test_a_slow_fit_does_not_stall_acquisition(daqd):
 
 
 def test_ctrl_c_cancels_a_second_job_is_refused_and_nothing_is_written(daqd):
+    # daqctl on a terminal (a pty): one progress line rewritten in place
+    master, slave = os.openpty()
     proc = subprocess.Popen([sys.executable, "-m", "daq.cli", "--config", str(daqd.config),
                              "recalibrate", "--live", "--duration", "300"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdin=slave, stdout=slave, stderr=slave, start_new_session=True)
+    os.close(slave)
+    out = b""
     try:
         st = wait_job(daqd, ("running",))
         r = daqd.ctl("recalibrate", "--live", check=False)
         assert r.returncode == 1
         assert f"calibration job {st['job']} is already running" in r.stderr
-        time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
+        deadline = time.monotonic() + 30
+        while out.count(b"\r\x1b[K") < 3 or b"poses  sigma" not in out:
+            assert time.monotonic() < deadline, out
+            if select.select([master], [], [], 0.5)[0]:
+                out += os.read(master, 65536)
+        os.killpg(proc.pid, signal.SIGINT)           # Ctrl-C on that terminal
+        assert proc.wait(30) == 130
+        while select.select([master], [], [], 0.5)[0]:
+            try:
+                out += os.read(master, 65536)
+            except OSError:
+                break
     finally:
         proc.kill()
-    assert proc.returncode == 130, err
-    assert "cancelled: nothing written" in out
-    lines = [ln for ln in out.splitlines() if "poses" in ln and "sigma" in ln]
-    assert lines                                       # plain progress lines (no terminal)
+        os.close(master)
+    text = out.decode()
+    assert "cancelled: nothing written" in text
+    first = text.index("\x1b[K")
+    progress = text[first:text.index("calibration job", first)]
+    assert progress.count("\n") == 1                   # one line, ended only by the Ctrl-C
     st = daqd.call("recalibrate_status")
     assert st["state"] == "cancelled"
     assert CalibrationStore(daqd.state).versions() == []

@@ -15,6 +15,7 @@ def test_demo_recalibrates_the_replaced_sensor_live(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     out = r.stdout
     assert "daqd stopped, exit code 0" in out
+    assert re.search(r"^ *[0-9.]+ s  [0-9]+ poses  sigma d01 ", out, re.M)  # plain lines
     before = re.search(r"lengths before: .* disagree by ([0-9.]+) mm", out)
     after = re.search(r"lengths after: .* disagree by ([0-9.]+) mm \(calibration 1\)", out)
     assert before and after
