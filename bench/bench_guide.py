@@ -156,9 +156,16 @@ def children(pid: int) -> list[int]:
 
 
 def jitter(path: Path) -> dict:
-    from daq.rawfile import read_raw
-    raw = read_raw(path)
-    t, seq = raw.log_ns, raw.seq
+    """Arrival intervals of ``/lvdt/raw`` (the ``arrival`` field: when the loop read the
+    sample; the log time is the board's clock) and missing samples (seq)."""
+    from mcap.reader import make_reader
+    t, seq = [], []
+    with open(path, "rb") as f:
+        for _s, _c, m in make_reader(f, validate_crcs=True).iter_messages(topics=["/lvdt/raw"]):
+            d = json.loads(m.data)
+            t.append(d["arrival"]["sec"] * 1_000_000_000 + d["arrival"]["nsec"])
+            seq.append(d["seq"])
+    t, seq = np.array(t, dtype=np.int64), np.array(seq)
     dev = np.abs(np.diff(t) - 50_000_000) / 1e6
     return {"samples": len(t), "missing": int(np.sum((np.diff(seq) % 65536) - 1)),
             "interval_ms": [float(np.percentile(dev, 50)), float(np.percentile(dev, 99)),
@@ -194,14 +201,13 @@ def in_daemon(seconds: float, work: Path) -> dict:
         c0, w0 = cpu_seconds(proc.pid), time.monotonic()
         request(sock, "recalibrate_start", params="offsets,geometry", duration_s=seconds,
                 target_sigma_mm=0.001)
-        worker, worker_cpu, deciding_s = None, 0.0, None
+        worker_cpu, deciding_s = 0.0, None
         while True:
             st = request(sock, "recalibrate_status")
-            kids = children(proc.pid)
-            if kids:
-                worker = kids[0]
+            for kid in children(proc.pid):       # the spawned worker, not a helper process
                 try:
-                    worker_cpu = cpu_seconds(worker)
+                    if b"spawn_main" in Path(f"/proc/{kid}/cmdline").read_bytes():
+                        worker_cpu = max(worker_cpu, cpu_seconds(kid))
                 except OSError:
                     pass
             if st["phase"] == "deciding" and deciding_s is None:
