@@ -209,3 +209,23 @@ def test_a_refusal_writes_nothing_and_leaves_the_active_version(daqd):
 def test_bad_job_requests_are_refused_naming_the_argument(args, needle):
     with pytest.raises(JobError, match=needle):
         JobRequest.from_args(**args)
+
+
+def test_a_closed_terminal_does_not_cancel_and_a_dry_run_writes_nothing(daqd):
+    master, slave = os.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "daq.cli", "--config", str(daqd.config),
+                             "recalibrate", "--live", "--dry-run"],
+                            stdin=slave, stdout=slave, stderr=slave, start_new_session=True)
+    os.close(slave)
+    try:
+        wait_job(daqd, ("running",))
+        os.close(master)                             # the terminal goes away
+        proc.wait(30)                                # daqctl with it (SIGHUP or EIO)
+        assert daqd.call("recalibrate_status")["state"] == "running"
+        st = wait_job(daqd, FINAL, timeout=120)      # the job goes on to its end
+    finally:
+        proc.kill()
+    assert st["state"] == "accepted" and "nothing written" in st["message"]
+    assert st["version"]["version"] == 1                 # what it would have written
+    assert CalibrationStore(daqd.state).versions() == []
+    assert daqd.call("status")["calibration"]["version"] is None
