@@ -200,7 +200,7 @@ def in_daemon(seconds: float, work: Path) -> dict:
         # with a job: offsets and geometry, ending at the duration with a decision of seconds
         c0, w0 = cpu_seconds(proc.pid), time.monotonic()
         request(sock, "recalibrate_start", params="offsets,geometry", duration_s=seconds,
-                target_sigma_mm=0.001)
+                target_sigma_mm=0.001, replaced=3, gains=GAINS)
         worker_cpu, deciding_s = 0.0, None
         while True:
             st = request(sock, "recalibrate_status")

@@ -18,6 +18,7 @@ nothing, and ends when its pipe closes (a daemon that died).
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 import time
@@ -32,6 +33,9 @@ __all__ = ["JobSpec", "run", "progress_record", "fitted_names"]
 #: Seconds of wall time between two progress records (samples or not; the loop
 #: below passes at least every 0.25 s).
 PROGRESS_S = 0.5
+#: The worker process's niceness: the scheduler gives the daemon's threads a busy
+#: core first (a fit of seconds then waits, acquisition does not).
+WORKER_NICE = 10
 #: After an accepted fit whose 1-sigma is above the target: seconds of motion before
 #: the next decision.
 RETRY_S = 5.0
@@ -140,6 +144,10 @@ class _Deciding(threading.Thread):
 def run(conn: Connection, spec: JobSpec) -> None:
     """The worker process's main: until the decision is sent, a cancel, or EOF."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C at daqd's terminal is daqd's
+    try:
+        os.nice(WORKER_NICE)            # on a busy core the acquisition loop goes first
+    except OSError:                     # daqd.service filters setpriority (@resources)
+        pass
     from calib.guide import PoseGuide
     try:
         names = fitted_names(spec.params, spec.replaced, spec.gains)

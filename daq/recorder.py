@@ -115,6 +115,7 @@ class Recorder(Listener):
         self._first_mono: int | None = None
         self._last_pose: tuple[ActiveCalibration, Any] | None = None   # warm start
         self.recording = False                 # read by the loop without the lock
+        self._sessions = 0                     # sessions started (see _run)
         self._overflows_logged = 0
         self.last_session: SessionInfo | None = None
         self.last_error: str | None = None
@@ -214,6 +215,10 @@ class Recorder(Listener):
             self.paused = None
             self._abandoned = None
             w.write_log("info", f"session {w.info.id} ({w.info.name}) started", time.time_ns())
+            # what is still queued was put for a session that ended by its duration (the
+            # loop saw it recording) and must not leak into this one
+            self._q.drain()
+            self._sessions += 1
             self.recording = True
             self._wake.set()                   # the writer thread now wakes every chunk
             log.info("recording session %s (%s) to %s", w.info.id, w.info.name, w.current_file)
@@ -285,8 +290,11 @@ class Recorder(Listener):
             self._wake.wait(self.settings.chunk_seconds
                             if self.recording or self._q else None)
             self._wake.clear()
+            sessions = self._sessions
             items = self._q.drain()
             with self._lock:
+                if self._sessions != sessions:   # drained before a start(): an ended session's
+                    items = [i for i in items if isinstance(i, _Stop)]
                 try:
                     self._check_disk()
                     self._handle(items)

@@ -135,3 +135,27 @@ def test_a_progress_message_lands_on_its_own_channel_with_its_schema(tmp_path):
     assert got[0][0] == "daq.CalibrationProgress"
     jsonschema.Draft202012Validator(TOPICS["/calibration/progress"].schema).validate(payload)
     r.shutdown()
+
+
+def test_a_sample_queued_as_a_timed_session_ends_never_leaks_into_the_next(tmp_path):
+    r = recorder(tmp_path)
+    first = r.start(RecordRequest(name="timed", duration_s=1.0))
+    batch = samples(60)
+    for s in batch[:40]:
+        r.on_sample(TaggedSample(s, BLUEPRINT))
+    deadline = time.monotonic() + 10
+    while r.status()["recording"]:
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    # the loop put this one just before it saw the session end (the race a duration
+    # stop leaves open): it is the ended session's, never the next one's
+    r._q.put(TaggedSample(batch[40], BLUEPRINT))
+    second = r.start(RecordRequest(name="next"))
+    for s in batch[50:]:
+        r.on_sample(TaggedSample(s, BLUEPRINT))
+    r.stop()
+    assert [m["seq"] for m in read(tmp_path / first.files[0])["/lvdt/raw"]] == \
+        [s.seq for s in batch[:20]]
+    assert [m["seq"] for m in read(tmp_path / second.files[0])["/lvdt/raw"]] == \
+        [s.seq for s in batch[50:]]
+    r.shutdown()
