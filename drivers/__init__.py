@@ -1,7 +1,9 @@
 """Drivers: bytes or CAN frames from the A/D board in, :class:`Sample` records out.
 
 The contract and the plugin machinery are in :mod:`drivers.base` (re-exported here);
-the wire formats in :mod:`drivers.framing`; the plugins we ship are :mod:`drivers.sim`,
+the board's sample instants from its counter in :mod:`drivers.clock`; the loop that
+reopens a lost device in :mod:`drivers.reconnect`; the wire formats in
+:mod:`drivers.framing`; the plugins we ship are :mod:`drivers.sim`,
 :mod:`drivers.serial` and :mod:`drivers.can`, imported only when named; the board
 emulator is :mod:`drivers.emulator`.
 """
