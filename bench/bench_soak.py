@@ -408,7 +408,8 @@ def markdown(r: dict[str, Any]) -> str:
         f"recording the board emulator at {r['rate_hz']:g} Hz for {r['duration_s'] / 60:.0f} "
         f"min ({hours:.2f} h; the reference setting is one hour), with "
         + ", ".join(f"{n} {k}" for k, n in kinds.items())
-        + " at random times (faults described in the script's docstring).",
+        + " at random times (faults described in the script's docstring)"
+        + (f"; code of commit {r['commit']}" if r.get("commit") else "") + ".",
         "",
         "| samples | count |",
         "|---|---|",
@@ -434,6 +435,9 @@ def markdown(r: dict[str, Any]) -> str:
           f"{d['end']['rss_kb'] if d['end'] else '(killed)'} | {d['start']['fds']} | "
           f"{d['end']['fds'] if d['end'] else '(killed)'} |" for i, d in enumerate(r["daemons"])),
         "",
+        *([f"Samples each kill -9 itself destroyed (sent in the 5 s before it, in no session "
+           f"after recovery): {', '.join(map(str, r['lost_before_each_kill']))}.", ""]
+          if r.get("lost_before_each_kill") is not None else []),
         f"Recordings the bench had to restart after a fault: "
         f"{', '.join(r['bench_restarted_recording']) or 'none'}. Journal lines: "
         + ", ".join(f"{k} {v}" for k, v in r["journal"].items()) + ".",
