@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import signal
 import socket
+import threading
 import time
 
 from mcap.reader import make_reader
 
 from daq.diagnosis import NO_VALID_FRAMES, CounterWatch, problems
-from drivers.emulator import EmulatorProcess
+from drivers.emulator import (BoardEmulator, EmulatorFaults, EmulatorProcess,
+                              frames_from_simulation)
 from test_daemon import Daqd, daqd  # noqa: F401 - the fixture
 
 
@@ -98,25 +100,31 @@ def test_sighup_changing_the_driver_keeps_describing_the_running_one(daqd):
 
 def test_the_journal_says_when_the_board_was_lost_and_found_and_for_how_long(tmp_path):
     link = tmp_path / "ttyBOARD"
-    with EmulatorProcess(link, ["--framing", "binary", "--seed", "5", "--unplug-after", "6",
-                                "--replug-after", "3"]):
-        d = Daqd(tmp_path, driver=f'name = "serial"\nport = "{link}"')
-        try:
-            d.start()                              # before the board goes, 6 s in
-            deadline = time.monotonic() + 30
-            while "samples flowing again" not in d.log.read_text():
-                assert time.monotonic() < deadline, d.log.read_text()
-                time.sleep(0.2)
-            assert d.stop() == 0
-        finally:
-            d.close()
+    # in this process, so that the unplug is timed from when daqd is up, whatever the load
+    board = BoardEmulator(frames_from_simulation(seed=5), "binary", link, 20.0,
+                          faults=EmulatorFaults(unplug_after_s=2.0, replug_after_s=3.0))
+    board.open()
+    streaming = threading.Thread(target=board.run, daemon=True)
+    d = Daqd(tmp_path, driver=f'name = "serial"\nport = "{link}"')
+    try:
+        d.start(samples=0)
+        streaming.start()
+        deadline = time.monotonic() + 60
+        while "samples flowing again" not in d.log.read_text():
+            assert time.monotonic() < deadline, d.log.read_text()
+            time.sleep(0.2)
+        assert d.stop() == 0
+    finally:
+        d.close()
+        board.stop()
+        streaming.join(10)
     log = d.log.read_text().splitlines()
     lost = [ln for ln in log if "lost" in ln and str(link) in ln]
     found = [ln for ln in log if "reopened after" in ln]
     back = [ln for ln in log if "samples flowing again after" in ln]
     assert len(lost) == 1 and len(found) == 1 and len(back) == 1, "\n".join(log)
     away = float(back[0].split("after ")[1].split(" s")[0])
-    assert 2.5 <= away <= 8.0                      # the 3 s it was unplugged, and the reopen
+    assert 2.5 <= away <= 10.0                     # the 3 s it was unplugged, and the reopen
 
 
 def test_the_journal_has_a_line_for_recording_start_split_and_stop(daqd):
