@@ -13,8 +13,8 @@ from ..errors import CliError
 if TYPE_CHECKING:
     from ..config import DaemonConfig
 
-__all__ = ["positive_float", "config_of", "config_hint", "require_dir", "human_bytes",
-           "human_duration"]
+__all__ = ["positive_float", "config_of", "config_hint", "require_dir", "socket_path",
+           "not_running", "human_bytes", "human_duration"]
 
 
 def positive_float(text: str) -> float:
@@ -60,6 +60,22 @@ def require_dir(path: Path, what: str, args: argparse.Namespace) -> Path:
     hint = ("given by --state-dir" if getattr(args, "state_dir", None)
             else config_hint(args))
     raise CliError(f"{what} {path} {state} ({hint})")
+
+
+def socket_path(args: argparse.Namespace) -> Path:
+    """The daemon's control socket, from the configuration."""
+    return config_of(args).paths.socket_path
+
+
+def not_running(args: argparse.Namespace, sock: Path) -> CliError:
+    """The refusal for a socket nobody listens on, naming a missing directory as such."""
+    if not sock.parent.is_dir():
+        what = f"its runtime directory {sock.parent} does not exist"
+    elif not sock.exists():
+        what = f"no control socket at {sock}"
+    else:
+        what = f"nothing listens on {sock}"
+    return CliError(f"daqd is not running: {what} ({config_hint(args)})")
 
 
 def human_bytes(n: float | None) -> str:

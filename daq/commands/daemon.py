@@ -12,12 +12,11 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 from .. import colour
 from ..errors import CliError
-from . import config_hint, config_of, human_bytes, positive_float
+from . import config_of, human_bytes, not_running, positive_float, socket_path
 from .tail import cmd_tail
 
 __all__ = ["register"]
@@ -94,28 +93,13 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
 
 # -- helpers ----------------------------------------------------------------------------
 
-def _socket(args: argparse.Namespace) -> Path:
-    return config_of(args).paths.socket_path
-
-
-def _not_running(args: argparse.Namespace, sock: Path) -> CliError:
-    """The refusal for a socket nobody listens on, naming a missing directory as such."""
-    if not sock.parent.is_dir():
-        what = f"its runtime directory {sock.parent} does not exist"
-    elif not sock.exists():
-        what = f"no control socket at {sock}"
-    else:
-        what = f"nothing listens on {sock}"
-    return CliError(f"daqd is not running: {what} ({config_hint(args)})")
-
-
 def _call(args: argparse.Namespace, cmd: str, timeout: float = 10.0, **kw: Any) -> Any:
     from ..control import ControlError, DaemonNotRunning, request
-    sock = _socket(args)
+    sock = socket_path(args)
     try:
         return request(sock, cmd, timeout=timeout, **kw)
     except DaemonNotRunning:
-        raise _not_running(args, sock) from None
+        raise not_running(args, sock) from None
     except ControlError as exc:
         raise CliError(str(exc)) from None
 

@@ -16,6 +16,7 @@ from typing import Any, Sequence, TextIO
 
 from .. import colour
 from ..errors import CliError
+from . import not_running, socket_path
 
 __all__ = ["cmd_tail", "sample_line", "screen_lines", "STALE_S"]
 
@@ -102,11 +103,10 @@ class _Screen:
 
 def cmd_tail(args: argparse.Namespace) -> int:
     from ..control import ControlClient, ControlError, DaemonNotRunning
-    from .daemon import _not_running, _socket
 
     out = sys.stdout
     full_screen = not (args.json or args.plain) and out.isatty()
-    sock = _socket(args)
+    sock = socket_path(args)
     try:
         with ControlClient(sock) as c:
             if full_screen:
@@ -115,7 +115,7 @@ def cmd_tail(args: argparse.Namespace) -> int:
             else:
                 _follow_lines(c, args, out)
     except DaemonNotRunning:
-        raise _not_running(args, sock) from None
+        raise not_running(args, sock) from None
     except ControlError as exc:
         raise CliError(str(exc)) from None
     except KeyboardInterrupt:
