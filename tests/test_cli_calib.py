@@ -156,6 +156,7 @@ def test_usage_errors_exit_2(tmp_path, capsys, args):
 
 
 def test_show_and_list_without_calibrations(capsys, state):
+    state.mkdir()                  # a state directory without one (a missing one: refused)
     line = refused(capsys, state, "calib", "show", "--state-dir", state)
     assert line == f"daqctl: {state}/calibrations: no active calibration (run daqctl recalibrate)"
     line = refused(capsys, state, "calib", "show", "3", "--state-dir", state)

@@ -73,6 +73,17 @@ def test_a_missing_state_directory_is_named_as_missing(capsys, tmp_path, no_syst
                                 "(given by --state-dir)\n"
 
 
+@pytest.mark.parametrize("command", [("calib", "list"), ("calib", "show")])
+def test_the_calibration_store_of_a_missing_state_directory_is_named_as_missing(
+        capsys, tmp_path, no_system_config, command):
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text('[paths]\nstate_dir = "nothing-here"\n', encoding="utf-8")
+    code, out, err = run_daqctl(capsys, *command, "--config", cfg)
+    assert (code, out) == (1, "")
+    assert err.startswith(f"daqctl: state directory {tmp_path / 'nothing-here'} does not "
+                          f"exist (paths from {cfg};")
+
+
 def test_without_a_configuration_the_hint_says_the_defaults_were_used(no_system_config):
     import argparse
 

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..errors import CliError
+from . import require_dir
 from .calibration import (_add_source_args, _add_state_dir, _notify_daemon, _param_names,
                           _poses_arg, _read_checked, _Start, _store, _store_call, _warn)
 
@@ -107,8 +108,16 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
 
 # -- calib show ----------------------------------------------------------------------
 
-def cmd_show(args: argparse.Namespace) -> int:
+def _existing_store(args: argparse.Namespace) -> "CalibrationStore":
+    """The store of a state directory that exists: a missing one is a wrong --config or
+    --state-dir, named as such, not a store without versions."""
     store = _store(args)
+    require_dir(store.state_dir, "state directory", args)
+    return store
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    store = _existing_store(args)
     if args.version is None:
         rec = _store_call(store.active)
         if rec is None:
@@ -180,7 +189,7 @@ def _changed_offsets(rec: "CalibrationRecord", parent: "CalibrationRecord | None
 def cmd_list(args: argparse.Namespace) -> int:
     """Every version with a header row; a refused one is listed with its error (exit 1)."""
     from calib.store import StoreError
-    store = _store(args)
+    store = _existing_store(args)
     versions = _store_call(store.versions)
     active = _store_call(store.active_version)
     records: dict[int, CalibrationRecord] = {}
