@@ -72,7 +72,8 @@ def logs(path: Path) -> list[str]:
     return [m["message"] for m in read(path).get("/daq/log", [])]
 
 
-def test_min_free_pauses_cleanly_and_the_recording_goes_on_in_a_new_part(tmpfs):
+def test_min_free_pauses_cleanly_and_the_recording_goes_on_in_a_new_part(tmpfs, caplog):
+    caplog.set_level("WARNING", logger="daq.recorder")
     sessions = tmpfs / "sessions"
     r = recorder(sessions, min_free_mb=1.5)
     info = r.start(RecordRequest(name="filling"))
@@ -101,6 +102,8 @@ def test_min_free_pauses_cleanly_and_the_recording_goes_on_in_a_new_part(tmpfs):
     assert is_complete(part1) and is_complete(part2)
     resumed = [m for m in logs(part2) if m.startswith("recording resumed in part 2")]
     assert resumed and "sample(s) not recorded" in resumed[0]
+    journal = caplog.text                                  # the journal has both lines
+    assert f"session {info.id} paused: only " in journal and resumed[0] in journal
     seqs = [int(s) for f in done.files for s in read_raw(sessions / f).seq]
     fed = [s.seq for s in batch]
     assert seqs == [q for q in fed if q in set(seqs)]     # in order, nothing altered
