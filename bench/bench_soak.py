@@ -359,10 +359,14 @@ def account(sessions: Path, sent_path: Path, faults: list[Fault], t0_wall: int,
 
 def _lost_before(kill: Fault, expected: list[int], recorded: dict[int, list[int]],
                  samples: list[dict[str, Any]], t0_wall: int) -> int:
-    """Samples the board sent in the 5 s before a kill -9 that no session holds: what
-    the kill itself destroyed (the open chunk and the queue), not the restart."""
+    """Samples the board sent before a kill -9, after the last one a session holds (and
+    within 5 s), that no session holds: what the kill itself destroyed (the open chunk
+    and the queue), not the restart, nor an earlier fault still going on (a recording
+    paused for disk space until just before the kill)."""
     at_ns = t0_wall + int((kill.start_s or kill.at_s) * 1e9)
-    return sum(1 for k in expected if at_ns - 5_000_000_000 <= samples[k]["t_ns"] < at_ns
+    since = max([at_ns - 5_000_000_000] + [samples[k]["t_ns"] for k in expected
+                                           if k in recorded and samples[k]["t_ns"] < at_ns])
+    return sum(1 for k in expected if since <= samples[k]["t_ns"] < at_ns
                and k not in recorded and samples[k]["fate"] == "sent")
 
 
