@@ -45,7 +45,7 @@ from .errors import DaqError
 from .schemas import iso_time
 
 __all__ = ["MCAP_MAGIC", "McapFileError", "Damage", "McapContents", "read_mcap_file",
-           "is_complete"]
+           "is_complete", "error_line"]
 
 #: The 8 bytes every MCAP file starts (and a finished one ends) with.
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -103,8 +103,9 @@ class McapContents:
     read per channel id (all of them, kept or not). ``finished``: the file has a
     footer and a summary whose CRC holds. ``cut``: why an unfinished file ends where it
     does ("" for a finished one); ``cut_bytes``: bytes of its last, incomplete record;
-    ``cut_lost``: that record held data (a chunk, a message...; not an index). ``damage``: chunks and records that failed their checks. ``warnings``:
-    problems that lost no message (a damaged summary, rebuilt by ``sessions recover``).
+    ``cut_lost``: that record held data (a chunk, a message...; not an index).
+    ``damage``: chunks and records that failed their checks. ``warnings``: problems
+    that lost no message (a damaged summary, rebuilt by ``sessions recover``).
     ``chunk_bytes``/``chunk_raw_bytes``: the read chunks' compressed and uncompressed
     sizes (their ratio is the compression); ``start_ns``/``end_ns``: the first and last
     log time of the messages read (None: none).
@@ -398,7 +399,7 @@ class _Reader:
             if opcode == Opcode.HEADER:
                 self.take(self.parse(opcode, body))
         except Exception as exc:  # noqa: BLE001 - no message is in the header
-            out.warnings.append(f"{out.path}: the header record is damaged ({_reason(exc)})")
+            out.warnings.append(f"{out.path}: the header record is damaged ({error_line(exc)})")
         for ci in sorted(chunk_indexes, key=lambda c: c.chunk_start_offset):
             self._indexed_chunk(ci)
         for offset, length, what in sorted(other):
@@ -411,7 +412,7 @@ class _Reader:
                     raise ValueError(f"no {what} record at the indexed offset")
                 self.take(rec)
             except Exception as exc:  # noqa: BLE001 - damage: report it, read the rest
-                out.damage.append(Damage(out.path, offset, length, what, _reason(exc),
+                out.damage.append(Damage(out.path, offset, length, what, error_line(exc),
                                          messages=0))
         return True
 
@@ -431,7 +432,7 @@ class _Reader:
             self.take_chunk(chunk, ci.uncompressed_size)
         except Exception as exc:  # noqa: BLE001 - damage: report it, read the other chunks
             out.damage.append(Damage(
-                out.path, ci.chunk_start_offset, ci.chunk_length, "chunk", _reason(exc),
+                out.path, ci.chunk_start_offset, ci.chunk_length, "chunk", error_line(exc),
                 ci.message_start_time, ci.message_end_time, self._indexed_count(ci)))
 
     def _indexed_count(self, ci: ChunkIndex) -> int | None:
@@ -468,7 +469,7 @@ class _Reader:
                 end = resume if resume is not None else len(data)
                 self._flush_pending(pending)
                 pending = None
-                out.damage.append(Damage(out.path, pos, end - pos, "record", _reason(exc)))
+                out.damage.append(Damage(out.path, pos, end - pos, "record", error_line(exc)))
                 if resume is None:
                     break
                 pos = resume
@@ -485,7 +486,7 @@ class _Reader:
                 try:
                     self.take_chunk(rec, _chunk_limit(len(rec.data)))
                 except Exception as exc:  # noqa: BLE001 - damage: skip the chunk
-                    pending = Damage(out.path, pos, nxt - pos, "chunk", _reason(exc),
+                    pending = Damage(out.path, pos, nxt - pos, "chunk", error_line(exc),
                                      rec.message_start_time, rec.message_end_time, None)
             elif isinstance(rec, DataEnd):
                 if rec.data_section_crc != 0 and zlib.crc32(data[:pos]) != rec.data_section_crc \
@@ -535,7 +536,8 @@ def _chunk_limit(compressed: int) -> int:
     return min(_CHUNK_LIMIT, 256 * compressed + (1 << 20))
 
 
-def _reason(exc: BaseException) -> str:
+def error_line(exc: BaseException) -> str:
+    """The first line of an exception's message, or its type when it has none."""
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
     return text or type(exc).__name__
 

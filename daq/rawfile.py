@@ -29,7 +29,7 @@ import numpy as np
 from calib.files import atomic_file, atomic_write
 
 from .errors import DaqError
-from .mcapfile import MCAP_MAGIC, McapFileError, read_mcap_file
+from .mcapfile import MCAP_MAGIC, McapFileError, error_line, read_mcap_file
 from .schemas import RAW_TOPIC
 
 __all__ = ["RawSamples", "RawFileError", "read_raw", "read_csv", "read_mcap", "read_parts",
@@ -393,11 +393,6 @@ def _samples(p: Path, messages: list[tuple[int, bytes]], warnings: tuple[str, ..
                       format="mcap", start_ns=start, warnings=warnings)
 
 
-def _reason(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    return text or type(exc).__name__
-
-
 def _parse_all(datas: list[bytes]) -> list[object] | None:
     """Every message parsed in one ``json.loads`` (several times faster than one call
     each), or None when some message is not valid JSON on its own: then each is parsed
@@ -413,7 +408,7 @@ def _parse(data: bytes, where: str) -> object:
     try:
         return json.loads(data)
     except (ValueError, UnicodeDecodeError) as exc:
-        raise RawFileError(f"{where}: not valid JSON: {_reason(exc)}") from None
+        raise RawFileError(f"{where}: not valid JSON: {error_line(exc)}") from None
 
 
 def _check_message(msg: object, where: str) -> tuple[int, list[int], int | None]:

@@ -2,17 +2,18 @@
 
 The loop never waits on disk: :meth:`Recorder.on_sample` puts the tagged sample in a
 bounded :class:`~daq.listeners.Mailbox` and a full one drops the sample, counts it
-and says so on ``/daq/log`` (an overflow is never hidden). The writer thread owns the :class:`~daq.session.SessionWriter`. Every
-``chunk_seconds`` it takes what is queued, derives the live values of those samples
-in one vectorised call per calibration (:func:`daq.live.derive`), writes samples,
-events and calibration changes in the order the loop produced them, and closes the
-chunk (fsync): a kill -9 loses at most the last ``chunk_seconds``. It ends a session
-by itself after ``--duration``. ``record start``/``stop`` come from the control socket.
+and says so on ``/daq/log`` (an overflow is never hidden). The writer thread owns the
+:class:`~daq.session.SessionWriter`. Every ``chunk_seconds`` it takes what is
+queued, derives the live values of those samples in one vectorised call per
+calibration (:func:`daq.live.derive`), writes samples, events and calibration changes
+in the order the loop produced them, and closes the chunk (fsync): a kill -9 loses at
+most the last ``chunk_seconds``. It ends a session by itself after ``--duration``.
+``record start``/``stop`` come from the control socket.
 
 The disk. Before each chunk the thread checks the free space of the sessions' file
 system: below ``[session] min_free_mb`` the open part is finished cleanly and the
-session *pauses* (index status ``paused``; ``status``, the journal, ``STATUS=`` and the
-next part's ``/daq/log`` say why); samples meanwhile are counted, not queued. When
+session *pauses* (index status ``paused``; ``status``, the journal, ``STATUS=`` and
+the finished part's ``/daq/log`` say why); samples meanwhile are counted, not queued. When
 space returns the session goes on by itself in a new part, and the gap is logged. A
 write that fails with ENOSPC anyway cuts the part back to its last flushed chunk (a
 readable file), pauses the same way, and that part is made complete on resume.

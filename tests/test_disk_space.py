@@ -204,7 +204,8 @@ def test_split_limits_have_a_sane_lower_bound(tmp_path):
     r = recorder(tmp_path)
     with pytest.raises(RecordError, match="split size 1e-06 MB: expected 0 \\(off\\) or at least"):
         r.start(RecordRequest(split=SplitPolicy(size_mb=0.000001)))
-    with pytest.raises(RecordError, match="split duration 0.01 s: expected 0 \\(off\\) or at least 0.5 s"):
+    with pytest.raises(RecordError,
+                       match="split duration 0.01 s: expected 0 \\(off\\) or at least 0.5 s"):
         r.start(RecordRequest(split=SplitPolicy(duration_s=0.01)))
     assert not list(tmp_path.iterdir())                  # a refusal leaves nothing behind
     r.shutdown()

@@ -199,7 +199,8 @@ class SessionWriter:
         return self._writer
 
     def _attach_calibration(self, version: int | None, text: str, t_ns: int) -> None:
-        name = "calibration-blueprint.json" if version is None else f"calibration-v{version:04d}.json"
+        name = ("calibration-blueprint.json" if version is None
+                else f"calibration-v{version:04d}.json")
         self._open_writer().add_attachment(create_time=t_ns, log_time=t_ns, name=name,
                                            media_type="application/json", data=text.encode())
 
