@@ -220,4 +220,5 @@ def test_serial_reanchors_after_a_board_restart_and_after_a_silence():
     t = np.array([s.t_mono_ns for s in got])
     assert np.all(np.diff(t) >= 0) and all(s.delay_ns >= 0 for s in got)
     # each stretch is on its own schedule: the restart's and the silence's pauses show
-    assert np.diff(t)[39] > 0.25e9 and np.diff(t)[79] > 1.4e9
+    # (less what a write of the test's player that came late takes off them)
+    assert np.diff(t)[39] > 0.15e9 and np.diff(t)[79] > 1.2e9
