@@ -54,6 +54,9 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: chunk sizes come from its CRC-checked index instead).
 _CHUNK_LIMIT = 1 << 30
 
+_DATA_CRC_WARNING = ("{}: the data section fails its CRC (damage outside the chunks' own "
+                     "checks: an index or a metadata record; no message lost)")
+
 _HEAD = struct.Struct("<BQ")                  # opcode, record length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")        # channel id, sequence, log time, publish time
 _FOOTER_SIZE = 1 + 8 + 8 + 8 + 4          # opcode, length, summary_start, offset_start, crc
@@ -394,6 +397,7 @@ class _Reader:
             out.statistics = None
             return False
         out.finished = True
+        self._check_data_section(summary_start)
         try:
             opcode, body, _ = self.record_at(len(MCAP_MAGIC))
             if opcode == Opcode.HEADER:
@@ -415,6 +419,18 @@ class _Reader:
                 out.damage.append(Damage(out.path, offset, length, what, error_line(exc),
                                          messages=0))
         return True
+
+    def _check_data_section(self, summary_start: int) -> None:
+        """The data section's CRC (in the DataEnd record before the summary), when the
+        writer kept one: it also covers what has no CRC of its own (message indexes,
+        metadata). A mismatch the chunk checks do not explain loses no message, so it
+        is a warning (``sessions recover`` rewrites the file)."""
+        at = summary_start - (_RECORD_HEAD + 4)
+        if at < len(MCAP_MAGIC) or self.data[at] != Opcode.DATA_END:
+            return
+        (crc,) = struct.unpack_from("<I", self.data, at + _RECORD_HEAD)
+        if crc != 0 and zlib.crc32(self.data[:at]) != crc:
+            self.out.warnings.append(_DATA_CRC_WARNING.format(self.out.path))
 
     def _indexed_chunk(self, ci: ChunkIndex) -> None:
         out = self.out
@@ -491,8 +507,7 @@ class _Reader:
             elif isinstance(rec, DataEnd):
                 if rec.data_section_crc != 0 and zlib.crc32(data[:pos]) != rec.data_section_crc \
                         and not out.damage:
-                    out.damage.append(Damage(out.path, len(MCAP_MAGIC), pos, "data section",
-                                             "data section CRC mismatch"))
+                    out.warnings.append(_DATA_CRC_WARNING.format(out.path))
                 pos = nxt
                 break                          # the summary is not trusted: stop here
             elif isinstance(rec, Footer):

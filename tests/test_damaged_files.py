@@ -258,3 +258,24 @@ def test_exports_and_simulate_output_follow_the_umask(tmp_path, finished):
         os.umask(old)
     for name in ("e.csv", "s.mcap", "s.csv"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644, name
+
+
+def test_damage_outside_the_chunks_is_caught_by_the_data_section_crc(tmp_path, finished,
+                                                                     capsys):
+    """A message index has no CRC of its own; the data section's CRC covers it: the
+    samples read exactly, a warning names the damage, recover rebuilds the file (exit 0,
+    no message was lost)."""
+    data, good = finished
+    from mcap.reader import make_reader
+    p = tmp_path / "good.mcap"
+    p.write_bytes(data)
+    with open(p, "rb") as f:
+        ci = make_reader(f).get_summary().chunk_indexes[2]
+    offset = min(ci.message_index_offsets.values())
+    flipped = _flip(tmp_path, data, (offset + 12) * 8)          # inside its entries
+    raw = read_raw(flipped)
+    assert _same(raw, good)
+    assert any("data section fails its CRC" in w for w in raw.warnings), raw.warnings
+    code, doc, out = _recover(tmp_path, flipped, capsys)
+    assert code == 0 and not doc["data_lost"] and is_complete(out)
+    assert _same(read_raw(out), good)

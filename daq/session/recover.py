@@ -112,7 +112,7 @@ def _rewrite(c: McapContents, f: BinaryIO, source: str, stopped: str) -> int:
         kinds |= IndexType.ATTACHMENT
     if c.messages:
         kinds |= IndexType.CHUNK | IndexType.MESSAGE
-    w = Writer(f, compression=CompressionType.ZSTD, index_types=kinds,
+    w = Writer(f, compression=CompressionType.ZSTD, index_types=kinds, enable_data_crcs=True,
                repeat_schemas=bool(c.schemas), repeat_channels=bool(c.channels))
     w.start(profile=PROFILE, library=f"daqd-recover/{__version__}")
     schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data)

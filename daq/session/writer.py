@@ -170,7 +170,8 @@ class SessionWriter:
         self.info.files.append(name)
         write_info(self.sessions_dir, self.info)       # the index first: a crash leaves a trace
         self._file = open(self.sessions_dir / name, "xb")
-        w = Writer(self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
+        w = Writer(self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD,
+                   enable_data_crcs=True)     # covers indexes and metadata too
         w.start(profile=PROFILE, library=f"daqd/{__version__}")
         self._writer = w
         self._channel_ids = {}
