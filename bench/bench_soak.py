@@ -137,7 +137,8 @@ class SoakBoard(BoardEmulator):
 
 
 class Daqd:
-    """One daqd process and what /proc says about it at its start and end."""
+    """One daqd process and what /proc says about it at its start and its end (just
+    before its SIGTERM or its kill -9)."""
 
     def __init__(self, config: Path, log: Path, sock: Path) -> None:
         self.config, self.log, self.sock = config, log, sock
@@ -166,8 +167,7 @@ class Daqd:
         return request(self.sock, cmd, timeout=30, **kw)
 
     def finish(self, sig: int) -> None:
-        if sig != signal.SIGKILL:
-            self.end = proc_usage(self.proc.pid)
+        self.end = proc_usage(self.proc.pid)      # a daqd about to be killed too
         self.t_end = time.monotonic()
         self.proc.send_signal(sig)
         self.proc.wait(60)
@@ -436,8 +436,9 @@ def markdown(r: dict[str, Any]) -> str:
         "| daqd | lived s | RSS at start, kB | RSS at end, kB | fds at start | fds at end |",
         "|---|---|---|---|---|---|",
         *(f"| {i + 1} | {d['lived_s']:g} | {d['start']['rss_kb']} | "
-          f"{d['end']['rss_kb'] if d['end'] else '(killed)'} | {d['start']['fds']} | "
-          f"{d['end']['fds'] if d['end'] else '(killed)'} |" for i, d in enumerate(r["daemons"])),
+          f"{d['end']['rss_kb'] if d['end'] else '(not read)'} | {d['start']['fds']} | "
+          f"{d['end']['fds'] if d['end'] else '(not read)'} |"
+          for i, d in enumerate(r["daemons"])),
         "",
         *([f"Samples each kill -9 itself destroyed (sent in the 5 s before it, in no session "
            f"after recovery): {', '.join(map(str, r['lost_before_each_kill']))}.", ""]
