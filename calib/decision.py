@@ -21,7 +21,8 @@ import numpy as np
 
 from .estimate import fit as _fit
 from .model import GAINS, GROUPS, OFFSETS, PARAMETER_NAMES, ShoulderModel, parse_param_list
-from .quality import Consistency, QualityReport, check_consistency, check_samples
+from .quality import (Consistency, QualityReport, check_consistency, check_samples,
+                      consistency_of)
 from .diagnostics import Chi2Test, Diagnostics, SensorTest, Starts
 from .estimators import estimator
 from .gates import (FORCEABLE, MAX_CONDITION, MAX_DISAGREEMENT_SIGMA, MAX_FLAGGED,
@@ -392,6 +393,16 @@ def _fit_once(usable: np.ndarray, model: ShoulderModel, names: tuple[str, ...],
     return result
 
 
+def _consistency(result: CalibResult, usable: np.ndarray) -> Consistency:
+    """The sensors' agreement under the fitted model on every usable sample: from the
+    fit's own residuals when it has them for exactly those samples, else recomputed."""
+    poses = result.diagnostics.poses
+    e = result.residuals
+    if e is not None and len(e) == len(usable) and (poses is None or poses.indices is None):
+        return consistency_of(e, result.model)
+    return check_consistency(usable, result.model)
+
+
 def _gain_of(offset: str) -> str:
     """``"d03"`` -> ``"S3"``."""
     return GAINS[OFFSETS.index(offset)]
@@ -523,7 +534,7 @@ def recalibrate(counts: Any, start: ShoulderModel, params: str | Iterable[str], 
     result = attempt
     base = dataclasses.replace(base, result=result)
 
-    consistency = check_consistency(usable, result.model)
+    consistency = _consistency(result, usable)
     factor, noisy = _noise_scale(result)
     std = result.std * factor
     noted = [noisy] if noisy else []

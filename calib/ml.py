@@ -54,6 +54,9 @@ _I_S = np.array([PARAMETER_NAMES.index(n) for n in GAINS])
 _I_A = PARAMETER_NAMES.index("A1x")
 _I_K = PARAMETER_NAMES.index("k1")
 
+#: Poses whose full-parameter Jacobian (N, 4, 23) is built at once: bounds the memory
+#: of a fit on an hour of samples.
+_CHUNK = 8192
 #: Inner solve: Gauss-Newton steps at most, and the converged step (rad^2). A step of
 #: 1e-8 rad leaves the residual orthogonal to the orientation to 1e-5 sigma.
 _INNER_ITER = 25
@@ -239,12 +242,18 @@ def reduced_jacobian(model: ShoulderModel, param: Parameterization, x: np.ndarra
     ``dw_dx = -(Jw^T Jw)^-1 Jw^T dr/dx`` per pose: the first-order move of the inner
     optimum (implicit function theorem, residual curvature neglected).
     """
-    _, jac_w, jac_p = leg_residuals(model, param.full(x), volts, terms.R)
-    assert jac_w is not None and jac_p is not None
-    jx = jac_p @ param.T                                                 # (N, 4, n)
-    g = np.einsum("nk,nkp->np", terms.nvec, jx)
-    jwt = np.swapaxes(jac_w, 1, 2)
-    dw = -np.linalg.solve(jwt @ jac_w + 1e-12 * np.eye(3), jwt @ jx)
+    n = len(param.names)
+    g = np.empty((len(volts), n))
+    dw = np.empty((len(volts), 3, n))
+    full = param.full(x)
+    for k in range(0, len(volts), _CHUNK):          # (N, 4, 23) at once is 53 MB at 72,000
+        part = slice(k, k + _CHUNK)
+        _, jac_w, jac_p = leg_residuals(model, full, volts[part], terms.R[part])
+        assert jac_w is not None and jac_p is not None
+        jx = jac_p @ param.T                                             # (c, 4, n)
+        g[part] = np.einsum("nk,nkp->np", terms.nvec[part], jx)
+        jwt = np.swapaxes(jac_w, 1, 2)
+        dw[part] = -np.linalg.solve(jwt @ jac_w + 1e-12 * np.eye(3), jwt @ jx)
     return dataclasses.replace(terms, jac=g, dw_dx=dw)
 
 
@@ -515,8 +524,11 @@ def _reject(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
             break
         inl = _solve(model, param, volts[keep], run.x, "linear", f_scale, max_nfev,
                      cold_check=False, before=run, R0=run.terms.R[keep])
-        with np.errstate(invalid="ignore", divide="ignore"):
-            terms = reduced_terms(model, param, inl.x, volts, run.terms.R)
+        if keep.all():
+            terms = inl.terms               # already every pose's, with its Jacobian
+        else:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                terms = reduced_terms(model, param, inl.x, volts, run.terms.R)
         run = _Run(x0=run.x0, x=inl.x, cost=inl.cost, lsq_status=inl.lsq_status,
                    nfev=inl.nfev, njev=inl.njev, terms=terms)
         new = np.abs(terms.e) <= flag_sigma
@@ -649,7 +661,7 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
         method="ml", names=param.names, x=run.x.copy(), std=std, cov=cov, model=fitted,
         status=status, iterations=run.njev, nfev=run.nfev, residual_rms_mm=rms_mm,
         sigma_min=smin, condition=cond, samples=m, poses_used=int(keep.sum()), jac=t.jac,
-        message=message, diagnostics=diagnostics)
+        residuals=t.e, message=message, diagnostics=diagnostics)
     return res
 
 
@@ -798,9 +810,13 @@ def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarr
     e, nvec = terms.e[keep], terms.nvec[keep]
     J = terms.jacobian()[keep]
     full = fitted.full_vector()
-    _, _, jac_p = leg_residuals(fitted, full, volts[keep], terms.R[keep])
-    assert jac_p is not None
-    per_leg = np.einsum("nk,nkp->np", nvec, jac_p)            # (m', 23)
+    kept_volts, kept_R = volts[keep], terms.R[keep]
+    per_leg = np.empty((len(e), len(PARAMETER_NAMES)))         # (m', 23)
+    for k in range(0, len(e), _CHUNK):
+        part = slice(k, k + _CHUNK)
+        _, _, jac_p = leg_residuals(fitted, full, kept_volts[part], kept_R[part])
+        assert jac_p is not None
+        per_leg[part] = np.einsum("nk,nkp->np", nvec[part], jac_p)
     m = len(e)
     tpos = (np.flatnonzero(keep) / max(len(keep) - 1, 1)) - 0.5
     cols, labels = [], []

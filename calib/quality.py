@@ -45,7 +45,8 @@ if TYPE_CHECKING:
     from .model import ShoulderModel
 
 __all__ = ["QualityLimits", "ChannelStats", "Problem", "QualityReport", "check_samples",
-           "distinct_poses", "required_poses", "Consistency", "check_consistency"]
+           "distinct_poses", "required_poses", "Consistency", "check_consistency",
+           "consistency_of"]
 
 
 @dataclass(frozen=True)
@@ -388,8 +389,15 @@ def check_consistency(counts: np.ndarray, model: "ShoulderModel",
     from .sensors import counts_to_volts
 
     param = model.parameterization(("d01",))
-    terms = ml.reduced_terms(model, param, param.x0, counts_to_volts(counts, model))
-    e = terms.e
+    terms = ml.reduced_terms(model, param, param.x0, counts_to_volts(counts, model),
+                             with_jac=False)
+    return consistency_of(terms.e, model, flag_sigma)
+
+
+def consistency_of(e: np.ndarray, model: "ShoulderModel",
+                   flag_sigma: float = 5.0) -> Consistency:
+    """:class:`Consistency` from the residuals ``e_k`` (sigma units) of ``model`` on the
+    samples: what :func:`check_consistency` computes, when a fit already has them."""
     keep = np.isfinite(e) & (np.abs(e) <= flag_sigma)
     rms = float(np.sqrt(np.mean(e[keep] ** 2))) if keep.any() else float("inf")
     leg_mm = float(np.sqrt(np.mean(model.noise_mm ** 2)))

@@ -56,6 +56,9 @@ class CalibResult:
         Samples given and poses the fit used.
     jac : ndarray or None
         Identification Jacobian at the solution, shape (rows, n), unscaled.
+    residuals : ndarray or None
+        The redundant-sensor residual ``e_k`` (sigma units) of every pose the estimator
+        was given, at the solution (``ml``; None for an estimator without one).
     diagnostics : Diagnostics
         The estimator's tests and extras (chi-square, per-sensor tests, flagged
         samples, starts...); a test it does not provide is None.
@@ -76,6 +79,7 @@ class CalibResult:
     samples: int
     poses_used: int
     jac: np.ndarray | None = None
+    residuals: np.ndarray | None = None
     message: str = ""
     diagnostics: Diagnostics = field(default_factory=Diagnostics)
 
