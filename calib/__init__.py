@@ -12,21 +12,30 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-if TYPE_CHECKING:
-    from .decision import Decision, recalibrate
-    from .estimate import fit, identifiability, pose_jacobian
-    from .estimators import ESTIMATORS, LOSSES, METHODS, PAPER_POSES
-    from .gates import GATES, Refusal, SigmaLimits
-    from .model import (GROUPS, PARAMETER_NAMES, ModelError, Parameterization,
-                        ShoulderModel, default_model, load_file, load_string,
-                        parse_param_list)
-    from .observability import (IdentifiabilityReport, Observability, WeakDirection,
-                                column_scale, observability_indices, sandwich_covariance)
-    from .paper import fit_paper
-    from .poses import PoseSelection, select_poses, subset_observability
-    from .result import STATUS_MESSAGES, CalibResult
-    from .sensors import check_counts
-    from .simulate import TABLE1_TRUTH, SimulatedSession, SimulatedShoulder, simulate
+if TYPE_CHECKING:  # "X as X": explicit re-exports for mypy; at run time __getattr__ loads them
+    from .decision import (Decision as Decision, recalibrate as recalibrate)
+    from .estimate import (fit as fit, identifiability as identifiability,
+                           pose_jacobian as pose_jacobian)
+    from .estimators import (ESTIMATORS as ESTIMATORS, LOSSES as LOSSES, METHODS as METHODS,
+                             PAPER_POSES as PAPER_POSES)
+    from .gates import (GATES as GATES, Refusal as Refusal, SigmaLimits as SigmaLimits)
+    from .model import (GROUPS as GROUPS, PARAMETER_NAMES as PARAMETER_NAMES,
+                        ModelError as ModelError, Parameterization as Parameterization,
+                        ShoulderModel as ShoulderModel, default_model as default_model,
+                        load_file as load_file, load_string as load_string,
+                        parse_param_list as parse_param_list)
+    from .observability import (IdentifiabilityReport as IdentifiabilityReport,
+                                Observability as Observability,
+                                WeakDirection as WeakDirection, column_scale as column_scale,
+                                observability_indices as observability_indices,
+                                sandwich_covariance as sandwich_covariance)
+    from .paper import fit_paper as fit_paper
+    from .poses import (PoseSelection as PoseSelection, select_poses as select_poses,
+                        subset_observability as subset_observability)
+    from .result import (STATUS_MESSAGES as STATUS_MESSAGES, CalibResult as CalibResult)
+    from .sensors import check_counts as check_counts
+    from .simulate import (TABLE1_TRUTH as TABLE1_TRUTH, SimulatedSession as SimulatedSession,
+                           SimulatedShoulder as SimulatedShoulder, simulate as simulate)
 
 #: Public name -> the module that defines it.
 _HOMES = {

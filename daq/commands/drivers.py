@@ -8,7 +8,7 @@ import json
 from ..errors import CliError
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
     """Add this module's commands to ``daqctl``."""
     p = sub.add_parser("drivers", help="list the installed driver plugins",
                        description="List the drivers of the entry-point group daq.drivers, "
