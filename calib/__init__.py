@@ -12,6 +12,9 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+#: The package version (pyproject.toml reads it from here).
+__version__ = "0.1.0"
+
 if TYPE_CHECKING:  # "X as X": explicit re-exports for mypy; at run time __getattr__ loads them
     from .decision import (Decision as Decision, recalibrate as recalibrate)
     from .estimate import (fit as fit, identifiability as identifiability,

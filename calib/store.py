@@ -42,7 +42,7 @@ import socket
 import stat
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from importlib import metadata, resources
+from importlib import resources
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -350,10 +350,8 @@ def _user() -> str:
 
 
 def _software_version() -> str:
-    try:
-        return "shoulder-daq " + metadata.version("shoulder-daq")
-    except metadata.PackageNotFoundError:
-        return "shoulder-daq 0+unknown"
+    from . import __version__
+    return "shoulder-daq " + __version__
 
 
 def _model_sha256(source: str) -> str:

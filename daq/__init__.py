@@ -1,8 +1,5 @@
 """The acquisition daemon ``daqd``, its sessions (MCAP) and the ``daqctl`` command line."""
 
-from importlib.metadata import PackageNotFoundError, version
+from calib import __version__
 
-try:
-    __version__ = version("shoulder-daq")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0+unknown"
+__all__ = ["__version__"]

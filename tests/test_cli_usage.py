@@ -254,3 +254,21 @@ def run_daqctl_exit(capsys, *argv) -> tuple[int, str, str]:
         run_daqctl(capsys, *argv)
     out, err = capsys.readouterr()
     return int(e.value.code or 0), out, err
+
+
+def test_the_version_has_one_source_and_costs_no_metadata_scan():
+    """pyproject.toml reads the version from calib.__version__; daqctl's start-up (and the
+    store's provenance) never imports importlib.metadata (about 0.1 s, an email parser)."""
+    import subprocess
+    import sys
+    from importlib.metadata import version
+
+    import calib
+    import daq
+    assert version("shoulder-daq") == calib.__version__ == daq.__version__
+    code = ("import sys, daq.cli, calib.store; "
+            "print(calib.store._software_version()); "
+            "print('importlib.metadata' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split("\n")
+    assert out[:2] == [f"shoulder-daq {calib.__version__}", "False"]
