@@ -30,7 +30,7 @@ from calib.files import atomic_file, atomic_write
 
 from .errors import DaqError
 from .mcapfile import MCAP_MAGIC, McapFileError, error_line, read_mcap_file
-from .schemas import RAW_TOPIC
+from .schemas import COUNTS_MAX, RAW_TOPIC
 
 __all__ = ["RawSamples", "RawFileError", "read_raw", "read_csv", "read_mcap", "read_parts",
            "write_csv", "write_mcap", "detect_format",
@@ -39,8 +39,6 @@ __all__ = ["RawSamples", "RawFileError", "read_raw", "read_csv", "read_mcap", "r
 #: Required CSV columns, in the spec's order (section 2); ``seq`` and ``status`` may follow.
 CSV_COLUMNS = ("t_s", "c1", "c2", "c3", "c4")
 _CSV_OPTIONAL = ("seq", "status")
-#: Largest valid 12-bit count.
-COUNTS_MAX = 4095
 
 
 class RawFileError(DaqError, ValueError):

@@ -25,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import errno
 import logging
-import os
 import shutil
 import threading
 import time
@@ -517,9 +516,8 @@ class Recorder(Listener):
         if self._abandoned is None:
             return
         try:
-            tmp = self._abandoned.with_name(self._abandoned.name + ".recovering")
-            recover_file(self._abandoned, tmp)
-            os.replace(tmp, self._abandoned)
+            # in place through the one atomic write (out= the same file: no .damaged copy)
+            recover_file(self._abandoned, out=self._abandoned)
         except Exception as exc:  # noqa: BLE001 - readable as it is; recover later
             log.error("completing %s: %s", self._abandoned, exc)
         self._abandoned = None

@@ -21,6 +21,8 @@ __all__ = ["Channel", "CHANNELS", "ON_DEMAND_CHANNELS", "TOPICS", "RAW_TOPIC", "
 
 #: MCAP topic of the raw samples (spec section 3).
 RAW_TOPIC = "/lvdt/raw"
+#: Largest valid 12-bit count in a raw sample (spec sections 2 and 3), for daq's files.
+COUNTS_MAX = 4095
 
 _TIME = {
     "type": "object",
@@ -50,7 +52,7 @@ RAW = {
     "type": "object",
     "properties": {
         "seq": _SEQ,
-        "counts": _array({"type": "integer", "minimum": 0, "maximum": 4095}, 4),
+        "counts": _array({"type": "integer", "minimum": 0, "maximum": COUNTS_MAX}, 4),
         "status": {"type": "integer", "minimum": 0, "maximum": 255,
                    "description": "bit i-1 set: channel i reports a fault"},
         "gap": {"type": "integer", "minimum": 0,
