@@ -3,6 +3,7 @@ MCAP read back by the mcap library and by @mcap/core under node."""
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import re
@@ -116,10 +117,13 @@ def js_node() -> str:
                     "foxglove schemas (install Node.js 20); these checks are part of the "
                     "contract, not optional")
     wanted = json.loads((JS_DIR / "package.json").read_text())["dependencies"]
-    if not all((JS_DIR / "node_modules" / name).is_dir() for name in wanted):
-        r = subprocess.run([npm, "install", "--no-audit", "--no-fund"], cwd=JS_DIR,
-                           capture_output=True, text=True, timeout=600)
-        assert r.returncode == 0, f"npm install in {JS_DIR} failed:\n{r.stderr}"
+    # one install at a time: parallel test workers (pytest -n) share tests/js
+    with open(JS_DIR / "node_modules.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not all((JS_DIR / "node_modules" / name).is_dir() for name in wanted):
+            r = subprocess.run([npm, "install", "--no-audit", "--no-fund"], cwd=JS_DIR,
+                               capture_output=True, text=True, timeout=600)
+            assert r.returncode == 0, f"npm install in {JS_DIR} failed:\n{r.stderr}"
     return node
 
 
