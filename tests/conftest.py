@@ -45,3 +45,23 @@ def assert_close_ends_blocked_read(drv) -> None:
     drv.close()
     t.join(5)
     assert not t.is_alive() and result == [None]
+
+
+def skip_unless_usable_by(uid: int) -> None:
+    """Skip, naming why, when this checkout and its venv cannot be read by ``uid`` (a
+    clone inside a 0700 directory): tests that run daqd or daqctl as a service user or a
+    group member need the code readable by them, as an install in /opt/daqd is."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    setpriv = shutil.which("setpriv")
+    if setpriv is None:
+        pytest.skip("needs setpriv to run as another user")
+    daqctl = Path(sys.executable).with_name("daqctl")
+    probe = subprocess.run([setpriv, f"--reuid={uid}", f"--regid={uid}", "--clear-groups",
+                            "--", str(daqctl), "--version"],
+                           capture_output=True, text=True, timeout=60, cwd="/")
+    if probe.returncode != 0:
+        pytest.skip(f"the test environment is not usable by other users: {probe.stderr[-200:]}")

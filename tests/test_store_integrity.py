@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import skip_unless_usable_by
 from calib.store import (CalibrationStore, StoreError, parse_version, row_ranges,
                          rows_from_ranges)
 
@@ -196,6 +197,7 @@ DAEMON_UID = 45681                                    # the daemon's uid in this
                     reason="needs root and setpriv to act as the daemon's user")
 def test_root_writes_a_version_the_daemon_user_can_read(model):
     import tempfile
+    skip_unless_usable_by(DAEMON_UID)
     base = tempfile.mkdtemp(prefix="dqstore", dir="/tmp")   # pytest's tmp is root's 0700
     os.chmod(base, 0o755)
     state = Path(base) / "state"

@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from calib.simulate import simulate
+from conftest import skip_unless_usable_by
 from daq.control import request
 from daq.rawfile import write_csv
 
@@ -39,10 +40,7 @@ def _as(uid: int, groups: list[int], argv: list[str]) -> list[str]:
 @pytest.mark.skipif(os.geteuid() != 0 or SETPRIV is None,
                     reason="needs root and setpriv to run daqd as a service user")
 def test_sudo_recalibrate_is_loaded_by_the_daemon_and_rollback_too(model):
-    probe = subprocess.run(_as(SERVICE_ID, [], [str(DAQCTL), "--version"]),
-                           capture_output=True, text=True)
-    if probe.returncode != 0:
-        pytest.skip(f"the test environment is not usable by other users: {probe.stderr[-200:]}")
+    skip_unless_usable_by(SERVICE_ID)
     base = Path(tempfile.mkdtemp(prefix="dqsudo", dir="/tmp"))
     proc = None
     try:
@@ -106,6 +104,7 @@ def test_sudo_recalibrate_is_loaded_by_the_daemon_and_rollback_too(model):
 @pytest.mark.skipif(os.geteuid() != 0 or SETPRIV is None,
                     reason="needs root and setpriv to read the store as a group member")
 def test_a_member_of_the_group_reads_a_store_written_under_umask_0027(model):
+    skip_unless_usable_by(MEMBER_ID)
     base = Path(tempfile.mkdtemp(prefix="dqgrp", dir="/tmp"))
     try:
         base.chmod(0o755)

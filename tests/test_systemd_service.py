@@ -27,6 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+
+from conftest import skip_unless_usable_by
 from mcap.reader import make_reader
 
 DAQD = Path(sys.executable).with_name("daqd")
@@ -361,10 +363,7 @@ def unit_value(key: str) -> str:
                     reason="needs root and setpriv to run daqd as a service user and daqctl "
                     "as other users, as systemd and a login would")
 def test_daqctl_works_for_members_of_the_service_group_only(stop_at_end):
-    probe = subprocess.run(as_user(OUTSIDER_ID, [], [str(DAQD.with_name("daqctl")), "--version"]),
-                           capture_output=True, text=True)
-    if probe.returncode != 0:
-        pytest.skip(f"the test environment is not usable by other users: {probe.stderr[-200:]}")
+    skip_unless_usable_by(OUTSIDER_ID)
     base = Path(tempfile.mkdtemp(prefix="dq", dir="/tmp"))
     try:
         base.chmod(0o755)
