@@ -124,6 +124,21 @@ def _positive(v: Any) -> bool:
             and v > 0)
 
 
+class _SwapWatch(Listener):
+    """Set once the loop hands its listeners a sample under ``cal``. Subscribed after the
+    recorder, so by then the capture session holds that sample: the job may end it."""
+
+    name = "calibration-swap-watch"
+
+    def __init__(self) -> None:
+        self.cal: "ActiveCalibration | None" = None
+        self.seen = threading.Event()
+
+    def on_sample(self, item: TaggedSample) -> None:
+        if self.cal is not None and item.cal is self.cal and not self.seen.is_set():
+            self.seen.set()
+
+
 class _Job(Listener):
     """One job: the listener, its thread and its worker process."""
 
@@ -347,10 +362,14 @@ class _Job(Listener):
                 raise _Ended("cancelled", self.stop_reason)
             self.record = self._draft(decision, start, write=True)
         version = self.record["version"]
-        cal = owner.reload()
-        deadline = time.monotonic() + 5.0
-        while owner.switch.current is not cal and time.monotonic() < deadline:
-            time.sleep(0.02)                 # swapped in between two samples by the loop
+        watch = _SwapWatch()
+        owner.loop.add_listener(watch)       # after the recorder: it has the sample first
+        try:
+            watch.cal = owner.reload()       # swapped in between two samples by the loop
+            # the capture ends only once it holds a sample under the new version
+            watch.seen.wait(5.0)
+        finally:
+            owner.loop.remove_listener(watch)
         self._publish(dict(decision["progress"], message=f"v{version} written and active"))
         owner.loop.event("info", f"calibration job {self.id}: v{version} written and in "
                                  f"force (parent {start.label})")
