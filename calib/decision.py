@@ -30,7 +30,7 @@ from .gates import (FORCEABLE, MAX_CONDITION, MAX_DISAGREEMENT_SIGMA, MAX_FLAGGE
                     UNMOVED_MM, Refusal, SigmaLimits)
 from .result import CalibResult
 
-__all__ = ["Decision", "recalibrate"]
+__all__ = ["Decision", "recalibrate", "fitted_params"]
 
 @dataclass(frozen=True)
 class Decision:
@@ -150,8 +150,10 @@ def _implausible_gain(start: ShoulderModel, gains: Mapping[str, float]) -> Refus
                 "limit": MAX_GAIN_CHANGE})
 
 
-def _params_for(params: str | Iterable[str], replaced: int | None,
-                gains: Mapping[str, float] | None) -> tuple[str, ...]:
+def fitted_params(params: str | Iterable[str], replaced: int | None,
+                  gains: Mapping[str, float] | None) -> tuple[str, ...]:
+    """The parameters :func:`recalibrate` fits: ``params``; with ``replaced=N`` also the
+    four offsets and, with no bench gain for N in ``gains``, its gain (model order)."""
     names = parse_param_list(params)
     if replaced is None:
         return names
@@ -478,7 +480,7 @@ def recalibrate(counts: Any, start: ShoulderModel, params: str | Iterable[str], 
                          f"(gates that can: {', '.join(FORCEABLE)})")
     if not isinstance(start, ShoulderModel):
         raise ValueError(f"start must be a ShoulderModel, got {type(start).__name__}")
-    names = _params_for(params, replaced, gains)
+    names = fitted_params(params, replaced, gains)
     model, notes = _gains_model(start, gains)
     c = np.asarray(counts)
     quality = check_samples(c, n_params=len(names), counts_max=model.counts_max,

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["JobSpec", "run", "progress_record", "fitted_names"]
+__all__ = ["JobSpec", "run", "progress_record"]
 
 #: Seconds of wall time between two progress records (samples or not; the loop
 #: below passes at least every 0.25 s).
@@ -54,19 +54,6 @@ class JobSpec:
     duration_s: float = 300.0
     rate_hz: float = 20.0
     capacity: int = 1200
-
-
-def fitted_names(params: str, replaced: int | None, gains: dict[str, float]
-                 ) -> tuple[str, ...]:
-    """The parameters a job fits: ``params``; with ``replaced=N`` also the four offsets
-    and, with no bench gain for N, its gain (as :func:`calib.recalibrate` fits them)."""
-    from calib.model import GAINS, OFFSETS, PARAMETER_NAMES, parse_param_list
-    names = set(parse_param_list(params))
-    if replaced is not None:
-        names |= set(OFFSETS)
-        if GAINS[replaced - 1] not in gains:
-            names.add(GAINS[replaced - 1])
-    return tuple(sorted(names, key=PARAMETER_NAMES.index))
 
 
 def progress_record(spec: JobSpec, state: Any, elapsed_s: float, status: str,
@@ -108,17 +95,7 @@ def _decide(spec: JobSpec, counts: np.ndarray, index: np.ndarray) -> dict[str, A
     return {"accepted": True, "gate": None, "message": "accepted",
             "parameters": d.parameters, "std": dict(d.std), "identified": list(result.names),
             "fit": fit, "notes": list(d.notes), "warnings": list(d.warnings),
-            "forced": list(d.forced), "covariance": _covariance(d).tolist()}
-
-
-def _covariance(d: Any) -> np.ndarray:
-    """The identified parameters' covariance, scaled as their 1-sigma were (a board
-    noisier than the model scales both by one factor)."""
-    cov = np.asarray(d.result.cov, dtype=float)
-    sd = np.sqrt(np.diag(cov))
-    want = np.array([d.std[n] for n in d.result.names])
-    ratio = np.divide(want, sd, out=np.ones_like(want), where=sd > 0)
-    return cov * np.outer(ratio, ratio)
+            "forced": list(d.forced), "covariance": d.covariance.tolist()}
 
 
 class _Deciding(threading.Thread):
@@ -148,9 +125,10 @@ def run(conn: Connection, spec: JobSpec) -> None:
         os.nice(WORKER_NICE)            # on a busy core the acquisition loop goes first
     except OSError:                     # daqd.service filters setpriority (@resources)
         pass
+    from calib.decision import fitted_params
     from calib.guide import PoseGuide
     try:
-        names = fitted_names(spec.params, spec.replaced, spec.gains)
+        names = fitted_params(spec.params, spec.replaced, spec.gains)
         start = spec.start.with_values(spec.gains) if spec.gains else spec.start
         guide = PoseGuide(start, names, target_mm=spec.target_sigma_mm,
                           capacity=spec.capacity)
