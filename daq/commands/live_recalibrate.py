@@ -21,7 +21,7 @@ import time
 from typing import Any, TextIO
 
 from ..errors import CliError
-from . import config_hint, config_of
+from . import not_running, socket_path
 
 __all__ = ["run", "job_line", "progress_line"]
 
@@ -62,18 +62,13 @@ def job_line(job: dict[str, Any] | None) -> str | None:
     return f"{head}: {progress_line(job)}"
 
 
-def _socket(args: argparse.Namespace) -> Any:
-    return config_of(args).paths.socket_path
-
-
 def _call(args: argparse.Namespace, cmd: str, **kw: Any) -> Any:
     from ..control import ControlError, DaemonNotRunning, request
-    sock = _socket(args)
+    sock = socket_path(args)
     try:
         return request(sock, cmd, **kw)
     except DaemonNotRunning:
-        raise CliError(f"daqd is not running: nothing listens on {sock} "
-                       f"({config_hint(args)}); --live needs the daemon") from None
+        raise CliError(f"{not_running(args, sock)}; --live needs the daemon") from None
     except ControlError as exc:
         raise CliError(str(exc)) from None
 
@@ -126,7 +121,7 @@ def _follow(args: argparse.Namespace, job: str, out: TextIO, tty: bool) -> dict[
     from ..control import ControlClient, ControlError
     last_plain = 0.0
     try:
-        with ControlClient(_socket(args), timeout=10.0) as client:
+        with ControlClient(socket_path(args), timeout=10.0) as client:
             while True:
                 st = client.call("recalibrate_status")
                 if st is None or st["job"] != job:
