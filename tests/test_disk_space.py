@@ -29,16 +29,21 @@ from test_session import CTX, DERIVED, samples
 MB = 1_000_000
 
 
-@pytest.fixture
-def tmpfs(tmp_path):
-    """A 4 MB tmpfs at tmp_path/disk, unmounted afterwards."""
-    mnt = tmp_path / "disk"
+def mount_tmpfs(mnt: Path) -> Path:
+    """A 4 MB tmpfs made at ``mnt`` (the caller unmounts it), or the test skipped saying why."""
     mnt.mkdir()
     r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)],
                        capture_output=True, text=True)
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or r.returncode}); "
                     "the injected-ENOSPC test covers the writer's side")
+    return mnt
+
+
+@pytest.fixture
+def tmpfs(tmp_path):
+    """A 4 MB tmpfs at tmp_path/disk, unmounted afterwards."""
+    mnt = mount_tmpfs(tmp_path / "disk")
     yield mnt
     subprocess.run(["umount", "-l", str(mnt)], check=False)
 
@@ -167,12 +172,7 @@ def test_an_injected_enospc_pauses_and_resumes(tmp_path, monkeypatch):
 
 def test_a_full_disk_at_start_stops_neither_acquisition_nor_the_socket(tmp_path):
     from test_daemon import Daqd
-    mnt = tmp_path / "state"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or r.returncode})")
+    mnt = mount_tmpfs(tmp_path / "state")             # where Daqd(tmp_path) keeps its state
     try:
         # a session left 'recording' by a crash, which start-up would recover (a write)
         w = SessionWriter(mnt / "sessions", "left", CTX, fsync="close")
