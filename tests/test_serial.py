@@ -234,10 +234,10 @@ INDEPENDENT_BOARD = textwrap.dedent("""\
         time.sleep(max(0.0, t0 + k / 100 - time.monotonic()))
         counts = [(k * 7 + i * 1000) % 4096 for i in range(4)]
         body = struct.pack("<H4HB", (k + 65500) % 65536, *counts, k % 3)
+        out.write(json.dumps([(k + 65500) % 65536, counts, k % 3]) + "\\n")
+        out.flush()                   # logged before it is sent: a kill cannot drop it
         os.write(master, b"\\xa5\\x5a" + body
                  + struct.pack("<H", binascii.crc_hqx(body, 0xFFFF)))
-        out.write(json.dumps([(k + 65500) % 65536, counts, k % 3]) + "\\n")
-        out.flush()
     time.sleep(60)
     """)
 
