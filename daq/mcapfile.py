@@ -23,11 +23,21 @@ bounded), and then:
 
 Chunk-level damage is always detected (zstd chunks carry a CRC of their contents);
 records outside chunks have no CRC except attachments, whose CRC is checked too.
+
+Channel definitions lost with a damaged chunk. daqd's writers put the schema and
+channel records in the first chunk only (repeating ~1.3 kB of schemas in every 0.75 s
+chunk would more than double the file), and a finished file repeats them in its
+summary. When an unfinished file's first chunk is damaged, the intact later chunks hold
+messages of channel ids never defined: for a file of daqd's (header profile or library),
+each such id is given the channel of daqd's fixed registration order
+(:data:`daq.schemas.CHANNELS`, then an on-demand channel), but only when every one of
+its messages fits that channel's schema, and a warning says so (:func:`_adopt_channels`).
 """
 
 from __future__ import annotations
 
 import io
+import json
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -42,7 +52,8 @@ from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkInde
                           Schema, Statistics)
 
 from .errors import DaqError
-from .schemas import iso_time
+from .schemas import CHANNELS, ON_DEMAND_CHANNELS, PROFILE, iso_time, schema_bytes
+from .schemas import Channel as LayoutChannel
 
 __all__ = ["MCAP_MAGIC", "McapFileError", "Damage", "McapContents", "read_mcap_file",
            "is_complete", "error_line"]
@@ -111,7 +122,8 @@ class McapContents:
     that lost no message (a damaged summary, rebuilt by ``sessions recover``).
     ``chunk_bytes``/``chunk_raw_bytes``: the read chunks' compressed and uncompressed
     sizes (their ratio is the compression); ``start_ns``/``end_ns``: the first and last
-    log time of the messages read (None: none).
+    log time of the messages read (None: none). ``undefined``: messages left out because
+    their channel's definition was lost with a damaged chunk and could not be inferred.
     """
 
     path: Path
@@ -136,6 +148,7 @@ class McapContents:
     chunk_raw_bytes: int = 0
     start_ns: int | None = None
     end_ns: int | None = None
+    undefined: int = 0
 
     @property
     def messages_lost(self) -> list[Damage]:
@@ -147,7 +160,7 @@ class McapContents:
     def data_lost(self) -> bool:
         """True when some message in the file could not be read (damage, or a record
         cut short at the end)."""
-        return bool(self.messages_lost) or self.cut_lost
+        return bool(self.messages_lost) or self.cut_lost or self.undefined > 0
 
     def topic_counts(self) -> dict[str, int]:
         """Messages read per topic."""
@@ -199,6 +212,8 @@ def read_mcap_file(path: str | Path, keep: Callable[[int], bool] | None = None,
     reader = _Reader(data, out, keep, channels_of)
     if not reader.read_indexed():
         reader.read_linear()
+    if any(cid not in out.channels for cid in out.counts):
+        _adopt_channels(out, channels_of)
     return out
 
 
@@ -225,7 +240,8 @@ class _Reader:
     def keeps(self, channel_id: int) -> bool:
         if self._topics is not None:
             ch = self.out.channels.get(channel_id)
-            return ch is not None and ch.topic in self._topics
+            # a channel not (yet) defined: kept until _adopt_channels decides
+            return ch is None or ch.topic in self._topics
         return self._keep is None or self._keep(channel_id)
 
     def record_at(self, pos: int, end: int | None = None) -> tuple[int, bytes, int]:
@@ -545,6 +561,67 @@ class _Reader:
             except Exception:  # noqa: BLE001 - not a chunk here
                 pos = data.find(bytes([Opcode.CHUNK]), pos + 1)
         return None
+
+
+def _adopt_channels(out: McapContents, topics: set[str] | None) -> None:
+    """Give messages whose channel was never defined (its records were in a damaged
+    chunk) the channel daqd's writers register under that id, when the file is daqd's
+    and every kept message of that id fits the channel's schema; leave out (and count
+    in ``undefined``) the rest. Says which channels were inferred."""
+    h = out.header
+    ours = h is None or h.profile == PROFILE or h.library.startswith(("daqd", "shoulder-daq"))
+    known_topics = {ch.topic for ch in out.channels.values()}
+    by_id: dict[int, list[Message]] = {}
+    for m in out.messages:
+        if m.channel_id not in out.channels:
+            by_id.setdefault(m.channel_id, []).append(m)
+    inferred: list[str] = []
+    for cid, msgs in sorted(by_id.items()):
+        candidates = ([CHANNELS[cid - 1]] if 1 <= cid <= len(CHANNELS)
+                      else list(ON_DEMAND_CHANNELS))
+        fits = [ch for ch in candidates if ch.topic not in known_topics
+                and all(_fits(ch, m.data) for m in msgs)] if ours else []
+        if len(fits) != 1:
+            continue
+        ch = fits[0]
+        same = out.schemas.get(cid)
+        sid = cid if same is None or same.name == ch.schema_name else max(out.schemas) + 1
+        out.schemas[sid] = Schema(id=sid, name=ch.schema_name, encoding="jsonschema",
+                                  data=schema_bytes(ch))
+        out.channels[cid] = Channel(id=cid, topic=ch.topic, message_encoding="json",
+                                    schema_id=sid, metadata={})
+        known_topics.add(ch.topic)
+        inferred.append(f"{cid} ({ch.topic}, {len(msgs)} messages)")
+    if inferred:
+        out.warnings.append(
+            f"{out.path}: the definition of channel(s) {', '.join(inferred)} was in damaged "
+            "data; taken from daqd's channel layout (daq/schemas.py), every message checked "
+            "against its schema")
+    lost = {cid: n for cid, n in out.counts.items() if cid not in out.channels}
+    if lost:
+        out.undefined = sum(lost.values())
+        out.warnings.append(
+            f"{out.path}: {out.undefined} message(s) of channel(s) "
+            f"{', '.join(map(str, sorted(lost)))} left out: their definition was in damaged "
+            "data and they fit no channel of daqd's")
+    out.messages = [m for m in out.messages if m.channel_id in out.channels
+                    and (topics is None or out.channels[m.channel_id].topic in topics)]
+
+
+def _fits(ch: LayoutChannel, data: bytes) -> bool:
+    """The payload is a JSON object with the keys ``ch``'s schema requires and, if the
+    schema allows no others, no others."""
+    try:
+        doc = json.loads(data)
+    except (ValueError, UnicodeDecodeError):
+        return False
+    if not isinstance(doc, dict):
+        return False
+    schema = ch.schema
+    if not set(schema.get("required", ())) <= doc.keys():
+        return False
+    return schema.get("additionalProperties", True) is not False \
+        or doc.keys() <= schema["properties"].keys()
 
 
 def _chunk_limit(compressed: int) -> int:

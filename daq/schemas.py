@@ -16,8 +16,11 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["Channel", "CHANNELS", "ON_DEMAND_CHANNELS", "TOPICS", "RAW_TOPIC", "LOG_LEVELS",
+__all__ = ["PROFILE", "Channel", "CHANNELS", "ON_DEMAND_CHANNELS", "TOPICS", "RAW_TOPIC", "LOG_LEVELS",
            "schema_bytes", "time_obj", "iso_time"]
+
+#: MCAP header profile of daqd's session files (not a registered ROS profile).
+PROFILE = "shoulder-daq"
 
 #: MCAP topic of the raw samples (spec section 3).
 RAW_TOPIC = "/lvdt/raw"
@@ -190,7 +193,9 @@ class Channel:
         return str(self.schema["title"])
 
 
-#: Channels in the order they are registered in every session file.
+#: Channels in the order they are registered in every session file (channel and schema
+#: ids 1, 2, ...). Readers rely on it when a damaged first chunk took the channel records
+#: with it (daq.mcapfile): append a new channel at the end, never reorder.
 CHANNELS: tuple[Channel, ...] = (
     Channel(RAW_TOPIC, RAW),
     Channel("/lvdt/length", LENGTH),

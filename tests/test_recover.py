@@ -11,6 +11,7 @@ import pytest
 from mcap.reader import make_reader
 
 from daq.rawfile import read_raw
+from daq.schemas import TOPICS
 from daq.session import SessionError, SessionWriter, is_complete, recover_file
 from test_session import CTX, DERIVED, samples
 
@@ -88,3 +89,99 @@ def test_daqctl_sessions_recover(tmp_path):
     r = subprocess.run(cmd + [str(tmp_path / "nope.mcap")], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 1 and r.stderr.startswith("daqctl: ") and "no such file" in r.stderr
+
+
+def _chunk_offsets(data: bytes) -> list[tuple[int, int]]:
+    """(offset, length) of every chunk record of an MCAP file, in file order."""
+    import struct
+    out, pos = [], 8
+    while pos + 9 <= len(data):
+        (length,) = struct.unpack_from("<Q", data, pos + 1)
+        if data[pos] == 0x06:
+            out.append((pos, 9 + length))
+        pos += 9 + length
+    return out
+
+
+def _damage_first_chunk(path, data):
+    offset, length = _chunk_offsets(data)[0]
+    b = bytearray(data)
+    b[offset + length - 20] ^= 0x08                  # inside its zstd data: CRC fails
+    path.write_bytes(bytes(b))
+    return offset
+
+
+PROGRESS = {"timestamp": {"sec": 1, "nsec": 0}, "job": "j1", "state": "running",
+            "elapsed_s": 1.0, "usable_poses": 3, "kept_poses": 3, "target_sigma": 0.05,
+            "parameters": [], "coverage": 0.1, "next_move": "tilt"}
+
+
+def test_a_damaged_first_chunk_loses_only_its_own_samples(tmp_path, capsys):
+    """The schema and channel records are in the first chunk only: with it damaged, the
+    later chunks' channels come from daqd's layout (each message checked against its
+    schema, and said so), so recover keeps all of them, exits 3, and the result passes
+    an independent reader and MCAP checker."""
+    from daq.cli import main as daqctl
+    from test_mcap_doctor import doctor
+    w = SessionWriter(tmp_path / "s", "first", CTX)
+    w.open()
+    ss = samples(100)
+    for i, s in enumerate(ss):
+        w.write_sample(s, DERIVED)
+        if i in (3, 60):                      # an on-demand channel, registered in chunk 1
+            w.write_message("/calibration/progress", s.t_wall_ns, PROGRESS)
+        if (i + 1) % 10 == 0:
+            w.flush()
+    w._file.flush()
+    path = w.current_file
+    offset = _damage_first_chunk(path, path.read_bytes())
+    w._file.close()
+
+    out = tmp_path / "fixed.mcap"
+    code = daqctl(["sessions", "recover", str(path), "--out", str(out), "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert code == 3 and doc["data_lost"] and doc["raw_samples"] == 90
+    assert f"damaged chunk at byte {offset}" in doc["stopped"]
+    assert "daqd's channel layout" in doc["stopped"] and "/calibration/progress" in doc["stopped"]
+    doctor(out)
+    with open(out, "rb") as f:                # the mcap library's reader, not ours
+        reader = make_reader(f, validate_crcs=True)
+        got = {}
+        for schema, channel, message in reader.iter_messages():
+            got.setdefault(channel.topic, []).append(json.loads(message.data))
+            assert json.loads(schema.data) == TOPICS[channel.topic].schema
+    assert [m["seq"] for m in got["/lvdt/raw"]] == [s.seq for s in ss[10:]]
+    assert [m["counts"] for m in got["/lvdt/raw"]] == [list(s.counts) for s in ss[10:]]
+    assert len(got["/lvdt/length"]) == 90 and got["/calibration/progress"] == [PROGRESS]
+    raw = read_raw(path, skip_damaged=True)   # export and recalibrate read them too
+    assert raw.seq.tolist() == [s.seq for s in ss[10:]]
+    assert any("daqd's channel layout" in x for x in raw.warnings)
+
+
+@pytest.mark.parametrize("profile, topic, payload", [
+    ("someone-else", "/lvdt/raw", {"seq": 1, "counts": [1, 2, 3, 4], "status": 0, "gap": 0}),
+    ("shoulder-daq", "/other", {"x": 1}),
+])
+def test_a_lost_channel_definition_is_never_guessed_for_a_foreign_or_misfitting_file(
+        tmp_path, profile, topic, payload):
+    """Only a file of daqd's whose messages fit the layout's schema gets a channel
+    inferred; otherwise the messages are left out, counted and reported as lost."""
+    from mcap.writer import Writer
+    p = tmp_path / "f.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start(profile=profile, library="elsewhere")
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        cid = w.register_channel(topic, "json", sid)
+        for i in range(30):
+            w.add_message(cid, log_time=i, publish_time=i, data=json.dumps(payload).encode())
+            if i % 10 == 9:
+                w.flush()
+    data = p.read_bytes()
+    last, length = _chunk_offsets(data)[-1]
+    cut = data[:last + length]                        # a killed writer's file: no summary
+    p.write_bytes(cut)
+    _damage_first_chunk(p, cut)
+    r = recover_file(p, tmp_path / "out.mcap")
+    assert r.data_lost and r.raw_samples == 0 and r.messages == 0
+    assert "20 message(s) of channel(s) 1 left out" in r.stopped

@@ -19,9 +19,8 @@ from calib.files import atomic_file
 
 from .. import __version__
 from ..mcapfile import Damage, McapContents, McapFileError, read_mcap_file
-from ..schemas import RAW_TOPIC
+from ..schemas import PROFILE, RAW_TOPIC
 from .index import SessionError, SessionInfo, list_sessions, write_info
-from .writer import PROFILE
 
 __all__ = ["RecoverResult", "recover_file", "recover_leftovers"]
 

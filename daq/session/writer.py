@@ -28,15 +28,12 @@ from mcap.writer import CompressionType, Writer
 from .. import __version__
 from ..config import MIN_SPLIT_DURATION_S, MIN_SPLIT_SIZE_MB
 from ..payloads import SAMPLE_TOPICS, log_message, sample_messages
-from ..schemas import CHANNELS, TOPICS, schema_bytes
+from ..schemas import CHANNELS, PROFILE, TOPICS, schema_bytes
 from .index import SessionInfo, check_name, new_session_id, write_info
 
 log = logging.getLogger(__name__)
 
 __all__ = ["PROFILE", "SplitPolicy", "SessionContext", "SessionWriter", "check_split"]
-
-#: MCAP header profile of our session files (not a registered ROS profile).
-PROFILE = "shoulder-daq"
 
 #: Bytes kept free for the index while a session is open (see ``_make_reserve``).
 RESERVE_BYTES = 64 * 1024
