@@ -7,8 +7,8 @@ another process. A symlink at ``link`` points at the pty's slave, as
 ``/dev/serial/by-id/...`` points at a USB adapter; "unplugging" removes the link and
 the pty, "replugging" makes a new pty and re-points the link.
 
-Samples come from :class:`calib.simulate.SimulatedShoulder` or from a file of counts
-(CSV of spec 2, or an MCAP session of spec 3). Sample ``k`` is due at
+Samples come from :class:`calib.simulate.SimulatedShoulder` or from recorded counts
+(``daqctl emulate-board --from`` reads a CSV of spec 2 or an MCAP session of spec 3). Sample ``k`` is due at
 ``t0 + k / rate`` (monotonic deadlines). Every sample's fate can be written to a
 *sent log* (JSON lines), so a test can check that everything a driver delivered was
 sent intact, and that nothing else is missing.
@@ -46,7 +46,7 @@ if TYPE_CHECKING:
     from calib.model import ShoulderModel
 
 __all__ = ["EmulatorFaults", "PtyLink", "BoardEmulator", "EmulatorProcess", "read_sent_log",
-           "frames_from_file", "frames_from_simulation", "EMULATOR_FRAMINGS"]
+           "frames_from_counts", "frames_from_simulation", "EMULATOR_FRAMINGS"]
 
 EMULATOR_FRAMINGS = ("binary", "ascii", "slcan")
 #: Bytes queued for a pty nobody reads before new samples count as ``unsent``.
@@ -116,29 +116,21 @@ def _simulated(true_model: "ShoulderModel", seed: int, rate_hz: float | None
             k += 1
 
 
-def frames_from_file(path: str | Path) -> Iterator[Frame]:
-    """The samples of a CSV (spec 2) or MCAP (spec 3) file of counts, in order.
+def frames_from_counts(counts: np.ndarray, seq: np.ndarray | None = None,
+                       status: np.ndarray | None = None) -> Iterator[Frame]:
+    """Frames of recorded samples, in order: ``counts`` (n, 4); without ``seq`` the row
+    index is the seq (wrapped at 65536 as the board's); a missing status is 0; status
+    bits 4..7, which the board never sets, are cleared.
 
-    Read at once by :func:`daq.rawfile.read_raw` (imported here, late: the file formats
-    belong to the daemon's side). Without a ``seq`` column the row index is the seq; a
-    missing status is 0; status bits 4..7, which the board never sets, are cleared.
-
-    Raises
-    ------
-    ValueError
-        :class:`daq.rawfile.RawFileError`, one line naming the file and the line; or
-        the file holds no samples.
+    The file formats are the daemon's (``daqctl emulate-board --from`` reads the file
+    with :func:`daq.rawfile.read_raw` and hands over its arrays): drivers/ reads no
+    session files.
     """
-    from daq.rawfile import read_raw
-
-    raw = read_raw(path)
-    n = len(raw)
-    if n == 0:
-        raise ValueError(f"{path}: no samples")
-    seq = (raw.seq if raw.seq is not None else np.arange(n)) % 65536
-    status = (raw.status if raw.status is not None else np.zeros(n, dtype=np.int64)) & 0x0F
+    n = len(counts)
+    seq = (seq if seq is not None else np.arange(n)) % 65536
+    status = (status if status is not None else np.zeros(n, dtype=np.int64)) & 0x0F
     return (Frame((c[0], c[1], c[2], c[3]), s, st)
-            for c, s, st in zip(raw.counts.tolist(), seq.tolist(), status.tolist()))
+            for c, s, st in zip(counts.tolist(), seq.tolist(), status.tolist()))
 
 
 class PtyLink:

@@ -89,7 +89,7 @@ def _cmd_drivers(args: argparse.Namespace) -> int:
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
     from calib.simulate import parse_truth
-    from drivers.emulator import (BoardEmulator, EmulatorFaults, frames_from_file,
+    from drivers.emulator import (BoardEmulator, EmulatorFaults, frames_from_counts,
                                   frames_from_simulation, install_signal_handlers, report)
 
     for name in ("garbage_rate", "corrupt_rate", "truncate_rate", "drop_rate"):
@@ -106,10 +106,12 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(f"--truth: {exc}", exit_code=2) from None
     if args.source:
+        from ..rawfile import RawFileError, read_raw
         try:
-            frames = frames_from_file(args.source)
-        except ValueError as exc:               # RawFileError: file and line named
+            raw = read_raw(args.source)
+        except RawFileError as exc:              # file and line named
             raise CliError(str(exc)) from None
+        frames = frames_from_counts(raw.counts, raw.seq, raw.status)
         rate = args.rate or 20.0
     else:
         from calib.model import default_model, load_file
