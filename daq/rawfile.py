@@ -22,7 +22,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -370,36 +370,84 @@ def _samples(p: Path, messages: list[tuple[int, bytes]], warnings: tuple[str, ..
              ) -> RawSamples:
     """The raw samples of ``(log_time, payload)`` pairs, checked, in log-time order."""
     n = len(messages)
-    log_ns = np.empty(n, dtype=np.int64)
+    log_ns = np.fromiter((t for t, _ in messages), dtype=np.int64, count=n)
+    docs, booleans = _parse_all([data for _, data in messages])
+    # numpy would take a JSON boolean for 1 or 0: with one anywhere, check one by one
+    columns = _columns(docs) if docs is not None and not booleans else None
+    if columns is None:          # something is wrong: check message by message, name it
+        columns = _checked_one_by_one(p, messages, docs)
+    counts, seq, status = columns
+    order = np.argsort(log_ns, kind="stable")
+    log_ns, counts, seq = log_ns[order], counts[order], seq[order]
+    start = int(log_ns[0])
+    return RawSamples(t_s=(log_ns - start).astype(np.float64) / 1e9, counts=counts,
+                      seq=seq, status=status[order] if status is not None else None,
+                      source=str(p), format="mcap", start_ns=start, warnings=warnings)
+
+
+_Columns = tuple[np.ndarray, np.ndarray, "np.ndarray | None"]
+
+
+def _columns(docs: list[Any]) -> _Columns | None:
+    """Counts, seq and status of every message at once, when all are valid; None when
+    any is not (:func:`_checked_one_by_one` then names it): the checks of
+    :func:`_check_message`, vectorised (an hour of samples is 72,000 messages). The
+    messages hold no JSON boolean (the caller knows)."""
+    try:
+        seq = np.array([d["seq"] for d in docs])
+        counts = np.array([d["counts"] for d in docs])
+        given = [d.get("status") for d in docs]
+    except (TypeError, KeyError, AttributeError, ValueError, OverflowError):
+        return None
+    n = len(docs)
+    if (seq.shape != (n,) or seq.dtype.kind != "i" or counts.shape != (n, 4)
+            or counts.dtype.kind != "i" or (n and (seq.min() < 0 or counts.min() < 0
+                                                   or counts.max() > COUNTS_MAX))):
+        return None
+    status = None
+    if any(v is not None for v in given):
+        try:
+            status = np.array([0 if v is None else v for v in given])
+        except (TypeError, ValueError, OverflowError):
+            return None
+        if status.shape != (n,) or status.dtype.kind != "i" or status.min() < 0 \
+                or status.max() > 255:
+            return None
+        status = status.astype(np.int64)
+    return counts.astype(np.int64), seq.astype(np.int64), status
+
+
+def _checked_one_by_one(p: Path, messages: list[tuple[int, bytes]],
+                        docs: list[object] | None) -> _Columns:
+    """:func:`_columns` message by message: the first bad one is a RawFileError naming
+    its index and log time."""
+    n = len(messages)
     counts = np.empty((n, 4), dtype=np.int64)
     seq = np.empty(n, dtype=np.int64)
     status = np.zeros(n, dtype=np.int64)
     any_status = False
-    docs = _parse_all([data for _, data in messages])
     for i, (t, data) in enumerate(messages):
         where = f"{p}: message {i} of {RAW_TOPIC} (log time {t} ns)"
         s, c, st = _check_message(_parse(data, where) if docs is None else docs[i], where)
-        log_ns[i], counts[i], seq[i] = t, c, s
+        counts[i], seq[i] = c, s
         if st is not None:
             status[i] = st
             any_status = True
-    order = np.argsort(log_ns, kind="stable")
-    log_ns, counts, seq, status = log_ns[order], counts[order], seq[order], status[order]
-    start = int(log_ns[0])
-    return RawSamples(t_s=(log_ns - start).astype(np.float64) / 1e9, counts=counts,
-                      seq=seq, status=status if any_status else None, source=str(p),
-                      format="mcap", start_ns=start, warnings=warnings)
+    return counts, seq, status if any_status else None
 
 
-def _parse_all(datas: list[bytes]) -> list[object] | None:
+def _parse_all(datas: list[bytes]) -> tuple[list[object] | None, bool]:
     """Every message parsed in one ``json.loads`` (several times faster than one call
     each), or None when some message is not valid JSON on its own: then each is parsed
-    alone, so that the bad one is named."""
+    alone, so that the bad one is named. Also whether ``true`` or ``false`` occurs in
+    any of them (a JSON boolean, or those letters in a string)."""
+    blob = b"[" + b",".join(datas) + b"]"
+    booleans = b"true" in blob or b"false" in blob
     try:
-        docs = json.loads(b"[" + b",".join(datas) + b"]")
+        docs = json.loads(blob)
     except (ValueError, UnicodeDecodeError):
-        return None
-    return docs if len(docs) == len(datas) else None
+        return None, booleans
+    return (docs if len(docs) == len(datas) else None), booleans
 
 
 def _parse(data: bytes, where: str) -> object:
@@ -413,7 +461,7 @@ def _check_message(msg: object, where: str) -> tuple[int, list[int], int | None]
     if not isinstance(msg, dict):
         raise RawFileError(f"{where}: expected a JSON object, got {type(msg).__name__}")
     seq, counts, status = msg.get("seq"), msg.get("counts"), msg.get("status")
-    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
+    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < 1 << 63:
         raise RawFileError(f"{where}: key seq: expected a non-negative integer, got {seq!r}")
     if (not isinstance(counts, list) or len(counts) != 4
             or not all(_is_int(c) and 0 <= c <= COUNTS_MAX for c in counts)):

@@ -261,6 +261,13 @@ def test_mcap_wrong_message_encoding(tmp_path):
     (b'{"seq": 3, "counts": [1, 2, 3, 4.5]}', "key counts"),
     (b'{"counts": [1, 2, 3, 4]}', "key seq"),
     (b'{"seq": 3, "counts": [1, 2, 3, 4], "status": 300}', "key status"),
+    # JSON booleans, negatives and numbers beyond int64 (numpy would take them silently)
+    (b'{"seq": 3, "counts": [1, 2, true, 4]}', "key counts"),
+    (b'{"seq": true, "counts": [1, 2, 3, 4]}', "key seq"),
+    (b'{"seq": 3, "counts": [1, 2, 3, 4], "status": false}', "key status"),
+    (b'{"seq": -1, "counts": [1, 2, 3, 4]}', "key seq"),
+    (b'{"seq": 3, "counts": [1, 2, 3, -4]}', "key counts"),
+    (b'{"seq": 99999999999999999999, "counts": [1, 2, 3, 4]}', "key seq"),
 ])
 def test_mcap_bad_message_named_by_index_and_log_time(tmp_path, payload, words):
     good = json.dumps({"seq": 0, "counts": [1, 2, 3, 4]}).encode()
@@ -289,6 +296,18 @@ def test_mcap_status_and_log_time_order(tmp_path):
     np.testing.assert_array_equal(raw.seq, [0, 1])              # ordered by log time
     np.testing.assert_array_equal(raw.status, [2, 0])
     np.testing.assert_array_equal(raw.t_s, [0.0, 0.05])
+
+
+def test_mcap_status_in_some_messages_only(tmp_path):
+    """Messages without a status (or with null) read as status 0 once any has one."""
+    msgs = [{"seq": 0, "counts": [1, 2, 3, 4]}, {"seq": 1, "counts": [5, 6, 7, 8], "status": 4},
+            {"seq": 2, "counts": [9, 10, 11, 12], "status": None}]
+    p = tmp_path / "status.mcap"
+    _write_custom(p, payloads=[json.dumps(m).encode() for m in msgs])
+    raw = read_raw(p)
+    np.testing.assert_array_equal(raw.status, [0, 4, 0])
+    np.testing.assert_array_equal(raw.counts, [m["counts"] for m in msgs])
+    np.testing.assert_array_equal(raw.seq, [0, 1, 2])
 
 
 def test_writers_check_their_arguments(tmp_path):
