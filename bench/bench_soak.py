@@ -20,8 +20,9 @@ process, with a fault schedule drawn from ``--seed``:
   operator would.
 
 Every sample the board made from the first recording's start to the final stop is
-*expected*. Each is *recorded* (found in a session file, read back with the mcap
-library, with exactly the counts the board sent) or *lost*, and each loss gets its
+*expected*. Each is *recorded* (found in a session file, read back through the
+product's one CRC-checked read path, :func:`daq.mcapfile.read_mcap_file`, with exactly
+the counts the board sent; a damaged or cut-off file is reported) or *lost*, and each loss gets its
 reason from the emulator's sent log (corrupted or cut on the wire: by design; not sent
 because the board was unplugged) or from the fault whose window it fell in. A recorded
 sample whose counts differ from what was sent is *wrong*: there must be none. RSS and
@@ -51,9 +52,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mcap.reader import make_reader  # noqa: E402
-
 from daq.control import request  # noqa: E402
+from daq.mcapfile import read_mcap_file  # noqa: E402
+from daq.schemas import RAW_TOPIC  # noqa: E402
 from drivers.emulator import BoardEmulator, EmulatorFaults, frames_from_simulation  # noqa: E402
 from report import machine, write_section  # noqa: E402
 
@@ -319,21 +320,23 @@ def account(sessions: Path, sent_path: Path, faults: list[Fault], t0_wall: int,
     recorded: dict[int, list[int]] = {}
     wrong = duplicates = 0
     files = sorted(p for p in sessions.rglob("*.mcap"))
+    problems: list[str] = []          # damage, a cut, warnings: what a user would be told
     for path in files:
-        with open(path, "rb") as fh:
-            for _s, _c, msg in make_reader(fh).iter_messages(topics=["/lvdt/raw"]):
-                m = json.loads(msg.data)
-                # the board sample nearest in time with this seq (seq wraps every 55 min)
-                near = int(np.searchsorted(t_sent, msg.log_time))
-                k = near - ((near - m["seq"]) % SEQ_MODULUS)
-                if k + SEQ_MODULUS // 2 < near:
-                    k += SEQ_MODULUS
-                if not 0 <= k < len(samples) or samples[k]["counts"] != m["counts"]:
-                    wrong += 1
-                    continue
-                if k in recorded:
-                    duplicates += 1
-                recorded[k] = m["counts"]
+        c = read_mcap_file(path, channels_of={RAW_TOPIC})
+        problems += [str(d) for d in c.damage] + c.warnings + [f"{path}: {c.cut}"] * bool(c.cut)
+        for msg in c.messages:
+            m = json.loads(msg.data)
+            # the board sample nearest in time with this seq (seq wraps every 55 min)
+            near = int(np.searchsorted(t_sent, msg.log_time))
+            k = near - ((near - m["seq"]) % SEQ_MODULUS)
+            if k + SEQ_MODULUS // 2 < near:
+                k += SEQ_MODULUS
+            if not 0 <= k < len(samples) or samples[k]["counts"] != m["counts"]:
+                wrong += 1
+                continue
+            if k in recorded:
+                duplicates += 1
+            recorded[k] = m["counts"]
     bad_fate = sum(1 for k in recorded if samples[k]["fate"] != "sent")
     # expected: from the recording's first sample to the last one the board made before
     # the stop was asked for (the k-th sample the board made carries seq k mod 65536)
@@ -354,7 +357,7 @@ def account(sessions: Path, sent_path: Path, faults: list[Fault], t0_wall: int,
             "unexplained_at_s": unexplained[:50],
             "lost_before_each_kill": [_lost_before(f, expected, recorded, samples, t0_wall)
                                       for f in faults if f.kind == "kill9"],
-            "files": len(files), "board_events": len(events)}
+            "files": len(files), "file_problems": problems, "board_events": len(events)}
 
 
 def _lost_before(kill: Fault, expected: list[int], recorded: dict[int, list[int]],
@@ -443,6 +446,9 @@ def markdown(r: dict[str, Any]) -> str:
         *([f"Samples each kill -9 itself destroyed (sent in the 5 s before it, in no session "
            f"after recovery): {', '.join(map(str, r['lost_before_each_kill']))}.", ""]
           if r.get("lost_before_each_kill") is not None else []),
+        f"Session files read back: {r['files']}, every chunk CRC-checked; problems: "
+        f"{'; '.join(r['file_problems']) or 'none'}.",
+        "",
         f"Recordings the bench had to restart after a fault: "
         f"{', '.join(r['bench_restarted_recording']) or 'none'}. Journal lines: "
         + ", ".join(f"{k} {v}" for k, v in r["journal"].items()) + ".",

@@ -24,6 +24,7 @@ def test_short_soak_loses_only_what_the_faults_destroy(tmp_path):
     assert r["expected"] >= 0.95 * 36 * 20
     assert r["wrong"] == 0 and r["duplicates"] == 0, said   # nothing wrong presented as data
     assert r["recorded"] + r["lost"] == r["expected"]
+    assert r["files"] > 1 and r["file_problems"] == [], r["file_problems"]  # all complete, intact
     for why in r["lost_by_reason"]:
         assert why.startswith(KNOWN), r["lost_by_reason"]
     kill = sum(n for why, n in r["lost_by_reason"].items() if why.startswith("kill -9"))
