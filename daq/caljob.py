@@ -32,11 +32,13 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing
+import os
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 import numpy as np
 
@@ -69,6 +71,31 @@ BATCH_SAMPLES = 100
 START_TIMEOUT_S = 60.0
 #: States a job ends in.
 FINAL_STATES = ("accepted", "refused", "cancelled", "failed")
+#: The worker process's BLAS and OpenMP pools: one thread each. OpenBLAS reads this
+#: when numpy loads, which in a spawned process happens before any code of the worker
+#: runs (the daemon's main module is imported first), so it goes into the environment
+#: the process starts with. On two cores a fit's second BLAS thread (which spin-waits
+#: between calls) takes the core the acquisition loop wakes on; one thread costs the
+#: fit little (its matrices are 1200 x 23).
+WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+_environ_lock = threading.Lock()
+
+
+@contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """``values`` in ``os.environ`` while a child process starts, then as they were."""
+    with _environ_lock:
+        saved = {k: os.environ.get(k) for k in values}
+        os.environ.update(values)
+        try:
+            yield
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
 
 
 class JobError(DaqError):
@@ -189,7 +216,8 @@ class _Job(Listener):
             conn, child = ctx.Pipe()
             proc = ctx.Process(target=calworker.run, args=(child, spec), daemon=True,
                                name=f"daqd calibration worker {self.id}")
-            proc.start()
+            with _environment(WORKER_ENV):
+                proc.start()
             child.close()
             deadline = time.monotonic() + START_TIMEOUT_S
             next_note = 0.0
@@ -205,6 +233,10 @@ class _Job(Listener):
             kind, payload = conn.recv()
             if kind == "error":
                 raise _Ended("failed", f"worker: {payload}")
+            if payload["nice"] < calworker.WORKER_NICE:
+                log.warning("calibration job %s: the worker process runs at nice %d, not "
+                            "%d (setpriority refused): its fit competes with acquisition "
+                            "for the CPU", self.id, payload["nice"], calworker.WORKER_NICE)
             self.state = "running"
             owner.loop.event("info", f"calibration job {self.id} started: move the joint "
                                      f"through the workspace ({self._describe()})")

@@ -34,7 +34,8 @@ __all__ = ["JobSpec", "run", "progress_record"]
 #: below passes at least every 0.25 s).
 PROGRESS_S = 0.5
 #: The worker process's niceness: the scheduler gives the daemon's threads a busy
-#: core first (a fit of seconds then waits, acquisition does not).
+#: core first (a fit of seconds then waits, acquisition does not). ``daqd.service``
+#: allows exactly ``setpriority`` out of the ``@resources`` it denies, for this.
 WORKER_NICE = 10
 #: After an accepted fit whose 1-sigma is above the target: seconds of motion before
 #: the next decision.
@@ -122,9 +123,9 @@ def run(conn: Connection, spec: JobSpec) -> None:
     """The worker process's main: until the decision is sent, a cancel, or EOF."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C at daqd's terminal is daqd's
     try:
-        os.nice(WORKER_NICE)            # on a busy core the acquisition loop goes first
-    except OSError:                     # daqd.service filters setpriority (@resources)
-        pass
+        niceness = os.nice(WORKER_NICE)     # on a busy core the acquisition loop goes first
+    except OSError:                         # a sandbox that filters setpriority: the
+        niceness = os.nice(0)               # daemon says so
     from calib.decision import fitted_params
     from calib.guide import PoseGuide
     try:
@@ -135,7 +136,7 @@ def run(conn: Connection, spec: JobSpec) -> None:
     except Exception as exc:  # noqa: BLE001 - reported to the daemon, which refuses the job
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
-    conn.send(("ready", None))
+    conn.send(("ready", {"nice": niceness}))
     t0 = time.monotonic()
     last_sent = 0.0
     stream_s = 0.0

@@ -295,6 +295,7 @@ r = {
   "can": code(lambda: socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()),
   "wx": code(lambda: mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)),
   "setpriority": code(lambda: os.setpriority(os.PRIO_PROCESS, 0, 5)),
+  "sched_setscheduler": code(lambda: os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))),
   "chroot": code(lambda: os.chroot("/")),
   "write_state": code(lambda: open(os.path.join(sys.argv[1], "f"), "w").close()),
   "write_elsewhere": code(lambda: open(os.path.join(sys.argv[2], "f"), "w").close()),
@@ -322,7 +323,9 @@ def test_the_sandbox_is_enforced(policy_file, tmp_path):
         assert inside["write_state"] == 0
     assert outside["inet"] == 0 and inside["inet"] == errno.EAFNOSUPPORT
     assert outside["wx"] == 0 and inside["wx"] == errno.EPERM           # MemoryDenyWriteExecute
-    assert outside["setpriority"] == 0 and inside["setpriority"] == errno.EPERM   # ~@resources
+    # ~@resources, but setpriority allowed again (the calibration worker's nice 10)
+    assert inside["setpriority"] == 0
+    assert outside["sched_setscheduler"] == 0 and inside["sched_setscheduler"] == errno.EPERM
     assert inside["chroot"] == errno.EPERM                               # ~@privileged
     # what daqd needs is left alone (AF_CAN fails the same way without the can module)
     assert inside["unix"] == 0 and inside["can"] == outside["can"]
@@ -401,3 +404,72 @@ def test_daqd_records_and_stops_cleanly_inside_the_sandbox(policy_file, tmp_path
         assert reader.get_summary() is not None
         raw = sum(1 for _ in reader.iter_messages(topics=["/lvdt/raw"]))
     assert raw >= 20, f"{raw} raw samples in about 2 s at 20 Hz"
+
+
+def _worker_of(pid: int) -> int | None:
+    """The calibration worker process daqd ``pid`` spawned, if it runs."""
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            kids = [int(x) for x in (task / "children").read_text().split()]
+        except OSError:
+            continue
+        for kid in kids:
+            try:
+                if b"spawn_main" in Path(f"/proc/{kid}/cmdline").read_bytes():
+                    return kid
+            except OSError:
+                pass
+    return None
+
+
+def test_the_calibration_worker_runs_at_nice_10_with_one_blas_thread_inside_the_sandbox(
+        policy_file, tmp_path):
+    # the unit's filter lets the worker lower its priority; its environment keeps
+    # OpenBLAS to the calling thread (the worker's main thread, while it selects poses)
+    from daq.control import request
+
+    short = Path(tempfile.mkdtemp(prefix="dq", dir="/tmp"))
+    run, state = short / "run", tmp_path / "state"
+    run.mkdir()
+    state.mkdir()
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text(f'[driver]\nname = "sim"\nspeed = 4.0\n[paths]\n'
+                   f'state_dir = "{state}"\nruntime_dir = "{run}"\n')
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG", "OPENBLAS_NUM_THREADS",
+                        "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    daqd = Path(sys.executable).with_name("daqd")
+    with open(tmp_path / "stderr", "wb") as err:
+        proc = subprocess.Popen(sandboxed(with_writable(policy_file, tmp_path, [state, run]),
+                                          str(daqd), "--config", str(cfg)),
+                                env=env, stdin=subprocess.DEVNULL,
+                                stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        sock = run / "daqd.sock"
+        deadline = time.monotonic() + 60
+        while not sock.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert sock.exists(), (tmp_path / "stderr").read_text()
+        request(sock, "recalibrate_start", duration_s=300.0)
+        while request(sock, "recalibrate_status")["state"] != "running":
+            assert time.monotonic() < deadline + 60, request(sock, "recalibrate_status")
+            time.sleep(0.1)
+        worker = _worker_of(proc.pid)
+        assert worker is not None
+        stat = Path(f"/proc/{worker}/stat").read_text().rsplit(")", 1)[1].split()
+        threads = re.search(r"^Threads:\s+(\d+)", Path(f"/proc/{worker}/status").read_text(),
+                            re.M)
+        environ = Path(f"/proc/{worker}/environ").read_bytes().split(b"\0")
+        daqd_stat = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        request(sock, "recalibrate_cancel")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 0, (tmp_path / "stderr").read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        shutil.rmtree(short, ignore_errors=True)
+    assert int(stat[16]) == 10 and int(daqd_stat[16]) == 0      # nice: worker 10, daqd 0
+    assert b"OPENBLAS_NUM_THREADS=1" in environ
+    assert threads is not None and int(threads.group(1)) == 1, "a BLAS thread pool"
+    assert "Traceback" not in (tmp_path / "stderr").read_text()
