@@ -17,6 +17,13 @@ a symbolic link, not a regular file, or a pointer that names anything but a vers
 file of this store is refused. A refusal names the file and never echoes what it
 holds (it may be a foreign file such as ``/etc/passwd``).
 
+Versions from before content hashes (no ``sha256`` key) are refused like edited ones,
+until :meth:`CalibrationStore.migrate_legacy` (``daqctl calib migrate``) has checked
+each one (it parses, it is a valid record of every model parameter, and the caller's
+check, e.g. the model's ranges, passes) and recorded the SHA-256 of its bytes in
+``legacy.sha256`` beside it (``sha256sum`` format): the versions themselves stay
+untouched, and an edit after the migration is refused as any other edit.
+
 Permissions. Files are created with the process umask (0640 under the unit's
 ``UMask=0027``: readable by the group ``daqd``). Written by root into the daemon's
 store (``sudo daqctl recalibrate``), a file gets the store directory's owner and
@@ -27,6 +34,7 @@ Layout (``DIR`` = the daemon's state directory)::
     DIR/calibrations/v0001.json     one version (spec section 4 JSON, plus provenance)
     DIR/calibrations/v0002.json
     DIR/calibrations/active         "v0002.json"
+    DIR/calibrations/legacy.sha256  "<sha256>  v0001.json" per migrated legacy version
 """
 
 from __future__ import annotations
@@ -44,12 +52,13 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import resources
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from .files import atomic_write, sha256_file
 from .model import GAINS, PARAMETER_NAMES, ShoulderModel
 
-__all__ = ["StoreError", "CalibrationRecord", "CalibrationStore", "ACTIVE_NAME",
+__all__ = ["StoreError", "CalibrationRecord", "CalibrationStore", "Migration", "ACTIVE_NAME",
+           "LEGACY_SUMS_NAME",
            "content_sha256", "parse_version", "row_ranges", "rows_from_ranges"]
 
 ACTIVE_NAME = "active"
@@ -58,6 +67,10 @@ _VERSION_RE = re.compile(r"^v(\d{4,})\.json$")
 #: beyond this is not ours and is not read into memory.
 MAX_VERSION_BYTES = 16 << 20
 MAX_POINTER_BYTES = 64
+#: The hashes of migrated legacy versions (see :meth:`CalibrationStore.migrate_legacy`).
+LEGACY_SUMS_NAME = "legacy.sha256"
+MAX_LEGACY_SUMS_BYTES = 1 << 20
+_SUM_LINE_RE = re.compile(r"^([0-9a-f]{64})  (v\d{4,}\.json)$")
 #: The built-in model's name as ``ShoulderModel.source`` gives it.
 _BUILTIN_MODEL = "reference-shoulder.toml"
 
@@ -312,6 +325,24 @@ def _named_numbers(obj: Any, where: str) -> dict[str, float]:
     return out
 
 
+def _checked_legacy(doc: dict[str, Any], p: Path, version: int) -> CalibrationRecord:
+    """A legacy version's record, checked as spec section 4 asks: a valid record, its
+    number that of its name, every model parameter in ``parameters``."""
+    try:
+        rec = CalibrationRecord.from_dict(doc, source=str(p))
+    except StoreError as exc:            # its message may quote the file: name the key only
+        key = re.search(r"(missing key \w+|key \w+)", str(exc))
+        raise StoreError(f"{p}: not a valid calibration record"
+                         + (f" ({key.group(1)})" if key else "")) from None
+    if rec.version != version:
+        raise StoreError(f"{p}: key version: file says {rec.version}, its name says {version}")
+    missing = [n for n in PARAMETER_NAMES if n not in rec.parameters]
+    if missing:
+        raise StoreError(f"{p}: key parameters: lacks {', '.join(missing)} (every model "
+                         "parameter must be there)")
+    return rec
+
+
 def _read_regular(path: Path, limit: int, what: str) -> bytes:
     """The bytes of ``path`` if it is a regular file of at most ``limit`` bytes, opened
     without following a symbolic link; the error names the file, never its content."""
@@ -378,6 +409,17 @@ def _data_files(paths: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]]
     return out
 
 
+@dataclass(frozen=True)
+class Migration:
+    """What :meth:`CalibrationStore.migrate_legacy` did with one legacy version file:
+    ``sha256`` of its bytes recorded, or ``error`` saying why it was refused."""
+
+    version: int
+    path: Path
+    sha256: str = ""
+    error: str = ""
+
+
 @dataclass
 class CalibrationStore:
     """The calibration versions under ``state_dir/calibrations``.
@@ -435,7 +477,9 @@ class CalibrationStore:
         except json.JSONDecodeError as exc:
             raise StoreError(f"{p}: not valid JSON (truncated or damaged; {exc.msg} at "
                              f"line {exc.lineno} column {exc.colno}): refused") from None
-        if not isinstance(doc, dict) or not isinstance(doc.get("sha256"), str):
+        if isinstance(doc, dict) and not isinstance(doc.get("sha256"), str):
+            return self._get_legacy(p, version, data, doc)
+        if not isinstance(doc, dict):
             raise StoreError(f"{p}: has no content hash (sha256): not a version this store "
                              "wrote, or edited: refused")
         try:
@@ -450,6 +494,109 @@ class CalibrationStore:
             raise StoreError(f"{p}: key version: file says {rec.version}, its name says "
                              f"{version}")
         return rec
+
+    def _get_legacy(self, p: Path, version: int, data: bytes, doc: dict[str, Any]
+                    ) -> CalibrationRecord:
+        """A version without its own hash: accepted only when its bytes match the hash
+        :meth:`migrate_legacy` recorded for it."""
+        recorded = self._legacy_sums().get(p.name)
+        if recorded is None:
+            raise StoreError(f"{p}: has no content hash (sha256): written before content "
+                             "hashes, or not by this store: refused (daqctl calib migrate "
+                             "checks such versions and records their hashes)")
+        if hashlib.sha256(data).hexdigest() != recorded:
+            raise StoreError(f"{p}: content does not match the sha256 recorded for it in "
+                             f"{LEGACY_SUMS_NAME} (edited or damaged since it was migrated): "
+                             "refused")
+        rec = _checked_legacy(doc, p, version)
+        return dataclasses.replace(rec, sha256=content_sha256(rec.body()))
+
+    def _legacy_sums(self) -> dict[str, str]:
+        """``legacy.sha256``: version file name -> SHA-256 of its bytes (empty if absent).
+
+        Raises
+        ------
+        StoreError
+            A line that is not ``<64 hex>  vNNNN.json`` (naming the line), or a file that
+            is a link or too large.
+        """
+        p = self.dir / LEGACY_SUMS_NAME
+        try:
+            data = _read_regular(p, MAX_LEGACY_SUMS_BYTES, "hash list")
+        except FileNotFoundError:
+            return {}
+        sums: dict[str, str] = {}
+        for n, line in enumerate(data.decode("ascii", "replace").splitlines(), 1):
+            m = _SUM_LINE_RE.match(line)
+            if not m:
+                raise StoreError(f"{p}: line {n}: expected '<sha256>  vNNNN.json' "
+                                 "(damaged?): refused")
+            sums[m.group(2)] = m.group(1)
+        return sums
+
+    def migrate_legacy(self, check: Callable[[CalibrationRecord], None] | None = None,
+                       dry_run: bool = False) -> list[Migration]:
+        """Check every version written before content hashes and record its hash.
+
+        A legacy version (no ``sha256`` key) is accepted when it is valid JSON, a valid
+        record whose ``version`` matches its name and whose ``parameters`` hold every
+        model parameter (spec section 4), and ``check(record)`` raises no ValueError
+        (e.g. :meth:`CalibrationRecord.to_model` with the daemon's model); then the
+        SHA-256 of its bytes goes into ``legacy.sha256`` (replaced atomically; with
+        ``dry_run`` nothing is written). A version already recorded is skipped; one
+        whose bytes no longer match its recorded hash is refused, never re-recorded.
+
+        Returns
+        -------
+        list of Migration
+            One per legacy version looked at, in version order.
+
+        Raises
+        ------
+        StoreError
+            The store or ``legacy.sha256`` cannot be read, or the latter not written.
+        """
+        sums = self._legacy_sums()
+        done: list[Migration] = []
+        for v in self.versions():
+            p = self.path(v)
+            try:
+                data = _read_regular(p, MAX_VERSION_BYTES, "calibration version")
+                doc = json.loads(data.decode("utf-8"))
+            except FileNotFoundError:
+                continue
+            except StoreError as exc:            # a link, not a regular file, too large
+                done.append(Migration(v, p, error=str(exc).removeprefix(f"{p}: ")))
+                continue
+            except ValueError:                   # not UTF-8 or not JSON
+                done.append(Migration(v, p, error="not valid JSON (truncated or damaged)"))
+                continue
+            if not isinstance(doc, dict) or isinstance(doc.get("sha256"), str):
+                continue                         # hashed by this store, or not a record
+            digest = hashlib.sha256(data).hexdigest()
+            if p.name in sums:
+                if sums[p.name] != digest:
+                    done.append(Migration(v, p, error=f"content does not match the sha256 "
+                                          f"recorded in {LEGACY_SUMS_NAME} (edited since it "
+                                          "was migrated): not recorded again"))
+                continue
+            try:
+                rec = _checked_legacy(doc, p, v)
+                if check is not None:
+                    check(rec)
+            except (StoreError, ValueError) as exc:
+                done.append(Migration(v, p, error=str(exc).removeprefix(f"{p}: ")))
+                continue
+            sums[p.name] = digest
+            done.append(Migration(v, p, sha256=digest))
+        if not dry_run and any(m.sha256 for m in done):
+            text = "".join(f"{h}  {name}\n" for name, h in sorted(sums.items()))
+            try:
+                atomic_write(self.dir / LEGACY_SUMS_NAME, text, owner_from_dir=True)
+            except OSError as exc:
+                raise StoreError(f"{self.dir / LEGACY_SUMS_NAME}: cannot write: "
+                                 f"{exc.strerror or exc}") from None
+        return done
 
     def active_version(self) -> int | None:
         """The version ``active`` points at, or None when there is no pointer.

@@ -219,3 +219,59 @@ def test_root_writes_a_version_the_daemon_user_can_read(model):
                          capture_output=True, text=True, timeout=60, cwd="/")
     shutil.rmtree(base)
     assert out.returncode == 0 and out.stdout.strip() == "1", out.stderr
+
+
+def _legacy(store, version, doc):
+    """A version as written before content hashes: no ``sha256`` key."""
+    doc = {k: v for k, v in doc.items() if k != "sha256"}
+    store.path(version).write_text(json.dumps(doc, indent=1))
+
+
+def test_calib_migrate_records_legacy_hashes_and_still_detects_edits(tmp_path, model, capsys):
+    """Versions from before content hashes are refused until ``calib migrate`` has checked
+    each (naming every file) and recorded its hash beside it; an edit after that is
+    refused, and a foreign or invalid file is never recorded nor quoted."""
+    from daq.cli import main as daqctl
+    store = CalibrationStore(tmp_path)
+    good = _write(store, model).to_dict()
+    _legacy(store, 1, good)                                    # active, as v1 was
+    no_gain = {n: v for n, v in good["parameters"].items() if n != "S1"}
+    _legacy(store, 2, {**good, "version": 2, "parameters": no_gain})        # S1 missing
+    _legacy(store, 3, {"version": SECRET, "parameters": SECRET})            # foreign
+    _write(store, model, d03=100.9, activate=False)                          # v4: hashed
+    v1 = store.path(1).read_bytes()
+    msg = _refused(lambda: store.get(1), store.path(1))
+    assert "has no content hash" in msg and "daqctl calib migrate" in msg
+    cmd = ["calib", "migrate", "--state-dir", str(tmp_path)]
+
+    assert daqctl(cmd + ["--dry-run"]) == 1
+    out = capsys.readouterr().out
+    assert f"{store.path(1)}: checked" in out and "would be recorded" in out
+    assert not (store.dir / "legacy.sha256").exists()
+
+    assert daqctl(cmd) == 1                                    # two refused: exit 1
+    cap = capsys.readouterr()
+    lines = dict(ln.split(": ", 1) for ln in cap.out.splitlines())
+    assert lines[str(store.path(1))].startswith("checked; sha256 ")
+    assert "key parameters: lacks S1" in lines[str(store.path(2))]
+    assert lines[str(store.path(3))].startswith("refused: not a valid calibration record")
+    assert str(store.path(4)) not in lines and SECRET not in cap.out + cap.err
+    assert "2 version(s) refused" in cap.err
+    assert store.path(1).read_bytes() == v1                    # the evidence untouched
+    r = subprocess.run(["sha256sum", "-c", "legacy.sha256"], cwd=store.dir,
+                       capture_output=True, text=True)         # an independent check
+    assert r.returncode == 0 and r.stdout == "v0001.json: OK\n", r.stdout + r.stderr
+    assert store.active().parameters == good["parameters"]     # the daemon can load it
+    assert daqctl(["calib", "show", "1", "--state-dir", str(tmp_path)]) == 0
+    capsys.readouterr()
+    with pytest.raises(StoreError):
+        store.get(2)
+
+    doc = json.loads(v1)
+    doc["parameters"]["d03"] = 1e6                             # edited after the migration
+    store.path(1).write_text(json.dumps(doc, indent=1))
+    assert "does not match the sha256 recorded" in _refused(lambda: store.get(1), store.path(1))
+    sums = (store.dir / "legacy.sha256").read_bytes()
+    assert daqctl(cmd) == 1
+    assert "not recorded again" in capsys.readouterr().out
+    assert (store.dir / "legacy.sha256").read_bytes() == sums

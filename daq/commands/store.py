@@ -1,11 +1,12 @@
-"""daqctl ``calib show|list|diff|activate|rollback|report|identifiability``: the store.
+"""daqctl ``calib show|list|diff|activate|rollback|migrate|report|identifiability``: the store.
 
 These read ``state_dir/calibrations`` (:mod:`calib.store`) without the daemon; a
 change of the active version (``activate``, ``rollback``) is sent to a running
 daemon as ``reload``, and what it answered is printed. A version is given as ``2``
 or ``v2``. ``diff`` compares two versions parameter by parameter against their
 combined 1-sigma; ``report`` draws a version's plots (:mod:`daq.report`, the
-``[report]`` extra). ``identifiability`` asks how well a session would determine a
+``[report]`` extra). ``migrate`` checks versions written before content hashes and
+records their hashes (:meth:`calib.store.CalibrationStore.migrate_legacy`). ``identifiability`` asks how well a session would determine a
 parameter set, from the starting point ``recalibrate`` would use.
 """
 
@@ -80,6 +81,23 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                                      "deleted, and a running daemon is told to reload.")
     _add_state_dir(rb)
     rb.set_defaults(func=cmd_rollback)
+
+    mg = csub.add_parser(
+        "migrate", help="check versions written before content hashes and record their hashes",
+        description="A version written before content hashes (no sha256 key) is refused "
+                    "until migrated: each one is checked (valid JSON, a valid record whose "
+                    "number matches its name, every model parameter a finite number, "
+                    "applicable to the model) and the SHA-256 of its bytes is recorded in "
+                    "calibrations/legacy.sha256. The version files are not changed; an edit "
+                    "after the migration is refused like any other. Every file looked at is "
+                    "named; exit status 1 when one was refused.")
+    mg.add_argument("--model", metavar="TOML",
+                    help="model file (default: [robot] model of --config, else the blueprint)")
+    mg.add_argument("--dry-run", action="store_true",
+                    help="check and say what would be recorded; write nothing")
+    _add_state_dir(mg)
+    mg.add_argument("--json", action="store_true", help="print JSON")
+    mg.set_defaults(func=cmd_migrate)
 
     rp = csub.add_parser(
         "report", help="plots and a summary of a version (needs the [report] extra)",
@@ -338,6 +356,47 @@ def cmd_rollback(args: argparse.Namespace) -> int:
     reloaded = _notify_daemon(args, store.state_dir, now.version)
     print(f"active calibration: v{now.version} (rolled back from v{was.version}, its "
           "parent; no version deleted)" + (f"; {reloaded}" if reloaded else ""))
+    return 0
+
+
+# -- calib migrate -------------------------------------------------------------------
+
+def cmd_migrate(args: argparse.Namespace) -> int:
+    """Check the legacy versions (no content hash) and record their hashes; exit 1 when
+    one was refused (it stays refused)."""
+    from calib.store import LEGACY_SUMS_NAME
+    from .calibration import _base_model
+    store = _existing_store(args)
+    model = _base_model(args)
+
+    def within_model(rec: "CalibrationRecord") -> None:
+        rec.to_model(model)                  # ModelError (a ValueError) names the value
+
+    done = _store_call(store.migrate_legacy, within_model, args.dry_run)
+    refused = [m for m in done if m.error]
+    if args.json:
+        print(json.dumps({"dry_run": args.dry_run, "sums": str(store.dir / LEGACY_SUMS_NAME),
+                          "versions": [{"version": m.version, "file": str(m.path),
+                                        "sha256": m.sha256 or None, "error": m.error or None}
+                                       for m in done]}, indent=2))
+    elif not done:
+        print(f"{store.dir}: every version has its content hash; nothing to migrate")
+    for m in [] if args.json else done:
+        if m.error:
+            print(f"{m.path}: refused: {m.error}")
+        else:
+            print(f"{m.path}: checked; sha256 {m.sha256[:12]}... "
+                  + ("would be recorded" if args.dry_run else
+                     f"recorded in {store.dir / LEGACY_SUMS_NAME}"))
+    if not args.dry_run and any(m.sha256 for m in done):
+        active = _store_call(store.active_version)
+        if active is not None and any(m.version == active and m.sha256 for m in done):
+            reloaded = _notify_daemon(args, store.state_dir, active)
+            if reloaded and not args.json:
+                print(reloaded)
+    if refused:
+        raise CliError(f"{len(refused)} version(s) refused, not recorded: they stay refused "
+                       "(daqctl calib activate another version, or recalibrate)")
     return 0
 
 
