@@ -413,7 +413,6 @@ class _Reader:
             out.statistics = None
             return False
         out.finished = True
-        self._check_data_section(summary_start)
         try:
             opcode, body, _ = self.record_at(len(MCAP_MAGIC))
             if opcode == Opcode.HEADER:
@@ -434,6 +433,8 @@ class _Reader:
             except Exception as exc:  # noqa: BLE001 - damage: report it, read the rest
                 out.damage.append(Damage(out.path, offset, length, what, error_line(exc),
                                          messages=0))
+        if not out.damage:                   # else the damage found explains a mismatch
+            self._check_data_section(summary_start)
         return True
 
     def _check_data_section(self, summary_start: int) -> None:

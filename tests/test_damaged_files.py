@@ -118,6 +118,7 @@ def test_a_damaged_chunk_is_named_with_offset_time_range_and_messages_lost(tmp_p
     assert (d.offset, d.length, d.start_ns, d.end_ns) == (
         ci.chunk_start_offset, ci.chunk_length, ci.message_start_time, ci.message_end_time)
     assert d.messages == total - len(c.messages) > 0              # counted, not guessed
+    assert not c.warnings            # the chunk explains the data CRC: no "no message lost"
     with pytest.raises(RawFileError) as exc:
         read_raw(p)
     assert str(exc.value).startswith(f"{p}: damaged chunk at byte {ci.chunk_start_offset} ")
@@ -279,3 +280,23 @@ def test_damage_outside_the_chunks_is_caught_by_the_data_section_crc(tmp_path, f
     code, doc, out = _recover(tmp_path, flipped, capsys)
     assert code == 0 and not doc["data_lost"] and is_complete(out)
     assert _same(read_raw(out), good)
+
+
+def test_recover_in_place_updates_the_sessions_index_and_keeps_small_chunks(tmp_path, capsys):
+    """After ``sessions recover FILE`` of a finished session's damaged file, ``sessions
+    list`` counts the samples the file still holds (status recovered), and the result
+    keeps chunks like the original's, so later damage again loses one chunk only."""
+    sessions = tmp_path / "state" / "sessions"
+    path = _record(sessions).current_file
+    chunks_before = read_mcap_file(path).chunks
+    p, ci, _ = _chunk_flip(tmp_path, path.read_bytes())
+    path.write_bytes(p.read_bytes())
+    assert daqctl(["sessions", "recover", str(path), "--json"]) == 3
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["session"] == list_sessions(sessions)[0].id
+    kept = len(read_raw(path))
+    assert 0 < kept < N
+    assert daqctl(["sessions", "list", "--json", "--state-dir", str(tmp_path / "state")]) == 0
+    [s] = json.loads(capsys.readouterr().out)
+    assert (s["samples"], s["status"]) == (kept, "recovered")
+    assert read_mcap_file(path).chunks >= (chunks_before - 1) // 2

@@ -312,7 +312,8 @@ EXIT_DATA_LOST = 3
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    from ..session import SessionError, StateLock, list_sessions, recover_file
+    from ..session import (SessionError, StateLock, list_sessions, recover_file,
+                           reindex_recovered)
 
     src = Path(args.file).resolve()
     try:
@@ -322,6 +323,8 @@ def cmd_recover(args: argparse.Namespace) -> int:
                     raise CliError(f"{args.file} belongs to session {s.id}, which daqd is "
                                    "recording now; stop it first, or recover a copy with --out")
         r = recover_file(args.file, args.out)
+        session = (reindex_recovered(src.parent, src.name)
+                   if args.out is None and not r.already_complete else None)
     except SessionError as exc:
         raise CliError(str(exc)) from None
     except OSError as exc:
@@ -331,12 +334,16 @@ def cmd_recover(args: argparse.Namespace) -> int:
                           "messages": r.messages, "raw_samples": r.raw_samples,
                           "already_complete": r.already_complete, "stopped": r.stopped,
                           "data_lost": r.data_lost,
-                          "damage": [str(x) for x in r.damage]}))
+                          "damage": [str(x) for x in r.damage],
+                          "session": session.id if session is not None else None}))
     elif r.already_complete:
         print(f"{args.file} is complete and intact; nothing to recover")
     else:
         print(f"recovered {r.raw_samples} samples ({r.messages} messages) into {r.path}"
               + (f"; damaged original kept as {r.backup}" if r.backup else ""))
+        if session is not None:
+            print(f"session {session.id} ({session.name}): index updated, {session.samples} "
+                  "samples, status recovered")
         if r.stopped:
             print(f"  ({'data lost' if r.data_lost else 'no message lost'}: {r.stopped})",
                   file=sys.stderr)

@@ -18,10 +18,11 @@ from ..mcapfile import is_complete
 from .index import (SessionError, SessionInfo, check_name, find_session, list_sessions,
                     load_info, new_session_id, write_info)
 from .lock import StateLock
-from .recover import RecoverResult, recover_file, recover_leftovers
+from .recover import RecoverResult, recover_file, recover_leftovers, reindex_recovered
 from .writer import PROFILE, SessionContext, SessionWriter, SplitPolicy
 
 __all__ = ["SessionError", "SessionInfo", "StateLock", "SplitPolicy", "SessionContext",
            "SessionWriter", "RecoverResult", "check_name", "new_session_id", "list_sessions",
            "load_info", "find_session", "write_info", "recover_file", "recover_leftovers",
+           "reindex_recovered",
            "is_complete", "PROFILE"]

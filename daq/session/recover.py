@@ -22,7 +22,7 @@ from ..mcapfile import Damage, McapContents, McapFileError, read_mcap_file
 from ..schemas import PROFILE, RAW_TOPIC
 from .index import SessionError, SessionInfo, list_sessions, write_info
 
-__all__ = ["RecoverResult", "recover_file", "recover_leftovers"]
+__all__ = ["RecoverResult", "recover_file", "recover_leftovers", "reindex_recovered"]
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +94,10 @@ def recover_file(path: str | os.PathLike[str], out: str | os.PathLike[str] | Non
                          damage=tuple(c.damage))
 
 
+#: Bounds of a recovered file's chunk size (uncompressed bytes).
+_MIN_CHUNK, _MAX_CHUNK = 4096, 1 << 20
+
+
 def _free_name(path: Path) -> Path:
     """``path``, or ``path.1``, ``path.2``... whichever does not exist yet."""
     k, candidate = 0, path
@@ -111,7 +115,11 @@ def _rewrite(c: McapContents, f: BinaryIO, source: str, stopped: str) -> int:
         kinds |= IndexType.ATTACHMENT
     if c.messages:
         kinds |= IndexType.CHUNK | IndexType.MESSAGE
-    w = Writer(f, compression=CompressionType.ZSTD, index_types=kinds, enable_data_crcs=True,
+    # chunks as large as the original's (uncompressed): damage to the result later loses
+    # as little as damage to the original would have, not the whole file in one chunk
+    chunk = c.chunk_raw_bytes // c.chunks if c.chunks else _MAX_CHUNK
+    w = Writer(f, chunk_size=min(max(chunk, _MIN_CHUNK), _MAX_CHUNK),
+               compression=CompressionType.ZSTD, index_types=kinds, enable_data_crcs=True,
                repeat_schemas=bool(c.schemas), repeat_channels=bool(c.channels))
     w.start(profile=PROFILE, library=f"daqd-recover/{__version__}")
     schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data)
@@ -158,20 +166,40 @@ def recover_leftovers(sessions_dir: Path) -> list[tuple[SessionInfo, list[Recove
 def _recover_session(sessions_dir: Path, info: SessionInfo
                  ) -> tuple[SessionInfo, list[RecoverResult]]:
     """Recover the parts of one session left open and update its index."""
-    results: list[RecoverResult] = []
-    samples, t0, t1 = 0, None, None
-    for name in info.files:
-        p = sessions_dir / name
-        if not p.exists():
+    results = [recover_file(sessions_dir / name) for name in info.files
+               if (sessions_dir / name).exists()]
+    _write_recovered(sessions_dir, info, [(r.raw_samples, r.start_ns, r.end_ns)
+                                          for r in results])
+    return info, results
+
+
+def reindex_recovered(sessions_dir: Path, file_name: str) -> SessionInfo | None:
+    """After ``sessions recover`` rewrote ``file_name`` in place: the session it belongs to
+    (unless still ``recording`` or ``paused``: the daemon's start recovers those) gets its
+    samples and times recounted from its files and the status ``recovered``, so that
+    ``sessions list`` never counts samples the damage took. None: no such session."""
+    for info in list_sessions(sessions_dir):
+        if file_name not in info.files or info.status in ("recording", "paused"):
             continue
-        r = recover_file(p)
-        results.append(r)
-        samples += r.raw_samples
-        if r.start_ns is not None:
-            t0 = r.start_ns if t0 is None else min(t0, r.start_ns)
-        if r.end_ns is not None:
-            t1 = r.end_ns if t1 is None else max(t1, r.end_ns)
-    info.status, info.samples, info.start_ns, info.end_ns = "recovered", samples, t0, t1
+        spans = []
+        for name in info.files:
+            try:
+                spans.append(_raw_span(read_mcap_file(sessions_dir / name,
+                                                      channels_of={RAW_TOPIC})))
+            except McapFileError:                # a part gone or unreadable: no samples
+                continue
+        _write_recovered(sessions_dir, info, spans)
+        return info
+    return None
+
+
+def _write_recovered(sessions_dir: Path, info: SessionInfo,
+                     spans: list[tuple[int, int | None, int | None]]) -> None:
+    """``info`` marked ``recovered`` with the totals of its parts' (samples, first, last
+    log time), its missing parts dropped, written."""
+    starts = [a for _, a, _ in spans if a is not None]
+    ends = [b for _, _, b in spans if b is not None]
+    info.status, info.samples = "recovered", sum(n for n, _, _ in spans)
+    info.start_ns, info.end_ns = min(starts, default=None), max(ends, default=None)
     info.files = [f for f in info.files if (sessions_dir / f).exists()]
     write_info(sessions_dir, info)
-    return info, results
