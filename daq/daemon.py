@@ -237,9 +237,11 @@ class Daemon:
             raise StartupError(f"{exc.filename or paths.sessions_dir}: "
                                f"{exc.strerror or exc}") from exc
         for info, results in leftovers:
+            lost = "; ".join(r.stopped for r in results if r.data_lost)
             log.warning("recovered session %s left open by an earlier run: %d samples kept "
-                        "(damaged originals kept as %s)", info.id, info.samples,
-                        ", ".join(str(r.backup) for r in results if r.backup) or "-")
+                        "(damaged originals kept as %s)%s", info.id, info.samples,
+                        ", ".join(str(r.backup) for r in results if r.backup) or "-",
+                        f"; data lost: {lost}" if lost else "")
         try:
             self.calibration = load_active_calibration(paths.state_dir, self.base_model)
         except CALIBRATION_ERRORS as exc:     # never stop acquiring over a calibration

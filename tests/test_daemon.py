@@ -275,6 +275,8 @@ def test_kill9_loses_at_most_a_second_and_start_recovers(daqd, tmp_path):
     daqd.start()
     s = load_info(daqd.sessions / f"{info['id']}.json")
     assert s.status == "recovered" and s.samples == len(raw)
+    [said] = [ln for ln in daqd.log.read_text().splitlines() if "recovered session" in ln]
+    assert ("data lost: " in said) == json.loads(r.stdout)["data_lost"], said   # the journal
     assert is_complete(path)
     assert path.with_name(path.name + ".damaged").is_file()
     assert [m["seq"] for _, m in messages(path)["/lvdt/raw"]] == list(seq)
