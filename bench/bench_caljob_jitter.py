@@ -1,0 +1,282 @@
+"""Acquisition jitter while a live recalibration's worker fits, before and after a change.
+
+Run ``.venv/bin/python bench/bench_caljob_jitter.py`` (about 6 minutes) or ``--quick``;
+``--before REV`` (default ``f79bd64``, main before the worker took one BLAS thread and
+the unit allowed setpriority) and ``--after REV`` (default ``HEAD``) are run from
+``git archive``; ``--rounds N`` (3) alternates the two, so that other load on this shared machine falls
+on both alike; ``--write-docs`` replaces the "## Calibration worker and acquisition
+jitter" section of docs/benchmarks.md.
+
+Each run is a real ``daqd`` on the sim driver in real time (20 Hz), inside the seccomp
+filter ``daqd.service`` asks for (built from that revision's own unit by
+``tests/test_systemd_sandbox.py``, as systemd 252 builds it; without seccomp, plain),
+recording one session: a quiet window, then a ``recalibrate --live`` job fitting
+offsets and geometry that ends at its duration with a decision of seconds. From the
+session (read through :mod:`daq.mcapfile`, CRCs checked) and its
+``/calibration/progress`` records, three windows by log time:
+
+- ``no job``: the quiet recording before the job started;
+- ``job, selecting``: the job running (worker start-up and pose selection);
+- ``job, fitting``: from the first ``deciding`` record to the decision (the fit).
+
+In each, the arrival intervals of ``/lvdt/raw`` (the ``arrival`` stamp: when the
+acquisition loop read the sample; log times come from the board's clock, so the
+recording itself is unaffected) as ``|interval - 50 ms|`` p50/p99/max, and samples
+missing (seq). The worker's niceness and thread count are read from ``/proc`` while it
+selects poses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from daq.control import request  # noqa: E402
+from daq.mcapfile import read_mcap_file  # noqa: E402
+from report import machine, write_section  # noqa: E402
+
+TITLE = "## Calibration worker and acquisition jitter"
+FINAL = ("accepted", "refused", "cancelled", "failed")
+PERIOD_NS = 50_000_000
+
+
+def export(rev: str, into: Path) -> Path:
+    """The tree of ``rev`` (``git archive``) in ``into``."""
+    into.mkdir(parents=True)
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev], check=True,
+                             capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return into
+
+
+def sandbox(tree: Path, work: Path) -> list[str]:
+    """The launcher argv that puts a program under ``tree``'s daqd.service filter, or []
+    where seccomp is not available."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    try:
+        import test_systemd_sandbox as sb
+    except ImportError:
+        return []
+    sb.UNIT = tree / "systemd" / "daqd.service"
+    try:
+        policy = sb.policy_from_unit()
+    except Exception:  # noqa: BLE001 - no systemd-analyze: run without the filter
+        return []
+    path = work / f"policy-{tree.name}.json"
+    path.write_text(json.dumps(policy))
+    argv = [sys.executable, sb.__file__, str(path)]
+    trial = subprocess.run([*argv, sys.executable, "-c", "pass"], capture_output=True)
+    return argv if trial.returncode == 0 else []
+
+
+def proc_fields(pid: int) -> list[str]:
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+
+
+def worker_of(pid: int) -> int | None:
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            kids = [int(x) for x in (task / "children").read_text().split()]
+        except OSError:
+            continue
+        for kid in kids:
+            try:
+                if b"spawn_main" in Path(f"/proc/{kid}/cmdline").read_bytes():
+                    return kid
+            except OSError:
+                pass
+    return None
+
+
+def one_run(tree: Path, launcher: list[str], work: Path, quiet_s: float,
+            job_s: float) -> dict:
+    """One daqd of ``tree``: quiet window, then a job; the session's windows."""
+    run_dir = Path(tempfile.mkdtemp(prefix="dqj", dir="/tmp"))
+    state = work / f"state-{tree.name}-{time.monotonic_ns()}"
+    state.mkdir()
+    (run_dir / "run").mkdir()
+    cfg = state / "daqd.toml"
+    cfg.write_text('[driver]\nname = "sim"\nseed = 11\n[driver.truth]\nd03 = 100.7\n'
+                   f'S3 = 3.731\n[paths]\nstate_dir = "{state}"\n'
+                   f'runtime_dir = "{run_dir / "run"}"\n', encoding="utf-8")
+    sock = run_dir / "run" / "daqd.sock"
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG", "OPENBLAS_NUM_THREADS",
+                        "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    env["PYTHONPATH"] = str(tree)
+    with open(state / "daqd.log", "ab") as log:
+        proc = subprocess.Popen([*launcher, sys.executable, "-m", "daq.daemon", "--config",
+                                 str(cfg)], stdout=log, stderr=log, env=env, cwd=tree)
+    worker: dict = {}
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if request(sock, "status", timeout=2)["samples"] > 0:
+                    break
+            except Exception:  # noqa: BLE001 - not up yet
+                assert time.monotonic() < deadline and proc.poll() is None, \
+                    (state / "daqd.log").read_text()
+                time.sleep(0.1)
+        info = request(sock, "record_start", name="jitter")
+        time.sleep(quiet_s)
+        request(sock, "recalibrate_start", params="offsets,geometry", duration_s=job_s,
+                target_sigma_mm=0.001, replaced=3, gains={"S3": 3.731})
+        while True:
+            st = request(sock, "recalibrate_status")
+            if st["state"] == "running" and not worker:
+                kid = worker_of(proc.pid)
+                if kid is not None:
+                    status = Path(f"/proc/{kid}/status").read_text()
+                    worker = {"nice": int(proc_fields(kid)[16]),
+                              "threads": int(re.search(r"^Threads:\s+(\d+)", status,
+                                                       re.M).group(1))}
+            if st["state"] in FINAL:
+                break
+            time.sleep(0.5)
+        time.sleep(1.0)
+        request(sock, "record_stop")
+        drops = request(sock, "status")["drops"]
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    windows = session_windows([Path(f) for f in info["files"]])
+    return {"windows": windows, "worker": worker, "drops": drops, "job": st["state"],
+            "kept": st["kept_poses"], "sandboxed": bool(launcher)}
+
+
+def session_windows(files: list[Path]) -> dict:
+    """Arrival intervals (ns, each with the log time of its second sample) and seq
+    steps per window."""
+    arrival, log_t, seq, progress = [], [], [], []
+    for f in files:
+        c = read_mcap_file(f, channels_of={"/lvdt/raw", "/calibration/progress"})
+        assert not c.data_lost, f"{f}: {c.damage}"
+        raw = c.channel_ids("/lvdt/raw")
+        for m in c.messages:
+            d = json.loads(m.data)
+            if m.channel_id in raw:
+                arrival.append(d["arrival"]["sec"] * 1_000_000_000 + d["arrival"]["nsec"])
+                log_t.append(m.log_time)
+                seq.append(d["seq"])
+            else:
+                progress.append((m.log_time, d["state"]))
+    order = np.argsort(log_t)
+    a, t, s = (np.array(x, dtype=np.int64)[order] for x in (arrival, log_t, seq))
+    progress.sort()
+    job_start = progress[0][0]
+    deciding = next(lt for lt, state in progress if state == "deciding")
+    decided = next(lt for lt, state in progress if state in FINAL)
+    spans = {"no job": (t[0], job_start),
+             "job, selecting": (job_start, deciding), "job, fitting": (deciding, decided)}
+    out = {}
+    for name, (lo, hi) in spans.items():
+        k = np.nonzero((t[1:] > lo) & (t[1:] <= hi))[0]
+        out[name] = {"intervals": (np.diff(a)[k]).tolist(),
+                     "missing": int(np.sum((np.diff(s)[k] % 65536) - 1)),
+                     "seconds": (hi - lo) / 1e9}
+    return out
+
+
+def summary(runs: list[dict]) -> dict:
+    """Per window: all rounds' intervals pooled."""
+    out = {}
+    for name in runs[0]["windows"]:
+        iv = np.concatenate([np.array(r["windows"][name]["intervals"]) for r in runs])
+        dev = np.abs(iv - PERIOD_NS) / 1e6
+        out[name] = {"n": int(len(iv)), "p50": float(np.percentile(dev, 50)),
+                     "p99": float(np.percentile(dev, 99)), "max": float(dev.max()),
+                     "missing": sum(r["windows"][name]["missing"] for r in runs),
+                     "seconds": sum(r["windows"][name]["seconds"] for r in runs)}
+    return out
+
+
+def render(args: argparse.Namespace, results: dict[str, list[dict]]) -> str:
+    before, after = summary(results["before"]), summary(results["after"])
+    wb, wa = results["before"][0]["worker"], results["after"][0]["worker"]
+    sand = all(r["sandboxed"] for rs in results.values() for r in rs)
+    rows = []
+    for label, s in (("before", before), ("after", after)):
+        for name, w in s.items():
+            rows.append(f"| {label} | {name} | {w['seconds']:.0f} s | {w['n']} | "
+                        f"{w['p50']:.2f} / {w['p99']:.2f} / {w['max']:.2f} | {w['missing']} |")
+    ratio = {lab: s["job, fitting"]["p99"] / s["no job"]["p99"]
+             for lab, s in (("before", before), ("after", after))}
+    drops = [r["drops"] for rs in results.values() for r in rs]
+    return f"""{TITLE}
+
+`bench/bench_caljob_jitter.py{' --quick' if args.quick else ''} --rounds {args.rounds}`,
+{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {machine()}; the machine shared
+with other work (load average {os.getloadavg()[0]:.1f} at the end). Both revisions in one run,
+alternating, {args.rounds} daqd runs each, every one
+{'inside the seccomp filter of its own `daqd.service` (as systemd 252 builds it)' if sand else 'without the seccomp filter (not available here)'}:
+`before` is `{args.before}` (the worker's OpenBLAS with a thread per core, and the unit
+refusing its `setpriority`), `after` `{args.after}` (one BLAS/OpenMP thread, nice 10
+allowed). Each run: a real daqd on the sim driver at 20 Hz, a {args.quiet:g} s quiet
+recording, then a `recalibrate --live` job fitting offsets and geometry for
+{args.job:g} s (a decision of seconds on about {results['after'][0]['kept']} kept poses).
+The windows are by log time in the recording: `no job` the quiet recording before the
+job, `job, selecting` the worker starting and selecting poses, `job, fitting`
+the final fit. Arrival interval minus 50 ms (what the acquisition loop saw; log times
+come from the board's clock), pooled over the runs:
+
+| revision | window | span | intervals | \\|interval - 50 ms\\| p50 / p99 / max (ms) | missing |
+|---|---|---|---|---|---|
+{chr(10).join(rows)}
+
+p99 during the fit over p99 without a job: before {ratio['before']:.2f}, after
+{ratio['after']:.2f}; after over before during the fit:
+{after['job, fitting']['p99'] / before['job, fitting']['p99']:.2f} (p99), the fit itself
+{after['job, fitting']['seconds'] / before['job, fitting']['seconds']:.2f} times as long.
+The worker while it selects poses (from `/proc`): before nice {wb.get('nice')},
+{wb.get('threads')} threads; after nice {wa.get('nice')}, {wa.get('threads')} thread(s).
+The daemon's drop counters after each run: {json.dumps(drops)}.
+"""
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--before", default="f79bd64")
+    ap.add_argument("--after", default="HEAD")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--write-docs", action="store_true")
+    args = ap.parse_args()
+    args.quiet, args.job = (15.0, 20.0) if args.quick else (30.0, 70.0)
+    results: dict[str, list[dict]] = {"before": [], "after": []}
+    with tempfile.TemporaryDirectory() as d:
+        work = Path(d)
+        trees = {"before": export(args.before, work / "before"),
+                 "after": export(args.after, work / "after")}
+        launchers = {k: sandbox(t, work) for k, t in trees.items()}
+        for i in range(args.rounds):
+            for label in (("before", "after") if i % 2 == 0 else ("after", "before")):
+                r = one_run(trees[label], launchers[label], work, args.quiet, args.job)
+                print(label, json.dumps({k: v for k, v in r.items() if k != "windows"}),
+                      {n: summary([r])[n] for n in r["windows"]}, flush=True)
+                results[label].append(r)
+    text = render(args, results)
+    print(text)
+    if args.write_docs:
+        write_section(TITLE, text)
+
+
+if __name__ == "__main__":
+    main()
