@@ -16,8 +16,10 @@ session (read through :mod:`daq.mcapfile`, CRCs checked) and its
 ``/calibration/progress`` records, three windows by log time:
 
 - ``no job``: the quiet recording before the job started;
-- ``job, selecting``: the job running (worker start-up and pose selection);
-- ``job, fitting``: from the first ``deciding`` record to the decision (the fit).
+- ``job, selecting``: the job's progress records say ``running`` (pose selection);
+- ``job, fitting``: they say ``deciding`` (a fit of the decision runs; with a target
+  of 0.001 mm an accepted fit is followed by more motion and another fit, so a run
+  has several).
 
 In each, the arrival intervals of ``/lvdt/raw`` (the ``arrival`` stamp: when the
 acquisition loop read the sample; log times come from the board's clock, so the
@@ -182,16 +184,21 @@ def session_windows(files: list[Path]) -> dict:
     a, t, s = (np.array(x, dtype=np.int64)[order] for x in (arrival, log_t, seq))
     progress.sort()
     job_start = progress[0][0]
-    deciding = next(lt for lt, state in progress if state == "deciding")
-    decided = next(lt for lt, state in progress if state in FINAL)
-    spans = {"no job": (t[0], job_start),
-             "job, selecting": (job_start, deciding), "job, fitting": (deciding, decided)}
+    # each progress record (every 0.5 s) says what the worker is doing until the next
+    when = np.array([lt for lt, _ in progress], dtype=np.int64)
+    what = [state for _, state in progress]
+    label = np.full(len(t), "", dtype=object)
+    label[t < job_start] = "no job"
+    k = np.searchsorted(when, t, side="right") - 1
+    inside = (k >= 0) & (k < len(when) - 1)
+    for i in np.flatnonzero(inside):
+        label[i] = {"running": "job, selecting", "deciding": "job, fitting"}.get(what[k[i]], "")
     out = {}
-    for name, (lo, hi) in spans.items():
-        k = np.nonzero((t[1:] > lo) & (t[1:] <= hi))[0]
-        out[name] = {"intervals": (np.diff(a)[k]).tolist(),
-                     "missing": int(np.sum((np.diff(s)[k] % 65536) - 1)),
-                     "seconds": (hi - lo) / 1e9}
+    for name in ("no job", "job, selecting", "job, fitting"):
+        sel = np.flatnonzero(label[1:] == name)          # intervals ending in the window
+        out[name] = {"intervals": (np.diff(a)[sel]).tolist(),
+                     "missing": int(np.sum((np.diff(s)[sel] % 65536) - 1)),
+                     "seconds": len(sel) * PERIOD_NS / 1e9}
     return out
 
 
@@ -231,10 +238,10 @@ alternating, {args.rounds} daqd runs each, every one
 refusing its `setpriority`), `after` `{args.after}` (one BLAS/OpenMP thread, nice 10
 allowed). Each run: a real daqd on the sim driver at 20 Hz, a {args.quiet:g} s quiet
 recording, then a `recalibrate --live` job fitting offsets and geometry for
-{args.job:g} s (a decision of seconds on about {results['after'][0]['kept']} kept poses).
+at most {args.job:g} s (target 0.001 mm: it ends at its duration, or at a refusal).
 The windows are by log time in the recording: `no job` the quiet recording before the
-job, `job, selecting` the worker starting and selecting poses, `job, fitting`
-the final fit. Arrival interval minus 50 ms (what the acquisition loop saw; log times
+job; then by the job's progress records (every 0.5 s): `job, selecting` while they say
+`running`, `job, fitting` while they say `deciding` (the fits of its decisions). Arrival interval minus 50 ms (what the acquisition loop saw; log times
 come from the board's clock), pooled over the runs:
 
 | revision | window | span | intervals | \\|interval - 50 ms\\| p50 / p99 / max (ms) | missing |
@@ -243,8 +250,9 @@ come from the board's clock), pooled over the runs:
 
 p99 during the fit over p99 without a job: before {ratio['before']:.2f}, after
 {ratio['after']:.2f}; after over before during the fit:
-{after['job, fitting']['p99'] / before['job, fitting']['p99']:.2f} (p99), the fit itself
-{after['job, fitting']['seconds'] / before['job, fitting']['seconds']:.2f} times as long.
+{after['job, fitting']['p99'] / before['job, fitting']['p99']:.2f} (p99). Jobs ended:
+before {', '.join(r['job'] + f" ({r['kept']} poses kept)" for r in results['before'])};
+after {', '.join(r['job'] + f" ({r['kept']} poses kept)" for r in results['after'])}.
 The worker while it selects poses (from `/proc`): before nice {wb.get('nice')},
 {wb.get('threads')} threads; after nice {wa.get('nice')}, {wa.get('threads')} thread(s).
 The daemon's drop counters after each run: {json.dumps(drops)}.
