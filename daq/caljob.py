@@ -189,6 +189,9 @@ class _Job(Listener):
         self.done = threading.Event()
         self._next_index = 0
         self._first_seq: int | None = None
+        # per forwarded sample, in order: capture index, monotonic instant and seq (to
+        # find the samples the fit used in the capture session afterwards)
+        self._sent: list[np.ndarray] = []
         self._thread = threading.Thread(target=self._run, name=f"calibration-job", daemon=True)
 
     # -- the loop's side ------------------------------------------------------------------
@@ -345,7 +348,7 @@ class _Job(Listener):
         n = len(items)
         counts = np.empty((n, 4), dtype=np.int64)
         status = np.empty(n, dtype=np.int64)
-        index = np.empty(n, dtype=np.int64)
+        sent = np.empty((n, 3), dtype=np.int64)        # index, t_mono_ns, seq
         k = self._next_index
         for i, it in enumerate(items):
             s = it.sample
@@ -355,10 +358,11 @@ class _Job(Listener):
                 k += s.gap
             counts[i] = s.counts
             status[i] = s.status
-            index[i] = k
+            sent[i] = (k, s.t_mono_ns, s.seq)
             k += 1
         self._next_index = k
-        return counts, status, index
+        self._sent.append(sent)
+        return counts, status, sent[:, 0].copy()
 
     def _record(self, state: str, message: str) -> dict[str, Any]:
         """A progress record of the daemon's own (starting, or an end the worker did not
@@ -416,23 +420,32 @@ class _Job(Listener):
         if active != start.version:
             raise _Ended("refused", f"the active calibration changed during the job "
                                     f"({start.label} -> v{active}); no version written")
-        kept = decision["kept_index"]
+        source = self._capture_rows(decision)
+        kept = source.rows
+        used = kept[np.asarray(decision["used"], dtype=np.int64)]
         fit = dict(decision["fit"])
-        fit["indices"] = ("samples of the capture session counted from the job's first "
-                          "(seq first_seq), gaps included")
+        for key in ("pose_indices", "excluded_indices"):
+            if fit.get(key) is not None:
+                fit[key] = kept[np.asarray(fit[key], dtype=np.int64)].tolist()
+        fit["indices"] = ("rows of the capture session's /lvdt/raw (0-based, in log-time "
+                          "order, as 'recalibrate --from SESSION' numbers them)")
         fit["capture"] = {"job": self.id, "session": self.session,
                           "first_seq": self._first_seq, "kept_poses": len(kept),
-                          "seconds": round(float(decision["elapsed_s"]), 2)}
+                          "seconds": round(float(decision["elapsed_s"]), 2),
+                          "log_time_ns": [int(source.log_ns[used].min()),
+                                          int(source.log_ns[used].max())]}
         if start.version is not None:
             fit["started_from_version"] = start.version
         notes = [f"live recalibration job {self.id} ({self._describe()}): "
-                 f"{len(kept)} poses kept of {decision['progress']['usable_poses']} usable; "
-                 "the capture was still recording: its files are named, not hashed"]
+                 f"{len(kept)} poses kept of {decision['progress']['usable_poses']} usable, "
+                 f"{len(used)} used by the fit; the capture's part(s) holding them were "
+                 "finished before this version was written and are hashed in data_files"]
         notes += list(decision["notes"])
         kwargs: dict[str, Any] = dict(
             parameters=decision["parameters"], std=decision["std"],
             identified=decision["identified"], fit=fit, model_source=self.owner.model_source,
-            data_source=self._data_source(), notes=notes,
+            data_source=",".join(str(f) for f in source.files), data_files=source.files,
+            samples_used=used.tolist(), t0_ns=source.start_ns, notes=notes,
             covariance=np.asarray(decision["covariance"]), bench_gains=list(self.req.gains),
             session_id=self.session, replaced_lvdt=self.req.replaced,
             forced_gates=decision["forced"])
@@ -442,14 +455,62 @@ class _Job(Listener):
             raise _Ended("failed", f"cannot write the version: {exc}") from None
         return rec.to_dict()
 
-    def _data_source(self) -> str:
+    def _capture_rows(self, decision: dict[str, Any]) -> "_CaptureRows":
+        """Where the kept poses are in the capture session, checked sample by sample.
+
+        The open part is finished first (the session goes on in a new part), so the
+        samples are in complete files whose SHA-256 the version records and no later
+        write changes. Those files are read back through the product's read path
+        (:func:`daq.rawfile.read_parts`, CRCs checked); each kept pose is found by its
+        log time (the session's log time is the sample's monotonic instant plus one
+        offset per session) and must have the seq and counts the worker fitted.
+        """
+        from .rawfile import RawFileError, read_parts
         from .session import SessionError, find_session
-        sessions = self.owner.recorder.sessions_dir
+        rec = self.owner.recorder
+        sessions = rec.sessions_dir
+        sid = self.session or ""
         try:
-            info = find_session(sessions, self.session or "")
-        except SessionError:
-            return f"session {self.session}"
-        return ",".join(str((sessions / f).resolve()) for f in info.files)
+            names = rec.finish_part(sid, f"calibration job {self.id}: it holds the "
+                                         "samples of the fit, hashed in the version")
+            if not names:                    # the session ended (or paused): all finished
+                info = find_session(sessions, sid)
+                names = [n for n in info.files if info.status != "recording"
+                         or n != info.files[-1]]
+        except (RecordError, SessionError) as exc:
+            raise _Ended("failed", f"capture session {sid}: {exc}; no version "
+                                   "written") from None
+        files = [(sessions / n).resolve() for n in names]
+        try:
+            raw = read_parts(files)
+        except (RawFileError, ValueError) as exc:
+            raise _Ended("failed", f"capture session {sid} cannot be read back: {exc}; "
+                                   "no version written") from None
+        log_ns = raw.log_ns
+        assert log_ns is not None and raw.seq is not None
+        sent = np.concatenate(self._sent)
+        where = np.searchsorted(sent[:, 0], np.asarray(decision["kept_index"], np.int64))
+        t_mono, seq = sent[where, 1], sent[where, 2]
+        counts = np.asarray(decision["kept_counts"], dtype=np.int64)
+        # the session's offset of log time to monotonic time, from the first kept pose
+        rows = np.empty(0, dtype=np.int64)
+        found = 0
+        for r in np.flatnonzero((raw.seq == seq[0]) & np.all(raw.counts == counts[0], axis=1)):
+            at = np.searchsorted(log_ns, t_mono + (log_ns[r] - t_mono[0]))
+            inside = at < len(log_ns)
+            cand = np.where(inside, at, 0)
+            ok = (inside & (log_ns[cand] == t_mono + (log_ns[r] - t_mono[0]))
+                  & (raw.seq[cand] == seq) & np.all(raw.counts[cand] == counts, axis=1))
+            if int(ok.sum()) > found:
+                found, rows = int(ok.sum()), cand
+        if found != len(counts):
+            raise _Ended("failed", f"capture session {sid} holds {found} of the "
+                                   f"{len(counts)} poses the fit was given (samples dropped "
+                                   "by the recorder, or the recording stopped during the "
+                                   "job): the version could not name its data; no version "
+                                   "written")
+        return _CaptureRows(files=files, rows=rows, log_ns=log_ns,
+                            start_ns=int(log_ns[0]))
 
     def _finish(self, owns_session: bool, state: str, message: str) -> None:
         """Publish the final record, log it, end the capture if the job opened it; the
@@ -486,6 +547,17 @@ class _Job(Listener):
         if self.record is not None:
             out["version"] = self.record
         return out
+
+
+@dataclass(frozen=True)
+class _CaptureRows:
+    """The capture's finished files, the kept poses' rows in them (in kept order) and
+    every row's log time."""
+
+    files: list[Path]
+    rows: np.ndarray
+    log_ns: np.ndarray
+    start_ns: int
 
 
 class _Ended(Exception):

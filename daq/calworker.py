@@ -78,9 +78,10 @@ def progress_record(spec: JobSpec, state: Any, elapsed_s: float, status: str,
     return rec
 
 
-def _decide(spec: JobSpec, counts: np.ndarray, index: np.ndarray) -> dict[str, Any]:
+def _decide(spec: JobSpec, counts: np.ndarray) -> dict[str, Any]:
     """:func:`calib.recalibrate` on the kept poses (capture order); a picklable decision
-    whose sample indices are the capture's (``index``)."""
+    whose sample indices (``fit``'s, ``used``: the poses the final estimate used) number
+    the kept poses, which the daemon maps to rows of the capture session."""
     from calib import recalibrate
     d = recalibrate(counts, spec.start, spec.params, gains=spec.gains or None,
                     replaced=spec.replaced)
@@ -89,14 +90,11 @@ def _decide(spec: JobSpec, counts: np.ndarray, index: np.ndarray) -> dict[str, A
                 "std": dict(d.std)}
     result = d.result
     assert result is not None
-    fit = dict(d.fit)
-    for key in ("pose_indices", "excluded_indices"):
-        if fit.get(key) is not None:
-            fit[key] = index[np.asarray(fit[key], dtype=np.int64)].tolist()
     return {"accepted": True, "gate": None, "message": "accepted",
             "parameters": d.parameters, "std": dict(d.std), "identified": list(result.names),
-            "fit": fit, "notes": list(d.notes), "warnings": list(d.warnings),
-            "forced": list(d.forced), "covariance": d.covariance.tolist()}
+            "fit": dict(d.fit), "used": list(d.rows_used), "notes": list(d.notes),
+            "warnings": list(d.warnings), "forced": list(d.forced),
+            "covariance": d.covariance.tolist()}
 
 
 class _Deciding(threading.Thread):
@@ -114,7 +112,7 @@ class _Deciding(threading.Thread):
 
     def run(self) -> None:
         try:
-            self.decision = _decide(self.spec, self.counts, self.index)
+            self.decision = _decide(self.spec, self.counts)
         except Exception as exc:  # noqa: BLE001 - reported to the daemon: the job fails
             self.error = f"{type(exc).__name__}: {exc}"
 
@@ -170,6 +168,7 @@ def run(conn: Connection, spec: JobSpec) -> None:
             decision = deciding.decision
             assert decision is not None
             decision["kept_index"] = deciding.index.tolist()
+            decision["kept_counts"] = deciding.counts.tolist()
             decision["elapsed_s"] = deciding.elapsed
             reached = decision["accepted"] and all(
                 decision["std"][n] <= t for n, t in zip(names, deciding.state.targets))

@@ -77,8 +77,19 @@ class _Stop:
     done: threading.Event
 
 
+@dataclass(slots=True)
+class _NewPart:
+    """Finish the open part of session ``session`` (what was queued before it included)
+    and go on in a new one; ``files`` then names that session's finished parts."""
+
+    session: str
+    reason: str
+    done: threading.Event
+    files: list[str] | None = None
+
+
 #: What the recorder's queue carries, in the order the loop produced it.
-_Item = Union[TaggedSample, LogEvent, CalibrationChange, TopicMessage, _Stop]
+_Item = Union[TaggedSample, LogEvent, CalibrationChange, TopicMessage, _Stop, _NewPart]
 
 
 class Recorder(Listener):
@@ -244,6 +255,27 @@ class Recorder(Listener):
         assert self.last_session is not None
         return self.last_session
 
+    def finish_part(self, session: str, reason: str, timeout: float = 30.0) -> list[str]:
+        """Finish the open part of ``session`` with everything queued so far and go on
+        in a new part: the samples up to now are then in complete files that no later
+        write changes (a calibration job hashes them). Returns the session's finished
+        parts (file names); [] when it is not the session being recorded.
+
+        Raises
+        ------
+        RecordError
+            The writer did not do it within ``timeout``.
+        """
+        if not self.recording:
+            return []
+        item = _NewPart(session, reason, threading.Event())
+        self._q.put_always(item)               # past the bound: it is not a sample
+        self._wake.set()
+        if not item.done.wait(timeout):
+            raise RecordError(f"the session writer did not finish its part within "
+                              f"{timeout:g} s")
+        return list(item.files or [])
+
     def status(self) -> dict[str, Any]:
         """Recording state for ``daqctl status``."""
         with self._lock:
@@ -313,7 +345,7 @@ class Recorder(Listener):
     def _fail_and_release(self, exc: Exception, items: list[_Item]) -> None:
         self._fail(exc)
         for item in items:
-            if isinstance(item, _Stop):
+            if isinstance(item, (_Stop, _NewPart)):
                 item.done.set()
 
     def _finish_stops(self, items: list[_Item]) -> None:
@@ -323,6 +355,8 @@ class Recorder(Listener):
                 if self._writer is not None:
                     self._finish("complete")
                 item.done.set()
+            elif isinstance(item, _NewPart):
+                item.done.set()                # no finished part to name
 
     # -- disk space ---------------------------------------------------------------------------
     def free_mb(self) -> float | None:
@@ -463,12 +497,15 @@ class Recorder(Listener):
                 return
             w.write_sample(sample, derived)
 
-    def _handle_other(self, item: LogEvent | CalibrationChange | TopicMessage | _Stop) -> None:
+    def _handle_other(self, item: LogEvent | CalibrationChange | TopicMessage | _Stop | _NewPart
+                      ) -> None:
         w = self._writer
         if isinstance(item, _Stop):
             if w is not None:
                 self._finish("complete")
             item.done.set()
+        elif isinstance(item, _NewPart):
+            self._new_part(w, item)
         elif w is None:
             return                            # left in the queue after a duration stop
         elif isinstance(item, LogEvent):
@@ -480,6 +517,25 @@ class Recorder(Listener):
             cal, t = item.cal, item.t_wall_ns
             w.write_calibration(cal.version, cal.json_text, t)
             w.write_log("info", f"calibration {cal.label} in force from here on", t)
+
+    def _new_part(self, w: SessionWriter | None, item: _NewPart) -> None:
+        """:meth:`finish_part` in the writer thread. A paused session has no open part:
+        its parts are all finished already."""
+        try:
+            if w is None or w.info.id != item.session:
+                item.files = []
+                return
+            if w.part_open:
+                w.write_log("info", f"part {len(w.info.files)} finished: {item.reason}",
+                            time.time_ns())
+                w.flush()
+                w.end_part()
+                w.new_part(time.time_ns())
+                log.info("session %s: part %d finished (%s)", w.info.id,
+                         len(w.info.files) - 1, item.reason)
+            item.files = list(w.info.files[:-1] if w.part_open else w.info.files)
+        finally:
+            item.done.set()
 
     def _finish(self, status: str) -> None:
         w = self._writer

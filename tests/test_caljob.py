@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jsonschema
 import numpy as np
@@ -19,7 +20,7 @@ import pytest
 from mcap.reader import make_reader
 
 from calib.model import default_model
-from calib.store import CalibrationStore
+from calib.store import CalibrationStore, rows_from_ranges
 from daq.caljob import JobError, JobRequest
 from daq.schemas import TOPICS
 from daq.session import find_session, load_info
@@ -103,6 +104,46 @@ def test_done_when_replaced_lvdt3_is_found_and_swapped_in(daqd):
     versions = [m["calibration_version"] for _, m in msgs["/shoulder/consistency"]]
     k = versions.index(1)
     assert set(versions[:k]) == {None} and set(versions[k:]) == {1}
+
+
+def test_a_live_version_records_the_samples_it_used_and_the_hash_of_their_files(daqd):
+    from calib import recalibrate
+    from calib.files import sha256_file
+    from daq.rawfile import read_parts
+    st = daqd.call("recalibrate_start", target_sigma_mm=0.1, duration_s=60.0)
+    st = wait_job(daqd, FINAL, timeout=120)
+    assert st["state"] == "accepted", st["message"]
+    v = CalibrationStore(daqd.state).get(st["version"]["version"])
+    assert v.session_id == st["session"]
+    info = find_session(daqd.sessions, st["session"])
+    assert info.status == "complete" and len(info.files) >= 2   # the part was finished
+    # the data files: complete parts of the capture, still what their sha256 says
+    assert [Path(f["file"]).name for f in v.data_files] == info.files[:len(v.data_files)]
+    for f in v.data_files:
+        assert sha256_file(f["file"]) == f["sha256"]
+        assert Path(f["file"]).stat().st_size == f["bytes"]
+    # the rows, read back through the product's read path, are the samples fitted:
+    # the same decision on them gives the same offsets
+    raw = read_parts([daqd.sessions / n for n in info.files])
+    used = rows_from_ranges(v.samples_used["rows"])
+    assert v.samples_used["count"] == len(used) > 100 and v.samples_used["t0_ns"] == raw.start_ns
+    excluded = v.fit.get("excluded_indices") or []
+    kept = sorted(set(used) | set(excluded))
+    assert len(kept) == v.fit["capture"]["kept_poses"]
+    log_ns = raw.log_ns[used]
+    assert [log_ns.min(), log_ns.max()] == v.fit["capture"]["log_time_ns"]
+    again = recalibrate(raw.counts[kept], default_model(), list(v.identified))
+    assert again.accepted and tuple(again.rows_used) == tuple(kept.index(r) for r in used)
+    for n in v.identified:
+        assert abs(again.parameters[n] - v.parameters[n]) <= 1e-6
+    # calib show says where they are and that the files are unchanged; an edit shows
+    text = daqd.ctl("calib", "show", str(v.version)).stdout
+    assert f"session {st['session']}" in text
+    assert text.count("unchanged (sha256 checked)") == len(v.data_files)
+    assert f"samples used: {len(used)}, rows {used[0]}..{used[-1]}" in text
+    with open(v.data_files[0]["file"], "ab") as f:
+        f.write(b"\0")
+    assert "CHANGED since the fit" in daqd.ctl("calib", "show", str(v.version)).stdout
 
 
 def test_a_slow_fit_does_not_stall_acquisition(daqd):

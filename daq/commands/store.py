@@ -156,9 +156,9 @@ def cmd_show(args: argparse.Namespace) -> int:
            f"  data: {_source(rec)}"]
     for f in rec.data_files:
         out.append(f"    {f.get('file')} (sha256 {str(f.get('sha256'))[:12]}, "
-                   f"{f.get('bytes')} bytes)")
+                   f"{f.get('bytes')} bytes): {_file_check(f)}")
     if rec.samples_used:
-        out.append(f"  samples used: {rec.samples_used.get('count')}")
+        out.append(f"  samples used: {_samples_line(rec)}")
     if fit:
         out.append(f"  fit: {fit.get('method')}, loss {fit.get('loss', 'linear')}, "
                    f"{fit.get('poses_used')} poses, residual RMS "
@@ -177,6 +177,43 @@ def cmd_show(args: argparse.Namespace) -> int:
     out.append(f"  sha256: {rec.sha256}")
     print("\n".join(out))
     return 0
+
+
+def _file_check(entry: dict[str, Any]) -> str:
+    """Whether a data file still holds what the version was fitted on (its SHA-256)."""
+    from calib.files import sha256_file
+    path = Path(str(entry.get("file")))
+    try:
+        size = path.stat().st_size
+        now = sha256_file(path) if size == entry.get("bytes") else None
+    except OSError as exc:
+        return f"cannot be checked now: {exc.strerror or exc}"
+    if now is not None and now == entry.get("sha256"):
+        return "unchanged (sha256 checked)"
+    return (f"CHANGED since the fit: now {size} bytes"
+            + (f", sha256 {now[:12]}" if now is not None else ""))
+
+
+def _samples_line(rec: "CalibrationRecord") -> str:
+    """How many samples the fit used and where: rows of the data, log times."""
+    used = rec.samples_used or {}
+    runs = used.get("rows") or []
+    out = f"{used.get('count')}"
+    if runs:
+        out += (f", rows {runs[0][0]}..{runs[-1][1]} in {len(runs)} run(s) "
+                "(0-based, as recalibrate --from numbers them)")
+    span = ((rec.fit or {}).get("capture") or {}).get("log_time_ns")
+    if span:
+        out += f", log times {_iso_ns(span[0])} .. {_iso_ns(span[1])}"
+    elif used.get("t0_ns") is not None:
+        out += f", row 0 at log time {_iso_ns(used['t0_ns'])}"
+    return out
+
+
+def _iso_ns(t_ns: int) -> str:
+    from datetime import datetime, timezone
+    t = datetime.fromtimestamp(t_ns // 1_000_000_000, timezone.utc)
+    return t.strftime("%Y-%m-%dT%H:%M:%S") + f".{t_ns % 1_000_000_000 // 1_000_000:03d}Z"
 
 
 def _num(v: Any) -> str:
