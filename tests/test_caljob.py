@@ -146,6 +146,22 @@ def test_a_live_version_records_the_samples_it_used_and_the_hash_of_their_files(
     assert "CHANGED since the fit" in daqd.ctl("calib", "show", str(v.version)).stdout
 
 
+def test_a_recording_stopped_during_the_job_leaves_no_version_without_its_data(daqd):
+    rec = daqd.call("record_start", name="operator's own")
+    daqd.call("recalibrate_start", duration_s=60.0)
+    deadline = time.monotonic() + 30
+    while daqd.call("recalibrate_status")["session"] is None:     # the job took it
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    daqd.call("record_stop")          # before the worker started: the poses come after
+    st = wait_job(daqd, FINAL, timeout=120)
+    assert st["session"] == rec["id"] and st["state"] == "failed", st
+    assert f"capture session {rec['id']} holds" in st["message"]
+    assert "no version written" in st["message"]
+    assert CalibrationStore(daqd.state).versions() == []
+    assert daqd.call("status")["calibration"]["version"] is None
+
+
 def test_a_slow_fit_does_not_stall_acquisition(daqd):
     # offsets and the geometry on every kept pose: a decision of seconds
     st = daqd.call("recalibrate_start", params="offsets,geometry", duration_s=25.0)
