@@ -491,6 +491,15 @@ class _Reader:
             try:
                 opcode, body, nxt = self.record_at(pos)
             except EOFError:
+                resume = self._next_good_chunk(pos + 1)
+                if resume is not None:          # data follows: a damaged length, no cut
+                    self._flush_pending(pending)
+                    pending = None
+                    out.damage.append(Damage(out.path, pos, resume - pos, "record",
+                                             "its length field runs past the end of the "
+                                             "file, and intact chunks follow"))
+                    pos = resume
+                    continue
                 out.cut_bytes = len(data) - pos
                 out.cut_lost = data[pos] not in _INDEX_OPCODES
                 out.cut = self._cut_text(pos)

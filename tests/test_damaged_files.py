@@ -96,6 +96,38 @@ def test_skip_damaged_keeps_only_true_samples_and_says_what_it_left_out(tmp_path
         assert any("skipped" in w and "damaged" in w for w in raw.warnings), raw.warnings
 
 
+@pytest.fixture(scope="module")
+def unfinished(tmp_path_factory):
+    """A killed writer's file that ends at a record boundary: nothing lost as it is."""
+    d = tmp_path_factory.mktemp("unfinished")
+    w = _record(d / "sessions", finish=False)
+    path = w.current_file
+    data = path.read_bytes()
+    w._file.close()
+    return data, read_raw(path)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(where=st.floats(0.0, 1.0, exclude_max=True))
+def test_one_flipped_bit_in_an_unfinished_file_never_passes_for_a_cut(tmp_path, unfinished,
+                                                                     where):
+    """A damaged length field once read as the file's end: every later chunk was
+    dropped as 'truncated', and recover said no data was lost."""
+    data, good = unfinished
+    p = _flip(tmp_path, data, int(where * len(data) * 8))
+    try:
+        raw = read_raw(p, skip_damaged=True)
+    except RawFileError as exc:
+        assert "not an MCAP file" in str(exc) or "no messages" in str(exc), str(exc)
+        return
+    by_seq = {int(s): (int(t), tuple(c)) for s, t, c in zip(good.seq, good.log_ns, good.counts)}
+    kept = {int(s): (int(t), tuple(c)) for s, t, c in zip(raw.seq, raw.log_ns, raw.counts)}
+    assert all(by_seq[s] == v for s, v in kept.items())         # a subset, unaltered
+    if len(kept) < len(by_seq):
+        assert read_mcap_file(p).data_lost                      # recover exits 3
+
+
 def _chunk_flip(tmp_path, data, k=3):
     """The bytes with one bit flipped in the middle of chunk ``k``, and that chunk."""
     p = tmp_path / "good.mcap"
