@@ -411,16 +411,71 @@ class ForwardResult:
         return to_zyz_deg(self.R)
 
 
+#: Fewer poses than this: the SVD is quicker than the polar iteration's numpy calls.
+_POLAR_MIN = 64
+
+
 def _triad(geom: Geometry, B1: np.ndarray, B2: np.ndarray) -> np.ndarray:
-    """Best rotation taking (b1, b2, b1 x b2) to (B1, B2, B1 x B2): batched Kabsch."""
+    """Best rotation taking (b1, b2, b1 x b2) to (B1, B2, B1 x B2): batched Kabsch.
+
+    The rotation is the transposed orthogonal polar factor of ``H = sum src dst^T``
+    (:func:`_polar_factor`): ``det H = det(src) det(dst) > 0``, both triads being
+    right-handed, so that factor is a rotation. For a few poses, and where ``det H``
+    is 0 (B1 parallel to B2) or the iteration does not settle, it comes from the SVD.
+    """
     src = np.stack([geom.b1, geom.b2, np.cross(geom.b1, geom.b2) / geom.k[0]])
     dst = np.stack([B1, B2, np.cross(B1, B2) / geom.k[0]], axis=1)     # (N, 3, 3)
     H = np.einsum("ki,nkj->nij", src, dst)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.sign(np.linalg.det(np.einsum("nij,njk->nik", U, Vt)))
-    U[:, :, 2] *= D[:, None]
-    out: np.ndarray = np.einsum("nij,njk->nki", U, Vt)
+    if len(H) < _POLAR_MIN:
+        Q, ok = H, np.zeros(len(H), dtype=bool)
+    else:
+        Q, ok = _polar_factor(H)
+    out: np.ndarray = np.ascontiguousarray(Q.transpose(0, 2, 1))
+    bad = np.flatnonzero(~ok)
+    if bad.size:
+        U, _, Vt = np.linalg.svd(H[bad])
+        D = np.sign(np.linalg.det(np.einsum("nij,njk->nik", U, Vt)))
+        U[:, :, 2] *= D[:, None]
+        out[bad] = np.einsum("nij,njk->nki", U, Vt)
     return out
+
+
+def _polar_factor(H: np.ndarray, max_iter: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    """The orthogonal factor ``U V^T`` of ``H = U S V^T`` (N, 3, 3), by the scaled
+    Newton iteration ``X <- (g X + X^-T / g) / 2`` (Higham), ``X^-T`` the cofactor
+    matrix over the determinant, ``g = |det X|^(-1/3)``: elementwise arithmetic on the
+    nine entries (rows of a (9, N) array), where a batched SVD costs a LAPACK call per
+    pose (0.6 s for an hour of samples).
+
+    Returns the factor and a mask (N,) of where it holds: ``det H > 0`` and the
+    iteration settled to rounding (about eight steps); elsewhere it is unfinished.
+    """
+    n = len(H)
+    out = np.array(H, dtype=float).reshape(n, 9)
+    ok = np.zeros(n, dtype=bool)
+    active = np.arange(n)
+    X = out.T.copy()                                   # (9, n): X[3 i + j] = H[:, i, j]
+    for it in range(max_iter):
+        a, b, c, d, e, f, g, h, k = X
+        cof = np.stack([e * k - f * h, f * g - d * k, d * h - e * g,
+                        c * h - b * k, a * k - c * g, b * g - a * h,
+                        b * f - c * e, c * d - a * f, a * e - b * d])
+        det = a * cof[0] + b * cof[1] + c * cof[2]
+        if it == 0 and not (det > 0.0).all():
+            good = det > 0.0
+            active, X, cof, det = active[good], X[:, good], cof[:, good], det[good]
+        if it < 3:
+            s = np.abs(det) ** (-1.0 / 3.0)
+            nxt = 0.5 * (s * X + cof / (det * s))
+        else:
+            nxt = 0.5 * (X + cof / det)
+        done = np.max(np.abs(nxt - X), axis=0) <= 3e-15
+        out[active] = nxt.T
+        ok[active[done]] = True
+        if done.all():
+            break
+        active, X = active[~done], nxt[:, ~done]
+    return out.reshape(n, 3, 3), ok
 
 
 def _leg_map(geom: Geometry) -> np.ndarray:

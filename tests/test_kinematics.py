@@ -270,3 +270,25 @@ def test_forward_kinematics_of_a_batch_is_each_pose_alone(model, poses):
     assert 0 < short.converged.sum() < 40
     assert list(short.converged) == [a.iterations <= 5 for a in alone]
     np.testing.assert_allclose(short.R[short.converged], batch.R[short.converged], atol=1e-13)
+
+
+@pytest.mark.parametrize("n", [10, 300])           # below and above the SVD's small-batch switch
+def test_start_rotation_is_the_kabsch_rotation(model, n):
+    """The sub-chain start (polar iteration; SVD for a few poses) is the best rotation
+    of scipy's ``align_vectors`` on the same triads, also for lengths far from
+    consistent."""
+    from scipy.spatial.transform import Rotation
+    geom = model.geometry()
+    rng = np.random.default_rng(5)
+    R = Rotation.random(n, random_state=6).as_matrix()
+    B1 = R @ geom.b1 + rng.normal(0.0, 5.0, (n, 3))
+    B2 = R @ geom.b2 + rng.normal(0.0, 5.0, (n, 3))
+    B2[:3] += rng.normal(0.0, 40.0, (3, 3))         # a few far from a rigid end plate
+    src = np.stack([geom.b1, geom.b2, np.cross(geom.b1, geom.b2) / geom.k[0]])
+    got = K._triad(geom, B1, B2)
+    for i in range(n):
+        dst = np.stack([B1[i], B2[i], np.cross(B1[i], B2[i]) / geom.k[0]])
+        want = Rotation.align_vectors(dst, src)[0].as_matrix()
+        np.testing.assert_allclose(got[i], want, atol=1e-9)
+    np.testing.assert_allclose(got @ got.transpose(0, 2, 1), np.broadcast_to(np.eye(3), got.shape),
+                               atol=1e-12)
