@@ -400,6 +400,60 @@ def _start_points(param: Parameterization, starts: int,
     return out
 
 
+#: The screening's first stage: evenly spaced poses of the screening set, at least this
+#: many and this many per parameter (a start's first steps, far from any optimum, cost
+#: the most; its end is then refined on the whole screening set).
+_FIRST_POSES = 150
+_FIRST_PER_PARAM = 20
+#: Two first-stage ends closer than this (in sigma of that stage's best fit, every
+#: parameter) are one optimum: it is refined once, for both starts.
+_SAME_END_SIGMA = 1e-3
+
+
+def _screen(model: ShoulderModel, param: Parameterization, volts: np.ndarray,
+            starts: Sequence[np.ndarray], f_scale: float, max_nfev: int,
+            first_poses: int) -> list[_Run]:
+    """Every start by plain least squares on the screening poses ``volts``.
+
+    With more poses than ``first_poses``, in two stages: each start on that many evenly
+    spaced poses, then each distinct end refined on all of them (a start whose end is
+    another's shares that one's refinement, counts included). The outcome is each
+    start's optimum on the screening poses, as if run there alone, at the cost of
+    about one start: the far-off first steps, where every pose's inner solve needs its
+    25 steps and a cold check, are taken on few poses.
+    """
+    if len(volts) <= first_poses:
+        return [_solve(model, param, volts, x0, "linear", f_scale, max_nfev, cold_check=True)
+                for x0 in starts]
+    first = _subsample(len(volts), first_poses)
+    coarse = [_solve(model, param, volts[first], x0, "linear", f_scale, max_nfev,
+                     cold_check=True) for x0 in starts]
+    scale = _end_scale(min(coarse, key=lambda r: r.cost))
+    refined: list[tuple[np.ndarray, _Run]] = []
+    out = []
+    for x0, c in zip(starts, coarse):
+        same = next((r for end, r in refined
+                     if np.all(np.abs(end - c.x) <= _SAME_END_SIGMA * scale)), None)
+        if same is None or c.lsq_status <= 0:
+            same = _solve(model, param, volts, c.x, "linear", f_scale, max_nfev,
+                          cold_check=True, x0_report=x0, before=c)
+            if c.lsq_status > 0:
+                refined.append((c.x, same))
+        out.append(dataclasses.replace(same, x0=x0))
+    return out
+
+
+def _end_scale(run: _Run) -> np.ndarray:
+    """1-sigma of each parameter at a run's end (its Jacobian's), 0 where unknown."""
+    jac = run.terms.jac
+    if jac is None or not np.all(np.isfinite(jac)):
+        return np.zeros(len(run.x))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cov = np.linalg.pinv(jac.T @ jac, hermitian=True)
+    std: np.ndarray = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return std
+
+
 def _subsample(n: int, size: int) -> np.ndarray:
     """Evenly spaced indices (over the session's time) for a cheap first pass."""
     if n <= size:
@@ -436,8 +490,9 @@ def fit_ml(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str],
     starts : int
         Number of starts: the model's values, then perturbations of offsets by up to
         ``start_offset_mm`` and gains by ``start_gain`` (relative). They are screened
-        on at most ``screen_poses`` evenly spaced poses; the best is refined on all
-        poses. Starts that end at different optima are reported.
+        on at most ``screen_poses`` evenly spaced poses (first on fewer, see
+        :func:`_screen`); the best is refined on all poses. Starts that end at
+        different optima are reported.
     start_offset_mm, start_gain : float
         Spread of the start perturbations (mm; relative).
     screen_poses : int
@@ -483,8 +538,9 @@ def fit_ml(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str],
     # Screening: every start on an evenly spaced subset by plain least squares (which has
     # the wider basin), the best on all poses; a robust loss then starts from the best.
     sub = _subsample(m, screen_poses)
-    runs = [_solve(model, param, volts[sub], x0, "linear", f_scale, max_nfev, cold_check=True)
-            for x0 in _start_points(param, starts, start_offset_mm, start_gain, seed)]
+    runs = _screen(model, param, volts[sub], _start_points(param, starts, start_offset_mm,
+                                                            start_gain, seed),
+                   f_scale, max_nfev, first_poses=max(_FIRST_POSES, _FIRST_PER_PARAM * n))
     best = _pick(runs, param.x0)
     start_report = _compare_starts(runs, best, param)
     keep = np.ones(m, dtype=bool)
