@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-from typing import Any, Callable, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 import numpy as np
 
@@ -30,9 +30,11 @@ from .estimators import LOSSES, METHODS, Estimator, estimator
 from .model import ShoulderModel, parse_param_list
 from .observability import IdentifiabilityReport
 from .observability import identifiability as _report
-from .poses import PoseSelection, select_poses
 from .result import CalibResult
 from .sensors import check_counts
+
+if TYPE_CHECKING:
+    from .poses import PoseSelection
 
 __all__ = ["pose_jacobian", "fit", "identifiability"]
 
@@ -82,6 +84,7 @@ def pose_jacobian(counts: Any, model: ShoulderModel, params: str | Iterable[str]
 
 def _select(c: np.ndarray, model: ShoulderModel, names: tuple[str, ...], method: str,
             m: int) -> PoseSelection:
+    from .poses import select_poses            # only when poses are selected
     return select_poses(pose_jacobian(c, model, names, method=method), m)
 
 

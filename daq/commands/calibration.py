@@ -289,12 +289,12 @@ def _read_source_files(args: argparse.Namespace
     """:func:`_read_source`, with the files read and the session id (None for a file),
     for the version's provenance."""
     from ..rawfile import RawFileError, read_parts, read_raw
-    from ..session import SessionError, find_session
     path = Path(args.source)
     skip = bool(getattr(args, "skip_damaged", False))
     try:
         if path.exists() or path.suffix.lower() in (".csv", ".mcap") or "/" in args.source:
             return read_raw(path, skip_damaged=skip), [path], None
+        from ..session.index import SessionError, find_session   # a file needs neither
         sessions = _state_dir(args) / "sessions"
         try:
             info = find_session(sessions, args.source)
@@ -337,13 +337,13 @@ def _notify_daemon(args: argparse.Namespace, state_dir: Path, version: int) -> s
     warning on stderr).
     """
     from ..config import ConfigError, load_config
-    from ..control import ControlError, request
     try:
         paths = load_config(args.config).paths
     except ConfigError:
         return None
     if paths.state_dir.resolve() != state_dir.resolve() or not paths.socket_path.exists():
         return None
+    from ..control import ControlError, request              # only with a daemon to tell
     try:
         reply = request(paths.socket_path, "reload", timeout=5.0)
     except ControlError as exc:

@@ -17,7 +17,6 @@ from typing import Any
 from .. import colour
 from ..errors import CliError
 from . import config_of, human_bytes, not_running, positive_float, socket_path
-from .tail import cmd_tail
 
 __all__ = ["register"]
 
@@ -67,7 +66,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     t.add_argument("--json", action="store_true",
                    help="one JSON object a line: the live snapshot, or {\"no_samples_s\": N} "
                         "while none arrive")
-    t.set_defaults(func=cmd_tail)
+    t.set_defaults(func=_tail)
 
     rl = sub.add_parser("reload", help="make the daemon load the active calibration now")
     rl.set_defaults(func=cmd_reload)
@@ -92,6 +91,12 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
 
 
 # -- helpers ----------------------------------------------------------------------------
+
+def _tail(args: argparse.Namespace) -> int:
+    """``daqctl tail`` (:mod:`daq.commands.tail`, imported when it runs)."""
+    from .tail import cmd_tail
+    return cmd_tail(args)
+
 
 def _call(args: argparse.Namespace, cmd: str, timeout: float = 10.0, **kw: Any) -> Any:
     from ..control import ControlError, DaemonNotRunning, request
