@@ -54,9 +54,11 @@ _I_S = np.array([PARAMETER_NAMES.index(n) for n in GAINS])
 _I_A = PARAMETER_NAMES.index("A1x")
 _I_K = PARAMETER_NAMES.index("k1")
 
-#: Poses whose full-parameter Jacobian (N, 4, 23) is built at once: bounds the memory
-#: of a fit on an hour of samples.
-_CHUNK = 8192
+#: Poses solved and differentiated at once: bounds the memory of a fit on an hour of
+#: samples (the full-parameter Jacobian (N, 4, 23) of 72,000 poses is 53 MB), and keeps
+#: each step's arrays in the processor's cache (an hour's inner solves take about 40 %
+#: less time in blocks of 2048 than at once).
+_CHUNK = 2048
 #: Inner solve: Gauss-Newton steps at most, and the converged step (rad^2). A step of
 #: 1e-8 rad leaves the residual orthogonal to the orientation to 1e-5 sigma.
 _INNER_ITER = 25
@@ -208,8 +210,18 @@ def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
     consistent are solved again from the sub-chains, keeping the better of the two:
     far from the optimum (offsets 20 mm off) a warm start can stay in a pose's
     secondary minimum and lead the outer fit astray. ``with_jac=False`` leaves
-    ``jac`` as None (see :func:`reduced_jacobian`).
+    ``jac`` as None (see :func:`reduced_jacobian`). Poses are solved in blocks of
+    :data:`_CHUNK` (each pose's solve is its own: the blocks change no number).
     """
+    if len(volts) > _CHUNK:
+        parts = [reduced_terms(model, param, x, volts[k:k + _CHUNK],
+                               None if R_init is None else R_init[k:k + _CHUNK],
+                               cold_check=cold_check, with_jac=False)
+                 for k in range(0, len(volts), _CHUNK)]
+        whole = ReducedTerms(**{f: np.concatenate([getattr(p, f) for p in parts])
+                                for f in ("e", "r", "nvec", "R", "inner_converged")},
+                             jac=None)
+        return reduced_jacobian(model, param, x, volts, whole) if with_jac else whole
     full = param.full(x)
     geom = model.geometry(full)
     S, d0 = full[_I_S], full[_I_D0]
@@ -246,7 +258,7 @@ def reduced_jacobian(model: ShoulderModel, param: Parameterization, x: np.ndarra
     g = np.empty((len(volts), n))
     dw = np.empty((len(volts), 3, n))
     full = param.full(x)
-    for k in range(0, len(volts), _CHUNK):          # (N, 4, 23) at once is 53 MB at 72,000
+    for k in range(0, len(volts), _CHUNK):
         part = slice(k, k + _CHUNK)
         _, jac_w, jac_p = leg_residuals(model, full, volts[part], terms.R[part])
         assert jac_w is not None and jac_p is not None
