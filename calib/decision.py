@@ -50,7 +50,9 @@ class Decision:
     consistency : Consistency or None
         The sensors' agreement under the fitted model.
     std : mapping
-        1-sigma of every identified parameter, scaled for a noisier board if needed.
+        1-sigma of every identified parameter: the estimator's (for ML the Cramer-Rao
+        bound, or its allowance for residuals correlated in time), scaled for a
+        noisier board if needed (``docs/ml.md``, "How the 1-sigma is computed").
     notes : tuple of str
         What the calibration version should record (gains given, scaling, advice,
         forced gates).
@@ -224,6 +226,21 @@ def _noise_scale(result: CalibResult) -> tuple[float, str | None]:
         f"no sensor stands out, so the board is taken to be noisier than {mv:g} mV: the "
         f"standard deviations are scaled by {factor:.3f} (set [adc] noise_V_rms in the "
         "model file to the board's noise)")
+
+
+def _serial_note(result: CalibResult) -> str | None:
+    """What the residuals' correlation in time did to the 1-sigma (None: nothing)."""
+    serial = result.diagnostics.serial
+    if serial is None or not serial.significant:
+        return None
+    lo, hi = min(serial.inflation), max(serial.inflation)
+    spread = f"{lo:.2f}" if hi - lo < 0.005 else f"{lo:.2f} to {hi:.2f}"
+    return (f"the residuals are correlated in time (lag-1 autocorrelation {serial.lag1:.2f}, "
+            f"z = {serial.z:.1f}): consecutive samples are not independent, so the standard "
+            f"deviations allow for it ({serial.lags} lags, Newey-West): {spread} times those "
+            f"of independent samples, as if {serial.effective_poses:.0f} of the "
+            f"{serial.poses} poses were independent (a low-pass filter in the signal "
+            "conditioning, or drift); more motion narrows them")
 
 
 def _lvdt_of(name: str) -> int | None:
@@ -539,7 +556,7 @@ def recalibrate(counts: Any, start: ShoulderModel, params: str | Iterable[str], 
     consistency = _consistency(result, usable)
     factor, noisy = _noise_scale(result)
     std = result.std * factor
-    noted = [noisy] if noisy else []
+    noted = [n for n in (noisy, _serial_note(result)) if n]
     for refusal in _fit_gates(result, consistency, std, max_condition=max_condition,
                               max_sigma=max_sigma, replaced=replaced_lvdts,
                               unmoved=unmoved):

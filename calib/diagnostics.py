@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 __all__ = ["Chi2Test", "SensorTest", "GeometryTest", "Flagged", "Cause", "StartOutcome",
-           "Starts", "GainTwin", "Identifiability", "PoseChoice", "MLDetails",
+           "Starts", "GainTwin", "Identifiability", "PoseChoice", "SerialCorrelation", "MLDetails",
            "PaperDetails", "JointDetails", "Diagnostics"]
 
 
@@ -162,6 +162,30 @@ class PoseChoice:
 
 
 @dataclass(frozen=True)
+class SerialCorrelation:
+    """The residuals' correlation in capture order, and what it did to the covariance.
+
+    ``lag1`` the lag-1 autocorrelation of the residuals, ``z = sqrt(m) lag1`` and its
+    one-sided ``p_value`` (independent residuals: z is standard normal); when
+    ``significant`` (p below ``alpha``) the covariance allows for the correlation over
+    ``lags`` lags and ``inflation`` is each parameter's 1-sigma over the one for
+    independent residuals (all 1.0 and ``lags`` 0 otherwise); ``effective_poses`` the
+    number of independent poses that 1-sigma is worth (``poses / inflation**2`` at the
+    largest inflation).
+    """
+
+    lag1: float
+    z: float
+    p_value: float
+    alpha: float
+    significant: bool
+    lags: int
+    inflation: tuple[float, ...]
+    poses: int
+    effective_poses: float
+
+
+@dataclass(frozen=True)
 class MLDetails:
     """Numbers of the ML fit kept in the record (not read by the gates)."""
 
@@ -216,6 +240,7 @@ class Diagnostics:
     identifiability: Identifiability | None = None
     excluded_indices: tuple[int, ...] | None = None
     poses: PoseChoice | None = None
+    serial: SerialCorrelation | None = None
     details: MLDetails | PaperDetails | JointDetails | None = field(default=None)
 
     @property
@@ -260,6 +285,8 @@ class Diagnostics:
                 out["pose_indices"] = list(self.poses.indices)
             if self.poses.selection is not None:
                 out["pose_selection"] = _plain(self.poses.selection)
+        if self.serial is not None:
+            out["serial_correlation"] = _plain(self.serial)
         if self.details is not None:
             out.update({k: v for k, v in _plain(self.details).items() if v is not None})
         return out

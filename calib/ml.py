@@ -38,7 +38,8 @@ from . import kinematics
 from .model import (GAINS, OFFSETS, PARAMETER_NAMES, Parameterization, ShoulderModel,
                     parse_param_list)
 from .diagnostics import (Cause, Chi2Test, Diagnostics, Flagged, GainTwin, GeometryTest,
-                          Identifiability, MLDetails, SensorTest, StartOutcome, Starts)
+                          Identifiability, MLDetails, SensorTest, SerialCorrelation,
+                          StartOutcome, Starts)
 from .result import STATUS_MESSAGES, CalibResult
 from .estimators import LOSSES
 from .observability import scaled_conditioning
@@ -46,7 +47,8 @@ from .sensors import check_counts, counts_to_volts
 
 __all__ = [
     "leg_residuals", "ReducedTerms", "reduced_terms", "reduced_jacobian", "fit_ml",
-    "diagnose", "gain_twins", "pose_jacobian", "identification_terms", "cramer_rao",
+    "diagnose", "gain_twins", "serial_covariance", "pose_jacobian", "identification_terms",
+    "cramer_rao", "SERIAL_ALPHA",
 ]
 
 _I_D0 = np.array([PARAMETER_NAMES.index(n) for n in OFFSETS])
@@ -66,6 +68,12 @@ _INNER_TOL = 1e-16
 #: With ``cold_check``, poses whose warm-started misfit exceeds this (sigma units) are
 #: also solved from the sub-chains.
 _COLD_SIGMA = 3.0
+#: One-sided significance of the residuals' lag-1 autocorrelation test: below it the
+#: residuals are taken as independent and the covariance is ``(J^T J)^-1``.
+SERIAL_ALPHA = 1e-3
+#: The bandwidth's AR(1) coefficient is capped here (0.95: about 40 samples of memory),
+#: which bounds the lags summed at 72,000 poses to a few hundred.
+_SERIAL_RHO_MAX = 0.95
 
 
 # -- chi-square tails (scipy.special: scipy.stats costs more to import than the fit) ----------
@@ -512,7 +520,7 @@ def fit_ml(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str],
     max_nfev : int
         Outer evaluations allowed per start.
     chi2_alpha : float
-        Significance of the chi-square and per-sensor tests.
+        Significance of the chi-square, per-sensor and serial-correlation tests.
     seed : int
         Seed of the start perturbations (the fit is deterministic).
 
@@ -520,8 +528,10 @@ def fit_ml(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str],
     -------
     CalibResult
         ``method="ml"``; ``jac`` (N, n) the reduced identification Jacobian (sigma
-        units per parameter unit), ``cov`` with the poses eliminated;
-        ``residual_rms_mm`` the RMS over poses of ``|e_k|`` times the RMS leg sigma
+        units per parameter unit), ``cov`` with the poses eliminated (the Cramer-Rao
+        bound ``(J^T J)^-1``, or, when the residuals are significantly correlated in
+        time, the sandwich of :func:`serial_covariance`; ``diagnostics.serial`` says
+        which); ``residual_rms_mm`` the RMS over poses of ``|e_k|`` times the RMS leg sigma
         (the redundant-sensor disagreement, about ``noise_mm`` for a good model).
         ``diagnostics`` holds the chi-square test, per-sensor tests, flagged samples,
         the starts, correlations and identifiability (see :func:`diagnose`).
@@ -688,9 +698,11 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
         fitted.geometry()
     except ValueError:
         fitted, status, message = model, -1, ""
+    serial = None
     if finite and keep.sum() > n:
         smin, cond, svals, vt = scaled_conditioning(Jk)
         cov = np.linalg.pinv(Jk.T @ Jk, rcond=1e-14, hermitian=True)
+        cov, serial = serial_covariance(ek, Jk, cov, alpha)
     else:
         smin, cond, svals, vt = 0.0, math.inf, np.zeros(n), np.eye(n)
         cov = np.full((n, n), np.nan)
@@ -718,6 +730,7 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
     diagnostics = dataclasses.replace(
         tests, loss=loss, starts=starts,
         identifiability=_identifiability(param.names, svals, vt, cond, smin, twins),
+        serial=serial,
         excluded_indices=(tuple(int(i) for i in np.flatnonzero(~keep))
                           if loss != "linear" else None),
         details=MLDetails(f_scale=f_scale, rejected=int(m - keep.sum()),
@@ -731,6 +744,89 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
         sigma_min=smin, condition=cond, samples=m, poses_used=int(keep.sum()), jac=t.jac,
         residuals=t.e, message=message, diagnostics=diagnostics)
     return res
+
+
+def _autocorrelation(e: np.ndarray, lags: int) -> np.ndarray:
+    """Sample autocorrelation of ``e`` at lags 1..``lags`` (the biased, divide-by-m
+    estimate, whose sequence is positive semi-definite)."""
+    d = e - e.mean()
+    den = float(np.dot(d, d))
+    if not den > 0.0:
+        return np.zeros(lags)
+    return np.array([float(np.dot(d[:-k], d[k:])) / den for k in range(1, lags + 1)])
+
+
+def serial_covariance(e: np.ndarray, J: np.ndarray, cov: np.ndarray,
+                      alpha: float = SERIAL_ALPHA) -> tuple[np.ndarray, SerialCorrelation]:
+    """The parameters' covariance when the residuals may be correlated in time.
+
+    ``(J^T J)^-1`` is the Cramer-Rao bound for independent residuals. At 20 Hz and a
+    hand's (or a hydraulic actuator's) pace, consecutive poses have nearly the same
+    Jacobian rows, so noise correlated from one sample to the next (a low-pass filter
+    in the LVDT's signal conditioning, supply ripple, slow drift) does not average out
+    over them: the estimate scatters as if there were fewer independent poses, by
+    ``1 + 2 sum_l rho_l`` for slowly varying rows, and nothing else (the chi-square
+    test's mean is unchanged) shows it.
+
+    Test: the lag-1 autocorrelation ``r1`` of the residuals in row order (capture
+    order); for independent residuals ``z = sqrt(m) r1`` is nearly standard normal
+    (Bartlett's large-sample variance ``1/m``; Box and Jenkins, *Time Series
+    Analysis*). Only positive correlation is tested (one-sided, ``alpha``):
+    it never makes the covariance smaller. When it is significant the covariance is
+    the sandwich ``C (J^T S J) C``, ``C = (J^T J)^-1``, with the residuals' Toeplitz
+    correlation ``S_kl = w_l r_l`` (``l = |k - l|``) estimated from the residuals with
+    the Bartlett weights ``w_l = 1 - l/(L+1)`` of Newey and West (1987, Econometrica 55,
+    703), which keep it positive semi-definite, and the bandwidth
+    ``L = 1.1447 (a m)^(1/3)``, ``a = 4 r1^2 / (1 - r1^2)^2``: Andrews' (1991,
+    Econometrica 59, 817, section 6) plug-in for the Bartlett kernel with an AR(1)
+    fitted to the residuals. The noise scale stays the model's (unit variance
+    in sigma units): a noisier board is the chi-square test's business
+    (:mod:`calib.decision`).
+
+    Parameters
+    ----------
+    e : ndarray, shape (m,)
+        Residuals of the poses fitted, sigma units, in capture order (a subset of
+        poses counts its rows' order: lags are rows, not samples).
+    J : ndarray, shape (m, n)
+        Their rows of the identification Jacobian.
+    cov : ndarray, shape (n, n)
+        ``(J^T J)^-1``.
+    alpha : float
+        Significance of the test.
+
+    Returns
+    -------
+    cov : ndarray, shape (n, n)
+        ``cov`` itself when the test passes, else the sandwich.
+    report : SerialCorrelation
+    """
+    m, n = J.shape
+    r1 = float(_autocorrelation(e, 1)[0]) if m > 2 else 0.0
+    z = r1 * math.sqrt(m)
+    p = float(special.ndtr(-z))
+    significant = bool(p < alpha)
+    if not significant:
+        return cov, SerialCorrelation(lag1=r1, z=z, p_value=p, alpha=alpha, significant=False,
+                                      lags=0, inflation=(1.0,) * n, poses=m,
+                                      effective_poses=float(m))
+    rho = min(r1, _SERIAL_RHO_MAX)
+    a = 4.0 * rho * rho / (1.0 - rho * rho) ** 2
+    lags = int(min(m - 1, math.ceil(1.1447 * (a * m) ** (1.0 / 3.0))))
+    r = _autocorrelation(e, lags)
+    middle = J.T @ J
+    for k in range(1, lags + 1):
+        g = J[:-k].T @ J[k:]
+        middle += (1.0 - k / (lags + 1.0)) * r[k - 1] * (g + g.T)
+    out: np.ndarray = cov @ middle @ cov
+    out = 0.5 * (out + out.T)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.sqrt(np.diag(out) / np.diag(cov))
+    worst = float(np.nanmax(ratio)) if np.any(np.isfinite(ratio)) else 1.0
+    return out, SerialCorrelation(
+        lag1=r1, z=z, p_value=p, alpha=alpha, significant=True, lags=lags,
+        inflation=tuple(float(v) for v in ratio), poses=m,
+        effective_poses=float(m / worst ** 2))
 
 
 def _identifiability(names: tuple[str, ...], svals: np.ndarray, vt: np.ndarray,

@@ -5,7 +5,11 @@ workspace (tilt <= tilt_max, swivel within +-swivel_max, every leg inside its
 stroke), with a minimum-jerk speed profile at a hand's pace and short pauses. The
 true lengths come from inverse kinematics (eq. 2) of a *true* model; the LVDT
 voltages from eq. 3 inverted, plus Gaussian A/D noise, then 12-bit quantisation.
-Deterministic for a seed: motion and noise draw from separate streams.
+The noise is independent from sample to sample by default (the 40 mV are eight
+counts, so the rounding to counts is dithered and independent too); ``noise_corr``
+makes it a stationary AR(1) in time of the same rms, as a low-pass filter in an
+LVDT's signal conditioning would. Deterministic for a seed: motion and noise draw
+from separate streams.
 
 Tilt is the Z-Y-Z angle beta; swivel is alpha + gamma, the rotation about the
 plate's own axis.
@@ -13,6 +17,7 @@ plate's own axis.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -175,18 +180,44 @@ class SimulatedSession:
     truth: ShoulderModel
 
 
+def _ar1(white: np.ndarray, rho: float, last: np.ndarray | None) -> np.ndarray:
+    """``x_k = rho x_{k-1} + sqrt(1 - rho^2) w_k`` along axis 0, continuing from
+    ``last`` (the previous block's final row; None: start stationary, ``x_0 = w_0``).
+
+    Vectorised as a prefix scan: after the steps ``s = 1, 2, 4, ...`` each row holds
+    the sum over every earlier input weighted by ``rho`` to the distance.
+    """
+    x = white * math.sqrt(1.0 - rho * rho)
+    if last is None:
+        x[0] = white[0]
+    else:
+        x[0] += rho * last
+    s = 1
+    while s < len(x):
+        x[s:] = x[s:] + rho ** s * x[:-s]
+        s *= 2
+    return x
+
+
 class SimulatedShoulder:
     """A stream of simulated samples from a true model, deterministic for ``seed``.
 
-    ``noise_V_rms`` defaults to the model's A/D noise (40 mV for the blueprint).
+    ``noise_V_rms`` defaults to the model's A/D noise (40 mV for the blueprint);
+    ``noise_corr`` (0: independent samples) is the correlation of one channel's noise
+    between consecutive samples (AR(1); the rms stays ``noise_V_rms``).
     """
 
     def __init__(self, truth: ShoulderModel, seed: int = 0, rate_hz: float | None = None,
-                 noise_V_rms: float | None = None, speed_deg_s: float = 30.0):
+                 noise_V_rms: float | None = None, speed_deg_s: float = 30.0,
+                 noise_corr: float = 0.0):
+        if not (math.isfinite(noise_corr) and 0.0 <= noise_corr < 1.0):
+            raise ValueError(f"noise_corr must be in [0, 1), got {noise_corr!r}")
         motion_seed, noise_seed = np.random.SeedSequence(seed).spawn(2)
         self.truth = truth
         self.rate_hz = float(rate_hz or truth.rate_hz)
         self.noise_V_rms = truth.noise_V_rms if noise_V_rms is None else float(noise_V_rms)
+        self.noise_corr = float(noise_corr)
+        self._last_noise: np.ndarray | None = None
         self._motion = HandMotion(truth, np.random.default_rng(motion_seed), self.rate_hz,
                                   speed_deg_s=speed_deg_s)
         self._noise = np.random.default_rng(noise_seed)
@@ -197,7 +228,11 @@ class SimulatedShoulder:
         """The next ``n`` samples."""
         R = self._motion.take(n)
         d = kinematics.inverse_kinematics(self._geom, R)
-        V = volts_from_lengths(d, self.truth) + self._noise.normal(0.0, self.noise_V_rms, d.shape)
+        noise = self._noise.normal(0.0, self.noise_V_rms, d.shape)
+        if self.noise_corr and n:
+            noise = _ar1(noise, self.noise_corr, self._last_noise)
+            self._last_noise = noise[-1].copy()
+        V = volts_from_lengths(d, self.truth) + noise
         counts = volts_to_counts(V, self.truth)
         t = (self._n + np.arange(n)) / self.rate_hz
         self._n += n
@@ -206,11 +241,13 @@ class SimulatedShoulder:
 
 def simulate(model: ShoulderModel, seconds: float, *, truth: Mapping[str, float] | None = None,
              seed: int = 0, rate_hz: float | None = None,
-             noise_V_rms: float | None = None) -> SimulatedSession:
+             noise_V_rms: float | None = None, noise_corr: float = 0.0) -> SimulatedSession:
     """A session of ``seconds`` of hand motion at ``rate_hz`` (default the model's).
 
-    ``truth`` overrides true parameters of ``model`` by name (ties re-derived).
+    ``truth`` overrides true parameters of ``model`` by name (ties re-derived);
+    ``noise_corr`` see :class:`SimulatedShoulder`.
     """
     true_model = model.with_values(dict(truth or {}))
-    sim = SimulatedShoulder(true_model, seed=seed, rate_hz=rate_hz, noise_V_rms=noise_V_rms)
+    sim = SimulatedShoulder(true_model, seed=seed, rate_hz=rate_hz, noise_V_rms=noise_V_rms,
+                            noise_corr=noise_corr)
     return sim.take(int(round(seconds * sim.rate_hz)))
