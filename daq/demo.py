@@ -5,8 +5,9 @@ It does what a technician does after replacing an LVDT: with the daemon running,
 says until the job stops by itself. Here the "arm" is the ``sim`` driver with LVDT 3
 replaced (true ``d03`` = 100.7 mm where the blueprint says 97.0, bench gain 3.731
 mm/V), so the result can be checked against the truth: the live leg lengths before
-and after, and whether the offsets that were not touched moved beyond their combined
-1-sigma (the old calibration's and the new one's). Nothing is hidden: the
+and after, and whether the offsets that were not touched moved beyond 3 combined
+sigma (the old calibration's and the new one's, as ``calib diff`` judges: an honest
+1-sigma is exceeded by a third of the offsets that did not move). Nothing is hidden: the
 configuration, the daemon's log, the capture session and the calibration are
 ordinary files in the work directory, and the commands printed can be rerun by hand.
 """
@@ -82,8 +83,9 @@ def _lengths(sock: Path) -> str:
 
 
 def untouched_report(job: dict[str, Any], replaced: int) -> list[str]:
-    """For every fitted offset but the replaced one: how far it moved against the
-    combined 1-sigma of the calibration it started from and the new one."""
+    """For every fitted offset but the replaced one: how far it moved against 3 times the
+    combined 1-sigma of the calibration it started from and the new one (the
+    threshold of ``calib diff``: 1 sigma is exceeded by chance a third of the time)."""
     rec = job["version"]
     before = job["started_from"]
     out = []
@@ -93,10 +95,10 @@ def untouched_report(job: dict[str, Any], replaced: int) -> list[str]:
         moved = rec["parameters"][name] - before["parameters"][name]
         old = before["std"].get(name, 0.0)
         combined = math.hypot(old, rec["std"][name])
-        verdict = "beyond" if abs(moved) > combined else "within"
-        out.append(f"   {name} moved {moved:+.3f} mm: {verdict} the combined 1-sigma "
-                   f"{combined:.3f} mm" + ("" if old else " (the blueprint has none: the new "
-                                                      "one's alone)"))
+        verdict = "beyond" if abs(moved) > 3.0 * combined else "within"
+        out.append(f"   {name} moved {moved:+.3f} mm ({abs(moved) / combined:.1f} sigma): "
+                   f"{verdict} 3 combined sigma, the combined 1-sigma {combined:.3f} mm"
+                   + ("" if old else " (the blueprint has none: the new one's alone)"))
     return out
 
 

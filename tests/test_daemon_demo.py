@@ -21,11 +21,12 @@ def test_demo_recalibrates_the_replaced_sensor_live(tmp_path):
     assert before and after
     # 3.7 mm off on one leg before; noise level (about 0.15 mm a leg) after
     assert float(before.group(1)) > 1.0 and float(after.group(1)) < 0.6
-    untouched = re.findall(r"(d0[124]) moved ([-+][0-9.]+) mm: (within|beyond) the combined "
-                           r"1-sigma ([0-9.]+) mm", out)
+    untouched = re.findall(r"(d0[124]) moved ([-+][0-9.]+) mm \([0-9.]+ sigma\): "
+                           r"(within|beyond) 3 combined sigma, the combined 1-sigma "
+                           r"([0-9.]+) mm", out)
     assert sorted(u[0] for u in untouched) == ["d01", "d02", "d04"]
     for _, moved, verdict, combined in untouched:    # the verdict is the numbers' own
-        assert verdict == ("beyond" if abs(float(moved)) > float(combined) else "within")
+        assert verdict == ("beyond" if abs(float(moved)) > 3 * float(combined) else "within")
     sessions = json.loads(subprocess.run(
         [sys.executable, "-m", "daq.cli", "--config", str(tmp_path / "daqd.toml"), "sessions",
          "list", "--json"], capture_output=True, text=True, timeout=60).stdout)
