@@ -77,9 +77,11 @@ def test_done_when_replaced_lvdt3_is_found_and_swapped_in(daqd):
     v = final["version"]
     p, s = v["parameters"], v["std"]
     assert abs(p["d03"] - 100.7) <= 3 * s["d03"] and s["d03"] <= 0.05
-    # the others where they were; within 4 sigma, the bound for a wrong version:
-    # on 40 s of motion d01 and d04 scatter about 1.6 times their reported 1-sigma
-    # (the estimator's, seen with calib.recalibrate alone too)
+    # the others where they were, within 4 sigma (the bound for a wrong version).
+    # The 1-sigma is honest (bench/bench_sigma.py: std of z 1.02-1.05 over 60 seeds of
+    # the worker's loop), but which poses the job decides on depends on timing: this
+    # seed's d01 came out 1.1 to 2.3 sigma off over six runs, too close to 3 for a
+    # test that must not flake.
     for n in ("d01", "d02", "d04"):
         assert abs(p[n] - 97.0) <= 4 * s[n] and s[n] <= 0.05
     assert p["S3"] == 3.731 and v["previous"] is None and v["session_id"] == final["session"]

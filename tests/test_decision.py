@@ -31,8 +31,8 @@ def test_a_good_session_is_accepted_with_rows_of_the_counts_given(model, good):
     assert d.identified == OFFSETS + ("S3",)
     assert "LVDT 3 taken as replaced" in d.notes[0] and d.notes[0] in d.warnings
     truth = {"d01": 97.0, "d02": 97.0, "d03": 100.7, "d04": 97.0, "S3": 3.75}
-    for n, v in truth.items():
-        assert abs(d.parameters[n] - v) < 4 * d.std[n]
+    for n, v in truth.items():                     # an honest 1-sigma (bench_sigma.py)
+        assert abs(d.parameters[n] - v) < 3 * d.std[n]
         assert d.std[n] <= gates.SigmaLimits().limit(n, v)
     assert d.fit["data"] == {"samples_in_file": len(counts), "samples_usable": len(counts) - 1,
                              "distinct_poses": d.quality.poses}
@@ -79,7 +79,7 @@ def test_replaced_fits_all_offsets_and_the_gain_when_not_given(model):
     d = calib.recalibrate(s.counts, model, "d03", replaced=3)
     assert d.accepted, d.refusal
     assert d.identified == OFFSETS + ("S3",)
-    assert abs(d.parameters["S3"] - 3.74) < 4 * d.std["S3"]
+    assert abs(d.parameters["S3"] - 3.74) < 3 * d.std["S3"]
     given = calib.recalibrate(s.counts, model, "d03", replaced=3, gains={"S3": 3.74})
     assert given.accepted and given.identified == OFFSETS
     assert given.notes[0] == "bench gains given with --gains: S3 = 3.74 mm/V"
