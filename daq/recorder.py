@@ -204,7 +204,7 @@ class Recorder(Listener):
             raise RecordError(str(exc)) from None
         free = self.free_mb()
         if free is not None and free < s.min_free_mb:
-            raise RecordError(f"only {free:.0f} MB free in {self.sessions_dir} "
+            raise RecordError(f"only {free:.1f} MB free in {self.sessions_dir} "
                               f"(min_free_mb = {s.min_free_mb:g}); free some space first")
         with self._lock:
             if self._writer is not None:
@@ -379,7 +379,7 @@ class Recorder(Listener):
             return
         low = self.settings.min_free_mb
         if self.paused is None and free < low:
-            reason = (f"only {free:.0f} MB free in {self.sessions_dir} (min_free_mb "
+            reason = (f"only {free:.1f} MB free in {self.sessions_dir} (min_free_mb "
                       f"{low:g}); recording resumes when space returns")
             w.write_log("warning", f"recording paused: {reason}", time.time_ns())
             w.flush()
@@ -423,7 +423,7 @@ class Recorder(Listener):
         w.new_part(time.time_ns())
         text = (f"recording resumed in part {len(w.info.files)} after {gap_s:.1f} s "
                 f"without disk space ({self._paused_samples} sample(s) not recorded; "
-                f"{free:.0f} MB free)")
+                f"{free:.1f} MB free)")
         w.write_log("warning", text, time.time_ns())
         log.warning("session %s: %s", w.info.id, text)
         self.paused = None
