@@ -161,10 +161,11 @@ def leg_residuals(model: ShoulderModel, full: np.ndarray, volts: np.ndarray,
     for i in range(4):
         jac_p[:, i, _I_A + 3 * i:_I_A + 3 * i + 3] = -u[:, i] * scale[i]
     # d d_i / d b_j = R^T u_i (b_j in the plate frame), then through the triangle k.
+    # (matrix products: einsum takes five to ten times as long for these)
     db = _plate_point_derivatives(geom.k, model.plate_frame)          # (2, 3, 3)
-    q = np.einsum("nji,nkj->nki", R, u)                               # R^T u_i
-    jac_p[:, :, _I_K:_I_K + 3] = np.einsum(
-        "nki,kim->nkm", q, db[kinematics.LEG_JOINT]) * scale[None, :, None]
+    q = u @ R                                                         # R^T u_i, (N, 4, 3)
+    for i in range(4):
+        jac_p[:, i, _I_K:_I_K + 3] = (q[:, i] @ db[kinematics.LEG_JOINT[i]]) * scale[i]
     return r, jac_w, jac_p
 
 
@@ -175,7 +176,7 @@ def _left_null(jac_w: np.ndarray) -> np.ndarray:
     for i in range(4):
         rows = [j for j in range(4) if j != i]
         a, b, c = J[:, rows[0]], J[:, rows[1]], J[:, rows[2]]
-        minors.append((-1.0) ** i * np.einsum("ni,ni->n", a, np.cross(b, c)))
+        minors.append((-1.0) ** i * np.einsum("ni,ni->n", a, kinematics.cross3(b, c)))
     nvec = np.stack(minors, axis=1)
     norm = np.linalg.norm(nvec, axis=1, keepdims=True)
     return nvec / np.where(norm > 0.0, norm, 1.0)
@@ -305,13 +306,16 @@ class _Problem:
     """
 
     def __init__(self, model: ShoulderModel, param: Parameterization, volts: np.ndarray,
-                 cold_check: bool, R0: np.ndarray | None):
+                 cold_check: bool, R0: np.ndarray | None,
+                 known: tuple[np.ndarray, ReducedTerms] | None = None):
         self.model, self.param, self.volts = model, param, volts
         self.cold_check = cold_check
         self.R_best = R0
         self.cost_best = math.inf
         self._best: tuple[np.ndarray, ReducedTerms] | None = None
         self._last: tuple[np.ndarray, ReducedTerms] | None = None
+        if known is not None:
+            self._keep(known[0].copy(), known[1])
 
     def _warm_start(self, x: np.ndarray) -> np.ndarray | None:
         """The best point's orientations, moved to first order towards ``x``."""
@@ -319,7 +323,7 @@ class _Problem:
             return self.R_best
         xb, tb = self._best
         w = tb.dw_dx @ (x - xb)
-        out: np.ndarray = np.einsum("nij,njk->nik", kinematics.exp_rotvec(w), tb.R)
+        out: np.ndarray = kinematics.exp_rotvec(w) @ tb.R
         return out
 
     def terms(self, x: np.ndarray, with_jac: bool = True) -> ReducedTerms:
@@ -335,12 +339,16 @@ class _Problem:
         with np.errstate(invalid="ignore", divide="ignore"):
             t = reduced_terms(self.model, self.param, x, self.volts, self._warm_start(x),
                               cold_check=self.cold_check, with_jac=with_jac)
-        self._last = (x.copy(), t)
+        self._keep(x.copy(), t)
+        return t
+
+    def _keep(self, x: np.ndarray, t: ReducedTerms) -> None:
+        """Remember the terms at ``x`` (the last point), and as the best if they are."""
+        self._last = (x, t)
         cost = float(np.dot(t.e, t.e))
         if np.isfinite(cost) and cost < self.cost_best:
             self.cost_best, self.R_best = cost, t.R
             self._best = self._last
-        return t
 
     def fun(self, x: np.ndarray) -> np.ndarray:
         e = self.terms(x, with_jac=False).e
@@ -354,10 +362,12 @@ class _Problem:
 def _solve(model: ShoulderModel, param: Parameterization, volts: np.ndarray, x0: np.ndarray,
            loss: str, f_scale: float, max_nfev: int, *, cold_check: bool,
            x0_report: np.ndarray | None = None, before: _Run | None = None,
-           R0: np.ndarray | None = None) -> _Run:
+           R0: np.ndarray | None = None, known: ReducedTerms | None = None) -> _Run:
     """One least-squares run from ``x0`` (orientations from ``R0`` if given, else from
-    the sub-chains); ``before`` (an earlier stage) adds its evaluation counts."""
-    prob = _Problem(model, param, volts, cold_check, R0)
+    the sub-chains); ``before`` (an earlier stage) adds its evaluation counts;
+    ``known``: the terms at ``x0`` on these poses, already solved (not solved again)."""
+    prob = _Problem(model, param, volts, cold_check, R0,
+                    None if known is None else (x0, known))
     try:
         sol = optimize.least_squares(prob.fun, x0, jac=prob.jac, method="trf", loss=loss,
                                      f_scale=f_scale, x_scale="jac", xtol=1e-10,
@@ -574,7 +584,7 @@ def fit_ml(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str],
         # rejection then refits the clean ones (the plain fit already is that refit
         # when it was on every pose and nothing is flagged).
         start = _solve(model, param, volts[sub], best.x, loss, f_scale, max_nfev,
-                       cold_check=True, before=best)
+                       cold_check=True, before=best, known=best.terms)
         if len(sub) < m:
             with np.errstate(invalid="ignore", divide="ignore"):
                 start = dataclasses.replace(
@@ -601,7 +611,8 @@ def _reject(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
         if keep.sum() <= len(run.x):
             break
         inl = _solve(model, param, volts[keep], run.x, "linear", f_scale, max_nfev,
-                     cold_check=False, before=run, R0=run.terms.R[keep])
+                     cold_check=False, before=run, R0=run.terms.R[keep],
+                     known=_subset(run.terms, keep))
         if keep.all():
             terms = inl.terms               # already every pose's, with its Jacobian
         else:
@@ -618,6 +629,14 @@ def _reject(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
             run = dataclasses.replace(
                 run, terms=reduced_jacobian(model, param, run.x, volts, run.terms))
     return run, keep
+
+
+def _subset(terms: ReducedTerms, keep: np.ndarray) -> ReducedTerms:
+    """The terms of the poses ``keep`` (a mask) selects."""
+    t = terms
+    return ReducedTerms(e=t.e[keep], jac=None if t.jac is None else t.jac[keep], r=t.r[keep],
+                        nvec=t.nvec[keep], R=t.R[keep], inner_converged=t.inner_converged[keep],
+                        dw_dx=None if t.dw_dx is None else t.dw_dx[keep])
 
 
 def _too_few(model: ShoulderModel, param: Parameterization, m: int, loss: str) -> CalibResult:
@@ -718,9 +737,7 @@ def _result(model: ShoulderModel, param: Parameterization, volts: np.ndarray, ru
     tests = diagnose(fitted, param, volts, t, flag_sigma, alpha) if finite else Diagnostics()
     twins = None
     if status > 0:
-        twins = gain_twins(fitted, param, volts[keep], dataclasses.replace(
-            t, e=t.e[keep], jac=Jk, r=t.r[keep], nvec=t.nvec[keep], R=t.R[keep],
-            inner_converged=t.inner_converged[keep]))
+        twins = gain_twins(fitted, param, volts[keep], _subset(t, keep))
     if starts.disagree and status > 0:
         message = ((message or STATUS_MESSAGES[status])
                    + "; warning: starts reached different optima the data cannot tell apart")
