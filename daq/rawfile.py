@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -371,9 +372,13 @@ def _samples(p: Path, messages: list[tuple[int, bytes]], warnings: tuple[str, ..
     """The raw samples of ``(log_time, payload)`` pairs, checked, in log-time order."""
     n = len(messages)
     log_ns = np.fromiter((t for t, _ in messages), dtype=np.int64, count=n)
-    docs, booleans = _parse_all([data for _, data in messages])
-    # numpy would take a JSON boolean for 1 or 0: with one anywhere, check one by one
-    columns = _columns(docs) if docs is not None and not booleans else None
+    datas = [data for _, data in messages]
+    columns = _columns_by_layout(datas)
+    docs: list[object] | None = None
+    if columns is None:          # the messages differ in layout: parse them
+        docs, booleans = _parse_all(datas)
+        # numpy would take a JSON boolean for 1 or 0: with one anywhere, check one by one
+        columns = _columns(docs) if docs is not None and not booleans else None
     if columns is None:          # something is wrong: check message by message, name it
         columns = _checked_one_by_one(p, messages, docs)
     counts, seq, status = columns
@@ -386,6 +391,54 @@ def _samples(p: Path, messages: list[tuple[int, bytes]], warnings: tuple[str, ..
 
 
 _Columns = tuple[np.ndarray, np.ndarray, "np.ndarray | None"]
+
+
+#: Every byte but the digits as a space: what is left of a message is its integers.
+_NUMBERS_ONLY = bytes(c if 0x30 <= c <= 0x39 else 0x20 for c in range(256))
+_DIGIT_RUN = re.compile(rb"[0-9]+")
+#: A JSON integer that fits int64: no sign, no leading zero, at most 18 digits.
+_INTEGER = rb"(?:0|[1-9][0-9]{0,17})"
+
+
+def _columns_by_layout(datas: list[bytes]) -> _Columns | None:
+    """Counts, seq and status of every message at once when all are laid out as the
+    first: the same bytes but for the digits of their integers (every writer of a file
+    writes its messages so). None when they are not, or a value is out of range.
+
+    The first message with its integers numbered 0, 1, ... in order, parsed as JSON,
+    says which integer is ``seq``, which the counts and ``status``; one regular
+    expression checks that every message is that layout with JSON integers in it (so
+    each is valid JSON with those keys), and the numbers are read in one pass.
+    """
+    pieces = _DIGIT_RUN.split(datas[0])
+    if any(b"\x00" in piece or b"-" in piece for piece in pieces):
+        return None                  # a negative number, or bytes the separator needs
+    numbered = b"".join(piece + str(i).encode() for i, piece in enumerate(pieces[:-1]))
+    try:
+        layout = json.loads(numbered + pieces[-1])
+    except (ValueError, UnicodeDecodeError):
+        return None
+    if not isinstance(layout, dict):
+        return None
+    seq, counts, status = layout.get("seq"), layout.get("counts"), layout.get("status")
+    if not (_is_int(seq) and isinstance(counts, list) and len(counts) == 4
+            and all(_is_int(c) for c in counts) and (status is None or _is_int(status))):
+        return None
+    one = _INTEGER.join(re.escape(piece) for piece in pieces)
+    blob = b"\x00".join(datas)
+    if (blob.count(b"\x00") != len(datas) - 1
+            or re.fullmatch(b"(?:" + one + b"\x00)*" + one, blob) is None):
+        return None
+    k = len(pieces) - 1
+    numbers = np.fromstring(blob.translate(_NUMBERS_ONLY), dtype=np.int64, sep=" ")
+    if numbers.size != k * len(datas):
+        return None
+    table = numbers.reshape(-1, k)
+    c = table[:, counts]
+    st = table[:, status] if status is not None else None
+    if c.max() > COUNTS_MAX or (st is not None and st.max() > 255):
+        return None
+    return np.ascontiguousarray(c), table[:, seq].copy(), None if st is None else st.copy()
 
 
 def _columns(docs: list[Any]) -> _Columns | None:

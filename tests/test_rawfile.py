@@ -310,6 +310,40 @@ def test_mcap_status_in_some_messages_only(tmp_path):
     np.testing.assert_array_equal(raw.seq, [0, 1, 2])
 
 
+@pytest.mark.parametrize("layout", [
+    '{{"seq":{s},"counts":[{a},{b},{c},{d}],"status":{st},"gap":0,'
+    '"arrival":{{"sec":1765000000,"nsec":5{s}}}}}',                # daqd's raw message
+    '{{"counts": [{a}, {b}, {c}, {d}], "note": "v2 x1", "seq": {s}}}',  # digits in a string
+    '{{"seq": {s}, "counts": [{a}, {b}, {c}, {d}], "status": {st}, "t": 1.5e3}}',
+])
+def test_mcap_messages_of_one_layout_read_as_each_alone(tmp_path, layout):
+    """Messages laid out alike are read at once; the numbers are each message's own."""
+    rng = np.random.default_rng(3)
+    rows = [(int(s), *map(int, rng.integers(0, 4096, 4)), int(rng.integers(0, 256)))
+            for s in rng.permutation(300) * 1000]
+    payloads = [layout.format(s=s, a=a, b=b, c=c, d=d, st=st).encode()
+                for s, a, b, c, d, st in rows]
+    p = tmp_path / "layout.mcap"
+    _write_custom(p, payloads=payloads)
+    raw = read_raw(p)
+    docs = [json.loads(x) for x in payloads]
+    np.testing.assert_array_equal(raw.counts, [d["counts"] for d in docs])
+    np.testing.assert_array_equal(raw.seq, [d["seq"] for d in docs])
+    if "status" in docs[0]:
+        np.testing.assert_array_equal(raw.status, [d["status"] for d in docs])
+    else:
+        assert raw.status is None
+
+
+def test_mcap_message_with_a_leading_zero_is_refused_by_name(tmp_path):
+    """Not JSON although laid out like the others: named, never read as 7."""
+    good = b'{"seq": 1, "counts": [1, 2, 3, 4]}'
+    p = tmp_path / "zero.mcap"
+    _write_custom(p, payloads=[good, good, b'{"seq": 1, "counts": [1, 2, 07, 4]}', good])
+    with pytest.raises(RawFileError, match="message 2 of /lvdt/raw .*not valid JSON"):
+        read_raw(p)
+
+
 def test_writers_check_their_arguments(tmp_path):
     with pytest.raises(ValueError, match="counts must be integers"):
         write_csv(tmp_path / "x.csv", [0.0], [[1, 2, 3, 4096]])
