@@ -773,6 +773,43 @@ def _autocorrelation(e: np.ndarray, lags: int) -> np.ndarray:
     return np.array([float(np.dot(d[:-k], d[k:])) / den for k in range(1, lags + 1)])
 
 
+@dataclass(frozen=True)
+class _SerialTest:
+    """The lag-1 test of :func:`serial_covariance` and, when it is significant, the
+    residuals' tapered correlations ``w_l r_l`` at lags 1..L (else None)."""
+
+    lag1: float
+    z: float
+    p_value: float
+    weights: np.ndarray | None
+
+
+def _serial_test(e: np.ndarray, alpha: float) -> _SerialTest:
+    """See :func:`serial_covariance`: the test, and Bartlett-weighted correlations over
+    Andrews' bandwidth."""
+    m = len(e)
+    r1 = float(_autocorrelation(e, 1)[0]) if m > 2 else 0.0
+    z = r1 * math.sqrt(m)
+    p = float(special.ndtr(-z))
+    if not p < alpha:
+        return _SerialTest(r1, z, p, None)
+    rho = min(r1, _SERIAL_RHO_MAX)
+    a = 4.0 * rho * rho / (1.0 - rho * rho) ** 2
+    lags = int(min(m - 1, math.ceil(1.1447 * (a * m) ** (1.0 / 3.0))))
+    r = _autocorrelation(e, lags)
+    return _SerialTest(r1, z, p, (1.0 - np.arange(1, lags + 1) / (lags + 1.0)) * r)
+
+
+def _lagged_gram(A: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """``A^T S A`` for the Toeplitz correlation ``S`` with 1 on the diagonal and
+    ``weights[l-1]`` at lag ``l``: the covariance of ``A^T e`` for such residuals."""
+    out: np.ndarray = A.T @ A
+    for k in range(1, len(weights) + 1):
+        g = A[:-k].T @ A[k:]
+        out = out + weights[k - 1] * (g + g.T)
+    return out
+
+
 def serial_covariance(e: np.ndarray, J: np.ndarray, cov: np.ndarray,
                       alpha: float = SERIAL_ALPHA) -> tuple[np.ndarray, SerialCorrelation]:
     """The parameters' covariance when the residuals may be correlated in time.
@@ -819,30 +856,20 @@ def serial_covariance(e: np.ndarray, J: np.ndarray, cov: np.ndarray,
     report : SerialCorrelation
     """
     m, n = J.shape
-    r1 = float(_autocorrelation(e, 1)[0]) if m > 2 else 0.0
-    z = r1 * math.sqrt(m)
-    p = float(special.ndtr(-z))
-    significant = bool(p < alpha)
-    if not significant:
-        return cov, SerialCorrelation(lag1=r1, z=z, p_value=p, alpha=alpha, significant=False,
-                                      lags=0, inflation=(1.0,) * n, poses=m,
+    test = _serial_test(e, alpha)
+    if test.weights is None:
+        return cov, SerialCorrelation(lag1=test.lag1, z=test.z, p_value=test.p_value,
+                                      alpha=alpha, significant=False, lags=0,
+                                      inflation=(1.0,) * n, poses=m,
                                       effective_poses=float(m))
-    rho = min(r1, _SERIAL_RHO_MAX)
-    a = 4.0 * rho * rho / (1.0 - rho * rho) ** 2
-    lags = int(min(m - 1, math.ceil(1.1447 * (a * m) ** (1.0 / 3.0))))
-    r = _autocorrelation(e, lags)
-    middle = J.T @ J
-    for k in range(1, lags + 1):
-        g = J[:-k].T @ J[k:]
-        middle += (1.0 - k / (lags + 1.0)) * r[k - 1] * (g + g.T)
-    out: np.ndarray = cov @ middle @ cov
+    out: np.ndarray = cov @ _lagged_gram(J, test.weights) @ cov
     out = 0.5 * (out + out.T)
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = np.sqrt(np.diag(out) / np.diag(cov))
     worst = float(np.nanmax(ratio)) if np.any(np.isfinite(ratio)) else 1.0
     return out, SerialCorrelation(
-        lag1=r1, z=z, p_value=p, alpha=alpha, significant=True, lags=lags,
-        inflation=tuple(float(v) for v in ratio), poses=m,
+        lag1=test.lag1, z=test.z, p_value=test.p_value, alpha=alpha, significant=True,
+        lags=len(test.weights), inflation=tuple(float(v) for v in ratio), poses=m,
         effective_poses=float(m / worst ** 2))
 
 
@@ -917,13 +944,17 @@ def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
       it cannot say which of its four sensors is wrong: each flagged pose's residual
       energy is shared out as ``n_ki^2`` (``by_sensor``).
     - Chi-square: ``sum e_k^2`` over the unflagged poses against chi2(m' - n): with the
-      right model and noise it is consistent; a wrong gain, a wrong geometry or a
-      slipping sensor inflates it. Per-sensor contributions ``sum (e_k n_ki)^2`` (they
-      add up to the statistic) next to their expectation ``sum n_ki^2 (m'-n)/m'``.
+      right model and noise it is consistent (residuals correlated in time, see
+      :func:`serial_covariance`, widen its spread: then the p-value is Satterthwaite's,
+      ``chi2((m' - n)/c)`` of the statistic over ``c = 1 + 2 sum (w_l r_l)^2``); a
+      wrong gain, a wrong geometry or a slipping sensor inflates it. Per-sensor
+      contributions ``sum (e_k n_ki)^2`` (they add up to the statistic) next to their
+      expectation ``sum n_ki^2 (m'-n)/m'``.
     - Per-sensor score tests (Rao): for each LVDT, the chi-square drop if its gain
       (when not fitted) or a drift of its offset along the session (a slipping
       sensor: ``d0_i + beta_i * (k/N - 1/2)``) were added, ``z`` and p-value, and the
-      estimated size. They point at the sensor behind an unmodelled effect.
+      estimated size (their variances allow for residuals correlated in time, as
+      the covariance does). They point at the sensor behind an unmodelled effect.
     - Geometry (when ``A1x A2x A2y`` are not all fitted): the joint score test for
       freeing them, chi2(q), with the change in mm the data ask for.
     """
@@ -934,7 +965,11 @@ def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
     mk = int(keep.sum())
     stat = float(np.sum(e[keep] ** 2))
     dof = mk - n
-    p_value = float(special.chdtrc(dof, stat)) if dof > 0 else math.nan
+    serial = _serial_test(e[keep], alpha)
+    # residuals correlated in time leave the statistic's mean but widen its spread:
+    # Satterthwaite's scaled chi-square, c = var / (2 mean) = 1 + 2 sum (w_l r_l)^2
+    c = 1.0 + 2.0 * float(np.sum(serial.weights ** 2)) if serial.weights is not None else 1.0
+    p_value = float(special.chdtrc(dof / c, stat / c)) if dof > 0 else math.nan
     contrib = np.sum((e[keep, None] * nvec[keep]) ** 2, axis=0)
     expected = np.sum(nvec[keep] ** 2, axis=0) * (dof / mk if mk else 0.0)
     chi2 = Chi2Test(statistic=stat, dof=dof, p_value=p_value,
@@ -943,7 +978,8 @@ def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
                     per_sensor=tuple(float(v) for v in contrib),
                     expected_per_sensor=tuple(float(v) for v in expected))
 
-    sensor_tests, geometry_test = _score_tests(fitted, param, volts, terms, keep, alpha)
+    sensor_tests, geometry_test = _score_tests(fitted, param, volts, terms, keep, alpha,
+                                               serial.weights)
     share = (nvec[flagged] ** 2).sum(axis=0) if flagged.any() else np.zeros(4)
     idx = np.flatnonzero(flagged)
     flag_report = Flagged(
@@ -981,12 +1017,15 @@ def _likely_cause(sensor_tests: tuple[SensorTest, ...],
 
 
 def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
-                 terms: ReducedTerms, keep: np.ndarray, alpha: float
+                 terms: ReducedTerms, keep: np.ndarray, alpha: float,
+                 serial: np.ndarray | None = None
                  ) -> tuple[tuple[SensorTest, ...], GeometryTest | None]:
     """Rao score tests: one extra parameter at a time, and the unfitted geometry jointly.
 
     See :func:`diagnose`. The geometry test frees those of ``A1x A2x A2y`` that are not
     fitted (with their blueprint ties): chi2 with as many degrees of freedom.
+    ``serial``: the residuals' tapered correlations when they are correlated in time
+    (:func:`_serial_test`), which the scores' variances then include.
     """
     e, nvec = terms.e[keep], terms.nvec[keep]
     J = terms.jacobian()[keep]
@@ -1012,32 +1051,39 @@ def _score_tests(fitted: ShoulderModel, param: Parameterization, volts: np.ndarr
     Cp = C - Q @ (Q.T @ C)
     norm2 = np.einsum("ij,ij->j", Cp, Cp)
     score = Cp.T @ e
+    # the score's variance: norm2 for independent residuals, else with their correlation
+    var = norm2 if serial is None else np.diagonal(_lagged_gram(Cp, serial)).copy()
     out: list[SensorTest] = []
     bonferroni = alpha / len(labels)
     for j, (lvdt, kind) in enumerate(labels):
         if norm2[j] <= 1e-12 * max(m, 1):
             continue
-        z = float(score[j] / math.sqrt(norm2[j]))
+        z = float(score[j] / math.sqrt(var[j]))
         logp = float(math.log(2.0) + special.log_ndtr(-abs(z)))
         p = math.exp(logp)
         size = float(-score[j] / norm2[j])
         out.append(SensorTest(lvdt=lvdt, effect=kind, z=z, p_value=p,
                               log10_p_value=logp / math.log(10.0), estimate=size,
-                              std=float(1.0 / math.sqrt(norm2[j])),
+                              std=float(math.sqrt(var[j]) / norm2[j]),
                               unit="relative" if kind == "gain" else "mm over the session",
                               significant=bool(p < bonferroni)))
-    return tuple(out), _geometry_test(fitted, param, per_leg, Q, e, alpha)
+    return tuple(out), _geometry_test(fitted, param, per_leg, Q, e, alpha, serial)
 
 
 def _geometry_test(fitted: ShoulderModel, param: Parameterization, per_leg: np.ndarray,
-                   Q: np.ndarray, e: np.ndarray, alpha: float) -> GeometryTest | None:
+                   Q: np.ndarray, e: np.ndarray, alpha: float,
+                   serial: np.ndarray | None = None) -> GeometryTest | None:
     missing = tuple(n for n in ("A1x", "A2x", "A2y") if n not in param.names)
     if not missing:
         return None
     C = per_leg @ fitted.parameterization(missing).T
     Cp = C - Q @ (Q.T @ C)
     step, *_ = np.linalg.lstsq(Cp, -e, rcond=None)
-    stat = float(np.sum((Cp @ step) ** 2))
+    if serial is None:
+        stat = float(np.sum((Cp @ step) ** 2))
+    else:                                   # s^T V^-1 s, V the score's covariance
+        score = Cp.T @ e
+        stat = float(score @ np.linalg.lstsq(_lagged_gram(Cp, serial), score, rcond=None)[0])
     logp = _chi2_logsf(stat, len(missing))
     p = math.exp(logp)
     return GeometryTest(params=missing, statistic=stat, dof=len(missing), p_value=p,

@@ -45,6 +45,8 @@ def test_noise_correlated_in_time_widens_the_sigma_to_what_the_offsets_scatter()
     s, missing = bench_sigma.run_case(7, seeds=6)      # AR(1) noise, 0.8 per sample
     lo, hi = chi2_bounds(s["dof"])
     assert missing == 0 and s["serial_applied"] == 6
+    # and the per-sensor tests allow for it too: none fires on correlated noise alone
+    assert s["accepted"] == 6
     assert lo < s["mahalanobis"] < hi, s
     # with the independent-residual sigma they would scatter about 2.5 times too far
     assert np.all(s["std_z_independent"] > 1.8), s["std_z_independent"]
