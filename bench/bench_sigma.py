@@ -163,7 +163,8 @@ def live(gains: dict[str, float] | None) -> Callable[[int], Outcome | None]:
             reached = d.accepted and all(d.std[k] <= t for k, t in zip(names, guide.targets))
             if reached or final or not d.accepted:
                 break
-            guide.relinearize(start.with_values({k: d.parameters[k] for k in names}))
+            guide.relinearize(start.with_values({k: d.parameters[k] for k in names}),
+                              d.sigma_over_bound)
             next_decision_s = elapsed + RETRY_S
         R_kept = np.concatenate(R_parts)[index]
         return outcome(d, sim.truth, R_kept, n / RATE)

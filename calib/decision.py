@@ -104,6 +104,19 @@ class Decision:
         return out
 
     @property
+    def sigma_over_bound(self) -> dict[str, float]:
+        """Each identified parameter's 1-sigma (:attr:`std`) over the bound for
+        independent noise at the model's level on the same poses: the noise scale times
+        the allowance for residuals correlated in time (1.0 for neither). The live guide
+        scales its predictions by it (:meth:`calib.guide.PoseGuide.relinearize`)."""
+        if self.result is None:
+            return {}
+        serial = self.result.diagnostics.serial
+        inflation = serial.inflation if serial is not None else (1.0,) * len(self.identified)
+        return {n: float(self.std.get(n, s) / s * f) if s > 0 else 1.0
+                for n, s, f in zip(self.result.names, map(float, self.result.std), inflation)}
+
+    @property
     def rows_used(self) -> tuple[int, ...]:
         """Indices of the counts given that the fit used: the selected poses, else every
         usable sample, less those the robust first pass excluded."""

@@ -18,7 +18,12 @@ the daemon's calibration worker feeds every sample to a :class:`PoseGuide`:
   power mean ``sum_j (C_jj / t_j^2)^4`` of the variances against their targets: it
   follows the worst parameter while still valuing the others.
 - **Predicted 1-sigma.** ``sqrt(C_jj)``: the Cramer-Rao bound on the kept poses at the
-  current estimate (what the final fit will report for noise at the model's level).
+  current estimate (what the final fit will report for independent noise at the
+  model's level). After a decision, :meth:`relinearize` can take how far the 1-sigma
+  :func:`calib.recalibrate` reported was above that bound (``Decision.sigma_over_bound``:
+  a noisier board, noise correlated in time; ``docs/ml.md``, "How the 1-sigma is
+  computed"), which then scales every later prediction, so the job does not stop on a
+  bound the decision will not reach.
 - **Workspace coverage and the next move.** The reachable workspace is cut into
   cells of tilt, tilt direction and swivel (tilt and direction: where the plate's
   axis points; swivel: the turn about it, as in ``calib.simulate``). Noise-free
@@ -37,7 +42,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Iterable
+from typing import Iterable, Mapping
 
 import numpy as np
 
@@ -166,6 +171,7 @@ class PoseGuide:
         self._rows = np.zeros((self.capacity, n))
         self._kept = 0
         self._C: np.ndarray | None = None      # (sum g g^T)^-1 of the kept rows
+        self._scale = np.ones(n)               # decided 1-sigma over the bound (>= 1)
         self._swaps = 0
         self.usable = 0
         self.seen = 0
@@ -259,9 +265,17 @@ class PoseGuide:
             return None
         return np.asarray(np.linalg.inv(Ms) / np.outer(dg, dg))
 
-    def relinearize(self, model: ShoulderModel) -> None:
+    def relinearize(self, model: ShoulderModel,
+                    sigma_scale: Mapping[str, float] | None = None) -> None:
         """Take the Jacobian at a new estimate (after a fit): the kept poses' rows, the
-        probes' rows and the covariance are recomputed there."""
+        probes' rows and the covariance are recomputed there.
+
+        ``sigma_scale``: per fitted parameter, the decided 1-sigma over the bound
+        (``Decision.sigma_over_bound``, at least 1: the bound is the least possible),
+        which scales the predictions from now on; without it the scale is kept.
+        """
+        if sigma_scale is not None:
+            self._scale = np.array([max(float(sigma_scale[n]), 1.0) for n in self.names])
         self._model = model
         self._param = model.parameterization(self.names)
         self._x = self._param.x0
@@ -298,11 +312,17 @@ class PoseGuide:
     def _order(self) -> np.ndarray:
         return np.argsort(self._index[:self._kept], kind="stable")
 
-    def sigma(self) -> np.ndarray | None:
-        """Predicted 1-sigma (n,) on the kept poses, or None while not identified."""
+    def _bound(self) -> np.ndarray | None:
+        """The Cramer-Rao 1-sigma (n,) of the kept poses, or None while not identified."""
         if self._C is None:
             return None
         return np.asarray(np.sqrt(np.clip(np.diagonal(self._C), 0.0, None)))
+
+    def sigma(self) -> np.ndarray | None:
+        """Predicted 1-sigma (n,) on the kept poses (the bound, scaled as the last
+        decision given to :meth:`relinearize` showed), or None while not identified."""
+        bound = self._bound()
+        return None if bound is None else bound * self._scale
 
     def state(self) -> GuideState:
         """Predicted 1-sigma, coverage and the advised next move."""
@@ -328,7 +348,7 @@ class PoseGuide:
         ridge = 1e-9 * np.eye(n)
         Ms = trial / (scale[:, :, None] * scale[:, None, :]) + ridge
         var = np.diagonal(np.linalg.inv(Ms), axis1=1, axis2=2) / scale ** 2
-        worst = np.max(var / self.targets ** 2, axis=1)
+        worst = np.max(var * self._scale ** 2 / self.targets ** 2, axis=1)
         # among near-ties, the cell with the fewest poses so far
         best = worst.min()
         tied = cells[worst <= best * (1.0 + 1e-3)]

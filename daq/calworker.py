@@ -11,7 +11,8 @@ progress record at least once a second, and stops by itself when every fitted
 parameter's predicted 1-sigma is at most the target or at the job's duration. Then
 :func:`calib.recalibrate` decides on the kept poses (in capture order); an accepted
 fit whose 1-sigma is still above the target while time remains is not the end: the
-guide is re-linearised at the fitted model and the motion goes on. The decision goes
+guide is re-linearised at the fitted model (its predictions scaled by how far the
+decided 1-sigma was above the bound) and the motion goes on. The decision goes
 back to the daemon, which alone writes and activates a version: this process writes
 nothing, and ends when its pipe closes (a daemon that died).
 """
@@ -93,6 +94,7 @@ def _decide(spec: JobSpec, counts: np.ndarray) -> dict[str, Any]:
     return {"accepted": True, "gate": None, "message": "accepted",
             "parameters": d.parameters, "std": dict(d.std), "identified": list(result.names),
             "fit": dict(d.fit), "used": list(d.rows_used), "notes": list(d.notes),
+            "sigma_over_bound": d.sigma_over_bound,
             "warnings": list(d.warnings), "forced": list(d.forced),
             "covariance": d.covariance.tolist()}
 
@@ -180,7 +182,7 @@ def run(conn: Connection, spec: JobSpec) -> None:
                 return
             # accepted, but the fit's 1-sigma is above the target: more motion
             guide.relinearize(start.with_values(
-                {n: decision["parameters"][n] for n in names}))
+                {n: decision["parameters"][n] for n in names}), decision["sigma_over_bound"])
             next_decision_s = elapsed + RETRY_S
             deciding = None
         if now - last_sent >= PROGRESS_S:

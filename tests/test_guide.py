@@ -108,3 +108,26 @@ def test_done_when_every_sigma_reaches_its_target_and_gain_targets_scale():
     assert guide.state().sigma == (None,) * 5 and not guide.state().done
     with pytest.raises(ValueError, match="target_mm"):
         PoseGuide(START, "offsets", target_mm=0)
+
+
+@pytest.mark.parametrize("noise_corr", [0.0, 0.8])
+def test_after_a_decision_the_prediction_is_the_decided_sigma(noise_corr):
+    # noise correlated in time: the decision's 1-sigma is well above the bound, and the
+    # guide must not go on predicting the bound (the job would stop on it and refit)
+    from calib.decision import recalibrate
+    sim = SimulatedShoulder(TRUTH, seed=6, noise_corr=noise_corr).take(800)
+    guide = PoseGuide(START, "offsets")
+    for i in range(0, len(sim.counts), 5):
+        guide.add(sim.counts[i:i + 5])
+    d = recalibrate(guide.kept_counts, MODEL, "offsets", gains={"S3": 3.731}, replaced=3)
+    assert d.accepted, d.refusal
+    scale = d.sigma_over_bound
+    guide.relinearize(START.with_values({n: d.parameters[n] for n in d.identified}), scale)
+    want = np.array([d.std[n] for n in guide.names])
+    assert np.allclose(guide.sigma(), want, rtol=0.01)
+    if noise_corr:
+        assert min(scale.values()) > 1.8
+    else:
+        assert scale == pytest.approx(dict.fromkeys(guide.names, 1.0))
+    guide.relinearize(TRUTH)                       # no new decision: the scale stays
+    assert np.allclose(guide.sigma(), want, rtol=0.03)
