@@ -272,9 +272,10 @@ drop counters after both: {json.dumps(dmn['drops'])}. The fit runs in its own pr
 so it never holds the acquisition loop's interpreter lock: no sample went missing or
 late enough to count. The rise of the p99 interval during the job (about twice, in
 each of three runs) is contention for this machine's two cores, shared with other
-work: the worker runs at nice 10 (outside systemd; `daqd.service`'s system-call filter
-refuses setpriority), and the job's own thread in daqd (forwarding, progress) adds
-about 0.6 % of a core.
+work: the worker runs at nice 10 (under `daqd.service` too since the unit allows
+setpriority; measured before that change) and the job's own thread in daqd (forwarding,
+progress) adds about 0.6 % of a core. The worker's BLAS threads and priority, before
+and after, under the unit's filter: "Calibration worker and acquisition jitter" below.
 """
 
 
