@@ -17,9 +17,11 @@ Its way, in the job's own thread:
    the loop's interpreter lock.
 3. The process stops by itself (every fitted parameter's 1-sigma at most the target,
    or the duration) and sends :func:`calib.recalibrate`'s decision. On acceptance
-   the job writes the version (its parent is the active one; refused if the active
-   version changed during the job), activates it and swaps it in between two
-   samples (the recorder attaches it to the capture and logs it on ``/daq/log``).
+   the job finishes the capture's open part, the process finds the fitted poses in
+   the finished part(s) (rows, checked seq and counts), and the job writes the version
+   with its samples' rows and log times and the parts' SHA-256 (its parent is the
+   active one; refused if the active version changed during the job), activates it
+   and swaps it in between two samples (the recorder attaches it to the capture and logs it on ``/daq/log``).
    A refusal writes nothing and leaves the active version alone.
 
 A cancel (``--cancel``, Ctrl-C in ``daqctl``) or a daemon stop ends the process and
@@ -69,6 +71,8 @@ FORWARD_S = 0.25
 BATCH_SAMPLES = 100
 #: Seconds the worker process may take to start (imports).
 START_TIMEOUT_S = 60.0
+#: Seconds the worker process may take to read the capture back (an hour of it: ~1 s).
+LOCATE_TIMEOUT_S = 120.0
 #: States a job ends in.
 FINAL_STATES = ("accepted", "refused", "cancelled", "failed")
 #: The worker process's BLAS and OpenMP pools: one thread each. OpenBLAS reads this
@@ -245,7 +249,7 @@ class _Job(Listener):
                                      f"through the workspace ({self._describe()})")
             decision = self._follow(conn, proc)
             owner.loop.remove_listener(self)
-            self._conclude(decision, start)
+            self._conclude(decision, start, conn)
         except _Ended as end:
             state, message = end.state, end.message
         except EOFError:
@@ -382,7 +386,8 @@ class _Job(Listener):
         if self.owner.live is not None:
             self.owner.live.publish(message)
 
-    def _conclude(self, decision: dict[str, Any], start: "ActiveCalibration") -> None:
+    def _conclude(self, decision: dict[str, Any], start: "ActiveCalibration",
+                  conn: Any) -> None:
         owner = self.owner
         if not decision["accepted"]:
             self._publish(decision["progress"])
@@ -390,13 +395,13 @@ class _Job(Listener):
                                     f"calibration ({start.label}) stays")
         if self.req.dry_run:
             self._publish(decision["progress"])
-            self.record = self._draft(decision, start, write=False)
+            self.record = self._draft(decision, start, conn, write=False)
             raise _Ended("accepted", f"accepted (--dry-run): v{self.record['version']} "
                                      "would be written; nothing written")
         with owner.commit_lock:
             if self.cancelled.is_set():
                 raise _Ended("cancelled", self.stop_reason)
-            self.record = self._draft(decision, start, write=True)
+            self.record = self._draft(decision, start, conn, write=True)
         version = self.record["version"]
         watch = _SwapWatch()
         owner.loop.add_listener(watch)       # after the recorder: it has the sample first
@@ -411,7 +416,7 @@ class _Job(Listener):
                                  f"force (parent {start.label})")
         raise _Ended("accepted", f"v{version} written and active")
 
-    def _draft(self, decision: dict[str, Any], start: "ActiveCalibration", *,
+    def _draft(self, decision: dict[str, Any], start: "ActiveCalibration", conn: Any, *,
                write: bool) -> dict[str, Any]:
         """The version's record (written and activated when ``write``)."""
         from calib.store import CalibrationStore, StoreError
@@ -420,9 +425,10 @@ class _Job(Listener):
         if active != start.version:
             raise _Ended("refused", f"the active calibration changed during the job "
                                     f"({start.label} -> v{active}); no version written")
-        source = self._capture_rows(decision)
+        source = self._capture_rows(decision, conn)
         kept = source.rows
-        used = kept[np.asarray(decision["used"], dtype=np.int64)]
+        used_at = np.asarray(decision["used"], dtype=np.int64)
+        used, used_ns = kept[used_at], source.log_ns[used_at]
         fit = dict(decision["fit"])
         for key in ("pose_indices", "excluded_indices"):
             if fit.get(key) is not None:
@@ -432,8 +438,7 @@ class _Job(Listener):
         fit["capture"] = {"job": self.id, "session": self.session,
                           "first_seq": self._first_seq, "kept_poses": len(kept),
                           "seconds": round(float(decision["elapsed_s"]), 2),
-                          "log_time_ns": [int(source.log_ns[used].min()),
-                                          int(source.log_ns[used].max())]}
+                          "log_time_ns": [int(used_ns.min()), int(used_ns.max())]}
         if start.version is not None:
             fit["started_from_version"] = start.version
         notes = [f"live recalibration job {self.id} ({self._describe()}): "
@@ -455,17 +460,15 @@ class _Job(Listener):
             raise _Ended("failed", f"cannot write the version: {exc}") from None
         return rec.to_dict()
 
-    def _capture_rows(self, decision: dict[str, Any]) -> "_CaptureRows":
+    def _capture_rows(self, decision: dict[str, Any], conn: Any) -> "_CaptureRows":
         """Where the kept poses are in the capture session, checked sample by sample.
 
         The open part is finished first (the session goes on in a new part), so the
         samples are in complete files whose SHA-256 the version records and no later
-        write changes. Those files are read back through the product's read path
-        (:func:`daq.rawfile.read_parts`, CRCs checked); each kept pose is found by its
-        log time (the session's log time is the sample's monotonic instant plus one
-        offset per session) and must have the seq and counts the worker fitted.
+        write changes. The worker process reads them back and finds each kept pose
+        (:func:`daq.calworker.locate`) from its monotonic instant and seq, which the
+        job kept for every sample it forwarded.
         """
-        from .rawfile import RawFileError, read_parts
         from .session import SessionError, find_session
         rec = self.owner.recorder
         sessions = rec.sessions_dir
@@ -481,36 +484,27 @@ class _Job(Listener):
             raise _Ended("failed", f"capture session {sid}: {exc}; no version "
                                    "written") from None
         files = [(sessions / n).resolve() for n in names]
-        try:
-            raw = read_parts(files)
-        except (RawFileError, ValueError) as exc:
-            raise _Ended("failed", f"capture session {sid} cannot be read back: {exc}; "
-                                   "no version written") from None
-        log_ns = raw.log_ns
-        assert log_ns is not None and raw.seq is not None
         sent = np.concatenate(self._sent)
         where = np.searchsorted(sent[:, 0], np.asarray(decision["kept_index"], np.int64))
-        t_mono, seq = sent[where, 1], sent[where, 2]
-        counts = np.asarray(decision["kept_counts"], dtype=np.int64)
-        # the session's offset of log time to monotonic time, from the first kept pose
-        rows = np.empty(0, dtype=np.int64)
-        found = 0
-        for r in np.flatnonzero((raw.seq == seq[0]) & np.all(raw.counts == counts[0], axis=1)):
-            at = np.searchsorted(log_ns, t_mono + (log_ns[r] - t_mono[0]))
-            inside = at < len(log_ns)
-            cand = np.where(inside, at, 0)
-            ok = (inside & (log_ns[cand] == t_mono + (log_ns[r] - t_mono[0]))
-                  & (raw.seq[cand] == seq) & np.all(raw.counts[cand] == counts, axis=1))
-            if int(ok.sum()) > found:
-                found, rows = int(ok.sum()), cand
-        if found != len(counts):
-            raise _Ended("failed", f"capture session {sid} holds {found} of the "
-                                   f"{len(counts)} poses the fit was given (samples dropped "
-                                   "by the recorder, or the recording stopped during the "
-                                   "job): the version could not name its data; no version "
-                                   "written")
-        return _CaptureRows(files=files, rows=rows, log_ns=log_ns,
-                            start_ns=int(log_ns[0]))
+        conn.send(("locate", {"files": [str(f) for f in files], "t_mono": sent[where, 1],
+                              "seq": sent[where, 2]}))
+        deadline = time.monotonic() + LOCATE_TIMEOUT_S
+        while not conn.poll(FORWARD_S):
+            if self.cancelled.is_set():
+                raise _Ended("cancelled", self.stop_reason)
+            if time.monotonic() > deadline:
+                raise _Ended("failed", f"capture session {sid}: not read back within "
+                                       f"{LOCATE_TIMEOUT_S:g} s; no version written")
+        kind, found = conn.recv()
+        if kind != "located":
+            raise _Ended("failed", f"worker: {found}" if kind == "error" else
+                         f"worker: answered {kind!r} to the read-back")
+        if "error" in found:
+            raise _Ended("failed", f"capture session {sid} {found['error']}: the version "
+                                   "could not name its data; no version written")
+        return _CaptureRows(files=files, rows=np.asarray(found["rows"], dtype=np.int64),
+                            log_ns=np.asarray(found["log_ns"], dtype=np.int64),
+                            start_ns=int(found["start_ns"]))
 
     def _finish(self, owns_session: bool, state: str, message: str) -> None:
         """Publish the final record, log it, end the capture if the job opened it; the
@@ -551,8 +545,8 @@ class _Job(Listener):
 
 @dataclass(frozen=True)
 class _CaptureRows:
-    """The capture's finished files, the kept poses' rows in them (in kept order) and
-    every row's log time."""
+    """The capture's finished files, the kept poses' rows in them and their log times
+    (in kept order), and the log time of row 0."""
 
     files: list[Path]
     rows: np.ndarray

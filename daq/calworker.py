@@ -14,7 +14,10 @@ fit whose 1-sigma is still above the target while time remains is not the end: t
 guide is re-linearised at the fitted model (its predictions scaled by how far the
 decided 1-sigma was above the bound) and the motion goes on. The decision goes
 back to the daemon, which alone writes and activates a version: this process writes
-nothing, and ends when its pipe closes (a daemon that died).
+nothing, and ends when its pipe closes (a daemon that died). After an accepted
+decision it reads the capture's finished part(s) back for the daemon and finds the
+poses it fitted there (:func:`locate`), so that the version can name its samples; the
+read happens here for the same reason as the fit.
 """
 
 from __future__ import annotations
@@ -99,6 +102,39 @@ def _decide(spec: JobSpec, counts: np.ndarray) -> dict[str, Any]:
             "covariance": d.covariance.tolist()}
 
 
+def locate(files: list[str], t_mono: np.ndarray, seq: np.ndarray, counts: np.ndarray
+           ) -> dict[str, Any]:
+    """Where the kept poses are in the capture's finished files, checked sample by sample.
+
+    The files are read through the product's read path (:func:`daq.rawfile.read_parts`,
+    CRCs checked; here, not in the daemon, whose acquisition loop would wait for the
+    interpreter lock meanwhile). Each pose (its monotonic instant, seq and counts, in
+    kept order) is found by its log time, which in a session is the monotonic instant
+    plus one offset; its seq and counts must be those the fit was given. Returns the
+    rows (``/lvdt/raw`` in log-time order, as ``recalibrate --from`` numbers them), every
+    row's log time and the first; or ``error``, one line.
+    """
+    from .rawfile import RawFileError, read_parts
+    try:
+        raw = read_parts(files)
+    except (RawFileError, ValueError) as exc:
+        return {"error": f"cannot be read back: {exc}"}
+    log_ns, rseq = raw.log_ns, raw.seq
+    assert log_ns is not None and rseq is not None
+    rows, found = np.empty(0, dtype=np.int64), 0
+    for r in np.flatnonzero((rseq == seq[0]) & np.all(raw.counts == counts[0], axis=1)):
+        want = t_mono + (log_ns[r] - t_mono[0])      # the offset, from the first pose
+        at = np.minimum(np.searchsorted(log_ns, want), len(log_ns) - 1)
+        ok = (log_ns[at] == want) & (rseq[at] == seq) & np.all(raw.counts[at] == counts, axis=1)
+        if int(ok.sum()) > found:
+            found, rows = int(ok.sum()), at
+    if found != len(counts):
+        return {"error": f"holds {found} of the {len(counts)} poses the fit was given "
+                         "(samples dropped by the recorder, or the recording stopped "
+                         "during the job)"}
+    return {"rows": rows, "log_ns": log_ns[rows], "start_ns": int(log_ns[0])}
+
+
 class _Deciding(threading.Thread):
     """:func:`_decide` on a snapshot of the kept poses, beside the main loop (which goes
     on taking samples and sending progress while the fit runs)."""
@@ -117,6 +153,20 @@ class _Deciding(threading.Thread):
             self.decision = _decide(self.spec, self.counts)
         except Exception as exc:  # noqa: BLE001 - reported to the daemon: the job fails
             self.error = f"{type(exc).__name__}: {exc}"
+
+
+def _answer_locate(conn: Connection, counts: np.ndarray) -> None:
+    """After an accepted decision: the daemon asks where its poses are in the capture
+    (:func:`locate`), or cancels, or is gone."""
+    kind: str = "samples"
+    while kind == "samples":                # forwarded before the daemon had the decision
+        try:
+            kind, payload = conn.recv()
+        except EOFError:
+            return
+    if kind == "locate":
+        conn.send(("located", locate(payload["files"], payload["t_mono"], payload["seq"],
+                                     counts)))
 
 
 def run(conn: Connection, spec: JobSpec) -> None:
@@ -170,7 +220,6 @@ def run(conn: Connection, spec: JobSpec) -> None:
             decision = deciding.decision
             assert decision is not None
             decision["kept_index"] = deciding.index.tolist()
-            decision["kept_counts"] = deciding.counts.tolist()
             decision["elapsed_s"] = deciding.elapsed
             reached = decision["accepted"] and all(
                 decision["std"][n] <= t for n, t in zip(names, deciding.state.targets))
@@ -179,6 +228,8 @@ def run(conn: Connection, spec: JobSpec) -> None:
                     spec, deciding.state, deciding.elapsed,
                     "accepted" if decision["accepted"] else "refused", decision["message"])
                 conn.send(("decision", decision))
+                if decision["accepted"]:
+                    _answer_locate(conn, deciding.counts)
                 return
             # accepted, but the fit's 1-sigma is above the target: more motion
             guide.relinearize(start.with_values(
