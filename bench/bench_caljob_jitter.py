@@ -267,6 +267,10 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--write-docs", action="store_true")
     args = ap.parse_args()
+    for attr in ("before", "after"):          # the text names commits, not HEAD
+        setattr(args, attr, subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", getattr(args, attr)],
+            check=True, capture_output=True, text=True).stdout.strip())
     args.quiet, args.job = (15.0, 20.0) if args.quick else (30.0, 70.0)
     results: dict[str, list[dict]] = {"before": [], "after": []}
     with tempfile.TemporaryDirectory() as d:
