@@ -253,7 +253,9 @@ p99 during the fit over p99 without a job: before {ratio['before']:.2f}, after
 {after['job, fitting']['p99'] / before['job, fitting']['p99']:.2f} (p99). Jobs ended:
 before {', '.join(r['job'] + f" ({r['kept']} poses kept)" for r in results['before'])};
 after {', '.join(r['job'] + f" ({r['kept']} poses kept)" for r in results['after'])}.
-The worker while it selects poses (from `/proc`): before nice {wb.get('nice')},
+The fit windows are short (the jobs' decisions take seconds), so their p99 is close
+to their maximum; compare runs, not single figures. The worker while it selects poses
+(from `/proc`): before nice {wb.get('nice')},
 {wb.get('threads')} threads; after nice {wa.get('nice')}, {wa.get('threads')} thread(s).
 The daemon's drop counters after each run: {json.dumps(drops)}.
 """
