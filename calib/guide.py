@@ -218,11 +218,10 @@ class PoseGuide:
             k = self._kept
             self._counts[k], self._index[k], self._rows[k] = counts, index, g
             self._kept += 1
-            if self._C is None:
-                self._C = self._inverse()
-            else:                                   # rank-one update (Sherman-Morrison)
-                Cg = self._C @ g
-                self._C = self._C - np.outer(Cg, Cg) / (1.0 + g @ Cg)
+            # recomputed, not updated rank-one: from the first identifiable (nearly
+            # singular, entries ~1e10) inverse on, Sherman-Morrison updates cancel
+            # catastrophically and a variance could come out 0 (a premature "done")
+            self._C = self._inverse()
             return
         C = self._C
         assert C is not None

@@ -131,3 +131,23 @@ def test_after_a_decision_the_prediction_is_the_decided_sigma(noise_corr):
         assert scale == pytest.approx(dict.fromkeys(guide.names, 1.0))
     guide.relinearize(TRUTH)                       # no new decision: the scale stays
     assert np.allclose(guide.sigma(), want, rtol=0.03)
+
+
+def test_the_predicted_sigma_stays_the_bound_of_the_kept_rows_while_the_guide_fills():
+    # offsets and geometry from the blueprint, the daemon's batches of 5: the first
+    # identifiable inverse is nearly singular; rank-one updates from it cancelled until
+    # a variance came out 0 (a premature "done": live jobs decided on 200-300 poses)
+    counts = SimulatedShoulder(MODEL.with_values({"d03": 100.7, "S3": 3.731}),
+                               seed=5).take(600).counts
+    guide = PoseGuide(MODEL, "offsets,geometry", capacity=1200)
+    checked = 0
+    for i in range(0, len(counts), 5):
+        guide.add(counts[i:i + 5])
+        sigma = guide.sigma()
+        if sigma is None:
+            continue
+        G = guide._rows[:guide._kept]
+        exact = np.sqrt(np.diag(np.linalg.inv(G.T @ G)))
+        assert np.allclose(sigma, exact, rtol=1e-4), i
+        checked += 1
+    assert checked > 100
