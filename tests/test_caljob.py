@@ -164,18 +164,41 @@ def test_a_recording_stopped_during_the_job_leaves_no_version_without_its_data(d
     assert daqd.call("status")["calibration"]["version"] is None
 
 
+def _worker_pid(d: Daqd) -> int:
+    """The calibration worker daqd spawned (its command line runs spawn_main)."""
+    for task in Path(f"/proc/{d.proc.pid}/task").iterdir():
+        for kid in (task / "children").read_text().split():
+            if b"spawn_main" in Path(f"/proc/{kid}/cmdline").read_bytes():
+                return int(kid)
+    raise AssertionError("no calibration worker process")
+
+
 def test_a_slow_fit_does_not_stall_acquisition(daqd):
-    # offsets and the geometry on every kept pose: a decision of seconds
+    # offsets and the geometry on every kept pose: a decision of seconds on a slow
+    # machine. How long it takes depends on the machine, so the worker is also held
+    # still for 2 s (SIGSTOP: a fit that does not answer) while samples flow
     st = daqd.call("recalibrate_start", params="offsets,geometry", duration_s=25.0)
+    wait_job(daqd, ("running",))
+    worker = _worker_pid(daqd)
+    held_from = time.time_ns()
+    os.kill(worker, signal.SIGSTOP)
+    try:
+        time.sleep(2.0)
+        assert daqd.call("recalibrate_status")["state"] == "running"
+    finally:
+        os.kill(worker, signal.SIGCONT)
+    held_to = time.time_ns()
     st = wait_job(daqd, FINAL, timeout=120)
     msgs = capture(daqd, st["session"])
+    assert_no_sample_missing(daqd, msgs)               # no sample went missing ...
+    raw = [lt for lt, _ in msgs["/lvdt/raw"]]
+    held = [lt for lt in raw if held_from <= lt <= held_to]
+    assert len(held) >= 0.8 * (held_to - held_from) / 5e6   # ... 200 Hz kept up, held
     states = [(lt, m["state"]) for lt, m in msgs["/calibration/progress"]]
     deciding = next(lt for lt, s in states if s == "deciding")
     decided = next(lt for lt, s in states if s in FINAL)
-    assert (decided - deciding) / 1e9 >= 1.0           # the fit took seconds ...
-    assert_no_sample_missing(daqd, msgs)               # ... and no sample went missing
-    raw = [lt for lt, _ in msgs["/lvdt/raw"] if deciding <= lt <= decided]
-    assert len(raw) >= 0.8 * (decided - deciding) / 5e6   # 200 Hz kept up during it
+    during = [lt for lt in raw if deciding <= lt <= decided]
+    assert len(during) >= 0.8 * (decided - deciding) / 5e6 - 1    # and while it fitted
 
 
 def test_ctrl_c_cancels_a_second_job_is_refused_and_nothing_is_written(daqd):
