@@ -394,7 +394,9 @@ class ForwardResult:
 
     ``R`` (N, 3, 3); ``residual_mm`` (N, 4) predicted minus measured lengths;
     ``consistency_mm`` (N,) the weighted RMS misfit scaled to mm (the redundant
-    sensor's disagreement); ``converged`` (N,); ``iterations``.
+    sensor's disagreement); ``converged`` (N,); ``iterations``;
+    ``length_jacobian`` (N, 4, 3): :func:`orientation_jacobian` at ``R`` (unweighted),
+    which the last residual evaluation gives for free.
     """
 
     R: np.ndarray
@@ -402,6 +404,7 @@ class ForwardResult:
     consistency_mm: np.ndarray
     converged: np.ndarray
     iterations: int
+    length_jacobian: np.ndarray
 
     @property
     def quaternion(self) -> np.ndarray:
@@ -594,9 +597,12 @@ def forward_kinematics(geom: Geometry, lengths: np.ndarray, *,
             keep = ~done
             active = np.flatnonzero(keep) if active is None else active[keep]
             R_act, wl_act = R_act[keep], wl_act[keep]
-    res = _moments_and_lengths(M, A_cols, R)[1] - d_meas
+    C, d = _moments_and_lengths(M, A_cols, R)
+    res = d - d_meas
     wres = res * w
     scale = np.sqrt(np.mean(w ** -2)) if weights is not None else 1.0
     consistency = np.sqrt(np.einsum("ni,ni->n", wres, wres)) * scale
+    # B_j x u_i = (A_i x B_j) / d_i (see _gauss_newton_step), as rows
     return ForwardResult(R=R, residual_mm=res, consistency_mm=consistency,
-                         converged=converged, iterations=it)
+                         converged=converged, iterations=it,
+                         length_jacobian=np.swapaxes(C / d[:, None, :], 1, 2))

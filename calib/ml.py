@@ -237,7 +237,7 @@ def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
     lengths, w = volts * S + d0, 1.0 / (S * model.sigma_V)
     fk = kinematics.forward_kinematics(geom, lengths, weights=w, R_init=R_init,
                                        max_iter=_INNER_ITER, tol=_INNER_TOL)
-    R, converged = fk.R, fk.converged
+    R, converged, res, dd_dw = fk.R, fk.converged, fk.residual_mm, fk.length_jacobian
     if R_init is not None and cold_check:
         misfit = fk.consistency_mm / np.sqrt(np.mean(w ** -2.0))      # sigma units
         redo = np.flatnonzero(~(misfit <= _COLD_SIGMA))
@@ -245,11 +245,13 @@ def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
             cold = kinematics.forward_kinematics(geom, lengths[redo], weights=w,
                                                  max_iter=_INNER_ITER, tol=_INNER_TOL)
             better = cold.consistency_mm < fk.consistency_mm[redo] - 1e-12
-            R, converged = R.copy(), converged.copy()
-            R[redo[better]] = cold.R[better]
-            converged[redo[better]] = cold.converged[better]
-    r, jac_w, _ = leg_residuals(model, full, volts, R, derivatives=True, parameters=False)
-    assert jac_w is not None
+            R, converged, res, dd_dw = R.copy(), converged.copy(), res.copy(), dd_dw.copy()
+            for mine, theirs in ((R, cold.R), (converged, cold.converged),
+                                 (res, cold.residual_mm), (dd_dw, cold.length_jacobian)):
+                mine[redo[better]] = theirs[better]
+    # leg_residuals' r and jac_w, from the inner solve's last evaluation
+    r = res * w                                   # ((d - d0) / S - V) / sigma_V
+    jac_w = dd_dw * w[None, :, None]
     nvec = _left_null(jac_w)
     e = np.einsum("nk,nk->n", nvec, r)
     t = ReducedTerms(e=e, jac=None, r=r, nvec=nvec, R=R, inner_converged=converged)
