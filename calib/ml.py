@@ -191,7 +191,8 @@ class ReducedTerms:
     residuals at the inner optimum (``r = e n``); ``nvec`` (N, 4) the unit null
     vectors; ``R`` (N, 3, 3) the inner orientations; ``inner_converged`` (N,);
     ``dw_dx`` (N, 3, n), with ``jac``: how the inner optimum's rotation vector moves
-    with ``x`` (to predict the next warm start).
+    with ``x`` (to predict the next warm start); ``jac_w`` (N, 4, 3): the leg residuals'
+    derivative with respect to the orientation (:func:`leg_residuals`), when known.
     """
 
     e: np.ndarray
@@ -201,6 +202,7 @@ class ReducedTerms:
     R: np.ndarray
     inner_converged: np.ndarray
     dw_dx: np.ndarray | None = None
+    jac_w: np.ndarray | None = None
 
     def jacobian(self) -> np.ndarray:
         """``jac``, which the caller knows was computed."""
@@ -228,7 +230,8 @@ def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
                                cold_check=cold_check, with_jac=False)
                  for k in range(0, len(volts), _CHUNK)]
         whole = ReducedTerms(**{f: np.concatenate([getattr(p, f) for p in parts])
-                                for f in ("e", "r", "nvec", "R", "inner_converged")},
+                                for f in ("e", "r", "nvec", "R", "inner_converged",
+                                          "jac_w")},
                              jac=None)
         return reduced_jacobian(model, param, x, volts, whole) if with_jac else whole
     full = param.full(x)
@@ -254,7 +257,8 @@ def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
     jac_w = dd_dw * w[None, :, None]
     nvec = _left_null(jac_w)
     e = np.einsum("nk,nk->n", nvec, r)
-    t = ReducedTerms(e=e, jac=None, r=r, nvec=nvec, R=R, inner_converged=converged)
+    t = ReducedTerms(e=e, jac=None, r=r, nvec=nvec, R=R, inner_converged=converged,
+                     jac_w=jac_w)
     return reduced_jacobian(model, param, x, volts, t) if with_jac else t
 
 
@@ -263,17 +267,29 @@ def reduced_jacobian(model: ShoulderModel, param: Parameterization, x: np.ndarra
     """``terms`` with ``jac = n_k^T dr_k/dx`` (N, n) and ``dw_dx`` filled in.
 
     ``dw_dx = -(Jw^T Jw)^-1 Jw^T dr/dx`` per pose: the first-order move of the inner
-    optimum (implicit function theorem, residual curvature neglected).
+    optimum (implicit function theorem, residual curvature neglected). When only
+    offsets and gains are fitted (a recalibration), ``dr/dx`` is eq. 3's derivative
+    alone, from the residuals and ``terms.jac_w``: no kinematics again.
     """
     n = len(param.names)
     g = np.empty((len(volts), n))
     dw = np.empty((len(volts), 3, n))
     full = param.full(x)
+    used = np.flatnonzero(np.any(param.T != 0.0, axis=1))
+    sensors = terms.jac_w is not None and bool(np.isin(used, np.r_[_I_D0, _I_S]).all())
+    S, sig = full[_I_S], model.sigma_V
     for k in range(0, len(volts), _CHUNK):
         part = slice(k, k + _CHUNK)
-        _, jac_w, jac_p = leg_residuals(model, full, volts[part], terms.R[part])
-        assert jac_w is not None and jac_p is not None
-        jx = jac_p @ param.T                                             # (c, 4, n)
+        if sensors:
+            assert terms.jac_w is not None
+            jac_w = terms.jac_w[part]
+            # r = ((d - d0)/S - V)/sigma: dr/dd0 = -1/(S sigma), dr/dS = -(r + V/sigma)/S
+            jx = (param.T[_I_D0] * (-1.0 / (S * sig))[:, None]
+                  - ((terms.r[part] + volts[part] / sig) / S)[:, :, None] * param.T[_I_S])
+        else:
+            _, w_part, jac_p = leg_residuals(model, full, volts[part], terms.R[part])
+            assert w_part is not None and jac_p is not None
+            jac_w, jx = w_part, jac_p @ param.T                          # jx: (c, 4, n)
         g[part] = np.einsum("nk,nkp->np", terms.nvec[part], jx)
         jwt = np.swapaxes(jac_w, 1, 2)
         dw[part] = -np.linalg.solve(jwt @ jac_w + 1e-12 * np.eye(3), jwt @ jx)
@@ -638,7 +654,8 @@ def _subset(terms: ReducedTerms, keep: np.ndarray) -> ReducedTerms:
     t = terms
     return ReducedTerms(e=t.e[keep], jac=None if t.jac is None else t.jac[keep], r=t.r[keep],
                         nvec=t.nvec[keep], R=t.R[keep], inner_converged=t.inner_converged[keep],
-                        dw_dx=None if t.dw_dx is None else t.dw_dx[keep])
+                        dw_dx=None if t.dw_dx is None else t.dw_dx[keep],
+                        jac_w=None if t.jac_w is None else t.jac_w[keep])
 
 
 def _too_few(model: ShoulderModel, param: Parameterization, m: int, loss: str) -> CalibResult:

@@ -60,8 +60,11 @@ def test_leg_residual_jacobians_match_finite_differences(model, session):
         np.testing.assert_allclose(jw[:, :, a], fd, rtol=1e-5, atol=1e-4)
 
 
-def test_reduced_jacobian_is_the_exact_derivative_of_the_projected_residual(model, session):
-    names = OG + ("S2", "k1", "k3")
+@pytest.mark.parametrize("names", [OG + ("S2", "k1", "k3"),
+                                   ("d01", "d02", "d03", "d04", "S3")],   # eq. 3's alone
+                         ids=["geometry", "sensors"])
+def test_reduced_jacobian_is_the_exact_derivative_of_the_projected_residual(model, session,
+                                                                          names):
     param = model.parameterization(names)
     volts = counts_to_volts(session.counts[::200], model)
     t = ml.reduced_terms(model, param, param.x0, volts)
@@ -77,6 +80,12 @@ def test_reduced_jacobian_is_the_exact_derivative_of_the_projected_residual(mode
             out.append(ts.e * np.sign(np.einsum("nk,nk->n", ts.nvec, t.nvec)))
         fd = (out[0] - out[1]) / (2 * h)
         np.testing.assert_allclose(t.jac[:, j], fd, rtol=1e-5, atol=1e-6, err_msg=name)
+    # Offsets and gains only: from the residuals, the same as through the kinematics.
+    import dataclasses
+    general = ml.reduced_jacobian(model, param, param.x0, volts,
+                                  dataclasses.replace(t, jac=None, jac_w=None))
+    np.testing.assert_allclose(general.jac, t.jac, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(general.dw_dx, t.dw_dx, rtol=1e-7, atol=1e-9)
 
 
 def test_left_jacobian_of_so3():
