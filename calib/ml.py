@@ -341,7 +341,9 @@ class _Problem:
             return self.R_best
         xb, tb = self._best
         w = tb.dw_dx @ (x - xb)
-        out: np.ndarray = kinematics.exp_rotvec(w) @ tb.R
+        out = np.empty_like(tb.R)
+        for k in range(0, len(w), _CHUNK):          # in blocks: the arrays stay in cache
+            out[k:k + _CHUNK] = kinematics.exp_rotvec(w[k:k + _CHUNK]) @ tb.R[k:k + _CHUNK]
         return out
 
     def terms(self, x: np.ndarray, with_jac: bool = True) -> ReducedTerms:
