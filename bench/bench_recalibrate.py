@@ -95,6 +95,16 @@ def measure(repeat: int) -> str:
                 shutil.rmtree(state, ignore_errors=True)
     ref_wall = statistics.median(t[0] for t in times["reference"])
     ref_cpu = statistics.median(t[1] for t in times["reference"])
+    ratio = {k: statistics.median(t[0] for t in times[k]) / ref_wall for k in cases}
+    small, big = "450 samples, --gains S3=3.731", "72,000 samples, --gains S3=3.731"
+    big_rss = max(t[2] for t in times[big]) / 1024
+
+    def verdict(ok: bool) -> str:
+        return "met" if ok else "**not met**"
+
+    targets = (f"Targets: 450 samples {verdict(ratio[small] <= 1.3)} ({ratio[small]:.2f}x "
+               f"of 1.3x); 72,000 samples {verdict(ratio[big] <= 4.5)} ({ratio[big]:.2f}x of "
+               f"4.5x), RSS {verdict(big_rss < 300)} ({big_rss:.0f} MB of 300 MB).")
     rows = [f"| reference: `python -c \"import numpy, scipy.optimize, mcap.reader\"` | "
             f"{ref_wall:.2f} s | {ref_cpu:.2f} s | 1 | 1 | "
             f"{max(t[2] for t in times['reference']) / 1024:.0f} MB |"]
@@ -114,7 +124,7 @@ def measure(repeat: int) -> str:
         "medians of the runs, peak RSS the largest. Targets (issue 10): 450 samples "
         "within 1.3x the reference, 72,000 samples within 4.5x and under 300 MB.", "",
         "| command | wall | CPU | wall ratio | CPU ratio | peak RSS |",
-        "|---|---:|---:|---:|---:|---:|", *rows, ""])
+        "|---|---:|---:|---:|---:|---:|", *rows, "", targets, ""])
 
 
 def main() -> int:
