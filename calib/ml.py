@@ -347,14 +347,20 @@ class _Problem:
         return out
 
     def terms(self, x: np.ndarray, with_jac: bool = True) -> ReducedTerms:
-        if self._last is not None and np.array_equal(self._last[0], x):
-            t = self._last[1]
+        """The terms at ``x``: those of the last or the best point when ``x`` is one of
+        them (least_squares ends at its best point, often not its last trial)."""
+        hit = next((k for k in (self._last, self._best)
+                    if k is not None and np.array_equal(k[0], x)), None)
+        if hit is not None:
+            t = hit[1]
             if with_jac and t.jac is None:
                 with np.errstate(invalid="ignore", divide="ignore"):
                     t = reduced_jacobian(self.model, self.param, x, self.volts, t)
-                self._last = (self._last[0], t)
+                entry = (hit[0], t)
+                if self._last is not None and np.array_equal(self._last[0], x):
+                    self._last = entry
                 if self._best is not None and np.array_equal(self._best[0], x):
-                    self._best = self._last
+                    self._best = entry
             return t
         with np.errstate(invalid="ignore", divide="ignore"):
             t = reduced_terms(self.model, self.param, x, self.volts, self._warm_start(x),
