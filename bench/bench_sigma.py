@@ -1,6 +1,6 @@
 """Is the reported 1-sigma honest? z-scores of every fitted parameter over many seeds.
 
-Run ``.venv/bin/python bench/bench_sigma.py`` (60 seeds per case, about 15 minutes)
+Run ``.venv/bin/python bench/bench_sigma.py`` (60 seeds per case, about 20 minutes)
 or ``--seeds 5``; ``--cases`` picks cases by number; ``--write-docs`` replaces the
 "## Honesty of the reported 1-sigma" section of docs/benchmarks.md with the results.
 
@@ -27,6 +27,8 @@ standard deviation 1 and about 0.27 % beyond 3. The cases:
 7. case 1 with the A/D noise correlated in time (``noise_corr=0.8``: an AR(1) of the
    same rms, as a low-pass filter in the signal conditioning gives), where the
    1-sigma for independent residuals is about 2.5 times too small.
+8. the motion of the demo's seed 7 (whose live job put d01 at -3.3 sigma and d04 at
+   +3.0) with fresh noise per seed: whether that outlier is the motion's or the draw's.
 
 Next to the z-scores, the suspects' numbers: the mean reported std over the
 Cramer-Rao bound at the true orientations of the poses fitted (the linearisation),
@@ -60,6 +62,7 @@ from calib.decision import Decision, fitted_params, recalibrate  # noqa: E402
 from calib.guide import DEFAULT_CAPACITY, DEFAULT_TARGET_MM, PoseGuide  # noqa: E402
 from calib.ml import cramer_rao  # noqa: E402
 from calib.model import ShoulderModel, default_model  # noqa: E402
+from calib.sensors import volts_from_lengths, volts_to_counts  # noqa: E402
 from calib.simulate import SimulatedShoulder  # noqa: E402
 from daq.calworker import RETRY_S  # noqa: E402
 from report import machine, write_section  # noqa: E402
@@ -136,6 +139,23 @@ def offline(seconds: float, gains: dict[str, float] | None, loss: str | None = N
     return run
 
 
+def fixed_motion(motion_seed: int, seconds: float, gains: dict[str, float] | None
+                 ) -> Callable[[int], Outcome | None]:
+    """The motion of ``motion_seed``'s first ``seconds`` every time, fresh A/D noise per
+    seed: is one motion's outlier the estimator's or the noise draw's?"""
+    def run(seed: int) -> Outcome | None:
+        model = default_model()
+        sim = SimulatedShoulder(model.with_values(TRUTH), seed=motion_seed)
+        s = sim.take(int(round(seconds * RATE)))
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 0xA0]))
+        volts = volts_from_lengths(s.lengths_mm, sim.truth) + rng.normal(
+            0.0, sim.noise_V_rms, s.lengths_mm.shape)
+        d = recalibrate(volts_to_counts(volts, sim.truth), model, "offsets",
+                        replaced=REPLACED, gains=gains)
+        return outcome(d, sim.truth, s.R_true, seconds)
+    return run
+
+
 def live(gains: dict[str, float] | None) -> Callable[[int], Outcome | None]:
     """The calibration worker's loop (daq/calworker.py) on the simulated stream."""
     def run(seed: int) -> Outcome | None:
@@ -181,6 +201,8 @@ CASES: dict[int, tuple[str, Callable[[int], Outcome | None]]] = {
     6: ("live (guide + worker loop), S3 fitted", live(None)),
     7: ("offline 40 s, S3 given, noise correlated in time (AR(1), 0.8 from sample to sample)",
         offline(40.0, {"S3": TRUTH["S3"]}, noise_corr=0.8)),
+    8: ("the demo's motion (seed 7, the 47 s case 5's worker loop decided on), fresh noise per seed",
+        fixed_motion(7, 47.0, {"S3": TRUTH["S3"]})),
 }
 
 
