@@ -78,7 +78,7 @@ def test_done_when_replaced_lvdt3_is_found_and_swapped_in(daqd):
     p, s = v["parameters"], v["std"]
     assert abs(p["d03"] - 100.7) <= 3 * s["d03"] and s["d03"] <= 0.05
     # the others where they were, within 4 sigma (the bound for a wrong version).
-    # The 1-sigma is honest (bench/bench_sigma.py: std of z 1.02-1.05 over 60 seeds of
+    # The 1-sigma is honest (bench/bench_sigma.py: std of z 1.03-1.06 over 60 seeds of
     # the worker's loop), but which poses the job decides on depends on timing: this
     # seed's d01 came out 1.1 to 2.3 sigma off over six runs, too close to 3 for a
     # test that must not flake.
