@@ -13,7 +13,8 @@ docs/benchmarks.md. Both ratios are measured in the same run, on the same machin
 
 Each command is a new process (process start to exit), run alternately with the
 reference ``--repeat`` times; the ratios are of the medians (wall clock) and of the
-CPU time (user + sys), which a shared machine disturbs less.
+CPU time (user + sys), which a shared machine disturbs less. The measured processes
+run with Python's bytecode cache on, as an installed daqctl does (see :func:`run`).
 """
 
 from __future__ import annotations
@@ -46,8 +47,14 @@ TRUTH = {"d03": 100.7, "S3": 3.731}
 
 
 def run(argv: list[str]) -> tuple[float, float, int]:
-    """One process: wall seconds, CPU seconds (user + sys), peak RSS in kB."""
-    env = {**os.environ, "DAQD_CONFIG": os.devnull}
+    """One process: wall seconds, CPU seconds (user + sys), peak RSS in kB.
+
+    With Python's bytecode cache on (``PYTHONDONTWRITEBYTECODE`` dropped): the warm-up
+    run caches calib/ and daq/ as pip does at install, and as the reference's numpy and
+    scipy are; otherwise every start would compile them from source first.
+    """
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["DAQD_CONFIG"] = os.devnull
     t = time.perf_counter()
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     _, status, usage = os.wait4(proc.pid, 0)
@@ -121,8 +128,13 @@ def measure(repeat: int) -> str:
         f"`bench/bench_recalibrate.py --repeat {repeat}`, {now}, {machine()}; the "
         "machine was shared with other jobs (the CPU ratio is the steadier one). Each "
         "row is a new process from start to exit, run alternately with the reference; "
-        "medians of the runs, peak RSS the largest. Targets (issue 10): 450 samples "
-        "within 1.3x the reference, 72,000 samples within 4.5x and under 300 MB.", "",
+        "medians of the runs, peak RSS the largest. Python's bytecode cache is on for "
+        "every measured process: the warm-up run caches calib/ and daq/ as an installed "
+        "daqctl has them (pip compiles at install) and as the reference's numpy and scipy "
+        "are (runs before 15:20 UTC on 2026-12-17 had PYTHONDONTWRITEBYTECODE=1 from the "
+        "environment, so every daqctl start compiled calib/ and daq/ from source). "
+        "Targets (issue 10): 450 samples within 1.3x the reference, 72,000 samples within "
+        "4.5x and under 300 MB.", "",
         "| command | wall | CPU | wall ratio | CPU ratio | peak RSS |",
         "|---|---:|---:|---:|---:|---:|", *rows, "", targets, ""])
 
