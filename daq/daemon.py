@@ -93,6 +93,9 @@ RESTART_TABLES = ("driver", "paths", "control")
 CALIBRATION_ERRORS = (StoreError, ModelError, OSError)
 #: Python's thread switch interval in the daemon (see :meth:`Daemon.start`).
 SWITCH_INTERVAL_S = 0.001
+#: Seconds a ``reload`` request waits for the acquisition loop to take the new
+#: calibration (it does before its next read: well under a sample period).
+RELOAD_WAIT_S = 1.0
 
 
 class _Wakeup:
@@ -552,7 +555,8 @@ class Daemon:
 
     def _reload_cmd(self) -> dict[str, Any]:
         cal = self.reload_calibration()
-        return {"version": cal.version, "label": cal.label}
+        in_force = self.switch.wait_taken(RELOAD_WAIT_S)
+        return {"version": cal.version, "label": cal.label, "in_force": in_force}
 
 
 def _info(d: Daemon, info: SessionInfo) -> dict[str, Any]:

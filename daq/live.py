@@ -190,6 +190,7 @@ class CalibrationSwitch:
         self.current = calibration
         self._pending: ActiveCalibration | None = None
         self._lock = threading.Lock()
+        self._taken = threading.Condition(self._lock)
 
     def swap(self, calibration: ActiveCalibration) -> None:
         with self._lock:
@@ -201,9 +202,17 @@ class CalibrationSwitch:
             return None
         with self._lock:
             cal, self._pending = self._pending, None
-        if cal is not None:
-            self.current = cal
+            if cal is not None:
+                self.current = cal
+            self._taken.notify_all()
         return cal
+
+    def wait_taken(self, timeout_s: float) -> bool:
+        """Wait until the loop has taken the pending swap (True), at most ``timeout_s``
+        (False: it is still pending, e.g. the loop waits on a driver reconnecting), so
+        that a reload's answer and the ``status`` after it name the same calibration."""
+        with self._lock:
+            return self._taken.wait_for(lambda: self._pending is None, timeout_s)
 
 
 class LiveState(Listener):

@@ -321,7 +321,7 @@ class _FakeDaemon:
         with conn:
             line = conn.makefile("rb").readline()
             self.requests.append(json.loads(line))
-            conn.sendall(b'{"ok": true, "result": {"version": 1, "label": "v1"}}\n')
+            conn.sendall(b'{"ok": true, "result": {"version": 1, "label": "v1", "in_force": true}}\n')
 
     def close(self) -> None:
         self.thread.join(10)

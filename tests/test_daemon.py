@@ -332,9 +332,13 @@ def test_sigterm_finalises_reload_swaps_calibration_and_socket_survives_abuse(da
     params["d03"] = 100.7
     store.write(parameters=params, std={"d03": 0.05}, identified=("d03",))
     r = daqd.ctl("reload")
-    assert "v1" in r.stdout
-    time.sleep(1.0)
-    assert daqd.call("status")["calibration"]["version"] == 1
+    assert r.stdout.strip() == "calibration v1 in force"
+    status = daqd.call("status")                   # at once: the answer waited for the loop
+    assert status["calibration"]["version"] == 1
+    deadline = time.monotonic() + 10
+    while daqd.call("status")["samples"] < status["samples"] + 2:   # some recorded under v1
+        assert time.monotonic() < deadline, "no samples after the reload"
+        time.sleep(0.05)
     assert daqd.proc.poll() is None
 
     assert daqd.stop(signal.SIGTERM) == 0

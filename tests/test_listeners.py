@@ -146,3 +146,16 @@ def test_mailbox_from_two_threads_loses_nothing_below_its_bound():
     done.set()
     t.join()
     assert got == list(range(100_000)) and box.overflows == 0
+
+
+def test_a_swap_is_waited_for_until_the_loop_takes_it():
+    switch = CalibrationSwitch(BLUEPRINT)
+    switch.swap(V1)
+    assert not switch.wait_taken(0.05) and switch.current is BLUEPRINT   # no loop: pending
+    drv = SimDriver(seed=3, realtime=False)
+    loop = AcquisitionLoop(drv, switch, [], read_timeout=0.05)
+    loop.start()
+    try:
+        assert switch.wait_taken(10.0) and switch.current is V1
+    finally:
+        stop(drv, loop)

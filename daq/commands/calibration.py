@@ -354,8 +354,11 @@ def _notify_daemon(args: argparse.Namespace, state_dir: Path, version: int) -> s
                 f"v{version}: {getattr(exc, 'strerror', None) or exc} (run daqctl reload)")
     else:
         got = reply.get("version") if isinstance(reply, dict) else None
-        if got == version:
+        if got == version and reply.get("in_force"):
             return f"the running daemon was told to reload: v{version} in force"
+        if got == version:
+            return (f"the running daemon was told to reload: v{version} loaded, in force "
+                    "from its acquisition loop's next pass")
         line = (f"the running daemon did not take v{version}: it reports "
                 f"{'v' + str(got) if got else 'no calibration'} in force (see daqctl status)")
     _warn([line])

@@ -264,7 +264,8 @@ def cmd_record_stop(args: argparse.Namespace) -> int:
 
 def cmd_reload(args: argparse.Namespace) -> int:
     r = _call(args, "reload")
-    print(f"calibration {r['label']} in force from the next sample")
+    print(f"calibration {r['label']} in force" if r.get("in_force") else
+          f"calibration {r['label']} loaded; in force from the acquisition loop's next pass")
     return 0
 
 
