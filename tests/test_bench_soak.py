@@ -27,9 +27,9 @@ def test_short_soak_loses_only_what_the_faults_destroy(tmp_path):
     assert r["files"] > 1 and r["file_problems"] == [], r["file_problems"]  # all complete, intact
     for why in r["lost_by_reason"]:
         assert why.startswith(KNOWN), r["lost_by_reason"]
-    kill = sum(n for why, n in r["lost_by_reason"].items() if why.startswith("kill -9"))
-    assert kill > 0, said
-    # what the kill itself destroyed: the open chunk (0.75 s) and the queue, about 1 s
+    # what the kill itself destroyed: the open chunk (0.75 s) and the queue, about 1 s at
+    # most (none when it struck right after a chunk was written and the board's bytes
+    # waited in the pty for the next daqd)
     assert r["lost_before_each_kill"][0] <= 1.5 * 20, r["lost_before_each_kill"]
     assert len(r["daemons"]) == 2 and r["daemons"][1]["end"]["fds"] > 0
     j = r["journal"]
