@@ -206,8 +206,9 @@ def summary(runs: list[dict]) -> dict:
     """Per window: all rounds' intervals pooled."""
     out = {}
     for name in runs[0]["windows"]:
-        iv = np.concatenate([np.array(r["windows"][name]["intervals"]) for r in runs])
-        dev = np.abs(iv - PERIOD_NS) / 1e6
+        iv = np.concatenate([np.array(r["windows"][name]["intervals"], dtype=np.int64)
+                             for r in runs])
+        dev = np.abs(iv - PERIOD_NS) / 1e6 if len(iv) else np.full(1, np.nan)
         out[name] = {"n": int(len(iv)), "p50": float(np.percentile(dev, 50)),
                      "p99": float(np.percentile(dev, 99)), "max": float(dev.max()),
                      "missing": sum(r["windows"][name]["missing"] for r in runs),
