@@ -159,7 +159,9 @@ def one_run(tree: Path, launcher: list[str], work: Path, quiet_s: float,
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-    windows = session_windows([Path(f) for f in info["files"]])
+    from daq.session import find_session
+    parts = find_session(state / "sessions", info["id"]).files  # the job finished a part
+    windows = session_windows([state / "sessions" / f for f in parts])
     return {"windows": windows, "worker": worker, "drops": drops, "job": st["state"],
             "kept": st["kept_poses"], "sandboxed": bool(launcher)}
 
