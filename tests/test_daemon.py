@@ -312,11 +312,11 @@ def test_sigterm_finalises_reload_swaps_calibration_and_socket_survives_abuse(da
     results, errors = [], []
 
     def client():
-        try:
-            for _ in range(5):
+        for _ in range(5):           # each request counted, a refused one too
+            try:
                 results.append(request(daqd.socket, "live")["samples"])
-        except Exception as exc:  # noqa: BLE001
-            errors.append(exc)
+            except Exception as exc:  # noqa: BLE001
+                errors.append(exc)
 
     threads = [threading.Thread(target=client) for _ in range(6)]
     for th in threads:
