@@ -48,7 +48,7 @@ sys.path.insert(0, str(ROOT))
 
 from daq.control import request  # noqa: E402
 from daq.mcapfile import read_mcap_file  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from report import machine, raw_arrivals, write_section  # noqa: E402
 
 TITLE = "## Calibration worker and acquisition jitter"
 FINAL = ("accepted", "refused", "cancelled", "failed")
@@ -169,21 +169,13 @@ def one_run(tree: Path, launcher: list[str], work: Path, quiet_s: float,
 def session_windows(files: list[Path]) -> dict:
     """Arrival intervals (ns, each with the log time of its second sample) and seq
     steps per window."""
-    arrival, log_t, seq, progress = [], [], [], []
+    raw = raw_arrivals(files)
+    a, t, s = raw["arrival"], raw["log_time"], raw["seq"]
+    progress = []
     for f in files:
-        c = read_mcap_file(f, channels_of={"/lvdt/raw", "/calibration/progress"})
+        c = read_mcap_file(f, channels_of={"/calibration/progress"})
         assert not c.data_lost, f"{f}: {c.damage}"
-        raw = c.channel_ids("/lvdt/raw")
-        for m in c.messages:
-            d = json.loads(m.data)
-            if m.channel_id in raw:
-                arrival.append(d["arrival"]["sec"] * 1_000_000_000 + d["arrival"]["nsec"])
-                log_t.append(m.log_time)
-                seq.append(d["seq"])
-            else:
-                progress.append((m.log_time, d["state"]))
-    order = np.argsort(log_t)
-    a, t, s = (np.array(x, dtype=np.int64)[order] for x in (arrival, log_t, seq))
+        progress += [(m.log_time, json.loads(m.data)["state"]) for m in c.messages]
     progress.sort()
     job_start = progress[0][0]
     # each progress record (every 0.5 s) says what the worker is doing until the next

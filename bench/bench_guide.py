@@ -42,7 +42,7 @@ from calib.model import default_model  # noqa: E402
 from calib.sensors import volts_from_lengths, volts_to_counts  # noqa: E402
 from calib.simulate import HandMotion, random_poses  # noqa: E402
 from daq.control import request  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from report import machine, raw_arrivals, write_section  # noqa: E402
 
 TRUTH = {"d03": 100.7, "S3": 3.731}
 GAINS = {"S3": 3.731}
@@ -158,14 +158,8 @@ def children(pid: int) -> list[int]:
 def jitter(path: Path) -> dict:
     """Arrival intervals of ``/lvdt/raw`` (the ``arrival`` field: when the loop read the
     sample; the log time is the board's clock) and missing samples (seq)."""
-    from mcap.reader import make_reader
-    t, seq = [], []
-    with open(path, "rb") as f:
-        for _s, _c, m in make_reader(f, validate_crcs=True).iter_messages(topics=["/lvdt/raw"]):
-            d = json.loads(m.data)
-            t.append(d["arrival"]["sec"] * 1_000_000_000 + d["arrival"]["nsec"])
-            seq.append(d["seq"])
-    t, seq = np.array(t, dtype=np.int64), np.array(seq)
+    raw = raw_arrivals([path])
+    t, seq = raw["arrival"], raw["seq"]
     dev = np.abs(np.diff(t) - 50_000_000) / 1e6
     return {"samples": len(t), "missing": int(np.sum((np.diff(seq) % 65536) - 1)),
             "interval_ms": [float(np.percentile(dev, 50)), float(np.percentile(dev, 99)),

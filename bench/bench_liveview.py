@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from daq.control import request  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from report import machine, raw_arrivals, write_section  # noqa: E402
 
 
 def cpu_s(pid: int) -> float:
@@ -153,14 +153,9 @@ def run_case(work: Path, case: str, seconds: float) -> dict:
         if stalled is not None:
             stalled.close()
         log.close()
-    from mcap.reader import make_reader
-    arrivals, n_raw = [], 0
-    with open(info["path"], "rb") as f:
-        for _s, ch, m in make_reader(f).iter_messages(topics=["/lvdt/raw"]):
-            a = json.loads(m.data)["arrival"]
-            arrivals.append(a["sec"] * 1e9 + a["nsec"])
-            n_raw += 1
-    dev = np.abs(np.diff(np.array(arrivals)) - 50e6) / 1e6
+    arrivals = raw_arrivals([Path(info["path"])])["arrival"]
+    n_raw = len(arrivals)
+    dev = np.abs(np.diff(arrivals) - 50e6) / 1e6
     wall = c1[2] - c0[2]
     return {"case": case, "daqd_cpu": 100 * (c1[0] - c0[0]) / wall,
             "bridge_cpu": 100 * (c1[1] - c0[1]) / wall if bridge else None,

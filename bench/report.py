@@ -6,11 +6,15 @@ Python puts a script's own folder first on ``sys.path``, so this works from any 
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import re
 import subprocess
 from pathlib import Path
+from typing import Iterable
+
+import numpy as np
 
 #: The file every script writes its ``## `` section into.
 BENCHMARKS_MD = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"
@@ -54,3 +58,24 @@ def publish(title: str, lines: list[str], write: bool) -> None:
     print("\n" + text)
     if write:
         write_section(title, text)
+
+
+def raw_arrivals(files: Iterable[Path]) -> dict[str, np.ndarray]:
+    """``/lvdt/raw`` of a session's files, in log-time order: ``arrival`` (ns, when the
+    acquisition loop read the sample: what its jitter is measured on; the log time is
+    the board's clock), ``log_time`` (ns) and ``seq``. Read through the product's one
+    CRC-checked read path (daq.mcapfile); a file that lost data is refused by name."""
+    from daq.mcapfile import read_mcap_file
+    arrival, log_time, seq = [], [], []
+    for f in files:
+        c = read_mcap_file(f, channels_of={"/lvdt/raw"})
+        if c.data_lost:
+            raise RuntimeError(f"{f}: lost data: {c.damage or c.cut}")
+        for m in c.messages:
+            d = json.loads(m.data)
+            arrival.append(d["arrival"]["sec"] * 1_000_000_000 + d["arrival"]["nsec"])
+            log_time.append(m.log_time)
+            seq.append(d["seq"])
+    order = np.argsort(np.array(log_time, dtype=np.int64), kind="stable")
+    return {k: np.array(v, dtype=np.int64)[order]
+            for k, v in (("arrival", arrival), ("log_time", log_time), ("seq", seq))}
