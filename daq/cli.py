@@ -21,16 +21,18 @@ from .errors import CliError
 
 __all__ = ["main", "build_parser", "iter_parsers", "os_error_line"]
 
-#: Command modules, in the order their commands appear in ``daqctl --help``.
-COMMAND_MODULES = (
-    "daq.commands.daemon",
-    "daq.commands.sessions",
-    "daq.commands.calibration",
-    "daq.commands.store",
-    "daq.commands.simulate",
-    "daq.commands.drivers",
-    "daq.commands.completion",
-)
+#: Command modules, in the order their commands appear in ``daqctl --help``, with the
+#: top-level commands each registers (tests/test_cli_usage.py checks this against what
+#: they register), so that ``daqctl COMMAND`` imports and builds only its own module.
+COMMAND_MODULES: dict[str, tuple[str, ...]] = {
+    "daq.commands.daemon": ("status", "record", "tail", "reload", "demo"),
+    "daq.commands.sessions": ("sessions",),
+    "daq.commands.calibration": ("recalibrate",),
+    "daq.commands.store": ("calib",),
+    "daq.commands.simulate": ("simulate",),
+    "daq.commands.drivers": ("drivers", "emulate-board"),
+    "daq.commands.completion": ("completion",),
+}
 
 CONFIG_HELP = ("daemon configuration (default: $DAQD_CONFIG or /etc/daqd/daqd.toml if it "
                "exists); also accepted after the subcommand")
@@ -71,7 +73,13 @@ def _help_of(p: argparse.ArgumentParser, code: int) -> Any:
     return show
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``daqctl`` parser: every command, or with ``command`` (a top-level command's
+    name) only the module registering it, so a command's start-up does not pay for the
+    others' imports and parsers. An unknown ``command`` gets every command (its usage
+    error then lists them)."""
+    modules = [m for m, names in COMMAND_MODULES.items() if command in names] \
+        or list(COMMAND_MODULES)
     parser = Parser(
         prog="daqctl",
         description="Control the shoulder DAQ daemon, its sessions and its calibration.")
@@ -79,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    for name in modules:
         importlib.import_module(name).register(sub)
     for p in iter_parsers(parser):
         if p is not parser:
@@ -100,9 +108,21 @@ def os_error_line(exc: OSError) -> str:
     return f"{where}: {reason}" if where else reason
 
 
+def command_word(argv: Sequence[str]) -> str | None:
+    """The top-level command named in ``argv``: its first word that is neither an
+    option nor the value of ``--config``; None when there is none."""
+    words = iter(argv)
+    for w in words:
+        if w == "--config":
+            next(words, None)
+        elif not w.startswith("-"):
+            return w
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(command_word(argv)).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except CliError as exc:

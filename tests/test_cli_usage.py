@@ -54,6 +54,29 @@ def test_daqctl_alone_prints_the_help(capsys):
     assert set(sub.choices) <= set(re.findall(r"^    (\S+)", out, re.M))
 
 
+def test_each_command_alone_parses_as_in_the_whole_parser():
+    """``daqctl COMMAND`` builds only its module's parser (start-up): the table naming
+    each module's commands is what they register, and every command's help, down to its
+    subcommands, is the same either way."""
+    import argparse
+    import importlib
+
+    from daq.cli import COMMAND_MODULES, build_parser, command_word, iter_parsers
+    for module, names in COMMAND_MODULES.items():
+        sub = argparse.ArgumentParser().add_subparsers()
+        importlib.import_module(module).register(sub)
+        assert tuple(sub.choices) == names, module
+    whole = {p.prog: p.format_help() for p in iter_parsers(build_parser())}
+    for names in COMMAND_MODULES.values():
+        for name in names:
+            alone = {p.prog: p.format_help() for p in iter_parsers(build_parser(name))
+                     if p.prog.split()[1:2] == [name]}
+            assert alone and alone == {k: v for k, v in whole.items()
+                                       if k.split()[1:2] == [name]}, name
+    assert command_word(["--config", "x.toml", "status", "--json"]) == "status"
+    assert command_word(["--config=x.toml", "-h"]) is None
+
+
 def test_a_group_without_its_subcommand_prints_its_help_as_a_usage_error(capsys):
     code, out, err = run_daqctl(capsys, "sessions")
     assert code == 2 and out == ""
