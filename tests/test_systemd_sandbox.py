@@ -354,6 +354,40 @@ BOARDS = {
 }
 
 
+@contextlib.contextmanager
+def _sandboxed_daqd(policy_file, tmp_path, driver, drop_env=()):
+    """daqd inside the unit's sandbox with ``[driver]`` ``driver``, its directories made
+    as RuntimeDirectory=/StateDirectory= would before exec; yields (process, socket)
+    once the socket is there, its stderr in tmp_path/stderr; killed if still running."""
+    short = Path(tempfile.mkdtemp(prefix="dq", dir="/tmp"))     # a socket path is short
+    run, state = short / "run", tmp_path / "state"
+    run.mkdir()
+    state.mkdir()
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text(f'[driver]\n{driver}\n[paths]\n'
+                   f'state_dir = "{state}"\nruntime_dir = "{run}"\n')
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG", *drop_env)}
+    daqd = Path(sys.executable).with_name("daqd")
+    with open(tmp_path / "stderr", "wb") as err:
+        proc = subprocess.Popen(sandboxed(with_writable(policy_file, tmp_path, [state, run]),
+                                          str(daqd), "--config", str(cfg)),
+                                env=env, stdin=subprocess.DEVNULL,
+                                stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        sock = run / "daqd.sock"
+        deadline = time.monotonic() + 60
+        while not sock.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert sock.exists(), (tmp_path / "stderr").read_text()
+        yield proc, sock
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        shutil.rmtree(short, ignore_errors=True)
+
+
 @pytest.mark.parametrize("board", sorted(BOARDS))
 def test_daqd_records_and_stops_cleanly_inside_the_sandbox(policy_file, tmp_path, board):
     from mcap.reader import make_reader
@@ -366,34 +400,12 @@ def test_daqd_records_and_stops_cleanly_inside_the_sandbox(policy_file, tmp_path
     with contextlib.ExitStack() as stack:
         if emulator_args is not None:
             stack.enter_context(EmulatorProcess(link, emulator_args))
-        short = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dq", dir="/tmp")))
-        run, state = short / "run", tmp_path / "state"
-        run.mkdir()                   # as RuntimeDirectory=/StateDirectory= would, before exec
-        state.mkdir()
-        policy = with_writable(policy_file, tmp_path, [state, run])
-        cfg = tmp_path / "daqd.toml"
-        cfg.write_text(f'[driver]\n{driver.format(link=link)}\n[paths]\n'
-                       f'state_dir = "{state}"\nruntime_dir = "{run}"\n')
-        env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG")}
-        daqd = Path(sys.executable).with_name("daqd")
-        with open(tmp_path / "stderr", "wb") as err:
-            proc = subprocess.Popen(sandboxed(policy, str(daqd), "--config", str(cfg)),
-                                    env=env, stdin=subprocess.DEVNULL,
-                                    stdout=subprocess.DEVNULL, stderr=err)
-        try:
-            sock = run / "daqd.sock"
-            deadline = time.monotonic() + 60
-            while not sock.exists() and proc.poll() is None and time.monotonic() < deadline:
-                time.sleep(0.1)
-            assert sock.exists(), (tmp_path / "stderr").read_text()
-            started = request(sock, "record_start", name="sandboxed")   # the control socket
-            time.sleep(2.0)
-            proc.send_signal(signal.SIGTERM)
-            assert proc.wait(60) == 0, (tmp_path / "stderr").read_text()
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        proc, sock = stack.enter_context(
+            _sandboxed_daqd(policy_file, tmp_path, driver.format(link=link)))
+        started = request(sock, "record_start", name="sandboxed")   # the control socket
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 0, (tmp_path / "stderr").read_text()
     log = (tmp_path / "stderr").read_text()
     for complaint in ("Operation not permitted", "Read-only file system", "Traceback"):
         assert complaint not in log, log
@@ -428,28 +440,10 @@ def test_the_calibration_worker_runs_at_nice_10_with_one_blas_thread_inside_the_
     # OpenBLAS to the calling thread (the worker's main thread, while it selects poses)
     from daq.control import request
 
-    short = Path(tempfile.mkdtemp(prefix="dq", dir="/tmp"))
-    run, state = short / "run", tmp_path / "state"
-    run.mkdir()
-    state.mkdir()
-    cfg = tmp_path / "daqd.toml"
-    cfg.write_text(f'[driver]\nname = "sim"\nspeed = 4.0\n[paths]\n'
-                   f'state_dir = "{state}"\nruntime_dir = "{run}"\n')
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG", "OPENBLAS_NUM_THREADS",
-                        "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
-    daqd = Path(sys.executable).with_name("daqd")
-    with open(tmp_path / "stderr", "wb") as err:
-        proc = subprocess.Popen(sandboxed(with_writable(policy_file, tmp_path, [state, run]),
-                                          str(daqd), "--config", str(cfg)),
-                                env=env, stdin=subprocess.DEVNULL,
-                                stdout=subprocess.DEVNULL, stderr=err)
-    try:
-        sock = run / "daqd.sock"
+    with _sandboxed_daqd(policy_file, tmp_path, 'name = "sim"\nspeed = 4.0',
+                         drop_env=("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
+                                   "MKL_NUM_THREADS")) as (proc, sock):
         deadline = time.monotonic() + 60
-        while not sock.exists() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert sock.exists(), (tmp_path / "stderr").read_text()
         request(sock, "recalibrate_start", duration_s=300.0)
         while request(sock, "recalibrate_status")["state"] != "running":
             assert time.monotonic() < deadline + 60, request(sock, "recalibrate_status")
@@ -464,11 +458,6 @@ def test_the_calibration_worker_runs_at_nice_10_with_one_blas_thread_inside_the_
         request(sock, "recalibrate_cancel")
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(60) == 0, (tmp_path / "stderr").read_text()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        shutil.rmtree(short, ignore_errors=True)
     assert int(stat[16]) == 10 and int(daqd_stat[16]) == 0      # nice: worker 10, daqd 0
     assert b"OPENBLAS_NUM_THREADS=1" in environ
     assert threads is not None and int(threads.group(1)) == 1, "a BLAS thread pool"
