@@ -459,7 +459,7 @@ def _start_points(param: Parameterization, starts: int,
 #: The screening's first stage: evenly spaced poses of the screening set, at least this
 #: many and this many per parameter (a start's first steps, far from any optimum, cost
 #: the most; its end is then refined on the whole screening set).
-_FIRST_POSES = 150
+_FIRST_POSES = 100
 _FIRST_PER_PARAM = 20
 #: Two first-stage ends closer than this (in sigma of that stage's best fit, every
 #: parameter) are one optimum: it is refined once, for both starts.
