@@ -66,6 +66,10 @@ PROGRESS_TOPIC = "/calibration/progress"
 MAILBOX_SAMPLES = 6000
 #: Seconds between two forwards of the collected samples to the worker process.
 FORWARD_S = 0.25
+#: Seconds without a progress record from the worker (at nice 10 on a busy machine it
+#: may wait for a core) after which the daemon repeats its last numbers, so that
+#: progress comes at least once a second whatever the worker's share of the CPU.
+PROGRESS_GAP_S = 0.9
 #: Samples per message to the worker process: a backlog (the samples collected while
 #: it started) arrives in pieces it takes between two progress records.
 BATCH_SAMPLES = 100
@@ -183,6 +187,7 @@ class _Job(Listener):
         self.state = "starting"
         self.message = ""
         self.progress: dict[str, Any] | None = None
+        self._progress_mono = time.monotonic()
         self.record: dict[str, Any] | None = None       # the version written (accepted)
         self.session: str | None = None
         self.started_from: dict[str, Any] | None = None
@@ -317,6 +322,7 @@ class _Job(Listener):
             decision = self._receive(conn)
             if decision is not None:
                 return decision
+            self._repeat_progress_if_late()
             items = self.box.drain()
             try:
                 for i in range(0, len(items), BATCH_SAMPLES):    # a backlog in small pieces
@@ -378,8 +384,20 @@ class _Job(Listener):
         return dict(base, state=state, message=message,
                     timestamp={"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000})
 
+    def _repeat_progress_if_late(self) -> None:
+        """The worker's last record again, with the time and elapsed seconds of now,
+        when it has sent none for :data:`PROGRESS_GAP_S`."""
+        late = time.monotonic() - self._progress_mono
+        if self.progress is not None and late >= PROGRESS_GAP_S:
+            t = time.time_ns()
+            self._publish(dict(self.progress,
+                               elapsed_s=round(self.progress["elapsed_s"] + late, 2),
+                               timestamp={"sec": t // 1_000_000_000,
+                                          "nsec": t % 1_000_000_000}))
+
     def _publish(self, record: dict[str, Any]) -> None:
         self.progress = record
+        self._progress_mono = time.monotonic()
         t = record["timestamp"]
         message = TopicMessage(PROGRESS_TOPIC, record, t["sec"] * 1_000_000_000 + t["nsec"])
         self.owner.recorder.publish(message)

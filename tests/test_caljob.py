@@ -199,6 +199,11 @@ def test_a_slow_fit_does_not_stall_acquisition(daqd):
     decided = next(lt for lt, s in states if s in FINAL)
     during = [lt for lt in raw if deciding <= lt <= decided]
     assert len(during) >= 0.8 * (decided - deciding) / 5e6 - 1    # and while it fitted
+    # the progress went on while the worker was held: the daemon repeats its last numbers
+    times = np.array([lt for lt, _ in states])
+    around = np.concatenate(([held_from], times[(times > held_from) & (times < held_to)],
+                             [held_to])) / 1e9
+    assert np.max(np.diff(around)) <= 1.5, np.diff(around)
 
 
 def test_ctrl_c_cancels_a_second_job_is_refused_and_nothing_is_written(daqd):
