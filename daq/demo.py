@@ -38,7 +38,7 @@ _CONFIG = """\
 # daqd configuration written by 'daqctl demo'. See examples/daqd.toml for every key.
 [driver]
 name = "sim"              # the simulated shoulder, streamed at 20 Hz
-seed = 7
+seed = 1
 speed = {speed}           # 1: real time; more: the same samples, faster
 [driver.truth]            # the simulated hardware: LVDT 3 was replaced
 d03 = {d03}

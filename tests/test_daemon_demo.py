@@ -38,8 +38,8 @@ def test_demo_recalibrates_the_replaced_sensor_live(tmp_path):
     assert active["version"] == 1 and p["S3"] == 3.731
     assert abs(p["d03"] - 100.7) < 3 * std["d03"] and std["d03"] <= 0.05
     # 4 sigma, the bound for a wrong version: the 1-sigma is honest, but the poses
-    # decided on depend on timing, and on this seed (7) the window the worker takes in
-    # real time puts d01 at -3.3 sigma and d04 at +3.0 (one event: they are correlated
-    # -0.92; bench/bench_sigma.py)
+    # decided on depend on timing (the window the worker takes in real time), and d01
+    # and d04 are correlated -0.92, so one unlucky window moves both (the demo's former
+    # seed 7 put them at -3.3 and +3.0 sigma; bench/bench_sigma.py)
     for name in ("d01", "d02", "d04"):
         assert abs(p[name] - 97.0) < 4 * std[name]
