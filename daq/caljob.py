@@ -48,6 +48,7 @@ from . import calworker
 from .errors import DaqError
 from .listeners import Listener, Mailbox, TaggedSample
 from .recorder import RecordError, RecordRequest, TopicMessage
+from .schemas import time_obj
 
 if TYPE_CHECKING:
     from .acquisition import AcquisitionLoop
@@ -380,20 +381,16 @@ class _Job(Listener):
         base = self.progress or {"job": self.id, "elapsed_s": 0.0, "usable_poses": 0,
                                  "kept_poses": 0, "target_sigma": self.req.target_sigma_mm,
                                  "parameters": [], "coverage": 0.0, "next_move": ""}
-        t = time.time_ns()
-        return dict(base, state=state, message=message,
-                    timestamp={"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000})
+        return dict(base, state=state, message=message, timestamp=time_obj(time.time_ns()))
 
     def _repeat_progress_if_late(self) -> None:
         """The worker's last record again, with the time and elapsed seconds of now,
         when it has sent none for :data:`PROGRESS_GAP_S`."""
         late = time.monotonic() - self._progress_mono
         if self.progress is not None and late >= PROGRESS_GAP_S:
-            t = time.time_ns()
             self._publish(dict(self.progress,
                                elapsed_s=round(self.progress["elapsed_s"] + late, 2),
-                               timestamp={"sec": t // 1_000_000_000,
-                                          "nsec": t % 1_000_000_000}))
+                               timestamp=time_obj(time.time_ns())))
 
     def _publish(self, record: dict[str, Any]) -> None:
         self.progress = record

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from .schemas import time_obj
+
 __all__ = ["JobSpec", "run", "progress_record"]
 
 #: Seconds of wall time between two progress records (samples or not; the loop
@@ -64,9 +66,8 @@ class JobSpec:
 def progress_record(spec: JobSpec, state: Any, elapsed_s: float, status: str,
                     message: str = "") -> dict[str, Any]:
     """The ``/calibration/progress`` message (``daq.schemas.PROGRESS``) for a guide state."""
-    t = time.time_ns()
     rec: dict[str, Any] = {
-        "timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000},
+        "timestamp": time_obj(time.time_ns()),
         "job": spec.job, "state": status, "elapsed_s": round(elapsed_s, 2),
         "usable_poses": int(state.usable), "kept_poses": int(state.kept),
         "target_sigma": spec.target_sigma_mm,
