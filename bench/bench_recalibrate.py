@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 from calib.model import default_model  # noqa: E402
 from calib.simulate import simulate  # noqa: E402
 from daq.rawfile import write_mcap  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from report import machine, publish  # noqa: E402
 
 SECTION = "## Recalibrate end to end"
 DAQCTL = Path(sys.executable).with_name("daqctl")
@@ -145,9 +145,7 @@ def main() -> int:
     ap.add_argument("--write-docs", action="store_true")
     args = ap.parse_args()
     text = measure(args.repeat)
-    print(text)
-    if args.write_docs:
-        write_section(SECTION, text)
+    publish(SECTION, text.splitlines(), args.write_docs)
     return 0
 
 

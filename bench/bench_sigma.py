@@ -65,7 +65,7 @@ from calib.model import ShoulderModel, default_model  # noqa: E402
 from calib.sensors import volts_from_lengths, volts_to_counts  # noqa: E402
 from calib.simulate import SimulatedShoulder  # noqa: E402
 from daq.calworker import RETRY_S  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from report import machine, publish  # noqa: E402
 
 SECTION = "## Honesty of the reported 1-sigma"
 TRUTH = {"d03": 100.7, "S3": 3.731}
@@ -308,9 +308,7 @@ def main() -> int:
               f"{np.round(s['mean_z'], 2)}, p {s['p']:.2f}, {time.perf_counter() - t0:.0f} s",
               flush=True)
     text = render(results, args.seeds, time.perf_counter() - t0)
-    print(text)
-    if args.write_docs:
-        write_section(SECTION, text)
+    publish(SECTION, text.splitlines(), args.write_docs)
     return 0
 
 
