@@ -35,7 +35,7 @@ __all__ = [
     "SphereSolution", "intersect_spheres", "sphere_intersection_inverse",
     "branch_of", "solve_B1_from_legs", "solve_B2_from_legs", "solve_B1_from_B2", "solve_B2_from_B1",
     "predict_leg", "to_quaternion", "from_quaternion", "to_zyz_deg", "from_zyz_deg",
-    "exp_rotvec", "cross3", "to_quaternion_and_zyz_deg",
+    "exp_rotvec", "cross3", "to_quaternion_and_zyz_deg", "normal_solve",
 ]
 
 #: Leg i (0-based) ends at joint LEG_JOINT[i] (0: B1, 1: B2).
@@ -206,17 +206,12 @@ def exp_rotvec(w: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) for rotation vectors ``w`` (N, 3), radians.
 
     The matrix of the quaternion ``(sin(t/2) w / t, cos(t/2))``, ``t = |w|``: what
-    ``scipy``'s ``from_rotvec`` gives, without building Rotation objects in every
-    Gauss-Newton step. Exact at ``t = 0``, where the vector part is 0 whatever the
-    factor.
+    ``scipy``'s ``from_rotvec`` gives, without building Rotation objects for every warm
+    start of a fit (:func:`_rotation_rows` is the same for the Gauss-Newton loop's
+    layout). Exact at ``t = 0``, where the vector part is 0 whatever the factor.
     """
     w = np.asarray(w, dtype=float)
-    return _exp_rotvec(w, np.einsum("...i,...i->...", w, w))
-
-
-def _exp_rotvec(w: np.ndarray, t2: np.ndarray) -> np.ndarray:
-    """:func:`exp_rotvec` given ``t2 = |w|^2`` (the Gauss-Newton loop has it already)."""
-    t = np.sqrt(t2)
+    t = np.sqrt(np.einsum("...i,...i->...", w, w))
     return _unit_quaternion_matrix(np.concatenate(
         [(np.sin(0.5 * t) / np.maximum(t, 1e-300))[..., None] * w, np.cos(0.5 * t)[..., None]],
         axis=-1))
@@ -297,7 +292,7 @@ def intersect_spheres(P: np.ndarray, Q: np.ndarray, r0: np.ndarray, rP: np.ndarr
         a = (sp * qq - sq * pq) / det
         b = (sq * pp - sp * pq) / det
         base = a[..., None] * P + b[..., None] * Q
-        n = np.cross(P, Q)
+        n = cross3(P, Q)
         g2 = (r0 ** 2 - np.einsum("...i,...i", base, base)) / det
         valid = np.isfinite(g2) & (g2 >= 0.0)
         g = np.sqrt(np.where(valid, g2, 0.0)) * np.sign(branch)
@@ -320,7 +315,7 @@ def sphere_intersection_inverse(X: np.ndarray, P: np.ndarray, Q: np.ndarray) -> 
 
 def branch_of(P: np.ndarray, Q: np.ndarray, X: np.ndarray) -> np.ndarray:
     """The branch a point X is on: ``sign(det[P, Q, X])``, broadcast over poses."""
-    out: np.ndarray = np.sign(np.einsum("...i,...i", np.cross(P, Q), X))
+    out: np.ndarray = np.sign(np.einsum("...i,...i", cross3(P, Q), X))
     return out
 
 
@@ -428,7 +423,7 @@ def _triad(geom: Geometry, B1: np.ndarray, B2: np.ndarray) -> np.ndarray:
     is 0 (B1 parallel to B2) or the iteration does not settle, it comes from the SVD.
     """
     src = np.stack([geom.b1, geom.b2, np.cross(geom.b1, geom.b2) / geom.k[0]])
-    dst = np.stack([B1, B2, np.cross(B1, B2) / geom.k[0]], axis=1)     # (N, 3, 3)
+    dst = np.stack([B1, B2, cross3(B1, B2) / geom.k[0]], axis=1)     # (N, 3, 3)
     H = np.einsum("ki,nkj->nij", src, dst)
     if len(H) < _POLAR_MIN:
         Q, ok = H, np.zeros(len(H), dtype=bool)
@@ -483,68 +478,115 @@ def _polar_factor(H: np.ndarray, max_iter: int = 30) -> tuple[np.ndarray, np.nda
 
 
 def _leg_map(geom: Geometry) -> np.ndarray:
-    """``M`` (9, 24) with ``R.ravel() @ M`` = (B, C) flattened, each (3, 4): column i is
-    ``B = R b_j`` of leg i's joint j and ``C = A_i x B`` (linear in R, so one product
-    gives both for every leg). Kept in ``geom.derived``: building it costs about as
-    much as a Gauss-Newton iteration."""
-    M = geom.derived.get("leg_map")
+    """``M`` (24, 9) with ``M @ R_rows`` = (B, C), each (3, 4) flattened, for ``R_rows``
+    (9, N) the entries of N orientations (row ``3 r + c`` holds ``R[r, c]``): column i
+    of B is ``R b_j`` of leg i's joint j, of C ``A_i x B`` (both linear in R, so one
+    product gives them for every leg and pose). Kept in ``geom.derived``: building it
+    costs about as much as a Gauss-Newton iteration."""
+    M = geom.derived.get("leg_rows")
     if M is None:
         b = np.stack([geom.b1, geom.b2])[LEG_JOINT]                 # (4, 3), plate frame
-        to_B = np.einsum("km,il->klmi", np.eye(3), b)              # B_m = R_ml b_l
-        to_C = np.einsum("mjk,ij,il->klmi", _EPS, geom.A, b)       # C_m = eps_mjk A_j B_k
-        M = geom.derived["leg_map"] = np.concatenate([to_B, to_C], axis=2).reshape(9, 24)
+        to_B = np.einsum("km,il->mikl", np.eye(3), b)              # B_m = R_ml b_l
+        to_C = np.einsum("mjk,ij,il->mikl", _EPS, geom.A, b)       # C_m = eps_mjk A_j B_k
+        M = geom.derived["leg_rows"] = np.ascontiguousarray(
+            np.concatenate([to_B, to_C]).reshape(24, 9))
     return M
 
 
-def _moments_and_lengths(M: np.ndarray, A_cols: np.ndarray, R: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """``C`` (N, 3, 4), column i ``A_i x B_j``, and the leg lengths ``d`` (N, 4) (eq. 2)
-    for orientations R (N, 3, 3); ``A_cols`` (3, 4) holds the base joints as columns."""
-    X = (R.reshape(-1, 9) @ M).reshape(-1, 2, 3, 4)
-    L = X[:, 0] - A_cols                                            # B_j - A_i
-    return X[:, 1], np.sqrt(np.einsum("nmi,nmi->ni", L, L))
+def _pair_index() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Index arrays for the Gauss-Newton step on (k, N) arrays, N poses in columns.
+
+    ``JTJ``: rows (a, b) of J^T J's six distinct entries ``S00 S01 S02 S11 S12 S22``;
+    ``COF``: those entries' (4, 6) positions such that ``T[P] T[Q] - T[R] T[S]`` are
+    the six distinct cofactors; ``FULL``: the 3 x 3 matrix (9,) from the six;
+    ``PRODUCT``: (2, 27) rows of two flattened 3 x 3 matrices whose products, summed
+    in threes, give the matrix product.
+    """
+    jtj = np.array([[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]])
+    # a=S00 b=S01 c=S02 e=S11 f=S12 i=S22: e i - f f, c f - b i, b f - c e, a i - c c,
+    # b c - a f, a e - b b
+    cof = np.array([[3, 2, 1, 0, 1, 0], [5, 4, 4, 5, 2, 3],
+                    [4, 1, 2, 2, 0, 1], [4, 5, 3, 2, 4, 1]])
+    full = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])
+    r, c, m = np.meshgrid(np.arange(3), np.arange(3), np.arange(3), indexing="ij")
+    product = np.stack([(3 * r + m).ravel(), (3 * m + c).ravel()])
+    return jtj, cof, full, product
 
 
-def _cofactor_index() -> np.ndarray:
-    """(4, 9) positions in a flattened 3 x 3 matrix M such that the cofactor matrix is
-    ``M[P] * M[Q] - M[R] * M[S]``: ``C[i, j] = M[i+1, j+1] M[i+2, j+2] - M[i+1, j+2]
-    M[i+2, j+1]``, indices mod 3."""
-    i, j = np.divmod(np.arange(9), 3)
-    i1, i2, j1, j2 = (i + 1) % 3, (i + 2) % 3, (j + 1) % 3, (j + 2) % 3
-    return np.stack([3 * i1 + j1, 3 * i2 + j2, 3 * i1 + j2, 3 * i2 + j1])
+_JTJ, _COF, _FULL, _PRODUCT = _pair_index()
+#: Added to the normal equations' diagonal, so that they are never exactly singular.
+_DAMPING = 1e-12
 
 
-_COFACTOR = _cofactor_index()
-
-
-def _solve_symmetric3(S: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``S^-1 b`` for symmetric 3 x 3 matrices S (N, 3, 3), b (N, 3), by the adjugate
-    (the cofactor matrix, S being symmetric) over the determinant: a dozen numpy
-    calls, where ``np.linalg.solve``'s checks cost more than the arithmetic."""
-    Sf = S.reshape(-1, 9)
-    G = Sf[:, _COFACTOR]
-    cof = G[:, 0] * G[:, 1] - G[:, 2] * G[:, 3]
-    det = np.einsum("ni,ni->n", Sf[:, :3], cof[:, :3])
-    out: np.ndarray = (cof.reshape(-1, 3, 3) @ b[:, :, None])[:, :, 0] / det[:, None]
+def _rows_product(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """The matrix products ``P Q`` of orientations in rows (9, N) each."""
+    out: np.ndarray = (P[_PRODUCT[0]] * Q[_PRODUCT[1]]).reshape(9, 3, -1).sum(axis=1)
     return out
 
 
-#: Added to the normal equations, so that they are never exactly singular.
-_DAMPING = 1e-12 * np.eye(3)
+def _rotation_rows(step: np.ndarray, t2: np.ndarray) -> np.ndarray:
+    """:func:`exp_rotvec` of rotation vectors in rows (3, N), ``t2`` their squared
+    norms, as rows (9, N): the matrix of the quaternion (sin(t/2) w / t, cos(t/2))."""
+    t = np.sqrt(t2)
+    q = np.concatenate([step * (np.sin(0.5 * t) / np.maximum(t, 1e-300)),
+                        np.cos(0.5 * t)[None]])
+    out: np.ndarray = _MATRIX_Q.T @ (q[:, None] * q[None, :]).reshape(16, -1)
+    return out
 
 
-def _gauss_newton_step(M: np.ndarray, A_cols: np.ndarray, R: np.ndarray, w: np.ndarray,
-                       wl: np.ndarray) -> np.ndarray:
-    """The weighted Gauss-Newton step (N, 3) on the rotation vector (left perturbation)
-    towards weighted lengths ``wl`` (N, 4).
+def _moments_and_lengths(M: np.ndarray, A_cols: np.ndarray, R_rows: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """``C`` (3, 4, N), ``C[:, i]`` = ``A_i x B_j``, and the leg lengths ``d`` (4, N)
+    (eq. 2) for orientations in rows (9, N); ``A_cols`` (3, 4, 1) the base joints."""
+    X = (M @ R_rows).reshape(2, 3, 4, -1)
+    L = X[0] - A_cols                                               # B_j - A_i
+    return X[1], np.sqrt((L * L).sum(axis=0))
+
+
+def _gauss_newton_step(M: np.ndarray, A_cols: np.ndarray, R_rows: np.ndarray,
+                       w: np.ndarray, wl: np.ndarray) -> np.ndarray:
+    """The weighted Gauss-Newton step (3, N) on the rotation vector (left perturbation)
+    of orientations in rows (9, N) towards weighted lengths ``wl`` (4, N), ``w`` (4, 1).
 
     The Jacobian of :func:`orientation_jacobian`: ``B_j x u_i = (A_i x B_j) / d_i``
-    (``B_j x B_j = 0``), here as columns (N, 3, 4), weighted.
+    (``B_j x B_j = 0``), here as (3, 4, N), weighted. The 3 x 3 normal equations are
+    solved by the adjugate over the determinant, on all poses at once: elementwise
+    arithmetic on rows, where batched matrix products and ``np.linalg.solve`` cost a
+    call per pose.
     """
-    C, d = _moments_and_lengths(M, A_cols, R)
-    J = C * (w / d)[:, None, :]
-    JtJ = J @ J.transpose(0, 2, 1) + _DAMPING
-    return -_solve_symmetric3(JtJ, (J @ (d * w - wl)[:, :, None])[:, :, 0])
+    C, d = _moments_and_lengths(M, A_cols, R_rows)
+    J = C * (w / d)
+    g = (J * (d * w - wl)).sum(axis=1)                               # J^T r, (3, N)
+    out: np.ndarray = -_adjugate_solve(_normal_rows(J), g)
+    return out
+
+
+def _normal_rows(J: np.ndarray) -> np.ndarray:
+    """The six distinct entries (6, N) of ``J^T J`` (damped) for J (3, 4, N)."""
+    T: np.ndarray = (J[_JTJ[0]] * J[_JTJ[1]]).sum(axis=1)
+    T[[0, 3, 5]] += _DAMPING
+    return T
+
+
+def _adjugate_solve(T: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``S^-1 g`` for the symmetric 3 x 3 matrices S given by :func:`_normal_rows` (6, N)
+    and right-hand sides g (3, N) or (3, n, N): the adjugate over the determinant."""
+    G = T[_COF]
+    cof = G[0] * G[1] - G[2] * G[3]                                  # (6, N)
+    det = (T[:3] * cof[:3]).sum(axis=0)
+    adj = cof[_FULL].reshape((3, 3) + (1,) * (g.ndim - 2) + (-1,))
+    out: np.ndarray = (adj * g[None]).sum(axis=1) / det
+    return out
+
+
+def normal_solve(J: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Each pose's least-squares solution ``(J^T J)^-1 J^T B`` (N, 3, n) for J (N, 4, 3),
+    B (N, 4, n): the normal equations by :func:`_adjugate_solve`, where
+    ``np.linalg.solve`` calls LAPACK once per pose."""
+    Jr = J.transpose(2, 1, 0)                                        # (3, 4, N)
+    rhs = (Jr[:, :, None, :] * B.transpose(1, 2, 0)[None]).sum(axis=1)   # (3, n, N)
+    out: np.ndarray = _adjugate_solve(_normal_rows(Jr), rhs).transpose(2, 0, 1)
+    return out
 
 
 def forward_kinematics(geom: Geometry, lengths: np.ndarray, *,
@@ -557,7 +599,8 @@ def forward_kinematics(geom: Geometry, lengths: np.ndarray, *,
     every pose; ``weights`` (4,) are inverse sensor sigmas (default equal). Starts from
     ``R_init`` or from the sub-chain solutions (legs 1-2 give B1, legs 3-4 give B2);
     where those have no real solution, from the home pose. A pose stops (converged)
-    once its squared step is below ``tol``.
+    once its squared step is below ``tol``. The poses are columns of (k, N) arrays
+    while iterating (see :func:`_gauss_newton_step`).
 
     Parameters
     ----------
@@ -576,28 +619,31 @@ def forward_kinematics(geom: Geometry, lengths: np.ndarray, *,
             R[ok] = _triad(geom, s1.X[ok], s2.X[ok])
     else:
         R = np.array(R_init, dtype=float).reshape(n, 3, 3)
-    M, A_cols = _leg_map(geom), geom.A.T
+    M, A_cols, w_col = _leg_map(geom), geom.A.T[:, :, None], w[:, None]
+    rows = np.ascontiguousarray(R.reshape(n, 9).T)                    # (9, N)
     converged = np.zeros(n, dtype=bool)
     it = 0
     active = None                   # the poses still iterating; None: all (no copies)
-    R_act, wl_act = R, d_meas * w
+    rows_act, wl_act = rows, (d_meas * w).T
     for it in range(1, max_iter + 1):
-        step = _gauss_newton_step(M, A_cols, R_act, w, wl_act)
-        step2 = np.einsum("ni,ni->n", step, step)
-        R_act = _exp_rotvec(step, step2) @ R_act
+        step = _gauss_newton_step(M, A_cols, rows_act, w_col, wl_act)
+        step2 = (step * step).sum(axis=0)
+        rows_act = _rows_product(_rotation_rows(step, step2), rows_act)
         done = step2 < tol
         if active is None:
-            R, converged = R_act, done
+            rows, converged = rows_act, done
         else:
-            R[active] = R_act
+            rows[:, active] = rows_act
             converged[active[done]] = True
         if done.all():
             break
         if done.any():
             keep = ~done
             active = np.flatnonzero(keep) if active is None else active[keep]
-            R_act, wl_act = R_act[keep], wl_act[keep]
-    C, d = _moments_and_lengths(M, A_cols, R)
+            rows_act, wl_act = rows_act[:, keep], wl_act[:, keep]
+    C, d = _moments_and_lengths(M, A_cols, rows)
+    R = np.ascontiguousarray(rows.T).reshape(n, 3, 3)
+    C, d = C.transpose(2, 0, 1), d.T                                  # (N, 3, 4), (N, 4)
     res = d - d_meas
     wres = res * w
     scale = np.sqrt(np.mean(w ** -2)) if weights is not None else 1.0

@@ -55,16 +55,21 @@ _I_D0 = np.array([PARAMETER_NAMES.index(n) for n in OFFSETS])
 _I_S = np.array([PARAMETER_NAMES.index(n) for n in GAINS])
 _I_A = PARAMETER_NAMES.index("A1x")
 _I_K = PARAMETER_NAMES.index("k1")
+#: The offsets' and gains' indices: fits of these alone differentiate eq. 3 only.
+_SENSOR_PARAMETERS = frozenset(np.r_[_I_D0, _I_S].tolist())
 
 #: Poses solved and differentiated at once: bounds the memory of a fit on an hour of
 #: samples (the full-parameter Jacobian (N, 4, 23) of 72,000 poses is 53 MB), and keeps
 #: each step's arrays in the processor's cache (an hour's inner solves take about 40 %
 #: less time in blocks of 2048 than at once).
 _CHUNK = 2048
-#: Inner solve: Gauss-Newton steps at most, and the converged step (rad^2). A step of
-#: 1e-8 rad leaves the residual orthogonal to the orientation to 1e-5 sigma.
+#: Inner solve: Gauss-Newton steps at most, and the converged step (rad^2). Near a
+#: pose's optimum the steps shrink quadratically, so after a step of 1e-6 rad the
+#: orientation is within about 1e-12 rad; ``e`` itself is second-order in the
+#: orientation's error (the residual is orthogonal to the orientation's directions).
+#: Only inconsistent poses (far from the optimum, or wild samples) converge linearly.
 _INNER_ITER = 25
-_INNER_TOL = 1e-16
+_INNER_TOL = 1e-12
 #: With ``cold_check``, poses whose warm-started misfit exceeds this (sigma units) are
 #: also solved from the sub-chains.
 _COLD_SIGMA = 3.0
@@ -169,17 +174,20 @@ def leg_residuals(model: ShoulderModel, full: np.ndarray, volts: np.ndarray,
     return r, jac_w, jac_p
 
 
+#: Column i: the other three legs, the rows (a, b, c) of the minor that is n's
+#: component i; and each minor's sign.
+_MINOR_ROWS = np.array([[1, 0, 0, 0], [2, 2, 1, 1], [3, 3, 3, 2]])
+_MINOR_SIGN = np.array([1.0, -1.0, 1.0, -1.0])
+
+
 def _left_null(jac_w: np.ndarray) -> np.ndarray:
-    """Unit vectors ``n`` (N, 4) with ``n @ jac_w[k] = 0``: signed 3x3 minors."""
-    J = jac_w
-    minors = []
-    for i in range(4):
-        rows = [j for j in range(4) if j != i]
-        a, b, c = J[:, rows[0]], J[:, rows[1]], J[:, rows[2]]
-        minors.append((-1.0) ** i * np.einsum("ni,ni->n", a, kinematics.cross3(b, c)))
-    nvec = np.stack(minors, axis=1)
-    norm = np.linalg.norm(nvec, axis=1, keepdims=True)
-    return nvec / np.where(norm > 0.0, norm, 1.0)
+    """Unit vectors ``n`` (N, 4) with ``n @ jac_w[k] = 0``: signed 3x3 minors
+    ``a . (b x c)``, all four at once."""
+    a, b, c = (jac_w[:, rows] for rows in _MINOR_ROWS)                # (N, 4, 3) each
+    nvec = np.einsum("nij,nij->ni", a, kinematics.cross3(b, c)) * _MINOR_SIGN
+    norm = np.sqrt(np.einsum("ni,ni->n", nvec, nvec))[:, None]
+    out: np.ndarray = nvec / np.where(norm > 0.0, norm, 1.0)
+    return out
 
 
 @dataclass(frozen=True)
@@ -213,7 +221,8 @@ class ReducedTerms:
 
 def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
                   volts: np.ndarray, R_init: np.ndarray | None = None,
-                  *, cold_check: bool = False, with_jac: bool = True) -> ReducedTerms:
+                  *, cold_check: bool = False, with_jac: bool = True,
+                  inner_iter: int = _INNER_ITER) -> ReducedTerms:
     """Solve every pose's orientation at ``x`` and return the reduced residuals.
 
     The inner solve starts from ``R_init`` when given, else from the sub-chain
@@ -221,13 +230,15 @@ def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
     consistent are solved again from the sub-chains, keeping the better of the two:
     far from the optimum (offsets 20 mm off) a warm start can stay in a pose's
     secondary minimum and lead the outer fit astray. ``with_jac=False`` leaves
-    ``jac`` as None (see :func:`reduced_jacobian`). Poses are solved in blocks of
-    :data:`_CHUNK` (each pose's solve is its own: the blocks change no number).
+    ``jac`` as None (see :func:`reduced_jacobian`). ``inner_iter``: Gauss-Newton
+    steps at most per pose. Poses are solved in blocks of :data:`_CHUNK` (each pose's
+    solve is its own: the blocks change no number).
     """
     if len(volts) > _CHUNK:
         parts = [reduced_terms(model, param, x, volts[k:k + _CHUNK],
                                None if R_init is None else R_init[k:k + _CHUNK],
-                               cold_check=cold_check, with_jac=False)
+                               cold_check=cold_check, with_jac=False,
+                               inner_iter=inner_iter)
                  for k in range(0, len(volts), _CHUNK)]
         whole = ReducedTerms(**{f: np.concatenate([getattr(p, f) for p in parts])
                                 for f in ("e", "r", "nvec", "R", "inner_converged",
@@ -239,14 +250,14 @@ def reduced_terms(model: ShoulderModel, param: Parameterization, x: np.ndarray,
     S, d0 = full[_I_S], full[_I_D0]
     lengths, w = volts * S + d0, 1.0 / (S * model.sigma_V)
     fk = kinematics.forward_kinematics(geom, lengths, weights=w, R_init=R_init,
-                                       max_iter=_INNER_ITER, tol=_INNER_TOL)
+                                       max_iter=inner_iter, tol=_INNER_TOL)
     R, converged, res, dd_dw = fk.R, fk.converged, fk.residual_mm, fk.length_jacobian
     if R_init is not None and cold_check:
         misfit = fk.consistency_mm / np.sqrt(np.mean(w ** -2.0))      # sigma units
         redo = np.flatnonzero(~(misfit <= _COLD_SIGMA))
         if redo.size:
             cold = kinematics.forward_kinematics(geom, lengths[redo], weights=w,
-                                                 max_iter=_INNER_ITER, tol=_INNER_TOL)
+                                                 max_iter=inner_iter, tol=_INNER_TOL)
             better = cold.consistency_mm < fk.consistency_mm[redo] - 1e-12
             R, converged, res, dd_dw = R.copy(), converged.copy(), res.copy(), dd_dw.copy()
             for mine, theirs in ((R, cold.R), (converged, cold.converged),
@@ -276,7 +287,7 @@ def reduced_jacobian(model: ShoulderModel, param: Parameterization, x: np.ndarra
     dw = np.empty((len(volts), 3, n))
     full = param.full(x)
     used = np.flatnonzero(np.any(param.T != 0.0, axis=1))
-    sensors = terms.jac_w is not None and bool(np.isin(used, np.r_[_I_D0, _I_S]).all())
+    sensors = terms.jac_w is not None and _SENSOR_PARAMETERS.issuperset(used.tolist())
     S, sig = full[_I_S], model.sigma_V
     for k in range(0, len(volts), _CHUNK):
         part = slice(k, k + _CHUNK)
@@ -291,8 +302,7 @@ def reduced_jacobian(model: ShoulderModel, param: Parameterization, x: np.ndarra
             assert w_part is not None and jac_p is not None
             jac_w, jx = w_part, jac_p @ param.T                          # jx: (c, 4, n)
         g[part] = np.einsum("nk,nkp->np", terms.nvec[part], jx)
-        jwt = np.swapaxes(jac_w, 1, 2)
-        dw[part] = -np.linalg.solve(jwt @ jac_w + 1e-12 * np.eye(3), jwt @ jx)
+        dw[part] = -kinematics.normal_solve(jac_w, jx)
     return dataclasses.replace(terms, jac=g, dw_dx=dw)
 
 
@@ -325,9 +335,10 @@ class _Problem:
 
     def __init__(self, model: ShoulderModel, param: Parameterization, volts: np.ndarray,
                  cold_check: bool, R0: np.ndarray | None,
-                 known: tuple[np.ndarray, ReducedTerms] | None = None):
+                 known: tuple[np.ndarray, ReducedTerms] | None = None,
+                 inner_iter: int = _INNER_ITER):
         self.model, self.param, self.volts = model, param, volts
-        self.cold_check = cold_check
+        self.cold_check, self.inner_iter = cold_check, inner_iter
         self.R_best = R0
         self.cost_best = math.inf
         self._best: tuple[np.ndarray, ReducedTerms] | None = None
@@ -364,7 +375,8 @@ class _Problem:
             return t
         with np.errstate(invalid="ignore", divide="ignore"):
             t = reduced_terms(self.model, self.param, x, self.volts, self._warm_start(x),
-                              cold_check=self.cold_check, with_jac=with_jac)
+                              cold_check=self.cold_check, with_jac=with_jac,
+                              inner_iter=self.inner_iter)
         self._keep(x.copy(), t)
         return t
 
@@ -388,16 +400,17 @@ class _Problem:
 def _solve(model: ShoulderModel, param: Parameterization, volts: np.ndarray, x0: np.ndarray,
            loss: str, f_scale: float, max_nfev: int, *, cold_check: bool,
            x0_report: np.ndarray | None = None, before: _Run | None = None,
-           R0: np.ndarray | None = None, known: ReducedTerms | None = None) -> _Run:
+           R0: np.ndarray | None = None, known: ReducedTerms | None = None,
+           tol: float = 1e-10, inner_iter: int = _INNER_ITER) -> _Run:
     """One least-squares run from ``x0`` (orientations from ``R0`` if given, else from
     the sub-chains); ``before`` (an earlier stage) adds its evaluation counts;
     ``known``: the terms at ``x0`` on these poses, already solved (not solved again)."""
     prob = _Problem(model, param, volts, cold_check, R0,
-                    None if known is None else (x0, known))
+                    None if known is None else (x0, known), inner_iter)
     try:
         sol = optimize.least_squares(prob.fun, x0, jac=prob.jac, method="trf", loss=loss,
-                                     f_scale=f_scale, x_scale="jac", xtol=1e-10,
-                                     ftol=1e-12, gtol=1e-10, max_nfev=max_nfev)
+                                     f_scale=f_scale, x_scale="jac", xtol=tol,
+                                     ftol=1e-2 * tol, gtol=tol, max_nfev=max_nfev)
         x, status, nfev, njev = sol.x, int(sol.status), int(sol.nfev), int(sol.njev or 0)
     except (ValueError, np.linalg.LinAlgError, FloatingPointError):
         # A start so far off that the model itself breaks (k not a triangle).
@@ -459,8 +472,14 @@ def _start_points(param: Parameterization, starts: int,
 #: The screening's first stage: evenly spaced poses of the screening set, at least this
 #: many and this many per parameter (a start's first steps, far from any optimum, cost
 #: the most; its end is then refined on the whole screening set).
-_FIRST_POSES = 100
-_FIRST_PER_PARAM = 20
+_FIRST_POSES = 60
+_FIRST_PER_PARAM = 15
+#: The first stage's tolerances (least_squares' xtol and gtol; ftol 1e-2 of it) and
+#: inner Gauss-Newton steps: its ends only have to be in their optimum's basin, the
+#: refinement polishes them. (Consistent poses converge in a few steps; far from an
+#: optimum a few inconsistent ones converge linearly and would take all 25.)
+_FIRST_TOL = 1e-6
+_FIRST_INNER_ITER = 12
 #: Two first-stage ends closer than this (in sigma of that stage's best fit, every
 #: parameter) are one optimum: it is refined once, for both starts.
 _SAME_END_SIGMA = 1e-3
@@ -483,7 +502,8 @@ def _screen(model: ShoulderModel, param: Parameterization, volts: np.ndarray,
                 for x0 in starts]
     first = _subsample(len(volts), first_poses)
     coarse = [_solve(model, param, volts[first], x0, "linear", f_scale, max_nfev,
-                     cold_check=True) for x0 in starts]
+                     cold_check=True, tol=_FIRST_TOL, inner_iter=_FIRST_INNER_ITER)
+              for x0 in starts]
     scale = _end_scale(min(coarse, key=lambda r: r.cost))
     refined: list[tuple[np.ndarray, _Run]] = []
     out = []

@@ -292,3 +292,16 @@ def test_start_rotation_is_the_kabsch_rotation(model, n):
         np.testing.assert_allclose(got[i], want, atol=1e-9)
     np.testing.assert_allclose(got @ got.transpose(0, 2, 1), np.broadcast_to(np.eye(3), got.shape),
                                atol=1e-12)
+
+
+def test_normal_solve_is_each_poses_least_squares_solution():
+    rng = np.random.default_rng(5)
+    J = rng.normal(size=(40, 4, 3))
+    J[0] = np.eye(4, 3)                     # an exact, well-known case
+    B = rng.normal(size=(40, 4, 2))
+    out = K.normal_solve(J, B)
+    assert out.shape == (40, 3, 2)
+    for k in range(40):
+        np.testing.assert_allclose(out[k], np.linalg.lstsq(J[k], B[k], rcond=None)[0],
+                                   rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(out[0], B[0, :3], atol=1e-12)
