@@ -514,13 +514,15 @@ def _pair_index() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 
 _JTJ, _COF, _FULL, _PRODUCT = _pair_index()
-#: Added to the normal equations' diagonal, so that they are never exactly singular.
-_DAMPING = 1e-12
+#: Added to the normal equations' diagonal (of their six entries, see
+#: :func:`_pair_index`), so that they are never exactly singular.
+_DAMPING = 1e-12 * np.array([1.0, 0.0, 0.0, 1.0, 0.0, 1.0])[:, None]
 
 
 def _rows_product(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """The matrix products ``P Q`` of orientations in rows (9, N) each."""
-    out: np.ndarray = (P[_PRODUCT[0]] * Q[_PRODUCT[1]]).reshape(9, 3, -1).sum(axis=1)
+    terms = (P[_PRODUCT[0]] * Q[_PRODUCT[1]]).reshape(9, 3, -1)
+    out: np.ndarray = terms[:, 0] + terms[:, 1] + terms[:, 2]
     return out
 
 
@@ -540,7 +542,8 @@ def _moments_and_lengths(M: np.ndarray, A_cols: np.ndarray, R_rows: np.ndarray
     (eq. 2) for orientations in rows (9, N); ``A_cols`` (3, 4, 1) the base joints."""
     X = (M @ R_rows).reshape(2, 3, 4, -1)
     L = X[0] - A_cols                                               # B_j - A_i
-    return X[1], np.sqrt((L * L).sum(axis=0))
+    L2 = L * L
+    return X[1], np.sqrt(L2[0] + L2[1] + L2[2])
 
 
 def _gauss_newton_step(M: np.ndarray, A_cols: np.ndarray, R_rows: np.ndarray,
@@ -556,15 +559,16 @@ def _gauss_newton_step(M: np.ndarray, A_cols: np.ndarray, R_rows: np.ndarray,
     """
     C, d = _moments_and_lengths(M, A_cols, R_rows)
     J = C * (w / d)
-    g = (J * (d * w - wl)).sum(axis=1)                               # J^T r, (3, N)
+    Jr = J * (d * w - wl)
+    g = Jr[:, 0] + Jr[:, 1] + Jr[:, 2] + Jr[:, 3]                    # J^T r, (3, N)
     out: np.ndarray = -_adjugate_solve(_normal_rows(J), g)
     return out
 
 
 def _normal_rows(J: np.ndarray) -> np.ndarray:
     """The six distinct entries (6, N) of ``J^T J`` (damped) for J (3, 4, N)."""
-    T: np.ndarray = (J[_JTJ[0]] * J[_JTJ[1]]).sum(axis=1)
-    T[[0, 3, 5]] += _DAMPING
+    P = J[_JTJ[0]] * J[_JTJ[1]]                                      # (6, 4, N)
+    T: np.ndarray = P[:, 0] + P[:, 1] + P[:, 2] + P[:, 3] + _DAMPING
     return T
 
 
@@ -573,9 +577,10 @@ def _adjugate_solve(T: np.ndarray, g: np.ndarray) -> np.ndarray:
     and right-hand sides g (3, N) or (3, n, N): the adjugate over the determinant."""
     G = T[_COF]
     cof = G[0] * G[1] - G[2] * G[3]                                  # (6, N)
-    det = (T[:3] * cof[:3]).sum(axis=0)
-    adj = cof[_FULL].reshape((3, 3) + (1,) * (g.ndim - 2) + (-1,))
-    out: np.ndarray = (adj * g[None]).sum(axis=1) / det
+    det = T[0] * cof[0] + T[1] * cof[1] + T[2] * cof[2]
+    adj = cof[_FULL].reshape((3, 3) + (1,) * (g.ndim - 2) + (-1,)) / det
+    x = adj * g[None]
+    out: np.ndarray = x[:, 0] + x[:, 1] + x[:, 2]
     return out
 
 
