@@ -192,6 +192,8 @@ class _Job(Listener):
         self.record: dict[str, Any] | None = None       # the version written (accepted)
         self.session: str | None = None
         self.started_from: dict[str, Any] | None = None
+        #: The worker process's pid while it runs (status shows it: for ps, top, perf).
+        self.worker_pid: int | None = None
         self.started_ns = time.time_ns()
         self.ended_ns: int | None = None
         self.cancelled = threading.Event()
@@ -231,6 +233,7 @@ class _Job(Listener):
                                name=f"daqd calibration worker {self.id}")
             with _environment(WORKER_ENV):
                 proc.start()
+            self.worker_pid = proc.pid
             child.close()
             deadline = time.monotonic() + START_TIMEOUT_S
             next_note = 0.0
@@ -275,6 +278,7 @@ class _Job(Listener):
                 if proc.is_alive():
                     proc.kill()
                     proc.join(2.0)
+            self.worker_pid = None
             if conn is not None:
                 conn.close()
             self._finish(owns_session, state, message)
@@ -548,6 +552,7 @@ class _Job(Listener):
             "kept_poses": p.get("kept_poses", 0), "target_sigma": self.req.target_sigma_mm,
             "parameters": p.get("parameters", []), "coverage": p.get("coverage", 0.0),
             "next_move": p.get("next_move", ""), "dropped": self.box.overflows,
+            "worker_pid": self.worker_pid,
             "request": {"params": self.req.params, "replaced": self.req.replaced,
                         "gains": self.req.gains, "duration_s": self.req.duration_s,
                         "dry_run": self.req.dry_run}}

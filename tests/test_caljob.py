@@ -164,22 +164,13 @@ def test_a_recording_stopped_during_the_job_leaves_no_version_without_its_data(d
     assert daqd.call("status")["calibration"]["version"] is None
 
 
-def _worker_pid(d: Daqd) -> int:
-    """The calibration worker daqd spawned (its command line runs spawn_main)."""
-    for task in Path(f"/proc/{d.proc.pid}/task").iterdir():
-        for kid in (task / "children").read_text().split():
-            if b"spawn_main" in Path(f"/proc/{kid}/cmdline").read_bytes():
-                return int(kid)
-    raise AssertionError("no calibration worker process")
-
-
 def test_a_slow_fit_does_not_stall_acquisition(daqd):
     # offsets and the geometry on every kept pose: a decision of seconds on a slow
     # machine. How long it takes depends on the machine, so the worker is also held
     # still for 2 s (SIGSTOP: a fit that does not answer) while samples flow
     st = daqd.call("recalibrate_start", params="offsets,geometry", duration_s=25.0)
-    wait_job(daqd, ("running",))
-    worker = _worker_pid(daqd)
+    worker = wait_job(daqd, ("running",))["worker_pid"]
+    assert b"spawn_main" in Path(f"/proc/{worker}/cmdline").read_bytes()   # daqd's worker
     held_from = time.time_ns()
     os.kill(worker, signal.SIGSTOP)
     try:
@@ -189,6 +180,7 @@ def test_a_slow_fit_does_not_stall_acquisition(daqd):
         os.kill(worker, signal.SIGCONT)
     held_to = time.time_ns()
     st = wait_job(daqd, FINAL, timeout=120)
+    assert st["worker_pid"] is None                    # joined before the job ends
     msgs = capture(daqd, st["session"])
     assert_no_sample_missing(daqd, msgs)               # no sample went missing ...
     raw = [lt for lt, _ in msgs["/lvdt/raw"]]

@@ -418,22 +418,6 @@ def test_daqd_records_and_stops_cleanly_inside_the_sandbox(policy_file, tmp_path
     assert raw >= 20, f"{raw} raw samples in about 2 s at 20 Hz"
 
 
-def _worker_of(pid: int) -> int | None:
-    """The calibration worker process daqd ``pid`` spawned, if it runs."""
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            kids = [int(x) for x in (task / "children").read_text().split()]
-        except OSError:
-            continue
-        for kid in kids:
-            try:
-                if b"spawn_main" in Path(f"/proc/{kid}/cmdline").read_bytes():
-                    return kid
-            except OSError:
-                pass
-    return None
-
-
 def test_the_calibration_worker_runs_at_nice_10_with_one_blas_thread_inside_the_sandbox(
         policy_file, tmp_path):
     # the unit's filter lets the worker lower its priority; its environment keeps
@@ -445,11 +429,11 @@ def test_the_calibration_worker_runs_at_nice_10_with_one_blas_thread_inside_the_
                                    "MKL_NUM_THREADS")) as (proc, sock):
         deadline = time.monotonic() + 60
         request(sock, "recalibrate_start", duration_s=300.0)
-        while request(sock, "recalibrate_status")["state"] != "running":
-            assert time.monotonic() < deadline + 60, request(sock, "recalibrate_status")
+        while (job := request(sock, "recalibrate_status"))["state"] != "running":
+            assert time.monotonic() < deadline + 60, job
             time.sleep(0.1)
-        worker = _worker_of(proc.pid)
-        assert worker is not None
+        worker = job["worker_pid"]
+        assert b"spawn_main" in Path(f"/proc/{worker}/cmdline").read_bytes()
         stat = Path(f"/proc/{worker}/stat").read_text().rsplit(")", 1)[1].split()
         threads = re.search(r"^Threads:\s+(\d+)", Path(f"/proc/{worker}/status").read_text(),
                             re.M)
