@@ -207,14 +207,13 @@ def exp_rotvec(w: np.ndarray) -> np.ndarray:
 
     The matrix of the quaternion ``(sin(t/2) w / t, cos(t/2))``, ``t = |w|``: what
     ``scipy``'s ``from_rotvec`` gives, without building Rotation objects for every warm
-    start of a fit (:func:`_rotation_rows` is the same for the Gauss-Newton loop's
-    layout). Exact at ``t = 0``, where the vector part is 0 whatever the factor.
+    start of a fit: :func:`_rotation_rows`, the Gauss-Newton loop's form, on rows.
+    Exact at ``t = 0``, where the vector part is 0 whatever the factor.
     """
     w = np.asarray(w, dtype=float)
-    t = np.sqrt(np.einsum("...i,...i->...", w, w))
-    return _unit_quaternion_matrix(np.concatenate(
-        [(np.sin(0.5 * t) / np.maximum(t, 1e-300))[..., None] * w, np.cos(0.5 * t)[..., None]],
-        axis=-1))
+    rows = w.reshape(-1, 3).T
+    out = _rotation_rows(rows, (rows * rows).sum(axis=0))
+    return np.ascontiguousarray(out.T).reshape(w.shape[:-1] + (3, 3))
 
 
 # -- inverse kinematics -----------------------------------------------------------------

@@ -404,7 +404,9 @@ def _solve(model: ShoulderModel, param: Parameterization, volts: np.ndarray, x0:
            tol: float = 1e-10, inner_iter: int = _INNER_ITER) -> _Run:
     """One least-squares run from ``x0`` (orientations from ``R0`` if given, else from
     the sub-chains); ``before`` (an earlier stage) adds its evaluation counts;
-    ``known``: the terms at ``x0`` on these poses, already solved (not solved again)."""
+    ``known``: the terms at ``x0`` on these poses, already solved (not solved again);
+    ``tol``: least_squares' xtol and gtol (ftol 1e-2 of it); ``inner_iter``: each
+    pose's Gauss-Newton steps at most."""
     prob = _Problem(model, param, volts, cold_check, R0,
                     None if known is None else (x0, known), inner_iter)
     try:
