@@ -265,7 +265,8 @@ class SphereSolution:
 
     @property
     def singular(self) -> np.ndarray:
-        return ~self.valid | (self.margin < SINGULAR_MARGIN)
+        singular: np.ndarray = ~self.valid | (self.margin < SINGULAR_MARGIN)
+        return singular
 
 
 def intersect_spheres(P: np.ndarray, Q: np.ndarray, r0: np.ndarray, rP: np.ndarray,

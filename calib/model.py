@@ -201,7 +201,8 @@ class ShoulderModel:
     @property
     def noise_mm(self) -> np.ndarray:
         """One-sigma length noise per leg, mm: :attr:`sigma_V` times the gain."""
-        return self.gains * self.sigma_V
+        noise: np.ndarray = self.gains * self.sigma_V
+        return noise
 
     def geometry(self, full: np.ndarray | None = None) -> Geometry:
         """Kinematic arrays for this model, or for a full parameter vector ``full``."""

@@ -194,7 +194,8 @@ def evaluate(volts: np.ndarray, model: ShoulderModel, full: np.ndarray, *,
 
 def _noise_mm(model: ShoulderModel, full: np.ndarray) -> np.ndarray:
     """One-sigma length noise per leg (mm) for the gains in ``full``."""
-    return model.sigma_V * full[4:8]
+    noise: np.ndarray = model.sigma_V * full[4:8]
+    return noise
 
 
 def residual_covariance(ev: PaperEvaluation, noise_mm: np.ndarray) -> np.ndarray:

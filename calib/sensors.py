@@ -41,14 +41,16 @@ def check_counts(counts: object, model: ShoulderModel) -> np.ndarray:
 def counts_to_volts(counts: np.ndarray, model: ShoulderModel) -> np.ndarray:
     """Raw counts, shape (..., 4), to volts (float)."""
     lo, _ = model.adc_range_V
-    return lo + np.asarray(counts, dtype=float) * model.lsb_V
+    volts: np.ndarray = lo + np.asarray(counts, dtype=float) * model.lsb_V
+    return volts
 
 
 def volts_to_counts(volts: np.ndarray, model: ShoulderModel) -> np.ndarray:
     """Volts to the nearest A/D count, clipped to the converter's range (int64)."""
     lo, _ = model.adc_range_V
     c = np.rint((np.asarray(volts, dtype=float) - lo) / model.lsb_V)
-    return np.clip(c, 0, model.counts_max).astype(np.int64)
+    counts: np.ndarray = np.clip(c, 0, model.counts_max).astype(np.int64)
+    return counts
 
 
 def lengths_from_volts(volts: np.ndarray, model: ShoulderModel,

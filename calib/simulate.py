@@ -187,7 +187,7 @@ def _ar1(white: np.ndarray, rho: float, last: np.ndarray | None) -> np.ndarray:
     Vectorised as a prefix scan: after the steps ``s = 1, 2, 4, ...`` each row holds
     the sum over every earlier input weighted by ``rho`` to the distance.
     """
-    x = white * math.sqrt(1.0 - rho * rho)
+    x: np.ndarray = white * math.sqrt(1.0 - rho * rho)
     if last is None:
         x[0] = white[0]
     else:

@@ -56,7 +56,8 @@ class ActiveCalibration:
     @cached_property
     def weights(self) -> np.ndarray:
         """Inverse one-sigma length noise per leg, 1/mm: forward-kinematics weights."""
-        return 1.0 / self.model.noise_mm
+        weights: np.ndarray = 1.0 / self.model.noise_mm
+        return weights
 
     @property
     def label(self) -> str:

@@ -88,7 +88,8 @@ class RawSamples:
         """Log times, int64 ns since the epoch (MCAP only)."""
         if self.start_ns is None:
             return None
-        return self.start_ns + np.rint(self.t_s * 1e9).astype(np.int64)
+        log_ns: np.ndarray = self.start_ns + np.rint(self.t_s * 1e9).astype(np.int64)
+        return log_ns
 
 
 # -- format detection ----------------------------------------------------------------
