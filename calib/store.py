@@ -152,7 +152,13 @@ class CalibrationRecord:
     covariance : list of list of float, or None
         Covariance of the identified parameters, in ``identified`` order (mm^2 ...).
     gains : dict of str to str
-        Where each gain ``S1..S4`` came from: ``model``, ``bench`` (``--gains``), ``fit``.
+        Where each gain ``S1..S4``'s value came from: ``model``, ``bench`` (``--gains``),
+        ``fit``; carried from the parent with the value when this fit neither fitted nor
+        was given it (:meth:`gain_origin`).
+    gain_versions : dict of str to int, or None
+        The version whose ``--gains`` or fit set each ``bench`` or ``fit`` gain (``{"S3":
+        1}`` in a v2 that kept v1's bench gain). None in versions written before the key:
+        there a ``bench`` or ``fit`` gain was always set by the version itself.
     samples_used : dict or None
         ``{"count": N, "rows": [[first, last], ...]}``: the file rows (0-based, inclusive
         runs) the fit used; with ``"t0_ns"`` for an MCAP source (log time of row 0).
@@ -190,9 +196,12 @@ class CalibrationRecord:
     replaced_lvdt: int | None = None
     forced_gates: tuple[str, ...] = ()
     sha256: str = ""
+    gain_versions: dict[str, int] | None = None
 
     def body(self) -> dict[str, Any]:
-        """The JSON object without its ``sha256``: what the hash covers."""
+        """The JSON object without its ``sha256``: what the hash covers (``gain_versions``
+        only when the version has the key, so an older version's hash is unchanged)."""
+        extra = {} if self.gain_versions is None else {"gain_versions": dict(self.gain_versions)}
         return {"version": self.version, "created": self.created,
                 "parameters": dict(self.parameters), "std": dict(self.std),
                 "identified": list(self.identified), "fit": self.fit,
@@ -204,7 +213,20 @@ class CalibrationRecord:
                 "software_version": self.software_version,
                 "covariance": self.covariance, "gains": dict(self.gains),
                 "replaced_lvdt": self.replaced_lvdt,
-                "forced_gates": list(self.forced_gates)}
+                "forced_gates": list(self.forced_gates), **extra}
+
+    def gain_origin(self, gain: str) -> tuple[str, int | None]:
+        """Where ``gain``'s value came from: (``model``, None), or (``bench`` | ``fit``,
+        the version that set it). A version without ``gain_versions`` set its own."""
+        source = self.gains.get(gain, "model")
+        if source == "model":
+            return source, None
+        return source, (self.gain_versions or {}).get(gain, self.version)
+
+    def gain_label(self, gain: str) -> str:
+        """``bench, v1``, ``fit, v3`` or ``model``: :meth:`gain_origin` as printed."""
+        source, version = self.gain_origin(gain)
+        return source if version is None else f"{source}, v{version}"
 
     def to_dict(self) -> dict[str, Any]:
         """The spec section 4 JSON object, with provenance and ``sha256``."""
@@ -283,6 +305,13 @@ class CalibrationRecord:
         if not isinstance(gains, dict) or not all(
                 g in GAINS and s in ("model", "bench", "fit") for g, s in gains.items()):
             raise StoreError(f"{source}: key gains: expected S1..S4: model|bench|fit")
+        set_in = doc.get("gain_versions")
+        if set_in is not None and (not isinstance(set_in, dict) or not all(
+                gains.get(g) in ("bench", "fit") and isinstance(v, int)
+                and not isinstance(v, bool) and 1 <= v <= version
+                for g, v in set_in.items())):
+            raise StoreError(f"{source}: key gain_versions: expected S1..S4: version "
+                             f"(1..{version}) for bench and fit gains only")
         files = doc.get("data_files", [])
         if not isinstance(files, list) or not all(isinstance(f, dict) for f in files):
             raise StoreError(f"{source}: key data_files: expected a list of objects")
@@ -298,7 +327,8 @@ class CalibrationRecord:
                    gains=dict(gains), samples_used=doc.get("samples_used"),
                    data_files=tuple(files), session_id=doc.get("session_id"),
                    replaced_lvdt=optional_int("replaced_lvdt", 1, 4),
-                   forced_gates=strings("forced_gates"), sha256=doc.get("sha256") or "")
+                   forced_gates=strings("forced_gates"), sha256=doc.get("sha256") or "",
+                   gain_versions=None if set_in is None else dict(set_in))
 
     def to_model(self, base: ShoulderModel) -> ShoulderModel:
         """``base`` with this version's parameters applied (each taken as given).
@@ -309,6 +339,25 @@ class CalibrationRecord:
             When a value does not fit the model (naming the parameter).
         """
         return base.with_values(self.parameters)
+
+
+def _gain_origins(version: int, parameters: Mapping[str, float], identified: list[str],
+                  bench: set[str], parent: CalibrationRecord | None
+                  ) -> tuple[dict[str, str], dict[str, int]]:
+    """Each gain's source and the version that set it: fitted or given now (this
+    ``version``), else the parent's origin while the value is the parent's, else the model."""
+    gains: dict[str, str] = {}
+    set_in: dict[str, int] = {}
+    for g in GAINS:
+        source, at = ("fit", version) if g in identified else (
+            ("bench", version) if g in bench else ("model", None))
+        if (source == "model" and parent is not None and g in parameters
+                and parent.parameters.get(g) == float(parameters[g])):
+            source, at = parent.gain_origin(g)
+        gains[g] = source
+        if at is not None:
+            set_in[g] = at
+    return gains, set_in
 
 
 def _named_numbers(obj: Any, where: str) -> dict[str, float]:
@@ -660,7 +709,8 @@ class CalibrationStore:
               bench_gains: Iterable[str] = (), samples_used: Iterable[int] | None = None,
               t0_ns: int | None = None, data_files: Iterable[str | os.PathLike[str]] = (),
               session_id: str | None = None, replaced_lvdt: int | None = None,
-              forced_gates: Iterable[str] = (), activate: bool = True) -> CalibrationRecord:
+              forced_gates: Iterable[str] = (), gains_from: CalibrationRecord | None = None,
+              activate: bool = True) -> CalibrationRecord:
         """Write the next version (and by default make it active).
 
         The host, user, software version and the model file's SHA-256 are recorded
@@ -673,6 +723,9 @@ class CalibrationStore:
         bench_gains : names
             Gains given from the bench (``--gains``); the others came from the model
             or, if identified, from the fit.
+        gains_from : CalibrationRecord, optional
+            The version the fit started from: a gain neither identified nor given keeps
+            its source there (``bench, v1`` stays so) while it keeps its value.
         samples_used : ints, optional
             The data file's rows (0-based) the fit used; ``t0_ns`` the log time of row 0
             (MCAP).
@@ -695,7 +748,8 @@ class CalibrationStore:
                     covariance=covariance, bench_gains=list(bench_gains),
                     samples_used=None if samples_used is None else list(samples_used),
                     t0_ns=t0_ns, data_files=list(data_files), session_id=session_id,
-                    replaced_lvdt=replaced_lvdt, forced_gates=list(forced_gates))
+                    replaced_lvdt=replaced_lvdt, forced_gates=list(forced_gates),
+                    gains_from=gains_from)
         version = self._next_version()
         while True:
             rec = self._record(version, previous, **args)
@@ -736,11 +790,11 @@ class CalibrationStore:
                 samples_used: Iterable[int] | None = None, t0_ns: int | None = None,
                 data_files: Iterable[str | os.PathLike[str]] = (),
                 session_id: str | None = None, replaced_lvdt: int | None = None,
-                forced_gates: Iterable[str] = ()) -> CalibrationRecord:
+                forced_gates: Iterable[str] = (),
+                gains_from: CalibrationRecord | None = None) -> CalibrationRecord:
         identified = list(identified)
-        bench = set(bench_gains)
-        gains = {g: "fit" if g in identified else "bench" if g in bench else "model"
-                 for g in GAINS}
+        gains, set_in = _gain_origins(version, parameters, identified, set(bench_gains),
+                                      gains_from)
         used: dict[str, Any] | None = None
         if samples_used is not None:
             rows = list(samples_used)
@@ -759,6 +813,7 @@ class CalibrationStore:
             "session_id": session_id, "samples_used": used, "notes": list(notes),
             "previous": previous, "host": socket.gethostname(), "user": _user(),
             "software_version": _software_version(), "covariance": cov, "gains": gains,
+            "gain_versions": set_in,
             "replaced_lvdt": replaced_lvdt, "forced_gates": list(forced_gates)}
         rec = CalibrationRecord.from_dict(doc, source="new calibration")
         try:

@@ -474,6 +474,7 @@ class _Job(Listener):
             session_id=self.session, replaced_lvdt=self.req.replaced,
             forced_gates=decision["forced"])
         try:
+            kwargs["gains_from"] = None if start.version is None else store.get(start.version)
             rec = store.write(**kwargs) if write else store.draft(**kwargs)
         except StoreError as exc:
             raise _Ended("failed", f"cannot write the version: {exc}") from None

@@ -106,6 +106,15 @@ def test_done_when_replaced_lvdt3_is_found_and_swapped_in(daqd):
     versions = [m["calibration_version"] for _, m in msgs["/shoulder/consistency"]]
     k = versions.index(1)
     assert set(versions[:k]) == {None} and set(versions[k:]) == {1}
+    # issue 18: a later job without --gains keeps S3 as the bench gain given in v1
+    assert (v["gains"]["S3"], v["gain_versions"]) == ("bench", {"S3": 1})
+    st = daqd.call("recalibrate_start", target_sigma_mm=0.1, duration_s=60.0)
+    st = wait_job(daqd, FINAL, timeout=120)
+    assert st["state"] == "accepted", st["message"]
+    v2 = store.get(2)
+    assert v2.previous == 1 and v2.parameters["S3"] == 3.731 and "S3" not in v2.identified
+    assert v2.gains["S3"] == "bench" and v2.gain_label("S3") == "bench, v1"
+    assert "  S3        3.7310  (bench, v1)" in daqd.ctl("calib", "show", "2").stdout
 
 
 def test_a_live_version_records_the_samples_it_used_and_the_hash_of_their_files(daqd):

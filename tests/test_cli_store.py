@@ -72,6 +72,59 @@ def test_diff_names_d03_as_moved_with_both_provenances(two_versions, capsys, no_
     assert code == 0 and marked == ["d03"] and "moved (> 3 combined sigma, marked !): d03" in out
 
 
+def test_diff_shows_changed_parameters_and_all_with_all(two_versions, capsys,
+                                                         no_system_config):
+    """Issue 18: the unchanged fixed parameters only with --all (v2 fitted S3 too: the
+    moved d03 made it refit LVDT 3's gain)."""
+    code, out, _ = run(capsys, "calib", "diff", "1", "2", "--state-dir", two_versions)
+    names = [ln[2:].split()[0] for ln in out.splitlines()[3:-2]]
+    assert code == 0 and names == ["d01", "d02", "d03", "d04", "S3"]
+    assert out.splitlines()[-3].endswith("(model -> fit, v2)")
+    assert out.splitlines()[-2] == "  (18 fixed parameters unchanged, not shown: --all shows them)"
+    code, out, _ = run(capsys, "calib", "diff", "1", "2", "--all", "--state-dir", two_versions)
+    names = [ln[2:].split()[0] for ln in out.splitlines()[3:-1]]
+    assert code == 0 and len(names) == 23 and "not shown" not in out
+    assert "  S1         3.7500     3.7500    +0.0000    fixed          (model)" in out
+
+
+@pytest.fixture(scope="module")
+def bench_then_none(tmp_path_factory, model):
+    """v1 fitted with --gains S3=3.731, v2 from another session without --gains."""
+    d = tmp_path_factory.mktemp("bench")
+    for seed, name in ((44, "s1.csv"), (45, "s2.csv")):
+        s = simulate(model, 60.0, seed=seed, truth={"S3": 3.731})
+        write_csv(d / name, s.t_s, s.counts)
+    from daq.cli import main
+    state = d / "state"
+    assert main(["recalibrate", "--from", str(d / "s1.csv"), "--state-dir", str(state),
+                 "--gains", "S3=3.731", "--json"]) == 0
+    assert main(["recalibrate", "--from", str(d / "s2.csv"), "--state-dir", str(state),
+                 "--json"]) == 0
+    return state
+
+
+def test_a_bench_gain_stays_bench_in_the_next_version(bench_then_none, capsys,
+                                                      no_system_config):
+    """Issue 18's "done when": v2 records S3 as the bench gain given in v1, and says so."""
+    capsys.readouterr()
+    code, out, _ = run(capsys, "calib", "show", "2", "--state-dir", bench_then_none, "--json")
+    doc = json.loads(out)
+    assert code == 0 and doc["parameters"]["S3"] == 3.731 and doc["previous"] == 1
+    assert doc["gains"] == {"S1": "model", "S2": "model", "S3": "bench", "S4": "model"}
+    assert doc["gain_versions"] == {"S3": 1}
+    code, out, _ = run(capsys, "calib", "show", "2", "--state-dir", bench_then_none)
+    assert "  S3        3.7310  (bench, v1)" in out.splitlines()
+    assert "  S1        3.7500  (model)" in out.splitlines()
+    code, out, _ = run(capsys, "calib", "diff", "1", "2", "--state-dir", bench_then_none)
+    assert ("  S3         3.7310     3.7310    +0.0000    fixed          (bench, v1)"
+            in out.splitlines())                       # a bench gain is always shown
+    code, out, _ = run(capsys, "calib", "diff", "1", "2", "--state-dir", bench_then_none,
+                       "--json")
+    s3 = {r["name"]: r for r in json.loads(out)["parameters"]}["S3"]
+    assert (s3["source_a"], s3["source_b"], s3["unchanged"]) == ("bench, v1", "bench, v1",
+                                                                 False)
+
+
 def test_rollback_makes_v1_active_and_keeps_v2(two_versions, capsys, no_system_config,
                                                tmp_path):
     import shutil

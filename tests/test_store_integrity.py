@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from conftest import skip_unless_usable_by
-from calib.store import (CalibrationStore, StoreError, parse_version, row_ranges,
-                         rows_from_ranges)
+from calib.store import (CalibrationStore, StoreError, content_sha256, parse_version,
+                         row_ranges, rows_from_ranges)
 
 SECRET = "root:x:0:0:the-first-line-of-a-foreign-file:/root:/bin/bash"
 
@@ -171,6 +171,61 @@ def test_every_provenance_field_is_recorded(tmp_path, model):
     assert doc["fit"]["method"] == "ml" and doc["fit"]["loss"] == "linear"
     assert doc["previous"] is None and doc["created"].endswith("Z")
     assert store.get(1) == rec and rec.to_dict() == doc
+
+
+def test_a_bench_gain_keeps_its_source_and_version_through_later_versions(tmp_path, model):
+    """Issue 18: v1 given S3 on the bench, v2 and v3 fitted without --gains keep
+    "bench, v1" while S3 keeps its value; a fit of S3 in v3 makes it "fit, v3"."""
+    store = CalibrationStore(tmp_path)
+    bench = model.with_values({"S3": 3.731}).as_dict()
+
+    def write(identified=("d01", "d02", "d03", "d04"), **kw):
+        return store.write(parameters=bench, std={n: 0.01 for n in identified},
+                           identified=list(identified), fit={"method": "ml"},
+                           model_source=model.source, **kw)
+
+    v1 = write(bench_gains=["S3"])
+    v2 = write(gains_from=v1)
+    assert v2.gains["S3"] == "bench" and v2.gain_versions == {"S3": 1}
+    assert [v2.gain_label(g) for g in ("S1", "S3")] == ["model", "bench, v1"]
+    v3 = write(identified=("d03", "S3"), gains_from=v2)
+    assert v3.gain_label("S3") == "fit, v3"
+    assert write(gains_from=v3).gain_label("S3") == "fit, v3"
+    other = dict(bench, S3=3.74)                 # a value not the parent's: not its origin
+    v5 = store.write(parameters=other, std={}, identified=[], gains_from=v2)
+    assert v5.gain_label("S3") == "model"
+    assert json.loads(store.path(2).read_text())["gain_versions"] == {"S3": 1}
+
+
+def test_a_version_from_before_gain_versions_keeps_its_bytes_and_reads(tmp_path, model):
+    """A version written without ``gain_versions`` (as before issue 18) is read as it was
+    meant, its bench gain set by itself, its hash intact; a later version carries it."""
+    store = CalibrationStore(tmp_path)
+    _write(store, model.with_values({"S3": 3.731}), bench_gains=["S3"])
+    p = store.path(1)
+    doc = json.loads(p.read_text())
+    del doc["gain_versions"]
+    doc["sha256"] = content_sha256(doc)
+    p.write_text(json.dumps(doc, indent=2) + "\n")       # the older writer's bytes
+    before = p.read_bytes()
+    old = store.get(1)
+    assert old.gain_versions is None and old.gain_label("S3") == "bench, v1"
+    assert old.to_dict() == doc                           # no key added on the way
+    new = _write(store, model.with_values({"S3": 3.731}), gains_from=old)
+    assert new.gain_label("S3") == "bench, v1" and p.read_bytes() == before
+    assert store.get(1) == old
+
+
+def test_gain_versions_that_name_a_model_gain_or_a_later_version_are_refused(tmp_path, model):
+    store = CalibrationStore(tmp_path)
+    _write(store, model, bench_gains=["S3"])
+    p = store.path(1)
+    for bad in ({"S1": 1}, {"S3": 2}, {"S3": True}, {"S9": 1}, ["S3"]):
+        doc = json.loads(p.read_text())
+        doc["gain_versions"] = bad
+        doc["sha256"] = content_sha256(doc)
+        p.write_text(json.dumps(doc))
+        _refused(lambda: store.get(1), p)
 
 
 def test_versions_are_given_as_2_or_v2():

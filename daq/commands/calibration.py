@@ -409,7 +409,8 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
         data_source=raw.source if "," in raw.source else str(Path(raw.source).resolve()),
         notes=notes, covariance=decision.covariance, bench_gains=start.gains,
         samples_used=list(decision.rows_used), t0_ns=raw.start_ns, data_files=files,
-        session_id=session_id, replaced_lvdt=args.replaced, forced_gates=decision.forced))
+        session_id=session_id, replaced_lvdt=args.replaced, forced_gates=decision.forced,
+        gains_from=start.active))
     reloaded = None if args.dry_run else _notify_daemon(args, start.store.state_dir,
                                                         record.version)
     _warn(list(raw.warnings) + [f"{raw.source}: {w}" for w in decision.warnings])

@@ -61,11 +61,13 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
 
     df = csub.add_parser(
         "diff", help="compare two versions parameter by parameter",
-        description="Every parameter of A and B, the change and its combined 1-sigma; "
-                    f"changes above {MOVED_SIGMA:g} combined sigma are marked; and both "
-                    "versions' provenance.")
+        description="The parameters of A and B that changed or were fitted, the change "
+                    f"and its combined 1-sigma; changes above {MOVED_SIGMA:g} combined sigma "
+                    "are marked; where each gain came from; and both versions' provenance.")
     df.add_argument("a", type=version_arg, metavar="A")
     df.add_argument("b", type=version_arg, metavar="B")
+    df.add_argument("--all", action="store_true",
+                    help="also the fixed parameters that did not change")
     _add_state_dir(df)
     df.add_argument("--json", action="store_true", help="print JSON")
     df.set_defaults(func=cmd_diff)
@@ -171,7 +173,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     for n, v in rec.parameters.items():
         s = rec.std.get(n)
         mark = f" +- {s:.4f}" if s is not None else ""
-        src = f"  ({rec.gains[n]})" if n in rec.gains else ""
+        src = f"  ({rec.gain_label(n)})" if n in rec.gains else ""
         out.append(f"  {n:<5} {v:10.4f}{mark}{src}")
     out += [f"  note: {n}" for n in rec.notes]
     out.append(f"  sha256: {rec.sha256}")
@@ -305,8 +307,11 @@ def diff(a: "CalibrationRecord", b: "CalibrationRecord") -> list[dict[str, Any]]
     """Every parameter of ``a`` and ``b``: both values, the change ``b - a``, its combined
     1-sigma (``sqrt(sa**2 + sb**2)``, a fixed parameter's sigma taken as 0, the two fits
     taken as independent), ``z`` = change / combined sigma, and ``moved``: the change
-    exceeds :data:`MOVED_SIGMA` combined sigma (or a fixed-in-both parameter changed)."""
-    from calib.model import PARAMETER_NAMES
+    exceeds :data:`MOVED_SIGMA` combined sigma (or a fixed-in-both parameter changed);
+    for a gain, ``source_a``/``source_b`` (:meth:`CalibrationRecord.gain_label`);
+    ``unchanged``: fixed in both at the same value and, for a gain, the model's in both
+    (``calib diff`` without ``--all`` leaves these out; a bench gain is always shown)."""
+    from calib.model import GAINS, PARAMETER_NAMES
     out = []
     for n in PARAMETER_NAMES:
         va, vb = a.parameters.get(n), b.parameters.get(n)
@@ -317,9 +322,14 @@ def diff(a: "CalibrationRecord", b: "CalibrationRecord") -> list[dict[str, Any]]
         change = vb - va
         z = change / combined if combined > 0 else None
         moved = abs(z) > MOVED_SIGMA if z is not None else abs(change) > 1e-9
-        out.append({"name": n, "a": va, "b": vb, "change": change, "std_a": sa, "std_b": sb,
-                    "sigma_combined": combined if combined > 0 else None, "z": z,
-                    "moved": moved})
+        row = {"name": n, "a": va, "b": vb, "change": change, "std_a": sa, "std_b": sb,
+               "sigma_combined": combined if combined > 0 else None, "z": z, "moved": moved}
+        if n in GAINS:
+            row.update(source_a=a.gain_label(n), source_b=b.gain_label(n))
+        row["unchanged"] = (sa is None and sb is None and change == 0
+                            and row.get("source_a", "model") == "model"
+                            and row.get("source_b", "model") == "model")
+        out.append(row)
     return out
 
 
@@ -357,11 +367,21 @@ def cmd_diff(args: argparse.Namespace) -> int:
                    + (f", replaced LVDT {rec.replaced_lvdt}" if rec.replaced_lvdt else "")
                    + (f", forced {','.join(rec.forced_gates)}" if rec.forced_gates else ""))
     out.append(f"{'':2}{'param':<6}{'A':>11}{'B':>11}{'change':>11}{'sigma':>9}{'z':>8}")
+    hidden = 0
     for r in rows:
+        if r["unchanged"] and not args.all:
+            hidden += 1
+            continue
         sig = f"{r['sigma_combined']:.4f}" if r["sigma_combined"] else "fixed"
         z = f"{r['z']:+.1f}" if r["z"] is not None else ""
+        src = ""
+        if "source_a" in r:
+            src = (f"  ({r['source_a']})" if r["source_a"] == r["source_b"]
+                   else f"  ({r['source_a']} -> {r['source_b']})")
         out.append(f"{'!' if r['moved'] else ' '} {r['name']:<6}{r['a']:11.4f}{r['b']:11.4f}"
-                   f"{r['change']:+11.4f}{sig:>9}{z:>8}")
+                   f"{r['change']:+11.4f}{sig:>9}{z:>8}{src}".rstrip())
+    if hidden:
+        out.append(f"  ({hidden} fixed parameters unchanged, not shown: --all shows them)")
     out.append(f"moved (> {MOVED_SIGMA:g} combined sigma, marked !): "
                + (", ".join(moved) or "none"))
     print("\n".join(out))
