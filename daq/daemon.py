@@ -523,7 +523,7 @@ class Daemon:
             "problems": [p.message for p in problems(moved)],
             "calibration": {"version": cal.version, "label": cal.label, "source": cal.source,
                             "problem": self.calibration_problem},
-            "calibration_health": self.health.status() if self.health else None,
+            "calibration_health": self.health.status(cal) if self.health else None,
             "recording": rec, "disk": disk, "live_stream": self.stream.status(),
             "calibration_job": self.jobs.status() if self.jobs else None,
             "state_dir": str(self.config.paths.state_dir),

@@ -30,7 +30,8 @@ test of each pair, :data:`Z_NAME`, :data:`Z_EXTRA`), in :data:`NAME_PERSIST` ver
 a row; back to ``ok`` below :data:`Z_OK`
 (hysteresis); ``unknown``
 until :data:`MIN_MOTION_S` of motion are in the window, and after a calibration change
-(the window starts again).
+(the window starts again): :meth:`DriftWatch.status` gives a verdict only under the
+calibration in force it is asked about, never one judged under the one before.
 
 Where the work happens: the acquisition loop only appends each tagged sample to a
 bounded :class:`~daq.listeners.Mailbox` (:meth:`DriftWatch.on_sample`); the watch's own
@@ -306,6 +307,8 @@ class DriftWatch(Listener):
         self._box: Mailbox[TaggedSample] = Mailbox(capacity=int(60 / period_s * 100))
         self._window: DriftWindow | None = None
         self._verdict = Verdict("unknown", None, None, 0.0, "no samples yet")
+        #: The calibration ``_verdict`` was judged under (set with it, one assignment).
+        self._judged: tuple[Verdict, ActiveCalibration | None] = (self._verdict, None)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="drift-watch", daemon=True)
         self.errors = 0
@@ -321,9 +324,19 @@ class DriftWatch(Listener):
         if self._thread.is_alive():
             self._thread.join(timeout)
 
-    def status(self) -> dict[str, Any]:
-        """``calibration_health`` for ``status``."""
-        return self._verdict.as_dict()
+    def status(self, current: ActiveCalibration | None = None) -> dict[str, Any]:
+        """``calibration_health`` for ``status``: the verdict, if it was judged under
+        ``current`` (the calibration in force that ``status`` names), else ``unknown``:
+        just after a swap the window starts again, and the old verdict would name a
+        calibration no longer in force."""
+        verdict, cal = self._judged
+        if current is not None and cal is not current:
+            why = ("no samples yet" if cal is None else
+                   f"the calibration changed from {cal.label}: window restarting")
+            verdict = Verdict("unknown", None, None, 0.0,
+                              f"{why} under {current.label}, {MIN_MOTION_S:g} s of motion "
+                              "needed", calibration=current.label)
+        return verdict.as_dict()
 
     def _run(self) -> None:
         while not self._stop.wait(self.period_s):
@@ -348,12 +361,13 @@ class DriftWatch(Listener):
             self._window.add(np.array([it.sample.counts for it in items[i:j]]))
             i = j
         if self._window is not None:
-            self._set(self._window.verdict())
+            self._set(self._window.verdict(), self._window.cal)
         return self._verdict
 
-    def _set(self, new: Verdict) -> None:
+    def _set(self, new: Verdict, cal: ActiveCalibration) -> None:
         old = self._verdict
         self._verdict = new
+        self._judged = (new, cal)
         if new.status != old.status or (new.status == "suspect"
                                         and new.suspect_lvdt != old.suspect_lvdt):
             level = "warning" if new.status == "suspect" else "info"

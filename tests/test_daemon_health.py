@@ -68,3 +68,41 @@ def test_the_true_model_stays_ok(tmp_path):
         assert h["suspect_lvdt"] is None and abs(h["estimate_mm"]) < 0.1
     finally:
         daqd.close()
+
+
+def test_right_after_a_rollback_health_names_the_version_in_force(tmp_path):
+    """Issue 18: ``status`` printed ``calibration v1`` beside ``ok: the four LVDTs agree
+    under v2`` for about a second after a rollback. Health is judged under, and names,
+    the calibration in force: right after the change it is ``unknown`` (the window
+    starts again), never the previous version's verdict."""
+    from calib.model import default_model
+    from calib.store import CalibrationStore
+    model = default_model()
+    store = CalibrationStore(tmp_path / "state")
+    for d03 in (97.0, 97.01):                       # both right for the simulated arm
+        store.write(parameters=model.with_values({"d03": d03}).as_dict(), std={"d03": 0.02},
+                    identified=["d03"], fit={"method": "ml", "status": "converged"})
+    daqd = Daqd(tmp_path, driver='name = "sim"\nseed = 8')
+    try:
+        daqd.start()
+        deadline = time.monotonic() + 40
+        while (h := _health(daqd))["status"] != "ok":
+            assert time.monotonic() < deadline, h
+            time.sleep(0.3)
+        assert h["calibration"] == "v2" and "under v2" in h["message"]
+        out = daqd.ctl("calib", "rollback").stdout
+        assert "active calibration: v1" in out and "v1 in force" in out
+        seen = []
+        for _ in range(15):                         # the first 1.5 s after the change
+            st = daqd.call("status")
+            cal, h = st["calibration"], st["calibration_health"]
+            seen.append((cal["label"], h["status"], h["calibration"], h["message"]))
+            time.sleep(0.1)
+        for label, status, judged, message in seen:  # 8 s of motion before a verdict
+            assert (label, status, judged) == ("v1", "unknown", "v1"), seen
+            assert ("window restarting under v1" in message
+                    or "not enough motion yet under v1" in message), seen
+        human = daqd.ctl("status").stdout
+        assert "calibration  v1" in human and "under v2" not in human
+    finally:
+        daqd.close()

@@ -75,3 +75,26 @@ def test_the_watch_starts_again_under_a_new_calibration(model, blueprint):
     assert statuses[-2:] == ["unknown", "ok"] and set(statuses[:-2]) == {"suspect"}
     assert [lv for lv, _ in reports[:-2]] == ["warning"] * (len(reports) - 2)
     assert "LVDT 1's offset" in reports[-3][1]      # named before the recalibration
+
+
+def test_status_under_another_calibration_than_the_verdicts_is_unknown(model, blueprint):
+    """Right after a swap, before the watch has seen a sample under the new calibration,
+    ``status(current)`` names the new one and says ``unknown``, not the old verdict."""
+    from drivers.base import Sample
+    from daq.listeners import TaggedSample
+    s = simulate(model, 20.0, seed=21)
+    watch = DriftWatch(lambda level, msg: None)
+    first = watch.status(blueprint)
+    assert (first["status"], first["calibration"]) == ("unknown", blueprint.label)
+    assert first["message"].startswith(f"no samples yet under {blueprint.label}")
+    for i, c in enumerate(s.counts):
+        watch.on_sample(TaggedSample(Sample(seq=i, counts=tuple(int(x) for x in c), status=0,
+                                            t_mono_ns=i, t_wall_ns=i), blueprint))
+    watch.step()
+    assert watch.status(blueprint)["status"] == "ok" == watch.status()["status"]
+    v1 = ActiveCalibration(model, 1, "{}", "v1")
+    h = watch.status(v1)
+    assert (h["status"], h["calibration"], h["suspect_lvdt"], h["window_s"]) == (
+        "unknown", "v1", None, 0.0)
+    assert h["message"] == (f"the calibration changed from {blueprint.label}: window "
+                            f"restarting under v1, {MIN_MOTION_S:g} s of motion needed")
