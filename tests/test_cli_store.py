@@ -183,8 +183,9 @@ def test_report_writes_valid_plots_and_a_summary(two_versions, capsys, no_system
         assert f"]({name})" in md
     assert "# Calibration v2" in md and "parent: v1" in md and "s2.csv" in md
     assert "| d03 |" in md and "Held-out check" in md and "ratio" in md
-    ratio = float(md.split("(ratio ")[1].split(";")[0])
+    ratio = float(md.split("held out (predicted")[1].split(", ratio ")[1].split(" ")[0])
     assert 0.8 < ratio < 1.25                            # the fit does not fit noise
+    assert "| the noise alone |" in md
 
 
 def test_recalibrate_report_also_for_a_refused_fit(tmp_path, capsys, no_system_config, model):

@@ -432,7 +432,7 @@ def _report(args: argparse.Namespace, decision: "Decision", raw: "RawSamples",
     try:
         return report_decision(decision, raw, Path(args.report),
                                f"v{start.active.version}" if start.active else "model",
-                               after_name=after)
+                               after_name=after, replaced_lvdt=args.replaced)
     except ReportError as exc:
         raise CliError(f"--report {args.report}: {exc}") from None
 
