@@ -143,7 +143,8 @@ def report_decision(decision: "Decision", raw: "RawSamples", out: Path,
             rows = np.flatnonzero(decision.quality.usable).tolist()
     cov = result.cov if result is not None and after is not None else None
     data = build_report(raw.counts, raw.t_s, decision.start, after, names, used_rows=rows,
-                        std_after=dict(decision.std) if after is not None else None,
+                        std_after=(dict(decision.std) or dict(result.std_by_name)
+                                   if result is not None and after is not None else None),
                         covariance=cov, method=result.method if result else "ml",
                         loss=str(decision.fit.get("loss", "linear")) if decision.fit
                         else "linear", replaced_lvdt=replaced_lvdt)
@@ -332,7 +333,7 @@ def _changes(fig: Any, d: "ReportData", before: str, after: str) -> bool:
         ax.set_xticks([0, 1], [before, after])
         ax.set_xlim(-0.5, 1.5)
         ax.set_ylabel(f"{c.name} [{_unit(c.name)}]")
-        z = f"z = {c.z:+.1f}" if math.isfinite(c.z) else "fixed"
+        z = f"z = {c.z:+.1f}" if math.isfinite(c.z) else "no 1-sigma"
         big = math.isfinite(c.z) and abs(c.z) > 3
         ax.set_title(f"{c.name}: {c.change:+.4f} {_unit(c.name)}\n+- {c.sigma:.4f} ({z})",
                      fontsize=9, color="tab:red" if big else "black")
