@@ -84,6 +84,19 @@ class Residuals:
         return out
 
     @property
+    def sampling_rms_mm(self) -> np.ndarray:
+        """The 1-sigma (4,), mm, of :attr:`rms_mm` from noise alone: leg ``i``'s squared
+        residual in noise units has variance ``2 (1 - h_ki)^2`` (a normal variable of
+        variance ``1 - h_ki``), independent from pose to pose."""
+        free = 1.0 - self.leverage[self.converged]
+        n = len(free)
+        if not n:
+            return np.full(4, np.nan)
+        mean_sq = np.sqrt(2.0 * np.sum(free ** 2, axis=0)) / n      # of the mean square
+        out: np.ndarray = self.noise_mm * mean_sq / (2.0 * np.sqrt(np.mean(free, axis=0)))
+        return out
+
+    @property
     def rms_sigma(self) -> float:
         """RMS of every leg's residual in noise units (expected: :attr:`expected_sigma`)."""
         ok = self.sigma[self.converged]

@@ -407,15 +407,18 @@ def _markdown(d: "ReportData", title: str, head: Sequence[str], before: str, aft
            "A/D noise: the row \"the noise alone\"), and in noise units 0.5 over all "
            "legs. The closure residual (the one redundant equation, eq. 4, in noise "
            "units; the summary's `residual RMS` in mm is it times the noise) should have "
-           "RMS 1. A calibration is right when its numbers sit at these levels.", "",
+           "RMS 1. A calibration is right when its numbers sit at these levels (+- the "
+           "1-sigma by which noise alone moves an RMS over this many samples).", "",
            "| RMS | LVDT 1, mm | LVDT 2, mm | LVDT 3, mm | LVDT 4, mm | all legs, noise "
            "sigma | closure, noise sigma |", "|---|---|---|---|---|---|---|"]
     for name, res in [(before, d.before)] + ([(after, d.after)] if d.after else []):
         out.append(f"| {name} | " + " | ".join(f"{v:.4f}" for v in res.rms_mm)
                    + f" | {res.rms_sigma:.3f} | {res.closure_rms:.3f} |")
     ref = d.after if d.after is not None else d.before
-    out.append("| the noise alone | " + " | ".join(f"{v:.4f}" for v in ref.expected_rms_mm)
-               + f" | {ref.expected_sigma:.3f} +- {ref.sampling_sigma:.3f} | 1 |")
+    out.append("| the noise alone | " + " | ".join(
+        f"{v:.4f} +- {sd:.4f}" for v, sd in zip(ref.expected_rms_mm, ref.sampling_rms_mm))
+               + f" | {ref.expected_sigma:.3f} +- {ref.sampling_sigma:.3f} | 1 +- "
+               f"{2 * ref.sampling_sigma:.3f} |")
     ex = d.explanations
     if np.all(np.isfinite(ex.closure_rms_left)):
         out += ["", f"## Before the fit ({before}): which LVDT explains the disagreement",

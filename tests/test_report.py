@@ -44,9 +44,10 @@ def test_leverage_is_the_hat_matrix_and_the_residuals_sit_at_its_level(model):
     assert _within(r.rms_sigma, r.expected_sigma, r.sampling_sigma)
     assert r.sampling_sigma == pytest.approx(1 / math.sqrt(8 * n))
     assert _within(r.closure_rms, 1.0, 1 / math.sqrt(2 * n))
-    per_leg_sd = r.expected_rms_mm / np.sqrt(2 * n)          # an upper bound per leg
-    assert np.all(np.abs(r.rms_mm - r.expected_rms_mm) <= 4 * per_leg_sd), (
-        r.rms_mm, r.expected_rms_mm)
+    sd = r.sampling_rms_mm
+    assert np.all(sd >= r.expected_rms_mm / np.sqrt(2 * n) - 1e-12)   # h varies: wider
+    assert np.all(np.abs(r.rms_mm - r.expected_rms_mm) <= 4 * sd), (r.rms_mm,
+                                                                   r.expected_rms_mm, sd)
     assert np.all(r.expected_rms_mm < 0.6 * model.noise_mm)       # about half the noise
 
 
@@ -76,8 +77,7 @@ def test_an_accepted_fit_sits_at_the_levels_its_reference_lines_say(replaced_fit
     assert _within(after.rms_sigma, after.expected_sigma, after.sampling_sigma)
     n = int(after.converged.sum())
     assert _within(after.closure_rms, 1.0, 1 / math.sqrt(2 * n))
-    assert np.all(np.abs(after.rms_mm - after.expected_rms_mm)
-                  <= 4 * after.expected_rms_mm / np.sqrt(2 * n))
+    assert np.all(np.abs(after.rms_mm - after.expected_rms_mm) <= 4 * after.sampling_rms_mm)
     # before the fit the disagreement is far above the noise, and only LVDT 3's
     # offset explains it down to the noise
     ex = d.explanations
