@@ -50,7 +50,7 @@ from typing import Mapping
 from .names import GAINS, OFFSETS
 
 __all__ = ["GATES", "FORCEABLE", "MAX_CONDITION", "MAX_DISAGREEMENT_SIGMA", "MAX_FLAGGED",
-           "MAX_REDUCED_CHI2", "MAX_GAIN_CHANGE", "MIN_GLITCHES", "MOVED_MM", "MOVED_SIGMA",
+           "FLAG_SIGMA", "MAX_REDUCED_CHI2", "MAX_GAIN_CHANGE", "MIN_GLITCHES", "MOVED_MM", "MOVED_SIGMA",
            "UNMOVED_MM", "SigmaLimits", "Refusal"]
 
 #: Every gate, in the order they run (see the module docstring).
@@ -68,6 +68,10 @@ MAX_CONDITION = 1000.0
 #: leaves more than :data:`MAX_FLAGGED` of them beyond 5 sigma.
 MAX_DISAGREEMENT_SIGMA = 2.0
 MAX_FLAGGED = 0.05
+#: A sample whose four LVDTs disagree by more than this (its closure residual, in units
+#: of the A/D noise) is flagged: no orientation explains it (a glitch); the ML fit's
+#: robust pass leaves it out and the agreement gate counts it.
+FLAG_SIGMA = 5.0
 #: A linear-loss fit warns from this many samples beyond 5 sigma (a right model gives
 #: one in about two million).
 MIN_GLITCHES = 3

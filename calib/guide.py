@@ -30,7 +30,10 @@ the daemon's calibration worker feeds every sample to a :class:`PoseGuide`:
   probe poses spread over the reachable set give each cell's information per pose;
   the advised cell is the one whose poses would most reduce the worst sigma, told in
   words an operator at the machine can follow (toward which actuator, how far, which
-  way to swivel).
+  way to swivel). The advice is a :class:`Region`: its cell number, bands and words
+  come from one place (:meth:`PoseGuide.region`), so a drawing of the cell
+  (:meth:`PoseGuide.target_pose`, :meth:`PoseGuide.cell_coverage`; ``daq.scene``) and
+  the words on the terminal cannot disagree.
 
 Pure numpy on top of ``calib.ml`` (Jacobians), ``calib.kinematics`` and
 ``calib.simulate`` (the reachable set); the worker decides when to stop
@@ -87,12 +90,15 @@ def tilt_direction_swivel(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
 
 @dataclass(frozen=True)
 class Region:
-    """A cell of the workspace: tilt band, direction sector (None upright) and swivel band."""
+    """A cell of the workspace: tilt band, direction sector (None upright), swivel band,
+    the words telling an operator how to get there, and the cell's number
+    (:meth:`PoseGuide.cell_of`)."""
 
     tilt_deg: tuple[float, float]
     direction_deg: tuple[float, float] | None
     swivel_deg: tuple[float, float]
     words: str
+    cell: int
 
 
 @dataclass(frozen=True)
@@ -178,7 +184,7 @@ class PoseGuide:
         self._n_cells = 3 * (1 + 2 * _SECTORS)
         self._cell_counts = np.zeros(self._n_cells, dtype=np.int64)
         self._probe_R = random_poses(model, probes, np.random.default_rng(seed))
-        self._probe_cells = self._cells(self._probe_R)
+        self._probe_cells = self.cell_of(self._probe_R)
         self.reachable_cells = np.unique(self._probe_cells)
         self._azimuths = np.degrees(np.arctan2(model.geometry().A[:, 1],
                                                model.geometry().A[:, 0])) % 360.0
@@ -207,7 +213,7 @@ class PoseGuide:
         assert t.jac is not None
         good = t.inner_converged & np.all(np.isfinite(t.jac), axis=1)
         c, idx, rows, R = c[good], idx[good], t.jac[good], t.R[good]
-        np.add.at(self._cell_counts, self._cells(R), 1)
+        np.add.at(self._cell_counts, self.cell_of(R), 1)
         self.usable += len(c)
         for k in range(len(c)):
             self._offer(c[k], int(idx[k]), rows[k])
@@ -352,11 +358,36 @@ class PoseGuide:
         best = worst.min()
         tied = cells[worst <= best * (1.0 + 1e-3)]
         cell = int(tied[np.argmin(self._cell_counts[tied])])
-        return self._region(cell)
+        return self.region(cell)
+
+    def cell_coverage(self) -> tuple[np.ndarray, np.ndarray]:
+        """The reachable cells' numbers (M,) and how covered each is (M,): the usable
+        poses seen there over the number that makes it covered, at most 1 (the cells
+        :attr:`GuideState.coverage` counts are those at 1)."""
+        counts = self._cell_counts[self.reachable_cells]
+        return self.reachable_cells.copy(), np.minimum(counts / _COVERED, 1.0)
+
+    def target_pose(self, region: Region) -> np.ndarray:
+        """A reachable orientation (3, 3) in ``region``'s cell: of the probe poses there,
+        the one nearest the cell's centre (the middle of its tilt, direction and swivel
+        bands within the workspace), where a drawing of the advice puts the plate."""
+        sw = region.swivel_deg
+        swivel = 0.5 * (max(sw[0], -self._model.swivel_max_deg)
+                        + min(sw[1], self._model.swivel_max_deg))
+        if region.direction_deg is None:
+            tilt, direction = 0.0, 0.0
+        else:
+            tilt = 0.5 * (region.tilt_deg[0] + region.tilt_deg[1])
+            a, b = region.direction_deg
+            direction = a + 0.5 * ((b - a) % 360.0)
+        centre = kinematics.from_zyz_deg(np.array([[direction, tilt, swivel - direction]]))[0]
+        R = self._probe_R[self._probe_cells == region.cell]
+        return np.asarray(R[int(np.argmax(np.einsum("kij,ij->k", R, centre)))])
 
     # -- cells -------------------------------------------------------------------------------
-    def _cells(self, R: np.ndarray) -> np.ndarray:
-        """Cell numbers (N,): swivel band * 17 + (0 upright, else 1 + band * 8 + sector)."""
+    def cell_of(self, R: np.ndarray) -> np.ndarray:
+        """Cell numbers (N,) of orientations (N, 3, 3): swivel band * 17 + (0 upright,
+        else 1 + tilt band * 8 + direction sector)."""
         tilt, direction, swivel = tilt_direction_swivel(R)
         band = np.clip(np.searchsorted(_TILT_EDGES, tilt, side="right") - 1, 0, 2)
         sector = np.floor(((direction + 22.5) % 360.0) / 45.0).astype(np.int64) % _SECTORS
@@ -364,7 +395,8 @@ class PoseGuide:
         inner = np.where(band == 0, 0, 1 + (band - 1) * _SECTORS + sector)
         return np.asarray(sw * (1 + 2 * _SECTORS) + inner, dtype=np.int64)
 
-    def _region(self, cell: int) -> Region:
+    def region(self, cell: int) -> Region:
+        """The cell numbered ``cell``: its bands and the words that lead there."""
         sw, inner = divmod(cell, 1 + 2 * _SECTORS)
         swivel = (_SWIVEL_EDGES[sw], _SWIVEL_EDGES[sw + 1])
         swivel_shown = (max(swivel[0], -self._model.swivel_max_deg),
@@ -378,13 +410,14 @@ class PoseGuide:
         if inner == 0:
             tilt = (_TILT_EDGES[0], _TILT_EDGES[1])
             return Region(tilt, None, swivel, f"keep it nearly upright (tilt under "
-                                              f"{tilt[1]:g} deg), {turn}")
+                                              f"{tilt[1]:g} deg), {turn}", cell)
         band, sector = divmod(inner - 1, _SECTORS)
         tilt = (_TILT_EDGES[band + 1], min(_TILT_EDGES[band + 2], self._model.tilt_max_deg))
         centre = 45.0 * sector
         direction = ((centre - 22.5) % 360.0, (centre + 22.5) % 360.0)
         return Region(tilt, direction, swivel,
-                      f"tilt {tilt[0]:g}-{tilt[1]:g} deg {self._toward(centre)}, {turn}")
+                      f"tilt {tilt[0]:g}-{tilt[1]:g} deg {self._toward(centre)}, {turn}",
+                      cell)
 
 
     def _toward(self, azimuth: float) -> str:

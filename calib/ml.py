@@ -42,6 +42,7 @@ from .diagnostics import (Cause, Chi2Test, Diagnostics, Flagged, GainTwin, Geome
                           StartOutcome, Starts)
 from .result import STATUS_MESSAGES, CalibResult
 from .estimators import LOSSES
+from .gates import FLAG_SIGMA
 from .observability import scaled_conditioning
 from .sensors import check_counts, counts_to_volts
 
@@ -540,7 +541,7 @@ def _subsample(n: int, size: int) -> np.ndarray:
 
 
 def fit_ml(counts: np.ndarray, model: ShoulderModel, names: str | Iterable[str], *,
-           loss: str = "linear", f_scale: float = 3.0, flag_sigma: float = 5.0,
+           loss: str = "linear", f_scale: float = 3.0, flag_sigma: float = FLAG_SIGMA,
            starts: int = 4, start_offset_mm: float = 20.0, start_gain: float = 0.02,
            screen_poses: int = 600, max_nfev: int = 100, chi2_alpha: float = 1e-3,
            seed: int = 0) -> CalibResult:
@@ -982,7 +983,7 @@ def gain_twins(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray
 
 
 def diagnose(fitted: ShoulderModel, param: Parameterization, volts: np.ndarray,
-             terms: ReducedTerms, flag_sigma: float = 5.0,
+             terms: ReducedTerms, flag_sigma: float = FLAG_SIGMA,
              alpha: float = 1e-3) -> Diagnostics:
     """Flagged poses, the chi-square test and per-sensor tests at a fitted solution.
 

@@ -41,6 +41,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .gates import FLAG_SIGMA
+
 if TYPE_CHECKING:
     from .model import ShoulderModel
 
@@ -369,7 +371,7 @@ class Consistency:
 
 
 def check_consistency(counts: np.ndarray, model: "ShoulderModel",
-                      flag_sigma: float = 5.0) -> Consistency:
+                      flag_sigma: float = FLAG_SIGMA) -> Consistency:
     """The redundant-sensor disagreement of ``model`` on ``counts`` (after a fit).
 
     A fit may converge and still leave the sensors disagreeing (a wrong bench gain,
@@ -395,7 +397,7 @@ def check_consistency(counts: np.ndarray, model: "ShoulderModel",
 
 
 def consistency_of(e: np.ndarray, model: "ShoulderModel",
-                   flag_sigma: float = 5.0) -> Consistency:
+                   flag_sigma: float = FLAG_SIGMA) -> Consistency:
     """:class:`Consistency` from the residuals ``e_k`` (sigma units) of ``model`` on the
     samples: what :func:`check_consistency` computes, when a fit already has them."""
     keep = np.isfinite(e) & (np.abs(e) <= flag_sigma)

@@ -12,7 +12,7 @@ from calib.guide import PoseGuide, tilt_direction_swivel
 from calib.ml import cramer_rao
 from calib.model import default_model
 from calib.sensors import volts_from_lengths, volts_to_counts
-from calib.simulate import SimulatedShoulder, random_poses
+from calib.simulate import SimulatedShoulder, random_poses, reachable
 
 MODEL = default_model()
 TRUTH = MODEL.with_values({"d03": 100.7, "S3": 3.731})
@@ -151,3 +151,26 @@ def test_the_predicted_sigma_stays_the_bound_of_the_kept_rows_while_the_guide_fi
         assert np.allclose(sigma, exact, rtol=1e-4), i
         checked += 1
     assert checked > 100
+
+
+def test_every_cell_s_words_bands_and_target_pose_name_the_same_cell():
+    # what a drawing of the advice shows (daq.scene's ghost) and the words the terminal
+    # prints come from one Region: its target pose falls in its own cell, inside its bands
+    guide = PoseGuide(START, "offsets")
+    cells, covered = guide.cell_coverage()
+    assert np.array_equal(cells, guide.reachable_cells) and np.all(covered == 0)
+    for c in cells.tolist():
+        region = guide.region(c)
+        R = guide.target_pose(region)
+        assert region.cell == c and int(guide.cell_of(R[None])[0]) == c
+        tilt, direction, swivel = (float(v[0]) for v in tilt_direction_swivel(R[None]))
+        assert region.tilt_deg[0] <= tilt < region.tilt_deg[1]
+        assert region.swivel_deg[0] <= swivel < region.swivel_deg[1]
+        if region.direction_deg is not None:
+            a, b = region.direction_deg
+            assert (direction - a) % 360.0 < (b - a) % 360.0
+        assert reachable(START, R[None]).all()                # the legs' stroke allows it
+    sim = stream(10)
+    guide.add(sim.counts)
+    cells, covered = guide.cell_coverage()
+    assert np.isclose(np.mean(covered == 1.0), guide.state().coverage) and covered.max() == 1.0
