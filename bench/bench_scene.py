@@ -82,8 +82,8 @@ def session(seconds: float, legs_hz: float | None, guide: bool) -> tuple[int, di
                         put(w, scene.GUIDE_TOPIC, "guide ghost + arrow", tk,
                             scene.guide_target_update(model, view, v.quaternion, tk))
                         if last_map is None or tk - last_map >= scene.GUIDE_MAP_PERIOD_S * 1e9:
-                            put(w, scene.GUIDE_TOPIC, f"guide map ({state.kept} kept)", tk,
-                                scene.guide_map_update(model, view, tk))
+                            put(w, scene.GUIDE_TOPIC, f"guide map ({state.kept} kept poses)",
+                                tk, scene.guide_map_update(model, view, tk))
                             last_map = tk
             w.flush()
         info = w.close()
@@ -107,11 +107,15 @@ def main() -> None:
     per: dict[str, int] = {}
     for _, _, kinds in rows + [("", 0, job_kinds)]:
         per.update(kinds)
+    maps = [k for k in per if k.startswith("guide map")]       # the first and the largest
+    for k in maps[1:-1]:
+        del per[k]
     lines = [SECTION, "",
              f"{machine()}, {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC; "
              f"`bench/bench_scene.py --seconds {a.seconds:g} --job-seconds {a.job_seconds:g}`: "
              "simulated 20 Hz sessions written by daqd's session writer (zstd, a chunk "
-             "every 0.75 s).", "",
+             "every 0.75 s), the scene channels registered on demand as the recorder will "
+             "once they are wired in (issue 19): re-measure on a daemon's session then.", "",
              f"| session ({a.seconds:g} s) | file size | ratio |", "|---|---|---|"]
     lines += [f"| {name} | {size / 1e6:.3f} MB | {size / base:.3f} |" for name, size, _ in rows]
     lines += ["", f"A capture session during a live job ({a.job_seconds:g} s): today's channels "

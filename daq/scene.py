@@ -23,11 +23,10 @@ the transform. Positions are in metres (Foxglove's unit; the model's mm times 1e
   session part, and again when a new calibration comes into force (same ids: it
   replaces the old drawing).
 - :func:`legs_update`: the four legs, one entity ``legs`` in frame ``base``: lines from
-  A_i to the joint the forward kinematics puts at ``R @ b_j`` (eq. 2's leg vectors;
-  one ``LINE_LIST``, a colour per leg),
-  each coloured by its LVDT's share of the consistency residual, ``residual_mm / noise_mm``
-  (the leg's weighted residual in units of its A/D noise; their squares add up to the
-  squared closure residual ``e^2``, ``docs/ml.md``): green within
+  A_i to the joint the forward kinematics puts at ``R @ b_j`` (eq. 2's leg vectors; one
+  ``LINE_LIST``), each coloured by its LVDT's share of the consistency residual,
+  ``residual_mm / noise_mm`` (the leg's weighted residual in units of its A/D noise;
+  their squares add up to the squared closure residual ``e^2``, ``docs/ml.md``): green within
   ``calib.gates.MAX_DISAGREEMENT_SIGMA`` (2), amber beyond it, red beyond
   ``calib.gates.FLAG_SIGMA`` (5), the limits the agreement gate and the fit's flagged
   samples use. A text per leg: its number and measured length. **One SceneUpdate per
@@ -35,9 +34,9 @@ the transform. Positions are in metres (Foxglove's unit; the model's mm times 1e
   :func:`due` from the batch it already has, at :data:`LIVE_LEGS_HZ` (5 Hz) in the live
   view and :data:`RECORDED_LEGS_HZ` (1 Hz) in sessions, and gives each a lifetime of
   three periods (:func:`legs_lifetime_s`), so legs of a stopped stream disappear instead
-  of lying. A message is about 1.4 kB; at 1 Hz with today's 20 Hz session of five
-  messages a sample (zstd chunks) a recorded session grows by well under 1.5x
-  (``bench/bench_scene.py`` measures it).
+  of lying. A message is about 2.0 kB of JSON; beside today's five messages a sample at
+  20 Hz (zstd chunks), a 30-minute session grows 1.06x with the legs at 1 Hz (1.15x at
+  5 Hz; ``bench/bench_scene.py``, docs/benchmarks.md).
 
 ``/calibration/guide`` (:data:`GUIDE_TOPIC`), while a ``recalibrate --live`` job runs
 
@@ -49,14 +48,15 @@ the transform. Positions are in metres (Foxglove's unit; the model's mm times 1e
   that very cell.
 - :func:`guide_target_update`: ``ghost`` (the end plate at the advised pose, translucent,
   with the advice's words) and ``arrow`` (from the tip of the plate's current axis to the
-  ghost's), both in frame ``base``, lifetime zero; a few kB, sent with the legs (5 Hz live,
-  1 Hz recorded). Once the guide is done (no advice) it deletes both.
+  ghost's), both in frame ``base``, lifetime zero; about 2.2 kB, sent with the legs (5 Hz
+  live, 1 Hz recorded). Once the guide is done (no advice) it deletes both.
 - :func:`guide_map_update`: ``cells`` (the guide's tilt x direction cells as patches on a
   hemisphere above the base, its radius 1.5 times the plate's, coloured from red,
   unvisited, to green, covered; the advised one outlined) and ``kept`` (the kept poses
-  as points at the tip of their plate axis), frame ``base``, lifetime zero. Larger (tens
-  of kB with 1200 kept poses): send it when the guide's state changes, at most every
-  :data:`GUIDE_MAP_PERIOD_S` seconds.
+  as points at the tip of their plate axis), frame ``base``, lifetime zero. The large one
+  (18 kB, up to 240 kB with 1,200 kept poses): send it when the guide's state changes,
+  at most every :data:`GUIDE_MAP_PERIOD_S` seconds. A capture session of a 300 s job
+  with the legs at 1 Hz and both guide updates so is 1.42x today's.
 - :func:`guide_clear`: the deletion of everything on the topic, when the job ends.
 """
 

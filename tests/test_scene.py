@@ -24,7 +24,7 @@ from daq import scene
 from daq.calworker import JobSpec, progress_record
 from daq.live import ActiveCalibration, derive
 from daq.payloads import sample_messages
-from test_daemon import JS_DIR, js_node
+from test_daemon import JS_DIR, js_node, messages, node_summary
 
 MODEL = default_model()
 TRUTH = MODEL.with_values({"d03": 100.7, "S3": 3.731})
@@ -138,6 +138,21 @@ def test_the_live_path_s_legs_end_at_the_true_joints():
     assert np.allclose(pts[:, 1], B[kinematics.LEG_JOINT] * 1e-3, atol=5e-5)
 
 
+def test_the_legs_shares_make_up_the_consistency_residual():
+    # under a model 3 mm off in d03 the four LVDTs disagree: the shares the colours
+    # judge are the consistency residual's parts (their squares add up to it, in sigma)
+    sim = SimulatedShoulder(TRUTH, seed=5).take(100)
+    wrong = TRUTH.with_values({"d03": TRUTH.values["d03"] - 3.0})
+    rms_noise = np.sqrt(np.mean(wrong.noise_mm ** 2))
+    shares = []
+    for v in derive(ActiveCalibration(wrong, 1, "{}", "test"), sim.counts)[0]:
+        share = scene.leg_share_sigma(v.residual_mm, wrong)
+        assert np.isclose(np.sum(share ** 2), (v.consistency_mm / rms_noise) ** 2)
+        shares.append(share)
+    levels = scene.leg_levels(np.array(shares))
+    assert levels.max() >= 1 and levels.min() == 0        # a mis-set LVDT shows, at times
+
+
 def test_leg_colours_follow_the_consistency_limits(validator):
     assert scene.LEG_LIMITS_SIGMA == (MAX_DISAGREEMENT_SIGMA, FLAG_SIGMA)
     lo, hi = scene.LEG_LIMITS_SIGMA
@@ -208,6 +223,15 @@ def test_the_ghost_stands_in_the_cell_the_terminal_names_over_a_whole_job(valida
             ori = ghost["cylinders"][0]["pose"]["orientation"]
             R = kinematics.from_quaternion(np.array([[ori[k] for k in "xyzw"]]))
             assert int(guide.cell_of(R)[0]) == region.cell
+            # the arrow: from the tip of the plate's axis now to the ghost's
+            (arrow,) = entity(msg, "arrow")["arrows"]
+            start = np.array([arrow["pose"]["position"][k] for k in "xyz"])
+            ori = arrow["pose"]["orientation"]
+            along = kinematics.from_quaternion(np.array([[ori[k] for k in "xyzw"]]))[0][:, 0]
+            end = start + along * (arrow["shaft_length"] + arrow["head_length"])
+            r = np.linalg.norm(start)
+            assert np.allclose(start / r, s.R_true[-1][:, 2], atol=1e-5)
+            assert np.allclose(end / r, view.target[:, 2], atol=1e-4)
             check(scene.guide_map_update(START, view, T_NS), validator)
         n += 1
     assert done, "the simulated job did not reach its target"
@@ -245,3 +269,47 @@ def test_the_job_s_end_deletes_the_guide(validator):
     assert msg["entities"] == []
     assert msg["deletions"] == [{"timestamp": {"sec": T_NS // 10**9, "nsec": T_NS % 10**9},
                                  "type": 1, "id": ""}]
+
+
+def test_a_session_with_both_scenes_is_a_clean_mcap_foxglove_reads(tmp_path, monkeypatch,
+                                                                   validator):
+    # the recorder registers on-demand channels from daq.schemas.TOPICS; the wiring will
+    # add these two there: here they are added for this test only
+    from daq.schemas import TOPICS
+    from daq.session import SessionWriter
+    from test_mcap_doctor import doctor
+    from test_session import CTX, samples
+    for ch in (scene.SCENE_CHANNEL, scene.GUIDE_CHANNEL):
+        monkeypatch.setitem(TOPICS, ch.topic, ch)
+    sim = SimulatedShoulder(TRUTH, seed=2).take(60)
+    cal = ActiveCalibration(START, 1, "{}", "test")
+    derived, _ = derive(cal, sim.counts)
+    w = SessionWriter(tmp_path, "scenes", CTX)
+    w.open()
+    ts = [s.t_wall_ns for s in samples(60)]
+    w.write_message(scene.SCENE_TOPIC, ts[0], scene.shoulder_update(START, ts[0], 1))
+    job = guided_job(3)
+    for k in scene.due(ts, scene.RECORDED_LEGS_HZ, None):
+        v, t = derived[k], ts[k]
+        w.write_message(scene.SCENE_TOPIC, t, scene.legs_update(START, v.quaternion,
+                                                                v.lengths_mm, v.residual_mm, t))
+        guide, state, _ = next(job)
+        view = scene.guide_view(guide, state, START)
+        w.write_message(scene.GUIDE_TOPIC, t, scene.guide_target_update(START, view,
+                                                                        v.quaternion, t))
+        w.write_message(scene.GUIDE_TOPIC, t, scene.guide_map_update(START, view, t))
+    w.write_message(scene.GUIDE_TOPIC, ts[-1], scene.guide_clear(ts[-1]))
+    for s, v in zip(samples(60), derived):
+        w.write_sample(s, v)
+    info = w.close()
+    path = tmp_path / info.files[0]
+    doctor(path)
+    js = node_summary(path)
+    for topic in (scene.SCENE_TOPIC, scene.GUIDE_TOPIC):
+        assert js["channels"][topic] == {"messageEncoding": "json",
+                                         "schemaName": "foxglove.SceneUpdate",
+                                         "schemaEncoding": "jsonschema"}
+    assert js["counts"][scene.SCENE_TOPIC] == 1 + 3 and js["counts"][scene.GUIDE_TOPIC] == 7
+    for topic in (scene.SCENE_TOPIC, scene.GUIDE_TOPIC):
+        for _, m in messages(path)[topic]:
+            check(m, validator)
