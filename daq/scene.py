@@ -125,15 +125,13 @@ def legs_lifetime_s(hz: float) -> float:
 
 def due(t_ns: Sequence[int] | np.ndarray, hz: float, last_ns: int | None) -> list[int]:
     """Indices of the samples of a batch (log times ``t_ns``, increasing) to draw at
-    ``hz``: the first one at least a period after ``last_ns`` (the last drawn; None: none
-    yet), then each one a period after the previous pick."""
+    ``hz``: the first of each period of the clock (``t // period``) after the one of
+    ``last_ns``, the last sample drawn (None: none yet). Periods of the clock, not a
+    period after the last pick: the board's jitter cannot turn 5 Hz into 4."""
     period = int(round(1e9 / hz))
-    out, last = [], last_ns
-    for i, t in enumerate(np.asarray(t_ns, dtype=np.int64).tolist()):
-        if last is None or t - last >= period:
-            out.append(i)
-            last = t
-    return out
+    slot = np.asarray(t_ns, dtype=np.int64) // period
+    prev = np.concatenate([[-1 if last_ns is None else int(last_ns) // period], slot[:-1]])
+    return np.flatnonzero(slot > np.maximum.accumulate(prev)).tolist()
 
 
 def to_bytes(message: dict[str, Any]) -> bytes:

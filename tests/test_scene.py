@@ -172,11 +172,16 @@ def test_leg_colours_follow_the_consistency_limits(validator):
 
 
 def test_due_picks_one_sample_a_period():
-    t = T_NS + np.arange(60) * 50_000_000                      # 3 s at 20 Hz
-    picks = scene.due(t, 1.0, None)
-    assert picks == [0, 20, 40]
+    t0 = T_NS - T_NS % 10**9
+    t = t0 + np.arange(60) * 50_000_000                        # 3 s at 20 Hz
+    assert scene.due(t, 1.0, None) == [0, 20, 40]
     assert scene.due(t[:15], 5.0, None) == [0, 4, 8, 12]
     assert scene.due(t[15:30], 5.0, int(t[12])) == [1, 5, 9, 13]   # across batches
+    assert scene.due(t[15:30], 5.0, int(t[16])) == [5, 9, 13]       # drawn already
+    # a board's jitter (+-2 ms) does not skip or double a period
+    jittered = t + np.random.default_rng(0).integers(-2_000_000, 2_000_000, len(t))
+    picks = scene.due(jittered, 5.0, None)
+    assert len(picks) == 15 and set(np.diff(picks)) <= {3, 4, 5}
 
 
 def guided_job(seconds: float, batch: int = 5):
