@@ -397,6 +397,9 @@ class _Job(Listener):
                                timestamp=time_obj(time.time_ns())))
 
     def _publish(self, record: dict[str, Any]) -> None:
+        if self.progress is not None:        # the decision's record carries the elapsed
+            record = dict(record, elapsed_s=max(   # time of its snapshot: never backwards
+                record.get("elapsed_s", 0.0), self.progress.get("elapsed_s", 0.0)))
         self.progress = record
         self._progress_mono = time.monotonic()
         t = record["timestamp"]

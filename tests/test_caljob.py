@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import select
 import signal
 import subprocess
@@ -199,7 +200,8 @@ def test_a_slow_fit_does_not_stall_acquisition(daqd):
 
 
 def test_ctrl_c_cancels_a_second_job_is_refused_and_nothing_is_written(daqd):
-    # daqctl on a terminal (a pty): one progress line rewritten in place
+    # daqctl on a terminal (a pty): the progress block redrawn in place
+    # (tests/test_live_screen.py looks at it under tmux)
     master, slave = os.openpty()
     proc = subprocess.Popen([sys.executable, "-m", "daq.cli", "--config", str(daqd.config),
                              "recalibrate", "--live", "--duration", "300"],
@@ -212,7 +214,7 @@ def test_ctrl_c_cancels_a_second_job_is_refused_and_nothing_is_written(daqd):
         assert r.returncode == 1
         assert f"calibration job {st['job']} is already running" in r.stderr
         deadline = time.monotonic() + 30
-        while out.count(b"\r\x1b[K") < 3 or b"poses  sigma" not in out:
+        while out.count(b"\x1b[J") < 3 or b"1-sigma" not in out:
             assert time.monotonic() < deadline, out
             if select.select([master], [], [], 0.5)[0]:
                 out += os.read(master, 65536)
@@ -228,9 +230,15 @@ def test_ctrl_c_cancels_a_second_job_is_refused_and_nothing_is_written(daqd):
         os.close(master)
     text = out.decode()
     assert "cancelled: nothing written" in text
-    first = text.index("\x1b[K")
+    first = text.index("\x1b[J")
     progress = text[first:text.index("calibration job", first)]
-    assert progress.count("\n") == 1                   # one line, ended only by the Ctrl-C
+    # each redraw goes back up over the block it replaces
+    blocks = progress.split("\x1b[J")[1:-1]
+    assert len(blocks) >= 2
+    for block in blocks:
+        back = re.search(r"\r(?:\x1b\[(\d+)A)?\Z", block)
+        assert back is not None, block
+        assert int(back.group(1) or 0) == block[:back.start()].count("\n"), block
     st = daqd.call("recalibrate_status")
     assert st["state"] == "cancelled"
     assert CalibrationStore(daqd.state).versions() == []

@@ -4,10 +4,10 @@ The job runs in ``daqd`` (:mod:`daq.caljob`); this only starts it, shows its pro
 and, on Ctrl-C, cancels it. Closing the terminal does not cancel it (``daqctl
 status`` shows it; ``daqctl recalibrate --cancel`` stops it).
 
-Progress: on a terminal one line updated in place (elapsed time, usable poses, each
+Progress (:mod:`.jobscreen`): on a terminal a block of lines redrawn in place (each
 fitted parameter's predicted 1-sigma against the target, workspace coverage, where
-to move next); plain lines, one a second, when not a terminal; with ``--json`` only
-the final record. Exit code 0 when a version was accepted (written, or would be with
+to move next, wrapped to the terminal's width); without one a line when something
+changes, at most one every 5 s; with ``--json`` only the final record. Exit code 0 when a version was accepted (written, or would be with
 ``--dry-run``), 1 when refused or failed, 130 when cancelled with Ctrl-C.
 """
 
@@ -15,41 +15,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import time
 from typing import Any, TextIO
 
 from ..errors import CliError
 from . import not_running, socket_path
+from .jobscreen import PlainLog, Screen, fit_terminal, progress_line
 
-__all__ = ["run", "job_line", "progress_line"]
+__all__ = ["run", "job_line"]
 
 #: Seconds between two status requests while a job runs.
 POLL_S = 0.5
 #: Job states that end it (daq.caljob.FINAL_STATES, without importing numpy here).
 FINAL = ("accepted", "refused", "cancelled", "failed")
-
-
-def _sigma(p: dict[str, Any]) -> str:
-    s = p.get("sigma")
-    return "?" if s is None else (f"{s:.3f}" if p.get("unit") == "mm" else f"{s:.4f}")
-
-
-def progress_line(st: dict[str, Any]) -> str:
-    """One line of progress from a job's status (or a ``/calibration/progress`` record)."""
-    params = st.get("parameters") or []
-    sigmas = " ".join(f"{p['name']} {_sigma(p)}" for p in params)
-    target = st.get("target_sigma")
-    parts = [f"{st.get('elapsed_s', 0.0):5.1f} s", f"{st.get('usable_poses', 0)} poses"]
-    if st.get("phase", st.get("state")) == "deciding":
-        parts.insert(0, "deciding on the kept poses:")
-    if sigmas:
-        parts.append(f"sigma {sigmas} (target {target:g} mm)")
-    parts.append(f"coverage {100 * st.get('coverage', 0.0):.0f} %")
-    if st.get("next_move"):
-        parts.append(f"next: {st['next_move']}")
-    return "  ".join(parts)
 
 
 def job_line(job: dict[str, Any] | None) -> str | None:
@@ -95,8 +74,9 @@ def run(args: argparse.Namespace) -> int:
     out = sys.stdout
     tty = not args.json and out.isatty()
     if not args.json:
-        print(f"calibration job {job} started in daqd: move the joint by hand through the "
-              "whole workspace (Ctrl-C cancels; closing this terminal does not)", flush=True)
+        print(fit_terminal(f"calibration job {job} started in daqd: move the joint by hand "
+                           "through the whole workspace (Ctrl-C cancels; closing this "
+                           "terminal does not)", tty), flush=True)
     try:
         st = _follow(args, job, out, tty)
     except KeyboardInterrupt:
@@ -106,22 +86,22 @@ def run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(_final(st), indent=2))
         else:
-            print(f"calibration job {job} cancelled: nothing written"
-                  + (f" (capture session {st['session']} kept)" if st.get("session") else ""))
+            print(fit_terminal(f"calibration job {job} cancelled: nothing written" + (
+                f" (capture session {st['session']} kept)" if st.get("session") else ""), tty))
         return 130
     if args.json:
         print(json.dumps(_final(st), indent=2))
     else:
-        print(_summary(st))
+        print(fit_terminal(_summary(st), tty))
     return 0 if st["state"] == "accepted" else 1
 
 
 def _follow(args: argparse.Namespace, job: str, out: TextIO, tty: bool) -> dict[str, Any]:
     """Poll the job until it ends, showing its progress; its final status."""
     from ..control import ControlClient, ControlError
-    last_plain = 0.0
+    plain = PlainLog(out)
     try:
-        with ControlClient(socket_path(args), timeout=10.0) as client:
+        with ControlClient(socket_path(args), timeout=10.0) as client, Screen(out) as screen:
             while True:
                 st = client.call("recalibrate_status")
                 if st is None or st["job"] != job:
@@ -129,18 +109,19 @@ def _follow(args: argparse.Namespace, job: str, out: TextIO, tty: bool) -> dict[
                                    "(restarted?)")
                 if st["state"] in FINAL:
                     if tty:
-                        out.write("\r\x1b[K")
+                        screen.clear()
                     return dict(st)
                 if args.json:
                     pass
                 elif tty:
-                    width = shutil.get_terminal_size((100, 20)).columns
-                    out.write("\r\x1b[K" + progress_line(st)[:max(width - 1, 20)])
-                    out.flush()
-                elif time.monotonic() - last_plain >= 1.0 and st.get("parameters"):
-                    print(progress_line(st), flush=True)
-                    last_plain = time.monotonic()
-                time.sleep(POLL_S)
+                    screen.draw(st)
+                else:
+                    plain.show(st, time.monotonic())
+                until = time.monotonic() + POLL_S
+                while time.monotonic() < until:
+                    time.sleep(0.05)
+                    if tty and screen.resized:     # SIGWINCH: the same status, new width
+                        screen.draw()
     except ControlError as exc:
         raise CliError(f"calibration job {job}: lost the daemon ({exc}); the job may still "
                        "run: see daqctl status") from None
