@@ -53,7 +53,7 @@ from .sensors import counts_to_volts, volts_from_lengths
 from .simulate import random_poses
 
 __all__ = ["DEFAULT_CAPACITY", "DEFAULT_TARGET_MM", "GuideState", "PoseGuide", "Region",
-           "tilt_direction_swivel"]
+           "tilt_direction_swivel", "workspace_coverage"]
 
 #: Poses kept for the fit: about a minute of moving motion; the final ML fit on them
 #: takes about a second.
@@ -129,6 +129,43 @@ class GuideState:
         return self.names[int(np.argmax(ratio))]
 
 
+def _cells_of(R: np.ndarray) -> np.ndarray:
+    """Cell numbers (N,) of orientations (N, 3, 3): swivel band * 17 + (0 upright, else
+    1 + tilt band * 8 + direction sector)."""
+    tilt, direction, swivel = tilt_direction_swivel(R)
+    band = np.clip(np.searchsorted(_TILT_EDGES, tilt, side="right") - 1, 0, 2)
+    sector = np.floor(((direction + 22.5) % 360.0) / 45.0).astype(np.int64) % _SECTORS
+    sw = np.clip(np.searchsorted(_SWIVEL_EDGES, swivel, side="right") - 1, 0, 2)
+    inner = np.where(band == 0, 0, 1 + (band - 1) * _SECTORS + sector)
+    return np.asarray(sw * (1 + 2 * _SECTORS) + inner, dtype=np.int64)
+
+
+def _usable(counts: np.ndarray, counts_max: int, status: np.ndarray | None) -> np.ndarray:
+    """Samples that may be poses: no channel clipped at the converter's ends, none
+    flagged."""
+    ok = np.all((counts >= _CLIP_COUNTS) & (counts <= counts_max - _CLIP_COUNTS), axis=1)
+    if status is not None:
+        ok &= np.asarray(status).reshape(len(counts)) == 0
+    return np.asarray(ok)
+
+
+def workspace_coverage(model: ShoulderModel, counts: np.ndarray,
+                       status: np.ndarray | None = None, *, probes: int = 2000,
+                       seed: int = 0) -> float:
+    """The share of the reachable workspace's cells holding :data:`_COVERED` usable poses
+    or more: what :attr:`GuideState.coverage` says during a live job, for samples
+    recorded (``recalibrate --from``), under ``model``."""
+    c = np.asarray(counts, dtype=np.int64).reshape(-1, 4)
+    reachable = np.unique(_cells_of(random_poses(model, probes, np.random.default_rng(seed))))
+    c = c[_usable(c, model.counts_max, status)]
+    counts_per = np.zeros(3 * (1 + 2 * _SECTORS), dtype=np.int64)
+    if len(c):
+        param = model.parameterization(("d01",))
+        t = reduced_terms(model, param, param.x0, counts_to_volts(c, model), with_jac=False)
+        np.add.at(counts_per, _cells_of(t.R[t.inner_converged]), 1)
+    return float(np.count_nonzero(counts_per[reachable] >= _COVERED) / max(len(reachable), 1))
+
+
 class PoseGuide:
     """Streaming pose selection with predicted 1-sigma, coverage and advice.
 
@@ -178,7 +215,7 @@ class PoseGuide:
         self._n_cells = 3 * (1 + 2 * _SECTORS)
         self._cell_counts = np.zeros(self._n_cells, dtype=np.int64)
         self._probe_R = random_poses(model, probes, np.random.default_rng(seed))
-        self._probe_cells = self._cells(self._probe_R)
+        self._probe_cells = _cells_of(self._probe_R)
         self.reachable_cells = np.unique(self._probe_cells)
         self._azimuths = np.degrees(np.arctan2(model.geometry().A[:, 1],
                                                model.geometry().A[:, 0])) % 360.0
@@ -197,9 +234,7 @@ class PoseGuide:
         idx = (np.arange(self.seen, self.seen + n, dtype=np.int64) if index is None
                else np.asarray(index, dtype=np.int64).reshape(n))
         self.seen += n
-        ok = np.all((c >= _CLIP_COUNTS) & (c <= self._model.counts_max - _CLIP_COUNTS), axis=1)
-        if status is not None:
-            ok &= np.asarray(status).reshape(n) == 0
+        ok = _usable(c, self._model.counts_max, status)
         if not ok.any():
             return 0
         c, idx = c[ok], idx[ok]
@@ -207,7 +242,7 @@ class PoseGuide:
         assert t.jac is not None
         good = t.inner_converged & np.all(np.isfinite(t.jac), axis=1)
         c, idx, rows, R = c[good], idx[good], t.jac[good], t.R[good]
-        np.add.at(self._cell_counts, self._cells(R), 1)
+        np.add.at(self._cell_counts, _cells_of(R), 1)
         self.usable += len(c)
         for k in range(len(c)):
             self._offer(c[k], int(idx[k]), rows[k])
@@ -355,15 +390,6 @@ class PoseGuide:
         return self._region(cell)
 
     # -- cells -------------------------------------------------------------------------------
-    def _cells(self, R: np.ndarray) -> np.ndarray:
-        """Cell numbers (N,): swivel band * 17 + (0 upright, else 1 + band * 8 + sector)."""
-        tilt, direction, swivel = tilt_direction_swivel(R)
-        band = np.clip(np.searchsorted(_TILT_EDGES, tilt, side="right") - 1, 0, 2)
-        sector = np.floor(((direction + 22.5) % 360.0) / 45.0).astype(np.int64) % _SECTORS
-        sw = np.clip(np.searchsorted(_SWIVEL_EDGES, swivel, side="right") - 1, 0, 2)
-        inner = np.where(band == 0, 0, 1 + (band - 1) * _SECTORS + sector)
-        return np.asarray(sw * (1 + 2 * _SECTORS) + inner, dtype=np.int64)
-
     def _region(self, cell: int) -> Region:
         sw, inner = divmod(cell, 1 + 2 * _SECTORS)
         swivel = (_SWIVEL_EDGES[sw], _SWIVEL_EDGES[sw + 1])

@@ -36,6 +36,7 @@ converged on a wrong premise (a wrong bench gain) can be refused too.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -403,3 +404,28 @@ def consistency_of(e: np.ndarray, model: "ShoulderModel",
     leg_mm = float(np.sqrt(np.mean(model.noise_mm ** 2)))
     return Consistency(rms_sigma=rms, rms_mm=rms * leg_mm, samples=int(keep.sum()),
                        flagged=int((~keep).sum()))
+
+
+#: Seconds of the newest motion whose sensor agreement the verdict of a fit gives.
+RECENT_S = 10.0
+
+
+def recent_agreement(counts: np.ndarray, model: "ShoulderModel",
+                     status: np.ndarray | None = None,
+                     seconds: float = RECENT_S) -> dict[str, Any] | None:
+    """The sensors' agreement under ``model`` over the last ``seconds`` of motion (the
+    samples given, newest last; clipped and flagged ones left out): the RMS of the
+    closure residual in mm beside the level the A/D noise predicts for it (its RMS
+    leg noise: a right model leaves ``e_k`` standard normal, paper section 3.2), so
+    one unlucky sample is not the verdict. None when no sample is usable."""
+    c = np.asarray(counts, dtype=np.int64).reshape(-1, 4)
+    ok = np.all((c > 0) & (c < model.counts_max), axis=1)
+    if status is not None:
+        ok &= np.asarray(status).reshape(len(c)) == 0
+    if not ok.any():
+        return None
+    every = check_consistency(c[ok], model, flag_sigma=math.inf)   # none left out
+    return {"seconds": float(seconds), "samples": every.samples,
+            "flagged": check_consistency(c[ok], model).flagged,
+            "rms_mm": every.rms_mm, "rms_sigma": every.rms_sigma,
+            "noise_mm": float(np.sqrt(np.mean(model.noise_mm ** 2)))}

@@ -197,7 +197,7 @@ class _Job(Listener):
         self.started_ns = time.time_ns()
         self.ended_ns: int | None = None
         self.cancelled = threading.Event()
-        self.stop_reason = "cancelled; nothing written"
+        self.stop_reason = "stopped by Ctrl-C or recalibrate --cancel; nothing written"
         self.done = threading.Event()
         self._next_index = 0
         self._first_seq: int | None = None
@@ -413,8 +413,8 @@ class _Job(Listener):
         owner = self.owner
         if not decision["accepted"]:
             self._publish(decision["progress"])
-            raise _Ended("refused", f"{decision['message']}; no version written, the active "
-                                    f"calibration ({start.label}) stays")
+            raise _Ended("refused", f"{decision['message']}; no version written, "
+                                    f"{start.label} stays in force")
         if self.req.dry_run:
             self._publish(decision["progress"])
             self.record = self._draft(decision, start, conn, write=False)

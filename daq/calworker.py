@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from calib.quality import RECENT_S
+
 from .schemas import time_obj
 
 __all__ = ["JobSpec", "run", "progress_record"]
@@ -83,11 +85,16 @@ def progress_record(spec: JobSpec, state: Any, elapsed_s: float, status: str,
     return rec
 
 
-def _decide(spec: JobSpec, counts: np.ndarray) -> dict[str, Any]:
+def _decide(spec: JobSpec, counts: np.ndarray, recent: tuple[np.ndarray, np.ndarray],
+            coverage: float) -> dict[str, Any]:
     """:func:`calib.recalibrate` on the kept poses (capture order); a picklable decision
     whose sample indices (``fit``'s, ``used``: the poses the final estimate used) number
-    the kept poses, which the daemon maps to rows of the capture session."""
+    the kept poses, which the daemon maps to rows of the capture session. Its ``fit``
+    also holds what the verdict says: the sensors' agreement under the new model over
+    the ``recent`` samples (counts, status: the last seconds of motion) and the
+    workspace ``coverage``."""
     from calib import recalibrate
+    from calib.quality import recent_agreement
     d = recalibrate(counts, spec.start, spec.params, gains=spec.gains or None,
                     replaced=spec.replaced)
     if d.refusal is not None:
@@ -95,9 +102,11 @@ def _decide(spec: JobSpec, counts: np.ndarray) -> dict[str, Any]:
                 "std": dict(d.std)}
     result = d.result
     assert result is not None
+    fit = dict(d.fit, recent_agreement=recent_agreement(recent[0], result.model, recent[1]),
+               coverage=round(coverage, 3))
     return {"accepted": True, "gate": None, "message": "accepted",
             "parameters": d.parameters, "std": dict(d.std), "identified": list(result.names),
-            "fit": dict(d.fit), "used": list(d.rows_used), "notes": list(d.notes),
+            "fit": fit, "used": list(d.rows_used), "notes": list(d.notes),
             "sigma_over_bound": d.sigma_over_bound,
             "warnings": list(d.warnings), "forced": list(d.forced),
             "covariance": d.covariance.tolist()}
@@ -141,17 +150,19 @@ class _Deciding(threading.Thread):
     on taking samples and sending progress while the fit runs)."""
 
     def __init__(self, spec: JobSpec, guide: Any, state: Any, elapsed: float,
-                 final: bool) -> None:
+                 final: bool, recent: tuple[np.ndarray, np.ndarray]) -> None:
         super().__init__(name="decision", daemon=True)
         self.spec, self.state, self.elapsed, self.final = spec, state, elapsed, final
         self.index = guide.kept_index
         self.counts = guide.kept_counts
+        self.recent = recent
         self.decision: dict[str, Any] | None = None
         self.error: str | None = None
 
     def run(self) -> None:
         try:
-            self.decision = _decide(self.spec, self.counts)
+            self.decision = _decide(self.spec, self.counts, self.recent,
+                                    float(self.state.coverage))
         except Exception as exc:  # noqa: BLE001 - reported to the daemon: the job fails
             self.error = f"{type(exc).__name__}: {exc}"
 
@@ -193,6 +204,8 @@ def run(conn: Connection, spec: JobSpec) -> None:
     stream_s = 0.0
     next_decision_s = 0.0
     deciding: _Deciding | None = None
+    keep_recent = max(1, int(round(RECENT_S * spec.rate_hz)))     # the verdict's window
+    recent = (np.empty((0, 4), dtype=np.int64), np.empty(0, dtype=np.int64))
     while True:
         if conn.poll(0.25):
             try:
@@ -203,6 +216,8 @@ def run(conn: Connection, spec: JobSpec) -> None:
                 return
             counts, status, index = payload
             guide.add(counts, status, index)
+            recent = (np.concatenate((recent[0], counts))[-keep_recent:],
+                      np.concatenate((recent[1], status))[-keep_recent:])
             if len(index):
                 stream_s = (int(index[-1]) + 1) / spec.rate_hz
         elapsed = max(stream_s, time.monotonic() - t0)
@@ -211,7 +226,7 @@ def run(conn: Connection, spec: JobSpec) -> None:
         if deciding is None:
             final = elapsed >= spec.duration_s
             if (state.done and elapsed >= next_decision_s) or final:
-                deciding = _Deciding(spec, guide, state, elapsed, final)
+                deciding = _Deciding(spec, guide, state, elapsed, final, recent)
                 deciding.start()
                 last_sent = 0.0
         elif not deciding.is_alive():

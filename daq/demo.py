@@ -24,10 +24,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .commands.jobscreen import fit_terminal
 from .control import ControlError, request
 from .errors import CliError
 
-__all__ = ["run_demo", "DEMO_TRUTH", "untouched_report"]
+__all__ = ["run_demo", "DEMO_TRUTH", "untouched_report", "truth_report"]
 
 #: The replaced sensor: true offset and bench gain of LVDT 3.
 DEMO_TRUTH = {"d03": 100.7, "S3": 3.731}
@@ -55,7 +56,7 @@ operator = "daqctl demo"
 
 
 def _say(text: str) -> None:
-    print(text, flush=True)
+    print(fit_terminal(text, sys.stdout.isatty()), flush=True)
 
 
 def _wait_for_daemon(sock: Path, proc: subprocess.Popen[bytes], log: Path,
@@ -74,12 +75,25 @@ def _wait_for_daemon(sock: Path, proc: subprocess.Popen[bytes], log: Path,
     raise CliError(f"daqd did not start acquiring within {timeout:g} s; see {log}")
 
 
-def _lengths(sock: Path) -> str:
-    """The newest sample's leg lengths and the sensors' disagreement, in one line."""
+def _lengths(sock: Path, seconds: float = 3.0) -> str:
+    """The newest sample's leg lengths, and the sensors' disagreement as an RMS over the
+    samples of the next ``seconds`` beside the level the A/D noise alone gives (one
+    sample's disagreement is one draw of that noise: 0.01 or 0.25 mm, by luck)."""
+    from calib.model import default_model
+    seen: dict[int, float] = {}
+    deadline = time.monotonic() + seconds
     live = request(sock, "live", timeout=5.0)
+    while time.monotonic() < deadline:
+        live = request(sock, "live", timeout=5.0)
+        seen[live["seq"]] = live["consistency_mm"]
+        time.sleep(0.05)
+    rms = math.sqrt(sum(v * v for v in seen.values()) / len(seen))
+    noise = math.sqrt(sum(float(v) ** 2 for v in default_model().noise_mm) / 4)
     d = " ".join(f"{v:7.2f}" for v in live["lengths_mm"])
-    return (f"d1..d4 = {d} mm, the four LVDTs disagree by {live['consistency_mm']:.3f} mm "
-            f"(calibration {live['calibration_version'] or 'blueprint'})")
+    version = live["calibration_version"]
+    return (f"d1..d4 = {d} mm (calibration {f'v{version}' if version else 'blueprint'});\n"
+            f"   the four LVDTs disagree by {rms:.3f} mm RMS over {len(seen)} samples "
+            f"where the A/D noise alone gives {noise:.3f} mm")
 
 
 def untouched_report(job: dict[str, Any], replaced: int) -> list[str]:
@@ -96,10 +110,20 @@ def untouched_report(job: dict[str, Any], replaced: int) -> list[str]:
         old = before["std"].get(name, 0.0)
         combined = math.hypot(old, rec["std"][name])
         verdict = "beyond" if abs(moved) > 3.0 * combined else "within"
-        out.append(f"   {name} moved {moved:+.3f} mm ({abs(moved) / combined:.1f} sigma): "
-                   f"{verdict} 3 combined sigma, the combined 1-sigma {combined:.3f} mm"
-                   + ("" if old else " (the blueprint has none: the new one's alone)"))
+        whose = (f"v{before['version']}'s and the new one's combined" if old else
+                 "the new version's, the blueprint has none")
+        out.append(f"   {name} moved {moved:+.3f} mm = {abs(moved) / combined:.1f} sigma "
+                   f"(1-sigma {combined:.3f} mm: {whose}): {verdict} 3 sigma")
     return out
+
+
+def truth_report(job: dict[str, Any]) -> str:
+    """The replaced offset against the simulated truth, in its 1-sigma."""
+    rec = job["version"]
+    got, s = rec["parameters"]["d03"], rec["std"]["d03"]
+    z = abs(got - DEMO_TRUTH["d03"]) / s
+    return (f"   d03 = {got:.3f} +- {s:.3f} mm, {z:.1f} sigma from the true "
+            f"{DEMO_TRUTH['d03']} mm (an honest 1-sigma: within 2 sigma 19 runs in 20)")
 
 
 def run_demo(seconds: float = 300.0, workdir: str | os.PathLike[str] | None = None,
@@ -143,7 +167,9 @@ def run_demo(seconds: float = 300.0, workdir: str | os.PathLike[str] | None = No
             return 1
         time.sleep(0.5)                        # a sample under the new calibration
         _say(f"5. live lengths after:  {_lengths(sock)}")
-        _say("6. the offsets not replaced (they check that nothing else moved):")
+        _say("6. the replaced offset against the truth the simulation used:")
+        _say(truth_report(job))
+        _say("   the offsets not replaced (they check that nothing else moved):")
         for line in untouched_report(job, REPLACED):
             _say(line)
     finally:
@@ -156,6 +182,5 @@ def run_demo(seconds: float = 300.0, workdir: str | os.PathLike[str] | None = No
                 proc.wait()
     _say(f"7. done (daqd stopped, exit code {proc.returncode}). Everything is in {work}:\n"
          f"   daqctl --config {cfg} sessions list      # the capture session\n"
-         f"   daqctl --config {cfg} calib show         # the version the job wrote\n"
-         f"   (expected: d03 close to {DEMO_TRUTH['d03']} mm, the others close to 97.0)")
+         f"   daqctl --config {cfg} calib show         # the version the job wrote")
     return 0

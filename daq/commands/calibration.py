@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
@@ -29,7 +30,6 @@ if TYPE_CHECKING:  # heavy modules load only when a command runs
     from calib.decision import Decision
     from calib.model import ShoulderModel
     from calib.quality import QualityReport
-    from calib.result import CalibResult
     from calib.store import CalibrationRecord, CalibrationStore
 
     from ..config import DaemonConfig
@@ -399,6 +399,7 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     assert result is not None
     fit = dict(decision.fit)
     fit["data"] = {"format": raw.format, **fit["data"]}
+    fit.update(_verdict_numbers(raw, result.model))
     if start.active is not None:
         fit["started_from_version"] = start.active.version
     notes = list(raw.warnings) + list(decision.notes)
@@ -417,10 +418,23 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(record.to_dict(), indent=2))
     else:
-        print(render_summary(record, decision.start, result, start.store,
-                             written=not args.dry_run, reloaded=reloaded)
-              + (f"\n  report: {report}" if report else ""))
+        from .jobscreen import fit_terminal
+        print(fit_terminal(render_summary(record, decision.start, start,
+                                          written=not args.dry_run, reloaded=reloaded)
+                           + (f"\n  report: {report}" if report else ""), sys.stdout.isatty()))
     return 0
+
+
+def _verdict_numbers(raw: "RawSamples", model: "ShoulderModel") -> dict[str, Any]:
+    """What the verdict says beyond the fit, as a live job records it: the sensors'
+    agreement under the new model over the file's last seconds, and the workspace
+    coverage of its samples."""
+    from calib.guide import workspace_coverage
+    from calib.quality import RECENT_S, recent_agreement
+    last = raw.t_s >= raw.t_s[-1] - RECENT_S
+    status = raw.status[last] if raw.status is not None else None
+    return {"recent_agreement": recent_agreement(raw.counts[last], model, status),
+            "coverage": round(workspace_coverage(model, raw.counts, raw.status), 3)}
 
 
 def _report(args: argparse.Namespace, decision: "Decision", raw: "RawSamples",
@@ -436,12 +450,14 @@ def _report(args: argparse.Namespace, decision: "Decision", raw: "RawSamples",
         raise CliError(f"--report {args.report}: {exc}") from None
 
 
-def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
-                   result: "CalibResult", store: "CalibrationStore", *, written: bool,
-                   reloaded: str | None) -> str:
-    """The readable recalibration summary: old -> new with 1-sigma, and the fit's numbers."""
+def render_summary(record: "CalibrationRecord", before: "ShoulderModel", start: _Start, *,
+                   written: bool, reloaded: str | None) -> str:
+    """The readable recalibration summary: where the version went, the data and method,
+    then the verdict (:func:`.verdict.verdict_lines`, as a live job's end says it)."""
+    from .verdict import start_label, verdict_lines
     fit = record.fit or {}
     data = fit.get("data", {})
+    store = start.store
     prev = f"previous v{record.previous}" if record.previous else "first calibration"
     head = (f"calibration v{record.version} written to {store.path(record.version).absolute()} "
             f"(active; {prev})" if written else
@@ -450,27 +466,11 @@ def render_summary(record: "CalibrationRecord", before: "ShoulderModel",
            f"  data: {record.data_source} ({data.get('samples_in_file')} samples, "
            f"{data.get('samples_usable')} usable, {data.get('distinct_poses')} distinct poses)",
            f"  method: {fit.get('method')}, loss {fit.get('loss', 'linear')}; poses: "
-           f"{fit.get('poses', 'as the method chose')}, {fit.get('poses_used')} used",
-           "  parameter        old  ->      new     1-sigma    change"]
-    old = before.as_dict()
-    for n in record.identified:
-        new, s = record.parameters[n], record.std.get(n, float("nan"))
-        out.append(f"  {n:<9} {old[n]:10.4f} -> {new:10.4f}  +- {s:<8.4f} {new - old[n]:+9.4f}")
-    gains = ", ".join(f"{record.parameters[g]:g}" for g in ("S1", "S2", "S3", "S4"))
-    out.append(f"  gains S1..S4: {gains} mm/V" + ("" if any(
-        g in record.identified for g in ("S1", "S2", "S3", "S4")) else " (fixed)"))
-    out.append(f"  residual RMS {result.residual_rms_mm:.4f} mm, sigma_min "
-               f"{result.sigma_min:.4g}, condition {result.condition:.4g}, "
-               f"{result.iterations} iterations, {fit.get('status')}")
-    chi2 = fit.get("chi2")
-    if isinstance(chi2, dict) and chi2.get("dof"):
-        out.append(f"  chi-square {chi2['statistic']:.1f} for {chi2['dof']} degrees of "
-                   f"freedom (p = {chi2['p_value']:.3g}): consistent with the A/D noise")
-    agree = fit.get("consistency")
-    if agree:
-        out.append(f"  sensor agreement on all {agree['samples'] + agree['flagged']} samples: "
-                   f"{agree['rms_sigma']:.3f} sigma RMS ({agree['rms_mm']:.3f} mm), "
-                   f"{agree['flagged']} beyond 5 sigma")
+           f"{fit.get('poses', 'as the method chose')}, {fit.get('poses_used')} used"]
+    active = start.active
+    out += verdict_lines(record.to_dict(), before.as_dict(),
+                         dict(active.std) if active is not None else {},
+                         start_label(active.version if active is not None else None))
     out += [f"  note: {n}" for n in record.notes]
     if reloaded:
         out.append(f"  {reloaded}")

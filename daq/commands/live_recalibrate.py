@@ -135,17 +135,16 @@ def _final(st: dict[str, Any]) -> dict[str, Any]:
 
 
 def _summary(st: dict[str, Any]) -> str:
+    """The job's end: what happened, the capture, and for a version its verdict
+    (:func:`.verdict.verdict_lines`, as ``recalibrate --from`` says it)."""
+    from .verdict import start_label, verdict_lines
     lines = [f"calibration job {st['job']} {st['state']}: {st['message']}",
              f"  capture session {st.get('session')}: {st.get('elapsed_s', 0.0):.1f} s of "
              f"motion, {st.get('usable_poses', 0)} usable poses, {st.get('kept_poses', 0)} "
-             f"kept, coverage {100 * st.get('coverage', 0.0):.0f} %"]
+             "kept"]
     rec = st.get("version")
-    old = (st.get("started_from") or {}).get("parameters", {})
     if rec:
-        lines.append(f"  parameter        old  ->      new     1-sigma    change   (from "
-                     f"{st['started_from']['label']})")
-        for n in rec.get("identified", []):
-            new, was = rec["parameters"][n], old.get(n, float("nan"))
-            lines.append(f"  {n:<9} {was:10.4f} -> {new:10.4f}  +- {rec['std'][n]:<8.4f} "
-                         f"{new - was:+9.4f}")
+        start = st.get("started_from") or {}
+        lines += verdict_lines(rec, start.get("parameters", {}), start.get("std", {}),
+                               start_label(start.get("version")))
     return "\n".join(lines)
