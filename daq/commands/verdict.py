@@ -54,8 +54,12 @@ def verdict_lines(record: Mapping[str, Any], before: Mapping[str, float],
     fit = record.get("fit") or {}
     forced = fit.get("forced_gates") or []
     why = (f"condition {fit.get('condition', float('nan')):.3g} (limit {MAX_CONDITION:g}), "
-           "every 1-sigma within its limit, residuals and sensor agreement as the A/D "
-           "noise predicts")
+           "every 1-sigma within its limit")
+    gate = fit.get("consistency")
+    if gate:
+        why += (f", the sensors agree to {gate['rms_sigma']:.2f} sigma RMS on the "
+                f"{gate['samples'] + gate['flagged']} samples fitted (limit "
+                f"{MAX_DISAGREEMENT_SIGMA:g})")
     out = [f"verdict: accepted, every gate passed: {why}"
            + (f"; forced past {', '.join(forced)}" if forced else "")]
     agree = _agreement(fit)
