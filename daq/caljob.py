@@ -48,7 +48,7 @@ from . import calworker
 from .errors import DaqError
 from .listeners import Listener, Mailbox, TaggedSample
 from .recorder import RecordError, RecordRequest, TopicMessage
-from .schemas import time_obj
+from .schemas import JOB_FINAL_STATES, time_obj
 
 if TYPE_CHECKING:
     from .acquisition import AcquisitionLoop
@@ -79,7 +79,7 @@ START_TIMEOUT_S = 60.0
 #: Seconds the worker process may take to read the capture back (an hour of it: ~1 s).
 LOCATE_TIMEOUT_S = 120.0
 #: States a job ends in.
-FINAL_STATES = ("accepted", "refused", "cancelled", "failed")
+FINAL_STATES = JOB_FINAL_STATES
 #: The worker process's BLAS and OpenMP pools: one thread each. OpenBLAS reads this
 #: when numpy loads, which in a spawned process happens before any code of the worker
 #: runs (the daemon's main module is imported first), so it goes into the environment

@@ -43,9 +43,25 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.print_usage(sys.stderr)
-        print(colour.paint(f"{self.prog}: error: {message}", "refusal", sys.stderr),
-              file=sys.stderr)
+        print(colour.paint(f"{self.prog}: error: {message}{self._did_you_mean(message)}",
+                           "refusal", sys.stderr), file=sys.stderr)
         sys.exit(2)
+
+    def _did_you_mean(self, message: str) -> str:
+        """For a mistyped command or choice (``daqctl stauts``): the nearest names."""
+        import difflib
+        import re
+        typed = re.search(r"invalid choice: '([^']*)'", message)
+        if typed is None:
+            return ""
+        for action in self._actions:
+            choices = [str(c) for c in (action.choices or ())]
+            if typed.group(1) in choices or not choices:
+                continue
+            near = difflib.get_close_matches(typed.group(1), choices, n=3, cutoff=0.6)
+            if near and any(f"'{c}'" in message or c in message for c in near):
+                return "; did you mean " + " or ".join(f"'{c}'" for c in near) + "?"
+        return ""
 
 
 def iter_parsers(parser: argparse.ArgumentParser) -> Iterator[argparse.ArgumentParser]:

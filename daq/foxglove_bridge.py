@@ -2,8 +2,9 @@
 
 Foxglove and Lichtblick connect to ``ws://HOST:PORT`` (``[foxglove] listen``) and see
 the topics, schemas and JSON payloads of a recorded session, so the layout
-``foxglove/shoulder-layout.json`` works live unchanged; ``/calibration/progress`` comes
-while a guided recalibration runs. The server is foxglove-sdk's (Rust core, the
+``foxglove/shoulder-layout.json`` works live unchanged; ``/calibration/progress`` is
+advertised while a guided recalibration runs (from its first record to its last, which
+says how it ended), not before. The server is foxglove-sdk's (Rust core, the
 ``foxglove.sdk.v1`` subprotocol), in this process rather than in daqd: daqd's unit
 allows no IP socket (``RestrictAddressFamilies``, ``IPAddressDeny=any``), and a viewer,
 fast or slow, then costs the acquisition loop nothing but one mailbox append per
@@ -37,15 +38,22 @@ class Bridge:
     def __init__(self, host: str, port: int, socket_path: Any) -> None:
         import foxglove                       # the [foxglove] extra, only when configured
 
-        from .schemas import CHANNELS, ON_DEMAND_CHANNELS, schema_bytes
+        from .schemas import CHANNELS, ON_DEMAND_CHANNELS
         self.socket_path = socket_path
         self.server = foxglove.start_server(name="daqd", host=host, port=port)
-        self.channels = {
-            c.topic: foxglove.Channel(c.topic, message_encoding="json", schema=foxglove.Schema(
-                name=c.schema_name, encoding="jsonschema", data=schema_bytes(c)))
-            for c in CHANNELS + ON_DEMAND_CHANNELS}
+        self.channels = {c.topic: self._channel(c) for c in CHANNELS}
+        #: Topics advertised only while they carry messages (a calibration job's).
+        self.on_demand = {c.topic: c for c in ON_DEMAND_CHANNELS}
         self.stopping = threading.Event()
         self.forwarded = 0
+
+    @staticmethod
+    def _channel(c: Any) -> Any:
+        import foxglove
+
+        from .schemas import schema_bytes
+        return foxglove.Channel(c.topic, message_encoding="json", schema=foxglove.Schema(
+            name=c.schema_name, encoding="jsonschema", data=schema_bytes(c)))
 
     @property
     def port(self) -> int:
@@ -73,17 +81,33 @@ class Bridge:
     def _forward(self, lines: Any) -> None:
         channels = self.channels
         for line in lines:
-            topic, t_ns, data = line.split(b"\t", 2)
-            ch = channels.get(topic.decode())
+            topic_b, t_ns, data = line.split(b"\t", 2)
+            topic = topic_b.decode()
+            ch = channels.get(topic)
+            if ch is None and topic in self.on_demand:       # a job began: advertise it
+                ch = channels[topic] = self._channel(self.on_demand[topic])
             if ch is not None:
                 ch.log(data, log_time=int(t_ns))
                 self.forwarded += 1
+                if topic in self.on_demand and _ends_job(data):   # unadvertised after its
+                    channels.pop(topic).close()                   # last record
             if self.stopping.is_set():
                 return
 
     def stop(self) -> None:
         self.stopping.set()
         self.server.stop()
+
+
+def _ends_job(data: bytes) -> bool:
+    """A ``/calibration/progress`` record in a final state."""
+    import json
+
+    from .schemas import JOB_FINAL_STATES
+    try:
+        return json.loads(data).get("state") in JOB_FINAL_STATES
+    except (ValueError, AttributeError):
+        return False
 
 
 def build_parser() -> argparse.ArgumentParser:

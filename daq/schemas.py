@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["PROFILE", "Channel", "CHANNELS", "ON_DEMAND_CHANNELS", "TOPICS", "RAW_TOPIC", "LOG_LEVELS",
+__all__ = ["PROFILE", "Channel", "CHANNELS", "ON_DEMAND_CHANNELS", "JOB_FINAL_STATES", "TOPICS", "RAW_TOPIC", "LOG_LEVELS",
            "schema_bytes", "time_obj", "iso_time"]
 
 #: MCAP header profile of daqd's session files (not a registered ROS profile).
@@ -143,6 +143,9 @@ LOG = {
     "required": ["timestamp", "level", "message", "name", "file", "line"],
 }
 
+#: States a calibration job ends in (the last ``/calibration/progress`` record's).
+JOB_FINAL_STATES = ("accepted", "refused", "cancelled", "failed")
+
 PROGRESS = {
     "title": "daq.CalibrationProgress",
     "description": "The calibration worker's progress, at least once a second while a "
@@ -152,8 +155,7 @@ PROGRESS = {
         "timestamp": _TIME,
         "job": {"type": "string", "description": "the job's id"},
         "state": {"type": "string",
-                  "enum": ["starting", "running", "deciding", "accepted", "refused",
-                           "cancelled", "failed"]},
+                  "enum": ["starting", "running", "deciding", *JOB_FINAL_STATES]},
         "elapsed_s": {"type": "number", "minimum": 0},
         "usable_poses": {"type": "integer", "minimum": 0,
                          "description": "samples usable as poses so far"},

@@ -5,6 +5,7 @@ Every figure is checked against the files as the mcap library reads them."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -66,8 +67,13 @@ def test_info_json_totals_agree_with_the_mcap_library(capsys, recorded, name):
     assert tot["compression_ratio"] == round(raw / packed, 2) and tot["compression"] == ["zstd"]
     start = min(s.statistics.message_start_time for s in sums)
     end = max(s.statistics.message_end_time for s in sums)
+    log = counts["/daq/log"]            # a topic's rate over the time the messages span
+    assert tot["topics"]["/daq/log"]["rate_hz"] == round((log - 1) / ((end - start) / 1e9), 3)
+    # the raw samples' over the time they span: the session's own rate (one number)
     n = counts["/lvdt/raw"]
-    assert tot["topics"]["/lvdt/raw"]["rate_hz"] == round((n - 1) / ((end - start) / 1e9), 3)
+    raw_span = (max(p["raw_end_ns"] for p in doc["parts"])
+                - min(p["raw_start_ns"] for p in doc["parts"])) / 1e9
+    assert tot["topics"]["/lvdt/raw"]["rate_hz"] == round((n - 1) / raw_span, 3)
     assert 19.0 < tot["topics"]["/lvdt/raw"]["rate_hz"] < 21.0
     assert tot["calibrations"] and tot["calibrations"][0]["name"] == "calibration-blueprint.json"
 
@@ -85,6 +91,12 @@ def test_info_human_names_size_compression_topics_and_parts(capsys, recorded):
     assert field["calibration"].startswith("blueprint at the start")
     raw_line = next(ln for ln in lines if ln.strip().startswith("/lvdt/raw "))
     assert f"{doc['samples']} msgs" in raw_line and "Hz" in raw_line and "daq.LvdtRaw" in raw_line
+    # one rate for the samples on one screen: the header's and the topic's
+    header_rate = re.search(r" at ([0-9.]+ Hz);", field["samples"])
+    assert header_rate and f" {header_rate.group(1)} " in raw_line, (field["samples"], raw_line)
+    # a duration said once: seconds to the millisecond, minutes too only when over one
+    assert re.fullmatch(r"\d+\.\d{3} s", field["duration"]) or re.fullmatch(
+        r"\d+m \d\d\.\ds \(\d+\.\d{3} s\)", field["duration"]), field["duration"]
     assert sum(ln.startswith("part ") for ln in lines) == len(doc["files"])
 
 
@@ -105,3 +117,48 @@ def test_list_shows_size_rate_parts_and_calibration(capsys, recorded):
         assert cols[-1] == "blueprint"
         rate = float(cols[cols.index("Hz") - 1])
         assert rate == pytest.approx((s["samples"] - 1) / s["duration_s"], abs=0.006)
+
+
+def test_export_writes_csv_by_default_that_csv_dictreader_reads(capsys, recorded, tmp_path):
+    import csv
+    out = tmp_path / "plain.csv"
+    code, said, err = run_daqctl(capsys, "--config", recorded.config, "sessions", "export",
+                                 "plain", "--out", str(out))          # no --csv needed
+    assert code == 0, err
+    with open(out, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    doc = info_json(capsys, recorded, "plain")
+    assert len(rows) == doc["samples"] and list(rows[0]) == ["t_s", "c1", "c2", "c3", "c4"]
+    assert float(rows[0]["t_s"]) == 0.0 and all(0 <= int(rows[-1][c]) <= 4095
+                                                 for c in ("c1", "c2", "c3", "c4"))
+    # --csv still accepted; --metadata adds the spec's '#' comment line before the header
+    meta = tmp_path / "meta.csv"
+    code, _, err = run_daqctl(capsys, "--config", recorded.config, "sessions", "export",
+                              "plain", "--csv", "--metadata", "--out", str(meta))
+    assert code == 0, err
+    first, header = meta.read_text(encoding="utf-8").splitlines()[:2]
+    assert first.startswith(f"# session {doc['id']} (plain), driver ") and \
+        header == "t_s,c1,c2,c3,c4"
+    from daq.rawfile import read_csv
+    assert (read_csv(meta).counts == read_csv(out).counts).all()
+
+
+def test_list_cuts_a_long_name_with_an_ellipsis(capsys, recorded, tmp_path):
+    import shutil
+    state = tmp_path / "state"
+    shutil.copytree(recorded.state / "sessions", state / "sessions")
+    index = next(p for p in (state / "sessions").glob("*.json")
+                 if json.loads(p.read_text())["name"] == "plain")
+    doc = json.loads(index.read_text())
+    doc["name"] = "after the LVDT 3 replacement, second try"
+    index.write_text(json.dumps(doc))
+    code, out, err = run_daqctl(capsys, "sessions", "list", "--state-dir", str(state))
+    assert code == 0, err
+    row = next(ln for ln in out.splitlines() if ln.startswith(doc["id"]))
+    assert f"{doc['id']}  after the LVDT 3 replac\u2026  " in row, row   # 24 columns
+
+
+def test_a_session_without_a_name_of_its_own_is_named_once():
+    from daq.commands import session_label
+    assert session_label("20261221T120000Z", "20261221T120000Z") == "20261221T120000Z"
+    assert session_label("20261221T120000Z", "plain") == "20261221T120000Z (plain)"

@@ -295,3 +295,36 @@ def test_the_version_has_one_source_and_costs_no_metadata_scan():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.split("\n")
     assert out[:2] == [f"shoulder-daq {calib.__version__}", "False"]
+
+
+@pytest.mark.parametrize("argv, near", [(["stauts"], "'status'"),
+                                        (["calib", "shwo"], "'show'"),
+                                        (["sessions", "lst"], "'list'"),
+                                        (["recalibrate", "--method", "mll"], "'ml'")])
+def test_a_mistyped_command_or_choice_gets_did_you_mean(capsys, argv, near):
+    code, _, err = run_daqctl_exit(capsys, *argv)
+    assert code == 2 and err.strip().splitlines()[-1].endswith(f"; did you mean {near}?"), err
+
+
+def test_nothing_near_a_mistyped_command_suggests_nothing(capsys):
+    code, _, err = run_daqctl_exit(capsys, "zzzzz")
+    assert code == 2 and "invalid choice: 'zzzzz'" in err and "did you mean" not in err
+
+
+@pytest.mark.parametrize("shell", ["bash", "zsh", "fish"])
+def test_the_completion_script_says_how_to_install_it_as_the_readme_does(capsys, shell):
+    from daq.commands.completion import INSTALL
+    command, note = INSTALL[shell]
+    code, out, _ = run_daqctl(capsys, "completion", shell)
+    header = [ln for ln in out.splitlines()[:8] if ln.startswith("#")]
+    assert f"#   {command}" in header and not any("Copy this" in ln for ln in header)
+    readme = (ROOT / "README.md").read_text(encoding="utf-8").splitlines()
+    line = next((ln for ln in readme if ln.startswith(command + " ")), None)
+    assert line is not None and note in line, (shell, command)
+
+
+def test_no_help_prints_a_doubled_percent_sign(capsys):
+    from daq.cli import build_parser, iter_parsers
+    for p in iter_parsers(build_parser()):
+        text = p.format_help()
+        assert "%%" not in text, p.prog

@@ -51,3 +51,11 @@ def test_readme_links_point_at_files():
     for target in re.findall(r"\]\(([^)#]+)\)", readme):
         if "://" not in target:
             assert (ROOT / target).exists(), f"README links to missing {target}"
+
+
+def test_the_part_names_the_docs_show_are_those_the_writer_makes():
+    """``X.mcap``, ``X-002.mcap`` (and ``X-001.mcap`` when split): never ``X_001.mcap``."""
+    import re
+    for doc in [ROOT / "README.md", *(ROOT / "docs").glob("*.md")]:
+        names = re.findall(r"[\w<>]+[-_]\d{3}\.mcap", doc.read_text(encoding="utf-8"))
+        assert all(re.fullmatch(r"[\w<>]+-\d{3}\.mcap", n) for n in names), (doc.name, names)

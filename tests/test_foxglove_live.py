@@ -75,6 +75,22 @@ async def _collect(port: int, topic: str, until: "asyncio.Future[None]",
     return channels, got
 
 
+async def _advertised(port: int, seconds: float = 1.5) -> set[str]:
+    """The topics a client that connects now is told of within ``seconds``."""
+    topics: set[str] = set()
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
+                                  max_size=None) as ws:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            try:
+                msg = await asyncio.wait_for(ws.recv(), 0.2)
+            except asyncio.TimeoutError:
+                continue
+            if isinstance(msg, str) and json.loads(msg)["op"] == "advertise":
+                topics |= {c["topic"] for c in json.loads(msg)["channels"]}
+    return topics
+
+
 def test_a_foxglove_client_receives_the_samples_being_recorded(tmp_path):
     subprotocol = "foxglove.sdk.v1"          # what current Foxglove and Lichtblick speak
     port = free_port()
@@ -104,8 +120,10 @@ def test_a_foxglove_client_receives_the_samples_being_recorded(tmp_path):
         d.close()
         if bridge is not None and bridge.proc.poll() is None:
             bridge.proc.kill()
-    # every channel a session has, with the session's schema, JSON
-    assert set(channels) == {c.topic for c in CHANNELS + ON_DEMAND_CHANNELS}
+    # every channel a session has, with the session's schema, JSON; with no calibration
+    # job running no /calibration/progress (it comes with a job: the test below)
+    assert set(channels) == {c.topic for c in CHANNELS}
+    assert not set(channels) & {c.topic for c in ON_DEMAND_CHANNELS}
     for c in CHANNELS:
         adv = channels[c.topic]
         assert (adv["encoding"], adv["schemaName"], adv["schemaEncoding"]) == \
@@ -185,7 +203,10 @@ def test_calibration_progress_is_live_during_a_guided_recalibration(tmp_path):
             _, got = await task
             return got
 
+        assert "/calibration/progress" not in asyncio.run(_advertised(port))   # no job yet
         got = asyncio.run(scenario())
+        after = asyncio.run(_advertised(port))              # the job over: gone again
+        assert "/calibration/progress" not in after and "/lvdt/raw" in after
         assert bridge.stop() == 0
     finally:
         d.close()
@@ -202,4 +223,5 @@ def test_calibration_progress_is_live_during_a_guided_recalibration(tmp_path):
     capture = list_sessions(d.sessions)[-1]
     recorded = [m for f in capture.files
                 for _, m in messages(d.sessions / f).get("/calibration/progress", [])]
-    assert recorded and all(m in [g for _, g in got] for m in recorded)
+    # (but the first: it advertises the topic, and a client subscribes on seeing it)
+    assert len(recorded) > 2 and all(m in [g for _, g in got] for m in recorded[1:])

@@ -16,7 +16,8 @@ from typing import Any
 
 from .. import colour
 from ..errors import CliError
-from . import config_of, human_bytes, not_running, positive_float, socket_path
+from . import (config_of, human_bytes, not_running, positive_float, session_label,
+               socket_path)
 
 __all__ = ["register"]
 
@@ -55,14 +56,17 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                        description="Counts, lengths, orientation and the consistency residual "
                                    "of the newest sample, with its age and the calibration "
                                    "in force, until Ctrl-C. On a terminal a full-screen view "
-                                   "updated in place; otherwise one line per new sample. A "
-                                   "sample older than 1 s is marked STALE, and while none "
-                                   "arrive it says 'no samples for N s'.")
+                                   "updated in place; otherwise a line for the newest "
+                                   "sample at each refresh (--interval: one line every 0.5 s "
+                                   "of a 20 Hz board, the samples in between not shown; "
+                                   "'sessions export' has every one). A sample older than "
+                                   "1 s is marked STALE, and while none arrive it says 'no "
+                                   "samples for N s'.")
     t.add_argument("--interval", type=positive_float, default=0.5, metavar="S",
                    help="seconds between refreshes (default 0.5)")
     t.add_argument("--count", type=int, metavar="N", help="stop after N samples")
     t.add_argument("--plain", action="store_true",
-                   help="one line per sample even on a terminal")
+                   help="lines (the newest sample at each refresh) even on a terminal")
     t.add_argument("--json", action="store_true",
                    help="one JSON object a line: the live snapshot, or {\"no_samples_s\": N} "
                         "while none arrive")
@@ -144,7 +148,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     if health:
         lines.append(f"cal. health  {health['status']}: {health['message']}")
     if rec["recording"]:
-        lines.append(f"recording    {rec['id']} ({rec['name']}): {rec['samples']} samples, "
+        lines.append(f"recording    {session_label(rec['id'], rec['name'])}: {rec['samples']} samples, "
                      f"{rec['duration_s']:.1f} s" + (f" of {rec['limit_s']:g} s"
                                                      if rec.get("limit_s") else "")
                      + f", {rec['file']}")
@@ -168,7 +172,7 @@ def _print_session(info: dict[str, Any], as_json: bool, verb: str) -> None:
     if as_json:
         print(json.dumps(info, indent=1))
     else:
-        print(f"{verb} session {info['id']} ({info['name']}): {info['path']}"
+        print(f"{verb} session {session_label(info['id'], info['name'])}: {info['path']}"
               + (f", {info['samples']} samples, {info['duration_s']:.1f} s"
                  if info.get("samples") else ""))
 
@@ -215,7 +219,7 @@ def _wait_for_end(args: argparse.Namespace, info: dict[str, Any]) -> int:
     st = _call(args, "status")
     base = _drops(st)
     if not args.json:
-        print(f"recording session {info['id']} ({info['name']}): {info['path']}"
+        print(f"recording session {session_label(info['id'], info['name'])}: {info['path']}"
               + ("" if tty else "; Ctrl-C stops it"), file=out)
     last_print = 0.0
     try:

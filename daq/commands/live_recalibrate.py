@@ -20,6 +20,7 @@ import time
 from typing import Any, TextIO
 
 from ..errors import CliError
+from ..schemas import JOB_FINAL_STATES
 from . import not_running, socket_path
 from .jobscreen import PlainLog, Screen, fit_terminal, progress_line
 
@@ -27,8 +28,8 @@ __all__ = ["run", "job_line"]
 
 #: Seconds between two status requests while a job runs.
 POLL_S = 0.5
-#: Job states that end it (daq.caljob.FINAL_STATES, without importing numpy here).
-FINAL = ("accepted", "refused", "cancelled", "failed")
+#: Job states that end it.
+FINAL = JOB_FINAL_STATES
 
 
 def job_line(job: dict[str, Any] | None) -> str | None:

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 from .. import colour
 from ..errors import CliError
 from ..schemas import iso_time
-from . import config_of, human_bytes, human_duration, require_dir
+from . import config_of, human_bytes, human_duration, require_dir, session_label
 
 if TYPE_CHECKING:
     from ..session import SessionInfo
@@ -46,8 +46,12 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     ex = ssub.add_parser("export", help="write a session's raw samples as CSV (spec section 2)")
     ex.add_argument("session", metavar="SESSION",
                     help="a session id, name or 'latest', or an MCAP file")
-    ex.add_argument("--csv", action="store_true", required=True,
-                    help="CSV t_s,c1,c2,c3,c4 (the offline tools read it)")
+    ex.add_argument("--csv", action="store_true",
+                    help="CSV t_s,c1,c2,c3,c4, the header its first line (the default and "
+                         "only format; csv.DictReader and the offline tools read it)")
+    ex.add_argument("--metadata", action="store_true",
+                    help="also write a '# session ...' comment line (id, name, driver, "
+                         "samples) before the header; the spec's readers skip '#' lines")
     ex.add_argument("--out", metavar="FILE", help="default: <id>.csv in the current directory")
     ex.add_argument("--skip-damaged", action="store_true",
                     help="leave a damaged chunk's samples out (and say so) instead of refusing")
@@ -130,11 +134,16 @@ def cmd_list(args: argparse.Namespace) -> int:
         r = _rate(s.samples, s.duration_s)
         rate = "-" if r is None else f"{r:.2f} Hz"
         status = s.status if s.status in ("complete",) else colour.fault(s.status)
-        print(f"{s.id:<16}  {s.name[:name_w]:<{name_w}}  {start:<19}  "
+        print(f"{s.id:<16}  {_cut(s.name, name_w):<{name_w}}  {start:<19}  "
               f"{human_duration(s.duration_s):>10}  {s.samples:>8}  {rate:>8}  "
               f"{human_bytes(_size(d, s)):>8}  {len(s.files):>5}  "
               f"{status:<10} {_calibration(s.calibration_version)}")
     return 0
+
+
+def _cut(text: str, width: int) -> str:
+    """``text`` in ``width`` columns, a cut one ending in an ellipsis."""
+    return text if len(text) <= width else text[:width - 1] + "\u2026"
 
 
 def _part(f: str) -> dict[str, Any]:
@@ -176,18 +185,23 @@ def _part(f: str) -> dict[str, Any]:
 
 def _totals(parts: list[dict[str, Any]]) -> dict[str, Any]:
     """The session as ``mcap info`` sums a file: sizes, compression, per-topic counts and
-    rates over the time the messages span."""
+    rates over the time the messages span; the raw samples' rate over the time they
+    span (as the session's own rate: one number for one thing on one screen)."""
+    from ..schemas import RAW_TOPIC
     ok = [p for p in parts if "error" not in p]
     starts = [p["start_ns"] for p in ok if p["start_ns"] is not None]
     ends = [p["end_ns"] for p in ok if p["end_ns"] is not None]
     span_s = (max(ends) - min(starts)) / 1e9 if starts and ends else 0.0
+    raw_starts = [p["raw_start_ns"] for p in ok if p["raw_start_ns"] is not None]
+    raw_ends = [p["raw_end_ns"] for p in ok if p["raw_end_ns"] is not None]
+    raw_span_s = (max(raw_ends) - min(raw_starts)) / 1e9 if raw_starts and raw_ends else 0.0
     topics: dict[str, dict[str, Any]] = {}
     for p in ok:
         for topic, n in p["channels"].items():
             t = topics.setdefault(topic, {"messages": 0, "schema": p["schemas"].get(topic)})
             t["messages"] += n
-    for t in topics.values():
-        r = _rate(t["messages"], span_s)
+    for topic, t in topics.items():
+        r = _rate(t["messages"], raw_span_s if topic == RAW_TOPIC else span_s)
         t["rate_hz"] = None if r is None else round(r, 3)
     raw = sum(p["chunk_raw_bytes"] for p in ok)
     packed = sum(p["chunk_bytes"] for p in ok)
@@ -228,6 +242,12 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _duration(seconds: float) -> str:
+    """``19.950 s``; ``5m 00.1s (300.050 s)`` when minutes make it easier to read."""
+    exact = f"{seconds:.3f} s"
+    return exact if seconds < 60 else f"{human_duration(seconds)} ({exact})"
+
+
 def _info_lines(s: "SessionInfo", out: dict[str, Any]) -> list[str]:
     tot = out["totals"]
     status = s.status if s.status == "complete" else colour.fault(s.status)
@@ -243,12 +263,12 @@ def _info_lines(s: "SessionInfo", out: dict[str, Any]) -> list[str]:
             changes.append(f"{label} from {iso_time(c['log_time_ns'])[11:23]}")
     cals = ", ".join(changes)
     lines = [
-        f"session      {s.id}  ({s.name})",
+        f"session      {session_label(s.id, s.name)}",
         f"status       {status}",
         f"files        {len(s.files)} part(s), {human_bytes(tot['size_bytes'])}{ratio}",
         f"start        {out['start_time'] or '-'}",
         f"end          {'-' if s.end_ns is None else iso_time(s.end_ns)}",
-        f"duration     {human_duration(s.duration_s)} ({s.duration_s:.3f} s)",
+        f"duration     {_duration(s.duration_s)}",
         f"samples      {s.samples}{rate}; writer-queue overflows "
         + (colour.fault(str(s.overflows)) if s.overflows else "0"),
         f"driver       {s.driver}",
@@ -300,7 +320,8 @@ def cmd_export(args: argparse.Namespace) -> int:
         print(f"daqctl: warning: {w}", file=sys.stderr)
     out = Path(args.out) if args.out else Path.cwd() / f"{stem}.csv"
     try:
-        write_csv(out, raw.t_s, raw.counts, comment=f"{what}, {len(raw)} samples")
+        write_csv(out, raw.t_s, raw.counts,
+                  comment=f"{what}, {len(raw)} samples" if args.metadata else None)
     except OSError as exc:
         raise CliError(f"{out}: cannot write: {exc.strerror or type(exc).__name__}") from None
     print(f"wrote {len(raw)} samples to {out}")

@@ -104,7 +104,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
         description="PNG plots and a Markdown summary: residuals per LVDT before (the "
                     "parent) and after, residuals over time, the poses over the tilt/swivel "
                     "workspace, parameter changes against the parent with error bars, the "
-                    "correlation matrix and a held-out check (80 %% fitted, 20 %% tested).")
+                    "correlation matrix and a held-out check (80 % fitted, 20 % tested).")
     rp.add_argument("version", type=version_arg, metavar="VERSION")
     rp.add_argument("--out", required=True, metavar="DIR", help="directory to write into")
     rp.add_argument("--model", metavar="TOML",

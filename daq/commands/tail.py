@@ -1,7 +1,8 @@
 """daqctl ``tail``: the newest sample, its age and the calibration in force, until Ctrl-C.
 
 On a terminal a full-screen view is redrawn in place (as ``can.viewer`` does); in a pipe,
-with ``--plain`` or ``--json``, one line per new sample. Nothing old is shown as live: a
+with ``--plain`` or ``--json``, a line for the newest sample at each refresh (every
+``--interval`` seconds, when a new one came: a subsample of the board's rate). Nothing old is shown as live: a
 sample older than :data:`STALE_S` is marked stale, and while none arrive the view (or a
 line every :data:`SILENT_EVERY_S` seconds) says ``no samples for N s``.
 """
