@@ -25,12 +25,10 @@ from types import FrameType
 from typing import Any, TextIO
 
 __all__ = ["Screen", "PlainLog", "screen_lines", "progress_line", "fit_terminal",
-           "PLAIN_EVERY_S"]
+           "terminal_width", "PLAIN_EVERY_S"]
 
 #: Seconds between two progress lines without a terminal, at the least.
 PLAIN_EVERY_S = 5.0
-#: Narrowest layout drawn; a narrower terminal still gets whole words.
-_MIN_WIDTH = 30
 
 
 def _sigma(p: dict[str, Any]) -> str:

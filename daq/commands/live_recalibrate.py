@@ -7,8 +7,10 @@ status`` shows it; ``daqctl recalibrate --cancel`` stops it).
 Progress (:mod:`.jobscreen`): on a terminal a block of lines redrawn in place (each
 fitted parameter's predicted 1-sigma against the target, workspace coverage, where
 to move next, wrapped to the terminal's width); without one a line when something
-changes, at most one every 5 s; with ``--json`` only the final record. Exit code 0 when a version was accepted (written, or would be with
-``--dry-run``), 1 when refused or failed, 130 when cancelled with Ctrl-C.
+changes, at most one every 5 s; with ``--json`` only the final record. The end is the
+verdict :mod:`.verdict` words for ``recalibrate --from`` too. Exit code 0 when a
+version was accepted (written, or would be with ``--dry-run``), 1 when refused or
+failed, 130 when cancelled with Ctrl-C.
 """
 
 from __future__ import annotations
@@ -28,8 +30,6 @@ __all__ = ["run", "job_line"]
 
 #: Seconds between two status requests while a job runs.
 POLL_S = 0.5
-#: Job states that end it.
-FINAL = JOB_FINAL_STATES
 
 
 def job_line(job: dict[str, Any] | None) -> str | None:
@@ -37,7 +37,7 @@ def job_line(job: dict[str, Any] | None) -> str | None:
     if not job:
         return None
     head = f"calib job    {job['job']} {job['state']}"
-    if job["state"] in FINAL:
+    if job["state"] in JOB_FINAL_STATES:
         return f"{head}: {job.get('message', '')}"
     return f"{head}: {progress_line(job)}"
 
@@ -108,7 +108,7 @@ def _follow(args: argparse.Namespace, job: str, out: TextIO, tty: bool) -> dict[
                 if st is None or st["job"] != job:
                     raise CliError(f"calibration job {job} is no longer known to daqd "
                                    "(restarted?)")
-                if st["state"] in FINAL:
+                if st["state"] in JOB_FINAL_STATES:
                     if tty:
                         screen.clear()
                     return dict(st)
