@@ -48,7 +48,7 @@ from . import calworker
 from .errors import DaqError
 from .listeners import Listener, Mailbox, TaggedSample
 from .recorder import RecordError, RecordRequest, TopicMessage
-from .schemas import time_obj
+from .schemas import JOB_FINAL_STATES, time_obj
 
 if TYPE_CHECKING:
     from .acquisition import AcquisitionLoop
@@ -79,7 +79,7 @@ START_TIMEOUT_S = 60.0
 #: Seconds the worker process may take to read the capture back (an hour of it: ~1 s).
 LOCATE_TIMEOUT_S = 120.0
 #: States a job ends in.
-FINAL_STATES = ("accepted", "refused", "cancelled", "failed")
+FINAL_STATES = JOB_FINAL_STATES
 #: The worker process's BLAS and OpenMP pools: one thread each. OpenBLAS reads this
 #: when numpy loads, which in a spawned process happens before any code of the worker
 #: runs (the daemon's main module is imported first), so it goes into the environment
@@ -197,7 +197,7 @@ class _Job(Listener):
         self.started_ns = time.time_ns()
         self.ended_ns: int | None = None
         self.cancelled = threading.Event()
-        self.stop_reason = "cancelled; nothing written"
+        self.stop_reason = "stopped by Ctrl-C or recalibrate --cancel; nothing written"
         self.done = threading.Event()
         self._next_index = 0
         self._first_seq: int | None = None
@@ -397,6 +397,9 @@ class _Job(Listener):
                                timestamp=time_obj(time.time_ns())))
 
     def _publish(self, record: dict[str, Any]) -> None:
+        if self.progress is not None:        # the decision's record carries the elapsed
+            record = dict(record, elapsed_s=max(   # time of its snapshot: never backwards
+                record.get("elapsed_s", 0.0), self.progress.get("elapsed_s", 0.0)))
         self.progress = record
         self._progress_mono = time.monotonic()
         t = record["timestamp"]
@@ -410,8 +413,8 @@ class _Job(Listener):
         owner = self.owner
         if not decision["accepted"]:
             self._publish(decision["progress"])
-            raise _Ended("refused", f"{decision['message']}; no version written, the active "
-                                    f"calibration ({start.label}) stays")
+            raise _Ended("refused", f"{decision['message']}; no version written, "
+                                    f"{start.label} stays in force")
         if self.req.dry_run:
             self._publish(decision["progress"])
             self.record = self._draft(decision, start, conn, write=False)

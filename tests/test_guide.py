@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from calib import kinematics
-from calib.guide import PoseGuide, tilt_direction_swivel
+from calib.guide import PoseGuide, cell_of, tilt_direction_swivel
 from calib.ml import cramer_rao
 from calib.model import default_model
 from calib.sensors import volts_from_lengths, volts_to_counts
@@ -162,7 +162,7 @@ def test_every_cell_s_words_bands_and_target_pose_name_the_same_cell():
     for c in cells.tolist():
         region = guide.region(c)
         R = guide.target_pose(region)
-        assert region.cell == c and int(guide.cell_of(R[None])[0]) == c
+        assert region.cell == c and int(cell_of(R[None])[0]) == c
         tilt, direction, swivel = (float(v[0]) for v in tilt_direction_swivel(R[None]))
         assert region.tilt_deg[0] <= tilt < region.tilt_deg[1]
         assert region.swivel_deg[0] <= swivel < region.swivel_deg[1]

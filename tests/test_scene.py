@@ -16,7 +16,7 @@ import pytest
 
 from calib import kinematics
 from calib.gates import FLAG_SIGMA, MAX_DISAGREEMENT_SIGMA
-from calib.guide import PoseGuide
+from calib.guide import PoseGuide, cell_of
 from calib.model import default_model
 from calib.sensors import lengths_from_counts, volts_from_lengths, volts_to_counts
 from calib.simulate import SimulatedShoulder
@@ -216,7 +216,7 @@ def test_the_ghost_stands_in_the_cell_the_terminal_names_over_a_whole_job(valida
         assert region is not None and view.cell == region.cell
         assert guide.region(region.cell).words == words
         # the ghost's pose, classified as the guide classifies samples, is in that cell
-        assert int(guide.cell_of(view.target[None])[0]) == region.cell
+        assert int(cell_of(view.target[None])[0]) == region.cell
         assert sum(p.advised for p in view.patches) == 1
         advised.add(region.cell)
         if n % 20 == 0:                        # the messages, every 5 s of the job
@@ -227,7 +227,7 @@ def test_the_ghost_stands_in_the_cell_the_terminal_names_over_a_whole_job(valida
             assert ghost["texts"][0]["text"] == f"next: {words}"
             ori = ghost["cylinders"][0]["pose"]["orientation"]
             R = kinematics.from_quaternion(np.array([[ori[k] for k in "xyzw"]]))
-            assert int(guide.cell_of(R)[0]) == region.cell
+            assert int(cell_of(R)[0]) == region.cell
             # the arrow: from the tip of the plate's axis now to the ghost's
             (arrow,) = entity(msg, "arrow")["arrows"]
             start = np.array([arrow["pose"]["position"][k] for k in "xyz"])
