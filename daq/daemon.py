@@ -241,7 +241,7 @@ class Daemon:
                                f"{exc.strerror or exc}") from exc
         for info, results in leftovers:
             lost = "; ".join(r.stopped for r in results if r.data_lost)
-            log.warning("recovered session %s left open by an earlier run: %d samples kept "
+            log.warning("recovered session %s left unfinished by an earlier run: %d samples kept "
                         "(damaged originals kept as %s)%s", info.id, info.samples,
                         ", ".join(str(r.backup) for r in results if r.backup) or "-",
                         f"; data lost: {lost}" if lost else "")
@@ -393,7 +393,7 @@ class Daemon:
         """Every counter that can move: the driver's, the writer queue's, the loop's."""
         driver, loop, recorder = self._parts()
         return {**driver.stats.as_dict(), "queue_overflows": recorder.overflows,
-                "loop_errors": loop.errors}
+                "loop_errors": loop.errors, "writer_deaths": recorder.supervise()}
 
     def current_problems(self) -> list[Problem]:
         """What the counters' movement over the last seconds says is wrong."""
@@ -507,7 +507,8 @@ class Daemon:
         except OSError:
             disk = {"free_bytes": None, "total_bytes": None}
         cal = self.switch.current
-        counters = {**st, "queue_overflows": rec["overflows"], "loop_errors": loop.errors}
+        counters = {**st, "queue_overflows": rec["overflows"], "loop_errors": loop.errors,
+                    "writer_deaths": recorder.supervise()}
         moved = self.watch.movement(time.monotonic(), counters)
         return {
             "pid": os.getpid(), "version": __version__,

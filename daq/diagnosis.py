@@ -23,6 +23,7 @@ COUNTER_NAMES = {
     "crc_errors": "CRC errors", "invalid": "invalid frames", "bytes_skipped": "bytes skipped",
     "reconnects": "reconnects", "bus_errors": "bus errors", "faults": "faulted samples",
     "queue_overflows": "writer-queue overflows", "loop_errors": "loop errors",
+    "writer_deaths": "session-writer restarts",
 }
 
 NO_VALID_FRAMES = "bytes arriving but no valid frames: check framing and baud rate"
@@ -94,4 +95,9 @@ def problems(moved: Movement) -> list[Problem]:
         out.append(Problem("queue_overflows",
                            f"{grew['queue_overflows']} sample(s) dropped by the writer queue "
                            f"in the last {moved.span_s:g} s: the disk is not keeping up"))
+    if grew.get("writer_deaths"):
+        out.append(Problem("writer_died",
+                           f"the session writer thread died {grew['writer_deaths']} time(s) "
+                           f"in the last {moved.span_s:g} s and was restarted (the journal "
+                           "says why)"))
     return out

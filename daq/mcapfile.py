@@ -56,7 +56,7 @@ from .schemas import CHANNELS, ON_DEMAND_CHANNELS, PROFILE, iso_time, schema_byt
 from .schemas import Channel as LayoutChannel
 
 __all__ = ["MCAP_MAGIC", "McapFileError", "Damage", "McapContents", "read_mcap_file",
-           "is_complete", "error_line"]
+           "is_complete", "has_footer", "error_line"]
 
 #: The 8 bytes every MCAP file starts (and a finished one ends) with.
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -173,6 +173,26 @@ class McapContents:
 
     def channel_ids(self, topic: str) -> set[int]:
         return {cid for cid, ch in self.channels.items() if ch.topic == topic}
+
+
+def has_footer(path: str | Path) -> bool:
+    """True when the file ends as a finished MCAP file does: a footer record and the
+    closing magic (its last 37 bytes, read without the rest: the cheap check at start-up
+    of every part an index calls complete; :func:`is_complete` reads every record)."""
+    tail = _FOOTER_SIZE + len(MCAP_MAGIC)
+    try:
+        with open(path, "rb") as f:
+            size = f.seek(0, io.SEEK_END)
+            if size < len(MCAP_MAGIC) + tail:
+                return False
+            f.seek(size - tail)
+            data = f.read(tail)
+    except OSError:
+        return False
+    opcode, length = _HEAD.unpack_from(data)
+    summary_start = struct.unpack_from("<Q", data, _RECORD_HEAD)[0]
+    return (data.endswith(MCAP_MAGIC) and opcode == Opcode.FOOTER
+            and length == _FOOTER_SIZE - _RECORD_HEAD and summary_start < size)
 
 
 def is_complete(path: str | Path) -> bool:

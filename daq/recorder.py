@@ -16,8 +16,17 @@ session *pauses* (index status ``paused``; ``status``, the journal, ``STATUS=`` 
 the finished part's ``/daq/log`` say why); samples meanwhile are counted, not queued. When
 space returns the session goes on by itself in a new part, and the gap is logged. A
 write that fails with ENOSPC anyway cuts the part back to its last flushed chunk (a
-readable file), pauses the same way, and that part is made complete on resume.
-Retention (opt-in) runs when the thread starts and after each session.
+readable file), pauses the same way, and that part is made complete (recovered in
+place) as soon as space returns, even after the session has ended; a session stopped
+before that is indexed ``incomplete``, never ``complete``, until it is. The samples
+a cut takes with it count among those "not recorded", with the queued ones.
+
+The thread. No exception leaves a cycle of the writer thread (a failure stops the
+session, marked ``failed``, and says why); a thread that dies anyway is noticed by
+:meth:`Recorder.supervise` (from ``status``, the daemon's status tick and ``record
+stop``), said in the journal and ``status`` (PROBLEM), and restarted, so a stop never
+waits on a dead thread. Retention (opt-in) runs when the thread starts and after each
+session, outside the lock that ``status`` takes.
 """
 
 from __future__ import annotations
@@ -38,8 +47,8 @@ from .config import SessionSettings
 from .errors import DaqError
 from .listeners import CalibrationChange, Listener, LogEvent, Mailbox, TaggedSample
 from .live import ActiveCalibration, derive
-from .session import (SessionContext, SessionInfo, SessionWriter, SplitPolicy, check_name,
-                      recover_file)
+from .session import (SessionContext, SessionError, SessionInfo, SessionWriter, SplitPolicy,
+                      check_name, recover_file, write_info)
 from .session.retention import apply_retention
 from .session.writer import check_split
 
@@ -134,7 +143,10 @@ class Recorder(Listener):
         self._pause_wall_ns = 0
         self._pause_mono_ns = 0
         self._paused_samples = 0                # samples not recorded during this pause
-        self._abandoned: Path | None = None     # a part cut back after ENOSPC
+        self._unmended: list[tuple[SessionInfo, Path]] = []   # parts cut by ENOSPC
+        self._owed: list[SessionInfo] = []      # finished sessions' index writes to retry
+        self._retention_due = False             # run after the cycle, without the lock
+        self._deaths = 0                        # writer threads that died (supervise)
         self._index_due = False                 # an index write that failed (full disk)
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -183,6 +195,25 @@ class Recorder(Listener):
     def start_thread(self) -> None:
         self._thread.start()
 
+    def supervise(self) -> int:
+        """Restart the writer thread if it died (it should never: see :meth:`_run`),
+        saying so in the journal and ``last_error``; the number of deaths so far (the
+        daemon's ``writer_deaths`` counter: a PROBLEM line while it moves)."""
+        t = self._thread
+        if t.ident is None or t.is_alive() or self._stop.is_set():
+            return self._deaths
+        with self._lock:
+            if self._thread is not t:           # another caller restarted it
+                return self._deaths
+            self._deaths += 1
+            self.last_error = (f"the session writer thread died ({self._died}); "
+                               "restarted")
+            log.error("%s", self.last_error)
+            self._thread = threading.Thread(target=self._run, name="session-writer",
+                                            daemon=True)
+            self._thread.start()
+        return self._deaths
+
     def start(self, req: RecordRequest) -> SessionInfo:
         """Open a new session; returns once its file exists and samples flow into it.
 
@@ -224,7 +255,6 @@ class Recorder(Listener):
             self._first_mono = None
             self.last_error = None
             self.paused = None
-            self._abandoned = None
             w.write_log("info", f"session {w.info.id} ({w.info.name}) started", time.time_ns())
             # what is still queued was put for a session that ended by its duration (the
             # loop saw it recording) and must not leak into this one
@@ -250,9 +280,17 @@ class Recorder(Listener):
         done = threading.Event()
         self._q.put_always(_Stop(done))        # past the bound: it is not a sample
         self._wake.set()
-        if not done.wait(timeout):
-            raise RecordError(f"the session writer did not finish within {timeout:g} s")
-        assert self.last_session is not None
+        deadline = time.monotonic() + timeout
+        deaths = self._deaths
+        while not done.wait(0.1):
+            if self.supervise() != deaths:     # the stop may have died with the thread
+                deaths = self._deaths
+                self._q.put_always(_Stop(done))
+                self._wake.set()
+            if time.monotonic() > deadline:
+                raise RecordError(f"the session writer did not finish within {timeout:g} s")
+        if self.last_session is None:
+            raise RecordError("the session writer stopped without finishing a session")
         return self.last_session
 
     def finish_part(self, session: str, reason: str, timeout: float = 30.0) -> list[str]:
@@ -271,13 +309,17 @@ class Recorder(Listener):
         item = _NewPart(session, reason, threading.Event())
         self._q.put_always(item)               # past the bound: it is not a sample
         self._wake.set()
-        if not item.done.wait(timeout):
-            raise RecordError(f"the session writer did not finish its part within "
-                              f"{timeout:g} s")
+        deadline = time.monotonic() + timeout
+        while not item.done.wait(0.1):
+            self.supervise()
+            if time.monotonic() > deadline:
+                raise RecordError(f"the session writer did not finish its part within "
+                                  f"{timeout:g} s")
         return list(item.files or [])
 
     def status(self) -> dict[str, Any]:
         """Recording state for ``daqctl status``."""
+        self.supervise()
         with self._lock:
             w = self._writer
             out: dict[str, Any] = {"recording": w is not None, "overflows": self.overflows,
@@ -313,34 +355,56 @@ class Recorder(Listener):
         return info
 
     # -- the writer thread ------------------------------------------------------------------
+    _died = ""                                 # why the last writer thread ended
+
     def _run(self) -> None:
         """Every ``chunk_seconds`` (or at once for a stop): take everything queued,
-        derive the samples in batches, write, close the chunk."""
-        self._retention()
-        while not self._stop.is_set():
-            # asleep between sessions: start(), stop() and shutdown() wake it
-            self._wake.wait(self.settings.chunk_seconds
-                            if self.recording or self._q else None)
-            self._wake.clear()
-            sessions = self._sessions
-            items = self._q.drain()
-            with self._lock:
-                if self._sessions != sessions:   # drained before a start(): an ended session's
-                    items = [i for i in items if isinstance(i, _Stop)]
-                try:
-                    self._check_disk()
-                    self._handle(items)
-                except OSError as exc:
-                    if exc.errno not in (errno.ENOSPC, errno.EDQUOT) or self._writer is None:
-                        self._fail_and_release(exc, items)
-                    else:
-                        self._disk_full(exc)
-                        try:
-                            self._finish_stops(items)
-                        except Exception as exc2:  # noqa: BLE001
-                            self._fail_and_release(exc2, items)
-                except Exception as exc:  # noqa: BLE001 - a bug must not kill the thread
+        derive the samples in batches, write, close the chunk. A cycle that fails
+        stops the session (:meth:`_fail`); should even that fail, the thread ends
+        saying why and :meth:`supervise` restarts it."""
+        try:
+            self._retention()
+            while not self._stop.is_set():
+                self._cycle()
+                if (self._unmended or self._owed) and self.paused is None:
+                    self._mend()
+                if self._retention_due:
+                    self._retention_due = False
+                    self._retention()
+        except BaseException as exc:  # noqa: BLE001 - said, and supervise() restarts it
+            self._died = f"{type(exc).__name__}: {exc}"
+            log.critical("the session writer thread died: %s", self._died, exc_info=True)
+
+    def _cycle(self) -> None:
+        # asleep between sessions: start(), stop() and shutdown() wake it; a part to
+        # mend after a full disk is retried every chunk
+        self._wake.wait(self.settings.chunk_seconds
+                        if self.recording or self._q or self._unmended or self._owed
+                        else None)
+        self._wake.clear()
+        sessions = self._sessions
+        items = self._q.drain()
+        with self._lock:
+            if self._sessions != sessions:   # drained before a start(): an ended session's
+                items = [i for i in items if isinstance(i, _Stop)]
+            w = self._writer
+            written = w.info.samples if w is not None else 0
+            try:
+                self._check_disk()
+                self._handle(items)
+            except OSError as exc:
+                if exc.errno not in (errno.ENOSPC, errno.EDQUOT) or self._writer is None:
                     self._fail_and_release(exc, items)
+                    return
+                fed = sum(isinstance(i, TaggedSample) for i in items)
+                unwritten = max(0, fed - (self._writer.info.samples - written))
+                try:
+                    self._disk_full(exc, unwritten)
+                    self._finish_stops(items)
+                except Exception as exc2:  # noqa: BLE001
+                    self._fail_and_release(exc2, items)
+            except Exception as exc:  # noqa: BLE001 - a bug must not kill the thread
+                self._fail_and_release(exc, items)
 
     def _fail_and_release(self, exc: Exception, items: list[_Item]) -> None:
         self._fail(exc)
@@ -405,21 +469,33 @@ class Recorder(Listener):
                 w.info.status = status
             self._index_due = True            # the disk is full: next time
 
-    def _disk_full(self, exc: OSError) -> None:
-        """ENOSPC (or a quota) while writing: keep what was flushed, pause."""
+    def _disk_full(self, exc: OSError, unwritten: int) -> None:
+        """ENOSPC (or a quota) while writing: keep what was flushed, pause. The samples
+        the cut took and the ``unwritten`` ones of the batch count as not recorded."""
         w = self._writer
         assert w is not None
+        cut = self._abandon(w)
+        w.release_reserve()                   # room for the index to say 'paused'
+        if self.paused is None:
+            self._pause(w, f"the disk is full ({exc.strerror or exc}) writing "
+                           f"{w.current_file}; recording resumes when space returns")
+        self._paused_samples += cut + unwritten
+
+    def _abandon(self, w: SessionWriter) -> int:
+        """Cut ``w``'s open part back to its last flush and put it on the list of parts
+        to mend; the samples cut off."""
         try:
-            self._abandoned = w.abandon_part()
+            cut = w.abandon_part()
         except OSError as exc2:
             log.error("cutting %s back to its last chunk: %s", w.current_file, exc2)
-        w.release_reserve()                   # room for the index to say 'paused'
-        self._pause(w, f"the disk is full ({exc.strerror or exc}) writing "
-                       f"{w.current_file}; recording resumes when space returns")
+            cut = None
+        if cut is None:
+            return 0
+        self._unmended.append((w.info, cut[0]))
+        return cut[1]
 
     def _resume(self, w: SessionWriter, free: float) -> None:
         gap_s = (time.monotonic_ns() - self._pause_mono_ns) / 1e9
-        self._complete_abandoned()
         w.new_part(time.time_ns())
         text = (f"recording resumed in part {len(w.info.files)} after {gap_s:.1f} s "
                 f"without disk space ({self._paused_samples} sample(s) not recorded; "
@@ -431,11 +507,12 @@ class Recorder(Listener):
         self._write_index(w, "recording")
 
     def _retention(self) -> None:
+        """In the writer thread, never under the lock (``status`` must not wait on it)."""
         s = self.settings
         try:
             apply_retention(self.sessions_dir, self.calibrations_dir, keep_days=s.keep_days,
                             max_total_gb=s.max_total_gb)
-        except OSError as exc:
+        except Exception as exc:  # noqa: BLE001 - retention must never stop recording
             log.error("retention: %s", exc)
 
     def _handle(self, items: list[_Item]) -> None:
@@ -545,38 +622,69 @@ class Recorder(Listener):
         self._log_overflows(w)                 # drops up to the end count in this session
         w.write_log("info", f"session {w.info.id} {status}: {w.info.samples} samples",
                     w.info.end_ns or time.time_ns())
-        self._complete_abandoned()             # stopped while paused after ENOSPC
         self.paused = None
         self.last_session = self._close(w, status)
         log.info("session %s %s: %d samples in %s", w.info.id, self.last_session.status,
                  w.info.samples, ", ".join(w.info.files))
-        self._retention()
+        self._retention_due = True
 
     def _close(self, w: SessionWriter, status: str) -> SessionInfo:
         """Close ``w``; if that fails (a full disk), cut the part back to its last chunk
-        (readable, recoverable) and mark the index ``failed``, never ``recording``."""
+        (readable, recoverable, mended when space returns). The index says ``status``
+        only when every part is complete: else ``incomplete`` until they are mended."""
         try:
-            return _copy(w.close(status))
+            w.close(status)
         except Exception as exc:  # noqa: BLE001 - the disk is gone; keep what is there
             log.error("could not finish %s: %s", w.current_file, exc)
             try:
-                w.abandon_part()
-                w.release_reserve()
-                w.write_index("failed")
-            except OSError as exc2:
-                log.error("could not mark session %s failed: %s", w.info.id, exc2)
-            return _copy(w.info)
+                self._abandon(w)
+            except Exception as exc2:  # noqa: BLE001
+                log.error("could not cut %s back: %s", w.current_file, exc2)
+            w.release_reserve()
+        w.info.status = (status if not any(i is w.info for i, _ in self._unmended)
+                         else "incomplete")
+        self._index_owed(w.info)
+        return _copy(w.info)
 
-    def _complete_abandoned(self) -> None:
-        """Make the part a full disk cut back complete (space has returned)."""
-        if self._abandoned is None:
-            return
+    def _index_owed(self, info: SessionInfo) -> None:
+        """Write a finished session's index; on a full disk, again when space returns."""
         try:
-            # in place through the one atomic write (out= the same file: no .damaged copy)
-            recover_file(self._abandoned, out=self._abandoned)
-        except Exception as exc:  # noqa: BLE001 - readable as it is; recover later
-            log.error("completing %s: %s", self._abandoned, exc)
-        self._abandoned = None
+            write_info(self.sessions_dir, info)
+        except OSError as exc:
+            log.error("session %s: index not written (%s); written when space returns",
+                      info.id, exc.strerror or exc)
+            if info not in self._owed:
+                self._owed.append(info)
+
+    def _mend(self) -> None:
+        """Outside the lock, when space is back: complete the parts a full disk cut back
+        (recovered in place through the one atomic write: no ``.damaged`` copy, the cut
+        part is its own backup) and write the index a full disk kept from being
+        written. What cannot be done yet is retried after the next cycle. A session of
+        the past whose parts are all mended gets the status ``complete``: the cut lost
+        no record beyond the samples already taken off its count."""
+        for info, path in list(self._unmended):
+            try:
+                size = path.stat().st_size
+                free = self.free_mb()
+                if free is not None and free < size / 1e6 + 1:
+                    return                    # no room for the copy yet
+                recover_file(path, out=path)
+            except (SessionError, FileNotFoundError) as exc:  # gone: nothing to mend
+                log.error("completing %s: %s", path, exc)
+            except Exception as exc:  # noqa: BLE001 - still no room: retried later
+                log.warning("completing %s: %s; retried when space returns", path, exc)
+                return
+            else:
+                log.info("%s completed after the full disk", path)
+            self._unmended.remove((info, path))
+            if (info.status == "incomplete"
+                    and not any(i is info for i, _ in self._unmended)):
+                info.status = "complete"
+                self._index_owed(info)
+        for info in list(self._owed):
+            self._owed.remove(info)
+            self._index_owed(info)
 
     def _fail(self, exc: Exception) -> None:
         self.last_error = f"{type(exc).__name__}: {exc}"

@@ -9,9 +9,12 @@ path is also tested by injecting the error, which runs everywhere.
 from __future__ import annotations
 
 import errno
+import io
 import json
 import os
+import re
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -136,7 +139,7 @@ def test_enospc_mid_write_leaves_a_readable_file_and_an_index_not_recording(tmpf
     assert len(raw) >= 20 and raw.seq.tolist() == [s.seq for s in batch[:len(raw)]]
     filler.unlink()
     wait_for(lambda: r.status().get("paused") is None)
-    assert is_complete(part1)                            # completed once space returned
+    wait_for(lambda: is_complete(part1))                 # completed once space returned
     feed(r, batch[i:i + 20])
     done = r.stop()
     r.shutdown()
@@ -246,3 +249,202 @@ def test_retention_oldest_first_never_a_session_a_calibration_came_from(tmp_path
     left = sorted(p.stem for p in d.glob("*.json"))
     assert left == ["20260101T000002Z", "20260101T000003Z", "20260101T000005Z",
                     "20260101T000009Z"]
+
+
+# -- a 0-byte disk at five moments of a part's life ---------------------------------------
+
+class Disk:
+    """A real tmpfs filled to 0 bytes, and no slack either: tmpfs gives a file whole
+    pages, so the part being written could still take up to 4 kB after the file system
+    is full; :meth:`full` takes that slack away too (the session's MCAP files write
+    through :class:`_Budget`), leaving exactly ``leave`` bytes for them."""
+
+    def __init__(self, mnt: Path) -> None:
+        self.mnt = mnt
+        self.budget: int | None = None          # bytes the MCAP parts may still take
+        self.filler: Path | None = None
+        self.fills = 0
+
+    def full(self, leave: int = 0) -> None:
+        self.filler = fill(self.mnt, leave_bytes=0)
+        self.budget = leave
+        self.fills += 1
+
+    def free(self) -> None:
+        if self.filler is not None:
+            self.filler.unlink()
+            self.filler = None
+        self.budget = None
+
+    def open(self, path, mode="r", *args, **kwargs):
+        if mode != "xb":
+            return open(path, mode, *args, **kwargs)
+        return io.BufferedWriter(_Budget(path, "x", disk=self))
+
+
+class _Budget(io.FileIO):
+    """A file whose writes stop where the disk's budget does, as the kernel's: a short
+    write, then ENOSPC."""
+
+    def __init__(self, path, mode, disk: Disk) -> None:
+        super().__init__(path, mode)
+        self.disk = disk
+
+    def write(self, b) -> int:
+        d = self.disk
+        if d.budget is None:
+            return super().write(b)
+        if d.budget <= 0:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        n = super().write(memoryview(b)[:d.budget])
+        d.budget -= n
+        return n
+
+
+def plain_mcap_seqs(path: Path) -> list[int]:
+    """The raw samples' seqs of ``path`` read by the plain mcap library, every CRC
+    checked: the seeking reader (summary, chunk indexes) and the stream reader (every
+    record in file order) must agree."""
+    from mcap.reader import make_reader
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+    with open(path, "rb") as f:
+        r = make_reader(f, validate_crcs=True)
+        assert r.get_summary() is not None, f"{path}: no summary"
+        seqs = [json.loads(m.data)["seq"] for _s, _c, m in r.iter_messages(topics=["/lvdt/raw"])]
+    with open(path, "rb") as f:
+        streamed = sum(isinstance(rec, Message)
+                       for rec in StreamReader(f, validate_crcs=True).records)
+    with open(path, "rb") as f:
+        assert streamed == sum(1 for _ in make_reader(f, validate_crcs=True).iter_messages())
+    return seqs
+
+
+MOMENTS = {
+    # where the hook fills the disk, and how many bytes the part may still take
+    "before the first chunk": ("flush", 1, 0),
+    "mid-chunk": ("flush", 6, 700),
+    "during the summary": ("finish", 1, 300),
+    "opening a part": ("open", 2, 0),
+    "at close": ("close", 1, 0),
+}
+
+
+RESUMED = re.compile(r"recording resumed in part (\d+) after .* \((\d+) sample\(s\) not recorded")
+
+
+def _hook(monkeypatch, disk: Disk, where: str, nth: int, leave: int) -> None:
+    """Fill the disk at the ``nth`` call of the writer's ``where`` step."""
+    calls = {"n": 0}
+
+    def due() -> bool:
+        calls["n"] += 1
+        return calls["n"] == nth
+
+    if where == "flush":
+        real_flush = SessionWriter.flush
+
+        def flush(self):
+            if self.part_open and due():
+                disk.full(leave)
+            real_flush(self)
+        monkeypatch.setattr(SessionWriter, "flush", flush)
+    elif where == "finish":                   # a split's summary: its chunk written first
+        real_finish = SessionWriter._finish_part
+
+        def finish(self):
+            if self._writer is not None and not self.closed and due():
+                self._writer.flush()
+                self._file.flush()
+                disk.full(leave)
+            real_finish(self)
+        monkeypatch.setattr(SessionWriter, "_finish_part", finish)
+    elif where == "open":
+        real_open = SessionWriter._open_part
+
+        def open_part(self, t_ns):
+            if due():
+                disk.full(leave)
+            real_open(self, t_ns)
+        monkeypatch.setattr(SessionWriter, "_open_part", open_part)
+    else:
+        real_close = SessionWriter.close
+
+        def close(self, status="complete"):
+            if due():
+                disk.full(leave)
+            return real_close(self, status)
+        monkeypatch.setattr(SessionWriter, "close", close)
+
+
+@pytest.mark.parametrize("moment", list(MOMENTS))
+def test_a_zero_byte_disk_at_any_moment_of_a_part(moment, tmpfs, monkeypatch):
+    """The disk goes to 0 bytes at one moment of a part's life and comes back: the
+    recording goes on by itself, 'record stop' answers within 5 s, every part reads
+    with the plain mcap library (CRCs checked), the index says complete only once
+    every part is, its sample count is what the files hold, and the samples said to
+    be 'not recorded' are the seq gap."""
+    import daq.session.writer as writer_module
+    where, nth, leave = MOMENTS[moment]
+    disk = Disk(tmpfs)
+    monkeypatch.setattr(writer_module, "open", disk.open, raising=False)
+    _hook(monkeypatch, disk, where, nth, leave)
+    sessions = tmpfs / "sessions"
+    r = recorder(sessions, min_free_mb=0)
+    split = SplitPolicy(duration_s=5.0) if where in ("finish", "open") else None
+    info = r.start(RecordRequest(name=moment.replace(" ", "-"), split=split))
+    batch = samples(6000, seq0=0)
+    fed = {"n": 0}
+    stop_feeding = threading.Event()
+
+    def feeder():
+        for k in range(0, len(batch), 5):
+            if stop_feeding.is_set():
+                return
+            feed(r, batch[k:k + 5])
+            fed["n"] = k + 5
+            time.sleep(0.025)
+    t = threading.Thread(target=feeder)
+    t.start()
+    try:
+        if where != "close":
+            wait_for(lambda: r.status().get("paused") is not None, 20)
+            assert disk.fills == 1 and "disk is full" in r.status()["paused"]
+            time.sleep(0.5)
+            disk.free()
+            wait_for(lambda: r.status().get("paused") is None, 10)
+        time.sleep(0.6)
+    finally:
+        stop_feeding.set()
+        t.join()
+    t0 = time.monotonic()
+    done = r.stop(timeout=5.0)
+    assert time.monotonic() - t0 < 5.0
+    index = sessions / f"{info.id}.json"
+    if where == "close":
+        assert disk.fills == 1
+        assert done.status == "incomplete" and load_info(index).status == "incomplete"
+        disk.free()                         # the writer completes the part by itself
+        wait_for(lambda: load_info(index).status == "complete", 10)
+    r.shutdown()
+    final = load_info(index)
+    assert final.status == "complete"
+    parts = [sessions / f for f in final.files]
+    assert all(p.is_file() for p in parts)
+    assert len(list(sessions.glob("*.mcap"))) == len(parts)   # no part left unindexed
+    per_part = [plain_mcap_seqs(p) for p in parts]
+    assert per_part[-1]                     # the recording went on
+    seqs = [q for part in per_part for q in part]
+    assert seqs == sorted(set(seqs)) and final.samples == len(seqs)
+    not_recorded = 0
+    for k, p in enumerate(parts[1:], 2):
+        for m in logs(p):
+            hit = RESUMED.match(m)
+            if hit and int(hit.group(1)) == k:
+                before = [q for part in per_part[:k - 1] for q in part]
+                gap = per_part[k - 1][0] - (before[-1] if before else -1) - 1
+                assert int(hit.group(2)) == gap, (m, gap)
+                not_recorded += gap
+    if where != "close":
+        assert not_recorded > 0 and len(seqs) + not_recorded == fed["n"]
+        assert r.overflows == 0

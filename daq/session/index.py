@@ -63,8 +63,10 @@ class SessionInfo:
     """What ``sessions list`` shows, kept in ``<id>.json`` beside the MCAP file(s).
 
     ``files``: MCAP file names relative to the sessions directory, in order.
-    ``status``: ``recording`` (open, or left by a crash), ``complete`` or
-    ``recovered``. Times are ns since the epoch (log times of the first and last
+    ``status``: ``recording`` (open, or left by a crash), ``paused`` (waiting for disk
+    space), ``complete``, ``recovered``, ``failed`` (a writer error ended it) or
+    ``incomplete`` (stopped while a full disk kept a part from being finished: completed
+    when space returns, or at the next start). Times are ns since the epoch (log times of the first and last
     raw sample); ``samples`` counts raw samples; ``overflows`` samples the writer
     queue dropped.
     """

@@ -18,11 +18,13 @@ from mcap.writer import CompressionType, IndexType, Writer
 from calib.files import atomic_file
 
 from .. import __version__
-from ..mcapfile import Damage, McapContents, McapFileError, read_mcap_file
+from ..mcapfile import MCAP_MAGIC, Damage, McapContents, McapFileError, has_footer, read_mcap_file
 from ..schemas import PROFILE, RAW_TOPIC
 from .index import SessionError, SessionInfo, list_sessions, write_info
+from .writer import remove_stale_reserves
 
-__all__ = ["RecoverResult", "recover_file", "recover_leftovers", "reindex_recovered"]
+__all__ = ["RecoverResult", "UNFINISHED", "recover_file", "recover_leftovers",
+           "reindex_recovered"]
 
 log = logging.getLogger(__name__)
 
@@ -143,31 +145,55 @@ def _rewrite(c: McapContents, f: BinaryIO, source: str, stopped: str) -> int:
     return n
 
 
+#: Index statuses of a session a daemon did not finish: ``incomplete`` is one stopped
+#: while a full disk kept a part from being completed.
+UNFINISHED = ("recording", "paused", "incomplete")
+
+
 def recover_leftovers(sessions_dir: Path) -> list[tuple[SessionInfo, list[RecoverResult]]]:
-    """Recover every session still marked ``recording`` (a daemon that did not stop).
+    """Recover every session an earlier run did not finish: marked ``recording``,
+    ``paused`` or ``incomplete``, or marked finished with a part that does not end in a
+    footer (a summary a full disk cut short: :func:`~daq.mcapfile.has_footer`, which
+    reads a part's last bytes only). Stale disk-space reserves go too.
 
     Call only when no daemon is writing (at daemon start). Each such session's parts
     are recovered in place and its index updated (status ``recovered``, sample count
-    and times from the files).
+    and times from the files). A session that cannot be recovered now (a full disk, a
+    part that is not MCAP) is said and left as it is: it never stops the start.
     """
+    remove_stale_reserves(sessions_dir)
     done = []
     for info in list_sessions(sessions_dir):
-        if info.status not in ("recording", "paused"):
-            continue
+        if info.status not in UNFINISHED:
+            cut = [f for f in info.files if (sessions_dir / f).exists()
+                   and not has_footer(sessions_dir / f)]
+            if not cut:
+                continue
+            log.warning("session %s is indexed '%s' but %s has no footer (cut by a full "
+                        "disk?): recovering it", info.id, info.status, ", ".join(cut))
         try:
             done.append(_recover_session(sessions_dir, info))
-        except OSError as exc:               # a full disk must not stop the daemon's start
-            log.error("could not recover session %s left open by an earlier run: %s; it "
-                      "stays '%s' and is recovered at the next start", info.id,
-                      exc.strerror or exc, info.status)
+        except (OSError, SessionError) as exc:  # a full disk must not stop the start
+            log.error("could not recover session %s left unfinished by an earlier run: %s;"
+                      " it stays '%s' and is recovered at the next start", info.id,
+                      getattr(exc, "strerror", None) or exc, info.status)
     return done
 
 
 def _recover_session(sessions_dir: Path, info: SessionInfo
                  ) -> tuple[SessionInfo, list[RecoverResult]]:
-    """Recover the parts of one session left open and update its index."""
-    results = [recover_file(sessions_dir / name) for name in info.files
-               if (sessions_dir / name).exists()]
+    """Recover the parts of one session left open and update its index. A part with
+    fewer bytes than the MCAP magic holds nothing: it is removed, not refused."""
+    results = []
+    for name in info.files:
+        p = sessions_dir / name
+        if not p.exists():
+            continue
+        if p.stat().st_size < len(MCAP_MAGIC):
+            log.warning("%s: %d bytes, no MCAP record in it: removed", p, p.stat().st_size)
+            p.unlink()
+            continue
+        results.append(recover_file(p))
     _write_recovered(sessions_dir, info, [(r.raw_samples, r.start_ns, r.end_ns)
                                           for r in results])
     return info, results
@@ -179,7 +205,7 @@ def reindex_recovered(sessions_dir: Path, file_name: str) -> SessionInfo | None:
     samples and times recounted from its files and the status ``recovered``, so that
     ``sessions list`` never counts samples the damage took. None: no such session."""
     for info in list_sessions(sessions_dir):
-        if file_name not in info.files or info.status in ("recording", "paused"):
+        if file_name not in info.files or info.status in UNFINISHED:
             continue
         spans = []
         for name in info.files:

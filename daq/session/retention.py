@@ -18,12 +18,13 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from .index import SessionInfo, list_sessions
+from .recover import UNFINISHED
 
 __all__ = ["Removed", "protected_sessions", "apply_retention"]
 
 log = logging.getLogger(__name__)
 
-_OPEN = ("recording", "paused")
+_OPEN = UNFINISHED
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,8 @@ from .index import SessionInfo, check_name, new_session_id, write_info
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PROFILE", "SplitPolicy", "SessionContext", "SessionWriter", "check_split"]
+__all__ = ["PROFILE", "SplitPolicy", "SessionContext", "SessionWriter", "check_split",
+           "remove_stale_reserves"]
 
 #: Bytes kept free for the index while a session is open (see ``_make_reserve``).
 RESERVE_BYTES = 64 * 1024
@@ -44,6 +45,22 @@ INDEX_PERIOD_NS = 5_000_000_000
 #: Compact JSON for on-demand topics' payloads (samples and events are formatted by
 #: :mod:`daq.payloads`).
 _encode_json = json.JSONEncoder(separators=(",", ":")).encode
+
+
+def remove_stale_reserves(sessions_dir: Path) -> None:
+    """Delete the disk-space reserves (``.<id>.reserve``) a killed daemon left: call
+    only when no session is open (at daemon start)."""
+    try:
+        names = os.listdir(sessions_dir)
+    except OSError:
+        return
+    for name in names:
+        if name.startswith(".") and name.endswith(".reserve"):
+            try:
+                (Path(sessions_dir) / name).unlink()
+                log.info("removed %s, left by a session that did not finish", name)
+            except OSError as exc:
+                log.warning("cannot remove %s: %s", name, exc.strerror or exc)
 
 
 @dataclass(frozen=True)
@@ -133,6 +150,7 @@ class SessionWriter:
         self._part_start_ns: int | None = None
         self._clock0: tuple[int, int] | None = None      # (wall, monotonic) of sample 1
         self._synced_size = 0                            # file size at the last flush
+        self._synced = (0, None)                         # (samples, end_ns) at that flush
         self._pending_logs: list[tuple[str, str, int, str]] = []   # while no part is open
         self._reserve = self.sessions_dir / f".{sid}.reserve"
         self.closed = False
@@ -164,9 +182,15 @@ class SessionWriter:
 
     def _open_part(self, t_ns: int) -> None:
         name = self._part_name(len(self.info.files) + 1)
+        self._synced_size = 0                          # nothing of this part is durable yet
+        self._synced = (self.info.samples, self.info.end_ns)
         self.info.files.append(name)
-        write_info(self.sessions_dir, self.info)       # the index first: a crash leaves a trace
-        self._file = open(self.sessions_dir / name, "xb")
+        try:
+            write_info(self.sessions_dir, self.info)   # the index first: a crash leaves a trace
+            self._file = open(self.sessions_dir / name, "xb")
+        except BaseException:
+            self.info.files.pop()                      # no such part (the disk is full)
+            raise
         w = Writer(self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD,
                    enable_data_crcs=True)     # covers indexes and metadata too
         w.start(profile=PROFILE, library=f"daqd/{__version__}")
@@ -214,16 +238,17 @@ class SessionWriter:
         return self.info
 
     def _finish_part(self) -> None:
+        """Summary, footer, fsync, close. When a write fails (ENOSPC in the summary, or
+        in the flush of ``close()`` itself) the part stays open as it was, so that
+        :meth:`abandon_part` can cut it back to its last flush: a file whose summary
+        was half written is one the plain mcap library cannot read."""
         if self._writer is None or self._file is None:
             return
-        try:
-            self._writer.finish()  # type: ignore[no-untyped-call]
-            self._file.flush()
-            os.fsync(self._file.fileno())
-        finally:
-            self._file.close()
-            self._writer = None
-            self._file = None
+        self._writer.finish()  # type: ignore[no-untyped-call]
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        f, self._file, self._writer = self._file, None, None
+        f.close()                             # flushed already: nothing left to fail
 
     # -- messages -----------------------------------------------------------------------------
     def write_sample(self, sample: Any, derived: Any) -> None:
@@ -304,6 +329,7 @@ class SessionWriter:
         if self.fsync == "chunk":
             os.fsync(self._file.fileno())
         self._synced_size = self._file.tell()
+        self._synced = (self.info.samples, self.info.end_ns)
 
     # -- pauses for disk space ------------------------------------------------------------
     @property
@@ -315,14 +341,33 @@ class SessionWriter:
         in a new part at :meth:`new_part`."""
         self._finish_part()
 
-    def abandon_part(self) -> Path | None:
+    def abandon_part(self) -> tuple[Path, int] | None:
         """After a failed write (ENOSPC): cut the open part back to its last flush (a
         file that ends at a record boundary, readable and recoverable), close it, and
-        return it; :meth:`new_part` goes on in a new file."""
+        return it with the number of samples cut off with it (the session's count and
+        end go back to that flush); :meth:`new_part` goes on in a new file. None: no
+        part was open. Never raises for a file object already closed."""
         if self._file is None:
             return None
         path = self.current_file
+        assert path is not None
         f, self._file, self._writer = self._file, None, None
+        cut = self.info.samples - self._synced[0]
+        self.info.samples, self.info.end_ns = self._synced
+        if self._synced_size == 0:                # cut before its header was durable:
+            try:                                  # no part at all, not a 0-byte one
+                f.close()
+            except OSError:
+                pass
+            path.unlink(missing_ok=True)
+            self.info.files.pop()
+            return None
+        if f.closed:                              # closed by a failed close(): cut by path
+            try:
+                os.truncate(path, self._synced_size)
+            except OSError as exc:
+                log.error("cutting %s back to its last chunk: %s", path, exc)
+            return path, cut
         fd = f.fileno()
         try:
             os.ftruncate(fd, self._synced_size)       # frees the half-written chunk
@@ -337,7 +382,7 @@ class SessionWriter:
                 f.close()
             except OSError:
                 pass
-        return path
+        return path, cut
 
     def new_part(self, t_ns: int) -> None:
         """Open the next part (after :meth:`end_part` or :meth:`abandon_part`)."""
