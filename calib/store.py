@@ -59,7 +59,8 @@ from .model import GAINS, PARAMETER_NAMES, ShoulderModel
 
 __all__ = ["StoreError", "CalibrationRecord", "CalibrationStore", "Migration", "ACTIVE_NAME",
            "LEGACY_SUMS_NAME",
-           "content_sha256", "parse_version", "row_ranges", "rows_from_ranges"]
+           "content_sha256", "parse_json", "parse_version", "read_json", "row_ranges",
+           "rows_from_ranges"]
 
 ACTIVE_NAME = "active"
 _VERSION_RE = re.compile(r"^v(\d{4,})\.json$")
@@ -67,6 +68,11 @@ _VERSION_RE = re.compile(r"^v(\d{4,})\.json$")
 #: beyond this is not ours and is not read into memory.
 MAX_VERSION_BYTES = 16 << 20
 MAX_POINTER_BYTES = 64
+#: A version nests 4 levels deep and writes numbers of at most ~25 characters: JSON
+#: beyond these bounds is not a version, and is refused before it can cost a recursion
+#: (200,000 nested brackets) or a quadratic integer parse (100,000 digits).
+MAX_JSON_DEPTH = 32
+MAX_NUMBER_CHARS = 64
 #: The hashes of migrated legacy versions (see :meth:`CalibrationStore.migrate_legacy`).
 LEGACY_SUMS_NAME = "legacy.sha256"
 MAX_LEGACY_SUMS_BYTES = 1 << 20
@@ -343,6 +349,73 @@ def _checked_legacy(doc: dict[str, Any], p: Path, version: int) -> CalibrationRe
     return rec
 
 
+def _bounded_number(kind: type[int] | type[float]) -> Callable[[str], int | float]:
+    def parse(text: str) -> int | float:
+        if len(text) > MAX_NUMBER_CHARS:
+            raise ValueError(f"a number of {len(text)} characters (at most "
+                             f"{MAX_NUMBER_CHARS} in a version)")
+        return kind(text)
+    return parse
+
+
+_parse_int, _parse_float = _bounded_number(int), _bounded_number(float)
+
+
+def _depth(doc: Any) -> int:
+    """The nesting depth of parsed JSON, without recursion."""
+    deepest, stack = 0, [(doc, 1)]
+    while stack:
+        node, d = stack.pop()
+        if isinstance(node, (dict, list)):
+            deepest = max(deepest, d)
+            stack.extend((v, d + 1) for v in (node.values() if isinstance(node, dict)
+                                               else node))
+    return deepest
+
+
+def parse_json(data: bytes, source: str | os.PathLike[str]) -> Any:
+    """The JSON of a version file, parsed within bounds (the size is the reader's:
+    :data:`MAX_VERSION_BYTES`; the nesting depth and the length of a number here).
+
+    Raises
+    ------
+    StoreError
+        One line naming ``source`` and what is wrong, never quoting the content:
+        not UTF-8, not JSON, nested too deep, a number too long.
+    """
+    try:
+        doc = json.loads(data.decode("utf-8"), parse_int=_parse_int,
+                         parse_float=_parse_float)
+    except UnicodeDecodeError:
+        raise StoreError(f"{source}: not UTF-8 text (damaged?): refused") from None
+    except json.JSONDecodeError as exc:
+        raise StoreError(f"{source}: not valid JSON (truncated or damaged; {exc.msg} at "
+                         f"line {exc.lineno} column {exc.colno}): refused") from None
+    except RecursionError:
+        raise StoreError(f"{source}: JSON nested deeper than a version can be "
+                         f"({MAX_JSON_DEPTH} levels): refused") from None
+    except ValueError as exc:                # a number beyond the bound
+        raise StoreError(f"{source}: {exc}: not a calibration version: refused") from None
+    if _depth(doc) > MAX_JSON_DEPTH:
+        raise StoreError(f"{source}: JSON nested deeper than a version can be "
+                         f"({MAX_JSON_DEPTH} levels): refused")
+    return doc
+
+
+def read_json(path: str | os.PathLike[str]) -> Any:
+    """A version file's JSON, read and parsed within every bound (a regular file, not a
+    link, a FIFO or a device; at most :data:`MAX_VERSION_BYTES`; :func:`parse_json`):
+    for readers of version files outside the store, such as retention.
+
+    Raises
+    ------
+    StoreError
+        One line naming the file (FileNotFoundError when it is gone).
+    """
+    p = Path(path)
+    return parse_json(_read_regular(p, MAX_VERSION_BYTES, "calibration version"), p)
+
+
 def _read_regular(path: Path, limit: int, what: str) -> bytes:
     """The bytes of ``path`` if it is a regular file of at most ``limit`` bytes, opened
     without following a symbolic link; the error names the file, never its content."""
@@ -470,13 +543,7 @@ class CalibrationStore:
             have = self.versions()
             listed = f"versions: {', '.join(map(str, have))}" if have else "no versions yet"
             raise StoreError(f"{p}: no calibration version {version} ({listed})") from None
-        try:
-            doc = json.loads(data.decode("utf-8"))
-        except UnicodeDecodeError:
-            raise StoreError(f"{p}: not UTF-8 text (damaged?): refused") from None
-        except json.JSONDecodeError as exc:
-            raise StoreError(f"{p}: not valid JSON (truncated or damaged; {exc.msg} at "
-                             f"line {exc.lineno} column {exc.colno}): refused") from None
+        doc = parse_json(data, p)
         if isinstance(doc, dict) and not isinstance(doc.get("sha256"), str):
             return self._get_legacy(p, version, data, doc)
         if not isinstance(doc, dict):
@@ -562,15 +629,12 @@ class CalibrationStore:
             p = self.path(v)
             try:
                 data = _read_regular(p, MAX_VERSION_BYTES, "calibration version")
-                doc = json.loads(data.decode("utf-8"))
+                doc = parse_json(data, p)
             except FileNotFoundError:
                 continue
-            except StoreError as exc:            # a link, not a regular file, too large
+            except StoreError as exc:            # a link, not a regular file, too large,
                 done.append(Migration(v, p, error=str(exc).removeprefix(f"{p}: ")))
-                continue
-            except ValueError:                   # not UTF-8 or not JSON
-                done.append(Migration(v, p, error="not valid JSON (truncated or damaged)"))
-                continue
+                continue                         # not JSON or beyond a version's bounds
             if not isinstance(doc, dict) or isinstance(doc.get("sha256"), str):
                 continue                         # hashed by this store, or not a record
             digest = hashlib.sha256(data).hexdigest()

@@ -106,3 +106,57 @@ def test_a_refused_reload_keeps_the_previous_good_one(tmp_path):
                    for m in logged), logged
     finally:
         daqd.close()
+
+
+def _nested(store: CalibrationStore, version: int) -> None:
+    store.path(version).write_bytes(b"[" * 200_000 + b"]" * 200_000)
+
+
+def _long_int(store: CalibrationStore, version: int) -> None:
+    store.path(version).write_text('{"version": ' + "7" * 100_000 + "}")
+
+
+@pytest.mark.parametrize("damage, needle", [
+    (_nested, "JSON nested deeper than a version can be (32 levels): refused"),
+    (_long_int, "a number of 100000 characters (at most 64 in a version)")])
+def test_an_unparsable_active_version_with_retention_on_stops_nothing(tmp_path, damage, needle):
+    """The active version replaced by 200,000 nested brackets (or a 100,000-digit
+    number) and a FIFO named calibrations/zz.json, retention on: daqd starts and
+    records, ``status`` says why no calibration is in force, retention says what it
+    could not read and blocks on nothing, ``calib list/show/diff`` print one line, no
+    traceback."""
+    store = CalibrationStore(tmp_path / "state")
+    _version(store)
+    _version(store, 100.9)                              # v2, active
+    damage(store, 2)
+    os.mkfifo(store.dir / "zz.json")
+    daqd = Daqd(tmp_path, extra="\n[session]\nkeep_days = 30\n")
+    try:
+        daqd.start()
+        cal = daqd.call("status")["calibration"]
+        assert cal["version"] is None and needle in cal["problem"]
+        assert str(store.path(2)) in cal["problem"]
+        assert needle in daqd.ctl("status").stdout
+        rec = json.loads(daqd.ctl("record", "start", "--duration", "1", "--json").stdout)
+        daqd.wait_idle(20)
+        raw = messages(Path(rec["path"]))["/lvdt/raw"]
+        assert len(raw) >= 15
+        t0 = time.monotonic()
+        daqd.call("status")                              # retention is off its path
+        assert time.monotonic() - t0 < 2
+        ls = daqd.ctl("calib", "list", check=False)
+        assert ls.returncode == 1 and "Traceback" not in ls.stdout + ls.stderr
+        rows = ls.stdout.splitlines()
+        assert any(r.startswith("*  v2") and "refused: " in r and needle in r for r in rows)
+        assert any(r.startswith("   v1") and "refused" not in r for r in rows)
+        for args in (("calib", "show", "2"), ("calib", "diff", "1", "2"), ("calib", "show")):
+            r = daqd.ctl(*args, check=False)
+            assert r.returncode != 0 and "Traceback" not in r.stderr, args
+            assert len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, args
+        assert daqd.stop() == 0
+    finally:
+        daqd.close()
+    log = daqd.log.read_text()
+    assert "Traceback" not in log and "no calibration in force" in log
+    assert f"retention: {store.dir / 'zz.json'} is not a regular file" in log
+    assert f"retention: {store.path(2)}: " in log and "keeping every session" in log

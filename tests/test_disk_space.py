@@ -448,3 +448,115 @@ def test_a_zero_byte_disk_at_any_moment_of_a_part(moment, tmpfs, monkeypatch):
     if where != "close":
         assert not_recorded > 0 and len(seqs) + not_recorded == fed["n"]
         assert r.overflows == 0
+
+
+def test_a_writer_thread_that_dies_anyway_is_noticed_restarted_and_stop_answers(
+        tmp_path, monkeypatch, caplog):
+    """Should a cycle's failure handling itself fail, the thread ends saying why;
+    ``status`` (and the daemon's status tick) restart it, and ``record stop`` answers
+    at once instead of waiting 30 s on a dead thread."""
+    caplog.set_level("ERROR", logger="daq.recorder")
+    r = recorder(tmp_path)
+    info = r.start(RecordRequest(name="dies"))
+    feed(r, samples(10))
+    wait_for(lambda: r.status()["samples"] == 10)
+    real_handle, real_fail = Recorder._handle, Recorder._fail
+    broken = {"n": 1}
+
+    def handle(self, items):
+        if broken["n"]:
+            broken["n"] -= 1
+            raise RuntimeError("a bug in the writer")
+        real_handle(self, items)
+
+    def fail(self, exc):
+        raise ValueError("I/O operation on closed file")   # what the issue saw
+    monkeypatch.setattr(Recorder, "_handle", handle)
+    monkeypatch.setattr(Recorder, "_fail", fail)
+    old = r._thread
+    feed(r, samples(5, seq0=10))
+    wait_for(lambda: not old.is_alive())
+    assert "the session writer thread died: ValueError" in caplog.text
+    monkeypatch.setattr(Recorder, "_fail", real_fail)
+    st = r.status()                              # notices and restarts it
+    assert r._thread is not old and r._thread.is_alive()
+    assert "the session writer thread died (ValueError: I/O operation on closed file); " \
+           "restarted" == st["last_error"] and r.supervise() == 1
+    feed(r, samples(5, seq0=20))
+    t0 = time.monotonic()
+    done = r.stop(timeout=30)
+    assert time.monotonic() - t0 < 5
+    r.shutdown()
+    assert done.id == info.id and done.status == "complete"
+    assert is_complete(tmp_path / done.files[0])
+    from daq.diagnosis import Movement, problems
+    said = problems(Movement(10.0, {"frames": 200, "writer_deaths": 1}, 10.0))
+    assert [p.kind for p in said] == ["writer_died"]
+
+
+def test_a_stop_waiting_on_a_thread_that_died_with_it_answers(tmp_path, monkeypatch):
+    r = recorder(tmp_path)
+    r.start(RecordRequest(name="stop dies"))
+    feed(r, samples(10))
+    wait_for(lambda: r.status()["samples"] == 10)
+    real = Recorder._handle_other
+    once = {"n": 1}
+
+    def handle_other(self, item):
+        if once["n"] and type(item).__name__ == "_Stop":
+            once["n"] = 0
+            raise SystemExit("killed while stopping")     # not an Exception: escapes
+        real(self, item)
+    monkeypatch.setattr(Recorder, "_handle_other", handle_other)
+    t0 = time.monotonic()
+    done = r.stop(timeout=30)
+    assert time.monotonic() - t0 < 5 and r.supervise() == 1
+    r.shutdown()
+    assert done.status == "complete" and done.samples == 10
+
+
+def test_abandoning_a_part_whose_file_object_a_failed_close_closed(tmp_path):
+    w = SessionWriter(tmp_path, "closed", CTX, fsync="close")
+    w.open()
+    for s in samples(30):
+        w.write_sample(s, DERIVED)
+    w.flush()
+    for s in samples(10, seq0=30):
+        w.write_sample(s, DERIVED)
+    w._file.close()                              # what close() failing with ENOSPC leaves
+    path, cut = w.abandon_part()                 # no ValueError on the closed file
+    assert cut == 10 and w.info.samples == 30 and not w.part_open
+    assert read_raw(path).seq.tolist() == [s.seq for s in samples(30)]
+
+
+def test_start_up_mends_a_part_the_index_calls_complete_and_drops_stale_reserves(tmp_path):
+    from daq.session import recover_leftovers
+    w = SessionWriter(tmp_path, "cut summary", CTX, fsync="close",
+                      split=SplitPolicy(duration_s=1.0))
+    w.open()
+    for s in samples(60):                        # 3 parts of 20 samples
+        w.write_sample(s, DERIVED)
+    info = w.close()
+    assert info.status == "complete" and len(info.files) == 3
+    second = tmp_path / info.files[1]
+    with open(second, "r+b") as f:               # its summary cut by a full disk
+        f.truncate(f.seek(0, os.SEEK_END) - 200)
+    empty = SessionWriter(tmp_path, "empty part", CTX, fsync="close")
+    empty.open()
+    other = empty.close()
+    (tmp_path / other.files[0]).write_bytes(b"")  # a 0-byte part
+    (tmp_path / ".20261221T000000Z.reserve").write_bytes(b"\0" * 65536)   # a crash's
+    fine = SessionWriter(tmp_path, "fine", CTX, fsync="close")
+    fine.open()
+    fine.write_sample(samples(1)[0], DERIVED)
+    untouched = fine.close()
+    mtime = (tmp_path / untouched.files[0]).stat().st_mtime_ns
+    done = {i.id: results for i, results in recover_leftovers(tmp_path)}
+    assert set(done) == {info.id, other.id}
+    assert not list(tmp_path.glob(".*.reserve"))
+    mended = load_info(tmp_path / f"{info.id}.json")
+    assert mended.status == "recovered" and mended.samples == 60
+    assert all(plain_mcap_seqs(tmp_path / f) for f in mended.files)
+    assert load_info(tmp_path / f"{other.id}.json").files == []
+    assert (tmp_path / untouched.files[0]).stat().st_mtime_ns == mtime   # only tail read
+    assert recover_leftovers(tmp_path) == []     # nothing left to mend

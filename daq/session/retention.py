@@ -10,14 +10,18 @@ version can be refitted from its data.
 
 from __future__ import annotations
 
-import json
 import logging
+import os
+import re
+import stat
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
-from .index import SessionInfo, list_sessions
+from calib.store import StoreError, read_json
+
+from .index import _ID_RE, SessionInfo, list_sessions
 from .recover import UNFINISHED
 
 __all__ = ["Removed", "protected_sessions", "apply_retention"]
@@ -47,24 +51,57 @@ def _strings(doc: Any) -> Iterator[str]:
             yield from _strings(v)
 
 
+#: A session id anywhere in a string (a file name holds its session's id).
+_ID_IN_TEXT = re.compile(_ID_RE.pattern)
+
+#: File -> ((inode, size, mtime), the session ids it names): versions never change, so
+#: each is read once per daemon, not at every session's end (10,000 versions).
+_named: dict[Path, tuple[tuple[int, int, int], frozenset[str]]] = {}
+
+
+def _ids_named_by(p: Path) -> frozenset[str]:
+    """The session ids a version file names (with and without a ``-N`` suffix: a
+    suffix may be a session's or a part's), read through the store's bounded reader.
+
+    Raises
+    ------
+    StoreError, OSError
+        It cannot be read (naming it).
+    """
+    st = os.lstat(p)
+    key = (st.st_ino, st.st_size, st.st_mtime_ns)
+    hit = _named.get(p)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    ids: set[str] = set()
+    for text in _strings(read_json(p)):       # nesting bounded by the reader
+        for m in _ID_IN_TEXT.finditer(text):
+            ids.update((m.group(0), m.group(0).split("-")[0]))
+    _named[p] = (key, frozenset(ids))
+    return _named[p][1]
+
+
 def protected_sessions(calibrations_dir: Path, sessions: list[SessionInfo]) -> set[str]:
     """Ids of the sessions some calibration version names (its id or one of its files).
 
-    A version that cannot be read protects every session: retention must not guess.
+    A version that cannot be read protects every session (retention must not guess);
+    what is not a regular file (a FIFO, a directory) is no version: skipped. Both are
+    said, naming the file; neither blocks or raises.
     """
-    texts: list[str] = []
+    named: set[str] = set()
+    unreadable = False
     for p in sorted(Path(calibrations_dir).glob("*.json")):
         try:
-            texts.extend(_strings(json.loads(p.read_text(encoding="utf-8"))))
-        except (OSError, ValueError) as exc:
-            log.warning("retention: %s unreadable (%s); keeping every session", p, exc)
-            return {s.id for s in sessions}
-    out = set()
-    for s in sessions:
-        names = [s.id, *s.files]
-        if any(n in t for t in texts for n in names):
-            out.add(s.id)
-    return out
+            if not stat.S_ISREG(os.lstat(p).st_mode):
+                log.warning("retention: %s is not a regular file (not a version): skipped", p)
+                continue
+            named |= _ids_named_by(p)
+        except FileNotFoundError:
+            continue
+        except (OSError, StoreError) as exc:
+            log.warning("retention: %s; keeping every session", exc)
+            unreadable = True
+    return {s.id for s in sessions if unreadable or s.id in named}
 
 
 def _size(sessions_dir: Path, s: SessionInfo) -> int:
