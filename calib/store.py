@@ -17,6 +17,21 @@ a symbolic link, not a regular file, or a pointer that names anything but a vers
 file of this store is refused. A refusal names the file and never echoes what it
 holds (it may be a foreign file such as ``/etc/passwd``).
 
+The hash is integrity, not authenticity: anyone who can write the store can write a
+version with a recomputed hash, so only daqd's user and root can (the unit's
+``StateDirectory``, mode 0750); the hash catches damage and edits by hand, not a forger.
+
+Identity. Each store has one, created once (at its first write) in ``store-id``: a
+random id, written atomically and never replaced, and every version it writes records
+it in its hashed content (key ``store_id``). A version of another store (a copy from
+another robot's, with a number that happens to fit) is refused naming both stores;
+``daqctl calib import FILE`` (:meth:`CalibrationStore.import_version`) is the way to
+bring one in on purpose: a new version of this store, with ``imported`` naming its
+origin (store, version, hash). Versions written before store identities (no
+``store_id``) keep their bytes and stay valid: ``store-id`` lists them with their
+hashes when it is created, and a version without ``store_id`` that it does not list
+(a copy made later) is refused the same way.
+
 Versions from before content hashes (no ``sha256`` key) are refused like edited ones,
 until :meth:`CalibrationStore.migrate_legacy` (``daqctl calib migrate``) has checked
 each one (it parses, it is a valid record of every model parameter, and the caller's
@@ -35,6 +50,7 @@ Layout (``DIR`` = the daemon's state directory)::
     DIR/calibrations/v0002.json
     DIR/calibrations/active         "v0002.json"
     DIR/calibrations/legacy.sha256  "<sha256>  v0001.json" per migrated legacy version
+    DIR/calibrations/store-id       {"store_id": ..., "earlier_versions": {...}, ...}
 """
 
 from __future__ import annotations
@@ -46,6 +62,7 @@ import json
 import math
 import os
 import re
+import secrets
 import socket
 import stat
 from dataclasses import dataclass, field
@@ -58,7 +75,7 @@ from .files import atomic_write, sha256_file
 from .model import GAINS, PARAMETER_NAMES, ShoulderModel
 
 __all__ = ["StoreError", "CalibrationRecord", "CalibrationStore", "Migration", "ACTIVE_NAME",
-           "LEGACY_SUMS_NAME",
+           "LEGACY_SUMS_NAME", "STORE_ID_NAME",
            "content_sha256", "parse_json", "parse_version", "read_json", "row_ranges",
            "rows_from_ranges"]
 
@@ -77,6 +94,11 @@ MAX_NUMBER_CHARS = 64
 LEGACY_SUMS_NAME = "legacy.sha256"
 MAX_LEGACY_SUMS_BYTES = 1 << 20
 _SUM_LINE_RE = re.compile(r"^([0-9a-f]{64})  (v\d{4,}\.json)$")
+#: The store's identity (see the module docstring): one JSON object, never replaced.
+STORE_ID_NAME = "store-id"
+MAX_STORE_ID_BYTES = 4 << 20
+_STORE_ID_RE = re.compile(r"^[0-9a-f]{32}$")
+_IMPORT_HINT = "daqctl calib import FILE brings a version of another store in on purpose"
 #: The built-in model's name as ``ShoulderModel.source`` gives it.
 _BUILTIN_MODEL = "reference-shoulder.toml"
 
@@ -170,6 +192,11 @@ class CalibrationRecord:
         The LVDT replaced before this calibration (``--replaced N``).
     forced_gates : tuple of str
         Gates that refused and were overridden with ``--force``.
+    store_id : str
+        The store that wrote it ("" for a version from before store identities).
+    imported : dict or None
+        For a version brought in with ``calib import``: its origin, ``{"store_id",
+        "version", "sha256", "created", "host", "user", "file"}`` of the original.
     sha256 : str
         The content hash (:func:`content_sha256`), checked on every read.
     """
@@ -195,6 +222,8 @@ class CalibrationRecord:
     session_id: str | None = None
     replaced_lvdt: int | None = None
     forced_gates: tuple[str, ...] = ()
+    store_id: str = ""
+    imported: dict[str, Any] | None = None
     sha256: str = ""
 
     def body(self) -> dict[str, Any]:
@@ -210,7 +239,10 @@ class CalibrationRecord:
                 "software_version": self.software_version,
                 "covariance": self.covariance, "gains": dict(self.gains),
                 "replaced_lvdt": self.replaced_lvdt,
-                "forced_gates": list(self.forced_gates)}
+                "forced_gates": list(self.forced_gates),
+                # only when there: a version from before them keeps its hash
+                **({"store_id": self.store_id} if self.store_id else {}),
+                **({"imported": dict(self.imported)} if self.imported else {})}
 
     def to_dict(self) -> dict[str, Any]:
         """The spec section 4 JSON object, with provenance and ``sha256``."""
@@ -269,11 +301,11 @@ class CalibrationRecord:
         for n in std:
             if n not in identified:
                 raise StoreError(f"{source}: key std: {n!r} is not an identified parameter")
-        for key in ("fit", "samples_used"):
+        for key in ("fit", "samples_used", "imported"):
             if doc.get(key) is not None and not isinstance(doc[key], dict):
                 raise StoreError(f"{source}: key {key}: expected an object or null")
         for key in ("created", "model_source", "data_source", "host", "user",
-                    "software_version", "model_sha256", "session_id", "sha256"):
+                    "software_version", "model_sha256", "session_id", "sha256", "store_id"):
             if doc.get(key) is not None and not isinstance(doc[key], str):
                 raise StoreError(f"{source}: key {key}: expected a string")
         cov = doc.get("covariance")
@@ -304,7 +336,8 @@ class CalibrationRecord:
                    gains=dict(gains), samples_used=doc.get("samples_used"),
                    data_files=tuple(files), session_id=doc.get("session_id"),
                    replaced_lvdt=optional_int("replaced_lvdt", 1, 4),
-                   forced_gates=strings("forced_gates"), sha256=doc.get("sha256") or "")
+                   forced_gates=strings("forced_gates"), store_id=doc.get("store_id") or "",
+                   imported=doc.get("imported"), sha256=doc.get("sha256") or "")
 
     def to_model(self, base: ShoulderModel) -> ShoulderModel:
         """``base`` with this version's parameters applied (each taken as given).
@@ -507,6 +540,8 @@ class CalibrationStore:
 
     state_dir: Path
     dir: Path = field(init=False)
+    _identity: dict[str, Any] | None = field(default=None, init=False, repr=False,
+                                             compare=False)
 
     def __post_init__(self) -> None:
         self.state_dir = Path(self.state_dir)
@@ -560,7 +595,79 @@ class CalibrationStore:
         if rec.version != version:
             raise StoreError(f"{p}: key version: file says {rec.version}, its name says "
                              f"{version}")
+        self._check_origin(p, rec)
         return rec
+
+    def _check_origin(self, p: Path, rec: CalibrationRecord) -> None:
+        """Refuse a version of another store: its ``store_id`` is not this store's, or
+        it has none and is not one of the versions this store had before its id."""
+        ident = self.identity()
+        ours = ident["store_id"] if ident else None
+        if rec.store_id:
+            if rec.store_id != ours:
+                raise StoreError(
+                    f"{p}: a version of another calibration store (store {rec.store_id}, "
+                    f"v{rec.version}; this store is {ours or 'one without versions of its own'}"
+                    f"): refused ({_IMPORT_HINT})")
+        elif ident is not None and ident["earlier_versions"].get(p.name) != rec.sha256:
+            raise StoreError(
+                f"{p}: a version without a store id that this store did not hold when it "
+                f"got its id ({ours}, {self.dir / STORE_ID_NAME}): a copy from another "
+                f"store: refused ({_IMPORT_HINT})")
+
+    def identity(self, create: bool = False) -> dict[str, Any] | None:
+        """This store's ``store-id``: ``{"store_id": 32 hex, "created", "host",
+        "earlier_versions": {file name: sha256}}``; None when it has none yet, unless
+        ``create``: then it is made now (atomically, never replaced: two writers
+        making it at once end with the same one), listing the versions already there.
+
+        Raises
+        ------
+        StoreError
+            It cannot be read or written, or is not a store id (naming the file).
+        """
+        if self._identity is not None:
+            return self._identity
+        p = self.dir / STORE_ID_NAME
+        try:
+            data = _read_regular(p, MAX_STORE_ID_BYTES, "store id")
+        except FileNotFoundError:
+            if not create:
+                return None
+            self._make_id(p)
+            data = _read_regular(p, MAX_STORE_ID_BYTES, "store id")
+        doc = parse_json(data, p)
+        earlier = doc.get("earlier_versions") if isinstance(doc, dict) else None
+        if (not isinstance(doc, dict) or not isinstance(doc.get("store_id"), str)
+                or not _STORE_ID_RE.match(doc["store_id"]) or not isinstance(earlier, dict)
+                or not all(isinstance(v, str) for v in earlier.values())):
+            raise StoreError(f"{p}: not a store id (expected store_id: 32 hex digits and "
+                             "earlier_versions; damaged?): refused")
+        self._identity = doc
+        return doc
+
+    def _make_id(self, p: Path) -> None:
+        """Write ``store-id`` for a store that has none, listing the versions there now
+        with their content hashes (those without one are covered by legacy.sha256)."""
+        earlier: dict[str, str] = {}
+        for v in self.versions():
+            try:
+                doc = parse_json(_read_regular(self.path(v), MAX_VERSION_BYTES,
+                                               "calibration version"), self.path(v))
+            except (StoreError, FileNotFoundError):
+                continue                      # refused anyway when read
+            if isinstance(doc, dict) and isinstance(doc.get("sha256"), str):
+                earlier[self.path(v).name] = doc["sha256"]
+        doc = {"store_id": secrets.token_hex(16),
+               "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+               "host": socket.gethostname(), "earlier_versions": earlier}
+        try:
+            atomic_write(p, json.dumps(doc, indent=1) + "\n", exclusive=True,
+                         owner_from_dir=True)
+        except FileExistsError:
+            pass                              # another writer made it first: theirs
+        except OSError as exc:
+            raise StoreError(f"{p}: cannot write: {exc.strerror or exc}") from None
 
     def _get_legacy(self, p: Path, version: int, data: bytes, doc: dict[str, Any]
                     ) -> CalibrationRecord:
@@ -715,7 +822,9 @@ class CalibrationStore:
             If the store cannot be read or the record is invalid.
         """
         kwargs.pop("activate", None)
-        return self._record(self._next_version(), self.active_version(), **kwargs)
+        ident = self.identity()
+        return self._record(self._next_version(), self.active_version(),
+                            store_id=str(ident["store_id"]) if ident else "", **kwargs)
 
     def write(self, *, parameters: Mapping[str, float], std: Mapping[str, float],
               identified: Iterable[str], fit: Mapping[str, Any] | None = None,
@@ -753,26 +862,85 @@ class CalibrationStore:
             record is invalid.
         """
         self._make_dir()
+        store_id = self._own_id()
         previous = self.active_version()
         args = dict(parameters=parameters, std=std, identified=list(identified), fit=fit,
                     model_source=model_source, data_source=data_source, notes=list(notes),
                     covariance=covariance, bench_gains=list(bench_gains),
                     samples_used=None if samples_used is None else list(samples_used),
                     t0_ns=t0_ns, data_files=list(data_files), session_id=session_id,
-                    replaced_lvdt=replaced_lvdt, forced_gates=list(forced_gates))
+                    replaced_lvdt=replaced_lvdt, forced_gates=list(forced_gates),
+                    store_id=store_id)
+        rec = self._publish_next(lambda version: self._record(version, previous, **args))
+        if activate:
+            self.activate(rec.version)
+        return rec
+
+    def _own_id(self) -> str:
+        ident = self.identity(create=True)
+        assert ident is not None
+        return str(ident["store_id"])
+
+    def _publish_next(self, make: Callable[[int], CalibrationRecord]) -> CalibrationRecord:
+        """Write ``make(version)`` under the next free number (the next one again when
+        another writer took it meanwhile)."""
         version = self._next_version()
         while True:
-            rec = self._record(version, previous, **args)
+            rec = make(version)
             try:
                 text = json.dumps(rec.to_dict(), indent=2, allow_nan=False) + "\n"
             except ValueError as exc:
                 raise StoreError(f"{self.path(version)}: cannot write: {exc}") from None
             if self._publish(self.path(version), text.encode("utf-8")):
-                break
+                return rec
             version = max(version, self._next_version() - 1) + 1
-        if activate:
-            self.activate(version)
-        return rec
+
+    def import_version(self, path: str | os.PathLike[str]) -> CalibrationRecord:
+        """Bring a version of another store in on purpose (``daqctl calib import``): the
+        file must be intact (its own ``sha256`` holds) and a valid record; it becomes
+        the next version of this store, its parent the active one, with ``imported``
+        naming its origin (store, version, hash, when, where, by whom, file). It is
+        not made active.
+
+        Raises
+        ------
+        StoreError
+            The file cannot be read, is not an intact version, or is one of this store.
+        """
+        src = Path(path)
+        try:
+            doc = read_json(src)
+        except FileNotFoundError:
+            raise StoreError(f"{src}: no such file") from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("sha256"), str):
+            raise StoreError(f"{src}: has no content hash (sha256): not a calibration "
+                             "version: refused")
+        try:
+            intact = content_sha256(doc) == doc["sha256"]
+        except ValueError:
+            intact = False
+        if not intact:
+            raise StoreError(f"{src}: content does not match its sha256 (edited or damaged "
+                             "since it was written): refused")
+        theirs = CalibrationRecord.from_dict(doc, source=str(src))
+        self._make_dir()
+        ours = self._own_id()
+        if theirs.store_id == ours:
+            raise StoreError(f"{src}: v{theirs.version} is a version of this store already "
+                             f"(store {ours}): nothing to import")
+        origin = {"store_id": theirs.store_id or None, "version": theirs.version,
+                  "sha256": theirs.sha256, "created": theirs.created, "host": theirs.host,
+                  "user": theirs.user, "file": str(src.resolve())}
+        previous = self.active_version()
+        now = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+        def make(version: int) -> CalibrationRecord:
+            rec = dataclasses.replace(
+                theirs, version=version, previous=previous, created=now,
+                host=socket.gethostname(), user=_user(), software_version=_software_version(),
+                store_id=ours, imported=origin, sha256="")
+            return dataclasses.replace(rec, sha256=content_sha256(rec.body()))
+        return self._publish_next(make)
 
     def _make_dir(self) -> None:
         """Create ``calibrations/``; as root in a state directory owned by another user,
@@ -800,7 +968,7 @@ class CalibrationStore:
                 samples_used: Iterable[int] | None = None, t0_ns: int | None = None,
                 data_files: Iterable[str | os.PathLike[str]] = (),
                 session_id: str | None = None, replaced_lvdt: int | None = None,
-                forced_gates: Iterable[str] = ()) -> CalibrationRecord:
+                forced_gates: Iterable[str] = (), store_id: str = "") -> CalibrationRecord:
         identified = list(identified)
         bench = set(bench_gains)
         gains = {g: "fit" if g in identified else "bench" if g in bench else "model"
@@ -824,6 +992,8 @@ class CalibrationStore:
             "previous": previous, "host": socket.gethostname(), "user": _user(),
             "software_version": _software_version(), "covariance": cov, "gains": gains,
             "replaced_lvdt": replaced_lvdt, "forced_gates": list(forced_gates)}
+        if store_id:
+            doc["store_id"] = store_id
         rec = CalibrationRecord.from_dict(doc, source="new calibration")
         try:
             return dataclasses.replace(rec, sha256=content_sha256(rec.body()))

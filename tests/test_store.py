@@ -33,8 +33,8 @@ def test_versions_count_up_and_the_active_pointer_follows(tmp_path, model):
     assert (tmp_path / "calibrations" / "active").read_text() == "v0002.json\n"
     assert r1.notes == ("bench gains given with --gains: S3 = 3.731 mm/V",)
     assert r1.created.endswith("Z") and "T" in r1.created
-    # nothing but versions and the pointer on disk: no temporary files left behind
-    assert sorted(os.listdir(store.dir)) == ["active", "v0001.json", "v0002.json"]
+    # nothing but versions, the pointer and the store's id on disk: no temporary files
+    assert sorted(os.listdir(store.dir)) == ["active", "store-id", "v0001.json", "v0002.json"]
 
 
 def test_versions_are_never_rewritten_and_rollback_is_a_pointer(tmp_path, model):

@@ -275,3 +275,89 @@ def test_calib_migrate_records_legacy_hashes_and_still_detects_edits(tmp_path, m
     assert daqctl(cmd) == 1
     assert "not recorded again" in capsys.readouterr().out
     assert (store.dir / "legacy.sha256").read_bytes() == sums
+
+
+# -- versions belong to their store (issue 21) ----------------------------------------
+
+def test_a_version_copied_from_another_store_is_refused_naming_it_and_import_brings_it_in(
+        tmp_path, model, capsys, no_system_config):
+    from conftest import run_daqctl as run
+    ours, theirs = CalibrationStore(tmp_path / "ours"), CalibrationStore(tmp_path / "theirs")
+    _write(ours, model, d03=100.7)
+    _write(theirs, model, d03=80.0)
+    _write(theirs, model, d03=119.3)                      # their v2: d03 +19.3 mm
+    our_id, their_id = ours.identity()["store_id"], theirs.identity()["store_id"]
+    assert our_id != their_id and ours.get(1).store_id == our_id
+    assert json.loads(ours.path(1).read_text())["store_id"] == our_id   # in the hash
+    shutil.copy(theirs.path(2), ours.path(2))             # a matching number: v2
+    msg = _refused(lambda: ours.get(2), ours.path(2))
+    assert (f"a version of another calibration store (store {their_id}, v2; this store is "
+            f"{our_id}): refused (daqctl calib import FILE" in msg)
+    with pytest.raises(StoreError, match="another calibration store"):
+        ours.activate(2)
+    code, out, err = run(capsys, "calib", "list", "--state-dir", ours.state_dir)
+    assert code == 1 and f"refused: {ours.path(2)}: a version of another" in out.splitlines()[2]
+    ours.path(2).unlink()
+    code, out, err = run(capsys, "calib", "import", str(theirs.path(2)), "--state-dir",
+                         ours.state_dir)
+    assert code == 0, err
+    assert out.startswith(f"imported {theirs.path(2)} as v2 (v2 of store {their_id}; "
+                          "parent v1); not active")
+    rec = ours.get(2)
+    assert rec.store_id == our_id and rec.previous == 1 and ours.active_version() == 1
+    assert rec.imported == {"store_id": their_id, "version": 2,
+                            "sha256": theirs.get(2).sha256, "created": theirs.get(2).created,
+                            "host": theirs.get(2).host, "user": theirs.get(2).user,
+                            "file": str(theirs.path(2).resolve())}
+    assert rec.parameters == theirs.get(2).parameters and rec.std == theirs.get(2).std
+    assert ours.activate(2).version == 2
+    code, out, _ = run(capsys, "calib", "show", "--state-dir", ours.state_dir)
+    assert f"  imported: v2 of store {their_id} (sha256 {theirs.get(2).sha256[:12]}" in out
+    with pytest.raises(StoreError, match="is a version of this store already"):
+        ours.import_version(ours.path(1))
+    doc = json.loads(theirs.path(1).read_text())
+    doc["parameters"]["d03"] = 1e6                        # edited: never imported
+    (tmp_path / "edited.json").write_text(json.dumps(doc))
+    code, _, err = run(capsys, "calib", "import", str(tmp_path / "edited.json"),
+                       "--state-dir", ours.state_dir)
+    assert code == 1 and "does not match its sha256" in err and ours.versions() == [1, 2]
+
+
+def _old_format(store: CalibrationStore, version: int) -> None:
+    """``version`` as a shoulder-daq from before store identities wrote it."""
+    from calib.store import content_sha256
+    p = store.path(version)
+    doc = json.loads(p.read_text())
+    del doc["store_id"]
+    doc["sha256"] = content_sha256(doc)
+    p.write_text(json.dumps(doc, indent=2) + "\n")
+
+
+def test_an_existing_store_gets_its_id_without_a_version_rewritten(tmp_path, model):
+    store = CalibrationStore(tmp_path / "old")
+    _write(store, model)
+    _write(store, model, d03=101.0)
+    for v in (1, 2):
+        _old_format(store, v)
+    (store.dir / "store-id").unlink()                     # an old store: no identity
+    before = {v: store.path(v).read_bytes() for v in (1, 2)}
+    fresh = CalibrationStore(store.state_dir)
+    assert fresh.identity() is None and fresh.get(1).store_id == ""   # still valid
+    third = _write(fresh, model, d03=102.0)               # the first write: the id is made
+    ident = fresh.identity()
+    assert third.store_id == ident["store_id"]
+    assert ident["earlier_versions"] == {"v0001.json": fresh.get(1).sha256,
+                                         "v0002.json": fresh.get(2).sha256}
+    assert {v: store.path(v).read_bytes() for v in (1, 2)} == before   # bytes kept
+    assert CalibrationStore(store.state_dir).get(1).to_dict() == json.loads(before[1])
+    other = CalibrationStore(tmp_path / "other")          # an old version from elsewhere
+    _write(other, model, d03=90.0)
+    _old_format(other, 1)
+    shutil.copy(other.path(1), store.path(4))
+    doc = json.loads(store.path(4).read_text())
+    doc["version"] = 4
+    from calib.store import content_sha256
+    doc["sha256"] = content_sha256(doc)
+    store.path(4).write_text(json.dumps(doc))
+    msg = _refused(lambda: CalibrationStore(store.state_dir).get(4), store.path(4))
+    assert "a version without a store id that this store did not hold when it got its id" in msg

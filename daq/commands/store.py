@@ -1,4 +1,4 @@
-"""daqctl ``calib show|list|diff|activate|rollback|migrate|report|identifiability``: the store.
+"""daqctl ``calib show|list|diff|activate|rollback|migrate|import|report|identifiability``.
 
 These read ``state_dir/calibrations`` (:mod:`calib.store`) without the daemon; a
 change of the active version (``activate``, ``rollback``) is sent to a running
@@ -6,8 +6,10 @@ daemon as ``reload``, and what it answered is printed. A version is given as ``2
 or ``v2``. ``diff`` compares two versions parameter by parameter against their
 combined 1-sigma; ``report`` draws a version's plots (:mod:`daq.report`, the
 ``[report]`` extra). ``migrate`` checks versions written before content hashes and
-records their hashes (:meth:`calib.store.CalibrationStore.migrate_legacy`). ``identifiability`` asks how well a session would determine a
-parameter set, from the starting point ``recalibrate`` would use.
+records their hashes (:meth:`calib.store.CalibrationStore.migrate_legacy`). ``import``
+brings a version of another store in on purpose (a copy by hand is refused).
+``identifiability`` asks how well a session would determine a parameter set, from the
+starting point ``recalibrate`` would use.
 """
 
 from __future__ import annotations
@@ -99,6 +101,19 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     mg.add_argument("--json", action="store_true", help="print JSON")
     mg.set_defaults(func=cmd_migrate)
 
+    im = csub.add_parser(
+        "import", help="bring in a version written by another store, on purpose",
+        description="A version file written by another calibration store (another robot's) "
+                    "is refused when copied into calibrations/ by hand. This brings FILE in "
+                    "on purpose: it must be intact (its sha256 holds) and a valid record; it "
+                    "becomes the next version of this store, its parent the active version, "
+                    "with 'imported' naming its origin (store, version, sha256). It is not "
+                    "made active: daqctl calib activate VERSION does that.")
+    im.add_argument("file", metavar="FILE", help="the version file (vNNNN.json) to import")
+    _add_state_dir(im)
+    im.add_argument("--json", action="store_true", help="print the new version as JSON")
+    im.set_defaults(func=cmd_import)
+
     rp = csub.add_parser(
         "report", help="plots and a summary of a version (needs the [report] extra)",
         description="PNG plots and a Markdown summary: residuals per LVDT before (the "
@@ -151,6 +166,7 @@ def cmd_show(args: argparse.Namespace) -> int:
            + f", created {rec.created}" + (f", parent v{rec.previous}" if rec.previous
                                            else ", first calibration"),
            f"  by: {rec.user or '?'} on {rec.host or '?'}, {rec.software_version or '?'}",
+           *_imported_line(rec),
            f"  model: {rec.model_source}" + (f" (sha256 {rec.model_sha256[:12]})"
                                              if rec.model_sha256 else ""),
            f"  data: {_source(rec)}"]
@@ -177,6 +193,16 @@ def cmd_show(args: argparse.Namespace) -> int:
     out.append(f"  sha256: {rec.sha256}")
     print("\n".join(out))
     return 0
+
+
+def _imported_line(rec: "CalibrationRecord") -> list[str]:
+    """Where an imported version came from (none for one fitted here)."""
+    o = rec.imported
+    if not o:
+        return []
+    return [f"  imported: v{o.get('version')} of store {o.get('store_id') or '(no store id)'}"
+            f" (sha256 {str(o.get('sha256'))[:12]}, created {o.get('created')} by "
+            f"{o.get('user') or '?'} on {o.get('host') or '?'}), from {o.get('file')}"]
 
 
 def _file_check(entry: dict[str, Any]) -> str:
@@ -434,6 +460,23 @@ def cmd_migrate(args: argparse.Namespace) -> int:
     if refused:
         raise CliError(f"{len(refused)} version(s) refused, not recorded: they stay refused "
                        "(daqctl calib activate another version, or recalibrate)")
+    return 0
+
+
+# -- calib import --------------------------------------------------------------------
+
+def cmd_import(args: argparse.Namespace) -> int:
+    """A version of another store becomes the next version of this one (not active)."""
+    store = _existing_store(args)
+    rec = _store_call(store.import_version, args.file)
+    if args.json:
+        print(json.dumps(rec.to_dict(), indent=2))
+        return 0
+    o = rec.imported or {}
+    print(f"imported {args.file} as v{rec.version} (v{o.get('version')} of store "
+          f"{o.get('store_id') or '(no store id)'}; parent "
+          f"{'v' + str(rec.previous) if rec.previous else '-'}); not active: "
+          f"daqctl calib activate {rec.version} puts it in force")
     return 0
 
 
