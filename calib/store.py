@@ -72,7 +72,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from .files import atomic_write, sha256_file
-from .model import GAINS, PARAMETER_NAMES, ShoulderModel
+from .model import GAINS, OFFSETS, PARAMETER_NAMES, ShoulderModel
 
 __all__ = ["StoreError", "CalibrationRecord", "CalibrationStore", "Migration", "ACTIVE_NAME",
            "LEGACY_SUMS_NAME", "STORE_ID_NAME",
@@ -99,6 +99,10 @@ STORE_ID_NAME = "store-id"
 MAX_STORE_ID_BYTES = 4 << 20
 _STORE_ID_RE = re.compile(r"^[0-9a-f]{32}$")
 _IMPORT_HINT = "daqctl calib import FILE brings a version of another store in on purpose"
+#: What ``calib list`` keeps of each verified version (see :meth:`CalibrationStore.summaries`).
+LIST_CACHE_NAME = "list.cache"
+_LIST_CACHE_MAGIC = b"shoulder-daq calibration list cache 1 "
+MAX_LIST_CACHE_BYTES = 256 << 20
 #: The built-in model's name as ``ShoulderModel.source`` gives it.
 _BUILTIN_MODEL = "reference-shoulder.toml"
 
@@ -515,6 +519,30 @@ def _data_files(paths: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]]
     return out
 
 
+def _summary(rec: CalibrationRecord) -> dict[str, Any]:
+    """What :meth:`CalibrationStore.summaries` keeps of a verified version."""
+    fit = rec.fit or {}
+    return {"version": rec.version, "created": rec.created,
+            "parameters": {n: rec.parameters[n] for n in OFFSETS
+                           if n in rec.parameters},
+            "std": {n: rec.std[n] for n in OFFSETS if n in rec.std},
+            "identified": list(rec.identified),
+            "fit": {k: fit[k] for k in ("method", "loss", "residual_rms_mm") if k in fit},
+            "data_source": rec.data_source,
+            "data_files": [{"file": f.get("file")} for f in rec.data_files],
+            "session_id": rec.session_id, "previous": rec.previous,
+            "store_id": rec.store_id, "imported": rec.imported, "sha256": rec.sha256}
+
+
+def _from_summary(doc: dict[str, Any]) -> CalibrationRecord:
+    return CalibrationRecord(
+        version=doc["version"], created=doc["created"], parameters=doc["parameters"],
+        std=doc["std"], identified=tuple(doc["identified"]), fit=doc["fit"],
+        data_source=doc["data_source"], data_files=tuple(doc["data_files"]),
+        session_id=doc["session_id"], previous=doc["previous"], store_id=doc["store_id"],
+        imported=doc["imported"], sha256=doc["sha256"])
+
+
 @dataclass(frozen=True)
 class Migration:
     """What :meth:`CalibrationStore.migrate_legacy` did with one legacy version file:
@@ -550,6 +578,82 @@ class CalibrationStore:
     def path(self, version: int) -> Path:
         """The file of ``version``."""
         return self.dir / _version_name(version)
+
+    def summaries(self) -> dict[int, "CalibrationRecord | StoreError"]:
+        """Every version for a listing, in order: a record, or why it is refused.
+
+        A record here is a summary: ``parameters`` and ``std`` hold the offsets
+        ``d01..d04`` only and ``fit`` its method, loss and residual, which is what
+        ``calib list`` shows; :meth:`get` gives a whole version. Each was verified as
+        :meth:`get` does, now or earlier: ``list.cache`` keeps the summaries of the
+        versions verified before, each under its file's inode, size, mtime and ctime
+        (an edit changes the ctime, which no one sets by hand), and is itself checked
+        against its own SHA-256; a version whose file changed, or that is new, is
+        verified again. The cache is rewritten when the caller can write the store
+        (daqd's user, root), else only read: 10,000 versions list in under a second
+        instead of twenty (see docs/benchmarks.md). A refused version is never cached.
+        """
+        cached = self._read_list_cache()
+        fresh: dict[str, list[Any]] = {}
+        out: dict[int, CalibrationRecord | StoreError] = {}
+        for v in self.versions():
+            p = self.path(v)
+            try:
+                st = os.lstat(p)
+            except FileNotFoundError:
+                continue
+            except OSError as exc:
+                out[v] = StoreError(f"{p}: cannot read: {exc.strerror or exc}")
+                continue
+            key = [st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+            hit = cached.get(p.name)
+            if hit is not None and hit[0] == key:
+                out[v] = _from_summary(hit[1])
+                fresh[p.name] = hit
+                continue
+            try:
+                rec = self.get(v)
+            except StoreError as exc:
+                out[v] = exc
+                continue
+            out[v] = rec
+            fresh[p.name] = [key, _summary(rec)]
+        if fresh != cached and os.access(self.dir, os.W_OK):
+            self._write_list_cache(fresh)
+        return out
+
+    def _read_list_cache(self) -> dict[str, list[Any]]:
+        """``list.cache`` as {file name: [stat key, summary]}; {} when it is absent,
+        damaged (its SHA-256 fails) or of another store."""
+        p = self.dir / LIST_CACHE_NAME
+        try:
+            data = _read_regular(p, MAX_LIST_CACHE_BYTES, "list cache")
+        except (FileNotFoundError, StoreError):
+            return {}
+        head, _, body = data.partition(b"\n")
+        if (not head.startswith(_LIST_CACHE_MAGIC) or head[len(_LIST_CACHE_MAGIC):].decode(
+                "ascii", "replace") != hashlib.sha256(body).hexdigest()):
+            return {}
+        try:
+            doc = json.loads(body)
+        except (ValueError, RecursionError):
+            return {}
+        ident = self.identity()
+        if (not isinstance(doc, dict) or not isinstance(doc.get("entries"), dict)
+                or doc.get("store_id") != (ident["store_id"] if ident else None)):
+            return {}
+        return doc["entries"]
+
+    def _write_list_cache(self, entries: dict[str, list[Any]]) -> None:
+        ident = self.identity()
+        body = json.dumps({"store_id": ident["store_id"] if ident else None,
+                           "entries": entries}, separators=(",", ":")).encode()
+        try:
+            atomic_write(self.dir / LIST_CACHE_NAME, _LIST_CACHE_MAGIC
+                         + hashlib.sha256(body).hexdigest().encode() + b"\n" + body,
+                         owner_from_dir=True)
+        except OSError:
+            pass                              # a cache: the next listing tries again
 
     def versions(self) -> list[int]:
         """Every version on disk, ascending (none when the directory does not exist)."""

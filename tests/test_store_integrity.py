@@ -361,3 +361,32 @@ def test_an_existing_store_gets_its_id_without_a_version_rewritten(tmp_path, mod
     store.path(4).write_text(json.dumps(doc))
     msg = _refused(lambda: CalibrationStore(store.state_dir).get(4), store.path(4))
     assert "a version without a store id that this store did not hold when it got its id" in msg
+
+
+def test_the_list_cache_never_hides_an_edit_or_a_foreign_copy(tmp_path, model):
+    """``calib list`` keeps verified summaries (10,000 versions in under a second, see
+    docs/benchmarks.md): an edit made afterwards, even of the same size and with the
+    mtime put back, is refused; a damaged cache is ignored, never believed."""
+    store = CalibrationStore(tmp_path / "state")
+    for d03 in (100.7, 100.8, 100.9):
+        _write(store, model, d03=d03)
+    first = store.summaries()
+    assert [r.version for r in first.values()] == [1, 2, 3]
+    assert first[2].parameters["d03"] == 100.8 and first[2].fit["method"] == "ml"
+    cache = store.dir / "list.cache"
+    assert cache.is_file()
+    again = CalibrationStore(store.state_dir).summaries()
+    assert {v: r.sha256 for v, r in again.items()} == {v: r.sha256 for v, r in first.items()}
+    p = store.path(2)
+    st = p.stat()
+    text = p.read_text()
+    assert '"d03": 100.8,' in text
+    p.write_text(text.replace('"d03": 100.8,', '"d03": 999.9,'))   # same size
+    os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns))               # mtime put back
+    edited = CalibrationStore(store.state_dir).summaries()
+    assert isinstance(edited[2], StoreError) and "does not match its sha256" in str(edited[2])
+    p.write_text(text)
+    body = cache.read_bytes()
+    cache.write_bytes(body.replace(b"100.9", b"200.9"))                 # a damaged cache
+    listed = CalibrationStore(store.state_dir).summaries()
+    assert listed[3].parameters["d03"] == 100.9

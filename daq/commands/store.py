@@ -271,16 +271,15 @@ def cmd_list(args: argparse.Namespace) -> int:
     """Every version with a header row; a refused one is listed with its error (exit 1)."""
     from calib.store import StoreError
     store = _existing_store(args)
-    versions = _store_call(store.versions)
+    summaries = _store_call(store.summaries)        # verified, cached for 10,000 versions
     active = _store_call(store.active_version)
     records: dict[int, CalibrationRecord] = {}
     rows: list[dict[str, Any]] = []
-    for v in versions:
-        try:
-            rec = records[v] = store.get(v)
-        except StoreError as exc:
-            rows.append({"version": v, "active": v == active, "error": str(exc)})
+    for v, rec in summaries.items():
+        if isinstance(rec, StoreError):
+            rows.append({"version": v, "active": v == active, "error": str(rec)})
             continue
+        records[v] = rec
         fit = rec.fit or {}
         parent = records.get(rec.previous) if rec.previous else None
         rows.append({"version": v, "active": v == active, "created": rec.created,

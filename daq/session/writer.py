@@ -150,7 +150,7 @@ class SessionWriter:
         self._part_start_ns: int | None = None
         self._clock0: tuple[int, int] | None = None      # (wall, monotonic) of sample 1
         self._synced_size = 0                            # file size at the last flush
-        self._synced = (0, None)                         # (samples, end_ns) at that flush
+        self._synced: tuple[int, int | None] = (0, None)   # (samples, end_ns) then
         self._pending_logs: list[tuple[str, str, int, str]] = []   # while no part is open
         self._reserve = self.sessions_dir / f".{sid}.reserve"
         self.closed = False

@@ -1,0 +1,121 @@
+"""``daqctl calib list`` on a store of 10,000 versions, and retention's scan of it.
+
+Run ``.venv/bin/python bench/bench_store.py`` (a minute; ``--versions N``, default
+10,000; ``--repeat N``, default 3) and ``--write-docs`` to replace the "## Calibration
+store at scale" section of docs/benchmarks.md.
+
+The store: one real version (``daqctl recalibrate`` of a simulated 450-sample session:
+fit, covariance, provenance, as every version has them), then ``--versions`` of them
+as a long calibration history would leave (each the parent of the next, d03 moving a
+little, each sealed with its own sha256 and the store's id). Measured, each command a
+new process from start to exit (wall, CPU and peak RSS, the median of ``--repeat``
+runs): ``calib list`` and ``calib list --json``; in process, retention's scan of every
+version for the sessions they name (:func:`daq.session.retention.protected_sessions`),
+the first time and again (versions never change: the second reads only their stat).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from calib.model import default_model  # noqa: E402
+from calib.simulate import simulate  # noqa: E402
+from calib.store import CalibrationStore, content_sha256  # noqa: E402
+from daq.rawfile import write_mcap  # noqa: E402
+from report import machine, publish  # noqa: E402
+
+SECTION = "## Calibration store at scale"
+DAQCTL = Path(sys.executable).with_name("daqctl")
+
+
+def run(argv: list[str]) -> tuple[float, float, int]:
+    """One process: wall seconds, CPU seconds (user + sys), peak RSS in kB."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["DAQD_CONFIG"] = os.devnull
+    t = time.perf_counter()
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t
+    code = os.waitstatus_to_exitcode(status)
+    if code != 0:
+        err = proc.stderr.read().decode() if proc.stderr else ""
+        raise SystemExit(f"{' '.join(map(str, argv))}: exit {code}: {err}")
+    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss
+
+
+def make_store(d: Path, n: int) -> CalibrationStore:
+    """A store of ``n`` versions: a real fit, then copies of it as a history."""
+    s = simulate(default_model(), 60.0, seed=5, truth={"d03": 100.7})
+    src = d / "s.mcap"
+    write_mcap(src, s.t_s, s.counts, start_ns=1_765_000_000_000_000_000)
+    state = d / "state"
+    run([str(DAQCTL), "recalibrate", "--from", str(src), "--state-dir", str(state)])
+    store = CalibrationStore(state)
+    first = json.loads(store.path(1).read_text())
+    for v in range(2, n + 1):
+        doc = dict(first, version=v, previous=v - 1,
+                   parameters=dict(first["parameters"],
+                                   d03=first["parameters"]["d03"] + 1e-4 * v))
+        doc.pop("sha256")
+        doc["sha256"] = content_sha256(doc)
+        store.path(v).write_text(json.dumps(doc, indent=2) + "\n")
+    store.activate(n)
+    return store
+
+
+def measure(n: int, repeat: int) -> list[str]:
+    from daq.session.retention import protected_sessions
+    with tempfile.TemporaryDirectory() as tmp:
+        store = make_store(Path(tmp), n)
+        size = sum(p.stat().st_size for p in store.dir.glob("v*.json"))
+        rows = []
+        for argv in (["calib", "list"], ["calib", "list", "--json"]):
+            cmd = [str(DAQCTL), *argv, "--state-dir", str(store.state_dir)]
+            run(cmd)                                      # warm: file cache and .pyc
+            runs = [run(cmd) for _ in range(repeat)]
+            wall = statistics.median(r[0] for r in runs)
+            cpu = statistics.median(r[1] for r in runs)
+            rss = max(r[2] for r in runs) / 1024
+            rows.append(f"| `daqctl {' '.join(argv)}` | {wall:.2f} s | {cpu:.2f} s | "
+                        f"{rss:.0f} MB |")
+            print(rows[-1], flush=True)
+        for label in ("first scan", "again (unchanged versions)"):
+            t = time.perf_counter()
+            protected_sessions(store.dir, [])
+            rows.append(f"| retention: every version's sessions, {label} | "
+                        f"{time.perf_counter() - t:.2f} s | | |")
+            print(rows[-1], flush=True)
+    now = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    return [SECTION, "",
+            f"`bench/bench_store.py --versions {n} --repeat {repeat}`, {now}, {machine()}; "
+            "the machine was shared with other jobs. A store of "
+            f"{n:,} versions ({size / 1e6:.0f} MB: one real fit's version, copied as a "
+            "history, each the parent of the next, each sealed). Commands: a new process "
+            "each, start to exit, the median of the runs, the largest peak RSS. Target "
+            "(issue 21): `calib list` under 1 s.", "",
+            "| what | wall | CPU | peak RSS |", "|---|---:|---:|---:|", *rows, ""]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--versions", type=int, default=10_000)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--write-docs", action="store_true")
+    args = ap.parse_args()
+    publish(SECTION, measure(args.versions, args.repeat), args.write_docs)
+
+
+if __name__ == "__main__":
+    main()
