@@ -101,7 +101,7 @@ _STORE_ID_RE = re.compile(r"^[0-9a-f]{32}$")
 _IMPORT_HINT = "daqctl calib import FILE brings a version of another store in on purpose"
 #: What ``calib list`` keeps of each verified version (see :meth:`CalibrationStore.summaries`).
 LIST_CACHE_NAME = "list.cache"
-_LIST_CACHE_MAGIC = b"shoulder-daq calibration list cache 1 "
+_LIST_CACHE_MAGIC = b"shoulder-daq calibration list cache 2 "
 MAX_LIST_CACHE_BYTES = 256 << 20
 #: The built-in model's name as ``ShoulderModel.source`` gives it.
 _BUILTIN_MODEL = "reference-shoulder.toml"
@@ -519,28 +519,28 @@ def _data_files(paths: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]]
     return out
 
 
-def _summary(rec: CalibrationRecord) -> dict[str, Any]:
-    """What :meth:`CalibrationStore.summaries` keeps of a verified version."""
+def _summary(rec: CalibrationRecord) -> list[Any]:
+    """What :meth:`CalibrationStore.summaries` keeps of a verified version: a list (no
+    key repeated 10,000 times in ``list.cache``), read back by :func:`_from_summary`."""
     fit = rec.fit or {}
-    return {"version": rec.version, "created": rec.created,
-            "parameters": {n: rec.parameters[n] for n in OFFSETS
-                           if n in rec.parameters},
-            "std": {n: rec.std[n] for n in OFFSETS if n in rec.std},
-            "identified": list(rec.identified),
-            "fit": {k: fit[k] for k in ("method", "loss", "residual_rms_mm") if k in fit},
-            "data_source": rec.data_source,
-            "data_files": [{"file": f.get("file")} for f in rec.data_files],
-            "session_id": rec.session_id, "previous": rec.previous,
-            "store_id": rec.store_id, "imported": rec.imported, "sha256": rec.sha256}
+    return [rec.version, rec.created, [rec.parameters.get(n) for n in OFFSETS],
+            [rec.std.get(n) for n in OFFSETS], list(rec.identified), fit.get("method"),
+            fit.get("loss"), fit.get("residual_rms_mm"), rec.data_source,
+            [os.path.basename(str(f.get("file"))) for f in rec.data_files],
+            rec.session_id, rec.previous]
 
 
-def _from_summary(doc: dict[str, Any]) -> CalibrationRecord:
+def _from_summary(s: list[Any]) -> CalibrationRecord:
+    (version, created, values, stds, identified, method, loss, residual, source, files,
+     session, previous) = s
+    fit = {"method": method, "loss": loss, "residual_rms_mm": residual}
     return CalibrationRecord(
-        version=doc["version"], created=doc["created"], parameters=doc["parameters"],
-        std=doc["std"], identified=tuple(doc["identified"]), fit=doc["fit"],
-        data_source=doc["data_source"], data_files=tuple(doc["data_files"]),
-        session_id=doc["session_id"], previous=doc["previous"], store_id=doc["store_id"],
-        imported=doc["imported"], sha256=doc["sha256"])
+        version=version, created=created,
+        parameters={n: x for n, x in zip(OFFSETS, values) if x is not None},
+        std={n: x for n, x in zip(OFFSETS, stds) if x is not None},
+        identified=tuple(identified), fit=fit, data_source=source,
+        data_files=tuple({"file": f} for f in files), session_id=session,
+        previous=previous)
 
 
 @dataclass(frozen=True)
@@ -583,8 +583,9 @@ class CalibrationStore:
         """Every version for a listing, in order: a record, or why it is refused.
 
         A record here is a summary: ``parameters`` and ``std`` hold the offsets
-        ``d01..d04`` only and ``fit`` its method, loss and residual, which is what
-        ``calib list`` shows; :meth:`get` gives a whole version. Each was verified as
+        ``d01..d04`` only, ``fit`` its method, loss and residual, ``data_files`` the
+        files' names, no hash or store id: what ``calib list`` shows; :meth:`get`
+        gives a whole version. Each was verified as
         :meth:`get` does, now or earlier: ``list.cache`` keeps the summaries of the
         versions verified before, each under its file's inode, size, mtime and ctime
         (an edit changes the ctime, which no one sets by hand), and is itself checked
@@ -596,20 +597,21 @@ class CalibrationStore:
         cached = self._read_list_cache()
         fresh: dict[str, list[Any]] = {}
         out: dict[int, CalibrationRecord | StoreError] = {}
+        where = str(self.dir)
         for v in self.versions():
-            p = self.path(v)
+            name = _version_name(v)
             try:
-                st = os.lstat(p)
+                st = os.lstat(os.path.join(where, name))
             except FileNotFoundError:
                 continue
             except OSError as exc:
-                out[v] = StoreError(f"{p}: cannot read: {exc.strerror or exc}")
+                out[v] = StoreError(f"{self.path(v)}: cannot read: {exc.strerror or exc}")
                 continue
             key = [st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
-            hit = cached.get(p.name)
+            hit = cached.get(name)
             if hit is not None and hit[0] == key:
                 out[v] = _from_summary(hit[1])
-                fresh[p.name] = hit
+                fresh[name] = hit
                 continue
             try:
                 rec = self.get(v)
@@ -617,9 +619,10 @@ class CalibrationStore:
                 out[v] = exc
                 continue
             out[v] = rec
-            fresh[p.name] = [key, _summary(rec)]
-        if fresh != cached and os.access(self.dir, os.W_OK):
-            self._write_list_cache(fresh)
+            fresh[name] = [key, _summary(rec)]
+        if len(fresh) != len(cached) or any(fresh[n] is not cached.get(n) for n in fresh):
+            if os.access(self.dir, os.W_OK):
+                self._write_list_cache(fresh)
         return out
 
     def _read_list_cache(self) -> dict[str, list[Any]]:

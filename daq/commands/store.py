@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -250,8 +251,8 @@ def _source(rec: "CalibrationRecord") -> str:
     """Where a version's data came from, short: the session id, else the file name(s)."""
     if rec.session_id:
         return f"session {rec.session_id}"
-    if rec.data_files:
-        return ",".join(Path(str(f.get("file"))).name for f in rec.data_files)
+    if rec.data_files:                     # os.path: 10,000 versions in calib list
+        return ",".join(os.path.basename(str(f.get("file"))) for f in rec.data_files)
     return Path(rec.data_source).name if rec.data_source else "-"
 
 
