@@ -376,7 +376,10 @@ def test_the_list_cache_never_hides_an_edit_or_a_foreign_copy(tmp_path, model):
     cache = store.dir / "list.cache"
     assert cache.is_file()
     again = CalibrationStore(store.state_dir).summaries()
-    assert {v: r.sha256 for v, r in again.items()} == {v: r.sha256 for v, r in first.items()}
+    assert {v: (r.parameters, r.std, r.created) for v, r in again.items()} == {
+        v: ({n: r.parameters[n] for n in ("d01", "d02", "d03", "d04")},
+            {n: r.std[n] for n in ("d01", "d02", "d03", "d04") if n in r.std}, r.created)
+        for v, r in first.items()}
     p = store.path(2)
     st = p.stat()
     text = p.read_text()
