@@ -390,6 +390,7 @@ def test_the_list_cache_never_hides_an_edit_or_a_foreign_copy(tmp_path, model):
     assert isinstance(edited[2], StoreError) and "does not match its sha256" in str(edited[2])
     p.write_text(text)
     body = cache.read_bytes()
+    assert b"100.9" in body
     cache.write_bytes(body.replace(b"100.9", b"200.9"))                 # a damaged cache
     listed = CalibrationStore(store.state_dir).summaries()
     assert listed[3].parameters["d03"] == 100.9
