@@ -660,10 +660,11 @@ class Recorder(Listener):
         """Outside the lock, when space is back: complete the parts a full disk cut back
         (recovered in place through the one atomic write: no ``.damaged`` copy, the cut
         part is its own backup) and write the index a full disk kept from being
-        written. What cannot be done yet is retried after the next cycle. A session of
-        the past whose parts are all mended gets the status ``complete``: the cut lost
-        no record beyond the samples already taken off its count."""
-        for info, path in list(self._unmended):
+        written. One part per call (a stop waits for one part at most); what cannot be
+        done yet is retried after the next cycle. A session of the past whose parts are
+        all mended gets the status ``complete``: the cut lost no record beyond the
+        samples already taken off its count."""
+        for info, path in self._unmended[:1]:
             try:
                 size = path.stat().st_size
                 free = self.free_mb()
