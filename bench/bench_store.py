@@ -19,9 +19,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
-import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -34,25 +32,11 @@ from calib.model import default_model  # noqa: E402
 from calib.simulate import simulate  # noqa: E402
 from calib.store import CalibrationStore, content_sha256  # noqa: E402
 from daq.rawfile import write_mcap  # noqa: E402
+from bench_recalibrate import run  # noqa: E402  (one process: wall, CPU, peak RSS)
 from report import machine, publish  # noqa: E402
 
 SECTION = "## Calibration store at scale"
 DAQCTL = Path(sys.executable).with_name("daqctl")
-
-
-def run(argv: list[str]) -> tuple[float, float, int]:
-    """One process: wall seconds, CPU seconds (user + sys), peak RSS in kB."""
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
-    env["DAQD_CONFIG"] = os.devnull
-    t = time.perf_counter()
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t
-    code = os.waitstatus_to_exitcode(status)
-    if code != 0:
-        err = proc.stderr.read().decode() if proc.stderr else ""
-        raise SystemExit(f"{' '.join(map(str, argv))}: exit {code}: {err}")
-    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss
 
 
 def make_store(d: Path, n: int) -> CalibrationStore:

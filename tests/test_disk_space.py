@@ -560,3 +560,30 @@ def test_start_up_mends_a_part_the_index_calls_complete_and_drops_stale_reserves
     assert load_info(tmp_path / f"{other.id}.json").files == []
     assert (tmp_path / untouched.files[0]).stat().st_mtime_ns == mtime   # only tail read
     assert recover_leftovers(tmp_path) == []     # nothing left to mend
+
+
+def test_retention_never_holds_the_lock_status_takes(tmp_path, monkeypatch):
+    """Retention after a session (10,000 versions once took 5-8 s) runs in the writer
+    thread outside the lock: ``status`` answers while it runs."""
+    import daq.recorder as recorder_module
+    running, release = threading.Event(), threading.Event()
+
+    def slow_retention(*args, **kwargs):
+        if r.last_session is not None:               # after the session, not at start
+            running.set()
+            release.wait(10)
+        return []
+    monkeypatch.setattr(recorder_module, "apply_retention", slow_retention)
+    r = recorder(tmp_path, keep_days=30)
+    r.start(RecordRequest(name="retained"))
+    feed(r, samples(10))
+    done = r.stop()
+    try:
+        assert running.wait(10)
+        t0 = time.monotonic()
+        st = r.status()
+        assert time.monotonic() - t0 < 2.0 and st["state"] == "idle"
+        assert st["last_session"] == done.id
+    finally:
+        release.set()
+    r.shutdown()
