@@ -9,7 +9,8 @@ fit, covariance, provenance, as every version has them), then ``--versions`` of 
 as a long calibration history would leave (each the parent of the next, d03 moving a
 little, each sealed with its own sha256 and the store's id). Measured, each command a
 new process from start to exit (wall, CPU and peak RSS, the median of ``--repeat``
-runs): ``calib list`` and ``calib list --json``; in process, retention's scan of every
+runs): ``calib list`` once with no ``list.cache`` (every version verified, the cache
+written), then ``calib list`` and ``calib list --json``; in process, retention's scan of every
 version for the sessions they name (:func:`daq.session.retention.protected_sessions`),
 the first time and again (versions never change: the second reads only their stat).
 """
@@ -65,6 +66,13 @@ def measure(n: int, repeat: int) -> list[str]:
         store = make_store(Path(tmp), n)
         size = sum(p.stat().st_size for p in store.dir.glob("v*.json"))
         rows = []
+        cold = [str(DAQCTL), "calib", "list", "--state-dir", str(store.state_dir)]
+        (store.dir / "list.cache").unlink(missing_ok=True)
+        wall, cpu, rss = run(cold)
+        rows.append(f"| `daqctl calib list` with no `list.cache` yet (every version "
+                    f"verified; the cache written) | {wall:.2f} s | {cpu:.2f} s | "
+                    f"{rss / 1024:.0f} MB |")
+        print(rows[-1], flush=True)
         for argv in (["calib", "list"], ["calib", "list", "--json"]):
             cmd = [str(DAQCTL), *argv, "--state-dir", str(store.state_dir)]
             run(cmd)                                      # warm: file cache and .pyc
@@ -88,7 +96,8 @@ def measure(n: int, repeat: int) -> list[str]:
             f"{n:,} versions ({size / 1e6:.0f} MB: one real fit's version, copied as a "
             "history, each the parent of the next, each sealed). Commands: a new process "
             "each, start to exit, the median of the runs, the largest peak RSS. Target "
-            "(issue 21): `calib list` under 1 s.", "",
+            "(issue 21): `calib list` under 1 s; with the load of the other jobs the CPU time "
+            "(user + sys) is the steadier figure.", "",
             "| what | wall | CPU | peak RSS |", "|---|---:|---:|---:|", *rows, ""]
 
 

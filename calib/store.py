@@ -11,10 +11,11 @@ older version. A failed calibration writes nothing, so it never replaces the
 active one.
 
 Integrity. Each version carries the SHA-256 of its own content (key ``sha256``, over
-the canonical JSON of every other key), so an edit by hand, a truncation or a
-copy from elsewhere is detected when the file is read; a version or pointer that is
-a symbolic link, not a regular file, or a pointer that names anything but a version
-file of this store is refused. A refusal names the file and never echoes what it
+the canonical JSON of every other key), so an edit by hand or a truncation is
+detected when the file is read, and a copy from another store too (see Identity); a
+version or pointer that is a symbolic link, not a regular file, or a pointer that
+names anything but a version file of this store is refused. Parsing is bounded
+(:func:`parse_json`): a file of 200,000 nested brackets is refused like any damage. A refusal names the file and never echoes what it
 holds (it may be a foreign file such as ``/etc/passwd``).
 
 The hash is integrity, not authenticity: anyone who can write the store can write a
@@ -51,6 +52,7 @@ Layout (``DIR`` = the daemon's state directory)::
     DIR/calibrations/active         "v0002.json"
     DIR/calibrations/legacy.sha256  "<sha256>  v0001.json" per migrated legacy version
     DIR/calibrations/store-id       {"store_id": ..., "earlier_versions": {...}, ...}
+    DIR/calibrations/list.cache     what calib list shows of each verified version
 """
 
 from __future__ import annotations
@@ -609,17 +611,21 @@ class CalibrationStore:
                 continue
             key = [st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
             hit = cached.get(name)
-            if hit is not None and hit[0] == key:
-                out[v] = _from_summary(hit[1])
-                fresh[name] = hit
-                continue
+            if isinstance(hit, list) and len(hit) == 2 and hit[0] == key:
+                try:
+                    out[v] = _from_summary(hit[1])
+                    fresh[name] = hit
+                    continue
+                except (TypeError, ValueError):   # not a summary: verify it again
+                    pass
             try:
                 rec = self.get(v)
             except StoreError as exc:
                 out[v] = exc
                 continue
-            out[v] = rec
-            fresh[name] = [key, _summary(rec)]
+            summary = _summary(rec)
+            out[v] = _from_summary(summary)   # not the whole record: 10,000 of them
+            fresh[name] = [key, summary]
         if len(fresh) != len(cached) or any(fresh[n] is not cached.get(n) for n in fresh):
             if os.access(self.dir, os.W_OK):
                 self._write_list_cache(fresh)
@@ -645,7 +651,8 @@ class CalibrationStore:
         if (not isinstance(doc, dict) or not isinstance(doc.get("entries"), dict)
                 or doc.get("store_id") != (ident["store_id"] if ident else None)):
             return {}
-        return doc["entries"]
+        entries: dict[str, list[Any]] = doc["entries"]
+        return entries
 
     def _write_list_cache(self, entries: dict[str, list[Any]]) -> None:
         ident = self.identity()
