@@ -378,7 +378,8 @@ def test_a_refused_fit_leaves_the_active_version_alone(tmp_path, capsys, replace
     for argv in (["--from", sim_dead], ["--from", replaced / "s.csv", "--max-condition", "2"]):
         code, out, err = run(capsys, "recalibrate", *argv, "--state-dir", state)
         assert code == 1 and out == "" and len(err.strip().splitlines()) == 1
-    assert sorted(p.name for p in (state / "calibrations").iterdir()) == ["active", "v0001.json"]
+    assert sorted(p.name for p in (state / "calibrations").iterdir()) == [
+        "active", "store-id", "v0001.json"]
     assert (state / "calibrations" / "active").read_bytes() == before
     code, out, _ = run(capsys, "calib", "show", "--state-dir", state, "--json")
     assert json.loads(out) == v1
@@ -514,7 +515,8 @@ def test_dry_run_fits_and_writes_nothing(tmp_path, capsys, replaced):
     real = recalibrate_json(capsys, "--from", replaced / "s.csv", "--state-dir", state)
     assert draft["version"] == real["version"] == 1
     assert draft["parameters"] == real["parameters"] and draft["std"] == real["std"]
-    assert sorted(p.name for p in (state / "calibrations").iterdir()) == ["active", "v0001.json"]
+    assert sorted(p.name for p in (state / "calibrations").iterdir()) == [
+        "active", "store-id", "v0001.json"]
 
 
 def test_a_base_off_the_blueprint_is_suggested(tmp_path, capsys, model):
