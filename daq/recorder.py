@@ -145,6 +145,7 @@ class Recorder(Listener):
         self._paused_samples = 0                # samples not recorded during this pause
         self._unmended: list[tuple[SessionInfo, Path]] = []   # parts cut by ENOSPC
         self._owed: list[SessionInfo] = []      # finished sessions' index writes to retry
+        self._stopped_as: dict[str, str] = {}   # an incomplete session's status once mended
         self._retention_due = False             # run after the cycle, without the lock
         self._deaths = 0                        # writer threads that died (supervise)
         self._index_due = False                 # an index write that failed (full disk)
@@ -641,8 +642,9 @@ class Recorder(Listener):
             except Exception as exc2:  # noqa: BLE001
                 log.error("could not cut %s back: %s", w.current_file, exc2)
             w.release_reserve()
-        w.info.status = (status if not any(i is w.info for i, _ in self._unmended)
-                         else "incomplete")
+        w.info.status = status
+        if any(i is w.info for i, _ in self._unmended):
+            self._stopped_as[w.info.id], w.info.status = status, "incomplete"
         self._index_owed(w.info)
         return _copy(w.info)
 
@@ -662,8 +664,8 @@ class Recorder(Listener):
         part is its own backup) and write the index a full disk kept from being
         written. One part per call (a stop waits for one part at most); what cannot be
         done yet is retried after the next cycle. A session of the past whose parts are
-        all mended gets the status ``complete``: the cut lost no record beyond the
-        samples already taken off its count."""
+        all mended gets the status it was stopped with (``complete``: the cut lost no
+        record beyond the samples already taken off its count; or ``failed``)."""
         for info, path in self._unmended[:1]:
             try:
                 size = path.stat().st_size
@@ -681,7 +683,7 @@ class Recorder(Listener):
             self._unmended.remove((info, path))
             if (info.status == "incomplete"
                     and not any(i is info for i, _ in self._unmended)):
-                info.status = "complete"
+                info.status = self._stopped_as.pop(info.id, "complete")
                 self._index_owed(info)
         for info in list(self._owed):
             self._owed.remove(info)
