@@ -54,9 +54,9 @@ def _strings(doc: Any) -> Iterator[str]:
 #: A session id anywhere in a string (a file name holds its session's id).
 _ID_IN_TEXT = re.compile(_ID_RE.pattern)
 
-#: File -> ((inode, size, mtime), the session ids it names): versions never change, so
-#: each is read once per daemon, not at every session's end (10,000 versions).
-_named: dict[Path, tuple[tuple[int, int, int], frozenset[str]]] = {}
+#: File -> ((inode, size, mtime, ctime), the session ids it names): versions never
+#: change, so each is read once per daemon, not at every session's end (10,000 versions).
+_named: dict[Path, tuple[tuple[int, int, int, int], frozenset[str]]] = {}
 
 
 def _ids_named_by(p: Path) -> frozenset[str]:
@@ -69,7 +69,7 @@ def _ids_named_by(p: Path) -> frozenset[str]:
         It cannot be read (naming it).
     """
     st = os.lstat(p)
-    key = (st.st_ino, st.st_size, st.st_mtime_ns)
+    key = (st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
     hit = _named.get(p)
     if hit is not None and hit[0] == key:
         return hit[1]
