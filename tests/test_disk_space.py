@@ -587,3 +587,43 @@ def test_retention_never_holds_the_lock_status_takes(tmp_path, monkeypatch):
     finally:
         release.set()
     r.shutdown()
+
+
+def test_daqd_on_a_disk_that_goes_to_zero_bytes_goes_on_and_stops_within_5_s(tmp_path):
+    """The whole daemon on a real 4 MB tmpfs that fills to 0 bytes mid-recording and
+    frees 3 s later: ``status`` says paused, the recording goes on by itself, ``daqctl
+    record stop`` answers within 5 s, every part reads with the plain mcap library and
+    the index says complete."""
+    from test_daemon import Daqd
+    mnt = mount_tmpfs(tmp_path / "state")
+    try:
+        d = Daqd(tmp_path, extra="\n[session]\nmin_free_mb = 0\n")
+        try:
+            d.start()
+            info = d.call("record_start", name="zero bytes")
+            time.sleep(1.5)
+            filler = fill(mnt, leave_bytes=0)
+            wait_for(lambda: d.call("status")["recording"].get("paused") is not None, 30)
+            time.sleep(3)
+            filler.unlink()
+            wait_for(lambda: d.call("status")["recording"].get("paused") is None, 30)
+            wait_for(lambda: d.call("status")["recording"]["parts"] >= 2, 10)
+            time.sleep(1.5)
+            t0 = time.monotonic()
+            r = d.ctl("record", "stop", "--json")
+            assert time.monotonic() - t0 < 5.0
+            done = json.loads(r.stdout)
+            assert d.stop() == 0
+        finally:
+            d.close()
+        sessions = mnt / "sessions"
+        index = load_info(sessions / f"{info['id']}.json")
+        assert index.status == "complete" and index.files == [
+            Path(p).name for p in done["files"]] and len(index.files) >= 2
+        seqs = [q for f in index.files for q in plain_mcap_seqs(sessions / f)]
+        assert seqs == sorted(set(seqs)) and index.samples == len(seqs)
+        assert plain_mcap_seqs(sessions / index.files[-1])     # the recording went on
+        log = d.log.read_text()
+        assert "Traceback" not in log and "recording resumed in part" in log
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
