@@ -50,9 +50,18 @@ def _not_a_file(store: CalibrationStore, version: int) -> None:
     p.mkdir()                                          # unreadable as a file
 
 
+def _other_robots(store: CalibrationStore, version: int) -> None:
+    """Another robot's version with a number that fits, copied over this one."""
+    other = CalibrationStore(store.state_dir.parent / "other-robot")
+    for _ in range(version):
+        _version(other, d03=119.3)
+    store.path(version).write_bytes(other.path(version).read_bytes())
+
+
 @pytest.mark.parametrize("damage, needle", [
     (_edit, "does not match its sha256"), (_symlink_foreign, "symbolic link"),
-    (_missing, "no calibration version 9"), (_not_a_file, "not a regular file")])
+    (_missing, "no calibration version 9"), (_not_a_file, "not a regular file"),
+    (_other_robots, "a version of another calibration store")])
 def test_a_refused_active_calibration_does_not_stop_acquisition(tmp_path, damage, needle):
     store = CalibrationStore(tmp_path / "state")
     _version(store)
