@@ -11,11 +11,27 @@ older version. A failed calibration writes nothing, so it never replaces the
 active one.
 
 Integrity. Each version carries the SHA-256 of its own content (key ``sha256``, over
-the canonical JSON of every other key), so an edit by hand, a truncation or a
-copy from elsewhere is detected when the file is read; a version or pointer that is
-a symbolic link, not a regular file, or a pointer that names anything but a version
-file of this store is refused. A refusal names the file and never echoes what it
+the canonical JSON of every other key), so an edit by hand or a truncation is
+detected when the file is read, and a copy from another store too (see Identity); a
+version or pointer that is a symbolic link, not a regular file, or a pointer that
+names anything but a version file of this store is refused. Parsing is bounded
+(:func:`parse_json`): a file of 200,000 nested brackets is refused like any damage. A refusal names the file and never echoes what it
 holds (it may be a foreign file such as ``/etc/passwd``).
+
+The hash is integrity, not authenticity: anyone who can write the store can write a
+version with a recomputed hash, so only daqd's user and root can (the unit's
+``StateDirectory``, mode 0750); the hash catches damage and edits by hand, not a forger.
+
+Identity. Each store has one, created once (at its first write) in ``store-id``: a
+random id, written atomically and never replaced, and every version it writes records
+it in its hashed content (key ``store_id``). A version of another store (a copy from
+another robot's, with a number that happens to fit) is refused naming both stores;
+``daqctl calib import FILE`` (:meth:`CalibrationStore.import_version`) is the way to
+bring one in on purpose: a new version of this store, with ``imported`` naming its
+origin (store, version, hash). Versions written before store identities (no
+``store_id``) keep their bytes and stay valid: ``store-id`` lists them with their
+hashes when it is created, and a version without ``store_id`` that it does not list
+(a copy made later) is refused the same way.
 
 Versions from before content hashes (no ``sha256`` key) are refused like edited ones,
 until :meth:`CalibrationStore.migrate_legacy` (``daqctl calib migrate``) has checked
@@ -35,6 +51,8 @@ Layout (``DIR`` = the daemon's state directory)::
     DIR/calibrations/v0002.json
     DIR/calibrations/active         "v0002.json"
     DIR/calibrations/legacy.sha256  "<sha256>  v0001.json" per migrated legacy version
+    DIR/calibrations/store-id       {"store_id": ..., "earlier_versions": {...}, ...}
+    DIR/calibrations/list.cache     what calib list shows of each verified version
 """
 
 from __future__ import annotations
@@ -46,6 +64,7 @@ import json
 import math
 import os
 import re
+import secrets
 import socket
 import stat
 from dataclasses import dataclass, field
@@ -55,11 +74,12 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from .files import atomic_write, sha256_file
-from .model import GAINS, PARAMETER_NAMES, ShoulderModel
+from .model import GAINS, OFFSETS, PARAMETER_NAMES, ShoulderModel
 
 __all__ = ["StoreError", "CalibrationRecord", "CalibrationStore", "Migration", "ACTIVE_NAME",
-           "LEGACY_SUMS_NAME",
-           "content_sha256", "parse_version", "row_ranges", "rows_from_ranges"]
+           "LEGACY_SUMS_NAME", "STORE_ID_NAME",
+           "content_sha256", "parse_json", "parse_version", "read_json", "row_ranges",
+           "rows_from_ranges"]
 
 ACTIVE_NAME = "active"
 _VERSION_RE = re.compile(r"^v(\d{4,})\.json$")
@@ -67,10 +87,24 @@ _VERSION_RE = re.compile(r"^v(\d{4,})\.json$")
 #: beyond this is not ours and is not read into memory.
 MAX_VERSION_BYTES = 16 << 20
 MAX_POINTER_BYTES = 64
+#: A version nests 4 levels deep and writes numbers of at most ~25 characters: JSON
+#: beyond these bounds is not a version, and is refused before it can cost a recursion
+#: (200,000 nested brackets) or a quadratic integer parse (100,000 digits).
+MAX_JSON_DEPTH = 32
+MAX_NUMBER_CHARS = 64
 #: The hashes of migrated legacy versions (see :meth:`CalibrationStore.migrate_legacy`).
 LEGACY_SUMS_NAME = "legacy.sha256"
 MAX_LEGACY_SUMS_BYTES = 1 << 20
 _SUM_LINE_RE = re.compile(r"^([0-9a-f]{64})  (v\d{4,}\.json)$")
+#: The store's identity (see the module docstring): one JSON object, never replaced.
+STORE_ID_NAME = "store-id"
+MAX_STORE_ID_BYTES = 4 << 20
+_STORE_ID_RE = re.compile(r"^[0-9a-f]{32}$")
+_IMPORT_HINT = "daqctl calib import FILE brings a version of another store in on purpose"
+#: What ``calib list`` keeps of each verified version (see :meth:`CalibrationStore.summaries`).
+LIST_CACHE_NAME = "list.cache"
+_LIST_CACHE_MAGIC = b"shoulder-daq calibration list cache 2 "
+MAX_LIST_CACHE_BYTES = 256 << 20
 #: The built-in model's name as ``ShoulderModel.source`` gives it.
 _BUILTIN_MODEL = "reference-shoulder.toml"
 
@@ -170,6 +204,11 @@ class CalibrationRecord:
         The LVDT replaced before this calibration (``--replaced N``).
     forced_gates : tuple of str
         Gates that refused and were overridden with ``--force``.
+    store_id : str
+        The store that wrote it ("" for a version from before store identities).
+    imported : dict or None
+        For a version brought in with ``calib import``: its origin, ``{"store_id",
+        "version", "sha256", "created", "host", "user", "file"}`` of the original.
     sha256 : str
         The content hash (:func:`content_sha256`), checked on every read.
     """
@@ -195,6 +234,8 @@ class CalibrationRecord:
     session_id: str | None = None
     replaced_lvdt: int | None = None
     forced_gates: tuple[str, ...] = ()
+    store_id: str = ""
+    imported: dict[str, Any] | None = None
     sha256: str = ""
     gain_versions: dict[str, int] | None = None
 
@@ -213,7 +254,10 @@ class CalibrationRecord:
                 "software_version": self.software_version,
                 "covariance": self.covariance, "gains": dict(self.gains),
                 "replaced_lvdt": self.replaced_lvdt,
-                "forced_gates": list(self.forced_gates), **extra}
+                "forced_gates": list(self.forced_gates), **extra,
+                # only when there: a version from before them keeps its hash
+                **({"store_id": self.store_id} if self.store_id else {}),
+                **({"imported": dict(self.imported)} if self.imported else {})}
 
     def gain_origin(self, gain: str) -> tuple[str, int | None]:
         """Where ``gain``'s value came from: (``model``, None), or (``bench`` | ``fit``,
@@ -285,11 +329,11 @@ class CalibrationRecord:
         for n in std:
             if n not in identified:
                 raise StoreError(f"{source}: key std: {n!r} is not an identified parameter")
-        for key in ("fit", "samples_used"):
+        for key in ("fit", "samples_used", "imported"):
             if doc.get(key) is not None and not isinstance(doc[key], dict):
                 raise StoreError(f"{source}: key {key}: expected an object or null")
         for key in ("created", "model_source", "data_source", "host", "user",
-                    "software_version", "model_sha256", "session_id", "sha256"):
+                    "software_version", "model_sha256", "session_id", "sha256", "store_id"):
             if doc.get(key) is not None and not isinstance(doc[key], str):
                 raise StoreError(f"{source}: key {key}: expected a string")
         cov = doc.get("covariance")
@@ -327,7 +371,8 @@ class CalibrationRecord:
                    gains=dict(gains), samples_used=doc.get("samples_used"),
                    data_files=tuple(files), session_id=doc.get("session_id"),
                    replaced_lvdt=optional_int("replaced_lvdt", 1, 4),
-                   forced_gates=strings("forced_gates"), sha256=doc.get("sha256") or "",
+                   forced_gates=strings("forced_gates"), store_id=doc.get("store_id") or "",
+                   imported=doc.get("imported"), sha256=doc.get("sha256") or "",
                    gain_versions=None if set_in is None else dict(set_in))
 
     def to_model(self, base: ShoulderModel) -> ShoulderModel:
@@ -390,6 +435,73 @@ def _checked_legacy(doc: dict[str, Any], p: Path, version: int) -> CalibrationRe
         raise StoreError(f"{p}: key parameters: lacks {', '.join(missing)} (every model "
                          "parameter must be there)")
     return rec
+
+
+def _bounded_number(kind: type[int] | type[float]) -> Callable[[str], int | float]:
+    def parse(text: str) -> int | float:
+        if len(text) > MAX_NUMBER_CHARS:
+            raise ValueError(f"a number of {len(text)} characters (at most "
+                             f"{MAX_NUMBER_CHARS} in a version)")
+        return kind(text)
+    return parse
+
+
+_parse_int, _parse_float = _bounded_number(int), _bounded_number(float)
+
+
+def _depth(doc: Any) -> int:
+    """The nesting depth of parsed JSON, without recursion."""
+    deepest, stack = 0, [(doc, 1)]
+    while stack:
+        node, d = stack.pop()
+        if isinstance(node, (dict, list)):
+            deepest = max(deepest, d)
+            stack.extend((v, d + 1) for v in (node.values() if isinstance(node, dict)
+                                               else node))
+    return deepest
+
+
+def parse_json(data: bytes, source: str | os.PathLike[str]) -> Any:
+    """The JSON of a version file, parsed within bounds (the size is the reader's:
+    :data:`MAX_VERSION_BYTES`; the nesting depth and the length of a number here).
+
+    Raises
+    ------
+    StoreError
+        One line naming ``source`` and what is wrong, never quoting the content:
+        not UTF-8, not JSON, nested too deep, a number too long.
+    """
+    try:
+        doc = json.loads(data.decode("utf-8"), parse_int=_parse_int,
+                         parse_float=_parse_float)
+    except UnicodeDecodeError:
+        raise StoreError(f"{source}: not UTF-8 text (damaged?): refused") from None
+    except json.JSONDecodeError as exc:
+        raise StoreError(f"{source}: not valid JSON (truncated or damaged; {exc.msg} at "
+                         f"line {exc.lineno} column {exc.colno}): refused") from None
+    except RecursionError:
+        raise StoreError(f"{source}: JSON nested deeper than a version can be "
+                         f"({MAX_JSON_DEPTH} levels): refused") from None
+    except ValueError as exc:                # a number beyond the bound
+        raise StoreError(f"{source}: {exc}: not a calibration version: refused") from None
+    if _depth(doc) > MAX_JSON_DEPTH:
+        raise StoreError(f"{source}: JSON nested deeper than a version can be "
+                         f"({MAX_JSON_DEPTH} levels): refused")
+    return doc
+
+
+def read_json(path: str | os.PathLike[str]) -> Any:
+    """A version file's JSON, read and parsed within every bound (a regular file, not a
+    link, a FIFO or a device; at most :data:`MAX_VERSION_BYTES`; :func:`parse_json`):
+    for readers of version files outside the store, such as retention.
+
+    Raises
+    ------
+    StoreError
+        One line naming the file (FileNotFoundError when it is gone).
+    """
+    p = Path(path)
+    return parse_json(_read_regular(p, MAX_VERSION_BYTES, "calibration version"), p)
 
 
 def _read_regular(path: Path, limit: int, what: str) -> bytes:
@@ -458,6 +570,30 @@ def _data_files(paths: Iterable[str | os.PathLike[str]]) -> list[dict[str, Any]]
     return out
 
 
+def _summary(rec: CalibrationRecord) -> list[Any]:
+    """What :meth:`CalibrationStore.summaries` keeps of a verified version: a list (no
+    key repeated 10,000 times in ``list.cache``), read back by :func:`_from_summary`."""
+    fit = rec.fit or {}
+    return [rec.version, rec.created, [rec.parameters.get(n) for n in OFFSETS],
+            [rec.std.get(n) for n in OFFSETS], list(rec.identified), fit.get("method"),
+            fit.get("loss"), fit.get("residual_rms_mm"), rec.data_source,
+            [os.path.basename(str(f.get("file"))) for f in rec.data_files],
+            rec.session_id, rec.previous]
+
+
+def _from_summary(s: list[Any]) -> CalibrationRecord:
+    (version, created, values, stds, identified, method, loss, residual, source, files,
+     session, previous) = s
+    fit = {"method": method, "loss": loss, "residual_rms_mm": residual}
+    return CalibrationRecord(
+        version=version, created=created,
+        parameters={n: x for n, x in zip(OFFSETS, values) if x is not None},
+        std={n: x for n, x in zip(OFFSETS, stds) if x is not None},
+        identified=tuple(identified), fit=fit, data_source=source,
+        data_files=tuple({"file": f} for f in files), session_id=session,
+        previous=previous)
+
+
 @dataclass(frozen=True)
 class Migration:
     """What :meth:`CalibrationStore.migrate_legacy` did with one legacy version file:
@@ -483,6 +619,8 @@ class CalibrationStore:
 
     state_dir: Path
     dir: Path = field(init=False)
+    _identity: dict[str, Any] | None = field(default=None, init=False, repr=False,
+                                             compare=False)
 
     def __post_init__(self) -> None:
         self.state_dir = Path(self.state_dir)
@@ -491,6 +629,90 @@ class CalibrationStore:
     def path(self, version: int) -> Path:
         """The file of ``version``."""
         return self.dir / _version_name(version)
+
+    def summaries(self) -> dict[int, "CalibrationRecord | StoreError"]:
+        """Every version for a listing, in order: a record, or why it is refused.
+
+        A record here is a summary: ``parameters`` and ``std`` hold the offsets
+        ``d01..d04`` only, ``fit`` its method, loss and residual, ``data_files`` the
+        files' names, no hash or store id: what ``calib list`` shows; :meth:`get`
+        gives a whole version. Each was verified as
+        :meth:`get` does, now or earlier: ``list.cache`` keeps the summaries of the
+        versions verified before, each under its file's inode, size, mtime and ctime
+        (an edit changes the ctime, which no one sets by hand), and is itself checked
+        against its own SHA-256; a version whose file changed, or that is new, is
+        verified again. The cache is rewritten when the caller can write the store
+        (daqd's user, root), else only read: 10,000 versions list in under a second
+        instead of twenty (see docs/benchmarks.md). A refused version is never cached.
+        """
+        cached = self._read_list_cache()
+        fresh: dict[str, list[Any]] = {}
+        out: dict[int, CalibrationRecord | StoreError] = {}
+        where = str(self.dir)
+        for v in self.versions():
+            name = _version_name(v)
+            try:
+                st = os.lstat(os.path.join(where, name))
+            except FileNotFoundError:
+                continue
+            except OSError as exc:
+                out[v] = StoreError(f"{self.path(v)}: cannot read: {exc.strerror or exc}")
+                continue
+            key = [st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+            hit = cached.get(name)
+            if isinstance(hit, list) and len(hit) == 2 and hit[0] == key:
+                try:
+                    out[v] = _from_summary(hit[1])
+                    fresh[name] = hit
+                    continue
+                except (TypeError, ValueError):   # not a summary: verify it again
+                    pass
+            try:
+                rec = self.get(v)
+            except StoreError as exc:
+                out[v] = exc
+                continue
+            summary = _summary(rec)
+            out[v] = _from_summary(summary)   # not the whole record: 10,000 of them
+            fresh[name] = [key, summary]
+        if len(fresh) != len(cached) or any(fresh[n] is not cached.get(n) for n in fresh):
+            if os.access(self.dir, os.W_OK):
+                self._write_list_cache(fresh)
+        return out
+
+    def _read_list_cache(self) -> dict[str, list[Any]]:
+        """``list.cache`` as {file name: [stat key, summary]}; {} when it is absent,
+        damaged (its SHA-256 fails) or of another store."""
+        p = self.dir / LIST_CACHE_NAME
+        try:
+            data = _read_regular(p, MAX_LIST_CACHE_BYTES, "list cache")
+        except (FileNotFoundError, StoreError):
+            return {}
+        head, _, body = data.partition(b"\n")
+        if (not head.startswith(_LIST_CACHE_MAGIC) or head[len(_LIST_CACHE_MAGIC):].decode(
+                "ascii", "replace") != hashlib.sha256(body).hexdigest()):
+            return {}
+        try:
+            doc = json.loads(body)
+        except (ValueError, RecursionError):
+            return {}
+        ident = self.identity()
+        if (not isinstance(doc, dict) or not isinstance(doc.get("entries"), dict)
+                or doc.get("store_id") != (ident["store_id"] if ident else None)):
+            return {}
+        entries: dict[str, list[Any]] = doc["entries"]
+        return entries
+
+    def _write_list_cache(self, entries: dict[str, list[Any]]) -> None:
+        ident = self.identity()
+        body = json.dumps({"store_id": ident["store_id"] if ident else None,
+                           "entries": entries}, separators=(",", ":")).encode()
+        try:
+            atomic_write(self.dir / LIST_CACHE_NAME, _LIST_CACHE_MAGIC
+                         + hashlib.sha256(body).hexdigest().encode() + b"\n" + body,
+                         owner_from_dir=True)
+        except OSError:
+            pass                              # a cache: the next listing tries again
 
     def versions(self) -> list[int]:
         """Every version on disk, ascending (none when the directory does not exist)."""
@@ -519,13 +741,7 @@ class CalibrationStore:
             have = self.versions()
             listed = f"versions: {', '.join(map(str, have))}" if have else "no versions yet"
             raise StoreError(f"{p}: no calibration version {version} ({listed})") from None
-        try:
-            doc = json.loads(data.decode("utf-8"))
-        except UnicodeDecodeError:
-            raise StoreError(f"{p}: not UTF-8 text (damaged?): refused") from None
-        except json.JSONDecodeError as exc:
-            raise StoreError(f"{p}: not valid JSON (truncated or damaged; {exc.msg} at "
-                             f"line {exc.lineno} column {exc.colno}): refused") from None
+        doc = parse_json(data, p)
         if isinstance(doc, dict) and not isinstance(doc.get("sha256"), str):
             return self._get_legacy(p, version, data, doc)
         if not isinstance(doc, dict):
@@ -542,7 +758,79 @@ class CalibrationStore:
         if rec.version != version:
             raise StoreError(f"{p}: key version: file says {rec.version}, its name says "
                              f"{version}")
+        self._check_origin(p, rec)
         return rec
+
+    def _check_origin(self, p: Path, rec: CalibrationRecord) -> None:
+        """Refuse a version of another store: its ``store_id`` is not this store's, or
+        it has none and is not one of the versions this store had before its id."""
+        ident = self.identity()
+        ours = ident["store_id"] if ident else None
+        if rec.store_id:
+            if rec.store_id != ours:
+                raise StoreError(
+                    f"{p}: a version of another calibration store (store {rec.store_id}, "
+                    f"v{rec.version}; this store is {ours or 'one without versions of its own'}"
+                    f"): refused ({_IMPORT_HINT})")
+        elif ident is not None and ident["earlier_versions"].get(p.name) != rec.sha256:
+            raise StoreError(
+                f"{p}: a version without a store id that this store did not hold when it "
+                f"got its id ({ours}, {self.dir / STORE_ID_NAME}): a copy from another "
+                f"store: refused ({_IMPORT_HINT})")
+
+    def identity(self, create: bool = False) -> dict[str, Any] | None:
+        """This store's ``store-id``: ``{"store_id": 32 hex, "created", "host",
+        "earlier_versions": {file name: sha256}}``; None when it has none yet, unless
+        ``create``: then it is made now (atomically, never replaced: two writers
+        making it at once end with the same one), listing the versions already there.
+
+        Raises
+        ------
+        StoreError
+            It cannot be read or written, or is not a store id (naming the file).
+        """
+        if self._identity is not None:
+            return self._identity
+        p = self.dir / STORE_ID_NAME
+        try:
+            data = _read_regular(p, MAX_STORE_ID_BYTES, "store id")
+        except FileNotFoundError:
+            if not create:
+                return None
+            self._make_id(p)
+            data = _read_regular(p, MAX_STORE_ID_BYTES, "store id")
+        doc = parse_json(data, p)
+        earlier = doc.get("earlier_versions") if isinstance(doc, dict) else None
+        if (not isinstance(doc, dict) or not isinstance(doc.get("store_id"), str)
+                or not _STORE_ID_RE.match(doc["store_id"]) or not isinstance(earlier, dict)
+                or not all(isinstance(v, str) for v in earlier.values())):
+            raise StoreError(f"{p}: not a store id (expected store_id: 32 hex digits and "
+                             "earlier_versions; damaged?): refused")
+        self._identity = doc
+        return doc
+
+    def _make_id(self, p: Path) -> None:
+        """Write ``store-id`` for a store that has none, listing the versions there now
+        with their content hashes (those without one are covered by legacy.sha256)."""
+        earlier: dict[str, str] = {}
+        for v in self.versions():
+            try:
+                doc = parse_json(_read_regular(self.path(v), MAX_VERSION_BYTES,
+                                               "calibration version"), self.path(v))
+            except (StoreError, FileNotFoundError):
+                continue                      # refused anyway when read
+            if isinstance(doc, dict) and isinstance(doc.get("sha256"), str):
+                earlier[self.path(v).name] = doc["sha256"]
+        doc = {"store_id": secrets.token_hex(16),
+               "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+               "host": socket.gethostname(), "earlier_versions": earlier}
+        try:
+            atomic_write(p, json.dumps(doc, indent=1) + "\n", exclusive=True,
+                         owner_from_dir=True)
+        except FileExistsError:
+            pass                              # another writer made it first: theirs
+        except OSError as exc:
+            raise StoreError(f"{p}: cannot write: {exc.strerror or exc}") from None
 
     def _get_legacy(self, p: Path, version: int, data: bytes, doc: dict[str, Any]
                     ) -> CalibrationRecord:
@@ -611,15 +899,12 @@ class CalibrationStore:
             p = self.path(v)
             try:
                 data = _read_regular(p, MAX_VERSION_BYTES, "calibration version")
-                doc = json.loads(data.decode("utf-8"))
+                doc = parse_json(data, p)
             except FileNotFoundError:
                 continue
-            except StoreError as exc:            # a link, not a regular file, too large
+            except StoreError as exc:            # a link, not a regular file, too large,
                 done.append(Migration(v, p, error=str(exc).removeprefix(f"{p}: ")))
-                continue
-            except ValueError:                   # not UTF-8 or not JSON
-                done.append(Migration(v, p, error="not valid JSON (truncated or damaged)"))
-                continue
+                continue                         # not JSON or beyond a version's bounds
             if not isinstance(doc, dict) or isinstance(doc.get("sha256"), str):
                 continue                         # hashed by this store, or not a record
             digest = hashlib.sha256(data).hexdigest()
@@ -700,7 +985,9 @@ class CalibrationStore:
             If the store cannot be read or the record is invalid.
         """
         kwargs.pop("activate", None)
-        return self._record(self._next_version(), self.active_version(), **kwargs)
+        ident = self.identity()
+        return self._record(self._next_version(), self.active_version(),
+                            store_id=str(ident["store_id"]) if ident else "", **kwargs)
 
     def write(self, *, parameters: Mapping[str, float], std: Mapping[str, float],
               identified: Iterable[str], fit: Mapping[str, Any] | None = None,
@@ -742,6 +1029,7 @@ class CalibrationStore:
             record is invalid.
         """
         self._make_dir()
+        store_id = self._own_id()
         previous = self.active_version()
         args = dict(parameters=parameters, std=std, identified=list(identified), fit=fit,
                     model_source=model_source, data_source=data_source, notes=list(notes),
@@ -749,20 +1037,79 @@ class CalibrationStore:
                     samples_used=None if samples_used is None else list(samples_used),
                     t0_ns=t0_ns, data_files=list(data_files), session_id=session_id,
                     replaced_lvdt=replaced_lvdt, forced_gates=list(forced_gates),
-                    gains_from=gains_from)
+                    store_id=store_id, gains_from=gains_from)
+        rec = self._publish_next(lambda version: self._record(version, previous, **args))
+        if activate:
+            self.activate(rec.version)
+        return rec
+
+    def _own_id(self) -> str:
+        ident = self.identity(create=True)
+        assert ident is not None
+        return str(ident["store_id"])
+
+    def _publish_next(self, make: Callable[[int], CalibrationRecord]) -> CalibrationRecord:
+        """Write ``make(version)`` under the next free number (the next one again when
+        another writer took it meanwhile)."""
         version = self._next_version()
         while True:
-            rec = self._record(version, previous, **args)
+            rec = make(version)
             try:
                 text = json.dumps(rec.to_dict(), indent=2, allow_nan=False) + "\n"
             except ValueError as exc:
                 raise StoreError(f"{self.path(version)}: cannot write: {exc}") from None
             if self._publish(self.path(version), text.encode("utf-8")):
-                break
+                return rec
             version = max(version, self._next_version() - 1) + 1
-        if activate:
-            self.activate(version)
-        return rec
+
+    def import_version(self, path: str | os.PathLike[str]) -> CalibrationRecord:
+        """Bring a version of another store in on purpose (``daqctl calib import``): the
+        file must be intact (its own ``sha256`` holds) and a valid record; it becomes
+        the next version of this store, its parent the active one, with ``imported``
+        naming its origin (store, version, hash, when, where, by whom, file). It is
+        not made active.
+
+        Raises
+        ------
+        StoreError
+            The file cannot be read, is not an intact version, or is one of this store.
+        """
+        src = Path(path)
+        try:
+            doc = read_json(src)
+        except FileNotFoundError:
+            raise StoreError(f"{src}: no such file") from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("sha256"), str):
+            raise StoreError(f"{src}: has no content hash (sha256): not a calibration "
+                             "version: refused")
+        try:
+            intact = content_sha256(doc) == doc["sha256"]
+        except ValueError:
+            intact = False
+        if not intact:
+            raise StoreError(f"{src}: content does not match its sha256 (edited or damaged "
+                             "since it was written): refused")
+        theirs = CalibrationRecord.from_dict(doc, source=str(src))
+        self._make_dir()
+        ours = self._own_id()
+        if theirs.store_id == ours:
+            raise StoreError(f"{src}: v{theirs.version} is a version of this store already "
+                             f"(store {ours}): nothing to import")
+        origin = {"store_id": theirs.store_id or None, "version": theirs.version,
+                  "sha256": theirs.sha256, "created": theirs.created, "host": theirs.host,
+                  "user": theirs.user, "file": str(src.resolve())}
+        previous = self.active_version()
+        now = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+        def make(version: int) -> CalibrationRecord:
+            rec = dataclasses.replace(
+                theirs, version=version, previous=previous, created=now,
+                host=socket.gethostname(), user=_user(), software_version=_software_version(),
+                store_id=ours, imported=origin, sha256="",
+                # its bench and fit gains came in with it: set by this version here
+                gain_versions=None)
+            return dataclasses.replace(rec, sha256=content_sha256(rec.body()))
+        return self._publish_next(make)
 
     def _make_dir(self) -> None:
         """Create ``calibrations/``; as root in a state directory owned by another user,
@@ -790,7 +1137,7 @@ class CalibrationStore:
                 samples_used: Iterable[int] | None = None, t0_ns: int | None = None,
                 data_files: Iterable[str | os.PathLike[str]] = (),
                 session_id: str | None = None, replaced_lvdt: int | None = None,
-                forced_gates: Iterable[str] = (),
+                forced_gates: Iterable[str] = (), store_id: str = "",
                 gains_from: CalibrationRecord | None = None) -> CalibrationRecord:
         identified = list(identified)
         gains, set_in = _gain_origins(version, parameters, identified, set(bench_gains),
@@ -815,6 +1162,8 @@ class CalibrationStore:
             "software_version": _software_version(), "covariance": cov, "gains": gains,
             "gain_versions": set_in,
             "replaced_lvdt": replaced_lvdt, "forced_gates": list(forced_gates)}
+        if store_id:
+            doc["store_id"] = store_id
         rec = CalibrationRecord.from_dict(doc, source="new calibration")
         try:
             return dataclasses.replace(rec, sha256=content_sha256(rec.body()))
