@@ -26,11 +26,11 @@ from .quality import (Consistency, QualityReport, check_consistency, check_sampl
 from .diagnostics import Chi2Test, Diagnostics, SensorTest, Starts
 from .estimators import estimator
 from .gates import (FORCEABLE, MAX_CONDITION, MAX_DISAGREEMENT_SIGMA, MAX_FLAGGED,
-                    MAX_GAIN_CHANGE, MAX_REDUCED_CHI2, MIN_GLITCHES, MOVED_MM, MOVED_SIGMA,
+                    GAIN_FACTOR, MAX_GAIN_CHANGE, MAX_REDUCED_CHI2, MIN_GLITCHES, MOVED_MM, MOVED_SIGMA,
                     UNMOVED_MM, Refusal, SigmaLimits)
 from .result import CalibResult
 
-__all__ = ["Decision", "recalibrate", "fitted_params"]
+__all__ = ["Decision", "recalibrate", "fitted_params", "check_gains"]
 
 @dataclass(frozen=True)
 class Decision:
@@ -133,15 +133,40 @@ class Decision:
         return tuple(int(r) for r in rows)
 
 
-def _gains_model(start: ShoulderModel, gains: Mapping[str, float] | None
-                 ) -> tuple[ShoulderModel, list[str]]:
-    if not gains:
-        return start, []
-    for name, value in gains.items():
+def check_gains(start: ShoulderModel, gains: Mapping[str, float] | None) -> Refusal | None:
+    """Bench gains checked against the starting model before any data: the one home of
+    the check, for ``recalibrate --from`` (inside :func:`recalibrate`) and ``--live``
+    (the daemon, at the request, so a job never runs minutes to be refused for it).
+
+    Raises
+    ------
+    ValueError
+        A gain that cannot be one: unknown, not a positive number, or more than
+        :data:`GAIN_FACTOR` from the model's (no force accepts it: the converter would
+        saturate over the whole workspace).
+
+    Returns
+    -------
+    Refusal or None
+        The ``gain`` gate's refusal (beyond :data:`MAX_GAIN_CHANGE`; forceable), if any.
+    """
+    for name, value in (gains or {}).items():
         if name not in GAINS:
             raise ValueError(f"gains: unknown gain {name!r} (expected S1..S4)")
         if not (math.isfinite(float(value)) and value > 0):
             raise ValueError(f"gains: {name} = {value!r} must be a positive number of mm/V")
+        ref = float(start.values[name])
+        if not ref / GAIN_FACTOR <= float(value) <= ref * GAIN_FACTOR:
+            raise ValueError(f"gains: {name} = {value!r} mm/V is not within a factor of "
+                             f"{GAIN_FACTOR:g} of the model's {ref:g} mm/V (expected "
+                             f"{ref / GAIN_FACTOR:.4g}..{ref * GAIN_FACTOR:.4g})")
+    return _implausible_gain(start, gains or {})
+
+
+def _gains_model(start: ShoulderModel, gains: Mapping[str, float] | None
+                 ) -> tuple[ShoulderModel, list[str]]:
+    if not gains:
+        return start, []
     note = "bench gains given with --gains: " + ", ".join(
         f"{n} = {v:g} mm/V" for n, v in gains.items())
     return start.with_values(dict(gains)), [note]
@@ -511,6 +536,7 @@ def recalibrate(counts: Any, start: ShoulderModel, params: str | Iterable[str], 
     if not isinstance(start, ShoulderModel):
         raise ValueError(f"start must be a ShoulderModel, got {type(start).__name__}")
     names = fitted_params(params, replaced, gains)
+    implausible = check_gains(start, gains)
     model, notes = _gains_model(start, gains)
     c = np.asarray(counts)
     quality = check_samples(c, n_params=len(names), counts_max=model.counts_max,
@@ -522,7 +548,6 @@ def recalibrate(counts: Any, start: ShoulderModel, params: str | Iterable[str], 
             "data", f"refused: {quality.summary()}", lvdt=p.lvdt,
             values=dict(p.values)))
     forced: list[str] = []
-    implausible = _implausible_gain(start, gains or {})
     if implausible is not None:
         if implausible.gate not in force:
             return dataclasses.replace(base, refusal=implausible)

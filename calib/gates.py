@@ -50,7 +50,7 @@ from typing import Mapping
 from .names import GAINS, OFFSETS
 
 __all__ = ["GATES", "FORCEABLE", "MAX_CONDITION", "MAX_DISAGREEMENT_SIGMA", "MAX_FLAGGED",
-           "MAX_REDUCED_CHI2", "MAX_GAIN_CHANGE", "MIN_GLITCHES", "MOVED_MM", "MOVED_SIGMA",
+           "MAX_REDUCED_CHI2", "MAX_GAIN_CHANGE", "GAIN_FACTOR", "MIN_GLITCHES", "MOVED_MM", "MOVED_SIGMA",
            "UNMOVED_MM", "SigmaLimits", "Refusal"]
 
 #: Every gate, in the order they run (see the module docstring).
@@ -90,6 +90,11 @@ UNMOVED_MM = 0.25
 #: A bench gain further than this (relative) from the starting model's is refused:
 #: LVDTs of one type differ by a per cent or two, a slipped decimal point by 900 %.
 MAX_GAIN_CHANGE = 0.05
+#: A given gain further than this factor (either way) from the model's is no gain of
+#: this rig, refused even with ``force``: at half the model's gain the converter
+#: saturates over 96 % of the workspace, at a quarter over 99.6 %, and below that no
+#: pose is left (a live job would find none to guide the motion to).
+GAIN_FACTOR = 10.0
 
 
 @dataclass(frozen=True)

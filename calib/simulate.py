@@ -87,13 +87,32 @@ def reachable(model: ShoulderModel, R: np.ndarray, margin_mm: float = 0.5) -> np
     return out
 
 
+#: Candidate orientations :func:`random_poses` draws per pose asked for (and 100,000
+#: at least) before it gives up: the workspace is then empty in practice (a stroke,
+#: gain or A/D range that leaves almost no pose reachable), not slow to sample.
+MAX_DRAWS_PER_POSE = 1000
+
+
 def random_poses(model: ShoulderModel, n: int, rng: np.random.Generator) -> np.ndarray:
-    """``n`` orientations (n, 3, 3) drawn uniformly (by area of tilt) from the reachable set."""
+    """``n`` orientations (n, 3, 3) drawn uniformly (by area of tilt) from the reachable set.
+
+    Raises
+    ------
+    ValueError
+        Fewer than ``n`` reachable in :data:`MAX_DRAWS_PER_POSE` draws per pose.
+    """
     out: list[np.ndarray] = []
-    got = 0
+    got = drawn = 0
+    limit = max(100_000, MAX_DRAWS_PER_POSE * n)
     cmin = np.cos(np.radians(model.tilt_max_deg))
     while got < n:
+        if drawn >= limit:
+            raise ValueError(f"no reachable workspace: {got} of {n} poses reachable in "
+                             f"{drawn} random orientations (the model's strokes, gains "
+                             f"{', '.join(f'{g:g}' for g in model.gains)} mm/V and A/D "
+                             "range leave almost none)")
         m = max(64, 3 * (n - got))
+        drawn += m
         alpha = rng.uniform(-180.0, 180.0, m)
         beta = np.degrees(np.arccos(rng.uniform(cmin, 1.0, m)))
         swivel = rng.uniform(-model.swivel_max_deg, model.swivel_max_deg, m)

@@ -26,7 +26,15 @@ Its way, in the job's own thread:
 
 A cancel (``--cancel``, Ctrl-C in ``daqctl``) or a daemon stop ends the process and
 writes nothing; the capture session stays. The write itself (a version file and the
-``active`` pointer, each atomic) is the only step a stop waits for.
+``active`` pointer, each atomic) is the only step a stop waits for: once the job has
+taken the commit lock to write (the point of no return, ``docs/calibration.md``), a
+cancel no longer stops it, and the job's final message says so.
+
+The job's thread never waits on the worker: sends are bounded (:data:`IN_FLIGHT`),
+a worker that died is seen from its process within :data:`FORWARD_S` (the pipe alone
+cannot tell: ``poll()`` is true at EOF), one that stopped answering is marked stalled
+after :data:`STALL_NOTE_S` and killed after the stall limit; a stopped worker takes no
+message, so ending the job kills one that does not end within a second.
 """
 
 from __future__ import annotations
@@ -74,10 +82,28 @@ PROGRESS_GAP_S = 0.9
 #: Samples per message to the worker process: a backlog (the samples collected while
 #: it started) arrives in pieces it takes between two progress records.
 BATCH_SAMPLES = 100
+#: Messages of samples sent to the worker process that it has not acknowledged yet (it
+#: acknowledges each one it takes): at most this many, each at most BATCH_SAMPLES
+#: samples (about 5 kB pickled), far below what the pipe (a socket pair) buffers, so
+#: a send never blocks the job's thread, even on a worker that stopped reading. What
+#: cannot go meanwhile waits in the mailbox (bounded, as it is while the worker starts).
+IN_FLIGHT = 8
+#: Seconds without a word from the worker process (it sends progress twice a second,
+#: and while a fit runs too) after which its progress is marked stalled.
+STALL_NOTE_S = 3.0
+#: Seconds without a word after which a stalled worker is killed and the job fails
+#: (``[calibration] worker_stall_s``): a worker at nice 10 on a busy machine may wait
+#: for a core for seconds, not minutes; a stopped or hung one never answers.
+STALL_TIMEOUT_S = 120.0
 #: Seconds the worker process may take to start (imports).
 START_TIMEOUT_S = 60.0
 #: Seconds the worker process may take to read the capture back (an hour of it: ~1 s).
 LOCATE_TIMEOUT_S = 120.0
+#: Bounds of a request's target 1-sigma (mm) and duration (s): below a micrometre no
+#: hand-guided capture gets there (the job would run to its duration), beyond 10 mm is
+#: no calibration; a job is minutes of motion, not days.
+TARGET_SIGMA_MM = (0.001, 10.0)
+DURATION_S = (1.0, 3600.0)
 #: States a job ends in.
 FINAL_STATES = ("accepted", "refused", "cancelled", "failed")
 #: The worker process's BLAS and OpenMP pools: one thread each. OpenBLAS reads this
@@ -144,9 +170,13 @@ class JobRequest:
             if k not in GAINS or not _positive(v):
                 raise JobError(f"gains: {k} = {v!r}: expected S1..S4 = a positive "
                                "number of mm/V")
-        for key, value in (("target_sigma_mm", target_sigma_mm), ("duration_s", duration_s)):
+        for key, value, (lo, hi) in (("target_sigma_mm", target_sigma_mm, TARGET_SIGMA_MM),
+                                     ("duration_s", duration_s, DURATION_S)):
             if value is not None and not _positive(value):
                 raise JobError(f"{key}: expected a positive number, got {value!r}")
+            if value is not None and not lo <= value <= hi:
+                raise JobError(f"{key} = {value:g} is outside the sane bounds "
+                               f"{lo:g}..{hi:g}")
         if not isinstance(dry_run, bool):
             raise JobError(f"dry_run: expected true or false, got {dry_run!r}")
         return cls(params=params, replaced=None if replaced is None else int(replaced),
@@ -194,6 +224,9 @@ class _Job(Listener):
         self.started_from: dict[str, Any] | None = None
         #: The worker process's pid while it runs (status shows it: for ps, top, perf).
         self.worker_pid: int | None = None
+        self._in_flight = 0                  # sample messages the worker has not acknowledged
+        self._heard = time.monotonic()       # the worker's last word
+        self.stalled = False                 # silent for STALL_NOTE_S
         self.started_ns = time.time_ns()
         self.ended_ns: int | None = None
         self.cancelled = threading.Event()
@@ -247,6 +280,7 @@ class _Job(Listener):
                     raise _Ended("failed", f"the worker process did not start within "
                                            f"{START_TIMEOUT_S:g} s")
             kind, payload = conn.recv()
+            self._heard = time.monotonic()
             if kind == "error":
                 raise _Ended("failed", f"worker: {payload}")
             if payload["nice"] < calworker.WORKER_NICE:
@@ -254,6 +288,7 @@ class _Job(Listener):
                             "%d (setpriority refused): its fit competes with acquisition "
                             "for the CPU", self.id, payload["nice"], calworker.WORKER_NICE)
             self.state = "running"
+            self._publish(self._record("running", "the worker process started"))
             owner.loop.event("info", f"calibration job {self.id} started: move the joint "
                                      f"through the workspace ({self._describe()})")
             decision = self._follow(conn, proc)
@@ -268,20 +303,26 @@ class _Job(Listener):
             message = f"{type(exc).__name__}: {exc}"
         finally:
             owner.loop.remove_listener(self)
-            if proc is not None and proc.is_alive():
-                if conn is not None:
-                    try:
-                        conn.send(("cancel", None))
-                    except OSError:
-                        pass
-                proc.join(2.0)
-                if proc.is_alive():
-                    proc.kill()
-                    proc.join(2.0)
+            if proc is not None:
+                self._end_worker(proc, conn)
             self.worker_pid = None
             if conn is not None:
                 conn.close()
             self._finish(owns_session, state, message)
+
+    def _end_worker(self, proc: Any, conn: Any) -> None:
+        """Ask a live worker to end (it writes nothing); kill it if it has not within a
+        second, or at once when it is stalled (a stopped process reads no message, but
+        SIGKILL ends it). Joined either way, so no process outlives the job."""
+        if proc.is_alive() and conn is not None and not self.stalled:
+            try:
+                conn.send(("cancel", None))    # room for it: see IN_FLIGHT
+            except OSError:
+                pass
+            proc.join(1.0)
+        if proc.is_alive():
+            proc.kill()
+        proc.join(5.0)
 
     def _started_from(self, start: "ActiveCalibration") -> dict[str, Any]:
         """The calibration the job starts from: version, values and (if a version) 1-sigma."""
@@ -320,36 +361,49 @@ class _Job(Listener):
         return True
 
     def _follow(self, conn: Any, proc: Any) -> dict[str, Any]:
-        """Forward samples, publish progress, until the decision (or a cancel)."""
+        """Forward samples, publish progress, until the decision (or a cancel).
+
+        Every pass (each :data:`FORWARD_S`) looks at the worker's process, samples or
+        not: one that died fails the job within a second (after taking a decision it
+        sent just before it ended); one silent for the stall limit is killed."""
+        limit = self.owner.stall_timeout_s
         while True:
             if self.cancelled.wait(FORWARD_S):
                 raise _Ended("cancelled", self.stop_reason)
             decision = self._receive(conn)
             if decision is not None:
                 return decision
-            self._repeat_progress_if_late()
-            items = self.box.drain()
-            try:
-                for i in range(0, len(items), BATCH_SAMPLES):    # a backlog in small pieces
-                    conn.send(("samples", self._arrays(items[i:i + BATCH_SAMPLES])))
-            except OSError:                  # it ended: with its decision sent, or died
-                proc.join(5.0)
+            if not proc.is_alive():
+                proc.join(1.0)
                 decision = self._receive(conn)
                 if decision is not None:
                     return decision
-                raise _Ended("failed", f"the worker process died (exit code "
-                                       f"{proc.exitcode})") from None
-            if not proc.is_alive() and not conn.poll():
                 raise _Ended("failed", f"the worker process died (exit code {proc.exitcode})")
+            silent = time.monotonic() - self._heard
+            self.stalled = silent >= STALL_NOTE_S
+            if silent >= limit:
+                raise _Ended("failed", f"the worker process stalled: no word from it for "
+                                       f"{silent:.0f} s (limit {limit:g} s); killed, nothing "
+                                       "written")
+            self._repeat_progress_if_late(silent)
+            try:
+                while self._in_flight < IN_FLIGHT and len(self.box):   # a backlog in pieces
+                    conn.send(("samples", self._arrays(self.box.drain(BATCH_SAMPLES))))
+                    self._in_flight += 1
+            except OSError:                  # it ended (its decision sent?) or died: the
+                pass                         # next pass tells which
 
     def _receive(self, conn: Any) -> dict[str, Any] | None:
         """Take what the worker sent: progress is published; the decision returned."""
         while conn.poll():
             try:
                 kind, payload = conn.recv()
-            except EOFError:
+            except (EOFError, OSError):      # it ended; _follow sees how from its process
                 return None
-            if kind == "progress":
+            self._heard = time.monotonic()
+            if kind == "ack":
+                self._in_flight -= 1
+            elif kind == "progress":
                 self._publish(payload)
             elif kind == "decision":
                 return dict(payload)
@@ -387,14 +441,21 @@ class _Job(Listener):
                                  "parameters": [], "coverage": 0.0, "next_move": ""}
         return dict(base, state=state, message=message, timestamp=time_obj(time.time_ns()))
 
-    def _repeat_progress_if_late(self) -> None:
+    def _repeat_progress_if_late(self, silent: float = 0.0) -> None:
         """The worker's last record again, with the time and elapsed seconds of now,
-        when it has sent none for :data:`PROGRESS_GAP_S`."""
+        when it has sent none for :data:`PROGRESS_GAP_S`; marked stalled (in its
+        message) when the worker has been ``silent`` for :data:`STALL_NOTE_S`."""
         late = time.monotonic() - self._progress_mono
         if self.progress is not None and late >= PROGRESS_GAP_S:
-            self._publish(dict(self.progress,
-                               elapsed_s=round(self.progress["elapsed_s"] + late, 2),
-                               timestamp=time_obj(time.time_ns())))
+            record = dict(self.progress, elapsed_s=round(self.progress["elapsed_s"] + late, 2),
+                          timestamp=time_obj(time.time_ns()))
+            if self.stalled:
+                record["message"] = (f"stalled: the worker process has not answered for "
+                                     f"{silent:.0f} s (killed after "
+                                     f"{self.owner.stall_timeout_s:g} s)")
+            elif str(record.get("message", "")).startswith("stalled:"):
+                del record["message"]
+            self._publish(record)
 
     def _publish(self, record: dict[str, Any]) -> None:
         self.progress = record
@@ -433,7 +494,9 @@ class _Job(Listener):
         self._publish(dict(decision["progress"], message=f"v{version} written and active"))
         owner.loop.event("info", f"calibration job {self.id}: v{version} written and in "
                                  f"force (parent {start.label})")
-        raise _Ended("accepted", f"v{version} written and active")
+        late = (" (the cancel came after the point of no return: the version was being "
+                "written)" if self.cancelled.is_set() else "")
+        raise _Ended("accepted", f"v{version} written and active{late}")
 
     def _draft(self, decision: dict[str, Any], start: "ActiveCalibration", conn: Any, *,
                write: bool) -> dict[str, Any]:
@@ -552,7 +615,7 @@ class _Job(Listener):
             "kept_poses": p.get("kept_poses", 0), "target_sigma": self.req.target_sigma_mm,
             "parameters": p.get("parameters", []), "coverage": p.get("coverage", 0.0),
             "next_move": p.get("next_move", ""), "dropped": self.box.overflows,
-            "worker_pid": self.worker_pid,
+            "worker_pid": self.worker_pid, "stalled": self.stalled,
             "request": {"params": self.req.params, "replaced": self.req.replaced,
                         "gains": self.req.gains, "duration_s": self.req.duration_s,
                         "dry_run": self.req.dry_run}}
@@ -604,12 +667,15 @@ class CalibrationJobs:
         The board's nominal rate (seconds of motion from sample numbers).
     live : LiveStream, optional
         Also gets the progress (the live view's ``/calibration/progress``).
+    stall_timeout_s : float
+        A worker silent this long is killed and its job fails (:data:`STALL_TIMEOUT_S`).
     """
 
     def __init__(self, *, loop: "AcquisitionLoop", recorder: "Recorder",
                  switch: "CalibrationSwitch", state_dir: Path,
                  reload: "Callable[[], ActiveCalibration]", model_source: str,
-                 rate_hz: float, live: "LiveStream | None" = None) -> None:
+                 rate_hz: float, live: "LiveStream | None" = None,
+                 stall_timeout_s: float = STALL_TIMEOUT_S) -> None:
         self.loop = loop
         self.recorder = recorder
         self.live = live
@@ -618,6 +684,7 @@ class CalibrationJobs:
         self.reload = reload
         self.model_source = model_source
         self.rate_hz = rate_hz
+        self.stall_timeout_s = stall_timeout_s
         self.commit_lock = threading.Lock()    # a stop waits for a version being written
         self._lock = threading.Lock()
         self._job: _Job | None = None
@@ -633,9 +700,18 @@ class CalibrationJobs:
     def control_start(self, params: Any = None, replaced: Any = None, gains: Any = None,
                       target_sigma_mm: Any = None, duration_s: Any = None,
                       dry_run: Any = False) -> dict[str, Any]:
-        """``recalibrate_start``: the arguments checked, then :meth:`start`."""
-        return self.start(JobRequest.from_args(params, replaced, gains, target_sigma_mm,
-                                               duration_s, dry_run))
+        """``recalibrate_start``: the arguments checked (the gains against the model in
+        force, :func:`calib.decision.check_gains`), then :meth:`start`."""
+        from calib.decision import check_gains
+        req = JobRequest.from_args(params, replaced, gains, target_sigma_mm, duration_s,
+                                   dry_run)
+        try:
+            refusal = check_gains(self.switch.current.model, req.gains)
+        except ValueError as exc:
+            raise JobError(str(exc)) from None
+        if refusal is not None:                # a live job has no --force
+            raise JobError(f"gains: {refusal.message}")
+        return self.start(req)
 
     def start(self, req: JobRequest) -> dict[str, Any]:
         """Start a job; refused (naming it) while one runs."""

@@ -171,8 +171,19 @@ def _answer_locate(conn: Connection, counts: np.ndarray) -> None:
 
 
 def run(conn: Connection, spec: JobSpec) -> None:
-    """The worker process's main: until the decision is sent, a cancel, or EOF."""
+    """The worker process's main: until the decision is sent, a cancel, or EOF.
+
+    A daemon that died mid-message (a reset connection, a broken pipe) is the same
+    end as EOF: nothing to write, nothing to report, no traceback."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C at daqd's terminal is daqd's
+    try:
+        _work(conn, spec)
+    except (EOFError, BrokenPipeError, ConnectionResetError):
+        pass
+
+
+def _work(conn: Connection, spec: JobSpec) -> None:
+    """:func:`run`'s loop."""
     try:
         niceness = os.nice(WORKER_NICE)     # on a busy core the acquisition loop goes first
     except OSError:                         # a sandbox that filters setpriority: the
@@ -201,6 +212,7 @@ def run(conn: Connection, spec: JobSpec) -> None:
                 return
             if kind == "cancel":
                 return
+            conn.send(("ack", None))         # the daemon sends at most a few unacknowledged
             counts, status, index = payload
             guide.add(counts, status, index)
             if len(index):

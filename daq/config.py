@@ -20,6 +20,7 @@ from typing import Any, Callable
 from .errors import DaqError
 
 __all__ = ["ConfigError", "Paths", "RobotInfo", "SessionSettings", "ControlSettings",
+           "CalibrationSettings",
            "FoxgloveSettings", "MetricsSettings", "DaemonConfig", "load_config",
            "parse_config", "resolve_config_path",
            "DEFAULT_CONFIG", "DEFAULT_STATE_DIR", "DEFAULT_RUNTIME_DIR"]
@@ -130,6 +131,15 @@ class ControlSettings:
 
 
 @dataclass(frozen=True)
+class CalibrationSettings:
+    """``[calibration]``: the live calibration job (``daqctl recalibrate --live``).
+    ``worker_stall_s``: a worker process that says nothing for this long (a stopped or
+    hung process) is killed and the job fails saying so."""
+
+    worker_stall_s: float = 120.0
+
+
+@dataclass(frozen=True)
 class FoxgloveSettings:
     """``[foxglove]``: the live view (``daqd-foxglove``, docs/daemon.md). ``listen``:
     ``"HOST:PORT"`` for the Foxglove WebSocket server, an IP literal (loopback unless
@@ -158,6 +168,7 @@ class DaemonConfig:
     robot: RobotInfo = field(default_factory=RobotInfo)
     session: SessionSettings = field(default_factory=SessionSettings)
     control: ControlSettings = field(default_factory=ControlSettings)
+    calibration: CalibrationSettings = field(default_factory=CalibrationSettings)
     foxglove: FoxgloveSettings = field(default_factory=FoxgloveSettings)
     metrics: MetricsSettings = field(default_factory=MetricsSettings)
     text: str = ""
@@ -276,6 +287,7 @@ _SCHEMAS: dict[str, dict[str, Callable[[str, Any], Any]]] = {
         "keep_days": _number(0.0, 1e5),
         "max_total_gb": _number(0.0, 1e6),
     },
+    "calibration": {"worker_stall_s": _number(5.0, 3600.0)},
     "foxglove": {"listen": _listen},
     "metrics": {"textfile": _prom_file},
     "control": {
@@ -342,6 +354,7 @@ def parse_config(doc: dict[str, Any], source: str = "<config>", text: str = ""
         robot["model"] = _resolve(base, robot["model"])
     session = _table(doc, "session", source)
     control = _table(doc, "control", source)
+    calibration = _table(doc, "calibration", source)
     foxglove = _table(doc, "foxglove", source)
     metrics = _table(doc, "metrics", source)
     if "textfile" in metrics:
@@ -349,5 +362,6 @@ def parse_config(doc: dict[str, Any], source: str = "<config>", text: str = ""
     return DaemonConfig(paths=Paths(**kw), driver=dict(driver), source=source,
                         robot=RobotInfo(**robot), session=SessionSettings(**session),
                         control=ControlSettings(**control),
+                        calibration=CalibrationSettings(**calibration),
                         foxglove=FoxgloveSettings(**foxglove),
                         metrics=MetricsSettings(**metrics), text=text)

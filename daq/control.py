@@ -12,12 +12,23 @@ command gets an error reply (an oversized one then closes the connection). A
 request must arrive whole within ``request_timeout`` seconds of its first byte (a
 client trickling one byte at a time is told so and dropped), and a reply that the
 client does not read within that time is abandoned; a connection with no request
-under way is dropped after ``idle_timeout``. At most ``max_clients`` connections are
-served at once; beyond them one more slot always answers a ``status`` (or ``ping``)
-request and closes, so that slow or idle clients can never lock ``daqctl status``
-out; anything else is told "too many clients" and closed. Handlers run in the
-connection's own thread and only copy shared state, so nothing here ever blocks
-acquisition.
+under way is dropped after ``idle_timeout``.
+
+Slots. A slot is taken for a request already read whole, never for a connection: at
+most ``max_clients`` requests are handled at once (a subscription holds its slot while
+it streams). Beyond them one more slot answers a ``status`` (or ``ping``) request
+(waiting a moment if another ``status`` holds it; its handler copies a few numbers);
+anything else is told "too many clients; try again". So idle or trickling clients,
+which have no whole request, can never take a slot, the reserved one included, and
+``daqctl status`` always answers. A connection waiting for a request costs a thread
+parked in ``recv`` and a descriptor, nothing else; at most ``max_connections`` wait at
+once, and one more closes the one that has waited longest (the clients that matter
+send their request at once after connecting). Why not a second socket for status:
+every client would have to know which to use, and the same idle clients could fill
+it; why not one thread reading every connection (a selector): the per-connection
+deadlines above already bound what each waiting thread costs, with far less code.
+Handlers run in the connection's own thread and only copy shared state, so nothing
+here ever blocks acquisition.
 """
 
 from __future__ import annotations
@@ -43,6 +54,8 @@ Handler = Callable[[str, dict[str, Any]], Any]
 
 #: Commands the reserved slot answers when every other slot is taken.
 RESERVED_COMMANDS = ("status", "ping")
+#: Connections waiting for a request at most (beyond them the longest-waiting is closed).
+MAX_CONNECTIONS = 256
 
 
 class ControlError(DaqError):
@@ -74,7 +87,8 @@ class ControlServer:
 
     def __init__(self, path: Path, handler: Handler, *, mode: int = 0o660,
                  max_request_bytes: int = 4096, max_clients: int = 8,
-                 idle_timeout: float = 60.0, request_timeout: float = 5.0) -> None:
+                 idle_timeout: float = 60.0, request_timeout: float = 5.0,
+                 max_connections: int = MAX_CONNECTIONS) -> None:
         self.path = Path(path)
         self.handler = handler
         self.mode = mode
@@ -83,12 +97,16 @@ class ControlServer:
         self.request_timeout = request_timeout
         self._slots = threading.BoundedSemaphore(max_clients)
         self._reserved = threading.BoundedSemaphore(1)    # status only, see the module doc
+        self.max_connections = max_connections
+        self._waiting: dict[socket.socket, None] = {}     # oldest first (insertion order)
+        self._waiting_lock = threading.Lock()
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._closing = threading.Event()
         self.requests = 0
         self.rejected = 0
         self.dropped = 0                  # clients too slow to send a whole request
+        self.evicted = 0                  # waiting connections closed for a newer one
 
     def start(self) -> None:
         """Bind (replacing a stale socket file), set the mode, and serve in a thread.
@@ -159,21 +177,46 @@ class ControlServer:
                     return
                 self._closing.wait(0.1)       # out of descriptors, say: do not spin
                 continue
-            if self._slots.acquire(blocking=False):
-                slot, only = self._slots, None
-            elif self._reserved.acquire(blocking=False):
-                slot, only = self._reserved, RESERVED_COMMANDS
-            else:
-                self.rejected += 1
+            self._wait(conn)
+            try:
+                threading.Thread(target=self._serve, args=(conn,), name="control-client",
+                                 daemon=True).start()
+            except RuntimeError:              # no thread to be had: say so, close
+                self._unwait(conn)
                 _send_quietly(conn, {"ok": False, "error": "too many clients; try again"})
                 conn.close()
-                continue
-            threading.Thread(target=self._serve, args=(conn, slot, only), name="control-client",
-                             daemon=True).start()
 
-    def _serve(self, conn: socket.socket, slot: threading.BoundedSemaphore | None,
-               only: tuple[str, ...] | None = None) -> None:
-        """Serve ``conn`` until it closes; ``only``: answer one of these commands, once."""
+    def _wait(self, conn: socket.socket) -> None:
+        """``conn`` waits for a request; the longest-waiting one beyond
+        ``max_connections`` is closed (its thread's ``recv`` returns)."""
+        with self._waiting_lock:
+            self._waiting.pop(conn, None)
+            self._waiting[conn] = None
+            excess = list(self._waiting)[:max(len(self._waiting) - self.max_connections, 0)]
+            for old in excess:
+                del self._waiting[old]
+        for old in excess:
+            self.evicted += 1
+            try:
+                old.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+
+    def _unwait(self, conn: socket.socket) -> None:
+        with self._waiting_lock:
+            self._waiting.pop(conn, None)
+
+    def _claim(self, cmd: str | None) -> threading.BoundedSemaphore | None:
+        """A slot for a request read whole (see the module doc); None: none free."""
+        if self._slots.acquire(blocking=False):
+            return self._slots
+        if cmd in RESERVED_COMMANDS and self._reserved.acquire(timeout=self.request_timeout):
+            return self._reserved
+        return None
+
+    def _serve(self, conn: socket.socket) -> None:
+        """Serve ``conn`` until it closes, taking a slot per request read whole."""
+        slot: threading.BoundedSemaphore | None = None
         try:
             buf = b""
             started: float | None = None      # when the request under way began to arrive
@@ -186,7 +229,7 @@ class ControlServer:
                     if buf and started is None:
                         started = time.monotonic()
                     if started is None:
-                        conn.settimeout(self.request_timeout if only else self.idle_timeout)
+                        conn.settimeout(self.idle_timeout)
                     else:
                         left = started + self.request_timeout - time.monotonic()
                         if left <= 0:
@@ -196,7 +239,7 @@ class ControlServer:
                     try:
                         chunk = conn.recv(65536)
                     except TimeoutError:
-                        if started is not None or only:
+                        if started is not None:
                             self._drop_slow(conn)
                         return
                     if not chunk:
@@ -211,24 +254,36 @@ class ControlServer:
                 if not line.strip():
                     continue
                 conn.settimeout(self.request_timeout)   # a reply nobody reads is abandoned
-                if only is None:
-                    reply = self._dispatch(line)
-                    stream = reply.get("result")
-                    if isinstance(stream, Stream):   # a subscription: the connection is its
-                        self._reply(conn, {"ok": True, "result": stream.header})
-                        stream.run(conn, self._closing)
-                        return
-                    self._reply(conn, reply)
+                self._unwait(conn)
+                self.requests += 1
+                parsed = _parse(line)
+                if isinstance(parsed, dict):  # not a request: the reply says why
+                    self._reply(conn, parsed)
+                    self._wait(conn)
                     continue
-                reply = self._dispatch(line, only)
+                cmd, args = parsed
+                slot = self._claim(cmd)
+                if slot is None:
+                    self.rejected += 1
+                    reply = {"ok": False, "error": "too many clients; try again (only "
+                                                   f"{' and '.join(RESERVED_COMMANDS)} are "
+                                                   "answered now)"}
+                else:
+                    reply = self._dispatch(cmd, args)
+                stream = reply.get("result")
+                if isinstance(stream, Stream):   # a subscription: the connection is its,
+                    self._reply(conn, {"ok": True, "result": stream.header})   # slot held
+                    stream.run(conn, self._closing)
+                    return
                 if slot is not None:           # free before the reply: a client asking
                     slot.release()             # again at once finds the slot free
                     slot = None
                 self._reply(conn, reply)
-                return
+                self._wait(conn)
         except OSError:                    # TimeoutError included: a reply nobody read
             pass
         finally:
+            self._unwait(conn)
             conn.close()
             if slot is not None:
                 slot.release()
@@ -256,21 +311,7 @@ class ControlServer:
     def _reply(self, conn: socket.socket, msg: dict[str, Any]) -> None:
         conn.sendall(json.dumps(msg, separators=(",", ":"), default=str).encode() + b"\n")
 
-    def _dispatch(self, line: bytes, only: tuple[str, ...] | None = None) -> dict[str, Any]:
-        self.requests += 1
-        try:
-            req = json.loads(line.decode("utf-8"))
-        except (UnicodeDecodeError, ValueError, RecursionError) as exc:
-            return {"ok": False, "error": f"not a JSON line: {exc}"}
-        if not isinstance(req, dict):
-            return {"ok": False, "error": f"expected a JSON object, got {type(req).__name__}"}
-        cmd = req.pop("cmd", None)
-        if not isinstance(cmd, str):
-            return {"ok": False, "error": "missing \"cmd\" (a string)"}
-        if only is not None and cmd not in only:
-            self.rejected += 1
-            return {"ok": False, "error": f"too many clients; try again (only "
-                                          f"{' and '.join(only)} are answered now)"}
+    def _dispatch(self, cmd: str, req: dict[str, Any]) -> dict[str, Any]:
         try:
             return {"ok": True, "result": self.handler(cmd, req)}
         except DaqError as exc:
@@ -278,6 +319,20 @@ class ControlServer:
         except Exception as exc:  # noqa: BLE001 - a request must never stop the daemon
             log.exception("control request %r failed", cmd)
             return {"ok": False, "error": f"internal error in {cmd}: {type(exc).__name__}: {exc}"}
+
+
+def _parse(line: bytes) -> tuple[str, dict[str, Any]] | dict[str, Any]:
+    """A request line's command and arguments, or the error reply saying what is wrong."""
+    try:
+        req = json.loads(line.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        return {"ok": False, "error": f"not a JSON line: {exc}"}
+    if not isinstance(req, dict):
+        return {"ok": False, "error": f"expected a JSON object, got {type(req).__name__}"}
+    cmd = req.pop("cmd", None)
+    if not isinstance(cmd, str):
+        return {"ok": False, "error": "missing \"cmd\" (a string)"}
+    return cmd, req
 
 
 def _send_quietly(conn: socket.socket, msg: dict[str, Any]) -> None:

@@ -266,7 +266,8 @@ class Daemon:
         self.jobs = CalibrationJobs(loop=self.loop, recorder=self.recorder, switch=self.switch,
                                     state_dir=paths.state_dir, reload=self.reload_calibration,
                                     model_source=self.base_model.source,
-                                    rate_hz=driver.rate_hz, live=self.stream)
+                                    rate_hz=driver.rate_hz, live=self.stream,
+                                    stall_timeout_s=cfg.calibration.worker_stall_s)
         self.health = DriftWatch(self.loop.event)
         self.loop.add_listener(self.health)
         self.health.start()

@@ -104,10 +104,12 @@ class Mailbox(Generic[T]):
         """Append past the bound: a control item (a stop request), never a sample."""
         self._q.append(item)
 
-    def drain(self) -> list[T]:
-        """Everything queued so far, oldest first (items appended meanwhile stay)."""
+    def drain(self, limit: int | None = None) -> list[T]:
+        """Everything queued so far (at most ``limit`` items), oldest first (items
+        appended meanwhile stay)."""
         q = self._q
-        return [q.popleft() for _ in range(len(q))]
+        n = len(q) if limit is None else min(len(q), limit)
+        return [q.popleft() for _ in range(n)]
 
     def __len__(self) -> int:
         return len(self._q)

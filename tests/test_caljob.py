@@ -284,6 +284,8 @@ def test_a_refusal_writes_nothing_and_leaves_the_active_version(daqd):
     ({"target_sigma_mm": -1}, "target_sigma_mm: expected a positive number"),
     ({"params": "d09"}, "params: "),
     ({"dry_run": "yes"}, "dry_run: expected true or false"),
+    ({"target_sigma_mm": 1e-9}, "target_sigma_mm = 1e-09 is outside the sane bounds 0.001..10"),
+    ({"duration_s": 1e12}, "duration_s = 1e\\+12 is outside the sane bounds 1..3600"),
 ])
 def test_bad_job_requests_are_refused_naming_the_argument(args, needle):
     with pytest.raises(JobError, match=needle):
@@ -308,3 +310,166 @@ def test_a_closed_terminal_does_not_cancel_and_a_dry_run_writes_nothing(daqd):
     assert st["version"]["version"] == 1                 # what it would have written
     assert CalibrationStore(daqd.state).versions() == []
     assert daqd.call("status")["calibration"]["version"] is None
+
+
+def _unit_stop_timeout() -> float:
+    """``TimeoutStopSec=`` of systemd/daqd.service, in seconds."""
+    unit = (Path(__file__).resolve().parents[1] / "systemd" / "daqd.service").read_text()
+    value = next(ln.split("=", 1)[1].strip() for ln in unit.splitlines()
+                 if ln.startswith("TimeoutStopSec="))
+    assert value.endswith("s")
+    return float(value[:-1])
+
+
+def _progress_times(d: Daqd, session: str) -> list[tuple[int, dict]]:
+    return capture(d, session)["/calibration/progress"]
+
+
+def _cont(pid: int) -> None:
+    """SIGCONT, if the process is still there (the daemon kills a stalled worker)."""
+    try:
+        os.kill(pid, signal.SIGCONT)
+    except ProcessLookupError:
+        pass
+
+
+def test_a_worker_stopped_for_60_s_is_marked_stalled_cancel_and_sigterm_still_work(daqd):
+    # SIGSTOP: the worker reads nothing, its pipe would fill (the job's sends are bounded
+    # by acknowledgements instead) and it sends no progress
+    daqd.call("recalibrate_start", duration_s=600.0)
+    worker = wait_job(daqd, ("running",))["worker_pid"]
+    held_from = time.time_ns()
+    os.kill(worker, signal.SIGSTOP)
+    try:
+        seen_stalled = False
+        end = time.monotonic() + 60.0
+        while time.monotonic() < end:
+            st = daqd.call("recalibrate_status")      # the daemon answers throughout
+            assert st["state"] == "running", st
+            seen_stalled |= st["stalled"]
+            time.sleep(1.0)
+        assert seen_stalled
+        t0 = time.monotonic()
+        r = daqd.ctl("recalibrate", "--cancel")
+        took = time.monotonic() - t0
+    finally:
+        _cont(worker)
+    assert "cancelled" in r.stdout, r.stdout
+    st = daqd.call("recalibrate_status")
+    assert st["state"] == "cancelled" and st["worker_pid"] is None
+    assert took < 2.0 + 1.0, took          # 2 s for the job, daqctl's own start-up beside it
+    assert not Path(f"/proc/{worker}").exists()     # killed and joined, not left stopped
+    progress = _progress_times(daqd, st["session"])
+    times = np.array([lt for lt, m in progress if lt >= held_from]) / 1e9
+    assert len(times) >= 55 and np.max(np.diff(times)) <= 1.5    # at least once a second
+    stalled = [m for lt, m in progress if m.get("message", "").startswith("stalled:")]
+    assert stalled and all(m["state"] == "running" for m in stalled)
+    assert "has not answered for" in stalled[-1]["message"]
+    assert CalibrationStore(daqd.state).versions() == []
+
+    # and a daemon stopped while its job's worker is stopped ends within the unit's
+    # stop timeout (it used to join the stopped worker for ever)
+    daqd.call("recalibrate_start", duration_s=600.0)
+    worker = wait_job(daqd, ("running",))["worker_pid"]
+    os.kill(worker, signal.SIGSTOP)
+    try:
+        time.sleep(5.0)
+        assert daqd.call("recalibrate_status")["stalled"]
+        t0 = time.monotonic()
+        assert daqd.stop(signal.SIGTERM, timeout=_unit_stop_timeout()) == 0
+        took = time.monotonic() - t0
+    finally:
+        _cont(worker)
+    assert took < 10.0, took
+    assert not Path(f"/proc/{worker}").exists()
+    assert CalibrationStore(daqd.state).versions() == []
+
+
+def test_a_worker_silent_past_the_stall_limit_is_killed_and_the_job_fails(tmp_path):
+    d = Daqd(tmp_path, driver=SIM, extra="\n[calibration]\nworker_stall_s = 5\n")
+    try:
+        d.start()
+        d.call("recalibrate_start", duration_s=600.0)
+        worker = wait_job(d, ("running",))["worker_pid"]
+        os.kill(worker, signal.SIGSTOP)
+        t0 = time.monotonic()
+        try:
+            st = wait_job(d, FINAL, timeout=30)
+        finally:
+            _cont(worker)
+        took = time.monotonic() - t0
+        assert st["state"] == "failed", st
+        assert "the worker process stalled: no word from it for" in st["message"]
+        assert "limit 5 s" in st["message"] and "nothing written" in st["message"]
+        assert 4.5 <= took < 15.0, took
+        assert st["worker_pid"] is None and not Path(f"/proc/{worker}").exists()
+        assert d.call("status")["samples"] > 0
+        assert CalibrationStore(d.state).versions() == []
+    finally:
+        d.close()
+
+
+def test_a_worker_killed_while_no_samples_arrive_is_noticed_within_a_second(tmp_path):
+    from drivers.emulator import EmulatorProcess
+    link = tmp_path / "ttyBOARD"
+    with EmulatorProcess(link, ["--framing", "binary", "--rate", "20", "--seed", "4"]) as emu:
+        d = Daqd(tmp_path, driver=f'name = "serial"\nport = "{link}"')
+        try:
+            d.start()
+            d.call("recalibrate_start", duration_s=600.0)
+            worker = wait_job(d, ("running",))["worker_pid"]
+            assert emu.proc is not None
+            os.kill(emu.proc.pid, signal.SIGSTOP)    # the board stops sending
+            try:
+                time.sleep(1.0)
+                before = d.call("status")["samples"]
+                os.kill(worker, signal.SIGKILL)
+                t0 = time.monotonic()
+                st = wait_job(d, FINAL, timeout=30)
+                took = time.monotonic() - t0
+                assert d.call("status")["samples"] == before       # none arrived meanwhile
+            finally:
+                os.kill(emu.proc.pid, signal.SIGCONT)
+            assert st["state"] == "failed", st
+            assert "the worker process died (exit code -9)" in st["message"]
+            assert took < 1.5, took
+            assert st["worker_pid"] is None
+        finally:
+            d.close()
+
+
+def test_the_worker_ends_quietly_when_daqd_dies(daqd):
+    daqd.call("recalibrate_start", duration_s=600.0)
+    worker = wait_job(daqd, ("running",))["worker_pid"]
+    time.sleep(1.0)
+    assert daqd.proc is not None
+    daqd.proc.send_signal(signal.SIGKILL)
+    daqd.proc.wait(10)
+    deadline = time.monotonic() + 20
+    while Path(f"/proc/{worker}").exists():
+        status = Path(f"/proc/{worker}/status")
+        try:
+            if "\nState:\tZ" in status.read_text():     # ended, not reaped (no init here)
+                break
+        except OSError:
+            break
+        assert time.monotonic() < deadline, "the worker outlived daqd by 20 s"
+        time.sleep(0.1)
+    text = daqd.log.read_text()                 # the worker's stderr is daqd's
+    assert "Traceback" not in text and "ConnectionResetError" not in text, text[-3000:]
+
+
+@pytest.mark.parametrize("gain, needle", [
+    ("S3=0.01", "gains: S3 = 0.01 mm/V is not within a factor of 10 of the model's 3.75 mm/V "
+                "(expected 0.375..37.5)"),
+    ("S3=1e308", "gains: S3 = 1e+308 mm/V is not within a factor of 10"),
+    ("S3=4.5", "gains: gain refused: S3 = 4.5 mm/V is 20 % above the model's 3.75"),
+])
+def test_an_implausible_gain_is_refused_at_the_request_and_no_job_starts(daqd, gain, needle):
+    # 0.01 mm/V used to leave the worker drawing poses for ever (none reachable)
+    t0 = time.monotonic()
+    r = daqd.ctl("recalibrate", "--live", "--gains", gain, check=False)
+    assert r.returncode == 1 and needle in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert time.monotonic() - t0 < 30
+    assert daqd.call("recalibrate_status") is None        # no job was started

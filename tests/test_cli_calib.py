@@ -126,6 +126,8 @@ def test_too_few_poses(tmp_path, capsys, state, sim):
     (["--gains", "3.75,x,3.75,3.75"], "--gains: S2 = 'x' is not a number"),
     (["--gains", "S3=-1"], "--gains: S3 = -1 must be a positive number"),
     (["--gains", "S5=3.7"], "--gains: item 'S5=3.7': expected S1..S4=VALUE"),
+    (["--gains", "S2=0.01", "--force", "gain"],
+     "gains: S2 = 0.01 mm/V is not within a factor of 10 of the model's 3.75 mm/V"),
     (["--model", "/nonexistent/model.toml"], "/nonexistent/model.toml: cannot read model file"),
     (["--method", "paper", "--loss", "huber"], "cannot fit: loss='huber' needs method='ml'"),
 ])

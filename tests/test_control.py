@@ -82,14 +82,29 @@ def test_oversized_request_is_refused_without_newline_or_with(server):
     assert request(server.path, "echo") == {}
 
 
+def busy(path, n: int, seconds: float) -> list[threading.Thread]:
+    """``n`` clients each in a request that takes ``seconds``: each holds a slot."""
+    threads = [threading.Thread(target=request, args=(path, "wait"), kwargs={"s": seconds},
+                                daemon=True) for _ in range(n)]
+    for t in threads:
+        t.start()
+    return threads
+
+
+def wait_for_slots_taken(server, n: int) -> None:
+    deadline = time.monotonic() + 5
+    while server._slots._value > 3 - n:                # noqa: SLF001 - the test's view
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+
+
 def test_client_limit_then_service_resumes(server):
-    holders = [ControlClient(server.path) for _ in range(3)]
-    for h in holders:
-        h.call("echo")                               # each holds a slot
+    holders = busy(server.path, 3, 1.5)
+    wait_for_slots_taken(server, 3)
     with pytest.raises(ControlError, match="too many clients"):
         request(server.path, "echo")
     for h in holders:
-        h.close()
+        h.join(10)
     for _ in range(50):
         try:
             assert request(server.path, "echo", ok=1) == {"ok": 1}
@@ -142,12 +157,14 @@ def test_a_client_trickling_bytes_is_dropped_after_the_request_timeout(server):
     assert 1.0 <= after_s < 2.5 and server.dropped == 1
 
 
-def test_status_is_answered_while_slow_and_idle_clients_hold_every_slot(server):
+def test_status_is_answered_while_busy_slow_and_idle_clients_are_connected(server):
     stop = threading.Event()
-    slow, _ = trickle(server.path, stop, period=0.2)  # dropped after 1 s; holds a slot till then
-    idle = [ControlClient(server.path) for _ in range(2)]
+    slow, _ = trickle(server.path, stop, period=0.2)  # no whole request: no slot, ever
+    idle = [ControlClient(server.path) for _ in range(12)]
     for c in idle:
-        c.call("echo")                                 # the other two slots, idle now
+        c.call("echo")                                 # idle now: no slot either
+    holders = busy(server.path, 3, 3.0)                # every regular slot in a request
+    wait_for_slots_taken(server, 3)
     try:
         with pytest.raises(ControlError, match="too many clients.*only status"):
             request(server.path, "echo")
@@ -160,6 +177,50 @@ def test_status_is_answered_while_slow_and_idle_clients_hold_every_slot(server):
         slow.close()
         for c in idle:
             c.close()
+        for h in holders:
+            h.join(10)
+
+
+@pytest.mark.parametrize("n", [12, 100])
+def test_idle_and_trickling_connections_never_take_a_slot(server, n):
+    # the issue: 12 idle connections locked 142 of 144 status calls out; idle ones
+    # (connected, nothing sent) and trickling ones (a request never finished)
+    stop = threading.Event()
+    idle = []
+    for _ in range(n):
+        c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        c.connect(str(server.path))
+        idle.append(c)
+    slow = [trickle(server.path, stop, period=0.2)[0] for _ in range(n // 4)]
+    try:
+        for _ in range(20):
+            assert request(server.path, "status", timeout=2) == {"state": "fine"}
+            assert request(server.path, "echo", i=1, timeout=2) == {"i": 1}
+    finally:
+        stop.set()
+        for c in idle + slow:
+            c.close()
+
+
+def test_beyond_max_connections_the_longest_waiting_is_closed(tmp_path):
+    s = ControlServer(tmp_path / "c.sock", handler, max_connections=5)
+    s.start()
+    try:
+        first = [socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) for _ in range(5)]
+        for c in first:
+            c.connect(str(s.path))
+            time.sleep(0.02)
+        newer = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        newer.connect(str(s.path))
+        first[0].settimeout(5)
+        assert first[0].recv(100) == b""               # the oldest: closed
+        assert request(s.path, "status", timeout=2) == {"state": "fine"}
+        for c in first[1:] + [newer]:
+            c.close()
+        first[0].close()
+        assert s.evicted >= 1
+    finally:
+        s.close()
 
 
 def test_a_reply_nobody_reads_is_abandoned_and_frees_the_slot(server):

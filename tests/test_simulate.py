@@ -84,3 +84,14 @@ def test_bad_truth_is_named(bad, msg):
 def test_table1_truth_is_the_closed_loop_column():
     assert TABLE1_TRUTH == {"d01": 96.8, "d02": 98.8, "d03": 94.6, "d04": 99.6,
                             "A1x": 69.0, "A2x": -28.9, "A2y": 62.2}
+
+
+def test_pose_generation_ends_with_a_clear_error_when_no_pose_is_reachable(table1_model):
+    # gains of 0.01 mm/V: every pose saturates the converter; this used to loop for ever
+    from calib.simulate import random_poses
+    tiny = table1_model.with_values({g: 0.01 for g in ("S1", "S2", "S3", "S4")})
+    with pytest.raises(ValueError, match=r"no reachable workspace: 0 of 50 poses reachable "
+                                         r"in \d+ random orientations"):
+        random_poses(tiny, 50, np.random.default_rng(0))
+    R = random_poses(table1_model, 50, np.random.default_rng(0))     # and the usual case
+    assert R.shape == (50, 3, 3) and reachable(table1_model, R).all()
