@@ -16,6 +16,7 @@ again. Exit codes: 0 on SIGTERM or SIGINT, 78 for a configuration without
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import logging
 import signal
 import sys
@@ -24,7 +25,7 @@ from typing import Any, Sequence
 
 from .config import ConfigError, load_config
 
-__all__ = ["main", "Bridge"]
+__all__ = ["main", "Bridge", "ws_url"]
 
 log = logging.getLogger("daqd-foxglove")
 
@@ -99,6 +100,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def ws_url(host: str, port: int) -> str:
+    """``ws://HOST:PORT``, an IPv6 address in brackets (``ws://[::1]:8765``)."""
+    return f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="daqd-foxglove: %(message)s",
@@ -121,7 +127,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RuntimeError as exc:                 # the SDK's bind error
         log.error("cannot listen on %s:%d: %s", host, port, exc)
         return EX_UNAVAILABLE
-    log.info("Foxglove WebSocket server on ws://%s:%d", host, bridge.port)
+    url = ws_url(host, bridge.port)
+    if not ipaddress.ip_address(host).is_loopback:
+        log.warning("the live view listens on %s, beyond this machine: the Foxglove "
+                    "protocol has no authentication, anyone who reaches that address sees "
+                    "every sample; keep listen on 127.0.0.1 and reach it through an SSH "
+                    "tunnel (docs/daemon.md)", url)
+    log.info("Foxglove WebSocket server on %s", url)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: bridge.stopping.set())
     worker = threading.Thread(target=bridge.run, name="forward", daemon=True)

@@ -112,6 +112,18 @@ class DriverStats:
         return dict(self.__dict__)
 
 
+@dataclass(frozen=True, slots=True)
+class _Counted:
+    """A frame read, before the clock stamps it (:meth:`Driver.read`)."""
+
+    frame: Frame
+    t_mono: int
+    t_wall: int
+    gap: int
+    index: int
+    reset: bool
+
+
 @dataclass(frozen=True)
 class DriverEvent:
     """Something worth a line in the session log (``/daq/log``): reconnect, bus error..."""
@@ -137,6 +149,12 @@ class Driver(abc.ABC):
     #: A silence longer than this (s) re-anchors the clock model: across it the count may
     #: be ambiguous (CAN's counter wraps in 12.8 s at 20 Hz), the board may have restarted.
     REANCHOR_S: ClassVar[float] = 1.0
+    #: At a (re)anchor, frames already waiting are read at once, up to this many seconds
+    #: of them: a backlog, stamped at the board's period (:meth:`ClockModel.update_burst`).
+    #: Only for a backend that sets :attr:`READS_AHEAD`: its ``_read_internal(0)`` returns
+    #: what was received already, at once (the serial and CAN ones do).
+    BACKLOG_S: ClassVar[float] = 60.0
+    READS_AHEAD: ClassVar[bool] = False
     _is_shutdown: bool = True
 
     def __init__(self, rate_hz: float = 20.0) -> None:
@@ -146,6 +164,7 @@ class Driver(abc.ABC):
         self._events_lock = threading.Lock()
         self._last: tuple[int, int] | None = None          # (seq, arrival t_mono_ns)
         self.clock = ClockModel(self.rate_hz)
+        self._ahead: deque[Sample] = deque()    # a backlog's samples, stamped, not yet read
         self._index = 0                 # samples the board made since the first, gaps too
         self._reconnects_seen = 0
         self._is_shutdown = False
@@ -192,30 +211,58 @@ class Driver(abc.ABC):
         DriverIOError
             The device failed in a way the driver does not recover from.
         """
+        if self._ahead:
+            return self._ahead.popleft()
         frame = self._read_internal(timeout)
         if frame is None:
             return None
+        burst = [self._count(frame)]
+        if self.READS_AHEAD and (burst[0].reset or self.clock.anchoring):   # waiting with it
+            while len(burst) < self.BACKLOG_S * self.rate_hz:
+                more = self._read_internal(0)
+                if more is None:
+                    break
+                burst.append(self._count(more))
+        start = 0
+        for i in range(1, len(burst) + 1):     # stamped in runs between re-anchors
+            if i == len(burst) or burst[i].reset:
+                run = burst[start:i]
+                if run[0].reset:
+                    self.clock.reset()             # a replug, a silence, a restart
+                stamps = self.clock.update_burst([c.index for c in run],
+                                                 [c.t_mono for c in run])
+                self._ahead.extend(self._sample(c, t) for c, t in zip(run, stamps))
+                start = i
+        note = self.clock.rate_note()
+        if note is not None:
+            self.emit("warning", note)
+        return self._ahead.popleft()
+
+    def _count(self, frame: Frame) -> "_Counted":
+        """A frame as it arrives: its arrival, the gap before it, its index, and whether
+        the clock must start afresh at it."""
         t_mono = time.monotonic_ns()
         t_wall = time.time_ns()
         last = self._last
         gap, counted = self._gap(frame.seq, t_mono)
-        if (not counted or self.stats.reconnects != self._reconnects_seen
-                or (last is not None and t_mono - last[1] > self.REANCHOR_S * 1e9)):
-            self.clock.reset()                      # a replug, a silence, a restart
-            self._reconnects_seen = self.stats.reconnects
+        reset = (not counted or self.stats.reconnects != self._reconnects_seen
+                 or (last is not None and t_mono - last[1] > self.REANCHOR_S * 1e9))
+        self._reconnects_seen = self.stats.reconnects
         self._last = (frame.seq, t_mono)
         self._index += gap + 1
-        t_sample = self.clock.update(self._index, t_mono)
-        delay = t_mono - t_sample
+        return _Counted(frame, t_mono, t_wall, gap, self._index, reset)
+
+    def _sample(self, c: "_Counted", t_sample: int) -> Sample:
+        delay = c.t_mono - t_sample
         st = self.stats
         st.frames += 1
-        if frame.status:
+        if c.frame.status:
             st.faults += 1
-        if gap:
+        if c.gap:
             st.gaps += 1
-            st.missing += gap
-        return Sample(frame.counts, frame.seq, frame.status, t_sample, t_wall - delay, gap,
-                      delay)
+            st.missing += c.gap
+        return Sample(c.frame.counts, c.frame.seq, c.frame.status, t_sample, c.t_wall - delay,
+                      c.gap, delay)
 
     def _gap(self, seq: int, t_mono: int) -> tuple[int, bool]:
         """Samples missing before ``seq``, and whether they were counted (rather than

@@ -108,6 +108,8 @@ class ReconnectingDriver(Driver, Generic[D]):
     device in events (``serial: /dev/ttyUSB0 lost (...)``).
     """
 
+    READS_AHEAD = True                        # _read_internal(0): a poll of what is in
+
     def __init__(self, label: str, *, rate_hz: float, reconnect_min_s: float,
                  reconnect_max_s: float, wait_for_device: bool) -> None:
         self.label = label

@@ -156,6 +156,90 @@ def test_lower_hull_and_envelope_line():
     assert beta == pytest.approx(0.99) and np.min(y - beta * x) == pytest.approx(alpha)
 
 
+def envelope_ms(index: np.ndarray, arrival: np.ndarray, est: np.ndarray, rate: float,
+                first_s: float = 10.0) -> np.ndarray:
+    """The lower envelope of arrival minus log time: its minimum per second of samples
+    after the first ``first_s`` s, ms."""
+    lag = (arrival - est).astype(float) / 1e6
+    second = (index // int(round(rate))).astype(int)
+    keep = second >= first_s
+    return np.array([lag[keep & (second == s_)].min() for s_ in np.unique(second[keep])])
+
+
+@pytest.mark.parametrize("rate_hz", [19.4, 19.6, 19.98, 20.4, 20.6])
+def test_a_board_slower_or_faster_than_nominal_is_followed_and_reported(rate_hz):
+    """The issue: 1000 ppm slow, the lag grew 0.75 -> 37 ms in 60 s; 2 % slow, 9 -> 1784
+    ms in 90 s. Boards 3 % either way (19.4 .. 20.6 Hz on a nominal 20) under load."""
+    rng = np.random.default_rng(7)
+    n = int(90 * rate_hz)
+    k = np.arange(n)
+    truth = T0_NS + k * 1e9 / rate_hz + D_MIN_NS
+    arrival = np.round(truth + loaded_delays(rng, n)).astype(np.int64)
+    model = ClockModel(RATE)
+    est = model.run(k, arrival)
+    check_physical(est, arrival)
+    env = envelope_ms(k, arrival, est, rate_hz)
+    assert len(env) >= 75 and env.max() < 5.0, env.max()
+    assert env.min() >= 0.0
+    settled = int(20 * rate_hz)
+    assert jitter_p99_ms(est, settled) < 0.05
+    assert model.anchors == 1
+    assert model.rate_hz == pytest.approx(rate_hz, rel=2e-4)
+    note = model.rate_note()
+    off = 100 * (rate_hz / RATE - 1)
+    assert note == (f"the board samples at {rate_hz:.4g} Hz, {abs(off):.2f} % "
+                    f"{'faster' if off > 0 else 'slower'} than its nominal 20 Hz (measured "
+                    "from its counter against the host's clock); log times follow it")
+    assert model.rate_note() is None                  # said once
+
+
+def test_a_board_within_a_thousandth_of_nominal_is_not_reported():
+    rng = np.random.default_rng(8)
+    k, truth, arrival = board(int(60 * RATE), -500e-6, rng)
+    model = ClockModel(RATE)
+    model.run(k, arrival)
+    assert model.rate_hz == pytest.approx(RATE / (1 - 500e-6), rel=1e-4)     # 20.01 Hz
+    assert model.rate_note() is None
+
+
+def test_a_board_beyond_the_slope_bounds_is_reanchored_when_the_envelope_drifts_away():
+    """6 % slow: the slope is clamped at its bound, the arrivals drift above the line;
+    the model re-anchors by itself instead of letting the lag grow."""
+    rng = np.random.default_rng(9)
+    rate_hz = RATE * 0.94
+    n = int(60 * rate_hz)
+    k = np.arange(n)
+    arrival = np.round(T0_NS + k * 1e9 / rate_hz + D_MIN_NS
+                       + loaded_delays(rng, n)).astype(np.int64)
+    model = ClockModel(RATE)
+    est = model.run(k, arrival)
+    check_physical(est, arrival)
+    assert model.anchors > 2
+    env = envelope_ms(k, arrival, est, rate_hz)     # bounded (three buckets of lag at
+    assert env.max() < 3 * P_NS / 1e6                # most), not 1.5 s after a minute
+    assert env[-20:].max() <= env[:30].max() + 10.0
+
+
+def test_a_backlog_read_at_once_is_stamped_at_the_boards_period():
+    """A replug's burst (frames the adapter kept, read within microseconds): stamped at
+    the board's period back from the newest, not 0.03 ms apart."""
+    rng = np.random.default_rng(10)
+    rate_hz = 19.6
+    k = np.arange(int(40 * rate_hz))
+    arrival = np.round(T0_NS + k * 1e9 / rate_hz + D_MIN_NS
+                       + loaded_delays(rng, len(k))).astype(np.int64)
+    model = ClockModel(RATE)
+    before = model.run(k, arrival)
+    model.reset()                                           # the driver: a replug
+    kb = k[-1] + 60 + np.arange(40)                         # 40 frames buffered meanwhile
+    ab = int(arrival[-1] + 5e9) + np.arange(40) * 30_000    # read 30 us apart
+    stamps = np.array(model.update_burst(kb.tolist(), ab.tolist()))
+    check_physical(np.concatenate([before, stamps]), np.concatenate([arrival, ab]))
+    steps = np.diff(stamps) / 1e6
+    assert np.allclose(steps, 1e3 / rate_hz, atol=0.05), steps   # the measured period
+    assert stamps[-1] == ab[-1]                                   # the newest at its arrival
+
+
 def test_a_bad_rate_is_refused():
     with pytest.raises(ValueError, match="rate_hz"):
         ClockModel(0.0)
@@ -222,3 +306,67 @@ def test_serial_reanchors_after_a_board_restart_and_after_a_silence():
     # each stretch is on its own schedule: the restart's and the silence's pauses show
     # (less what a write of the test's player that came late takes off them)
     assert np.diff(t)[39] > 0.15e9 and np.diff(t)[79] > 1.2e9
+
+
+def test_a_serial_board_at_19_6_hz_through_the_emulator_is_followed():
+    """The done-when, end to end: the emulator on a real pty sends at 19.6 Hz, the driver
+    is told 20 Hz. The lower envelope of arrival minus log time stays within 5 ms after
+    the first 10 s, and the journal names the rate measured."""
+    import tempfile
+    from drivers.emulator import EmulatorProcess
+    with tempfile.TemporaryDirectory() as tmp:
+        link = f"{tmp}/ttyBOARD"
+        with EmulatorProcess(link, ["--framing", "binary", "--rate", "19.6", "--seed", "6"]):
+            with open_driver({"name": "serial", "port": link, "rate_hz": 20.0}) as drv:
+                index, arrival, log_time, events = [], [], [], []
+                k = -1
+                end = time.monotonic() + 40.0
+                while time.monotonic() < end:
+                    s = drv.read(0.25)
+                    events += [e.message for e in drv.pop_events()]
+                    if s is None:
+                        continue
+                    k += s.gap + 1
+                    index.append(k)
+                    arrival.append(s.arrival_mono_ns)
+                    log_time.append(s.t_mono_ns)
+                anchors = drv.clock.anchors
+    idx, arr, est = np.array(index), np.array(arrival), np.array(log_time)
+    check_physical(est, arr)
+    env = envelope_ms(idx, arr, est, 19.6)
+    assert len(env) >= 25 and env.max() < 5.0, env
+    assert anchors == 1
+    rate = [m for m in events if m.startswith("the board samples at")]
+    assert len(rate) == 1 and "19.6 Hz, 2.00 % slower than its nominal 20 Hz" in rate[0], rate
+
+
+def test_a_backlog_after_a_pause_in_reading_is_stamped_at_the_boards_period():
+    """The reader pauses 2 s (frames pile up in the pty); the first one it reads then
+    is more than a second after the last (a re-anchor), and the ones waiting with it
+    are stamped at the board's period, not microseconds apart."""
+    import tempfile
+    from drivers.emulator import EmulatorProcess
+    with tempfile.TemporaryDirectory() as tmp:
+        link = f"{tmp}/ttyBOARD"
+        with EmulatorProcess(link, ["--framing", "binary", "--rate", "20", "--seed", "6"]):
+            with open_driver({"name": "serial", "port": link, "rate_hz": 20.0}) as drv:
+                got = []
+                end = time.monotonic() + 12.0
+                while time.monotonic() < end:
+                    s = drv.read(0.25)
+                    if s is not None:
+                        got.append(s)
+                time.sleep(2.0)
+                cut = len(got)
+                while len(got) < cut + 60:
+                    s = drv.read(1.0)
+                    assert s is not None
+                    got.append(s)
+                assert drv.clock.anchors == 2
+    t = np.array([s.t_mono_ns for s in got])
+    arr = np.array([s.arrival_mono_ns for s in got])
+    check_physical(t, arr)
+    backlog = np.flatnonzero(np.diff(arr[cut:]) < 5e6)        # read within 5 ms of another
+    assert len(backlog) >= 30                                 # about 40 frames piled up
+    steps = np.diff(t[cut:])[backlog] / 1e6
+    assert np.all(np.abs(steps - 50.0) < 2.0), steps

@@ -8,6 +8,7 @@ import socket
 import threading
 import time
 
+import pytest
 from mcap.reader import make_reader
 
 from daq.diagnosis import NO_VALID_FRAMES, CounterWatch, problems
@@ -139,3 +140,29 @@ def test_the_journal_has_a_line_for_recording_start_split_and_stop(daqd):
     splits = [ln for ln in log.splitlines() if f"session {sid} split (1 s): part" in ln]
     assert len(splits) >= 2 and "part 2 is" in splits[0], log
     assert f"session {sid} complete:" in log
+
+
+@pytest.mark.parametrize("n", [12, 100])
+def test_idle_connections_never_lock_daqctl_status_out(daqd, n):
+    # the issue: 12 idle connections, 142 of 144 'daqctl status' failed ("too many
+    # clients"); idle ones hold no slot now, trickling ones neither
+    daqd.start()
+    idle = []
+    try:
+        for i in range(n):
+            c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            c.connect(str(daqd.socket))
+            if i % 4 == 0:
+                c.sendall(b'{"cmd": "sta')         # a request begun, never finished
+            idle.append(c)
+        answered = 0
+        for _ in range(20):
+            t0 = time.monotonic()
+            r = daqd.ctl("status", check=False)
+            answered += r.returncode == 0 and "rate" in r.stdout
+            assert time.monotonic() - t0 < 10.0
+        assert answered == 20
+    finally:
+        for c in idle:
+            c.close()
+    assert daqd.stop() == 0

@@ -203,3 +203,44 @@ def test_calibration_progress_is_live_during_a_guided_recalibration(tmp_path):
     recorded = [m for f in capture.files
                 for _, m in messages(d.sessions / f).get("/calibration/progress", [])]
     assert recorded and all(m in [g for _, g in got] for m in recorded)
+
+
+def _free_port(family: int = socket.AF_INET, host: str = "127.0.0.1") -> int:
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.parametrize("listen, url, warned", [
+    ("0.0.0.0:{port}", "ws://0.0.0.0:{port}", True),
+    ("[::]:{port}", "ws://[::]:{port}", True),
+    ("127.0.0.1:{port}", "ws://127.0.0.1:{port}", False),
+])
+def test_a_listen_beyond_loopback_is_warned_and_ipv6_is_bracketed(tmp_path, listen, url,
+                                                                  warned):
+    port = _free_port()
+    listen, url = listen.format(port=port), url.format(port=port)
+    cfg = tmp_path / "daqd.toml"
+    cfg.write_text(f'[paths]\nstate_dir = "s"\nruntime_dir = "r"\n[foxglove]\nlisten = '
+                   f'"{listen}"\n', encoding="utf-8")
+    proc = subprocess.Popen([sys.executable, "-m", "daq.foxglove_bridge", "--config", str(cfg)],
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    assert proc.stderr is not None
+    lines = []
+    try:
+        for line in proc.stderr:
+            lines.append(line.rstrip("\n"))
+            if "Foxglove WebSocket server on" in line:
+                break
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    assert lines[-1] == f"daqd-foxglove: Foxglove WebSocket server on {url}", lines
+    warning = [ln for ln in lines if "no authentication" in ln]
+    if warned:
+        assert warning == [f"daqd-foxglove: the live view listens on {url}, beyond this "
+                           "machine: the Foxglove protocol has no authentication, anyone who "
+                           "reaches that address sees every sample; keep listen on 127.0.0.1 "
+                           "and reach it through an SSH tunnel (docs/daemon.md)"]
+    else:
+        assert warning == []
