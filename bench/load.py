@@ -11,7 +11,7 @@ import os
 import subprocess
 import sys
 import time
-from typing import Iterator
+from typing import Callable, Iterator
 
 #: Condition names, in the order the benches run them.
 CONDITIONS = ("quiet", "loaded")
@@ -48,13 +48,17 @@ def machine_as(condition: str) -> Iterator[None]:
         yield
 
 
-def timed_run_args(doc: str, section: str, seconds: float, quick_s: float) -> tuple[argparse.Namespace, float]:
-    """The options every such bench takes: ``--seconds``, ``--quick``, ``--write-docs``;
-    returns the parsed options and the seconds per run."""
+def timed_run_args(doc: str, section: str, seconds: float, quick_s: float,
+                   more: Callable[[argparse.ArgumentParser], None] | None = None
+                   ) -> tuple[argparse.Namespace, float]:
+    """The options every such bench takes: ``--seconds``, ``--quick``, ``--write-docs``
+    (and what ``more`` adds); returns the parsed options and the seconds per run."""
     ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=seconds, help="per run")
     ap.add_argument("--quick", action="store_true", help=f"{quick_s:g} s per run")
     ap.add_argument("--write-docs", action="store_true",
                     help=f"replace the '{section}' section of docs/benchmarks.md")
+    if more is not None:
+        more(ap)
     args = ap.parse_args()
     return args, quick_s if args.quick else args.seconds

@@ -318,20 +318,16 @@ def test_a_serial_board_at_19_6_hz_through_the_emulator_is_followed():
         link = f"{tmp}/ttyBOARD"
         with EmulatorProcess(link, ["--framing", "binary", "--rate", "19.6", "--seed", "6"]):
             with open_driver({"name": "serial", "port": link, "rate_hz": 20.0}) as drv:
-                index, arrival, log_time, events = [], [], [], []
-                k = -1
+                got, events = [], []
                 end = time.monotonic() + 40.0
                 while time.monotonic() < end:
-                    s = drv.read(0.25)
+                    got.append(drv.read(0.25))
                     events += [e.message for e in drv.pop_events()]
-                    if s is None:
-                        continue
-                    k += s.gap + 1
-                    index.append(k)
-                    arrival.append(s.arrival_mono_ns)
-                    log_time.append(s.t_mono_ns)
                 anchors = drv.clock.anchors
-    idx, arr, est = np.array(index), np.array(arrival), np.array(log_time)
+    samples = [s for s in got if s is not None]
+    idx = np.cumsum([s.gap + 1 for s in samples])             # gaps counted
+    arr = np.array([s.arrival_mono_ns for s in samples])
+    est = np.array([s.t_mono_ns for s in samples])
     check_physical(est, arr)
     env = envelope_ms(idx, arr, est, 19.6)
     assert len(env) >= 25 and env.max() < 5.0, env
