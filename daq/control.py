@@ -133,7 +133,7 @@ class ControlServer:
             staging.unlink(missing_ok=True)
             sock.bind(str(staging))
             os.chmod(staging, self.mode)
-            sock.listen(16)
+            sock.listen(socket.SOMAXCONN)     # a burst of connections waits, never refused
             os.rename(staging, self.path)
         except OSError as exc:
             sock.close()
