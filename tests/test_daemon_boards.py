@@ -74,3 +74,28 @@ def test_session_holds_exactly_what_the_board_sent(tmp_path, board):
     assert st["crc_errors"] + st["invalid"] + st["bytes_skipped"] > 0
     logs = [m["message"] for _, m in messages(Path(info["path"]))["/daq/log"]]
     assert any("crc errors" in m or "invalid" in m or "gap" in m for m in logs), logs
+
+
+def test_a_board_off_its_nominal_rate_is_named_in_the_journal_and_followed(tmp_path):
+    """A board at 19.6 Hz for a nominal 20 (the emulator's --rate): the journal names the
+    rate measured once the model has 10 s of it, and the log times keep up."""
+    link = tmp_path / "ttyBOARD"
+    with EmulatorProcess(link, ["--framing", "binary", "--rate", "19.6", "--seed", "4"]):
+        d = Daqd(tmp_path, driver=f'name = "serial"\nport = "{link}"')
+        try:
+            d.start()
+            info = d.call("record_start", name="slow-board", duration_s=16.0)
+            d.wait_idle(timeout=40)
+            assert d.stop() == 0
+        finally:
+            d.close()
+    journal = [ln for ln in d.log.read_text().splitlines() if "the board samples at" in ln]
+    assert len(journal) == 1, journal
+    assert "19.6 Hz, 2.00 % slower than its nominal 20 Hz" in journal[0]
+    stamped = messages(Path(info["path"]))["/lvdt/raw"]
+    lag = [(m["arrival"]["sec"] * 10**9 + m["arrival"]["nsec"] - t) / 1e6 for t, m in stamped]
+    second = len(lag) // 16
+    lows = [min(lag[i:i + second]) for i in range(10 * second, len(lag) - second + 1, second)]
+    assert lows and max(lows) < 5.0, lows           # the lower envelope, after 10 s
+    logs = [m["message"] for _, m in messages(Path(info["path"]))["/daq/log"]]
+    assert any("the board samples at 19.6 Hz" in m for m in logs)
