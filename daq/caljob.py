@@ -710,7 +710,7 @@ class CalibrationJobs:
         except ValueError as exc:
             raise JobError(str(exc)) from None
         if refusal is not None:                # a live job has no --force
-            raise JobError(f"gains: {refusal.message}")
+            raise JobError(refusal.message)
         return self.start(req)
 
     def start(self, req: JobRequest) -> dict[str, Any]:

@@ -463,7 +463,7 @@ def test_the_worker_ends_quietly_when_daqd_dies(daqd):
     ("S3=0.01", "gains: S3 = 0.01 mm/V is not within a factor of 10 of the model's 3.75 mm/V "
                 "(expected 0.375..37.5)"),
     ("S3=1e308", "gains: S3 = 1e+308 mm/V is not within a factor of 10"),
-    ("S3=4.5", "gains: gain refused: S3 = 4.5 mm/V is 20 % above the model's 3.75"),
+    ("S3=4.5", "gain refused: S3 = 4.5 mm/V is 20 % above the model's 3.75 (limit 5 %)"),
 ])
 def test_an_implausible_gain_is_refused_at_the_request_and_no_job_starts(daqd, gain, needle):
     # 0.01 mm/V used to leave the worker drawing poses for ever (none reachable)
