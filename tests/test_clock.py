@@ -352,13 +352,14 @@ def test_a_backlog_after_a_pause_in_reading_is_stamped_at_the_boards_period():
                     s = drv.read(0.25)
                     if s is not None:
                         got.append(s)
+                anchors = drv.clock.anchors       # 1, or more if the machine stalled us
                 time.sleep(2.0)
                 cut = len(got)
                 while len(got) < cut + 60:
                     s = drv.read(1.0)
                     assert s is not None
                     got.append(s)
-                assert drv.clock.anchors == 2
+                assert drv.clock.anchors == anchors + 1        # the pause: one re-anchor
     t = np.array([s.t_mono_ns for s in got])
     arr = np.array([s.arrival_mono_ns for s in got])
     check_physical(t, arr)
