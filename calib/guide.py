@@ -214,17 +214,20 @@ class PoseGuide:
         return len(c)
 
     def _offer(self, counts: np.ndarray, index: int, g: np.ndarray) -> None:
-        if self._kept < self.capacity:
-            k = self._kept
+        if self._kept < self.capacity or self._C is None:
+            # below capacity every pose is kept; full but still not identifying every
+            # parameter (a motion that never reaches part of the workspace), no pose
+            # can be valued: the new one replaces the oldest
+            k = (self._kept if self._kept < self.capacity
+                 else int(np.argmin(self._index[:self._kept])))
             self._counts[k], self._index[k], self._rows[k] = counts, index, g
-            self._kept += 1
+            self._kept = max(self._kept, k + 1)
             # recomputed, not updated rank-one: from the first identifiable (nearly
             # singular, entries ~1e10) inverse on, Sherman-Morrison updates cancel
             # catastrophically and a variance could come out 0 (a premature "done")
             self._C = self._inverse()
             return
         C = self._C
-        assert C is not None
         Cg = C @ g
         d = float(g @ Cg)
         G = self._rows
@@ -245,6 +248,19 @@ class PoseGuide:
             self._C = self._inverse()
         else:
             self._C = C_add + np.outer(U[i], U[i]) / (1.0 - h[i])
+
+    def discard_before(self, index: int) -> int:
+        """Remove the kept poses numbered below ``index``, whatever their worth (ageing:
+        the oldest leave first); returns how many left. The coverage counts keep them."""
+        keep = self._index[:self._kept] >= index
+        k = int(np.count_nonzero(keep))
+        gone = self._kept - k
+        if gone:
+            for a in (self._counts, self._index, self._rows):
+                a[:k] = a[:self._kept][keep]
+            self._kept = k
+            self._C = self._inverse()
+        return gone
 
     def _criterion(self, C: np.ndarray) -> float:
         return float(np.sum((np.diagonal(C) / self.targets ** 2) ** 4))

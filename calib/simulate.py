@@ -2,7 +2,10 @@
 
 The motion goes from waypoint to waypoint, each drawn uniformly from the reachable
 workspace (tilt <= tilt_max, swivel within +-swivel_max, every leg inside its
-stroke), with a minimum-jerk speed profile at a hand's pace and short pauses. The
+stroke), with a minimum-jerk speed profile at a hand's pace and short pauses. A
+working robot moves otherwise: :class:`TaskMotion` repeats one cycle through a few
+fixed waypoints (``motion="task"``), covering only part of the workspace, which is
+what autonomous calibration has to work with (``calib.auto``). The
 true lengths come from inverse kinematics (eq. 2) of a *true* model; the LVDT
 voltages from eq. 3 inverted, plus Gaussian A/D noise, then 12-bit quantisation.
 The noise is independent from sample to sample by default (the 40 mV are eight
@@ -19,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -27,8 +30,9 @@ from . import kinematics
 from .model import ShoulderModel, parse_param_list
 from .sensors import volts_from_lengths, volts_to_counts
 
-__all__ = ["TABLE1_TRUTH", "parse_truth", "reachable", "random_poses",
-           "HandMotion", "SimulatedShoulder", "SimulatedSession", "simulate"]
+__all__ = ["TABLE1_TRUTH", "MOTIONS", "TASK_WAYPOINTS", "parse_truth", "reachable",
+           "random_poses", "orientations", "HandMotion", "TaskMotion", "SimulatedShoulder",
+           "SimulatedSession", "simulate"]
 
 #: The closed-loop column of the paper's Table 1, mm.
 TABLE1_TRUTH: dict[str, float] = {
@@ -39,6 +43,17 @@ TABLE1_TRUTH: dict[str, float] = {
 
 #: The home pose as a unit quaternion (x, y, z, w).
 _HOME = np.array([0.0, 0.0, 0.0, 1.0])
+
+#: The simulated motions: an operator's hand, or a robot's repeated task.
+MOTIONS = ("hand", "task")
+#: The task's waypoints when none are given, (tilt, tilt direction, swivel) in degrees
+#: (as :func:`calib.guide.tilt_direction_swivel`): a pick-and-place cycle over half of
+#: the workspace (directions 0-200 degrees, between actuators 1 and 4 by way of 2,
+#: tilts up to 30 of the 45 reachable), swivelling one way and back.
+TASK_WAYPOINTS: tuple[tuple[float, float, float], ...] = (
+    (10.0, 0.0, 0.0), (30.0, 60.0, 40.0), (25.0, 130.0, -20.0), (30.0, 200.0, 30.0))
+#: A robot's dwell at each waypoint of its task (s): the work done there.
+TASK_DWELL_S = 0.5
 
 
 def parse_truth(text: str) -> dict[str, float]:
@@ -104,7 +119,56 @@ def random_poses(model: ShoulderModel, n: int, rng: np.random.Generator) -> np.n
     return np.concatenate(out)[:n]
 
 
-class HandMotion:
+def orientations(tilt_direction_swivel: np.ndarray) -> np.ndarray:
+    """Orientations (N, 3, 3) from rows of (tilt, tilt direction, swivel), degrees: the
+    Z-Y-Z angles (direction, tilt, swivel - direction)."""
+    a = np.asarray(tilt_direction_swivel, dtype=float).reshape(-1, 3)
+    return kinematics.from_zyz_deg(np.column_stack([a[:, 1], a[:, 0], a[:, 2] - a[:, 1]]))
+
+
+def _slerp_move(q0: np.ndarray, q1: np.ndarray, speed_deg_s: float, dt: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The move from ``q0`` to ``q1`` (quaternions) as matrices, and the quaternion it
+    ends at: slerp on the shorter arc, minimum-jerk in time, at ``speed_deg_s`` on
+    average (at least 0.5 s)."""
+    cos_half = float(np.dot(q0, q1))
+    if cos_half < 0.0:                     # q and -q are one rotation: the shorter arc
+        q1, cos_half = -q1, -cos_half
+    half = np.arccos(min(cos_half, 1.0))   # half the rotation angle between them
+    duration = max(np.degrees(2.0 * half) / speed_deg_s, 0.5)
+    n = max(int(round(duration / dt)), 1)
+    s = np.arange(1, n + 1) / n
+    s = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5          # minimum jerk
+    if half < 1e-9:
+        q = np.broadcast_to(q1, (n, 4))
+    else:
+        q = (np.sin((1.0 - s) * half)[:, None] * q0
+             + np.sin(s * half)[:, None] * q1) / np.sin(half)
+    return kinematics.from_quaternion(q), q1
+
+
+class _Motion:
+    """An endless trajectory cut into segments; :meth:`take` serves it in any blocks."""
+
+    _buffer: np.ndarray
+
+    def _segment(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def take(self, n: int) -> np.ndarray:
+        """The next ``n`` orientations, shape (n, 3, 3)."""
+        parts = [self._buffer]
+        have = len(self._buffer)
+        while have < n:
+            seg = self._segment()
+            parts.append(seg)
+            have += len(seg)
+        allp = np.concatenate(parts)
+        self._buffer = allp[n:]
+        return allp[:n]
+
+
+class HandMotion(_Motion):
     """An endless, deterministic hand-guided trajectory sampled at ``rate_hz``.
 
     ``speed_deg_s`` is the mean angular speed of a move; moves follow a
@@ -133,36 +197,71 @@ class HandMotion:
 
     def _path(self, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The move to ``goal`` (a quaternion) and the pause after it, as matrices, and
-        the quaternion it ends at: slerp on the shorter arc, minimum-jerk in time."""
-        q0, q1 = self._current, goal
-        cos_half = float(np.dot(q0, q1))
-        if cos_half < 0.0:                     # q and -q are one rotation: the shorter arc
-            q1, cos_half = -q1, -cos_half
-        half = np.arccos(min(cos_half, 1.0))   # half the rotation angle between them
-        duration = max(np.degrees(2.0 * half) / self._speed, 0.5)
-        n = max(int(round(duration / self._dt)), 1)
-        s = np.arange(1, n + 1) / n
-        s = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5          # minimum jerk
-        if half < 1e-9:
-            q = np.broadcast_to(q1, (n, 4))
-        else:
-            q = (np.sin((1.0 - s) * half)[:, None] * q0
-                 + np.sin(s * half)[:, None] * q1) / np.sin(half)
-        move = kinematics.from_quaternion(q)
+        the quaternion it ends at."""
+        move, q1 = _slerp_move(self._current, goal, self._speed, self._dt)
         hold = int(self._rng.uniform(0.0, self._pause) / self._dt)
         return np.concatenate([move, np.repeat(move[-1:], hold, axis=0)]), q1
 
-    def take(self, n: int) -> np.ndarray:
-        """The next ``n`` orientations, shape (n, 3, 3)."""
-        parts = [self._buffer]
-        have = len(self._buffer)
-        while have < n:
-            seg = self._segment()
-            parts.append(seg)
-            have += len(seg)
-        allp = np.concatenate(parts)
-        self._buffer = allp[n:]
-        return allp[:n]
+
+class TaskMotion(_Motion):
+    """A robot at work: one cycle through ``waypoints`` and back to the first, repeated.
+
+    Each waypoint is (tilt, tilt direction, swivel) in degrees; the moves between them
+    are those of :class:`HandMotion` (slerp, minimum jerk, ``speed_deg_s``) with a
+    dwell of ``dwell_s`` at each. The first cycle starts from home (the lead-in); every
+    later one is the same samples again. Deterministic: no random draw at all.
+
+    Raises
+    ------
+    ValueError
+        Fewer than two waypoints, or one (or a move between two) outside the
+        reachable workspace, naming it (``waypoints[2]``).
+    """
+
+    def __init__(self, model: ShoulderModel, rate_hz: float,
+                 waypoints: Sequence[Sequence[float]] = TASK_WAYPOINTS,
+                 speed_deg_s: float = 30.0, dwell_s: float = TASK_DWELL_S):
+        w = np.asarray(waypoints, dtype=float)
+        if w.ndim != 2 or w.shape[1] != 3 or len(w) < 2 or not np.all(np.isfinite(w)):
+            raise ValueError(f"waypoints: expected at least two [tilt, direction, swivel] "
+                             f"in degrees, got {waypoints!r}")
+        self.waypoints = w
+        R = orientations(w)
+        outside = np.flatnonzero(~reachable(model, R))
+        if len(outside):
+            i = int(outside[0])
+            raise ValueError(f"waypoints[{i}] {_described(w[i])}: outside the reachable "
+                             f"workspace (tilt at most {model.tilt_max_deg:g} deg, swivel "
+                             f"within +-{model.swivel_max_deg:g} deg, every leg and LVDT "
+                             "inside its range)")
+        dt = 1.0 / rate_hz
+        hold = int(dwell_s / dt)
+        q = kinematics.to_quaternion(R)
+        moves = []
+        current = _HOME
+        for i in range(len(w) + 1):
+            poses, current = _slerp_move(current, q[i % len(w)], speed_deg_s, dt)
+            if not reachable(model, poses).all():
+                start = f"waypoints[{i - 1}]" if i else "home"
+                raise ValueError(f"{start} to waypoints[{i % len(w)}]: the move between "
+                                 "them leaves the reachable workspace; add a waypoint "
+                                 "between them")
+            moves.append(np.concatenate([poses, np.repeat(poses[-1:], hold, axis=0)]))
+        self._lead_in = moves[0]
+        #: One cycle of the task: the samples from the first waypoint back to it.
+        self.cycle = np.concatenate(moves[1:])
+        self._buffer = np.empty((0, 3, 3))
+        self._started = False
+
+    def _segment(self) -> np.ndarray:
+        if not self._started:
+            self._started = True
+            return self._lead_in
+        return self.cycle
+
+
+def _described(w: np.ndarray) -> str:
+    return f"(tilt {w[0]:g}, direction {w[1]:g}, swivel {w[2]:g})"
 
 
 @dataclass(frozen=True)
@@ -204,22 +303,36 @@ class SimulatedShoulder:
 
     ``noise_V_rms`` defaults to the model's A/D noise (40 mV for the blueprint);
     ``noise_corr`` (0: independent samples) is the correlation of one channel's noise
-    between consecutive samples (AR(1); the rms stays ``noise_V_rms``).
+    between consecutive samples (AR(1); the rms stays ``noise_V_rms``). ``motion``:
+    ``"hand"`` (:class:`HandMotion`, drawn from the seed) or ``"task"``
+    (:class:`TaskMotion` through ``waypoints``, default :data:`TASK_WAYPOINTS`); the
+    noise draws are the same for either.
     """
 
     def __init__(self, truth: ShoulderModel, seed: int = 0, rate_hz: float | None = None,
                  noise_V_rms: float | None = None, speed_deg_s: float = 30.0,
-                 noise_corr: float = 0.0):
+                 noise_corr: float = 0.0, motion: str = "hand",
+                 waypoints: Sequence[Sequence[float]] | None = None):
         if not (math.isfinite(noise_corr) and 0.0 <= noise_corr < 1.0):
             raise ValueError(f"noise_corr must be in [0, 1), got {noise_corr!r}")
+        if motion not in MOTIONS:
+            raise ValueError(f"motion: {motion!r} is not one of {', '.join(MOTIONS)}")
+        if waypoints is not None and motion != "task":
+            raise ValueError("waypoints: only with motion 'task'")
         motion_seed, noise_seed = np.random.SeedSequence(seed).spawn(2)
         self.truth = truth
         self.rate_hz = float(rate_hz or truth.rate_hz)
         self.noise_V_rms = truth.noise_V_rms if noise_V_rms is None else float(noise_V_rms)
         self.noise_corr = float(noise_corr)
         self._last_noise: np.ndarray | None = None
-        self._motion = HandMotion(truth, np.random.default_rng(motion_seed), self.rate_hz,
-                                  speed_deg_s=speed_deg_s)
+        self.motion = motion
+        self._motion: _Motion
+        if motion == "task":
+            self._motion = TaskMotion(truth, self.rate_hz, TASK_WAYPOINTS if waypoints is None
+                                      else waypoints, speed_deg_s=speed_deg_s)
+        else:
+            self._motion = HandMotion(truth, np.random.default_rng(motion_seed), self.rate_hz,
+                                      speed_deg_s=speed_deg_s)
         self._noise = np.random.default_rng(noise_seed)
         self._geom = truth.geometry()
         self._n = 0
@@ -241,13 +354,16 @@ class SimulatedShoulder:
 
 def simulate(model: ShoulderModel, seconds: float, *, truth: Mapping[str, float] | None = None,
              seed: int = 0, rate_hz: float | None = None,
-             noise_V_rms: float | None = None, noise_corr: float = 0.0) -> SimulatedSession:
-    """A session of ``seconds`` of hand motion at ``rate_hz`` (default the model's).
+             noise_V_rms: float | None = None, noise_corr: float = 0.0,
+             motion: str = "hand", waypoints: Sequence[Sequence[float]] | None = None
+             ) -> SimulatedSession:
+    """A session of ``seconds`` of hand (or task) motion at ``rate_hz`` (default the
+    model's).
 
     ``truth`` overrides true parameters of ``model`` by name (ties re-derived);
-    ``noise_corr`` see :class:`SimulatedShoulder`.
+    ``noise_corr``, ``motion`` and ``waypoints`` see :class:`SimulatedShoulder`.
     """
     true_model = model.with_values(dict(truth or {}))
     sim = SimulatedShoulder(true_model, seed=seed, rate_hz=rate_hz, noise_V_rms=noise_V_rms,
-                            noise_corr=noise_corr)
+                            noise_corr=noise_corr, motion=motion, waypoints=waypoints)
     return sim.take(int(round(seconds * sim.rate_hz)))

@@ -13,8 +13,10 @@ than that sample's latency.
 spec parameter names -> true values, a replaced sensor), ``model`` (a model TOML path;
 default the blueprint), ``noise_V_rms`` (the model's), ``realtime`` (true; false
 streams as fast as read() is called), ``speed`` (1: with ``realtime``, the stream runs
-this many times faster than real time; the samples are the same), ``start_seq`` (0)
-and ``faults``:
+this many times faster than real time; the samples are the same), ``start_seq`` (0),
+``motion`` (``"hand"``: an operator's random moves; ``"task"``: a robot's cycle through
+``waypoints``, a list of [tilt, direction, swivel] in degrees, default
+calib.simulate.TASK_WAYPOINTS) and ``faults``:
 
 ========================  ==================================================================
 ``drop_rate``             probability a sample is lost (seq still advances)
@@ -33,7 +35,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar, Mapping
+from typing import TYPE_CHECKING, Any, ClassVar, Mapping, Sequence
 
 import numpy as np
 
@@ -120,6 +122,32 @@ class SimFaults:
         return counts, status, drop_u >= self.drop_rate
 
 
+def _motion_of(config: Mapping[str, Any]) -> tuple[str, list[list[float]] | None]:
+    """``motion`` and ``waypoints`` checked (their shape; reachability is the motion's);
+    errors name ``driver.motion`` or ``driver.waypoints[i]``."""
+    from calib.simulate import MOTIONS
+
+    motion = config.get("motion", "hand")
+    if motion not in MOTIONS:
+        raise DriverConfigError(f"driver.motion: {motion!r} is not a motion (expected one "
+                                f"of: {', '.join(MOTIONS)})")
+    if "waypoints" not in config:
+        return motion, None
+    if motion != "task":
+        raise DriverConfigError('driver.waypoints: only with motion = "task"')
+    waypoints = config["waypoints"]
+    if len(waypoints) < 2:
+        raise DriverConfigError(f"driver.waypoints: expected at least two waypoints, got "
+                                f"{len(waypoints)}")
+    for i, w in enumerate(waypoints):
+        if not (isinstance(w, list) and len(w) == 3 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                for v in w)):
+            raise DriverConfigError(f"driver.waypoints[{i}]: expected [tilt, direction, "
+                                    f"swivel] in degrees, got {w!r}")
+    return motion, [[float(v) for v in w] for w in waypoints]
+
+
 class SimDriver(Driver):
     """The simulated shoulder (calib.simulate), streamed in real time as the board would."""
 
@@ -128,13 +156,14 @@ class SimDriver(Driver):
     KEYS: dict[str, type | tuple[type, ...]] = {
         "seed": int, "rate_hz": (int, float), "truth": dict, "model": str,
         "noise_V_rms": (int, float), "realtime": bool, "speed": (int, float),
-        "start_seq": int, "faults": dict}
+        "start_seq": int, "faults": dict, "motion": str, "waypoints": list}
 
     def __init__(self, *, seed: int = 0, rate_hz: float | None = None,
                  truth: Mapping[str, float] | None = None,
                  model: "ShoulderModel | str | None" = None,
                  noise_V_rms: float | None = None, realtime: bool = True, speed: float = 1.0,
-                 start_seq: int = 0, faults: SimFaults | None = None) -> None:
+                 start_seq: int = 0, faults: SimFaults | None = None, motion: str = "hand",
+                 waypoints: "Sequence[Sequence[float]] | None" = None) -> None:
         from calib.model import default_model, load_file
         from calib.simulate import SimulatedShoulder
 
@@ -144,7 +173,9 @@ class SimDriver(Driver):
             base = load_file(model) if isinstance(model, str) else model
         self.truth = dict(truth or {})
         self._shoulder = SimulatedShoulder(base.with_values(self.truth), seed=seed,
-                                           rate_hz=rate_hz, noise_V_rms=noise_V_rms)
+                                           rate_hz=rate_hz, noise_V_rms=noise_V_rms,
+                                           motion=motion, waypoints=waypoints)
+        self.motion = motion
         self.seed = seed
         self.faults = faults or SimFaults()
         self.realtime = realtime
@@ -182,6 +213,7 @@ class SimDriver(Driver):
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise DriverConfigError(f"driver.truth.{name}: expected a number, got {value!r}")
         faults = SimFaults.from_config(config.get("faults", {}))
+        motion, waypoints = _motion_of(config)
         try:
             model = load_file(config["model"]) if "model" in config else default_model()
         except ModelError as exc:
@@ -190,14 +222,19 @@ class SimDriver(Driver):
             model.with_values(truth)
         except ModelError as exc:
             raise DriverConfigError(f"driver.truth: {exc}") from None
-        return cls(seed=config.get("seed", 0), rate_hz=rate, truth=truth, model=model,
-                   noise_V_rms=noise, realtime=config.get("realtime", True), speed=speed,
-                   start_seq=config.get("start_seq", 0), faults=faults)
+        try:
+            return cls(seed=config.get("seed", 0), rate_hz=rate, truth=truth, model=model,
+                       noise_V_rms=noise, realtime=config.get("realtime", True), speed=speed,
+                       start_seq=config.get("start_seq", 0), faults=faults, motion=motion,
+                       waypoints=waypoints)
+        except ValueError as exc:        # waypoints outside the true model's workspace
+            raise DriverConfigError(f"driver.{exc}") from None
 
     def describe(self) -> str:
         truth = ",".join(f"{k}={v:g}" for k, v in self.truth.items())
         return (f"sim seed={self.seed} rate={self.rate_hz:g} Hz"
                 + (f" x{self.speed:g}" if self.speed != 1.0 else "")
+                + (f" {self.motion} motion" if self.motion != "hand" else "")
                 + (f" truth {truth}" if truth else ""))
 
     def _refill(self) -> None:
