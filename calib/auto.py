@@ -15,7 +15,8 @@ correction, with no special motion and no person:
   :data:`DEFAULT_TARGET_MM` even with any other LVDT's offset or gain fitted beside it
   (the Cramer-Rao bound of the pair): one parameter is well identified even by the
   limited motion of a task, but legs 2 and 3 mirror each other and need a varied minute
-  to tell apart.
+  to tell apart. A task that cannot narrow it further (the set full, no progress over
+  :data:`PLATEAU_S`) is fitted as it is.
 - **The fit** (:func:`propose`) is :func:`calib.recalibrate` on those poses, starting
   from the calibration in force, fitting that parameter alone (an offset's gain is held
   at the active value, given as a bench gain, so the ``moved`` rule does not take a slip
@@ -60,7 +61,12 @@ DEFAULT_TARGET_MM = 0.05
 PROPOSAL_Z = 3.0
 #: Seconds after a verdict by which the fit is made however far the 1-sigma is from
 #: the target (then often with the reason that the data do not identify it).
-MAX_WAIT_S = 600.0
+MAX_WAIT_S = 300.0
+#: ... and sooner, once the set is full and that 1-sigma has narrowed by less than
+#: :data:`PLATEAU_GAIN` over the last :data:`PLATEAU_S` seconds: a task that repeats
+#: itself adds no more.
+PLATEAU_S = 30.0
+PLATEAU_GAIN = 0.05
 #: The largest move (mm; a gain's at full scale) :attr:`Outcome.plausible` allows: beyond
 #: it a person must look before a proposal becomes active.
 PLAUSIBLE_MM = 1.0
@@ -117,12 +123,10 @@ class PoseCollector:
         if not (math.isfinite(window_s) and window_s > 0):
             raise ValueError(f"window_s must be a positive number of seconds, got {window_s!r}")
         self.window_s = float(window_s)
+        self.capacity = int(capacity)
         self._guide = PoseGuide(model, OFFSETS, capacity=capacity)
+        self.model = model
         self.aged = 0
-
-    @property
-    def model(self) -> ShoulderModel:
-        return self._guide._model
 
     def add(self, counts: np.ndarray, t_ns: np.ndarray, status: np.ndarray | None = None
             ) -> int:
@@ -142,6 +146,7 @@ class PoseCollector:
     def relinearize(self, model: ShoulderModel) -> None:
         """A new calibration in force: the exchange values poses at it from now on."""
         self._guide.relinearize(model)
+        self.model = model
 
     @property
     def counts(self) -> np.ndarray:
@@ -155,7 +160,7 @@ class PoseCollector:
 
     @property
     def kept(self) -> int:
-        return self._guide.state().kept
+        return len(self._guide.kept_index)
 
     @property
     def usable(self) -> int:
@@ -418,6 +423,7 @@ class AutoCalibrator:
         self.max_sigma = max_sigma
         self.pending: tuple[Suspect, int] | None = None
         self._latest_ns: int | None = None
+        self._trail: list[tuple[int, float]] = []      # (t_ns, worst 1-sigma) while pending
         self.activate(model, label, active_std, relinearize=False)
 
     def activate(self, model: ShoulderModel, label: str,
@@ -449,6 +455,7 @@ class AutoCalibrator:
             return
         self.collector.forget_before(now)
         self.pending = (s, int(now))
+        self._trail = []
 
     def add(self, counts: np.ndarray, t_ns: np.ndarray, status: np.ndarray | None = None
             ) -> Outcome | None:
@@ -462,15 +469,28 @@ class AutoCalibrator:
         s, since_ns = self.pending
         waited = (self._latest_ns - since_ns) / _NS
         c = self.collector.counts
-        if waited < self.max_wait_s:
-            j = _HYPOTHESES.index(s.param)
-            if not _worst_beside(_information(self.model, c), j) <= _target(
-                    self.model, s.param, self.target_mm):
-                return None
+        if waited < self.max_wait_s and not self._ready(s.param, c):
+            return None
         self.pending = None
         self.decided.add(s.param)
         return propose(c, self.collector.t_ns, self.model, self.label, s,
                        active_std=self.active_std, z_min=self.z_min, max_sigma=self.max_sigma)
+
+    def _ready(self, param: str, counts: np.ndarray) -> bool:
+        """The poses since the verdict identify ``param`` to the target beside any other
+        LVDT's offset or gain, or the set is full and no longer narrows it."""
+        worst = _worst_beside(_information(self.model, counts), _HYPOTHESES.index(param))
+        if worst <= _target(self.model, param, self.target_mm):
+            return True
+        assert self._latest_ns is not None
+        now = self._latest_ns
+        self._trail.append((now, worst))
+        horizon = now - int(PLATEAU_S * _NS)
+        while len(self._trail) > 1 and self._trail[1][0] <= horizon:
+            self._trail.pop(0)
+        then_t, then = self._trail[0]
+        return (self.collector.kept >= self.collector.capacity and then_t <= horizon
+                and not worst < (1.0 - PLATEAU_GAIN) * then)
 
     def status(self) -> dict[str, Any]:
         """For ``status --json``: the poses kept and what is pending."""
