@@ -247,8 +247,9 @@ class TaskMotion(_Motion):
                                  "them leaves the reachable workspace; add a waypoint "
                                  "between them")
             moves.append(np.concatenate([poses, np.repeat(poses[-1:], hold, axis=0)]))
-        self._lead_in = moves[0]
-        #: One cycle of the task: the samples from the first waypoint back to it.
+        #: The move from home to the first waypoint (once), and one cycle of the task:
+        #: the samples from the first waypoint back to it (again and again).
+        self.lead_in = moves[0]
         self.cycle = np.concatenate(moves[1:])
         self._buffer = np.empty((0, 3, 3))
         self._started = False
@@ -256,7 +257,7 @@ class TaskMotion(_Motion):
     def _segment(self) -> np.ndarray:
         if not self._started:
             self._started = True
-            return self._lead_in
+            return self.lead_in
         return self.cycle
 
 
