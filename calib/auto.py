@@ -47,7 +47,7 @@ from .ml import reduced_terms
 from .model import GAINS, OFFSETS, ShoulderModel
 from .sensors import counts_to_volts
 
-__all__ = ["DEFAULT_WINDOW_S", "DEFAULT_TARGET_MM", "PROPOSAL_Z", "MAX_WAIT_S",
+__all__ = ["DEFAULT_WINDOW_S", "DEFAULT_TARGET_MM", "PROPOSAL_Z", "MAX_WAIT_S", "RETRY_S",
            "PLAUSIBLE_MM", "OUTCOMES", "Suspect", "PoseCollector", "Outcome", "propose",
            "AutoCalibrator"]
 
@@ -67,6 +67,9 @@ MAX_WAIT_S = 300.0
 #: itself adds no more.
 PLATEAU_S = 30.0
 PLATEAU_GAIN = 0.05
+#: Seconds after a fit that did not identify the move (or that a gate refused) before the
+#: same verdict starts another: time for the motion the reason asked for.
+RETRY_S = 600.0
 #: The largest move (mm; a gain's at full scale) :attr:`Outcome.plausible` allows: beyond
 #: it a person must look before a proposal becomes active.
 PLAUSIBLE_MM = 1.0
@@ -406,9 +409,11 @@ class AutoCalibrator:
 
     Feed every batch of samples (:meth:`add`) and every verdict of the drift watch
     (:meth:`on_verdict`); :meth:`add` returns an :class:`Outcome` when a fit was made.
-    At most one outcome per parameter under one calibration (the watch keeps saying
-    ``suspect`` until the calibration changes); :meth:`activate` when a new calibration
-    is in force starts again.
+    One proposal (or confirmation that nothing moved) per parameter under one
+    calibration: the watch keeps saying ``suspect`` until the calibration changes. A fit
+    that could not identify the move, or that a gate refused, is tried again on the same
+    verdict after :data:`RETRY_S`. :meth:`activate` when a new calibration is in force
+    starts again.
     """
 
     def __init__(self, model: ShoulderModel, label: str, *,
@@ -434,7 +439,8 @@ class AutoCalibrator:
         self.model, self.label = model, label
         self.active_std = dict(active_std or {})
         self.pending = None
-        self.decided: set[str] = set()
+        self.decided: dict[str, tuple[str, int]] = {}     # param -> (status, t_ns)
+        self.last: Outcome | None = None
         if relinearize:
             self.collector.relinearize(model)
 
@@ -448,10 +454,11 @@ class AutoCalibrator:
         s = Suspect.from_verdict(verdict)
         if s is None or (s.calibration and s.calibration != self.label):
             return
-        if s.param in self.decided or (self.pending and self.pending[0].param == s.param):
-            return
         now = t_ns if t_ns is not None else self._latest_ns
-        if now is None:
+        if now is None or (self.pending and self.pending[0].param == s.param):
+            return
+        status, then = self.decided.get(s.param, ("", 0))
+        if status in ("proposed", "unchanged") or (status and now - then < RETRY_S * _NS):
             return
         self.collector.forget_before(now)
         self.pending = (s, int(now))
@@ -472,9 +479,11 @@ class AutoCalibrator:
         if waited < self.max_wait_s and not self._ready(s.param, c):
             return None
         self.pending = None
-        self.decided.add(s.param)
-        return propose(c, self.collector.t_ns, self.model, self.label, s,
-                       active_std=self.active_std, z_min=self.z_min, max_sigma=self.max_sigma)
+        out = propose(c, self.collector.t_ns, self.model, self.label, s,
+                      active_std=self.active_std, z_min=self.z_min, max_sigma=self.max_sigma)
+        self.decided[s.param] = (out.status, self._latest_ns)
+        self.last = out
+        return out
 
     def _ready(self, param: str, counts: np.ndarray) -> bool:
         """The poses since the verdict identify ``param`` to the target beside any other
@@ -493,9 +502,13 @@ class AutoCalibrator:
                 and not worst < (1.0 - PLATEAU_GAIN) * then)
 
     def status(self) -> dict[str, Any]:
-        """For ``status --json``: the poses kept and what is pending."""
+        """For ``status --json``: the poses kept, what is pending, the last outcome."""
         s = self.pending
+        last = self.last
         return {"poses": self.collector.kept, "calibration": self.label,
+                "last": None if last is None else {"status": last.status,
+                                                   "param": last.param,
+                                                   "message": last.message()},
                 "pending": None if s is None else {
                     "param": s[0].param, "lvdt": s[0].lvdt, "effect": s[0].effect,
                     "since_s": None if self._latest_ns is None

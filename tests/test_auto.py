@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from calib import recalibrate
-from calib.auto import AutoCalibrator, PoseCollector, Suspect, propose
+from calib.auto import MAX_WAIT_S, RETRY_S, AutoCalibrator, PoseCollector, Suspect, propose
 from calib.model import default_model
 from calib.simulate import SimulatedShoulder
 
@@ -115,7 +115,7 @@ def test_a_slip_of_lvdt_2_is_proposed_from_task_motion_alone(model):
     auto.on_verdict(SUSPECT_2)
     assert auto.pending is None and _stream(auto, after, 30, k)[0] is None
     auto.activate(model.with_values(out.parameters), "v7")
-    assert auto.pending is None and auto.decided == set()
+    assert auto.pending is None and auto.decided == {}
 
 
 def test_no_slip_no_proposal_even_when_the_watch_names_one(model):
@@ -154,6 +154,23 @@ def test_poses_that_cannot_tell_the_lvdts_apart_give_no_proposal_but_advice(mode
     assert out.advice and out.advice.startswith(("tilt", "keep it nearly upright"))
     assert out.message().startswith("no proposal for d02 under v6: ")
     assert out.reason.endswith(f"motion that would settle it: {out.advice}")
+
+
+def test_a_task_that_cannot_settle_it_is_fitted_when_it_stops_narrowing_then_retried(model):
+    auto = AutoCalibrator(model, "v6")
+    sim = SimulatedShoulder(model.with_values({"d02": 97.6}), seed=8, motion="task",
+                            waypoints=[[5, 0, -40], [5, 0, 40]])
+    _, k = _stream(auto, sim, 2)
+    auto.on_verdict(SUSPECT_2, k * NS)
+    out, k = _stream(auto, sim, 200, k)
+    assert out is not None and out.status == "unidentified", out and out.message()
+    assert auto.decided["d02"] == ("unidentified", (k - 1) * NS)
+    assert (k - 40) / 20 < 0.5 * MAX_WAIT_S             # the plateau, not the last resort
+    assert auto.status()["last"]["message"] == out.message()
+    auto.on_verdict(SUSPECT_2, k * NS)                  # the same alarm: not at once
+    assert auto.pending is None
+    auto.on_verdict(SUSPECT_2, k * NS + int(RETRY_S * 1e9))
+    assert auto.pending is not None
 
 
 def test_short_bench_task_motion_slip_and_calm(active):
