@@ -65,11 +65,17 @@ def calibration_v1(model: ShoulderModel, seed: int = 901) -> Active:
 
 
 class Chain:
-    """The watch and the auto-calibrator over one stream, a second at a time."""
+    """The watch and the auto-calibrator over one stream, a second at a time.
 
-    def __init__(self, active: Active) -> None:
+    ``lean``: the collector is fed only while a fit is pending. The outcomes are the
+    same (a verdict forgets every pose before it), the CPU is the watch's alone: for the
+    long runs with no drift.
+    """
+
+    def __init__(self, active: Active, lean: bool = False) -> None:
         self.window = DriftWindow(active.cal)
         self.auto = AutoCalibrator(active.model, active.cal.label, active_std=active.std)
+        self.lean = lean
         self.k = 0
         self.suspect = 0
         self.cpu_auto = 0.0
@@ -81,21 +87,28 @@ class Chain:
         v = self.window.verdict()
         self.suspect += v.status == "suspect"
         c0 = time.process_time()
-        out = self.auto.add(counts, t)
-        self.auto.on_verdict(v.as_dict(), int(t[-1]))
+        out = None
+        if not self.lean or self.auto.pending is not None:
+            out = self.auto.add(counts, t)
+        self.auto.on_verdict(v.as_dict(), int(t[-1]) + NS_PER_SAMPLE)   # before the next
         self.cpu_auto += time.process_time() - c0
         return out
 
 
-def no_drift(active: Active, motion: str, hours: float, seed: int) -> dict:
-    """Hours of motion at the truth: every outcome counted."""
+def no_drift(active: Active, motion: str, hours: float, seed: int, lean: bool = False
+             ) -> dict:
+    """Hours of motion at the truth: every outcome counted (``lean``: see :class:`Chain`)."""
     sim = SimulatedShoulder(default_model(), seed=seed, motion=motion)
-    chain = Chain(active)
+    chain = Chain(active, lean)
     seconds = int(round(hours * 3600))
     outcomes: list[Outcome] = []
     c0 = time.process_time()
+    block = np.empty((0, 4), dtype=np.int64)
     for i in range(seconds):
-        out = chain.second(sim.take(STEP).counts)
+        if not len(block):                          # a minute at a time: less overhead
+            block = sim.take(60 * STEP).counts
+        counts, block = block[:STEP], block[STEP:]
+        out = chain.second(counts)
         if out is not None:
             outcomes.append(out)
             print(f"{motion} {i} s: {out.message(2)}", flush=True)
@@ -201,6 +214,9 @@ def main() -> None:
     ap.add_argument("--motions", default=",".join(MOTIONS))
     ap.add_argument("--parts", default="calm,slips,gains",
                     help="which of: calm (no drift), slips, gains")
+    ap.add_argument("--lean", action="store_true",
+                    help="no drift: feed the collector only while a fit is pending (the "
+                         "same outcomes, the watch's CPU alone)")
     ap.add_argument("--write-docs", action="store_true")
     a = ap.parse_args()
     motions, parts = a.motions.split(","), a.parts.split(",")
@@ -211,7 +227,8 @@ def main() -> None:
         "## Autonomous calibration",
         "",
         f"{machine()}; {time.strftime('%Y-%m-%d')}; `bench/bench_auto.py --hours {a.hours:g} "
-        f"--seeds {a.seeds} --limit {a.limit:g} --motions {a.motions} --parts {a.parts}`. "
+        f"--seeds {a.seeds} --limit {a.limit:g} --motions {a.motions} --parts {a.parts}"
+        f"{' --lean' if a.lean else ''}`. "
         "Offline: the drift watch (`daq.health.DriftWindow`) and "
         "`calib.auto.AutoCalibrator` over simulated 20 Hz streams, a second at a time. In "
         "force: v1, the four offsets fitted from 5 minutes of hand motion (largest offset "
@@ -227,7 +244,7 @@ def main() -> None:
             "|---|---|---|---|---|---|---|",
         ]
         for m in motions:
-            c = no_drift(active, m, a.hours, seed=7 + MOTIONS.index(m))
+            c = no_drift(active, m, a.hours, seed=7 + MOTIONS.index(m), lean=a.lean)
             print(c, flush=True)
             other = ", ".join(sorted(set(c["outcomes"]) - {"proposed"})) or "none"
             lines.append(

@@ -182,3 +182,21 @@ def test_short_bench_task_motion_slip_and_calm(active):
     assert out.std <= 0.1 and abs(out.value - 97.6) <= 3 * out.std
     calm = bench_auto.no_drift(active, "task", hours=0.05, seed=12)
     assert calm["seconds"] == 180 and calm["proposals"] == 0 and calm["outcomes"] == []
+
+
+def test_the_benchs_lean_chain_gives_the_same_outcome(active, model):
+    """The long runs with no drift feed the collector only while a fit is pending: a
+    verdict forgets every pose before it, so the outcome is the same to the last digit."""
+    got = []
+    for lean in (False, True):
+        chain = bench_auto.Chain(active, lean)
+        before = SimulatedShoulder(model, seed=5, motion="task")
+        after = SimulatedShoulder(model.with_values({"d03": 97.3}), seed=6, motion="task")
+        for _ in range(60):
+            assert chain.second(before.take(20).counts) is None
+        for i in range(240):
+            out = chain.second(after.take(20).counts)
+            if out is not None:
+                got.append((i, out.status, out.value, out.std, out.t_ns.tolist()))
+                break
+    assert len(got) == 2 and got[0] == got[1] and got[0][1] == "proposed"
