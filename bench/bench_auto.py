@@ -24,6 +24,7 @@ Prints a markdown section; ``--write-docs`` puts it in docs/benchmarks.md.
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from dataclasses import dataclass
 
@@ -123,22 +124,30 @@ def no_drift(active: Active, motion: str, hours: float, seed: int, lean: bool = 
 
 
 def after_a_change(active: Active, motion: str, truth: dict[str, float], seed: int,
-                   limit_s: float, before_s: float = 60.0) -> tuple[float | None, Outcome | None]:
+                   limit_s: float, before_s: float = 60.0
+                   ) -> tuple[float | None, Outcome | None, list[Outcome]]:
     """A minute under the truth, then ``truth``: the seconds of motion from the change
-    to the first outcome (None: none within ``limit_s``) and the outcome."""
+    to the first proposal (None: none within ``limit_s``), the proposal, and every
+    outcome before it (the chain goes on after one that is not a proposal, as the
+    daemon's would: the watch may name another LVDT next)."""
     model = default_model()
     chain = Chain(active)
+    outcomes: list[Outcome] = []
     before = SimulatedShoulder(model, seed=seed, motion=motion)
     for _ in range(int(before_s)):
         out = chain.second(before.take(STEP).counts)
         if out is not None:                         # a false alarm before the change
-            return -1.0, out
+            outcomes.append(out)
+            if out.proposed:
+                return -1.0, out, outcomes
     after = SimulatedShoulder(model.with_values(truth), seed=seed + 100_000, motion=motion)
     for i in range(int(limit_s)):
         out = chain.second(after.take(STEP).counts)
         if out is not None:
-            return float(i + 1), out
-    return None, None
+            outcomes.append(out)
+            if out.proposed:
+                return float(i + 1), out, outcomes[:-1]
+    return None, None, outcomes
 
 
 def slips(active: Active, motion: str, seeds: int, limit_s: float) -> list[dict]:
@@ -150,8 +159,9 @@ def slips(active: Active, motion: str, seeds: int, limit_s: float) -> list[dict]
             truth_value = float(model.values[name]) + size
             for k in range(seeds):
                 seed = 10_000 * lvdt + 100 * int(size * 10) + k
-                t, out = after_a_change(active, motion, {name: truth_value}, seed, limit_s)
-                rows.append(_row(size, lvdt, name, truth_value, t, out))
+                t, out, before = after_a_change(active, motion, {name: truth_value}, seed,
+                                                limit_s)
+                rows.append(_row(size, lvdt, name, truth_value, t, out, before))
     return rows
 
 
@@ -162,22 +172,26 @@ def gains(active: Active, motion: str, seeds: int, limit_s: float) -> list[dict]
         name = GAINS[lvdt - 1]
         truth_value = float(model.values[name]) * (1.0 + GAIN_CHANGE)
         for k in range(seeds):
-            t, out = after_a_change(active, motion, {name: truth_value}, 50_000 + 10 * lvdt + k,
-                                    limit_s)
-            rows.append(_row(GAIN_CHANGE, lvdt, name, truth_value, t, out))
+            t, out, before = after_a_change(active, motion, {name: truth_value},
+                                            50_000 + 10 * lvdt + k, limit_s)
+            rows.append(_row(GAIN_CHANGE, lvdt, name, truth_value, t, out, before))
     return rows
 
 
 def _row(size: float, lvdt: int, name: str, truth: float, t: float | None,
-         out: Outcome | None) -> dict:
+         out: Outcome | None, before: list[Outcome]) -> dict:
     ok = out is not None and out.proposed and out.param == name
     z = (out.value - truth) / out.std if ok and out and out.value is not None and out.std \
         else None
-    return {"size": size, "lvdt": lvdt, "param": name, "t": t,
-            "status": None if out is None else out.status,
-            "named": None if out is None else out.param, "right": ok,
-            "z_truth": z, "std": None if out is None else out.std,
-            "message": None if out is None else out.message(2)}
+    row = {"size": size, "lvdt": lvdt, "param": name, "t": t,
+           "status": None if out is None else out.status,
+           "named": None if out is None else out.param, "right": ok,
+           "z_truth": z, "std": None if out is None else out.std,
+           "message": None if out is None else out.message(2),
+           "before": [f"{o.status} {o.param}" for o in before],
+           "before_messages": [o.message() for o in before]}
+    print("ROW", json.dumps(row), flush=True)      # a long run cut short keeps its rows
+    return row
 
 
 def _times(rows: list[dict]) -> str:
@@ -197,6 +211,9 @@ def _summary(rows: list[dict]) -> str:
             key = ("none in time" if r["status"] is None else
                    f"{r['status']} {r['named']}" if r["named"] != r["param"] else r["status"])
             others[key] = others.get(key, 0) + 1
+    for r in rows:
+        for b in r["before"]:
+            others[f"first {b}"] = others.get(f"first {b}", 0) + 1
     worst = max((abs(r["z_truth"]) for r in right), default=float("nan"))
     sig = max((r["std"] for r in right), default=float("nan"))
     rest = ", ".join(f"{v} {k}" for k, v in sorted(others.items())) or "-"

@@ -4,6 +4,7 @@ over simulated task motion)."""
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -104,8 +105,9 @@ def test_a_slip_of_lvdt_2_is_proposed_from_task_motion_alone(model):
     assert line.startswith(f"v7 proposed: d02 +{out.change:.2f} +- {out.std:.2f} mm since v6 "
                            "(LVDT 2 slipped?)")
     assert line.endswith("; accept with daqctl calib accept 7") and "\n" not in line
-    ev = out.evidence()
+    ev = json.loads(json.dumps(out.evidence()))            # provenance: plain JSON
     assert ev["param"] == "d02" and ev["poses"] == len(out.counts) and ev["rows"] == list(out.rows)
+    assert ev["value"] == out.value and ev["z"] == out.z and ev["verdict"]["calibration"] == "v6"
     # the session of the proposal reproduces it (what `recalibrate --from` would run)
     assert out.recalibrate_args == ("--params", "d02", "--gains", "S2=3.75")
     again = recalibrate(out.counts, model, "d02", gains={"S2": 3.75})
@@ -176,8 +178,10 @@ def test_a_task_that_cannot_settle_it_is_fitted_when_it_stops_narrowing_then_ret
 def test_short_bench_task_motion_slip_and_calm(active):
     """The bench's short setting: the drift watch names the slip and the proposal follows;
     a stretch of task motion with no drift gives none."""
-    t, out = bench_auto.after_a_change(active, "task", {"d02": 97.6}, seed=11, limit_s=240)
-    assert t is not None and 0 < t <= 240 and out is not None, out
+    t, out, before = bench_auto.after_a_change(active, "task", {"d02": 97.6}, seed=11,
+                                               limit_s=240)
+    assert t is not None and 0 < t <= 240 and out is not None, before
+    assert not any(o.proposed for o in before)
     assert out.proposed and out.param == "d02", out.message()
     assert out.std <= 0.1 and abs(out.value - 97.6) <= 3 * out.std
     calm = bench_auto.no_drift(active, "task", hours=0.05, seed=12)
