@@ -268,8 +268,8 @@ class Outcome:
     @property
     def parameters(self) -> dict[str, float]:
         """Every model parameter of the fitted calibration (empty without a fit)."""
-        return self.decision.parameters if self.decision is not None and \
-            self.decision.accepted else {}
+        d = self.decision
+        return d.parameters if d is not None and d.accepted else {}
 
     def plausible(self, bound_mm: float = PLAUSIBLE_MM) -> bool:
         """Whether the move is at most ``bound_mm`` (a gain's: the length change at the
