@@ -44,7 +44,7 @@ from .decision import Decision, recalibrate
 from .gates import SigmaLimits
 from .guide import DEFAULT_CAPACITY, PoseGuide
 from .ml import reduced_terms
-from .model import GAINS, OFFSETS, ShoulderModel
+from .model import GAINS, OFFSETS, PARAMETER_NAMES, ShoulderModel
 from .sensors import counts_to_volts
 
 __all__ = ["DEFAULT_WINDOW_S", "DEFAULT_TARGET_MM", "PROPOSAL_Z", "MAX_WAIT_S", "RETRY_S",
@@ -203,6 +203,29 @@ def _worst_beside(info: np.ndarray, j: int) -> float:
     return max(_beside(info, j, k) for k, q in enumerate(_HYPOTHESES) if q[-1] != lvdt)
 
 
+def _held_spread(model: ShoulderModel, param: str, active_std: Mapping[str, float],
+                 counts: np.ndarray) -> float:
+    """The 1-sigma the held parameters' own (the active version's ``active_std``) give a
+    fit of ``param`` alone on ``counts``: ``sqrt(sum (dp/dq sigma_q)^2)``, with
+    ``dp/dq = -(g_p . g_q) / (g_p . g_p)`` from the poses' reduced rows (first order,
+    correlations between the held parameters left out)."""
+    held = [n for n, v in active_std.items()
+            if n != param and n in PARAMETER_NAMES and float(v) > 0]
+    if not held or len(counts) == 0:
+        return 0.0
+    names = (param, *held)
+    par = model.parameterization(names)
+    t = reduced_terms(model, par, par.x0, counts_to_volts(counts, model))
+    assert t.jac is not None
+    G = t.jac[t.inner_converged & np.all(np.isfinite(t.jac), axis=1)]
+    gp = G[:, 0] @ G[:, 0]
+    if not gp > 0:
+        return 0.0
+    dp_dq = -(G[:, 0] @ G[:, 1:]) / gp
+    sig = np.array([float(active_std[n]) for n in held])
+    return float(np.sqrt(np.sum((dp_dq * sig) ** 2)))
+
+
 def _target(model: ShoulderModel, param: str, target_mm: float) -> float:
     """``target_mm`` in the parameter's unit (a gain's: the same length at full scale)."""
     return target_mm / max(abs(v) for v in model.adc_range_V) if param in GAINS else target_mm
@@ -226,7 +249,10 @@ class Outcome:
     refused: ``decision.refusal`` says which) or ``unidentified`` (the poses cannot tell
     the move; ``advice`` is the motion that would). ``param`` moved from
     ``active_value`` (+- ``active_std``, the active version's 1-sigma) to ``value``
-    (+- ``std``), ``z`` combined sigma. ``counts`` (K, 4) and ``t_ns`` (K,) are the poses
+    (+- ``std``), ``z`` combined sigma. ``std_fit`` is the fit's own 1-sigma
+    (``decision.std``), with every other parameter held at the active value; ``std``
+    adds what the active version's 1-sigma of those held parameters makes of it
+    (their errors shift a one-parameter fit): the 1-sigma to store and to compare with. ``counts`` (K, 4) and ``t_ns`` (K,) are the poses
     fitted, oldest first (what the proposal's session holds); :attr:`rows` those the fit
     used, as indices into them. ``recalibrate_args`` are the ``daqctl recalibrate``
     options that reproduce the fit from that session.
@@ -246,6 +272,7 @@ class Outcome:
     counts: np.ndarray
     t_ns: np.ndarray
     decision: Decision | None = None
+    std_fit: float | None = None
     recalibrate_args: tuple[str, ...] = ()
     notes: tuple[str, ...] = field(default_factory=tuple)
 
@@ -310,7 +337,8 @@ class Outcome:
         return {"status": self.status, "param": self.param, "lvdt": self.suspect.lvdt,
                 "effect": self.suspect.effect, "since": self.since, "unit": self.unit,
                 "active": r(self.active_value), "active_std": r(self.active_std),
-                "value": r(self.value), "std": r(self.std), "change": r(self.change),
+                "value": r(self.value), "std": r(self.std), "std_fit": r(self.std_fit),
+                "change": r(self.change),
                 "z": r(self.z), "poses": int(len(self.counts)), "rows": list(self.rows),
                 "reason": self.reason, "advice": self.advice,
                 "verdict": {"z": self.suspect.z, "estimate_mm": self.suspect.estimate_mm,
@@ -375,11 +403,13 @@ def propose(counts: np.ndarray, t_ns: np.ndarray, active: ShoulderModel, since: 
                            if gains else ())))
     if decision.refusal is not None:
         return dataclasses.replace(out, status="refused", reason=decision.refusal.message)
-    value, std = float(decision.parameters[p]), float(decision.std[p])
+    value, std_fit = float(decision.parameters[p]), float(decision.std[p])
+    spread = _held_spread(active, p, active_std or {}, c[list(decision.rows_used)])
+    std = math.hypot(std_fit, spread)
     change = value - out.active_value
     combined = math.hypot(std, out.active_std)
     z = change / combined if combined > 0 else math.copysign(math.inf, change)
-    out = dataclasses.replace(out, value=value, std=std, z=z)
+    out = dataclasses.replace(out, value=value, std=std, std_fit=std_fit, z=z)
     if not abs(z) > z_min:
         return dataclasses.replace(out, status="unchanged", reason=(
             f"{p} fitted alone on {len(decision.rows_used)} poses is {value:.4g} +- "
@@ -389,11 +419,11 @@ def propose(counts: np.ndarray, t_ns: np.ndarray, active: ShoulderModel, since: 
     # told apart from the other LVDTs: with any other's offset or gain fitted beside it,
     # the move must still stand out by z_min (the decision's 1-sigma over the bound
     # scales the bound's)
-    scale = std / alone
+    scale = std_fit / alone
     for k, q in enumerate(_HYPOTHESES):
         if q[-1] == p[-1]:
             continue
-        s = _beside(info, j, k) * scale
+        s = math.hypot(_beside(info, j, k) * scale, spread)
         if not abs(change) / math.hypot(s, out.active_std) > z_min:
             kind = "gain" if q in GAINS else "offset"
             return unidentified(

@@ -111,13 +111,27 @@ def test_a_slip_of_lvdt_2_is_proposed_from_task_motion_alone(model):
     # the session of the proposal reproduces it (what `recalibrate --from` would run)
     assert out.recalibrate_args == ("--params", "d02", "--gains", "S2=3.75")
     again = recalibrate(out.counts, model, "d02", gains={"S2": 3.75})
-    assert again.parameters["d02"] == out.value and again.std["d02"] == out.std
+    assert again.parameters["d02"] == out.value and again.std["d02"] == out.std_fit
+    assert out.std == out.std_fit          # only d02 has an active 1-sigma: nothing held adds
     assert out.parameters["S2"] == 3.75 and out.decision.identified == ("d02",)
     # one outcome per parameter under one calibration, until a new one is in force
     auto.on_verdict(SUSPECT_2)
     assert auto.pending is None and _stream(auto, after, 30, k)[0] is None
     auto.activate(model.with_values(out.parameters), "v7")
     assert auto.pending is None and auto.decided == {}
+
+
+def test_the_held_parameters_own_1_sigma_widens_the_proposals(model):
+    sim = SimulatedShoulder(model.with_values({"d02": 97.6}), seed=9, motion="task")
+    s = sim.take(600)
+    t = np.arange(600) * NS
+    alone = propose(s.counts, t, model, "v6", Suspect(2), active_std={"d02": 0.02})
+    held = propose(s.counts, t, model, "v6", Suspect(2),
+                   active_std={"d01": 0.03, "d02": 0.02, "d03": 0.03, "d04": 0.03})
+    assert alone.value == held.value and alone.std_fit == held.std_fit == alone.std
+    # d03's and d01's patterns resemble d02's: their 0.03 mm spread into the fit of d02
+    assert held.std > 1.5 * held.std_fit and abs(held.z) < abs(alone.z)
+    assert held.evidence()["std_fit"] == held.std_fit and f"+- {held.std:.2f} mm" in held.message(7)
 
 
 def test_no_slip_no_proposal_even_when_the_watch_names_one(model):
