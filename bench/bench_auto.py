@@ -15,6 +15,10 @@ values, with its own errors and 1-sigma.
    LVDT, its value within 3 sigma of the truth, the seconds of motion from the slip to
    the proposal (median, 90th percentile), within ``--limit`` seconds.
 3. A gain change of +1 % on each LVDT (``--seeds`` seeds): named as a gain.
+4. False alarms forced: no drift, and after 30 s a verdict naming each LVDT's offset
+   and gain in turn (``--seeds`` seeds): what the proposer makes of it (the goal: no
+   proposal; the watch raised none in the runs of part 1, so this is the proposer's
+   own 3-sigma test at work).
 
 Prints a markdown section; ``--write-docs`` puts it in docs/benchmarks.md.
 
@@ -178,6 +182,32 @@ def gains(active: Active, motion: str, seeds: int, limit_s: float) -> list[dict]
     return rows
 
 
+def forced_alarms(active: Active, motion: str, seeds: int, limit_s: float) -> list[str]:
+    """No drift; after 30 s a verdict names an LVDT's offset or gain: the outcome's status
+    (``none`` within ``limit_s``) for each hypothesis and seed."""
+    model = default_model()
+    out = []
+    for k in range(seeds):
+        for lvdt in (1, 2, 3, 4):
+            for effect in ("offset", "gain"):
+                sim = SimulatedShoulder(model, seed=70_000 + 100 * k + 10 * lvdt
+                                        + (effect == "gain"), motion=motion)
+                auto = AutoCalibrator(active.model, "v1", active_std=active.std)
+                got = "none"
+                for i in range(int(30 + limit_s)):
+                    t = (20 * i + np.arange(STEP, dtype=np.int64)) * NS_PER_SAMPLE
+                    o = auto.add(sim.take(STEP).counts, t)
+                    if o is not None:
+                        got = o.status
+                        break
+                    if i == 29:
+                        auto.on_verdict({"status": "suspect", "suspect_lvdt": lvdt,
+                                         "effect": effect, "calibration": "v1"},
+                                        int(t[-1]) + NS_PER_SAMPLE)
+                out.append(got)
+    return out
+
+
 def _row(size: float, lvdt: int, name: str, truth: float, t: float | None,
          out: Outcome | None, before: list[Outcome]) -> dict:
     ok = out is not None and out.proposed and out.param == name
@@ -229,8 +259,8 @@ def main() -> None:
     ap.add_argument("--limit", type=float, default=300.0,
                     help="seconds of motion after a change to wait for an outcome")
     ap.add_argument("--motions", default=",".join(MOTIONS))
-    ap.add_argument("--parts", default="calm,slips,gains",
-                    help="which of: calm (no drift), slips, gains")
+    ap.add_argument("--parts", default="calm,slips,gains,alarms",
+                    help="which of: calm (no drift), slips, gains, alarms (forced)")
     ap.add_argument("--lean", action="store_true",
                     help="no drift: feed the collector only while a fit is pending (the "
                          "same outcomes, the watch's CPU alone)")
@@ -299,6 +329,16 @@ def main() -> None:
             rows = gains(active, m, a.seeds, a.limit)
             every[m + " gain"] = rows
             lines.append(f"| {m} | " + _summary(rows) + " |")
+    if "alarms" in parts:
+        lines += ["", f"False alarms forced (no drift; after 30 s a verdict naming each LVDT's "
+                  f"offset and gain in turn, {a.seeds} seeds): outcomes", "",
+                  "| motion | fits | proposals | outcomes |", "|---|---|---|---|"]
+        for m in motions:
+            got = forced_alarms(active, m, a.seeds, a.limit)
+            print("ALARMS", m, json.dumps(got), flush=True)
+            counts = {k: got.count(k) for k in sorted(set(got))}
+            lines.append(f"| {m} | {len(got)} | **{got.count('proposed')}** | "
+                         + ", ".join(f"{v} {k}" for k, v in counts.items()) + " |")
     examples = [r["message"] for rows in every.values() for r in rows if r["right"]][:1]
     if examples:
         lines += ["", f"What a technician reads: \"{examples[0]}\"."]
