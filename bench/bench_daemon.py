@@ -50,7 +50,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from daq.control import request  # noqa: E402
-from daq.live import derive, load_active_calibration  # noqa: E402
+from daq.calibration_in_force import load_active_calibration  # noqa: E402
+from daq.derive import derive  # noqa: E402
 from daq.config import SessionSettings  # noqa: E402
 from daq.rawfile import read_raw  # noqa: E402
 from daq.session import SessionContext, SessionWriter  # noqa: E402

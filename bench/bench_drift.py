@@ -1,4 +1,4 @@
-"""The drift watch (daq/health.py): false alarms over an hour, time to name a 0.3 mm shift.
+"""The drift watch (calib/drift.py, run by daq/health.py): false alarms over an hour, time to name a 0.3 mm shift.
 
 1. No false alarm: an hour of simulated hand motion judged under (a) the true model
    and (b) a calibration fitted from a separate 5-minute session (its own errors of a
@@ -26,9 +26,10 @@ import numpy as np
 from calib.estimate import fit
 from calib.model import default_model
 from calib.simulate import simulate
-from daq.health import MIN_MOTION_S, WINDOW_S, Z_OK, Z_SUSPECT, DriftWatch, DriftWindow
+from calib.drift import MIN_MOTION_S, WINDOW_S, Z_OK, Z_SUSPECT, DriftWindow
+from daq.calibration_in_force import ActiveCalibration, load_active_calibration
+from daq.health import DriftWatch
 from daq.listeners import TaggedSample
-from daq.live import ActiveCalibration, load_active_calibration
 from drivers.base import Sample
 
 from report import machine, write_section  # sibling module in bench/
@@ -37,7 +38,7 @@ STEP = 20                                  # samples per evaluation: 1 s at 20 H
 
 
 def _run(cal: ActiveCalibration, counts: np.ndarray, window: DriftWindow | None = None):
-    w = window or DriftWindow(cal)
+    w = window or DriftWindow(cal.model, cal.label)
     verdicts = []
     for i in range(0, len(counts), STEP):
         w.add(counts[i:i + STEP])

@@ -25,7 +25,8 @@ from calib.guide import PoseGuide
 from calib.model import default_model
 from calib.simulate import SimulatedShoulder
 from daq import scene
-from daq.live import ActiveCalibration, derive
+from daq.calibration_in_force import ActiveCalibration
+from daq.derive import derive
 from daq.schemas import TOPICS
 from daq.session.writer import SessionContext, SessionWriter
 from drivers.base import Sample

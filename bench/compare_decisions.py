@@ -52,8 +52,13 @@ def _decisions(root: Path, seeds: int) -> dict[str, Any]:
                                            gains=gains)))
     out: dict[str, Any] = {}
     for key, case in cases:
-        d = recalibrate(case.counts, model, "offsets", gains=case.gains,
-                        replaced=case.replaced)
+        try:
+            d = recalibrate(case.counts, model, "offsets", gains=case.gains,
+                            replaced=case.replaced)
+        except ValueError as exc:      # a request refused before any gate (a gain 10x off)
+            out[key] = {"refusal": "ValueError", "message": str(exc), "parameters": {},
+                        "std": {}, "notes": []}
+            continue
         out[key] = {
             "refusal": None if d.refusal is None else d.refusal.gate,
             "message": None if d.refusal is None else d.refusal.message,

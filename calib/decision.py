@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Collection, Iterable, Mapping, Sequence
+from typing import Any, Callable, Collection, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -25,7 +25,7 @@ from .quality import (Consistency, QualityReport, check_consistency, check_sampl
                       consistency_of)
 from .diagnostics import Chi2Test, Diagnostics, SensorTest, Starts
 from .estimators import estimator
-from .gates import (FORCEABLE, MAX_CONDITION, MAX_DISAGREEMENT_SIGMA, MAX_FLAGGED,
+from .gates import (FORCEABLE, GATES, MAX_CONDITION, MAX_DISAGREEMENT_SIGMA, MAX_FLAGGED,
                     GAIN_FACTOR, MAX_GAIN_CHANGE, MAX_REDUCED_CHI2, MIN_GLITCHES, MOVED_MM, MOVED_SIGMA,
                     UNMOVED_MM, Refusal, SigmaLimits)
 from .result import CalibResult
@@ -309,75 +309,129 @@ def _widest_rival(result: CalibResult, starts: Starts) -> tuple[str, float]:
     return best[1], best[2]
 
 
-def _fit_gates(result: CalibResult, consistency: Consistency, std: np.ndarray, *,
-               max_condition: float, max_sigma: SigmaLimits, replaced: Sequence[int],
-               unmoved: Sequence[tuple[str, float, float]]) -> list[Refusal]:
-    """Every post-fit gate that refuses, in :data:`GATES` order."""
-    out: list[Refusal] = []
-    numbers = _numbers(result)
-    if not result.condition <= max_condition:
-        weak = _weakest(result)
-        out.append(Refusal(
-            "condition", f"fit refused: ill-conditioned: condition number "
-            f"{result.condition:.4g} above the limit {max_condition:g} (sigma_min "
-            f"{result.sigma_min:.3g}); these data cannot separate the parameters"
-            + (f", {weak} least of all" if weak else "")
-            + " (see daqctl calib identifiability)", lvdt=_lvdt_of(weak) if weak else None,
-            gain=weak if weak in GAINS else None,
-            values={"condition": result.condition, "limit": max_condition}))
+@dataclass(frozen=True)
+class _Fitted:
+    """What the post-fit gates judge: the fit, the sensors' agreement under it, the
+    1-sigma to store (``std``, scaled for a noisier board), the limits, the LVDTs taken
+    as replaced, the offsets that moved although their LVDT was not, and what every
+    refusal quotes (``numbers``; the strongest per-sensor test and its advice)."""
+
+    result: CalibResult
+    consistency: Consistency
+    std: np.ndarray
+    max_condition: float
+    max_sigma: SigmaLimits
+    replaced: Sequence[int]
+    unmoved: Sequence[tuple[str, float, float]]
+    numbers: str
+    hint: str
+    test: SensorTest | None
+
+    @property
+    def lvdt(self) -> int | None:
+        """The LVDT the per-sensor tests single out, if any."""
+        return self.test.lvdt if self.test is not None else None
+
+    @property
+    def gain(self) -> str | None:
+        """Its gain, when the test says the gain (not the offset) is at fault."""
+        test = self.test
+        return f"S{test.lvdt}" if test is not None and test.effect == "gain" else None
+
+
+def _condition_gate(f: _Fitted) -> list[Refusal]:
+    result, max_condition = f.result, f.max_condition
+    if result.condition <= max_condition:
+        return []
+    weak = _weakest(result)
+    return [Refusal(
+        "condition", f"fit refused: ill-conditioned: condition number "
+        f"{result.condition:.4g} above the limit {max_condition:g} (sigma_min "
+        f"{result.sigma_min:.3g}); these data cannot separate the parameters"
+        + (f", {weak} least of all" if weak else "")
+        + " (see daqctl calib identifiability)", lvdt=_lvdt_of(weak) if weak else None,
+        gain=weak if weak in GAINS else None,
+        values={"condition": result.condition, "limit": max_condition})]
+
+
+def _starts_gate(f: _Fitted) -> list[Refusal]:
+    result = f.result
     starts = result.diagnostics.starts
-    if starts is not None and starts.disagree:
-        name, other = _widest_rival(result, starts)
-        here = float(result.model.values[name])
-        out.append(Refusal(
-            "starts", f"fit refused: the starts reached {starts.optima} different optima "
-            f"that the data cannot tell apart (likelihood ratio below the 99.9 % point): "
-            f"{name} = {here:.3f} at one, {other:.3f} at another; more motion through the "
-            f"workspace, or fewer parameters; {numbers}",
-            lvdt=_lvdt_of(name), gain=name if name in GAINS else None,
-            values={"optima": starts.optima, name: here, f"{name}_other": other}))
-    hint, test = _suspect(result)
-    lvdt = test.lvdt if test is not None else None
-    gain = f"S{lvdt}" if test is not None and test.effect == "gain" else None
+    if starts is None or not starts.disagree:
+        return []
+    name, other = _widest_rival(result, starts)
+    here = float(result.model.values[name])
+    return [Refusal(
+        "starts", f"fit refused: the starts reached {starts.optima} different optima "
+        f"that the data cannot tell apart (likelihood ratio below the 99.9 % point): "
+        f"{name} = {here:.3f} at one, {other:.3f} at another; more motion through the "
+        f"workspace, or fewer parameters; {f.numbers}",
+        lvdt=_lvdt_of(name), gain=name if name in GAINS else None,
+        values={"optima": starts.optima, name: here, f"{name}_other": other})]
+
+
+def _sensor_gate(f: _Fitted) -> list[Refusal]:
+    test = f.test
+    if test is None:
+        return []
+    chi2 = f.result.diagnostics.chi2
+    failed = _chi2_text(chi2) + "; " if chi2 is not None and _chi2_failed(chi2) else ""
+    return [Refusal(
+        "sensor", f"fit refused: {failed}the per-sensor test singles out LVDT {f.lvdt}: "
+        f"{f.hint}; {f.numbers}", lvdt=f.lvdt, gain=f.gain,
+        values={"z": test.z, "estimate": test.estimate, "p_value": test.p_value})]
+
+
+def _chi2_gate(f: _Fitted) -> list[Refusal]:
+    """Only when no LVDT is singled out (then the sensor gate has said it)."""
+    result = f.result
     chi2 = result.diagnostics.chi2
-    if test is not None:
-        failed = _chi2_text(chi2) + "; " if chi2 is not None and _chi2_failed(chi2) else ""
-        out.append(Refusal(
-            "sensor", f"fit refused: {failed}the per-sensor test singles out LVDT {lvdt}: "
-            f"{hint}; {numbers}", lvdt=lvdt, gain=gain,
-            values={"z": test.z, "estimate": test.estimate, "p_value": test.p_value}))
-    elif chi2 is not None and _chi2_failed(chi2) and not chi2.reduced <= MAX_REDUCED_CHI2:
-        geometry = _geometry_advice(result)
-        out.append(Refusal(
-            "chi2", f"fit refused: {_chi2_text(chi2)}; no sensor stands out: "
-            f"{geometry + ' or ' if geometry else ''}a board noisier than "
-            f"{result.model.noise_V_rms * 1e3:g} mV (set [adc] noise_V_rms in the model "
-            f"file); {numbers}",
-            values={"statistic": chi2.statistic, "dof": chi2.dof, "reduced": chi2.reduced,
-                    "limit": MAX_REDUCED_CHI2}))
-    c = consistency
+    if (f.test is not None or chi2 is None or not _chi2_failed(chi2)
+            or chi2.reduced <= MAX_REDUCED_CHI2):
+        return []
+    geometry = _geometry_advice(result)
+    return [Refusal(
+        "chi2", f"fit refused: {_chi2_text(chi2)}; no sensor stands out: "
+        f"{geometry + ' or ' if geometry else ''}a board noisier than "
+        f"{result.model.noise_V_rms * 1e3:g} mV (set [adc] noise_V_rms in the model "
+        f"file); {f.numbers}",
+        values={"statistic": chi2.statistic, "dof": chi2.dof, "reduced": chi2.reduced,
+                "limit": MAX_REDUCED_CHI2})]
+
+
+def _agreement_gate(f: _Fitted) -> list[Refusal]:
+    result, c, hint = f.result, f.consistency, f.hint
     frac = c.flagged / max(c.samples + c.flagged, 1)
-    if not c.rms_sigma <= MAX_DISAGREEMENT_SIGMA or frac > MAX_FLAGGED:
-        fewer = (f"; it was fitted on {result.poses_used} of {result.samples} samples: "
-                 "try --poses all" if result.poses_used < result.samples else "")
-        out.append(Refusal(
-            "agreement", f"fit refused: the fitted model leaves the LVDTs disagreeing by "
-            f"{c.rms_sigma:.2f} sigma RMS ({c.rms_mm:.3f} mm) with {c.flagged} of "
-            f"{c.samples + c.flagged} samples beyond 5 sigma (limits "
-            f"{MAX_DISAGREEMENT_SIGMA:g} sigma, {100 * MAX_FLAGGED:g} %): a wrong gain, a "
-            f"slipping sensor or too few poses{'; ' + hint if hint else ''}{fewer}; "
-            f"{numbers}", lvdt=lvdt, gain=gain,
-            values={"rms_sigma": c.rms_sigma, "flagged": c.flagged,
-                    "limit_sigma": MAX_DISAGREEMENT_SIGMA, "limit_flagged": MAX_FLAGGED}))
+    if c.rms_sigma <= MAX_DISAGREEMENT_SIGMA and not frac > MAX_FLAGGED:
+        return []
+    fewer = (f"; it was fitted on {result.poses_used} of {result.samples} samples: "
+             "try --poses all" if result.poses_used < result.samples else "")
+    return [Refusal(
+        "agreement", f"fit refused: the fitted model leaves the LVDTs disagreeing by "
+        f"{c.rms_sigma:.2f} sigma RMS ({c.rms_mm:.3f} mm) with {c.flagged} of "
+        f"{c.samples + c.flagged} samples beyond 5 sigma (limits "
+        f"{MAX_DISAGREEMENT_SIGMA:g} sigma, {100 * MAX_FLAGGED:g} %): a wrong gain, a "
+        f"slipping sensor or too few poses{'; ' + hint if hint else ''}{fewer}; "
+        f"{f.numbers}", lvdt=f.lvdt, gain=f.gain,
+        values={"rms_sigma": c.rms_sigma, "flagged": c.flagged,
+                "limit_sigma": MAX_DISAGREEMENT_SIGMA, "limit_flagged": MAX_FLAGGED})]
+
+
+def _moved_gate(f: _Fitted) -> list[Refusal]:
+    return [Refusal(
+        "moved", f"fit refused: {name} moved by {change:+.3f} mm ({abs(z):.1f} sigma) "
+        f"although only LVDT {', '.join(map(str, f.replaced))} was replaced (limit "
+        f"{UNMOVED_MM:g} mm): LVDT {name[-1]} slipped or was disturbed; check its "
+        f"mounting; {f.numbers}", lvdt=int(name[-1]),
+        values={"change_mm": change, "z": z, "limit_mm": UNMOVED_MM})
+        for name, change, z in f.unmoved]
+
+
+def _replaced_gate(f: _Fitted) -> list[Refusal]:
+    result, std, max_sigma = f.result, f.std, f.max_sigma
     values = result.model.values
-    for name, change, z in unmoved:
-        out.append(Refusal(
-            "moved", f"fit refused: {name} moved by {change:+.3f} mm ({abs(z):.1f} sigma) "
-            f"although only LVDT {', '.join(map(str, replaced))} was replaced (limit "
-            f"{UNMOVED_MM:g} mm): LVDT {name[-1]} slipped or was disturbed; check its "
-            f"mounting; {numbers}", lvdt=int(name[-1]),
-            values={"change_mm": change, "z": z, "limit_mm": UNMOVED_MM}))
-    for lvdt_n in replaced:
+    out: list[Refusal] = []
+    for lvdt_n in f.replaced:
         g = GAINS[lvdt_n - 1]
         if g not in result.names:
             continue
@@ -388,23 +442,47 @@ def _fit_gates(result: CalibResult, consistency: Consistency, std: np.ndarray, *
                 "replaced", f"fit refused: LVDT {lvdt_n} was replaced and these data do not "
                 f"identify its gain: {g} = {values[g]:.4f} +- {g_std:.4f} mm/V "
                 f"({100 * g_std / values[g]:.2f} %, limit {max_sigma.describe(g)}): measure "
-                f"it on the bench and give --gains {g}=VALUE (or move more); {numbers}",
+                f"it on the bench and give --gains {g}=VALUE (or move more); {f.numbers}",
                 lvdt=lvdt_n, gain=g, values={"std": g_std, "limit": lim}))
-    over = [(n, float(s), max_sigma.limit(n, float(values[n])))
-            for n, s in zip(result.names, std)]
-    over = [o for o in over if not o[1] <= o[2]]
-    if over:
-        worst = max(over, key=lambda o: o[1] / o[2])
-        text = ", ".join(f"{n} +- {s:.3g} {'mm/V' if n in GAINS else 'mm'} (limit "
-                         f"{max_sigma.describe(n)})" for n, s, _ in over)
-        n = worst[0]
-        lv = _lvdt_of(n)
-        out.append(Refusal(
-            "sigma", f"fit refused: too uncertain to replace a calibration: {text}; more "
-            f"motion through the workspace (or fewer parameters) would narrow it; {numbers}",
-            lvdt=lv, gain=n if n in GAINS else None,
-            values={"std": worst[1], "limit": worst[2]}))
     return out
+
+
+def _sigma_gate(f: _Fitted) -> list[Refusal]:
+    result, max_sigma = f.result, f.max_sigma
+    values = result.model.values
+    over = [(n, float(s), max_sigma.limit(n, float(values[n])))
+            for n, s in zip(result.names, f.std)]
+    over = [o for o in over if not o[1] <= o[2]]
+    if not over:
+        return []
+    worst = max(over, key=lambda o: o[1] / o[2])
+    text = ", ".join(f"{n} +- {s:.3g} {'mm/V' if n in GAINS else 'mm'} (limit "
+                     f"{max_sigma.describe(n)})" for n, s, _ in over)
+    n = worst[0]
+    return [Refusal(
+        "sigma", f"fit refused: too uncertain to replace a calibration: {text}; more "
+        f"motion through the workspace (or fewer parameters) would narrow it; {f.numbers}",
+        lvdt=_lvdt_of(n), gain=n if n in GAINS else None,
+        values={"std": worst[1], "limit": worst[2]})]
+
+
+#: The gates judged on a fit, each by the function named after it (``calib.gates``
+#: documents them); :func:`_fit_gates` runs them in :data:`~calib.gates.GATES` order.
+_POST_FIT_GATES: Mapping[str, Callable[[_Fitted], list[Refusal]]] = {
+    "condition": _condition_gate, "starts": _starts_gate, "sensor": _sensor_gate,
+    "chi2": _chi2_gate, "agreement": _agreement_gate, "moved": _moved_gate,
+    "replaced": _replaced_gate, "sigma": _sigma_gate}
+
+
+def _fit_gates(result: CalibResult, consistency: Consistency, std: np.ndarray, *,
+               max_condition: float, max_sigma: SigmaLimits, replaced: Sequence[int],
+               unmoved: Sequence[tuple[str, float, float]]) -> list[Refusal]:
+    """Every post-fit gate that refuses, in :data:`GATES` order."""
+    hint, test = _suspect(result)
+    fitted = _Fitted(result, consistency, std, max_condition, max_sigma, replaced, unmoved,
+                     _numbers(result), hint, test)
+    return [refusal for gate in GATES if gate in _POST_FIT_GATES
+            for refusal in _POST_FIT_GATES[gate](fitted)]
 
 
 def _as_rows(diag: Diagnostics, usable: np.ndarray) -> Diagnostics:

@@ -6,7 +6,7 @@ the daemon's calibration worker feeds every sample to a :class:`PoseGuide`:
 
 - **Usable poses.** A sample is a pose when no channel is flagged, clipped at the
   converter's ends, and forward kinematics converges on it (under the current
-  estimate). Its row of the reduced ML identification Jacobian (``calib.ml``:
+  estimate). Its row of the reduced ML identification Jacobian (``calib.reduced``:
   ``de_k/dx`` in sigma units, the poses eliminated as in eq. 4's implicit loop)
   is what it is worth.
 - **A bounded subset.** At most ``capacity`` poses are kept (an hour of motion takes
@@ -35,7 +35,7 @@ the daemon's calibration worker feeds every sample to a :class:`PoseGuide`:
   (:meth:`PoseGuide.target_pose`, :meth:`PoseGuide.cell_coverage`; ``daq.scene``) and
   the words on the terminal cannot disagree.
 
-Pure numpy on top of ``calib.ml`` (Jacobians), ``calib.kinematics`` and
+Pure numpy on top of ``calib.reduced`` (Jacobians), ``calib.kinematics`` and
 ``calib.simulate`` (the reachable set); the worker decides when to stop
 (:attr:`GuideState.done`) and :func:`calib.recalibrate` decides what to accept.
 """
@@ -50,8 +50,8 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from . import kinematics
-from .ml import reduced_terms
 from .model import GAINS, ShoulderModel, parse_param_list
+from .reduced import reduced_terms
 from .sensors import counts_to_volts, volts_from_lengths
 from .simulate import random_poses
 

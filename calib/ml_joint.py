@@ -4,7 +4,7 @@ An independent cross-check of :func:`calib.ml.fit_ml`, which eliminates the pose
 variable projection. Here the unknowns are the ``n`` parameters and three rotation
 coordinates ``w_k`` per pose (``R_k = exp([w_k]) R0_k``, ``R0_k`` the forward
 kinematics at the start), the residuals are all ``4 N`` legs in sigma units
-(:func:`calib.ml.leg_residuals`), and ``scipy.optimize.least_squares`` works with the
+(:func:`calib.reduced.leg_residuals`), and ``scipy.optimize.least_squares`` works with the
 block-sparse Jacobian (each pose's four rows touch its own three columns and the
 parameters). The covariance is the parameter block of ``(J^T J)^-1`` of the whole
 problem, not a Schur complement. Meant for small N (the covariance is a dense inverse).
@@ -18,7 +18,7 @@ import numpy as np
 from scipy import optimize, sparse
 
 from . import kinematics
-from .ml import leg_residuals
+from .reduced import leg_residuals
 from .observability import scaled_conditioning
 from .diagnostics import Diagnostics, JointDetails
 from .model import ShoulderModel

@@ -388,12 +388,12 @@ def check_consistency(counts: np.ndarray, model: "ShoulderModel",
     flag_sigma : float
         Samples with ``|e_k|`` above this are counted as flagged and left out.
     """
-    from . import ml
+    from .reduced import reduced_terms
     from .sensors import counts_to_volts
 
     param = model.parameterization(("d01",))
-    terms = ml.reduced_terms(model, param, param.x0, counts_to_volts(counts, model),
-                             with_jac=False)
+    terms = reduced_terms(model, param, param.x0, counts_to_volts(counts, model),
+                          with_jac=False)
     return consistency_of(terms.e, model, flag_sigma)
 
 

@@ -7,7 +7,7 @@ pending, tags the sample with the calibration in force and hands the one
 the recorder, the calibration worker, ...: :mod:`daq.listeners`), none of which may
 block. (Lengths, orientation and consistency are derived from the tagged samples in
 vectorised batches by the recorder, and on demand for ``status``/``tail``:
-:mod:`daq.live`.) It pings the systemd watchdog itself on every pass, so a loop
+:mod:`daq.derive`.) It pings the systemd watchdog itself on every pass, so a loop
 stuck in a driver read stops the pings and systemd restarts the service. Driver
 events (reconnects, bus errors), gaps in the board's sequence and CRC errors go to
 the log and to every listener (the recorder puts them on ``/daq/log``).
@@ -23,7 +23,7 @@ from typing import Any, Callable, Iterable
 from drivers.base import Driver, DriverIOError
 
 from .listeners import CalibrationChange, Listener, LogEvent, TaggedSample
-from .live import ActiveCalibration, CalibrationSwitch
+from .calibration_in_force import ActiveCalibration, CalibrationSwitch
 
 __all__ = ["AcquisitionLoop"]
 

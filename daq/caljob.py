@@ -60,7 +60,7 @@ from .schemas import JOB_FINAL_STATES, time_obj
 
 if TYPE_CHECKING:
     from .acquisition import AcquisitionLoop
-    from .live import ActiveCalibration, CalibrationSwitch
+    from .calibration_in_force import ActiveCalibration, CalibrationSwitch
     from .livestream import LiveStream
     from .recorder import Recorder
 

@@ -57,6 +57,8 @@ from . import __version__
 from .acquisition import AcquisitionLoop
 from .caljob import CalibrationJobs
 from .config import ConfigError, DaemonConfig, load_config
+from .calibration_in_force import (ActiveCalibration, CalibrationSwitch,
+                                   load_active_calibration, load_base_model, no_calibration)
 from .control import ControlError, ControlServer
 from .diagnosis import CounterWatch, Problem, problems
 from .errors import DaqError
@@ -64,8 +66,7 @@ from .health import DriftWatch
 from .journal import setup_logging
 from .livestream import LiveStream
 from .metrics import MetricsWriter, render
-from .live import (ActiveCalibration, CalibrationSwitch, LiveState, load_active_calibration,
-                   load_base_model, no_calibration)
+from .live import LiveState
 from .notify import Notifier
 from .recorder import Recorder, RecordError, RecordRequest
 from .session import (SessionContext, SessionError, SessionInfo, SplitPolicy, StateLock,

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Generic, TypeVar
 from drivers.base import Sample
 
 if TYPE_CHECKING:
-    from .live import ActiveCalibration
+    from .calibration_in_force import ActiveCalibration
 
 __all__ = ["CalibrationChange", "Listener", "LogEvent", "Mailbox", "TaggedSample"]
 

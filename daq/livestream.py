@@ -141,7 +141,7 @@ class Subscription(Stream):
         """The five messages of each sample, derived in one call (as the recorder does)."""
         if not batch:
             return
-        from .live import derive
+        from .derive import derive
         cal = batch[0].cal
         values, self._start = derive(cal, np.array([b.sample.counts for b in batch]),
                                      self._start)

@@ -5,7 +5,7 @@ bounded :class:`~daq.listeners.Mailbox` and a full one drops the sample, counts 
 and says so on ``/daq/log`` (an overflow is never hidden). The writer thread owns the
 :class:`~daq.session.SessionWriter`. Every ``chunk_seconds`` it takes what is
 queued, derives the live values of those samples in one vectorised call per
-calibration (:func:`daq.live.derive`), writes samples, events and calibration changes
+calibration (:func:`daq.derive.derive`), writes samples, events and calibration changes
 in the order the loop produced them, and closes the chunk (fsync): a kill -9 loses at
 most the last ``chunk_seconds``. It ends a session by itself after ``--duration``.
 ``record start``/``stop`` come from the control socket.
@@ -46,7 +46,8 @@ import numpy as np
 from .config import SessionSettings
 from .errors import DaqError
 from .listeners import CalibrationChange, Listener, LogEvent, Mailbox, TaggedSample
-from .live import ActiveCalibration, derive
+from .calibration_in_force import ActiveCalibration
+from .derive import derive
 from .session import (SessionContext, SessionError, SessionInfo, SessionWriter, SplitPolicy,
                       check_name, recover_file, write_info)
 from .session.retention import apply_retention

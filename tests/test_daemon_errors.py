@@ -18,7 +18,7 @@ from daq.config import ConfigError
 from daq.control import ControlError
 from daq.daemon import EXIT_CONFIG, EXIT_SOFTWARE, StartupError
 from daq.errors import CliError, DaqError
-from daq.live import ActiveCalibration, CalibrationSwitch
+from daq.calibration_in_force import ActiveCalibration, CalibrationSwitch
 from daq.rawfile import RawFileError
 from daq.recorder import RecordError
 from daq.session import SessionError

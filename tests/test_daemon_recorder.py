@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 from calib.model import default_model
 from daq.config import SessionSettings
 from daq.listeners import CalibrationChange, TaggedSample
-from daq.live import ActiveCalibration
+from daq.calibration_in_force import ActiveCalibration
 from daq.recorder import Recorder, RecordRequest
 from daq.session import SessionContext
 from test_session import samples
@@ -88,7 +88,7 @@ def test_warm_started_batches_match_the_cold_solution_and_the_truth():
 
     from calib.kinematics import from_zyz_deg
     from calib.simulate import simulate
-    from daq.live import derive
+    from daq.derive import derive
 
     sim = simulate(default_model(), 30.0, seed=5)
     cold, _ = derive(BLUEPRINT, sim.counts)

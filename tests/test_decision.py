@@ -165,3 +165,10 @@ def test_a_new_lvdt_whose_gain_was_not_given_is_fitted_or_refused_never_wrong(mo
             assert abs(d.parameters[n] - model.with_values(truth).values[n]) < 4 * d.std[n]
     else:
         assert d.refusal.lvdt == 3 and d.refusal.gain == "S3"
+
+
+def test_the_post_fit_gates_are_a_table_of_functions_named_after_them_in_gates_order():
+    """``calib.gates.GATES`` documents the order; each gate after the fit is one function."""
+    table = decision._POST_FIT_GATES
+    assert list(table) == [g for g in gates.GATES if g not in ("data", "gain", "fit")]
+    assert [f.__name__ for f in table.values()] == [f"_{g}_gate" for g in table]

@@ -1,5 +1,6 @@
-"""daq.health: the drift window names the LVDT whose offset or gain moved, stays ok on a
-right calibration, and waits for motion."""
+"""The drift statistics (calib.drift) name the LVDT whose offset or gain moved, stay ok on
+a right calibration and wait for motion; the daemon's watch (daq.health) starts again under
+a new calibration."""
 
 from __future__ import annotations
 
@@ -7,8 +8,9 @@ import numpy as np
 import pytest
 
 from calib.simulate import simulate
-from daq.health import MIN_MOTION_S, DriftWatch, DriftWindow
-from daq.live import ActiveCalibration, load_active_calibration
+from calib.drift import MIN_MOTION_S, DriftWindow
+from daq.calibration_in_force import ActiveCalibration, load_active_calibration
+from daq.health import DriftWatch
 
 
 @pytest.fixture(scope="module")
@@ -25,26 +27,27 @@ def _feed(window: DriftWindow, counts: np.ndarray, batch: int = 20):
 
 
 @pytest.mark.parametrize("lvdt", [1, 2, 3, 4])
-def test_a_0_3_mm_offset_shift_is_named_within_60_s_of_motion(model, blueprint, lvdt):
+def test_a_0_3_mm_offset_shift_is_named_within_60_s_of_motion(model, lvdt):
     name = f"d0{lvdt}"
     s = simulate(model, 60.0, seed=10 + lvdt, truth={name: model.values[name] + 0.3})
-    v = _feed(DriftWindow(blueprint), s.counts)[-1]
+    v = _feed(DriftWindow(model, "v7"), s.counts)[-1]
     assert (v.status, v.suspect_lvdt, v.effect) == ("suspect", lvdt, "offset"), v
     assert 0.2 < v.estimate_mm < 0.4 and f"LVDT {lvdt}'s offset" in v.message
+    assert v.calibration == "v7" and "disagree under v7" in v.message
 
 
-def test_a_gain_error_is_named_as_a_gain(model, blueprint):
+def test_a_gain_error_is_named_as_a_gain(model):
     s = simulate(model, 25.0, seed=3, truth={"S3": model.values["S3"] * 1.01})
-    v = _feed(DriftWindow(blueprint), s.counts)[-1]
+    v = _feed(DriftWindow(model, "v1"), s.counts)[-1]
     assert (v.status, v.suspect_lvdt, v.effect) == ("suspect", 3, "gain"), v
 
 
-def test_the_right_model_is_ok_and_no_motion_is_unknown(model, blueprint):
+def test_the_right_model_is_ok_and_no_motion_is_unknown(model):
     s = simulate(model, 40.0, seed=21)
-    verdicts = _feed(DriftWindow(blueprint), s.counts)
+    verdicts = _feed(DriftWindow(model, "v1"), s.counts)
     assert {v.status for v in verdicts} <= {"unknown", "ok"} and verdicts[-1].status == "ok"
     assert verdicts[0].status == "unknown" and abs(verdicts[-1].estimate_mm) < 0.1
-    still = DriftWindow(blueprint)
+    still = DriftWindow(model, "v1")
     _feed(still, np.repeat(s.counts[:1], 400, axis=0))   # 20 s at rest: one pose
     assert still.verdict().status == "unknown" and still.motion_s < MIN_MOTION_S
 

@@ -9,7 +9,8 @@ import time
 from calib.model import default_model
 from daq.acquisition import AcquisitionLoop
 from daq.listeners import CalibrationChange, Listener, LogEvent, Mailbox, TaggedSample
-from daq.live import ActiveCalibration, CalibrationSwitch, LiveState
+from daq.calibration_in_force import ActiveCalibration, CalibrationSwitch
+from daq.live import LiveState
 from drivers.sim import SimDriver
 
 BLUEPRINT = ActiveCalibration(default_model(), None, '{"version": null}', "blueprint")

@@ -1,5 +1,6 @@
-"""Maximum-likelihood calibration (calib.ml): derivatives, recovery, covariance, robustness,
-the chi-square and per-sensor tests, convergence, and the joint cross-check."""
+"""Maximum-likelihood calibration (calib.ml, on calib.reduced's terms): derivatives,
+recovery, covariance, robustness, the chi-square and per-sensor tests, convergence, and the
+joint cross-check."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from calib import kinematics, ml
+from calib import kinematics, ml, reduced
 from calib.ml_joint import fit_ml_joint, left_jacobian
 from calib.model import PARAMETER_NAMES, parse_param_list
 from calib.sensors import counts_to_volts
@@ -42,21 +43,21 @@ def test_leg_residual_jacobians_match_finite_differences(model, session):
     volts = counts_to_volts(session.counts[::500], m)
     R = session.R_true[::500]
     full = m.full_vector()
-    r, jw, jp = ml.leg_residuals(m, full, volts, R)
+    r, jw, jp = reduced.leg_residuals(m, full, volts, R)
     h = 1e-6
     for j, name in enumerate(PARAMETER_NAMES):
         dp = np.zeros(23)
         dp[j] = h
-        fd = (ml.leg_residuals(m, full + dp, volts, R, derivatives=False)[0]
-              - ml.leg_residuals(m, full - dp, volts, R, derivatives=False)[0]) / (2 * h)
+        fd = (reduced.leg_residuals(m, full + dp, volts, R, derivatives=False)[0]
+              - reduced.leg_residuals(m, full - dp, volts, R, derivatives=False)[0]) / (2 * h)
         np.testing.assert_allclose(jp[:, :, j], fd, rtol=1e-5, atol=1e-5, err_msg=name)
     for a in range(3):
         w = np.zeros((len(R), 3))
         w[:, a] = h
         Rp = np.einsum("nij,njk->nik", kinematics.exp_rotvec(w), R)
         Rm = np.einsum("nij,njk->nik", kinematics.exp_rotvec(-w), R)
-        fd = (ml.leg_residuals(m, full, volts, Rp, derivatives=False)[0]
-              - ml.leg_residuals(m, full, volts, Rm, derivatives=False)[0]) / (2 * h)
+        fd = (reduced.leg_residuals(m, full, volts, Rp, derivatives=False)[0]
+              - reduced.leg_residuals(m, full, volts, Rm, derivatives=False)[0]) / (2 * h)
         np.testing.assert_allclose(jw[:, :, a], fd, rtol=1e-5, atol=1e-4)
 
 
@@ -67,7 +68,7 @@ def test_reduced_jacobian_is_the_exact_derivative_of_the_projected_residual(mode
                                                                           names):
     param = model.parameterization(names)
     volts = counts_to_volts(session.counts[::200], model)
-    t = ml.reduced_terms(model, param, param.x0, volts)
+    t = reduced.reduced_terms(model, param, param.x0, volts)
     # The inner optimum: residuals orthogonal to the orientation directions.
     assert np.max(np.abs(np.abs(t.e) - np.linalg.norm(t.r, axis=1))) < 1e-9
     h = 1e-6
@@ -76,13 +77,13 @@ def test_reduced_jacobian_is_the_exact_derivative_of_the_projected_residual(mode
         for s in (+1, -1):
             x = param.x0.copy()
             x[j] += s * h
-            ts = ml.reduced_terms(model, param, x, volts, t.R)
+            ts = reduced.reduced_terms(model, param, x, volts, t.R)
             out.append(ts.e * np.sign(np.einsum("nk,nk->n", ts.nvec, t.nvec)))
         fd = (out[0] - out[1]) / (2 * h)
         np.testing.assert_allclose(t.jac[:, j], fd, rtol=1e-5, atol=1e-6, err_msg=name)
     # Offsets and gains only: from the residuals, the same as through the kinematics.
     import dataclasses
-    general = ml.reduced_jacobian(model, param, param.x0, volts,
+    general = reduced.reduced_jacobian(model, param, param.x0, volts,
                                   dataclasses.replace(t, jac=None, jac_w=None))
     np.testing.assert_allclose(general.jac, t.jac, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(general.dw_dx, t.dw_dx, rtol=1e-7, atol=1e-9)
@@ -250,7 +251,7 @@ def test_inverse_point_geometry_is_an_exact_twin_when_gains_are_fitted(model, tr
     costs = []
     for m in (truth, twin):
         p = m.parameterization(names)
-        costs.append(float(np.sum(ml.reduced_terms(m, p, p.x0, volts).e ** 2)))
+        costs.append(float(np.sum(reduced.reduced_terms(m, p, p.x0, volts).e ** 2)))
     assert costs[1] == pytest.approx(costs[0], rel=2e-3)
     # The fit from the blueprint takes the physical one, and names both twins.
     res = ml.fit_ml(counts, model, names)

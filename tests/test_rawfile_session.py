@@ -16,7 +16,7 @@ import pytest
 
 from calib.simulate import simulate
 from daq.cli import main
-from daq.live import Derived
+from daq.derive import Derived
 from daq.rawfile import read_raw, write_csv
 from daq.session import SessionContext, SessionWriter, SplitPolicy
 from drivers.base import Sample

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from calib import recalibrate
-from calib.ml import reduced_terms
+from calib.reduced import reduced_terms
 from calib.model import OFFSETS, Parameterization
 from calib.report import build_report, residuals
 from calib.sensors import counts_to_volts
@@ -28,7 +28,7 @@ def _within(measured: float, expected: float, sd: float, k: float = 4.0) -> bool
 
 
 def test_leverage_is_the_hat_matrix_and_the_residuals_sit_at_its_level(model):
-    """``1 - h_ii`` is the squared unit null vector of the weighted Jacobian (calib.ml's
+    """``1 - h_ii`` is the squared unit null vector of the weighted Jacobian (calib.reduced's
     own, from its minors); the legs' RMS, overall and per LVDT, and the closure RMS
     match what the noise predicts within 4 sigma of sampling."""
     s = simulate(model, 90.0, seed=61)

@@ -22,7 +22,8 @@ from calib.sensors import lengths_from_counts, volts_from_lengths, volts_to_coun
 from calib.simulate import SimulatedShoulder
 from daq import scene
 from daq.calworker import JobSpec, progress_record
-from daq.live import ActiveCalibration, derive
+from daq.calibration_in_force import ActiveCalibration
+from daq.derive import derive
 from daq.payloads import sample_messages
 from test_daemon import JS_DIR, js_node, messages, node_summary
 

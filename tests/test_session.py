@@ -9,7 +9,7 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
-from daq.live import Derived
+from daq.derive import Derived
 from daq.rawfile import read_parts
 from daq.schemas import CHANNELS
 from daq.session import (SessionContext, SessionWriter, SplitPolicy, check_name, find_session,
