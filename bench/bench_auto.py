@@ -38,8 +38,7 @@ from calib import recalibrate
 from calib.auto import AutoCalibrator, Outcome
 from calib.model import GAINS, OFFSETS, ShoulderModel, default_model
 from calib.simulate import SimulatedShoulder, simulate
-from daq.health import DriftWindow
-from daq.live import ActiveCalibration
+from calib.drift import DriftWindow
 
 from report import machine, write_section  # sibling module in bench/
 
@@ -52,11 +51,11 @@ MOTIONS = ("hand", "task")
 
 @dataclass
 class Active:
-    """The calibration in force: its model, 1-sigma and label, and the watch's view."""
+    """The calibration in force: its model, 1-sigma and label."""
 
     model: ShoulderModel
     std: dict[str, float]
-    cal: ActiveCalibration
+    label: str
 
 
 def calibration_v1(model: ShoulderModel, seed: int = 901) -> Active:
@@ -66,7 +65,7 @@ def calibration_v1(model: ShoulderModel, seed: int = 901) -> Active:
     assert d.accepted, d.refusal
     assert d.result is not None
     fitted = d.result.model
-    return Active(fitted, dict(d.std), ActiveCalibration(fitted, 1, "{}", "v1"))
+    return Active(fitted, dict(d.std), "v1")
 
 
 class Chain:
@@ -78,8 +77,8 @@ class Chain:
     """
 
     def __init__(self, active: Active, lean: bool = False) -> None:
-        self.window = DriftWindow(active.cal)
-        self.auto = AutoCalibrator(active.model, active.cal.label, active_std=active.std)
+        self.window = DriftWindow(active.model, active.label)
+        self.auto = AutoCalibrator(active.model, active.label, active_std=active.std)
         self.lean = lean
         self.k = 0
         self.suspect = 0

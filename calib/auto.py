@@ -43,7 +43,7 @@ import numpy as np
 from .decision import Decision, recalibrate
 from .gates import SigmaLimits
 from .guide import DEFAULT_CAPACITY, PoseGuide
-from .ml import reduced_terms
+from .reduced import reduced_terms
 from .model import GAINS, OFFSETS, PARAMETER_NAMES, ShoulderModel
 from .sensors import counts_to_volts
 
