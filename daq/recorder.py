@@ -34,7 +34,6 @@ from __future__ import annotations
 import dataclasses
 import errno
 import logging
-import shutil
 import threading
 import time
 from dataclasses import dataclass
@@ -43,12 +42,15 @@ from typing import Any, Callable, Union
 
 import numpy as np
 
+from drivers.base import Sample
+
 from .config import SessionSettings
+from .diskspace import DiskSpace
 from .errors import DaqError
+from .labels import session_label
 from .listeners import CalibrationChange, Listener, LogEvent, Mailbox, TaggedSample
 from .live import ActiveCalibration, derive
-from .session import (SessionContext, SessionError, SessionInfo, SessionWriter, SplitPolicy,
-                      check_name, recover_file, write_info)
+from .session import SessionContext, SessionInfo, SessionWriter, SplitPolicy, check_name
 from .session.retention import apply_retention
 from .session.writer import check_split
 
@@ -130,25 +132,16 @@ class Recorder(Listener):
         self._context = context
         self._lock = threading.Lock()          # guards _writer and the session fields
         self._writer: SessionWriter | None = None
-        self._duration_ns: int | None = None
-        self._end_ns: int | None = None
-        self._first_mono: int | None = None
+        self._cutoff = _Cutoff(None, self.half_period_ns)
         self._last_pose: tuple[ActiveCalibration, Any] | None = None   # warm start
         self.recording = False                 # read by the loop without the lock
         self._sessions = 0                     # sessions started (see _run)
         self._overflows_logged = 0
         self.last_session: SessionInfo | None = None
         self.last_error: str | None = None
-        self.paused: str | None = None         # why the open session waits for disk space
-        self._pause_wall_ns = 0
-        self._pause_mono_ns = 0
-        self._paused_samples = 0                # samples not recorded during this pause
-        self._unmended: list[tuple[SessionInfo, Path]] = []   # parts cut by ENOSPC
-        self._owed: list[SessionInfo] = []      # finished sessions' index writes to retry
-        self._stopped_as: dict[str, str] = {}   # an incomplete session's status once mended
+        self.disk = DiskSpace(sessions_dir, self._disk_says)
         self._retention_due = False             # run after the cycle, without the lock
         self._deaths = 0                        # writer threads that died (supervise)
-        self._index_due = False                 # an index write that failed (full disk)
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._run, name="session-writer", daemon=True)
@@ -164,6 +157,9 @@ class Recorder(Listener):
         """New settings (SIGHUP) apply to new sessions, and the queue bound at once."""
         self._settings = value
         self._q.capacity = value.queue_samples
+
+    def _disk_says(self, error: str | None) -> None:
+        self.last_error = error
 
     @property
     def overflows(self) -> int:
@@ -234,14 +230,15 @@ class Recorder(Listener):
             check_split(split)
         except ValueError as exc:
             raise RecordError(str(exc)) from None
-        free = self.free_mb()
+        free = self.disk.free_mb()
         if free is not None and free < s.min_free_mb:
             raise RecordError(f"only {free:.1f} MB free in {self.sessions_dir} "
                               f"(min_free_mb = {s.min_free_mb:g}); free some space first")
         with self._lock:
             if self._writer is not None:
-                raise RecordError(f"already recording session {self._writer.info.id} "
-                                  f"({self._writer.info.name}); 'daqctl record stop' first")
+                info = self._writer.info
+                raise RecordError(f"already recording session {session_label(info.id, info.name)}"
+                                  "; 'daqctl record stop' first")
             try:
                 w = SessionWriter(self.sessions_dir, req.name, self._context(), split=split,
                                   chunk_size_kb=s.chunk_size_kb, fsync=s.fsync)
@@ -250,12 +247,10 @@ class Recorder(Listener):
                 raise RecordError(f"cannot create a session in {self.sessions_dir}: "
                                   f"{exc.strerror or exc}") from None
             self._writer = w
-            self._duration_ns = int(req.duration_s * 1e9) if req.duration_s else None
-            self._end_ns = (self._duration_ns - self.half_period_ns
-                            if self._duration_ns else None)
-            self._first_mono = None
+            self._cutoff = _Cutoff(int(req.duration_s * 1e9) if req.duration_s else None,
+                                   self.half_period_ns)
             self.last_error = None
-            self.paused = None
+            self.disk.session_ended()          # a failed session's pause ends with it
             w.write_log("info", f"session {w.info.id} ({w.info.name}) started", time.time_ns())
             # what is still queued was put for a session that ended by its duration (the
             # loop saw it recording) and must not leak into this one
@@ -263,7 +258,8 @@ class Recorder(Listener):
             self._sessions += 1
             self.recording = True
             self._wake.set()                   # the writer thread now wakes every chunk
-            log.info("recording session %s (%s) to %s", w.info.id, w.info.name, w.current_file)
+            log.info("recording session %s to %s", session_label(w.info.id, w.info.name),
+                     w.current_file)
             return _copy(w.info)
 
     def stop(self, timeout: float = 30.0) -> SessionInfo:
@@ -326,17 +322,18 @@ class Recorder(Listener):
             out: dict[str, Any] = {"recording": w is not None, "overflows": self.overflows,
                                    "queue": len(self._q), "last_error": self.last_error}
             out["state"] = "idle"
-            out["free_mb"] = self.free_mb()
+            out["free_mb"] = self.disk.free_mb()
             out["min_free_mb"] = self.settings.min_free_mb
             if w is not None:
                 i = w.info
-                out["state"] = (f"recording {i.id}" if self.paused is None
-                                else f"paused {i.id}: {self.paused}")
-                out["paused"] = self.paused
+                paused = self.disk.paused
+                out["state"] = (f"recording {i.id}" if paused is None
+                                else f"paused {i.id}: {paused}")
+                out["paused"] = paused
                 out.update({"id": i.id, "name": i.name, "file": str(w.current_file),
                             "parts": len(i.files), "samples": i.samples,
                             "duration_s": round(i.duration_s, 3),
-                            "limit_s": self._duration_ns / 1e9 if self._duration_ns else None})
+                            "limit_s": self._cutoff.limit_s})
             elif self.last_session is not None:
                 out["last_session"] = self.last_session.id
         return out
@@ -367,8 +364,8 @@ class Recorder(Listener):
             self._retention()
             while not self._stop.is_set():
                 self._cycle()
-                if (self._unmended or self._owed) and self.paused is None:
-                    self._mend()
+                if self.disk.pending and self.disk.paused is None:
+                    self.disk.mend()
                 if self._retention_due:
                     self._retention_due = False
                     self._retention()
@@ -380,7 +377,7 @@ class Recorder(Listener):
         # asleep between sessions: start(), stop() and shutdown() wake it; a part to
         # mend after a full disk is retried every chunk
         self._wake.wait(self.settings.chunk_seconds
-                        if self.recording or self._q or self._unmended or self._owed
+                        if self.recording or self._q or self.disk.pending
                         else None)
         self._wake.clear()
         sessions = self._sessions
@@ -391,7 +388,8 @@ class Recorder(Listener):
             w = self._writer
             written = w.info.samples if w is not None else 0
             try:
-                self._check_disk()
+                if self._writer is not None:
+                    self.disk.check(self._writer, self.settings.min_free_mb)
                 self._handle(items)
             except OSError as exc:
                 if exc.errno not in (errno.ENOSPC, errno.EDQUOT) or self._writer is None:
@@ -400,7 +398,7 @@ class Recorder(Listener):
                 fed = sum(isinstance(i, TaggedSample) for i in items)
                 unwritten = max(0, fed - (self._writer.info.samples - written))
                 try:
-                    self._disk_full(exc, unwritten)
+                    self.disk.write_failed(self._writer, exc, unwritten)
                     self._finish_stops(items)
                 except Exception as exc2:  # noqa: BLE001
                     self._fail_and_release(exc2, items)
@@ -422,90 +420,6 @@ class Recorder(Listener):
                 item.done.set()
             elif isinstance(item, _NewPart):
                 item.done.set()                # no finished part to name
-
-    # -- disk space ---------------------------------------------------------------------------
-    def free_mb(self) -> float | None:
-        """Free space (MB) for unprivileged writers on the sessions' file system."""
-        try:
-            return shutil.disk_usage(self.sessions_dir).free / 1e6
-        except OSError:
-            return None
-
-    def _check_disk(self) -> None:
-        """Pause below ``min_free_mb``; resume above it (plus a margin, so that a disk
-        at the limit does not make a part per chunk)."""
-        w = self._writer
-        if w is None:
-            return
-        if self._index_due:
-            self._write_index(w)
-        free = self.free_mb()
-        if free is None:
-            return
-        low = self.settings.min_free_mb
-        if self.paused is None and free < low:
-            reason = (f"only {free:.1f} MB free in {self.sessions_dir} (min_free_mb "
-                      f"{low:g}); recording resumes when space returns")
-            w.write_log("warning", f"recording paused: {reason}", time.time_ns())
-            w.flush()
-            w.end_part()
-            self._pause(w, reason)
-        elif self.paused is not None and free >= low + max(1.0, 0.05 * low):
-            self._resume(w, free)
-
-    def _pause(self, w: SessionWriter, reason: str) -> None:
-        self.paused = reason
-        self.last_error = f"recording paused: {reason}"
-        self._pause_wall_ns, self._pause_mono_ns = time.time_ns(), time.monotonic_ns()
-        self._paused_samples = 0
-        log.warning("session %s paused: %s", w.info.id, reason)
-        self._write_index(w, "paused")
-
-    def _write_index(self, w: SessionWriter, status: str | None = None) -> None:
-        try:
-            w.write_index(status or w.info.status)
-            self._index_due = False
-        except OSError:
-            if status:
-                w.info.status = status
-            self._index_due = True            # the disk is full: next time
-
-    def _disk_full(self, exc: OSError, unwritten: int) -> None:
-        """ENOSPC (or a quota) while writing: keep what was flushed, pause. The samples
-        the cut took and the ``unwritten`` ones of the batch count as not recorded."""
-        w = self._writer
-        assert w is not None
-        cut = self._abandon(w)
-        w.release_reserve()                   # room for the index to say 'paused'
-        if self.paused is None:
-            self._pause(w, f"the disk is full ({exc.strerror or exc}) writing "
-                           f"{w.current_file}; recording resumes when space returns")
-        self._paused_samples += cut + unwritten
-
-    def _abandon(self, w: SessionWriter) -> int:
-        """Cut ``w``'s open part back to its last flush and put it on the list of parts
-        to mend; the samples cut off."""
-        try:
-            cut = w.abandon_part()
-        except OSError as exc2:
-            log.error("cutting %s back to its last chunk: %s", w.current_file, exc2)
-            cut = None
-        if cut is None:
-            return 0
-        self._unmended.append((w.info, cut[0]))
-        return cut[1]
-
-    def _resume(self, w: SessionWriter, free: float) -> None:
-        gap_s = (time.monotonic_ns() - self._pause_mono_ns) / 1e9
-        w.new_part(time.time_ns())
-        text = (f"recording resumed in part {len(w.info.files)} after {gap_s:.1f} s "
-                f"without disk space ({self._paused_samples} sample(s) not recorded; "
-                f"{free:.1f} MB free)")
-        w.write_log("warning", text, time.time_ns())
-        log.warning("session %s: %s", w.info.id, text)
-        self.paused = None
-        self.last_error = None
-        self._write_index(w, "recording")
 
     def _retention(self) -> None:
         """In the writer thread, never under the lock (``status`` must not wait on it)."""
@@ -546,34 +460,26 @@ class Recorder(Listener):
                                    f"(slow disk?)", time.time_ns())
 
     def _write_samples(self, batch: list[TaggedSample]) -> None:
-        """Samples taken under one calibration: derive at once, write in order."""
-        if not batch or self._writer is None:
+        """Samples taken under one calibration, up to the duration's end: derive at
+        once, write in order (while paused: count); the session ends at the first
+        sample past its end."""
+        w = self._writer
+        if not batch or w is None:
             return
         samples = [item.sample for item in batch]
-        if self.paused is not None:          # no part to write to: count, keep the clock
-            for sample in samples:
-                if self._first_mono is None:
-                    self._first_mono = sample.t_mono_ns
-                elif (self._end_ns is not None
-                      and sample.t_mono_ns - self._first_mono >= self._end_ns):
-                    self._finish("complete")
-                    return
-                self._paused_samples += 1
-            return
-        cal = batch[0].cal
-        start = self._last_pose[1] if self._last_pose and self._last_pose[0] is cal else None
-        values, last = derive(cal, np.array([s.counts for s in samples]), start)
-        self._last_pose = (cal, last)
-        for sample, derived in zip(samples, values):
-            w = self._writer
-            if w is None:                     # the duration ended inside this batch
-                return
-            if self._first_mono is None:
-                self._first_mono = sample.t_mono_ns
-            elif self._end_ns is not None and sample.t_mono_ns - self._first_mono >= self._end_ns:
-                self._finish("complete")
-                return
-            w.write_sample(sample, derived)
+        n = self._cutoff.kept(samples)
+        if self.disk.paused is not None:       # no part to write to: count, keep the clock
+            self.disk.paused_samples += n
+        elif n:
+            cal = batch[0].cal
+            start = (self._last_pose[1] if self._last_pose and self._last_pose[0] is cal
+                     else None)
+            values, last = derive(cal, np.array([s.counts for s in samples[:n]]), start)
+            self._last_pose = (cal, last)
+            for sample, derived in zip(samples, values):
+                w.write_sample(sample, derived)
+        if n < len(samples):
+            self._finish("complete")
 
     def _handle_other(self, item: LogEvent | CalibrationChange | TopicMessage | _Stop | _NewPart
                       ) -> None:
@@ -623,7 +529,7 @@ class Recorder(Listener):
         self._log_overflows(w)                 # drops up to the end count in this session
         w.write_log("info", f"session {w.info.id} {status}: {w.info.samples} samples",
                     w.info.end_ns or time.time_ns())
-        self.paused = None
+        self.disk.session_ended()
         self.last_session = self._close(w, status)
         log.info("session %s %s: %d samples in %s", w.info.id, self.last_session.status,
                  w.info.samples, ", ".join(w.info.files))
@@ -638,66 +544,48 @@ class Recorder(Listener):
         except Exception as exc:  # noqa: BLE001 - the disk is gone; keep what is there
             log.error("could not finish %s: %s", w.current_file, exc)
             try:
-                self._abandon(w)
+                self.disk.abandon(w)
             except Exception as exc2:  # noqa: BLE001
                 log.error("could not cut %s back: %s", w.current_file, exc2)
             w.release_reserve()
-        w.info.status = status
-        if any(i is w.info for i, _ in self._unmended):
-            self._stopped_as[w.info.id], w.info.status = status, "incomplete"
-        self._index_owed(w.info)
+        self.disk.closed(w.info, status)
         return _copy(w.info)
-
-    def _index_owed(self, info: SessionInfo) -> None:
-        """Write a finished session's index; on a full disk, again when space returns."""
-        try:
-            write_info(self.sessions_dir, info)
-        except OSError as exc:
-            log.error("session %s: index not written (%s); written when space returns",
-                      info.id, exc.strerror or exc)
-            if info not in self._owed:
-                self._owed.append(info)
-
-    def _mend(self) -> None:
-        """Outside the lock, when space is back: complete the parts a full disk cut back
-        (recovered in place through the one atomic write: no ``.damaged`` copy, the cut
-        part is its own backup) and write the index a full disk kept from being
-        written. One part per call (a stop waits for one part at most); what cannot be
-        done yet is retried after the next cycle. A session of the past whose parts are
-        all mended gets the status it was stopped with (``complete``: the cut lost no
-        record beyond the samples already taken off its count; or ``failed``)."""
-        for info, path in self._unmended[:1]:
-            try:
-                size = path.stat().st_size
-                free = self.free_mb()
-                if free is not None and free < size / 1e6 + 1:
-                    return                    # no room for the copy yet
-                recover_file(path, out=path)
-            except (SessionError, FileNotFoundError) as exc:  # gone: nothing to mend
-                log.error("completing %s: %s", path, exc)
-            except Exception as exc:  # noqa: BLE001 - still no room: retried later
-                log.warning("completing %s: %s; retried when space returns", path, exc)
-                return
-            else:
-                log.info("%s completed after the full disk", path)
-            self._unmended.remove((info, path))
-            if (info.status == "incomplete"
-                    and not any(i is info for i, _ in self._unmended)):
-                info.status = self._stopped_as.pop(info.id, "complete")
-                self._index_owed(info)
-        for info in list(self._owed):
-            self._owed.remove(info)
-            self._index_owed(info)
 
     def _fail(self, exc: Exception) -> None:
         self.last_error = f"{type(exc).__name__}: {exc}"
         log.error("session writer failed, recording stopped: %s", self.last_error)
         w, self._writer = self._writer, None
         self.recording = False
-        self.paused = None
+        self.disk.session_ended()
         if w is not None:
             self.last_session = self._close(w, "failed")
 
 
 def _copy(info: SessionInfo) -> SessionInfo:
     return dataclasses.replace(info, files=list(info.files))
+
+
+class _Cutoff:
+    """``--duration``: a session keeps the samples whose arrival is within the duration
+    minus half a period of its first one (``duration * rate_hz`` of them), so that
+    arrival jitter does not add or remove one at the end; the rest are not its own."""
+
+    def __init__(self, duration_ns: int | None, half_period_ns: int) -> None:
+        self.duration_ns = duration_ns
+        self._end_ns = duration_ns - half_period_ns if duration_ns else None
+        self._first_mono: int | None = None
+
+    @property
+    def limit_s(self) -> float | None:
+        """The duration asked for (s), for ``status``; None: until ``record stop``."""
+        return self.duration_ns / 1e9 if self.duration_ns else None
+
+    def kept(self, samples: list[Sample]) -> int:
+        """How many of ``samples`` (the next ones in arrival order) fall before the
+        end; fewer than all: the session is over."""
+        for n, sample in enumerate(samples):
+            if self._first_mono is None:
+                self._first_mono = sample.t_mono_ns
+            elif self._end_ns is not None and sample.t_mono_ns - self._first_mono >= self._end_ns:
+                return n
+        return len(samples)

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..errors import CliError
+from ..labels import session_label
 
 if TYPE_CHECKING:
     from ..config import DaemonConfig
@@ -98,9 +99,3 @@ def human_duration(seconds: float) -> str:
         return f"{int(m)}m {s:04.1f}s"
     h, m = divmod(int(m), 60)
     return f"{h}h {m:02d}m {int(s):02d}s"
-
-
-def session_label(session_id: str, name: str | None) -> str:
-    """``ID (name)``, or the id alone when the session was given no name of its own (its
-    name is then its id: ``X (X)`` says nothing twice)."""
-    return session_id if not name or name == session_id else f"{session_id} ({name})"
