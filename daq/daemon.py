@@ -43,7 +43,6 @@ import inspect
 import logging
 import os
 import select
-import shutil
 import signal
 import sys
 import time
@@ -70,6 +69,7 @@ from .notify import Notifier
 from .recorder import Recorder, RecordError, RecordRequest
 from .session import (SessionContext, SessionError, SessionInfo, SplitPolicy, StateLock,
                       recover_leftovers)
+from .status import CalibrationInForce, Counters, DaemonStatus, DiskUsage
 
 __all__ = ["Daemon", "StartupError", "main", "EXIT_CONFIG", "EXIT_DRIVER", "EXIT_STARTUP",
            "EXIT_SOFTWARE"]
@@ -390,17 +390,17 @@ class Daemon:
                 f"{self.switch.current.label}, {state}"
                 + "".join(f"; {p.message}" for p in self.current_problems()))
 
-    def counters(self) -> dict[str, int]:
+    def counters(self) -> Counters:
         """Every counter that can move: the driver's, the writer queue's, the loop's."""
         driver, loop, recorder = self._parts()
-        return {**driver.stats.as_dict(), "queue_overflows": recorder.overflows,
-                "loop_errors": loop.errors, "writer_deaths": recorder.supervise()}
+        return Counters(driver.stats.as_dict(), queue_overflows=recorder.overflows,
+                        loop_errors=loop.errors, writer_deaths=recorder.supervise())
 
     def current_problems(self) -> list[Problem]:
         """What the counters' movement over the last seconds says is wrong."""
         if self.driver is None or self.loop is None or self.recorder is None:
             return []
-        return problems(self.watch.movement(time.monotonic(), self.counters()))
+        return problems(self.watch.movement(time.monotonic(), self.counters().as_dict()))
 
     def _log_problems(self) -> None:
         """A journal line when a problem appears, and one when it is gone (not every tick)."""
@@ -497,40 +497,28 @@ class Daemon:
     def _live(self) -> dict[str, Any]:
         return self.live.snapshot()
 
-    def _status(self) -> dict[str, Any]:
+    def status(self) -> DaemonStatus:
+        """A snapshot of everything running, each counter read once."""
         driver, loop, recorder = self._parts()
-        st = driver.stats.as_dict()
         rec = recorder.status()
-        disk: dict[str, int | None]
-        try:
-            du = shutil.disk_usage(self.config.paths.state_dir)
-            disk = {"free_bytes": du.free, "total_bytes": du.total}
-        except OSError:
-            disk = {"free_bytes": None, "total_bytes": None}
+        counters = self.counters()
         cal = self.switch.current
-        counters = {**st, "queue_overflows": rec["overflows"], "loop_errors": loop.errors,
-                    "writer_deaths": recorder.supervise()}
-        moved = self.watch.movement(time.monotonic(), counters)
-        return {
-            "pid": os.getpid(), "version": __version__,
-            "uptime_s": round((time.time_ns() - self.started_ns) / 1e9, 1),
-            "driver": driver.describe(), "driver_stats": st,
-            "rate_hz": round(self.live.rate_hz(), 3), "samples": self.live.samples,
-            "drops": {"missing": st.get("missing", 0), "gaps": st.get("gaps", 0),
-                      "queue_overflows": rec["overflows"]},
-            "crc_errors": st.get("crc_errors", 0), "faults": st.get("faults", 0),
-            "loop_errors": loop.errors, "last_error": loop.last_error,
-            "counters": counters,
-            "moving": {"span_s": moved.span_s, "grew": moved.grew},
-            "problems": [p.message for p in problems(moved)],
-            "calibration": {"version": cal.version, "label": cal.label, "source": cal.source,
-                            "problem": self.calibration_problem},
-            "calibration_health": self.health.status(cal) if self.health else None,
-            "recording": rec, "disk": disk, "live_stream": self.stream.status(),
-            "calibration_job": self.jobs.status() if self.jobs else None,
-            "state_dir": str(self.config.paths.state_dir),
-            "socket": str(self.config.paths.socket_path),
-        }
+        return DaemonStatus(
+            pid=os.getpid(), version=__version__,
+            uptime_s=(time.time_ns() - self.started_ns) / 1e9, driver=driver.describe(),
+            counters=counters, rate_hz=self.live.rate_hz(), samples=self.live.samples,
+            last_error=loop.last_error,
+            moved=self.watch.movement(time.monotonic(), counters.as_dict()),
+            calibration=CalibrationInForce(cal.version, cal.label, cal.source,
+                                           self.calibration_problem),
+            calibration_health=self.health.status(cal) if self.health else None,
+            recording=rec, disk=DiskUsage.of(self.config.paths.state_dir),
+            live_stream=self.stream.status(),
+            calibration_job=self.jobs.status() if self.jobs else None,
+            state_dir=self.config.paths.state_dir, socket=self.config.paths.socket_path)
+
+    def _status(self) -> dict[str, Any]:
+        return self.status().as_json()
 
     def _record_start(self, name: Any = None, duration_s: Any = None,
                       split_duration_s: Any = None, split_size_mb: Any = None) -> dict[str, Any]:
