@@ -10,16 +10,17 @@ in the order the loop produced them, and closes the chunk (fsync): a kill -9 los
 most the last ``chunk_seconds``. It ends a session by itself after ``--duration``.
 ``record start``/``stop`` come from the control socket.
 
-The disk. Before each chunk the thread checks the free space of the sessions' file
-system: below ``[session] min_free_mb`` the open part is finished cleanly and the
-session *pauses* (index status ``paused``; ``status``, the journal, ``STATUS=`` and
-the finished part's ``/daq/log`` say why); samples meanwhile are counted, not queued. When
-space returns the session goes on by itself in a new part, and the gap is logged. A
-write that fails with ENOSPC anyway cuts the part back to its last flushed chunk (a
-readable file), pauses the same way, and that part is made complete (recovered in
-place) as soon as space returns, even after the session has ended; a session stopped
-before that is indexed ``incomplete``, never ``complete``, until it is. The samples
-a cut takes with it count among those "not recorded", with the queued ones.
+The disk (its state machine: :class:`daq.diskspace.DiskSpace`). Before each chunk the
+thread checks the free space of the sessions' file system: below ``[session]
+min_free_mb`` the open part is finished cleanly and the session *pauses* (index status
+``paused``; ``status``, the journal, ``STATUS=`` and the finished part's ``/daq/log``
+say why); samples meanwhile are counted, not queued. When space returns the session goes
+on by itself in a new part, and the gap is logged. A write that fails with ENOSPC anyway
+cuts the part back to its last flushed chunk (a readable file), pauses the same way, and
+that part is made complete (recovered in place) as soon as space returns, even after the
+session has ended; a session stopped before that is indexed ``incomplete``, never
+``complete``, until it is. The samples a cut takes with it count among those "not
+recorded", with the queued ones.
 
 The thread. No exception leaves a cycle of the writer thread (a failure stops the
 session, marked ``failed``, and says why); a thread that dies anyway is noticed by
