@@ -6,13 +6,14 @@ from __future__ import annotations
 import json
 import time
 
+import pytest
 from mcap.reader import make_reader
 
 from calib.model import default_model
 from daq.config import SessionSettings
 from daq.listeners import CalibrationChange, TaggedSample
 from daq.live import ActiveCalibration
-from daq.recorder import Recorder, RecordRequest
+from daq.recorder import Recorder, RecordError, RecordRequest
 from daq.session import SessionContext
 from test_session import samples
 
@@ -159,3 +160,21 @@ def test_a_sample_queued_as_a_timed_session_ends_never_leaks_into_the_next(tmp_p
     assert [m["seq"] for m in read(tmp_path / second.files[0])["/lvdt/raw"]] == \
         [s.seq for s in batch[50:]]
     r.shutdown()
+
+
+def test_the_journal_names_a_session_without_a_name_of_its_own_once(tmp_path, caplog):
+    # issue 18: 'recording session X (X)' when no name is given; with one, 'X (name)'
+    r = recorder(tmp_path)
+    with caplog.at_level("INFO", logger="daq.recorder"):
+        plain = r.start(RecordRequest())
+        with pytest.raises(RecordError) as busy:
+            r.start(RecordRequest(name="again"))
+        r.stop()
+        named = r.start(RecordRequest(name="knee"))
+        r.stop()
+    r.shutdown()
+    lines = [m.getMessage() for m in caplog.records if "recording session" in m.getMessage()]
+    assert plain.name == plain.id and lines == [
+        f"recording session {plain.id} to {tmp_path / plain.files[0]}",
+        f"recording session {named.id} (knee) to {tmp_path / named.files[0]}"]
+    assert str(busy.value) == f"already recording session {plain.id}; 'daqctl record stop' first"
