@@ -2,7 +2,7 @@
 slips found and corrected, a gain named as a gain.
 
 The chain the daemon will run, at 20 Hz, one second at a time: the drift watch
-(``daq.health.DriftWindow``) judges the newest second under the calibration in force
+(``calib.drift.DriftWindow``) judges the newest second under the calibration in force
 and :class:`calib.auto.AutoCalibrator` collects the same samples and takes the
 verdict; an outcome is counted when it returns one. The calibration in force is v1,
 fitted (offsets, ``calib.recalibrate``) from 5 minutes of hand motion at the true
@@ -275,7 +275,7 @@ def main() -> None:
         f"{machine()}; {time.strftime('%Y-%m-%d')}; `bench/bench_auto.py --hours {a.hours:g} "
         f"--seeds {a.seeds} --limit {a.limit:g} --motions {a.motions} --parts {a.parts}"
         f"{' --lean' if a.lean else ''}`. "
-        "Offline: the drift watch (`daq.health.DriftWindow`) and "
+        "Offline: the drift watch (`calib.drift.DriftWindow`) and "
         "`calib.auto.AutoCalibrator` over simulated 20 Hz streams, a second at a time. In "
         "force: v1, the four offsets fitted from 5 minutes of hand motion (largest offset "
         f"error {err:.3f} mm). Task motion: the sim driver's `motion = \"task\"` with its "
