@@ -31,3 +31,94 @@ def test_a_room_imports_only_the_rooms_it_may_use(room, forbidden):
     bad = [f"{m.relative_to(ROOT)}:{line} imports {pkg}" for m in modules
            for pkg, line in sorted(imported_packages(m)) if pkg in forbidden]
     assert not bad, bad
+
+
+def _runs(node: ast.AST) -> list[ast.AST]:
+    """The statements under ``node`` that run: an ``if TYPE_CHECKING:`` body never does."""
+    out: list[ast.AST] = []
+    for child in ast.iter_child_nodes(node):
+        if isinstance(child, ast.If) and "TYPE_CHECKING" in ast.unparse(child.test):
+            out += [n for s in child.orelse for n in (s, *_runs(s))]
+        else:
+            out += [child, *_runs(child)]
+    return out
+
+
+def import_graph(roots: list[Path]) -> dict[str, dict[str, int]]:
+    """Module -> {module of these packages it imports: line}, at any depth (a late import
+    inside a function too, relative or absolute), leaving out type-checking-only imports.
+    ``from P import n`` imports the module ``P.n`` when there is one, else ``P``."""
+    files: dict[str, tuple[Path, bool]] = {}
+    for root in roots:
+        for f in sorted(root.rglob("*.py")):
+            parts = [root.name, *f.relative_to(root).with_suffix("").parts]
+            is_pkg = parts[-1] == "__init__"
+            files[".".join(parts[:-1] if is_pkg else parts)] = (f, is_pkg)
+    graph: dict[str, dict[str, int]] = {}
+    for name, (f, is_pkg) in files.items():
+        here = name.split(".") if is_pkg else name.split(".")[:-1]
+        edges = graph.setdefault(name, {})
+        for node in _runs(ast.parse(f.read_text(encoding="utf-8"), str(f))):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = (".".join(here[:len(here) - node.level + 1]
+                                 + ([node.module] if node.module else []))
+                        if node.level else node.module or "")
+                targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in files else base
+                           for a in node.names]
+            else:
+                continue
+            for t in targets:
+                if t in files and t != name:
+                    edges.setdefault(t, node.lineno)
+    return graph
+
+
+def import_cycles(roots: list[Path]) -> list[str]:
+    """Every import circle among the modules of ``roots`` found by a depth-first walk,
+    each as ``a -> b (line) -> a`` with the line of each import."""
+    graph = import_graph(roots)
+    found: list[str] = []
+    done: set[str] = set()
+
+    def walk(mod: str, path: list[str]) -> None:
+        for dep, line in sorted(graph[mod].items()):
+            if dep in path:
+                ring = path[path.index(dep):] + [dep]
+                found.append(" -> ".join([ring[0]] + [f"{b} (line {graph[a][b]})"
+                                                      for a, b in zip(ring, ring[1:])]))
+            elif dep not in done:
+                walk(dep, path + [dep])
+        done.add(mod)
+
+    for mod in sorted(graph):
+        if mod not in done:
+            walk(mod, [mod])
+    return found
+
+
+def test_no_import_circle_in_the_tree():
+    """No module of calib/, daq/ or drivers/ imports, however late, one that imports it
+    back (the import that runs first would meet a half-initialised module)."""
+    roots = [ROOT / "calib", ROOT / "daq", ROOT / "drivers"]
+    graph = import_graph(roots)
+    assert graph["daq.commands.calibration"].get("daq.commands.fitinput")  # late ones seen
+    assert not import_cycles(roots)
+
+
+def test_an_import_circle_is_found_and_named(tmp_path):
+    """A planted circle through a late relative import is named with its lines; a
+    type-checking-only import (b -> c -> b) is none."""
+    pkg = tmp_path / "pkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("import os\n\n\ndef f():\n    from .sub import b\n")
+    (pkg / "sub" / "b.py").write_text("from typing import TYPE_CHECKING\n"
+                                      "if TYPE_CHECKING:\n    from ..c import C\n"
+                                      "from .. import a\n")
+    (pkg / "c.py").write_text("import pkg.sub.b\n")
+    assert import_cycles([pkg]) == ["pkg.a -> pkg.sub.b (line 5) -> pkg.a (line 4)"]
+    (pkg / "a.py").write_text("import os\n")        # b -> a, c -> b: no circle left
+    assert import_cycles([pkg]) == []

@@ -1,20 +1,25 @@
-"""daqctl command groups, one module each, plus what they share: argument types and the
-one way to say that a configured path is missing."""
+"""daqctl command groups, one module each, plus what they share: argument types, the
+configuration and model a command uses, the one way to call the daemon, and the one way
+to say that a configured path is missing. The calibration store's access is
+:mod:`.calstore`, a fit's inputs :mod:`.fitinput`."""
 
 from __future__ import annotations
 
 import argparse
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from ..errors import CliError
 
 if TYPE_CHECKING:
+    from calib.model import ShoulderModel
+
     from ..config import DaemonConfig
 
 __all__ = ["positive_float", "config_of", "config_hint", "require_dir", "socket_path",
-           "not_running", "human_bytes", "human_duration", "session_label"]
+           "not_running", "daemon_call", "load_model", "base_model", "warn", "human_bytes",
+           "human_duration", "session_label"]
 
 
 def positive_float(text: str) -> float:
@@ -76,6 +81,46 @@ def not_running(args: argparse.Namespace, sock: Path) -> CliError:
     else:
         what = f"nothing listens on {sock}"
     return CliError(f"daqd is not running: {what} ({config_hint(args)})")
+
+
+def daemon_call(args: argparse.Namespace, cmd: str, *, timeout: float = 10.0,
+                needed_by: str | None = None, **kw: Any) -> Any:
+    """One request ``cmd`` to the daemon at the configured socket, its errors as a
+    one-line CliError; ``needed_by`` (``--live``) ends the refusal when nothing listens."""
+    from ..control import ControlError, DaemonNotRunning, request
+    sock = socket_path(args)
+    try:
+        return request(sock, cmd, timeout=timeout, **kw)
+    except DaemonNotRunning:
+        refusal = not_running(args, sock)
+        if needed_by is None:
+            raise refusal from None
+        raise CliError(f"{refusal}; {needed_by} needs the daemon") from None
+    except ControlError as exc:
+        raise CliError(str(exc)) from None
+
+
+def load_model(path: str | Path | None) -> "ShoulderModel":
+    """The model file at ``path``, else the blueprint; a bad one is a refusal."""
+    from calib.model import ModelError, default_model, load_file
+    try:
+        return load_file(path) if path else default_model()
+    except ModelError as exc:
+        raise CliError(str(exc)) from None
+
+
+def base_model(args: argparse.Namespace) -> "ShoulderModel":
+    """``--model``, else the daemon's ``[robot] model``, else the blueprint."""
+    if args.model:
+        return load_model(args.model)
+    return load_model(config_of(args).robot.model)
+
+
+def warn(lines: list[str]) -> None:
+    """Each line as a warning on stderr (:func:`daq.colour.warning`)."""
+    from .. import colour
+    for line in lines:
+        colour.warning(line)
 
 
 def human_bytes(n: float | None) -> str:

@@ -14,28 +14,27 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, TypeVar
+from typing import TYPE_CHECKING, Any
 
-from calib.estimators import LOSSES, METHODS
+from calib.estimators import LOSSES
 from calib.gates import FORCEABLE, MAX_CONDITION, SigmaLimits
 
-from .. import colour
 from ..errors import CliError
-from . import positive_float
+from . import positive_float, warn
+from .calstore import notify_daemon, store_call
+from .fitinput import FitStart, add_source_args, param_names, poses_arg, read_source_files
 
 if TYPE_CHECKING:  # heavy modules load only when a command runs
     from calib.decision import Decision
     from calib.model import ShoulderModel
     from calib.quality import QualityReport
-    from calib.store import CalibrationRecord, CalibrationStore
+    from calib.store import CalibrationRecord
 
-    from ..config import DaemonConfig
     from ..rawfile import RawSamples
 
-__all__ = ["register", "parse_gains"]
+__all__ = ["register", "render_summary"]
 
 #: ``--max-sigma`` as given on the command line: offsets mm, geometry mm, gains %.
 MAX_SIGMA = (SigmaLimits.offsets_mm, SigmaLimits.geometry_mm,
@@ -43,19 +42,6 @@ MAX_SIGMA = (SigmaLimits.offsets_mm, SigmaLimits.geometry_mm,
 
 
 # -- argument types ------------------------------------------------------------------
-
-def _poses_arg(text: str) -> str | int:
-    if text == "all":
-        return "all"
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected 'all' or a number of poses, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive number of poses, got {value}")
-    return value
-
 
 def _lvdt_arg(text: str) -> int:
     if text not in ("1", "2", "3", "4"):
@@ -88,37 +74,6 @@ def _force_arg(text: str) -> tuple[str, ...]:
     return gates
 
 
-def parse_gains(text: str) -> dict[str, float]:
-    """``--gains``: four gains ``S1,S2,S3,S4`` or named ones ``S3=3.731``, mm/V.
-
-    Raises
-    ------
-    CliError
-        Naming the bad item.
-    """
-    items = [s.strip() for s in text.split(",") if s.strip()]
-    out: dict[str, float] = {}
-    named = any("=" in s for s in items)
-    if not named and len(items) != 4:
-        raise CliError(f"--gains: expected four gains S1,S2,S3,S4 (mm/V) or NAME=VALUE "
-                       f"items, got {len(items)} value(s) in {text!r}")
-    for i, item in enumerate(items):
-        if named:
-            name, sep, value = (s.strip() for s in item.partition("="))
-            if not sep or name not in ("S1", "S2", "S3", "S4"):
-                raise CliError(f"--gains: item {item!r}: expected S1..S4=VALUE")
-        else:
-            name, value = f"S{i + 1}", item
-        try:
-            gain = float(value)
-        except ValueError:
-            raise CliError(f"--gains: {name} = {value!r} is not a number") from None
-        if not (math.isfinite(gain) and gain > 0):
-            raise CliError(f"--gains: {name} = {value} must be a positive number of mm/V")
-        out[name] = gain
-    return out
-
-
 # -- registration --------------------------------------------------------------------
 
 def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None:
@@ -128,8 +83,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
         description="Fit LVDT offsets (and other parameters) from a CSV or MCAP session and "
                     "write calibration version N+1. Parameters not fitted come from the "
                     "active calibration (or the model).")
-    _add_source_args(p, params_default="offsets", source_required=False)
-    p.add_argument("--poses", type=_poses_arg, metavar="all|M",
+    add_source_args(p, params_default="offsets", source_required=False)
+    p.add_argument("--poses", type=poses_arg, metavar="all|M",
                    help="fit on every sample ('all') or on M selected poses "
                         "(default: the method's choice, shown in the summary)")
     p.add_argument("--loss", choices=LOSSES, default=None,
@@ -177,194 +132,6 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     p.set_defaults(func=cmd_recalibrate)
 
 
-
-def _add_state_dir(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--state-dir", metavar="DIR",
-                   help="daemon state directory holding calibrations/ (default: [paths] "
-                        "state_dir of --config, else /var/lib/daqd)")
-
-
-def _add_source_args(p: argparse.ArgumentParser, params_default: str | None,
-                     source_required: bool = True) -> None:
-    p.add_argument("--from", dest="source", required=source_required, metavar="FILE",
-                   help="raw samples: a CSV (t_s,c1,c2,c3,c4) or an MCAP session file, or "
-                        "a recorded session's id, name or 'latest' (all its parts)")
-    p.add_argument("--model", metavar="TOML",
-                   help="model file (default: [robot] model of --config, else the blueprint)")
-    p.add_argument("--params", metavar="LIST", default=params_default,
-                   required=params_default is None,
-                   help="parameters to fit: names and groups offsets (d01..d04), geometry "
-                        "(A1x,A2x,A2y), gains, k" + (" (default offsets)" if params_default
-                                                     else ""))
-    p.add_argument("--method", choices=METHODS, default=METHODS[0],
-                   help="ml: maximum likelihood, every sensor noisy (default); paper: the "
-                        "1994 estimator (eq. 4)")
-    p.add_argument("--gains", metavar="S1,S2,S3,S4",
-                   help="bench-measured gains in mm/V (four values, or S3=3.731 items)")
-    _add_state_dir(p)
-
-
-# -- shared steps --------------------------------------------------------------------
-
-def _config(args: argparse.Namespace) -> "DaemonConfig":
-    from ..config import ConfigError, load_config
-    try:
-        return load_config(args.config)
-    except ConfigError as exc:
-        raise CliError(str(exc)) from None
-
-
-def _state_dir(args: argparse.Namespace) -> Path:
-    if getattr(args, "state_dir", None):
-        return Path(args.state_dir)
-    return _config(args).paths.state_dir
-
-
-def _store(args: argparse.Namespace) -> "CalibrationStore":
-    from calib.store import CalibrationStore
-    return CalibrationStore(_state_dir(args))
-
-
-def _load_model(path: str | Path | None) -> "ShoulderModel":
-    from calib.model import ModelError, default_model, load_file
-    try:
-        return load_file(path) if path else default_model()
-    except ModelError as exc:
-        raise CliError(str(exc)) from None
-
-
-def _base_model(args: argparse.Namespace) -> "ShoulderModel":
-    """``--model``, else the daemon's ``[robot] model``, else the blueprint."""
-    if args.model:
-        return _load_model(args.model)
-    return _load_model(_config(args).robot.model)
-
-
-_T = TypeVar("_T")
-
-
-def _store_call(fn: Callable[..., _T], *args: Any) -> _T:
-    """``fn(*args)``, a store call, with a :class:`StoreError` as a one-line CliError."""
-    from calib.store import StoreError
-    try:
-        return fn(*args)
-    except StoreError as exc:
-        raise CliError(str(exc)) from None
-
-
-class _Start:
-    """The starting point of a fit: model, active version, and the bench gains given."""
-
-    def __init__(self, args: argparse.Namespace):
-        from calib.model import ModelError
-        self.base = _base_model(args)
-        self.store = _store(args)
-        self.active = active = _store_call(self.store.active)
-        try:
-            self.active_model = active.to_model(self.base) if active else self.base
-        except ModelError as exc:
-            assert active is not None
-            raise CliError(f"{self.store.path(active.version)}: {exc}") from None
-        self.gains = parse_gains(args.gains) if args.gains else {}
-        #: The model with the bench gains applied (what a fit starts from).
-        self.model = self.active_model.with_values(self.gains)
-
-
-def _param_names(text: str) -> tuple[str, ...]:
-    from calib.model import parse_param_list
-    try:
-        return parse_param_list(text)
-    except ValueError as exc:
-        raise CliError(f"--params: {exc}") from None
-
-
-def _read_source(args: argparse.Namespace) -> "RawSamples":
-    """``--from``: a CSV or MCAP file, else a recorded session's id, name or ``latest``
-    in the state directory (all its parts)."""
-    return _read_source_files(args)[0]
-
-
-def _read_source_files(args: argparse.Namespace
-                       ) -> tuple["RawSamples", list[Path], str | None]:
-    """:func:`_read_source`, with the files read and the session id (None for a file),
-    for the version's provenance."""
-    from ..rawfile import RawFileError, read_parts, read_raw
-    path = Path(args.source)
-    skip = bool(getattr(args, "skip_damaged", False))
-    try:
-        if path.exists() or path.suffix.lower() in (".csv", ".mcap") or "/" in args.source:
-            return read_raw(path, skip_damaged=skip), [path], None
-        from ..session.index import SessionError, find_session   # a file needs neither
-        sessions = _state_dir(args) / "sessions"
-        try:
-            info = find_session(sessions, args.source)
-        except SessionError:
-            raise CliError(f"{args.source}: no such file, nor a session of that id or name "
-                           f"in {sessions}") from None
-        files = [sessions / f for f in info.files]
-        return read_parts(files, skip_damaged=skip), files, info.id
-    except RawFileError as exc:
-        raise CliError(str(exc)) from None
-
-
-def _read_checked(args: argparse.Namespace, names: tuple[str, ...], model: "ShoulderModel"
-                  ) -> tuple["RawSamples", "QualityReport", list[str]]:
-    """Read the raw samples of ``--from`` and run the data gates; refuse on any problem.
-
-    Returns the samples, the gates' report and the warnings to print if the command
-    succeeds (a refusal is one line, without them).
-    """
-    from calib.quality import check_samples
-    raw = _read_source(args)
-    report = check_samples(raw.counts, n_params=len(names), counts_max=model.counts_max,
-                           status=raw.status)
-    if not report.ok:
-        raise CliError(f"{raw.source}: refused: {report.summary()}")
-    return raw, report, list(raw.warnings) + [f"{raw.source}: {w}" for w in report.warnings]
-
-
-def _warn(warnings: list[str]) -> None:
-    for w in warnings:
-        colour.warning(w)
-
-
-def _notify_daemon(args: argparse.Namespace, state_dir: Path, version: int) -> str | None:
-    """Ask a running daemon to load the active calibration (``version``); never fails.
-
-    Only when the version went into the daemon's own state directory. Returns None
-    when there is no daemon to tell, else one line saying what it did: the version it
-    has in force, or plainly that it could not load ``version`` and why (then also a
-    warning on stderr).
-    """
-    from ..config import ConfigError, load_config
-    try:
-        paths = load_config(args.config).paths
-    except ConfigError:
-        return None
-    if paths.state_dir.resolve() != state_dir.resolve() or not paths.socket_path.exists():
-        return None
-    from ..control import ControlError, request              # only with a daemon to tell
-    try:
-        reply = request(paths.socket_path, "reload", timeout=5.0)
-    except ControlError as exc:
-        line = (f"the running daemon could not load v{version}: {exc}; it keeps the "
-                "calibration it had (see daqctl status)")
-    except (OSError, ValueError) as exc:
-        line = (f"the running daemon at {paths.socket_path} could not be told to load "
-                f"v{version}: {getattr(exc, 'strerror', None) or exc} (run daqctl reload)")
-    else:
-        got = reply.get("version") if isinstance(reply, dict) else None
-        if got == version and reply.get("in_force"):
-            return f"the running daemon was told to reload: v{version} in force"
-        if got == version:
-            return (f"the running daemon was told to reload: v{version} loaded, in force "
-                    "from its acquisition loop's next pass")
-        line = (f"the running daemon did not take v{version}: it reports "
-                f"{'v' + str(got) if got else 'no calibration'} in force (see daqctl status)")
-    _warn([line])
-    return line
-
-
 # -- recalibrate ---------------------------------------------------------------------
 
 def cmd_recalibrate(args: argparse.Namespace) -> int:
@@ -377,9 +144,9 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
     if args.live or args.cancel:
         from .live_recalibrate import run
         return run(args)
-    start = _Start(args)
-    names = _param_names(args.params)
-    raw, files, session_id = _read_source_files(args)
+    start = FitStart(args)
+    names = param_names(args.params)
+    raw, files, session_id = read_source_files(args)
     from calib.decision import recalibrate
     try:
         decision = recalibrate(
@@ -404,7 +171,7 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
         fit["started_from_version"] = start.active.version
     notes = list(raw.warnings) + list(decision.notes)
     make = start.store.draft if args.dry_run else start.store.write
-    record = _store_call(lambda: make(
+    record = store_call(lambda: make(
         parameters=decision.parameters, std=dict(decision.std), identified=result.names,
         fit=fit, model_source=start.base.source,
         data_source=raw.source if "," in raw.source else str(Path(raw.source).resolve()),
@@ -412,9 +179,9 @@ def cmd_recalibrate(args: argparse.Namespace) -> int:
         samples_used=list(decision.rows_used), t0_ns=raw.start_ns, data_files=files,
         session_id=session_id, replaced_lvdt=args.replaced, forced_gates=decision.forced,
         gains_from=start.active))
-    reloaded = None if args.dry_run else _notify_daemon(args, start.store.state_dir,
+    reloaded = None if args.dry_run else notify_daemon(args, start.store.state_dir,
                                                         record.version)
-    _warn(list(raw.warnings) + [f"{raw.source}: {w}" for w in decision.warnings])
+    warn(list(raw.warnings) + [f"{raw.source}: {w}" for w in decision.warnings])
     report = _report(args, decision, raw, start, f"v{record.version}") if args.report else None
     if args.json:
         print(json.dumps(record.to_dict(), indent=2))
@@ -439,7 +206,7 @@ def _verdict_numbers(raw: "RawSamples", model: "ShoulderModel") -> dict[str, Any
 
 
 def _report(args: argparse.Namespace, decision: "Decision", raw: "RawSamples",
-            start: _Start, after: str | None = None) -> Path:
+            start: FitStart, after: str | None = None) -> Path:
     """``--report DIR``: the fit's plots and summary (:mod:`daq.report`); ``after`` names
     the version written (None: refused)."""
     from ..report import ReportError, report_decision
@@ -451,7 +218,7 @@ def _report(args: argparse.Namespace, decision: "Decision", raw: "RawSamples",
         raise CliError(f"--report {args.report}: {exc}") from None
 
 
-def render_summary(record: "CalibrationRecord", before: "ShoulderModel", start: _Start, *,
+def render_summary(record: "CalibrationRecord", before: "ShoulderModel", start: FitStart, *,
                    written: bool, reloaded: str | None) -> str:
     """The readable recalibration summary: where the version went, the data and method,
     then the verdict (:func:`.verdict.verdict_lines`, as a live job's end says it)."""

@@ -16,8 +16,7 @@ from typing import Any
 
 from .. import colour
 from ..errors import CliError
-from . import (config_of, human_bytes, not_running, positive_float, session_label,
-               socket_path)
+from . import config_of, daemon_call, human_bytes, positive_float, session_label
 
 __all__ = ["register"]
 
@@ -102,17 +101,6 @@ def _tail(args: argparse.Namespace) -> int:
     return cmd_tail(args)
 
 
-def _call(args: argparse.Namespace, cmd: str, timeout: float = 10.0, **kw: Any) -> Any:
-    from ..control import ControlError, DaemonNotRunning, request
-    sock = socket_path(args)
-    try:
-        return request(sock, cmd, timeout=timeout, **kw)
-    except DaemonNotRunning:
-        raise not_running(args, sock) from None
-    except ControlError as exc:
-        raise CliError(str(exc)) from None
-
-
 def _counters_line(counters: dict[str, int], moving: dict[str, Any]) -> str:
     """Every counter that is not zero, and by how much each grew lately: "1203 frames
     (+200 in 10 s), 6618 bytes skipped (+1240 in 10 s)"."""
@@ -129,7 +117,7 @@ def _counters_line(counters: dict[str, int], moving: dict[str, Any]) -> str:
 # -- commands -----------------------------------------------------------------------------
 
 def cmd_status(args: argparse.Namespace) -> int:
-    st = _call(args, "status")
+    st = daemon_call(args, "status")
     if args.json:
         print(json.dumps(st, indent=1))
         return 0
@@ -187,7 +175,7 @@ def cmd_record_start(args: argparse.Namespace) -> int:
         kw["split_duration_s"] = args.split_duration
     if args.split_size is not None:
         kw["split_size_mb"] = args.split_size
-    info = _call(args, "record_start", **kw)
+    info = daemon_call(args, "record_start", **kw)
     if args.wait:
         return _wait_for_end(args, info)
     _print_session(info, args.json, "recording")
@@ -216,7 +204,7 @@ def _wait_for_end(args: argparse.Namespace, info: dict[str, Any]) -> int:
     began. The finished session is printed as ``record stop`` prints it."""
     out = sys.stdout
     tty = out.isatty() and not args.json
-    st = _call(args, "status")
+    st = daemon_call(args, "status")
     base = _drops(st)
     if not args.json:
         print(f"recording session {session_label(info['id'], info['name'])}: {info['path']}"
@@ -224,7 +212,7 @@ def _wait_for_end(args: argparse.Namespace, info: dict[str, Any]) -> int:
     last_print = 0.0
     try:
         while True:
-            st = _call(args, "status")
+            st = daemon_call(args, "status")
             rec = st["recording"]
             if not rec.get("recording") or rec.get("id") != info["id"]:
                 break
@@ -242,7 +230,7 @@ def _wait_for_end(args: argparse.Namespace, info: dict[str, Any]) -> int:
     except KeyboardInterrupt:
         if tty:
             out.write("\n")
-        _print_session(_call(args, "record_stop", timeout=60.0), args.json, "finished")
+        _print_session(daemon_call(args, "record_stop", timeout=60.0), args.json, "finished")
         return 0
     if tty:
         out.write("\n")
@@ -262,12 +250,12 @@ def _finished(args: argparse.Namespace, info: dict[str, Any]) -> dict[str, Any]:
 
 
 def cmd_record_stop(args: argparse.Namespace) -> int:
-    _print_session(_call(args, "record_stop", timeout=60.0), args.json, "finished")
+    _print_session(daemon_call(args, "record_stop", timeout=60.0), args.json, "finished")
     return 0
 
 
 def cmd_reload(args: argparse.Namespace) -> int:
-    r = _call(args, "reload")
+    r = daemon_call(args, "reload")
     print(f"calibration {r['label']} in force" if r.get("in_force") else
           f"calibration {r['label']} loaded; in force from the acquisition loop's next pass")
     return 0

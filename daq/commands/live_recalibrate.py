@@ -23,7 +23,8 @@ from typing import Any, TextIO
 
 from ..errors import CliError
 from ..schemas import JOB_FINAL_STATES
-from . import not_running, socket_path
+from . import daemon_call, socket_path
+from .fitinput import parse_gains
 from .jobscreen import PlainLog, Screen, fit_terminal, progress_line
 
 __all__ = ["run", "job_line"]
@@ -42,21 +43,10 @@ def job_line(job: dict[str, Any] | None) -> str | None:
     return f"{head}: {progress_line(job)}"
 
 
-def _call(args: argparse.Namespace, cmd: str, **kw: Any) -> Any:
-    from ..control import ControlError, DaemonNotRunning, request
-    sock = socket_path(args)
-    try:
-        return request(sock, cmd, **kw)
-    except DaemonNotRunning:
-        raise CliError(f"{not_running(args, sock)}; --live needs the daemon") from None
-    except ControlError as exc:
-        raise CliError(str(exc)) from None
-
-
 def run(args: argparse.Namespace) -> int:
     """``--cancel``, or ``--live`` until the job ends."""
     if args.cancel:
-        st = _call(args, "recalibrate_cancel")
+        st = daemon_call(args, "recalibrate_cancel", needed_by="--live")
         print(f"calibration job {st['job']} {st['state']}: {st['message']}"
               + (f" (capture session {st['session']} kept)" if st.get("session") else ""))
         return 0
@@ -64,13 +54,12 @@ def run(args: argparse.Namespace) -> int:
     if args.replaced is not None:
         request["replaced"] = args.replaced
     if args.gains:
-        from .calibration import parse_gains
         request["gains"] = parse_gains(args.gains)
     if args.target_sigma is not None:
         request["target_sigma_mm"] = args.target_sigma
     if args.duration is not None:
         request["duration_s"] = args.duration
-    st = _call(args, "recalibrate_start", **request)
+    st = daemon_call(args, "recalibrate_start", needed_by="--live", **request)
     job = st["job"]
     out = sys.stdout
     tty = not args.json and out.isatty()
@@ -83,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         if tty:
             out.write("\n")
-        st = _call(args, "recalibrate_cancel")
+        st = daemon_call(args, "recalibrate_cancel", needed_by="--live")
         if args.json:
             print(json.dumps(_final(st), indent=2))
         else:

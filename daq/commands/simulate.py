@@ -11,8 +11,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import CliError
-from . import positive_float
-from .calibration import _base_model
+from . import base_model, positive_float
 
 __all__ = ["register"]
 
@@ -43,7 +42,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     kind = out.suffix.lower().lstrip(".")
     if kind not in ("csv", "mcap"):
         raise CliError(f"--out {out}: expected a file name ending in .csv or .mcap")
-    model = _base_model(args)
+    model = base_model(args)
     try:
         truth = parse_truth(args.truth)
         session = simulate(model, args.seconds, truth=truth, seed=args.seed)

@@ -22,9 +22,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..errors import CliError
-from . import require_dir
-from .calibration import (_add_source_args, _add_state_dir, _notify_daemon, _param_names,
-                          _poses_arg, _read_checked, _Start, _store, _store_call, _warn)
+from . import base_model, require_dir, warn
+from .calstore import add_state_dir, notify_daemon, open_store, store_call
+from .fitinput import FitStart, add_source_args, param_names, poses_arg, read_checked
 
 if TYPE_CHECKING:
     from calib.store import CalibrationRecord, CalibrationStore
@@ -53,12 +53,12 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     csub = c.add_subparsers(dest="calib_command", metavar="SUBCOMMAND", required=True)
     show = csub.add_parser("show", help="print a version (default: the active one)")
     show.add_argument("version", nargs="?", type=version_arg, metavar="VERSION")
-    _add_state_dir(show)
+    add_state_dir(show)
     show.add_argument("--json", action="store_true", help="print JSON (spec section 4)")
     show.set_defaults(func=cmd_show)
 
     ls = csub.add_parser("list", help="list every version, marking the active one")
-    _add_state_dir(ls)
+    add_state_dir(ls)
     ls.add_argument("--json", action="store_true", help="print JSON")
     ls.set_defaults(func=cmd_list)
 
@@ -71,20 +71,20 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     df.add_argument("b", type=version_arg, metavar="B")
     df.add_argument("--all", action="store_true",
                     help="also the fixed parameters that did not change")
-    _add_state_dir(df)
+    add_state_dir(df)
     df.add_argument("--json", action="store_true", help="print JSON")
     df.set_defaults(func=cmd_diff)
 
     act = csub.add_parser("activate", help="make VERSION the active calibration")
     act.add_argument("version", type=version_arg, metavar="VERSION")
-    _add_state_dir(act)
+    add_state_dir(act)
     act.set_defaults(func=cmd_activate)
 
     rb = csub.add_parser("rollback", help="make the active version's parent active again",
                          description="Point 'active' at the parent of the active version "
                                      "(the one active when it was fitted); no file is "
                                      "deleted, and a running daemon is told to reload.")
-    _add_state_dir(rb)
+    add_state_dir(rb)
     rb.set_defaults(func=cmd_rollback)
 
     mg = csub.add_parser(
@@ -100,7 +100,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                     help="model file (default: [robot] model of --config, else the blueprint)")
     mg.add_argument("--dry-run", action="store_true",
                     help="check and say what would be recorded; write nothing")
-    _add_state_dir(mg)
+    add_state_dir(mg)
     mg.add_argument("--json", action="store_true", help="print JSON")
     mg.set_defaults(func=cmd_migrate)
 
@@ -113,7 +113,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
                     "with 'imported' naming its origin (store, version, sha256). It is not "
                     "made active: daqctl calib activate VERSION does that.")
     im.add_argument("file", metavar="FILE", help="the version file (vNNNN.json) to import")
-    _add_state_dir(im)
+    add_state_dir(im)
     im.add_argument("--json", action="store_true", help="print the new version as JSON")
     im.set_defaults(func=cmd_import)
 
@@ -127,7 +127,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     rp.add_argument("--out", required=True, metavar="DIR", help="directory to write into")
     rp.add_argument("--model", metavar="TOML",
                     help="model file (default: [robot] model of --config, else the blueprint)")
-    _add_state_dir(rp)
+    add_state_dir(rp)
     rp.set_defaults(func=cmd_report)
 
     ident = csub.add_parser(
@@ -135,8 +135,8 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
         description="Observability indices (paper eqs. 12-14), predicted 1-sigma, weakest "
                     "directions and nearly dependent parameters, at the starting point a "
                     "recalibration would use.")
-    _add_source_args(ident, params_default="offsets")
-    ident.add_argument("--poses", type=_poses_arg, default="all", metavar="all|M",
+    add_source_args(ident, params_default="offsets")
+    ident.add_argument("--poses", type=poses_arg, default="all", metavar="all|M",
                        help="every sample (default) or M poses selected as recalibrate would")
     ident.add_argument("--json", action="store_true", help="print JSON")
     ident.set_defaults(func=cmd_identifiability)
@@ -147,7 +147,7 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
 def _existing_store(args: argparse.Namespace) -> "CalibrationStore":
     """The store of a state directory that exists: a missing one is a wrong --config or
     --state-dir, named as such, not a store without versions."""
-    store = _store(args)
+    store = open_store(args)
     require_dir(store.state_dir, "state directory", args)
     return store
 
@@ -155,15 +155,15 @@ def _existing_store(args: argparse.Namespace) -> "CalibrationStore":
 def cmd_show(args: argparse.Namespace) -> int:
     store = _existing_store(args)
     if args.version is None:
-        rec = _store_call(store.active)
+        rec = store_call(store.active)
         if rec is None:
             raise CliError(f"{store.dir}: no active calibration (run daqctl recalibrate)")
     else:
-        rec = _store_call(store.get, args.version)
+        rec = store_call(store.get, args.version)
     if args.json:
         print(json.dumps(rec.to_dict(), indent=2))
         return 0
-    active = _store_call(store.active_version)
+    active = store_call(store.active_version)
     fit = rec.fit or {}
     out = [f"calibration v{rec.version}" + (" (active)" if active == rec.version else "")
            + f", created {rec.created}" + (f", parent v{rec.previous}" if rec.previous
@@ -274,8 +274,8 @@ def cmd_list(args: argparse.Namespace) -> int:
     """Every version with a header row; a refused one is listed with its error (exit 1)."""
     from calib.store import StoreError
     store = _existing_store(args)
-    summaries = _store_call(store.summaries)        # verified, cached for 10,000 versions
-    active = _store_call(store.active_version)
+    summaries = store_call(store.summaries)        # verified, cached for 10,000 versions
+    active = store_call(store.active_version)
     records: dict[int, CalibrationRecord] = {}
     rows: list[dict[str, Any]] = []
     for v, rec in summaries.items():
@@ -374,8 +374,8 @@ def _provenance(rec: "CalibrationRecord") -> dict[str, Any]:
 
 
 def cmd_diff(args: argparse.Namespace) -> int:
-    store = _store(args)
-    a, b = _store_call(store.get, args.a), _store_call(store.get, args.b)
+    store = open_store(args)
+    a, b = store_call(store.get, args.a), store_call(store.get, args.b)
     rows = diff(a, b)
     moved = [r["name"] for r in rows if r["moved"]]
     if args.json:
@@ -419,14 +419,14 @@ def cmd_diff(args: argparse.Namespace) -> int:
 def cmd_activate(args: argparse.Namespace) -> int:
     """Point ``active`` at a version; also the repair for a damaged pointer."""
     from calib.store import StoreError
-    store = _store(args)
+    store = open_store(args)
     try:
         before = store.active_version()
         was = f"v{before}" if before else "none"
     except StoreError:
         was = "unreadable"
-    rec = _store_call(store.activate, args.version)
-    reloaded = _notify_daemon(args, store.state_dir, rec.version)
+    rec = store_call(store.activate, args.version)
+    reloaded = notify_daemon(args, store.state_dir, rec.version)
     print(f"active calibration: v{rec.version} (was {was})"
           + (f"; {reloaded}" if reloaded else ""))
     return 0
@@ -434,9 +434,9 @@ def cmd_activate(args: argparse.Namespace) -> int:
 
 def cmd_rollback(args: argparse.Namespace) -> int:
     """The active version's parent becomes active: a new pointer, nothing deleted."""
-    store = _store(args)
-    was, now = _store_call(store.rollback)
-    reloaded = _notify_daemon(args, store.state_dir, now.version)
+    store = open_store(args)
+    was, now = store_call(store.rollback)
+    reloaded = notify_daemon(args, store.state_dir, now.version)
     print(f"active calibration: v{now.version} (rolled back from v{was.version}, its "
           "parent; no version deleted)" + (f"; {reloaded}" if reloaded else ""))
     return 0
@@ -448,14 +448,13 @@ def cmd_migrate(args: argparse.Namespace) -> int:
     """Check the legacy versions (no content hash) and record their hashes; exit 1 when
     one was refused (it stays refused)."""
     from calib.store import LEGACY_SUMS_NAME
-    from .calibration import _base_model
     store = _existing_store(args)
-    model = _base_model(args)
+    model = base_model(args)
 
     def within_model(rec: "CalibrationRecord") -> None:
         rec.to_model(model)                  # ModelError (a ValueError) names the value
 
-    done = _store_call(store.migrate_legacy, within_model, args.dry_run)
+    done = store_call(store.migrate_legacy, within_model, args.dry_run)
     refused = [m for m in done if m.error]
     if args.json:
         print(json.dumps({"dry_run": args.dry_run, "sums": str(store.dir / LEGACY_SUMS_NAME),
@@ -472,9 +471,9 @@ def cmd_migrate(args: argparse.Namespace) -> int:
                   + ("would be recorded" if args.dry_run else
                      f"recorded in {store.dir / LEGACY_SUMS_NAME}"))
     if not args.dry_run and any(m.sha256 for m in done):
-        active = _store_call(store.active_version)
+        active = store_call(store.active_version)
         if active is not None and any(m.version == active and m.sha256 for m in done):
-            reloaded = _notify_daemon(args, store.state_dir, active)
+            reloaded = notify_daemon(args, store.state_dir, active)
             if reloaded and not args.json:
                 print(reloaded)
     if refused:
@@ -488,7 +487,7 @@ def cmd_migrate(args: argparse.Namespace) -> int:
 def cmd_import(args: argparse.Namespace) -> int:
     """A version of another store becomes the next version of this one (not active)."""
     store = _existing_store(args)
-    rec = _store_call(store.import_version, args.file)
+    rec = store_call(store.import_version, args.file)
     if args.json:
         print(json.dumps(rec.to_dict(), indent=2))
         return 0
@@ -504,12 +503,11 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from ..report import ReportError, report_version
-    store: CalibrationStore = _store(args)
-    rec = _store_call(store.get, args.version)
-    parent = _store_call(store.get, rec.previous) if rec.previous else None
-    from .calibration import _base_model
+    store: CalibrationStore = open_store(args)
+    rec = store_call(store.get, args.version)
+    parent = store_call(store.get, rec.previous) if rec.previous else None
     try:
-        written = report_version(rec, parent, _base_model(args), Path(args.out))
+        written = report_version(rec, parent, base_model(args), Path(args.out))
     except ReportError as exc:
         raise CliError(str(exc)) from None
     print(f"report of v{rec.version} written to {written}")
@@ -519,16 +517,16 @@ def cmd_report(args: argparse.Namespace) -> int:
 # -- identifiability -----------------------------------------------------------------
 
 def cmd_identifiability(args: argparse.Namespace) -> int:
-    start = _Start(args)
-    names = _param_names(args.params)
-    raw, report, warnings = _read_checked(args, names, start.model)
+    start = FitStart(args)
+    names = param_names(args.params)
+    raw, report, warnings = read_checked(args, names, start.model)
     from calib import estimate
     try:
         ident = estimate.identifiability(raw.counts[report.usable], start.model, names,
                                          method=args.method, poses=args.poses)
     except ValueError as exc:
         raise CliError(f"{raw.source}: {exc}") from None
-    _warn(warnings)
+    warn(warnings)
     if args.json:
         doc = ident.to_dict()
         doc["method"] = args.method
