@@ -1,6 +1,6 @@
 """The rooms' one way of dependence (docs/architecture.md): ``calib/`` imports neither
 ``daq`` nor ``drivers``, and ``drivers/`` does not import ``daq``, not even late inside
-a function."""
+a function; and no module imports, however late, one that imports it back."""
 
 from __future__ import annotations
 
@@ -103,7 +103,7 @@ def test_no_import_circle_in_the_tree():
     back (the import that runs first would meet a half-initialised module)."""
     roots = [ROOT / "calib", ROOT / "daq", ROOT / "drivers"]
     graph = import_graph(roots)
-    assert graph["daq.commands.calibration"].get("daq.commands.fitinput")  # late ones seen
+    assert "daq.commands.live_recalibrate" in graph["daq.commands.calibration"]  # a late one
     assert not import_cycles(roots)
 
 

@@ -29,7 +29,6 @@ from .fitinput import FitStart, add_source_args, param_names, poses_arg, read_so
 if TYPE_CHECKING:  # heavy modules load only when a command runs
     from calib.decision import Decision
     from calib.model import ShoulderModel
-    from calib.quality import QualityReport
     from calib.store import CalibrationRecord
 
     from ..rawfile import RawSamples
