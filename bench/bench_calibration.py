@@ -1,6 +1,6 @@
 """Benchmarks of the paper's estimator and of pose selection.
 
-Run ``.venv/bin/python bench/bench_calibration.py`` (a few minutes) or with
+Run ``.venv/bin/python -m bench.bench_calibration`` (a few minutes) or with
 ``--quick`` (under a minute, few repetitions); ``--write-docs`` replaces the
 "## Calibration and pose selection" section of docs/benchmarks.md with the results.
 
@@ -26,21 +26,17 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from calib import estimate, paper
+from calib.model import default_model, parse_param_list
+from calib.poses import select_poses, subset_observability
+from calib.sensors import volts_from_lengths, volts_to_counts
+from calib.simulate import TABLE1_TRUTH, simulate
 
-from calib import estimate, paper  # noqa: E402
-from calib.model import default_model, parse_param_list  # noqa: E402
-from calib.poses import select_poses, subset_observability  # noqa: E402
-from calib.sensors import volts_from_lengths, volts_to_counts  # noqa: E402
-from calib.simulate import TABLE1_TRUTH, simulate  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from .report import machine, write_section
 
 SECTION = "## Calibration and pose selection"
 OG = parse_param_list("offsets,geometry")

@@ -1,6 +1,6 @@
 """Acquisition jitter while a live recalibration's worker fits, before and after a change.
 
-Run ``.venv/bin/python bench/bench_caljob_jitter.py`` (about 6 minutes) or ``--quick``;
+Run ``.venv/bin/python -m bench.bench_caljob_jitter`` (about 6 minutes) or ``--quick``;
 ``--before REV`` (default ``f79bd64``, main before the worker took one BLAS thread and
 the unit allowed setpriority) and ``--after REV`` (default ``HEAD``) are run from
 ``git archive``; ``--rounds N`` (3) alternates the two, so that other load on this shared machine falls
@@ -9,7 +9,7 @@ jitter" section of docs/benchmarks.md.
 
 Each run is a real ``daqd`` on the sim driver in real time (20 Hz), inside the seccomp
 filter ``daqd.service`` asks for (built from that revision's own unit by
-``tests/test_systemd_sandbox.py``, as systemd 252 builds it; without seccomp, plain),
+``tests/sandbox.py``, as systemd 252 builds it; without seccomp, plain),
 recording one session: a quiet window, then a ``recalibrate --live`` job fitting
 offsets and geometry that ends at its duration with a decision of seconds. From the
 session (read through :mod:`daq.mcapfile`, CRCs checked) and its
@@ -34,7 +34,6 @@ import argparse
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 import tempfile
@@ -44,11 +43,13 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+#: The seccomp launcher of daqd.service (tests/sandbox.py), run as a script.
+LAUNCHER = ROOT / "tests" / "sandbox.py"
 
-from daq.control import request  # noqa: E402
-from daq.mcapfile import read_mcap_file  # noqa: E402
-from report import machine, raw_arrivals, write_section  # noqa: E402
+from daq.harness import Daqd
+from daq.mcapfile import read_mcap_file
+
+from .report import machine, raw_arrivals, write_section
 
 TITLE = "## Calibration worker and acquisition jitter"
 FINAL = ("accepted", "refused", "cancelled", "failed")
@@ -66,20 +67,16 @@ def export(rev: str, into: Path) -> Path:
 
 def sandbox(tree: Path, work: Path) -> list[str]:
     """The launcher argv that puts a program under ``tree``'s daqd.service filter, or []
-    where seccomp is not available."""
-    sys.path.insert(0, str(ROOT / "tests"))
-    try:
-        import test_systemd_sandbox as sb
-    except ImportError:
-        return []
-    sb.UNIT = tree / "systemd" / "daqd.service"
-    try:
-        policy = sb.policy_from_unit()
-    except Exception:  # noqa: BLE001 - no systemd-analyze: run without the filter
+    where seccomp is not available (tests/sandbox.py, run as a script both to build the
+    policy from the unit and to launch)."""
+    built = subprocess.run([sys.executable, str(LAUNCHER), "--policy-of",
+                            str(tree / "systemd" / "daqd.service")],
+                           capture_output=True, text=True)
+    if built.returncode != 0:                  # no systemd-analyze: run without the filter
         return []
     path = work / f"policy-{tree.name}.json"
-    path.write_text(json.dumps(policy))
-    argv = [sys.executable, sb.__file__, str(path)]
+    path.write_text(built.stdout)
+    argv = [sys.executable, str(LAUNCHER), str(path)]
     trial = subprocess.run([*argv, sys.executable, "-c", "pass"], capture_output=True)
     return argv if trial.returncode == 0 else []
 
@@ -110,37 +107,24 @@ def one_run(tree: Path, launcher: list[str], work: Path, quiet_s: float,
     state = work / f"state-{tree.name}-{time.monotonic_ns()}"
     state.mkdir()
     (run_dir / "run").mkdir()
-    cfg = state / "daqd.toml"
-    cfg.write_text('[driver]\nname = "sim"\nseed = 11\n[driver.truth]\nd03 = 100.7\n'
-                   f'S3 = 3.731\n[paths]\nstate_dir = "{state}"\n'
-                   f'runtime_dir = "{run_dir / "run"}"\n', encoding="utf-8")
-    sock = run_dir / "run" / "daqd.sock"
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG", "OPENBLAS_NUM_THREADS",
-                        "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
-    env["PYTHONPATH"] = str(tree)
-    with open(state / "daqd.log", "ab") as log:
-        proc = subprocess.Popen([*launcher, sys.executable, "-m", "daq.daemon", "--config",
-                                 str(cfg)], stdout=log, stderr=log, env=env, cwd=tree)
+    daqd = Daqd(state, text='[driver]\nname = "sim"\nseed = 11\n[driver.truth]\n'
+                f'd03 = 100.7\nS3 = 3.731\n[paths]\nstate_dir = "{state}"\n'
+                f'runtime_dir = "{run_dir / "run"}"\n',
+                state=state, socket=run_dir / "run" / "daqd.sock",
+                command=[*launcher, sys.executable, "-m", "daq.daemon"],
+                env={"PYTHONPATH": str(tree), "OPENBLAS_NUM_THREADS": None,
+                     "OMP_NUM_THREADS": None, "MKL_NUM_THREADS": None},
+                cwd=tree, stop_timeout=60.0)
     worker: dict = {}
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if request(sock, "status", timeout=2)["samples"] > 0:
-                    break
-            except Exception:  # noqa: BLE001 - not up yet
-                assert time.monotonic() < deadline and proc.poll() is None, \
-                    (state / "daqd.log").read_text()
-                time.sleep(0.1)
-        info = request(sock, "record_start", name="jitter")
+    with daqd.start(timeout=60.0):
+        info = daqd.call("record_start", name="jitter")
         time.sleep(quiet_s)
-        request(sock, "recalibrate_start", params="offsets,geometry", duration_s=job_s,
-                target_sigma_mm=0.001, replaced=3, gains={"S3": 3.731})
+        daqd.call("recalibrate_start", params="offsets,geometry", duration_s=job_s,
+                  target_sigma_mm=0.001, replaced=3, gains={"S3": 3.731})
         while True:
-            st = request(sock, "recalibrate_status")
+            st = daqd.call("recalibrate_status")
             if st["state"] == "running" and not worker:
-                kid = worker_of(proc.pid)
+                kid = worker_of(daqd.pid)
                 if kid is not None:
                     status = Path(f"/proc/{kid}/status").read_text()
                     worker = {"nice": int(proc_fields(kid)[16]),
@@ -150,15 +134,8 @@ def one_run(tree: Path, launcher: list[str], work: Path, quiet_s: float,
                 break
             time.sleep(0.5)
         time.sleep(1.0)
-        request(sock, "record_stop")
-        drops = request(sock, "status")["drops"]
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        daqd.call("record_stop")
+        drops = daqd.call("status")["drops"]
     from daq.session import find_session
     parts = find_session(state / "sessions", info["id"]).files  # the job finished a part
     windows = session_windows([state / "sessions" / f for f in parts])

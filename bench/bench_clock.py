@@ -14,7 +14,7 @@ time (``Sample.t_mono_ns``, the estimated instant), and reports, for both:
   its spread around the median, p99 and max.
 
 Each is given for the whole run and for the run after its first 10 s (the model's
-first fit). Run ``.venv/bin/python bench/bench_clock.py [--seconds 180] [--quick]``
+first fit). Run ``.venv/bin/python -m bench.bench_clock [--seconds 180] [--quick]``
 (``--quick``: 30 s per condition; about 7 minutes without); ``--write-docs`` replaces
 "## Board clock" in docs/benchmarks.md.
 
@@ -29,21 +29,18 @@ clock against an earlier revision".
 from __future__ import annotations
 
 import datetime as dt
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from drivers.base import open_driver
+from drivers.clock import ClockModel
+from drivers.emulator import EmulatorProcess
 
-from drivers.base import open_driver  # noqa: E402
-from drivers.clock import ClockModel  # noqa: E402
-from drivers.emulator import EmulatorProcess  # noqa: E402
-from load import CONDITIONS, CORES, machine_as, timed_run_args  # noqa: E402
-from report import machine, publish  # noqa: E402
+from .load import CONDITIONS, CORES, machine_as, timed_run_args
+from .report import machine, publish
 
 SECTION = "## Board clock"
 AGAINST = "## Board clock against an earlier revision"
@@ -106,7 +103,7 @@ def envelope_lag(index: np.ndarray, arrival: np.ndarray, t: np.ndarray, rate: fl
 
 def against(rev: str, seconds: float, tmp: Path) -> list[str]:
     """Today's clock model and ``rev``'s over the same arrivals; the section's lines."""
-    from bench_driver_cpu import module_at
+    from .bench_driver_cpu import module_at
     models = [("today", ClockModel), (rev, module_at(rev, "clock").ClockModel)]
     lines = [
         AGAINST, "",

@@ -9,7 +9,7 @@ default ``fit_ml`` (multi-start) and by a single start (``starts=1``). Success: 
 reference. Also counted: fits that reach the inverse-point twin (same cost, far away,
 see docs/ml.md) and fits whose result says two starts disagree.
 
-    .venv/bin/python bench/bench_convergence.py [--quick] [--starts N] [--out FILE]
+    .venv/bin/python -m bench.bench_convergence [--quick] [--starts N] [--out FILE]
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from calib import ml
 from calib.model import GAINS, OFFSETS, default_model, parse_param_list
 from calib.simulate import TABLE1_TRUTH, simulate
 
-from report import machine  # sibling module in bench/
+from .report import machine
 
 CASES = [  # (params, offset error mm, relative gain error)
     ("offsets,geometry", 5.0, 0.0),

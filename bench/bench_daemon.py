@@ -1,6 +1,6 @@
 """Benchmarks of daqd: CPU at 20 Hz, timestamp jitter, MCAP writing against a bare mcap loop.
 
-Run ``.venv/bin/python bench/bench_daemon.py`` (10 minutes of acquisition) or with
+Run ``.venv/bin/python -m bench.bench_daemon`` (10 minutes of acquisition) or with
 ``--quick`` (30 s); ``--write-docs`` replaces the "## Daemon" section of
 docs/benchmarks.md with the results.
 
@@ -38,7 +38,6 @@ import argparse
 import json
 import os
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -46,15 +45,13 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from daq.harness import Daqd
+from daq.live import derive, load_active_calibration
+from daq.config import SessionSettings
+from daq.rawfile import read_raw
+from daq.session import SessionContext, SessionWriter
 
-from daq.control import request  # noqa: E402
-from daq.live import derive, load_active_calibration  # noqa: E402
-from daq.config import SessionSettings  # noqa: E402
-from daq.rawfile import read_raw  # noqa: E402
-from daq.session import SessionContext, SessionWriter  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from .report import machine, write_section
 
 #: Samples per chunk (and per derivation batch) at 20 Hz with the default chunk_seconds.
 PER_CHUNK = round(SessionSettings().chunk_seconds * 20)
@@ -69,21 +66,17 @@ def cpu_seconds(pid: int) -> float:
 
 def bench_daemon(seconds: float, work: Path, fsync: str = "chunk",
                  driver: str = 'name = "sim"\nseed = 11', cpu: int | None = None) -> dict:
-    proc, sock = _start_daqd(work, driver, fsync, cpu)
-    try:
+    with _start_daqd(work, driver, fsync, cpu) as daqd:
         time.sleep(2.0)                                   # start-up imports are not the cost
-        c0, w0 = cpu_seconds(proc.pid), time.monotonic()
+        c0, w0 = cpu_seconds(daqd.pid), time.monotonic()
         time.sleep(min(10.0, seconds / 3))
-        idle = (cpu_seconds(proc.pid) - c0) / (time.monotonic() - w0)
-        info = request(sock, "record_start", name="bench", duration_s=seconds)
-        c0, w0 = cpu_seconds(proc.pid), time.monotonic()
-        while request(sock, "status")["recording"]["recording"]:
+        idle = (cpu_seconds(daqd.pid) - c0) / (time.monotonic() - w0)
+        info = daqd.call("record_start", name="bench", duration_s=seconds)
+        c0, w0 = cpu_seconds(daqd.pid), time.monotonic()
+        while daqd.call("status")["recording"]["recording"]:
             time.sleep(1.0)
-        rec = (cpu_seconds(proc.pid) - c0) / (time.monotonic() - w0)
-        status = request(sock, "status")
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(30)
+        rec = (cpu_seconds(daqd.pid) - c0) / (time.monotonic() - w0)
+        status = daqd.call("status")
     t = read_raw(Path(info["path"])).log_ns
     period = 1e9 / 20.0
     dt = np.diff(t)
@@ -110,32 +103,14 @@ def bench_serial_board(seconds: float, work: Path, fsync: str) -> dict:
         return bench_daemon(seconds, sub, fsync, f'name = "serial"\nport = "{link}"')
 
 
-def _start_daqd(work: Path, driver: str, fsync: str, cpu: int | None = None
-                ) -> tuple[subprocess.Popen, Path]:
-    """A ``daqd`` on ``work`` with its own state, once it has a sample; (process, socket).
+def _start_daqd(work: Path, driver: str, fsync: str, cpu: int | None = None) -> Daqd:
+    """A ``daqd`` on ``work`` with its own state, once it has a sample.
 
     ``cpu``: pin the process (all its threads) to that CPU, as systemd's
     ``CPUAffinity=`` would."""
-    cfg = work / "daqd.toml"
-    cfg.write_text(f'[driver]\n{driver}\n[paths]\nstate_dir = "state"\n'
-                   f'runtime_dir = "run"\n[session]\nfsync = "{fsync}"\n', encoding="utf-8")
-    sock = work / "run" / "daqd.sock"
-    env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
-    with open(work / "daqd.log", "ab") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config", str(cfg)],
-                                stdout=log, stderr=log, env=env, cwd=ROOT,
-                                preexec_fn=None if cpu is None
-                                else lambda: os.sched_setaffinity(0, {cpu}))
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            if request(sock, "status", timeout=2)["samples"] > 0:
-                return proc, sock
-        except Exception:  # noqa: BLE001 - not up yet
-            if time.monotonic() > deadline or proc.poll() is not None:
-                proc.kill()
-                raise
-        time.sleep(0.1)
+    pin = [] if cpu is None else ["taskset", "--cpu-list", str(cpu)]
+    return Daqd(work, driver, f'\n[session]\nfsync = "{fsync}"\n',
+                command=[*pin, sys.executable, "-m", "daq.daemon"]).start()
 
 
 def bench_kill9(trials: int, work: Path, seed: int = 1) -> list[float]:
@@ -151,14 +126,13 @@ def bench_kill9(trials: int, work: Path, seed: int = 1) -> list[float]:
     for k in range(trials):
         sub = work / f"kill{k}"
         sub.mkdir()
-        proc, sock = _start_daqd(sub, 'name = "sim"\nseed = 11', "chunk")
+        daqd = _start_daqd(sub, 'name = "sim"\nseed = 11', "chunk")
         try:
-            info = request(sock, "record_start", name="kill9")
+            info = daqd.call("record_start", name="kill9")
             time.sleep(rng.uniform(2.0, 5.0))
         finally:
-            proc.send_signal(signal.SIGKILL)
             t_kill = time.time_ns()
-            proc.wait(30)
+            daqd.stop(signal.SIGKILL)
         fixed = sub / "fixed.mcap"
         recover_file(info["path"], fixed)
         t = read_raw(fixed).log_ns.tolist()

@@ -12,7 +12,7 @@
 
 Prints a markdown section; ``--write-docs`` puts it in docs/benchmarks.md.
 
-    .venv/bin/python bench/bench_drift.py [--quick] [--write-docs]
+    .venv/bin/python -m bench.bench_drift [--quick] [--write-docs]
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from daq.listeners import TaggedSample
 from daq.live import ActiveCalibration, load_active_calibration
 from drivers.base import Sample
 
-from report import machine, write_section  # sibling module in bench/
+from .report import machine, write_section
 
 STEP = 20                                  # samples per evaluation: 1 s at 20 Hz
 

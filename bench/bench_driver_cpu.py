@@ -16,7 +16,7 @@ counts, so this measures what one sample costs the thread that reads it
 ``--against REV`` also loads ``drivers/serial.py`` and ``drivers/sim.py`` as they were
 at git revision ``REV`` (with today's ``drivers/base.py``) and measures them in the same
 run, interleaved round by round, so a change shows as a ratio on the same noisy machine.
-Run ``.venv/bin/python bench/bench_driver_cpu.py [--quick] [--against HEAD~1]``
+Run ``.venv/bin/python -m bench.bench_driver_cpu [--quick] [--against HEAD~1]``
 (about 3 minutes; ``--quick`` about 1). ``--write-docs`` puts the table in
 docs/benchmarks.md ("## Driver CPU").
 """
@@ -40,13 +40,13 @@ from typing import Callable
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import drivers.serial  # noqa: E402
 import drivers.sim  # noqa: E402
-from drivers.clock import ClockModel  # noqa: E402
-from drivers.emulator import EmulatorProcess  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from drivers.clock import ClockModel
+from drivers.emulator import EmulatorProcess
+
+from .report import machine, write_section
 
 RATE = 20.0
 

@@ -14,7 +14,7 @@
 3. Latency at the board's 20 Hz: from the emulator writing a frame to the driver
    returning its sample, per path.
 
-Run ``.venv/bin/python bench/bench_drivers.py`` (about 4 minutes; ``--quick``: about
+Run ``.venv/bin/python -m bench.bench_drivers`` (about 4 minutes; ``--quick``: about
 one and a half) and it rewrites the ``## Drivers`` section of docs/benchmarks.md.
 """
 
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -30,15 +29,14 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import drivers.can as drivers_can  # noqa: E402
 import drivers.serial as drivers_serial  # noqa: E402
-from drivers.base import Frame, open_driver  # noqa: E402
-from drivers.emulator import EmulatorProcess, read_sent_log  # noqa: E402
-from drivers.framing import (AsciiParser, AutoParser, BinaryParser, DbcLayout,  # noqa: E402
+from drivers.base import Frame, open_driver
+from drivers.emulator import EmulatorProcess, read_sent_log
+from drivers.framing import (AsciiParser, AutoParser, BinaryParser, DbcLayout,
                              Lvdt53Layout, encode_ascii, encode_binary, encode_can)
-from report import machine, publish, write_section  # noqa: E402
+from .report import machine, publish, write_section
 
 SECTION = "## Drivers"
 AGAINST = "## Drivers against an earlier revision"
@@ -199,7 +197,7 @@ def against(rev: str, rates: list[float], seconds: float, tmp: Path,
     """Highest lossless rate of the serial (binary) and can (slcan) paths, with today's
     drivers/serial.py and drivers/can.py and with those of git ``rev`` (inside today's
     package, as bench_driver_cpu.py loads them), alternating, ``rounds`` times."""
-    from bench_driver_cpu import module_at
+    from .bench_driver_cpu import module_at
     classes = {"serial-binary": (drivers_serial.SerialDriver,
                                  module_at(rev, "serial").SerialDriver),
                "can-slcan": (drivers_can.CanDriver, module_at(rev, "can").CanDriver)}

@@ -1,6 +1,6 @@
 """The gates of calib.recalibrate on random bad sessions: does a wrong calibration get in?
 
-Run ``.venv/bin/python bench/bench_gates.py`` (about ten minutes; ``--seeds N`` per
+Run ``.venv/bin/python -m bench.bench_gates`` (about ten minutes; ``--seeds N`` per
 kind, default 20) or ``--quick`` (5 seeds); ``--write-docs`` replaces the
 "## Recalibration gates" section of docs/benchmarks.md with the results.
 
@@ -29,19 +29,16 @@ import dataclasses
 import datetime as dt
 import sys
 import time
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from calib.decision import Decision, recalibrate
+from calib.gates import SigmaLimits
+from calib.model import ShoulderModel, default_model
+from calib.simulate import SimulatedShoulder
 
-from calib.decision import Decision, recalibrate  # noqa: E402
-from calib.gates import SigmaLimits  # noqa: E402
-from calib.model import ShoulderModel, default_model  # noqa: E402
-from calib.simulate import SimulatedShoulder  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from .report import machine, write_section
 
 SECTION = "## Recalibration gates"
 RATE = 20.0

@@ -1,6 +1,6 @@
 """Benchmarks of the guided live recalibration (``daqctl recalibrate --live``).
 
-Run ``.venv/bin/python bench/bench_guide.py`` (both parts, about 5 minutes) or with
+Run ``.venv/bin/python -m bench.bench_guide`` (both parts, about 5 minutes) or with
 ``--quick`` (5 seeds, a shorter daemon run); ``--write-docs`` replaces the
 "## Calibration worker" section of docs/benchmarks.md with the results.
 
@@ -24,25 +24,20 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from calib import kinematics, recalibrate
+from calib.guide import PoseGuide, Region, tilt_direction_swivel
+from calib.model import default_model
+from calib.sensors import volts_from_lengths, volts_to_counts
+from calib.simulate import HandMotion, random_poses
+from daq.harness import Daqd
 
-from calib import kinematics, recalibrate  # noqa: E402
-from calib.guide import PoseGuide, Region, tilt_direction_swivel  # noqa: E402
-from calib.model import default_model  # noqa: E402
-from calib.sensors import volts_from_lengths, volts_to_counts  # noqa: E402
-from calib.simulate import HandMotion, random_poses  # noqa: E402
-from daq.control import request  # noqa: E402
-from report import machine, raw_arrivals, write_section  # noqa: E402
+from .report import machine, raw_arrivals, write_section
 
 TRUTH = {"d03": 100.7, "S3": 3.731}
 GAINS = {"S3": 3.731}
@@ -167,38 +162,25 @@ def jitter(path: Path) -> dict:
 
 
 def in_daemon(seconds: float, work: Path) -> dict:
-    cfg = work / "daqd.toml"
-    cfg.write_text('[driver]\nname = "sim"\nseed = 11\n[driver.truth]\nd03 = 100.7\n'
-                   'S3 = 3.731\n[paths]\nstate_dir = "state"\nruntime_dir = "run"\n',
-                   encoding="utf-8")
-    sock = work / "run" / "daqd.sock"
-    env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
-    with open(work / "daqd.log", "ab") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config", str(cfg)],
-                                stdout=log, stderr=log, env=env, cwd=ROOT)
-    try:
-        for _ in range(300):
-            try:
-                if request(sock, "status", timeout=2)["samples"] > 0:
-                    break
-            except Exception:  # noqa: BLE001 - not up yet
-                time.sleep(0.1)
+    daqd = Daqd(work, 'name = "sim"\nseed = 11\n[driver.truth]\nd03 = 100.7\nS3 = 3.731',
+                stop_timeout=60.0)
+    with daqd.start():
         time.sleep(2.0)
         # without a job
-        c0, w0 = cpu_seconds(proc.pid), time.monotonic()
-        info = request(sock, "record_start", name="no job", duration_s=seconds)
-        while request(sock, "status")["recording"]["recording"]:
+        c0, w0 = cpu_seconds(daqd.pid), time.monotonic()
+        info = daqd.call("record_start", name="no job", duration_s=seconds)
+        while daqd.call("status")["recording"]["recording"]:
             time.sleep(0.5)
-        base_cpu = (cpu_seconds(proc.pid) - c0) / (time.monotonic() - w0)
+        base_cpu = (cpu_seconds(daqd.pid) - c0) / (time.monotonic() - w0)
         base = jitter(Path(info["path"]))
         # with a job: offsets and geometry, ending at the duration with a decision of seconds
-        c0, w0 = cpu_seconds(proc.pid), time.monotonic()
-        request(sock, "recalibrate_start", params="offsets,geometry", duration_s=seconds,
-                target_sigma_mm=0.001, replaced=3, gains=GAINS)
+        c0, w0 = cpu_seconds(daqd.pid), time.monotonic()
+        daqd.call("recalibrate_start", params="offsets,geometry", duration_s=seconds,
+                  target_sigma_mm=0.001, replaced=3, gains=GAINS)
         worker_cpu, deciding_s = 0.0, None
         while True:
-            st = request(sock, "recalibrate_status")
-            for kid in children(proc.pid):       # the spawned worker, not a helper process
+            st = daqd.call("recalibrate_status")
+            for kid in children(daqd.pid):       # the spawned worker, not a helper process
                 try:
                     if b"spawn_main" in Path(f"/proc/{kid}/cmdline").read_bytes():
                         worker_cpu = max(worker_cpu, cpu_seconds(kid))
@@ -210,15 +192,12 @@ def in_daemon(seconds: float, work: Path) -> dict:
                 break
             time.sleep(0.2)
         wall = time.monotonic() - w0
-        job_cpu = (cpu_seconds(proc.pid) - c0) / wall
+        job_cpu = (cpu_seconds(daqd.pid) - c0) / wall
         sessions = work / "state" / "sessions"
         from daq.session import find_session
         s = find_session(sessions, st["session"])
         job = jitter(sessions / s.files[0])
-        drops = request(sock, "status")["drops"]
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(60)
+        drops = daqd.call("status")["drops"]
     return {"seconds": seconds, "base": base, "base_cpu_pct": 100 * base_cpu, "job": job,
             "job_state": st["state"], "daemon_cpu_pct_in_job": 100 * job_cpu,
             "worker_cpu_s": worker_cpu, "wall_s": wall, "drops": drops,

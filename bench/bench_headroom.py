@@ -11,7 +11,7 @@ thread's CPU, the log time's interval jitter (drivers/clock.py), and the residen
 memory (VmRSS) and open file descriptors of this process after the driver opened and
 before it closed.
 
-Run ``.venv/bin/python bench/bench_headroom.py [--seconds 60] [--quick]`` (``--quick``:
+Run ``.venv/bin/python -m bench.bench_headroom [--seconds 60] [--quick]`` (``--quick``:
 15 s per run); ``--write-docs`` replaces "## Headroom" in docs/benchmarks.md.
 """
 
@@ -20,7 +20,6 @@ from __future__ import annotations
 import datetime as dt
 import gc
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,14 +28,12 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from drivers.base import open_driver
+from drivers.emulator import EmulatorProcess, read_sent_log
 
-from bench_drivers import against_sent_log  # noqa: E402
-from drivers.base import open_driver  # noqa: E402
-from drivers.emulator import EmulatorProcess, read_sent_log  # noqa: E402
-from load import CONDITIONS, CORES, machine_as, timed_run_args  # noqa: E402
-from report import machine, publish  # noqa: E402
+from .bench_drivers import against_sent_log
+from .load import CONDITIONS, CORES, machine_as, timed_run_args
+from .report import machine, publish
 
 SECTION = "## Headroom"
 RATE = 1000.0

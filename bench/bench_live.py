@@ -9,7 +9,7 @@ batches (cold caches: what the daemon pays), plus the whole ``derive`` call.
 git revision in the same run, interleaved, and prints new/old ratios and how far the
 two disagree. Prints a markdown section; ``--write-docs`` puts it in docs/benchmarks.md.
 
-    .venv/bin/python bench/bench_live.py [--quick] [--against REV] [--write-docs]
+    .venv/bin/python -m bench.bench_live [--quick] [--against REV] [--write-docs]
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from calib.model import default_model
 from calib.simulate import simulate
 from daq.live import ActiveCalibration, derive, load_active_calibration
 
-from report import machine, write_section  # sibling module in bench/
+from .report import machine, write_section
 
 ROOT = Path(__file__).resolve().parents[1]
 PER_BATCH = 15                     # 0.75 s at 20 Hz: the recorder's chunk

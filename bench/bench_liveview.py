@@ -1,6 +1,6 @@
 """What the live view costs daqd, and what a slow viewer does to it.
 
-Run ``.venv/bin/python bench/bench_liveview.py`` (60 s per case) or ``--quick`` (20 s);
+Run ``.venv/bin/python -m bench.bench_liveview`` (60 s per case) or ``--quick`` (20 s);
 ``--rounds N`` (3) runs the cases N times in turn, so that other load on the machine
 falls on every case alike, and reports each figure's median over the rounds;
 ``--write-docs`` replaces the "## Live view" section of docs/benchmarks.md.
@@ -38,11 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from daq.control import request
+from daq.harness import Daqd
 
-from daq.control import request  # noqa: E402
-from report import machine, raw_arrivals, write_section  # noqa: E402
+from .report import machine, raw_arrivals, write_section
 
 
 def cpu_s(pid: int) -> float:
@@ -112,20 +111,18 @@ class Viewer(threading.Thread):
 def run_case(work: Path, case: str, seconds: float) -> dict:
     port = free_port()
     cfg = work / f"{case.replace(' ', '-')}.toml"
-    cfg.write_text(f'[driver]\nname = "sim"\nseed = 1\n[paths]\nstate_dir = "state-{port}"\n'
-                   f'runtime_dir = "run-{port}"\n[foxglove]\nlisten = "127.0.0.1:{port}"\n',
-                   encoding="utf-8")
-    sock = work / f"run-{port}" / "daqd.sock"
-    log = open(work / f"{port}.log", "ab")
-    env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
-    daqd = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config", str(cfg)],
-                            stdout=log, stderr=log, env=env)
+    daqd = Daqd(work, text=f'[driver]\nname = "sim"\nseed = 1\n[paths]\n'
+                f'state_dir = "state-{port}"\nruntime_dir = "run-{port}"\n'
+                f'[foxglove]\nlisten = "127.0.0.1:{port}"\n',
+                config=cfg, state=work / f"state-{port}",
+                socket=work / f"run-{port}" / "daqd.sock", log=work / f"{port}.log").start()
+    sock = daqd.socket
     bridge = viewer = stalled = None
     try:
-        wait_for(lambda: sock.exists() and request(sock, "status")["samples"] > 0, 30, "daqd")
         if case in ("viewer", "slow viewer"):
-            bridge = subprocess.Popen([sys.executable, "-m", "daq.foxglove_bridge", "--config",
-                                       str(cfg)], stdout=log, stderr=log)
+            with open(daqd.log, "ab") as log:
+                bridge = subprocess.Popen([sys.executable, "-m", "daq.foxglove_bridge",
+                                           "--config", str(cfg)], stdout=log, stderr=log)
             wait_for(lambda: request(sock, "status")["live_stream"]["subscribers"] == 1, 30,
                      "the bridge")
             viewer = Viewer(port, slow=case == "slow viewer")
@@ -148,11 +145,9 @@ def run_case(work: Path, case: str, seconds: float) -> dict:
         if bridge is not None:
             bridge.terminate()
             bridge.wait(10)
-        daqd.terminate()
-        daqd.wait(30)
+        daqd.stop()
         if stalled is not None:
             stalled.close()
-        log.close()
     arrivals = raw_arrivals([Path(info["path"])])["arrival"]
     n_raw = len(arrivals)
     dev = np.abs(np.diff(arrivals) - 50e6) / 1e6

@@ -8,7 +8,7 @@ standard deviation over the same sets, their ratio, the mean reported std. Then 
 calibration time of ``ml`` for 450, 5,000 and 72,000 samples (one hour), all samples,
 with peak memory. Prints a Markdown section for docs/benchmarks.md.
 
-    .venv/bin/python bench/bench_ml.py [--quick] [--sets N] [--out FILE]
+    .venv/bin/python -m bench.bench_ml [--quick] [--sets N] [--out FILE]
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ from calib import ml
 from calib.observability import scaled_conditioning
 from calib.model import default_model, parse_param_list
 from calib.simulate import TABLE1_TRUTH, simulate
-from report import machine  # sibling module in bench/
+
+from .report import machine
 
 NAMES = parse_param_list("offsets,geometry")
 CASES = {  # label -> (seconds simulated, samples used, how, outlier fraction)

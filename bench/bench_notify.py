@@ -5,7 +5,7 @@ What the acquisition loop pays for calling ``Notifier.watchdog()`` on every pass
 cost, how long a real ``daqd`` takes from exec to ``READY=1`` (what
 ``TimeoutStartSec=`` must cover) and how far apart its watchdog pings are with the
 unit's ``WatchdogSec=10s``, and how long SIGTERM takes to finalise a recording
-(what ``TimeoutStopSec=`` must cover). Run ``.venv/bin/python bench/bench_notify.py [--quick]
+(what ``TimeoutStopSec=`` must cover). Run ``.venv/bin/python -m bench.bench_notify [--quick]
 [--no-write]``; it rewrites the ``## systemd notify and journal`` section of
 docs/benchmarks.md.
 """
@@ -16,9 +16,7 @@ import argparse
 import datetime as dt
 import io
 import logging
-import os
 import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -26,13 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from daq.harness import Daqd
+from daq.journal import JournalFormatter
+from daq.notify import Notifier
 
-from daq.control import request  # noqa: E402
-from daq.journal import JournalFormatter  # noqa: E402
-from daq.notify import Notifier  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from .report import machine, write_section
 
 SECTION = "## systemd notify and journal"
 UNIT_WATCHDOG_USEC = 10_000_000          # WatchdogSec=10s in systemd/daqd.service
@@ -96,18 +92,14 @@ def micro(n: int, d: Path) -> dict[str, float]:
 
 def daqd_run(seconds: float, d: Path) -> dict[str, float]:
     """A real daqd on the sim driver for ``seconds`` after READY=1."""
-    daqd = Path(sys.executable).with_name("daqd")
     (d / "run").mkdir()
-    cfg = d / "daqd.toml"
-    cfg.write_text(f'[driver]\nname = "sim"\n[paths]\nstate_dir = "{d / "state"}"\n'
-                   f'runtime_dir = "{d / "run"}"\n')
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(d / "daqd-notify"))
-    env = dict(os.environ, NOTIFY_SOCKET=str(d / "daqd-notify"),
-               WATCHDOG_USEC=str(UNIT_WATCHDOG_USEC))
+    daqd = Daqd(d, 'name = "sim"', command=[str(Path(sys.executable).with_name("daqd"))],
+                env={"NOTIFY_SOCKET": str(d / "daqd-notify"),
+                     "WATCHDOG_USEC": str(UNIT_WATCHDOG_USEC)}, stop_timeout=60.0)
     t_spawn = time.monotonic()
-    proc = subprocess.Popen([str(daqd), "--config", str(cfg)], env=env, stdin=subprocess.DEVNULL,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    daqd.spawn()
     ready = None
     pings: list[float] = []
     try:
@@ -122,13 +114,12 @@ def daqd_run(seconds: float, d: Path) -> dict[str, float]:
             if ready is None and b"READY=1" in data:
                 ready = now
                 deadline = now + seconds
-                request(d / "run" / "daqd.sock", "record_start", name="bench")
+                daqd.call("record_start", name="bench")
             elif ready is not None and data == b"WATCHDOG=1":
                 pings.append(now)
     finally:
         t_term = time.monotonic()
-        proc.terminate()                 # SIGTERM with a recording open
-        code = proc.wait(60)
+        code = daqd.stop()               # SIGTERM with a recording open
         stop_s = time.monotonic() - t_term
         sock.close()
     if code != 0:

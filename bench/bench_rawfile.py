@@ -3,7 +3,7 @@
 How long reading a long session takes before a fit starts (CSV and MCAP, complete
 and truncated), the data gates and the post-fit sensor agreement, writing versions,
 and one recalibration end to end split into its steps. Run
-``.venv/bin/python bench/bench_rawfile.py [--quick] [--no-write]``; it rewrites the
+``.venv/bin/python -m bench.bench_rawfile [--quick] [--no-write]``; it rewrites the
 ``## Raw files, gates and the calibration store`` section of docs/benchmarks.md.
 """
 
@@ -13,22 +13,19 @@ import argparse
 import contextlib
 import datetime as dt
 import io
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from calib import estimate
+from calib.model import default_model
+from calib.quality import check_consistency, check_samples
+from calib.simulate import simulate
+from calib.store import CalibrationStore
+from daq.cli import main as daqctl
+from daq.rawfile import read_raw, write_csv, write_mcap
 
-from calib import estimate  # noqa: E402
-from calib.model import default_model  # noqa: E402
-from calib.quality import check_consistency, check_samples  # noqa: E402
-from calib.simulate import simulate  # noqa: E402
-from calib.store import CalibrationStore  # noqa: E402
-from daq.cli import main as daqctl  # noqa: E402
-from daq.rawfile import read_raw, write_csv, write_mcap  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from .report import machine, write_section
 
 SECTION = "## Raw files, gates and the calibration store"
 

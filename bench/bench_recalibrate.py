@@ -1,6 +1,6 @@
 """End-to-end time and memory of ``daqctl recalibrate --from``, against a bare import.
 
-Run ``.venv/bin/python bench/bench_recalibrate.py`` (a few minutes; ``--repeat N``,
+Run ``.venv/bin/python -m bench.bench_recalibrate`` (a few minutes; ``--repeat N``,
 default 5) and ``--write-docs`` to replace the "## Recalibrate end to end" section of
 docs/benchmarks.md. Both ratios are measured in the same run, on the same machine:
 
@@ -32,13 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from calib.model import default_model
+from calib.simulate import simulate
+from daq.rawfile import write_mcap
 
-from calib.model import default_model  # noqa: E402
-from calib.simulate import simulate  # noqa: E402
-from daq.rawfile import write_mcap  # noqa: E402
-from report import machine, publish  # noqa: E402
+from .report import machine, publish
 
 SECTION = "## Recalibrate end to end"
 DAQCTL = Path(sys.executable).with_name("daqctl")

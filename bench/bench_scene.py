@@ -6,7 +6,7 @@ channels with the same file plus ``/shoulder/scene`` (the static shoulder at the
 the legs at 1 Hz and at 5 Hz) and, for a capture session during a live job, plus
 ``/calibration/guide`` (the ghost and the arrow with the legs, the map every
 ``GUIDE_MAP_PERIOD_S``). The scene channels are registered on demand, as the recorder
-registers ``/calibration/progress``. Run ``python bench/bench_scene.py [--seconds S]
+registers ``/calibration/progress``. Run ``python -m bench.bench_scene [--seconds S]
 [--write]``; ``--write`` rewrites the ``## 3D scenes in sessions`` section of
 docs/benchmarks.md.
 """
@@ -29,7 +29,8 @@ from daq.live import ActiveCalibration, derive
 from daq.schemas import TOPICS
 from daq.session.writer import SessionContext, SessionWriter
 from drivers.base import Sample
-from report import machine, write_section
+
+from .report import machine, write_section
 
 SECTION = "## 3D scenes in sessions"
 RATE = 20

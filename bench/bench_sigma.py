@@ -1,6 +1,6 @@
 """Is the reported 1-sigma honest? z-scores of every fitted parameter over many seeds.
 
-Run ``.venv/bin/python bench/bench_sigma.py`` (60 seeds per case, about 20 minutes)
+Run ``.venv/bin/python -m bench.bench_sigma`` (60 seeds per case, about 20 minutes)
 or ``--seeds 5``; ``--cases`` picks cases by number; ``--write-docs`` replaces the
 "## Honesty of the reported 1-sigma" section of docs/benchmarks.md with the results.
 
@@ -49,23 +49,20 @@ import dataclasses
 import datetime as dt
 import sys
 import time
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 from scipy import special
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from calib.decision import Decision, fitted_params, recalibrate
+from calib.guide import DEFAULT_CAPACITY, DEFAULT_TARGET_MM, PoseGuide
+from calib.ml import cramer_rao
+from calib.model import ShoulderModel, default_model
+from calib.sensors import volts_from_lengths, volts_to_counts
+from calib.simulate import SimulatedShoulder
+from daq.calworker import RETRY_S
 
-from calib.decision import Decision, fitted_params, recalibrate  # noqa: E402
-from calib.guide import DEFAULT_CAPACITY, DEFAULT_TARGET_MM, PoseGuide  # noqa: E402
-from calib.ml import cramer_rao  # noqa: E402
-from calib.model import ShoulderModel, default_model  # noqa: E402
-from calib.sensors import volts_from_lengths, volts_to_counts  # noqa: E402
-from calib.simulate import SimulatedShoulder  # noqa: E402
-from daq.calworker import RETRY_S  # noqa: E402
-from report import machine, publish  # noqa: E402
+from .report import machine, publish
 
 SECTION = "## Honesty of the reported 1-sigma"
 TRUTH = {"d03": 100.7, "S3": 3.731}

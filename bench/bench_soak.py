@@ -1,6 +1,6 @@
 """Soak: daqd recording a serial board for a long time while faults strike at random times.
 
-Run ``.venv/bin/python bench/bench_soak.py`` (the reference: one hour at 20 Hz, three
+Run ``.venv/bin/python -m bench.bench_soak`` (the reference: one hour at 20 Hz, three
 faults of each kind) or ``--duration S`` for a shorter run (the tests use 36 s with one
 fault of each kind); ``--write-docs`` replaces the "## Soak" section of
 docs/benchmarks.md with the result. Needs root for the disk fault (a tmpfs for the
@@ -49,14 +49,12 @@ from typing import Any, Iterator
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from daq.harness import Daqd
+from daq.mcapfile import read_mcap_file
+from daq.schemas import RAW_TOPIC
+from drivers.emulator import BoardEmulator, EmulatorFaults, frames_from_simulation
 
-from daq.control import request  # noqa: E402
-from daq.mcapfile import read_mcap_file  # noqa: E402
-from daq.schemas import RAW_TOPIC  # noqa: E402
-from drivers.emulator import BoardEmulator, EmulatorFaults, frames_from_simulation  # noqa: E402
-from report import machine, write_section  # noqa: E402
+from .report import machine, write_section
 
 KINDS = ("unplug", "garbage", "corrupt", "disk", "sighup", "kill9")
 #: After a fault's window, losses this much later still belong to it (a reopen, a restart).
@@ -137,41 +135,25 @@ class SoakBoard(BoardEmulator):
         super()._send(frame)
 
 
-class Daqd:
-    """One daqd process and what /proc says about it at its start and its end (just
-    before its SIGTERM or its kill -9)."""
+class SoakDaqd(Daqd):
+    """A daqd started until sampling, and what /proc says about it at its start and its
+    end (just before its SIGTERM or its kill -9)."""
 
-    def __init__(self, config: Path, log: Path, sock: Path) -> None:
-        self.config, self.log, self.sock = config, log, sock
-        env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG")}
-        with open(log, "ab") as fh:
-            self.proc = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config",
-                                          str(config)], stdout=fh, stderr=fh, env=env,
-                                         cwd=ROOT)
-        deadline = time.monotonic() + 60
-        while True:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"daqd exited ({self.proc.returncode}):\n{log.read_text()}")
-            try:
-                if request(sock, "status", timeout=2)["samples"] > 0:
-                    break
-            except Exception:  # noqa: BLE001 - not up yet
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"daqd did not start:\n{log.read_text()}")
-            time.sleep(0.1)
+    def __init__(self, work: Path, config: Path, state: Path, sock: Path, log: Path) -> None:
+        super().__init__(work, config=config, state=state, socket=sock, log=log,
+                         stop_timeout=60.0)
+        self.start(timeout=60.0)
         self.t_start = time.monotonic()
-        self.start = proc_usage(self.proc.pid)
-        self.end: dict[str, int] | None = None
+        self.usage_at_start = proc_usage(self.pid)
+        self.usage_at_end: dict[str, int] | None = None
 
     def call(self, cmd: str, **kw: Any) -> Any:
-        return request(self.sock, cmd, timeout=30, **kw)
+        return super().call(cmd, timeout=30, **kw)
 
     def finish(self, sig: int) -> None:
-        self.end = proc_usage(self.proc.pid)      # a daqd about to be killed too
+        self.usage_at_end = proc_usage(self.pid)      # a daqd about to be killed too
         self.t_end = time.monotonic()
-        self.proc.send_signal(sig)
-        self.proc.wait(60)
+        self.stop(sig)
 
 
 def proc_usage(pid: int) -> dict[str, int]:
@@ -228,7 +210,7 @@ def run_soak(duration_s: float, per_kind: int, seed: int, rate_hz: float, work: 
         board.open()
         streamer = threading.Thread(target=board.run, name="board", daemon=True)
         streamer.start()
-        daemons = [Daqd(config, log_path, run_dir / "daqd.sock")]
+        daemons = [SoakDaqd(work, config, state, run_dir / "daqd.sock", log_path)]
         restarts: list[str] = []
         t0 = time.monotonic()
         t0_wall = time.time_ns()
@@ -253,15 +235,14 @@ def run_soak(duration_s: float, per_kind: int, seed: int, rate_hz: float, work: 
             streamer.join(10)
             sent_log.close()
             for d in daemons:
-                if d.proc.poll() is None:
-                    d.proc.kill()
+                d.close()
         result = account(state / "sessions", sent_path, faults, t0_wall, t_stop_wall, rate_hz)
         if keep:
             shutil.copytree(state / "sessions", work / "sessions")
     result.update({
         "duration_s": duration_s, "rate_hz": rate_hz, "seed": seed, "tmpfs": tmpfs,
         "faults": [dataclasses.asdict(f) for f in faults],
-        "daemons": [{"start": d.start, "end": d.end,
+        "daemons": [{"start": d.usage_at_start, "end": d.usage_at_end,
                      "lived_s": round(d.t_end - d.t_start, 1)} for d in daemons],
         "bench_restarted_recording": restarts,
         "journal": journal_counts(log_path),
@@ -269,7 +250,7 @@ def run_soak(duration_s: float, per_kind: int, seed: int, rate_hz: float, work: 
     return result
 
 
-def inject(f: Fault, board: SoakBoard, daemons: list[Daqd], state: Path, tmpfs: bool,
+def inject(f: Fault, board: SoakBoard, daemons: list[SoakDaqd], state: Path, tmpfs: bool,
            config: Path, log_path: Path, run_dir: Path, restarts: list[str]) -> None:
     d = daemons[-1]
     if f.kind == "unplug":
@@ -283,12 +264,13 @@ def inject(f: Fault, board: SoakBoard, daemons: list[Daqd], state: Path, tmpfs: 
         time.sleep(f.duration_s)
         board.command("faults", board.base_faults)
     elif f.kind == "sighup":
+        assert d.proc is not None
         d.proc.send_signal(signal.SIGHUP)
         time.sleep(1.0)
     elif f.kind == "kill9":
         d.finish(signal.SIGKILL)
         time.sleep(1.0)                                  # systemd's RestartSec, shortened
-        daemons.append(Daqd(config, log_path, run_dir / "daqd.sock"))
+        daemons.append(SoakDaqd(config.parent, config, state, run_dir / "daqd.sock", log_path))
         daemons[-1].call("record_start", name="soak-after-kill9")
     elif f.kind == "disk":
         if not tmpfs:

@@ -1,6 +1,6 @@
 """``daqctl calib list`` on a store of 10,000 versions, and retention's scan of it.
 
-Run ``.venv/bin/python bench/bench_store.py`` (a minute; ``--versions N``, default
+Run ``.venv/bin/python -m bench.bench_store`` (a minute; ``--versions N``, default
 10,000; ``--repeat N``, default 3) and ``--write-docs`` to replace the "## Calibration
 store at scale" section of docs/benchmarks.md.
 
@@ -26,15 +26,13 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from calib.model import default_model
+from calib.simulate import simulate
+from calib.store import CalibrationStore, content_sha256
+from daq.rawfile import write_mcap
 
-from calib.model import default_model  # noqa: E402
-from calib.simulate import simulate  # noqa: E402
-from calib.store import CalibrationStore, content_sha256  # noqa: E402
-from daq.rawfile import write_mcap  # noqa: E402
-from bench_recalibrate import run  # noqa: E402  (one process: wall, CPU, peak RSS)
-from report import machine, publish  # noqa: E402
+from .bench_recalibrate import run  # one process: wall, CPU, peak RSS
+from .report import machine, publish
 
 SECTION = "## Calibration store at scale"
 DAQCTL = Path(sys.executable).with_name("daqctl")

@@ -1,6 +1,6 @@
 """Do two revisions of the fit take the same decisions? For changes meant to be speed only.
 
-Run ``.venv/bin/python bench/compare_decisions.py --out new.json`` in one tree and
+Run ``.venv/bin/python -m bench.compare_decisions --out new.json`` in one tree and
 ``--root OLD_TREE --out old.json`` for another (a ``git worktree`` of the revision
 before), then ``--compare old.json new.json``: every session's decision (accepted or
 the refusing gate, each estimate and 1-sigma, the notes) must agree, estimates and
@@ -19,23 +19,27 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import re
+import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 
-def _decisions(root: Path, seeds: int) -> dict[str, Any]:
-    sys.path.insert(0, str(root))
-    sys.path.insert(1, str(Path(__file__).resolve().parent))
+#: The tree this script is in.
+HERE = Path(__file__).resolve().parents[1]
+
+
+def _decisions(seeds: int) -> dict[str, Any]:
     import numpy as np
 
-    from calib.decision import recalibrate          # from root, before bench_gates's own
+    from calib.decision import recalibrate
     from calib.model import default_model
     from calib.simulate import simulate
 
-    import bench_gates
+    from . import bench_gates
 
     model = default_model()
     cases: list[tuple[str, Any]] = []
@@ -100,7 +104,7 @@ def _rounded(text: str) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--root", type=Path, default=Path(__file__).resolve().parents[1],
+    ap.add_argument("--root", type=Path, default=HERE,
                     help="the source tree whose calib/ takes the decisions")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--out", type=Path)
@@ -117,8 +121,15 @@ def main() -> int:
         return 1 if diffs else 0
     if args.out is None:
         ap.error("give --out FILE or --compare OLD NEW")
+    if args.root.resolve() != HERE:
+        # another tree's calib/: this script again in a child that finds that tree first
+        # (-P: not the working directory) and this one's bench/ after it
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(args.root.resolve()), str(HERE)]))
+        return subprocess.run([sys.executable, "-P", "-m", "bench.compare_decisions",
+                               "--seeds", str(args.seeds), "--out", str(args.out.resolve())],
+                              env=env, cwd=HERE).returncode
     t = time.perf_counter()
-    result = _decisions(args.root.resolve(), args.seeds)
+    result = _decisions(args.seeds)
     args.out.write_text(json.dumps(result, indent=1))
     print(f"{len(result)} decisions by {sys.modules['calib'].__file__} in "
           f"{time.perf_counter() - t:.0f} s -> {args.out}")

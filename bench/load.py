@@ -1,6 +1,6 @@
 """The two machines the timing benches compare: quiet, and with every core busy.
 
-The scripts import it as a sibling (``from load import ...``), as they do ``report``.
+The benches import it as ``from .load import ...``, as they do ``report``.
 """
 
 from __future__ import annotations

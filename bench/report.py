@@ -1,7 +1,8 @@
 """What every bench script needs to report: the machine line and its docs section.
 
-The scripts import it as a sibling (``from report import machine, write_section``):
-Python puts a script's own folder first on ``sys.path``, so this works from any cwd.
+The benches are modules of the ``bench`` package, run from the repository's root as
+``python -m bench.bench_X`` against the installed ``daq``/``calib``/``drivers``; they
+import this one as ``from .report import machine, write_section``.
 """
 
 from __future__ import annotations

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import math
 import os
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -25,8 +23,9 @@ from pathlib import Path
 from typing import Any
 
 from .commands.jobscreen import fit_terminal
-from .control import ControlError, request
+from .control import request
 from .errors import CliError
+from .harness import Daqd, DaqdError
 
 __all__ = ["run_demo", "DEMO_TRUTH", "untouched_report", "truth_report"]
 
@@ -57,22 +56,6 @@ operator = "daqctl demo"
 
 def _say(text: str) -> None:
     print(fit_terminal(text, sys.stdout.isatty()), flush=True)
-
-
-def _wait_for_daemon(sock: Path, proc: subprocess.Popen[bytes], log: Path,
-                     timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise CliError(f"daqd exited with code {proc.returncode} at start; see {log}")
-        try:
-            st = request(sock, "status", timeout=2.0)
-            if st["samples"] > 0:
-                return
-        except ControlError:
-            pass
-        time.sleep(0.2)
-    raise CliError(f"daqd did not start acquiring within {timeout:g} s; see {log}")
 
 
 def _lengths(sock: Path, seconds: float = 3.0) -> str:
@@ -140,19 +123,17 @@ def run_demo(seconds: float = 300.0, workdir: str | os.PathLike[str] | None = No
     work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="daqd-demo-"))
     work.mkdir(parents=True, exist_ok=True)
     cfg = work / "daqd.toml"
-    cfg.write_text(_CONFIG.format(speed=speed, **DEMO_TRUTH), encoding="utf-8")
-    sock, log = work / "run" / "daqd.sock", work / "daqd.log"
     _say(f"1. configuration  {cfg}\n   (sim driver; LVDT 3 was replaced: its offset is "
          f"d03 = {DEMO_TRUTH['d03']} mm where the blueprint says 97.0, its bench gain "
          f"{DEMO_TRUTH['S3']} mm/V)")
-    env = dict(os.environ)
-    env.pop("NOTIFY_SOCKET", None)
-    with open(log, "ab") as logf:
-        proc = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config", str(cfg)],
-                                stdout=logf, stderr=logf, env=env)
+    daqd = Daqd(work, text=_CONFIG.format(speed=speed, **DEMO_TRUTH))
+    sock, log = daqd.socket, daqd.log
     try:
-        _say(f"2. daqd started   pid {proc.pid}, log {log}")
-        _wait_for_daemon(sock, proc, log, timeout=30.0)
+        daqd.start(timeout=30.0)
+    except DaqdError as e:
+        raise CliError(str(e)) from None
+    try:
+        _say(f"2. daqd started   pid {daqd.pid}, log {log}")
         _say(f"3. live lengths before: {_lengths(sock)}")
         argv = ["--config", str(cfg), "recalibrate", "--live", "--replaced", str(REPLACED),
                 "--gains", f"S3={DEMO_TRUTH['S3']}", "--duration", f"{seconds:g}"]
@@ -173,14 +154,8 @@ def run_demo(seconds: float = 300.0, workdir: str | os.PathLike[str] | None = No
         for line in untouched_report(job, REPLACED):
             _say(line)
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-    _say(f"7. done (daqd stopped, exit code {proc.returncode}). Everything is in {work}:\n"
+        stopped = daqd.stop(timeout=30.0)
+    _say(f"7. done (daqd stopped, exit code {stopped}). Everything is in {work}:\n"
          f"   daqctl --config {cfg} sessions list      # the capture session\n"
          f"   daqctl --config {cfg} calib show         # the version the job wrote")
     return 0

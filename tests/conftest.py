@@ -65,3 +65,12 @@ def skip_unless_usable_by(uid: int) -> None:
                            capture_output=True, text=True, timeout=60, cwd="/")
     if probe.returncode != 0:
         pytest.skip(f"the test environment is not usable by other users: {probe.stderr[-200:]}")
+
+
+@pytest.fixture
+def daqd(tmp_path):
+    """A daqd on the sim driver in ``tmp_path`` (not started), killed at the end."""
+    from daq.harness import Daqd
+    d = Daqd(tmp_path)
+    yield d
+    d.close()

@@ -3,13 +3,9 @@ sample the board made is either recorded intact or lost for a reason the fault g
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-import bench_soak  # noqa: E402
+from bench import bench_soak
 
 KNOWN = ("corrupted on the wire", "truncated on the wire", "board unplugged", "disk full",
          "kill -9 and restart", "garbage burst", "corruption burst", "on the line when the stop")

@@ -25,9 +25,9 @@ from calib.store import CalibrationStore, rows_from_ranges
 from daq.caljob import JobError, JobRequest
 from daq.schemas import TOPICS
 from daq.session import find_session, load_info
-from test_daemon import Daqd
+from support import SIM, wait_job
+from daq.harness import Daqd
 
-SIM = ('name = "sim"\nseed = 5\nspeed = 10.0\n\n[driver.truth]\nd03 = 100.7\nS3 = 3.731')
 FINAL = ("accepted", "refused", "cancelled", "failed")
 
 
@@ -58,16 +58,6 @@ def assert_no_sample_missing(d: Daqd, msgs: dict[str, list]) -> None:
     assert np.all(np.diff(seqs) % 65536 == 1) and all(m["gap"] == 0 for _, m in msgs["/lvdt/raw"])
     drops = d.call("status")["drops"]
     assert drops == {"missing": 0, "gaps": 0, "queue_overflows": 0}
-
-
-def wait_job(d: Daqd, states, timeout=60.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while True:
-        st = d.call("recalibrate_status")
-        if st is not None and st["state"] in states:
-            return st
-        assert time.monotonic() < deadline, f"job still {st and st['state']}"
-        time.sleep(0.1)
 
 
 def test_done_when_replaced_lvdt3_is_found_and_swapped_in(daqd):

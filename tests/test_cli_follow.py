@@ -17,7 +17,8 @@ import pytest
 from mcap.reader import make_reader
 
 from drivers.emulator import EmulatorProcess
-from test_daemon import Daqd, messages
+from daq.harness import Daqd
+from support import messages
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -12,7 +12,7 @@ import pytest
 from mcap.reader import make_reader
 
 from tests.conftest import run_daqctl
-from test_daemon import Daqd
+from daq.harness import Daqd
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@ MCAP read back by the mcap library and by @mcap/core under node."""
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import re
@@ -26,114 +25,13 @@ from calib.model import default_model
 from calib.store import CalibrationStore
 from daq.control import request
 from daq.daemon import EXIT_CONFIG, EXIT_DRIVER
+from daq.harness import Daqd
 from daq.rawfile import read_csv, read_mcap
 from daq.session import is_complete, load_info
+from support import messages, node_summary
 
 ROOT = Path(__file__).resolve().parents[1]
-JS_DIR = ROOT / "tests" / "js"
 PERIOD_NS = 50_000_000
-
-
-class Daqd:
-    """A daqd process on a temporary configuration, and daqctl against it."""
-
-    def __init__(self, work: Path, driver: str = 'name = "sim"\nseed = 3', extra: str = ""):
-        self.work = work
-        self.config = work / "daqd.toml"
-        self.config.write_text(f"[driver]\n{driver}\n\n[paths]\nstate_dir = \"state\"\n"
-                               f"runtime_dir = \"run\"\n\n[robot]\nid = \"rig-7\"\n"
-                               f"operator = \"tester\"\n{extra}", encoding="utf-8")
-        self.state = work / "state"
-        self.sessions = self.state / "sessions"
-        self.socket = work / "run" / "daqd.sock"
-        self.log = work / "daqd.log"
-        self.proc: subprocess.Popen | None = None
-
-    def start(self, timeout: float = 30.0, samples: int = 1) -> "Daqd":
-        """Start daqd; return once its socket answers and ``samples`` samples are in."""
-        env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG")}
-        with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config",
-                                          str(self.config)], stdout=log, stderr=log, env=env)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            assert self.proc.poll() is None, f"daqd exited at start:\n{self.log.read_text()}"
-            try:
-                if request(self.socket, "status", timeout=2)["samples"] >= samples:
-                    return self
-            except Exception:  # noqa: BLE001 - not up yet
-                pass
-            time.sleep(0.1)
-        raise AssertionError(f"daqd did not start:\n{self.log.read_text()}")
-
-    def ctl(self, *args: str, check: bool = True) -> subprocess.CompletedProcess:
-        r = subprocess.run([sys.executable, "-m", "daq.cli", "--config", str(self.config), *args],
-                           capture_output=True, text=True, timeout=120)
-        if check:
-            assert r.returncode == 0, f"daqctl {' '.join(args)}: {r.stderr}"
-        return r
-
-    def call(self, cmd: str, **kw):
-        return request(self.socket, cmd, **kw)
-
-    def wait_idle(self, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while self.call("status")["recording"]["recording"]:
-            assert time.monotonic() < deadline, "the recording did not end by itself"
-            time.sleep(0.2)
-
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 30.0) -> int:
-        assert self.proc is not None
-        self.proc.send_signal(sig)
-        return self.proc.wait(timeout)
-
-    def close(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-
-
-@pytest.fixture
-def daqd(tmp_path):
-    d = Daqd(tmp_path)
-    yield d
-    d.close()
-
-
-def messages(path: Path) -> dict[str, list]:
-    """topic -> [(log_time, decoded JSON)], read with the mcap library's seeking reader."""
-    out: dict[str, list] = {}
-    with open(path, "rb") as f:
-        for _schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
-            out.setdefault(channel.topic, []).append((msg.log_time, json.loads(msg.data)))
-    return out
-
-
-def js_node() -> str:
-    """node, with tests/js's packages (package.json, pinned by its lockfile) installed."""
-    node, npm = shutil.which("node"), shutil.which("npm")
-    if node is None or npm is None:
-        pytest.fail("node and npm are needed to check sessions with @mcap/core and the "
-                    "foxglove schemas (install Node.js 20); these checks are part of the "
-                    "contract, not optional")
-    wanted = json.loads((JS_DIR / "package.json").read_text())["dependencies"]
-    # one install at a time: parallel test workers (pytest -n) share tests/js
-    with open(JS_DIR / "node_modules.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not all((JS_DIR / "node_modules" / name).is_dir() for name in wanted):
-            r = subprocess.run([npm, "install", "--no-audit", "--no-fund"], cwd=JS_DIR,
-                               capture_output=True, text=True, timeout=600)
-            assert r.returncode == 0, f"npm install in {JS_DIR} failed:\n{r.stderr}"
-    return node
-
-
-def node_summary(path: Path) -> dict:
-    """The session as @mcap/core reads it (tests/js/read-session.mjs)."""
-    node = js_node()
-    r = subprocess.run([node, str(JS_DIR / "read-session.mjs"), str(path)],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, f"@mcap/core could not read {path}:\n{r.stderr}"
-    return json.loads(r.stdout)
 
 
 def test_ten_second_session_is_complete_valid_and_readable_by_foxglove_reader(daqd, tmp_path):

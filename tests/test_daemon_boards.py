@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 from drivers.emulator import EmulatorProcess, read_sent_log
-from test_daemon import Daqd, messages
+from daq.harness import Daqd
+from support import messages
 
 
 def check_against_sent_log(raw: list[dict], log: list[dict], modulus: int) -> None:

@@ -11,7 +11,8 @@ import time
 from pathlib import Path
 
 import pytest
-from test_daemon import Daqd, messages
+from daq.harness import Daqd
+from support import messages
 
 from calib.model import default_model
 from calib.store import CalibrationStore

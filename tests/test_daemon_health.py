@@ -9,7 +9,8 @@ import json
 import time
 from pathlib import Path
 
-from test_daemon import Daqd, messages
+from daq.harness import Daqd
+from support import messages
 
 KEYS = {"status", "suspect_lvdt", "estimate_mm", "window_s", "message"}
 

@@ -9,30 +9,12 @@ import time
 from mcap.reader import make_reader
 
 from calib.model import default_model
-from daq.config import SessionSettings
 from daq.listeners import CalibrationChange, TaggedSample
 from daq.live import ActiveCalibration
-from daq.recorder import Recorder, RecordRequest
-from daq.session import SessionContext
-from test_session import samples
+from daq.recorder import RecordRequest
+from support import BLUEPRINT, read, recorder, samples
 
-BLUEPRINT = ActiveCalibration(default_model(), None, '{"version": null}', "blueprint")
 V1 = ActiveCalibration(default_model().with_values({"d03": 100.7}), 1, '{"version": 1}', "v1")
-
-
-def recorder(tmp_path, **settings) -> Recorder:
-    ctx = lambda: SessionContext("r", "o", "test", "", None, BLUEPRINT.json_text)  # noqa: E731
-    r = Recorder(tmp_path, SessionSettings(chunk_seconds=0.1, fsync="close", **settings), ctx)
-    r.start_thread()
-    return r
-
-
-def read(path):
-    out = {}
-    with open(path, "rb") as f:
-        for _s, ch, m in make_reader(f).iter_messages():
-            out.setdefault(ch.topic, []).append(json.loads(m.data))
-    return out
 
 
 def test_stuck_writer_never_blocks_the_loop_and_overflows_are_logged(tmp_path):

@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 from daq.diagnosis import NO_VALID_FRAMES, CounterWatch, problems
 from drivers.emulator import (BoardEmulator, EmulatorFaults, EmulatorProcess,
                               frames_from_simulation)
-from test_daemon import Daqd, daqd  # noqa: F401 - the fixture
+from daq.harness import Daqd
 
 
 def test_an_ascii_board_read_as_binary_says_bytes_arrive_but_no_frame_is_valid(tmp_path):

@@ -20,7 +20,7 @@ from daq.cli import main as daqctl
 from daq.mcapfile import read_mcap_file
 from daq.rawfile import RawFileError, read_raw
 from daq.session import SessionWriter, is_complete, list_sessions
-from test_session import CTX, DERIVED, samples
+from support import CTX, DERIVED, samples
 
 N = 120
 

@@ -26,8 +26,8 @@ from daq.rawfile import read_raw
 from daq.recorder import RecordError, Recorder, RecordRequest
 from daq.session import SessionWriter, SplitPolicy, is_complete, load_info
 from daq.session.retention import apply_retention
-from test_daemon_recorder import BLUEPRINT, read, recorder
-from test_session import CTX, DERIVED, samples
+from support import BLUEPRINT, read, recorder
+from support import CTX, DERIVED, samples
 
 MB = 1_000_000
 
@@ -174,7 +174,7 @@ def test_an_injected_enospc_pauses_and_resumes(tmp_path, monkeypatch):
 
 
 def test_a_full_disk_at_start_stops_neither_acquisition_nor_the_socket(tmp_path):
-    from test_daemon import Daqd
+    from daq.harness import Daqd
     mnt = mount_tmpfs(tmp_path / "state")             # where Daqd(tmp_path) keeps its state
     try:
         # a session left 'recording' by a crash, which start-up would recover (a write)
@@ -594,7 +594,7 @@ def test_daqd_on_a_disk_that_goes_to_zero_bytes_goes_on_and_stops_within_5_s(tmp
     frees 3 s later: ``status`` says paused, the recording goes on by itself, ``daqctl
     record stop`` answers within 5 s, every part reads with the plain mcap library and
     the index says complete."""
-    from test_daemon import Daqd
+    from daq.harness import Daqd
     mnt = mount_tmpfs(tmp_path / "state")
     try:
         d = Daqd(tmp_path, extra="\n[session]\nmin_free_mb = 0\n")

@@ -16,7 +16,8 @@ import pytest
 import websockets
 
 from daq.schemas import CHANNELS, ON_DEMAND_CHANNELS, schema_bytes
-from test_daemon import Daqd, messages
+from daq.harness import Daqd
+from support import messages
 
 ROOT = Path(__file__).resolve().parent.parent
 

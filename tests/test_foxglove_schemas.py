@@ -13,7 +13,8 @@ import jsonschema
 import pytest
 
 from daq.schemas import CHANNELS, ON_DEMAND_CHANNELS
-from test_daemon import JS_DIR, Daqd, js_node, messages
+from daq.harness import Daqd
+from support import JS_DIR, js_node, messages
 
 #: The channels whose schema is one of Foxglove's well-known ones.
 FOXGLOVE = [c for c in CHANNELS + ON_DEMAND_CHANNELS if c.schema_name.startswith("foxglove.")]

@@ -22,8 +22,8 @@ import pytest
 
 from daq.caljob import JobRequest, _Job
 from daq.commands.jobscreen import PLAIN_EVERY_S, PlainLog, screen_lines
-from test_caljob import SIM, wait_job
-from test_daemon import Daqd
+from support import SIM, wait_job
+from daq.harness import Daqd
 
 
 @pytest.fixture

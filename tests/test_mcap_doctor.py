@@ -4,10 +4,6 @@ a daemon session, a split session, a recovered file and a ``daqctl simulate`` fi
 
 from __future__ import annotations
 
-import json
-import shutil
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -15,23 +11,9 @@ import pytest
 
 from daq.cli import main as daqctl
 from daq.session import SessionWriter, SplitPolicy, recover_file
-from test_daemon import Daqd
-from test_session import CTX, DERIVED, samples
-
-
-def doctor(path: Path) -> list[dict]:
-    """The findings of ``pymcap-cli doctor`` on ``path``, and its summary last."""
-    exe = shutil.which("pymcap-cli", path=str(Path(sys.executable).parent)) \
-        or shutil.which("pymcap-cli")
-    assert exe, "pymcap-cli is in the test extra: pip install -e '.[test]'"
-    r = subprocess.run([exe, "doctor", str(path), "--format", "jsonl"], capture_output=True,
-                       text=True, timeout=120)
-    lines = [json.loads(ln) for ln in r.stdout.splitlines() if ln.startswith("{")]
-    assert lines and lines[-1]["type"] == "summary", r.stdout + r.stderr
-    errors = [f for f in lines if f.get("severity") == "error"]
-    assert r.returncode == 0 and not errors and lines[-1]["errors"] == 0, \
-        f"{path}: {errors or r.stderr}"
-    return lines
+from daq.harness import Daqd
+from support import doctor
+from support import CTX, DERIVED, samples
 
 
 def test_a_daemon_session_passes(tmp_path):

@@ -7,7 +7,7 @@ import time
 
 from prometheus_client.parser import text_string_to_metric_families
 
-from test_daemon import Daqd
+from daq.harness import Daqd
 
 
 def parse(text: str) -> dict[str, float]:

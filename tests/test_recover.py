@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 from daq.rawfile import read_raw
 from daq.schemas import TOPICS
 from daq.session import SessionError, SessionWriter, is_complete, recover_file
-from test_session import CTX, DERIVED, samples
+from support import CTX, DERIVED, samples
 
 
 def crashed_file(tmp_path, n=200, flush_every=10):
@@ -122,7 +122,7 @@ def test_a_damaged_first_chunk_loses_only_its_own_samples(tmp_path, capsys):
     schema, and said so), so recover keeps all of them, exits 3, and the result passes
     an independent reader and MCAP checker."""
     from daq.cli import main as daqctl
-    from test_mcap_doctor import doctor
+    from support import doctor
     w = SessionWriter(tmp_path / "s", "first", CTX)
     w.open()
     ss = samples(100)

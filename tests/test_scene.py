@@ -24,7 +24,7 @@ from daq import scene
 from daq.calworker import JobSpec, progress_record
 from daq.live import ActiveCalibration, derive
 from daq.payloads import sample_messages
-from test_daemon import JS_DIR, js_node, messages, node_summary
+from support import JS_DIR, js_node, messages, node_summary
 
 MODEL = default_model()
 TRUTH = MODEL.with_values({"d03": 100.7, "S3": 3.731})
@@ -282,8 +282,8 @@ def test_a_session_with_both_scenes_is_a_clean_mcap_foxglove_reads(tmp_path, mon
     # add these two there: here they are added for this test only
     from daq.schemas import TOPICS
     from daq.session import SessionWriter
-    from test_mcap_doctor import doctor
-    from test_session import CTX, samples
+    from support import doctor
+    from support import CTX, samples
     for ch in (scene.SCENE_CHANNEL, scene.GUIDE_CHANNEL):
         monkeypatch.setitem(TOPICS, ch.topic, ch)
     sim = SimulatedShoulder(TRUTH, seed=2).take(60)

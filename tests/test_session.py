@@ -9,26 +9,11 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
-from daq.live import Derived
 from daq.rawfile import read_parts
 from daq.schemas import CHANNELS
-from daq.session import (SessionContext, SessionWriter, SplitPolicy, check_name, find_session,
+from daq.session import (SessionWriter, SplitPolicy, check_name, find_session,
                          is_complete, list_sessions, SessionError)
-from drivers.base import Sample
-
-CTX = SessionContext(robot_id="r1", operator="op", driver="test", config_text="[driver]\n",
-                     calibration_version=None, calibration_json='{"version": null}')
-DERIVED = Derived(lengths_mm=[97.0, 97.1, 97.2, 97.3], quaternion=[0.0, 0.0, 0.0, 1.0],
-                  zyz_deg=[0.0, 0.0, 0.0], consistency_mm=0.02,
-                  residual_mm=[0.01, -0.01, 0.0, 0.0], converged=True, calibration_version=None)
-
-
-def samples(n: int, t0_ns: int = 1_800_000_000_000_000_000, seq0: int = 65530):
-    """n samples 50 ms apart whose seq wraps at 65536."""
-    return [Sample(counts=(2048 + i % 7, 2000, 1999, 4095), seq=(seq0 + i) % 65536,
-                   status=0, t_mono_ns=10**9 + i * 50_000_000,
-                   t_wall_ns=t0_ns + i * 50_000_000, gap=0) for i in range(n)]
-
+from support import CTX, DERIVED, samples
 
 def write(tmp_path, n, **kw):
     w = SessionWriter(tmp_path, kw.pop("name", "bench run"), CTX, **kw)

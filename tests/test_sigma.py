@@ -6,8 +6,6 @@ correlated in time (bench/bench_sigma.py in its short setting; docs/ml.md, "How 
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,8 +15,8 @@ from calib.ml import serial_covariance
 from calib.model import default_model
 from calib.simulate import simulate
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-import bench_sigma  # noqa: E402
+from bench import bench_sigma
+
 
 #: Two-sided tail of the chi-square bounds: deterministic seeds, so a failure is a
 #: real change, not bad luck (1 in 5,000 sets of seeds would fall outside).

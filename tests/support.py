@@ -1,0 +1,124 @@
+"""Helpers the test modules share (not a test module: no test imports another).
+
+The daqd process itself is :class:`daq.harness.Daqd` (the ``daqd`` fixture in
+conftest.py); here are the readers and sample data several test files use.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from calib.model import default_model
+from daq.config import SessionSettings
+from daq.harness import Daqd
+from daq.live import ActiveCalibration, Derived
+from daq.recorder import Recorder
+from daq.session import SessionContext
+from drivers.base import Sample
+
+JS_DIR = Path(__file__).resolve().parent / "js"
+
+
+def messages(path: Path) -> dict[str, list]:
+    """topic -> [(log_time, decoded JSON)], read with the mcap library's seeking reader."""
+    out: dict[str, list] = {}
+    with open(path, "rb") as f:
+        for _schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            out.setdefault(channel.topic, []).append((msg.log_time, json.loads(msg.data)))
+    return out
+
+
+def js_node() -> str:
+    """node, with tests/js's packages (package.json, pinned by its lockfile) installed."""
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if node is None or npm is None:
+        pytest.fail("node and npm are needed to check sessions with @mcap/core and the "
+                    "foxglove schemas (install Node.js 20); these checks are part of the "
+                    "contract, not optional")
+    wanted = json.loads((JS_DIR / "package.json").read_text())["dependencies"]
+    # one install at a time: parallel test workers (pytest -n) share tests/js
+    with open(JS_DIR / "node_modules.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not all((JS_DIR / "node_modules" / name).is_dir() for name in wanted):
+            r = subprocess.run([npm, "install", "--no-audit", "--no-fund"], cwd=JS_DIR,
+                               capture_output=True, text=True, timeout=600)
+            assert r.returncode == 0, f"npm install in {JS_DIR} failed:\n{r.stderr}"
+    return node
+
+
+def node_summary(path: Path) -> dict:
+    """The session as @mcap/core reads it (tests/js/read-session.mjs)."""
+    node = js_node()
+    r = subprocess.run([node, str(JS_DIR / "read-session.mjs"), str(path)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, f"@mcap/core could not read {path}:\n{r.stderr}"
+    return json.loads(r.stdout)
+
+
+CTX = SessionContext(robot_id="r1", operator="op", driver="test", config_text="[driver]\n",
+                     calibration_version=None, calibration_json='{"version": null}')
+DERIVED = Derived(lengths_mm=[97.0, 97.1, 97.2, 97.3], quaternion=[0.0, 0.0, 0.0, 1.0],
+                  zyz_deg=[0.0, 0.0, 0.0], consistency_mm=0.02,
+                  residual_mm=[0.01, -0.01, 0.0, 0.0], converged=True, calibration_version=None)
+
+
+def samples(n: int, t0_ns: int = 1_800_000_000_000_000_000, seq0: int = 65530):
+    """n samples 50 ms apart whose seq wraps at 65536."""
+    return [Sample(counts=(2048 + i % 7, 2000, 1999, 4095), seq=(seq0 + i) % 65536,
+                   status=0, t_mono_ns=10**9 + i * 50_000_000,
+                   t_wall_ns=t0_ns + i * 50_000_000, gap=0) for i in range(n)]
+
+
+BLUEPRINT = ActiveCalibration(default_model(), None, '{"version": null}', "blueprint")
+
+
+def recorder(tmp_path, **settings) -> Recorder:
+    ctx = lambda: SessionContext("r", "o", "test", "", None, BLUEPRINT.json_text)  # noqa: E731
+    r = Recorder(tmp_path, SessionSettings(chunk_seconds=0.1, fsync="close", **settings), ctx)
+    r.start_thread()
+    return r
+
+
+def read(path):
+    out = {}
+    with open(path, "rb") as f:
+        for _s, ch, m in make_reader(f).iter_messages():
+            out.setdefault(ch.topic, []).append(json.loads(m.data))
+    return out
+
+
+SIM = ('name = "sim"\nseed = 5\nspeed = 10.0\n\n[driver.truth]\nd03 = 100.7\nS3 = 3.731')
+
+
+def wait_job(d: Daqd, states, timeout=60.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        st = d.call("recalibrate_status")
+        if st is not None and st["state"] in states:
+            return st
+        assert time.monotonic() < deadline, f"job still {st and st['state']}"
+        time.sleep(0.1)
+
+
+def doctor(path: Path) -> list[dict]:
+    """The findings of ``pymcap-cli doctor`` on ``path``, and its summary last."""
+    exe = shutil.which("pymcap-cli", path=str(Path(sys.executable).parent)) \
+        or shutil.which("pymcap-cli")
+    assert exe, "pymcap-cli is in the test extra: pip install -e '.[test]'"
+    r = subprocess.run([exe, "doctor", str(path), "--format", "jsonl"], capture_output=True,
+                       text=True, timeout=120)
+    lines = [json.loads(ln) for ln in r.stdout.splitlines() if ln.startswith("{")]
+    assert lines and lines[-1]["type"] == "summary", r.stdout + r.stderr
+    errors = [f for f in lines if f.get("severity") == "error"]
+    assert r.returncode == 0 and not errors and lines[-1]["errors"] == 0, \
+        f"{path}: {errors or r.stderr}"
+    return lines
