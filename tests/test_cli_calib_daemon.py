@@ -7,14 +7,13 @@ control socket from the same configuration file.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import time
 
 import pytest
 
 from daq.cli import main
 from daq.control import ControlError, request
+from daq.harness import Daqd
 
 pytestmark = pytest.mark.slow
 
@@ -47,24 +46,8 @@ def _wait(pred, timeout: float, what: str):
 
 @pytest.fixture
 def daemon(tmp_path):
-    cfg = tmp_path / "daqd.toml"
-    cfg.write_text(CONFIG)
-    log = open(tmp_path / "daqd.log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "daq.daemon", "--config", str(cfg)],
-                            stdout=log, stderr=log)
-    sock = tmp_path / "run" / "daqd.sock"
-    try:
-        _wait(lambda: request(sock, "status", timeout=2.0)["samples"] > 0
-              if sock.exists() else False, 30.0, "daqd to acquire")
-        yield cfg, sock
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        log.close()
+    with Daqd(tmp_path, text=CONFIG).start() as d:
+        yield d.config, d.socket
 
 
 def test_recalibrate_from_the_latest_session_and_the_daemon_applies_it(daemon, capsys):

@@ -40,6 +40,7 @@ from pathlib import Path
 
 import pytest
 
+from daq.harness import Daqd
 from sandbox import ANALYZE, policy_from_unit
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -171,33 +172,22 @@ BOARDS = {
 def _sandboxed_daqd(policy_file, tmp_path, driver, drop_env=()):
     """daqd inside the unit's sandbox with ``[driver]`` ``driver``, its directories made
     as RuntimeDirectory=/StateDirectory= would before exec; yields (process, socket)
-    once the socket is there, its stderr in tmp_path/stderr; killed if still running."""
+    once it is sampling, its output in tmp_path/stderr; killed if still running."""
     short = Path(tempfile.mkdtemp(prefix="dq", dir="/tmp"))     # a socket path is short
     run, state = short / "run", tmp_path / "state"
     run.mkdir()
     state.mkdir()
-    cfg = tmp_path / "daqd.toml"
-    cfg.write_text(f'[driver]\n{driver}\n[paths]\n'
-                   f'state_dir = "{state}"\nruntime_dir = "{run}"\n')
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("NOTIFY_SOCKET", "DAQD_CONFIG", *drop_env)}
-    daqd = Path(sys.executable).with_name("daqd")
-    with open(tmp_path / "stderr", "wb") as err:
-        proc = subprocess.Popen(sandboxed(with_writable(policy_file, tmp_path, [state, run]),
-                                          str(daqd), "--config", str(cfg)),
-                                env=env, stdin=subprocess.DEVNULL,
-                                stdout=subprocess.DEVNULL, stderr=err)
+    launcher = sandboxed(with_writable(policy_file, tmp_path, [state, run]),
+                         str(Path(sys.executable).with_name("daqd")))
+    daqd = Daqd(tmp_path, text=f'[driver]\n{driver}\n[paths]\n'
+                f'state_dir = "{state}"\nruntime_dir = "{run}"\n',
+                state=state, socket=run / "daqd.sock", log=tmp_path / "stderr",
+                command=launcher, env={k: None for k in drop_env})
     try:
-        sock = run / "daqd.sock"
-        deadline = time.monotonic() + 60
-        while not sock.exists() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert sock.exists(), (tmp_path / "stderr").read_text()
-        yield proc, sock
+        daqd.start(timeout=60.0)
+        yield daqd.proc, daqd.socket
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        daqd.close()
         shutil.rmtree(short, ignore_errors=True)
 
 
