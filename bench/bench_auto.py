@@ -22,7 +22,7 @@ values, with its own errors and 1-sigma.
 
 Prints a markdown section; ``--write-docs`` puts it in docs/benchmarks.md.
 
-    .venv/bin/python bench/bench_auto.py [--hours H] [--seeds N] [--write-docs]
+    .venv/bin/python -m bench.bench_auto [--hours H] [--seeds N] [--write-docs]
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from calib.model import GAINS, OFFSETS, ShoulderModel, default_model
 from calib.simulate import SimulatedShoulder, simulate
 from calib.drift import DriftWindow
 
-from report import machine, write_section  # sibling module in bench/
+from .report import machine, write_section
 
 STEP = 20                         # samples per evaluation: 1 s at 20 Hz, as the daemon
 NS_PER_SAMPLE = 50_000_000        # 20 Hz

@@ -9,7 +9,7 @@ batches (cold caches: what the daemon pays), plus the whole ``derive`` call.
 git revision in the same run, interleaved, and prints new/old ratios and how far the
 two disagree. Prints a markdown section; ``--write-docs`` puts it in docs/benchmarks.md.
 
-    .venv/bin/python bench/bench_live.py [--quick] [--against REV] [--write-docs]
+    .venv/bin/python -m bench.bench_live [--quick] [--against REV] [--write-docs]
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from calib.simulate import simulate
 from daq.calibration_in_force import ActiveCalibration, load_active_calibration
 from daq.derive import derive
 
-from report import machine, write_section  # sibling module in bench/
+from .report import machine, write_section
 
 ROOT = Path(__file__).resolve().parents[1]
 PER_BATCH = 15                     # 0.75 s at 20 Hz: the recorder's chunk

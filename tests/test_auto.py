@@ -5,8 +5,6 @@ over simulated task motion)."""
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,8 +14,7 @@ from calib.auto import MAX_WAIT_S, RETRY_S, AutoCalibrator, PoseCollector, Suspe
 from calib.model import default_model
 from calib.simulate import SimulatedShoulder
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-import bench_auto  # noqa: E402
+from bench import bench_auto
 
 NS = 50_000_000                      # 20 Hz
 SUSPECT_2 = {"status": "suspect", "suspect_lvdt": 2, "effect": "offset", "z": 30.0,
