@@ -46,7 +46,7 @@ import os
 import threading
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator
 
@@ -54,9 +54,11 @@ import numpy as np
 
 from . import calworker
 from .errors import DaqError
+from .jobprotocol import (Ack, Cancel, Decided, Fitted, JobSpec, Locate, Located, NotLocated,
+                          Progress, Ready, Refused, Samples, WorkerError)
 from .listeners import Listener, Mailbox, TaggedSample
 from .recorder import RecordError, RecordRequest, TopicMessage
-from .schemas import JOB_FINAL_STATES, time_obj
+from .schemas import JOB_FINAL_STATES
 
 if TYPE_CHECKING:
     from .acquisition import AcquisitionLoop
@@ -217,7 +219,7 @@ class _Job(Listener):
         self.box: Mailbox[TaggedSample] = Mailbox(MAILBOX_SAMPLES)
         self.state = "starting"
         self.message = ""
-        self.progress: dict[str, Any] | None = None
+        self.progress: Progress | None = None
         self._progress_mono = time.monotonic()
         self.record: dict[str, Any] | None = None       # the version written (accepted)
         self.session: str | None = None
@@ -255,7 +257,7 @@ class _Job(Listener):
             start = owner.switch.current
             self.started_from = self._started_from(start)
             owner.loop.add_listener(self)    # collecting while the worker process starts
-            spec = calworker.JobSpec(
+            spec = JobSpec(
                 job=self.id, start=start.model, params=self.req.params,
                 replaced=self.req.replaced, gains=dict(self.req.gains),
                 target_sigma_mm=self.req.target_sigma_mm, duration_s=self.req.duration_s,
@@ -279,14 +281,20 @@ class _Job(Listener):
                 if time.monotonic() > deadline or not proc.is_alive():
                     raise _Ended("failed", f"the worker process did not start within "
                                            f"{START_TIMEOUT_S:g} s")
-            kind, payload = conn.recv()
+            first = conn.recv()
             self._heard = time.monotonic()
-            if kind == "error":
-                raise _Ended("failed", f"worker: {payload}")
-            if payload["nice"] < calworker.WORKER_NICE:
-                log.warning("calibration job %s: the worker process runs at nice %d, not "
-                            "%d (setpriority refused): its fit competes with acquisition "
-                            "for the CPU", self.id, payload["nice"], calworker.WORKER_NICE)
+            match first:
+                case Ready(nice=nice):
+                    if nice < calworker.WORKER_NICE:
+                        log.warning("calibration job %s: the worker process runs at nice "
+                                    "%d, not %d (setpriority refused): its fit competes "
+                                    "with acquisition for the CPU", self.id, nice,
+                                    calworker.WORKER_NICE)
+                case WorkerError(message=why):
+                    raise _Ended("failed", f"worker: {why}")
+                case _:
+                    raise _Ended("failed", f"worker: answered {type(first).__name__} to "
+                                           "the start")
             self.state = "running"
             self._publish(self._record("running", "the worker process started"))
             owner.loop.event("info", f"calibration job {self.id} started: move the joint "
@@ -316,7 +324,7 @@ class _Job(Listener):
         SIGKILL ends it). Joined either way, so no process outlives the job."""
         if proc.is_alive() and conn is not None and not self.stalled:
             try:
-                conn.send(("cancel", None))    # room for it: see IN_FLIGHT
+                conn.send(Cancel())            # room for it: see IN_FLIGHT
             except OSError:
                 pass
             proc.join(1.0)
@@ -360,7 +368,7 @@ class _Job(Listener):
         self.session = info.id
         return True
 
-    def _follow(self, conn: Any, proc: Any) -> dict[str, Any]:
+    def _follow(self, conn: Any, proc: Any) -> Decided:
         """Forward samples, publish progress, until the decision (or a cancel).
 
         Every pass (each :data:`FORWARD_S`) looks at the worker's process, samples or
@@ -388,32 +396,36 @@ class _Job(Listener):
             self._repeat_progress_if_late(silent)
             try:
                 while self._in_flight < IN_FLIGHT and len(self.box):   # a backlog in pieces
-                    conn.send(("samples", self._arrays(self.box.drain(BATCH_SAMPLES))))
+                    conn.send(self._samples(self.box.drain(BATCH_SAMPLES)))
                     self._in_flight += 1
             except OSError:                  # it ended (its decision sent?) or died: the
                 pass                         # next pass tells which
 
-    def _receive(self, conn: Any) -> dict[str, Any] | None:
+    def _receive(self, conn: Any) -> Decided | None:
         """Take what the worker sent: progress is published; the decision returned."""
         while conn.poll():
             try:
-                kind, payload = conn.recv()
+                message = conn.recv()
             except (EOFError, OSError):      # it ended; _follow sees how from its process
                 return None
             self._heard = time.monotonic()
-            if kind == "ack":
-                self._in_flight -= 1
-            elif kind == "progress":
-                self._publish(payload)
-            elif kind == "decision":
-                return dict(payload)
-            elif kind == "error":
-                raise _Ended("failed", f"worker: {payload}")
+            match message:
+                case Ack():
+                    self._in_flight -= 1
+                case Progress():
+                    self._publish(message)
+                case Decided():
+                    return message
+                case WorkerError(message=why):
+                    raise _Ended("failed", f"worker: {why}")
+                case _:
+                    log.warning("calibration job %s: ignored a %s from the worker process",
+                                self.id, type(message).__name__)
         return None
 
-    def _arrays(self, items: list[TaggedSample]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Counts, status and capture index (samples since the job's first, gaps
-        counted) of a batch."""
+    def _samples(self, items: list[TaggedSample]) -> Samples:
+        """A batch's counts, status and capture index (samples since the job's first,
+        gaps counted)."""
         n = len(items)
         counts = np.empty((n, 4), dtype=np.int64)
         status = np.empty(n, dtype=np.int64)
@@ -431,60 +443,63 @@ class _Job(Listener):
             k += 1
         self._next_index = k
         self._sent.append(sent)
-        return counts, status, sent[:, 0].copy()
+        return Samples(counts=counts, status=status, index=sent[:, 0].copy())
 
-    def _record(self, state: str, message: str) -> dict[str, Any]:
+    def _record(self, state: str, message: str) -> Progress:
         """A progress record of the daemon's own (starting, or an end the worker did not
         report), carrying the worker's last numbers."""
-        base = self.progress or {"job": self.id, "elapsed_s": 0.0, "usable_poses": 0,
-                                 "kept_poses": 0, "target_sigma": self.req.target_sigma_mm,
-                                 "parameters": [], "coverage": 0.0, "next_move": ""}
-        return dict(base, state=state, message=message, timestamp=time_obj(time.time_ns()))
+        return replace(self._last(), state=state, message=message,
+                       timestamp_ns=time.time_ns())
+
+    def _last(self) -> Progress:
+        """The last progress record published; before the first, one of no numbers."""
+        return self.progress or Progress(
+            timestamp_ns=0, job=self.id, state=self.state, elapsed_s=0.0, usable_poses=0,
+            kept_poses=0, target_sigma=self.req.target_sigma_mm)
 
     def _repeat_progress_if_late(self, silent: float = 0.0) -> None:
         """The worker's last record again, with the time and elapsed seconds of now,
         when it has sent none for :data:`PROGRESS_GAP_S`; marked stalled (in its
         message) when the worker has been ``silent`` for :data:`STALL_NOTE_S`."""
         late = time.monotonic() - self._progress_mono
-        if self.progress is not None and late >= PROGRESS_GAP_S:
-            record = dict(self.progress, elapsed_s=round(self.progress["elapsed_s"] + late, 2),
-                          timestamp=time_obj(time.time_ns()))
+        last = self.progress
+        if last is not None and late >= PROGRESS_GAP_S:
+            message = last.message
             if self.stalled:
-                record["message"] = (f"stalled: the worker process has not answered for "
-                                     f"{silent:.0f} s (killed after "
-                                     f"{self.owner.stall_timeout_s:g} s)")
-            elif str(record.get("message", "")).startswith("stalled:"):
-                del record["message"]
-            self._publish(record)
+                message = (f"stalled: the worker process has not answered for "
+                           f"{silent:.0f} s (killed after {self.owner.stall_timeout_s:g} s)")
+            elif message.startswith("stalled:"):
+                message = ""
+            self._publish(replace(last, elapsed_s=round(last.elapsed_s + late, 2),
+                                  timestamp_ns=time.time_ns(), message=message))
 
-    def _publish(self, record: dict[str, Any]) -> None:
+    def _publish(self, record: Progress) -> None:
         if self.progress is not None:        # the decision's record carries the elapsed
-            record = dict(record, elapsed_s=max(   # time of its snapshot: never backwards
-                record.get("elapsed_s", 0.0), self.progress.get("elapsed_s", 0.0)))
+            record = replace(record, elapsed_s=max(   # time of its snapshot: never backwards
+                record.elapsed_s, self.progress.elapsed_s))
         self.progress = record
         self._progress_mono = time.monotonic()
-        t = record["timestamp"]
-        message = TopicMessage(PROGRESS_TOPIC, record, t["sec"] * 1_000_000_000 + t["nsec"])
+        message = TopicMessage(PROGRESS_TOPIC, record.to_json(), record.timestamp_ns)
         self.owner.recorder.publish(message)
         if self.owner.live is not None:
             self.owner.live.publish(message)
 
-    def _conclude(self, decision: dict[str, Any], start: "ActiveCalibration",
-                  conn: Any) -> None:
+    def _conclude(self, decision: Decided, start: "ActiveCalibration", conn: Any) -> None:
         owner = self.owner
-        if not decision["accepted"]:
-            self._publish(decision["progress"])
-            raise _Ended("refused", f"{decision['message']}; no version written, "
+        fitted = decision.outcome
+        if isinstance(fitted, Refused):
+            self._publish(decision.progress)
+            raise _Ended("refused", f"{fitted.message}; no version written, "
                                     f"{start.label} stays in force")
         if self.req.dry_run:
-            self._publish(decision["progress"])
-            self.record = self._draft(decision, start, conn, write=False)
+            self._publish(decision.progress)
+            self.record = self._draft(decision, fitted, start, conn, write=False)
             raise _Ended("accepted", f"accepted (--dry-run): v{self.record['version']} "
                                      "would be written; nothing written")
         with owner.commit_lock:
             if self.cancelled.is_set():
                 raise _Ended("cancelled", self.stop_reason)
-            self.record = self._draft(decision, start, conn, write=True)
+            self.record = self._draft(decision, fitted, start, conn, write=True)
         version = self.record["version"]
         watch = _SwapWatch()
         owner.loop.add_listener(watch)       # after the recorder: it has the sample first
@@ -494,15 +509,15 @@ class _Job(Listener):
             watch.seen.wait(5.0)
         finally:
             owner.loop.remove_listener(watch)
-        self._publish(dict(decision["progress"], message=f"v{version} written and active"))
+        self._publish(replace(decision.progress, message=f"v{version} written and active"))
         owner.loop.event("info", f"calibration job {self.id}: v{version} written and in "
                                  f"force (parent {start.label})")
         late = (" (the cancel came after the point of no return: the version was being "
                 "written)" if self.cancelled.is_set() else "")
         raise _Ended("accepted", f"v{version} written and active{late}")
 
-    def _draft(self, decision: dict[str, Any], start: "ActiveCalibration", conn: Any, *,
-               write: bool) -> dict[str, Any]:
+    def _draft(self, decision: Decided, fitted: Fitted, start: "ActiveCalibration",
+               conn: Any, *, write: bool) -> dict[str, Any]:
         """The version's record (written and activated when ``write``)."""
         from calib.store import CalibrationStore, StoreError
         store = CalibrationStore(self.owner.state_dir)
@@ -512,9 +527,10 @@ class _Job(Listener):
                                     f"({start.label} -> v{active}); no version written")
         source = self._capture_rows(decision, conn)
         kept = source.rows
-        used_at = np.asarray(decision["used"], dtype=np.int64)
+        used_at = np.asarray(fitted.used, dtype=np.int64)
         used, used_ns = kept[used_at], source.log_ns[used_at]
-        fit = dict(decision["fit"])
+        fit = dict(fitted.fit, recent_agreement=fitted.recent_agreement,
+                   coverage=fitted.coverage)
         for key in ("pose_indices", "excluded_indices"):
             if fit.get(key) is not None:
                 fit[key] = kept[np.asarray(fit[key], dtype=np.int64)].tolist()
@@ -522,23 +538,23 @@ class _Job(Listener):
                           "order, as 'recalibrate --from SESSION' numbers them)")
         fit["capture"] = {"job": self.id, "session": self.session,
                           "first_seq": self._first_seq, "kept_poses": len(kept),
-                          "seconds": round(float(decision["elapsed_s"]), 2),
+                          "seconds": round(float(decision.elapsed_s), 2),
                           "log_time_ns": [int(used_ns.min()), int(used_ns.max())]}
         if start.version is not None:
             fit["started_from_version"] = start.version
         notes = [f"live recalibration job {self.id} ({self._describe()}): "
-                 f"{len(kept)} poses kept of {decision['progress']['usable_poses']} usable, "
+                 f"{len(kept)} poses kept of {decision.progress.usable_poses} usable, "
                  f"{len(used)} used by the fit; the capture's part(s) holding them were "
                  "finished before this version was written and are hashed in data_files"]
-        notes += list(decision["notes"])
+        notes += list(fitted.notes)
         kwargs: dict[str, Any] = dict(
-            parameters=decision["parameters"], std=decision["std"],
-            identified=decision["identified"], fit=fit, model_source=self.owner.model_source,
+            parameters=dict(fitted.parameters), std=dict(fitted.std),
+            identified=list(fitted.identified), fit=fit, model_source=self.owner.model_source,
             data_source=",".join(str(f) for f in source.files), data_files=source.files,
             samples_used=used.tolist(), t0_ns=source.start_ns, notes=notes,
-            covariance=np.asarray(decision["covariance"]), bench_gains=list(self.req.gains),
+            covariance=np.asarray(fitted.covariance), bench_gains=list(self.req.gains),
             session_id=self.session, replaced_lvdt=self.req.replaced,
-            forced_gates=decision["forced"])
+            forced_gates=list(fitted.forced))
         try:
             kwargs["gains_from"] = None if start.version is None else store.get(start.version)
             rec = store.write(**kwargs) if write else store.draft(**kwargs)
@@ -546,7 +562,7 @@ class _Job(Listener):
             raise _Ended("failed", f"cannot write the version: {exc}") from None
         return rec.to_dict()
 
-    def _capture_rows(self, decision: dict[str, Any], conn: Any) -> "_CaptureRows":
+    def _capture_rows(self, decision: Decided, conn: Any) -> "_CaptureRows":
         """Where the kept poses are in the capture session, checked sample by sample.
 
         The open part is finished first (the session goes on in a new part), so the
@@ -571,9 +587,9 @@ class _Job(Listener):
                                    "written") from None
         files = [(sessions / n).resolve() for n in names]
         sent = np.concatenate(self._sent)
-        where = np.searchsorted(sent[:, 0], np.asarray(decision["kept_index"], np.int64))
-        conn.send(("locate", {"files": [str(f) for f in files], "t_mono": sent[where, 1],
-                              "seq": sent[where, 2]}))
+        where = np.searchsorted(sent[:, 0], np.asarray(decision.kept_index, np.int64))
+        conn.send(Locate(files=tuple(str(f) for f in files), t_mono=sent[where, 1],
+                         seq=sent[where, 2]))
         deadline = time.monotonic() + LOCATE_TIMEOUT_S
         while not conn.poll(FORWARD_S):
             if self.cancelled.is_set():
@@ -581,22 +597,25 @@ class _Job(Listener):
             if time.monotonic() > deadline:
                 raise _Ended("failed", f"capture session {sid}: not read back within "
                                        f"{LOCATE_TIMEOUT_S:g} s; no version written")
-        kind, found = conn.recv()
-        if kind != "located":
-            raise _Ended("failed", f"worker: {found}" if kind == "error" else
-                         f"worker: answered {kind!r} to the read-back")
-        if "error" in found:
-            raise _Ended("failed", f"capture session {sid} {found['error']}: the version "
-                                   "could not name its data; no version written")
-        return _CaptureRows(files=files, rows=np.asarray(found["rows"], dtype=np.int64),
-                            log_ns=np.asarray(found["log_ns"], dtype=np.int64),
-                            start_ns=int(found["start_ns"]))
+        match conn.recv():
+            case Located(rows=rows, log_ns=log_ns, start_ns=start_ns):
+                return _CaptureRows(files=files, rows=np.asarray(rows, dtype=np.int64),
+                                    log_ns=np.asarray(log_ns, dtype=np.int64),
+                                    start_ns=int(start_ns))
+            case NotLocated(reason=reason):
+                raise _Ended("failed", f"capture session {sid} {reason}: the version "
+                                       "could not name its data; no version written")
+            case WorkerError(message=why):
+                raise _Ended("failed", f"worker: {why}")
+            case other:
+                raise _Ended("failed", f"worker: answered {type(other).__name__} to the "
+                                       "read-back")
 
     def _finish(self, owns_session: bool, state: str, message: str) -> None:
         """Publish the final record, log it, end the capture if the job opened it; the
         job's state becomes final last (a client that sees it finds everything done)."""
         self.message = message
-        if self.progress is None or self.progress.get("state") != state:
+        if self.progress is None or self.progress.state != state:
             self._publish(self._record(state, message))
         level = {"accepted": "info", "cancelled": "warning"}.get(state, "error")
         self.owner.loop.event(level, f"calibration job {self.id} {state}: {message}")
@@ -610,15 +629,14 @@ class _Job(Listener):
         self.done.set()
 
     def status(self) -> dict[str, Any]:
-        p = self.progress or {}
+        p = self._last()
         out: dict[str, Any] = {
-            "job": self.id, "state": self.state, "phase": p.get("state", self.state),
-            "message": self.message,
+            "job": self.id, "state": self.state, "phase": p.state, "message": self.message,
             "session": self.session, "started_ns": self.started_ns,
-            "elapsed_s": p.get("elapsed_s", 0.0), "usable_poses": p.get("usable_poses", 0),
-            "kept_poses": p.get("kept_poses", 0), "target_sigma": self.req.target_sigma_mm,
-            "parameters": p.get("parameters", []), "coverage": p.get("coverage", 0.0),
-            "next_move": p.get("next_move", ""), "dropped": self.box.overflows,
+            "elapsed_s": p.elapsed_s, "usable_poses": p.usable_poses,
+            "kept_poses": p.kept_poses, "target_sigma": self.req.target_sigma_mm,
+            "parameters": [q.to_json() for q in p.parameters], "coverage": p.coverage,
+            "next_move": p.next_move, "dropped": self.box.overflows,
             "worker_pid": self.worker_pid, "stalled": self.stalled,
             "request": {"params": self.req.params, "replaced": self.req.replaced,
                         "gains": self.req.gains, "duration_s": self.req.duration_s,

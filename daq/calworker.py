@@ -22,21 +22,28 @@ read happens here for the same reason as the fit.
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from calib.quality import RECENT_S
 
-from .schemas import time_obj
+from .jobprotocol import (Ack, Cancel, Decided, Fitted, JobSpec, Locate, Located,
+                          NotLocated, ParameterProgress, Progress, Ready, Refused, Samples,
+                          WorkerError)
 
-__all__ = ["JobSpec", "run", "progress_record"]
+if TYPE_CHECKING:
+    from calib.guide import GuideState, PoseGuide
+
+__all__ = ["run", "progress_record", "locate"]
+
+log = logging.getLogger(__name__)
 
 #: Seconds of wall time between two progress records (samples or not; the loop
 #: below passes at least every 0.25 s).
@@ -50,70 +57,45 @@ WORKER_NICE = 10
 RETRY_S = 5.0
 
 
-@dataclass(frozen=True)
-class JobSpec:
-    """What the worker process needs: the job, the starting model and the request."""
-
-    job: str
-    start: Any                   # calib.model.ShoulderModel (pickled)
-    params: str
-    replaced: int | None = None
-    gains: dict[str, float] = field(default_factory=dict)
-    target_sigma_mm: float = 0.05
-    duration_s: float = 300.0
-    rate_hz: float = 20.0
-    capacity: int = 1200
-
-
-def progress_record(spec: JobSpec, state: Any, elapsed_s: float, status: str,
-                    message: str = "") -> dict[str, Any]:
-    """The ``/calibration/progress`` message (``daq.schemas.PROGRESS``) for a guide state."""
-    rec: dict[str, Any] = {
-        "timestamp": time_obj(time.time_ns()),
-        "job": spec.job, "state": status, "elapsed_s": round(elapsed_s, 2),
-        "usable_poses": int(state.usable), "kept_poses": int(state.kept),
-        "target_sigma": spec.target_sigma_mm,
-        "parameters": [{"name": n, "sigma": None if s is None else float(s),
-                        "target": float(tg), "unit": u}
-                       for n, s, tg, u in zip(state.names, state.sigma, state.targets,
-                                              state.units)],
-        "coverage": round(float(state.coverage), 3),
-        "next_move": state.next_move.words if state.next_move is not None else "",
-    }
-    if message:
-        rec["message"] = message
-    return rec
+def progress_record(spec: JobSpec, state: "GuideState", elapsed_s: float, status: str,
+                    message: str = "") -> Progress:
+    """The ``/calibration/progress`` record for a guide state."""
+    return Progress(
+        timestamp_ns=time.time_ns(), job=spec.job, state=status,
+        elapsed_s=round(elapsed_s, 2), usable_poses=int(state.usable),
+        kept_poses=int(state.kept), target_sigma=spec.target_sigma_mm,
+        parameters=tuple(ParameterProgress(n, None if s is None else float(s), float(tg), u)
+                         for n, s, tg, u in zip(state.names, state.sigma, state.targets,
+                                                state.units)),
+        coverage=round(float(state.coverage), 3),
+        next_move=state.next_move.words if state.next_move is not None else "",
+        message=message)
 
 
 def _decide(spec: JobSpec, counts: np.ndarray, recent: tuple[np.ndarray, np.ndarray],
-            coverage: float) -> dict[str, Any]:
-    """:func:`calib.recalibrate` on the kept poses (capture order); a picklable decision
-    whose sample indices (``fit``'s, ``used``: the poses the final estimate used) number
-    the kept poses, which the daemon maps to rows of the capture session. Its ``fit``
-    also holds what the verdict says: the sensors' agreement under the new model over
-    the ``recent`` samples (counts, status: the last seconds of motion) and the
-    workspace ``coverage``."""
+            coverage: float) -> Fitted | Refused:
+    """:func:`calib.recalibrate` on the kept poses (capture order). An accepted one also
+    holds what the verdict says: the sensors' agreement under the new model over the
+    ``recent`` samples (counts, status: the last seconds of motion) and the workspace
+    ``coverage``."""
     from calib import recalibrate
     from calib.quality import recent_agreement
-    d = recalibrate(counts, spec.start, spec.params, gains=spec.gains or None,
+    d = recalibrate(counts, spec.start, spec.params, gains=dict(spec.gains) or None,
                     replaced=spec.replaced)
     if d.refusal is not None:
-        return {"accepted": False, "gate": d.refusal.gate, "message": d.refusal.message,
-                "std": dict(d.std)}
+        return Refused(gate=d.refusal.gate, message=d.refusal.message)
     result = d.result
     assert result is not None
-    fit = dict(d.fit, recent_agreement=recent_agreement(recent[0], result.model, recent[1]),
-               coverage=round(coverage, 3))
-    return {"accepted": True, "gate": None, "message": "accepted",
-            "parameters": d.parameters, "std": dict(d.std), "identified": list(result.names),
-            "fit": fit, "used": list(d.rows_used), "notes": list(d.notes),
-            "sigma_over_bound": d.sigma_over_bound,
-            "warnings": list(d.warnings), "forced": list(d.forced),
-            "covariance": d.covariance.tolist()}
+    return Fitted(parameters=d.parameters, std=dict(d.std), identified=tuple(result.names),
+                  covariance=d.covariance, sigma_over_bound=d.sigma_over_bound,
+                  fit=dict(d.fit), used=tuple(int(i) for i in d.rows_used),
+                  notes=tuple(d.notes), forced=tuple(d.forced),
+                  recent_agreement=recent_agreement(recent[0], result.model, recent[1]),
+                  coverage=round(coverage, 3))
 
 
 def locate(files: list[str], t_mono: np.ndarray, seq: np.ndarray, counts: np.ndarray
-           ) -> dict[str, Any]:
+           ) -> Located | NotLocated:
     """Where the kept poses are in the capture's finished files, checked sample by sample.
 
     The files are read through the product's read path (:func:`daq.rawfile.read_parts`,
@@ -122,13 +104,13 @@ def locate(files: list[str], t_mono: np.ndarray, seq: np.ndarray, counts: np.nda
     kept order) is found by its log time, which in a session is the monotonic instant
     plus one offset; its seq and counts must be those the fit was given. Returns the
     rows (``/lvdt/raw`` in log-time order, as ``recalibrate --from`` numbers them), every
-    row's log time and the first; or ``error``, one line.
+    row's log time and the first; or why not, one line.
     """
     from .rawfile import RawFileError, read_parts
     try:
         raw = read_parts(files)
     except (RawFileError, ValueError) as exc:
-        return {"error": f"cannot be read back: {exc}"}
+        return NotLocated(f"cannot be read back: {exc}")
     log_ns, rseq = raw.log_ns, raw.seq
     assert log_ns is not None and rseq is not None
     rows, found = np.empty(0, dtype=np.int64), 0
@@ -139,46 +121,58 @@ def locate(files: list[str], t_mono: np.ndarray, seq: np.ndarray, counts: np.nda
         if int(ok.sum()) > found:
             found, rows = int(ok.sum()), at
     if found != len(counts):
-        return {"error": f"holds {found} of the {len(counts)} poses the fit was given "
-                         "(samples dropped by the recorder, or the recording stopped "
-                         "during the job)"}
-    return {"rows": rows, "log_ns": log_ns[rows], "start_ns": int(log_ns[0])}
+        return NotLocated(f"holds {found} of the {len(counts)} poses the fit was given "
+                          "(samples dropped by the recorder, or the recording stopped "
+                          "during the job)")
+    return Located(rows=rows, log_ns=log_ns[rows], start_ns=int(log_ns[0]))
 
 
 class _Deciding(threading.Thread):
     """:func:`_decide` on a snapshot of the kept poses, beside the main loop (which goes
     on taking samples and sending progress while the fit runs)."""
 
-    def __init__(self, spec: JobSpec, guide: Any, state: Any, elapsed: float,
+    def __init__(self, spec: JobSpec, guide: "PoseGuide", state: "GuideState", elapsed: float,
                  final: bool, recent: tuple[np.ndarray, np.ndarray]) -> None:
         super().__init__(name="decision", daemon=True)
         self.spec, self.state, self.elapsed, self.final = spec, state, elapsed, final
         self.index = guide.kept_index
         self.counts = guide.kept_counts
         self.recent = recent
-        self.decision: dict[str, Any] | None = None
+        self.outcome: Fitted | Refused | None = None
         self.error: str | None = None
 
     def run(self) -> None:
         try:
-            self.decision = _decide(self.spec, self.counts, self.recent,
-                                    float(self.state.coverage))
+            self.outcome = _decide(self.spec, self.counts, self.recent,
+                                   float(self.state.coverage))
         except Exception as exc:  # noqa: BLE001 - reported to the daemon: the job fails
             self.error = f"{type(exc).__name__}: {exc}"
+
+
+def _unexpected(message: object, where: str) -> None:
+    """A message this side does not take (a daemon of another version, a bug): logged
+    (the daemon's journal has the worker's stderr) and left; the worker goes on."""
+    log.warning("calibration worker: ignored a %s %s", type(message).__name__, where)
 
 
 def _answer_locate(conn: Connection, counts: np.ndarray) -> None:
     """After an accepted decision: the daemon asks where its poses are in the capture
     (:func:`locate`), or cancels, or is gone."""
-    kind: str = "samples"
-    while kind == "samples":                # forwarded before the daemon had the decision
+    while True:
         try:
-            kind, payload = conn.recv()
+            message = conn.recv()
         except EOFError:
             return
-    if kind == "locate":
-        conn.send(("located", locate(payload["files"], payload["t_mono"], payload["seq"],
-                                     counts)))
+        match message:
+            case Samples():                 # forwarded before the daemon had the decision
+                pass
+            case Locate(files=files, t_mono=t_mono, seq=seq):
+                conn.send(locate(list(files), t_mono, seq, counts))
+                return
+            case Cancel():
+                return
+            case _:
+                _unexpected(message, "after the decision")
 
 
 def run(conn: Connection, spec: JobSpec) -> None:
@@ -202,14 +196,14 @@ def _work(conn: Connection, spec: JobSpec) -> None:
     from calib.decision import fitted_params
     from calib.guide import PoseGuide
     try:
-        names = fitted_params(spec.params, spec.replaced, spec.gains)
+        names = fitted_params(spec.params, spec.replaced, dict(spec.gains))
         start = spec.start.with_values(spec.gains) if spec.gains else spec.start
         guide = PoseGuide(start, names, target_mm=spec.target_sigma_mm,
                           capacity=spec.capacity)
     except Exception as exc:  # noqa: BLE001 - reported to the daemon, which refuses the job
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        conn.send(WorkerError(f"{type(exc).__name__}: {exc}"))
         return
-    conn.send(("ready", {"nice": niceness}))
+    conn.send(Ready(nice=niceness))
     t0 = time.monotonic()
     last_sent = 0.0
     stream_s = 0.0
@@ -220,18 +214,21 @@ def _work(conn: Connection, spec: JobSpec) -> None:
     while True:
         if conn.poll(0.25):
             try:
-                kind, payload = conn.recv()
+                message = conn.recv()
             except EOFError:                 # the daemon is gone: write nothing, end
                 return
-            if kind == "cancel":
-                return
-            conn.send(("ack", None))         # the daemon sends at most a few unacknowledged
-            counts, status, index = payload
-            guide.add(counts, status, index)
-            recent = (np.concatenate((recent[0], counts))[-keep_recent:],
-                      np.concatenate((recent[1], status))[-keep_recent:])
-            if len(index):
-                stream_s = (int(index[-1]) + 1) / spec.rate_hz
+            match message:
+                case Cancel():
+                    return
+                case Samples(counts=counts, status=status, index=index):
+                    conn.send(Ack())         # the daemon sends at most a few unacknowledged
+                    guide.add(counts, status, index)
+                    recent = (np.concatenate((recent[0], counts))[-keep_recent:],
+                              np.concatenate((recent[1], status))[-keep_recent:])
+                    if len(index):
+                        stream_s = (int(index[-1]) + 1) / spec.rate_hz
+                case _:
+                    _unexpected(message, "while taking samples")
         elapsed = max(stream_s, time.monotonic() - t0)
         now = time.monotonic()
         state = guide.state()
@@ -243,28 +240,27 @@ def _work(conn: Connection, spec: JobSpec) -> None:
                 last_sent = 0.0
         elif not deciding.is_alive():
             if deciding.error is not None:
-                conn.send(("error", deciding.error))
+                conn.send(WorkerError(deciding.error))
                 return
-            decision = deciding.decision
-            assert decision is not None
-            decision["kept_index"] = deciding.index.tolist()
-            decision["elapsed_s"] = deciding.elapsed
-            reached = decision["accepted"] and all(
-                decision["std"][n] <= t for n, t in zip(names, deciding.state.targets))
-            if reached or deciding.final or not decision["accepted"]:
-                decision["progress"] = progress_record(
-                    spec, deciding.state, deciding.elapsed,
-                    "accepted" if decision["accepted"] else "refused", decision["message"])
-                conn.send(("decision", decision))
-                if decision["accepted"]:
+            outcome = deciding.outcome
+            assert outcome is not None
+            reached = isinstance(outcome, Fitted) and all(
+                outcome.std[n] <= t for n, t in zip(names, deciding.state.targets))
+            if reached or deciding.final or isinstance(outcome, Refused):
+                phase, said = (("refused", outcome.message) if isinstance(outcome, Refused)
+                               else ("accepted", "accepted"))
+                conn.send(Decided(outcome=outcome, kept_index=deciding.index,
+                                  elapsed_s=deciding.elapsed, progress=progress_record(
+                                      spec, deciding.state, deciding.elapsed, phase, said)))
+                if isinstance(outcome, Fitted):
                     _answer_locate(conn, deciding.counts)
                 return
             # accepted, but the fit's 1-sigma is above the target: more motion
             guide.relinearize(start.with_values(
-                {n: decision["parameters"][n] for n in names}), decision["sigma_over_bound"])
+                {n: outcome.parameters[n] for n in names}), outcome.sigma_over_bound)
             next_decision_s = elapsed + RETRY_S
             deciding = None
         if now - last_sent >= PROGRESS_S:
-            conn.send(("progress", progress_record(
-                spec, state, elapsed, "running" if deciding is None else "deciding")))
+            conn.send(progress_record(spec, state, elapsed,
+                                      "running" if deciding is None else "deciding"))
             last_sent = now

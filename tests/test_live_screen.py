@@ -22,6 +22,7 @@ import pytest
 
 from daq.caljob import JobRequest, _Job
 from daq.commands.jobscreen import PLAIN_EVERY_S, PlainLog, screen_lines
+from daq.jobprotocol import Progress
 from test_caljob import SIM, wait_job
 from test_daemon import Daqd
 
@@ -175,10 +176,10 @@ def test_the_published_elapsed_time_never_goes_backwards():
     'deciding' records that went out while the fit ran (at --speed 10 seconds of them)."""
     owner = _Owner()
     job = _Job("live-test", JobRequest(), owner)  # type: ignore[arg-type]
-    t = {"sec": 0, "nsec": 0}
     for elapsed, state in ((30.0, "running"), (35.0, "deciding"), (40.0, "deciding"),
                            (30.0, "accepted")):
-        job._publish({"elapsed_s": elapsed, "state": state, "timestamp": t})
+        job._publish(Progress(timestamp_ns=0, job=job.id, state=state, elapsed_s=elapsed,
+                              usable_poses=0, kept_poses=0, target_sigma=0.05))
     shown = [r["elapsed_s"] for r in owner.recorder.records]
     assert shown == [30.0, 35.0, 40.0, 40.0]
     assert job.status()["elapsed_s"] == 40.0

@@ -21,7 +21,8 @@ from calib.model import default_model
 from calib.sensors import lengths_from_counts, volts_from_lengths, volts_to_counts
 from calib.simulate import SimulatedShoulder
 from daq import scene
-from daq.calworker import JobSpec, progress_record
+from daq.calworker import progress_record
+from daq.jobprotocol import JobSpec
 from daq.live import ActiveCalibration, derive
 from daq.payloads import sample_messages
 from test_daemon import JS_DIR, js_node, messages, node_summary
@@ -203,7 +204,7 @@ def test_the_ghost_stands_in_the_cell_the_terminal_names_over_a_whole_job(valida
     advised, n, done = set(), 0, False
     for guide, state, s in guided_job(300):
         view = scene.guide_view(guide, state, START)
-        words = progress_record(spec, state, 0.0, "running")["next_move"]
+        words = progress_record(spec, state, 0.0, "running").next_move
         assert view.words == words
         if state.done:
             done = True
