@@ -17,7 +17,8 @@ back to the daemon, which alone writes and activates a version: this process wri
 nothing, and ends when its pipe closes (a daemon that died). After an accepted
 decision it reads the capture's finished part(s) back for the daemon and finds the
 poses it fitted there (:func:`locate`), so that the version can name its samples; the
-read happens here for the same reason as the fit.
+read happens here for the same reason as the fit. What crosses the pipe is
+:mod:`daq.jobprotocol`'s; a message this side does not take is logged and left.
 """
 
 from __future__ import annotations
