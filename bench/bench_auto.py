@@ -40,7 +40,7 @@ from calib.model import GAINS, OFFSETS, ShoulderModel, default_model
 from calib.simulate import SimulatedShoulder, simulate
 from calib.drift import DriftWindow
 
-from .report import machine, write_section
+from .publish import machine, write_section
 
 STEP = 20                         # samples per evaluation: 1 s at 20 Hz, as the daemon
 NS_PER_SAMPLE = 50_000_000        # 20 Hz

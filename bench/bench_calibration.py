@@ -36,7 +36,7 @@ from calib.poses import select_poses, subset_observability
 from calib.sensors import volts_from_lengths, volts_to_counts
 from calib.simulate import TABLE1_TRUTH, simulate
 
-from .report import machine, write_section
+from .publish import machine, write_section
 
 SECTION = "## Calibration and pose selection"
 OG = parse_param_list("offsets,geometry")

@@ -49,7 +49,7 @@ LAUNCHER = ROOT / "tests" / "sandbox.py"
 from daq.harness import Daqd
 from daq.mcapfile import read_mcap_file
 
-from .report import machine, raw_arrivals, write_section
+from .publish import machine, raw_arrivals, write_section
 
 TITLE = "## Calibration worker and acquisition jitter"
 FINAL = ("accepted", "refused", "cancelled", "failed")

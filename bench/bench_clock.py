@@ -40,7 +40,7 @@ from drivers.clock import ClockModel
 from drivers.emulator import EmulatorProcess
 
 from .load import CONDITIONS, CORES, machine_as, timed_run_args
-from .report import machine, publish
+from .publish import machine, publish
 
 SECTION = "## Board clock"
 AGAINST = "## Board clock against an earlier revision"

@@ -25,7 +25,7 @@ from calib import ml
 from calib.model import GAINS, OFFSETS, default_model, parse_param_list
 from calib.simulate import TABLE1_TRUTH, simulate
 
-from .report import machine
+from .publish import machine
 
 CASES = [  # (params, offset error mm, relative gain error)
     ("offsets,geometry", 5.0, 0.0),

@@ -46,13 +46,13 @@ from pathlib import Path
 import numpy as np
 
 from daq.harness import Daqd
-from daq.calibration_in_force import load_active_calibration
-from daq.derive import derive
+from daq.daemon.calibration_in_force import load_active_calibration
+from daq.daemon.derive import derive
 from daq.config import SessionSettings
 from daq.rawfile import read_raw
 from daq.session import SessionContext, SessionWriter
 
-from .report import machine, write_section
+from .publish import machine, write_section
 
 #: Samples per chunk (and per derivation batch) at 20 Hz with the default chunk_seconds.
 PER_CHUNK = round(SessionSettings().chunk_seconds * 20)
@@ -250,7 +250,7 @@ def bench_recorder(seconds: float, work: Path, chunks_s: tuple[float, ...] = (0.
     from calib.model import default_model
     from calib.simulate import simulate
 
-    from daq.recorder import Recorder, RecordRequest
+    from daq.daemon.recorder import Recorder, RecordRequest
 
     model = default_model()
     counts = simulate(model, seconds, seed=5).counts.tolist()

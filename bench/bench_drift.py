@@ -1,4 +1,4 @@
-"""The drift watch (calib/drift.py, run by daq/health.py): false alarms over an hour, time to name a 0.3 mm shift.
+"""The drift watch (calib/drift.py, run by daq/daemon/health.py): false alarms over an hour, time to name a 0.3 mm shift.
 
 1. No false alarm: an hour of simulated hand motion judged under (a) the true model
    and (b) a calibration fitted from a separate 5-minute session (its own errors of a
@@ -27,12 +27,12 @@ from calib.estimate import fit
 from calib.model import default_model
 from calib.simulate import simulate
 from calib.drift import MIN_MOTION_S, WINDOW_S, Z_OK, Z_SUSPECT, DriftWindow
-from daq.calibration_in_force import ActiveCalibration, load_active_calibration
-from daq.health import DriftWatch
-from daq.listeners import TaggedSample
+from daq.daemon.calibration_in_force import ActiveCalibration, load_active_calibration
+from daq.daemon.health import DriftWatch
+from daq.daemon.listeners import TaggedSample
 from drivers.base import Sample
 
-from .report import machine, write_section
+from .publish import machine, write_section
 
 STEP = 20                                  # samples per evaluation: 1 s at 20 Hz
 

@@ -46,7 +46,7 @@ import drivers.sim  # noqa: E402
 from drivers.clock import ClockModel
 from drivers.emulator import EmulatorProcess
 
-from .report import machine, write_section
+from .publish import machine, write_section
 
 RATE = 20.0
 
@@ -99,7 +99,7 @@ def bare_read(link: Path, seconds: float) -> float:
 
 
 def daemon_loop(drv) -> Callable[[], int]:
-    """One pass of daq.acquisition's loop: a sample (or a timeout), then the events."""
+    """One pass of daq.daemon.acquisition's loop: a sample (or a timeout), then the events."""
     def once() -> int:
         s = drv.read(0.25)
         drv.pop_events()

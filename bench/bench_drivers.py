@@ -36,7 +36,7 @@ from drivers.base import Frame, open_driver
 from drivers.emulator import EmulatorProcess, read_sent_log
 from drivers.framing import (AsciiParser, AutoParser, BinaryParser, DbcLayout,
                              Lvdt53Layout, encode_ascii, encode_binary, encode_can)
-from .report import machine, publish, write_section
+from .publish import machine, publish, write_section
 
 SECTION = "## Drivers"
 AGAINST = "## Drivers against an earlier revision"

@@ -38,7 +38,7 @@ from calib.gates import SigmaLimits
 from calib.model import ShoulderModel, default_model
 from calib.simulate import SimulatedShoulder
 
-from .report import machine, write_section
+from .publish import machine, write_section
 
 SECTION = "## Recalibration gates"
 RATE = 20.0

@@ -37,7 +37,7 @@ from calib.sensors import volts_from_lengths, volts_to_counts
 from calib.simulate import HandMotion, random_poses
 from daq.harness import Daqd
 
-from .report import machine, raw_arrivals, write_section
+from .publish import machine, raw_arrivals, write_section
 
 TRUTH = {"d03": 100.7, "S3": 3.731}
 GAINS = {"S3": 3.731}

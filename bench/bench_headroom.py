@@ -33,7 +33,7 @@ from drivers.emulator import EmulatorProcess, read_sent_log
 
 from .bench_drivers import against_sent_log
 from .load import CONDITIONS, CORES, machine_as, timed_run_args
-from .report import machine, publish
+from .publish import machine, publish
 
 SECTION = "## Headroom"
 RATE = 1000.0

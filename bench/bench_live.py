@@ -1,6 +1,6 @@
 """CPU of the live derivation per recorder batch: 15 samples, 0.75 s at 20 Hz.
 
-The session writer derives each batch with ``daq.derive.derive``: counts -> lengths
+The session writer derives each batch with ``daq.daemon.derive.derive``: counts -> lengths
 (eq. 3), forward kinematics warm-started from the previous batch's last pose, then
 quaternion and Z-Y-Z angles. This times the three stages with ``time.thread_time``
 per batch, back to back (warm caches) and with the writer's 0.75 s sleep between
@@ -27,10 +27,10 @@ import calib.kinematics
 import calib.sensors
 from calib.model import default_model
 from calib.simulate import simulate
-from daq.calibration_in_force import ActiveCalibration, load_active_calibration
-from daq.derive import derive
+from daq.daemon.calibration_in_force import ActiveCalibration, load_active_calibration
+from daq.daemon.derive import derive
 
-from .report import machine, write_section
+from .publish import machine, write_section
 
 ROOT = Path(__file__).resolve().parents[1]
 PER_BATCH = 15                     # 0.75 s at 20 Hz: the recorder's chunk
@@ -81,7 +81,7 @@ class Impl:
 
 
 def run_derive(cal: ActiveCalibration, batches: list[np.ndarray], sleep_s: float) -> list[float]:
-    """Thread CPU seconds of whole ``daq.derive.derive`` calls, warm-started."""
+    """Thread CPU seconds of whole ``daq.daemon.derive.derive`` calls, warm-started."""
     out, start = [], None
     for b in batches:
         if sleep_s:
@@ -140,7 +140,7 @@ def table(res: dict, derive_us: dict[str, float]) -> str:
             if len(labels) == 2:
                 row.append(f"{vals[1] / vals[0]:.2f}")
         rows.append(row)
-    row = ["`daq.derive.derive` (this tree)"]
+    row = ["`daq.daemon.derive.derive` (this tree)"]
     for kind in ("warm", "cold"):
         row += ["" for _ in labels[:-1]] + [f"{derive_us[kind]:.0f}"]
         if len(labels) == 2:
@@ -178,7 +178,7 @@ def main() -> None:
     text = (f"## Live derivation\n\n"
             f"`bench/bench_live.py{' --quick' if args.quick else ''}{against}`, "
             f"{time.strftime('%Y-%m-%d', time.gmtime())}, {machine()}.\n\n"
-            f"The session writer's `daq.derive.derive` per batch of {PER_BATCH} samples "
+            f"The session writer's `daq.daemon.derive.derive` per batch of {PER_BATCH} samples "
             f"(0.75 s at 20 Hz), thread CPU, median (warm: {passes} x {len(batches)} batches "
             f"back to back; cold: {cold} batches, each after a {SLEEP_S} s sleep, as in the "
             f"daemon){', old = calib/ as of ' + args.against if args.against else ''}.\n\n"

@@ -41,7 +41,7 @@ import numpy as np
 from daq.control import request
 from daq.harness import Daqd
 
-from .report import machine, raw_arrivals, write_section
+from .publish import machine, raw_arrivals, write_section
 
 
 def cpu_s(pid: int) -> float:
@@ -121,7 +121,7 @@ def run_case(work: Path, case: str, seconds: float) -> dict:
     try:
         if case in ("viewer", "slow viewer"):
             with open(daqd.log, "ab") as log:
-                bridge = subprocess.Popen([sys.executable, "-m", "daq.foxglove_bridge",
+                bridge = subprocess.Popen([sys.executable, "-m", "daq.liveview",
                                            "--config", str(cfg)], stdout=log, stderr=log)
             wait_for(lambda: request(sock, "status")["live_stream"]["subscribers"] == 1, 30,
                      "the bridge")

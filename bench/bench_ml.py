@@ -26,7 +26,7 @@ from calib.observability import scaled_conditioning
 from calib.model import default_model, parse_param_list
 from calib.simulate import TABLE1_TRUTH, simulate
 
-from .report import machine
+from .publish import machine
 
 NAMES = parse_param_list("offsets,geometry")
 CASES = {  # label -> (seconds simulated, samples used, how, outlier fraction)

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from daq.harness import Daqd
-from daq.journal import JournalFormatter
-from daq.notify import Notifier
+from daq.daemon.journal import JournalFormatter
+from daq.daemon.notify import Notifier
 
-from .report import machine, write_section
+from .publish import machine, write_section
 
 SECTION = "## systemd notify and journal"
 UNIT_WATCHDOG_USEC = 10_000_000          # WatchdogSec=10s in systemd/daqd.service
@@ -77,7 +77,7 @@ def micro(n: int, d: Path) -> dict[str, float]:
     sock.close()
 
     fmt = JournalFormatter()
-    rec = logging.LogRecord("daq.acquisition", logging.WARNING, __file__, 1,
+    rec = logging.LogRecord("daq.daemon.acquisition", logging.WARNING, __file__, 1,
                             "gap: %d sample(s) missing before seq %d", (3, 1234), None)
     out["`JournalFormatter.format(record)`"] = per_call_ns(lambda: fmt.format(rec), n // 10)
     log = logging.getLogger("bench.notify")

@@ -22,10 +22,10 @@ from calib.model import default_model
 from calib.quality import check_consistency, check_samples
 from calib.simulate import simulate
 from calib.store import CalibrationStore
-from daq.cli import main as daqctl
+from daq.cli.main import main as daqctl
 from daq.rawfile import read_raw, write_csv, write_mcap
 
-from .report import machine, write_section
+from .publish import machine, write_section
 
 SECTION = "## Raw files, gates and the calibration store"
 

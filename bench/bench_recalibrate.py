@@ -36,7 +36,7 @@ from calib.model import default_model
 from calib.simulate import simulate
 from daq.rawfile import write_mcap
 
-from .report import machine, publish
+from .publish import machine, publish
 
 SECTION = "## Recalibrate end to end"
 DAQCTL = Path(sys.executable).with_name("daqctl")

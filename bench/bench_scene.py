@@ -25,13 +25,13 @@ from calib.guide import PoseGuide
 from calib.model import default_model
 from calib.simulate import SimulatedShoulder
 from daq import scene
-from daq.calibration_in_force import ActiveCalibration
-from daq.derive import derive
+from daq.daemon.calibration_in_force import ActiveCalibration
+from daq.daemon.derive import derive
 from daq.schemas import TOPICS
 from daq.session.writer import SessionContext, SessionWriter
 from drivers.base import Sample
 
-from .report import machine, write_section
+from .publish import machine, write_section
 
 SECTION = "## 3D scenes in sessions"
 RATE = 20

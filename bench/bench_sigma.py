@@ -18,10 +18,10 @@ standard deviation 1 and about 0.27 % beyond 3. The cases:
    be the Cramer-Rao bound);
 3. offline, 300 s, ``S3`` given;
 4. offline, 40 s, ``S3`` not given (fitted: the replaced LVDT's gain);
-5. live, ``S3`` given: the worker's loop (:mod:`daq.calworker`) offline -- a
+5. live, ``S3`` given: the worker's loop (:mod:`daq.daemon.calworker`) offline -- a
    :class:`calib.guide.PoseGuide` fed 0.25 s batches of the 20 Hz stream, a decision
    on its kept poses once every predicted 1-sigma reaches 0.05 mm, again
-   :data:`daq.calworker.RETRY_S` later after re-linearising when the fit's own 1-sigma
+   :data:`daq.daemon.calworker.RETRY_S` later after re-linearising when the fit's own 1-sigma
    is still above it, the last at 300 s;
 6. live, ``S3`` fitted (the guide keeps at most 1200 poses, so this one selects);
 7. case 1 with the A/D noise correlated in time (``noise_corr=0.8``: an AR(1) of the
@@ -60,9 +60,9 @@ from calib.ml import cramer_rao
 from calib.model import ShoulderModel, default_model
 from calib.sensors import volts_from_lengths, volts_to_counts
 from calib.simulate import SimulatedShoulder
-from daq.calworker import RETRY_S
+from daq.daemon.calworker import RETRY_S
 
-from .report import machine, publish
+from .publish import machine, publish
 
 SECTION = "## Honesty of the reported 1-sigma"
 TRUTH = {"d03": 100.7, "S3": 3.731}
@@ -154,7 +154,7 @@ def fixed_motion(motion_seed: int, seconds: float, gains: dict[str, float] | Non
 
 
 def live(gains: dict[str, float] | None) -> Callable[[int], Outcome | None]:
-    """The calibration worker's loop (daq/calworker.py) on the simulated stream."""
+    """The calibration worker's loop (daq/daemon/calworker.py) on the simulated stream."""
     def run(seed: int) -> Outcome | None:
         model = default_model()
         sim = SimulatedShoulder(model.with_values(TRUTH), seed=seed)

@@ -54,7 +54,7 @@ from daq.mcapfile import read_mcap_file
 from daq.schemas import RAW_TOPIC
 from drivers.emulator import BoardEmulator, EmulatorFaults, frames_from_simulation
 
-from .report import machine, write_section
+from .publish import machine, write_section
 
 KINDS = ("unplug", "garbage", "corrupt", "disk", "sighup", "kill9")
 #: After a fault's window, losses this much later still belong to it (a reopen, a restart).

@@ -32,7 +32,7 @@ from calib.store import CalibrationStore, content_sha256
 from daq.rawfile import write_mcap
 
 from .bench_recalibrate import run  # one process: wall, CPU, peak RSS
-from .report import machine, publish
+from .publish import machine, publish
 
 SECTION = "## Calibration store at scale"
 DAQCTL = Path(sys.executable).with_name("daqctl")

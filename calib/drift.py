@@ -32,7 +32,7 @@ a row; back to ``ok`` below :data:`Z_OK` (hysteresis); ``unknown`` until
 
 A window judges one calibration, a model and its label (``v3``): under another one a
 new window starts. Pure computation on arrays (no threads, no clock); the daemon's
-drift watch (``daq/health.py``) runs it off the acquisition loop, the bench directly.
+drift watch (``daq/daemon/health.py``) runs it off the acquisition loop, the bench directly.
 """
 
 from __future__ import annotations

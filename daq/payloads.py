@@ -7,7 +7,7 @@ about 5 us, and the writer runs with cold caches every chunk, where the differen
 grows. The bytes are exactly what ``json.dumps(payload, separators=(",", ":"))``
 gives for the same payload (floats by ``repr``, as the json module does), which
 ``tests/test_payloads.py`` checks field by field; the values come from
-:func:`daq.derive.derive` and are finite.
+:func:`daq.daemon.derive.derive` and are finite.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def sample_messages(seq: int, counts: Sequence[int], status: int, gap: int, t_ns
                     derived: Any, delay_ns: int = 0) -> tuple[bytes, bytes, bytes, bytes, bytes]:
     """The payloads of one sample on :data:`SAMPLE_TOPICS`, in that order.
 
-    ``derived`` is a :class:`daq.derive.Derived`; ``t_ns`` the sample's log time (ns
+    ``derived`` is a :class:`daq.daemon.derive.Derived`; ``t_ns`` the sample's log time (ns
     since the epoch), which the transform carries as its ``timestamp``; ``delay_ns``
     how much later than that the host read it (``Sample.delay_ns``): the raw message
     carries the arrival, ``t_ns + delay_ns``, as ``arrival``.

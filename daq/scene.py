@@ -275,7 +275,7 @@ def legs_update(model: ShoulderModel, quaternion: Sequence[float], lengths_mm: S
                 residual_mm: Sequence[float], t_ns: int, *, lifetime_s: float = 0.0
                 ) -> dict[str, Any]:
     """The four legs of one sample (``legs`` entity, frame ``base``): the live values of
-    :class:`daq.derive.Derived` (orientation ``quaternion`` x, y, z, w; measured
+    :class:`daq.daemon.derive.Derived` (orientation ``quaternion`` x, y, z, w; measured
     ``lengths_mm``; ``residual_mm``), at its log time ``t_ns``."""
     geom = model.geometry()
     R = kinematics.from_quaternion(np.asarray(quaternion, dtype=float)[None])

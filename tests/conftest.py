@@ -27,7 +27,7 @@ def no_system_config(monkeypatch, tmp_path):
 
 def run_daqctl(capsys, *argv) -> tuple[int, str, str]:
     """Run ``daqctl`` in-process: (exit code, stdout, stderr)."""
-    from daq.cli import main
+    from daq.cli.main import main
     code = main([str(a) for a in argv])
     out, err = capsys.readouterr()
     return code, out, err

@@ -20,9 +20,9 @@ from mcap.reader import make_reader
 from calib.model import default_model
 from daq.config import SessionSettings
 from daq.harness import Daqd
-from daq.calibration_in_force import ActiveCalibration
-from daq.derive import Derived
-from daq.recorder import Recorder
+from daq.daemon.calibration_in_force import ActiveCalibration
+from daq.daemon.derive import Derived
+from daq.daemon.recorder import Recorder
 from daq.session import SessionContext
 from drivers.base import Sample
 

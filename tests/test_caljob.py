@@ -22,7 +22,7 @@ from mcap.reader import make_reader
 
 from calib.model import default_model
 from calib.store import CalibrationStore, rows_from_ranges
-from daq.caljob import JobError, JobRequest
+from daq.daemon.caljob import JobError, JobRequest
 from daq.schemas import TOPICS
 from daq.session import find_session, load_info
 from support import SIM, wait_job

@@ -12,7 +12,7 @@ import pytest
 
 from calib.simulate import simulate
 from conftest import run_daqctl
-from daq.cli import main
+from daq.cli.main import main
 from daq.rawfile import write_csv, write_mcap
 
 

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from daq.cli import main
+from daq.cli.main import main
 from daq.control import ControlError, request
 from daq.harness import Daqd
 

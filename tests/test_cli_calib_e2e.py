@@ -1,6 +1,6 @@
 """daqctl recalibrate end to end: simulated sessions in, calibration versions out.
 
-In-process through ``daq.cli.main`` (fast), plus a run of the real ``daqctl``
+In-process through ``daq.cli.main.main`` (fast), plus a run of the real ``daqctl``
 executable. Each fit is on one or two minutes of simulated hand motion.
 """
 

@@ -166,7 +166,7 @@ def test_tail_on_a_silent_board_marks_the_sample_stale_and_says_so(tmp_path):
 
 
 def test_sample_line_and_screen_mark_an_old_sample():
-    from daq.commands.tail import sample_line, screen_lines
+    from daq.cli.commands.tail import sample_line, screen_lines
     v = {"seq": 7, "counts": [1, 2, 3, 4], "lengths_mm": [1.0] * 4, "zyz_deg": [0.0] * 3,
          "consistency_mm": 0.01, "converged": True, "age_s": 301.2, "samples": 8,
          "rate_hz": 0.0, "calibration_version": 3, "residual_mm": [0.0] * 4, "gap": 0}
@@ -181,7 +181,7 @@ def test_sample_line_and_screen_mark_an_old_sample():
 def test_stale_samples_and_silence_are_faults_in_colour_on_a_terminal(monkeypatch):
     import io
 
-    from daq.commands.tail import sample_line, silent_line
+    from daq.cli.commands.tail import sample_line, silent_line
 
     class Tty(io.StringIO):
         def isatty(self) -> bool:

@@ -159,6 +159,6 @@ def test_list_cuts_a_long_name_with_an_ellipsis(capsys, recorded, tmp_path):
 
 
 def test_a_session_without_a_name_of_its_own_is_named_once():
-    from daq.commands import session_label
+    from daq.cli.commands import session_label
     assert session_label("20261221T120000Z", "20261221T120000Z") == "20261221T120000Z"
     assert session_label("20261221T120000Z", "plain") == "20261221T120000Z (plain)"

@@ -26,7 +26,7 @@ def two_versions(tmp_path_factory, model):
     s2 = simulate(model, 90.0, seed=42, truth={"d03": D03_MOVED})
     write_mcap(d / "s1.mcap", s1.t_s, s1.counts, start_ns=1_765_000_000_000_000_000)
     write_csv(d / "s2.csv", s2.t_s, s2.counts)
-    from daq.cli import main
+    from daq.cli.main import main
     state = d / "state"
     for src in ("s1.mcap", "s2.csv"):
         assert main(["recalibrate", "--from", str(d / src), "--state-dir", str(state),
@@ -94,7 +94,7 @@ def bench_then_none(tmp_path_factory, model):
     for seed, name in ((44, "s1.csv"), (45, "s2.csv")):
         s = simulate(model, 60.0, seed=seed, truth={"S3": 3.731})
         write_csv(d / name, s.t_s, s.counts)
-    from daq.cli import main
+    from daq.cli.main import main
     state = d / "state"
     assert main(["recalibrate", "--from", str(d / "s1.csv"), "--state-dir", str(state),
                  "--gains", "S3=3.731", "--json"]) == 0
@@ -168,7 +168,7 @@ def _png(path: Path) -> tuple[int, int]:
 
 def test_report_writes_valid_plots_and_a_summary(two_versions, capsys, no_system_config,
                                                  tmp_path):
-    from daq.report import FIGURES
+    from daq.cli.plots import FIGURES
     out = tmp_path / "rep"
     code, stdout, err = run(capsys, "calib", "report", "v2", "--out", out,
                             "--state-dir", two_versions)
@@ -189,7 +189,7 @@ def test_report_writes_valid_plots_and_a_summary(two_versions, capsys, no_system
 
 
 def test_recalibrate_report_also_for_a_refused_fit(tmp_path, capsys, no_system_config, model):
-    from daq.report import FIGURES
+    from daq.cli.plots import FIGURES
     s = simulate(model, 40.0, seed=43, truth={"d03": D03_MOVED})
     write_csv(tmp_path / "s.csv", s.t_s, s.counts)
     out = tmp_path / "why"

@@ -49,7 +49,7 @@ def test_daqctl_alone_prints_the_help(capsys):
     code, out, err = run_daqctl(capsys)
     assert code == 0 and err == ""
     assert out.startswith("usage: daqctl")
-    from daq.cli import build_parser
+    from daq.cli.main import build_parser
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     assert set(sub.choices) <= set(re.findall(r"^    (\S+)", out, re.M))
 
@@ -61,7 +61,7 @@ def test_each_command_alone_parses_as_in_the_whole_parser():
     import argparse
     import importlib
 
-    from daq.cli import COMMAND_MODULES, build_parser, command_word, iter_parsers
+    from daq.cli.main import COMMAND_MODULES, build_parser, command_word, iter_parsers
     for module, names in COMMAND_MODULES.items():
         sub = argparse.ArgumentParser().add_subparsers()
         importlib.import_module(module).register(sub)
@@ -110,7 +110,7 @@ def test_the_calibration_store_of_a_missing_state_directory_is_named_as_missing(
 def test_without_a_configuration_the_hint_says_the_defaults_were_used(no_system_config):
     import argparse
 
-    from daq.commands import config_hint
+    from daq.cli.commands import config_hint
     from daq.config import DEFAULT_CONFIG
     assert config_hint(argparse.Namespace(config=None)) == (
         f"default paths: there is no {DEFAULT_CONFIG}; if daqd runs with another "
@@ -129,7 +129,7 @@ def test_every_daqctl_command_the_example_configuration_names_exists():
     text = (ROOT / "examples" / "daqd.toml").read_text(encoding="utf-8")
     named = re.findall(r"'(daqctl [^']+)'", text)
     assert named, "the example names no daqctl command"
-    from daq.cli import build_parser
+    from daq.cli.main import build_parser
     for line in named:
         words = shlex.split(line)[1:]
         with pytest.raises(SystemExit) as e:                 # --help exits 0 when it parses
@@ -202,7 +202,7 @@ def test_a_warning_is_coloured_on_a_terminal(tmp_path):
 
 
 def test_colour_module_decides_per_stream(monkeypatch):
-    from daq import colour
+    from daq.cli import colour
 
     class Tty:
         def isatty(self) -> bool:
@@ -254,7 +254,7 @@ def test_bash_completion_completes_commands_and_options(capsys, tmp_path):
 def test_zsh_and_fish_scripts_cover_every_subcommand(capsys, shell):
     code, out, _ = run_daqctl(capsys, "completion", shell)
     assert code == 0
-    from daq.cli import build_parser, iter_parsers
+    from daq.cli.main import build_parser, iter_parsers
     for p in iter_parsers(build_parser()):
         for a in p._actions:
             for name in getattr(a, "choices", None) or ():
@@ -289,7 +289,7 @@ def test_the_version_has_one_source_and_costs_no_metadata_scan():
     import calib
     import daq
     assert version("shoulder-daq") == calib.__version__ == daq.__version__
-    code = ("import sys, daq.cli, calib.store; "
+    code = ("import sys, daq.cli.main, calib.store; "
             "print(calib.store._software_version()); "
             "print('importlib.metadata' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -313,7 +313,7 @@ def test_nothing_near_a_mistyped_command_suggests_nothing(capsys):
 
 @pytest.mark.parametrize("shell", ["bash", "zsh", "fish"])
 def test_the_completion_script_says_how_to_install_it_as_the_readme_does(capsys, shell):
-    from daq.commands.completion import INSTALL
+    from daq.cli.commands.completion import INSTALL
     command, note = INSTALL[shell]
     code, out, _ = run_daqctl(capsys, "completion", shell)
     header = [ln for ln in out.splitlines()[:8] if ln.startswith("#")]
@@ -324,7 +324,7 @@ def test_the_completion_script_says_how_to_install_it_as_the_readme_does(capsys,
 
 
 def test_no_help_prints_a_doubled_percent_sign(capsys):
-    from daq.cli import build_parser, iter_parsers
+    from daq.cli.main import build_parser, iter_parsers
     for p in iter_parsers(build_parser()):
         text = p.format_help()
         assert "%%" not in text, p.prog

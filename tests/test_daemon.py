@@ -24,7 +24,7 @@ from mcap.reader import make_reader
 from calib.model import default_model
 from calib.store import CalibrationStore
 from daq.control import request
-from daq.daemon import EXIT_CONFIG, EXIT_DRIVER
+from daq.daemon.daqd import EXIT_CONFIG, EXIT_DRIVER
 from daq.harness import Daqd
 from daq.rawfile import read_csv, read_mcap
 from daq.session import is_complete, load_info

@@ -13,14 +13,14 @@ from pathlib import Path
 import pytest
 
 from calib.model import default_model
-from daq.acquisition import AcquisitionLoop
+from daq.daemon.acquisition import AcquisitionLoop
 from daq.config import ConfigError
 from daq.control import ControlError
-from daq.daemon import EXIT_CONFIG, EXIT_SOFTWARE, StartupError
+from daq.daemon.daqd import EXIT_CONFIG, EXIT_SOFTWARE, StartupError
 from daq.errors import CliError, DaqError
-from daq.calibration_in_force import ActiveCalibration, CalibrationSwitch
+from daq.daemon.calibration_in_force import ActiveCalibration, CalibrationSwitch
 from daq.rawfile import RawFileError
-from daq.recorder import RecordError
+from daq.daemon.recorder import RecordError
 from daq.session import SessionError
 from drivers.sim import SimDriver
 
@@ -61,14 +61,14 @@ def test_a_bad_configuration_exits_78_in_one_line_and_creates_nothing(tmp_path, 
 
 def run_daqd(cfg: Path, inject: str = "") -> subprocess.CompletedProcess:
     """daqd in a process of its own, after ``inject`` (Python run first: the fault)."""
-    code = f"import sys, daq.daemon\n{inject}\nsys.exit(daq.daemon.main(['--config', {str(cfg)!r}]))"
+    code = f"import sys, daq.daemon.daqd\n{inject}\nsys.exit(daq.daemon.daqd.main(['--config', {str(cfg)!r}]))"
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=60)
 
 
 def test_a_bug_at_start_keeps_its_traceback_and_exits_70(tmp_path):
     bug = ("def broken(*args):\n    return {}['no such key']\n"
-           "daq.daemon.load_active_calibration = broken")
+           "daq.daemon.daqd.load_active_calibration = broken")
     r = run_daqd(write_config(tmp_path), bug)
     assert r.returncode == EXIT_SOFTWARE == 70, r.stderr
     assert "internal error" in r.stderr and "Traceback" in r.stderr and "KeyError" in r.stderr

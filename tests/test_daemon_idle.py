@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 
 from daq.config import parse_config
-from daq.daemon import Daemon
-from daq.notify import Notifier
-from daq.recorder import RecordRequest
+from daq.daemon.daqd import Daemon
+from daq.daemon.notify import Notifier
+from daq.daemon.recorder import RecordRequest
 
 WINDOW_S = 3.0
 

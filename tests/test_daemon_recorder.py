@@ -10,9 +10,9 @@ import pytest
 from mcap.reader import make_reader
 
 from calib.model import default_model
-from daq.listeners import CalibrationChange, TaggedSample
-from daq.calibration_in_force import ActiveCalibration
-from daq.recorder import RecordError, RecordRequest
+from daq.daemon.listeners import CalibrationChange, TaggedSample
+from daq.daemon.calibration_in_force import ActiveCalibration
+from daq.daemon.recorder import RecordError, RecordRequest
 from support import BLUEPRINT, read, recorder, samples
 
 V1 = ActiveCalibration(default_model().with_values({"d03": 100.7}), 1, '{"version": 1}', "v1")
@@ -71,7 +71,7 @@ def test_warm_started_batches_match_the_cold_solution_and_the_truth():
 
     from calib.kinematics import from_zyz_deg
     from calib.simulate import simulate
-    from daq.derive import derive
+    from daq.daemon.derive import derive
 
     sim = simulate(default_model(), 30.0, seed=5)
     cold, _ = derive(BLUEPRINT, sim.counts)
@@ -99,7 +99,7 @@ def test_warm_started_batches_match_the_cold_solution_and_the_truth():
 def test_a_progress_message_lands_on_its_own_channel_with_its_schema(tmp_path):
     import jsonschema
 
-    from daq.recorder import TopicMessage
+    from daq.daemon.recorder import TopicMessage
     from daq.schemas import TOPICS
     r = recorder(tmp_path)
     info = r.start(RecordRequest(name="progress"))

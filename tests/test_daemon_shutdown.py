@@ -11,9 +11,9 @@ import time
 from pathlib import Path
 
 from daq.config import parse_config
-from daq.daemon import Daemon
-from daq.notify import Notifier
-from daq.recorder import RecordRequest
+from daq.daemon.daqd import Daemon
+from daq.daemon.notify import Notifier
+from daq.daemon.recorder import RecordRequest
 from daq.session import is_complete, load_info
 
 HANG_AFTER_S = 0.5

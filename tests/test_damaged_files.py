@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from daq.cli import main as daqctl
+from daq.cli.main import main as daqctl
 from daq.mcapfile import read_mcap_file
 from daq.rawfile import RawFileError, read_raw
 from daq.session import SessionWriter, is_complete, list_sessions

@@ -97,7 +97,7 @@ def test_the_cli_imports_no_numerics_to_offer_calibs_names():
     """daqctl's start-up (every command) must not load numpy for --method/--loss/--force."""
     import subprocess
     import sys
-    code = ("import sys; import daq.commands.calibration as c; "
+    code = ("import sys; import daq.cli.commands.calibration as c; "
             "print(sorted(m for m in ('numpy', 'scipy', 'calib.ml') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout

@@ -21,9 +21,9 @@ from pathlib import Path
 import pytest
 
 from daq.config import ConfigError, load_config
-from daq.listeners import TaggedSample
+from daq.daemon.listeners import TaggedSample
 from daq.rawfile import read_raw
-from daq.recorder import RecordError, Recorder, RecordRequest
+from daq.daemon.recorder import RecordError, Recorder, RecordRequest
 from daq.session import SessionWriter, SplitPolicy, is_complete, load_info
 from daq.session.retention import apply_retention
 from support import BLUEPRINT, read, recorder
@@ -565,7 +565,7 @@ def test_start_up_mends_a_part_the_index_calls_complete_and_drops_stale_reserves
 def test_retention_never_holds_the_lock_status_takes(tmp_path, monkeypatch):
     """Retention after a session (10,000 versions once took 5-8 s) runs in the writer
     thread outside the lock: ``status`` answers while it runs."""
-    import daq.recorder as recorder_module
+    import daq.daemon.recorder as recorder_module
     running, release = threading.Event(), threading.Event()
 
     def slow_retention(*args, **kwargs):

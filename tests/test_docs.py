@@ -6,7 +6,7 @@ import argparse
 import re
 from pathlib import Path
 
-from daq.cli import build_parser
+from daq.cli.main import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -34,7 +34,7 @@ class BridgeProcess:
     def __init__(self, config: Path, log: Path):
         self.log = log
         with open(log, "ab") as f:
-            self.proc = subprocess.Popen([sys.executable, "-m", "daq.foxglove_bridge",
+            self.proc = subprocess.Popen([sys.executable, "-m", "daq.liveview",
                                           "--config", str(config)], stdout=f, stderr=f,
                                          cwd=ROOT)
         deadline = time.monotonic() + 30
@@ -146,7 +146,7 @@ def test_a_foxglove_client_receives_the_samples_being_recorded(tmp_path):
 def test_the_bridge_refuses_a_configuration_without_listen(tmp_path):
     cfg = tmp_path / "daqd.toml"
     cfg.write_text('[paths]\nstate_dir = "s"\nruntime_dir = "r"\n', encoding="utf-8")
-    r = subprocess.run([sys.executable, "-m", "daq.foxglove_bridge", "--config", str(cfg)],
+    r = subprocess.run([sys.executable, "-m", "daq.liveview", "--config", str(cfg)],
                        capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 78
     assert r.stderr.strip() == (f"daqd-foxglove: {cfg} has no [foxglove] listen = "
@@ -161,7 +161,7 @@ def test_a_bad_listen_is_refused_by_daqd_and_the_bridge(tmp_path, listen, why):
     cfg = tmp_path / "daqd.toml"
     cfg.write_text(f'[paths]\nstate_dir = "s"\nruntime_dir = "r"\n[foxglove]\nlisten = '
                    f'"{listen}"\n', encoding="utf-8")
-    for module in ("daq.foxglove_bridge", "daq.daemon"):
+    for module in ("daq.liveview", "daq.daemon"):
         r = subprocess.run([sys.executable, "-m", module, "--config", str(cfg)],
                            capture_output=True, text=True, timeout=60, cwd=ROOT)
         assert r.returncode == 78, (module, r.stderr)
@@ -246,7 +246,7 @@ def test_a_listen_beyond_loopback_is_warned_and_ipv6_is_bracketed(tmp_path, list
     cfg = tmp_path / "daqd.toml"
     cfg.write_text(f'[paths]\nstate_dir = "s"\nruntime_dir = "r"\n[foxglove]\nlisten = '
                    f'"{listen}"\n', encoding="utf-8")
-    proc = subprocess.Popen([sys.executable, "-m", "daq.foxglove_bridge", "--config", str(cfg)],
+    proc = subprocess.Popen([sys.executable, "-m", "daq.liveview", "--config", str(cfg)],
                             stderr=subprocess.PIPE, text=True, cwd=ROOT)
     assert proc.stderr is not None
     lines = []

@@ -1,5 +1,5 @@
 """The drift statistics (calib.drift) name the LVDT whose offset or gain moved, stay ok on
-a right calibration and wait for motion; the daemon's watch (daq.health) starts again under
+a right calibration and wait for motion; the daemon's watch (daq.daemon.health) starts again under
 a new calibration."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import pytest
 
 from calib.simulate import simulate
 from calib.drift import MIN_MOTION_S, DriftWindow
-from daq.calibration_in_force import ActiveCalibration, load_active_calibration
-from daq.health import DriftWatch
+from daq.daemon.calibration_in_force import ActiveCalibration, load_active_calibration
+from daq.daemon.health import DriftWatch
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +54,7 @@ def test_the_right_model_is_ok_and_no_motion_is_unknown(model):
 
 def test_the_watch_starts_again_under_a_new_calibration(model, blueprint):
     from drivers.base import Sample
-    from daq.listeners import TaggedSample
+    from daq.daemon.listeners import TaggedSample
     s = simulate(model, 40.0, seed=4, truth={"d01": model.values["d01"] + 0.5})
     reports = []
     watch = DriftWatch(lambda level, msg: reports.append((level, msg)))
@@ -84,7 +84,7 @@ def test_status_under_another_calibration_than_the_verdicts_is_unknown(model, bl
     """Right after a swap, before the watch has seen a sample under the new calibration,
     ``status(current)`` names the new one and says ``unknown``, not the old verdict."""
     from drivers.base import Sample
-    from daq.listeners import TaggedSample
+    from daq.daemon.listeners import TaggedSample
     s = simulate(model, 20.0, seed=21)
     watch = DriftWatch(lambda level, msg: None)
     first = watch.status(blueprint)

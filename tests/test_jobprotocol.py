@@ -1,4 +1,4 @@
-"""The live job's pipe protocol (daq/jobprotocol.py): every message kind survives
+"""The live job's pipe protocol (daq/daemon/jobprotocol.py): every message kind survives
 pickling field for field, the progress record's JSON is the schema's, and a worker
 process (spawned, as the daemon starts it) that is sent a message it does not take logs
 it and goes on instead of crashing."""
@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from calib.model import ShoulderModel, default_model
-from daq import calworker
-from daq.jobprotocol import (MESSAGES, Ack, Cancel, Decided, Fitted, JobSpec, Locate,
+from daq.daemon import calworker
+from daq.daemon.jobprotocol import (MESSAGES, Ack, Cancel, Decided, Fitted, JobSpec, Locate,
                              Located, NotLocated, ParameterProgress, Progress, Ready,
                              Refused, Samples, WorkerError)
 from daq.schemas import TOPICS

@@ -7,10 +7,10 @@ import threading
 import time
 
 from calib.model import default_model
-from daq.acquisition import AcquisitionLoop
-from daq.listeners import CalibrationChange, Listener, LogEvent, Mailbox, TaggedSample
-from daq.calibration_in_force import ActiveCalibration, CalibrationSwitch
-from daq.live import LiveState
+from daq.daemon.acquisition import AcquisitionLoop
+from daq.daemon.listeners import CalibrationChange, Listener, LogEvent, Mailbox, TaggedSample
+from daq.daemon.calibration_in_force import ActiveCalibration, CalibrationSwitch
+from daq.daemon.live import LiveState
 from drivers.sim import SimDriver
 
 BLUEPRINT = ActiveCalibration(default_model(), None, '{"version": null}', "blueprint")

@@ -20,10 +20,10 @@ import uuid
 
 import pytest
 
-from daq.caljob import JobRequest, _Job
-from daq.commands.jobscreen import PLAIN_EVERY_S, PlainLog, screen_lines
+from daq.daemon.caljob import JobRequest, _Job
+from daq.cli.jobscreen import PLAIN_EVERY_S, PlainLog, screen_lines
 from daq.harness import Daqd
-from daq.jobprotocol import Progress
+from daq.daemon.jobprotocol import Progress
 from support import SIM, wait_job
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from daq.cli import main as daqctl
+from daq.cli.main import main as daqctl
 from daq.session import SessionWriter, SplitPolicy, recover_file
 from daq.harness import Daqd
 from support import doctor

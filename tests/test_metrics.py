@@ -16,7 +16,7 @@ def parse(text: str) -> dict[str, float]:
 
 
 def test_render_names_every_counter_with_its_value():
-    from daq.metrics import render
+    from daq.daemon.metrics import render
     st = {"samples": 1234, "rate_hz": 19.98, "uptime_s": 61.5, "crc_errors": 3, "faults": 0,
           "loop_errors": 0, "drops": {"missing": 7, "gaps": 2, "queue_overflows": 1},
           "driver_stats": {"frames": 1240, "invalid": 1, "bytes_skipped": 6618,

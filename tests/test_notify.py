@@ -1,4 +1,4 @@
-"""daq.notify against a real AF_UNIX datagram socket, as systemd binds it."""
+"""daq.daemon.notify against a real AF_UNIX datagram socket, as systemd binds it."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from daq.notify import Notifier, notify_address, watchdog_period
+from daq.daemon.notify import Notifier, notify_address, watchdog_period
 
 
 @pytest.fixture

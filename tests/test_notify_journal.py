@@ -1,4 +1,4 @@
-"""daq.journal: one journald line per event, a readable form on a terminal."""
+"""daq.daemon.journal: one journald line per event, a readable form on a terminal."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import re
 
 import pytest
 
-from daq.journal import setup_logging, stderr_is_journal, syslog_priority
+from daq.daemon.journal import setup_logging, stderr_is_journal, syslog_priority
 
 
 @pytest.fixture(autouse=True)

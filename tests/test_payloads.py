@@ -10,8 +10,8 @@ import jsonschema
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from daq.calibration_in_force import load_active_calibration
-from daq.derive import Derived, derive
+from daq.daemon.calibration_in_force import load_active_calibration
+from daq.daemon.derive import Derived, derive
 from daq.payloads import SAMPLE_TOPICS, sample_messages
 from daq.schemas import CHANNELS, time_obj
 

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from calib.simulate import simulate
-from daq.cli import main
-from daq.derive import Derived
+from daq.cli.main import main
+from daq.daemon.derive import Derived
 from daq.rawfile import read_raw, write_csv
 from daq.session import SessionContext, SessionWriter, SplitPolicy
 from drivers.base import Sample

@@ -121,7 +121,7 @@ def test_a_damaged_first_chunk_loses_only_its_own_samples(tmp_path, capsys):
     later chunks' channels come from daqd's layout (each message checked against its
     schema, and said so), so recover keeps all of them, exits 3, and the result passes
     an independent reader and MCAP checker."""
-    from daq.cli import main as daqctl
+    from daq.cli.main import main as daqctl
     from support import doctor
     w = SessionWriter(tmp_path / "s", "first", CTX)
     w.open()

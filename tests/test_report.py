@@ -14,7 +14,7 @@ import pytest
 from calib import recalibrate
 from calib.reduced import reduced_terms
 from calib.model import OFFSETS, Parameterization
-from calib.report import build_report, residuals
+from calib.reportdata import build_report, residuals
 from calib.sensors import counts_to_volts
 from calib.simulate import simulate
 
@@ -107,7 +107,7 @@ def test_every_figure_draws_its_reference_and_every_axis_its_unit(replaced_fit, 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from daq.report import FIGURES, draw_figures, write_report
+    from daq.cli.plots import FIGURES, draw_figures, write_report
     d = replaced_fit
     figs = draw_figures(plt, d, "model", "v1")
     try:

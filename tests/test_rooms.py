@@ -1,6 +1,9 @@
 """The rooms' one way of dependence (docs/architecture.md): ``calib/`` imports neither
 ``daq`` nor ``drivers``, and ``drivers/`` does not import ``daq``, not even late inside
-a function; and no module imports, however late, one that imports it back."""
+a function; inside ``daq/`` the three programs' rooms (``daq.daemon``, ``daq.cli``,
+``daq.liveview``) import only the shared modules at the top of ``daq/``, never each
+other, and the shared ones import no room; and no module imports, however late, one
+that imports it back."""
 
 from __future__ import annotations
 
@@ -33,21 +36,24 @@ def test_a_room_imports_only_the_rooms_it_may_use(room, forbidden):
     assert not bad, bad
 
 
-def _runs(node: ast.AST) -> list[ast.AST]:
-    """The statements under ``node`` that run: an ``if TYPE_CHECKING:`` body never does."""
+def _runs(node: ast.AST, typing_too: bool = False) -> list[ast.AST]:
+    """The statements under ``node`` that run: an ``if TYPE_CHECKING:`` body never does
+    (unless ``typing_too``: a type named from another room is a dependence on it too)."""
     out: list[ast.AST] = []
     for child in ast.iter_child_nodes(node):
-        if isinstance(child, ast.If) and "TYPE_CHECKING" in ast.unparse(child.test):
+        if (isinstance(child, ast.If) and "TYPE_CHECKING" in ast.unparse(child.test)
+                and not typing_too):
             out += [n for s in child.orelse for n in (s, *_runs(s))]
         else:
-            out += [child, *_runs(child)]
+            out += [child, *_runs(child, typing_too)]
     return out
 
 
-def import_graph(roots: list[Path]) -> dict[str, dict[str, int]]:
+def import_graph(roots: list[Path], typing_too: bool = False) -> dict[str, dict[str, int]]:
     """Module -> {module of these packages it imports: line}, at any depth (a late import
-    inside a function too, relative or absolute), leaving out type-checking-only imports.
-    ``from P import n`` imports the module ``P.n`` when there is one, else ``P``."""
+    inside a function too, relative or absolute), leaving out type-checking-only imports
+    unless ``typing_too``. ``from P import n`` imports the module ``P.n`` when there is
+    one, else ``P``."""
     files: dict[str, tuple[Path, bool]] = {}
     for root in roots:
         for f in sorted(root.rglob("*.py")):
@@ -58,7 +64,7 @@ def import_graph(roots: list[Path]) -> dict[str, dict[str, int]]:
     for name, (f, is_pkg) in files.items():
         here = name.split(".") if is_pkg else name.split(".")[:-1]
         edges = graph.setdefault(name, {})
-        for node in _runs(ast.parse(f.read_text(encoding="utf-8"), str(f))):
+        for node in _runs(ast.parse(f.read_text(encoding="utf-8"), str(f)), typing_too):
             if isinstance(node, ast.Import):
                 targets = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom):
@@ -103,7 +109,7 @@ def test_no_import_circle_in_the_tree():
     back (the import that runs first would meet a half-initialised module)."""
     roots = [ROOT / "calib", ROOT / "daq", ROOT / "drivers"]
     graph = import_graph(roots)
-    assert "daq.commands.live_recalibrate" in graph["daq.commands.calibration"]  # a late one
+    assert "daq.cli.commands.live_recalibrate" in graph["daq.cli.commands.calibration"]  # a late one
     assert not import_cycles(roots)
 
 
@@ -122,3 +128,63 @@ def test_an_import_circle_is_found_and_named(tmp_path):
     assert import_cycles([pkg]) == ["pkg.a -> pkg.sub.b (line 5) -> pkg.a (line 4)"]
     (pkg / "a.py").write_text("import os\n")        # b -> a, c -> b: no circle left
     assert import_cycles([pkg]) == []
+
+
+PROGRAMS = ("daq.daemon", "daq.cli", "daq.liveview")
+
+
+def room_of(module: str, programs: tuple[str, ...] = PROGRAMS) -> str | None:
+    """The program's room a module lives in, or None for a shared one."""
+    return next((p for p in programs if module == p or module.startswith(p + ".")), None)
+
+
+def room_crossings(roots: list[Path], top: str, programs: tuple[str, ...] = PROGRAMS) -> list[str]:
+    """Every import, however late (and type-checking-only ones too), from one program's
+    room into another's, or from a shared module of ``top`` into any room."""
+    bad = []
+    for mod, deps in sorted(import_graph(roots, typing_too=True).items()):
+        if not (mod == top or mod.startswith(top + ".")):
+            continue
+        here = room_of(mod, programs)
+        for dep, line in sorted(deps.items()):
+            there = room_of(dep, programs)
+            if there is not None and there != here:
+                bad.append(f"{mod} (line {line}) imports {dep}: "
+                           f"{'the shared ' + top if here is None else here} may not use {there}")
+    return bad
+
+
+def test_each_program_imports_only_its_own_room_and_the_shared_modules():
+    """``daq.cli`` never imports ``daq.daemon`` nor ``daq.liveview``, nor they it nor each
+    other; what more than one program needs sits at the top of ``daq/`` and imports no
+    room."""
+    roots = [ROOT / "daq"]
+    graph = import_graph(roots)
+    for room in PROGRAMS:
+        assert any(room_of(m) == room for m in graph), room        # the rooms exist
+    assert "daq.control" in graph["daq.cli.commands.tail"]             # and use the shared
+    assert not room_crossings(roots, "daq")
+
+
+def test_a_crossing_between_rooms_is_found_and_named(tmp_path):
+    """Planted: a late import from one room into another, a type-checking-only one, and a
+    shared module importing a room are each named; a room using a shared one is fine."""
+    pkg = tmp_path / "pkg"
+    for d in ("", "a", "b"):
+        (pkg / d).mkdir(exist_ok=True)
+        (pkg / d / "__init__.py").write_text("")
+    (pkg / "shared.py").write_text("import os\n")
+    (pkg / "a" / "x.py").write_text("from .. import shared\n\n\ndef f():\n    from ..b import y\n")
+    (pkg / "b" / "y.py").write_text("from typing import TYPE_CHECKING\n"
+                                    "if TYPE_CHECKING:\n    from pkg.a.x import f\n")
+    programs = ("pkg.a", "pkg.b")
+    assert room_crossings([pkg], "pkg", programs) == [
+        "pkg.a.x (line 5) imports pkg.b.y: pkg.a may not use pkg.b",
+        "pkg.b.y (line 3) imports pkg.a.x: pkg.b may not use pkg.a"]
+    (pkg / "shared.py").write_text("from .a import x\n")
+    assert "pkg.shared (line 1) imports pkg.a.x: the shared pkg may not use pkg.a" \
+        in room_crossings([pkg], "pkg", programs)
+    (pkg / "shared.py").write_text("import os\n")
+    (pkg / "a" / "x.py").write_text("from .. import shared\n")
+    (pkg / "b" / "y.py").write_text("import pkg.shared\n")
+    assert room_crossings([pkg], "pkg", programs) == []

@@ -21,10 +21,10 @@ from calib.model import default_model
 from calib.sensors import lengths_from_counts, volts_from_lengths, volts_to_counts
 from calib.simulate import SimulatedShoulder
 from daq import scene
-from daq.calibration_in_force import ActiveCalibration
-from daq.calworker import progress_record
-from daq.derive import derive
-from daq.jobprotocol import JobSpec
+from daq.daemon.calibration_in_force import ActiveCalibration
+from daq.daemon.calworker import progress_record
+from daq.daemon.derive import derive
+from daq.daemon.jobprotocol import JobSpec
 from daq.payloads import sample_messages
 from support import JS_DIR, js_node, messages, node_summary
 

@@ -110,7 +110,7 @@ def test_a_session_name_is_a_label_never_a_path(bad, tmp_path):
 
 
 def test_a_refused_name_leaves_nothing_behind_in_the_daemon_either(tmp_path):
-    from daq.recorder import RecordError, Recorder, RecordRequest
+    from daq.daemon.recorder import RecordError, Recorder, RecordRequest
     from daq.config import SessionSettings
     r = Recorder(tmp_path / "sessions", SessionSettings(), lambda: CTX)
     for bad in ("a\ud800", "latest", "20260101T000000Z"):
@@ -136,7 +136,7 @@ def test_an_id_is_never_hidden_by_a_name(tmp_path):
 
 
 def test_an_old_index_with_an_unprintable_name_never_breaks_sessions_list(tmp_path, capsys):
-    from daq.cli import main as daqctl
+    from daq.cli.main import main as daqctl
     _, a = write(tmp_path / "sessions", 3, name="ok")
     doc = json.loads((tmp_path / "sessions" / f"{a.id}.json").read_text())
     doc["name"] = "bad \ud800 name"

@@ -286,7 +286,7 @@ def test_calib_migrate_records_legacy_hashes_and_still_detects_edits(tmp_path, m
     """Versions from before content hashes are refused until ``calib migrate`` has checked
     each (naming every file) and recorded its hash beside it; an edit after that is
     refused, and a foreign or invalid file is never recorded nor quoted."""
-    from daq.cli import main as daqctl
+    from daq.cli.main import main as daqctl
     store = CalibrationStore(tmp_path)
     good = _write(store, model).to_dict()
     _legacy(store, 1, good)                                    # active, as v1 was

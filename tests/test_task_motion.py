@@ -12,7 +12,7 @@ from calib import kinematics
 from calib.guide import PoseGuide, tilt_direction_swivel
 from calib.model import default_model
 from calib.simulate import TASK_WAYPOINTS, SimulatedShoulder, TaskMotion, orientations
-from daq.cli import main as daqctl
+from daq.cli.main import main as daqctl
 from drivers.base import DriverConfigError, open_driver
 
 

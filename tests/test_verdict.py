@@ -1,5 +1,5 @@
 """The verdict on a calibration: ``recalibrate --from`` and a live job's end say the same
-things in the same words (daq.commands.verdict; the live job's end under a real daqd is
+things in the same words (daq.cli.verdict; the live job's end under a real daqd is
 in tests/test_daemon_demo.py), its sensor agreement is an RMS over the last seconds
 beside the level the noise predicts, and its coverage is the live guide's."""
 
@@ -14,7 +14,7 @@ from calib.guide import PoseGuide, workspace_coverage
 from calib.quality import recent_agreement
 from calib.simulate import simulate
 from conftest import run_daqctl
-from daq.commands.live_recalibrate import _summary
+from daq.cli.commands.live_recalibrate import _summary
 from daq.rawfile import write_csv
 
 pytestmark = pytest.mark.usefixtures("no_system_config")

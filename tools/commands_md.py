@@ -40,9 +40,9 @@ def notes(text: str) -> dict[str, str]:
 
 def main() -> None:
     os.environ["COLUMNS"] = "100"
-    from daq.cli import build_parser, iter_parsers
-    from daq.daemon import build_parser as daqd_parser
-    from daq.foxglove_bridge import build_parser as bridge_parser
+    from daq.cli.main import build_parser, iter_parsers
+    from daq.daemon.daqd import build_parser as daqd_parser
+    from daq.liveview.bridge import build_parser as bridge_parser
 
     page = ROOT / "docs" / "commands.md"
     kept = notes(page.read_text(encoding="utf-8")) if page.exists() else {}

@@ -260,7 +260,7 @@ class SessionWriter:
         driver (``Sample.t_mono_ns``); the raw message also carries the arrival.
 
         ``sample``: a :class:`drivers.base.Sample`; ``derived``: a
-        :class:`daq.derive.Derived`.
+        :class:`daq.daemon.derive.Derived`.
         """
         if self._clock0 is None:
             self._clock0 = (int(sample.t_wall_ns), int(sample.t_mono_ns))
