@@ -188,3 +188,17 @@ def test_a_crossing_between_rooms_is_found_and_named(tmp_path):
     (pkg / "a" / "x.py").write_text("from .. import shared\n")
     (pkg / "b" / "y.py").write_text("import pkg.shared\n")
     assert room_crossings([pkg], "pkg", programs) == []
+
+
+def test_every_package_and_its_data_is_shipped():
+    """``[tool.setuptools] packages`` names every package folder (one left out is left out
+    of the wheel), and every package-data pattern matches a file."""
+    import tomllib
+    tool = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]
+    listed = set(tool["setuptools"]["packages"])
+    folders = {".".join(f.parent.relative_to(ROOT).parts)
+               for room in ("calib", "daq", "drivers") for f in (ROOT / room).rglob("__init__.py")}
+    assert listed == folders
+    for package, patterns in tool["setuptools"]["package-data"].items():
+        for pattern in patterns:
+            assert list((ROOT / package.replace(".", "/")).glob(pattern)), (package, pattern)
