@@ -2,7 +2,7 @@
 
 The benches are modules of the ``bench`` package, run from the repository's root as
 ``python -m bench.bench_X`` against the installed ``daq``/``calib``/``drivers``; they
-import this one as ``from .report import machine, write_section``.
+import this one as ``from .publish import machine, write_section``.
 """
 
 from __future__ import annotations
