@@ -13,7 +13,7 @@ from calib.model import default_model
 from daq.daemon.listeners import CalibrationChange, TaggedSample
 from daq.daemon.calibration_in_force import ActiveCalibration
 from daq.daemon.recorder import RecordError, RecordRequest
-from support import BLUEPRINT, read, recorder, samples
+from support import BLUEPRINT, messages, read, recorder, samples
 
 V1 = ActiveCalibration(default_model().with_values({"d03": 100.7}), 1, '{"version": 1}', "v1")
 
@@ -160,3 +160,6 @@ def test_the_journal_names_a_session_without_a_name_of_its_own_once(tmp_path, ca
         f"recording session {plain.id} to {tmp_path / plain.files[0]}",
         f"recording session {named.id} (knee) to {tmp_path / named.files[0]}"]
     assert str(busy.value) == f"already recording session {plain.id}; 'daqctl record stop' first"
+    logged = [[m["message"] for _, m in messages(tmp_path / s.files[0])["/daq/log"]
+               if m["message"].endswith(" started")] for s in (plain, named)]
+    assert logged == [[f"session {plain.id} started"], [f"session {named.id} (knee) started"]]

@@ -253,7 +253,8 @@ class Recorder(Listener):
                                    self.half_period_ns)
             self.last_error = None
             self.disk.session_ended()          # a failed session's pause ends with it
-            w.write_log("info", f"session {w.info.id} ({w.info.name}) started", time.time_ns())
+            w.write_log("info", f"session {session_label(w.info.id, w.info.name)} started",
+                        time.time_ns())
             # what is still queued was put for a session that ended by its duration (the
             # loop saw it recording) and must not leak into this one
             self._q.drain()
