@@ -58,11 +58,16 @@ class RobotInfo:
 
     ``model``: a shoulder model TOML (spec section 1) to use as the base model instead
     of the built-in blueprint; the active calibration is applied on top of it.
+    ``name``: the device's name in Foxglove's data platform (the ``foxglove`` metadata
+    record's ``deviceName``; empty: the host name). ``id_set``: whether the file names
+    ``id`` (then it is the record's ``deviceId``; the default ``shoulder`` is no device's).
     """
 
     id: str = "shoulder"
     operator: str = ""
     model: Path | None = None
+    name: str = ""
+    id_set: bool = False
 
 
 @dataclass(frozen=True)
@@ -275,7 +280,7 @@ def _prom_file(key: str, v: Any) -> str:
 
 
 _SCHEMAS: dict[str, dict[str, Callable[[str, Any], Any]]] = {
-    "robot": {"id": _text(64), "operator": _text(128), "model": _text(4096)},
+    "robot": {"id": _text(64), "operator": _text(128), "model": _text(4096), "name": _text(64)},
     "session": {
         "chunk_seconds": _number(0.05, 10.0),
         "chunk_size_kb": _number(4, 65536, integer=True),
@@ -360,7 +365,7 @@ def parse_config(doc: dict[str, Any], source: str = "<config>", text: str = ""
     if "textfile" in metrics:
         metrics["textfile"] = _resolve(base, metrics["textfile"])
     return DaemonConfig(paths=Paths(**kw), driver=dict(driver), source=source,
-                        robot=RobotInfo(**robot), session=SessionSettings(**session),
+                        robot=RobotInfo(**robot, id_set="id" in robot), session=SessionSettings(**session),
                         control=ControlSettings(**control),
                         calibration=CalibrationSettings(**calibration),
                         foxglove=FoxgloveSettings(**foxglove),

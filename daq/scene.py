@@ -64,7 +64,6 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from importlib import resources
 from typing import Any, Sequence
 
 import numpy as np
@@ -75,7 +74,7 @@ from calib.guide import GuideState, PoseGuide
 from calib.model import Geometry, ShoulderModel
 from calib.sensors import lengths_from_counts
 
-from .schemas import Channel, time_obj
+from .schemas import GUIDE_TOPIC, SCENE_TOPIC, SCENE_UPDATE, TOPICS, time_obj
 
 __all__ = ["SCENE_TOPIC", "GUIDE_TOPIC", "BASE_FRAME", "PLATE_FRAME", "SCENE_UPDATE",
            "SCENE_CHANNEL", "GUIDE_CHANNEL", "LIVE_LEGS_HZ", "RECORDED_LEGS_HZ",
@@ -84,17 +83,12 @@ __all__ = ["SCENE_TOPIC", "GUIDE_TOPIC", "BASE_FRAME", "PLATE_FRAME", "SCENE_UPD
            "GuideView", "guide_view", "guide_target_update", "guide_map_update",
            "guide_clear", "to_bytes"]
 
-SCENE_TOPIC = "/shoulder/scene"
-GUIDE_TOPIC = "/calibration/guide"
 #: The frames of ``/shoulder/tf`` (parent, child).
 BASE_FRAME = "base"
 PLATE_FRAME = "end_plate"
 
-#: Foxglove's published ``foxglove.SceneUpdate`` JSON schema (@foxglove/schemas 2.1.0).
-SCENE_UPDATE: dict[str, Any] = json.loads(
-    resources.files("daq").joinpath("data/foxglove.SceneUpdate.json").read_text("utf-8"))
-SCENE_CHANNEL = Channel(SCENE_TOPIC, SCENE_UPDATE)
-GUIDE_CHANNEL = Channel(GUIDE_TOPIC, SCENE_UPDATE)
+SCENE_CHANNEL = TOPICS[SCENE_TOPIC]
+GUIDE_CHANNEL = TOPICS[GUIDE_TOPIC]
 
 #: Legs drawn per second in the live view, and in recorded sessions.
 LIVE_LEGS_HZ = 5.0

@@ -14,9 +14,10 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
+from importlib import resources
 from typing import Any
 
-__all__ = ["PROFILE", "Channel", "CHANNELS", "ON_DEMAND_CHANNELS", "JOB_FINAL_STATES", "TOPICS", "RAW_TOPIC", "LOG_LEVELS",
+__all__ = ["PROFILE", "Channel", "CHANNELS", "ON_DEMAND_CHANNELS", "SCENE_UPDATE", "SCENE_TOPIC", "GUIDE_TOPIC", "JOB_FINAL_STATES", "TOPICS", "RAW_TOPIC", "LOG_LEVELS",
            "schema_bytes", "time_obj", "iso_time"]
 
 #: MCAP header profile of daqd's session files (not a registered ROS profile).
@@ -182,6 +183,13 @@ PROGRESS = {
                  "target_sigma", "parameters", "coverage", "next_move"],
 }
 
+#: Foxglove's published ``foxglove.SceneUpdate`` JSON schema (@foxglove/schemas 2.1.0),
+#: shipped in ``daq/data/`` (``daq/scene.py`` builds the messages).
+SCENE_UPDATE: dict[str, Any] = json.loads(
+    resources.files("daq").joinpath("data/foxglove.SceneUpdate.json").read_text("utf-8"))
+SCENE_TOPIC = "/shoulder/scene"
+GUIDE_TOPIC = "/calibration/guide"
+
 
 @dataclass(frozen=True)
 class Channel:
@@ -207,8 +215,12 @@ CHANNELS: tuple[Channel, ...] = (
     Channel("/daq/log", LOG),
 )
 #: Channels registered in a session file only once something is written on them.
+#: The scenes are on demand too: the shoulder is drawn once a part and at 1 Hz, never per
+#: sample, and a damaged chunk loses its scene messages with their channel record.
 ON_DEMAND_CHANNELS: tuple[Channel, ...] = (
     Channel("/calibration/progress", PROGRESS),
+    Channel(SCENE_TOPIC, SCENE_UPDATE),
+    Channel(GUIDE_TOPIC, SCENE_UPDATE),
 )
 TOPICS = {c.topic: c for c in CHANNELS + ON_DEMAND_CHANNELS}
 

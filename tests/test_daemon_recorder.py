@@ -13,6 +13,7 @@ from calib.model import default_model
 from daq.daemon.listeners import CalibrationChange, TaggedSample
 from daq.daemon.calibration_in_force import ActiveCalibration
 from daq.daemon.recorder import RecordError, RecordRequest
+from daq.session import SplitPolicy
 from support import BLUEPRINT, messages, read, recorder, samples
 
 V1 = ActiveCalibration(default_model().with_values({"d03": 100.7}), 1, '{"version": 1}', "v1")
@@ -163,3 +164,62 @@ def test_the_journal_names_a_session_without_a_name_of_its_own_once(tmp_path, ca
     logged = [[m["message"] for _, m in messages(tmp_path / s.files[0])["/daq/log"]
                if m["message"].endswith(" started")] for s in (plain, named)]
     assert logged == [[f"session {plain.id} started"], [f"session {named.id} (knee) started"]]
+
+
+def _scenes(msgs):
+    return [[e["id"] for e in m["entities"]] for m in msgs["/shoulder/scene"]]
+
+
+def test_a_new_calibration_redraws_the_shoulder_with_its_geometry(tmp_path):
+    moved = ActiveCalibration(default_model().with_values({"A1x": 70.7}), 1, '{"version": 1}',
+                              "v1")                  # A1 2 mm further out than the blueprint
+    r = recorder(tmp_path)
+    info = r.start(RecordRequest(name="redraw"))
+    batch = samples(60)                        # 3 s, 50 ms apart
+    for s in batch[:30]:
+        r.on_sample(TaggedSample(s, BLUEPRINT))
+    r.on_calibration(CalibrationChange(moved, time.time_ns()))
+    for s in batch[30:]:
+        r.on_sample(TaggedSample(s, moved))
+    r.stop()
+    r.shutdown()
+    msgs = read(tmp_path / info.files[0])
+    shoulders = [m for m in msgs["/shoulder/scene"]
+                 if [e["id"] for e in m["entities"]] == ["base", "end_plate"]]
+    versions = [m["entities"][0]["metadata"] for m in shoulders]
+    assert versions == [[{"key": "calibration_version", "value": "blueprint"}],
+                        [{"key": "calibration_version", "value": "1"}]]
+    a1 = [m["entities"][0]["spheres"][0]["pose"]["position"]["x"] for m in shoulders]
+    assert a1 == [pytest.approx(0.0687), pytest.approx(0.0707)]     # m, A1's x each time
+    assert _scenes(msgs).count(["legs"]) == 3  # 1 Hz over three seconds of samples
+
+
+def test_every_split_part_starts_with_the_shoulder(tmp_path):
+    r = recorder(tmp_path)
+    info = r.start(RecordRequest(name="split", split=SplitPolicy(duration_s=1.0)))
+    for s in samples(70):
+        r.on_sample(TaggedSample(s, BLUEPRINT))
+    info = r.stop()
+    r.shutdown()
+    assert len(info.files) >= 3
+    for name in info.files:
+        ids = _scenes(read(tmp_path / name))
+        assert ids[0] == ["base", "end_plate"] and ids.count(["base", "end_plate"]) == 1
+
+
+def test_every_part_names_its_device_for_foxglove(tmp_path):
+    """The ``foxglove`` metadata record (Foxglove's data platform files recordings by
+    device), read back with the mcap library."""
+    from daq.session import SessionWriter
+    from support import CTX
+    import dataclasses
+    import socket
+    for ctx, want in ((CTX, {"deviceName": socket.gethostname()}),
+                      (dataclasses.replace(CTX, device_name="arm-2", device_id="rig-7"),
+                       {"deviceName": "arm-2", "deviceId": "rig-7"})):
+        w = SessionWriter(tmp_path, None, ctx, fsync="close")
+        w.open()
+        w.close()
+        with open(tmp_path / w.info.files[0], "rb") as f:
+            meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+        assert meta["foxglove"] == want

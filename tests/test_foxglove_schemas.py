@@ -12,6 +12,7 @@ from typing import Any
 import jsonschema
 import pytest
 
+from daq import scene
 from daq.schemas import CHANNELS, ON_DEMAND_CHANNELS
 from daq.harness import Daqd
 from support import JS_DIR, js_node, messages
@@ -61,7 +62,8 @@ def required(s: dict[str, Any], path: str = "") -> dict[str, set[str]]:
 
 
 def test_the_sessions_use_foxglove_schemas():
-    assert {c.schema_name for c in FOXGLOVE} == {"foxglove.FrameTransform", "foxglove.Log"}
+    assert {c.schema_name for c in FOXGLOVE} == {"foxglove.FrameTransform", "foxglove.Log",
+                                                 "foxglove.SceneUpdate"}
 
 
 @pytest.mark.parametrize("channel", FOXGLOVE, ids=lambda c: c.topic)
@@ -82,7 +84,7 @@ def session(tmp_path_factory) -> dict[str, list]:
     d = Daqd(tmp_path_factory.mktemp("schemas"))
     try:
         d.start()
-        info = d.call("record_start", name="schemas", duration_s=1.5)
+        info = d.call("record_start", name="schemas", duration_s=3.5)
         d.wait_idle(timeout=20)
         assert d.stop() == 0
     finally:
@@ -90,7 +92,12 @@ def session(tmp_path_factory) -> dict[str, list]:
     return messages(Path(info["path"]))
 
 
-@pytest.mark.parametrize("channel", FOXGLOVE, ids=lambda c: c.topic)
+#: Written in every session (``/calibration/guide`` only during a live job: its session
+#: is checked in tests/test_caljob.py, its messages in tests/test_scene.py).
+RECORDED = [c for c in FOXGLOVE if c.topic != scene.GUIDE_TOPIC]
+
+
+@pytest.mark.parametrize("channel", RECORDED, ids=lambda c: c.topic)
 def test_recorded_messages_validate_against_the_published_schema(channel, published,
                                                                   session):
     msgs = [m for _, m in session[channel.topic]]
@@ -99,3 +106,20 @@ def test_recorded_messages_validate_against_the_published_schema(channel, publis
     for m in msgs:
         errors = [e.message for e in validator.iter_errors(m)]
         assert not errors, (channel.topic, m, errors)
+
+
+def test_a_session_draws_the_shoulder_once_and_the_legs_at_the_recorded_rate(session):
+    """The static shoulder first (``base`` and ``end_plate``, kept: lifetime zero), then
+    the legs once per second of the clock, in the frames ``/shoulder/tf`` names."""
+    msgs = session[scene.SCENE_TOPIC]
+    ids = [[e["id"] for e in m["entities"]] for _, m in msgs]
+    assert ids[0] == ["base", "end_plate"] and ids.count(["base", "end_plate"]) == 1
+    assert all(e["lifetime"] == {"sec": 0, "nsec": 0} for e in msgs[0][1]["entities"])
+    frames = {tf["child_frame_id"] for _, tf in session["/shoulder/tf"]} | {
+        tf["parent_frame_id"] for _, tf in session["/shoulder/tf"]}
+    assert {e["frame_id"] for _, m in msgs for e in m["entities"]} <= frames
+    legs = [t for (t, _), i in zip(msgs, ids) if i == ["legs"]]
+    samples = [t for t, _ in session["/lvdt/raw"]]
+    seconds = {t // 1_000_000_000 for t in samples}
+    assert sorted(t // 1_000_000_000 for t in legs) == sorted(seconds)    # one a second
+    assert set(legs) <= set(samples)                 # each at a sample's own log time

@@ -298,7 +298,9 @@ class Daemon:
         driver, _, _ = self._parts()
         return SessionContext(robot_id=self.config.robot.id, operator=self.config.robot.operator,
                               driver=driver.describe(), config_text=self.config.text,
-                              calibration_version=cal.version, calibration_json=cal.json_text)
+                              calibration_version=cal.version, calibration_json=cal.json_text,
+                              device_name=self.config.robot.name,
+                              device_id=self.config.robot.id if self.config.robot.id_set else "")
 
     # -- running ------------------------------------------------------------------------------
     def run(self) -> int:

@@ -49,6 +49,7 @@ from ..config import SessionSettings
 from .diskspace import DiskSpace
 from ..errors import DaqError
 from ..labels import session_label
+from .. import scene
 from .listeners import CalibrationChange, Listener, LogEvent, Mailbox, TaggedSample
 from .calibration_in_force import ActiveCalibration
 from .derive import derive
@@ -136,6 +137,7 @@ class Recorder(Listener):
         self._writer: SessionWriter | None = None
         self._cutoff = _Cutoff(None, self.half_period_ns)
         self._last_pose: tuple[ActiveCalibration, Any] | None = None   # warm start
+        self._scene = _SceneState()
         self.recording = False                 # read by the loop without the lock
         self._sessions = 0                     # sessions started (see _run)
         self._overflows_logged = 0
@@ -479,10 +481,29 @@ class Recorder(Listener):
                      else None)
             values, last = derive(cal, np.array([s.counts for s in samples[:n]]), start)
             self._last_pose = (cal, last)
-            for sample, derived in zip(samples, values):
+            times = [w.log_time(s) for s in samples[:n]]
+            legs = set(scene.due(times, scene.RECORDED_LEGS_HZ, self._scene.legs_ns))
+            for i, (sample, derived) in enumerate(zip(samples, values)):
                 w.write_sample(sample, derived)
+                self._draw(w, cal, derived if i in legs else None, times[i])
         if n < len(samples):
             self._finish("complete")
+
+    def _draw(self, w: SessionWriter, cal: ActiveCalibration, legs: Any, t_ns: int) -> None:
+        """``/shoulder/scene`` after a sample (time ``t_ns``): the static shoulder when
+        the part or the calibration is new since it was last drawn, and the legs of
+        ``legs`` (a :class:`~daq.daemon.derive.Derived`; None: not due)."""
+        st = self._scene
+        key = (w.info.id, len(w.info.files))
+        if st.part != key or st.cal is not cal:
+            st.part, st.cal = key, cal
+            w.write_message(scene.SCENE_TOPIC, t_ns,
+                            scene.shoulder_update(cal.model, t_ns, cal.version))
+        if legs is not None:
+            st.legs_ns = t_ns
+            w.write_message(scene.SCENE_TOPIC, t_ns, scene.legs_update(
+                cal.model, legs.quaternion, legs.lengths_mm, legs.residual_mm, t_ns,
+                lifetime_s=scene.legs_lifetime_s(scene.RECORDED_LEGS_HZ)))
 
     def _handle_other(self, item: LogEvent | CalibrationChange | TopicMessage | _Stop | _NewPart
                       ) -> None:
@@ -562,6 +583,16 @@ class Recorder(Listener):
         self.disk.session_ended()
         if w is not None:
             self.last_session = self._close(w, "failed")
+
+
+@dataclass(slots=True)
+class _SceneState:
+    """What the recorder last drew on ``/shoulder/scene``: the static shoulder in part
+    ``part`` (session id, part number) under ``cal``, the legs at ``legs_ns``."""
+
+    part: tuple[str, int] | None = None
+    cal: ActiveCalibration | None = None
+    legs_ns: int | None = None
 
 
 def _copy(info: SessionInfo) -> SessionInfo:

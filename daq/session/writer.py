@@ -103,6 +103,10 @@ class SessionContext:
     config_text: str
     calibration_version: int | None
     calibration_json: str
+    #: the ``foxglove`` metadata record (Foxglove's data platform files recordings by
+    #: device): ``deviceName`` (empty: the host name), ``deviceId`` (empty: none)
+    device_name: str = ""
+    device_id: str = ""
 
 
 class SessionWriter:
@@ -208,6 +212,10 @@ class SessionWriter:
             "calibration_version": "blueprint" if c.calibration_version is None
             else str(c.calibration_version),
         })
+        device = {"deviceName": c.device_name or socket.gethostname()}
+        if c.device_id:
+            device["deviceId"] = c.device_id
+        w.add_metadata("foxglove", device)
         self._attach_calibration(c.calibration_version, c.calibration_json, t_ns)
         self._part_start_ns = None
         self._sync()
@@ -262,9 +270,7 @@ class SessionWriter:
         ``sample``: a :class:`drivers.base.Sample`; ``derived``: a
         :class:`daq.daemon.derive.Derived`.
         """
-        if self._clock0 is None:
-            self._clock0 = (int(sample.t_wall_ns), int(sample.t_mono_ns))
-        t = self._clock0[0] + (int(sample.t_mono_ns) - self._clock0[1])
+        t = self.log_time(sample)
         self._maybe_split(t)
         if self._part_start_ns is None:
             self._part_start_ns = t
@@ -278,6 +284,12 @@ class SessionWriter:
                                                          sample.gap, t, derived,
                                                          sample.delay_ns)):
             add(channel_id, log_time=t, data=data, publish_time=t, sequence=sq)
+
+    def log_time(self, sample: Any) -> int:
+        """The log time :meth:`write_sample` gives ``sample`` (ns since the epoch)."""
+        if self._clock0 is None:
+            self._clock0 = (int(sample.t_wall_ns), int(sample.t_mono_ns))
+        return self._clock0[0] + (int(sample.t_mono_ns) - self._clock0[1])
 
     def write_log(self, level: str, message: str, t_ns: int, name: str = "daqd") -> None:
         """An event on ``/daq/log`` (``level``: debug, info, warning, error, fatal);
