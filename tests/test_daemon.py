@@ -123,7 +123,12 @@ def test_ten_second_session_is_complete_valid_and_readable_by_foxglove_reader(da
     assert js["counts"] == {k: len(v) for k, v in msgs.items()}
     assert [[int(r[0]), r[1], *r[2:]] for r in js["raw"]] == \
         [[lt, m["seq"], *m["counts"]] for lt, m in raw]
-    assert set(js["metadata"]) == {"session"} and js["attachments"] == ["calibration-blueprint.json"]
+    assert set(js["metadata"]) == {"session", "foxglove"}
+    assert js["attachments"] == ["calibration-blueprint.json"]
+    # Foxglove's data platform files it by device: the host (no [robot] name), the id
+    assert js["metadata"]["foxglove"] == {"deviceName": socket.gethostname(),
+                                          "deviceId": "rig-7"}
+    assert js["channels"]["/shoulder/scene"]["schemaName"] == "foxglove.SceneUpdate"
 
     info_text = daqd.ctl("sessions", "info", "latest").stdout
     assert re.search(rf"^  /lvdt/raw +{len(raw)} msgs +(19\.9|20\.0)\d Hz  daq\.LvdtRaw$", info_text, re.M)
