@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import websockets
 
+from daq import scene
 from daq.schemas import CHANNELS, ON_DEMAND_CHANNELS, schema_bytes
 from daq.harness import Daqd
 from support import messages
@@ -123,8 +124,8 @@ def test_a_foxglove_client_receives_the_samples_being_recorded(tmp_path):
             bridge.proc.kill()
     # every channel a session has, with the session's schema, JSON; with no calibration
     # job running no /calibration/progress (it comes with a job: the test below)
-    assert set(channels) == {c.topic for c in CHANNELS}
-    assert not set(channels) & {c.topic for c in ON_DEMAND_CHANNELS}
+    assert set(channels) == {c.topic for c in CHANNELS} | {scene.SCENE_TOPIC}
+    assert not set(channels) & {c.topic for c in ON_DEMAND_CHANNELS} - {scene.SCENE_TOPIC}
     for c in CHANNELS:
         adv = channels[c.topic]
         assert (adv["encoding"], adv["schemaName"], adv["schemaEncoding"]) == \
@@ -141,6 +142,48 @@ def test_a_foxglove_client_receives_the_samples_being_recorded(tmp_path):
         assert live[m["seq"]]["status"] == m["status"] and live[m["seq"]]["gap"] == m["gap"]
     times = [t for t, _ in got]
     assert times == sorted(times) and abs(times[-1] / 1e9 - time.time()) < 60
+
+
+def test_a_viewer_that_connects_later_sees_the_shoulder_and_its_legs_in_3d(tmp_path):
+    """/shoulder/scene on foxglove.sdk.v1: the static shoulder sent again to a viewer
+    subscribing after the stream began, the legs at 5 Hz; every message a valid
+    foxglove.SceneUpdate, every entity in a frame of /shoulder/tf."""
+    import jsonschema
+    port = free_port()
+    d = Daqd(tmp_path, extra=f'\n[foxglove]\nlisten = "127.0.0.1:{port}"\n')
+    bridge = None
+    try:
+        d.start()
+        bridge = BridgeProcess(d.config, tmp_path / "bridge.log")
+
+        async def scenario() -> tuple[list, list]:
+            await asyncio.sleep(1.5)                 # the bridge has drawn the shoulder
+            loop = asyncio.get_running_loop()
+            done: asyncio.Future[None] = loop.create_future()
+            tasks = [asyncio.create_task(_collect(port, t, done, "foxglove.sdk.v1"))
+                     for t in (scene.SCENE_TOPIC, "/shoulder/tf")]
+            await asyncio.sleep(3.0)
+            done.set_result(None)
+            (_, got), (_, tfs) = [await t for t in tasks]
+            return got, tfs
+
+        got, tfs = asyncio.run(scenario())
+        assert bridge.stop() == 0
+    finally:
+        d.close()
+        if bridge is not None and bridge.proc.poll() is None:
+            bridge.proc.kill()
+    validator = jsonschema.Draft202012Validator(scene.SCENE_UPDATE)
+    for _, m in got:
+        assert not [e.message for e in validator.iter_errors(m)], m
+    ids = [[e["id"] for e in m["entities"]] for _, m in got]
+    assert ["base", "end_plate"] in ids[:3]          # sent again on subscribing
+    legs = [t for (t, _), i in zip(got, ids) if i == ["legs"]]
+    span_s = (legs[-1] - legs[0]) / 1e9
+    assert span_s > 2.0 and abs((len(legs) - 1) / span_s - scene.LIVE_LEGS_HZ) < 1.0
+    frames = {f for _, tf in tfs for f in (tf["parent_frame_id"], tf["child_frame_id"])}
+    assert frames == {"base", "end_plate"}
+    assert {e["frame_id"] for _, m in got for e in m["entities"]} <= frames
 
 
 def test_the_bridge_refuses_a_configuration_without_listen(tmp_path):

@@ -13,6 +13,12 @@ Never a cost to acquisition: the loop hands each subscriber's :class:`Mailbox` o
 :attr:`LiveStream.period_s` and writes them. A subscriber whose mailbox fills loses
 the overflow (counted); one that does not read for ``send_timeout_s`` is dropped and
 may subscribe again.
+
+The shoulder in 3D (``/shoulder/scene``, :mod:`daq.scene`) is drawn here too, in the
+subscriber's thread from the values it derives anyway: the static shoulder when the
+subscription begins and when another calibration comes into force, the legs at
+:data:`daq.scene.LIVE_LEGS_HZ` (5 Hz). The bridge sends the static one again to each
+viewer that subscribes later.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from typing import Any, Union
 
 import numpy as np
 
+from .. import scene
 from ..control import ControlError, Stream
 from .listeners import Listener, LogEvent, Mailbox, TaggedSample
 from ..payloads import SAMPLE_TOPICS, log_message, sample_messages
@@ -103,6 +110,8 @@ class Subscription(Stream):
         self.header = _header()
         self._start: np.ndarray | None = None      # the last orientation, a warm start
         self._topics = [t.encode() for t in SAMPLE_TOPICS]
+        self._drawn: object = None                 # the calibration the shoulder shows
+        self._legs_ns: int | None = None           # the last legs drawn
 
     def run(self, conn: socket.socket, closing: threading.Event) -> None:
         conn.settimeout(self.stream.send_timeout_s)
@@ -145,9 +154,23 @@ class Subscription(Stream):
         cal = batch[0].cal
         values, self._start = derive(cal, np.array([b.sample.counts for b in batch]),
                                      self._start)
-        for item, derived in zip(batch, values):
+        times = [int(b.sample.t_wall_ns) for b in batch]
+        legs = set(scene.due(times, scene.LIVE_LEGS_HZ, self._legs_ns))
+        for i, (item, derived) in enumerate(zip(batch, values)):
             s = item.sample
-            t = int(s.t_wall_ns)
+            t = times[i]
             for topic, data in zip(self._topics, sample_messages(
                     s.seq, s.counts, s.status, s.gap, t, derived, s.delay_ns)):
                 out.append(b"%s\t%d\t%s\n" % (topic, t, data))
+            if self._drawn is not cal:
+                self._drawn = cal
+                self._scene(out, t, scene.shoulder_update(cal.model, t, cal.version))
+            if i in legs:
+                self._legs_ns = t
+                self._scene(out, t, scene.legs_update(
+                    cal.model, derived.quaternion, derived.lengths_mm, derived.residual_mm, t,
+                    lifetime_s=scene.legs_lifetime_s(scene.LIVE_LEGS_HZ)))
+
+    @staticmethod
+    def _scene(out: list[bytes], t: int, message: dict[str, Any]) -> None:
+        out.append(b"%s\t%d\t%s\n" % (scene.SCENE_TOPIC.encode(), t, scene.to_bytes(message)))

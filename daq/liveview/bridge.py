@@ -10,7 +10,10 @@ allows no IP socket (``RestrictAddressFamilies``, ``IPAddressDeny=any``), and a 
 fast or slow, then costs the acquisition loop nothing but one mailbox append per
 sample (:mod:`daq.daemon.livestream`). A slow viewer loses the oldest messages (the SDK's
 per-client backlog); a bridge that stops reading is dropped by daqd and subscribes
-again. Exit codes: 0 on SIGTERM or SIGINT, 78 for a configuration without
+again. ``/shoulder/scene``'s static shoulder (lifetime zero: a viewer keeps it) is kept
+here and sent again whenever a viewer subscribes to the topic, so one that connects
+later sees the joint too (the SDK logs to all of a channel's subscribers: the others
+get the same entities again, which replace themselves). Exit codes: 0 on SIGTERM or SIGINT, 78 for a configuration without
 ``[foxglove] listen`` or an unusable one, 69 when the server cannot bind.
 """
 
@@ -25,6 +28,7 @@ import threading
 from typing import Any, Sequence
 
 from ..config import ConfigError, load_config
+from ..schemas import SCENE_TOPIC
 
 __all__ = ["main", "Bridge", "ws_url"]
 
@@ -41,12 +45,17 @@ class Bridge:
 
         from ..schemas import CHANNELS, ON_DEMAND_CHANNELS
         self.socket_path = socket_path
-        self.server = foxglove.start_server(name="daqd", host=host, port=port)
-        self.channels = {c.topic: self._channel(c) for c in CHANNELS}
+        self.server = foxglove.start_server(name="daqd", host=host, port=port,
+                                            server_listener=_Subscribed(self))
+        #: The sample topics and the shoulder in 3D, drawn all the time
+        always = CHANNELS + tuple(c for c in ON_DEMAND_CHANNELS if c.topic == SCENE_TOPIC)
+        self.channels = {c.topic: self._channel(c) for c in always}
         #: Topics advertised only while they carry messages (a calibration job's).
-        self.on_demand = {c.topic: c for c in ON_DEMAND_CHANNELS}
+        self.on_demand = {c.topic: c for c in ON_DEMAND_CHANNELS if c not in always}
         self.stopping = threading.Event()
         self.forwarded = 0
+        self._shoulder: tuple[bytes, int] | None = None    # the last static shoulder
+        self.resend_shoulder = threading.Event()             # a viewer subscribed to it
 
     @staticmethod
     def _channel(c: Any) -> Any:
@@ -88,6 +97,14 @@ class Bridge:
             if ch is None and topic in self.on_demand:       # a job began: advertise it
                 ch = channels[topic] = self._channel(self.on_demand[topic])
             if ch is not None:
+                if topic == SCENE_TOPIC and _is_shoulder(data):
+                    self._shoulder = (data, int(t_ns))
+                    self.resend_shoulder.clear()
+                elif self.resend_shoulder.is_set() and self._shoulder is not None:
+                    self.resend_shoulder.clear()
+                    scene_ch = channels.get(SCENE_TOPIC)
+                    if scene_ch is not None:
+                        scene_ch.log(self._shoulder[0], log_time=self._shoulder[1])
                 ch.log(data, log_time=int(t_ns))
                 self.forwarded += 1
                 if topic in self.on_demand and _ends_job(data):   # unadvertised after its
@@ -98,6 +115,28 @@ class Bridge:
     def stop(self) -> None:
         self.stopping.set()
         self.server.stop()
+
+
+class _Subscribed:
+    """The server's listener: a viewer subscribing to ``/shoulder/scene`` gets the
+    static shoulder again, from the forwarding thread at its next message (the SDK
+    calls this before the subscription takes effect)."""
+
+    def __init__(self, bridge: Bridge) -> None:
+        self.bridge = bridge
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        if channel.topic == SCENE_TOPIC:
+            self.bridge.resend_shoulder.set()
+
+
+def _is_shoulder(data: bytes) -> bool:
+    """A ``/shoulder/scene`` message drawing the static shoulder (not the legs)."""
+    import json
+    try:
+        return any(e.get("id") == "base" for e in json.loads(data).get("entities", []))
+    except (ValueError, AttributeError):
+        return False
 
 
 def _ends_job(data: bytes) -> bool:
