@@ -46,7 +46,7 @@ class Bridge:
         from ..schemas import CHANNELS, ON_DEMAND_CHANNELS
         self.socket_path = socket_path
         self.server = foxglove.start_server(name="daqd", host=host, port=port,
-                                            server_listener=_Subscribed(self))
+                                            server_listener=_listener(self))
         #: The sample topics and the shoulder in 3D, drawn all the time
         always = CHANNELS + tuple(c for c in ON_DEMAND_CHANNELS if c.topic == SCENE_TOPIC)
         self.channels = {c.topic: self._channel(c) for c in always}
@@ -117,17 +117,18 @@ class Bridge:
         self.server.stop()
 
 
-class _Subscribed:
+def _listener(bridge: Bridge) -> Any:
     """The server's listener: a viewer subscribing to ``/shoulder/scene`` gets the
     static shoulder again, from the forwarding thread at its next message (the SDK
     calls this before the subscription takes effect)."""
+    from foxglove.websocket import ChannelView, Client, ServerListener
 
-    def __init__(self, bridge: Bridge) -> None:
-        self.bridge = bridge
+    class Subscribed(ServerListener):
+        def on_subscribe(self, client: Client, channel: ChannelView) -> None:
+            if channel.topic == SCENE_TOPIC:
+                bridge.resend_shoulder.set()
 
-    def on_subscribe(self, client: Any, channel: Any) -> None:
-        if channel.topic == SCENE_TOPIC:
-            self.bridge.resend_shoulder.set()
+    return Subscribed()
 
 
 def _is_shoulder(data: bytes) -> bool:
