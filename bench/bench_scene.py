@@ -27,7 +27,6 @@ from calib.simulate import SimulatedShoulder
 from daq import scene
 from daq.daemon.calibration_in_force import ActiveCalibration
 from daq.daemon.derive import derive
-from daq.schemas import TOPICS
 from daq.session.writer import SessionContext, SessionWriter
 from drivers.base import Sample
 
@@ -47,8 +46,6 @@ def session(seconds: float, legs_hz: float | None, guide: bool) -> tuple[int, di
     sim = SimulatedShoulder(model, seed=1)
     g = PoseGuide(model, "offsets") if guide else None
     sizes: dict[str, int] = {}
-    TOPICS.setdefault(scene.SCENE_TOPIC, scene.SCENE_CHANNEL)
-    TOPICS.setdefault(scene.GUIDE_TOPIC, scene.GUIDE_CHANNEL)
 
     def put(w: SessionWriter, topic: str, kind: str, t: int, msg: dict) -> None:
         sizes[kind] = max(sizes.get(kind, 0), len(scene.to_bytes(msg)))
@@ -116,8 +113,8 @@ def main() -> None:
              f"{machine()}, {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC; "
              f"`bench/bench_scene.py --seconds {a.seconds:g} --job-seconds {a.job_seconds:g}`: "
              "simulated 20 Hz sessions written by daqd's session writer (zstd, a chunk "
-             "every 0.75 s), the scene channels registered on demand as the recorder will "
-             "once they are wired in (issue 19): re-measure on a daemon's session then.", "",
+             "every 0.75 s), the scene channels registered on demand as the recorder does "
+             "(a real daemon's session: the next section).", "",
              f"| session ({a.seconds:g} s) | file size | ratio |", "|---|---|---|"]
     lines += [f"| {name} | {size / 1e6:.3f} MB | {size / base:.3f} |" for name, size, _ in rows]
     lines += ["", f"A capture session during a live job ({a.job_seconds:g} s): today's channels "
