@@ -60,6 +60,28 @@ def assert_no_sample_missing(d: Daqd, msgs: dict[str, list]) -> None:
     assert drops == {"missing": 0, "gaps": 0, "queue_overflows": 0}
 
 
+def assert_the_guide_drawn(msgs: dict[str, list]) -> None:
+    """The capture holds both scenes (issue 19): ``/calibration/guide`` valid
+    ``foxglove.SceneUpdate`` messages in frame ``base``, the ghost at most once a second
+    and saying the very words of the progress record it came with (the same cell as the
+    terminal's "next"), the map, and the deletion of it all as the job ends."""
+    from daq import scene
+    validator = jsonschema.Draft202012Validator(scene.SCENE_UPDATE)
+    guide = msgs[scene.GUIDE_TOPIC]
+    assert msgs[scene.SCENE_TOPIC]
+    for _, m in guide + msgs[scene.SCENE_TOPIC]:
+        assert not [e.message for e in validator.iter_errors(m)]
+    assert {e["frame_id"] for _, m in guide for e in m["entities"]} == {"base"}
+    words = {t: m["next_move"] for t, m in msgs["/calibration/progress"]}
+    ghosts = [(t, e) for t, m in guide for e in m["entities"] if e["id"] == "ghost"]
+    assert len(ghosts) >= 3                  # the job lasts some 4 s of wall time (10x)
+    for t, e in ghosts:
+        assert e["texts"][0]["text"] == f"next: {words[t]}"
+    assert np.min(np.diff([t for t, _ in ghosts])) >= 1e9 - 1
+    assert any(e["id"] == "cells" for _, m in guide for e in m["entities"])
+    assert guide[-1][1]["entities"] == [] and guide[-1][1]["deletions"][0]["type"] == 1
+
+
 def test_done_when_replaced_lvdt3_is_found_and_swapped_in(daqd):
     r = daqd.ctl("recalibrate", "--live", "--replaced", "3", "--gains", "S3=3.731",
                  "--duration", "150", "--json")
@@ -91,6 +113,7 @@ def test_done_when_replaced_lvdt3_is_found_and_swapped_in(daqd):
     t = np.array([lt for lt, _ in progress]) / 1e9
     assert np.max(np.diff(t)) <= 1.5 and progress[-1][1]["state"] == "accepted"
     assert "calibration-v0001.json" in msgs["attachments"]
+    assert_the_guide_drawn(msgs)
     logs = [m["message"] for _, m in msgs["/daq/log"]]
     assert any("v1 written and in force" in m for m in logs)
     # the new calibration is in force from one sample on, in the same session

@@ -53,6 +53,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator
 import numpy as np
 
 from . import calworker
+from .. import scene
 from ..errors import DaqError
 from .jobprotocol import (Ack, Cancel, Decided, Fitted, JobSpec, Locate, Located, NotLocated,
                           Progress, Ready, Refused, Samples, WorkerError)
@@ -77,6 +78,9 @@ PROGRESS_TOPIC = "/calibration/progress"
 MAILBOX_SAMPLES = 6000
 #: Seconds between two forwards of the collected samples to the worker process.
 FORWARD_S = 0.25
+#: ``/calibration/guide``'s ghost and arrow at most this often (ns): 1 Hz, in the capture
+#: session and live alike (the worker's drawing comes with each progress record).
+GUIDE_TARGET_PERIOD_NS = 1_000_000_000
 #: Seconds without a progress record from the worker (at nice 10 on a busy machine it
 #: may wait for a core) after which the daemon repeats its last numbers, so that
 #: progress comes at least once a second whatever the worker's share of the CPU.
@@ -239,6 +243,9 @@ class _Job(Listener):
         # per forwarded sample, in order: capture index, monotonic instant and seq (to
         # find the samples the fit used in the capture session afterwards)
         self._sent: list[np.ndarray] = []
+        self._model: Any = None              # the job's start model: the guide's drawing
+        self._latest: TaggedSample | None = None     # the newest sample forwarded
+        self._drawn: tuple[int, int] | None = None   # the guide's target and map drawn at
         self._thread = threading.Thread(target=self._run, name=f"calibration-job", daemon=True)
 
     # -- the loop's side ------------------------------------------------------------------
@@ -257,6 +264,7 @@ class _Job(Listener):
             start = owner.switch.current
             self.started_from = self._started_from(start)
             owner.loop.add_listener(self)    # collecting while the worker process starts
+            self._model = start.model
             spec = JobSpec(
                 job=self.id, start=start.model, params=self.req.params,
                 replaced=self.req.replaced, gains=dict(self.req.gains),
@@ -414,6 +422,7 @@ class _Job(Listener):
                     self._in_flight -= 1
                 case Progress():
                     self._publish(message)
+                    self._draw_guide(message)
                 case Decided():
                     return message
                 case WorkerError(message=why):
@@ -443,6 +452,8 @@ class _Job(Listener):
             k += 1
         self._next_index = k
         self._sent.append(sent)
+        if items:
+            self._latest = items[-1]
         return Samples(counts=counts, status=status, index=sent[:, 0].copy())
 
     def _record(self, state: str, message: str) -> Progress:
@@ -472,6 +483,33 @@ class _Job(Listener):
                 message = ""
             self._publish(replace(last, elapsed_s=round(last.elapsed_s + late, 2),
                                   timestamp_ns=time.time_ns(), message=message))
+
+    def _draw_guide(self, record: Progress) -> None:
+        """``/calibration/guide`` from the worker's drawing: the ghost and the arrow at
+        most once a second (from the newest sample's plate axis), the map at most every
+        :data:`daq.scene.GUIDE_MAP_PERIOD_S`; in this thread, never the loop's."""
+        view, t = record.guide, record.timestamp_ns
+        if view is None or self._model is None:
+            return
+        target_ns, map_ns = self._drawn or (None, None)
+        if target_ns is None or t - target_ns >= GUIDE_TARGET_PERIOD_NS:
+            q = None
+            if self._latest is not None:
+                from .derive import derive
+                values, _ = derive(self._latest.cal, np.array([self._latest.sample.counts]))
+                q = values[0].quaternion
+            self._guide_message(scene.guide_target_update(self._model, view, q, t), t)
+            target_ns = t
+        if map_ns is None or t - map_ns >= int(scene.GUIDE_MAP_PERIOD_S * 1e9):
+            self._guide_message(scene.guide_map_update(self._model, view, t), t)
+            map_ns = t
+        self._drawn = (target_ns, map_ns)
+
+    def _guide_message(self, payload: dict[str, Any], t_ns: int) -> None:
+        message = TopicMessage(scene.GUIDE_TOPIC, payload, t_ns)
+        self.owner.recorder.publish(message)
+        if self.owner.live is not None:
+            self.owner.live.publish(message)
 
     def _publish(self, record: Progress) -> None:
         if self.progress is not None:        # the decision's record carries the elapsed
@@ -615,6 +653,10 @@ class _Job(Listener):
         """Publish the final record, log it, end the capture if the job opened it; the
         job's state becomes final last (a client that sees it finds everything done)."""
         self.message = message
+        if self._drawn is not None:           # the guide's drawing goes with the job
+            now = time.time_ns()
+            self._guide_message(scene.guide_clear(now), now)
+            self._drawn = None
         if self.progress is None or self.progress.state != state:
             self._publish(self._record(state, message))
         level = {"accepted": "info", "cancelled": "warning"}.get(state, "error")

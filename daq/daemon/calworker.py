@@ -42,6 +42,8 @@ from .jobprotocol import (Ack, Cancel, Decided, Fitted, JobSpec, Locate, Located
 if TYPE_CHECKING:
     from calib.guide import GuideState, PoseGuide
 
+    from ..scene import GuideView
+
 __all__ = ["run", "progress_record", "locate"]
 
 log = logging.getLogger("daq.calworker")  # the journal's name, kept when the module moved
@@ -59,7 +61,7 @@ RETRY_S = 5.0
 
 
 def progress_record(spec: JobSpec, state: "GuideState", elapsed_s: float, status: str,
-                    message: str = "") -> Progress:
+                    message: str = "", guide: "GuideView | None" = None) -> Progress:
     """The ``/calibration/progress`` record for a guide state."""
     return Progress(
         timestamp_ns=time.time_ns(), job=spec.job, state=status,
@@ -70,7 +72,7 @@ def progress_record(spec: JobSpec, state: "GuideState", elapsed_s: float, status
                                                 state.units)),
         coverage=round(float(state.coverage), 3),
         next_move=state.next_move.words if state.next_move is not None else "",
-        message=message)
+        message=message, guide=guide)
 
 
 def _decide(spec: JobSpec, counts: np.ndarray, recent: tuple[np.ndarray, np.ndarray],
@@ -205,6 +207,8 @@ def _work(conn: Connection, spec: JobSpec) -> None:
         conn.send(WorkerError(f"{type(exc).__name__}: {exc}"))
         return
     conn.send(Ready(nice=niceness))
+    from ..scene import guide_view
+    model = start                            # the estimate the guide works under
     t0 = time.monotonic()
     last_sent = 0.0
     stream_s = 0.0
@@ -257,11 +261,12 @@ def _work(conn: Connection, spec: JobSpec) -> None:
                     _answer_locate(conn, deciding.counts)
                 return
             # accepted, but the fit's 1-sigma is above the target: more motion
-            guide.relinearize(start.with_values(
-                {n: outcome.parameters[n] for n in names}), outcome.sigma_over_bound)
+            model = start.with_values({n: outcome.parameters[n] for n in names})
+            guide.relinearize(model, outcome.sigma_over_bound)
             next_decision_s = elapsed + RETRY_S
             deciding = None
         if now - last_sent >= PROGRESS_S:
             conn.send(progress_record(spec, state, elapsed,
-                                      "running" if deciding is None else "deciding"))
+                                      "running" if deciding is None else "deciding",
+                                      guide=guide_view(guide, state, model)))
             last_sent = now

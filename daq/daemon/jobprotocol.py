@@ -27,6 +27,7 @@ import numpy as np
 
 from calib.model import ShoulderModel
 
+from ..scene import GuideView
 from ..schemas import time_obj
 
 __all__ = ["JobSpec", "ParameterProgress", "Progress", "Fitted", "Refused", "Samples",
@@ -79,6 +80,9 @@ class Progress:
     coverage: float = 0.0
     next_move: str = ""
     message: str = ""                   # in the JSON only when there is one
+    #: the guide's drawing for ``/calibration/guide`` (the same state as ``next_move``:
+    #: the ghost's cell is the words' cell); not in the JSON
+    guide: GuideView | None = None
 
     def to_json(self) -> dict[str, Any]:
         """The record as ``daq.schemas.PROGRESS`` has it."""
