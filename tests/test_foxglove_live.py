@@ -124,8 +124,9 @@ def test_a_foxglove_client_receives_the_samples_being_recorded(tmp_path):
             bridge.proc.kill()
     # every channel a session has, with the session's schema, JSON; with no calibration
     # job running no /calibration/progress (it comes with a job: the test below)
-    assert set(channels) == {c.topic for c in CHANNELS} | {scene.SCENE_TOPIC}
-    assert not set(channels) & {c.topic for c in ON_DEMAND_CHANNELS} - {scene.SCENE_TOPIC}
+    scenes = {scene.SCENE_TOPIC, scene.GUIDE_TOPIC}      # advertised before a job too
+    assert set(channels) == {c.topic for c in CHANNELS} | scenes
+    assert not set(channels) & {c.topic for c in ON_DEMAND_CHANNELS} - scenes
     for c in CHANNELS:
         adv = channels[c.topic]
         assert (adv["encoding"], adv["schemaName"], adv["schemaEncoding"]) == \
@@ -217,7 +218,8 @@ FINAL = ("accepted", "refused", "cancelled", "failed")
 
 def test_calibration_progress_is_live_during_a_guided_recalibration(tmp_path):
     """recalibrate --live's progress reaches a Foxglove client as it happens, each record
-    valid against the topic's schema, the final one saying how the job ended."""
+    valid against the topic's schema, the final one saying how the job ended; and the
+    guide in 3D (/calibration/guide), cleared at the end."""
     import jsonschema
 
     from daq.schemas import TOPICS
@@ -234,6 +236,8 @@ def test_calibration_progress_is_live_during_a_guided_recalibration(tmp_path):
             done: asyncio.Future[None] = loop.create_future()
             task = asyncio.create_task(_collect(port, "/calibration/progress", done,
                                                 "foxglove.sdk.v1"))
+            drawn = asyncio.create_task(_collect(port, scene.GUIDE_TOPIC, done,
+                                                 "foxglove.sdk.v1"))
             await asyncio.sleep(1.0)
             await loop.run_in_executor(None, lambda: d.call("recalibrate_start",
                                                             duration_s=120.0))
@@ -245,10 +249,11 @@ def test_calibration_progress_is_live_during_a_guided_recalibration(tmp_path):
             await asyncio.sleep(0.5)
             done.set_result(None)
             _, got = await task
-            return got
+            _, guide = await drawn
+            return got, guide
 
         assert "/calibration/progress" not in asyncio.run(_advertised(port))   # no job yet
-        got = asyncio.run(scenario())
+        got, guide = asyncio.run(scenario())
         after = asyncio.run(_advertised(port))              # the job over: gone again
         assert "/calibration/progress" not in after and "/lvdt/raw" in after
         assert bridge.stop() == 0
@@ -262,13 +267,26 @@ def test_calibration_progress_is_live_during_a_guided_recalibration(tmp_path):
     states = [m["state"] for _, m in got]
     assert "running" in states and states[-1] in FINAL, states
     assert len({m["job"] for _, m in got}) == 1
+    # the guide in 3D, live: valid scenes in frame base, cleared as the job ended
+    validator = jsonschema.Draft202012Validator(scene.SCENE_UPDATE)
+    for _, m in guide:
+        assert not [e.message for e in validator.iter_errors(m)], m
+    ids = {e["id"] for _, m in guide for e in m["entities"]}
+    assert {"ghost", "cells", "kept"} <= ids
+    assert {e["frame_id"] for _, m in guide for e in m["entities"]} == {"base"}
+    assert guide[-1][1]["deletions"][0]["type"] == 1 and not guide[-1][1]["entities"]
     # the capture session recorded the same records (those published while it was open)
     from daq.session import list_sessions
     capture = list_sessions(d.sessions)[-1]
     recorded = [m for f in capture.files
                 for _, m in messages(d.sessions / f).get("/calibration/progress", [])]
-    # (but the first: it advertises the topic, and a client subscribes on seeing it)
-    assert len(recorded) > 2 and all(m in [g for _, g in got] for m in recorded[1:])
+    # from the first the client got on: the first advertises the topic and a client
+    # subscribes on seeing it, so the one or two published meanwhile (the daemon's
+    # "starting" and, with a worker up at once, "running") may come before that
+    live = [g for _, g in got]
+    first = recorded.index(live[0])
+    assert first <= 2 and len(recorded) - first > 2
+    assert all(m in live for m in recorded[first:])
 
 
 def _free_port(family: int = socket.AF_INET, host: str = "127.0.0.1") -> int:

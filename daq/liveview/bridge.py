@@ -4,7 +4,8 @@ Foxglove and Lichtblick connect to ``ws://HOST:PORT`` (``[foxglove] listen``) an
 the topics, schemas and JSON payloads of a recorded session, so the layout
 ``foxglove/shoulder-layout.json`` works live unchanged; ``/calibration/progress`` is
 advertised while a guided recalibration runs (from its first record to its last, which
-says how it ended), not before. The server is foxglove-sdk's (Rust core, the
+says how it ended), not before; ``/shoulder/scene`` and ``/calibration/guide`` (the 3D
+scenes, :mod:`daq.scene`) always. The server is foxglove-sdk's (Rust core, the
 ``foxglove.sdk.v1`` subprotocol), in this process rather than in daqd: daqd's unit
 allows no IP socket (``RestrictAddressFamilies``, ``IPAddressDeny=any``), and a viewer,
 fast or slow, then costs the acquisition loop nothing but one mailbox append per
@@ -28,7 +29,7 @@ import threading
 from typing import Any, Sequence
 
 from ..config import ConfigError, load_config
-from ..schemas import SCENE_TOPIC
+from ..schemas import GUIDE_TOPIC, SCENE_TOPIC
 
 __all__ = ["main", "Bridge", "ws_url"]
 
@@ -47,8 +48,11 @@ class Bridge:
         self.socket_path = socket_path
         self.server = foxglove.start_server(name="daqd", host=host, port=port,
                                             server_listener=_listener(self))
-        #: The sample topics and the shoulder in 3D, drawn all the time
-        always = CHANNELS + tuple(c for c in ON_DEMAND_CHANNELS if c.topic == SCENE_TOPIC)
+        #: The sample topics and the scenes: the shoulder drawn all the time, the guide
+        #: advertised before a job too, so a 3D panel is subscribed when its first
+        #: drawing (the map, then only every few seconds) comes
+        always = CHANNELS + tuple(c for c in ON_DEMAND_CHANNELS
+                                  if c.topic in (SCENE_TOPIC, GUIDE_TOPIC))
         self.channels = {c.topic: self._channel(c) for c in always}
         #: Topics advertised only while they carry messages (a calibration job's).
         self.on_demand = {c.topic: c for c in ON_DEMAND_CHANNELS if c not in always}
