@@ -10,7 +10,8 @@ import pytest
 from mcap.reader import make_reader
 
 from daq.rawfile import read_parts
-from daq.schemas import CHANNELS
+from calib.names import PARAMETER_NAMES
+from daq.schemas import CHANNELS, ON_DEMAND_CHANNELS
 from daq.session import (SessionWriter, SplitPolicy, check_name, find_session,
                          is_complete, list_sessions, SessionError)
 from support import CTX, DERIVED, samples
@@ -160,7 +161,7 @@ def test_foxglove_layout_plots_fields_that_exist():
 
     layout = json.loads((Path(__file__).resolve().parents[1] / "foxglove"
                          / "shoulder-layout.json").read_text())
-    schemas = {c.topic: c.schema for c in CHANNELS}
+    schemas = {c.topic: c.schema for c in CHANNELS + ON_DEMAND_CHANNELS}
     panels = layout["configById"]
     paths = [p["value"] for cfg in panels.values() for p in cfg.get("paths", [])]
     assert len(paths) >= 12
@@ -168,15 +169,24 @@ def test_foxglove_layout_plots_fields_that_exist():
         topic, _, field = value.partition(".")
         node = schemas[topic]
         for part in field.split("."):
-            m = re.fullmatch(r"(\w+)(\[(\d+)\])?", part)
+            m = re.fullmatch(r'(\w+)(\[(\d+)\])?(\[:\]\{(\w+)=="(\w+)"\})?', part)
             node = node["properties"][m.group(1)]
             if m.group(2):
                 assert node["type"] == "array" and int(m.group(3)) < node["maxItems"]
                 node = node["items"]
-        assert node["type"] in ("number", "integer"), value
+            if m.group(4):                  # an array filtered on a field: a parameter's
+                assert node["type"] == "array"
+                node = node["items"]
+                assert node["properties"][m.group(5)]["type"] == "string"
+                assert m.group(6) in PARAMETER_NAMES, value
+        types = node["type"] if isinstance(node["type"], list) else [node["type"]]
+        assert {"number", "integer"} & set(types) and set(types) <= {"number", "integer",
+                                                                     "null"}, value
     kinds = {k.split("!")[0] for k in panels}
     assert {"Plot", "3D", "Log"} <= kinds
-    assert panels["3D!shoulder"]["topics"] == {"/shoulder/tf": {"visible": True}}
+    assert panels["3D!shoulder"]["followTf"] == "base"
+    assert panels["3D!shoulder"]["topics"] == {
+        t: {"visible": True} for t in ("/shoulder/tf", "/shoulder/scene", "/calibration/guide")}
     assert panels["Log!events"]["topicToRender"] == "/daq/log"
 
     def leaves(node):
