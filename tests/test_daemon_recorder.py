@@ -3,7 +3,9 @@ are counted and logged, calibrations switch between two samples, --duration is e
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import socket
 import time
 
 import pytest
@@ -13,8 +15,8 @@ from calib.model import default_model
 from daq.daemon.listeners import CalibrationChange, TaggedSample
 from daq.daemon.calibration_in_force import ActiveCalibration
 from daq.daemon.recorder import RecordError, RecordRequest
-from daq.session import SplitPolicy
-from support import BLUEPRINT, messages, read, recorder, samples
+from daq.session import SessionWriter, SplitPolicy
+from support import BLUEPRINT, CTX, messages, read, recorder, samples
 
 V1 = ActiveCalibration(default_model().with_values({"d03": 100.7}), 1, '{"version": 1}', "v1")
 
@@ -35,23 +37,29 @@ def test_stuck_writer_never_blocks_the_loop_and_overflows_are_logged(tmp_path):
     r.shutdown()
 
 
-def test_calibration_switches_between_two_samples(tmp_path):
+def record_a_swap(tmp_path, n: int, k: int, cal: ActiveCalibration) -> dict:
+    """A session of ``n`` samples, the blueprint's then (from the ``k``-th) ``cal``'s:
+    its messages by topic."""
     r = recorder(tmp_path)
     info = r.start(RecordRequest(name="swap"))
-    batch = samples(20)
-    for s in batch[:7]:
+    batch = samples(n)
+    for s in batch[:k]:
         r.on_sample(TaggedSample(s, BLUEPRINT))
-    r.on_calibration(CalibrationChange(V1, time.time_ns()))
-    for s in batch[7:]:
-        r.on_sample(TaggedSample(s, V1))
+    r.on_calibration(CalibrationChange(cal, time.time_ns()))
+    for s in batch[k:]:
+        r.on_sample(TaggedSample(s, cal))
     r.stop()
-    msgs = read(tmp_path / info.files[0])
+    r.shutdown()
+    return read(tmp_path / info.files[0])
+
+
+def test_calibration_switches_between_two_samples(tmp_path):
+    msgs = record_a_swap(tmp_path, 20, 7, V1)
     versions = [m["calibration_version"] for m in msgs["/shoulder/consistency"]]
     assert versions == [None] * 7 + [1] * 13
     lengths = [m["lengths_mm"][2] for m in msgs["/lvdt/length"]]
     assert abs((lengths[7] - lengths[6]) - 3.7) < 0.01     # d03 moved by 3.7 mm at the swap
     assert any("calibration v1 in force" in m["message"] for m in msgs["/daq/log"])
-    r.shutdown()
 
 
 def test_duration_keeps_duration_times_rate_samples(tmp_path):
@@ -173,17 +181,7 @@ def _scenes(msgs):
 def test_a_new_calibration_redraws_the_shoulder_with_its_geometry(tmp_path):
     moved = ActiveCalibration(default_model().with_values({"A1x": 70.7}), 1, '{"version": 1}',
                               "v1")                  # A1 2 mm further out than the blueprint
-    r = recorder(tmp_path)
-    info = r.start(RecordRequest(name="redraw"))
-    batch = samples(60)                        # 3 s, 50 ms apart
-    for s in batch[:30]:
-        r.on_sample(TaggedSample(s, BLUEPRINT))
-    r.on_calibration(CalibrationChange(moved, time.time_ns()))
-    for s in batch[30:]:
-        r.on_sample(TaggedSample(s, moved))
-    r.stop()
-    r.shutdown()
-    msgs = read(tmp_path / info.files[0])
+    msgs = record_a_swap(tmp_path, 60, 30, moved)          # 3 s, 50 ms apart
     shoulders = [m for m in msgs["/shoulder/scene"]
                  if [e["id"] for e in m["entities"]] == ["base", "end_plate"]]
     versions = [m["entities"][0]["metadata"] for m in shoulders]
@@ -210,10 +208,6 @@ def test_every_split_part_starts_with_the_shoulder(tmp_path):
 def test_every_part_names_its_device_for_foxglove(tmp_path):
     """The ``foxglove`` metadata record (Foxglove's data platform files recordings by
     device), read back with the mcap library."""
-    from daq.session import SessionWriter
-    from support import CTX
-    import dataclasses
-    import socket
     for ctx, want in ((CTX, {"deviceName": socket.gethostname()}),
                       (dataclasses.replace(CTX, device_name="arm-2", device_id="rig-7"),
                        {"deviceName": "arm-2", "deviceId": "rig-7"})):

@@ -10,7 +10,9 @@ import struct
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import pytest
 import websockets
@@ -47,6 +49,24 @@ class BridgeProcess:
     def stop(self) -> int:
         self.proc.terminate()
         return self.proc.wait(10)
+
+
+@contextmanager
+def live_view(tmp_path: Path) -> Iterator[tuple[Daqd, BridgeProcess, int]]:
+    """daqd (sim driver) with ``[foxglove] listen`` on a free port and daqd-foxglove fed
+    by it: (daqd, the bridge, the port); the bridge must stop cleanly."""
+    port = free_port()
+    d = Daqd(tmp_path, extra=f'\n[foxglove]\nlisten = "127.0.0.1:{port}"\n')
+    bridge = None
+    try:
+        d.start()
+        bridge = BridgeProcess(d.config, tmp_path / "bridge.log")
+        yield d, bridge, port
+        assert bridge.stop() == 0
+    finally:
+        d.close()
+        if bridge is not None and bridge.proc.poll() is None:
+            bridge.proc.kill()
 
 
 async def _collect(port: int, topic: str, until: "asyncio.Future[None]",
@@ -95,12 +115,7 @@ async def _advertised(port: int, seconds: float = 1.5) -> set[str]:
 
 def test_a_foxglove_client_receives_the_samples_being_recorded(tmp_path):
     subprotocol = "foxglove.sdk.v1"          # what current Foxglove and Lichtblick speak
-    port = free_port()
-    d = Daqd(tmp_path, extra=f'\n[foxglove]\nlisten = "127.0.0.1:{port}"\n')
-    bridge = None
-    try:
-        d.start()
-        bridge = BridgeProcess(d.config, tmp_path / "bridge.log")
+    with live_view(tmp_path) as (d, bridge, port):
 
         async def scenario() -> tuple[dict, list, dict]:
             loop = asyncio.get_running_loop()
@@ -117,11 +132,6 @@ def test_a_foxglove_client_receives_the_samples_being_recorded(tmp_path):
             return channels, got, info
 
         channels, got, info = asyncio.run(scenario())
-        assert bridge.stop() == 0
-    finally:
-        d.close()
-        if bridge is not None and bridge.proc.poll() is None:
-            bridge.proc.kill()
     # every channel a session has, with the session's schema, JSON; with no calibration
     # job running no /calibration/progress (it comes with a job: the test below)
     scenes = {scene.SCENE_TOPIC, scene.GUIDE_TOPIC}      # advertised before a job too
@@ -150,12 +160,7 @@ def test_a_viewer_that_connects_later_sees_the_shoulder_and_its_legs_in_3d(tmp_p
     subscribing after the stream began, the legs at 5 Hz; every message a valid
     foxglove.SceneUpdate, every entity in a frame of /shoulder/tf."""
     import jsonschema
-    port = free_port()
-    d = Daqd(tmp_path, extra=f'\n[foxglove]\nlisten = "127.0.0.1:{port}"\n')
-    bridge = None
-    try:
-        d.start()
-        bridge = BridgeProcess(d.config, tmp_path / "bridge.log")
+    with live_view(tmp_path) as (d, bridge, port):
 
         async def scenario() -> tuple[list, list]:
             await asyncio.sleep(1.5)                 # the bridge has drawn the shoulder
@@ -169,11 +174,6 @@ def test_a_viewer_that_connects_later_sees_the_shoulder_and_its_legs_in_3d(tmp_p
             return got, tfs
 
         got, tfs = asyncio.run(scenario())
-        assert bridge.stop() == 0
-    finally:
-        d.close()
-        if bridge is not None and bridge.proc.poll() is None:
-            bridge.proc.kill()
     validator = jsonschema.Draft202012Validator(scene.SCENE_UPDATE)
     for _, m in got:
         assert not [e.message for e in validator.iter_errors(m)], m

@@ -7,7 +7,9 @@ are without a job (``docs/benchmarks.md``, "Calibration worker").
 
 The daemon sends batches of samples over a pipe; this process feeds them to a
 :class:`calib.guide.PoseGuide` (a bounded, informative subset of the poses), sends a
-progress record at least once a second, and stops by itself when every fitted
+progress record at least once a second (with the guide's drawing for
+``/calibration/guide``, :func:`daq.scene.guide_view` of the same state whose words it
+carries, so the ghost and "next" name one cell), and stops by itself when every fitted
 parameter's predicted 1-sigma is at most the target or at the job's duration. Then
 :func:`calib.recalibrate` decides on the kept poses (in capture order); an accepted
 fit whose 1-sigma is still above the target while time remains is not the end: the

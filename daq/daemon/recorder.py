@@ -8,7 +8,10 @@ queued, derives the live values of those samples in one vectorised call per
 calibration (:func:`daq.daemon.derive.derive`), writes samples, events and calibration changes
 in the order the loop produced them, and closes the chunk (fsync): a kill -9 loses at
 most the last ``chunk_seconds``. It ends a session by itself after ``--duration``.
-``record start``/``stop`` come from the control socket.
+``record start``/``stop`` come from the control socket. The thread also draws
+``/shoulder/scene`` (:mod:`daq.scene`) from the values it derives: the static shoulder at
+the start of each part and when another calibration comes into force, the legs of one
+sample a second (``RECORDED_LEGS_HZ``).
 
 The disk (its state machine: :class:`daq.daemon.diskspace.DiskSpace`). Before each chunk the
 thread checks the free space of the sessions' file system: below ``[session]
