@@ -10,11 +10,14 @@ import struct
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import pytest
 import websockets
 
+from daq import scene
 from daq.schemas import CHANNELS, ON_DEMAND_CHANNELS, schema_bytes
 from daq.harness import Daqd
 from support import messages
@@ -46,6 +49,24 @@ class BridgeProcess:
     def stop(self) -> int:
         self.proc.terminate()
         return self.proc.wait(10)
+
+
+@contextmanager
+def live_view(tmp_path: Path) -> Iterator[tuple[Daqd, BridgeProcess, int]]:
+    """daqd (sim driver) with ``[foxglove] listen`` on a free port and daqd-foxglove fed
+    by it: (daqd, the bridge, the port); the bridge must stop cleanly."""
+    port = free_port()
+    d = Daqd(tmp_path, extra=f'\n[foxglove]\nlisten = "127.0.0.1:{port}"\n')
+    bridge = None
+    try:
+        d.start()
+        bridge = BridgeProcess(d.config, tmp_path / "bridge.log")
+        yield d, bridge, port
+        assert bridge.stop() == 0
+    finally:
+        d.close()
+        if bridge is not None and bridge.proc.poll() is None:
+            bridge.proc.kill()
 
 
 async def _collect(port: int, topic: str, until: "asyncio.Future[None]",
@@ -94,12 +115,7 @@ async def _advertised(port: int, seconds: float = 1.5) -> set[str]:
 
 def test_a_foxglove_client_receives_the_samples_being_recorded(tmp_path):
     subprotocol = "foxglove.sdk.v1"          # what current Foxglove and Lichtblick speak
-    port = free_port()
-    d = Daqd(tmp_path, extra=f'\n[foxglove]\nlisten = "127.0.0.1:{port}"\n')
-    bridge = None
-    try:
-        d.start()
-        bridge = BridgeProcess(d.config, tmp_path / "bridge.log")
+    with live_view(tmp_path) as (d, bridge, port):
 
         async def scenario() -> tuple[dict, list, dict]:
             loop = asyncio.get_running_loop()
@@ -116,15 +132,11 @@ def test_a_foxglove_client_receives_the_samples_being_recorded(tmp_path):
             return channels, got, info
 
         channels, got, info = asyncio.run(scenario())
-        assert bridge.stop() == 0
-    finally:
-        d.close()
-        if bridge is not None and bridge.proc.poll() is None:
-            bridge.proc.kill()
     # every channel a session has, with the session's schema, JSON; with no calibration
     # job running no /calibration/progress (it comes with a job: the test below)
-    assert set(channels) == {c.topic for c in CHANNELS}
-    assert not set(channels) & {c.topic for c in ON_DEMAND_CHANNELS}
+    scenes = {scene.SCENE_TOPIC, scene.GUIDE_TOPIC}      # advertised before a job too
+    assert set(channels) == {c.topic for c in CHANNELS} | scenes
+    assert not set(channels) & {c.topic for c in ON_DEMAND_CHANNELS} - scenes
     for c in CHANNELS:
         adv = channels[c.topic]
         assert (adv["encoding"], adv["schemaName"], adv["schemaEncoding"]) == \
@@ -141,6 +153,38 @@ def test_a_foxglove_client_receives_the_samples_being_recorded(tmp_path):
         assert live[m["seq"]]["status"] == m["status"] and live[m["seq"]]["gap"] == m["gap"]
     times = [t for t, _ in got]
     assert times == sorted(times) and abs(times[-1] / 1e9 - time.time()) < 60
+
+
+def test_a_viewer_that_connects_later_sees_the_shoulder_and_its_legs_in_3d(tmp_path):
+    """/shoulder/scene on foxglove.sdk.v1: the static shoulder sent again to a viewer
+    subscribing after the stream began, the legs at 5 Hz; every message a valid
+    foxglove.SceneUpdate, every entity in a frame of /shoulder/tf."""
+    import jsonschema
+    with live_view(tmp_path) as (d, bridge, port):
+
+        async def scenario() -> tuple[list, list]:
+            await asyncio.sleep(1.5)                 # the bridge has drawn the shoulder
+            loop = asyncio.get_running_loop()
+            done: asyncio.Future[None] = loop.create_future()
+            tasks = [asyncio.create_task(_collect(port, t, done, "foxglove.sdk.v1"))
+                     for t in (scene.SCENE_TOPIC, "/shoulder/tf")]
+            await asyncio.sleep(3.0)
+            done.set_result(None)
+            (_, got), (_, tfs) = [await t for t in tasks]
+            return got, tfs
+
+        got, tfs = asyncio.run(scenario())
+    validator = jsonschema.Draft202012Validator(scene.SCENE_UPDATE)
+    for _, m in got:
+        assert not [e.message for e in validator.iter_errors(m)], m
+    ids = [[e["id"] for e in m["entities"]] for _, m in got]
+    assert ["base", "end_plate"] in ids[:3]          # sent again on subscribing
+    legs = [t for (t, _), i in zip(got, ids) if i == ["legs"]]
+    span_s = (legs[-1] - legs[0]) / 1e9
+    assert span_s > 2.0 and abs((len(legs) - 1) / span_s - scene.LIVE_LEGS_HZ) < 1.0
+    frames = {f for _, tf in tfs for f in (tf["parent_frame_id"], tf["child_frame_id"])}
+    assert frames == {"base", "end_plate"}
+    assert {e["frame_id"] for _, m in got for e in m["entities"]} <= frames
 
 
 def test_the_bridge_refuses_a_configuration_without_listen(tmp_path):
@@ -174,7 +218,8 @@ FINAL = ("accepted", "refused", "cancelled", "failed")
 
 def test_calibration_progress_is_live_during_a_guided_recalibration(tmp_path):
     """recalibrate --live's progress reaches a Foxglove client as it happens, each record
-    valid against the topic's schema, the final one saying how the job ended."""
+    valid against the topic's schema, the final one saying how the job ended; and the
+    guide in 3D (/calibration/guide), cleared at the end."""
     import jsonschema
 
     from daq.schemas import TOPICS
@@ -191,6 +236,8 @@ def test_calibration_progress_is_live_during_a_guided_recalibration(tmp_path):
             done: asyncio.Future[None] = loop.create_future()
             task = asyncio.create_task(_collect(port, "/calibration/progress", done,
                                                 "foxglove.sdk.v1"))
+            drawn = asyncio.create_task(_collect(port, scene.GUIDE_TOPIC, done,
+                                                 "foxglove.sdk.v1"))
             await asyncio.sleep(1.0)
             await loop.run_in_executor(None, lambda: d.call("recalibrate_start",
                                                             duration_s=120.0))
@@ -202,10 +249,11 @@ def test_calibration_progress_is_live_during_a_guided_recalibration(tmp_path):
             await asyncio.sleep(0.5)
             done.set_result(None)
             _, got = await task
-            return got
+            _, guide = await drawn
+            return got, guide
 
         assert "/calibration/progress" not in asyncio.run(_advertised(port))   # no job yet
-        got = asyncio.run(scenario())
+        got, guide = asyncio.run(scenario())
         after = asyncio.run(_advertised(port))              # the job over: gone again
         assert "/calibration/progress" not in after and "/lvdt/raw" in after
         assert bridge.stop() == 0
@@ -219,13 +267,26 @@ def test_calibration_progress_is_live_during_a_guided_recalibration(tmp_path):
     states = [m["state"] for _, m in got]
     assert "running" in states and states[-1] in FINAL, states
     assert len({m["job"] for _, m in got}) == 1
+    # the guide in 3D, live: valid scenes in frame base, cleared as the job ended
+    validator = jsonschema.Draft202012Validator(scene.SCENE_UPDATE)
+    for _, m in guide:
+        assert not [e.message for e in validator.iter_errors(m)], m
+    ids = {e["id"] for _, m in guide for e in m["entities"]}
+    assert {"ghost", "cells", "kept"} <= ids
+    assert {e["frame_id"] for _, m in guide for e in m["entities"]} == {"base"}
+    assert guide[-1][1]["deletions"][0]["type"] == 1 and not guide[-1][1]["entities"]
     # the capture session recorded the same records (those published while it was open)
     from daq.session import list_sessions
     capture = list_sessions(d.sessions)[-1]
     recorded = [m for f in capture.files
                 for _, m in messages(d.sessions / f).get("/calibration/progress", [])]
-    # (but the first: it advertises the topic, and a client subscribes on seeing it)
-    assert len(recorded) > 2 and all(m in [g for _, g in got] for m in recorded[1:])
+    # from the first the client got on: the first advertises the topic and a client
+    # subscribes on seeing it, so the one or two published meanwhile (the daemon's
+    # "starting" and, with a worker up at once, "running") may come before that
+    live = [g for _, g in got]
+    first = recorded.index(live[0])
+    assert first <= 2 and len(recorded) - first > 2
+    assert all(m in live for m in recorded[first:])
 
 
 def _free_port(family: int = socket.AF_INET, host: str = "127.0.0.1") -> int:

@@ -4,13 +4,17 @@ Foxglove and Lichtblick connect to ``ws://HOST:PORT`` (``[foxglove] listen``) an
 the topics, schemas and JSON payloads of a recorded session, so the layout
 ``foxglove/shoulder-layout.json`` works live unchanged; ``/calibration/progress`` is
 advertised while a guided recalibration runs (from its first record to its last, which
-says how it ended), not before. The server is foxglove-sdk's (Rust core, the
+says how it ended), not before; ``/shoulder/scene`` and ``/calibration/guide`` (the 3D
+scenes, :mod:`daq.scene`) always. The server is foxglove-sdk's (Rust core, the
 ``foxglove.sdk.v1`` subprotocol), in this process rather than in daqd: daqd's unit
 allows no IP socket (``RestrictAddressFamilies``, ``IPAddressDeny=any``), and a viewer,
 fast or slow, then costs the acquisition loop nothing but one mailbox append per
 sample (:mod:`daq.daemon.livestream`). A slow viewer loses the oldest messages (the SDK's
 per-client backlog); a bridge that stops reading is dropped by daqd and subscribes
-again. Exit codes: 0 on SIGTERM or SIGINT, 78 for a configuration without
+again. ``/shoulder/scene``'s static shoulder (lifetime zero: a viewer keeps it) is kept
+here and sent again whenever a viewer subscribes to the topic, so one that connects
+later sees the joint too (the SDK logs to all of a channel's subscribers: the others
+get the same entities again, which replace themselves). Exit codes: 0 on SIGTERM or SIGINT, 78 for a configuration without
 ``[foxglove] listen`` or an unusable one, 69 when the server cannot bind.
 """
 
@@ -25,6 +29,7 @@ import threading
 from typing import Any, Sequence
 
 from ..config import ConfigError, load_config
+from ..schemas import GUIDE_TOPIC, SCENE_TOPIC
 
 __all__ = ["main", "Bridge", "ws_url"]
 
@@ -41,12 +46,20 @@ class Bridge:
 
         from ..schemas import CHANNELS, ON_DEMAND_CHANNELS
         self.socket_path = socket_path
-        self.server = foxglove.start_server(name="daqd", host=host, port=port)
-        self.channels = {c.topic: self._channel(c) for c in CHANNELS}
+        self.server = foxglove.start_server(name="daqd", host=host, port=port,
+                                            server_listener=_listener(self))
+        #: The sample topics and the scenes: the shoulder drawn all the time, the guide
+        #: advertised before a job too, so a 3D panel is subscribed when its first
+        #: drawing (the map, then only every few seconds) comes
+        always = CHANNELS + tuple(c for c in ON_DEMAND_CHANNELS
+                                  if c.topic in (SCENE_TOPIC, GUIDE_TOPIC))
+        self.channels = {c.topic: self._channel(c) for c in always}
         #: Topics advertised only while they carry messages (a calibration job's).
-        self.on_demand = {c.topic: c for c in ON_DEMAND_CHANNELS}
+        self.on_demand = {c.topic: c for c in ON_DEMAND_CHANNELS if c not in always}
         self.stopping = threading.Event()
         self.forwarded = 0
+        self._shoulder: tuple[bytes, int] | None = None    # the last static shoulder
+        self.resend_shoulder = threading.Event()             # a viewer subscribed to it
 
     @staticmethod
     def _channel(c: Any) -> Any:
@@ -88,6 +101,14 @@ class Bridge:
             if ch is None and topic in self.on_demand:       # a job began: advertise it
                 ch = channels[topic] = self._channel(self.on_demand[topic])
             if ch is not None:
+                if topic == SCENE_TOPIC and _is_shoulder(data):
+                    self._shoulder = (data, int(t_ns))
+                    self.resend_shoulder.clear()
+                elif self.resend_shoulder.is_set() and self._shoulder is not None:
+                    self.resend_shoulder.clear()
+                    scene_ch = channels.get(SCENE_TOPIC)
+                    if scene_ch is not None:
+                        scene_ch.log(self._shoulder[0], log_time=self._shoulder[1])
                 ch.log(data, log_time=int(t_ns))
                 self.forwarded += 1
                 if topic in self.on_demand and _ends_job(data):   # unadvertised after its
@@ -98,6 +119,29 @@ class Bridge:
     def stop(self) -> None:
         self.stopping.set()
         self.server.stop()
+
+
+def _listener(bridge: Bridge) -> Any:
+    """The server's listener: a viewer subscribing to ``/shoulder/scene`` gets the
+    static shoulder again, from the forwarding thread at its next message (the SDK
+    calls this before the subscription takes effect)."""
+    from foxglove.websocket import ChannelView, Client, ServerListener
+
+    class Subscribed(ServerListener):
+        def on_subscribe(self, client: Client, channel: ChannelView) -> None:
+            if channel.topic == SCENE_TOPIC:
+                bridge.resend_shoulder.set()
+
+    return Subscribed()
+
+
+def _is_shoulder(data: bytes) -> bool:
+    """A ``/shoulder/scene`` message drawing the static shoulder (not the legs)."""
+    import json
+    try:
+        return any(e.get("id") == "base" for e in json.loads(data).get("entities", []))
+    except (ValueError, AttributeError):
+        return False
 
 
 def _ends_job(data: bytes) -> bool:
