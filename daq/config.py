@@ -20,7 +20,7 @@ from typing import Any, Callable
 from .errors import DaqError
 
 __all__ = ["ConfigError", "Paths", "RobotInfo", "SessionSettings", "ControlSettings",
-           "CalibrationSettings",
+           "CalibrationSettings", "AUTO_MODES",
            "FoxgloveSettings", "MetricsSettings", "DaemonConfig", "load_config",
            "parse_config", "resolve_config_path",
            "DEFAULT_CONFIG", "DEFAULT_STATE_DIR", "DEFAULT_RUNTIME_DIR"]
@@ -135,13 +135,27 @@ class ControlSettings:
     max_clients: int = 8
 
 
+#: ``[calibration] auto``'s modes (docs/calibration.md, "Autonomous calibration").
+AUTO_MODES = ("off", "propose", "activate")
+
+
 @dataclass(frozen=True)
 class CalibrationSettings:
-    """``[calibration]``: the live calibration job (``daqctl recalibrate --live``).
+    """``[calibration]``: the live calibration job (``daqctl recalibrate --live``) and
+    the autonomous calibration.
+
     ``worker_stall_s``: a worker process that says nothing for this long (a stopped or
-    hung process) is killed and the job fails saying so."""
+    hung process) is killed (the job fails saying so; the auto-calibrator's is started
+    again). ``auto``: ``"off"``; ``"propose"``: daqd collects operating poses and, when
+    the drift watch names an LVDT, fits it and writes a proposed version (not active);
+    ``"activate"``: as propose, and a proposal within ``auto_plausible_mm`` of the
+    active version becomes active by itself. ``auto_window_h``: poses older than this
+    leave the collected set first."""
 
     worker_stall_s: float = 120.0
+    auto: str = "off"
+    auto_window_h: float = 24.0
+    auto_plausible_mm: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -292,7 +306,11 @@ _SCHEMAS: dict[str, dict[str, Callable[[str, Any], Any]]] = {
         "keep_days": _number(0.0, 1e5),
         "max_total_gb": _number(0.0, 1e6),
     },
-    "calibration": {"worker_stall_s": _number(5.0, 3600.0)},
+    "calibration": {"worker_stall_s": _number(5.0, 3600.0), "auto": _choice(*AUTO_MODES),
+                    # at least a few minutes of motion; at most a year
+                    "auto_window_h": _number(0.05, 8760.0),
+                    # a move the size of the sensors' span is no slip
+                    "auto_plausible_mm": _number(0.0, 10.0, lo_open=True)},
     "foxglove": {"listen": _listen},
     "metrics": {"textfile": _prom_file},
     "control": {

@@ -30,10 +30,11 @@ writes nothing; the capture session stays. The write itself (a version file and 
 taken the commit lock to write (the point of no return, ``docs/calibration.md``), a
 cancel no longer stops it, and the job's final message says so.
 
-The job's thread never waits on the worker: sends are bounded (:data:`IN_FLIGHT`),
-a worker that died is seen from its process within :data:`FORWARD_S` (the pipe alone
-cannot tell: ``poll()`` is true at EOF), one that stopped answering is marked stalled
-after :data:`STALL_NOTE_S` and killed after the stall limit; a stopped worker takes no
+The job's thread never waits on the worker (:mod:`daq.daemon.workerlink`, shared with
+the auto-calibrator's): sends are bounded (``workerlink.IN_FLIGHT``), a worker that
+died is seen from its process within :data:`FORWARD_S` (the pipe alone cannot tell:
+``poll()`` is true at EOF), one that stopped answering is marked stalled after
+``workerlink.STALL_NOTE_S`` and killed after the stall limit; a stopped worker takes no
 message, so ending the job kills one that does not end within a second.
 """
 
@@ -41,25 +42,24 @@ from __future__ import annotations
 
 import logging
 import math
-import multiprocessing
-import os
 import threading
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from . import calworker
 from .. import scene
 from ..errors import DaqError
-from .jobprotocol import (Ack, Cancel, Decided, Fitted, JobSpec, Locate, Located, NotLocated,
-                          Progress, Ready, Refused, Samples, WorkerError)
+from .jobprotocol import (Ack, Decided, Fitted, JobSpec, Locate, Located, NotLocated,
+                          Progress, Ready, Refused, WorkerError)
 from .listeners import Listener, Mailbox, TaggedSample
 from .recorder import RecordError, RecordRequest, TopicMessage
 from ..schemas import JOB_FINAL_STATES
+from .workerlink import (SEQ, START_TIMEOUT_S, T_MONO, WORKER_NICE, SampleNumbers,
+                         WorkerProcess)
 
 if TYPE_CHECKING:
     from .acquisition import AcquisitionLoop
@@ -85,24 +85,10 @@ GUIDE_TARGET_PERIOD_NS = 1_000_000_000
 #: may wait for a core) after which the daemon repeats its last numbers, so that
 #: progress comes at least once a second whatever the worker's share of the CPU.
 PROGRESS_GAP_S = 0.9
-#: Samples per message to the worker process: a backlog (the samples collected while
-#: it started) arrives in pieces it takes between two progress records.
-BATCH_SAMPLES = 100
-#: Messages of samples sent to the worker process that it has not acknowledged yet (it
-#: acknowledges each one it takes): at most this many, each at most BATCH_SAMPLES
-#: samples (about 5 kB pickled), far below what the pipe (a socket pair) buffers, so
-#: a send never blocks the job's thread, even on a worker that stopped reading. What
-#: cannot go meanwhile waits in the mailbox (bounded, as it is while the worker starts).
-IN_FLIGHT = 8
-#: Seconds without a word from the worker process (it sends progress twice a second,
-#: and while a fit runs too) after which its progress is marked stalled.
-STALL_NOTE_S = 3.0
 #: Seconds without a word after which a stalled worker is killed and the job fails
 #: (``[calibration] worker_stall_s``): a worker at nice 10 on a busy machine may wait
 #: for a core for seconds, not minutes; a stopped or hung one never answers.
 STALL_TIMEOUT_S = 120.0
-#: Seconds the worker process may take to start (imports).
-START_TIMEOUT_S = 60.0
 #: Seconds the worker process may take to read the capture back (an hour of it: ~1 s).
 LOCATE_TIMEOUT_S = 120.0
 #: Bounds of a request's target 1-sigma (mm) and duration (s): below a micrometre no
@@ -112,33 +98,6 @@ TARGET_SIGMA_MM = (0.001, 10.0)
 DURATION_S = (1.0, 3600.0)
 #: States a job ends in.
 FINAL_STATES = JOB_FINAL_STATES
-#: The worker process's BLAS and OpenMP pools: one thread each. OpenBLAS reads this
-#: when numpy loads, which in a spawned process happens before any code of the worker
-#: runs (the daemon's main module is imported first), so it goes into the environment
-#: the process starts with. On two cores a fit's second BLAS thread (which spin-waits
-#: between calls) takes the core the acquisition loop wakes on; one thread costs the
-#: fit little (its matrices are 1200 x 23).
-WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-
-_environ_lock = threading.Lock()
-
-
-@contextmanager
-def _environment(values: dict[str, str]) -> Iterator[None]:
-    """``values`` in ``os.environ`` while a child process starts, then as they were."""
-    with _environ_lock:
-        saved = {k: os.environ.get(k) for k in values}
-        os.environ.update(values)
-        try:
-            yield
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
-
-
 class JobError(DaqError):
     """A job request the daemon refuses, or a cancel with no job; one line."""
 
@@ -230,21 +189,17 @@ class _Job(Listener):
         self.started_from: dict[str, Any] | None = None
         #: The worker process's pid while it runs (status shows it: for ps, top, perf).
         self.worker_pid: int | None = None
-        self._in_flight = 0                  # sample messages the worker has not acknowledged
-        self._heard = time.monotonic()       # the worker's last word
         self.stalled = False                 # silent for STALL_NOTE_S
         self.started_ns = time.time_ns()
         self.ended_ns: int | None = None
         self.cancelled = threading.Event()
         self.stop_reason = "stopped by Ctrl-C or recalibrate --cancel; nothing written"
         self.done = threading.Event()
-        self._next_index = 0
-        self._first_seq: int | None = None
-        # per forwarded sample, in order: capture index, monotonic instant and seq (to
-        # find the samples the fit used in the capture session afterwards)
+        self._numbers = SampleNumbers()
+        # per forwarded sample, in order: its stamps (capture index, seq, monotonic
+        # instant, ...: to find the samples the fit used in the capture session afterwards)
         self._sent: list[np.ndarray] = []
         self._model: Any = None              # the job's start model: the guide's drawing
-        self._latest: TaggedSample | None = None     # the newest sample forwarded
         self._drawn: tuple[int, int] | None = None   # the guide's target and map drawn at
         self._thread = threading.Thread(target=self._run, name=f"calibration-job", daemon=True)
 
@@ -256,8 +211,7 @@ class _Job(Listener):
     def _run(self) -> None:
         owner = self.owner
         owns_session = False
-        proc = None
-        conn = None
+        link = None
         state, message = "failed", ""
         try:
             owns_session = self._open_capture()
@@ -270,14 +224,11 @@ class _Job(Listener):
                 replaced=self.req.replaced, gains=dict(self.req.gains),
                 target_sigma_mm=self.req.target_sigma_mm, duration_s=self.req.duration_s,
                 rate_hz=owner.rate_hz)
-            ctx = multiprocessing.get_context("spawn")
-            conn, child = ctx.Pipe()
-            proc = ctx.Process(target=calworker.run, args=(child, spec), daemon=True,
-                               name=f"daqd calibration worker {self.id}")
-            with _environment(WORKER_ENV):
-                proc.start()
-            self.worker_pid = proc.pid
-            child.close()
+            link = WorkerProcess(calworker.run, (spec,),
+                                             f"daqd calibration worker {self.id}")
+            link.start()
+            conn = link.conn
+            self.worker_pid = link.pid
             deadline = time.monotonic() + START_TIMEOUT_S
             next_note = 0.0
             while not conn.poll(FORWARD_S):
@@ -286,18 +237,18 @@ class _Job(Listener):
                     next_note = time.monotonic() + 1.0
                 if self.cancelled.is_set():
                     raise _Ended("cancelled", self.stop_reason)
-                if time.monotonic() > deadline or not proc.is_alive():
+                if time.monotonic() > deadline or not link.alive():
                     raise _Ended("failed", f"the worker process did not start within "
                                            f"{START_TIMEOUT_S:g} s")
             first = conn.recv()
-            self._heard = time.monotonic()
+            link.heard()
             match first:
                 case Ready(nice=nice):
-                    if nice < calworker.WORKER_NICE:
+                    if nice < WORKER_NICE:
                         log.warning("calibration job %s: the worker process runs at nice "
                                     "%d, not %d (setpriority refused): its fit competes "
                                     "with acquisition for the CPU", self.id, nice,
-                                    calworker.WORKER_NICE)
+                                    WORKER_NICE)
                 case WorkerError(message=why):
                     raise _Ended("failed", f"worker: {why}")
                 case _:
@@ -307,7 +258,7 @@ class _Job(Listener):
             self._publish(self._record("running", "the worker process started"))
             owner.loop.event("info", f"calibration job {self.id} started: move the joint "
                                      f"through the workspace ({self._describe()})")
-            decision = self._follow(conn, proc)
+            decision = self._follow(link)
             owner.loop.remove_listener(self)
             self._conclude(decision, start, conn)
         except _Ended as end:
@@ -319,26 +270,10 @@ class _Job(Listener):
             message = f"{type(exc).__name__}: {exc}"
         finally:
             owner.loop.remove_listener(self)
-            if proc is not None:
-                self._end_worker(proc, conn)
+            if link is not None:
+                link.end()
             self.worker_pid = None
-            if conn is not None:
-                conn.close()
             self._finish(owns_session, state, message)
-
-    def _end_worker(self, proc: Any, conn: Any) -> None:
-        """Ask a live worker to end (it writes nothing); kill it if it has not within a
-        second, or at once when it is stalled (a stopped process reads no message, but
-        SIGKILL ends it). Joined either way, so no process outlives the job."""
-        if proc.is_alive() and conn is not None and not self.stalled:
-            try:
-                conn.send(Cancel())            # room for it: see IN_FLIGHT
-            except OSError:
-                pass
-            proc.join(1.0)
-        if proc.is_alive():
-            proc.kill()
-        proc.join(5.0)
 
     def _started_from(self, start: "ActiveCalibration") -> dict[str, Any]:
         """The calibration the job starts from: version, values and (if a version) 1-sigma."""
@@ -376,7 +311,7 @@ class _Job(Listener):
         self.session = info.id
         return True
 
-    def _follow(self, conn: Any, proc: Any) -> Decided:
+    def _follow(self, link: WorkerProcess) -> Decided:
         """Forward samples, publish progress, until the decision (or a cancel).
 
         Every pass (each :data:`FORWARD_S`) looks at the worker's process, samples or
@@ -386,40 +321,37 @@ class _Job(Listener):
         while True:
             if self.cancelled.wait(FORWARD_S):
                 raise _Ended("cancelled", self.stop_reason)
-            decision = self._receive(conn)
+            decision = self._receive(link)
             if decision is not None:
                 return decision
-            if not proc.is_alive():
-                proc.join(1.0)
-                decision = self._receive(conn)
+            if not link.alive():
+                link.proc.join(1.0)
+                decision = self._receive(link)
                 if decision is not None:
                     return decision
-                raise _Ended("failed", f"the worker process died (exit code {proc.exitcode})")
-            silent = time.monotonic() - self._heard
-            self.stalled = silent >= STALL_NOTE_S
+                raise _Ended("failed", f"the worker process died (exit code "
+                                       f"{link.proc.exitcode})")
+            silent = link.silent_s
+            self.stalled = link.stalled
             if silent >= limit:
                 raise _Ended("failed", f"the worker process stalled: no word from it for "
                                        f"{silent:.0f} s (limit {limit:g} s); killed, nothing "
                                        "written")
             self._repeat_progress_if_late(silent)
-            try:
-                while self._in_flight < IN_FLIGHT and len(self.box):   # a backlog in pieces
-                    conn.send(self._samples(self.box.drain(BATCH_SAMPLES)))
-                    self._in_flight += 1
-            except OSError:                  # it ended (its decision sent?) or died: the
-                pass                         # next pass tells which
+            link.forward(self.box, self._numbers, self._sent.append)
 
-    def _receive(self, conn: Any) -> Decided | None:
+    def _receive(self, link: WorkerProcess) -> Decided | None:
         """Take what the worker sent: progress is published; the decision returned."""
+        conn = link.conn
         while conn.poll():
             try:
                 message = conn.recv()
             except (EOFError, OSError):      # it ended; _follow sees how from its process
                 return None
-            self._heard = time.monotonic()
+            link.heard()
             match message:
                 case Ack():
-                    self._in_flight -= 1
+                    link.acked()
                 case Progress():
                     self._publish(message)
                     self._draw_guide(message)
@@ -431,30 +363,6 @@ class _Job(Listener):
                     log.warning("calibration job %s: ignored a %s from the worker process",
                                 self.id, type(message).__name__)
         return None
-
-    def _samples(self, items: list[TaggedSample]) -> Samples:
-        """A batch's counts, status and capture index (samples since the job's first,
-        gaps counted)."""
-        n = len(items)
-        counts = np.empty((n, 4), dtype=np.int64)
-        status = np.empty(n, dtype=np.int64)
-        sent = np.empty((n, 3), dtype=np.int64)        # index, t_mono_ns, seq
-        k = self._next_index
-        for i, it in enumerate(items):
-            s = it.sample
-            if self._first_seq is None:
-                self._first_seq = s.seq
-            else:
-                k += s.gap
-            counts[i] = s.counts
-            status[i] = s.status
-            sent[i] = (k, s.t_mono_ns, s.seq)
-            k += 1
-        self._next_index = k
-        self._sent.append(sent)
-        if items:
-            self._latest = items[-1]
-        return Samples(counts=counts, status=status, index=sent[:, 0].copy())
 
     def _record(self, state: str, message: str) -> Progress:
         """A progress record of the daemon's own (starting, or an end the worker did not
@@ -494,9 +402,10 @@ class _Job(Listener):
         target_ns, map_ns = self._drawn or (None, None)
         if target_ns is None or t - target_ns >= GUIDE_TARGET_PERIOD_NS:
             q = None
-            if self._latest is not None:
+            latest = self._numbers.latest
+            if latest is not None:
                 from .derive import derive
-                values, _ = derive(self._latest.cal, np.array([self._latest.sample.counts]))
+                values, _ = derive(latest.cal, np.array([latest.sample.counts]))
                 q = values[0].quaternion
             self._guide_message(scene.guide_target_update(self._model, view, q, t), t)
             target_ns = t
@@ -575,7 +484,7 @@ class _Job(Listener):
         fit["indices"] = ("rows of the capture session's /lvdt/raw (0-based, in log-time "
                           "order, as 'recalibrate --from SESSION' numbers them)")
         fit["capture"] = {"job": self.id, "session": self.session,
-                          "first_seq": self._first_seq, "kept_poses": len(kept),
+                          "first_seq": self._numbers.first_seq, "kept_poses": len(kept),
                           "seconds": round(float(decision.elapsed_s), 2),
                           "log_time_ns": [int(used_ns.min()), int(used_ns.max())]}
         if start.version is not None:
@@ -626,8 +535,8 @@ class _Job(Listener):
         files = [(sessions / n).resolve() for n in names]
         sent = np.concatenate(self._sent)
         where = np.searchsorted(sent[:, 0], np.asarray(decision.kept_index, np.int64))
-        conn.send(Locate(files=tuple(str(f) for f in files), t_mono=sent[where, 1],
-                         seq=sent[where, 2]))
+        conn.send(Locate(files=tuple(str(f) for f in files), t_mono=sent[where, T_MONO],
+                         seq=sent[where, SEQ]))
         deadline = time.monotonic() + LOCATE_TIMEOUT_S
         while not conn.poll(FORWARD_S):
             if self.cancelled.is_set():
@@ -792,6 +701,11 @@ class CalibrationJobs:
             self._job = job
             job._thread.start()
         return job.status()
+
+    def running(self) -> bool:
+        """Whether a job runs now (it, not another writer, decides the next calibration)."""
+        job = self._job
+        return job is not None and not job.done.is_set()
 
     def status(self) -> dict[str, Any] | None:
         """The running (or last) job's state and progress; None before the first."""

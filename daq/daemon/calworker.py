@@ -26,7 +26,6 @@ read happens here for the same reason as the fit. What crosses the pipe is
 from __future__ import annotations
 
 import logging
-import os
 import signal
 import threading
 import time
@@ -40,6 +39,7 @@ from calib.quality import RECENT_S
 from .jobprotocol import (Ack, Cancel, Decided, Fitted, JobSpec, Locate, Located,
                           NotLocated, ParameterProgress, Progress, Ready, Refused, Samples,
                           WorkerError)
+from .workerlink import lower_priority
 
 if TYPE_CHECKING:
     from calib.guide import GuideState, PoseGuide
@@ -53,10 +53,6 @@ log = logging.getLogger("daq.calworker")  # the journal's name, kept when the mo
 #: Seconds of wall time between two progress records (samples or not; the loop
 #: below passes at least every 0.25 s).
 PROGRESS_S = 0.5
-#: The worker process's niceness: the scheduler gives the daemon's threads a busy
-#: core first (a fit of seconds then waits, acquisition does not). ``daqd.service``
-#: allows exactly ``setpriority`` out of the ``@resources`` it denies, for this.
-WORKER_NICE = 10
 #: After an accepted fit whose 1-sigma is above the target: seconds of motion before
 #: the next decision.
 RETRY_S = 5.0
@@ -194,10 +190,7 @@ def run(conn: Connection, spec: JobSpec) -> None:
 
 def _work(conn: Connection, spec: JobSpec) -> None:
     """:func:`run`'s loop."""
-    try:
-        niceness = os.nice(WORKER_NICE)     # on a busy core the acquisition loop goes first
-    except OSError:                         # a sandbox that filters setpriority: the
-        niceness = os.nice(0)               # daemon says so
+    niceness = lower_priority()             # on a busy core the acquisition loop goes first
     from calib.decision import fitted_params
     from calib.guide import PoseGuide
     try:

@@ -54,6 +54,7 @@ from drivers.base import Driver, DriverConfigError, DriverError, DriverNotAvaila
 
 from .. import __version__
 from .acquisition import AcquisitionLoop
+from .autocal import OFF_STATUS, AutoCalibration
 from .caljob import CalibrationJobs
 from ..config import ConfigError, DaemonConfig, load_config
 from .calibration_in_force import (ActiveCalibration, CalibrationSwitch,
@@ -164,6 +165,7 @@ class Daemon:
         self.stream = LiveStream()             # subscribers: the Foxglove bridge
         self.metrics: MetricsWriter | None = None
         self.jobs: CalibrationJobs | None = None
+        self.auto: AutoCalibration | None = None   # [calibration] auto, when on
         self.lock = StateLock(config.paths.sessions_dir)
         #: Why the active calibration is not in force (None: it is), for ``status``.
         self.calibration_problem: str | None = None
@@ -272,6 +274,7 @@ class Daemon:
         self.health = DriftWatch(self.loop.event)
         self.loop.add_listener(self.health)
         self.health.start()
+        self._start_auto()
         self.recorder.start_thread()
         self.loop.start()
         c = cfg.control
@@ -362,6 +365,7 @@ class Daemon:
                                and self.recorder.recording else "stopping")
         if self.jobs is not None:
             self.jobs.shutdown()             # before the loop: a job writes nothing half-done
+        self._stop_auto()
         if self.loop is not None:
             self.loop.request_stop()
         if self.driver is not None:
@@ -418,6 +422,27 @@ class Daemon:
                 log.info("no longer: %s", p.message)
         self._problems = now
 
+    # -- autonomous calibration ----------------------------------------------------------
+    def _start_auto(self) -> None:
+        """``[calibration] auto`` on: the auto-calibrator and its worker process."""
+        cfg = self.config
+        _, loop, _ = self._parts()
+        if cfg.calibration.auto == "off" or self.health is None or self.jobs is None:
+            return
+        self.auto = AutoCalibration(
+            cfg.calibration, loop=loop, switch=self.switch, health=self.health,
+            jobs=self.jobs, state_dir=cfg.paths.state_dir, session=cfg.session,
+            context=self._session_context, reload=self.reload_calibration,
+            model_source=self.base_model.source, rate_hz=self._parts()[0].rate_hz)
+        self.auto.start()
+        log.info("auto-calibration %s (poses of the last %g h)", cfg.calibration.auto,
+                 cfg.calibration.auto_window_h)
+
+    def _stop_auto(self) -> None:
+        if self.auto is not None:
+            self.auto.stop()
+            self.auto = None
+
     # -- reloading ------------------------------------------------------------------------
     def reload_calibration(self) -> ActiveCalibration:
         """Load the active calibration and swap it in between two samples.
@@ -472,8 +497,12 @@ class Daemon:
                 except ModelError as exc:     # keep the model in force
                     log.error("reload: model %s: %s; keeping the one in force",
                               new.robot.model, exc)
+            auto_changed = new.calibration != self.config.calibration
             self.config = new
             recorder.settings = new.session
+            if auto_changed:                  # [calibration]: the auto-calibrator anew
+                self._stop_auto()
+                self._start_auto()
             loop.event("info", "configuration reloaded")
         try:
             self.reload_calibration()
@@ -518,6 +547,7 @@ class Daemon:
             recording=rec, disk=DiskUsage.of(self.config.paths.state_dir),
             live_stream=self.stream.status(),
             calibration_job=self.jobs.status() if self.jobs else None,
+            auto=self.auto.status() if self.auto else dict(OFF_STATUS),
             state_dir=self.config.paths.state_dir, socket=self.config.paths.socket_path)
 
     def _status(self) -> dict[str, Any]:

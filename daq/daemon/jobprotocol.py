@@ -6,7 +6,7 @@ frozen dataclasses below, so both sides name the same fields and mypy checks the
 and each side dispatches with ``match`` on the class. They pickle as they are
 (numpy arrays, a :class:`~calib.model.ShoulderModel`), nothing else is needed.
 
-The daemon sends :class:`Samples` (it keeps at most ``caljob.IN_FLIGHT`` of them
+The daemon sends :class:`Samples` (it keeps at most ``workerlink.IN_FLIGHT`` of them
 unacknowledged; the worker answers each with :class:`Ack`), after an accepted
 decision one :class:`Locate`, and :class:`Cancel` to end the worker. The worker
 sends :class:`Ready` (or :class:`WorkerError`), :class:`Progress` at least twice a
@@ -131,11 +131,14 @@ class Refused:
 @dataclass(frozen=True)
 class Samples:
     """A batch of forwarded samples: counts (n, 4), status (n,), and each one's capture
-    index (samples since the job's first, gaps counted)."""
+    index (samples since the first forwarded, gaps counted); ``stamps`` (n, 7) are
+    each one's index, seq, status, monotonic and wall-clock instants, gap and read
+    delay (``daq.daemon.workerlink``'s columns: what a session needs to hold it)."""
 
     counts: np.ndarray
     status: np.ndarray
     index: np.ndarray
+    stamps: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

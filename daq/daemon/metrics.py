@@ -87,10 +87,28 @@ class _StatusCollector:
         for name, (v, text) in gauges.items():
             if isinstance(v, (int, float)) and not isinstance(v, bool):
                 yield GaugeMetricFamily(name, text, value=v)
+        auto = st.get("auto")
+        if isinstance(auto, dict) and auto.get("mode", "off") != "off":
+            yield from _auto_metrics(auto)
         problems = st.get("problems")
         if isinstance(problems, list):
             yield GaugeMetricFamily("daqd_problems", "problems 'daqctl status' names now",
                                     value=len(problems))
+
+
+def _auto_metrics(auto: dict[str, Any]) -> Iterator[Any]:
+    """``[calibration] auto``: open proposals, poses kept, fits by outcome."""
+    from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+    yield GaugeMetricFamily("daqd_auto_proposals_open", "proposed calibration versions "
+                            "waiting for 'daqctl calib accept' or 'reject'",
+                            value=int(auto.get("open_proposals") or 0))
+    yield GaugeMetricFamily("daqd_auto_poses", "operating poses the auto-calibrator keeps",
+                            value=int(auto.get("poses") or 0))
+    fits = CounterMetricFamily("daqd_auto_fits", "auto-calibration fits since daqd "
+                               "started, by outcome", labels=["outcome"])
+    for outcome, n in sorted((auto.get("fits") or {}).items()):
+        fits.add_metric([str(outcome)], n)
+    yield fits
 
 
 def render(status: dict[str, Any] | None, up: bool = True) -> bytes:

@@ -84,6 +84,7 @@ class DaemonStatus:
     calibration_job: dict[str, Any] | None
     state_dir: Path
     socket: Path
+    auto: dict[str, Any] | None = None        # :meth:`daq.daemon.autocal.AutoCalibration.status`
 
     def as_json(self) -> dict[str, Any]:
         c = self.counters
@@ -104,6 +105,7 @@ class DaemonStatus:
             "recording": self.recording, "disk": dataclasses.asdict(self.disk),
             "live_stream": self.live_stream,
             "calibration_job": self.calibration_job,
+            "auto": self.auto,
             "state_dir": str(self.state_dir),
             "socket": str(self.socket),
         }

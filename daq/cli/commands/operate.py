@@ -114,6 +114,22 @@ def _counters_line(counters: dict[str, int], moving: dict[str, Any]) -> str:
     return ", ".join(parts)
 
 
+def _auto_line(auto: dict[str, Any]) -> str:
+    """``[calibration] auto``: the open proposal (what to do about it), else the last
+    outcome (an unidentified move: the motion that would settle it), else what it does."""
+    if auto.get("problem"):
+        return colour.fault(f"auto         {auto['mode']}: {auto['problem']}")
+    proposal, last, pending = auto.get("proposal"), auto.get("last"), auto.get("pending")
+    if proposal:
+        return f"auto         {proposal['message']}"
+    if last:
+        return f"auto         {last['message']}"
+    if pending:
+        return (f"auto         {auto['mode']}: {pending['param']} to be fitted once the "
+                f"poses since the drift watch named it identify it ({auto['poses']} kept)")
+    return f"auto         {auto['mode']}: {auto['poses']} operating poses kept, nothing to fit"
+
+
 # -- commands -----------------------------------------------------------------------------
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -135,6 +151,9 @@ def cmd_status(args: argparse.Namespace) -> int:
     health = st.get("calibration_health")
     if health:
         lines.append(f"cal. health  {health['status']}: {health['message']}")
+    auto = st.get("auto") or {}
+    if auto.get("mode", "off") != "off":
+        lines.append(_auto_line(auto))
     if rec["recording"]:
         lines.append(f"recording    {session_label(rec['id'], rec['name'])}: {rec['samples']} samples, "
                      f"{rec['duration_s']:.1f} s" + (f" of {rec['limit_s']:g} s"
