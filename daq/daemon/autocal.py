@@ -350,14 +350,23 @@ class AutoCalibration(Listener):
                          f"{len(out.counts)} operating poses collected since the drift "
                          f"watch named LVDT {out.suspect.lvdt}'s {out.suspect.effect}, "
                          f"{len(out.rows)} used by the fit; reproduce with daqctl "
-                         f"recalibrate --from {info.id} {' '.join(out.recalibrate_args)}",
+                         f"recalibrate --from {info.id} {' '.join(out.recalibrate_args)}"
+                         f" (its 1-sigma {out.std_fit:.3g} {out.unit}; the version's, "
+                         f"{out.std:.3g} {out.unit}, adds the spread of the parameters held at "
+                         f"{out.since}'s values)",
                          *out.notes, *d.notes]
+                # the 1-sigma to store is the outcome's: the fit's own with what the
+                # held parameters' 1-sigma makes of it (calib.auto.Outcome.std)
+                assert out.std is not None and d.covariance is not None
+                std = dict(d.std, **{out.param: out.std})
+                cov = (np.array([[out.std ** 2]]) if tuple(d.result.names) == (out.param,)
+                       else d.covariance)
                 rec = store.write(
-                    parameters=dict(out.parameters), std=dict(d.std),
+                    parameters=dict(out.parameters), std=std,
                     identified=list(d.result.names), fit=fit, model_source=self.model_source,
                     data_source=",".join(str(f) for f in files), data_files=files,
                     samples_used=list(out.rows), t0_ns=info.start_ns, notes=notes,
-                    covariance=d.covariance, session_id=info.id,
+                    covariance=cov, session_id=info.id,
                     forced_gates=list(d.forced), gains_from=parent, activate=False,
                     auto={"source": "auto", "mode": self.mode, "verdict": dict(self._verdict),
                           "evidence": out.evidence(), "message": out.message(version)})
