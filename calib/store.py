@@ -40,6 +40,18 @@ check, e.g. the model's ranges, passes) and recorded the SHA-256 of its bytes in
 ``legacy.sha256`` beside it (``sha256sum`` format): the versions themselves stay
 untouched, and an edit after the migration is refused as any other edit.
 
+Proposals (issue 20). The daemon writes a correction it found in operating data as
+an ordinary version with an ``auto`` key (its provenance), not active. Versions stay
+immutable, so what is decided about them afterwards lives beside them in
+``proposals``: the accept and reject decisions by version (when, by whom, why), one
+JSON object with the store's id and its own SHA-256, replaced atomically under an
+``flock`` on the directory, holding only versions still there. A version's standing
+(:meth:`CalibrationStore.statuses`: active, proposed, rejected, superseded, inactive)
+follows from the pointer, the versions' parents and parameter sets, and those
+decisions; :meth:`CalibrationStore.accept` and :meth:`CalibrationStore.reject` take
+open proposals only, and activating one is accepting it. A damaged or foreign
+``proposals`` is refused naming it, like any other file here.
+
 Permissions. Files are created with the process umask (0640 under the unit's
 ``UMask=0027``: readable by the group ``daqd``). Written by root into the daemon's
 store (``sudo daqctl recalibrate``), a file gets the store directory's owner and
@@ -53,11 +65,13 @@ Layout (``DIR`` = the daemon's state directory)::
     DIR/calibrations/legacy.sha256  "<sha256>  v0001.json" per migrated legacy version
     DIR/calibrations/store-id       {"store_id": ..., "earlier_versions": {...}, ...}
     DIR/calibrations/list.cache     what calib list shows of each verified version
+    DIR/calibrations/proposals      {"store_id", "decisions": {"7": {...}}, "sha256"}
 """
 
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import getpass
 import hashlib
 import json
@@ -67,17 +81,18 @@ import re
 import secrets
 import socket
 import stat
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 from .files import atomic_write, sha256_file
 from .model import GAINS, OFFSETS, PARAMETER_NAMES, ShoulderModel
 
 __all__ = ["StoreError", "CalibrationRecord", "CalibrationStore", "Migration", "ACTIVE_NAME",
-           "LEGACY_SUMS_NAME", "STORE_ID_NAME",
+           "LEGACY_SUMS_NAME", "STORE_ID_NAME", "PROPOSALS_NAME", "STATUSES", "AutoProvenance",
            "content_sha256", "parse_json", "parse_version", "read_json", "row_ranges",
            "rows_from_ranges"]
 
@@ -103,8 +118,19 @@ _STORE_ID_RE = re.compile(r"^[0-9a-f]{32}$")
 _IMPORT_HINT = "daqctl calib import FILE brings a version of another store in on purpose"
 #: What ``calib list`` keeps of each verified version (see :meth:`CalibrationStore.summaries`).
 LIST_CACHE_NAME = "list.cache"
-_LIST_CACHE_MAGIC = b"shoulder-daq calibration list cache 2 "
+_LIST_CACHE_MAGIC = b"shoulder-daq calibration list cache 3 "
 MAX_LIST_CACHE_BYTES = 256 << 20
+#: A proposal's ``auto`` provenance as :meth:`CalibrationStore.write` takes it: the
+#: object, or a function of the version number that makes it.
+AutoProvenance = Mapping[str, Any] | Callable[[int], Mapping[str, Any]]
+#: The accept and reject decisions on proposals (see :meth:`CalibrationStore.decisions`):
+#: one JSON object with its own sha256, replaced atomically.
+PROPOSALS_NAME = "proposals"
+#: A version's standing (:meth:`CalibrationStore.statuses`).
+STATUSES = ("active", "proposed", "rejected", "superseded", "inactive", "refused")
+MAX_PROPOSALS_BYTES = 4 << 20
+MAX_REASON_CHARS = 1000
+_DECISION_KEY_RE = re.compile(r"^[1-9][0-9]*$")
 #: The built-in model's name as ``ShoulderModel.source`` gives it.
 _BUILTIN_MODEL = "reference-shoulder.toml"
 
@@ -208,7 +234,14 @@ class CalibrationRecord:
         The store that wrote it ("" for a version from before store identities).
     imported : dict or None
         For a version brought in with ``calib import``: its origin, ``{"store_id",
-        "version", "sha256", "created", "host", "user", "file"}`` of the original.
+        "version", "sha256", "created", "host", "user", "file"}`` of the original (and
+        ``"auto"``, the original's, when another store's daemon proposed it).
+    auto : dict or None
+        Only in a version the daemon proposed from operating data (issue 20):
+        ``{"source": "auto", "mode": "propose" | "activate", "verdict": the drift
+        watch's, "evidence": calib.auto.Outcome.evidence(), "message": the one line}``.
+        Such a version is written not active; its standing (proposed, rejected,
+        superseded, ...) is :meth:`CalibrationStore.status`.
     sha256 : str
         The content hash (:func:`content_sha256`), checked on every read.
     """
@@ -238,6 +271,7 @@ class CalibrationRecord:
     imported: dict[str, Any] | None = None
     sha256: str = ""
     gain_versions: dict[str, int] | None = None
+    auto: dict[str, Any] | None = None
 
     def body(self) -> dict[str, Any]:
         """The JSON object without its ``sha256``: what the hash covers (``gain_versions``
@@ -257,7 +291,8 @@ class CalibrationRecord:
                 "forced_gates": list(self.forced_gates), **extra,
                 # only when there: a version from before them keeps its hash
                 **({"store_id": self.store_id} if self.store_id else {}),
-                **({"imported": dict(self.imported)} if self.imported else {})}
+                **({"imported": dict(self.imported)} if self.imported else {}),
+                **({"auto": dict(self.auto)} if self.auto is not None else {})}
 
     def gain_origin(self, gain: str) -> tuple[str, int | None]:
         """Where ``gain``'s value came from: (``model``, None), or (``bench`` | ``fit``,
@@ -332,6 +367,10 @@ class CalibrationRecord:
         for key in ("fit", "samples_used", "imported"):
             if doc.get(key) is not None and not isinstance(doc[key], dict):
                 raise StoreError(f"{source}: key {key}: expected an object or null")
+        auto = doc.get("auto")
+        if auto is not None and not _auto_shape(auto):
+            raise StoreError(f"{source}: key auto: expected an object with source 'auto' "
+                             "(mode, message strings; verdict, evidence objects)")
         for key in ("created", "model_source", "data_source", "host", "user",
                     "software_version", "model_sha256", "session_id", "sha256", "store_id"):
             if doc.get(key) is not None and not isinstance(doc[key], str):
@@ -373,7 +412,8 @@ class CalibrationRecord:
                    replaced_lvdt=optional_int("replaced_lvdt", 1, 4),
                    forced_gates=strings("forced_gates"), store_id=doc.get("store_id") or "",
                    imported=doc.get("imported"), sha256=doc.get("sha256") or "",
-                   gain_versions=None if set_in is None else dict(set_in))
+                   gain_versions=None if set_in is None else dict(set_in),
+                   auto=None if auto is None else dict(auto))
 
     def to_model(self, base: ShoulderModel) -> ShoulderModel:
         """``base`` with this version's parameters applied (each taken as given).
@@ -384,6 +424,21 @@ class CalibrationRecord:
             When a value does not fit the model (naming the parameter).
         """
         return base.with_values(self.parameters)
+
+
+def _auto_shape(auto: Any) -> bool:
+    """Whether ``auto`` is a daemon's proposal provenance, checked loosely: what the
+    commands print from it has the type they print."""
+    return (isinstance(auto, dict) and auto.get("source") == "auto"
+            and all(auto.get(k) is None or isinstance(auto[k], str) for k in ("mode", "message"))
+            and all(auto.get(k) is None or isinstance(auto[k], dict)
+                    for k in ("verdict", "evidence")))
+
+
+def _decision_shape(e: Any) -> bool:
+    return (isinstance(e, dict) and e.get("decision") in ("accepted", "rejected")
+            and all(isinstance(e.get(k), str) for k in ("at", "by"))
+            and isinstance(e.get("reason", ""), str) and len(e.get("reason", "")) <= MAX_REASON_CHARS)
 
 
 def _gain_origins(version: int, parameters: Mapping[str, float], identified: list[str],
@@ -578,20 +633,23 @@ def _summary(rec: CalibrationRecord) -> list[Any]:
             [rec.std.get(n) for n in OFFSETS], list(rec.identified), fit.get("method"),
             fit.get("loss"), fit.get("residual_rms_mm"), rec.data_source,
             [os.path.basename(str(f.get("file"))) for f in rec.data_files],
-            rec.session_id, rec.previous]
+            rec.session_id, rec.previous,
+            # what status needs: a proposal or not (and its mode)
+            None if rec.auto is None else str(rec.auto.get("mode") or "")]
 
 
 def _from_summary(s: list[Any]) -> CalibrationRecord:
     (version, created, values, stds, identified, method, loss, residual, source, files,
-     session, previous) = s
+     session, previous, mode) = s
     fit = {"method": method, "loss": loss, "residual_rms_mm": residual}
+    auto = None if mode is None else {"source": "auto", **({"mode": mode} if mode else {})}
     return CalibrationRecord(
         version=version, created=created,
         parameters={n: x for n, x in zip(OFFSETS, values) if x is not None},
         std={n: x for n, x in zip(OFFSETS, stds) if x is not None},
         identified=tuple(identified), fit=fit, data_source=source,
         data_files=tuple({"file": f} for f in files), session_id=session,
-        previous=previous)
+        previous=previous, auto=auto)
 
 
 @dataclass(frozen=True)
@@ -635,7 +693,8 @@ class CalibrationStore:
 
         A record here is a summary: ``parameters`` and ``std`` hold the offsets
         ``d01..d04`` only, ``fit`` its method, loss and residual, ``data_files`` the
-        files' names, no hash or store id: what ``calib list`` shows; :meth:`get`
+        files' names, ``auto`` its source and mode, no hash or store id: what ``calib
+        list`` shows and :meth:`statuses` judges; :meth:`get`
         gives a whole version. Each was verified as
         :meth:`get` does, now or earlier: ``list.cache`` keeps the summaries of the
         versions verified before, each under its file's inode, size, mtime and ctime
@@ -997,7 +1056,8 @@ class CalibrationStore:
               t0_ns: int | None = None, data_files: Iterable[str | os.PathLike[str]] = (),
               session_id: str | None = None, replaced_lvdt: int | None = None,
               forced_gates: Iterable[str] = (), gains_from: CalibrationRecord | None = None,
-              activate: bool = True) -> CalibrationRecord:
+              activate: bool = True, auto: "AutoProvenance | None" = None
+              ) -> CalibrationRecord:
         """Write the next version (and by default make it active).
 
         The host, user, software version and the model file's SHA-256 are recorded
@@ -1016,6 +1076,10 @@ class CalibrationStore:
         samples_used : ints, optional
             The data file's rows (0-based) the fit used; ``t0_ns`` the log time of row 0
             (MCAP).
+        auto : dict, or a function of the version number giving one, optional
+            A proposal from operating data (the record's ``auto`` key); a function when
+            it names its own number (``Outcome.message(version)``), which is known only
+            as it is written. Needs ``activate=False``: :meth:`accept` activates it.
 
         Returns
         -------
@@ -1027,7 +1091,12 @@ class CalibrationStore:
         StoreError
             If the directory cannot be written, a data file cannot be hashed, or the
             record is invalid.
+        ValueError
+            ``auto`` with ``activate=True``: a proposal is accepted, not written active.
         """
+        if auto is not None and activate:
+            raise ValueError("an auto version is written as a proposal (activate=False); "
+                             "accept() makes it active")
         self._make_dir()
         store_id = self._own_id()
         previous = self.active_version()
@@ -1037,7 +1106,7 @@ class CalibrationStore:
                     samples_used=None if samples_used is None else list(samples_used),
                     t0_ns=t0_ns, data_files=list(data_files), session_id=session_id,
                     replaced_lvdt=replaced_lvdt, forced_gates=list(forced_gates),
-                    store_id=store_id, gains_from=gains_from)
+                    store_id=store_id, gains_from=gains_from, auto=auto)
         rec = self._publish_next(lambda version: self._record(version, previous, **args))
         if activate:
             self.activate(rec.version)
@@ -1097,7 +1166,9 @@ class CalibrationStore:
                              f"(store {ours}): nothing to import")
         origin = {"store_id": theirs.store_id or None, "version": theirs.version,
                   "sha256": theirs.sha256, "created": theirs.created, "host": theirs.host,
-                  "user": theirs.user, "file": str(src.resolve())}
+                  "user": theirs.user, "file": str(src.resolve()),
+                  # another robot's proposal is no proposal here: its provenance only
+                  **({"auto": theirs.auto} if theirs.auto is not None else {})}
         previous = self.active_version()
         now = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
@@ -1105,7 +1176,7 @@ class CalibrationStore:
             rec = dataclasses.replace(
                 theirs, version=version, previous=previous, created=now,
                 host=socket.gethostname(), user=_user(), software_version=_software_version(),
-                store_id=ours, imported=origin, sha256="",
+                store_id=ours, imported=origin, sha256="", auto=None,
                 # its bench and fit gains came in with it: set by this version here
                 gain_versions=None)
             return dataclasses.replace(rec, sha256=content_sha256(rec.body()))
@@ -1138,7 +1209,8 @@ class CalibrationStore:
                 data_files: Iterable[str | os.PathLike[str]] = (),
                 session_id: str | None = None, replaced_lvdt: int | None = None,
                 forced_gates: Iterable[str] = (), store_id: str = "",
-                gains_from: CalibrationRecord | None = None) -> CalibrationRecord:
+                gains_from: CalibrationRecord | None = None,
+                auto: "AutoProvenance | None" = None) -> CalibrationRecord:
         identified = list(identified)
         gains, set_in = _gain_origins(version, parameters, identified, set(bench_gains),
                                       gains_from)
@@ -1164,6 +1236,8 @@ class CalibrationStore:
             "replaced_lvdt": replaced_lvdt, "forced_gates": list(forced_gates)}
         if store_id:
             doc["store_id"] = store_id
+        if auto is not None:
+            doc["auto"] = dict(auto(version) if callable(auto) else auto)
         rec = CalibrationRecord.from_dict(doc, source="new calibration")
         try:
             return dataclasses.replace(rec, sha256=content_sha256(rec.body()))
@@ -1180,22 +1254,41 @@ class CalibrationStore:
             raise StoreError(f"{target}: cannot write: {exc.strerror or exc}") from None
         return True
 
-    def activate(self, version: int) -> CalibrationRecord:
+    def activate(self, version: int, by: str | None = None) -> CalibrationRecord:
         """Point ``active`` at ``version`` (which must pass :meth:`get`): a rollback.
+
+        Activating an open proposal is accepting it: the acceptance is recorded as by
+        :meth:`accept` (``by``: who, default this process's user).
 
         Raises
         ------
         StoreError
-            If the version does not exist or is refused, or the pointer cannot be written.
+            If the version does not exist or is refused, the pointer cannot be written,
+            or (a proposal) the decisions cannot be read or written.
         """
         rec = self.get(version)
+        try:
+            self.active_version()
+        except StoreError:                    # a damaged pointer: this repairs it, and no
+            self._point(version)              # proposal is open under no active version
+            return rec
+        if rec.auto is None:
+            self._point(version)
+            return rec
+        with self._decisions_locked():
+            if self._standing(version)[0] == "proposed":
+                self._accept_open(version, by)
+            else:
+                self._point(version)
+        return rec
+
+    def _point(self, version: int) -> None:
         try:
             atomic_write(self.dir / ACTIVE_NAME, _version_name(version) + "\n",
                          owner_from_dir=True)
         except OSError as exc:
             raise StoreError(f"{self.dir / ACTIVE_NAME}: cannot write: "
                              f"{exc.strerror or exc}") from None
-        return rec
 
     def rollback(self) -> tuple[CalibrationRecord, CalibrationRecord]:
         """Make the active version's parent active again (a new pointer; nothing deleted).
@@ -1218,3 +1311,250 @@ class CalibrationStore:
                              "(it was the first calibration): nothing to roll back to "
                              "(daqctl calib activate VERSION picks any version)")
         return current, self.activate(current.previous)
+
+    # -- proposals (issue 20) --------------------------------------------------------
+
+    def statuses(self, summaries: Mapping[int, "CalibrationRecord | StoreError"] | None = None
+                 ) -> dict[int, str]:
+        """Every version's standing, in order (``summaries``: those of :meth:`summaries`,
+        when the caller has them already):
+
+        - ``active``: the pointer names it;
+        - ``proposed``: an open proposal: an auto version (``auto``), not active, neither
+          accepted nor rejected, whose parent is the active version, and the newest auto
+          version on its parameter set with that parent (at most one open proposal per
+          parameter set: a newer one supersedes it, whatever becomes of the newer one);
+        - ``rejected``: an auto version rejected with :meth:`reject`;
+        - ``superseded``: an auto version no longer open for another reason: a newer
+          proposal on the same set, or the active version is no longer its parent;
+        - ``inactive``: any other version (an accepted proposal rolled back included);
+        - ``refused``: a version the store refuses (:meth:`get` says why).
+
+        Raises
+        ------
+        StoreError
+            The store, its pointer or (when it holds auto versions) its decisions
+            (``calibrations/proposals``) cannot be read.
+        """
+        return {v: st for v, (st, _) in self._standings(summaries).items()}
+
+    def status(self, version: int) -> str:
+        """One version's standing (see :meth:`statuses`).
+
+        Raises
+        ------
+        StoreError
+            It does not exist or is refused (as :meth:`get`), or the store cannot be read.
+        """
+        rec = self.get(version)
+        if rec.auto is None:                  # no decision to read: never a proposal
+            return "active" if self.active_version() == version else "inactive"
+        return self._standing(version)[0]
+
+    def proposals(self) -> list[CalibrationRecord]:
+        """The open proposals (standing ``proposed``), oldest first, each read whole.
+
+        Raises
+        ------
+        StoreError
+            As :meth:`statuses`, or an open proposal cannot be read.
+        """
+        return [self.get(v) for v, st in self.statuses().items() if st == "proposed"]
+
+    def decisions(self) -> dict[int, dict[str, str]]:
+        """The accept and reject decisions recorded in ``calibrations/proposals``, by
+        version: ``{"decision": "accepted" | "rejected", "at": UTC ISO 8601, "by":
+        user, "reason": text (a rejection's)}``; empty when none was made.
+
+        Raises
+        ------
+        StoreError
+            The file is damaged (its own sha256 fails), of another store, a link, too
+            large, or not a decisions file (naming it).
+        """
+        p = self.dir / PROPOSALS_NAME
+        try:
+            data = _read_regular(p, MAX_PROPOSALS_BYTES, "proposals file")
+        except FileNotFoundError:
+            return {}
+        doc = parse_json(data, p)
+        what_to_do = ("it records accept and reject decisions only: move it aside, and "
+                      "reject again what should stay rejected")
+        if not isinstance(doc, dict) or not isinstance(doc.get("sha256"), str):
+            raise StoreError(f"{p}: has no content hash (sha256): refused ({what_to_do})")
+        try:
+            intact = content_sha256(doc) == doc["sha256"]
+        except ValueError:
+            intact = False
+        if not intact:
+            raise StoreError(f"{p}: content does not match its sha256 (edited by hand or "
+                             f"damaged): refused ({what_to_do})")
+        ident = self.identity()
+        if doc.get("store_id") != (ident["store_id"] if ident else None):
+            raise StoreError(f"{p}: the decisions of another calibration store (store "
+                             f"{doc.get('store_id')}): refused ({what_to_do})")
+        entries = doc.get("decisions")
+        if not isinstance(entries, dict) or not all(
+                _DECISION_KEY_RE.match(k) and _decision_shape(e) for k, e in entries.items()):
+            raise StoreError(f"{p}: not a decisions file (expected decisions: version: "
+                             f"{{decision, at, by, reason}}): refused ({what_to_do})")
+        return {int(k): dict(e) for k, e in entries.items()}
+
+    def accept(self, version: int, by: str | None = None) -> CalibrationRecord:
+        """Accept an open proposal: record it (``by``: who, default this process's
+        user), then make it active. The pointer is written after the decision; if it
+        cannot be, the decision is taken back.
+
+        Raises
+        ------
+        StoreError
+            One line naming the version, its standing and what to do, unless it is an
+            open proposal (``daqctl calib activate N`` activates any version); or the
+            store cannot be read or written.
+        """
+        rec = self.get(version)
+        with self._decisions_locked():
+            status, why = self._standing(version)
+            if status != "proposed":
+                if status == "active":
+                    raise StoreError(f"{self.path(version)}: v{version} is the active "
+                                     "calibration already: nothing to accept")
+                raise StoreError(f"{self.path(version)}: v{version} is not an open "
+                                 f"proposal ({why}): daqctl calib activate "
+                                 f"{version} if you mean it")
+            self._accept_open(version, by)
+        return rec
+
+    def reject(self, version: int, reason: str = "", by: str | None = None
+               ) -> CalibrationRecord:
+        """Reject an open proposal: record it with ``reason`` (at most
+        :data:`MAX_REASON_CHARS` characters); the active version stays.
+
+        Raises
+        ------
+        StoreError
+            One line naming the version, its standing and what to do, unless it is an
+            open proposal (the active version cannot be rejected: roll back); or the
+            store cannot be read or written.
+        """
+        reason = " ".join(reason.split())
+        if len(reason) > MAX_REASON_CHARS:
+            raise StoreError(f"reason: {len(reason)} characters, more than a decision "
+                             f"keeps ({MAX_REASON_CHARS})")
+        rec = self.get(version)
+        with self._decisions_locked():
+            status, why = self._standing(version)
+            if status == "active":
+                raise StoreError(f"{self.path(version)}: v{version} is the active "
+                                 "calibration: it cannot be rejected (daqctl calib rollback, "
+                                 "or calib activate another version, first)")
+            if status != "proposed":
+                raise StoreError(f"{self.path(version)}: v{version} is not an open "
+                                 f"proposal ({why}): nothing to reject")
+            self._decide(version, "rejected", by, reason)
+        return rec
+
+    def _accept_open(self, version: int, by: str | None) -> None:
+        """Record the acceptance of an open proposal, then point ``active`` at it (the
+        caller holds the decisions' lock)."""
+        self._decide(version, "accepted", by, "")
+        try:
+            self._point(version)
+        except StoreError:
+            self._undecide(version)
+            raise
+
+    def _standing(self, version: int) -> tuple[str, str]:
+        try:
+            return self._standings()[version]
+        except KeyError:                       # gone since get(): as get() says it
+            self.get(version)
+            raise StoreError(f"{self.path(version)}: no calibration version {version}") \
+                from None
+
+    def _standings(self, summaries: Mapping[int, "CalibrationRecord | StoreError"] | None
+                   = None) -> dict[int, tuple[str, str]]:
+        """Each version's standing (:meth:`statuses`) and, in a phrase that starts with
+        it, why (``superseded by v8, a newer proposal for d02``)."""
+        records = self.summaries() if summaries is None else summaries
+        active = self.active_version()
+        autos = {v: r for v, r in records.items()
+                 if isinstance(r, CalibrationRecord) and r.auto is not None}
+        decided = self.decisions() if autos else {}
+        newest: dict[tuple[int | None, frozenset[str]], int] = {}
+        for v, a in autos.items():
+            key = (a.previous, frozenset(a.identified))
+            newest[key] = max(newest.get(key, v), v)
+        now = "no version is active now" if active is None else f"v{active} is active now"
+        out: dict[int, tuple[str, str]] = {}
+        for v, r in records.items():
+            d = decided.get(v, {})
+            if isinstance(r, StoreError):
+                out[v] = ("refused", f"refused: {r}")
+            elif v == active:
+                out[v] = ("active", "active")
+            elif r.auto is None:
+                out[v] = ("inactive", "inactive: an ordinary version, not a proposal")
+            elif d.get("decision") == "rejected":
+                out[v] = ("rejected", f"rejected by {d['by']} at {d['at']}"
+                          + (f": {d['reason']}" if d.get("reason") else ""))
+            elif d.get("decision") == "accepted":
+                out[v] = ("inactive", f"inactive: accepted by {d['by']} at {d['at']}, "
+                          "no longer active (rolled back)")
+            elif r.previous != active:
+                out[v] = ("superseded", "superseded: proposed against "
+                          + (f"v{r.previous}" if r.previous else "no calibration")
+                          + f", and {now}")
+            elif newest[(r.previous, frozenset(r.identified))] != v:
+                newer = newest[(r.previous, frozenset(r.identified))]
+                out[v] = ("superseded", f"superseded by v{newer}, a newer proposal for "
+                          f"{','.join(r.identified) or 'no parameter'}")
+            else:
+                out[v] = ("proposed", "proposed")
+        return out
+
+    @contextmanager
+    def _decisions_locked(self) -> Iterator[None]:
+        """One decision at a time (the daemon's auto accept and a person's reject): an
+        exclusive ``flock`` on ``calibrations/`` itself, so there is no lock file."""
+        try:
+            fd = os.open(self.dir, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0)
+                         | getattr(os, "O_CLOEXEC", 0))
+        except OSError as exc:
+            raise StoreError(f"{self.dir}: cannot open: {exc.strerror or exc}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)
+
+    def _decide(self, version: int, decision: str, by: str | None, reason: str) -> None:
+        entries = self.decisions()
+        entry = {"decision": decision,
+                 "at": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+                 "by": by or _user()}
+        if decision == "rejected":
+            entry["reason"] = reason
+        entries[version] = entry
+        self._write_decisions(entries)
+
+    def _undecide(self, version: int) -> None:
+        entries = self.decisions()
+        entries.pop(version, None)
+        self._write_decisions(entries)
+
+    def _write_decisions(self, entries: dict[int, dict[str, str]]) -> None:
+        """``calibrations/proposals``, replaced atomically: the decisions of the versions
+        still there (bounded by the versions), the store's id and its own sha256."""
+        have = set(self.versions())
+        ident = self.identity()
+        doc: dict[str, Any] = {
+            "store_id": ident["store_id"] if ident else None,
+            "decisions": {str(v): e for v, e in sorted(entries.items()) if v in have}}
+        doc["sha256"] = content_sha256(doc)
+        p = self.dir / PROPOSALS_NAME
+        try:
+            atomic_write(p, json.dumps(doc, indent=1) + "\n", owner_from_dir=True)
+        except OSError as exc:
+            raise StoreError(f"{p}: cannot write: {exc.strerror or exc}") from None
+

@@ -123,3 +123,46 @@ def doctor(path: Path) -> list[dict]:
     assert r.returncode == 0 and not errors and lines[-1]["errors"] == 0, \
         f"{path}: {errors or r.stderr}"
     return lines
+
+
+def write_proposal(store, param: str = "d02", value: float | None = None,
+                   std: float | None = None,
+                   *, mode: str = "propose", session_id: str | None = None, poses: int = 412):
+    """Write a proposal as daqd does (``store.write(activate=False, auto=...)``), on top of
+    the active version: its ``auto`` from a real :class:`calib.auto.Outcome` (its
+    ``evidence()`` and ``message(version)``) and the drift watch's verdict, with the
+    numbers given instead of a fit (default: ``param`` moved 0.6 mm +- 0.02, a gain 0.6 %
+    +- 0.05 %)."""
+    import math
+
+    import numpy as np
+
+    from calib.auto import Outcome, Suspect
+    from calib.drift import Verdict
+    from calib.model import GAINS
+    active = store.active()
+    base = active.to_model(default_model()) if active is not None else default_model()
+    label = f"v{active.version}" if active is not None else "blueprint"
+    lvdt = int(param[1:])
+    effect = "gain" if param in GAINS else "offset"
+    was = base.values[param]
+    value = (was * 1.006 if effect == "gain" else was + 0.6) if value is None else value
+    std = (was * 0.0005 if effect == "gain" else 0.02) if std is None else std
+    was_std = active.std.get(param, 0.0) if active is not None else 0.0
+    suspect = Suspect(lvdt, effect, label, z=8.1, estimate_mm=round(value - was, 3))
+    outcome = Outcome(status="proposed", suspect=suspect, since=label, param=param,
+                      active_value=was, active_std=was_std, value=value, std=std,
+                      z=(value - was) / math.hypot(std, was_std), reason="", advice=None,
+                      counts=np.zeros((poses, 4)), t_ns=np.arange(poses), std_fit=std * 0.9,
+                      recalibrate_args=("--params", param))
+    verdict = Verdict("suspect", lvdt, value - was, 60.0, f"LVDT {lvdt} moved?",
+                      effect=effect, z=8.1, calibration=label).as_dict()
+    return store.write(
+        parameters=base.with_values({param: value}).as_dict(), std={param: std},
+        identified=[param], fit={"method": "ml", "loss": "linear", "poses_used": poses,
+                                 "residual_rms_mm": 0.004},
+        model_source=base.source, session_id=session_id, samples_used=range(poses),
+        gains_from=active, activate=False,
+        auto=lambda version: {"source": "auto", "mode": mode, "verdict": verdict,
+                              "evidence": outcome.evidence(),
+                              "message": outcome.message(version)})

@@ -218,14 +218,15 @@ def test_list_shows_an_unreadable_version_and_fails(tmp_path, capsys, model):
     code, out, _ = run(capsys, "calib", "list", "--state-dir", tmp_path)
     lines = out.splitlines()
     assert code == 1 and len(lines) == 3
-    assert lines[0].split() == ["VERSION", "CREATED", "METHOD", "SOURCE", "PARENT", "OFFSETS",
-                                "CHANGED"]
+    assert lines[0].split() == ["VERSION", "STATUS", "CREATED", "METHOD", "SOURCE", "PARENT",
+                                "OFFSETS", "CHANGED"]
     assert lines[1].split()[:3] == ["v1", "refused:", f"{store.path(1)}:"]
     assert "not valid JSON" in lines[1]
     assert lines[2].startswith("*  v2 ") and lines[2].split()[-2:] == ["v1", "?"]
     code, out, _ = run(capsys, "calib", "list", "--state-dir", tmp_path, "--json")
     doc = json.loads(out)
     assert code == 1 and "error" in doc["versions"][0] and doc["active"] == 2
+    assert [r["status"] for r in doc["versions"]] == ["refused", "active"]
 
 
 def test_a_damaged_active_pointer_is_named_and_repaired_by_activate(tmp_path, capsys, model):

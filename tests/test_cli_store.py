@@ -39,15 +39,17 @@ def test_list_has_a_header_the_active_mark_and_the_offsets_that_moved(two_versio
     code, out, _ = run(capsys, "calib", "list", "--state-dir", two_versions)
     lines = out.splitlines()
     assert code == 0 and len(lines) == 3
-    assert lines[0].split() == ["VERSION", "CREATED", "METHOD", "SOURCE", "PARENT", "OFFSETS",
-                                "CHANGED"]
+    assert lines[0].split() == ["VERSION", "STATUS", "CREATED", "METHOD", "SOURCE", "PARENT",
+                                "OFFSETS", "CHANGED"]
     v1, v2 = lines[1].split(), lines[2].split()
-    assert v1[0] == "v1" and v1[2:] == ["ml", "s1.mcap", "-", "(first)"]
-    assert v2[:2] == ["*", "v2"] and v2[3:6] == ["ml", "s2.csv", "v1"]
-    assert v2[6] == "d03" and abs(float(v2[7]) - (D03_MOVED - 97.0)) < 0.1 and len(v2) == 8
+    assert v1[:2] == ["v1", "inactive"] and v1[3:] == ["ml", "s1.mcap", "-", "(first)"]
+    assert v2[:3] == ["*", "v2", "active"] and v2[4:7] == ["ml", "s2.csv", "v1"]
+    assert v2[7] == "d03" and abs(float(v2[8]) - (D03_MOVED - 97.0)) < 0.1 and len(v2) == 9
     code, out, _ = run(capsys, "calib", "list", "--state-dir", two_versions, "--json")
     doc = json.loads(out)
     assert doc["active"] == 2 and [r["version"] for r in doc["versions"]] == [1, 2]
+    assert [(r["status"], r["active"]) for r in doc["versions"]] == [("inactive", False),
+                                                                    ("active", True)]
     assert list(doc["versions"][1]["changed_offsets"]) == ["d03"]
     assert doc["versions"][1]["parent"] == 1 and doc["versions"][0]["changed_offsets"] == {}
 

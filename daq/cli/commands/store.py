@@ -1,4 +1,5 @@
-"""daqctl ``calib show|list|diff|activate|rollback|migrate|import|report|identifiability``.
+"""daqctl ``calib show|list|diff|activate|rollback|migrate|import|report|identifiability``
+(and ``proposals|accept|reject``, :mod:`.proposals`).
 
 These read ``state_dir/calibrations`` (:mod:`calib.store`) without the daemon; a
 change of the active version (``activate``, ``rollback``) is sent to a running
@@ -25,6 +26,8 @@ from ...errors import CliError
 from . import base_model, require_dir, warn
 from .calstore import add_state_dir, notify_daemon, open_store, store_call
 from .fitinput import FitStart, add_source_args, param_names, poses_arg, read_checked
+from .proposals import add_parsers as add_proposal_parsers
+from .proposals import auto_lines
 
 if TYPE_CHECKING:
     from calib.store import CalibrationRecord, CalibrationStore
@@ -57,7 +60,10 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     show.add_argument("--json", action="store_true", help="print JSON (spec section 4)")
     show.set_defaults(func=cmd_show)
 
-    ls = csub.add_parser("list", help="list every version, marking the active one")
+    ls = csub.add_parser("list", help="list every version, marking the active one",
+                         description="Every version with its status (active, proposed, "
+                                     "rejected, superseded, inactive, refused), when, how, "
+                                     "from what, its parent and the offsets that moved.")
     add_state_dir(ls)
     ls.add_argument("--json", action="store_true", help="print JSON")
     ls.set_defaults(func=cmd_list)
@@ -75,10 +81,15 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
     df.add_argument("--json", action="store_true", help="print JSON")
     df.set_defaults(func=cmd_diff)
 
-    act = csub.add_parser("activate", help="make VERSION the active calibration")
+    act = csub.add_parser("activate", help="make VERSION the active calibration",
+                          description="Point 'active' at VERSION (any version; an open "
+                                      "proposal is accepted by it, as with calib accept); a "
+                                      "running daemon is told to reload.")
     act.add_argument("version", type=version_arg, metavar="VERSION")
     add_state_dir(act)
     act.set_defaults(func=cmd_activate)
+
+    add_proposal_parsers(csub, version_arg)
 
     rb = csub.add_parser("rollback", help="make the active version's parent active again",
                          description="Point 'active' at the parent of the active version "
@@ -165,11 +176,16 @@ def cmd_show(args: argparse.Namespace) -> int:
         return 0
     active = store_call(store.active_version)
     fit = rec.fit or {}
-    out = [f"calibration v{rec.version}" + (" (active)" if active == rec.version else "")
+    status = "active" if active == rec.version else None
+    if rec.auto is not None:                  # a proposal's standing and decision
+        status = store_call(store.status, rec.version)
+    out = [f"calibration v{rec.version}" + (f" ({status})" if status else "")
            + f", created {rec.created}" + (f", parent v{rec.previous}" if rec.previous
                                            else ", first calibration"),
            f"  by: {rec.user or '?'} on {rec.host or '?'}, {rec.software_version or '?'}",
            *_imported_line(rec),
+           *auto_lines(rec, status or "inactive",
+                       store_call(store.decisions).get(rec.version) if rec.auto else None),
            f"  model: {rec.model_source}" + (f" (sha256 {rec.model_sha256[:12]})"
                                              if rec.model_sha256 else ""),
            f"  data: {_source(rec)}"]
@@ -205,7 +221,8 @@ def _imported_line(rec: "CalibrationRecord") -> list[str]:
         return []
     return [f"  imported: v{o.get('version')} of store {o.get('store_id') or '(no store id)'}"
             f" (sha256 {str(o.get('sha256'))[:12]}, created {o.get('created')} by "
-            f"{o.get('user') or '?'} on {o.get('host') or '?'}), from {o.get('file')}"]
+            f"{o.get('user') or '?'} on {o.get('host') or '?'}), from {o.get('file')}"
+            + (", a proposal of that store's daemon" if o.get("auto") else "")]
 
 
 def _file_check(entry: dict[str, Any]) -> str:
@@ -276,16 +293,19 @@ def cmd_list(args: argparse.Namespace) -> int:
     store = _existing_store(args)
     summaries = store_call(store.summaries)        # verified, cached for 10,000 versions
     active = store_call(store.active_version)
+    statuses = store_call(store.statuses, summaries)
     records: dict[int, CalibrationRecord] = {}
     rows: list[dict[str, Any]] = []
     for v, rec in summaries.items():
         if isinstance(rec, StoreError):
-            rows.append({"version": v, "active": v == active, "error": str(rec)})
+            rows.append({"version": v, "active": v == active, "status": statuses[v],
+                         "error": str(rec)})
             continue
         records[v] = rec
         fit = rec.fit or {}
         parent = records.get(rec.previous) if rec.previous else None
-        rows.append({"version": v, "active": v == active, "created": rec.created,
+        rows.append({"version": v, "active": v == active, "status": statuses[v],
+                     "created": rec.created,
                      "method": fit.get("method"), "loss": fit.get("loss"),
                      "source": _source(rec), "parent": rec.previous,
                      "changed_offsets": (None if rec.previous and parent is None
@@ -300,7 +320,8 @@ def cmd_list(args: argparse.Namespace) -> int:
     if not rows:
         print(f"no calibrations in {store.dir}")
         return code
-    table = [["", "VERSION", "CREATED", "METHOD", "SOURCE", "PARENT", "OFFSETS CHANGED"]]
+    table = [["", "VERSION", "STATUS", "CREATED", "METHOD", "SOURCE", "PARENT",
+              "OFFSETS CHANGED"]]
     for r in rows:
         mark = "*" if r["active"] else ""
         if "error" in r:
@@ -309,7 +330,7 @@ def cmd_list(args: argparse.Namespace) -> int:
         changed = r["changed_offsets"]
         text = ("?" if changed is None else "(first)" if r["parent"] is None else
                 " ".join(f"{n} {d:+.3f}" for n, d in changed.items()) or "none")
-        table.append([mark, f"v{r['version']}", r["created"], r["method"] or "-",
+        table.append([mark, f"v{r['version']}", r["status"], r["created"], r["method"] or "-",
                       r["source"], f"v{r['parent']}" if r["parent"] else "-", text])
     print(_columns(table))
     return code
@@ -425,10 +446,15 @@ def cmd_activate(args: argparse.Namespace) -> int:
         was = f"v{before}" if before else "none"
     except StoreError:
         was = "unreadable"
+    try:
+        proposed = store.status(args.version) == "proposed"
+    except StoreError:                        # activate names it, or repairs the pointer
+        proposed = False
     rec = store_call(store.activate, args.version)
     reloaded = notify_daemon(args, store.state_dir, rec.version)
     print(f"active calibration: v{rec.version} (was {was})"
-          + (f"; {reloaded}" if reloaded else ""))
+          + (f"; proposal accepted, recorded in {store.dir / 'proposals'}" if proposed
+             else "") + (f"; {reloaded}" if reloaded else ""))
     return 0
 
 
