@@ -68,13 +68,15 @@ log = logging.getLogger("daq.autocal")
 #: start-up is covered; a worker that falls behind drops samples for the collection,
 #: never for the recording).
 MAILBOX_SAMPLES = 6000
-#: Seconds between two passes of the thread (samples forwarded, messages taken).
-FORWARD_S = 0.25
+#: Seconds between two passes of the thread (the worker's messages taken, its process
+#: watched).
+PASS_S = 0.5
+#: Seconds between two forwards of the samples collected: the collector's cost is
+#: mostly per call (2 ms per second of data in batches of 2 s, 7.5 ms in batches of
+#: 0.25 s), and nothing here needs them sooner.
+FORWARD_S = 2.0
 #: Seconds between two verdicts forwarded (the watch's own period).
 VERDICT_S = 1.0
-#: Seconds between two looks at the store's open proposals (a ``calib reject`` from
-#: another process shows in ``status`` within this).
-PROPOSALS_S = 5.0
 #: Seconds before a worker that died or stalled is started again.
 RESTART_S = 30.0
 #: Who accepts a proposal in ``"activate"`` mode (the store records it).
@@ -143,6 +145,7 @@ class AutoCalibration(Listener):
         self._verdict: dict[str, Any] = {}       # the last verdict forwarded
         #: a version activated here, to confirm, and whether it has come into force
         self._follow: tuple[int, bool] | None = None
+        self._store_stamp: int | None = None     # calibrations/'s mtime at the last look
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="auto-calibration",
                                         daemon=True)
@@ -213,7 +216,7 @@ class AutoCalibration(Listener):
 
     def _wait_ready(self, link: WorkerProcess) -> None:
         deadline = time.monotonic() + START_TIMEOUT_S
-        while not link.conn.poll(FORWARD_S):
+        while not link.conn.poll(PASS_S):
             if self._stop.is_set():
                 return
             if time.monotonic() > deadline or not link.alive():
@@ -234,9 +237,9 @@ class AutoCalibration(Listener):
 
     def _follow_worker(self, link: WorkerProcess) -> None:
         numbers = SampleNumbers()
-        next_verdict = next_refresh = 0.0
+        next_verdict = next_forward = 0.0
         limit = self.settings.worker_stall_s
-        while not self._stop.wait(FORWARD_S):
+        while not self._stop.wait(PASS_S):
             self._receive(link)
             if not link.alive():
                 raise _WorkerGone(f"the worker process died (exit code "
@@ -255,10 +258,11 @@ class AutoCalibration(Listener):
             if now >= next_verdict:
                 next_verdict = now + VERDICT_S
                 self._judge(link, cal)
-            if now >= next_refresh:
-                next_refresh = now + PROPOSALS_S
+            if self._store_changed():
                 self._refresh_proposals()
-            link.forward(self.box, numbers)
+            if now >= next_forward:
+                next_forward = now + FORWARD_S
+                link.forward(self.box, numbers)
 
     def _receive(self, link: WorkerProcess) -> None:
         conn = link.conn
@@ -475,6 +479,16 @@ class AutoCalibration(Listener):
             except StoreError as exc:
                 log.warning("auto-calibration: %s", exc)
         return InForce(cal.model, cal.label, std, tuple(decided))
+
+    def _store_changed(self) -> bool:
+        """Whether a version or a decision was written since the last look (each is a
+        file renamed into ``calibrations/``: its mtime moves)."""
+        try:
+            stamp = (self.state_dir / "calibrations").stat().st_mtime_ns
+        except OSError:
+            stamp = None
+        changed, self._store_stamp = stamp != self._store_stamp, stamp
+        return changed
 
     def _refresh_proposals(self) -> None:
         """The newest open proposal (for ``status``) and how many are open."""

@@ -16,7 +16,6 @@ pipe closes (a daemon that died) or on :class:`~daq.daemon.jobprotocol.Cancel`.
 from __future__ import annotations
 
 import logging
-import signal
 import time
 from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING
@@ -25,7 +24,7 @@ import numpy as np
 
 from .autoprotocol import AutoFitted, AutoSpec, AutoState, InForce, Judged
 from .jobprotocol import Ack, Cancel, Ready, Samples, WorkerError
-from .workerlink import INDEX, STAMPS, lower_priority
+from .workerlink import INDEX, STAMPS, lower_priority, serve
 
 if TYPE_CHECKING:
     from calib.auto import AutoCalibrator
@@ -34,8 +33,9 @@ __all__ = ["run", "KeptStamps", "STATE_S"]
 
 log = logging.getLogger("daq.autoworker")
 
-#: Seconds of wall time between two state messages (the worker's heartbeat).
-STATE_S = 0.5
+#: Seconds of wall time between two state messages (the worker's heartbeat; the
+#: daemon counts it stalled after ``workerlink.STALL_NOTE_S`` of silence).
+STATE_S = 1.0
 
 
 class KeptStamps:
@@ -69,13 +69,8 @@ def _in_force(auto: "AutoCalibrator", f: InForce, first: bool = False) -> None:
 
 
 def run(conn: Connection, spec: AutoSpec) -> None:
-    """The worker process's main: until a cancel or EOF (a daemon that died, also
-    mid-message: nothing to report, no traceback)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C at daqd's terminal is daqd's
-    try:
-        _work(conn, spec)
-    except (EOFError, BrokenPipeError, ConnectionResetError):
-        pass
+    """The worker process's main: until a cancel or EOF (:func:`workerlink.serve`)."""
+    serve(_work, conn, spec)
 
 
 def _work(conn: Connection, spec: AutoSpec) -> None:

@@ -26,7 +26,6 @@ read happens here for the same reason as the fit. What crosses the pipe is
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 import time
 from multiprocessing.connection import Connection
@@ -39,7 +38,7 @@ from calib.quality import RECENT_S
 from .jobprotocol import (Ack, Cancel, Decided, Fitted, JobSpec, Locate, Located,
                           NotLocated, ParameterProgress, Progress, Ready, Refused, Samples,
                           WorkerError)
-from .workerlink import lower_priority
+from .workerlink import lower_priority, serve
 
 if TYPE_CHECKING:
     from calib.guide import GuideState, PoseGuide
@@ -177,15 +176,9 @@ def _answer_locate(conn: Connection, counts: np.ndarray) -> None:
 
 
 def run(conn: Connection, spec: JobSpec) -> None:
-    """The worker process's main: until the decision is sent, a cancel, or EOF.
-
-    A daemon that died mid-message (a reset connection, a broken pipe) is the same
-    end as EOF: nothing to write, nothing to report, no traceback."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C at daqd's terminal is daqd's
-    try:
-        _work(conn, spec)
-    except (EOFError, BrokenPipeError, ConnectionResetError):
-        pass
+    """The worker process's main: until the decision is sent, a cancel, or EOF
+    (:func:`daq.daemon.workerlink.serve`: a daemon that died is a quiet end)."""
+    serve(_work, conn, spec)
 
 
 def _work(conn: Connection, spec: JobSpec) -> None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import threading
 import time
 from contextlib import contextmanager
@@ -33,10 +34,12 @@ import numpy as np
 from .jobprotocol import Cancel, Samples
 
 if TYPE_CHECKING:
+    from multiprocessing.connection import Connection
+
     from .listeners import Mailbox, TaggedSample
 
 __all__ = ["WORKER_ENV", "WORKER_NICE", "IN_FLIGHT", "BATCH_SAMPLES", "STALL_NOTE_S",
-           "START_TIMEOUT_S", "SampleNumbers", "WorkerProcess", "lower_priority"]
+           "START_TIMEOUT_S", "SampleNumbers", "WorkerProcess", "lower_priority", "serve"]
 
 #: The worker process's BLAS and OpenMP pools: one thread each. OpenBLAS reads this
 #: when numpy loads, which in a spawned process happens before any code of the worker
@@ -83,6 +86,17 @@ def _environment(values: dict[str, str]) -> Iterator[None]:
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
+
+
+def serve(work: "Callable[[Connection, Any], None]", conn: "Connection", spec: Any) -> None:
+    """A worker process's main around ``work(conn, spec)``: Ctrl-C at daqd's terminal is
+    daqd's, and a daemon that died (EOF, also mid-message: a reset connection, a broken
+    pipe) is a quiet end: nothing to report, no traceback."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        work(conn, spec)
+    except (EOFError, BrokenPipeError, ConnectionResetError):
+        pass
 
 
 def lower_priority() -> int:
