@@ -203,6 +203,31 @@ def test_activate_corrects_the_slip_the_watch_confirms_and_rollback_restores_v1(
         d.close()
 
 
+def test_no_proposal_while_a_live_recalibrate_job_runs(tmp_path, v1_state):
+    """A live job (a dry run held for 150 s of motion by an unreachable target) decides
+    the next calibration: while it runs the slip it would name is not proposed; after
+    it, it is."""
+    d = _daqd(tmp_path, v1_state, _sim(8, SLIP), "propose")
+    try:
+        d.start()
+        job = d.call("recalibrate_start", dry_run=True, duration_s=150.0,
+                     target_sigma_mm=0.001)
+        seen = []
+        while (st := d.call("status"))["calibration_job"]["state"] in ("starting", "running"):
+            seen.append((st["calibration_health"]["suspect_lvdt"], st["auto"]["proposal"]))
+            assert st["auto"]["proposal"] is None and set(_versions(d)) == {1}, st["auto"]
+            assert _motion_s(st) < 300, st["calibration_job"]
+            time.sleep(1.0)
+        assert st["calibration_job"]["job"] == job["job"]
+        assert sum(1 for lvdt, _ in seen if lvdt == 2) >= 3, seen     # the watch named it
+        start = _motion_s(st)
+        st = _wait(d, lambda s: s["auto"]["proposal"], start + MOTION_LIMIT_S,
+                   "a proposal after the job")
+        assert st["auto"]["proposal"]["version"] == 2
+    finally:
+        d.close()
+
+
 @pytest.mark.parametrize("line, says", [
     ('auto = "sometimes"', "key calibration.auto: expected one of 'off', 'propose', "
                            "'activate', got 'sometimes'"),
