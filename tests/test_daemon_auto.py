@@ -9,8 +9,10 @@ recalibrate --from`` a minute of simulated hand motion at the true values; then 
 from __future__ import annotations
 
 import json
+import os
 import pickle
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -172,6 +174,16 @@ def test_no_slip_no_proposal(tmp_path, v1_state):
         assert st["auto"]["poses"] > 100 and st["auto"]["fits"] == {}
         assert set(_versions(d)) == {1}
         assert "auto         propose: " in d.ctl("status").stdout
+        # its worker killed: acquisition goes on, status and the journal say so
+        os.kill(st["auto"]["worker_pid"], signal.SIGKILL)
+        st = _wait(d, lambda s: s["auto"]["problem"], MOTION_LIMIT_S + 80, "the death seen")
+        assert st["auto"]["problem"] == ("the worker process died (exit code -9); started "
+                                         "again in 30 s") and st["auto"]["worker_pid"] is None
+        before = st["samples"]
+        time.sleep(1.0)
+        assert d.call("status")["samples"] > before
+        assert f"auto-calibration: {st['auto']['problem']}" in d.log.read_text()
+        assert "auto         propose: the worker process died" in d.ctl("status").stdout
     finally:
         d.close()
 

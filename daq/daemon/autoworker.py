@@ -90,7 +90,7 @@ def _work(conn: Connection, spec: AutoSpec) -> None:
     kept = KeptStamps()
     last_sent = 0.0
     while True:
-        if conn.poll(0.25):
+        if conn.poll(STATE_S):              # woken by a message, else once per state
             message = conn.recv()
             match message:
                 case Cancel():
