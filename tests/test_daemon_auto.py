@@ -236,6 +236,12 @@ def test_no_proposal_while_a_live_recalibrate_job_runs(tmp_path, v1_state):
         st = _wait(d, lambda s: s["auto"]["proposal"], start + MOTION_LIMIT_S,
                    "a proposal after the job")
         assert st["auto"]["proposal"]["version"] == 2
+        # rejected by a person: status says so within a pass, and v1 stays
+        d.ctl("calib", "reject", "2", "--reason", "checked the mount: it did not move")
+        st = _wait(d, lambda s: s["auto"]["proposal"] is None, 1e9, "the rejection seen")
+        assert st["auto"]["last"]["message"] == "v2 is rejected now: no proposal open"
+        assert st["auto"]["open_proposals"] == 0 and st["calibration"]["label"] == "v1"
+        assert _versions(d)[2]["status"] == "rejected"
     finally:
         d.close()
 

@@ -463,8 +463,9 @@ class AutoCalibration(Listener):
 
     # -- the store ------------------------------------------------------------------------
     def _in_force(self, cal: "ActiveCalibration") -> InForce:
-        """``cal`` for the worker: its 1-sigma, and what the store's open proposals on
-        it decided already."""
+        """``cal`` for the worker: its 1-sigma, and what the store's proposals on it
+        decided already: an open one, or one a person rejected (not proposed again at
+        each restart; a new calibration starts afresh)."""
         from calib.store import CalibrationStore, StoreError
         std: dict[str, float] = {}
         decided: list[str] = []
@@ -472,10 +473,13 @@ class AutoCalibration(Listener):
             store = CalibrationStore(self.state_dir)
             try:
                 std = dict(store.get(cal.version).std)
-                decided = [str(ev["param"]) for r in store.proposals()
-                           if r.previous == cal.version
-                           and isinstance(ev := (r.auto or {}).get("evidence"), dict)
-                           and "param" in ev]
+                for v, status in store.statuses().items():
+                    if status not in ("proposed", "rejected"):
+                        continue
+                    r = store.get(v)
+                    ev = (r.auto or {}).get("evidence")
+                    if r.previous == cal.version and isinstance(ev, dict) and "param" in ev:
+                        decided.append(str(ev["param"]))
             except StoreError as exc:
                 log.warning("auto-calibration: %s", exc)
         return InForce(cal.model, cal.label, std, tuple(decided))
@@ -493,8 +497,16 @@ class AutoCalibration(Listener):
     def _refresh_proposals(self) -> None:
         """The newest open proposal (for ``status``) and how many are open."""
         from calib.store import CalibrationStore, StoreError
+        store = CalibrationStore(self.state_dir)
         try:
-            open_ = CalibrationStore(self.state_dir).proposals()
+            open_ = store.proposals()
+            last = self.last or {}
+            v = last.get("version")
+            if (last.get("status") == "proposed" and isinstance(v, int)
+                    and v not in [r.version for r in open_]):
+                status = store.status(v)          # decided since: the line says so
+                self.last = dict(last, status=status,
+                                 message=f"v{v} is {status} now: no proposal open")
         except StoreError as exc:
             log.warning("auto-calibration: cannot list the proposals: %s", exc)
             return
