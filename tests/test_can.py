@@ -209,6 +209,31 @@ def test_slcan_against_emulator(tmp_path):
     assert stats.invalid > corrupted and stats.bus_errors == 0
 
 
+def test_slcan_driver_sees_the_corrupt_rate_asked(tmp_path):
+    """Every frame the emulator corrupts is one the driver counts invalid, and the
+    emulator corrupts the share of frames asked: a binomial test over 1000 frames
+    (p-value above 1e-5; a rate half the asked one gives about 1e-8)."""
+    from scipy.stats import binomtest
+
+    rate, link, log = 0.1, tmp_path / "slcan0", tmp_path / "sent.jsonl"
+    with EmulatorProcess(link, ["--framing", "slcan", "--rate", str(RATE), "--seed", "6",
+                                "--corrupt-rate", str(rate), "--sent-log", str(log)]):
+        with open_driver(slcan_config(link)) as drv:
+            got = [drv.read(2.0) for _ in range(1000)]
+            invalid = drv.stats.invalid
+    assert None not in got
+    entries = read_sent_log(log)
+    last = check_can_log(got, entries)[-1]
+    # what the driver has read: from the channel's opening to the last delivered sample
+    opened = next(i for i, e in enumerate(entries) if e.get("fate") not in (None, "unsent"))
+    end = next(i for i, e in enumerate(entries) if e is last)
+    fates = [e["fate"] for e in entries[opened:end + 1] if "seq" in e]
+    corrupted = fates.count("corrupted")
+    assert invalid == corrupted                       # no noise: nothing else is invalid
+    assert set(fates) <= {"sent", "corrupted"} and len(fates) >= 1000
+    assert binomtest(corrupted, len(fates), rate).pvalue > 1e-5, (corrupted, len(fates))
+
+
 def test_slcan_survives_adapter_unplug(tmp_path):
     link, log = tmp_path / "slcan0", tmp_path / "sent.jsonl"
     with EmulatorProcess(link, ["--framing", "slcan", "--rate", str(RATE), "--seed", "3",

@@ -17,9 +17,12 @@ from daq.harness import Daqd
 from support import messages
 
 
-def check_against_sent_log(raw: list[dict], log: list[dict], modulus: int) -> None:
+def check_against_sent_log(raw: list[dict], log: list[dict], modulus: int) -> list[dict]:
+    """Each recorded sample is the next intact one the board sent; returns the log's
+    samples from the first recorded to the last (what the session covers)."""
     sent = [e for e in log if "seq" in e]
     i = 0
+    first = None
     for k, m in enumerate(raw):
         start = i
         while not (sent[i]["seq"] % modulus == m["seq"] and sent[i]["counts"] == m["counts"]):
@@ -29,7 +32,9 @@ def check_against_sent_log(raw: list[dict], log: list[dict], modulus: int) -> No
             skipped = sent[start:i]
             assert all(e["fate"] != "sent" for e in skipped), "an intact sample was lost"
             assert m["gap"] == len(skipped)
+        first = i if first is None else first
         i += 1
+    return sent[first:i]
 
 
 BOARDS = {
@@ -38,9 +43,12 @@ BOARDS = {
                       65536),
     "can-slcan": ('name = "can"\ninterface = "slcan"\nchannel = "{link}"\n'
                   'bus_options = {{ sleep_after_open = 0.0 }}',
-                  # 0.3: at 0.1 a run's ~80 sent frames held as few as 2 corrupted, and
-                  # none in 2 of about 8 full runs, failing 'corrupted > 0' (cause not found)
-                  ["--framing", "slcan", "--garbage-rate", "0.1", "--corrupt-rate", "0.3"],
+                  # 0.2: the seed is fixed, so every run draws nearly the same faults;
+                  # at 0.1, seed 4 corrupted none of samples 8..77, where the recording
+                  # lies (the 2 or 3 the sent log held came after it, none when the
+                  # daemon closed the port sooner). At 0.2 the chance that the 60
+                  # recorded samples hold none is 0.8 ** 60, about 1.5e-6, for a random seed
+                  ["--framing", "slcan", "--garbage-rate", "0.1", "--corrupt-rate", "0.2"],
                   256),
 }
 
@@ -70,11 +78,16 @@ def test_session_holds_exactly_what_the_board_sent(tmp_path, board):
     assert arrivals != log_times
     # 3 s at 20 Hz: 60 samples made by the board, some of them corrupted on the wire
     assert abs(len(raw) + sum(m["gap"] for m in raw[1:]) - 60) <= 1
-    check_against_sent_log(raw, read_sent_log(log), modulus)
-    corrupted = sum(1 for e in read_sent_log(log) if e.get("fate") == "corrupted")
+    span = check_against_sent_log(raw, read_sent_log(log), modulus)
+    # corrupted among the samples the session covers, not in the whole sent log: the
+    # frames before the recording and after it (until the daemon closes the port) are
+    # no test of the session
+    corrupted = sum(1 for e in span if e["fate"] == "corrupted")
     assert corrupted > 0
     st = status["driver_stats"]
     assert st["crc_errors"] + st["invalid"] + st["bytes_skipped"] > 0
+    if board == "can-slcan":       # each 7-byte frame is invalid, and so are unreadable lines
+        assert st["invalid"] >= corrupted
     logs = [m["message"] for _, m in messages(Path(info["path"]))["/daq/log"]]
     assert any("crc errors" in m or "invalid" in m or "gap" in m for m in logs), logs
 
