@@ -49,7 +49,7 @@ def test_from_and_live_say_the_same_things_in_the_same_words(capsys, session, tm
     said = verdict_of(out)
     assert [ln.startswith(v) for ln, v in zip(said, VERDICT)] == [True] * len(VERDICT), said
     assert "old: the blueprint, no calibration yet" in out and "((" not in out
-    assert "S3 bench" in out
+    assert "(S3 bench, v1; the others the model's)" in out
     code, js, err = run_daqctl(capsys, *argv, "--dry-run", "--json")
     record = json.loads(js)
     # the same record as a live job's end shows it: the same verdict, word for word
@@ -65,6 +65,25 @@ def test_from_and_live_say_the_same_things_in_the_same_words(capsys, session, tm
     assert verdict_of(live) == verdict_of(again)
     fit = record["fit"]
     assert fit["recent_agreement"]["seconds"] == 10.0 and 0 < fit["coverage"] <= 1
+
+
+def test_the_gains_say_where_each_came_from_as_calib_show_does(capsys, session, tmp_path):
+    """A bench gain given in v1 and kept by v2: v2's verdict names the version that set
+    it, in the words ``calib show`` uses (``bench, v1``), not only ``bench``."""
+    d, _ = session
+    state = ("--state-dir", str(tmp_path))
+    code, _, err = run_daqctl(capsys, "recalibrate", "--from", d / "s.csv", "--replaced", "3",
+                              "--gains", "S3=3.731", *state)
+    assert code == 0, err
+    code, out, err = run_daqctl(capsys, "recalibrate", "--from", d / "s.csv", *state)
+    assert code == 0, err
+    gains = next(ln for ln in verdict_of(out) if ln.startswith("gains S1..S4: "))
+    code, show, err = run_daqctl(capsys, "calib", "show", "2", *state)
+    assert code == 0, err
+    said = {ln.split()[0]: ln.rsplit("(", 1)[1].rstrip(")") for ln in show.splitlines()
+            if ln.startswith("  S") and ln.rstrip().endswith(")")}
+    assert said["S3"] == "bench, v1" and said["S1"] == "model", said
+    assert gains.endswith(f"(S3 {said['S3']}; the others the model's)"), gains
 
 
 def test_the_sensor_agreement_is_an_rms_over_the_last_seconds_beside_the_noise(session,

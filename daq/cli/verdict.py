@@ -14,6 +14,7 @@ import math
 from typing import Any, Mapping
 
 from calib.gates import MAX_CONDITION, MAX_DISAGREEMENT_SIGMA
+from calib.store import CalibrationRecord
 
 __all__ = ["verdict_lines", "start_label"]
 
@@ -23,14 +24,6 @@ _GAINS = ("S1", "S2", "S3", "S4")
 def start_label(version: int | None) -> str:
     """What a fit started from, as the verdict names it."""
     return f"v{version}" if version is not None else "the blueprint, no calibration yet"
-
-
-def _source(record: Mapping[str, Any], gain: str) -> str:
-    """Where a gain came from (``fit``, ``bench``, ``model``), as the record says."""
-    src = (record.get("gains") or {}).get(gain, "model")
-    if isinstance(src, Mapping):
-        src = src.get("source", "model")
-    return "fitted" if src == "fit" else str(src)
 
 
 def _agreement(fit: Mapping[str, Any]) -> str | None:
@@ -84,9 +77,11 @@ def verdict_lines(record: Mapping[str, Any], before: Mapping[str, float],
         out.append(f"{n:<9} {was:10.4f} -> {new:10.4f}  +- {s:<8.4f} {new - was:+9.4f}  "
                    f"({z:.1f} sigma)")
     gains = ", ".join(f"{params[g]:g}" for g in _GAINS)
-    sources = [f"{g} {_source(record, g)}" for g in _GAINS if _source(record, g) != "model"]
+    # where each came from and the version that set it, as the store and calib show say
+    rec = CalibrationRecord.from_dict(record, f"calibration v{record.get('version')}")
+    sources = [f"{g} {rec.gain_label(g)}" for g in _GAINS if rec.gain_origin(g)[0] != "model"]
     out.append(f"gains S1..S4: {gains} mm/V ("
-               + (", ".join(sources) + ", the others " if sources else "") + "the model's)")
+               + ("; ".join(sources) + "; the others " if sources else "") + "the model's)")
     cov = fit.get("coverage")
     if cov is not None:
         out.append(f"coverage {100 * cov:.0f} %: the share of the workspace's cells (tilt, "
