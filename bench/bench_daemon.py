@@ -242,7 +242,8 @@ def bench_writer(n: int, work: Path) -> dict:
 def bench_recorder(seconds: float, work: Path, chunks_s: tuple[float, ...] = (0.5, 0.75, 1.0),
                    cold_seconds: float = 30.0) -> dict:
     """CPU (% of one core) of the recorder's work on 20 Hz data for each chunk_seconds,
-    with fsync after every chunk: thread time of offer + derive + write + close + fsync.
+    with fsync after every chunk: thread time of queueing (``on_sample``) + derive + write +
+    close + fsync.
 
     Back to back (warm caches) for every ``chunks_s``; and for the default
     chunk_seconds, ``cold_seconds`` of data with the thread asleep between batches as
@@ -250,6 +251,7 @@ def bench_recorder(seconds: float, work: Path, chunks_s: tuple[float, ...] = (0.
     from calib.model import default_model
     from calib.simulate import simulate
 
+    from daq.daemon.listeners import TaggedSample
     from daq.daemon.recorder import Recorder, RecordRequest
 
     model = default_model()
@@ -270,8 +272,8 @@ def bench_recorder(seconds: float, work: Path, chunks_s: tuple[float, ...] = (0.
                 time.sleep(chunk_s)
             c = time.thread_time()
             for s in samples[k:k + per]:
-                rec.offer(s, cal)
-            items = [rec._q.popleft() for _ in range(len(rec._q))]
+                rec.on_sample(TaggedSample(s, cal))
+            items = rec._q.drain()
             with rec._lock:
                 rec._handle(items)
             cpu += time.thread_time() - c
