@@ -207,7 +207,7 @@ class BoardEmulator:
     faults
         What to break.
     seed
-        Seeds the fault draws.
+        Seeds the fault draws: the same seed faults the same samples in every run.
     sent_log
         A text stream for the sent log (see the module docstring), or None.
     count
@@ -239,7 +239,12 @@ class BoardEmulator:
         self.faults = faults
         self.pty = PtyLink(link)
         self._frames = frames
-        self._rng = np.random.default_rng(np.random.SeedSequence([seed, 0xB0A2D]))
+        # each sample's fate from a stream of its own, four draws a sample whatever
+        # becomes of it, so a seed faults the same samples however the run's timing
+        # goes (when the host opened the port, how much noise went before); the
+        # faults' details (noise, which byte, where a cut falls) from another
+        self._fates = np.random.default_rng(np.random.SeedSequence([seed, 0xB0A2D]))
+        self._detail = np.random.default_rng(np.random.SeedSequence([seed, 0xB0A2D, 1]))
         self._log = sent_log
         self._count = count
         self._frame_id = frame_id
@@ -262,10 +267,10 @@ class BoardEmulator:
 
     def _garbage(self) -> bytes:
         if self.framing == "slcan":              # other traffic, or a line nobody can read
-            if self._rng.random() < 0.5:
-                return b"t7FF8%s\r" % self._rng.bytes(8).hex().upper().encode()
-            return b"tZZZ8%s\r" % self._rng.bytes(8).hex().upper().encode()
-        noise = self._rng.integers(0, 256, int(self._rng.integers(1, 41)), dtype=np.uint8)
+            if self._detail.random() < 0.5:
+                return b"t7FF8%s\r" % self._detail.bytes(8).hex().upper().encode()
+            return b"tZZZ8%s\r" % self._detail.bytes(8).hex().upper().encode()
+        noise = self._detail.integers(0, 256, int(self._detail.integers(1, 41)), dtype=np.uint8)
         noise = noise[(noise != 0xA5) & (noise != ord("$"))]
         return bytes(noise.tobytes())
 
@@ -273,8 +278,8 @@ class BoardEmulator:
         if self.framing == "slcan":           # a 7-byte frame: the board's layout is 8
             return data[:4] + b"7" + data[5:5 + 14] + b"\r"
         b = bytearray(data)
-        i = int(self._rng.integers(0, len(b) - (2 if self.framing == "ascii" else 0)))
-        b[i] ^= 1 << int(self._rng.integers(0, 8))
+        i = int(self._detail.integers(0, len(b) - (2 if self.framing == "ascii" else 0)))
+        b[i] ^= 1 << int(self._detail.integers(0, 8))
         if self.framing == "ascii" and b[i] in b"$\r\n":  # keep the framing, break the sum
             b[i] ^= 0x40
         return bytes(b)
@@ -347,7 +352,7 @@ class BoardEmulator:
 
     def _send(self, frame: Frame) -> None:
         f = self.faults
-        u_drop, u_garbage, u_corrupt, u_truncate = self._rng.random(4)
+        u_drop, u_garbage, u_corrupt, u_truncate = self._fates.random(4)
         entry = {"seq": frame.seq, "counts": list(frame.counts), "status": frame.status,
                  "t_ns": time.time_ns()}
         if u_drop < f.drop_rate:
@@ -365,7 +370,7 @@ class BoardEmulator:
             data = self._corrupt(data)
             fate = "corrupted"
         elif u_truncate < f.truncate_rate and self.framing != "slcan":
-            data = data[:int(self._rng.integers(2, len(data)))]
+            data = data[:int(self._detail.integers(2, len(data)))]
             fate = "truncated"
         self._out += data
         self._record(**entry, fate=fate)

@@ -234,6 +234,25 @@ def test_slcan_driver_sees_the_corrupt_rate_asked(tmp_path):
     assert binomtest(corrupted, len(fates), rate).pvalue > 1e-5, (corrupted, len(fates))
 
 
+def test_a_seed_faults_the_same_samples_whenever_the_port_opens(tmp_path):
+    """Two boards of one seed, the second's port opened 0.5 s later (its first ~100
+    samples unsent, and noise before others): every sample both sent has one fate."""
+    fates = []
+    for delay in (0.0, 0.5):
+        link, log = tmp_path / f"slcan{delay}", tmp_path / f"sent{delay}.jsonl"
+        with EmulatorProcess(link, ["--framing", "slcan", "--rate", str(RATE), "--seed", "9",
+                                    "--garbage-rate", "0.5", "--corrupt-rate", "0.2",
+                                    "--sent-log", str(log)]):
+            time.sleep(delay)
+            with open_driver(slcan_config(link)) as drv:
+                assert None not in [drv.read(2.0) for _ in range(200)]
+        fates.append({e["seq"]: e["fate"] for e in read_sent_log(log)
+                      if e.get("fate") not in (None, "unsent")})
+    both = sorted(fates[0].keys() & fates[1].keys())
+    assert len(both) > 50 and "corrupted" in {fates[1][s] for s in both}
+    assert [fates[0][s] for s in both] == [fates[1][s] for s in both]
+
+
 def test_slcan_survives_adapter_unplug(tmp_path):
     link, log = tmp_path / "slcan0", tmp_path / "sent.jsonl"
     with EmulatorProcess(link, ["--framing", "slcan", "--rate", str(RATE), "--seed", "3",

@@ -37,18 +37,18 @@ def check_against_sent_log(raw: list[dict], log: list[dict], modulus: int) -> li
     return sent[first:i]
 
 
+#: Seed 4 for both: a seed faults the same samples in every run, whenever the daemon
+#: opens the port; at 0.1 it corrupts samples 7, 30, 31, 38, ..., and no 60 in a row are
+#: intact among its first 1200, so any 3 s recording of the first minute holds some.
+#: (Over SLCAN its fates used to follow the run's timing: one with none of samples
+#: 8..77, where the recording lies, and 2 or 3 corrupted after it.)
 BOARDS = {
     "serial-binary": ('name = "serial"\nport = "{link}"',
                       ["--framing", "binary", "--garbage-rate", "0.1", "--corrupt-rate", "0.1"],
                       65536),
     "can-slcan": ('name = "can"\ninterface = "slcan"\nchannel = "{link}"\n'
                   'bus_options = {{ sleep_after_open = 0.0 }}',
-                  # 0.2: the seed is fixed, so every run draws nearly the same faults;
-                  # at 0.1, seed 4 corrupted none of samples 8..77, where the recording
-                  # lies (the 2 or 3 the sent log held came after it, none when the
-                  # daemon closed the port sooner). At 0.2 the chance that the 60
-                  # recorded samples hold none is 0.8 ** 60, about 1.5e-6, for a random seed
-                  ["--framing", "slcan", "--garbage-rate", "0.1", "--corrupt-rate", "0.2"],
+                  ["--framing", "slcan", "--garbage-rate", "0.1", "--corrupt-rate", "0.1"],
                   256),
 }
 
