@@ -164,6 +164,15 @@ def content_sha256(doc: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
+def _hash_holds(doc: Mapping[str, Any]) -> bool:
+    """Whether a JSON object's own ``sha256`` is :func:`content_sha256` of the rest (not
+    when that cannot be computed: a NaN)."""
+    try:
+        return content_sha256(doc) == doc["sha256"]
+    except ValueError:
+        return False
+
+
 def row_ranges(rows: Iterable[int]) -> list[list[int]]:
     """Sorted rows as inclusive ``[first, last]`` runs: 6000 contiguous rows are one pair."""
     out: list[list[int]] = []
@@ -806,11 +815,7 @@ class CalibrationStore:
         if not isinstance(doc, dict):
             raise StoreError(f"{p}: has no content hash (sha256): not a version this store "
                              "wrote, or edited: refused")
-        try:
-            actual = content_sha256(doc)
-        except ValueError:
-            actual = ""
-        if actual != doc["sha256"]:
+        if not _hash_holds(doc):
             raise StoreError(f"{p}: content does not match its sha256 (edited by hand or "
                              "damaged since it was written): refused")
         rec = CalibrationRecord.from_dict(doc, source=str(p))
@@ -1151,11 +1156,7 @@ class CalibrationStore:
         if not isinstance(doc, dict) or not isinstance(doc.get("sha256"), str):
             raise StoreError(f"{src}: has no content hash (sha256): not a calibration "
                              "version: refused")
-        try:
-            intact = content_sha256(doc) == doc["sha256"]
-        except ValueError:
-            intact = False
-        if not intact:
+        if not _hash_holds(doc):
             raise StoreError(f"{src}: content does not match its sha256 (edited or damaged "
                              "since it was written): refused")
         theirs = CalibrationRecord.from_dict(doc, source=str(src))
@@ -1382,11 +1383,7 @@ class CalibrationStore:
                       "reject again what should stay rejected")
         if not isinstance(doc, dict) or not isinstance(doc.get("sha256"), str):
             raise StoreError(f"{p}: has no content hash (sha256): refused ({what_to_do})")
-        try:
-            intact = content_sha256(doc) == doc["sha256"]
-        except ValueError:
-            intact = False
-        if not intact:
+        if not _hash_holds(doc):
             raise StoreError(f"{p}: content does not match its sha256 (edited by hand or "
                              f"damaged): refused ({what_to_do})")
         ident = self.identity()

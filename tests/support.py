@@ -149,13 +149,15 @@ def write_proposal(store, param: str = "d02", value: float | None = None,
     value = (was * 1.006 if effect == "gain" else was + 0.6) if value is None else value
     std = (was * 0.0005 if effect == "gain" else 0.02) if std is None else std
     was_std = active.std.get(param, 0.0) if active is not None else 0.0
-    suspect = Suspect(lvdt, effect, label, z=8.1, estimate_mm=round(value - was, 3))
+    # the watch's estimate is a length: a gain's at the window's RMS stroke (about 5 V)
+    estimate = round((value - was) * (5.0 if effect == "gain" else 1.0), 3)
+    suspect = Suspect(lvdt, effect, label, z=8.1, estimate_mm=estimate)
     outcome = Outcome(status="proposed", suspect=suspect, since=label, param=param,
                       active_value=was, active_std=was_std, value=value, std=std,
                       z=(value - was) / math.hypot(std, was_std), reason="", advice=None,
                       counts=np.zeros((poses, 4)), t_ns=np.arange(poses), std_fit=std * 0.9,
                       recalibrate_args=("--params", param))
-    verdict = Verdict("suspect", lvdt, value - was, 60.0, f"LVDT {lvdt} moved?",
+    verdict = Verdict("suspect", lvdt, estimate, 60.0, f"LVDT {lvdt} moved?",
                       effect=effect, z=8.1, calibration=label).as_dict()
     return store.write(
         parameters=base.with_values({param: value}).as_dict(), std={param: std},

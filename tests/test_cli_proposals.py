@@ -69,17 +69,17 @@ def test_proposals_lists_the_open_ones_with_their_evidence(store, capsys):
     blocks = out.split("\n\n")
     assert code == 0 and len(blocks) == 2
     first = blocks[0].splitlines()
-    assert first[0].startswith("v3, created ") and "parent v1 (active)" in first[0]
-    assert "from session auto-20261222-023323-d02, 412 rows fitted" in first[0]
+    assert first[0].startswith("v3, created ") and first[0].endswith(", parent v1 (active)")
+    assert first[1] == "  from session auto-20261222-023323-d02, 412 rows fitted"
+    assert max(map(len, out.splitlines())) < 80                # folded, not cut
+    assert " ".join(ln.strip() for ln in first[5:7]) == f"message: {p['message']}"
     assert "  moved: d02 97.0000 -> 97.6000 mm: +0.6000 +- 0.0200 mm, z +26.8, 412 poses" \
         in first
     assert "  drift watch: suspect LVDT 2 (offset), z 8.10, estimate +0.600 mm, under v1" \
         in first
     assert ("  reproduce: daqctl recalibrate --from auto-20261222-023323-d02 --params d02"
             in first)
-    assert f"  message: {p['message']}" in first
-    assert first[-1] == "  accept: daqctl calib accept 3; reject: daqctl calib reject 3 " \
-                        "--reason TEXT"
+    assert first[-1] == "  reject: daqctl calib reject 3 --reason TEXT"
     assert "S3 3.7500 -> 3.7725 mm/V" in blocks[1]
 
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
+import textwrap
 from typing import TYPE_CHECKING, Any
 
 from . import require_dir
@@ -84,10 +86,18 @@ def verdict_line(verdict: dict[str, Any]) -> str:
             f"{verdict.get('calibration') or '?'}")
 
 
+def _wrapped(lines: list[str]) -> list[str]:
+    """Lines folded to the terminal (80 columns when not one), continued indented."""
+    width = max(60, min(shutil.get_terminal_size().columns, 100) - 1)
+    return [part for line in lines for part in textwrap.wrap(
+        line, width, subsequent_indent="    ", break_long_words=False,
+        break_on_hyphens=False)]
+
+
 def auto_lines(rec: "CalibrationRecord", status: str,
                decision: dict[str, str] | None) -> list[str]:
-    """The auto provenance of a version as ``calib show`` and ``calib proposals`` print it
-    (none for a version not proposed by the daemon)."""
+    """The auto provenance of a version as ``calib show`` and ``calib proposals`` print it,
+    folded to the terminal (none for a version not proposed by the daemon)."""
     a = rec.auto
     if a is None:
         return []
@@ -106,7 +116,7 @@ def auto_lines(rec: "CalibrationRecord", status: str,
         out.append(f"  {decision.get('decision')} by {decision.get('by')} at "
                    f"{decision.get('at')}"
                    + (f": {decision['reason']}" if decision.get("reason") else ""))
-    return out
+    return _wrapped(out)
 
 
 def _proposal_json(rec: "CalibrationRecord") -> dict[str, Any]:
@@ -137,12 +147,12 @@ def cmd_proposals(args: argparse.Namespace) -> int:
         return 0
     blocks = []
     for rec in open_ones:
-        head = (f"v{rec.version}, created {rec.created}, parent v{rec.previous} (active), "
-                f"from {'session ' + rec.session_id if rec.session_id else '?'}, "
-                f"{(rec.samples_used or {}).get('count', '?')} rows fitted")
-        blocks.append("\n".join([head, *auto_lines(rec, "open", None)[1:],
-                                 f"  accept: daqctl calib accept {rec.version}; reject: "
-                                 f"daqctl calib reject {rec.version} --reason TEXT"]))
+        head = [f"v{rec.version}, created {rec.created}, parent v{rec.previous} (active)",
+                f"  from {'session ' + rec.session_id if rec.session_id else '?'}, "
+                f"{(rec.samples_used or {}).get('count', '?')} rows fitted"]
+        blocks.append("\n".join([*head, *auto_lines(rec, "open", None)[1:],
+                                 f"  reject: daqctl calib reject {rec.version} "
+                                 "--reason TEXT"]))
     print("\n\n".join(blocks))
     return 0
 
