@@ -168,7 +168,7 @@ def _hash_holds(doc: Mapping[str, Any]) -> bool:
     """Whether a JSON object's own ``sha256`` is :func:`content_sha256` of the rest (not
     when that cannot be computed: a NaN)."""
     try:
-        return content_sha256(doc) == doc["sha256"]
+        return bool(content_sha256(doc) == doc["sha256"])
     except ValueError:
         return False
 
