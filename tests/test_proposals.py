@@ -301,3 +301,61 @@ def test_concurrent_decisions_are_all_kept(tmp_path, model):
     assert sorted(done) == list(range(2, 10))
     assert {v: d["reason"] for v, d in store.decisions().items()} == {
         v: f"reason {v}" for v in range(2, 10)}
+
+
+def test_any_auto_or_decisions_json_is_read_or_refused_naming_the_file(tmp_path, model):
+    """A crafted ``auto`` (its version's hash recomputed) or decisions file: a record the
+    commands can print, or a one-line StoreError naming the file; never a TypeError."""
+    from hypothesis import HealthCheck, example, given, settings
+    from hypothesis import strategies as st
+
+    from daq.cli.commands.proposals import auto_lines
+
+    store = CalibrationStore(tmp_path)
+    _v1(store, model)
+    write_proposal(store)
+    store.reject(2, "r")
+    good = json.loads(store.path(2).read_text())
+    decisions = json.loads((store.dir / "proposals").read_text())
+    scalars = st.one_of(st.none(), st.booleans(), st.integers(),
+                        st.floats(allow_nan=False, allow_infinity=False), st.text(max_size=5))
+    values = st.recursive(scalars, lambda inner: st.lists(inner, max_size=3)
+                          | st.dictionaries(st.text(max_size=6), inner, max_size=3),
+                          max_leaves=8)
+    inner_keys = st.sampled_from(["param", "value", "z", "change", "std", "unit", "poses",
+                                  "recalibrate_args", "suspect_lvdt", "status", "effect",
+                                  "estimate_mm", "calibration"])
+    inner = st.one_of(st.dictionaries(inner_keys, values), st.lists(values, min_size=1),
+                      values)
+    autos = st.fixed_dictionaries({"source": st.just("auto")}, optional={
+        "mode": st.one_of(st.text(max_size=8), values), "message": st.one_of(
+            st.text(max_size=20), values), "verdict": inner, "evidence": inner, "x": values})
+
+    def reseal(path, doc):
+        doc = dict(doc)
+        doc["sha256"] = content_sha256(doc)
+        path.write_text(json.dumps(doc))
+
+    @settings(max_examples=150, deadline=None,
+              suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(auto=st.one_of(autos, values), entry=st.one_of(
+        values, st.dictionaries(st.sampled_from(["decision", "at", "by", "reason"]),
+                                st.one_of(scalars, st.sampled_from(["rejected", "accepted"])))))
+    @example(auto={"source": "auto", "evidence": [1]}, entry={"decision": "rejected", "at": "",
+                                                             "by": "", "reason": 5})
+    @example(auto={"source": "other"}, entry={"decision": "accepted", "at": 1, "by": ""})
+    def check(auto, entry):
+        reseal(store.dir / "proposals", decisions)
+        reseal(store.path(2), dict(good, auto=auto))
+        try:
+            auto_lines(store.get(2), store.status(2), store.decisions().get(2))
+        except StoreError as exc:
+            assert str(exc).startswith(f"{store.path(2)}: ") and "\n" not in str(exc)
+        reseal(store.path(2), good)
+        reseal(store.dir / "proposals", dict(decisions, decisions={"2": entry}))
+        try:
+            auto_lines(store.get(2), store.status(2), store.decisions().get(2))
+        except StoreError as exc:
+            assert str(exc).startswith(f"{store.dir / 'proposals'}: ") and "\n" not in str(exc)
+
+    check()
