@@ -132,3 +132,62 @@ def test_a_member_of_the_group_reads_a_store_written_under_umask_0027(model):
         assert r.returncode == 1 and "ermission denied" in r.stderr
     finally:
         shutil.rmtree(base, ignore_errors=True)
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or SETPRIV is None,
+                    reason="needs root and setpriv to decide as root in a service user's store")
+def test_sudo_decisions_on_proposals_are_the_daemons_to_read(model):
+    """Issue 20: root's ``calib reject``/``accept`` in daqd's store leave ``proposals`` the
+    daemon's (owner, group), whatever root's umask; a member of the group lists the
+    statuses and is refused a decision in one line."""
+    skip_unless_usable_by(SERVICE_ID)
+    skip_unless_usable_by(MEMBER_ID)
+    base = Path(tempfile.mkdtemp(prefix="dqprop", dir="/tmp"))
+    try:
+        base.chmod(0o755)
+        state = base / "state"
+        state.mkdir(mode=0o750)
+        os.chown(state, SERVICE_ID, SERVICE_ID)
+        tests = Path(__file__).resolve().parent
+        make = ("import sys; sys.path.insert(0, sys.argv[1]); from support import "
+                "write_proposal; from calib.model import default_model; from calib.store "
+                "import CalibrationStore; s = CalibrationStore(sys.argv[2]); "
+                "s.write(parameters=default_model().as_dict(), std={}, identified=[]); "
+                "write_proposal(s, 'd02'); write_proposal(s, 'd03'); write_proposal(s, 'S1')")
+        r = subprocess.run(_as(SERVICE_ID, [], [sys.executable, "-c", make, str(tests),
+                                                str(state)]),
+                           capture_output=True, text=True, timeout=120, cwd="/",
+                           preexec_fn=lambda: os.umask(0o027))
+        assert r.returncode == 0, r.stderr
+
+        def ctl(who: list[str], mask: int, *args: str) -> subprocess.CompletedProcess:
+            return subprocess.run([*who, str(DAQCTL), "calib", *args, "--state-dir",
+                                   str(state)], capture_output=True, text=True, timeout=60,
+                                  cwd="/", env=dict(os.environ, SUDO_USER="alice"),
+                                  preexec_fn=lambda: os.umask(mask))
+
+        r = ctl([], 0o077, "reject", "2", "--reason", "checked the mount")
+        assert r.returncode == 0, r.stderr
+        decided = state / "calibrations" / "proposals"
+        st = decided.stat()
+        assert (st.st_uid, st.st_gid, stat.S_IMODE(st.st_mode)) == (
+            SERVICE_ID, SERVICE_ID, 0o600)                     # root's umask, daqd's file
+        member = _as(MEMBER_ID, [SERVICE_ID], [])
+        r = ctl(member, 0o027, "reject", "3")                  # may not decide
+        assert r.returncode == 1 and r.stderr.count("\n") == 1
+        assert "Permission denied" in r.stderr and "proposals" in r.stderr
+        r = ctl(_as(SERVICE_ID, [], []), 0o027, "accept", "3")  # daqd reads and writes it
+        assert r.returncode == 0, r.stderr
+        doc = json.loads(decided.read_text())
+        assert doc["decisions"]["2"]["by"] == "root (sudo by alice)"
+        assert doc["decisions"]["3"]["decision"] == "accepted"
+        assert stat.S_IMODE(decided.stat().st_mode) == 0o640   # the unit's UMask now
+        r = ctl(member, 0o027, "list", "--json")
+        assert r.returncode == 0, r.stderr
+        assert [v["status"] for v in json.loads(r.stdout)["versions"]] == [
+            "inactive", "rejected", "active", "superseded"]
+        r = ctl(member, 0o027, "reject", "4")
+        assert r.returncode == 1 and r.stderr.count("\n") == 1
+        assert "v4 is not an open proposal (superseded: proposed against v1" in r.stderr
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
