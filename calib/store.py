@@ -126,11 +126,11 @@ AutoProvenance = Mapping[str, Any] | Callable[[int], Mapping[str, Any]]
 #: The accept and reject decisions on proposals (see :meth:`CalibrationStore.decisions`):
 #: one JSON object with its own sha256, replaced atomically.
 PROPOSALS_NAME = "proposals"
-#: A version's standing (:meth:`CalibrationStore.statuses`).
-STATUSES = ("active", "proposed", "rejected", "superseded", "inactive", "refused")
 MAX_PROPOSALS_BYTES = 4 << 20
 MAX_REASON_CHARS = 1000
 _DECISION_KEY_RE = re.compile(r"^[1-9][0-9]*$")
+#: A version's standing (:meth:`CalibrationStore.statuses`).
+STATUSES = ("active", "proposed", "rejected", "superseded", "inactive", "refused")
 #: The built-in model's name as ``ShoulderModel.source`` gives it.
 _BUILTIN_MODEL = "reference-shoulder.toml"
 
@@ -1387,9 +1387,11 @@ class CalibrationStore:
             raise StoreError(f"{p}: content does not match its sha256 (edited by hand or "
                              f"damaged): refused ({what_to_do})")
         ident = self.identity()
-        if doc.get("store_id") != (ident["store_id"] if ident else None):
+        theirs = doc.get("store_id")
+        if theirs != (ident["store_id"] if ident else None):
+            named = theirs if isinstance(theirs, str) and _STORE_ID_RE.match(theirs) else "?"
             raise StoreError(f"{p}: the decisions of another calibration store (store "
-                             f"{doc.get('store_id')}): refused ({what_to_do})")
+                             f"{named}): refused ({what_to_do})")
         entries = doc.get("decisions")
         if not isinstance(entries, dict) or not all(
                 _DECISION_KEY_RE.match(k) and _decision_shape(e) for k, e in entries.items()):

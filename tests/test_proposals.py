@@ -13,7 +13,7 @@ import stat
 import pytest
 from support import write_proposal
 
-from calib.store import CalibrationStore, StoreError, content_sha256
+from calib.store import STATUSES, CalibrationStore, StoreError, content_sha256
 
 
 def _v1(store: CalibrationStore, model):
@@ -99,6 +99,7 @@ def test_a_newer_proposal_on_the_same_set_supersedes_the_older_for_good(tmp_path
     # rejecting the newer one does not bring the older back: it measured the same, sooner
     store.reject(3, "mount checked, nothing moved")
     assert store.statuses() == {1: "active", 2: "superseded", 3: "rejected", 4: "proposed"}
+    assert set(store.statuses().values()) <= set(STATUSES)
 
 
 def test_a_proposal_whose_parent_is_no_longer_active_is_superseded(tmp_path, model):
