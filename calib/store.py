@@ -126,11 +126,11 @@ AutoProvenance = Mapping[str, Any] | Callable[[int], Mapping[str, Any]]
 #: The accept and reject decisions on proposals (see :meth:`CalibrationStore.decisions`):
 #: one JSON object with its own sha256, replaced atomically.
 PROPOSALS_NAME = "proposals"
-#: A version's standing (:meth:`CalibrationStore.statuses`).
-STATUSES = ("active", "proposed", "rejected", "superseded", "inactive", "refused")
 MAX_PROPOSALS_BYTES = 4 << 20
 MAX_REASON_CHARS = 1000
 _DECISION_KEY_RE = re.compile(r"^[1-9][0-9]*$")
+#: A version's standing (:meth:`CalibrationStore.statuses`).
+STATUSES = ("active", "proposed", "rejected", "superseded", "inactive", "refused")
 #: The built-in model's name as ``ShoulderModel.source`` gives it.
 _BUILTIN_MODEL = "reference-shoulder.toml"
 
@@ -162,6 +162,15 @@ def content_sha256(doc: Mapping[str, Any]) -> str:
     body = {k: v for k, v in doc.items() if k != "sha256"}
     text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _hash_holds(doc: Mapping[str, Any]) -> bool:
+    """Whether a JSON object's own ``sha256`` is :func:`content_sha256` of the rest (not
+    when that cannot be computed: a NaN)."""
+    try:
+        return bool(content_sha256(doc) == doc["sha256"])
+    except ValueError:
+        return False
 
 
 def row_ranges(rows: Iterable[int]) -> list[list[int]]:
@@ -806,11 +815,7 @@ class CalibrationStore:
         if not isinstance(doc, dict):
             raise StoreError(f"{p}: has no content hash (sha256): not a version this store "
                              "wrote, or edited: refused")
-        try:
-            actual = content_sha256(doc)
-        except ValueError:
-            actual = ""
-        if actual != doc["sha256"]:
+        if not _hash_holds(doc):
             raise StoreError(f"{p}: content does not match its sha256 (edited by hand or "
                              "damaged since it was written): refused")
         rec = CalibrationRecord.from_dict(doc, source=str(p))
@@ -1151,11 +1156,7 @@ class CalibrationStore:
         if not isinstance(doc, dict) or not isinstance(doc.get("sha256"), str):
             raise StoreError(f"{src}: has no content hash (sha256): not a calibration "
                              "version: refused")
-        try:
-            intact = content_sha256(doc) == doc["sha256"]
-        except ValueError:
-            intact = False
-        if not intact:
+        if not _hash_holds(doc):
             raise StoreError(f"{src}: content does not match its sha256 (edited or damaged "
                              "since it was written): refused")
         theirs = CalibrationRecord.from_dict(doc, source=str(src))
@@ -1382,17 +1383,15 @@ class CalibrationStore:
                       "reject again what should stay rejected")
         if not isinstance(doc, dict) or not isinstance(doc.get("sha256"), str):
             raise StoreError(f"{p}: has no content hash (sha256): refused ({what_to_do})")
-        try:
-            intact = content_sha256(doc) == doc["sha256"]
-        except ValueError:
-            intact = False
-        if not intact:
+        if not _hash_holds(doc):
             raise StoreError(f"{p}: content does not match its sha256 (edited by hand or "
                              f"damaged): refused ({what_to_do})")
         ident = self.identity()
-        if doc.get("store_id") != (ident["store_id"] if ident else None):
+        theirs = doc.get("store_id")
+        if theirs != (ident["store_id"] if ident else None):
+            named = theirs if isinstance(theirs, str) and _STORE_ID_RE.match(theirs) else "?"
             raise StoreError(f"{p}: the decisions of another calibration store (store "
-                             f"{doc.get('store_id')}): refused ({what_to_do})")
+                             f"{named}): refused ({what_to_do})")
         entries = doc.get("decisions")
         if not isinstance(entries, dict) or not all(
                 _DECISION_KEY_RE.match(k) and _decision_shape(e) for k, e in entries.items()):
