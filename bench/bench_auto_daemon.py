@@ -9,8 +9,9 @@ fitted with ``daqctl recalibrate --from`` a minute of simulated hand motion at t
 values), the arm at the true values, records a session over each case's window:
 
 - ``off``: ``auto = "off"`` (the baseline);
-- ``propose``: ``auto = "propose"``: its worker process collecting (the set full after
-  the first minute; the window starts once it is), no drift, so no fit.
+- ``propose``: ``auto = "propose"``: its worker process collecting (one sample in four
+  offered while no fit is pending: the set is full after four minutes, and the window
+  starts once it is), no drift, so no fit.
 
 For each: CPU of daqd and of its child processes (the worker, multiprocessing's
 resource tracker), user + system from ``/proc/PID/stat`` over the window, % of one
@@ -38,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from calib.auto import IDLE_STRIDE
+from calib.guide import DEFAULT_CAPACITY
 from daq.control import request
 from daq.harness import Daqd
 
@@ -71,8 +74,9 @@ def run_case(work: Path, v1: Path, case: str, seconds: float, n: int) -> dict:
     daqd = Daqd(case_dir, driver='name = "sim"\nseed = 5',
                 extra=f'\n[calibration]\nauto = "{case}"\n').start()
     try:
-        deadline = time.monotonic() + 120
-        while case != "off" and request(daqd.socket, "status")["auto"]["poses"] < 1200:
+        # idle, one sample in IDLE_STRIDE is offered: the set is full after 4 minutes
+        deadline = time.monotonic() + 120 + IDLE_STRIDE * DEFAULT_CAPACITY / 20.0
+        while case != "off" and request(daqd.socket, "status")["auto"]["poses"] < DEFAULT_CAPACITY:
             assert time.monotonic() < deadline, "the collected set did not fill"
             time.sleep(1.0)
         kids = children(daqd.pid)
@@ -102,15 +106,18 @@ def headline(work: Path, v1: Path, seed: int) -> dict:
                 extra='\n[calibration]\nauto = "propose"\n').start()
     try:
         deadline = time.monotonic() + 120
+        named_s = None                         # when the drift watch named LVDT 2
         while not (st := request(daqd.socket, "status"))["auto"]["proposal"]:
             assert time.monotonic() < deadline, st["auto"]
+            if named_s is None and (st["calibration_health"] or {}).get("suspect_lvdt") == 2:
+                named_s = st["samples"] / 20.0
             time.sleep(0.25)
         version = st["auto"]["proposal"]["version"]
         doc = json.loads(daqd.ctl("calib", "show", str(version), "--json").stdout)
     finally:
         daqd.stop()
     d02, sigma = doc["parameters"]["d02"], doc["std"]["d02"]
-    return {"seed": seed, "motion_s": st["samples"] / 20.0, "d02": d02, "sigma": sigma,
+    return {"seed": seed, "motion_s": st["samples"] / 20.0, "named_s": named_s, "d02": d02, "sigma": sigma,
             "z": (d02 - 97.6) / sigma, "message": st["auto"]["proposal"]["message"]}
 
 
@@ -150,9 +157,16 @@ def main() -> None:
                      f"{med(rs, 'max'):.1f} | {per_round} | "
                      f"{sum(r['missing'] for r in rs)} | {sum(r['overflows'] for r in rs)} | "
                      f"{sum(sum(r['fits'].values()) for r in rs)} |")
-    slip_lines = ["| seed | motion to the proposal (s) | d02 (mm) | 1-sigma (mm) | "
-                  "z against 97.6 |", "|---|---|---|---|---|"]
-    slip_lines += [f"| {s['seed']} | {s['motion_s']:.0f} | {s['d02']:.4f} | "
+    extra = [p["daqd"] + p["workers"] - o["daqd"] - o["workers"]
+             for p, o in zip(runs["propose"], runs["off"])]
+    lines += ["", "The extra of `auto = \"propose\"` over `\"off\"` (worker included), "
+              "round by round: " + ", ".join(f"{e:+.2f}" for e in extra) + " % of a core "
+              "(the issue's bound: 1 %)."]
+    slip_lines = ["| seed | the watch named LVDT 2 (s) | motion to the proposal (s) | "
+                  "d02 (mm) | 1-sigma (mm) | z against 97.6 |", "|---|---|---|---|---|---|"]
+    slip_lines += [f"| {s['seed']} | "
+                   + ("-" if s["named_s"] is None else f"{s['named_s']:.0f}")
+                   + f" | {s['motion_s']:.0f} | {s['d02']:.4f} | "
                    f"{s['sigma']:.4f} | {s['z']:+.2f} |" for s in slips]
     text = ("## Autonomous calibration in daqd\n\n"
             f"`bench/bench_auto_daemon.py{' --quick' if args.quick else ''}`, "

@@ -48,7 +48,7 @@ from .model import GAINS, OFFSETS, PARAMETER_NAMES, ShoulderModel
 from .sensors import counts_to_volts
 
 __all__ = ["DEFAULT_WINDOW_S", "DEFAULT_TARGET_MM", "PROPOSAL_Z", "MAX_WAIT_S", "RETRY_S",
-           "PLAUSIBLE_MM", "OUTCOMES", "Suspect", "PoseCollector", "Outcome", "propose",
+           "PLAUSIBLE_MM", "IDLE_STRIDE", "OUTCOMES", "Suspect", "PoseCollector", "Outcome", "propose",
            "AutoCalibrator"]
 
 #: Poses older than this (seconds) leave the collected set first.
@@ -73,6 +73,12 @@ RETRY_S = 600.0
 #: The largest move (mm; a gain's at full scale) :attr:`Outcome.plausible` allows: beyond
 #: it a person must look before a proposal becomes active.
 PLAUSIBLE_MM = 1.0
+#: While no fit is pending, one sample in this many is offered to the collector: poses
+#: 50 ms apart are near copies, and a verdict forgets every pose from before it anyway
+#: (the outcomes are the same to the last digit, tests/test_auto.py), so the idle set
+#: costs a quarter (``docs/benchmarks.md``, "Autonomous calibration in daqd"). Once a
+#: verdict names an LVDT, every sample.
+IDLE_STRIDE = 4
 #: What :func:`propose` can conclude.
 OUTCOMES = ("proposed", "unchanged", "refused", "unidentified")
 
@@ -450,8 +456,14 @@ class AutoCalibrator:
                  active_std: Mapping[str, float] | None = None,
                  capacity: int = DEFAULT_CAPACITY, window_s: float = DEFAULT_WINDOW_S,
                  target_mm: float = DEFAULT_TARGET_MM, max_wait_s: float = MAX_WAIT_S,
-                 z_min: float = PROPOSAL_Z, max_sigma: SigmaLimits = SigmaLimits()) -> None:
+                 z_min: float = PROPOSAL_Z, max_sigma: SigmaLimits = SigmaLimits(),
+                 idle_stride: int = IDLE_STRIDE) -> None:
+        if isinstance(idle_stride, bool) or not (isinstance(idle_stride, int)
+                                                 and idle_stride >= 1):
+            raise ValueError(f"idle_stride must be a whole number >= 1, got {idle_stride!r}")
         self.collector = PoseCollector(model, capacity=capacity, window_s=window_s)
+        self.idle_stride = idle_stride
+        self._idle_offered = 0               # samples seen while idle: the stride's phase
         self.target_mm = float(target_mm)
         self.max_wait_s = float(max_wait_s)
         self.z_min = float(z_min)
@@ -496,9 +508,16 @@ class AutoCalibrator:
 
     def add(self, counts: np.ndarray, t_ns: np.ndarray, status: np.ndarray | None = None
             ) -> Outcome | None:
-        """Collect a batch; the outcome of a fit when one was due."""
+        """Collect a batch (while nothing is pending, one sample in ``idle_stride``); the
+        outcome of a fit when one was due."""
         t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
-        self.collector.add(counts, t, status)
+        if self.pending is None and self.idle_stride > 1:
+            take = (self._idle_offered + np.arange(len(t))) % self.idle_stride == 0
+            self._idle_offered += len(t)
+            self.collector.add(np.asarray(counts).reshape(-1, 4)[take], t[take],
+                               None if status is None else np.asarray(status)[take])
+        else:
+            self.collector.add(counts, t, status)
         if len(t):
             self._latest_ns = int(t[-1])
         if self.pending is None or self._latest_ns is None:

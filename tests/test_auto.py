@@ -215,3 +215,27 @@ def test_the_benchs_lean_chain_gives_the_same_outcome(active, model):
                 got.append((i, out.status, out.value, out.std, out.t_ns.tolist()))
                 break
     assert len(got) == 2 and got[0] == got[1] and got[0][1] == "proposed"
+
+
+def test_idle_stride_offers_a_quarter_while_idle_and_changes_no_outcome(active, model):
+    """While nothing is pending one sample in IDLE_STRIDE goes to the collector (the
+    daemon's CPU: docs/benchmarks.md); every sample once a verdict is pending, and the
+    outcome is the one of offering every sample always."""
+    got = []
+    for stride in (1, 4):
+        auto = AutoCalibrator(active.model, active.label, active_std=active.std,
+                              idle_stride=stride)
+        before = SimulatedShoulder(model, seed=5, motion="hand")
+        after = SimulatedShoulder(model.with_values({"d02": 97.6}), seed=6, motion="hand")
+        out, k = _stream(auto, before, 30)
+        assert out is None
+        idle_usable = auto.collector.usable
+        auto.on_verdict({**SUSPECT_2, "calibration": active.label}, k * NS)
+        out, k = _stream(auto, after, MAX_WAIT_S, k)
+        assert out is not None
+        got.append((idle_usable, out.status, out.value, out.std, out.t_ns.tolist()))
+    (every, *same), (strided, *same4) = got
+    assert same == same4 and same[0] == "proposed"
+    assert strided == pytest.approx(every / 4, abs=2)
+    with pytest.raises(ValueError, match="idle_stride"):
+        AutoCalibrator(active.model, active.label, idle_stride=0)
