@@ -84,16 +84,18 @@ def terminal_width(out: TextIO) -> int:
     return columns if columns > 0 else shutil.get_terminal_size((80, 24)).columns
 
 
-def fit_terminal(text: str, tty: bool) -> str:
+def fit_terminal(text: str, tty: bool, hang: int | None = None) -> str:
     """``text`` as printed: on a terminal each line wrapped at word boundaries to its
-    width (indented as the line was, continuation two columns further); else as is."""
+    width (indented as the line was, continuation two columns further, or ``hang``
+    columns in: under the values of a ``label   value`` table); else as is."""
     if not tty:
         return text
     width = terminal_width(sys.stdout)
     out = []
     for line in text.split("\n"):
         indent = " " * (len(line) - len(line.lstrip(" ")))
-        out += _wrap(line.strip(" "), width, indent, indent + "  ") if line.strip() else [""]
+        rest = " " * hang if hang is not None else indent + "  "
+        out += _wrap(line.strip(" "), width, indent, rest) if line.strip() else [""]
     return "\n".join(out)
 
 

@@ -343,7 +343,6 @@ class AutoCalibration(Listener):
                 parent = None if cal.version is None else store.get(cal.version)
                 info = self._session(out, stamps, cal)
                 files = [self.state_dir / "sessions" / f for f in info.files]
-                version = (store.versions() or [0])[-1] + 1     # the message names it
                 fit = dict(d.fit)
                 fit["indices"] = ("rows of the auto session's /lvdt/raw (0-based, in "
                                   "log-time order, as 'recalibrate --from SESSION' numbers "
@@ -372,12 +371,15 @@ class AutoCalibration(Listener):
                     samples_used=list(out.rows), t0_ns=info.start_ns, notes=notes,
                     covariance=cov, session_id=info.id,
                     forced_gates=list(d.forced), gains_from=parent, activate=False,
-                    auto={"source": "auto", "mode": self.mode, "verdict": dict(self._verdict),
-                          "evidence": out.evidence(), "message": out.message(version)})
+                    # a function of the number the store gives it: the message names it
+                    auto=lambda version: {
+                        "source": "auto", "mode": self.mode, "verdict": dict(self._verdict),
+                        "evidence": out.evidence(), "message": out.message(version)})
             except (StoreError, SessionError, OSError) as exc:
                 raise _NotWritten(f"cannot write it: {exc}") from None
         line = out.message(rec.version)
-        self.loop.event("warning", f"auto-calibration: {line} (session {info.id})")
+        self.loop.event("warning", f"auto-calibration: {line} (session {info.id}, "
+                                   f"{info.name})")
         return rec, line
 
     def _session(self, out: "Outcome", stamps: np.ndarray, cal: "ActiveCalibration"

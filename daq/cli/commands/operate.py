@@ -101,6 +101,10 @@ def _tail(args: argparse.Namespace) -> int:
     return cmd_tail(args)
 
 
+#: ``daqctl status``'s label column ("cal. health  "): a long value continues under it.
+LABEL_COLUMNS = 13
+
+
 def _counters_line(counters: dict[str, int], moving: dict[str, Any]) -> str:
     """Every counter that is not zero, and by how much each grew lately: "1203 frames
     (+200 in 10 s), 6618 bytes skipped (+1240 in 10 s)"."""
@@ -171,7 +175,8 @@ def cmd_status(args: argparse.Namespace) -> int:
     if job:
         lines.append(job)
     lines.append(f"disk         {human_bytes(st['disk']['free_bytes'])} free in {st['state_dir']}")
-    print("\n".join(lines))
+    from ..jobscreen import fit_terminal
+    print(fit_terminal("\n".join(lines), sys.stdout.isatty(), hang=LABEL_COLUMNS))
     return 0
 
 
