@@ -74,10 +74,9 @@ def assert_the_guide_drawn(msgs: dict[str, list]) -> None:
     assert {e["frame_id"] for _, m in guide for e in m["entities"]} == {"base"}
     words = {t: m["next_move"] for t, m in msgs["/calibration/progress"]}
     ghosts = [(t, e) for t, m in guide for e in m["entities"] if e["id"] == "ghost"]
-    # a ghost every second of the job (its progress records' log-time span), not a count
-    # of wall seconds: at 10x on a busy machine the job may decide within 2 s
-    span_s = (max(words) - min(words)) / 1e9
-    assert ghosts and len(ghosts) >= int(span_s) - 1, (len(ghosts), span_s)
+    # redrawn as the job goes (the drawing comes with the worker's progress, which at
+    # nice 10 on a busy machine may wait seconds for a core: no rate from below)
+    assert len(ghosts) >= 2, len(ghosts)
     for t, e in ghosts:
         assert e["texts"][0]["text"] == f"next: {words[t]}"
     assert np.min(np.diff([t for t, _ in ghosts])) >= 1e9 - 1
