@@ -209,8 +209,16 @@ def test_activate_corrects_the_slip_the_watch_confirms_and_rollback_restores_v1(
         assert st["auto"]["last"]["message"].startswith("v2 confirmed")
         out = d.ctl("calib", "rollback").stdout
         assert "active calibration: v1" in out
-        _wait(d, lambda s: s["calibration"]["label"] == "v1", 120, "v1 in force again")
+        st = _wait(d, lambda s: s["calibration"]["label"] == "v1", 120, "v1 in force again")
         assert _versions(d)[1]["active"]
+        # a person undid it: the same correction does not come back by itself (it did,
+        # a few seconds later, before the rolled-back proposal counted as decided)
+        then = _motion_s(st)
+        st = _wait(d, lambda s: _motion_s(s) >= then + 90, then + 100, "90 s of motion")
+        assert st["calibration"]["label"] == "v1" and sorted(_versions(d)) == [1, 2]
+        assert st["calibration_health"]["status"] == "suspect"       # the watch still says
+        assert st["auto"]["last"]["message"].startswith(
+            "v2 (d02) was rolled back to v1: not proposed again under v1"), st["auto"]
     finally:
         d.close()
 

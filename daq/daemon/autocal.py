@@ -465,9 +465,11 @@ class AutoCalibration(Listener):
 
     # -- the store ------------------------------------------------------------------------
     def _in_force(self, cal: "ActiveCalibration") -> InForce:
-        """``cal`` for the worker: its 1-sigma, and what the store's proposals on it
-        decided already: an open one, or one a person rejected (not proposed again at
-        each restart; a new calibration starts afresh)."""
+        """``cal`` for the worker: its 1-sigma, and the parameters the store's auto
+        versions on it decided already, whatever became of them: open, rejected, or
+        accepted and rolled back since (a person undid it: in ``"activate"`` mode the
+        same fit must not come back a minute later), superseded. Not proposed again at
+        each restart either; a new calibration in force starts afresh."""
         from calib.store import CalibrationStore, StoreError
         std: dict[str, float] = {}
         decided: list[str] = []
@@ -476,12 +478,19 @@ class AutoCalibration(Listener):
             try:
                 std = dict(store.get(cal.version).std)
                 for v, status in store.statuses().items():
-                    if status not in ("proposed", "rejected"):
+                    if status in ("active", "refused"):
                         continue
                     r = store.get(v)
                     ev = (r.auto or {}).get("evidence")
                     if r.previous == cal.version and isinstance(ev, dict) and "param" in ev:
                         decided.append(str(ev["param"]))
+                        if status == "inactive" and self.last is None:   # rolled back
+                            self.last = {
+                                "status": "rolled back", "param": str(ev["param"]),
+                                "version": v, "message": (
+                                    f"v{v} ({ev['param']}) was rolled back to {cal.label}: "
+                                    f"not proposed again under {cal.label} (daqctl calib "
+                                    f"activate {v} to use it after all, or recalibrate)")}
             except StoreError as exc:
                 log.warning("auto-calibration: %s", exc)
         return InForce(cal.model, cal.label, std, tuple(decided))
