@@ -168,8 +168,10 @@ def test_no_slip_no_proposal(tmp_path, v1_state):
         while (st := d.call("status"))["samples"] < MOTION_LIMIT_S * RATE_HZ:
             assert time.monotonic() < deadline, st
             health.append(st["calibration_health"]["status"])
-            assert st["auto"]["proposal"] is None and st["auto"]["worker_pid"], st["auto"]
+            assert st["auto"]["proposal"] is None, st["auto"]
             time.sleep(1.0)
+        # (not in the loop: under load the worker process may take seconds to start)
+        assert st["auto"]["worker_pid"] and st["auto"]["problem"] is None, st["auto"]
         assert "ok" in health and "suspect" not in health, health
         assert st["auto"]["poses"] > 100 and st["auto"]["fits"] == {}
         assert set(_versions(d)) == {1}
