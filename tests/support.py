@@ -12,6 +12,7 @@ import shutil
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import pytest
@@ -168,3 +169,33 @@ def write_proposal(store, param: str = "d02", value: float | None = None,
         auto=lambda version: {"source": "auto", "mode": mode, "verdict": verdict,
                               "evidence": outcome.evidence(),
                               "message": outcome.message(version)})
+
+
+class Tmux:
+    """A tmux server of the test's own (``-L``), one window of a given size."""
+
+    def __init__(self, width: int, height: int, command: str) -> None:
+        tmux = shutil.which("tmux")
+        if tmux is None:
+            pytest.fail("tmux is needed to test what a terminal shows (.ci/run installs "
+                        "it; apt-get install tmux)")
+        self.base = [tmux, "-L", f"daqtest-{uuid.uuid4().hex[:8]}", "-f", "/dev/null"]
+        self.run("new-session", "-d", "-s", "t", "-x", str(width), "-y", str(height),
+                 command)
+        self.run("set-option", "-t", "t", "history-limit", "5000")
+
+    def run(self, *args: str) -> str:
+        return subprocess.run(self.base + list(args), check=True, capture_output=True,
+                              text=True, timeout=30).stdout
+
+    def screen(self) -> list[str]:
+        return self.run("capture-pane", "-p", "-t", "t").split("\n")
+
+    def history(self) -> str:
+        return self.run("capture-pane", "-p", "-S", "-", "-t", "t")
+
+    def resize(self, width: int, height: int) -> None:
+        self.run("resize-window", "-t", "t", "-x", str(width), "-y", str(height))
+
+    def close(self) -> None:
+        subprocess.run(self.base + ["kill-server"], capture_output=True, timeout=30)

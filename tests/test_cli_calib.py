@@ -217,12 +217,13 @@ def test_list_shows_an_unreadable_version_and_fails(tmp_path, capsys, model):
     store.path(1).write_text("{oops")
     code, out, _ = run(capsys, "calib", "list", "--state-dir", tmp_path)
     lines = out.splitlines()
-    assert code == 1 and len(lines) == 3
-    assert lines[0].split() == ["VERSION", "STATUS", "CREATED", "METHOD", "SOURCE", "PARENT",
-                                "OFFSETS", "CHANGED"]
-    assert lines[1].split()[:3] == ["v1", "refused:", f"{store.path(1)}:"]
-    assert "not valid JSON" in lines[1]
-    assert lines[2].startswith("*  v2 ") and lines[2].split()[-2:] == ["v1", "?"]
+    assert code == 1 and lines[0].split() == ["VERSION", "STATUS", "CREATED", "(UTC)", "METHOD",
+                                              "PARENT", "SOURCE", "OFFSETS", "CHANGED"]
+    assert lines[1].split()[:3] == ["v1", "refused:", "v0001.json:"]    # in the store named
+    message = " ".join(" ".join(lines[1:-1]).split())           # folded, under itself
+    assert f"{store.path(1).name}: not valid JSON (truncated or damaged;" in message
+    assert all(ln.startswith(" " * 20) for ln in lines[2:-1]) and len(lines) >= 3
+    assert lines[-1].startswith("* v2 ") and lines[-1].split()[-3:] == ["v1", "-", "?"]
     code, out, _ = run(capsys, "calib", "list", "--state-dir", tmp_path, "--json")
     doc = json.loads(out)
     assert code == 1 and "error" in doc["versions"][0] and doc["active"] == 2

@@ -190,7 +190,7 @@ def test_second_version_starts_from_the_active_one_and_rolls_back(tmp_path, caps
     code, out, _ = run(capsys, "calib", "list", "--state-dir", state)
     lines = out.splitlines()                             # a header row, then the versions
     assert lines[0].split()[0] == "VERSION"
-    assert lines[1].startswith("*  v1") and lines[2].startswith("   v2")
+    assert lines[1].startswith("* v1 ") and lines[2].startswith("  v2 ")
 
 
 def test_bench_gain_of_a_replaced_lvdt(tmp_path, capsys, model):

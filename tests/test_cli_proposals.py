@@ -40,12 +40,14 @@ def _refused(capsys, store, *args) -> str:
 
 def test_list_shows_each_status_and_json_has_it_for_every_version(store, capsys):
     code, out, _ = _calib(capsys, store, "list")
-    lines = out.splitlines()
+    lines = out.splitlines()             # in 80 columns: the source and offsets below
     assert code == 0 and lines[0].split()[:3] == ["VERSION", "STATUS", "CREATED"]
-    assert [ln.split()[:3] for ln in lines[1:]] == [
-        ["*", "v1", "active"], ["v2", "superseded", lines[2].split()[2]],
-        ["v3", "proposed", lines[3].split()[2]], ["v4", "proposed", lines[4].split()[2]]]
-    assert "session auto-20261222-023323-d02" in lines[3] and "d02 +0.600" in lines[3]
+    assert lines[1].split() == ["SOURCE", "OFFSETS", "CHANGED"] and len(lines) == 10
+    firsts, seconds = lines[2::2], lines[3::2]
+    assert firsts[0].startswith("* v1 ") and [ln[1:].split()[:2] for ln in firsts] == [
+        ["v1", "active"], ["v2", "superseded"], ["v3", "proposed"], ["v4", "proposed"]]
+    assert seconds[2].split() == ["auto-20261222-023323-d02", "d02", "+0.600"]
+    assert seconds[0].split() == ["20261222T010101Z", "(first)"]
     code, out, _ = _calib(capsys, store, "list", "--json")
     doc = json.loads(out)
     assert [(r["version"], r["status"], r["active"]) for r in doc["versions"]] == [

@@ -38,13 +38,18 @@ def test_list_has_a_header_the_active_mark_and_the_offsets_that_moved(two_versio
                                                                       no_system_config):
     code, out, _ = run(capsys, "calib", "list", "--state-dir", two_versions)
     lines = out.splitlines()
-    assert code == 0 and len(lines) == 3
-    assert lines[0].split() == ["VERSION", "STATUS", "CREATED", "METHOD", "SOURCE", "PARENT",
-                                "OFFSETS", "CHANGED"]
+    assert code == 0 and len(lines) == 3                 # one line each in 80 columns
+    assert lines[0].split() == ["VERSION", "STATUS", "CREATED", "(UTC)", "METHOD", "PARENT",
+                                "SOURCE", "OFFSETS", "CHANGED"]
     v1, v2 = lines[1].split(), lines[2].split()
-    assert v1[:2] == ["v1", "inactive"] and v1[3:] == ["ml", "s1.mcap", "-", "(first)"]
-    assert v2[:3] == ["*", "v2", "active"] and v2[4:7] == ["ml", "s2.csv", "v1"]
-    assert v2[7] == "d03" and abs(float(v2[8]) - (D03_MOVED - 97.0)) < 0.1 and len(v2) == 9
+    created = [json.loads(two_versions.joinpath("calibrations", f"v000{n}.json").read_text()
+                          )["created"] for n in (1, 2)]
+    assert v1[:2] == ["v1", "inactive"] and v1[2:] == [
+        created[0][:10], created[0][11:16], "ml", "-", "s1.mcap", "(first)"]
+    assert v2[:3] == ["*", "v2", "active"] and v2[3:8] == [
+        created[1][:10], created[1][11:16], "ml", "v1", "s2.csv"]
+    assert v2[8] == "d03" and abs(float(v2[9]) - (D03_MOVED - 97.0)) < 0.1 and len(v2) == 10
+    assert max(len(line) for line in lines) <= 80
     code, out, _ = run(capsys, "calib", "list", "--state-dir", two_versions, "--json")
     doc = json.loads(out)
     assert doc["active"] == 2 and [r["version"] for r in doc["versions"]] == [1, 2]

@@ -156,9 +156,10 @@ def test_an_unparsable_active_version_with_retention_on_stops_nothing(tmp_path, 
         assert time.monotonic() - t0 < 2
         ls = daqd.ctl("calib", "list", check=False)
         assert ls.returncode == 1 and "Traceback" not in ls.stdout + ls.stderr
-        rows = ls.stdout.splitlines()
-        assert any(r.startswith("*  v2") and "refused: " in r and needle in r for r in rows)
-        assert any(r.startswith("   v1") and "refused" not in r for r in rows)
+        rows = ls.stdout.splitlines()                    # v2's message folded, the last
+        at = next(i for i, r in enumerate(rows) if r.startswith("* v2 "))
+        assert "refused: " in rows[at] and needle in " ".join(" ".join(rows[at:]).split())
+        assert any(r.startswith("  v1 ") and "refused" not in r for r in rows)
         for args in (("calib", "show", "2"), ("calib", "diff", "1", "2"), ("calib", "show")):
             r = daqd.ctl(*args, check=False)
             assert r.returncode != 0 and "Traceback" not in r.stderr, args

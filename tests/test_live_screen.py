@@ -12,11 +12,8 @@ from __future__ import annotations
 import io
 import json
 import re
-import shutil
-import subprocess
 import sys
 import time
-import uuid
 
 import pytest
 
@@ -24,7 +21,7 @@ from daq.daemon.caljob import JobRequest, _Job
 from daq.cli.jobscreen import PLAIN_EVERY_S, PlainLog, screen_lines
 from daq.harness import Daqd
 from daq.daemon.jobprotocol import Progress
-from support import SIM, wait_job
+from support import SIM, Tmux, wait_job
 
 
 @pytest.fixture
@@ -32,36 +29,6 @@ def daqd(tmp_path):
     d = Daqd(tmp_path, driver=SIM)
     yield d.start()
     d.close()
-
-
-class Tmux:
-    """A tmux server of the test's own (``-L``), one window of a given size."""
-
-    def __init__(self, width: int, height: int, command: str) -> None:
-        tmux = shutil.which("tmux")
-        if tmux is None:
-            pytest.fail("tmux is needed to test what a terminal shows (.ci/run installs "
-                        "it; apt-get install tmux)")
-        self.base = [tmux, "-L", f"daqtest-{uuid.uuid4().hex[:8]}", "-f", "/dev/null"]
-        self.run("new-session", "-d", "-s", "t", "-x", str(width), "-y", str(height),
-                 command)
-        self.run("set-option", "-t", "t", "history-limit", "5000")
-
-    def run(self, *args: str) -> str:
-        return subprocess.run(self.base + list(args), check=True, capture_output=True,
-                              text=True, timeout=30).stdout
-
-    def screen(self) -> list[str]:
-        return self.run("capture-pane", "-p", "-t", "t").split("\n")
-
-    def history(self) -> str:
-        return self.run("capture-pane", "-p", "-S", "-", "-t", "t")
-
-    def resize(self, width: int, height: int) -> None:
-        self.run("resize-window", "-t", "t", "-x", str(width), "-y", str(height))
-
-    def close(self) -> None:
-        subprocess.run(self.base + ["kill-server"], capture_output=True, timeout=30)
 
 
 def words(text: str) -> str:

@@ -351,7 +351,7 @@ def test_a_version_copied_from_another_store_is_refused_naming_it_and_import_bri
     with pytest.raises(StoreError, match="another calibration store"):
         ours.activate(2)
     code, out, err = run(capsys, "calib", "list", "--state-dir", ours.state_dir)
-    assert code == 1 and f"refused: {ours.path(2)}: a version of another" in out.splitlines()[2]
+    assert code == 1 and "v2       refused: v0002.json: a version of another" in out.splitlines()[2]
     ours.path(2).unlink()
     code, out, err = run(capsys, "calib", "import", str(theirs.path(2)), "--state-dir",
                          ours.state_dir)

@@ -19,6 +19,8 @@ import argparse
 import json
 import math
 import os
+import sys
+import textwrap
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -320,32 +322,112 @@ def cmd_list(args: argparse.Namespace) -> int:
     if not rows:
         print(f"no calibrations in {store.dir}")
         return code
-    table = [["", "VERSION", "STATUS", "CREATED", "METHOD", "SOURCE", "PARENT",
-              "OFFSETS CHANGED"]]
-    for r in rows:
-        mark = "*" if r["active"] else ""
-        if "error" in r:
-            table.append([mark, f"v{r['version']}", "refused: " + r["error"]])
-            continue
-        changed = r["changed_offsets"]
-        text = ("?" if changed is None else "(first)" if r["parent"] is None else
-                " ".join(f"{n} {d:+.3f}" for n, d in changed.items()) or "none")
-        table.append([mark, f"v{r['version']}", r["status"], r["created"], r["method"] or "-",
-                      r["source"], f"v{r['parent']}" if r["parent"] else "-", text])
-    print(_columns(table))
+    from ..jobscreen import terminal_width
+    width = terminal_width(sys.stdout) if sys.stdout.isatty() else LIST_WIDTH  # once
+    print("\n".join(_list_lines(rows, width, f"{store.dir}/")))
     return code
 
 
-def _columns(table: list[list[str]]) -> str:
-    """Rows as left-aligned columns; a refused version's message runs over the rest."""
-    refused = [row[2].startswith("refused: ") for row in table]
-    widths = [max(len(row[i]) for row, bad in zip(table, refused) if not bad or i < 2)
-              for i in range(len(table[0]))]
-    lines = []
-    for row, bad in zip(table, refused):
-        cells = row[:3] if bad else row
-        lines.append("  ".join(f"{c:<{w}}" for c, w in zip(cells, widths)).rstrip())
-    return "\n".join(lines)
+#: The width ``calib list`` fits its table to when stdout is not a terminal.
+LIST_WIDTH = 80
+_HEAD = ["", "VERSION", "STATUS", "CREATED (UTC)", "METHOD", "PARENT"]
+_SEP = "  "
+_CUT = "..."
+
+
+def _list_lines(rows: list[dict[str, Any]], width: int, store_dir: str) -> list[str]:
+    """The ``calib list`` table in ``width`` columns: one line per version when it fits,
+    else a second line under STATUS with the SOURCE and the OFFSETS CHANGED (folded
+    under their own column when they are wider than what is left; a long file name cut
+    with an ellipsis to leave them room, a session id only when not even one offset
+    would fit beside it). A refused
+    version's message (the store directory left out of its paths) is folded under
+    itself."""
+    good = [r for r in rows if "error" not in r]
+    cells = [_HEAD] + [_list_cells(r) for r in good]
+    w = [max(len(c[i]) for c in cells) for i in range(len(_HEAD))]
+    w[1] = max([w[1]] + [len(f"v{r['version']}") for r in rows])
+    sources = ["SOURCE"] + [_list_source(r) for r in good]
+    changes = [["OFFSETS CHANGED"]] + [_list_changes(r) for r in good]
+    src_w = max(len(s) for s in sources)
+    chg_w = max(len(" ".join(c)) for c in changes)
+    status_at = w[0] + 1 + w[1] + len(_SEP)
+    first_w = status_at + sum(w[2:]) + len(_SEP) * (len(w) - 3)
+    one_line = first_w + len(_SEP) + src_w + len(_SEP) + chg_w <= width
+    indent = first_w + len(_SEP) if one_line else status_at
+    # a file name gives way to the offsets, a session id only to the widest one of them
+    keep_w = max([len("SOURCE")] + [len(str(r["session_id"])) for r in good
+                                    if r["session_id"]])
+    pair_w = max(len(p) for c in changes for p in c)
+    src_w = min(src_w, max(width - indent - len(_SEP) - chg_w, keep_w),
+                max(width - indent - len(_SEP) - pair_w, 12))
+    chg_at = indent + src_w + len(_SEP)
+
+    def first(c: list[str]) -> str:
+        return (f"{c[0]:<{w[0]}} {c[1]:<{w[1]}}" + _SEP
+                + _SEP.join(f"{x:<{n}}" for x, n in zip(c[2:], w[2:])))
+
+    def second(source: str, change: list[str]) -> list[str]:
+        if len(source) > src_w:
+            source = source[:src_w - len(_CUT)] + _CUT
+        folded = _fold(change, width - chg_at)
+        out = [" " * indent + f"{source:<{src_w}}" + _SEP + folded[0]]
+        return out + [" " * chg_at + f for f in folded[1:]]
+
+    def block(c: list[str], source: str, change: list[str]) -> list[str]:
+        tail = second(source, change)
+        if one_line:
+            return [first(c) + _SEP + tail[0][indent:]] + tail[1:]
+        return [first(c).rstrip()] + tail
+
+    out = block(_HEAD, sources[0], changes[0])
+    it = iter(zip(cells[1:], sources[1:], changes[1:]))
+    for r in rows:
+        if "error" in r:
+            head = f"{'*' if r['active'] else '':<{w[0]}} {'v' + str(r['version']):<{w[1]}}"
+            msg = "refused: " + str(r["error"]).replace(store_dir, "")
+            out += textwrap.wrap(msg, width=max(width, status_at + 20),
+                                 initial_indent=f"{head:<{status_at}}",
+                                 subsequent_indent=" " * (status_at + len("refused: ")),
+                                 break_on_hyphens=False)
+        else:
+            out += block(*next(it))
+    return [line.rstrip() for line in out]
+
+
+def _list_cells(r: dict[str, Any]) -> list[str]:
+    """A version's cells on the first line of ``calib list``: CREATED to the minute."""
+    created = str(r["created"])
+    if len(created) >= 16 and created[10] == "T" and created.endswith("Z"):
+        created = f"{created[:10]} {created[11:16]}"
+    return ["*" if r["active"] else "", f"v{r['version']}", r["status"], created,
+            r["method"] or "-", f"v{r['parent']}" if r["parent"] else "-"]
+
+
+def _list_source(r: dict[str, Any]) -> str:
+    """The session id (the header says SOURCE; a file name has its extension)."""
+    return str(r["session_id"] or r["source"])
+
+
+def _list_changes(r: dict[str, Any]) -> list[str]:
+    """The offsets that moved, one ``d02 +0.562`` each (``?``: the parent was refused)."""
+    changed = r["changed_offsets"]
+    if changed is None:
+        return ["?"]
+    if r["parent"] is None:
+        return ["(first)"]
+    return [f"{n} {d:+.3f}" for n, d in changed.items()] or ["none"]
+
+
+def _fold(words: list[str], room: int) -> list[str]:
+    """``words`` joined by spaces into lines of at most ``room`` columns (one at least)."""
+    lines = [words[0]]
+    for word in words[1:]:
+        if len(lines[-1]) + 1 + len(word) <= room:
+            lines[-1] += " " + word
+        else:
+            lines.append(word)
+    return lines
 
 
 # -- calib diff ----------------------------------------------------------------------
