@@ -64,8 +64,10 @@ def register(sub: "argparse._SubParsersAction[argparse.ArgumentParser]") -> None
 
     ls = csub.add_parser("list", help="list every version, marking the active one",
                          description="Every version with its status (active, proposed, "
-                                     "rejected, superseded, inactive, refused), when, how, "
-                                     "from what, its parent and the offsets that moved.")
+                                     "rejected, superseded, inactive, refused), when (UTC), "
+                                     "how, its parent, from what and the offsets that moved, "
+                                     "in the terminal's width (80 columns without one; "
+                                     "--json has every field whole).")
     add_state_dir(ls)
     ls.add_argument("--json", action="store_true", help="print JSON")
     ls.set_defaults(func=cmd_list)
@@ -340,16 +342,15 @@ def _list_lines(rows: list[dict[str, Any]], width: int, store_dir: str) -> list[
     else a second line under STATUS with the SOURCE and the OFFSETS CHANGED (folded
     under their own column when they are wider than what is left; a long file name cut
     with an ellipsis to leave them room, a session id only when not even one offset
-    would fit beside it). A refused
-    version's message (the store directory left out of its paths) is folded under
-    itself."""
+    would fit beside it). A refused version's message (the store directory left out of
+    its paths) is folded under itself."""
     good = [r for r in rows if "error" not in r]
     cells = [_HEAD] + [_list_cells(r) for r in good]
-    w = [max(len(c[i]) for c in cells) for i in range(len(_HEAD))]
+    w = [max(map(len, column)) for column in zip(*cells)]
     w[1] = max([w[1]] + [len(f"v{r['version']}") for r in rows])
     sources = ["SOURCE"] + [_list_source(r) for r in good]
     changes = [["OFFSETS CHANGED"]] + [_list_changes(r) for r in good]
-    src_w = max(len(s) for s in sources)
+    src_w = max(map(len, sources))
     chg_w = max(len(" ".join(c)) for c in changes)
     status_at = w[0] + 1 + w[1] + len(_SEP)
     first_w = status_at + sum(w[2:]) + len(_SEP) * (len(w) - 3)
@@ -361,38 +362,29 @@ def _list_lines(rows: list[dict[str, Any]], width: int, store_dir: str) -> list[
     pair_w = max(len(p) for c in changes for p in c)
     src_w = min(src_w, max(width - indent - len(_SEP) - chg_w, keep_w),
                 max(width - indent - len(_SEP) - pair_w, 12))
-    chg_at = indent + src_w + len(_SEP)
-
-    def first(c: list[str]) -> str:
-        return (f"{c[0]:<{w[0]}} {c[1]:<{w[1]}}" + _SEP
-                + _SEP.join(f"{x:<{n}}" for x, n in zip(c[2:], w[2:])))
-
-    def second(source: str, change: list[str]) -> list[str]:
-        if len(source) > src_w:
-            source = source[:src_w - len(_CUT)] + _CUT
-        folded = _fold(change, width - chg_at)
-        out = [" " * indent + f"{source:<{src_w}}" + _SEP + folded[0]]
-        return out + [" " * chg_at + f for f in folded[1:]]
-
-    def block(c: list[str], source: str, change: list[str]) -> list[str]:
-        tail = second(source, change)
-        if one_line:
-            return [first(c) + _SEP + tail[0][indent:]] + tail[1:]
-        return [first(c).rstrip()] + tail
-
-    out = block(_HEAD, sources[0], changes[0])
-    it = iter(zip(cells[1:], sources[1:], changes[1:]))
-    for r in rows:
-        if "error" in r:
-            head = f"{'*' if r['active'] else '':<{w[0]}} {'v' + str(r['version']):<{w[1]}}"
-            msg = "refused: " + str(r["error"]).replace(store_dir, "")
-            out += textwrap.wrap(msg, width=max(width, status_at + 20),
-                                 initial_indent=f"{head:<{status_at}}",
-                                 subsequent_indent=" " * (status_at + len("refused: ")),
-                                 break_on_hyphens=False)
-        else:
-            out += block(*next(it))
-    return [line.rstrip() for line in out]
+    room = width - indent - src_w - len(_SEP)
+    first = f"{{:<{w[0]}}} {{:<{w[1]}}}" + _SEP + _SEP.join(f"{{:<{n}}}" for n in w[2:])
+    second = ("" if one_line else "\n" + " " * indent) + f"{{:<{src_w}}}" + _SEP + "{}"
+    fmt = first + (_SEP if one_line else "") + second
+    under = "\n" + " " * (indent + src_w + len(_SEP))
+    out = []
+    good_rows = iter(zip(cells, sources, changes))
+    for r in [None, *rows]:
+        if r is None or "error" not in r:
+            c, source, change = next(good_rows)
+            if len(source) > src_w:
+                source = source[:src_w - len(_CUT)] + _CUT
+            text = " ".join(change)
+            out.append(fmt.format(*c, source, text if len(text) <= room
+                                  else under.join(_fold(change, room))))
+            continue
+        head = f"{'*' if r['active'] else '':<{w[0]}} {'v' + str(r['version']):<{w[1]}}"
+        out += textwrap.wrap("refused: " + str(r["error"]).replace(store_dir, ""),
+                             width=max(width, status_at + 20),
+                             initial_indent=f"{head:<{status_at}}",
+                             subsequent_indent=" " * (status_at + len("refused: ")),
+                             break_on_hyphens=False)
+    return [line.rstrip() for line in "\n".join(out).split("\n")]
 
 
 def _list_cells(r: dict[str, Any]) -> list[str]:
