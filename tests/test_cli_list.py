@@ -89,8 +89,9 @@ def _check_table(lines: list[str], store: CalibrationStore, width: int) -> None:
         shown = text.split()[6]
         assert shown == source or (shown.endswith("...") and source.startswith(shown[:-3])
                                    and not r["session_id"]), (shown, source)
-        changes = [f"{n} {d:+.3f}" for n, d in r["changed_offsets"].items()]
-        assert text.endswith(" ".join(changes) if changes else
+        changed = r["changed_offsets"]                   # None: the parent is refused
+        changes = [f"{n} {d:+.3f}" for n, d in (changed or {}).items()]
+        assert text.endswith("?" if changed is None else " ".join(changes) if changes else
                              "(first)" if r["parent"] is None else "none"), text
 
 
@@ -147,3 +148,13 @@ def test_on_a_terminal_under_tmux(store, width):
     lines = screen[:next(i for i, line in enumerate(screen) if line.startswith("rc="))]
     assert screen[len(lines)] == "rc=1" and len(lines) <= 23
     _check_table([line.rstrip() for line in lines], store, width)
+
+
+def test_the_columns_stay_when_the_active_version_is_refused(store, capsys):
+    """The mark's column is there when only a refused version has the mark."""
+    store.path(4).write_text("{oops")
+    code, out, _ = run(capsys, "calib", "list", "--state-dir", store.state_dir)
+    lines = out.splitlines()
+    assert code == 1 and any(ln.startswith("* v4       refused: v0004.json: not valid JSON")
+                             for ln in lines)
+    _check_table(lines, store, 80)

@@ -159,7 +159,7 @@ def test_an_unparsable_active_version_with_retention_on_stops_nothing(tmp_path, 
         rows = ls.stdout.splitlines()                    # v2's message folded, the last
         at = next(i for i, r in enumerate(rows) if r.startswith("* v2 "))
         assert "refused: " in rows[at] and needle in " ".join(" ".join(rows[at:]).split())
-        assert any(r.startswith("  v1 ") and "refused" not in r for r in rows)
+        assert any(r.startswith("  v1 ") and "refused" not in r for r in rows), ls.stdout
         for args in (("calib", "show", "2"), ("calib", "diff", "1", "2"), ("calib", "show")):
             r = daqd.ctl(*args, check=False)
             assert r.returncode != 0 and "Traceback" not in r.stderr, args

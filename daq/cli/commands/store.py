@@ -347,7 +347,7 @@ def _list_lines(rows: list[dict[str, Any]], width: int, store_dir: str) -> list[
     good = [r for r in rows if "error" not in r]
     cells = [_HEAD] + [_list_cells(r) for r in good]
     w = [max(map(len, column)) for column in zip(*cells)]
-    w[1] = max([w[1]] + [len(f"v{r['version']}") for r in rows])
+    w[:2] = [1, max([w[1]] + [len(f"v{r['version']}") for r in rows])]   # refused too
     sources = ["SOURCE"] + [_list_source(r) for r in good]
     changes = [["OFFSETS CHANGED"]] + [_list_changes(r) for r in good]
     src_w = max(map(len, sources))
