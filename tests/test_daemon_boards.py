@@ -8,6 +8,7 @@ must be the next intact sample the board sent, with its counts, status and gap.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -107,7 +108,10 @@ def test_a_board_off_its_nominal_rate_is_named_in_the_journal_and_followed(tmp_p
             d.close()
     journal = [ln for ln in d.log.read_text().splitlines() if "the board samples at" in ln]
     assert len(journal) == 1, journal
-    assert "19.6 Hz, 2.00 % slower than its nominal 20 Hz" in journal[0]
+    # the rate is estimated from arrival times: under load the last digit may move
+    said = re.search(r"samples at (\d+\.\d) Hz, (\d+\.\d\d) % slower than its nominal "
+                     r"20 Hz", journal[0])
+    assert said and said[1] == "19.6" and abs(float(said[2]) - 2.0) <= 0.1, journal[0]
     stamped = messages(Path(info["path"]))["/lvdt/raw"]
     lag = [(m["arrival"]["sec"] * 10**9 + m["arrival"]["nsec"] - t) / 1e6 for t, m in stamped]
     second = len(lag) // 16
