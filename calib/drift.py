@@ -115,9 +115,12 @@ class DriftWindow:
     """
 
     def __init__(self, model: ShoulderModel, label: str, *,
-                 window_s: float = WINDOW_S) -> None:
+                 window_s: float = WINDOW_S, remedy: str | None = None) -> None:
         self.model = model
         self.label = label
+        #: What a suspect verdict's message says to do (default: recalibrate, naming
+        #: the LVDT); daqd with ``[calibration] auto`` on points at its own correction.
+        self.remedy = remedy
         self.param = Parameterization.build(model, _HYPOTHESES)
         self.capacity = max(1, int(round(window_s * model.rate_hz)))
         self._e = np.zeros(0)
@@ -205,8 +208,9 @@ class DriftWindow:
             return Verdict("suspect", lvdt if named else None, j.estimate_mm, span_s,
                            f"the four LVDTs disagree under {label} beyond the A/D noise "
                            f"(z = {j.z:.1f} over the last {span_s:.0f} s of motion): most "
-                           f"likely {what} moved by {how}; recalibrate (daqctl recalibrate"
-                           f"{' --replaced ' + str(lvdt) if named else ''})",
+                           f"likely {what} moved by {how}; " + (self.remedy or (
+                               "recalibrate (daqctl recalibrate"
+                               f"{' --replaced ' + str(lvdt) if named else ''})")),
                            effect=j.effect if named else None, z=j.z, calibration=label)
         self._state = "ok"
         return Verdict("ok", None, j.estimate_mm, self.motion_s,

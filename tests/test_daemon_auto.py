@@ -117,6 +117,11 @@ def test_a_slip_is_proposed_not_activated_reproducible_and_accepted(tmp_path, v1
         assert auto["last"]["message"] == line and auto["mode"] == "propose"
         assert auto["open_proposals"] == 1 and auto["fits"]["proposed"] == 1
         assert st["calibration"]["label"] == "v1"        # not active
+        # the watch points at the correction, not at a person's recalibration
+        health = st["calibration_health"]
+        assert health["status"] == "suspect" and health["message"].endswith(
+            "; daqd's auto-calibration fits it once the LVDT is named (its line in daqctl "
+            "status)"), health
         human = d.ctl("status").stdout
         assert f"auto         {line}" in human, human
         # the session: ordinary, small, named auto-..., hashed in the version

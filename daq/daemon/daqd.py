@@ -100,6 +100,11 @@ SWITCH_INTERVAL_S = 0.001
 RELOAD_WAIT_S = 1.0
 
 
+#: What the drift watch's suspect verdict says to do with ``[calibration] auto`` on.
+AUTO_REMEDY = ("daqd's auto-calibration fits it once the LVDT is named (its line in "
+               "daqctl status)")
+
+
 class _Wakeup:
     """Wakes the main thread, from a signal handler or another thread: a self-pipe.
 
@@ -271,7 +276,8 @@ class Daemon:
                                     model_source=self.base_model.source,
                                     rate_hz=driver.rate_hz, live=self.stream,
                                     stall_timeout_s=cfg.calibration.worker_stall_s)
-        self.health = DriftWatch(self.loop.event)
+        self.health = DriftWatch(self.loop.event, remedy=(
+            None if cfg.calibration.auto == "off" else AUTO_REMEDY))
         self.loop.add_listener(self.health)
         self.health.start()
         self._start_auto()

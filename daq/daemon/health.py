@@ -46,13 +46,16 @@ class DriftWatch(Listener):
         Where a change of state goes (the loop's ``event``: the journal and ``/daq/log``).
     window_s : float
         Seconds of motion in the window.
+    remedy : str, optional
+        What a suspect verdict says to do (:class:`~calib.drift.DriftWindow`'s).
     """
 
     name = "drift watch"
 
     def __init__(self, report: Callable[[str, str], None], *, window_s: float = WINDOW_S,
-                 period_s: float = PERIOD_S) -> None:
+                 period_s: float = PERIOD_S, remedy: str | None = None) -> None:
         self.report = report
+        self.remedy = remedy
         self.window_s = window_s
         self.period_s = period_s
         self._box: Mailbox[TaggedSample] = Mailbox(capacity=int(60 / period_s * 100))
@@ -109,7 +112,8 @@ class DriftWatch(Listener):
             while j < len(items) and items[j].cal is cal:
                 j += 1
             if self._window is None or self._window[0] is not cal:
-                self._window = (cal, DriftWindow(cal.model, cal.label, window_s=self.window_s))
+                self._window = (cal, DriftWindow(cal.model, cal.label, window_s=self.window_s,
+                                                 remedy=self.remedy))
             self._window[1].add(np.array([it.sample.counts for it in items[i:j]]))
             i = j
         if self._window is not None:
