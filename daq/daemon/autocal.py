@@ -470,27 +470,30 @@ class AutoCalibration(Listener):
         accepted and rolled back since (a person undid it: in ``"activate"`` mode the
         same fit must not come back a minute later), superseded. Not proposed again at
         each restart either; a new calibration in force starts afresh."""
-        from calib.store import CalibrationStore, StoreError
+        from calib.store import CalibrationRecord, CalibrationStore, StoreError
         std: dict[str, float] = {}
         decided: list[str] = []
         if cal.version is not None:
             store = CalibrationStore(self.state_dir)
             try:
                 std = dict(store.get(cal.version).std)
-                for v, status in store.statuses().items():
-                    if status in ("active", "refused"):
+                # the list's summaries (verified, cached): what an auto version on this
+                # calibration fitted is its identified parameter, no version read whole
+                summaries = store.summaries()
+                for v, status in store.statuses(summaries).items():
+                    r = summaries[v]
+                    if (status in ("active", "refused") or not isinstance(r, CalibrationRecord)
+                            or r.auto is None or r.previous != cal.version):
                         continue
-                    r = store.get(v)
-                    ev = (r.auto or {}).get("evidence")
-                    if r.previous == cal.version and isinstance(ev, dict) and "param" in ev:
-                        decided.append(str(ev["param"]))
-                        if status == "inactive" and self.last is None:   # rolled back
-                            self.last = {
-                                "status": "rolled back", "param": str(ev["param"]),
-                                "version": v, "message": (
-                                    f"v{v} ({ev['param']}) was rolled back to {cal.label}: "
-                                    f"not proposed again under {cal.label} (daqctl calib "
-                                    f"activate {v} to use it after all, or recalibrate)")}
+                    decided += r.identified
+                    if status == "inactive" and self.last is None:   # rolled back
+                        param = ",".join(r.identified)
+                        self.last = {
+                            "status": "rolled back", "param": param, "version": v,
+                            "message": (
+                                f"v{v} ({param}) was rolled back to {cal.label}: not "
+                                f"proposed again under {cal.label} (daqctl calib "
+                                f"activate {v} to use it after all, or recalibrate)")}
             except StoreError as exc:
                 log.warning("auto-calibration: %s", exc)
         return InForce(cal.model, cal.label, std, tuple(decided))
