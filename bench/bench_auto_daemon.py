@@ -49,12 +49,13 @@ from .publish import machine, raw_arrivals, write_section
 
 
 def make_v1(work: Path) -> Path:
-    """A state directory with v1: the offsets fitted from a minute at the true values."""
+    """A state directory with v1: the offsets fitted from a minute at the true values
+    (tests/test_daemon_auto.py's too)."""
     cli = [sys.executable, "-m", "daq.cli"]
     subprocess.run([*cli, "simulate", "--seconds", "60", "--seed", "1", "--out",
-                    work / "minute.mcap"], check=True, capture_output=True)
+                    work / "minute.mcap"], check=True, capture_output=True, timeout=120)
     subprocess.run([*cli, "recalibrate", "--from", work / "minute.mcap", "--state-dir",
-                    work / "v1"], check=True, capture_output=True)
+                    work / "v1"], check=True, capture_output=True, timeout=120)
     return work / "v1"
 
 

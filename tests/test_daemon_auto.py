@@ -13,14 +13,13 @@ import os
 import pickle
 import shutil
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from bench import bench_auto_daemon
 from daq.harness import Daqd
 from support import messages
 
@@ -41,13 +40,7 @@ def _auto(mode: str) -> str:
 def v1_state(tmp_path_factory) -> Path:
     """A state directory whose store holds v1: the four offsets fitted from a minute of
     simulated hand motion at the true values (the blueprint)."""
-    work = tmp_path_factory.mktemp("v1")
-    cli = [sys.executable, "-m", "daq.cli"]
-    subprocess.run([*cli, "simulate", "--seconds", "60", "--seed", "1", "--out",
-                    work / "minute.mcap"], check=True, capture_output=True, timeout=120)
-    subprocess.run([*cli, "recalibrate", "--from", work / "minute.mcap", "--state-dir",
-                    work / "state"], check=True, capture_output=True, timeout=120)
-    return work / "state"
+    return bench_auto_daemon.make_v1(tmp_path_factory.mktemp("v1"))
 
 
 def _daqd(tmp_path: Path, v1_state: Path, driver: str, mode: str) -> Daqd:
