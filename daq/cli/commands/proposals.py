@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
+import sys
 import textwrap
 from typing import TYPE_CHECKING, Any
 
@@ -88,7 +88,8 @@ def verdict_line(verdict: dict[str, Any]) -> str:
 
 def _wrapped(lines: list[str]) -> list[str]:
     """Lines folded to the terminal (80 columns when not one), continued indented."""
-    width = max(60, min(shutil.get_terminal_size().columns, 100) - 1)
+    from ..jobscreen import terminal_width
+    width = max(60, min(terminal_width(sys.stdout), 100) - 1)
     return [part for line in lines for part in textwrap.wrap(
         line, width, subsequent_indent="    ", break_long_words=False,
         break_on_hyphens=False)]
