@@ -142,6 +142,9 @@ class AutoCalibration(Listener):
         self.problem: str | None = None          # why no worker runs now
         self.restarts = 0
         self._cal: "ActiveCalibration | None" = None    # what the worker was told
+        #: the calibration ``last`` and ``proposal`` are of (:meth:`_catch_up`)
+        self._shown: "ActiveCalibration | None" = None
+        self._shown_lock = threading.Lock()
         self._verdict: dict[str, Any] = {}       # the last verdict forwarded
         #: a version activated here, to confirm, and whether it has come into force
         self._follow: tuple[int, bool] | None = None
@@ -167,7 +170,9 @@ class AutoCalibration(Listener):
             self._thread.join(timeout)
 
     def status(self) -> dict[str, Any]:
-        """``status --json``'s ``"auto"``."""
+        """``status --json``'s ``"auto"``, of the calibration in force (a ``calib accept``
+        just swapped in is not shown as a waiting proposal until this thread's next pass)."""
+        self._catch_up()
         st = self.state
         return {"mode": self.mode, "poses": int(st.get("poses", 0)),
                 "usable": int(st.get("usable", 0)), "pending": st.get("pending"),
@@ -200,7 +205,7 @@ class AutoCalibration(Listener):
     def _serve(self) -> None:
         """One worker's life: started, fed and heard until a stop (or it is gone)."""
         cal = self.switch.current
-        self._refresh_proposals()
+        self._catch_up()
         link = WorkerProcess(autoworker.run, (AutoSpec(
             in_force=self._in_force(cal), rate_hz=self.rate_hz,
             window_s=self.settings.auto_window_h * 3600.0),), "daqd auto-calibration worker")
@@ -247,12 +252,10 @@ class AutoCalibration(Listener):
             if link.silent_s >= limit:
                 raise _WorkerGone(f"the worker process stalled: no word from it for "
                                   f"{link.silent_s:.0f} s (limit {limit:g} s); killed")
+            self._catch_up()
             cal = self.switch.current
             if cal is not self._cal:                 # a calibration came into force
                 self._cal = cal
-                if self._follow is None:             # what was said under the old one
-                    self.last = None
-                self._refresh_proposals()
                 link.send(self._in_force(cal))
             now = time.monotonic()
             if now >= next_verdict:
@@ -497,6 +500,20 @@ class AutoCalibration(Listener):
             except StoreError as exc:
                 log.warning("auto-calibration: %s", exc)
         return InForce(cal.model, cal.label, std, tuple(decided))
+
+    def _catch_up(self) -> None:
+        """A calibration came into force since ``last`` and ``proposal`` were judged: what
+        was said under the old one goes (unless it is an activation being followed) and
+        the store's proposals are read again; from this thread or ``status``, whichever
+        sees the change first."""
+        with self._shown_lock:
+            cal = self.switch.current
+            if cal is self._shown:
+                return
+            self._shown = cal
+            if self._follow is None:
+                self.last = None
+            self._refresh_proposals()
 
     def _store_changed(self) -> bool:
         """Whether a version or a decision was written since the last look (each is a
